@@ -1,0 +1,266 @@
+"""Run the planned stages for one scene, printing one line per stage with its reason."""
+
+from __future__ import annotations
+
+import sys
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Callable, TextIO
+
+import numpy as np
+
+import pipeline
+from pipeline.cache import DiffuseMapCache, cache_key
+from pipeline.errors import IblError
+from pipeline.plan import Decision, plan
+
+#: Default diffuse-map size. Measured (README, "Diffuse-map size"): bilinear lookup of a
+#: 256x128 map differs from the exact texel sum by <= 0.05% RMS on all nine shared HDRs.
+DEFAULT_RESOLUTION = (256, 128)
+
+
+@dataclass
+class RunOptions:
+    """Everything ``ibl-pipeline run`` was asked to do."""
+
+    scene: Path
+    out: Path | None = None
+    env: Path | None = None
+    display_color: bool = False
+    resolution: tuple[int, int] = DEFAULT_RESOLUTION
+    method: str = "fft"
+    write_maps: Path | None = None
+    maps_only: bool = False
+    sanitize: bool = False
+    cache_dir: Path | None = None
+    dry_run: bool = False
+
+    @property
+    def output(self) -> Path:
+        if self.out is not None:
+            return Path(self.out)
+        scene = Path(self.scene)
+        return scene.with_name(scene.name.split(".")[0] + ".ibl.usda")
+
+    def requested(self) -> set[str]:
+        req = set() if self.maps_only else {"layer"}
+        if self.write_maps is not None:
+            req.add("map_files")
+        return req
+
+
+@dataclass
+class StageReport:
+    name: str
+    status: str  # ran / cached / skipped
+    reason: str
+    seconds: float
+    detail: str = ""
+
+
+@dataclass
+class RunResult:
+    """What a run did: stage reports, outputs, counts, warnings."""
+
+    stages: list[StageReport] = field(default_factory=list)
+    output: Path | None = None
+    map_files: list[Path] = field(default_factory=list)
+    lit: int = 0
+    skipped: list[tuple[str, str]] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)
+
+
+class _Log:
+    def __init__(self, stream: TextIO):
+        self.stream = stream
+
+    def stage(self, rep: StageReport) -> None:
+        secs = f"{rep.seconds:6.2f} s" if rep.status != "skipped" else "       "
+        detail = f"  [{rep.detail}]" if rep.detail else ""
+        print(f"[{rep.name:<11}] {rep.status:<7} {secs}  {rep.reason}{detail}", file=self.stream, flush=True)
+
+
+def _authored_dome(scene, env: Path):
+    """DomeData for the DomeLight_1 that ``--env`` authors in a scene without a dome."""
+    import schemas
+    from stages.scene import DomeData
+
+    times = [None] + sorted({t for m in scene.meshes for t in m.times if t is not None})
+    n = len(times)
+    return DomeData(
+        path=schemas.AUTHORED_DOME_PATH, schema="DomeLight_1", texture=str(Path(env).resolve()),
+        texture_format="latlong", pole_axis="Z" if scene.up_axis == "Z" else "Y", times=times,
+        l2w=[np.eye(4)] * n, intensity=[1.0] * n, exposure=[0.0] * n, color=[np.ones(3)] * n,
+        enable_color_temperature=[False] * n, color_temperature=[6500.0] * n, diffuse=[1.0] * n,
+        authored_by_us=True,
+    )
+
+
+def run(opts: RunOptions, stream: TextIO = sys.stderr, progress: bool | None = None) -> RunResult:
+    """Plan and run the stages for ``opts``; raises IblError on bad input (nothing written)."""
+    from stages import bake as bake_stage
+    from stages import radiance as radiance_stage
+    from stages import scene as scene_stage
+
+    log = _Log(stream)
+    result = RunResult()
+    decisions = {d.stage.name: d for d in plan(opts.requested())}
+    if opts.dry_run:
+        for d in decisions.values():
+            log.stage(StageReport(d.stage.name, "would run" if d.run else "skipped", d.reason, 0.0))
+        return result
+    if opts.env is not None and not Path(opts.env).is_file():
+        raise IblError(f"{opts.env}: --env file not found")
+    if "layer" in opts.requested():
+        from stages.write import check_output_path
+
+        check_output_path(opts.output, [str(opts.scene)])
+
+    def timed(name: str, fn: Callable, detail: Callable = lambda r: ""):
+        t0 = time.perf_counter()
+        out = fn()
+        rep = StageReport(name, "ran", decisions[name].reason, time.perf_counter() - t0, detail(out))
+        result.stages.append(rep)
+        log.stage(rep)
+        return out
+
+    def skip(name: str):
+        rep = StageReport(name, "skipped", decisions[name].reason, 0.0)
+        result.stages.append(rep)
+        log.stage(rep)
+
+    # scene
+    scene = timed("scene", lambda: scene_stage.read_scene(opts.scene),
+                  lambda s: f"{len(s.meshes)} meshes, {len(s.domes)} domes, {len(s.skipped)} skipped")
+    dome_edits = []
+    from stages.write import DomeEdit
+
+    if opts.env is not None:
+        if scene.domes:
+            for d in scene.domes:
+                d.texture = str(Path(opts.env).resolve())
+                d.texture_format = "latlong"
+                dome_edits.append(DomeEdit(d.path, d.texture, define=False))
+        else:
+            scene.domes.append(_authored_dome(scene, opts.env))
+            dome_edits.append(DomeEdit(scene.domes[0].path, scene.domes[0].texture, define=True))
+    if not scene.domes:
+        raise IblError(f"{opts.scene}: scene has no DomeLight or DomeLight_1; pass --env HDR to light it")
+    needs_meshes = decisions["shade"].run
+    if needs_meshes and not scene.meshes:
+        raise IblError(f"{opts.scene}: no meshes to light" +
+                       (f" ({len(scene.skipped)} prims skipped)" if scene.skipped else ""))
+    result.skipped = list(scene.skipped)
+
+    # radiance
+    def do_radiance():
+        maps, domes = {}, []
+        for d in scene.domes:
+            key = (d.texture, d.texture_format)
+            if key not in maps:
+                maps[key] = radiance_stage.load_radiance_map(d.texture, d.texture_format, opts.sanitize)
+            domes.append(radiance_stage.dome_radiance(d, maps[key]))
+        return domes
+
+    domes = timed("radiance", do_radiance,
+                  lambda ds: ", ".join(sorted({f"{Path(d.map.source).name or 'untextured'} "
+                                               f"{d.map.L.shape[1]}x{d.map.L.shape[0]}" for d in ds})))
+    for d in domes:
+        for w in d.map.warnings:
+            if w not in result.warnings:
+                result.warnings.append(w)
+                print(f"warning: {w}", file=stream)
+
+    # bake (content-addressed cache; each distinct texture baked once per run)
+    cache = DiffuseMapCache(opts.cache_dir)
+    version = bake_stage.BAKE_VERSION.get(opts.method)
+    if version is None:
+        raise IblError(f"unknown bake method {opts.method!r}; valid: {', '.join(sorted(bake_stage.BAKE_METHODS))}")
+    t0 = time.perf_counter()
+    maps_by_hash: dict = {}
+    baked = hits = 0
+    for d in domes:
+        if d.map.content_hash in maps_by_hash:
+            continue
+        key = cache_key(d.map.content_hash, d.map.layout, opts.method, opts.resolution, version)
+        dmap = cache.get(key)
+        if dmap is None:
+            dmap = bake_stage.bake(d.map.L, opts.resolution, opts.method)
+            baked += 1
+            try:
+                cache.put(key, dmap)
+            except OSError as exc:
+                result.warnings.append(f"cache {opts.cache_dir} not written: {exc.strerror}")
+        else:
+            hits += 1
+        maps_by_hash[d.map.content_hash] = (d.map.source, dmap)
+    size = f"{opts.resolution[0]}x{opts.resolution[1]} {opts.method}"
+    if baked:
+        reason = decisions["bake"].reason + (": no cached map" if opts.cache_dir else ": cache disabled")
+        rep = StageReport("bake", "ran", reason, time.perf_counter() - t0, f"{baked} baked, {hits} cached, {size}")
+    else:
+        rep = StageReport("bake", "cached", f"cached: {hits} map(s) with the same texels, method, size and code version",
+                          time.perf_counter() - t0, size)
+    result.stages.append(rep)
+    log.stage(rep)
+
+    # export_maps
+    if decisions["export_maps"].run:
+        from stages.export_maps import export_maps
+
+        files = timed("export_maps", lambda: export_maps(
+            opts.write_maps, {(src, h): m for h, (src, m) in maps_by_hash.items()}), lambda f: f"{len(f)} EXR")
+        result.map_files = files
+    else:
+        skip("export_maps")
+
+    # shade
+    if decisions["shade"].run:
+        from stages.shade import shade_mesh
+
+        maps = [maps_by_hash[d.map.content_hash][1] for d in domes]
+
+        def do_shade():
+            out = []
+            for m in _progress(scene.meshes, "shade", stream, progress):
+                out.append(shade_mesh(m, domes, maps))
+            return out
+
+        shadings = timed("shade", do_shade, lambda s: f"{len(s)} meshes, {sum(x.irradiance[0].shape[0] for x in s)} values")
+        degenerate = sum(s.degenerate_normals for s in shadings)
+        if degenerate:
+            w = f"{degenerate} zero-length normal(s) got E = 0"
+            result.warnings.append(w)
+            print(f"warning: {w}", file=stream)
+    else:
+        skip("shade")
+        shadings = []
+
+    # write
+    if decisions["write"].run:
+        from stages.write import Provenance, write_layer
+
+        prov = Provenance(
+            method=opts.method, map_size=opts.resolution,
+            hdr_hashes=tuple(d.map.content_hash for d in domes), domes=tuple(d.path for d in domes),
+            version=pipeline.__version__,
+        )
+        result.output = timed("write", lambda: write_layer(
+            opts.output, str(opts.scene), scene.metadata, shadings, prov, dome_edits, opts.display_color),
+            lambda p: str(p))
+        result.lit = len(shadings)
+    else:
+        skip("write")
+    return result
+
+
+def _progress(items, desc: str, stream: TextIO, enabled: bool | None):
+    """Wrap ``items`` in a tqdm bar on ``stream`` when it is a terminal (or when asked)."""
+    if enabled is None:
+        enabled = hasattr(stream, "isatty") and stream.isatty() and len(items) > 1
+    if not enabled:
+        return items
+    from tqdm import tqdm
+
+    return tqdm(items, desc=desc, file=stream, leave=False, unit="mesh")

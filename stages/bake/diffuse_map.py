@@ -1,0 +1,61 @@
+"""The diffuse-map type every bake method returns, and its bilinear lookup."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from stages import latlong
+
+
+@dataclass(frozen=True)
+class DiffuseMap:
+    """Irradiance on a lat-long grid of normals in the dome frame.
+
+    Attributes
+    ----------
+    E
+        Irradiance (W·m⁻²) at the texel centres, shape (H, W, 3), row 0 nearest +Y.
+    north, south
+        Irradiance at the exact poles N = +Y and N = -Y, shape (3,).
+    method
+        Name of the bake method that produced it.
+    """
+
+    E: np.ndarray
+    north: np.ndarray
+    south: np.ndarray
+    method: str
+
+    @property
+    def size(self) -> tuple[int, int]:
+        """(width, height) in texels."""
+        return self.E.shape[1], self.E.shape[0]
+
+    def lookup(self, d: np.ndarray) -> np.ndarray:
+        """Bilinear irradiance for dome-frame normal directions ``d`` (..., 3).
+
+        Longitude wraps; in latitude the grid is closed by the exact pole values at
+        ``v = 0`` and ``v = 1``, so the lookup is continuous over the poles.
+        Returns (..., 3) irradiance (W·m⁻²).
+        """
+        d = np.asarray(d, dtype=np.float64)
+        shape = d.shape[:-1]
+        u, v = latlong.direction_to_uv(d.reshape(-1, 3))
+        W, H = self.size
+        x = u * W - 0.5
+        x0 = np.floor(x)
+        fx = (x - x0)[:, None]
+        i0 = x0.astype(np.int64) % W
+        i1 = (i0 + 1) % W
+        rows = np.concatenate(
+            [np.broadcast_to(self.north, (1, W, 3)), self.E, np.broadcast_to(self.south, (1, W, 3))]
+        )
+        nodes = np.concatenate([[-0.5], np.arange(H, dtype=np.float64), [H - 0.5]])
+        y = v * H - 0.5
+        r0 = np.clip(np.searchsorted(nodes, y, side="right") - 1, 0, H)
+        fy = ((y - nodes[r0]) / (nodes[r0 + 1] - nodes[r0]))[:, None]
+        top = rows[r0, i0] * (1 - fx) + rows[r0, i1] * fx
+        bottom = rows[r0 + 1, i0] * (1 - fx) + rows[r0 + 1, i1] * fx
+        return (top * (1 - fy) + bottom * fy).reshape(shape + (3,))

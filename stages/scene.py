@@ -1,0 +1,484 @@
+"""Scene stage: a USD stage -> plain data (meshes, domes, cameras, stage metadata).
+
+Everything later stages need is read here, once, into dataclasses and numpy arrays; no
+later stage touches USD until the write stage authors the output layer.
+
+Conventions follow DESIGN.md §2 and §6: ``primvars:normals`` beats ``normals``; meshes
+with a subdivision scheme (the fallback is catmullClark) get computed smooth normals;
+``displayColor`` is found with inheritance; instance proxies are traversed and reported
+so the write stage can de-instance them; PointInstancer prototypes are pruned and
+listed as skipped.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.errors import IblError
+
+DEFAULT_ALBEDO = (0.18, 0.18, 0.18)
+IMPLICIT_GPRIMS = ("Sphere", "Cube", "Cylinder", "Cone", "Capsule", "Plane")
+STAGE_METADATA_KEYS = ("upAxis", "metersPerUnit", "timeCodesPerSecond", "framesPerSecond",
+                       "startTimeCode", "endTimeCode", "defaultPrim")
+
+
+@dataclass
+class DomeData:
+    """A dome light's inputs, one entry per time of ``times`` (None = the default time).
+
+    ``times`` starts with None and then lists every time at which any dome or lit mesh
+    changes, so the shade stage finds each mesh time here. ``l2w`` holds 4x4
+    local-to-world matrices (USD row-vector convention).
+    """
+
+    path: str
+    schema: str  # "DomeLight" or "DomeLight_1"
+    texture: str | None  # resolved absolute path, or None for Tex = 1
+    texture_format: str
+    pole_axis: str  # "Y" or "Z": the resolved up axis of the dome's pole
+    times: list
+    l2w: list[np.ndarray]
+    intensity: list[float]
+    exposure: list[float]
+    color: list[np.ndarray]
+    enable_color_temperature: list[bool]
+    color_temperature: list[float]
+    diffuse: list[float]
+    authored_by_us: bool = False
+
+
+@dataclass
+class MeshData:
+    """A mesh to light, with everything the shade stage needs.
+
+    ``times`` lists the output times (``[None]``, the default time, when nothing the
+    lighting depends on is time-sampled); ``local_normals`` and ``l2w`` have one entry
+    per time. ``normal_indices`` indexes the normals when they are authored indexed.
+    """
+
+    path: str
+    geometry_key: str  # meshes with equal keys share local geometry (instance prototypes)
+    face_counts: np.ndarray
+    face_indices: np.ndarray
+    n_points: int
+    normals_interpolation: str
+    normal_indices: np.ndarray | None
+    normals_source: str
+    times: list
+    local_normals: list[np.ndarray]
+    l2w: list[np.ndarray]
+    albedo: np.ndarray  # (3,) or (k, 3) per element of albedo_interpolation
+    albedo_interpolation: str
+    albedo_source: str
+    instance_roots: list[str] = field(default_factory=list)
+
+
+@dataclass
+class SceneData:
+    """Plain data read from one USD stage."""
+
+    path: str
+    metadata: dict
+    up_axis: str
+    time_range: tuple[float, float] | None
+    domes: list[DomeData]
+    meshes: list[MeshData]
+    cameras: list[str]
+    skipped: list[tuple[str, str]]
+    notes: list[str]
+
+
+def open_stage(path: str | Path):
+    """Open a USD stage with every payload loaded; IblError on a missing or bad file."""
+    from pxr import Tf, Usd
+
+    path = Path(path)
+    if not path.is_file():
+        raise IblError(f"{path}: scene file not found")
+    try:
+        stage = Usd.Stage.Open(str(path), Usd.Stage.LoadAll)
+    except Tf.ErrorException as exc:
+        raise IblError(f"{path}: cannot open USD stage: {_first_line(exc)}") from None
+    if stage is None:
+        raise IblError(f"{path}: cannot open USD stage")
+    return stage
+
+
+def _first_line(exc: Exception) -> str:
+    lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
+    for ln in lines:
+        if ln.startswith("Error") or "Failed" in ln or "error" in ln.lower():
+            return ln
+    return lines[-1] if lines else type(exc).__name__
+
+
+def _matrix(m) -> np.ndarray:
+    return np.array(m, dtype=np.float64).reshape(4, 4)
+
+
+def _xform_times(prim, time_range) -> set[float]:
+    """Authored xform sample times of ``prim`` and its ancestors."""
+    from pxr import UsdGeom
+
+    times: set[float] = set()
+    p = prim
+    while p and not p.IsPseudoRoot():
+        xf = UsdGeom.Xformable(p)
+        if xf:
+            times.update(xf.GetTimeSamples())
+        p = p.GetParent()
+    return _in_range(times, time_range)
+
+
+def _in_range(times, time_range) -> set[float]:
+    if time_range is None:
+        return set(times)
+    lo, hi = time_range
+    return {t for t in times if lo <= t <= hi}
+
+
+def _attr_times(attrs, time_range) -> set[float]:
+    times: set[float] = set()
+    for a in attrs:
+        if a and a.IsValid():
+            times.update(a.GetTimeSamples())
+    return _in_range(times, time_range)
+
+
+def _codes(times: list):
+    """Time codes for a list of times, where None is the default time."""
+    from pxr import Usd
+
+    return [Usd.TimeCode.Default() if t is None else Usd.TimeCode(t) for t in times]
+
+
+class _XformCaches:
+    """One UsdGeom.XformCache per time code, shared by every prim."""
+
+    def __init__(self):
+        self._caches = {}
+
+    def l2w(self, prim, code) -> np.ndarray:
+        from pxr import UsdGeom
+
+        key = None if code.IsDefault() else code.GetValue()
+        cache = self._caches.get(key)
+        if cache is None:
+            cache = self._caches[key] = UsdGeom.XformCache(code)
+        return _matrix(cache.GetLocalToWorldTransform(prim))
+
+
+def read_scene(path: str | Path) -> SceneData:
+    """Read ``path`` into :class:`SceneData` (USD -> plain data).
+
+    Raises
+    ------
+    IblError
+        For an unreadable file or a mesh whose primvars do not match its topology.
+    """
+    from pxr import Usd, UsdGeom
+
+    stage = open_stage(path)
+    md = {}
+    root = stage.GetRootLayer()
+    for key in STAGE_METADATA_KEYS:
+        if stage.HasAuthoredMetadata(key):
+            md[key] = stage.GetMetadata(key)
+    up_axis = UsdGeom.GetStageUpAxis(stage)
+    time_range = (stage.GetStartTimeCode(), stage.GetEndTimeCode()) if stage.HasAuthoredTimeCodeRange() else None
+
+    xcache = _XformCaches()
+    domes: list[DomeData] = []
+    meshes: list[MeshData] = []
+    cameras: list[str] = []
+    skipped: list[tuple[str, str]] = []
+    notes: list[str] = []
+    geometry_cache: dict = {}
+
+    dome_prims, mesh_prims = [], []
+    it = iter(Usd.PrimRange.Stage(stage, Usd.TraverseInstanceProxies(Usd.PrimDefaultPredicate)))
+    for prim in it:
+        type_name = prim.GetTypeName()
+        if prim.IsInFamily("DomeLight", 0, Usd.SchemaRegistry.VersionPolicy.GreaterThanOrEqual):
+            if UsdGeom.Imageable(prim).ComputeVisibility() == UsdGeom.Tokens.invisible:
+                skipped.append((str(prim.GetPath()), "dome light is invisible (off)"))
+            else:
+                dome_prims.append(prim)
+        elif prim.IsA(UsdGeom.PointInstancer):
+            n = len(UsdGeom.PointInstancer(prim).GetProtoIndicesAttr().Get() or [])
+            skipped.append((str(prim.GetPath()),
+                            f"PointInstancer with {n} instances: not lit (instancer expansion is not supported yet)"))
+            it.PruneChildren()
+        elif prim.IsA(UsdGeom.Camera):
+            cameras.append(str(prim.GetPath()))
+        elif type_name in IMPLICIT_GPRIMS:
+            skipped.append((str(prim.GetPath()), f"implicit {type_name}: primvars cannot be authored on it"))
+        elif prim.IsA(UsdGeom.Mesh):
+            img = UsdGeom.Imageable(prim)
+            purpose = img.ComputePurpose()
+            if purpose not in (UsdGeom.Tokens.default_, UsdGeom.Tokens.render):
+                skipped.append((str(prim.GetPath()), f"purpose {purpose}"))
+            elif img.ComputeVisibility() == UsdGeom.Tokens.invisible:
+                skipped.append((str(prim.GetPath()), "invisible"))
+            else:
+                mesh_prims.append(prim)
+
+    dome_times = set()
+    for prim in dome_prims:
+        dome_times |= _dome_times(prim, time_range)
+    for prim in mesh_prims:
+        mesh = _read_mesh(prim, time_range, dome_times, xcache, geometry_cache)
+        if mesh is None:
+            skipped.append((str(prim.GetPath()), "mesh has no faces"))
+        else:
+            meshes.append(mesh)
+    all_times = set(dome_times)
+    for m in meshes:
+        all_times.update(t for t in m.times if t is not None)
+    dome_eval_times = [None] + sorted(all_times)
+    domes = [_read_dome(prim, up_axis, dome_eval_times, xcache) for prim in dome_prims]
+    return SceneData(
+        path=str(Path(path).resolve()), metadata=md, up_axis=str(up_axis), time_range=time_range,
+        domes=domes, meshes=meshes, cameras=cameras, skipped=skipped, notes=notes,
+    )
+
+
+def _dome_inputs(prim) -> dict:
+    from pxr import UsdLux
+
+    light = UsdLux.LightAPI(prim)
+    return {
+        "intensity": light.GetIntensityAttr(),
+        "exposure": light.GetExposureAttr(),
+        "color": light.GetColorAttr(),
+        "enable_color_temperature": light.GetEnableColorTemperatureAttr(),
+        "color_temperature": light.GetColorTemperatureAttr(),
+        "diffuse": light.GetDiffuseAttr(),
+    }
+
+
+def _dome_times(prim, time_range) -> set[float]:
+    """Times at which a dome's frame or inputs change."""
+    return _xform_times(prim, time_range) | _attr_times(_dome_inputs(prim).values(), time_range)
+
+
+def _read_dome(prim, up_axis, times, xcache) -> DomeData:
+    from pxr import Sdf
+
+    schema = str(prim.GetTypeName()) or "DomeLight"
+    tex_attr = prim.GetAttribute("inputs:texture:file")
+    fmt_attr = prim.GetAttribute("inputs:texture:format")
+    pole_attr = prim.GetAttribute("poleAxis")
+    pole = pole_attr.Get() if pole_attr and pole_attr.IsValid() and pole_attr.HasValue() else "scene"
+    if schema == "DomeLight_1":
+        pole_axis = "Z" if (pole == "Z" or (pole == "scene" and str(up_axis) == "Z")) else "Y"
+    else:
+        pole_axis = "Y"  # the legacy DomeLight never applies an offset (DESIGN.md §2)
+    texture = None
+    if tex_attr and tex_attr.HasAuthoredValue():
+        asset = tex_attr.Get()
+        if isinstance(asset, Sdf.AssetPath) and asset.path:
+            texture = asset.resolvedPath
+            if not texture or not Path(texture).is_file():
+                raise IblError(f"dome {prim.GetPath()}: texture {asset.path!r} not found")
+    inputs = _dome_inputs(prim)
+    codes = _codes(times)
+    values = {k: [a.Get(c) for c in codes] for k, a in inputs.items()}
+    return DomeData(
+        path=str(prim.GetPath()),
+        schema=schema,
+        texture=texture,
+        texture_format=str(fmt_attr.Get()) if fmt_attr and fmt_attr.HasValue() else "automatic",
+        pole_axis=pole_axis,
+        times=list(times),
+        l2w=[xcache.l2w(prim, c) for c in codes],
+        intensity=[float(v) for v in values["intensity"]],
+        exposure=[float(v) for v in values["exposure"]],
+        color=[np.array(v, dtype=np.float64) for v in values["color"]],
+        enable_color_temperature=[bool(v) for v in values["enable_color_temperature"]],
+        color_temperature=[float(v) for v in values["color_temperature"]],
+        diffuse=[float(v) for v in values["diffuse"]],
+    )
+
+
+def element_count(interpolation: str, n_points: int, face_counts: np.ndarray) -> int:
+    """Number of primvar elements a mesh needs for ``interpolation``."""
+    return {
+        "constant": 1,
+        "uniform": len(face_counts),
+        "vertex": n_points,
+        "varying": n_points,
+        "faceVarying": int(face_counts.sum()),
+    }[interpolation]
+
+
+def _read_mesh(prim, time_range, extra_times, xcache, geometry_cache) -> MeshData | None:
+    from pxr import UsdGeom
+
+    path = str(prim.GetPath())
+    mesh = UsdGeom.Mesh(prim)
+    pv_api = UsdGeom.PrimvarsAPI(prim)
+    counts = np.asarray(mesh.GetFaceVertexCountsAttr().Get() or [], dtype=np.int64)
+    indices = np.asarray(mesh.GetFaceVertexIndicesAttr().Get() or [], dtype=np.int64)
+    if counts.size == 0:
+        return None
+    points_attr = mesh.GetPointsAttr()
+    scheme = mesh.GetSubdivisionSchemeAttr().Get()
+    orientation = mesh.GetOrientationAttr().Get()
+
+    normals_pv = pv_api.GetPrimvar("normals")
+    if scheme != UsdGeom.Tokens.none:
+        normals_attr, source = None, f"computed (subdivisionScheme {scheme})"
+    elif normals_pv and normals_pv.HasAuthoredValue():
+        normals_attr, source = normals_pv, "primvars:normals"
+    elif mesh.GetNormalsAttr().HasAuthoredValue():
+        normals_attr, source = mesh.GetNormalsAttr(), "normals"
+    else:
+        normals_attr, source = None, "computed (no normals authored)"
+
+    geo_attrs = [points_attr, mesh.GetFaceVertexCountsAttr(), mesh.GetFaceVertexIndicesAttr()]
+    if normals_attr is not None:
+        geo_attrs.append(normals_attr if source == "normals" else normals_attr.GetAttr())
+        if source == "primvars:normals" and normals_pv.IsIndexed():
+            geo_attrs.append(normals_pv.GetIndicesAttr())
+    geo_times = sorted(_attr_times(geo_attrs, time_range))
+    times = sorted(set(geo_times) | _xform_times(prim, time_range) | set(extra_times)) or [None]
+    codes = _codes(times)
+
+    proto_key = str(prim.GetPrimInPrototype().GetPath()) if prim.IsInstanceProxy() else path
+    geometry_key = proto_key if not geo_times else path
+
+    def check_topology(n_points):
+        if counts.sum() != indices.size:
+            raise IblError(f"mesh {path}: faceVertexCounts sum to {counts.sum()} "
+                           f"but faceVertexIndices has {indices.size} entries")
+        if indices.size and (indices.min() < 0 or indices.max() >= n_points):
+            raise IblError(f"mesh {path}: faceVertexIndices reference point {indices.max()} "
+                           f"but the mesh has {n_points} points")
+        if (counts < 3).any():
+            raise IblError(f"mesh {path}: a face has fewer than 3 vertices")
+
+    normal_indices = None
+    interpolation = "vertex"
+    n_points = 0
+    # Time-varying geometry is evaluated at every output time; static geometry once.
+    geo_codes = codes if geo_times else _codes([None])
+    cached = geometry_cache.get(geometry_key)
+    if cached is not None:
+        n_points, interpolation, normal_indices, per_geo = cached
+    else:
+        per_geo = []
+        for code in geo_codes:
+            pts = np.asarray(points_attr.Get(code) or [], dtype=np.float64).reshape(-1, 3)
+            n_points = len(pts)
+            check_topology(n_points)
+            if normals_attr is None:
+                interpolation = "vertex"
+                n = smooth_normals(pts, counts, indices)
+                if orientation == UsdGeom.Tokens.leftHanded:
+                    n = -n
+            else:
+                idx = None
+                if source == "normals":
+                    interpolation = str(mesh.GetNormalsInterpolation())
+                else:
+                    interpolation = str(normals_attr.GetInterpolation())
+                    idx = normals_attr.GetIndices(code) if normals_attr.IsIndexed() else None
+                raw = normals_attr.Get(code)
+                n = np.asarray(raw if raw is not None else [], dtype=np.float64).reshape(-1, 3)
+                need = element_count(interpolation, n_points, counts)
+                if idx is not None:
+                    normal_indices = np.asarray(idx, dtype=np.int64)
+                    if normal_indices.size != need:
+                        raise IblError(f"mesh {path}: {source} indices have {normal_indices.size} entries "
+                                       f"but {interpolation} needs {need}")
+                    if normal_indices.size and (normal_indices.min() < 0 or normal_indices.max() >= len(n)):
+                        raise IblError(f"mesh {path}: {source} indices out of range (values: {len(n)})")
+                elif len(n) != need:
+                    raise IblError(f"mesh {path}: {source} has {len(n)} values "
+                                   f"but {interpolation} interpolation needs {need}")
+            per_geo.append(n)
+        geometry_cache[geometry_key] = (n_points, interpolation, normal_indices, per_geo)
+    local_normals = per_geo if geo_times else per_geo * len(codes)
+
+    albedo, albedo_interp, albedo_source = _read_albedo(prim, path, n_points, counts)
+    roots = []
+    p = prim
+    while p and not p.IsPseudoRoot():
+        if p.IsInstance():
+            roots.append(str(p.GetPath()))
+        p = p.GetParent()
+    return MeshData(
+        path=path, geometry_key=geometry_key, face_counts=counts, face_indices=indices,
+        n_points=n_points, normals_interpolation=interpolation, normal_indices=normal_indices,
+        normals_source=source, times=times, local_normals=local_normals,
+        l2w=[xcache.l2w(prim, c) for c in codes], albedo=albedo,
+        albedo_interpolation=albedo_interp, albedo_source=albedo_source,
+        instance_roots=roots[::-1],
+    )
+
+
+def smooth_normals(points: np.ndarray, counts: np.ndarray, indices: np.ndarray) -> np.ndarray:
+    """Area-weighted vertex normals (unit; zero where a vertex touches no area).
+
+    Each polygon is fanned from its first vertex; the unnormalised cross products
+    (twice the triangle areas) are summed onto the vertices, right-handed winding.
+
+    >>> pts = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0.]])
+    >>> smooth_normals(pts, np.array([3]), np.array([0, 1, 2])).tolist()[0]
+    [0.0, 0.0, 1.0]
+    """
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    ntri = counts - 2
+    face_of_tri = np.repeat(np.arange(len(counts)), ntri)
+    k = np.arange(ntri.sum()) - np.repeat(np.cumsum(ntri) - ntri, ntri) + 1
+    s = starts[face_of_tri]
+    i0, i1, i2 = indices[s], indices[s + k], indices[s + k + 1]
+    fn = np.cross(points[i1] - points[i0], points[i2] - points[i0])
+    out = np.zeros_like(points)
+    for corner in (i0, i1, i2):
+        for c in range(3):
+            out[:, c] += np.bincount(corner, weights=fn[:, c], minlength=len(points))
+    norm = np.linalg.norm(out, axis=1, keepdims=True)
+    return np.divide(out, norm, out=np.zeros_like(out), where=norm > 0)
+
+
+def _read_albedo(prim, path, n_points, counts):
+    """ρ: bound UsdPreviewSurface diffuseColor (constant), else displayColor, else 0.18."""
+    from pxr import UsdGeom, UsdShade
+
+    reason = None
+    material, _ = UsdShade.MaterialBindingAPI(prim).ComputeBoundMaterial()
+    if material:
+        shader, _, _ = material.ComputeSurfaceSource()
+        if shader and shader.GetShaderId() == "UsdPreviewSurface":
+            inp = shader.GetInput("diffuseColor")
+            attrs = inp.GetValueProducingAttributes() if inp else []
+            if not attrs:
+                return np.array(DEFAULT_ALBEDO), "constant", f"{shader.GetPath()} diffuseColor fallback"
+            src = attrs[0]
+            if UsdShade.Input.IsInput(src):
+                return (np.array(src.Get(), dtype=np.float64), "constant",
+                        f"{shader.GetPath()}.diffuseColor")
+            reason = f"diffuseColor of {shader.GetPath()} is textured (not sampled per vertex yet)"
+        elif shader:
+            reason = f"material {material.GetPath()} is not UsdPreviewSurface"
+        else:
+            reason = f"material {material.GetPath()} has no surface readable by usd-core"
+    pv = UsdGeom.PrimvarsAPI(prim).FindPrimvarWithInheritance("displayColor")
+    if pv and pv.HasValue():
+        values = np.asarray(pv.ComputeFlattened() or [], dtype=np.float64).reshape(-1, 3)
+        interp = str(pv.GetInterpolation())
+        if interp == "constant" or len(values) == 1:
+            if len(values) >= 1:
+                return values[0], "constant", "displayColor" + (f" ({reason})" if reason else "")
+        else:
+            need = element_count(interp, n_points, counts)
+            if len(values) != need:
+                raise IblError(f"mesh {path}: primvars:displayColor has {len(values)} values "
+                               f"but {interp} interpolation needs {need}")
+            return values, interp, "displayColor" + (f" ({reason})" if reason else "")
+    return np.array(DEFAULT_ALBEDO), "constant", "default 0.18" + (f" ({reason})" if reason else "")

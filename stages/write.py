@@ -1,0 +1,149 @@
+"""Write stage: per-vertex values -> a non-destructive USD output layer.
+
+The layer sublayers the input scene, holds only ``over`` specs (plus a DomeLight_1 it
+authored for ``--env``), copies the stage metadata (which is not read through
+sublayers, DESIGN.md §6), and is written atomically: a temporary file beside the target,
+then ``os.replace``. Authoring goes through the Sdf API, so no stage is composed and
+instance proxies need no special care beyond ``instanceable = false`` on their roots.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+import schemas
+from pipeline.atomic import atomic_path
+from pipeline.errors import IblError
+
+
+@dataclass(frozen=True)
+class DomeEdit:
+    """What the output layer says about a dome: a new DomeLight_1, or a texture override."""
+
+    path: str
+    texture: str
+    define: bool  # True: author `def DomeLight_1`; False: `over` with a new texture
+
+
+@dataclass(frozen=True)
+class Provenance:
+    """customData stored on every authored primvar."""
+
+    method: str
+    map_size: tuple[int, int]
+    hdr_hashes: tuple[str, ...]
+    domes: tuple[str, ...]
+    version: str
+    extra: dict = field(default_factory=dict)
+
+
+def _rel(target: Path, start: Path) -> str:
+    try:
+        rel = os.path.relpath(target, start)
+    except ValueError:  # different drives
+        return str(target)
+    return rel if rel.startswith(".") else "./" + rel
+
+
+def check_output_path(out: Path, inputs: list[str]) -> None:
+    """Refuse an output that would overwrite an input or cannot be written."""
+    out = Path(out)
+    resolved = out.resolve()
+    for p in inputs:
+        if p and Path(p).resolve() == resolved:
+            raise IblError(f"{out}: output would overwrite the input file {p}")
+    if not out.parent.is_dir():
+        raise IblError(f"{out}: output directory {out.parent} does not exist")
+    if not os.access(out.parent, os.W_OK) or (out.exists() and not os.access(out, os.W_OK)):
+        raise IblError(f"{out}: output is not writable")
+
+
+def _set_values(layer, attr, times, values: np.ndarray) -> None:
+    from pxr import Vt
+
+    if len(times) == 1 and times[0] is None:
+        attr.default = Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(values[0], dtype=np.float32))
+        return
+    for t, v in zip(times, values):
+        if t is not None:
+            layer.SetTimeSample(attr.path, float(t), Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(v, dtype=np.float32)))
+
+
+def _author_primvar(layer, prim_spec, name, interpolation, indices, times, values, custom) -> None:
+    from pxr import Sdf, Vt
+
+    attr = Sdf.AttributeSpec(prim_spec, "primvars:" + name, Sdf.ValueTypeNames.Color3fArray)
+    attr.SetInfo("interpolation", interpolation)
+    attr.SetInfo("colorSpace", schemas.COLOR_SPACE)
+    attr.customData = custom
+    _set_values(layer, attr, times, values)
+    if indices is not None or name == schemas.PRIMVAR_DISPLAY_COLOR:
+        # displayColor may be indexed in the input: block its indices when ours are not.
+        ia = Sdf.AttributeSpec(prim_spec, "primvars:" + name + ":indices", Sdf.ValueTypeNames.IntArray)
+        ia.default = (Vt.IntArray.FromNumpy(np.asarray(indices, dtype=np.int32))
+                      if indices is not None else Sdf.ValueBlock())
+
+
+def write_layer(out: str | Path, scene_path: str, metadata: dict, shadings, provenance: Provenance,
+                dome_edits: list[DomeEdit] = (), display_color: bool = False) -> Path:
+    """Author the output layer at ``out`` atomically and return its path.
+
+    Parameters
+    ----------
+    out
+        Target ``.usda``/``.usdc`` file; its directory must exist.
+    scene_path
+        The input scene, sublayered by relative path.
+    metadata
+        Stage metadata to copy (upAxis, metersPerUnit, time range, defaultPrim, ...).
+    shadings
+        ``shade.MeshShading`` results.
+    """
+    from pxr import Sdf, Vt
+
+    out = Path(out)
+    check_output_path(out, [scene_path])
+    custom = {schemas.CUSTOM_DATA_KEY: {
+        "method": provenance.method,
+        "diffuseMapSize": f"{provenance.map_size[0]}x{provenance.map_size[1]}",
+        "hdrHashes": Vt.StringArray(list(provenance.hdr_hashes)),
+        "domes": Vt.StringArray(list(provenance.domes)),
+        "version": provenance.version,
+        **provenance.extra,
+    }}
+    with atomic_path(out) as tmp:
+        layer = Sdf.Layer.CreateNew(str(tmp))
+        if layer is None:
+            raise IblError(f"{out}: cannot create USD layer")
+        layer.subLayerPaths.append(_rel(Path(scene_path), out.parent.resolve()))
+        for key, value in metadata.items():
+            layer.pseudoRoot.SetInfo(key, value)
+        with Sdf.ChangeBlock():
+            for edit in dome_edits:
+                spec = Sdf.CreatePrimInLayer(layer, edit.path)
+                if edit.define:
+                    spec.specifier = Sdf.SpecifierDef
+                    spec.typeName = "DomeLight_1"
+                    fmt = Sdf.AttributeSpec(spec, "inputs:texture:format", Sdf.ValueTypeNames.Token)
+                    fmt.default = "latlong"
+                tex = Sdf.AttributeSpec(spec, "inputs:texture:file", Sdf.ValueTypeNames.Asset)
+                tex.default = Sdf.AssetPath(_rel(Path(edit.texture).resolve(), out.parent.resolve()))
+            roots = sorted({r for s in shadings for r in s.instance_roots}, key=lambda p: p.count("/"))
+            for root in roots:
+                Sdf.CreatePrimInLayer(layer, root).SetInfo("instanceable", False)
+            for s in shadings:
+                spec = Sdf.CreatePrimInLayer(layer, s.path)
+                _author_primvar(layer, spec, schemas.PRIMVAR_IRRADIANCE, s.interpolation, s.indices,
+                                s.times, s.irradiance, custom)
+                _author_primvar(layer, spec, schemas.PRIMVAR_RADIANCE, s.radiance_interpolation,
+                                s.radiance_indices, s.times, s.radiance, custom)
+                if display_color:
+                    _author_primvar(layer, spec, schemas.PRIMVAR_DISPLAY_COLOR, s.radiance_interpolation,
+                                    s.radiance_indices, s.times, s.radiance, custom)
+        if not layer.Save():
+            raise IblError(f"{out}: cannot save USD layer")
+    return out
