@@ -76,9 +76,9 @@ class _Log:
         self.stream = stream
 
     def stage(self, rep: StageReport) -> None:
-        secs = f"{rep.seconds:6.2f} s" if rep.status != "skipped" else "       "
+        secs = f"{rep.seconds:6.2f} s" if rep.status in ("ran", "cached") else " " * 8
         detail = f"  [{rep.detail}]" if rep.detail else ""
-        print(f"[{rep.name:<11}] {rep.status:<7} {secs}  {rep.reason}{detail}", file=self.stream, flush=True)
+        print(f"[{rep.name:<11}] {rep.status:<9} {secs}  {rep.reason}{detail}", file=self.stream, flush=True)
 
 
 def _authored_dome(scene, env: Path):
@@ -97,12 +97,16 @@ def _authored_dome(scene, env: Path):
     )
 
 
-def run(opts: RunOptions, stream: TextIO = sys.stderr, progress: bool | None = None) -> RunResult:
-    """Plan and run the stages for ``opts``; raises IblError on bad input (nothing written)."""
+def run(opts: RunOptions, stream: TextIO | None = None, progress: bool | None = None) -> RunResult:
+    """Plan and run the stages for ``opts``; raises IblError on bad input (nothing written).
+
+    Stage lines go to ``stream`` (default: stderr).
+    """
     from stages import bake as bake_stage
     from stages import radiance as radiance_stage
     from stages import scene as scene_stage
 
+    stream = sys.stderr if stream is None else stream
     log = _Log(stream)
     result = RunResult()
     decisions = {d.stage.name: d for d in plan(opts.requested())}
@@ -167,10 +171,7 @@ def run(opts: RunOptions, stream: TextIO = sys.stderr, progress: bool | None = N
                   lambda ds: ", ".join(sorted({f"{Path(d.map.source).name or 'untextured'} "
                                                f"{d.map.L.shape[1]}x{d.map.L.shape[0]}" for d in ds})))
     for d in domes:
-        for w in d.map.warnings:
-            if w not in result.warnings:
-                result.warnings.append(w)
-                print(f"warning: {w}", file=stream)
+        result.warnings.extend(w for w in d.map.warnings if w not in result.warnings)
 
     # bake (content-addressed cache; each distinct texture baked once per run)
     cache = DiffuseMapCache(opts.cache_dir)
@@ -230,9 +231,7 @@ def run(opts: RunOptions, stream: TextIO = sys.stderr, progress: bool | None = N
         shadings = timed("shade", do_shade, lambda s: f"{len(s)} meshes, {sum(x.irradiance[0].shape[0] for x in s)} values")
         degenerate = sum(s.degenerate_normals for s in shadings)
         if degenerate:
-            w = f"{degenerate} zero-length normal(s) got E = 0"
-            result.warnings.append(w)
-            print(f"warning: {w}", file=stream)
+            result.warnings.append(f"{degenerate} zero-length normal(s) got E = 0")
     else:
         skip("shade")
         shadings = []

@@ -151,11 +151,11 @@ def check_texels(L: np.ndarray, where: str, sanitize: bool) -> tuple[np.ndarray,
 def load_radiance_map(path: str | None, layout: str = "automatic", sanitize: bool = False) -> RadianceMap:
     """Read a dome texture into a :class:`RadianceMap` (lat-long, dome frame).
 
-    ``path = None`` is an untextured dome (Tex = 1), returned as a constant 8x4 map.
+    ``path = None`` is an untextured dome (Tex = 1), returned as a constant 512x256 map.
     A lat-long texture that is not 2:1 is stretched in u and v, as Storm does, with a warning.
     """
     if path is None:
-        L = np.ones((4, 8, 3))
+        L = np.ones((256, 512, 3))  # fine enough that the texel quadrature of E = π is ~2e-5
         return RadianceMap(L=L, source="", content_hash=_hash(L), layout="latlong")
     if layout not in SUPPORTED_LAYOUTS:
         raise IblError(f"{path}: texture layout {layout!r} is not supported yet "

@@ -58,6 +58,7 @@ def world_normals(local: np.ndarray, l2w: np.ndarray) -> tuple[np.ndarray, np.nd
     length = np.linalg.norm(n, axis=1, keepdims=True)
     bad = (length[:, 0] <= 1e-30) | ~np.isfinite(length[:, 0])
     n = np.divide(n, length, out=np.zeros_like(n), where=~bad[:, None])
+    n[bad] = (0.0, 1.0, 0.0)  # any direction: these get E = 0
     return n, bad
 
 

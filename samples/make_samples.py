@@ -1,0 +1,180 @@
+"""Generate the bundled samples (``python samples/make_samples.py [OUTDIR]``).
+
+Writes, into OUTDIR (default: this folder):
+
+* ``sky_sun.exr`` — a procedural sky (horizon-bright blue gradient over a grey-brown
+  ground) with a small sun (0.5° radius disc) about 10⁴ times brighter than the sky,
+  512x256 float32, lat-long;
+* ``sky_sun.usda`` — a sphere and a torus (non-convex) under that sky, Y-up, DomeLight;
+* ``zup_dome1.usda`` — the same sphere on a Z-up stage lit by a ``DomeLight_1``;
+* ``spinning.usda`` — the torus spinning once about +Y over frames 1-48 (the paper's Fig. 6).
+
+The builders are importable so tests make their own scenes the same way.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent
+if str(ROOT.parent) not in sys.path:
+    sys.path.insert(0, str(ROOT.parent))
+
+from stages import latlong  # noqa: E402
+from stages.export_maps import write_exr  # noqa: E402
+
+SUN_DIRECTION = np.array([0.55, 0.6, 0.58]) / np.linalg.norm([0.55, 0.6, 0.58])  # dome frame
+
+
+def sky_with_sun(width: int = 512, height: int = 256, sun_radiance: float = 2.0e4) -> np.ndarray:
+    """Procedural sky radiance (height, width, 3) with a 0.5° sun disc at SUN_DIRECTION."""
+    d = latlong.texel_directions(width, height)
+    y = d[..., 1]
+    t = np.clip(y, 0.0, 1.0)[..., None]
+    zenith, horizon = np.array([0.25, 0.45, 0.9]), np.array([0.9, 0.95, 1.0])
+    sky = horizon * (1 - t) ** 3 + zenith * (1 - (1 - t) ** 3)
+    ground = np.array([0.18, 0.15, 0.12]) * (0.6 + 0.4 * np.clip(-y, 0, 1))[..., None]
+    L = np.where((y >= 0)[..., None], sky, ground)
+    sun = (d @ SUN_DIRECTION) > np.cos(np.radians(0.5))
+    if not sun.any():  # coarse maps: light the nearest texel
+        sun.flat[np.argmax(d.reshape(-1, 3) @ SUN_DIRECTION)] = True
+    L[sun] = sun_radiance * np.array([1.0, 0.95, 0.85])
+    return L
+
+
+def uv_sphere(n_lon: int = 64, n_lat: int = 32, radius: float = 1.0):
+    """(points, counts, indices, normals) of a UV sphere; vertex normals, poles included."""
+    lat = np.linspace(np.pi / 2, -np.pi / 2, n_lat + 1)
+    lon = np.linspace(0, 2 * np.pi, n_lon, endpoint=False)
+    rings = [np.array([[0.0, 1.0, 0.0]])]
+    for la in lat[1:-1]:
+        rings.append(np.stack([np.cos(la) * np.sin(lon), np.full_like(lon, np.sin(la)), np.cos(la) * np.cos(lon)], 1))
+    rings.append(np.array([[0.0, -1.0, 0.0]]))
+    normals = np.concatenate(rings)
+    counts, indices = [], []
+    ring_start = lambda r: 1 + (r - 1) * n_lon  # noqa: E731
+    for i in range(n_lon):  # top cap
+        counts.append(3)
+        indices += [0, ring_start(1) + i, ring_start(1) + (i + 1) % n_lon]
+    for r in range(1, n_lat - 1):
+        a, b = ring_start(r), ring_start(r + 1)
+        for i in range(n_lon):
+            j = (i + 1) % n_lon
+            counts.append(4)
+            indices += [a + i, b + i, b + j, a + j]
+    last, pole = ring_start(n_lat - 1), len(normals) - 1
+    for i in range(n_lon):
+        counts.append(3)
+        indices += [pole, last + (i + 1) % n_lon, last + i]
+    return normals * radius, np.array(counts), np.array(indices), normals
+
+
+def torus(n_major: int = 64, n_minor: int = 24, R: float = 1.0, r: float = 0.35):
+    """(points, counts, indices, normals) of a torus around +Y; vertex normals."""
+    u = np.linspace(0, 2 * np.pi, n_major, endpoint=False)[:, None]
+    v = np.linspace(0, 2 * np.pi, n_minor, endpoint=False)[None, :]
+    centre = np.stack(np.broadcast_arrays(np.sin(u), 0 * u, np.cos(u)), -1)
+    n = np.stack(np.broadcast_arrays(np.cos(v) * np.sin(u), np.sin(v), np.cos(v) * np.cos(u)), -1)
+    pts = (R * centre + r * n).reshape(-1, 3)
+    idx = lambda i, j: (i % n_major) * n_minor + (j % n_minor)  # noqa: E731
+    quads = [[idx(i, j), idx(i + 1, j), idx(i + 1, j + 1), idx(i, j + 1)]
+             for i in range(n_major) for j in range(n_minor)]
+    return pts, np.full(len(quads), 4), np.array(quads).reshape(-1), n.reshape(-1, 3)
+
+
+def define_mesh(stage, path: str, geometry, albedo=None, normals: bool = True, translate=None):
+    """Author a Mesh (subdivisionScheme none) with optional UsdPreviewSurface albedo."""
+    from pxr import Gf, Sdf, UsdGeom, UsdShade, Vt
+
+    points, counts, indices, n = geometry
+    mesh = UsdGeom.Mesh.Define(stage, path)
+    mesh.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(np.asarray(points, dtype=np.float32)))
+    mesh.CreateFaceVertexCountsAttr(Vt.IntArray.FromNumpy(np.asarray(counts, dtype=np.int32)))
+    mesh.CreateFaceVertexIndicesAttr(Vt.IntArray.FromNumpy(np.asarray(indices, dtype=np.int32)))
+    mesh.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
+    if normals:
+        pv = UsdGeom.PrimvarsAPI(mesh).CreatePrimvar("normals", Sdf.ValueTypeNames.Normal3fArray, UsdGeom.Tokens.vertex)
+        pv.Set(Vt.Vec3fArray.FromNumpy(np.asarray(n, dtype=np.float32)))
+    if translate is not None:
+        mesh.AddTranslateOp().Set(Gf.Vec3d(*translate))
+    if albedo is not None:
+        mat = UsdShade.Material.Define(stage, path + "_mat")
+        sh = UsdShade.Shader.Define(stage, path + "_mat/surface")
+        sh.CreateIdAttr("UsdPreviewSurface")
+        sh.CreateInput("diffuseColor", Sdf.ValueTypeNames.Color3f).Set(Gf.Vec3f(*albedo))
+        mat.CreateSurfaceOutput().ConnectToSource(sh.ConnectableAPI(), "surface")
+        UsdShade.MaterialBindingAPI.Apply(mesh.GetPrim()).Bind(mat)
+    return mesh
+
+
+def define_dome(stage, path: str, texture: str | None, schema: str = "DomeLight"):
+    """Author a DomeLight (or DomeLight_1) with a lat-long texture."""
+    from pxr import Sdf, UsdLux
+
+    cls = UsdLux.DomeLight_1 if schema == "DomeLight_1" else UsdLux.DomeLight
+    dome = cls.Define(stage, path)
+    if texture is not None:
+        dome.CreateTextureFileAttr(Sdf.AssetPath(texture))
+        dome.CreateTextureFormatAttr("latlong")
+    return dome
+
+
+def new_stage(path: Path, up_axis: str = "Y"):
+    from pxr import Usd, UsdGeom
+
+    stage = Usd.Stage.CreateNew(str(path))
+    UsdGeom.SetStageUpAxis(stage, up_axis)
+    UsdGeom.SetStageMetersPerUnit(stage, 1.0)
+    return stage
+
+
+def make_samples(outdir: Path = ROOT) -> list[Path]:
+    """Write every sample into ``outdir`` and return their paths."""
+    from pxr import UsdGeom
+
+    outdir = Path(outdir)
+    outdir.mkdir(parents=True, exist_ok=True)
+    written = [write_exr(outdir / "sky_sun.exr", sky_with_sun())]
+
+    stage = new_stage(outdir / "sky_sun.usda")
+    UsdGeom.Xform.Define(stage, "/World")
+    stage.SetDefaultPrim(stage.GetPrimAtPath("/World"))
+    define_mesh(stage, "/World/Sphere", uv_sphere(), albedo=(0.8, 0.8, 0.8), translate=(-1.6, 0, 0))
+    define_mesh(stage, "/World/Torus", torus(), albedo=(0.7, 0.3, 0.2), translate=(1.6, 0, 0))
+    define_dome(stage, "/World/Sky", "./sky_sun.exr")
+    stage.GetRootLayer().Save()
+    written.append(outdir / "sky_sun.usda")
+
+    stage = new_stage(outdir / "zup_dome1.usda", up_axis="Z")
+    UsdGeom.Xform.Define(stage, "/World")
+    stage.SetDefaultPrim(stage.GetPrimAtPath("/World"))
+    sphere = uv_sphere()
+    zup = np.array([[1.0, 0, 0], [0, 0, 1.0], [0, -1.0, 0]])  # Y-up sphere rotated to Z-up
+    define_mesh(stage, "/World/Sphere", (sphere[0] @ zup, sphere[1], sphere[2], sphere[3] @ zup), albedo=(0.8, 0.8, 0.8))
+    define_dome(stage, "/World/Sky", "./sky_sun.exr", schema="DomeLight_1")
+    stage.GetRootLayer().Save()
+    written.append(outdir / "zup_dome1.usda")
+
+    stage = new_stage(outdir / "spinning.usda")
+    stage.SetStartTimeCode(1)
+    stage.SetEndTimeCode(48)
+    stage.SetTimeCodesPerSecond(24)
+    UsdGeom.Xform.Define(stage, "/World")
+    stage.SetDefaultPrim(stage.GetPrimAtPath("/World"))
+    spin = UsdGeom.Xform.Define(stage, "/World/Spin")
+    op = spin.AddRotateYOp()
+    for frame in range(1, 49):
+        op.Set(360.0 * (frame - 1) / 48.0, frame)
+    define_mesh(stage, "/World/Spin/Torus", torus(), albedo=(0.7, 0.3, 0.2))
+    define_dome(stage, "/World/Sky", "./sky_sun.exr")
+    stage.GetRootLayer().Save()
+    written.append(outdir / "spinning.usda")
+    return written
+
+
+if __name__ == "__main__":
+    for p in make_samples(Path(sys.argv[1]) if len(sys.argv) > 1 else ROOT):
+        print(p)

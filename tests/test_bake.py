@@ -1,0 +1,91 @@
+"""Bake methods: the fast exact method equals the brute-force texel sum (DESIGN.md §4)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from conftest import HDRS
+from stages import latlong
+from stages.bake import BAKE_METHODS, bake
+from stages.bake.brute import irradiance_at
+from stages.radiance import read_texels
+from validation import analytic
+
+
+def rel_max(a, b):
+    return float(np.abs(a - b).max() / np.abs(b).max())
+
+
+@pytest.mark.parametrize("hdr", HDRS, ids=lambda p: p.stem)
+def test_fft_equals_brute_on_shared_hdrs(hdr):
+    """Issue floor: fft within 1e-5 relative of brute at 64x32 on every shared HDR (measured ~3e-15)."""
+    L = read_texels(hdr)
+    fast, slow = bake(L, (64, 32), "fft"), bake(L, (64, 32), "brute")
+    assert rel_max(fast.E, slow.E) < 1e-5
+    assert rel_max(np.stack([fast.north, fast.south]), np.stack([slow.north, slow.south])) < 1e-5
+
+
+@pytest.mark.parametrize("shape", [(1, 2), (2, 4), (3, 6), (7, 13), (8, 12), (16, 32)])
+@pytest.mark.parametrize("size", [(1, 1), (2, 1), (5, 3), (8, 4), (13, 7), (24, 12), (64, 32)])
+def test_fft_equals_brute_on_odd_grids(rng, shape, size):
+    """Output longitudes between input longitudes, odd widths, tiny maps: still the same sum."""
+    L = rng.random(shape + (3,)) ** 4 * 100
+    assert rel_max(bake(L, size, "fft").E, bake(L, size, "brute").E) < 1e-12
+
+
+@pytest.mark.parametrize("method", sorted(BAKE_METHODS))
+def test_white_furnace(method):
+    """Constant L gives E = πL for every normal, up to the texel quadrature of the cosine.
+
+    The texel sum samples max(0, N·d) at cell centres (midpoint rule in latitude): its
+    error is O(1/H²), 0.5% at the poles for H = 16 and ~2e-5 for H = 256 (measured).
+    """
+    D = bake(np.full((256, 512, 3), 2.5), (32, 16), method)
+    expect = analytic.constant_dome(D.E, 2.5)[..., None]
+    assert np.abs(D.E / expect - 1).max() < 1e-4
+    assert np.abs(np.stack([D.north, D.south]) / (np.pi * 2.5) - 1).max() < 1e-4
+
+
+@pytest.mark.parametrize("method", sorted(BAKE_METHODS))
+def test_single_texel_is_a_clamped_cosine(method):
+    """One texel of radiance L: E(N) = L Ω max(0, N·d) exactly, for the texel-sum definition."""
+    W, H, i, j = 64, 32, 11, 9
+    L = np.zeros((H, W, 3))
+    L[j, i] = 1000.0
+    D = bake(L, (48, 24), method)
+    N = latlong.texel_directions(48, 24)
+    d = latlong.texel_directions(W, H)[j, i]
+    expect = analytic.single_texel(N, d, 1000.0, latlong.row_solid_angles(W, H)[j])
+    assert np.allclose(D.E[..., 1], expect, rtol=0, atol=1e-12 * expect.max())
+
+
+def test_upper_hemisphere_within_discretisation_bound():
+    """L = 1 above the horizon: E = π(1 + N·up)/2 up to the texel quadrature of the clamp.
+
+    The texel sum evaluates max(0, N·d) at cell centres; with 512 rows the midpoint-rule
+    error of the clamped cosine is below 1e-4 of π (measured 2.6e-5).
+    """
+    L = np.zeros((512, 1024, 3))
+    L[:256] = 1.0
+    D = bake(L, (64, 32))
+    N = latlong.texel_directions(64, 32)
+    expect = analytic.upper_hemisphere(N, [0, 1, 0])
+    assert np.abs(D.E[..., 0] - expect).max() < 1e-4 * np.pi
+
+
+def test_unknown_method_lists_valid_ones():
+    with pytest.raises(ValueError, match="valid: brute, fft"):
+        bake(np.ones((2, 4, 3)), (4, 2), "nope")
+
+
+def test_lookup_matches_exact_sum_between_texels(rng):
+    """Bilinear lookup of a 256x128 map of a smooth sky: within 0.05% of the exact sum."""
+    from samples.make_samples import sky_with_sun
+
+    L = sky_with_sun(256, 128, sun_radiance=1.0)  # no sun: a smooth map
+    D = bake(L, (256, 128))
+    N = rng.normal(size=(500, 3))
+    N /= np.linalg.norm(N, axis=1, keepdims=True)
+    N[:2] = [[0, 1, 0], [0, -1, 0]]  # the poles themselves
+    assert rel_max(D.lookup(N), irradiance_at(L, N)) < 5e-4
