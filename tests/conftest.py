@@ -45,10 +45,10 @@ def run_cli(tmp_path, capsys):
 
 
 def read_primvar(layer_path, prim_path, name="ibl:irradiance", time=None):
-    """Composed primvar values (n, 3) from an output layer, flattened if indexed."""
+    """Composed primvar values (n, 3), flattened if indexed, and its interpolation."""
     from pxr import Usd, UsdGeom
 
     stage = Usd.Stage.Open(str(layer_path))
     pv = UsdGeom.PrimvarsAPI(stage.GetPrimAtPath(prim_path)).GetPrimvar(name)
     code = Usd.TimeCode.Default() if time is None else Usd.TimeCode(time)
-    return np.array(pv.ComputeFlattened(code), dtype=np.float64).reshape(-1, 3), pv
+    return np.array(pv.ComputeFlattened(code), dtype=np.float64).reshape(-1, 3), str(pv.GetInterpolation())
