@@ -58,6 +58,8 @@ def check_output_path(out: Path, inputs: list[str]) -> None:
             raise IblError(f"{out}: output would overwrite the input file {p}")
     if not out.parent.is_dir():
         raise IblError(f"{out}: output directory {out.parent} does not exist")
+    if out.is_dir():
+        raise IblError(f"{out}: output path is a directory")
     if not os.access(out.parent, os.W_OK) or (out.exists() and not os.access(out, os.W_OK)):
         raise IblError(f"{out}: output is not writable")
 
@@ -115,6 +117,16 @@ def write_layer(out: str | Path, scene_path: str, metadata: dict, shadings, prov
         "version": provenance.version,
         **provenance.extra,
     }}
+    try:
+        _write(out, scene_path, metadata, shadings, custom, dome_edits, display_color)
+    except OSError as exc:
+        raise IblError(f"{out}: cannot write output: {exc.strerror or exc}") from None
+    return out
+
+
+def _write(out, scene_path, metadata, shadings, custom, dome_edits, display_color) -> None:
+    from pxr import Sdf
+
     with atomic_path(out) as tmp:
         layer = Sdf.Layer.CreateNew(str(tmp))
         if layer is None:
@@ -146,4 +158,3 @@ def write_layer(out: str | Path, scene_path: str, metadata: dict, shadings, prov
                                     s.radiance_indices, s.times, s.radiance, custom)
         if not layer.Save():
             raise IblError(f"{out}: cannot save USD layer")
-    return out
