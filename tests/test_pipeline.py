@@ -1,0 +1,109 @@
+"""Planner, cache, map export, and the samples generator."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from conftest import HDRS, ROOT, SHARED, read_primvar
+from pipeline.plan import plan
+from scenes import sphere_scene
+
+
+def stage_lines(err):
+    return {ln[1:ln.index("]")].strip(): ln for ln in err.splitlines() if ln.startswith("[")}
+
+
+def test_plan_runs_only_what_outputs_need():
+    runs = {d.stage.name: d for d in plan({"layer"})}
+    assert [n for n, d in runs.items() if d.run] == ["scene", "radiance", "bake", "shade", "write"]
+    assert "--write-maps" in runs["export_maps"].reason
+    maps_only = {d.stage.name: d for d in plan({"map_files"})}
+    assert not maps_only["shade"].run and "--maps-only" in maps_only["write"].reason
+
+
+def test_second_run_hits_the_cache_and_dry_run_writes_nothing(tmp_path, run_cli):
+    scene = sphere_scene(tmp_path, np.ones((16, 32, 3)))
+    code, _, err = run_cli("run", scene, "--dry-run")
+    assert code == 0 and "would run" in stage_lines(err)["bake"] and not (tmp_path / "scene.ibl.usda").exists()
+    _, _, err1 = run_cli("run", scene)
+    assert "ran" in stage_lines(err1)["bake"] and "no cached map" in stage_lines(err1)["bake"]
+    first = read_primvar(tmp_path / "scene.ibl.usda", "/World/Sphere")[0]
+    _, _, err2 = run_cli("run", scene)
+    assert "cached" in stage_lines(err2)["bake"]
+    assert np.array_equal(first, read_primvar(tmp_path / "scene.ibl.usda", "/World/Sphere")[0])
+    _, _, err3 = run_cli("run", scene, "--resolution", "64x32")  # a parameter changed: rebake
+    assert "no cached map" in stage_lines(err3)["bake"]
+
+
+def test_repeated_domes_bake_once(tmp_path, run_cli):
+    from pxr import Usd
+
+    from samples.make_samples import define_dome
+
+    scene = sphere_scene(tmp_path, np.ones((16, 32, 3)))
+    stage = Usd.Stage.Open(str(scene))
+    define_dome(stage, "/World/Dome2", "./scene.exr")
+    stage.GetRootLayer().Save()
+    code, _, err = run_cli("run", scene)
+    assert code == 0 and "1 baked" in stage_lines(err)["bake"]
+    E, _ = read_primvar(tmp_path / "scene.ibl.usda", "/World/Sphere")
+    assert np.abs(E / (2 * np.pi) - 1).max() < 1.3 / 16**2  # two unit domes add up (16-row quadrature)
+
+
+def test_write_maps_and_maps_only(tmp_path, run_cli):
+    import OpenEXR
+
+    from stages.bake import bake
+
+    L = np.random.default_rng(3).random((16, 32, 3))
+    scene = sphere_scene(tmp_path, L)
+    code, out, err = run_cli("run", scene, "--write-maps", tmp_path / "maps", "--maps-only", "--resolution", "32x16")
+    assert code == 0, err
+    assert "skipped" in stage_lines(err)["shade"] and not (tmp_path / "scene.ibl.usda").exists()
+    (exr,) = (tmp_path / "maps").glob("*.exr")
+    with OpenEXR.File(str(exr)) as f:
+        rgb = f.channels()["RGB"].pixels
+    assert np.allclose(rgb, bake(L.astype(np.float32).astype(np.float64), (32, 16)).E, rtol=1e-6)
+
+
+def test_samples_generator_reproduces_committed_samples(tmp_path):
+    from samples.make_samples import make_samples
+    from stages.radiance import read_texels
+
+    for p in make_samples(tmp_path):
+        committed = ROOT / "samples" / p.name
+        if p.suffix == ".exr":
+            assert np.array_equal(read_texels(p), read_texels(committed))
+        else:
+            assert p.read_text() == committed.read_text(), p.name
+
+
+@pytest.mark.parametrize("hdr", [h for h in HDRS if h.stem in ("quarry_01_1k", "spot1Lux", "grace", "ennis")],
+                         ids=lambda p: p.stem)
+@pytest.mark.parametrize("up_axis,schema,rotate", [("Y", "DomeLight", (0, 0, 0)),
+                                                    ("Z", "DomeLight_1", (10, 37, -20))])
+def test_accuracy_floor_against_exact_texel_sum(tmp_path, run_cli, hdr, up_axis, schema, rotate):
+    """Per-vertex E within 0.5% of the exact texel sum for its normal (max |ΔE| / max E)."""
+    from pxr import Usd, UsdGeom
+
+    from stages.bake.brute import irradiance_at
+    from stages.radiance import read_texels, world_to_dome
+
+    from samples.make_samples import define_dome, new_stage, uv_sphere, define_mesh
+    from pxr import Gf
+
+    path = tmp_path / "s.usda"
+    stage = new_stage(path, up_axis)
+    define_mesh(stage, "/S", uv_sphere(48, 24))
+    dome = define_dome(stage, "/D", str(hdr), schema=schema)
+    dome.AddRotateXYZOp().Set(Gf.Vec3f(*rotate))
+    stage.GetRootLayer().Save()
+    assert run_cli("run", path)[0] == 0
+    E, _ = read_primvar(tmp_path / "s.ibl.usda", "/S")
+    st = Usd.Stage.Open(str(path))
+    n = np.array(UsdGeom.PrimvarsAPI(st.GetPrimAtPath("/S")).GetPrimvar("normals").Get(), dtype=np.float64)
+    l2w = np.array(UsdGeom.Xformable(st.GetPrimAtPath("/D")).ComputeLocalToWorldTransform(Usd.TimeCode.Default()))
+    N = n @ world_to_dome(l2w, "Z" if schema == "DomeLight_1" and up_axis == "Z" else "Y")
+    exact = irradiance_at(read_texels(hdr), N / np.linalg.norm(N, axis=1, keepdims=True))
+    assert np.abs(E - exact).max() / exact.max() < 5e-3
