@@ -132,14 +132,18 @@ def _rhs(Lhat: np.ndarray, w_in: int, frac: float, real_kernel: bool) -> np.ndar
 
     For a real (symmetric) kernel the phase ``exp(2 pi i k frac / w_in)`` is folded in
     and real and imaginary parts are stacked, so the contraction is a real matmul:
-    (F, H_in, 12) float64; otherwise (F, H_in, 6) complex.
+    (F, H_in, 12) float64 laid out [Re X, Re X_flip, Im X, Im X_flip]; otherwise
+    (F, H_in, 6) complex.
     """
-    X = np.concatenate([Lhat, Lhat[:, ::-1]], axis=2)
     if not real_kernel:
-        return X
-    if frac:
-        X = X * np.exp(2j * np.pi * np.arange(X.shape[0]) * frac / w_in)[:, None, None]
-    return np.concatenate([X.real, X.imag], axis=2)
+        return np.concatenate([Lhat, Lhat[:, ::-1]], axis=2)
+    X = Lhat * np.exp(2j * np.pi * np.arange(Lhat.shape[0]) * frac / w_in)[:, None, None] if frac else Lhat
+    out = np.empty(Lhat.shape[:2] + (12,))
+    out[..., 0:3] = X.real
+    out[..., 3:6] = X.real[:, ::-1]
+    out[..., 6:9] = X.imag
+    out[..., 9:12] = X.imag[:, ::-1]
+    return out
 
 
 def bake_fft(L: np.ndarray, width: int, height: int):
@@ -151,9 +155,9 @@ def bake_fft(L: np.ndarray, width: int, height: int):
     """
     h_in, w_in, _ = L.shape
     omega = latlong.row_solid_angles(w_in, h_in)
-    Lw = np.empty((w_in, h_in, 3))
-    np.multiply(L.transpose(1, 0, 2), omega[None, :, None], out=Lw)  # (W_in, H_in, 3)
-    Lhat = sfft.rfft(Lw, axis=0, workers=-1)  # (F, H_in, 3)
+    Lw = np.empty((h_in, 3, w_in))  # rows contiguous along longitude: the fastest rfft layout
+    np.multiply(L.transpose(0, 2, 1), omega[:, None, None], out=Lw)
+    Lhat = np.ascontiguousarray(sfft.rfft(Lw, axis=-1, workers=-1).transpose(2, 0, 1))  # (F, H_in, 3)
     h_half = (height + 1) // 2
     q, frac, groups, lat_out, blocks, A, B, spectra = _plan(h_half, height, width, h_in, w_in)
     lat_in = latlong.row_latitudes(h_in)

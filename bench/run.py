@@ -1,0 +1,90 @@
+"""Benchmarks: ``python -m bench.run [--json FILE]``.
+
+Every result is a ratio against a baseline timed in the same process (these machines are
+noisy), plus the absolute seconds for the record:
+
+* bake: brute / fft time on quarry_01_1k at 64x32 and 128x64 output (floor: fft >= 100x);
+  fft is reported cold (first call, kernel spectra built) and warm (kernel memoised,
+  as on every later map of the same size in a run or a farm worker);
+* end to end: ``ibl-pipeline run`` of McUsd lit by quarry_01_1k, no cache (floor < 5 s),
+  against the same run with a warm cache.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+SHARED = ROOT.parent / "shared" / "data"
+
+
+def timed(fn, repeat=3):
+    out = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        out.append(time.perf_counter() - t0)
+    return statistics.median(out), out
+
+
+def bench_bake(results):
+    from stages.bake import bake, fft
+    from stages.radiance import read_texels
+
+    L = read_texels(SHARED / "hdr/quarry_01_1k.hdr")
+    for size in [(64, 32), (128, 64)]:
+        fft._plan.cache_clear()
+        t0 = time.perf_counter()
+        bake(L, size, "fft")
+        cold = time.perf_counter() - t0
+        warm, _ = timed(lambda: bake(L, size, "fft"), 5)
+        brute, _ = timed(lambda: bake(L, size, "brute"), 1)
+        r = {"brute_s": brute, "fft_cold_s": cold, "fft_warm_s": warm,
+             "ratio_warm": brute / warm, "ratio_cold": brute / cold}
+        results[f"bake_quarry_{size[0]}x{size[1]}"] = r
+        print(f"bake quarry_01_1k -> {size[0]}x{size[1]}: brute {brute:.2f} s, fft cold {cold:.3f} s "
+              f"({brute / cold:.0f}x), warm {warm:.3f} s ({brute / warm:.0f}x)  [floor 100x]")
+
+
+def bench_end_to_end(results):
+    import subprocess
+
+    exe = [sys.executable, "-m", "pipeline.cli", "run", str(SHARED / "usd/McUsd/McUsd.usda"),
+           "--env", str(SHARED / "hdr/quarry_01_1k.hdr")]
+    with tempfile.TemporaryDirectory() as tmp:
+        out = ["-o", str(Path(tmp) / "m.usda")]
+        cold, _ = timed(lambda: subprocess.run(exe + out + ["--no-cache"], check=True, capture_output=True, cwd=ROOT), 3)
+        subprocess.run(exe + out + ["--cache-dir", tmp], check=True, capture_output=True, cwd=ROOT)
+        warm, _ = timed(lambda: subprocess.run(exe + out + ["--cache-dir", tmp], check=True, capture_output=True, cwd=ROOT), 3)
+        help_s, _ = timed(lambda: subprocess.run([sys.executable, "-m", "pipeline.cli", "--help"], check=True,
+                                                 capture_output=True, cwd=ROOT), 3)
+    results["run_mcusd_quarry"] = {"no_cache_s": cold, "cached_s": warm, "ratio_cached": cold / warm,
+                                   "help_s": help_s}
+    print(f"run McUsd + quarry_01_1k (process, no cache): {cold:.2f} s  [floor < 5 s]; "
+          f"with warm cache {warm:.2f} s ({cold / warm:.1f}x faster); --help {help_s:.2f} s")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--json", type=Path, default=None, help="also write the results as JSON")
+    args = ap.parse_args(argv)
+    if not SHARED.is_dir():
+        print("bench needs ../shared/data", file=sys.stderr)
+        return 1
+    results = {}
+    bench_bake(results)
+    bench_end_to_end(results)
+    if args.json:
+        args.json.write_text(json.dumps(results, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
