@@ -50,8 +50,10 @@ def bake(L: np.ndarray, size: tuple[int, int], method: str = DEFAULT_METHOD) -> 
 
     Examples
     --------
-    >>> E = bake(np.ones((8, 16, 3)), (8, 4))
-    >>> bool(np.allclose(E.E, np.pi))
+    A white furnace gives E = π up to the texel quadrature (O(1/H²); 6e-4 at H = 64):
+
+    >>> E = bake(np.ones((64, 128, 3)), (8, 4))
+    >>> bool(np.allclose(E.E, np.pi, rtol=1e-3))
     True
     """
     try:

@@ -36,8 +36,8 @@ def irradiance_at(L: np.ndarray, N: np.ndarray) -> np.ndarray:
 
     Examples
     --------
-    >>> E = irradiance_at(np.ones((4, 8, 3)), np.array([[0.0, 1.0, 0.0]]))
-    >>> bool(np.allclose(E, np.pi))
+    >>> E = irradiance_at(np.ones((64, 128, 3)), np.array([[0.0, 1.0, 0.0]]))
+    >>> bool(np.allclose(E, np.pi, rtol=1e-3))  # texel quadrature: O(1/H²)
     True
     """
     H, W, _ = L.shape
