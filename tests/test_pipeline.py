@@ -107,3 +107,21 @@ def test_accuracy_floor_against_exact_texel_sum(tmp_path, run_cli, hdr, up_axis,
     N = n @ world_to_dome(l2w, "Z" if schema == "DomeLight_1" and up_axis == "Z" else "Y")
     exact = irradiance_at(read_texels(hdr), N / np.linalg.norm(N, axis=1, keepdims=True))
     assert np.abs(E - exact).max() / exact.max() < 5e-3
+
+
+def test_two_runs_at_once_share_the_cache_safely(tmp_path):
+    """Two processes baking the same map into one cache: both succeed, one whole entry."""
+    import subprocess
+    import sys
+
+    scene = sphere_scene(tmp_path, np.random.default_rng(5).random((64, 128, 3)))
+    cache = tmp_path / "cache"
+    cmd = [sys.executable, "-m", "pipeline.cli", "run", str(scene), "--cache-dir", str(cache)]
+    procs = [subprocess.Popen(cmd + ["-o", str(tmp_path / f"out{k}.usda")], cwd=ROOT,
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE) for k in range(2)]
+    assert all(p.wait(timeout=120) == 0 for p in procs)
+    entries = list(cache.rglob("*.npz"))
+    assert len(entries) == 1 and not [p for p in cache.rglob(".*")]
+    a = read_primvar(tmp_path / "out0.usda", "/World/Sphere")[0]
+    b = read_primvar(tmp_path / "out1.usda", "/World/Sphere")[0]
+    assert np.array_equal(a, b)
