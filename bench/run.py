@@ -44,7 +44,7 @@ def bench_bake(results):
         t0 = time.perf_counter()
         bake(L, size, "fft")
         cold = time.perf_counter() - t0
-        warm, _ = timed(lambda: bake(L, size, "fft"), 5)
+        warm, _ = timed(lambda: bake(L, size, "fft"), 9)
         brute, _ = timed(lambda: bake(L, size, "brute"), 1)
         r = {"brute_s": brute, "fft_cold_s": cold, "fft_warm_s": warm,
              "ratio_warm": brute / warm, "ratio_cold": brute / cold}
