@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import sys
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, TextIO
 
@@ -13,7 +13,7 @@ import numpy as np
 import pipeline
 from pipeline.cache import DiffuseMapCache, cache_key
 from pipeline.errors import IblError
-from pipeline.plan import Decision, plan
+from pipeline.plan import plan
 
 #: Default diffuse-map size. Measured (README, "Diffuse-map size"): bilinear lookup of a
 #: 256x128 map differs from the exact texel sum by <= 0.05% RMS on all nine shared HDRs.

@@ -88,7 +88,6 @@ class SceneData:
     meshes: list[MeshData]
     cameras: list[str]
     skipped: list[tuple[str, str]]
-    notes: list[str]
 
 
 def open_stage(path: str | Path):
@@ -183,7 +182,6 @@ def read_scene(path: str | Path) -> SceneData:
 
     stage = open_stage(path)
     md = {}
-    root = stage.GetRootLayer()
     for key in STAGE_METADATA_KEYS:
         if stage.HasAuthoredMetadata(key):
             md[key] = stage.GetMetadata(key)
@@ -195,7 +193,6 @@ def read_scene(path: str | Path) -> SceneData:
     meshes: list[MeshData] = []
     cameras: list[str] = []
     skipped: list[tuple[str, str]] = []
-    notes: list[str] = []
     geometry_cache: dict = {}
 
     dome_prims, mesh_prims = [], []
@@ -242,7 +239,7 @@ def read_scene(path: str | Path) -> SceneData:
     domes = [_read_dome(prim, up_axis, dome_eval_times, xcache) for prim in dome_prims]
     return SceneData(
         path=str(Path(path).resolve()), metadata=md, up_axis=str(up_axis), time_range=time_range,
-        domes=domes, meshes=meshes, cameras=cameras, skipped=skipped, notes=notes,
+        domes=domes, meshes=meshes, cameras=cameras, skipped=skipped,
     )
 
 

@@ -105,7 +105,7 @@ def write_layer(out: str | Path, scene_path: str, metadata: dict, shadings, prov
     shadings
         ``shade.MeshShading`` results.
     """
-    from pxr import Sdf, Vt
+    from pxr import Vt
 
     out = Path(out)
     check_output_path(out, [scene_path])

@@ -5,7 +5,6 @@ from __future__ import annotations
 import hashlib
 
 import numpy as np
-import pytest
 
 import schemas
 from conftest import ROOT, read_primvar

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from conftest import HDRS, ROOT, SHARED, read_primvar
+from conftest import HDRS, ROOT, read_primvar
 from pipeline.plan import plan
 from scenes import sphere_scene
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from conftest import SHARED, read_primvar
+from conftest import read_primvar
 
 SCENES = [
     ("SmallObjectTest/test.usda", False),
