@@ -3,7 +3,8 @@
 Every result is a ratio against a baseline timed in the same process (these machines are
 noisy), plus the absolute seconds for the record:
 
-* bake: brute / fft time on quarry_01_1k at 64x32 and 128x64 output (floor: fft >= 100x);
+* bake: brute / fft time on quarry_01_1k at 64x32 and 128x64 output (floor: fft >= 100x),
+  and at 63x31, whose columns fall between input columns (fft uses window sums there);
   fft is reported cold (first call, kernel spectra built) and warm (kernel memoised,
   as on every later map of the same size in a run or a farm worker);
 * end to end: ``ibl-pipeline run`` of McUsd lit by quarry_01_1k, no cache (floor < 5 s),
@@ -39,7 +40,7 @@ def bench_bake(results):
     from stages.radiance import read_texels
 
     L = read_texels(SHARED / "hdr/quarry_01_1k.hdr")
-    for size in [(64, 32), (128, 64)]:
+    for size in [(64, 32), (128, 64), (63, 31)]:  # 63x31: not commensurate, window-sum columns
         fft._plan.cache_clear()
         t0 = time.perf_counter()
         bake(L, size, "fft")
@@ -50,7 +51,8 @@ def bench_bake(results):
              "ratio_warm": brute / warm, "ratio_cold": brute / cold}
         results[f"bake_quarry_{size[0]}x{size[1]}"] = r
         print(f"bake quarry_01_1k -> {size[0]}x{size[1]}: brute {brute:.2f} s, fft cold {cold:.3f} s "
-              f"({brute / cold:.0f}x), warm {warm:.3f} s ({brute / warm:.0f}x)  [floor 100x]")
+              f"({brute / cold:.0f}x), warm {warm:.3f} s ({brute / warm:.0f}x)"
+              + ("  [floor 100x]" if size != (63, 31) else "  [no floor: incommensurate width]"))
 
 
 def bench_end_to_end(results):

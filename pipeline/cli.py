@@ -37,11 +37,14 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--display-color", action="store_true",
                      help="also override primvars:displayColor with the radiance")
     run.add_argument("--resolution", type=_size, default="256x128", help="diffuse-map size WxH")
-    run.add_argument("--method", default="fft", help="bake method: fft (exact, fast) or brute (oracle)")
+    run.add_argument("--method", default="fft", help="bake method: fft (exact, fast), window (exact, any grid) or brute (oracle)")
     run.add_argument("--write-maps", type=Path, default=None, metavar="DIR",
                      help="also write the diffuse maps as EXR into DIR")
     run.add_argument("--maps-only", action="store_true",
                      help="write no USD layer (use with --write-maps)")
+    run.add_argument("--expand-instancers", action="store_true",
+                     help="expand PointInstancers into per-instance meshes in the output layer "
+                          "(otherwise they are listed as skipped)")
     run.add_argument("--sanitize", action="store_true",
                      help="replace NaN/Inf/negative texels with 0 instead of failing")
     run.add_argument("--cache-dir", type=Path, default=None,
@@ -69,7 +72,7 @@ def _cmd_run(args, parser) -> int:
         resolution=args.resolution, method=args.method, write_maps=args.write_maps,
         maps_only=args.maps_only, sanitize=args.sanitize,
         cache_dir=None if args.no_cache else (args.cache_dir or default_cache_dir()),
-        dry_run=args.dry_run,
+        dry_run=args.dry_run, expand_instancers=args.expand_instancers,
     )
     result = run(opts, progress=args.progress)
     if args.dry_run:
@@ -78,6 +81,8 @@ def _cmd_run(args, parser) -> int:
         print(f"wrote {result.output}: {result.lit} meshes lit")
     for f in result.map_files:
         print(f"wrote {f}")
+    for path, what in result.expanded:
+        print(f"instancer {path}: {what}")
     for path, reason in result.skipped:
         print(f"skipped {path}: {reason}")
     for w in result.warnings:

@@ -35,6 +35,7 @@ class RunOptions:
     sanitize: bool = False
     cache_dir: Path | None = None
     dry_run: bool = False
+    expand_instancers: bool = False
 
     @property
     def output(self) -> Path:
@@ -68,6 +69,7 @@ class RunResult:
     map_files: list[Path] = field(default_factory=list)
     lit: int = 0
     skipped: list[tuple[str, str]] = field(default_factory=list)
+    expanded: list[tuple[str, str]] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
 
 
@@ -135,8 +137,9 @@ def run(opts: RunOptions, stream: TextIO | None = None, progress: bool | None = 
         log.stage(rep)
 
     # scene
-    scene = timed("scene", lambda: scene_stage.read_scene(opts.scene),
-                  lambda s: f"{len(s.meshes)} meshes, {len(s.domes)} domes, {len(s.skipped)} skipped")
+    scene = timed("scene", lambda: scene_stage.read_scene(opts.scene, opts.expand_instancers),
+                  lambda s: f"{len(s.meshes)} meshes, {len(s.domes)} domes, {len(s.skipped)} skipped"
+                  + (f", {len(s.expanded)} instancers expanded" if s.expanded else ""))
     dome_edits = []
     from stages.write import DomeEdit
 
@@ -156,6 +159,7 @@ def run(opts: RunOptions, stream: TextIO | None = None, progress: bool | None = 
         raise IblError(f"{opts.scene}: no meshes to light" +
                        (f" ({len(scene.skipped)} prims skipped)" if scene.skipped else ""))
     result.skipped = list(scene.skipped)
+    result.expanded = list(scene.expanded)
 
     # radiance
     def do_radiance():
@@ -246,7 +250,8 @@ def run(opts: RunOptions, stream: TextIO | None = None, progress: bool | None = 
             version=pipeline.__version__,
         )
         result.output = timed("write", lambda: write_layer(
-            opts.output, str(opts.scene), scene.metadata, shadings, prov, dome_edits, opts.display_color),
+            opts.output, str(opts.scene), scene.metadata, shadings, prov, dome_edits, opts.display_color,
+            scene.expansion_layer),
             lambda p: str(p))
         result.lit = len(shadings)
     else:

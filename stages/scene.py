@@ -7,7 +7,8 @@ Conventions follow DESIGN.md §2 and §6: ``primvars:normals`` beats ``normals``
 with a subdivision scheme (the fallback is catmullClark) get computed smooth normals;
 ``displayColor`` is found with inheritance; instance proxies are traversed and reported
 so the write stage can de-instance them; PointInstancer prototypes are pruned and
-listed as skipped.
+listed as skipped, or, with ``expand_instancers``, expanded into ordinary meshes
+(:mod:`stages.instancers`) that are lit like any other.
 """
 
 from __future__ import annotations
@@ -88,6 +89,8 @@ class SceneData:
     meshes: list[MeshData]
     cameras: list[str]
     skipped: list[tuple[str, str]]
+    expanded: list[tuple[str, str]] = field(default_factory=list)
+    expansion_layer: str | None = None  # USDA text the write stage copies into the output
 
 
 def open_stage(path: str | Path):
@@ -170,8 +173,12 @@ class _XformCaches:
         return _matrix(cache.GetLocalToWorldTransform(prim))
 
 
-def read_scene(path: str | Path) -> SceneData:
+def read_scene(path: str | Path, expand_instancers: bool = False) -> SceneData:
     """Read ``path`` into :class:`SceneData` (USD -> plain data).
+
+    With ``expand_instancers``, PointInstancers are expanded (in the stage's session
+    layer, never in the input) into per-instance meshes, which are then read like any
+    other mesh; ``SceneData.expansion_layer`` carries that layer for the output.
 
     Raises
     ------
@@ -194,6 +201,17 @@ def read_scene(path: str | Path) -> SceneData:
     cameras: list[str] = []
     skipped: list[tuple[str, str]] = []
     geometry_cache: dict = {}
+    expansion = None
+    if expand_instancers:
+        from stages.instancers import expand_point_instancers
+
+        instancers = [p for p in Usd.PrimRange.Stage(stage, Usd.TraverseInstanceProxies(Usd.PrimDefaultPredicate))
+                      if p.IsA(UsdGeom.PointInstancer)]
+        if instancers:
+            expansion = expand_point_instancers(stage, instancers, time_range)
+            skipped.extend(expansion.skipped)
+            stage.GetSessionLayer().ImportFromString(expansion.layer_text)
+    done = {p for p, _ in expansion.expanded} | {p for p, _ in expansion.skipped} if expansion else set()
 
     dome_prims, mesh_prims = [], []
     it = iter(Usd.PrimRange.Stage(stage, Usd.TraverseInstanceProxies(Usd.PrimDefaultPredicate)))
@@ -205,9 +223,10 @@ def read_scene(path: str | Path) -> SceneData:
             else:
                 dome_prims.append(prim)
         elif prim.IsA(UsdGeom.PointInstancer):
-            n = len(UsdGeom.PointInstancer(prim).GetProtoIndicesAttr().Get() or [])
-            skipped.append((str(prim.GetPath()),
-                            f"PointInstancer with {n} instances: not lit (instancer expansion is not supported yet)"))
+            if str(prim.GetPath()) not in done:
+                n = len(UsdGeom.PointInstancer(prim).GetProtoIndicesAttr().Get() or [])
+                skipped.append((str(prim.GetPath()),
+                                f"PointInstancer with {n} instances: not lit (pass --expand-instancers)"))
             it.PruneChildren()
         elif prim.IsA(UsdGeom.Camera):
             cameras.append(str(prim.GetPath()))
@@ -240,6 +259,8 @@ def read_scene(path: str | Path) -> SceneData:
     return SceneData(
         path=str(Path(path).resolve()), metadata=md, up_axis=str(up_axis), time_range=time_range,
         domes=domes, meshes=meshes, cameras=cameras, skipped=skipped,
+        expanded=expansion.expanded if expansion else [],
+        expansion_layer=expansion.layer_text if expansion and expansion.expanded else None,
     )
 
 

@@ -1,7 +1,8 @@
 """Write stage: per-vertex values -> a non-destructive USD output layer.
 
 The layer sublayers the input scene, holds only ``over`` specs (plus a DomeLight_1 it
-authored for ``--env``), copies the stage metadata (which is not read through
+authored for ``--env`` and, with ``--expand-instancers``, the ``def`` prims of the
+PointInstancer expansion from :mod:`stages.instancers`), copies the stage metadata (which is not read through
 sublayers, DESIGN.md §6), and is written atomically: a temporary file beside the target,
 then ``os.replace``. Authoring goes through the Sdf API, so no stage is composed and
 instance proxies need no special care beyond ``instanceable = false`` on their roots.
@@ -91,7 +92,8 @@ def _author_primvar(layer, prim_spec, name, interpolation, indices, times, value
 
 
 def write_layer(out: str | Path, scene_path: str, metadata: dict, shadings, provenance: Provenance,
-                dome_edits: list[DomeEdit] = (), display_color: bool = False) -> Path:
+                dome_edits: list[DomeEdit] = (), display_color: bool = False,
+                expansion_layer: str | None = None) -> Path:
     """Author the output layer at ``out`` atomically and return its path.
 
     Parameters
@@ -104,6 +106,8 @@ def write_layer(out: str | Path, scene_path: str, metadata: dict, shadings, prov
         Stage metadata to copy (upAxis, metersPerUnit, time range, defaultPrim, ...).
     shadings
         ``shade.MeshShading`` results.
+    expansion_layer
+        USDA text of a PointInstancer expansion, copied in before the primvars.
     """
     from pxr import Vt
 
@@ -118,13 +122,22 @@ def write_layer(out: str | Path, scene_path: str, metadata: dict, shadings, prov
         **provenance.extra,
     }}
     try:
-        _write(out, scene_path, metadata, shadings, custom, dome_edits, display_color)
+        _write(out, scene_path, metadata, shadings, custom, dome_edits, display_color, expansion_layer)
     except OSError as exc:
         raise IblError(f"{out}: cannot write output: {exc.strerror or exc}") from None
     return out
 
 
-def _write(out, scene_path, metadata, shadings, custom, dome_edits, display_color) -> None:
+def _copy_expansion(layer, text: str) -> None:
+    from pxr import Sdf
+
+    src = Sdf.Layer.CreateAnonymous("expansion.usda")
+    src.ImportFromString(text)
+    for root in src.rootPrims:
+        Sdf.CopySpec(src, root.path, layer, root.path)
+
+
+def _write(out, scene_path, metadata, shadings, custom, dome_edits, display_color, expansion_layer) -> None:
     from pxr import Sdf
 
     with atomic_path(out) as tmp:
@@ -134,6 +147,8 @@ def _write(out, scene_path, metadata, shadings, custom, dome_edits, display_colo
         layer.subLayerPaths.append(_rel(Path(scene_path), out.parent.resolve()))
         for key, value in metadata.items():
             layer.pseudoRoot.SetInfo(key, value)
+        if expansion_layer:
+            _copy_expansion(layer, expansion_layer)
         with Sdf.ChangeBlock():
             for edit in dome_edits:
                 spec = Sdf.CreatePrimInLayer(layer, edit.path)

@@ -18,20 +18,46 @@ def rel_max(a, b):
 
 
 @pytest.mark.parametrize("hdr", HDRS, ids=lambda p: p.stem)
-def test_fft_equals_brute_on_shared_hdrs(hdr):
-    """Issue floor: fft within 1e-5 relative of brute at 64x32 on every shared HDR (measured ~3e-15)."""
+def test_exact_methods_equal_brute_on_shared_hdrs(hdr):
+    """Issue floor: fft within 1e-5 relative of brute at 64x32 on every shared HDR (measured ~3e-15).
+
+    63x31 is not commensurate with any shared map's width, so fft takes those columns from
+    window sums; window is checked on its own at both sizes.
+    """
     L = read_texels(hdr)
-    fast, slow = bake(L, (64, 32), "fft"), bake(L, (64, 32), "brute")
-    assert rel_max(fast.E, slow.E) < 1e-5
-    assert rel_max(np.stack([fast.north, fast.south]), np.stack([slow.north, slow.south])) < 1e-5
+    for size in [(64, 32), (63, 31)]:
+        slow = bake(L, size, "brute")
+        for method in ("fft", "window"):
+            fast = bake(L, size, method)
+            assert rel_max(fast.E, slow.E) < 1e-5, (method, size)
+            assert rel_max(np.stack([fast.north, fast.south]), np.stack([slow.north, slow.south])) < 1e-5
 
 
+@pytest.mark.parametrize("method", ["fft", "window"])
 @pytest.mark.parametrize("shape", [(1, 2), (2, 4), (3, 6), (7, 13), (8, 12), (16, 32)])
 @pytest.mark.parametrize("size", [(1, 1), (2, 1), (5, 3), (8, 4), (13, 7), (24, 12), (64, 32)])
-def test_fft_equals_brute_on_odd_grids(rng, shape, size):
+def test_exact_methods_equal_brute_on_odd_grids(rng, method, shape, size):
     """Output longitudes between input longitudes, odd widths, tiny maps: still the same sum."""
     L = rng.random(shape + (3,)) ** 4 * 100
-    assert rel_max(bake(L, size, "fft").E, bake(L, size, "brute").E) < 1e-12
+    # Relative to the total flux: on a 1x2 map both texels sit exactly 90 degrees from the
+    # (1x1) output direction, where brute's cos(pi/2) = 6e-17 is rounding, not signal.
+    flux = (L * latlong.row_solid_angles(shape[1], shape[0])[:, None, None]).sum()
+    assert np.abs(bake(L, size, method).E - bake(L, size, "brute").E).max() < 1e-12 * flux
+
+
+def test_fft_is_not_slower_than_brute_for_incommensurate_widths():
+    """63 output columns on a 1024-wide map: each column has its own phase. The old
+    per-phase kernel spectra took ~10 s here (brute ~4 s); window sums take ~0.2 s.
+    Ratio against brute in the same process, not an absolute time."""
+    import time
+
+    L = np.random.default_rng(0).random((256, 512, 3))
+    t0 = time.perf_counter()
+    bake(L, (63, 31), "brute")
+    brute_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    bake(L, (63, 31), "fft")
+    assert time.perf_counter() - t0 < brute_s / 3
 
 
 @pytest.mark.parametrize("method", sorted(BAKE_METHODS))

@@ -22,14 +22,16 @@ from __future__ import annotations
 
 import numpy as np
 
-from stages.bake import brute, fft
+from stages.bake import brute, fft, window
 from stages.bake.diffuse_map import DiffuseMap
 
 BAKE_METHODS = {
     "fft": fft.bake_fft,
+    "window": window.bake_window,
     "brute": brute.bake_brute,
 }
-"""Bake methods by name. ``fft`` is exact and the default; ``brute`` is the oracle."""
+"""Bake methods by name. ``fft`` (exact) is the default; ``window`` is exact too and is what
+``fft`` uses for output widths not commensurate with the map's; ``brute`` is the oracle."""
 
 DEFAULT_METHOD = "fft"
 

@@ -8,8 +8,13 @@ instead of O(H_out · W_out · H_in · W_in), and equal to ``brute`` up to float
 
 The kernel is sampled at the true longitude offsets of the output columns (which may lie
 between input columns) rather than phase-shifting the result: the clamped cosine has a
-kink, so trigonometric interpolation would be off by ~2e-4 (DESIGN.md §4). The kernel
-spectra depend only on the grid sizes, never on the map, and are memoised.
+kink, so trigonometric interpolation would be off by ~2e-4 (DESIGN.md §4). Where an
+output column sits on an input column or half-way between two (every column, when the
+input width is an even multiple of the output width) the kernel is symmetric and its
+spectrum real, computed by a DCT; the other columns would each need a complex kernel
+spectrum of their own, so they are taken from :mod:`stages.bake.window` instead, exact as
+well. The kernel spectra depend only on the grid sizes, never on the map, and are
+memoised.
 
 References
 ----------
@@ -24,9 +29,10 @@ import numpy as np
 import scipy.fft as sfft
 
 from stages import latlong
+from stages.bake import window
 
 #: Bump when the numbers this method returns change.
-VERSION = 2
+VERSION = 3
 
 _KERNEL_BYTES = 1 << 28  # cap on memoised kernel spectra per grid (256 MiB)
 
@@ -51,36 +57,31 @@ def _is_symmetric(w_in: int, frac: float) -> bool:
 
 
 def nbytes_per_group(h_out: int, h_in: int, w_in: int, frac: float) -> int:
-    """Memory (bytes) of one phase group's kernel spectra."""
-    return h_out * h_in * (w_in // 2 + 1) * (8 if _is_symmetric(w_in, frac) else 16)
+    """Memory (bytes) of one phase group's (real) kernel spectra."""
+    return h_out * h_in * (w_in // 2 + 1) * 8
 
 
-def _kernel_spectrum(lat_out: np.ndarray, lat_in: np.ndarray, w_in: int, frac: float) -> np.ndarray:
-    """Spectrum over m of the kernel k[m] = max(0, a cos(2 pi (m - frac)/w_in) + b).
+def _kernel_spectrum(a: np.ndarray, b: np.ndarray, w_in: int, frac: float) -> np.ndarray:
+    """Real spectrum over m of the kernel k[m] = max(0, a cos(2 pi (m - frac)/w_in) + b).
 
-    Returns complex conj(rfft(k)) of shape (w_in//2 + 1, H_out, H_in). For ``frac`` in
-    {0, 1/2} the kernel is symmetric about ``frac`` and the spectrum is real after the
-    phase ``exp(2 pi i k frac / w_in)``; that real part is returned instead (float64) and
-    computed with a DCT over half the samples (type I for frac = 0, type II for 1/2).
+    ``a`` and ``b`` are (rows, cols) weights of the row pairs; ``frac`` is 0 or 1/2, where
+    the kernel is symmetric about ``frac`` and its spectrum is real after the phase
+    ``exp(2 pi i k frac / w_in)``. Returns that real part, (w_in//2 + 1, rows, cols)
+    float64, computed with a DCT over half the samples (type I for frac = 0, type II for
+    1/2) along the first axis, so the result needs no transpose.
     """
-    a = np.cos(lat_out)[:, None, None] * np.cos(lat_in)[None, :, None]
-    b = np.sin(lat_out)[:, None, None] * np.sin(lat_in)[None, :, None]
     nfreq = w_in // 2 + 1
-    if _is_symmetric(w_in, frac):
-        half = w_in // 2
-        m = np.arange(half + 1) if frac == 0.0 else np.arange(half) + 0.5
-        k = a * np.cos(2.0 * np.pi * m / w_in)[None, None, :] + b
-        np.maximum(k, 0.0, out=k)
-        if frac == 0.0:
-            R = sfft.dct(k, type=1, axis=-1, workers=-1)
-        else:
-            R = np.zeros(a.shape[:2] + (nfreq,))
-            R[..., :half] = sfft.dct(k, type=2, axis=-1, workers=-1)
-        return np.ascontiguousarray(np.moveaxis(R, -1, 0))
-    c = np.cos(2.0 * np.pi * (np.arange(w_in) - frac) / w_in)[None, None, :]
-    k = a * c + b
+    half = w_in // 2
+    m = np.arange(half + 1) if frac == 0.0 else np.arange(half) + 0.5
+    c = np.cos(2.0 * np.pi * m / w_in)
+    k = np.multiply(c[:, None, None], a[None], out=np.empty((len(c),) + a.shape))
+    k += b[None]
     np.maximum(k, 0.0, out=k)
-    return np.ascontiguousarray(np.moveaxis(np.conj(sfft.rfft(k, axis=-1, workers=-1)), -1, 0))
+    if frac == 0.0:
+        return sfft.dct(k, type=1, axis=0, workers=-1, overwrite_x=True)
+    R = np.zeros((nfreq,) + a.shape)
+    R[:half] = sfft.dct(k, type=2, axis=0, workers=-1, overwrite_x=True)
+    return R
 
 
 def _blocks(lat_out: np.ndarray, lat_in: np.ndarray, rows_per_block: int = 8):
@@ -101,7 +102,9 @@ def _blocks(lat_out: np.ndarray, lat_in: np.ndarray, rows_per_block: int = 8):
         r1 = min(r0 + rows_per_block, len(lat_out))
         cols = np.nonzero(partial[r0:r1].any(axis=0))[0]
         if cols.size:
-            lo, hi = int(cols[0]), int(cols[-1]) + 1
+            # Symmetric about the equator (so the flipped map shares the band).
+            lo = min(int(cols[0]), len(lat_in) - 1 - int(cols[-1]))
+            hi = len(lat_in) - lo
             blocks.append((r0, r1, lo, hi))
             in_fft[r0:r1, lo:hi] = True
     full = (b >= a) & ~in_fft
@@ -112,52 +115,52 @@ def _blocks(lat_out: np.ndarray, lat_in: np.ndarray, rows_per_block: int = 8):
 def _plan(h_half: int, h_out: int, w_out: int, h_in: int, w_in: int):
     """Memoised kernel spectra and harmonic weights for one grid pair (map-independent).
 
-    Spectra are None (built on the fly, block by block) when they would exceed the cap.
+    Each block's spectrum is stacked with its copy for the row-flipped map, (F, 2 rows,
+    band): the band is symmetric about the equator, so the flipped map's band is the
+    band of the map with the kernel's input rows reversed, and the map's spectrum is used
+    as it is. Spectra are None (built on the fly, block by block) over the cap.
     """
     q, frac = _column_phases(w_in, w_out)
-    groups = tuple(float(f) for f in np.unique(frac))
+    groups = tuple(float(f) for f in np.unique(frac) if _is_symmetric(w_in, float(f)))
     lat_out = latlong.row_latitudes(h_out)[:h_half]
     lat_in = latlong.row_latitudes(h_in)
     blocks, A, B = _blocks(lat_out, lat_in)
-    nbytes = sum(nbytes_per_group(r1 - r0, hi - lo, w_in, f) for f in groups for r0, r1, lo, hi in blocks)
+    nbytes = 2 * sum(nbytes_per_group(r1 - r0, hi - lo, w_in, f) for f in groups for r0, r1, lo, hi in blocks)
     spectra = None
     if nbytes <= _KERNEL_BYTES:
-        spectra = {(f, blk): _kernel_spectrum(lat_out[blk[0]:blk[1]], lat_in[blk[2]:blk[3]], w_in, f)
-                   for f in groups for blk in blocks}
+        spectra = {(f, blk): _stacked_spectrum(lat_out, lat_in, blk, w_in, f) for f in groups for blk in blocks}
     return q, frac, groups, lat_out, blocks, A, B, spectra
 
 
-def _rhs(Lhat: np.ndarray, w_in: int, frac: float, real_kernel: bool) -> np.ndarray:
-    """Right-hand side for one phase group: the spectra of the map and of its row flip.
+def _stacked_spectrum(lat_out, lat_in, blk, w_in, frac) -> np.ndarray:
+    """[K; K with input rows reversed] for one block: (F, 2 (r1 - r0), hi - lo)."""
+    r0, r1, lo, hi = blk
+    a = np.cos(lat_out[r0:r1])[:, None] * np.cos(lat_in[lo:hi])[None, :]
+    b = np.sin(lat_out[r0:r1])[:, None] * np.sin(lat_in[lo:hi])[None, :]
+    # Reversing the (symmetric) band's input rows keeps a and negates b.
+    return _kernel_spectrum(np.concatenate([a, a]), np.concatenate([b, -b]), w_in, frac)
 
-    For a real (symmetric) kernel the phase ``exp(2 pi i k frac / w_in)`` is folded in
-    and real and imaginary parts are stacked, so the contraction is a real matmul:
-    (F, H_in, 12) float64 laid out [Re X, Re X_flip, Im X, Im X_flip]; otherwise
-    (F, H_in, 6) complex.
-    """
-    if not real_kernel:
-        return np.concatenate([Lhat, Lhat[:, ::-1]], axis=2)
-    X = Lhat * np.exp(2j * np.pi * np.arange(Lhat.shape[0]) * frac / w_in)[:, None, None] if frac else Lhat
-    out = np.empty(Lhat.shape[:2] + (12,))
-    out[..., 0:3] = X.real
-    out[..., 3:6] = X.real[:, ::-1]
-    out[..., 6:9] = X.imag
-    out[..., 9:12] = X.imag[:, ::-1]
-    return out
+
+def _phase(n_freq: int, w_in: int, frac: float) -> np.ndarray:
+    """exp(2 pi i k frac / w_in), k = 0..n_freq-1: the real kernels' phase factor."""
+    return np.exp(2j * np.pi * np.arange(n_freq) * frac / w_in)
 
 
 def bake_fft(L: np.ndarray, width: int, height: int):
     """Diffuse map by longitude-FFT convolution; returns (E (height, width, 3), north, south).
 
     Only output rows with latitude >= 0 are computed: a row at -lat sees the map flipped
-    upside down exactly as the row at +lat sees the map, so the flipped map rides along
-    as three extra channels. Row pairs where the clamp is inactive use two harmonics.
+    upside down exactly as the row at +lat sees the map, which the stacked kernels
+    (:func:`_plan`) give in the same product. Row pairs where the clamp is inactive use
+    two harmonics.
     """
     h_in, w_in, _ = L.shape
     omega = latlong.row_solid_angles(w_in, h_in)
     Lw = np.empty((h_in, 3, w_in))  # rows contiguous along longitude: the fastest rfft layout
     np.multiply(L.transpose(0, 2, 1), omega[:, None, None], out=Lw)
     Lhat = np.ascontiguousarray(sfft.rfft(Lw, axis=-1, workers=-1).transpose(2, 0, 1))  # (F, H_in, 3)
+    X = Lhat.view(np.float64)  # (F, H_in, 6), re and im interleaved: what a real kernel multiplies
+    n_freq = Lhat.shape[0]
     h_half = (height + 1) // 2
     q, frac, groups, lat_out, blocks, A, B, spectra = _plan(h_half, height, width, h_in, w_in)
     lat_in = latlong.row_latitudes(h_in)
@@ -176,24 +179,31 @@ def bake_fft(L: np.ndarray, width: int, height: int):
             + (A @ flip(Zs))[:, None, :] * np.sin(lon_out)[None, :, None]
             + (B @ flip(Z0))[:, None, :])
 
-    # FFT part, block by block.
+    # FFT part, block by block: rows r0:r1 for the map and for its flip in one product.
     for f in groups:
         cols = np.nonzero(frac == f)[0]
-        real_kernel = _is_symmetric(w_in, f)
-        rhs = _rhs(Lhat, w_in, f, real_kernel)
+        phase = _phase(n_freq, w_in, f)[:, None, None] if f else None
         for blk in blocks:
             r0, r1, lo, hi = blk
-            K = spectra[(f, blk)] if spectra is not None else \
-                _kernel_spectrum(lat_out[r0:r1], lat_in[lo:hi], w_in, f)
-            P = np.matmul(K, rhs[:, lo:hi])  # (F, rows, 12 real or 6 complex)
-            Ehat = P[..., :6] + 1j * P[..., 6:] if real_kernel else P
-            C = sfft.irfft(Ehat, n=w_in, axis=0, workers=-1)  # (w_in, rows, 6)
-            half[r0:r1, cols] += C[q[cols]].transpose(1, 0, 2)
+            K = spectra[(f, blk)] if spectra is not None else _stacked_spectrum(lat_out, lat_in, blk, w_in, f)
+            Ehat = np.matmul(K, X[:, lo:hi]).view(np.complex128)  # (F, 2 rows, 3)
+            if phase is not None:
+                Ehat *= phase
+            C = sfft.irfft(Ehat, n=w_in, axis=0, workers=-1)  # (w_in, 2 rows, 3)
+            n = r1 - r0
+            half[r0:r1, cols, :3] += C[q[cols], :n].transpose(1, 0, 2)
+            half[r0:r1, cols, 3:] += C[q[cols], n:].transpose(1, 0, 2)
 
     E = np.empty((height, width, 3))
     E[:h_half] = half[:, :, :3]
     n_mirror = height // 2
     E[height - n_mirror:] = half[:n_mirror, :, 3:][::-1]
+    # Columns whose kernel is not symmetric (widths not commensurate with the map's):
+    # one kernel spectrum per column would cost more than brute; window sums are exact.
+    other = np.nonzero(~np.isin(frac, groups))[0]
+    if other.size:
+        P = window.prefix_sums(L)
+        E[:, other] = window.irradiance_rows(P, w_in, latlong.row_latitudes(height), lon_out[other])
     s = np.sin(lat_in)[:, None]
     north = (np.maximum(s, 0.0) * Z0).sum(axis=0)
     south = (np.maximum(-s, 0.0) * Z0).sum(axis=0)
