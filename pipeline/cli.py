@@ -17,6 +17,11 @@ def _size(text: str) -> tuple[int, int]:
     return w, h
 
 
+#: Linear working spaces (kept here so --help needs no import of the colour module).
+_WORKING_SPACES = ("lin_rec709_scene", "lin_ap1_scene", "lin_ap0_scene", "lin_rec2020_scene",
+                   "lin_p3d65_scene", "lin_adobergb_scene", "lin_ciexyzd65_scene")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="ibl-pipeline",
@@ -45,8 +50,13 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--expand-instancers", action="store_true",
                      help="expand PointInstancers into per-instance meshes in the output layer "
                           "(otherwise they are listed as skipped)")
-    run.add_argument("--sanitize", action="store_true",
-                     help="replace NaN/Inf/negative texels with 0 instead of failing")
+    run.add_argument("--sanitize", nargs="?", const="zero", default=None, choices=("zero", "mean"),
+                     help="replace bad texels instead of failing: NaN/Inf by 0 (zero) or by the mean "
+                          "of their good neighbours (mean); negatives by 0")
+    run.add_argument("--color-space", default="lin_rec709_scene", choices=_WORKING_SPACES,
+                     help="working colour space of the bake and of the primvars written")
+    run.add_argument("--max-map-width", type=int, default=4096, metavar="PIXELS",
+                     help="lat-long maps wider than this are reduced (power-preserving) while read")
     run.add_argument("--cache-dir", type=Path, default=None,
                      help="diffuse-map cache (default: $IBL_PIPELINE_CACHE or ~/.cache/ibl-pipeline)")
     run.add_argument("--no-cache", action="store_true", help="neither read nor write the cache")
@@ -70,7 +80,8 @@ def _cmd_run(args, parser) -> int:
     opts = RunOptions(
         scene=args.scene, out=args.output, env=args.env, display_color=args.display_color,
         resolution=args.resolution, method=args.method, write_maps=args.write_maps,
-        maps_only=args.maps_only, sanitize=args.sanitize,
+        maps_only=args.maps_only, sanitize=args.sanitize, color_space=args.color_space,
+        max_map_width=args.max_map_width,
         cache_dir=None if args.no_cache else (args.cache_dir or default_cache_dir()),
         dry_run=args.dry_run, expand_instancers=args.expand_instancers,
     )

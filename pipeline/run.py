@@ -32,7 +32,9 @@ class RunOptions:
     method: str = "fft"
     write_maps: Path | None = None
     maps_only: bool = False
-    sanitize: bool = False
+    sanitize: str | None = None  # None (bad texels are an error), "zero" or "mean"
+    color_space: str = "lin_rec709_scene"
+    max_map_width: int = 4096
     cache_dir: Path | None = None
     dry_run: bool = False
     expand_instancers: bool = False
@@ -165,10 +167,12 @@ def run(opts: RunOptions, stream: TextIO | None = None, progress: bool | None = 
     def do_radiance():
         maps, domes = {}, []
         for d in scene.domes:
-            key = (d.texture, d.texture_format)
+            key = (d.texture, d.texture_format, d.texture_color_space)
             if key not in maps:
-                maps[key] = radiance_stage.load_radiance_map(d.texture, d.texture_format, opts.sanitize)
-            domes.append(radiance_stage.dome_radiance(d, maps[key]))
+                maps[key] = radiance_stage.load_radiance_map(
+                    d.texture, d.texture_format, opts.sanitize, opts.color_space,
+                    d.texture_color_space, opts.max_map_width)
+            domes.append(radiance_stage.dome_radiance(d, maps[key], opts.color_space))
         return domes
 
     domes = timed("radiance", do_radiance,
@@ -229,7 +233,7 @@ def run(opts: RunOptions, stream: TextIO | None = None, progress: bool | None = 
         def do_shade():
             out = []
             for m in _progress(scene.meshes, "shade", stream, progress):
-                out.append(shade_mesh(m, domes, maps))
+                out.append(shade_mesh(m, domes, maps, opts.color_space))
             return out
 
         shadings = timed("shade", do_shade, lambda s: f"{len(s)} meshes, {sum(x.irradiance[0].shape[0] for x in s)} values")
@@ -247,7 +251,7 @@ def run(opts: RunOptions, stream: TextIO | None = None, progress: bool | None = 
         prov = Provenance(
             method=opts.method, map_size=opts.resolution,
             hdr_hashes=tuple(d.map.content_hash for d in domes), domes=tuple(d.path for d in domes),
-            version=pipeline.__version__,
+            version=pipeline.__version__, color_space=opts.color_space,
         )
         result.output = timed("write", lambda: write_layer(
             opts.output, str(opts.scene), scene.metadata, shadings, prov, dome_edits, opts.display_color,

@@ -23,10 +23,14 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.errors import IblError
+from stages import color, image_io, latlong, layouts
 
-#: Layouts the reader maps today; the others in DESIGN.md §2 are refused with a clear error.
-SUPPORTED_LAYOUTS = ("latlong", "automatic")
+#: Lat-long maps wider than this are reduced while they are read (``--max-map-width``).
+#: Measured: halving quarry_01_1k (1024 -> 512) moves E by <= 0.18% (spot1Lux, a one-texel
+#: light, 0.43%), and the error shrinks with the texel size, so 4096 keeps it ~0.05%.
+DEFAULT_MAX_WIDTH = 4096
 
+SANITIZE_MODES = ("zero", "mean")
 
 @dataclass(frozen=True)
 class RadianceMap:
@@ -40,6 +44,10 @@ class RadianceMap:
         The file it came from ("" for an untextured dome, Tex = 1).
     content_hash
         sha256 of the float32 texels and shape: the cache's identity for the map.
+    layout
+        The file's layout before resampling to lat-long.
+    color_space
+        The colour space the texels were decoded from; ``L`` is in the run's working space.
     warnings, sanitized
         What the reader noticed, and how many bad texels ``sanitize`` replaced.
     """
@@ -48,6 +56,7 @@ class RadianceMap:
     source: str
     content_hash: str
     layout: str = "latlong"
+    color_space: str = "lin_rec709_scene"
     warnings: tuple[str, ...] = ()
     sanitized: int = 0
 
@@ -71,69 +80,47 @@ def srgb_to_linear(c: np.ndarray) -> np.ndarray:
     >>> float(srgb_to_linear(np.array(1.0)))
     1.0
     """
-    c = np.asarray(c, dtype=np.float64)
-    return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
-
-
-def _read_exr(path: Path) -> np.ndarray:
-    import OpenEXR
-
-    try:
-        with OpenEXR.File(str(path), separate_channels=True) as f:
-            channels = {name: np.asarray(ch.pixels) for name, ch in f.channels().items()}
-    except Exception as exc:  # OpenEXR raises RuntimeError/ValueError with no path context
-        raise IblError(f"{path}: cannot read EXR: {exc}") from None
-    for names in (("R", "G", "B"), ("Y", "Y", "Y")):
-        if all(n in channels for n in names):
-            return np.stack([channels[n] for n in names], axis=-1).astype(np.float64)
-    raise IblError(f"{path}: EXR has no R,G,B or Y channels (has {', '.join(sorted(channels))})")
-
-
-def _read_oiio(path: Path) -> np.ndarray:
-    import OpenImageIO as oiio
-
-    inp = oiio.ImageInput.open(str(path))
-    if inp is None:
-        raise IblError(f"{path}: cannot read image: {oiio.geterror().strip() or 'unknown format'}")
-    try:
-        spec = inp.spec()
-        if spec.width <= 0 or spec.height <= 0:
-            raise IblError(f"{path}: image has no pixels ({spec.width}x{spec.height})")
-        integer = spec.format.basetype in (oiio.UINT8, oiio.UINT16, oiio.INT8, oiio.INT16)
-        data = inp.read_image(0, 0, 0, min(spec.nchannels, 3), "float")
-        err = inp.geterror()
-    finally:
-        inp.close()
-    if data is None or err:
-        raise IblError(f"{path}: cannot decode image: {err.strip() or 'truncated or corrupt'}")
-    data = np.asarray(data, dtype=np.float64)
-    if data.ndim == 2:
-        data = data[..., None]
-    if data.shape[-1] == 1:
-        data = np.repeat(data, 3, axis=-1)
-    elif data.shape[-1] == 2:  # grey + alpha
-        data = np.repeat(data[..., :1], 3, axis=-1)
-    return srgb_to_linear(data) if integer else data
+    return color.decode_transfer(c, "srgb_rec709_scene")
 
 
 def read_texels(path: str | Path) -> np.ndarray:
-    """Linear RGB texels of an image file, (H, W, 3) float64; IblError on bad input."""
-    path = Path(path)
-    if not path.is_file():
-        raise IblError(f"{path}: texture file not found")
-    if path.stat().st_size == 0:
-        raise IblError(f"{path}: texture file is empty (0 bytes)")
-    data = _read_exr(path) if path.suffix.lower() == ".exr" else _read_oiio(path)
-    if data.size == 0:
-        raise IblError(f"{path}: image has no pixels")
-    return data
+    """Linear Rec.709 texels of an image file with the default decoding, (H, W, 3) float64.
+
+    The file's own declarations are honoured (colour space, chromaticities); integer
+    images without one are sRGB-decoded.
+    """
+    info = image_io.probe(path)
+    space = _file_space(info)
+    rgb = color.decode_transfer(image_io.read_pixels(path), space)
+    m = _primaries(info, space, None, color.DEFAULT_WORKING_SPACE)
+    return rgb if m is None else rgb @ m.T
 
 
-def check_texels(L: np.ndarray, where: str, sanitize: bool) -> tuple[np.ndarray, int]:
+def _file_space(info, authored: str | None = None) -> str:
+    """The colour space to decode with: authored, else the file's, else by storage type."""
+    if authored:
+        return color.canonical(authored, f"{info.path}: authored colorSpace")
+    if info.color_space:
+        return color.canonical(info.color_space, f"{info.path}: colour space in file")
+    return "srgb_rec709_scene" if info.integer else "lin_rec709_scene"
+
+
+def _primaries(info, space: str, authored: str | None, working: str):
+    """3x3 primaries conversion into ``working``, or None when there is nothing to do."""
+    if info.chromaticities is not None and not authored:
+        m = color.chromaticities_matrix(info.chromaticities, working)
+    else:
+        m = color.primaries_matrix(space, working)
+    return None if np.allclose(m, np.eye(3), atol=1e-12) else m
+
+
+def check_texels(L: np.ndarray, where: str, sanitize: str | None, row0: int = 0) -> tuple[np.ndarray, int]:
     """The bad-texel policy, in one place: NaN, Inf and negative values.
 
-    Without ``sanitize`` any bad texel is an IblError naming the count and the first one;
-    with it, NaN/Inf become 0 and negatives are clamped to 0. Returns (texels, replaced).
+    Without ``sanitize`` any bad texel is an IblError naming the count and the first one
+    (``row0`` offsets the row number for strips); ``sanitize = "zero"`` sets NaN/Inf to 0,
+    ``"mean"`` to the mean of the good texels among its 8 neighbours (0 if none);
+    negatives become 0 in both. Returns (texels, replaced).
     """
     bad = ~np.isfinite(L) | (L < 0)
     count = int(bad.any(axis=-1).sum())
@@ -143,41 +130,128 @@ def check_texels(L: np.ndarray, where: str, sanitize: bool) -> tuple[np.ndarray,
         j, i = np.argwhere(bad.any(axis=-1))[0]
         kind = "NaN" if np.isnan(L[j, i]).any() else ("Inf" if np.isinf(L[j, i]).any() else "negative")
         raise IblError(f"{where}: {count} bad texel(s) (NaN, Inf or negative); first is {kind} "
-                       f"at column {i}, row {j}; use --sanitize to replace them with 0")
-    L = np.where(bad, 0.0, L)
-    return L, count
+                       f"at column {i}, row {j + row0}; use --sanitize to replace them")
+    if sanitize not in SANITIZE_MODES:
+        raise IblError(f"unknown --sanitize mode {sanitize!r} (valid: {', '.join(SANITIZE_MODES)})")
+    negative = np.isfinite(L) & (L < 0)
+    out = np.where(bad, 0.0, L)
+    if sanitize == "mean":
+        nonfinite = ~np.isfinite(L)
+        good = (~bad).astype(np.float64)
+        total = np.zeros_like(out)
+        n = np.zeros_like(out)
+        for dj in (-1, 0, 1):
+            for di in (-1, 0, 1):
+                if dj or di:
+                    sh = lambda a: np.roll(np.roll(a, di, axis=1), dj, axis=0)  # noqa: E731
+                    total += sh(out * good)
+                    n += sh(good)
+        mean = np.divide(total, n, out=np.zeros_like(total), where=n > 0)
+        out = np.where(nonfinite, mean, out)
+    out[negative] = 0.0
+    return out, count
 
 
-def load_radiance_map(path: str | None, layout: str = "automatic", sanitize: bool = False) -> RadianceMap:
-    """Read a dome texture into a :class:`RadianceMap` (lat-long, dome frame).
+def _reduction(width: int, height: int, max_width: int) -> int:
+    """Smallest factor k dividing both sides with width / k <= max_width (1: none fits)."""
+    if width <= max_width:
+        return 1
+    for k in range(-(-width // max_width), width + 1):
+        if width % k == 0 and height % k == 0:
+            return k
+    return 1
 
-    ``path = None`` is an untextured dome (Tex = 1), returned as a constant 512x256 map.
-    A lat-long texture that is not 2:1 is stretched in u and v, as Storm does, with a warning.
+
+def _reduce_rows(L: np.ndarray, k: int, omega: np.ndarray) -> np.ndarray:
+    """k x k blocks of a lat-long strip -> one texel each, weighted by solid angle.
+
+    ``omega`` is the solid angle of each of the strip's rows at full resolution; the block
+    value is its power over its own solid angle, so power is kept exactly.
     """
+    h, w, c = L.shape
+    P = (L * omega[:, None, None]).reshape(h // k, k, w // k, k, c).sum(axis=(1, 3))
+    om = omega.reshape(h // k, k).sum(axis=1) * k
+    return P / om[:, None, None]
+
+
+def load_radiance_map(path: str | None, layout: str = "automatic", sanitize: str | None = None,
+                      working_space: str = color.DEFAULT_WORKING_SPACE, color_space: str | None = None,
+                      max_width: int = DEFAULT_MAX_WIDTH) -> RadianceMap:
+    """Read a dome texture into a :class:`RadianceMap` (lat-long, dome frame, working space).
+
+    Parameters
+    ----------
+    path
+        The texture, or None for an untextured dome (Tex = 1, a constant 512x256 map).
+    layout
+        ``inputs:texture:format``: one of :data:`stages.layouts.LAYOUTS` or ``automatic``
+        (the file's own declaration, else 2:1 lat-long or 3:4 vertical cross).
+    sanitize
+        None (bad texels are an error), ``"zero"`` or ``"mean"``.
+    working_space
+        The run's linear working colour space.
+    color_space
+        A colour space authored on the texture attribute (wins over the file's).
+    max_width
+        Lat-long maps wider than this are reduced in strips while read (bounded memory).
+    """
+    warnings: list[str] = []
     if path is None:
         L = np.ones((256, 512, 3))  # fine enough that the texel quadrature of E = π is ~2e-5
-        return RadianceMap(L=L, source="", content_hash=_hash(L), layout="latlong")
-    if layout not in SUPPORTED_LAYOUTS:
-        raise IblError(f"{path}: texture layout {layout!r} is not supported yet "
-                       f"(supported: {', '.join(SUPPORTED_LAYOUTS)})")
-    L = read_texels(path)
-    H, W, _ = L.shape
-    warnings = []
-    if W != 2 * H:
-        if layout == "automatic":
-            raise IblError(f"{path}: {W}x{H} is not 2:1, so the layout cannot be inferred; "
-                           f"set inputs:texture:format (e.g. \"latlong\")")
+        return RadianceMap(L=L, source="", content_hash=_hash(L), layout="latlong", color_space="")
+    info = image_io.probe(path)
+    W, H = info.width, info.height
+    if layout == "automatic":
+        if info.layout == "cube":
+            raise IblError(f"{path}: the EXR declares an OpenEXR cube map (envmap = cube), which is not read; "
+                           f"convert it to cubeMapVerticalCross and set inputs:texture:format")
+        fmt = info.layout or layouts.infer_layout(W, H, str(path))
+    elif layout in layouts.LAYOUTS:
+        fmt = layout
+    else:
+        raise IblError(f"{path}: unknown texture layout {layout!r} "
+                       f"(valid: automatic, {', '.join(layouts.LAYOUTS)})")
+    if fmt == "latlong" and W != 2 * H:
         warnings.append(f"{path}: lat-long texture is {W}x{H}, not 2:1; mapped stretched in u and v (as Storm does)")
-    L, replaced = check_texels(L, str(path), sanitize)
+    elif fmt != "latlong":
+        layouts.check_size(fmt, W, H, str(path))
+    space = _file_space(info, color_space)
+    M = _primaries(info, space, color_space, working_space)
+
+    def decode(strip, row0):
+        strip, n = check_texels(strip, str(path), sanitize, row0)
+        strip = color.decode_transfer(strip, space)
+        return (strip if M is None else strip @ M.T), n
+
+    k = _reduction(W, H, max_width) if fmt == "latlong" else 1
+    if k > 1:
+        omega = latlong.row_solid_angles(W, H)
+        rows, replaced = [], 0
+        for j, strip in image_io.read_strips(path, rows=k * max(1, 256 // k)):
+            strip, n = decode(strip, j)
+            replaced += n
+            rows.append(_reduce_rows(strip, k, omega[j:j + strip.shape[0]]))
+        L = np.concatenate(rows, axis=0)
+        warnings.append(f"{path}: {W}x{H} reduced to {W // k}x{H // k} while read (power-preserving, "
+                        f"--max-map-width {max_width})")
+    else:
+        L, replaced = decode(image_io.read_pixels(path), 0)
+        if fmt != "latlong":
+            L = layouts.to_latlong(L, fmt)
+            warnings.append(f"{path}: {fmt} {W}x{H} resampled to lat-long {L.shape[1]}x{L.shape[0]}")
     if replaced:
-        warnings.append(f"{path}: replaced {replaced} bad texel(s) with 0 (--sanitize)")
-    return RadianceMap(L=L, source=str(path), content_hash=_hash(L), layout="latlong",
+        warnings.append(f"{path}: replaced {replaced} bad texel(s) (--sanitize {sanitize})")
+    out_of_gamut = int((L < 0).any(axis=-1).sum())
+    if out_of_gamut:
+        L = np.maximum(L, 0.0)
+        warnings.append(f"{path}: {out_of_gamut} texel(s) outside the {working_space} gamut clamped to 0")
+    return RadianceMap(L=L, source=str(path), content_hash=_hash(L), layout=fmt, color_space=space,
                        warnings=tuple(warnings), sanitized=replaced)
 
 
 def _hash(L: np.ndarray) -> str:
     h = hashlib.sha256(np.ascontiguousarray(L, dtype=np.float32).tobytes())
-    h.update(repr(L.shape).encode())
+    h.update(repr(L.shape).encode())  # the working space is in the values themselves
     return h.hexdigest()
 
 
@@ -207,14 +281,21 @@ def blackbody_rgb(kelvin: float) -> np.ndarray:
     return np.array(UsdLux.BlackbodyTemperatureAsRgb(float(kelvin)), dtype=np.float64)
 
 
-def dome_radiance(dome, radiance_map: RadianceMap) -> DomeRadiance:
-    """Combine a dome's per-time inputs (a ``scene.DomeData``) with its texture map."""
+def dome_radiance(dome, radiance_map: RadianceMap, working_space: str = color.DEFAULT_WORKING_SPACE) -> DomeRadiance:
+    """Combine a dome's per-time inputs (a ``scene.DomeData``) with its texture map.
+
+    ``inputs:color`` (in the colour space authored on it, else linear Rec.709) and the
+    blackbody colour (Rec.709) are converted into ``working_space`` before they multiply
+    the texels, which are already there — as renderers do with their rendering space.
+    """
     n = len(dome.l2w)
+    m_color = color.primaries_matrix(getattr(dome, "color_space", None) or "lin_rec709_scene", working_space)
+    m_bb = color.primaries_matrix("lin_rec709_scene", working_space)
     scale = np.empty((n, 3))
     for k in range(n):
-        s = np.asarray(dome.color[k], dtype=np.float64) * dome.intensity[k] * 2.0 ** dome.exposure[k]
+        s = m_color @ np.asarray(dome.color[k], dtype=np.float64) * dome.intensity[k] * 2.0 ** dome.exposure[k]
         if dome.enable_color_temperature[k]:
-            s = s * blackbody_rgb(dome.color_temperature[k])
+            s = s * (m_bb @ blackbody_rgb(dome.color_temperature[k]))
         scale[k] = s
     if not np.isfinite(scale).all():
         raise IblError(f"dome {dome.path}: intensity/exposure/color give a non-finite radiance scale")

@@ -49,6 +49,8 @@ class DomeData:
     color_temperature: list[float]
     diffuse: list[float]
     authored_by_us: bool = False
+    texture_color_space: str | None = None  # colorSpace authored on inputs:texture:file
+    color_space: str | None = None  # colorSpace authored on inputs:color
 
 
 @dataclass
@@ -74,6 +76,7 @@ class MeshData:
     albedo: np.ndarray  # (3,) or (k, 3) per element of albedo_interpolation
     albedo_interpolation: str
     albedo_source: str
+    albedo_color_space: str = "lin_rec709_scene"
     instance_roots: list[str] = field(default_factory=list)
 
 
@@ -283,6 +286,25 @@ def _dome_times(prim, time_range) -> set[float]:
     return _xform_times(prim, time_range) | _attr_times(_dome_inputs(prim).values(), time_range)
 
 
+def authored_color_space(attr) -> str | None:
+    """The colour space authored for ``attr``: its own metadata, else the nearest
+    ``Usd.ColorSpaceAPI`` on its prim or an ancestor (USD 26.11); None if neither."""
+    from pxr import Usd
+
+    if not attr:
+        return None
+    if attr.HasColorSpace():
+        return str(attr.GetColorSpace())
+    prim = attr.GetPrim()
+    while prim and not prim.IsPseudoRoot():
+        if prim.HasAPI(Usd.ColorSpaceAPI):
+            name = Usd.ColorSpaceAPI(prim).GetColorSpaceNameAttr().Get()
+            if name:
+                return str(name)
+        prim = prim.GetParent()
+    return None
+
+
 def _read_dome(prim, up_axis, times, xcache) -> DomeData:
     from pxr import Sdf
 
@@ -319,6 +341,8 @@ def _read_dome(prim, up_axis, times, xcache) -> DomeData:
         enable_color_temperature=[bool(v) for v in values["enable_color_temperature"]],
         color_temperature=[float(v) for v in values["color_temperature"]],
         diffuse=[float(v) for v in values["diffuse"]],
+        texture_color_space=authored_color_space(tex_attr),
+        color_space=authored_color_space(inputs["color"]),
     )
 
 
@@ -422,7 +446,7 @@ def _read_mesh(prim, time_range, extra_times, xcache, geometry_cache) -> MeshDat
         geometry_cache[geometry_key] = (n_points, interpolation, normal_indices, per_geo)
     local_normals = per_geo if geo_times else per_geo * len(codes)
 
-    albedo, albedo_interp, albedo_source = _read_albedo(prim, path, n_points, counts)
+    albedo, albedo_interp, albedo_source, albedo_space = _read_albedo(prim, path, n_points, counts)
     roots = []
     p = prim
     while p and not p.IsPseudoRoot():
@@ -435,6 +459,7 @@ def _read_mesh(prim, time_range, extra_times, xcache, geometry_cache) -> MeshDat
         normals_source=source, times=times, local_normals=local_normals,
         l2w=[xcache.l2w(prim, c) for c in codes], albedo=albedo,
         albedo_interpolation=albedo_interp, albedo_source=albedo_source,
+        albedo_color_space=albedo_space or "lin_rec709_scene",
         instance_roots=roots[::-1],
     )
 
@@ -476,11 +501,11 @@ def _read_albedo(prim, path, n_points, counts):
             inp = shader.GetInput("diffuseColor")
             attrs = inp.GetValueProducingAttributes() if inp else []
             if not attrs:
-                return np.array(DEFAULT_ALBEDO), "constant", f"{shader.GetPath()} diffuseColor fallback"
+                return np.array(DEFAULT_ALBEDO), "constant", f"{shader.GetPath()} diffuseColor fallback", None
             src = attrs[0]
             if UsdShade.Input.IsInput(src):
                 return (np.array(src.Get(), dtype=np.float64), "constant",
-                        f"{shader.GetPath()}.diffuseColor")
+                        f"{shader.GetPath()}.diffuseColor", authored_color_space(src))
             reason = f"diffuseColor of {shader.GetPath()} is textured (not sampled per vertex yet)"
         elif shader:
             reason = f"material {material.GetPath()} is not UsdPreviewSurface"
@@ -490,13 +515,14 @@ def _read_albedo(prim, path, n_points, counts):
     if pv and pv.HasValue():
         values = np.asarray(pv.ComputeFlattened() or [], dtype=np.float64).reshape(-1, 3)
         interp = str(pv.GetInterpolation())
+        space = authored_color_space(pv.GetAttr())
         if interp == "constant" or len(values) == 1:
             if len(values) >= 1:
-                return values[0], "constant", "displayColor" + (f" ({reason})" if reason else "")
+                return values[0], "constant", "displayColor" + (f" ({reason})" if reason else ""), space
         else:
             need = element_count(interp, n_points, counts)
             if len(values) != need:
                 raise IblError(f"mesh {path}: primvars:displayColor has {len(values)} values "
                                f"but {interp} interpolation needs {need}")
-            return values, interp, "displayColor" + (f" ({reason})" if reason else "")
-    return np.array(DEFAULT_ALBEDO), "constant", "default 0.18" + (f" ({reason})" if reason else "")
+            return values, interp, "displayColor" + (f" ({reason})" if reason else ""), space
+    return np.array(DEFAULT_ALBEDO), "constant", "default 0.18" + (f" ({reason})" if reason else ""), None

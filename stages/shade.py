@@ -62,11 +62,14 @@ def world_normals(local: np.ndarray, l2w: np.ndarray) -> tuple[np.ndarray, np.nd
     return n, bad
 
 
-def shade_mesh(mesh, domes, maps) -> MeshShading:
+def shade_mesh(mesh, domes, maps, working_space: str = "lin_rec709_scene") -> MeshShading:
     """Shade one ``scene.MeshData`` under ``domes`` (radiance.DomeRadiance) with ``maps``.
 
-    ``maps[k]`` is the :class:`~stages.bake.DiffuseMap` of ``domes[k]``'s texture.
+    ``maps[k]`` is the :class:`~stages.bake.DiffuseMap` of ``domes[k]``'s texture. E is in
+    ``working_space`` (the maps are); ρ is converted there from its own colour space.
     """
+    from stages import color
+
     T = len(mesh.times)
     n_values = mesh.local_normals[0].shape[0]
     E = np.zeros((T, n_values, 3))
@@ -83,7 +86,7 @@ def shade_mesh(mesh, domes, maps) -> MeshShading:
             Ed[k] += e * dome.diffuse[j]
 
     interp, indices = mesh.normals_interpolation, mesh.normal_indices
-    rho = np.asarray(mesh.albedo, dtype=np.float64)
+    rho = color.to_working(np.asarray(mesh.albedo, dtype=np.float64), mesh.albedo_color_space, working_space)
     if mesh.albedo_interpolation == "constant" or rho.ndim == 1:
         radiance = Ed * (rho.reshape(-1)[:3] / np.pi)
         r_interp, r_indices = interp, indices

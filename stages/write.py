@@ -39,6 +39,7 @@ class Provenance:
     hdr_hashes: tuple[str, ...]
     domes: tuple[str, ...]
     version: str
+    color_space: str = schemas.COLOR_SPACE
     extra: dict = field(default_factory=dict)
 
 
@@ -76,12 +77,13 @@ def _set_values(layer, attr, times, values: np.ndarray) -> None:
             layer.SetTimeSample(attr.path, float(t), Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(v, dtype=np.float32)))
 
 
-def _author_primvar(layer, prim_spec, name, interpolation, indices, times, values, custom) -> None:
+def _author_primvar(layer, prim_spec, name, interpolation, indices, times, values, custom,
+                    color_space=schemas.COLOR_SPACE) -> None:
     from pxr import Sdf, Vt
 
     attr = Sdf.AttributeSpec(prim_spec, "primvars:" + name, Sdf.ValueTypeNames.Color3fArray)
     attr.SetInfo("interpolation", interpolation)
-    attr.SetInfo("colorSpace", schemas.COLOR_SPACE)
+    attr.SetInfo("colorSpace", color_space)
     attr.customData = custom
     _set_values(layer, attr, times, values)
     if indices is not None or name == schemas.PRIMVAR_DISPLAY_COLOR:
@@ -122,7 +124,8 @@ def write_layer(out: str | Path, scene_path: str, metadata: dict, shadings, prov
         **provenance.extra,
     }}
     try:
-        _write(out, scene_path, metadata, shadings, custom, dome_edits, display_color, expansion_layer)
+        _write(out, scene_path, metadata, shadings, custom, dome_edits, display_color, expansion_layer,
+               provenance.color_space)
     except OSError as exc:
         raise IblError(f"{out}: cannot write output: {exc.strerror or exc}") from None
     return out
@@ -137,7 +140,8 @@ def _copy_expansion(layer, text: str) -> None:
         Sdf.CopySpec(src, root.path, layer, root.path)
 
 
-def _write(out, scene_path, metadata, shadings, custom, dome_edits, display_color, expansion_layer) -> None:
+def _write(out, scene_path, metadata, shadings, custom, dome_edits, display_color, expansion_layer,
+           color_space) -> None:
     from pxr import Sdf
 
     with atomic_path(out) as tmp:
@@ -165,11 +169,11 @@ def _write(out, scene_path, metadata, shadings, custom, dome_edits, display_colo
             for s in shadings:
                 spec = Sdf.CreatePrimInLayer(layer, s.path)
                 _author_primvar(layer, spec, schemas.PRIMVAR_IRRADIANCE, s.interpolation, s.indices,
-                                s.times, s.irradiance, custom)
+                                s.times, s.irradiance, custom, color_space)
                 _author_primvar(layer, spec, schemas.PRIMVAR_RADIANCE, s.radiance_interpolation,
-                                s.radiance_indices, s.times, s.radiance, custom)
+                                s.radiance_indices, s.times, s.radiance, custom, color_space)
                 if display_color:
                     _author_primvar(layer, spec, schemas.PRIMVAR_DISPLAY_COLOR, s.radiance_interpolation,
-                                    s.radiance_indices, s.times, s.radiance, custom)
+                                    s.radiance_indices, s.times, s.radiance, custom, color_space)
         if not layer.Save():
             raise IblError(f"{out}: cannot save USD layer")

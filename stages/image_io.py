@@ -1,0 +1,197 @@
+"""Reading dome textures: pixels plus what the file says about them.
+
+OpenEXR files are read with the OpenEXR bindings (half, float and uint channels; RGB,
+RGBA or Y; the first part that has R, G, B — or the first ``layer.R/G/B`` — of a
+multi-part file; ``chromaticities`` and ``envmap`` honoured). Everything else (Radiance
+``.hdr``, ``.pfm``, PNG, JPEG, TIFF, ...) goes through OpenImageIO, which also reads
+maps too large to hold, in strips of scanlines (:func:`read_strips`).
+
+Radiance files in XYZE are the same RGBE bytes with another meaning: OpenImageIO only
+takes the RGBE header, so the header's FORMAT line is rewritten in a temporary copy and
+the pixels are returned as CIE XYZ (``lin_ciexyzd65_scene``).
+
+Values are returned as stored (integer formats normalised to [0, 1]); the transfer
+function and primaries are the colour stage's business (:mod:`stages.color`).
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.errors import IblError
+
+
+@dataclass(frozen=True)
+class ImageInfo:
+    """What a texture file says about itself."""
+
+    path: Path
+    width: int
+    height: int
+    color_space: str | None  # a colour-space name the file declares, if any
+    chromaticities: tuple | None  # EXR chromaticities (rx ry gx gy bx by wx wy)
+    layout: str | None  # a layout the file declares (EXR envmap)
+    integer: bool  # stored as integers (8/16-bit): sRGB-encoded unless declared otherwise
+
+
+def _check_file(path: Path) -> None:
+    if not path.is_file():
+        raise IblError(f"{path}: texture file not found")
+    if path.stat().st_size == 0:
+        raise IblError(f"{path}: texture file is empty (0 bytes)")
+
+
+def _is_exr(path: Path) -> bool:
+    return path.suffix.lower() == ".exr"
+
+
+def _rgbe_copy(path: Path) -> tuple[Path | None, bool]:
+    """For an XYZE Radiance file, a temporary RGBE-headed copy (and True)."""
+    if path.suffix.lower() not in (".hdr", ".rgbe", ".pic"):
+        return None, False
+    with open(path, "rb") as f:
+        head = f.read(4096)
+    if b"FORMAT=32-bit_rle_xyze" not in head:
+        return None, False
+    fd, tmp = tempfile.mkstemp(suffix=".hdr")
+    with os.fdopen(fd, "wb") as out, open(path, "rb") as f:
+        data = f.read()
+        out.write(data.replace(b"FORMAT=32-bit_rle_xyze", b"FORMAT=32-bit_rle_rgbe", 1))
+    return Path(tmp), True
+
+
+def _open_oiio(path: Path):
+    import OpenImageIO as oiio
+
+    inp = oiio.ImageInput.open(str(path))
+    if inp is None:
+        raise IblError(f"{path}: cannot read image: {oiio.geterror().strip() or 'unknown format'}")
+    return inp
+
+
+def _oiio_rgb_channels(spec) -> list[int]:
+    names = list(spec.channelnames)
+    for want in (("R", "G", "B"), ("Y",)):
+        if all(n in names for n in want):
+            idx = [names.index(n) for n in want]
+            return idx * 3 if len(idx) == 1 else idx
+    n = spec.nchannels
+    if n >= 3:
+        return [0, 1, 2]
+    return [0, 0, 0]  # grey, or grey + alpha
+
+
+def probe(path: str | Path) -> ImageInfo:
+    """Read a texture's header: size, declared colour space and layout, storage type."""
+    path = Path(path)
+    _check_file(path)
+    if _is_exr(path):
+        import OpenEXR
+
+        try:
+            with OpenEXR.File(str(path), header_only=True) as f:
+                header = dict(f.header())  # the dict is emptied when the file closes
+        except Exception as exc:
+            raise IblError(f"{path}: cannot read EXR: {exc}") from None
+        if "dataWindow" not in header:
+            raise IblError(f"{path}: cannot read EXR: no dataWindow in the header (truncated or corrupt)")
+        (x0, y0), (x1, y1) = header["dataWindow"]
+        envmap = header.get("envmap")
+        layout = {0: "latlong", 1: "cube"}.get(int(envmap)) if envmap is not None else None
+        chroma = tuple(float(c) for c in header["chromaticities"]) if "chromaticities" in header else None
+        return ImageInfo(path, int(x1 - x0 + 1), int(y1 - y0 + 1), None, chroma, layout, False)
+    import OpenImageIO as oiio
+
+    copy, xyze = _rgbe_copy(path)
+    try:
+        inp = _open_oiio(copy or path)
+        spec = inp.spec()
+        inp.close()
+    finally:
+        if copy:
+            copy.unlink()
+    if spec.width <= 0 or spec.height <= 0:
+        raise IblError(f"{path}: image has no pixels ({spec.width}x{spec.height})")
+    integer = spec.format.basetype in (oiio.UINT8, oiio.UINT16, oiio.INT8, oiio.INT16)
+    cs = "lin_ciexyzd65_scene" if xyze else (spec.getattribute("oiio:ColorSpace") or None)
+    return ImageInfo(path, spec.width, spec.height, cs, None, None, integer)
+
+
+def _exr_pixels(path: Path) -> np.ndarray:
+    import OpenEXR
+
+    try:
+        with OpenEXR.File(str(path), separate_channels=True) as f:
+            parts = [{name: np.asarray(ch.pixels) for name, ch in p.channels.items()} for p in f.parts]
+    except Exception as exc:  # OpenEXR raises RuntimeError/ValueError with no path context
+        raise IblError(f"{path}: cannot read EXR: {exc}") from None
+    for channels in parts:
+        for names in (("R", "G", "B"), ("Y", "Y", "Y")):
+            if all(n in channels for n in names):
+                return np.stack([channels[n] for n in names], axis=-1).astype(np.float64)
+    for channels in parts:  # layered names: "<layer>.R"
+        for layer in sorted({n.rsplit(".", 1)[0] for n in channels if "." in n}):
+            names = [f"{layer}.{c}" for c in "RGB"]
+            if all(n in channels for n in names):
+                return np.stack([channels[n] for n in names], axis=-1).astype(np.float64)
+    found = sorted({n for ch in parts for n in ch})
+    raise IblError(f"{path}: EXR has no R,G,B or Y channels (has {', '.join(found)})")
+
+
+def read_pixels(path: str | Path) -> np.ndarray:
+    """All pixels, (H, W, 3) float64 as stored; IblError on a bad or truncated file."""
+    path = Path(path)
+    _check_file(path)
+    if _is_exr(path):
+        data = _exr_pixels(path)
+    else:
+        data = np.concatenate([s for _, s in read_strips(path)], axis=0)
+    if data.size == 0:
+        raise IblError(f"{path}: image has no pixels")
+    return data
+
+
+def read_strips(path: str | Path, rows: int = 256):
+    """Yield (first row, pixels (rows, W, 3) float64) strips through OpenImageIO.
+
+    Memory stays at one strip whatever the image size; a truncated file raises an IblError
+    at the strip that fails.
+    """
+    path = Path(path)
+    copy, _ = _rgbe_copy(path)
+    try:
+        inp = _open_oiio(copy or path)
+        try:
+            spec = None
+            for sub in range(64):  # the first subimage (EXR part) with RGB
+                if not inp.seek_subimage(sub, 0):
+                    break
+                s = inp.spec()
+                if all(n in s.channelnames for n in "RGB") or sub == 0:
+                    spec, chosen = s, sub
+                    if all(n in s.channelnames for n in "RGB"):
+                        break
+            inp.seek_subimage(chosen, 0)
+            if spec.width <= 0 or spec.height <= 0:
+                raise IblError(f"{path}: image has no pixels ({spec.width}x{spec.height})")
+            chans = _oiio_rgb_channels(spec)
+            lo, hi = min(chans), max(chans) + 1
+            y0 = spec.y
+            for j in range(0, spec.height, rows):
+                j1 = min(spec.height, j + rows)
+                data = inp.read_scanlines(chosen, 0, y0 + j, y0 + j1, 0, lo, hi, "float")
+                err = inp.geterror()
+                if data is None or err:
+                    raise IblError(f"{path}: cannot decode image at row {j}: {err.strip() or 'truncated or corrupt'}")
+                data = np.asarray(data, dtype=np.float64).reshape(j1 - j, spec.width, hi - lo)
+                yield j, data[..., [c - lo for c in chans]]
+        finally:
+            inp.close()
+    finally:
+        if copy:
+            copy.unlink()
