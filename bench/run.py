@@ -8,7 +8,8 @@ noisy), plus the absolute seconds for the record:
   fft is reported cold (first call, kernel spectra built) and warm (kernel memoised,
   as on every later map of the same size in a run or a farm worker);
 * end to end: ``ibl-pipeline run`` of McUsd lit by quarry_01_1k, no cache (floor < 5 s),
-  against the same run with a warm cache.
+  against the same run with a warm cache;
+* a 16384x8192 float dome: whole-process peak RSS (floor < 3 GB) and seconds.
 """
 
 from __future__ import annotations
@@ -73,6 +74,30 @@ def bench_end_to_end(results):
           f"with warm cache {warm:.2f} s ({cold / warm:.1f}x faster); --help {help_s:.2f} s")
 
 
+def bench_huge_map(results):
+    """A 16384x8192 float lat-long dome: whole-process peak memory (floor < 3 GB) and time."""
+    import resource
+    import subprocess
+
+    from samples.make_samples import define_dome, define_mesh, new_stage, uv_sphere, write_huge_sky
+
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        write_huge_sky(tmp / "huge.exr")
+        stage = new_stage(tmp / "huge.usda")
+        define_mesh(stage, "/S", uv_sphere(64, 32))
+        define_dome(stage, "/D", "./huge.exr")
+        stage.GetRootLayer().Save()
+        t0 = time.perf_counter()
+        subprocess.run([sys.executable, "-m", "pipeline.cli", "run", str(tmp / "huge.usda"), "--no-cache"],
+                       check=True, capture_output=True, cwd=ROOT)
+        secs = time.perf_counter() - t0
+        peak_gb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 2**20
+    results["run_16384x8192_float_dome"] = {"seconds": secs, "peak_rss_gb": peak_gb}
+    print(f"run with a 16384x8192 float dome (reduced to 4096x2048 in strips): {secs:.1f} s, "
+          f"peak RSS {peak_gb:.2f} GB  [floor < 3 GB]")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--json", type=Path, default=None, help="also write the results as JSON")
@@ -83,6 +108,7 @@ def main(argv=None) -> int:
     results = {}
     bench_bake(results)
     bench_end_to_end(results)
+    bench_huge_map(results)
     if args.json:
         args.json.write_text(json.dumps(results, indent=2))
     return 0

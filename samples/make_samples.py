@@ -45,6 +45,31 @@ def sky_with_sun(width: int = 512, height: int = 256, sun_radiance: float = 2.0e
     return L
 
 
+def write_huge_sky(path: Path, width: int = 16384, height: int = 8192, rows: int = 256) -> Path:
+    """A float EXR lat-long sky of any size, written in strips (never held whole).
+
+    Radiance 0.2 + 0.8 cos²(θ) plus one texel of 1e6 at (u, v) = (1/3, 1/4): for tests and
+    benchmarks of maps too large to hold in memory.
+    """
+    import OpenImageIO as oiio
+
+    spec = oiio.ImageSpec(width, height, 3, "float")
+    spec.attribute("compression", "zip")
+    out = oiio.ImageOutput.create(str(path))
+    if out is None or not out.open(str(path), spec):
+        raise RuntimeError(f"{path}: cannot write: {oiio.geterror()}")
+    for j in range(0, height, rows):
+        j1 = min(height, j + rows)
+        v = (np.arange(j, j1) + 0.5) / height
+        strip = np.empty((j1 - j, width, 3), np.float32)
+        strip[:] = (0.2 + 0.8 * np.cos(np.pi * v) ** 2)[:, None, None]
+        if j <= height // 4 < j1:
+            strip[height // 4 - j, width // 3] = 1e6
+        out.write_scanlines(j, j1, 0, strip)
+    out.close()
+    return Path(path)
+
+
 def uv_sphere(n_lon: int = 64, n_lat: int = 32, radius: float = 1.0):
     """(points, counts, indices, normals) of a UV sphere; vertex normals, poles included."""
     lat = np.linspace(np.pi / 2, -np.pi / 2, n_lat + 1)

@@ -157,12 +157,22 @@ def read_pixels(path: str | Path) -> np.ndarray:
 
 
 def read_strips(path: str | Path, rows: int = 256):
-    """Yield (first row, pixels (rows, W, 3) float64) strips through OpenImageIO.
+    """Yield (first row, pixels (rows, W, 3) float64) strips through OpenImageIO, top first.
 
     Memory stays at one strip whatever the image size; a truncated file raises an IblError
-    at the strip that fails.
+    at the strip that fails. PFM stores its scanlines bottom to top (Debevec's definition)
+    and OpenImageIO hands them over in file order, so a PFM is read whole and flipped.
     """
     path = Path(path)
+    if path.suffix.lower() == ".pfm":
+        data = np.concatenate([s for _, s in _read_strips(path, rows)], axis=0)[::-1]
+        for j in range(0, data.shape[0], rows):
+            yield j, data[j:j + rows]
+        return
+    yield from _read_strips(path, rows)
+
+
+def _read_strips(path: Path, rows: int):
     copy, _ = _rgbe_copy(path)
     try:
         inp = _open_oiio(copy or path)

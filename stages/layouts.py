@@ -42,6 +42,15 @@ CROSS_FACES = {
 }
 
 
+_FACES = list(CROSS_FACES.items())
+_C = np.array([v[0] for _, v in _FACES], dtype=np.float64)
+_R = np.array([v[1] for _, v in _FACES], dtype=np.float64)
+_U = np.array([v[2] for _, v in _FACES], dtype=np.float64)
+_FACE_ID = np.full((6, 5), -1)  # (row + 1, column + 1) -> face index; -1 off the cross
+for _k, ((_r, _c), _) in enumerate(_FACES):
+    _FACE_ID[_r + 1, _c + 1] = _k
+
+
 def infer_layout(width: int, height: int, where: str) -> str:
     """The ``automatic`` layout: lat-long for 2:1, vertical cross for 3:4, else an IblError."""
     if width == 2 * height:
@@ -91,19 +100,17 @@ def pixel_to_direction(layout: str, width: int, height: int, x: np.ndarray, y: n
         return d, np.pi * k * area, valid
     if layout == "cubeMapVerticalCross":
         w = width // 3
-        col, row = np.floor(x / w).astype(np.int64), np.floor(y / w).astype(np.int64)
+        col = np.clip(np.floor(x / w).astype(np.int64), -1, 3)
+        row = np.clip(np.floor(y / w).astype(np.int64), -1, 4)
+        face = _FACE_ID[row + 1, col + 1]
+        valid = face >= 0
+        f = np.where(valid, face, 0)
         s = 2.0 * (x - col * w) / w - 1.0
         t = 1.0 - 2.0 * (y - row * w) / w
-        d = np.zeros(x.shape + (3,))
-        valid = np.zeros(x.shape, bool)
-        for (fr, fc), (c, r, u) in CROSS_FACES.items():
-            m = (row == fr) & (col == fc)
-            d[m] = np.asarray(c) + s[m, None] * np.asarray(r) + t[m, None] * np.asarray(u)
-            valid |= m
-        n = np.linalg.norm(d, axis=-1)
-        d = np.divide(d, n[..., None], out=np.zeros_like(d), where=n[..., None] > 0)
-        dom = np.zeros(x.shape)
-        dom[valid] = (2.0 / w) ** 2 / n[valid] ** 3
+        d = _C[f] + s[..., None] * _R[f] + t[..., None] * _U[f]
+        n = np.sqrt((d * d).sum(axis=-1))
+        d /= n[..., None]
+        dom = np.where(valid, (2.0 / w) ** 2 / n**3, 0.0)
         return d, dom, valid
     raise IblError(f"unknown texture layout {layout!r} (known: {', '.join(LAYOUTS)})")
 
@@ -157,12 +164,25 @@ def sample_nearest(img: np.ndarray, layout: str, d: np.ndarray) -> np.ndarray:
     return img[j, i]
 
 
-def pixel_solid_angles(layout: str, width: int, height: int, supersample: int = 8) -> np.ndarray:
-    """Solid angle (sr) of every pixel, (H, W); exact rows for lat-long, quadrature otherwise."""
+def pixel_solid_angles(layout: str, width: int, height: int, supersample: int = 4) -> np.ndarray:
+    """Solid angle (sr) of every pixel, (H, W).
+
+    Exact for lat-long (cap differences) and the cross (the cube-face rectangle formula
+    ``atan2(s t, √(1 + s² + t²))``); a ``supersample``² quadrature of dω for the disks.
+    """
     if layout == "latlong":
         from stages import latlong
 
         return np.repeat(latlong.row_solid_angles(width, height)[:, None], width, axis=1)
+    if layout == "cubeMapVerticalCross":
+        w = width // 3
+        e = 2.0 * np.arange(w + 1) / w - 1.0
+        F = np.arctan2(e[:, None] * e[None, :], np.sqrt(1.0 + e[:, None] ** 2 + e[None, :] ** 2))
+        face = F[1:, 1:] - F[:-1, 1:] - F[1:, :-1] + F[:-1, :-1]  # symmetric in s and t
+        out = np.zeros((height, width))
+        for (r, c) in CROSS_FACES:
+            out[r * w:(r + 1) * w, c * w:(c + 1) * w] = face
+        return out
     s = int(supersample)
     offs = (np.arange(s) + 0.5) / s
     out = np.empty((height, width))
@@ -206,18 +226,17 @@ def _splat(img, src, dst, W, H, s, j, i):
     dom = dom[valid] / (s * s)
     vals = img[np.repeat(j, s * s)[valid], np.repeat(i, s * s)[valid]]
     idx, wts = _tent_splat(*direction_to_pixel(dst, W, H, d[valid]), W, H, wrap_x=dst == "latlong")
-    acc = np.zeros((H * W, nc))
-    reach = np.zeros(H * W)
-    for k in range(4):
-        wk = wts[k] * dom
-        reach += np.bincount(idx[k], weights=wk, minlength=H * W)
-        for c in range(nc):
-            acc[:, c] += np.bincount(idx[k], weights=wk * vals[:, c], minlength=H * W)
+    idx = idx.ravel()
+    wk = (wts * dom[None, :]).ravel()
+    reach = np.bincount(idx, weights=wk, minlength=H * W)
+    acc = np.empty((H * W, nc))
+    for c in range(nc):
+        acc[:, c] = np.bincount(idx, weights=wk * np.tile(vals[:, c], 4), minlength=H * W)
     return acc, reach
 
 
 def resample(img: np.ndarray, src: str, dst: str, size: tuple[int, int], supersample: int = 4,
-             pixels_per_chunk: int = 1 << 14) -> np.ndarray:
+             pixels_per_chunk: int = 1 << 16) -> np.ndarray:
     """Resample ``img`` (H, W, C) from layout ``src`` to layout ``dst`` at ``size = (W, H)``.
 
     Source sub-pixels are tent-splatted onto the target pixel centres, weighted by their
@@ -231,12 +250,13 @@ def resample(img: np.ndarray, src: str, dst: str, size: tuple[int, int], supersa
     h, w, nc = img.shape
     W, H = size
     s = int(supersample)
-    src_omega = pixel_solid_angles(src, w, h)
+    jj, ii = np.divmod(np.arange(h * w), w)
+    _, src_omega, src_valid = pixel_to_direction(src, w, h, ii + 0.5, jj + 0.5)  # centre dω: enough for tau
+    src_omega = np.where(src_valid, src_omega, 0.0).reshape(h, w)
     tau = (img * src_omega[..., None]).sum(axis=(0, 1)) / max(src_omega.sum(), 1e-300) * 10.0
     base = np.minimum(img, tau)
     acc = np.zeros((H * W, nc))
     reach = np.zeros(H * W)
-    jj, ii = np.divmod(np.arange(h * w), w)
     for k0 in range(0, h * w, pixels_per_chunk):
         a, r = _splat(base, src, dst, W, H, s, jj[k0:k0 + pixels_per_chunk], ii[k0:k0 + pixels_per_chunk])
         acc += a

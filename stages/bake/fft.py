@@ -35,6 +35,7 @@ from stages.bake import window
 VERSION = 3
 
 _KERNEL_BYTES = 1 << 28  # cap on memoised kernel spectra per grid (256 MiB)
+_BLOCK_BYTES = 1 << 26  # target size of one block's kernel spectrum (64 MiB)
 
 
 def _column_phases(w_in: int, w_out: int) -> tuple[np.ndarray, np.ndarray]:
@@ -111,6 +112,13 @@ def _blocks(lat_out: np.ndarray, lat_in: np.ndarray, rows_per_block: int = 8):
     return blocks, np.where(full, a, 0.0), np.where(full, b, 0.0)
 
 
+def _rows_per_block(h_in: int, w_in: int) -> int:
+    """Output rows per block: 8, fewer where one block's kernel (built on the fly when the
+    memoised spectra would pass the cap) would exceed 64 MiB — 1 row for a 4096x2048 map."""
+    per_row = 2 * h_in * (w_in // 2 + 1) * 8  # bytes: the row and its flip, full band
+    return int(max(1, min(8, _BLOCK_BYTES // per_row)))
+
+
 @lru_cache(maxsize=4)
 def _plan(h_half: int, h_out: int, w_out: int, h_in: int, w_in: int):
     """Memoised kernel spectra and harmonic weights for one grid pair (map-independent).
@@ -124,7 +132,7 @@ def _plan(h_half: int, h_out: int, w_out: int, h_in: int, w_in: int):
     groups = tuple(float(f) for f in np.unique(frac) if _is_symmetric(w_in, float(f)))
     lat_out = latlong.row_latitudes(h_out)[:h_half]
     lat_in = latlong.row_latitudes(h_in)
-    blocks, A, B = _blocks(lat_out, lat_in)
+    blocks, A, B = _blocks(lat_out, lat_in, _rows_per_block(h_in, w_in))
     nbytes = 2 * sum(nbytes_per_group(r1 - r0, hi - lo, w_in, f) for f in groups for r0, r1, lo, hi in blocks)
     spectra = None
     if nbytes <= _KERNEL_BYTES:
