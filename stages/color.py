@@ -95,6 +95,15 @@ def check_working_space(name: str) -> str:
     return name
 
 
+def linear_of(space: str) -> str:
+    """The linear space with the same primaries (``srgb_rec709_scene`` -> ``lin_rec709_scene``)."""
+    space = canonical(space)
+    if space in PASSTHROUGH:
+        return "lin_rec709_scene"
+    prim = _SPACES[space][0]
+    return next(k for k, (p, tf) in _SPACES.items() if p == prim and tf == "linear")
+
+
 def decode_transfer(rgb: np.ndarray, space: str) -> np.ndarray:
     """Encoded values -> linear values of ``space``'s primaries."""
     space = canonical(space)

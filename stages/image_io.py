@@ -39,6 +39,26 @@ class ImageInfo:
     integer: bool  # stored as integers (8/16-bit): sRGB-encoded unless declared otherwise
 
 
+def localize(resolved: str, cache_dir: Path) -> Path:
+    """A file on disk for a resolved asset path: itself, or — for an asset inside a USDZ
+    package (``pkg.usdz[inner/file.png]``) — its bytes copied out through Ar into ``cache_dir``.
+
+    Raises IblError when the asset cannot be opened.
+    """
+    if "[" not in resolved or Path(resolved).is_file():
+        return Path(resolved)
+    from pxr import Ar
+
+    asset = Ar.GetResolver().OpenAsset(Ar.ResolvedPath(resolved))
+    if asset is None:
+        raise IblError(f"{resolved}: cannot open packaged asset")
+    inner = resolved[resolved.rindex("[") + 1:-1]
+    target = Path(cache_dir) / f"{abs(hash(resolved)):x}_{Path(inner).name}"
+    if not target.exists():
+        target.write_bytes(asset.GetBuffer())
+    return target
+
+
 def _check_file(path: Path) -> None:
     if not path.is_file():
         raise IblError(f"{path}: texture file not found")

@@ -204,6 +204,7 @@ def read_scene(path: str | Path, expand_instancers: bool = False) -> SceneData:
     cameras: list[str] = []
     skipped: list[tuple[str, str]] = []
     geometry_cache: dict = {}
+    textures: dict = {}  # albedo textures, decoded once per run
     expansion = None
     if expand_instancers:
         from stages.instancers import expand_point_instancers
@@ -249,7 +250,7 @@ def read_scene(path: str | Path, expand_instancers: bool = False) -> SceneData:
     for prim in dome_prims:
         dome_times |= _dome_times(prim, time_range)
     for prim in mesh_prims:
-        mesh = _read_mesh(prim, time_range, dome_times, xcache, geometry_cache)
+        mesh = _read_mesh(prim, time_range, dome_times, xcache, geometry_cache, textures)
         if mesh is None:
             skipped.append((str(prim.GetPath()), "mesh has no faces"))
         else:
@@ -322,6 +323,10 @@ def _read_dome(prim, up_axis, times, xcache) -> DomeData:
         asset = tex_attr.Get()
         if isinstance(asset, Sdf.AssetPath) and asset.path:
             texture = asset.resolvedPath
+            if texture and "[" in texture:
+                from stages.image_io import localize
+
+                texture = str(localize(texture, _temp_dir()))
             if not texture or not Path(texture).is_file():
                 raise IblError(f"dome {prim.GetPath()}: texture {asset.path!r} not found")
     inputs = _dome_inputs(prim)
@@ -357,7 +362,7 @@ def element_count(interpolation: str, n_points: int, face_counts: np.ndarray) ->
     }[interpolation]
 
 
-def _read_mesh(prim, time_range, extra_times, xcache, geometry_cache) -> MeshData | None:
+def _read_mesh(prim, time_range, extra_times, xcache, geometry_cache, textures) -> MeshData | None:
     from pxr import UsdGeom
 
     path = str(prim.GetPath())
@@ -446,7 +451,7 @@ def _read_mesh(prim, time_range, extra_times, xcache, geometry_cache) -> MeshDat
         geometry_cache[geometry_key] = (n_points, interpolation, normal_indices, per_geo)
     local_normals = per_geo if geo_times else per_geo * len(codes)
 
-    albedo, albedo_interp, albedo_source, albedo_space = _read_albedo(prim, path, n_points, counts)
+    albedo, albedo_interp, albedo_source, albedo_space = _read_albedo(prim, path, n_points, counts, textures)
     roots = []
     p = prim
     while p and not p.IsPseudoRoot():
@@ -489,8 +494,98 @@ def smooth_normals(points: np.ndarray, counts: np.ndarray, indices: np.ndarray) 
     return np.divide(out, norm, out=np.zeros_like(out), where=norm > 0)
 
 
-def _read_albedo(prim, path, n_points, counts):
-    """ρ: bound UsdPreviewSurface diffuseColor (constant), else displayColor, else 0.18."""
+def _input_value(shader, name, default=None):
+    """Value of a shader input, following connections to material interface inputs."""
+    from pxr import UsdShade
+
+    inp = shader.GetInput(name)
+    if not inp:
+        return default
+    attrs = inp.GetValueProducingAttributes()
+    if attrs and UsdShade.Input.IsInput(attrs[0]):
+        v = attrs[0].Get()
+        return default if v is None else v
+    return default
+
+
+def _temp_dir() -> Path:
+    """A directory removed at exit, for assets copied out of USDZ packages."""
+    import atexit
+    import shutil
+    import tempfile
+
+    d = Path(tempfile.mkdtemp(prefix="ibl-usdz-"))
+    atexit.register(shutil.rmtree, d, True)
+    return d
+
+
+def _textured_albedo(tex, prim, path, n_points, counts, textures):
+    """ρ from a UsdUVTexture at the mesh's st primvar (interpolation of that primvar).
+
+    ``sourceColorSpace``: ``raw`` as stored, ``sRGB`` decoded, ``auto`` (the fallback) as
+    the file says, else sRGB for integer images and linear for float ones.
+    """
+    from pxr import Sdf, UsdGeom, UsdShade
+
+    from stages import color, image_io, uv_texture
+
+    asset = _input_value(tex, "file")
+    if not isinstance(asset, Sdf.AssetPath) or not asset.path:
+        return np.array(DEFAULT_ALBEDO), "constant", f"{tex.GetPath()} has no file (default 0.18)", None
+    file = asset.resolvedPath
+    if file and "[" in file:  # inside a USDZ package: copied out once per run
+        file = str(image_io.localize(file, textures.setdefault("__dir__", _temp_dir())))
+    if not file or not Path(file).is_file():
+        raise IblError(f"mesh {path}: albedo texture {asset.path!r} of {tex.GetPath()} not found")
+    source_space = str(_input_value(tex, "sourceColorSpace", "auto"))
+    key = (file, source_space)
+    if key not in textures:
+        info = image_io.probe(file)
+        pixels = image_io.read_pixels(file)
+        if source_space == "raw":
+            space = "raw"
+        elif source_space == "sRGB":
+            space = "srgb_rec709_scene"
+        else:
+            space = color.canonical(info.color_space) if info.color_space else (
+                "srgb_rec709_scene" if info.integer else "lin_rec709_scene")
+        rgb = color.decode_transfer(pixels, space)
+        textures[key] = (rgb, color.linear_of(space))  # decoded: linear, same primaries
+    image, space = textures[key]
+    # st: the primvar a UsdPrimvarReader_float2 names, or the reader's fallback.
+    st_inp = tex.GetInput("st")
+    st_values, interp = None, "constant"
+    src = st_inp.GetValueProducingAttributes() if st_inp else []
+    fallback = (0.0, 0.0)
+    if src and UsdShade.Output.IsOutput(src[0]):
+        reader = UsdShade.Shader(src[0].GetPrim())
+        varname = str(_input_value(reader, "varname", "st"))
+        fallback = tuple(_input_value(reader, "fallback", (0.0, 0.0)))
+        pv = UsdGeom.PrimvarsAPI(prim).FindPrimvarWithInheritance(varname)
+        if pv and pv.HasValue():
+            st_values = np.asarray(pv.ComputeFlattened(), dtype=np.float64).reshape(-1, 2)
+            interp = str(pv.GetInterpolation())
+            need = element_count(interp, n_points, counts)
+            if interp != "constant" and len(st_values) != need:
+                raise IblError(f"mesh {path}: primvars:{varname} has {len(st_values)} values "
+                               f"but {interp} interpolation needs {need}")
+    elif src and UsdShade.Input.IsInput(src[0]) and src[0].Get() is not None:
+        fallback = tuple(src[0].Get())
+    if st_values is None:
+        st_values, interp = np.array([fallback], dtype=np.float64), "constant"
+    rho = uv_texture.sample(image, st_values, str(_input_value(tex, "wrapS", "repeat")),
+                            str(_input_value(tex, "wrapT", "repeat")),
+                            tuple(_input_value(tex, "scale", (1, 1, 1, 1))),
+                            tuple(_input_value(tex, "bias", (0, 0, 0, 0))))
+    if interp == "constant" or len(rho) == 1:
+        return rho[0], "constant", f"{tex.GetPath()} at st", space
+    return rho, interp, f"{tex.GetPath()} ({Path(file).name}) at {interp} st", space
+
+
+def _read_albedo(prim, path, n_points, counts, textures=None):
+    """ρ: bound UsdPreviewSurface diffuseColor (constant or a UsdUVTexture at st), else
+    displayColor, else 0.18. Returns (ρ, interpolation, source, colour space)."""
+    textures = {} if textures is None else textures
     from pxr import UsdGeom, UsdShade
 
     reason = None
@@ -506,7 +601,13 @@ def _read_albedo(prim, path, n_points, counts):
             if UsdShade.Input.IsInput(src):
                 return (np.array(src.Get(), dtype=np.float64), "constant",
                         f"{shader.GetPath()}.diffuseColor", authored_color_space(src))
-            reason = f"diffuseColor of {shader.GetPath()} is textured (not sampled per vertex yet)"
+            if UsdShade.Output.IsOutput(src):
+                tex = UsdShade.Shader(src.GetPrim())
+                if tex and tex.GetShaderId() == "UsdUVTexture" and src.GetName() == "outputs:rgb":
+                    return _textured_albedo(tex, prim, path, n_points, counts, textures)
+                reason = f"diffuseColor of {shader.GetPath()} comes from {src.GetPath()}, which is not read"
+            else:
+                reason = f"diffuseColor of {shader.GetPath()} comes from {src.GetPath()}, which is not read"
         elif shader:
             reason = f"material {material.GetPath()} is not UsdPreviewSurface"
         else:

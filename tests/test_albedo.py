@@ -1,0 +1,149 @@
+"""Textured albedo: UsdUVTexture sampled at each vertex's st (issue 3)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from conftest import SHARED, read_primvar
+from stages.color import decode_transfer
+
+
+def _quad_scene(tmp, png, *, source_space="sRGB", wrap="repeat", scale=None, bias=None, st=None):
+    """A unit quad facing +Z with faceVarying st, under a constant white dome."""
+    from pxr import Gf, Sdf, UsdGeom, UsdShade, Vt
+
+    from samples.make_samples import define_dome, new_stage
+
+    path = tmp / "quad.usda"
+    stage = new_stage(path)
+    mesh = UsdGeom.Mesh.Define(stage, "/World/Quad")
+    mesh.CreatePointsAttr([(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0)])
+    mesh.CreateFaceVertexCountsAttr([4])
+    mesh.CreateFaceVertexIndicesAttr([0, 1, 2, 3])
+    mesh.CreateSubdivisionSchemeAttr("none")
+    mesh.CreateNormalsAttr([(0, 0, 1)] * 4)
+    mesh.SetNormalsInterpolation("vertex")
+    st_pv = UsdGeom.PrimvarsAPI(mesh).CreatePrimvar("st", Sdf.ValueTypeNames.TexCoord2fArray, "faceVarying")
+    st_pv.Set(Vt.Vec2fArray(st if st is not None else [(0.25, 0.25), (0.75, 0.25), (0.75, 0.75), (0.25, 0.75)]))
+    mat = UsdShade.Material.Define(stage, "/World/Looks/M")
+    surf = UsdShade.Shader.Define(stage, "/World/Looks/M/Surface")
+    surf.CreateIdAttr("UsdPreviewSurface")
+    reader = UsdShade.Shader.Define(stage, "/World/Looks/M/St")
+    reader.CreateIdAttr("UsdPrimvarReader_float2")
+    reader.CreateInput("varname", Sdf.ValueTypeNames.Token).Set("st")
+    tex = UsdShade.Shader.Define(stage, "/World/Looks/M/Tex")
+    tex.CreateIdAttr("UsdUVTexture")
+    tex.CreateInput("file", Sdf.ValueTypeNames.Asset).Set(f"./{png.name}")
+    tex.CreateInput("sourceColorSpace", Sdf.ValueTypeNames.Token).Set(source_space)
+    tex.CreateInput("wrapS", Sdf.ValueTypeNames.Token).Set(wrap)
+    tex.CreateInput("wrapT", Sdf.ValueTypeNames.Token).Set(wrap)
+    if scale is not None:
+        tex.CreateInput("scale", Sdf.ValueTypeNames.Float4).Set(Gf.Vec4f(*scale))
+    if bias is not None:
+        tex.CreateInput("bias", Sdf.ValueTypeNames.Float4).Set(Gf.Vec4f(*bias))
+    tex.CreateInput("st", Sdf.ValueTypeNames.Float2).ConnectToSource(reader.ConnectableAPI(), "result")
+    rgb = tex.CreateOutput("rgb", Sdf.ValueTypeNames.Float3)
+    surf.CreateInput("diffuseColor", Sdf.ValueTypeNames.Color3f).ConnectToSource(rgb)
+    mat.CreateSurfaceOutput().ConnectToSource(surf.ConnectableAPI(), "surface")
+    UsdShade.MaterialBindingAPI.Apply(mesh.GetPrim()).Bind(mat)
+    define_dome(stage, "/World/Dome", None)
+    stage.GetRootLayer().Save()
+    return path
+
+
+def _png(tmp, pixels):
+    import OpenImageIO as oiio
+
+    path = tmp / "albedo.png"
+    out = oiio.ImageOutput.create(str(path))
+    out.open(str(path), oiio.ImageSpec(pixels.shape[1], pixels.shape[0], 3, "uint8"))
+    out.write_image(np.ascontiguousarray(pixels))
+    out.close()
+    return path
+
+
+# 2x2 texture, rows top to bottom: the bottom-left texel is st (0.25, 0.25).
+TEXELS = np.array([[[200, 0, 0], [0, 200, 0]],      # top-left red, top-right green
+                   [[0, 0, 200], [255, 255, 255]]],  # bottom-left blue, bottom-right white
+                  np.uint8)
+
+
+def test_uv_texture_is_sampled_at_st_lower_left_origin(tmp_path, run_cli):
+    """Under a constant dome of 1, Lo = ρ: each corner gets its texel, sRGB-decoded."""
+    scene = _quad_scene(tmp_path, _png(tmp_path, TEXELS))
+    code, out, err = run_cli("run", scene)
+    assert code == 0, err
+    Lo, interp = read_primvar(tmp_path / "quad.ibl.usda", "/World/Quad", "ibl:radiance")
+    assert interp == "faceVarying"
+    lin = decode_transfer(TEXELS / 255.0, "srgb_rec709_scene")
+    expect = np.stack([lin[1, 0], lin[1, 1], lin[0, 1], lin[0, 0]])  # st (.25,.25) (.75,.25) (.75,.75) (.25,.75)
+    E, _ = read_primvar(tmp_path / "quad.ibl.usda", "/World/Quad")  # uniform dome: E = π (texel sum)
+    assert np.allclose(Lo, expect * E.mean(axis=0) / np.pi, rtol=1e-5)
+
+
+def test_raw_source_color_space_scale_and_bias(tmp_path, run_cli):
+    scene = _quad_scene(tmp_path, _png(tmp_path, TEXELS), source_space="raw",
+                        scale=(0.5, 0.5, 0.5, 1), bias=(0.1, 0.0, 0.0, 0))
+    assert run_cli("run", scene)[0] == 0
+    Lo, _ = read_primvar(tmp_path / "quad.ibl.usda", "/World/Quad", "ibl:radiance")
+    E, _ = read_primvar(tmp_path / "quad.ibl.usda", "/World/Quad")
+    raw = TEXELS / 255.0
+    expect = np.stack([raw[1, 0], raw[1, 1], raw[0, 1], raw[0, 0]]) * 0.5 + [0.1, 0, 0]
+    assert np.allclose(Lo, expect * E / np.pi, rtol=1e-5)
+
+
+@pytest.mark.parametrize("wrap,expect_texel", [("repeat", (1, 0)), ("clamp", (1, 1)), ("mirror", (1, 1)),
+                                               ("black", None)])
+def test_wrap_modes(tmp_path, run_cli, wrap, expect_texel):
+    """st = (1.25, 0.25): repeat lands on the bottom-left texel, clamp and mirror on the
+    bottom-right one, black gives 0."""
+    st = [(1.25, 0.25)] * 4
+    scene = _quad_scene(tmp_path, _png(tmp_path, TEXELS), source_space="raw", wrap=wrap, st=st)
+    assert run_cli("run", scene)[0] == 0
+    Lo, _ = read_primvar(tmp_path / "quad.ibl.usda", "/World/Quad", "ibl:radiance")
+    E, _ = read_primvar(tmp_path / "quad.ibl.usda", "/World/Quad")
+    rho = Lo / (E / np.pi)
+    want = np.zeros(3) if expect_texel is None else TEXELS[expect_texel] / 255.0
+    assert np.allclose(rho, want, atol=1e-5), rho
+
+
+def test_missing_albedo_texture_is_a_clear_error(tmp_path, run_cli):
+    scene = _quad_scene(tmp_path, _png(tmp_path, TEXELS))
+    (tmp_path / "albedo.png").unlink()
+    code, out, err = run_cli("run", scene)
+    assert code == 1 and "albedo texture './albedo.png'" in err and "/World/Quad" in err
+    assert not (tmp_path / "quad.ibl.usda").exists()
+
+
+@pytest.mark.skipif(not SHARED.is_dir(), reason="needs ../shared/data")
+def test_mcusd_blocks_take_their_texture(tmp_path, run_cli):
+    """McUsd's diamond block: ρ at every face-vertex is the sRGB-decoded texel of
+    diamond_block.png at its st (read here with OpenImageIO and indexed by hand)."""
+    import OpenImageIO as oiio
+    from pxr import Usd, UsdGeom
+
+    code, out, err = run_cli("run", SHARED / "usd/McUsd/McUsd.usda", "-o", tmp_path / "m.usda")
+    assert code == 0, err
+    Lo, interp = read_primvar(tmp_path / "m.usda", "/McUsd/Geom/diamond_block", "ibl:radiance")
+    E, e_interp = read_primvar(tmp_path / "m.usda", "/McUsd/Geom/diamond_block")
+    assert interp == "faceVarying"
+    stage = Usd.Stage.Open(str(SHARED / "usd/McUsd/McUsd.usda"))
+    mesh = stage.GetPrimAtPath("/McUsd/Geom/diamond_block")
+    st = np.array(UsdGeom.PrimvarsAPI(mesh).GetPrimvar("st").ComputeFlattened(), dtype=np.float64)
+    img = oiio.ImageInput.open(str(SHARED / "usd/McUsd/McUsd_materials/tex/diamond_block.png"))
+    px = img.read_image(0, 0, 0, 3, "uint8").astype(np.float64) / 255
+    img.close()
+    h, w = px.shape[:2]
+    # Bilinear at st with the lower-left origin and repeat (st at texel corners: average of 4).
+    x, y = st[:, 0] * w - 0.5, (1 - st[:, 1]) * h - 0.5
+    x0, y0 = np.floor(x).astype(int), np.floor(y).astype(int)
+    fx, fy = x - x0, y - y0
+    lin = decode_transfer(px, "srgb_rec709_scene")
+    rho = sum(((1 - fx) if dx == 0 else fx)[:, None] * ((1 - fy) if dy == 0 else fy)[:, None]
+              * lin[(y0 + dy) % h, (x0 + dx) % w] for dx in (0, 1) for dy in (0, 1))
+    if e_interp != "faceVarying":
+        idx = np.array(mesh.GetAttribute("faceVertexIndices").Get())
+        E = E[idx]
+    assert np.allclose(Lo, rho * E / np.pi, rtol=1e-4, atol=1e-7)
+    assert not np.allclose(rho, 0.18)  # a real texture, not the 0.18 fallback
