@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import hashlib
 import io
+import json
 import os
 from pathlib import Path
 
@@ -51,7 +52,8 @@ class DiffuseMapCache:
         path = self._path(key)
         try:
             with np.load(path, allow_pickle=False) as z:
-                return DiffuseMap(E=z["E"], north=z["north"], south=z["south"], method=str(z["method"]))
+                info = json.loads(str(z["info"])) if "info" in z.files else {}
+                return DiffuseMap(E=z["E"], north=z["north"], south=z["south"], method=str(z["method"]), info=info)
         except (OSError, KeyError, ValueError):
             return None
 
@@ -63,6 +65,7 @@ class DiffuseMapCache:
         path = self._path(key)
         path.parent.mkdir(parents=True, exist_ok=True)
         buf = io.BytesIO()
-        np.savez(buf, E=dmap.E, north=dmap.north, south=dmap.south, method=np.array(dmap.method))
+        np.savez(buf, E=dmap.E, north=dmap.north, south=dmap.south, method=np.array(dmap.method),
+                 info=np.array(json.dumps(dmap.info)))
         with atomic_path(path) as tmp:
             tmp.write_bytes(buf.getvalue())

@@ -42,7 +42,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--display-color", action="store_true",
                      help="also override primvars:displayColor with the radiance")
     run.add_argument("--resolution", type=_size, default="256x128", help="diffuse-map size WxH")
-    run.add_argument("--method", default="fft", help="bake method: fft (exact, fast), window (exact, any grid) or brute (oracle)")
+    _bake_options(run)
     run.add_argument("--write-maps", type=Path, default=None, metavar="DIR",
                      help="also write the diffuse maps as EXR into DIR")
     run.add_argument("--maps-only", action="store_true",
@@ -62,7 +62,32 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--no-cache", action="store_true", help="neither read nor write the cache")
     run.add_argument("--dry-run", action="store_true", help="print the plan and exit")
     run.add_argument("--progress", action="store_true", default=None, help="force progress bars")
+    bake = sub.add_parser("bake", help="bake a lat-long HDR into a diffuse (irradiance) map EXR",
+                          formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    bake.add_argument("hdr", type=Path, help="lat-long radiance map (USD dome orientation)")
+    bake.add_argument("-o", "--output", type=Path, required=True, help="diffuse map EXR to write")
+    bake.add_argument("--resolution", type=_size, default="256x128", help="diffuse-map size WxH")
+    bake.add_argument("--layout", default="automatic",
+                      help="texture layout: automatic, latlong, angular, mirroredBall, cubeMapVerticalCross")
+    bake.add_argument("--sanitize", nargs="?", const="zero", default=None, choices=("zero", "mean"),
+                      help="replace bad texels instead of failing")
+    bake.add_argument("--color-space", default="lin_rec709_scene", choices=_WORKING_SPACES,
+                      help="working colour space of the map written")
+    _bake_options(bake)
     return parser
+
+
+def _bake_options(p) -> None:
+    p.add_argument("--method", default="auto",
+                   help="bake method: auto (cheapest within --tolerance), fft or window (exact), "
+                        "sh, hybrid (approximate), brute (oracle)")
+    p.add_argument("--tolerance", type=float, default=5e-3,
+                   help="auto: largest relative RMS (and max) error of E over the sphere")
+    p.add_argument("--sh-order", type=int, default=2, help="sh: SH order (2 = 9 coefficients)")
+    p.add_argument("--sh-window", default="none", choices=("none", "hann", "lanczos", "auto"),
+                   help="sh: window on the SH bands (auto: narrow until E >= 0)")
+    p.add_argument("--sh-json", type=Path, default=None, metavar="FILE",
+                   help="also write the SH coefficients (--sh-order, --sh-window) as JSON")
 
 
 def _version() -> str:
@@ -79,7 +104,8 @@ def _cmd_run(args, parser) -> int:
         parser.error("--maps-only needs --write-maps DIR")
     opts = RunOptions(
         scene=args.scene, out=args.output, env=args.env, display_color=args.display_color,
-        resolution=args.resolution, method=args.method, write_maps=args.write_maps,
+        resolution=args.resolution, method=args.method, tolerance=args.tolerance, sh_order=args.sh_order,
+        sh_window=args.sh_window, sh_json=args.sh_json, write_maps=args.write_maps,
         maps_only=args.maps_only, sanitize=args.sanitize, color_space=args.color_space,
         max_map_width=args.max_map_width,
         cache_dir=None if args.no_cache else (args.cache_dir or default_cache_dir()),
@@ -92,12 +118,68 @@ def _cmd_run(args, parser) -> int:
         print(f"wrote {result.output}: {result.lit} meshes lit")
     for f in result.map_files:
         print(f"wrote {f}")
+    for note in result.notes:
+        print(f"note: {note}")
     for path, what in result.expanded:
         print(f"instancer {path}: {what}")
     for path, reason in result.skipped:
         print(f"skipped {path}: {reason}")
     for w in result.warnings:
         print(f"warning: {w}")
+    return 0
+
+
+def _cmd_bake(args, parser) -> int:
+    import time
+
+    from stages import bake as bake_stage
+    from stages.export_maps import write_exr
+    from stages.radiance import load_radiance_map
+
+    if args.method not in bake_stage.BAKE_METHODS:
+        parser.error(f"unknown bake method {args.method!r}; valid: {', '.join(sorted(bake_stage.BAKE_METHODS))}")
+    if args.output.suffix.lower() != ".exr":
+        parser.error(f"output must be an .exr file, got {args.output}")
+    from pipeline.errors import IblError
+
+    if not args.output.parent.is_dir():
+        raise IblError(f"{args.output}: directory does not exist")
+    t0 = time.perf_counter()
+    m = load_radiance_map(str(args.hdr), args.layout, args.sanitize, args.color_space)
+    t1 = time.perf_counter()
+    params = {"tolerance": args.tolerance, "order": args.sh_order if args.method == "sh" else None,
+              "window": args.sh_window}
+    dmap = bake_stage.bake(m.L, args.resolution, args.method, **params)
+    t2 = time.perf_counter()
+    write_exr(args.output, dmap.E)
+    for w in m.warnings:
+        print(f"warning: {w}")
+    info = dmap.info
+    if args.method == "auto":
+        print(f"method: auto -> {info['reason']}")
+    elif args.method == "sh":
+        from stages.bake.sh import ESTIMATE_DEGREE, estimated_error, project, window
+
+        rms, _ = estimated_error(project(m.L, ESTIMATE_DEGREE), info["order"],
+                                 window(info["order"], info["window"], info.get("cutoff")))
+        print(f"method: sh order {info['order']}, window {info['window']}: estimated error {rms:.2%} RMS"
+              + (f"; negative at {info['clamped_texels']} texel(s), clamped to 0" if info["clamped_texels"] else ""))
+    elif args.method == "hybrid":
+        from stages.bake import auto
+
+        est = [c for c in auto.estimate(m.L) if c["method"] == "hybrid"][0]
+        print(f"method: hybrid: {info['sources']} exact texel(s) with {info['power_fraction']:.1%} of the power, "
+              f"SH {info['order']} remainder: estimated error {est['rms']:.2%} RMS, {est['max']:.2%} max")
+    else:
+        print(f"method: {args.method} (exact texel sum)")
+    if args.sh_json is not None:
+        from stages.sh_export import dome_sh, write_sh_json
+
+        write_sh_json(args.sh_json, [dome_sh("", m, [1.0, 1.0, 1.0], args.sh_order, args.sh_window)],
+                      args.color_space)
+        print(f"wrote {args.sh_json}")
+    print(f"wrote {args.output}: {args.resolution[0]}x{args.resolution[1]} from {m.L.shape[1]}x{m.L.shape[0]}; "
+          f"read {t1 - t0:.2f} s, bake {t2 - t1:.2f} s")
     return 0
 
 
@@ -110,6 +192,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.command == "run":
             return _cmd_run(args, parser)
+        if args.command == "bake":
+            return _cmd_bake(args, parser)
     except IblError as exc:
         print(f"ibl-pipeline: error: {exc}", file=sys.stderr)
         return 1

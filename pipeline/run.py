@@ -29,7 +29,11 @@ class RunOptions:
     env: Path | None = None
     display_color: bool = False
     resolution: tuple[int, int] = DEFAULT_RESOLUTION
-    method: str = "fft"
+    method: str = "auto"
+    tolerance: float = 5e-3
+    sh_order: int = 2
+    sh_window: str = "none"
+    sh_json: Path | None = None
     write_maps: Path | None = None
     maps_only: bool = False
     sanitize: str | None = None  # None (bad texels are an error), "zero" or "mean"
@@ -72,6 +76,7 @@ class RunResult:
     lit: int = 0
     skipped: list[tuple[str, str]] = field(default_factory=list)
     expanded: list[tuple[str, str]] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
 
 
@@ -186,16 +191,19 @@ def run(opts: RunOptions, stream: TextIO | None = None, progress: bool | None = 
     version = bake_stage.BAKE_VERSION.get(opts.method)
     if version is None:
         raise IblError(f"unknown bake method {opts.method!r}; valid: {', '.join(sorted(bake_stage.BAKE_METHODS))}")
+    params = {"tolerance": opts.tolerance, "order": opts.sh_order if opts.method == "sh" else None,
+              "window": opts.sh_window}
+    mkey = bake_stage.method_key(opts.method, params)
     t0 = time.perf_counter()
     maps_by_hash: dict = {}
     baked = hits = 0
     for d in domes:
         if d.map.content_hash in maps_by_hash:
             continue
-        key = cache_key(d.map.content_hash, d.map.layout, opts.method, opts.resolution, version)
+        key = cache_key(d.map.content_hash, d.map.layout, mkey, opts.resolution, version)
         dmap = cache.get(key)
         if dmap is None:
-            dmap = bake_stage.bake(d.map.L, opts.resolution, opts.method)
+            dmap = bake_stage.bake(d.map.L, opts.resolution, opts.method, **params)
             baked += 1
             try:
                 cache.put(key, dmap)
@@ -204,7 +212,15 @@ def run(opts: RunOptions, stream: TextIO | None = None, progress: bool | None = 
         else:
             hits += 1
         maps_by_hash[d.map.content_hash] = (d.map.source, dmap)
-    size = f"{opts.resolution[0]}x{opts.resolution[1]} {opts.method}"
+        if "reason" in dmap.info:
+            result.notes.append(f"{Path(d.map.source).name or 'untextured dome'}: auto chose {dmap.info['reason']}")
+        if dmap.info.get("sources"):
+            result.notes.append(f"{Path(d.map.source).name}: hybrid took {dmap.info['sources']} texel(s) carrying "
+                                f"{dmap.info['power_fraction']:.1%} of the power as exact sources")
+        if dmap.info.get("clamped_texels"):
+            result.notes.append(f"{Path(d.map.source).name}: SH went negative at {dmap.info['clamped_texels']} "
+                                f"diffuse-map texel(s), clamped to 0")
+    size = f"{opts.resolution[0]}x{opts.resolution[1]} {mkey}"
     if baked:
         reason = decisions["bake"].reason + (": no cached map" if opts.cache_dir else ": cache disabled")
         rep = StageReport("bake", "ran", reason, time.perf_counter() - t0, f"{baked} baked, {hits} cached, {size}")
@@ -213,6 +229,13 @@ def run(opts: RunOptions, stream: TextIO | None = None, progress: bool | None = 
                           time.perf_counter() - t0, size)
     result.stages.append(rep)
     log.stage(rep)
+    dome_shs = []
+    if opts.sh_json is not None or opts.method == "sh":
+        from stages.sh_export import dome_sh, write_sh_json
+
+        dome_shs = [dome_sh(d.path, d.map, d.scale[0], opts.sh_order, opts.sh_window) for d in domes]
+        if opts.sh_json is not None:
+            result.map_files.append(write_sh_json(opts.sh_json, dome_shs, opts.color_space))
 
     # export_maps
     if decisions["export_maps"].run:
@@ -220,7 +243,7 @@ def run(opts: RunOptions, stream: TextIO | None = None, progress: bool | None = 
 
         files = timed("export_maps", lambda: export_maps(
             opts.write_maps, {(src, h): m for h, (src, m) in maps_by_hash.items()}), lambda f: f"{len(f)} EXR")
-        result.map_files = files
+        result.map_files.extend(files)
     else:
         skip("export_maps")
 
@@ -249,18 +272,25 @@ def run(opts: RunOptions, stream: TextIO | None = None, progress: bool | None = 
         from stages.write import Provenance, write_layer
 
         prov = Provenance(
-            method=opts.method, map_size=opts.resolution,
+            method=_provenance_method(mkey, [maps_by_hash[d.map.content_hash][1] for d in domes]),
+            map_size=opts.resolution,
             hdr_hashes=tuple(d.map.content_hash for d in domes), domes=tuple(d.path for d in domes),
             version=pipeline.__version__, color_space=opts.color_space,
         )
         result.output = timed("write", lambda: write_layer(
             opts.output, str(opts.scene), scene.metadata, shadings, prov, dome_edits, opts.display_color,
-            scene.expansion_layer),
+            scene.expansion_layer, dome_shs),
             lambda p: str(p))
         result.lit = len(shadings)
     else:
         skip("write")
     return result
+
+
+def _provenance_method(mkey: str, maps) -> str:
+    """The method for customData: for auto, what it chose (``auto -> hybrid``)."""
+    chosen = sorted({m.info.get("chosen", "") for m in maps} - {""})
+    return mkey + (" -> " + "/".join(chosen) if chosen else "")
 
 
 def _progress(items, desc: str, stream: TextIO, enabled: bool | None):

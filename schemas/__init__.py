@@ -18,7 +18,25 @@ CUSTOM_DATA_KEY = "ibl"
 #: Where a DomeLight_1 authored for ``--env`` lives in the output layer.
 AUTHORED_DOME_PATH = "/IblEnvironment"
 
+#: On a dome in the output layer: SH coefficients of its texels (before the dome's own
+#: colour, intensity and exposure) and of their irradiance, float3[], ordered l, m = -l..l.
+ATTR_SH_RADIANCE = "ibl:sh:radiance"
+ATTR_SH_IRRADIANCE = "ibl:sh:irradiance"
+#: int: the SH order; token: the window.
+ATTR_SH_ORDER = "ibl:sh:order"
+ATTR_SH_WINDOW = "ibl:sh:window"
+#: The SH basis, stated in the JSON and in the attributes' documentation.
+SH_BASIS = ("real orthonormal spherical harmonics in the dome frame, polar axis +Y "
+            "(cos theta = d.y), azimuth phi = atan2(d.x, d.z); Y_l0 = P_l0, Y_lm = sqrt2 P_lm cos(m phi) "
+            "for m > 0 and sqrt2 P_l|m| sin(|m| phi) for m < 0 (orthonormal P, no Condon-Shortley phase); "
+            "index l*l + l + m")
+
 __all__ = [
+    "ATTR_SH_IRRADIANCE",
+    "ATTR_SH_ORDER",
+    "ATTR_SH_RADIANCE",
+    "ATTR_SH_WINDOW",
+    "SH_BASIS",
     "AUTHORED_DOME_PATH",
     "COLOR_SPACE",
     "CUSTOM_DATA_KEY",

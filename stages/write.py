@@ -95,7 +95,7 @@ def _author_primvar(layer, prim_spec, name, interpolation, indices, times, value
 
 def write_layer(out: str | Path, scene_path: str, metadata: dict, shadings, provenance: Provenance,
                 dome_edits: list[DomeEdit] = (), display_color: bool = False,
-                expansion_layer: str | None = None) -> Path:
+                expansion_layer: str | None = None, dome_sh=()) -> Path:
     """Author the output layer at ``out`` atomically and return its path.
 
     Parameters
@@ -110,6 +110,8 @@ def write_layer(out: str | Path, scene_path: str, metadata: dict, shadings, prov
         ``shade.MeshShading`` results.
     expansion_layer
         USDA text of a PointInstancer expansion, copied in before the primvars.
+    dome_sh
+        ``sh_export.DomeSH`` per dome: authored as ``ibl:sh:*`` attributes on the dome.
     """
     from pxr import Vt
 
@@ -125,7 +127,7 @@ def write_layer(out: str | Path, scene_path: str, metadata: dict, shadings, prov
     }}
     try:
         _write(out, scene_path, metadata, shadings, custom, dome_edits, display_color, expansion_layer,
-               provenance.color_space)
+               provenance.color_space, dome_sh)
     except OSError as exc:
         raise IblError(f"{out}: cannot write output: {exc.strerror or exc}") from None
     return out
@@ -140,8 +142,23 @@ def _copy_expansion(layer, text: str) -> None:
         Sdf.CopySpec(src, root.path, layer, root.path)
 
 
+def _author_dome_sh(layer, entry, color_space) -> None:
+    from pxr import Sdf, Vt
+
+    spec = Sdf.CreatePrimInLayer(layer, entry.path)
+    for name, values in ((schemas.ATTR_SH_RADIANCE, entry.radiance), (schemas.ATTR_SH_IRRADIANCE, entry.irradiance)):
+        a = Sdf.AttributeSpec(spec, name, Sdf.ValueTypeNames.Float3Array)
+        a.default = Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(values, dtype=np.float32))
+        a.SetInfo("colorSpace", color_space)
+        a.documentation = schemas.SH_BASIS
+    order = Sdf.AttributeSpec(spec, schemas.ATTR_SH_ORDER, Sdf.ValueTypeNames.Int)
+    order.default = int(entry.order)
+    win = Sdf.AttributeSpec(spec, schemas.ATTR_SH_WINDOW, Sdf.ValueTypeNames.Token)
+    win.default = entry.window
+
+
 def _write(out, scene_path, metadata, shadings, custom, dome_edits, display_color, expansion_layer,
-           color_space) -> None:
+           color_space, dome_sh=()) -> None:
     from pxr import Sdf
 
     with atomic_path(out) as tmp:
@@ -163,6 +180,8 @@ def _write(out, scene_path, metadata, shadings, custom, dome_edits, display_colo
                     fmt.default = "latlong"
                 tex = Sdf.AttributeSpec(spec, "inputs:texture:file", Sdf.ValueTypeNames.Asset)
                 tex.default = Sdf.AssetPath(_rel(Path(edit.texture).resolve(), out.parent.resolve()))
+            for entry in dome_sh:
+                _author_dome_sh(layer, entry, color_space)
             roots = sorted({r for s in shadings for r in s.instance_roots}, key=lambda p: p.count("/"))
             for root in roots:
                 Sdf.CreatePrimInLayer(layer, root).SetInfo("instanceable", False)

@@ -73,7 +73,10 @@ def test_white_furnace(method):
     assert np.abs(np.stack([D.north, D.south]) / (np.pi * 2.5) - 1).max() < 1e-4
 
 
-@pytest.mark.parametrize("method", sorted(BAKE_METHODS))
+EXACT = ("brute", "fft", "window")
+
+
+@pytest.mark.parametrize("method", EXACT)
 def test_single_texel_is_a_clamped_cosine(method):
     """One texel of radiance L: E(N) = L Ω max(0, N·d) exactly, for the texel-sum definition."""
     W, H, i, j = 64, 32, 11, 9
@@ -101,7 +104,7 @@ def test_upper_hemisphere_within_discretisation_bound():
 
 
 def test_unknown_method_lists_valid_ones():
-    with pytest.raises(ValueError, match="valid: brute, fft"):
+    with pytest.raises(ValueError, match="valid: auto, brute, fft, hybrid, sh, window"):
         bake(np.ones((2, 4, 3)), (4, 2), "nope")
 
 

@@ -58,7 +58,8 @@ def test_write_maps_and_maps_only(tmp_path, run_cli):
 
     L = np.random.default_rng(3).random((16, 32, 3))
     scene = sphere_scene(tmp_path, L)
-    code, out, err = run_cli("run", scene, "--write-maps", tmp_path / "maps", "--maps-only", "--resolution", "32x16")
+    code, out, err = run_cli("run", scene, "--write-maps", tmp_path / "maps", "--maps-only", "--resolution", "32x16",
+                             "--method", "fft")
     assert code == 0, err
     assert "skipped" in stage_lines(err)["shade"] and not (tmp_path / "scene.ibl.usda").exists()
     (exr,) = (tmp_path / "maps").glob("*.exr")

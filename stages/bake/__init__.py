@@ -22,23 +22,50 @@ from __future__ import annotations
 
 import numpy as np
 
-from stages.bake import brute, fft, window
+from stages.bake import auto, brute, fft, hybrid, sh, window
 from stages.bake.diffuse_map import DiffuseMap
 
 BAKE_METHODS = {
+    "auto": auto.bake_auto,
     "fft": fft.bake_fft,
     "window": window.bake_window,
     "brute": brute.bake_brute,
+    "sh": sh.bake_sh_method,
+    "hybrid": hybrid.bake_hybrid,
 }
-"""Bake methods by name. ``fft`` (exact) is the default; ``window`` is exact too and is what
-``fft`` uses for output widths not commensurate with the map's; ``brute`` is the oracle."""
+"""Bake methods by name. ``auto`` (the default of ``run``) picks the cheapest within a
+tolerance; ``fft`` and ``window`` are exact (``fft`` uses ``window`` for output widths not
+commensurate with the map's); ``brute`` is the oracle; ``sh`` and ``hybrid`` approximate."""
+
+#: Parameters each method takes (``bake(..., **params)``); others are ignored.
+METHOD_PARAMS = {"auto": ("tolerance",), "sh": ("order", "window"), "hybrid": ("order",)}
 
 DEFAULT_METHOD = "fft"
 
 BAKE_VERSION = {name: fn.version for name, fn in BAKE_METHODS.items()}
 
 
-def bake(L: np.ndarray, size: tuple[int, int], method: str = DEFAULT_METHOD) -> DiffuseMap:
+def method_key(method: str, params: dict) -> str:
+    """The method plus the parameters it uses, e.g. ``sh(order=4,window=hann)``: cache keys
+    and provenance."""
+    used = {k: params[k] for k in METHOD_PARAMS.get(method, ()) if params.get(k) is not None}
+    return method + ("(" + ",".join(f"{k}={v}" for k, v in sorted(used.items())) + ")" if used else "")
+
+
+def _jsonable(info: dict) -> dict:
+    out = {}
+    for k, v in info.items():
+        if isinstance(v, np.ndarray):
+            v = v.tolist()
+        elif isinstance(v, (np.floating, np.integer)):
+            v = v.item()
+        elif isinstance(v, list):
+            v = [_jsonable(x) if isinstance(x, dict) else x for x in v]
+        out[k] = v
+    return out
+
+
+def bake(L: np.ndarray, size: tuple[int, int], method: str = DEFAULT_METHOD, **params) -> DiffuseMap:
     """Bake the diffuse map of lat-long radiance ``L`` at ``size = (width, height)``.
 
     Parameters
@@ -70,8 +97,11 @@ def bake(L: np.ndarray, size: tuple[int, int], method: str = DEFAULT_METHOD) -> 
     L = np.asarray(L, dtype=np.float64)
     if L.ndim != 3 or L.shape[2] != 3 or L.shape[0] < 1 or L.shape[1] < 1:
         raise ValueError(f"radiance must have shape (H, W, 3), got {L.shape}")
-    E, north, south = fn(L, width, height)
-    return DiffuseMap(E=E, north=north, south=south, method=method)
+    used = {k: v for k, v in params.items() if k in METHOD_PARAMS.get(method, ()) and v is not None}
+    out = fn(L, width, height, **used)
+    E, north, south = out[:3]
+    info = _jsonable(out[3]) if len(out) > 3 else {}
+    return DiffuseMap(E=E, north=north, south=south, method=method, info=info)
 
 
-__all__ = ["BAKE_METHODS", "DEFAULT_METHOD", "DiffuseMap", "bake"]
+__all__ = ["BAKE_METHODS", "DEFAULT_METHOD", "DiffuseMap", "bake", "method_key"]

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -21,12 +21,16 @@ class DiffuseMap:
         Irradiance at the exact poles N = +Y and N = -Y, shape (3,).
     method
         Name of the bake method that produced it.
+    info
+        What the method reports (JSON-able): for ``auto`` the choice and its estimated
+        error, for ``sh`` the order, window and coefficients, for ``hybrid`` the split.
     """
 
     E: np.ndarray
     north: np.ndarray
     south: np.ndarray
     method: str
+    info: dict = field(default_factory=dict)
 
     @property
     def size(self) -> tuple[int, int]:

@@ -1,0 +1,82 @@
+"""``auto``: the cheapest method whose estimated error meets a tolerance.
+
+Candidates, cheapest first: SH order 2, 4, 8, hybrid (exact sun + SH 8 remainder), then
+``fft`` (exact: always acceptable). Each approximate candidate's error is *estimated*,
+without running the exact bake, from one SH projection of the map to degree
+:data:`stages.bake.sh.ESTIMATE_DEGREE`:
+
+* relative RMS of E over the sphere, by Parseval over the SH tail past the order (for
+  hybrid: the tail of the clipped remainder, relative to the whole map's E);
+* relative max, the tail evaluated on a 32x16 grid of normals over the peak of E there.
+
+A candidate is chosen when both are within ``tolerance`` (default 0.5%): the RMS is what
+the tolerance means; the max keeps the 0.5% per-vertex accuracy floor of ``run``. The
+choice, the estimates of every candidate tried and the reason are returned in ``info``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from stages.bake import fft, hybrid, sh
+
+#: Bump when the numbers this method returns change.
+VERSION = 1
+
+DEFAULT_TOLERANCE = 5e-3
+CANDIDATES = (("sh", 2), ("sh", 4), ("sh", 8), ("hybrid", 8))
+_CHECK = (32, 16)
+
+
+def _tail_errors(L_lm_part: np.ndarray, L_lm_full: np.ndarray, n: int) -> tuple[float, float]:
+    """(RMS, max) relative error of dropping degrees > n of ``L_lm_part``, relative to the
+    E of ``L_lm_full`` (both to the same degree)."""
+    deg = int(round(np.sqrt(L_lm_part.shape[0]))) - 1
+    A = np.repeat([sh.cosine_lobe(l) for l in range(deg + 1)], [2 * l + 1 for l in range(deg + 1)])
+    tail = L_lm_part * A[:, None]
+    tail[: (n + 1) ** 2] = 0.0
+    full = L_lm_full * A[:, None]
+    rms = np.sqrt((tail**2).sum(axis=0)) / np.maximum(np.sqrt((full**2).sum(axis=0)), 1e-300)
+    Et, _, _ = sh.evaluate_grid(tail, deg, *_CHECK)
+    Ef, _, _ = sh.evaluate_grid(full, deg, *_CHECK)
+    mx = np.abs(Et).max(axis=(0, 1)) / np.maximum(Ef.max(axis=(0, 1)), 1e-300)
+    return float(rms.max()), float(mx.max())
+
+
+def estimate(L: np.ndarray) -> list[dict]:
+    """Estimated (rms, max) error of each approximate candidate, cheapest first."""
+    deg = sh.ESTIMATE_DEGREE
+    full = sh.project(L, deg)
+    _, _, clipped = hybrid.split(L)
+    rem = sh.project(clipped, deg)
+    out = []
+    for method, order in CANDIDATES:
+        rms, mx = _tail_errors(full if method == "sh" else rem, full, order)
+        out.append({"method": method, "order": order, "rms": rms, "max": mx})
+    return out
+
+
+def bake_auto(L: np.ndarray, width: int, height: int, tolerance: float = DEFAULT_TOLERANCE, **_):
+    """Diffuse map by the cheapest candidate within ``tolerance``; returns (E, north, south, info)."""
+    tried = estimate(L)
+    for c in tried:
+        if c["rms"] <= tolerance and c["max"] <= tolerance:
+            if c["method"] == "sh":
+                E, north, south, info = sh.bake_sh(L, width, height, c["order"], "none")
+            else:
+                E, north, south, info = hybrid.bake_hybrid(L, width, height, c["order"])
+            name = f"sh order {c['order']}" if c["method"] == "sh" else f"hybrid (SH {c['order']} remainder)"
+            reason = (f"{name}: estimated error {c['rms']:.2%} RMS, {c['max']:.2%} max "
+                      f"<= tolerance {tolerance:.2%}")
+            info.update({"chosen": c["method"], "chosen_order": c["order"], "estimated_rms": c["rms"],
+                         "estimated_max": c["max"], "reason": reason, "candidates": tried})
+            return E, north, south, info
+    E, north, south = fft.bake_fft(L, width, height)
+    best = min(tried, key=lambda c: max(c["rms"], c["max"]))
+    reason = (f"fft (exact): no approximation within {tolerance:.2%} (best: {best['method']} "
+              f"order {best['order']}, {best['rms']:.2%} RMS, {best['max']:.2%} max)")
+    return E, north, south, {"chosen": "fft", "chosen_order": None, "estimated_rms": 0.0,
+                             "estimated_max": 0.0, "reason": reason, "candidates": tried}
+
+
+bake_auto.version = VERSION

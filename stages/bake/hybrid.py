@@ -1,0 +1,80 @@
+"""``hybrid``: the brightest texels exactly, the smooth remainder by low-order SH.
+
+The split is by radiance: ``tau`` is the larger of 10x the map's mean radiance (per
+channel, solid-angle weighted) and the radiance of the brightest 0.1% of the sphere's
+solid angle. The excess ``max(L - tau, 0)`` — a sun — is integrated exactly as discrete
+sources, ``E(N) = Σ_k (L_k - tau) Ω_k max(0, N·d_k)``, over the few texels that have one;
+the clipped map ``min(L, tau)`` is smooth enough for SH of order ``order`` (default 8).
+The run reports the texel count and the fraction of the power they carry.
+
+Warnings
+--------
+Approximate only through the remainder's SH error, which :func:`stages.bake.sh.estimated_error`
+gives for the clipped map. E >= 0: the exact part is non-negative and the SH part is
+clamped at 0.
+
+References
+----------
+Unger et al. (2003) for the texel sum; Ramamoorthi & Hanrahan (2001) for the remainder;
+the sun/sky split is common practice in production IBL (e.g. importance-sampled
+"sun + environment" in path tracers).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from stages import latlong
+from stages.bake import sh
+
+#: Bump when the numbers this method returns change.
+VERSION = 1
+
+MEAN_FACTOR = 10.0
+TOP_SOLID_ANGLE = 1e-3  # fraction of 4π
+
+
+def split(L: np.ndarray):
+    """(tau (3,), excess (H, W, 3), clipped (H, W, 3)) — see the module docstring."""
+    H, W, _ = L.shape
+    omega = latlong.row_solid_angles(W, H)
+    om = np.repeat(omega[:, None], W, axis=1).ravel()
+    flat = L.reshape(-1, 3)
+    mean = (flat * om[:, None]).sum(axis=0) / om.sum()
+    tau = np.empty(3)
+    for c in range(3):
+        order = np.argsort(flat[:, c])[::-1]
+        cum = np.cumsum(om[order]) / (4 * np.pi)
+        k = int(np.searchsorted(cum, TOP_SOLID_ANGLE))
+        tau[c] = max(MEAN_FACTOR * mean[c], flat[order[min(k, len(order) - 1)], c])
+    excess = np.maximum(L - tau, 0.0)
+    return tau, excess, L - excess
+
+
+def bake_hybrid(L: np.ndarray, width: int, height: int, order: int = 8, **_):
+    """Diffuse map: exact discrete sources plus SH of the clipped remainder.
+
+    Returns (E, north, south, info) with info: tau, sources (texel count), power_fraction,
+    order, the remainder's SH coefficients.
+    """
+    H, W, _ = L.shape
+    tau, excess, clipped = split(L)
+    E, north, south, info = sh.bake_sh(clipped, width, height, order, "none")
+    j, i = np.nonzero((excess > 0).any(axis=-1))
+    omega = latlong.row_solid_angles(W, H)
+    d = latlong.texel_directions(W, H)[j, i]  # (K, 3)
+    P = excess[j, i] * omega[j][:, None]  # power (K, 3)
+    if len(j):
+        dirs = np.concatenate([latlong.texel_directions(width, height).reshape(-1, 3), [[0, 1.0, 0], [0, -1.0, 0]]])
+        exact = np.empty((len(dirs), 3))
+        for k0 in range(0, len(dirs), 8192):  # (8192 x K) cosines at a time
+            exact[k0:k0 + 8192] = np.maximum(dirs[k0:k0 + 8192] @ d.T, 0.0) @ P
+        E += exact[:-2].reshape(height, width, 3)
+        north, south = north + exact[-2], south + exact[-1]
+    total = (L * omega[:, None, None]).sum(axis=(0, 1))
+    info.update({"tau": tau, "sources": int(len(j)),
+                 "power_fraction": float(np.max(P.sum(axis=0) / np.maximum(total, 1e-300))) if len(j) else 0.0})
+    return E, north, south, info
+
+
+bake_hybrid.version = VERSION
