@@ -118,3 +118,46 @@ def test_lookup_matches_exact_sum_between_texels(rng):
     N /= np.linalg.norm(N, axis=1, keepdims=True)
     N[:2] = [[0, 1, 0], [0, -1, 0]]  # the poles themselves
     assert rel_max(D.lookup(N), irradiance_at(L, N)) < 5e-4
+
+
+def test_sh_error_table_reproduces_known_figures(shared):
+    """Issue 4's figures: SH order 2 on quarry_01_1k is about 8% RMS (DESIGN.md §4; we
+    measure 7.2% with clamping), order 2 on a single directional light is 3/32 = 9.4% of
+    the peak at worst, windowing raises the error several-fold, and hybrid beats SH 8."""
+    from validation.error_table import relative_rms
+
+    L = read_texels(shared / "hdr/quarry_01_1k.hdr")
+    exact = bake(L, (128, 64), "fft").E
+    rms = {key: relative_rms(bake(L, (128, 64), "sh", order=o, window=w).E, exact)
+           for key, (o, w) in {"2": (2, "none"), "2h": (2, "hann"), "8": (8, "none")}.items()}
+    assert 0.06 < rms["2"] < 0.10
+    assert rms["2h"] > 2 * rms["2"]
+    assert relative_rms(bake(L, (128, 64), "hybrid").E, exact) < rms["8"] / 5
+    one = np.zeros((64, 128, 3))
+    one[20, 37] = 1.0
+    ex1 = bake(one, (64, 32), "fft").E
+    err = np.abs(bake(one, (64, 32), "sh", order=2).E - ex1).max() / ex1.max()
+    assert abs(err - 3 / 32) < 0.01
+
+
+def test_sh_estimates_match_the_measured_error(shared):
+    """auto's estimates (Parseval RMS, tail max) against the measured error of the bake."""
+    from stages.bake import auto
+    from validation.error_table import relative_rms
+
+    for name in ("quarry_01_1k", "pisa", "grace"):
+        L = read_texels(shared / "hdr" / f"{name}.hdr")
+        exact = bake(L, (128, 64), "fft").E
+        for c in auto.estimate(L):
+            D = bake(L, (128, 64), c["method"], order=c["order"], window="none")
+            measured = relative_rms(D.E, exact)
+            assert abs(c["rms"] - measured) < 0.15 * measured + 2e-4, (name, c, measured)
+
+
+def test_auto_reports_its_choice(shared):
+    L = read_texels(shared / "hdr/pisa.hdr")
+    D = bake(L, (64, 32), "auto", tolerance=5e-3)
+    assert D.info["chosen"] == "sh" and D.info["chosen_order"] == 8 and "<= tolerance" in D.info["reason"]
+    D = bake(L, (64, 32), "auto", tolerance=1e-6)
+    assert D.info["chosen"] == "fft" and "no approximation within" in D.info["reason"]
+    assert np.allclose(D.E, bake(L, (64, 32), "fft").E)

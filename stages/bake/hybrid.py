@@ -1,8 +1,9 @@
 """``hybrid``: the brightest texels exactly, the smooth remainder by low-order SH.
 
-The split is by radiance: ``tau`` is the larger of 10x the map's mean radiance (per
-channel, solid-angle weighted) and the radiance of the brightest 0.1% of the sphere's
-solid angle. The excess ``max(L - tau, 0)`` — a sun — is integrated exactly as discrete
+The split is by radiance: ``tau`` is the larger of 10x the map's median radiance (per
+channel, solid-angle weighted; the median, because a sun drags the mean up with it) and
+the radiance above which lies 1% of the sphere's solid angle (so at most ~1% of the
+texels become discrete sources). The excess ``max(L - tau, 0)`` — a sun — is integrated exactly as discrete
 sources, ``E(N) = Σ_k (L_k - tau) Ω_k max(0, N·d_k)``, over the few texels that have one;
 the clipped map ``min(L, tau)`` is smooth enough for SH of order ``order`` (default 8).
 The run reports the texel count and the fraction of the power they carry.
@@ -30,8 +31,8 @@ from stages.bake import sh
 #: Bump when the numbers this method returns change.
 VERSION = 1
 
-MEAN_FACTOR = 10.0
-TOP_SOLID_ANGLE = 1e-3  # fraction of 4π
+MEDIAN_FACTOR = 10.0
+TOP_SOLID_ANGLE = 1e-2  # fraction of 4π
 
 
 def split(L: np.ndarray):
@@ -40,13 +41,13 @@ def split(L: np.ndarray):
     omega = latlong.row_solid_angles(W, H)
     om = np.repeat(omega[:, None], W, axis=1).ravel()
     flat = L.reshape(-1, 3)
-    mean = (flat * om[:, None]).sum(axis=0) / om.sum()
     tau = np.empty(3)
     for c in range(3):
         order = np.argsort(flat[:, c])[::-1]
         cum = np.cumsum(om[order]) / (4 * np.pi)
-        k = int(np.searchsorted(cum, TOP_SOLID_ANGLE))
-        tau[c] = max(MEAN_FACTOR * mean[c], flat[order[min(k, len(order) - 1)], c])
+        median = flat[order[min(int(np.searchsorted(cum, 0.5)), len(order) - 1)], c]
+        top = flat[order[min(int(np.searchsorted(cum, TOP_SOLID_ANGLE)), len(order) - 1)], c]
+        tau[c] = max(MEDIAN_FACTOR * median, top)
     excess = np.maximum(L - tau, 0.0)
     return tau, excess, L - excess
 

@@ -1,0 +1,76 @@
+"""``ibl-pipeline bake``: the standalone HDRShop-style bake, and SH coefficient export."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from scenes import sphere_scene
+from stages.bake import bake
+from stages.export_maps import write_exr
+from stages.radiance import read_texels
+
+
+def _exr(path):
+    import OpenEXR
+
+    with OpenEXR.File(str(path)) as f:
+        return np.array(f.channels()["RGB"].pixels, dtype=np.float64)
+
+
+@pytest.mark.parametrize("method", ["auto", "fft", "sh", "hybrid"])
+def test_bake_writes_the_diffuse_map_and_says_what_it_did(tmp_path, run_cli, method):
+    from samples.make_samples import sky_with_sun
+
+    L = sky_with_sun(128, 64, 800.0)
+    write_exr(tmp_path / "env.exr", L)
+    code, out, err = run_cli("bake", tmp_path / "env.exr", "-o", tmp_path / "d.exr", "--method", method,
+                             "--resolution", "32x16")
+    assert code == 0, err
+    got = _exr(tmp_path / "d.exr")
+    expect = bake(read_texels(tmp_path / "env.exr"), (32, 16), method).E
+    assert np.allclose(got, expect, rtol=1e-6)
+    assert out.splitlines()[0].startswith("method: ") and "bake " in out.splitlines()[-1]
+    if method in ("auto", "sh", "hybrid"):
+        assert "estimated error" in out
+
+
+def test_bake_sh_json_has_the_coefficients(tmp_path, run_cli):
+    from stages.bake import sh
+
+    L = np.random.default_rng(2).random((32, 64, 3))
+    write_exr(tmp_path / "env.exr", L)
+    code, out, err = run_cli("bake", tmp_path / "env.exr", "-o", tmp_path / "d.exr", "--method", "sh",
+                             "--sh-order", "2", "--sh-json", tmp_path / "sh.json")
+    assert code == 0, err
+    doc = json.loads((tmp_path / "sh.json").read_text())
+    coeffs = np.array(doc["domes"][0]["radiance"])
+    assert coeffs.shape == (9, 3) and "polar axis +Y" in doc["basis"]
+    assert np.allclose(coeffs, sh.project(read_texels(tmp_path / "env.exr"), 2), rtol=1e-9)
+    assert np.allclose(doc["domes"][0]["irradiance"][0], coeffs[0] * np.pi)
+
+
+def test_run_with_sh_authors_coefficients_on_the_dome(tmp_path, run_cli):
+    from pxr import Sdf
+
+    scene = sphere_scene(tmp_path, np.random.default_rng(4).random((32, 64, 3)))
+    code, out, err = run_cli("run", scene, "--method", "sh", "--sh-order", "4")
+    assert code == 0, err
+    layer = Sdf.Layer.FindOrOpen(str(tmp_path / "scene.ibl.usda"))
+    spec = layer.GetPrimAtPath("/World/Dome")
+    assert spec.specifier == Sdf.SpecifierOver
+    assert len(spec.attributes["ibl:sh:irradiance"].default) == 25
+    assert spec.attributes["ibl:sh:order"].default == 4
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["missing.exr", "-o", "d.exr"], "missing.exr: texture file not found"),
+    (["env.exr", "-o", "nodir/d.exr"], "directory does not exist"),
+])
+def test_bake_bad_input(tmp_path, run_cli, monkeypatch, args, needle):
+    monkeypatch.chdir(tmp_path)
+    write_exr(tmp_path / "env.exr", np.ones((8, 16, 3)))
+    code, out, err = run_cli("bake", *args)
+    assert code == 1 and needle in err and not (tmp_path / "d.exr").exists()
