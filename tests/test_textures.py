@@ -403,3 +403,30 @@ def test_huge_map_runs_in_bounded_memory(tmp_path):
     assert "16384x8192 reduced to 4096x2048 while read" in proc.stdout
     E, _ = read_primvar(tmp_path / "huge.ibl.usda", "/S")
     assert np.isfinite(E).all() and E.min() > 0
+
+
+def test_color_space_api_on_an_ancestor_is_honoured(tmp_path, run_cli):
+    """Usd.ColorSpaceAPI on /World (colorSpace:name = raw) applies to the dome's 8-bit
+    texture below it, exactly as an attribute's own colorSpace would."""
+    from pxr import Sdf, Usd
+
+    from conftest import read_primvar
+
+    code = np.full((32, 64, 3), 128, np.uint8)
+    for name, raw in (("srgb", False), ("api", True)):
+        d = tmp_path / name
+        d.mkdir()
+        scene = sphere_scene(d, None)
+        _write_oiio(d / "env.png", code, "uint8")
+        st = Usd.Stage.Open(str(scene))
+        st.GetPrimAtPath("/World/Dome").GetAttribute("inputs:texture:file").Set(Sdf.AssetPath("./env.png"))
+        if raw:
+            api = Usd.ColorSpaceAPI.Apply(st.GetPrimAtPath("/World"))
+            api.CreateColorSpaceNameAttr().Set("raw")
+        st.Save()
+        assert run_cli("run", scene)[0] == 0
+    E_srgb = read_primvar(tmp_path / "srgb/scene.ibl.usda", "/World/Sphere")[0]
+    E_api = read_primvar(tmp_path / "api/scene.ibl.usda", "/World/Sphere")[0]
+    from stages.color import decode_transfer
+
+    assert np.allclose(E_api / E_srgb, (128 / 255) / decode_transfer(128 / 255, "srgb_rec709_scene"), rtol=2e-3)
