@@ -62,6 +62,16 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--no-cache", action="store_true", help="neither read nor write the cache")
     run.add_argument("--dry-run", action="store_true", help="print the plan and exit")
     run.add_argument("--progress", action="store_true", default=None, help="force progress bars")
+    _render_options(run, "--render")
+    render = sub.add_parser("render", help="render the lit scene with OpenGL (EGL, headless)",
+                            formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    render.add_argument("scene", type=Path, help="input .usda/.usdc/.usdz")
+    render.add_argument("-o", "--output", type=Path, required=True, help="PNG to write (an EXR beside it)")
+    render.add_argument("--env", type=Path, default=None, help="HDR lat-long file to light a scene without a dome")
+    _render_options(render)
+    _bake_options(render)
+    render.add_argument("--resolution", type=_size, default="256x128", help="diffuse-map size WxH")
+    render.add_argument("--cache-dir", type=Path, default=None, help="diffuse-map cache")
     bake = sub.add_parser("bake", help="bake a lat-long HDR into a diffuse (irradiance) map EXR",
                           formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     bake.add_argument("hdr", type=Path, help="lat-long radiance map (USD dome orientation)")
@@ -75,6 +85,17 @@ def build_parser() -> argparse.ArgumentParser:
                       help="working colour space of the map written")
     _bake_options(bake)
     return parser
+
+
+def _render_options(p, flag: str | None = None) -> None:
+    if flag:
+        p.add_argument(flag, type=Path, default=None, metavar="IMAGE.png",
+                       help="also render with OpenGL into IMAGE.png (+ .exr), reusing this run's bake")
+    p.add_argument("--camera", default=None, help="camera prim path (default: the first camera)")
+    p.add_argument("--size", type=_size, default="640x360", help="image size WxH")
+    p.add_argument("--shading", default="vertex", choices=("vertex", "pixel"),
+                   help="vertex: the paper's per-vertex colours; pixel: diffuse-map lookup per fragment")
+    p.add_argument("--exposure", type=float, default=0.0, help="display exposure (EV) for the PNG")
 
 
 def _bake_options(p) -> None:
@@ -110,13 +131,15 @@ def _cmd_run(args, parser) -> int:
         max_map_width=args.max_map_width,
         cache_dir=None if args.no_cache else (args.cache_dir or default_cache_dir()),
         dry_run=args.dry_run, expand_instancers=args.expand_instancers,
+        render=args.render, render_size=args.size, shading=args.shading, exposure=args.exposure,
+        camera=args.camera,
     )
     result = run(opts, progress=args.progress)
     if args.dry_run:
         return 0
     if result.output:
         print(f"wrote {result.output}: {result.lit} meshes lit")
-    for f in result.map_files:
+    for f in result.map_files + result.images:
         print(f"wrote {f}")
     for note in result.notes:
         print(f"note: {note}")
@@ -124,6 +147,28 @@ def _cmd_run(args, parser) -> int:
         print(f"instancer {path}: {what}")
     for path, reason in result.skipped:
         print(f"skipped {path}: {reason}")
+    for w in result.warnings:
+        print(f"warning: {w}")
+    return 0
+
+
+def _cmd_render(args, parser) -> int:
+    from pipeline.cache import default_cache_dir
+    from pipeline.run import RunOptions, run
+
+    if args.output.suffix.lower() != ".png":
+        parser.error(f"output must be a .png file, got {args.output}")
+    opts = RunOptions(
+        scene=args.scene, env=args.env, resolution=args.resolution, method=args.method, tolerance=args.tolerance,
+        sh_order=args.sh_order, sh_window=args.sh_window, cache_dir=args.cache_dir or default_cache_dir(),
+        render=args.output, render_only=True, render_size=args.size, shading=args.shading,
+        exposure=args.exposure, camera=args.camera,
+    )
+    result = run(opts)
+    for f in result.images:
+        print(f"wrote {f}")
+    for note in result.notes:
+        print(f"note: {note}")
     for w in result.warnings:
         print(f"warning: {w}")
     return 0
@@ -194,6 +239,8 @@ def main(argv: list[str] | None = None) -> int:
             return _cmd_run(args, parser)
         if args.command == "bake":
             return _cmd_bake(args, parser)
+        if args.command == "render":
+            return _cmd_render(args, parser)
     except IblError as exc:
         print(f"ibl-pipeline: error: {exc}", file=sys.stderr)
         return 1

@@ -28,10 +28,13 @@ STAGES: tuple[StageSpec, ...] = (
     StageSpec("export_maps", ("diffuse_maps",), "map_files", "diffuse maps -> EXR files"),
     StageSpec("shade", ("scene", "radiance", "diffuse_maps"), "vertex_values", "maps + meshes -> per-vertex E, Lo"),
     StageSpec("write", ("scene", "vertex_values"), "layer", "per-vertex values -> output USD layer"),
+    StageSpec("render", ("scene", "radiance", "diffuse_maps", "vertex_values"), "images",
+              "scene + values -> OpenGL render (EXR + PNG)"),
 )
 
 #: Why an output may be absent from a request, for the skip reasons.
-OUTPUT_FLAGS = {"map_files": "--write-maps DIR not given", "layer": "--maps-only given"}
+OUTPUT_FLAGS = {"map_files": "--write-maps DIR not given", "layer": "--maps-only given",
+                "images": "--render IMAGE not given"}
 
 
 @dataclass(frozen=True)

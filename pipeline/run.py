@@ -42,6 +42,12 @@ class RunOptions:
     cache_dir: Path | None = None
     dry_run: bool = False
     expand_instancers: bool = False
+    render: Path | None = None  # PNG path; an EXR of the radiance is written beside it
+    render_only: bool = False  # ibl-pipeline render: no layer
+    render_size: tuple[int, int] = (640, 360)
+    shading: str = "vertex"
+    exposure: float = 0.0
+    camera: str | None = None
 
     @property
     def output(self) -> Path:
@@ -51,9 +57,11 @@ class RunOptions:
         return scene.with_name(scene.name.split(".")[0] + ".ibl.usda")
 
     def requested(self) -> set[str]:
-        req = set() if self.maps_only else {"layer"}
+        req = set() if (self.maps_only or self.render_only) else {"layer"}
         if self.write_maps is not None:
             req.add("map_files")
+        if self.render is not None:
+            req.add("images")
         return req
 
 
@@ -77,6 +85,7 @@ class RunResult:
     skipped: list[tuple[str, str]] = field(default_factory=list)
     expanded: list[tuple[str, str]] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
+    images: list[Path] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
 
 
@@ -284,7 +293,42 @@ def run(opts: RunOptions, stream: TextIO | None = None, progress: bool | None = 
         result.lit = len(shadings)
     else:
         skip("write")
+
+    if decisions["render"].run:
+        result.images = timed("render", lambda: _render(opts, scene, domes, maps_by_hash, shadings, result),
+                              lambda paths: ", ".join(str(p) for p in paths))
+    else:
+        skip("render")
     return result
+
+
+def _render(opts, scene, domes, maps_by_hash, shadings, result) -> list[Path]:
+    """The render stage: camera, OpenGL render, EXR + PNG written atomically."""
+    from stages import render as render_stage
+    from stages.export_maps import write_exr
+
+    W, H = opts.render_size
+    aspect = W / H
+    cams = {c.path: c for c in scene.camera_data}
+    if opts.camera is not None:
+        if opts.camera not in cams:
+            raise IblError(f"{opts.scene}: no camera {opts.camera} (cameras: {', '.join(cams) or 'none'})")
+        camera = render_stage.camera_from_usd(cams[opts.camera], aspect)
+    elif scene.camera_data:
+        camera = render_stage.camera_from_usd(scene.camera_data[0], aspect)
+    else:
+        pts = [m.local_points[0] @ np.asarray(m.l2w[0])[:3, :3] + np.asarray(m.l2w[0])[3, :3] for m in scene.meshes]
+        allp = np.concatenate(pts)
+        camera = render_stage.frame_bounds(allp.min(axis=0), allp.max(axis=0), aspect, scene.up_axis)
+        result.notes.append(f"render: the scene has no camera; {camera.source}")
+    maps = [maps_by_hash[d.map.content_hash][1] for d in domes]
+    img = render_stage.render(scene.meshes, shadings, domes, maps, camera, (W, H), opts.shading,
+                              working_space=opts.color_space)
+    png = Path(opts.render)
+    exr = png.with_suffix(".exr")
+    write_exr(exr, img)
+    render_stage.write_png(png, render_stage.to_display(img, opts.exposure))
+    return [png, exr]
 
 
 def _provenance_method(mkey: str, maps) -> str:

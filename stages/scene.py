@@ -77,7 +77,21 @@ class MeshData:
     albedo_interpolation: str
     albedo_source: str
     albedo_color_space: str = "lin_rec709_scene"
+    local_points: list = field(default_factory=list)  # (n_points, 3) per time, for rendering
+    double_sided: bool = False
     instance_roots: list[str] = field(default_factory=list)
+
+
+@dataclass
+class CameraData:
+    """A USD camera at the default time: local-to-world (row vectors) and its lens (scene units)."""
+
+    path: str
+    l2w: np.ndarray
+    focal_length: float
+    horizontal_aperture: float
+    vertical_aperture: float
+    clipping: tuple[float, float]
 
 
 @dataclass
@@ -94,6 +108,7 @@ class SceneData:
     skipped: list[tuple[str, str]]
     expanded: list[tuple[str, str]] = field(default_factory=list)
     expansion_layer: str | None = None  # USDA text the write stage copies into the output
+    camera_data: list[CameraData] = field(default_factory=list)
 
 
 def open_stage(path: str | Path):
@@ -202,6 +217,7 @@ def read_scene(path: str | Path, expand_instancers: bool = False) -> SceneData:
     domes: list[DomeData] = []
     meshes: list[MeshData] = []
     cameras: list[str] = []
+    camera_data: list[CameraData] = []
     skipped: list[tuple[str, str]] = []
     geometry_cache: dict = {}
     textures: dict = {}  # albedo textures, decoded once per run
@@ -234,6 +250,13 @@ def read_scene(path: str | Path, expand_instancers: bool = False) -> SceneData:
             it.PruneChildren()
         elif prim.IsA(UsdGeom.Camera):
             cameras.append(str(prim.GetPath()))
+            cam = UsdGeom.Camera(prim)
+            code = Usd.TimeCode.Default()
+            clip = cam.GetClippingRangeAttr().Get(code)
+            camera_data.append(CameraData(
+                str(prim.GetPath()), xcache.l2w(prim, code), float(cam.GetFocalLengthAttr().Get(code)),
+                float(cam.GetHorizontalApertureAttr().Get(code)), float(cam.GetVerticalApertureAttr().Get(code)),
+                (float(clip[0]), float(clip[1]))))
         elif type_name in IMPLICIT_GPRIMS:
             skipped.append((str(prim.GetPath()), f"implicit {type_name}: primvars cannot be authored on it"))
         elif prim.IsA(UsdGeom.Mesh):
@@ -265,6 +288,7 @@ def read_scene(path: str | Path, expand_instancers: bool = False) -> SceneData:
         domes=domes, meshes=meshes, cameras=cameras, skipped=skipped,
         expanded=expansion.expanded if expansion else [],
         expansion_layer=expansion.layer_text if expansion and expansion.expanded else None,
+        camera_data=camera_data,
     )
 
 
@@ -415,9 +439,9 @@ def _read_mesh(prim, time_range, extra_times, xcache, geometry_cache, textures) 
     geo_codes = codes if geo_times else _codes([None])
     cached = geometry_cache.get(geometry_key)
     if cached is not None:
-        n_points, interpolation, normal_indices, per_geo = cached
+        n_points, interpolation, normal_indices, per_geo, per_pts = cached
     else:
-        per_geo = []
+        per_geo, per_pts = [], []
         for code in geo_codes:
             pts = np.asarray(points_attr.Get(code) or [], dtype=np.float64).reshape(-1, 3)
             n_points = len(pts)
@@ -448,8 +472,10 @@ def _read_mesh(prim, time_range, extra_times, xcache, geometry_cache, textures) 
                     raise IblError(f"mesh {path}: {source} has {len(n)} values "
                                    f"but {interpolation} interpolation needs {need}")
             per_geo.append(n)
-        geometry_cache[geometry_key] = (n_points, interpolation, normal_indices, per_geo)
+            per_pts.append(pts)
+        geometry_cache[geometry_key] = (n_points, interpolation, normal_indices, per_geo, per_pts)
     local_normals = per_geo if geo_times else per_geo * len(codes)
+    local_points = per_pts if geo_times else per_pts * len(codes)
 
     albedo, albedo_interp, albedo_source, albedo_space = _read_albedo(prim, path, n_points, counts, textures)
     roots = []
@@ -461,7 +487,8 @@ def _read_mesh(prim, time_range, extra_times, xcache, geometry_cache, textures) 
     return MeshData(
         path=path, geometry_key=geometry_key, face_counts=counts, face_indices=indices,
         n_points=n_points, normals_interpolation=interpolation, normal_indices=normal_indices,
-        normals_source=source, times=times, local_normals=local_normals,
+        normals_source=source, times=times, local_normals=local_normals, local_points=local_points,
+        double_sided=bool(mesh.GetDoubleSidedAttr().Get()),
         l2w=[xcache.l2w(prim, c) for c in codes], albedo=albedo,
         albedo_interpolation=albedo_interp, albedo_source=albedo_source,
         albedo_color_space=albedo_space or "lin_rec709_scene",
