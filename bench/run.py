@@ -9,7 +9,8 @@ noisy), plus the absolute seconds for the record:
   as on every later map of the same size in a run or a farm worker);
 * end to end: ``ibl-pipeline run`` of McUsd lit by quarry_01_1k, no cache (floor < 5 s),
   against the same run with a warm cache;
-* a 16384x8192 float dome: whole-process peak RSS (floor < 3 GB) and seconds.
+* a 16384x8192 float dome: whole-process peak RSS (floor < 3 GB) and seconds;
+* render: seconds per 1280x720 frame for McUsd and OpenChessSet, vertex and pixel shading.
 """
 
 from __future__ import annotations
@@ -100,6 +101,30 @@ def bench_huge_map(results):
           f"peak RSS {peak_gb:.2f} GB  [floor < 3 GB]")
 
 
+def bench_render(results):
+    """Render-stage seconds at 1280x720 on this machine's GL (llvmpipe here), per shading mode,
+    for McUsd and OpenChessSet lit by quarry_01_1k; the bake comes from a warm cache."""
+    import io
+
+    from pipeline.run import RunOptions, run
+
+    scenes = {"McUsd": SHARED / "usd/McUsd/McUsd.usda", "OpenChessSet": SHARED / "usd/OpenChessSet/chess_set.usda"}
+    with tempfile.TemporaryDirectory() as tmp:
+        for name, path in scenes.items():
+            for mode in ("vertex", "pixel"):
+                opts = RunOptions(scene=path, env=SHARED / "hdr/quarry_01_1k.hdr", cache_dir=Path(tmp),
+                                  render=Path(tmp) / f"{name}_{mode}.png", render_only=True,
+                                  render_size=(1280, 720), shading=mode)
+                secs = []
+                for _ in range(3):
+                    res = run(opts, stream=io.StringIO())
+                    secs.append(next(r.seconds for r in res.stages if r.name == "render"))
+                best = statistics.median(secs)
+                results[f"render_{name}_{mode}_1280x720"] = {"seconds": best, "runs": secs}
+                print(f"render {name} 1280x720 {mode}: {best:.2f} s per frame (median of 3; context, "
+                      f"upload, draw, read back, EXR + PNG)")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--json", type=Path, default=None, help="also write the results as JSON")
@@ -111,6 +136,7 @@ def main(argv=None) -> int:
     bench_bake(results)
     bench_end_to_end(results)
     bench_huge_map(results)
+    bench_render(results)
     if args.json:
         args.json.write_text(json.dumps(results, indent=2))
     return 0
