@@ -77,8 +77,6 @@ def bench_end_to_end(results):
 
 def bench_huge_map(results):
     """A 16384x8192 float lat-long dome: whole-process peak memory (floor < 3 GB) and time."""
-    import subprocess
-
     from samples.make_samples import define_dome, define_mesh, new_stage, uv_sphere, write_huge_sky
 
     with tempfile.TemporaryDirectory() as tmp:
@@ -88,14 +86,14 @@ def bench_huge_map(results):
         define_mesh(stage, "/S", uv_sphere(64, 32))
         define_dome(stage, "/D", "./huge.exr")
         stage.GetRootLayer().Save()
-        code = ("import sys; from pipeline.cli import main; rc = main(sys.argv[1:]); "
-                "print([l for l in open('/proc/self/status') if l.startswith('VmHWM')][0], file=sys.stderr); "
-                "sys.exit(rc)")
+        from pipeline.measure import run_measuring_peak
+
         t0 = time.perf_counter()
-        proc = subprocess.run([sys.executable, "-c", code, "run", str(tmp / "huge.usda"), "--no-cache"],
-                              check=True, capture_output=True, text=True, cwd=ROOT)
+        proc, peak_kb = run_measuring_peak(["run", tmp / "huge.usda", "--no-cache"], ROOT)
         secs = time.perf_counter() - t0
-        peak_gb = int(proc.stderr.strip().splitlines()[-1].split()[1]) / 2**20  # VmHWM of the run itself
+        if proc.returncode:
+            raise RuntimeError(proc.stderr)
+        peak_gb = peak_kb / 2**20  # VmHWM of the run itself
     results["run_16384x8192_float_dome"] = {"seconds": secs, "peak_rss_gb": peak_gb}
     print(f"run with a 16384x8192 float dome (reduced to 4096x2048 in strips): {secs:.1f} s, "
           f"peak RSS {peak_gb:.2f} GB  [floor < 3 GB]")

@@ -379,9 +379,6 @@ def test_wide_latlong_is_reduced_in_strips_keeping_power(tmp_path):
 def test_huge_map_runs_in_bounded_memory(tmp_path):
     """16384x8192 float EXR (1.5 GiB of float32 texels): the run reads it in strips and its
     peak RSS stays under 3 GB (measured 1.1 GB); the summary reports the reduction."""
-    import subprocess
-    import sys
-
     from conftest import ROOT, read_primvar
     from samples.make_samples import define_dome, define_mesh, new_stage, uv_sphere, write_huge_sky
 
@@ -390,16 +387,12 @@ def test_huge_map_runs_in_bounded_memory(tmp_path):
     define_mesh(stage, "/S", uv_sphere(32, 16))
     define_dome(stage, "/D", "./huge.exr")
     stage.GetRootLayer().Save()
-    # The child reports its own high-water mark (VmHWM: per process image, so not
-    # inflated by a fork of this test process, which may be large after other tests).
-    code = ("import sys; from pipeline.cli import main; rc = main(sys.argv[1:]); "
-            "print([l for l in open('/proc/self/status') if l.startswith('VmHWM')][0], file=sys.stderr); "
-            "sys.exit(rc)")
-    proc = subprocess.run([sys.executable, "-c", code, "run", str(tmp_path / "huge.usda"), "--no-cache"],
-                          capture_output=True, text=True, cwd=ROOT)
+    from pipeline.measure import run_measuring_peak
+
+    # The child's own high-water mark (VmHWM), not inflated by a fork of this test process.
+    proc, peak_kb = run_measuring_peak(["run", tmp_path / "huge.usda", "--no-cache"], ROOT)
     assert proc.returncode == 0, proc.stderr
-    peak_kb = int(proc.stderr.strip().splitlines()[-1].split()[1])
-    assert peak_kb < 3 * 2**20, peak_kb
+    assert 0 < peak_kb < 3 * 2**20, peak_kb
     assert "16384x8192 reduced to 4096x2048 while read" in proc.stdout
     E, _ = read_primvar(tmp_path / "huge.ibl.usda", "/S")
     assert np.isfinite(E).all() and E.min() > 0
