@@ -317,8 +317,7 @@ def _render(opts, scene, domes, maps_by_hash, shadings, result) -> list[Path]:
     elif scene.camera_data:
         camera = render_stage.camera_from_usd(scene.camera_data[0], aspect)
     else:
-        pts = [m.local_points[0] @ np.asarray(m.l2w[0])[:3, :3] + np.asarray(m.l2w[0])[3, :3] for m in scene.meshes]
-        allp = np.concatenate(pts)
+        allp = np.concatenate([render_stage.world_points(m) for m in scene.meshes])
         camera = render_stage.frame_bounds(allp.min(axis=0), allp.max(axis=0), aspect, scene.up_axis)
         result.notes.append(f"render: the scene has no camera; {camera.source}")
     maps = [maps_by_hash[d.map.content_hash][1] for d in domes]

@@ -158,6 +158,12 @@ def triangulate(face_counts: np.ndarray) -> np.ndarray:
     return np.stack([s, s + k, s + k + 1], axis=1)
 
 
+def world_points(mesh, k: int = 0) -> np.ndarray:
+    """World positions (n_points, 3) of a ``scene.MeshData`` at its time index ``k``."""
+    l2w = np.asarray(mesh.l2w[k], dtype=np.float64)
+    return np.asarray(mesh.local_points[k], dtype=np.float64) @ l2w[:3, :3] + l2w[3, :3]
+
+
 def mesh_corners(mesh, shading, k: int, diffuse_scale: float, working_space: str):
     """World positions, world normals and colours per face-vertex corner for time index k.
 
@@ -166,10 +172,8 @@ def mesh_corners(mesh, shading, k: int, diffuse_scale: float, working_space: str
     from stages import color
     from stages.shade import face_varying_map, world_normals
 
-    pts = np.asarray(mesh.local_points[k], dtype=np.float64)
     l2w = np.asarray(mesh.l2w[k], dtype=np.float64)
-    world = pts @ l2w[:3, :3] + l2w[3, :3]
-    pos = world[mesh.face_indices]
+    pos = world_points(mesh, k)[mesh.face_indices]
     nmap = face_varying_map(mesh.normals_interpolation, mesh.face_counts, mesh.face_indices)
     if mesh.normal_indices is not None:
         nmap = mesh.normal_indices[nmap]
@@ -188,8 +192,8 @@ def mesh_corners(mesh, shading, k: int, diffuse_scale: float, working_space: str
 
 
 def render(meshes, shadings, domes, maps, camera: Camera, size: tuple[int, int], shading: str = "vertex",
-           time_index=None, working_space: str = "lin_rec709_scene") -> np.ndarray:
-    """Render (H, W, 3) float32 linear radiance. ``time_index[m]`` picks each mesh's time."""
+           working_space: str = "lin_rec709_scene") -> np.ndarray:
+    """Render (H, W, 3) float32 linear radiance at each mesh's first output time."""
     import moderngl
 
     if shading not in SHADING_MODES:
@@ -240,7 +244,7 @@ def render(meshes, shadings, domes, maps, camera: Camera, size: tuple[int, int],
             prog["world_to_dome"].write(w2d.astype("f4").tobytes())
             prog["scale"].value = tuple(float(x) for x in dome.scale[j])
         for m, s in zip(meshes, shadings):
-            k = 0 if time_index is None else time_index[meshes.index(m)]
+            k = 0  # the first output time: --frames is not implemented yet
             pos, nrm, Lo, rho = mesh_corners(m, s, k, float(dome.diffuse[j]), working_space)
             col = Lo if shading == "vertex" else rho
             data = np.concatenate([pos, nrm, col], axis=1).astype("f4")
@@ -252,7 +256,7 @@ def render(meshes, shadings, domes, maps, camera: Camera, size: tuple[int, int],
             else:
                 ctx.enable(moderngl.CULL_FACE)
                 det = np.linalg.det(np.asarray(m.l2w[k])[:3, :3])
-                ccw = (getattr(m, "orientation", "rightHanded") == "rightHanded") == (det > 0)
+                ccw = (m.orientation == "rightHanded") == (det > 0)  # DESIGN.md §6
                 ctx.front_face = "ccw" if ccw else "cw"
             vao = ctx.vertex_array(prog, [(vbo, "3f 3f 3f", "in_pos", "in_normal", "in_color")], ibo)
             vao.render(moderngl.TRIANGLES)

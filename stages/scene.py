@@ -79,6 +79,7 @@ class MeshData:
     albedo_color_space: str = "lin_rec709_scene"
     local_points: list = field(default_factory=list)  # (n_points, 3) per time, for rendering
     double_sided: bool = False
+    orientation: str = "rightHanded"  # winding of the faces (UsdGeomMesh orientation)
     instance_roots: list[str] = field(default_factory=list)
 
 
@@ -488,7 +489,7 @@ def _read_mesh(prim, time_range, extra_times, xcache, geometry_cache, textures) 
         path=path, geometry_key=geometry_key, face_counts=counts, face_indices=indices,
         n_points=n_points, normals_interpolation=interpolation, normal_indices=normal_indices,
         normals_source=source, times=times, local_normals=local_normals, local_points=local_points,
-        double_sided=bool(mesh.GetDoubleSidedAttr().Get()),
+        double_sided=bool(mesh.GetDoubleSidedAttr().Get()), orientation=str(orientation),
         l2w=[xcache.l2w(prim, c) for c in codes], albedo=albedo,
         albedo_interpolation=albedo_interp, albedo_source=albedo_source,
         albedo_color_space=albedo_space or "lin_rec709_scene",

@@ -99,3 +99,24 @@ def test_png_is_exposed_srgb_of_the_linear_exr(tmp_path, run_cli):
     expect = np.round(np.where(x <= 0.0031308, 12.92 * x, 1.055 * x ** (1 / 2.4) - 0.055) * 255)
     assert np.abs(png.astype(int) - expect).max() <= 1
     assert np.allclose(exr[1, 1], 0.2, rtol=1e-6)  # linear: the background is L itself
+
+
+def test_left_handed_mesh_is_not_culled_from_the_front(tmp_path, run_cli):
+    """orientation = leftHanded with reversed winding is the same surface: same picture."""
+    from pxr import Usd, UsdGeom
+
+    scene = sphere_scene(tmp_path, np.ones((32, 64, 3)), albedo=(0.5, 0.5, 0.5))
+    _camera(scene)
+    assert run_cli("render", scene, "-o", tmp_path / "right.png", "--size", "64x64")[0] == 0
+    st = Usd.Stage.Open(str(scene))
+    mesh = UsdGeom.Mesh(st.GetPrimAtPath("/World/Sphere"))
+    counts = np.array(mesh.GetFaceVertexCountsAttr().Get())
+    idx = np.array(mesh.GetFaceVertexIndicesAttr().Get())
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    rev = np.concatenate([idx[s:s + c][::-1] for s, c in zip(starts, counts)])
+    mesh.GetFaceVertexIndicesAttr().Set(rev.tolist())
+    mesh.GetOrientationAttr().Set(UsdGeom.Tokens.leftHanded)
+    st.Save()
+    assert run_cli("render", scene, "-o", tmp_path / "left.png", "--size", "64x64")[0] == 0
+    a, b = _exr(tmp_path / "right.exr"), _exr(tmp_path / "left.exr")
+    assert np.allclose(a[24:40, 24:40], 0.5, rtol=5e-3) and np.allclose(b[24:40, 24:40], a[24:40, 24:40], rtol=1e-4)
