@@ -102,10 +102,15 @@ def test_png_is_exposed_srgb_of_the_linear_exr(tmp_path, run_cli):
 
 
 def test_left_handed_mesh_is_not_culled_from_the_front(tmp_path, run_cli):
-    """orientation = leftHanded with reversed winding is the same surface: same picture."""
+    """orientation = leftHanded with reversed winding is the same surface: same picture.
+
+    Lit from +Z (the camera's side), so culling the wrong side would show the dark far
+    hemisphere from inside instead of the lit near one."""
     from pxr import Usd, UsdGeom
 
-    scene = sphere_scene(tmp_path, np.ones((32, 64, 3)), albedo=(0.5, 0.5, 0.5))
+    L = np.full((32, 64, 3), 0.01)
+    L[15:17, 31:33] = 100.0  # around u = v = 0.5: +Z
+    scene = sphere_scene(tmp_path, L, albedo=(0.5, 0.5, 0.5))
     _camera(scene)
     assert run_cli("render", scene, "-o", tmp_path / "right.png", "--size", "64x64")[0] == 0
     st = Usd.Stage.Open(str(scene))
@@ -119,4 +124,5 @@ def test_left_handed_mesh_is_not_culled_from_the_front(tmp_path, run_cli):
     st.Save()
     assert run_cli("render", scene, "-o", tmp_path / "left.png", "--size", "64x64")[0] == 0
     a, b = _exr(tmp_path / "right.exr"), _exr(tmp_path / "left.exr")
-    assert np.allclose(a[24:40, 24:40], 0.5, rtol=5e-3) and np.allclose(b[24:40, 24:40], a[24:40, 24:40], rtol=1e-4)
+    assert a[24:40, 24:40].mean() > 10 * a[2, 2].mean()  # the lit near side, not the sky
+    assert np.allclose(b[24:40, 24:40], a[24:40, 24:40], rtol=1e-4)
