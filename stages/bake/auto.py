@@ -43,12 +43,15 @@ def _tail_errors(L_lm_part: np.ndarray, L_lm_full: np.ndarray, n: int) -> tuple[
     return float(rms.max()), float(mx.max())
 
 
-def estimate(L: np.ndarray) -> list[dict]:
+def _projections(L: np.ndarray):
+    """(full map's L_lm, hybrid split, clipped map's L_lm), both projected to ESTIMATE_DEGREE."""
+    parts = hybrid.split(L)
+    return sh.project(L, sh.ESTIMATE_DEGREE), parts, sh.project(parts[2], sh.ESTIMATE_DEGREE)
+
+
+def estimate(L: np.ndarray, projections=None) -> list[dict]:
     """Estimated (rms, max) error of each approximate candidate, cheapest first."""
-    deg = sh.ESTIMATE_DEGREE
-    full = sh.project(L, deg)
-    _, _, clipped = hybrid.split(L)
-    rem = sh.project(clipped, deg)
+    full, _, rem = _projections(L) if projections is None else projections
     out = []
     for method, order in CANDIDATES:
         rms, mx = _tail_errors(full if method == "sh" else rem, full, order)
@@ -56,15 +59,20 @@ def estimate(L: np.ndarray) -> list[dict]:
     return out
 
 
-def bake_auto(L: np.ndarray, width: int, height: int, tolerance: float = DEFAULT_TOLERANCE, **_):
-    """Diffuse map by the cheapest candidate within ``tolerance``; returns (E, north, south, info)."""
-    tried = estimate(L)
+def bake_auto(L: np.ndarray, width: int, height: int, tolerance: float = DEFAULT_TOLERANCE):
+    """Diffuse map by the cheapest candidate within ``tolerance``; returns (E, north, south, info).
+
+    The projections and the split made for the estimates are reused by the bake chosen.
+    """
+    proj = _projections(L)
+    full, parts, rem = proj
+    tried = estimate(L, proj)
     for c in tried:
         if c["rms"] <= tolerance and c["max"] <= tolerance:
             if c["method"] == "sh":
-                E, north, south, info = sh.bake_sh(L, width, height, c["order"], "none")
+                E, north, south, info = sh.bake_sh(L, width, height, c["order"], "none", full)
             else:
-                E, north, south, info = hybrid.bake_hybrid(L, width, height, c["order"])
+                E, north, south, info = hybrid.bake_hybrid(L, width, height, c["order"], parts, rem)
             name = f"sh order {c['order']}" if c["method"] == "sh" else f"hybrid (SH {c['order']} remainder)"
             reason = (f"{name}: estimated error {c['rms']:.2%} RMS, {c['max']:.2%} max "
                       f"<= tolerance {tolerance:.2%}")

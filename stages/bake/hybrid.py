@@ -52,15 +52,17 @@ def split(L: np.ndarray):
     return tau, excess, L - excess
 
 
-def bake_hybrid(L: np.ndarray, width: int, height: int, order: int = 8, **_):
+def bake_hybrid(L: np.ndarray, width: int, height: int, order: int = 8, parts=None, rest_lm=None):
     """Diffuse map: exact discrete sources plus SH of the clipped remainder.
 
+    ``parts`` (:func:`split`'s result) and ``rest_lm`` (the clipped map's SH coefficients
+    to ``order`` or beyond) may be passed by a caller that has them (``auto``).
     Returns (E, north, south, info) with info: tau, sources (texel count), power_fraction,
     order, the remainder's SH coefficients.
     """
     H, W, _ = L.shape
-    tau, excess, clipped = split(L)
-    E, north, south, info = sh.bake_sh(clipped, width, height, order, "none")
+    tau, excess, clipped = split(L) if parts is None else parts
+    E, north, south, info = sh.bake_sh(clipped, width, height, order, "none", rest_lm)
     j, i = np.nonzero((excess > 0).any(axis=-1))
     omega = latlong.row_solid_angles(W, H)
     d = latlong.texel_directions(W, H)[j, i]  # (K, 3)

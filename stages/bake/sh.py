@@ -196,15 +196,19 @@ def estimated_error(L_lm: np.ndarray, n: int, w: np.ndarray | None = None) -> tu
     return rms, mx
 
 
-def bake_sh(L: np.ndarray, width: int, height: int, order: int = 2, window_kind: str = "none"):
+def bake_sh(L: np.ndarray, width: int, height: int, order: int = 2, window_kind: str = "none",
+            L_lm: np.ndarray | None = None):
     """Diffuse map from order-``order`` SH; returns (E, north, south, info).
+
+    ``L_lm``: the map's coefficients to ``order`` or beyond, when the caller has them
+    (``auto`` projects to degree 64 anyway); the first (order+1)² are used.
 
     ``info`` holds the coefficients (``L_lm``, ``E_lm``), the window used (and the Hann
     cut-off chosen by ``auto``), the error estimates and how many texels were clamped.
     """
     if order < 0:
         raise ValueError(f"SH order must be >= 0, got {order}")
-    L_lm = project(L, order)
+    L_lm = project(L, order) if L_lm is None else L_lm[: (order + 1) ** 2]
     kind, cutoff = window_kind, None
     if window_kind == "auto":
         kind, w = "none", window(order, "none")
@@ -229,9 +233,9 @@ def bake_sh(L: np.ndarray, width: int, height: int, order: int = 2, window_kind:
     return E, north, south, info
 
 
-def bake_sh_method(L: np.ndarray, width: int, height: int, order: int = 2, window: str = "none", **_):
-    E, north, south, info = bake_sh(L, width, height, order, window)
-    return E, north, south, info
+def bake_sh_method(L: np.ndarray, width: int, height: int, order: int = 2, window: str = "none"):
+    """:func:`bake_sh` under the registry's parameter names (``window``, not ``window_kind``)."""
+    return bake_sh(L, width, height, order, window)
 
 
 bake_sh_method.version = VERSION
