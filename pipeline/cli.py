@@ -41,7 +41,6 @@ def build_parser() -> argparse.ArgumentParser:
                           "or overrides every dome's texture")
     run.add_argument("--display-color", action="store_true",
                      help="also override primvars:displayColor with the radiance")
-    run.add_argument("--resolution", type=_size, default="256x128", help="diffuse-map size WxH")
     _bake_options(run)
     run.add_argument("--write-maps", type=Path, default=None, metavar="DIR",
                      help="also write the diffuse maps as EXR into DIR")
@@ -50,11 +49,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--expand-instancers", action="store_true",
                      help="expand PointInstancers into per-instance meshes in the output layer "
                           "(otherwise they are listed as skipped)")
-    run.add_argument("--sanitize", nargs="?", const="zero", default=None, choices=("zero", "mean"),
-                     help="replace bad texels instead of failing: NaN/Inf by 0 (zero) or by the mean "
-                          "of their good neighbours (mean); negatives by 0")
-    run.add_argument("--color-space", default="lin_rec709_scene", choices=_WORKING_SPACES,
-                     help="working colour space of the bake and of the primvars written")
+    _texel_options(run, "working colour space of the bake and of the primvars written")
     run.add_argument("--max-map-width", type=int, default=4096, metavar="PIXELS",
                      help="lat-long maps wider than this are reduced (power-preserving) while read")
     run.add_argument("--cache-dir", type=Path, default=None,
@@ -70,19 +65,14 @@ def build_parser() -> argparse.ArgumentParser:
     render.add_argument("--env", type=Path, default=None, help="HDR lat-long file to light a scene without a dome")
     _render_options(render)
     _bake_options(render)
-    render.add_argument("--resolution", type=_size, default="256x128", help="diffuse-map size WxH")
     render.add_argument("--cache-dir", type=Path, default=None, help="diffuse-map cache")
     bake = sub.add_parser("bake", help="bake a lat-long HDR into a diffuse (irradiance) map EXR",
                           formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     bake.add_argument("hdr", type=Path, help="lat-long radiance map (USD dome orientation)")
     bake.add_argument("-o", "--output", type=Path, required=True, help="diffuse map EXR to write")
-    bake.add_argument("--resolution", type=_size, default="256x128", help="diffuse-map size WxH")
     bake.add_argument("--layout", default="automatic",
                       help="texture layout: automatic, latlong, angular, mirroredBall, cubeMapVerticalCross")
-    bake.add_argument("--sanitize", nargs="?", const="zero", default=None, choices=("zero", "mean"),
-                      help="replace bad texels instead of failing")
-    bake.add_argument("--color-space", default="lin_rec709_scene", choices=_WORKING_SPACES,
-                      help="working colour space of the map written")
+    _texel_options(bake, "working colour space of the map written")
     _bake_options(bake)
     return parser
 
@@ -98,7 +88,15 @@ def _render_options(p, flag: str | None = None) -> None:
     p.add_argument("--exposure", type=float, default=0.0, help="display exposure (EV) for the PNG")
 
 
+def _texel_options(p, color_space_help: str) -> None:
+    p.add_argument("--sanitize", nargs="?", const="zero", default=None, choices=("zero", "mean"),
+                   help="replace bad texels instead of failing: NaN/Inf by 0 (zero) or by the mean "
+                        "of their good neighbours (mean); negatives by 0")
+    p.add_argument("--color-space", default="lin_rec709_scene", choices=_WORKING_SPACES, help=color_space_help)
+
+
 def _bake_options(p) -> None:
+    p.add_argument("--resolution", type=_size, default="256x128", help="diffuse-map size WxH")
     p.add_argument("--method", default="auto",
                    help="bake method: auto (cheapest within --tolerance), fft or window (exact), "
                         "sh, hybrid (approximate), brute (oracle)")
@@ -192,8 +190,7 @@ def _cmd_bake(args, parser) -> int:
     t0 = time.perf_counter()
     m = load_radiance_map(str(args.hdr), args.layout, args.sanitize, args.color_space)
     t1 = time.perf_counter()
-    params = {"tolerance": args.tolerance, "order": args.sh_order if args.method == "sh" else None,
-              "window": args.sh_window}
+    params = bake_stage.option_params(args.method, args.tolerance, args.sh_order, args.sh_window)
     dmap = bake_stage.bake(m.L, args.resolution, args.method, **params)
     t2 = time.perf_counter()
     write_exr(args.output, dmap.E)

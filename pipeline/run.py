@@ -200,8 +200,7 @@ def run(opts: RunOptions, stream: TextIO | None = None, progress: bool | None = 
     version = bake_stage.BAKE_VERSION.get(opts.method)
     if version is None:
         raise IblError(f"unknown bake method {opts.method!r}; valid: {', '.join(sorted(bake_stage.BAKE_METHODS))}")
-    params = {"tolerance": opts.tolerance, "order": opts.sh_order if opts.method == "sh" else None,
-              "window": opts.sh_window}
+    params = bake_stage.option_params(opts.method, opts.tolerance, opts.sh_order, opts.sh_window)
     mkey = bake_stage.method_key(opts.method, params)
     t0 = time.perf_counter()
     maps_by_hash: dict = {}

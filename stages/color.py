@@ -87,14 +87,6 @@ def canonical(name: str, where: str = "") -> str:
     return alias
 
 
-def check_working_space(name: str) -> str:
-    """A valid (linear) working space token, or an IblError listing them."""
-    if name not in WORKING_SPACES:
-        raise IblError(f"working colour space {name!r} is not a linear space we convert to "
-                       f"(choose from: {', '.join(WORKING_SPACES)})")
-    return name
-
-
 def linear_of(space: str) -> str:
     """The linear space with the same primaries (``srgb_rec709_scene`` -> ``lin_rec709_scene``)."""
     space = canonical(space)

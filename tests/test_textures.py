@@ -423,3 +423,11 @@ def test_color_space_api_on_an_ancestor_is_honoured(tmp_path, run_cli):
     from stages.color import decode_transfer
 
     assert np.allclose(E_api / E_srgb, (128 / 255) / decode_transfer(128 / 255, "srgb_rec709_scene"), rtol=2e-3)
+
+
+def test_cli_lists_the_working_spaces_the_colour_stage_converts_to():
+    """The CLI keeps its own copy (so --help imports nothing); it must not drift."""
+    from pipeline.cli import _WORKING_SPACES
+    from stages.color import WORKING_SPACES
+
+    assert sorted(_WORKING_SPACES) == sorted(WORKING_SPACES)

@@ -45,6 +45,14 @@ DEFAULT_METHOD = "fft"
 BAKE_VERSION = {name: fn.version for name, fn in BAKE_METHODS.items()}
 
 
+def option_params(method: str, tolerance: float, sh_order: int, sh_window: str) -> dict:
+    """``--tolerance``, ``--sh-order`` and ``--sh-window`` as :func:`bake` parameters.
+
+    ``--sh-order`` is the ``sh`` method's: hybrid keeps its own remainder order (8).
+    """
+    return {"tolerance": tolerance, "order": sh_order if method == "sh" else None, "window": sh_window}
+
+
 def method_key(method: str, params: dict) -> str:
     """The method plus the parameters it uses, e.g. ``sh(order=4,window=hann)``: cache keys
     and provenance."""
@@ -104,4 +112,4 @@ def bake(L: np.ndarray, size: tuple[int, int], method: str = DEFAULT_METHOD, **p
     return DiffuseMap(E=E, north=north, south=south, method=method, info=info)
 
 
-__all__ = ["BAKE_METHODS", "DEFAULT_METHOD", "DiffuseMap", "bake", "method_key"]
+__all__ = ["BAKE_METHODS", "DEFAULT_METHOD", "DiffuseMap", "bake", "method_key", "option_params"]

@@ -57,7 +57,7 @@ def _is_symmetric(w_in: int, frac: float) -> bool:
     return w_in % 2 == 0 and frac in (0.0, 0.5)
 
 
-def nbytes_per_group(h_out: int, h_in: int, w_in: int, frac: float) -> int:
+def nbytes_per_group(h_out: int, h_in: int, w_in: int) -> int:
     """Memory (bytes) of one phase group's (real) kernel spectra."""
     return h_out * h_in * (w_in // 2 + 1) * 8
 
@@ -133,7 +133,7 @@ def _plan(h_half: int, h_out: int, w_out: int, h_in: int, w_in: int):
     lat_out = latlong.row_latitudes(h_out)[:h_half]
     lat_in = latlong.row_latitudes(h_in)
     blocks, A, B = _blocks(lat_out, lat_in, _rows_per_block(h_in, w_in))
-    nbytes = 2 * sum(nbytes_per_group(r1 - r0, hi - lo, w_in, f) for f in groups for r0, r1, lo, hi in blocks)
+    nbytes = 2 * sum(nbytes_per_group(r1 - r0, hi - lo, w_in) for _ in groups for r0, r1, lo, hi in blocks)
     spectra = None
     if nbytes <= _KERNEL_BYTES:
         spectra = {(f, blk): _stacked_spectrum(lat_out, lat_in, blk, w_in, f) for f in groups for blk in blocks}
