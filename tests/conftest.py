@@ -52,3 +52,26 @@ def read_primvar(layer_path, prim_path, name="ibl:irradiance", time=None):
     pv = UsdGeom.PrimvarsAPI(stage.GetPrimAtPath(prim_path)).GetPrimvar(name)
     code = Usd.TimeCode.Default() if time is None else Usd.TimeCode(time)
     return np.array(pv.ComputeFlattened(code), dtype=np.float64).reshape(-1, 3), str(pv.GetInterpolation())
+
+
+def read_exr(path) -> np.ndarray:
+    """The RGB channels of an EXR as float64 (H, W, 3), read with the OpenEXR bindings."""
+    import OpenEXR
+
+    with OpenEXR.File(str(path)) as f:
+        return np.array(f.channels()["RGB"].pixels, dtype=np.float64)
+
+
+def write_image(path, pixels, fmt="float", attrs=None):
+    """Write (H, W, C) pixels with OpenImageIO in the format its extension names."""
+    import OpenImageIO as oiio
+
+    h, w, c = pixels.shape
+    spec = oiio.ImageSpec(w, h, c, fmt)
+    for k, v in (attrs or {}).items():
+        spec.attribute(k, v)
+    out = oiio.ImageOutput.create(str(path))
+    assert out.open(str(path), spec), oiio.geterror()
+    assert out.write_image(np.ascontiguousarray(pixels))
+    out.close()
+    return path

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from conftest import SHARED, read_primvar
+from conftest import SHARED, read_primvar, write_image
 from stages.color import decode_transfer
 
 
@@ -52,17 +52,6 @@ def _quad_scene(tmp, png, *, source_space="sRGB", wrap="repeat", scale=None, bia
     return path
 
 
-def _png(tmp, pixels):
-    import OpenImageIO as oiio
-
-    path = tmp / "albedo.png"
-    out = oiio.ImageOutput.create(str(path))
-    out.open(str(path), oiio.ImageSpec(pixels.shape[1], pixels.shape[0], 3, "uint8"))
-    out.write_image(np.ascontiguousarray(pixels))
-    out.close()
-    return path
-
-
 # 2x2 texture, rows top to bottom: the bottom-left texel is st (0.25, 0.25).
 TEXELS = np.array([[[200, 0, 0], [0, 200, 0]],      # top-left red, top-right green
                    [[0, 0, 200], [255, 255, 255]]],  # bottom-left blue, bottom-right white
@@ -71,7 +60,7 @@ TEXELS = np.array([[[200, 0, 0], [0, 200, 0]],      # top-left red, top-right gr
 
 def test_uv_texture_is_sampled_at_st_lower_left_origin(tmp_path, run_cli):
     """Under a constant dome of 1, Lo = ρ: each corner gets its texel, sRGB-decoded."""
-    scene = _quad_scene(tmp_path, _png(tmp_path, TEXELS))
+    scene = _quad_scene(tmp_path, write_image(tmp_path / "albedo.png", TEXELS, "uint8"))
     code, out, err = run_cli("run", scene)
     assert code == 0, err
     Lo, interp = read_primvar(tmp_path / "quad.ibl.usda", "/World/Quad", "ibl:radiance")
@@ -83,7 +72,7 @@ def test_uv_texture_is_sampled_at_st_lower_left_origin(tmp_path, run_cli):
 
 
 def test_raw_source_color_space_scale_and_bias(tmp_path, run_cli):
-    scene = _quad_scene(tmp_path, _png(tmp_path, TEXELS), source_space="raw",
+    scene = _quad_scene(tmp_path, write_image(tmp_path / "albedo.png", TEXELS, "uint8"), source_space="raw",
                         scale=(0.5, 0.5, 0.5, 1), bias=(0.1, 0.0, 0.0, 0))
     assert run_cli("run", scene)[0] == 0
     Lo, _ = read_primvar(tmp_path / "quad.ibl.usda", "/World/Quad", "ibl:radiance")
@@ -99,7 +88,7 @@ def test_wrap_modes(tmp_path, run_cli, wrap, expect_texel):
     """st = (1.25, 0.25): repeat lands on the bottom-left texel, clamp and mirror on the
     bottom-right one, black gives 0."""
     st = [(1.25, 0.25)] * 4
-    scene = _quad_scene(tmp_path, _png(tmp_path, TEXELS), source_space="raw", wrap=wrap, st=st)
+    scene = _quad_scene(tmp_path, write_image(tmp_path / "albedo.png", TEXELS, "uint8"), source_space="raw", wrap=wrap, st=st)
     assert run_cli("run", scene)[0] == 0
     Lo, _ = read_primvar(tmp_path / "quad.ibl.usda", "/World/Quad", "ibl:radiance")
     E, _ = read_primvar(tmp_path / "quad.ibl.usda", "/World/Quad")
@@ -109,7 +98,7 @@ def test_wrap_modes(tmp_path, run_cli, wrap, expect_texel):
 
 
 def test_missing_albedo_texture_is_a_clear_error(tmp_path, run_cli):
-    scene = _quad_scene(tmp_path, _png(tmp_path, TEXELS))
+    scene = _quad_scene(tmp_path, write_image(tmp_path / "albedo.png", TEXELS, "uint8"))
     (tmp_path / "albedo.png").unlink()
     code, out, err = run_cli("run", scene)
     assert code == 1 and "albedo texture './albedo.png'" in err and "/World/Quad" in err

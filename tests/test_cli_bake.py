@@ -7,17 +7,11 @@ import json
 import numpy as np
 import pytest
 
+from conftest import read_exr
 from scenes import sphere_scene
 from stages.bake import bake
 from stages.export_maps import write_exr
 from stages.radiance import read_texels
-
-
-def _exr(path):
-    import OpenEXR
-
-    with OpenEXR.File(str(path)) as f:
-        return np.array(f.channels()["RGB"].pixels, dtype=np.float64)
 
 
 @pytest.mark.parametrize("method", ["auto", "fft", "sh", "hybrid"])
@@ -29,7 +23,7 @@ def test_bake_writes_the_diffuse_map_and_says_what_it_did(tmp_path, run_cli, met
     code, out, err = run_cli("bake", tmp_path / "env.exr", "-o", tmp_path / "d.exr", "--method", method,
                              "--resolution", "32x16")
     assert code == 0, err
-    got = _exr(tmp_path / "d.exr")
+    got = read_exr(tmp_path / "d.exr")
     expect = bake(read_texels(tmp_path / "env.exr"), (32, 16), method).E
     assert np.allclose(got, expect, rtol=1e-6)
     assert out.splitlines()[0].startswith("method: ") and "bake " in out.splitlines()[-1]

@@ -52,8 +52,7 @@ def test_repeated_domes_bake_once(tmp_path, run_cli):
 
 
 def test_write_maps_and_maps_only(tmp_path, run_cli):
-    import OpenEXR
-
+    from conftest import read_exr
     from stages.bake import bake
 
     L = np.random.default_rng(3).random((16, 32, 3))
@@ -63,8 +62,7 @@ def test_write_maps_and_maps_only(tmp_path, run_cli):
     assert code == 0, err
     assert "skipped" in stage_lines(err)["shade"] and not (tmp_path / "scene.ibl.usda").exists()
     (exr,) = (tmp_path / "maps").glob("*.exr")
-    with OpenEXR.File(str(exr)) as f:
-        rgb = f.channels()["RGB"].pixels
+    rgb = read_exr(exr)
     assert np.allclose(rgb, bake(L.astype(np.float32).astype(np.float64), (32, 16)).E, rtol=1e-6)
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from conftest import read_exr
 from scenes import sphere_scene
 
 
@@ -21,13 +22,6 @@ def _egl_available() -> str | None:
 
 _SKIP = _egl_available()
 pytestmark = pytest.mark.skipif(_SKIP is not None, reason=_SKIP or "")
-
-
-def _exr(path):
-    import OpenEXR
-
-    with OpenEXR.File(str(path)) as f:
-        return np.array(f.channels()["RGB"].pixels, dtype=np.float64)
 
 
 def _camera(scene_path, z=4.0):
@@ -51,7 +45,7 @@ def test_constant_dome_renders_a_uniform_disc_of_albedo(tmp_path, run_cli, shadi
     _camera(scene)
     code, out, err = run_cli("render", scene, "-o", tmp_path / "r.png", "--size", "96x96", "--shading", shading)
     assert code == 0, err
-    img = _exr(tmp_path / "r.exr")
+    img = read_exr(tmp_path / "r.exr")
     centre = img[40:56, 40:56]
     assert np.allclose(centre, [0.5, 0.25, 0.125], rtol=2e-3)
     assert np.allclose(img[2, 2], 1.0, rtol=1e-6)  # background: the dome's radiance, exactly
@@ -68,7 +62,7 @@ def test_bright_texel_at_world_plus_x_lights_the_right_side(tmp_path, run_cli):
     scene = sphere_scene(tmp_path, L)
     _camera(scene)
     assert run_cli("render", scene, "-o", tmp_path / "r.png", "--size", "96x96")[0] == 0
-    img = _exr(tmp_path / "r.exr").sum(axis=-1)
+    img = read_exr(tmp_path / "r.exr").sum(axis=-1)
     assert img[48, 60:66].mean() > 10 * img[48, 30:36].mean()  # measured 18x
 
 
@@ -80,7 +74,7 @@ def test_vertex_and_pixel_shading_agree_on_a_fine_sphere(tmp_path, run_cli):
     for mode in ("vertex", "pixel"):
         assert run_cli("render", scene, "-o", tmp_path / f"{mode}.png", "--size", "128x128",
                        "--shading", mode)[0] == 0
-    a, b = _exr(tmp_path / "vertex.exr"), _exr(tmp_path / "pixel.exr")
+    a, b = read_exr(tmp_path / "vertex.exr"), read_exr(tmp_path / "pixel.exr")
     disc = (slice(44, 84), slice(44, 84))  # well inside the sphere's silhouette
     assert np.abs(a[disc] - b[disc]).max() / b[disc].max() < 0.02
 
@@ -91,7 +85,7 @@ def test_png_is_exposed_srgb_of_the_linear_exr(tmp_path, run_cli):
     scene = sphere_scene(tmp_path, np.full((32, 64, 3), 0.2))
     _camera(scene)
     assert run_cli("render", scene, "-o", tmp_path / "r.png", "--size", "32x32", "--exposure", "1")[0] == 0
-    exr = _exr(tmp_path / "r.exr")
+    exr = read_exr(tmp_path / "r.exr")
     inp = oiio.ImageInput.open(str(tmp_path / "r.png"))
     png = inp.read_image(0, 0, 0, 3, "uint8")
     inp.close()
@@ -123,6 +117,6 @@ def test_left_handed_mesh_is_not_culled_from_the_front(tmp_path, run_cli):
     mesh.GetOrientationAttr().Set(UsdGeom.Tokens.leftHanded)
     st.Save()
     assert run_cli("render", scene, "-o", tmp_path / "left.png", "--size", "64x64")[0] == 0
-    a, b = _exr(tmp_path / "right.exr"), _exr(tmp_path / "left.exr")
+    a, b = read_exr(tmp_path / "right.exr"), read_exr(tmp_path / "left.exr")
     assert a[24:40, 24:40].mean() > 10 * a[2, 2].mean()  # the lit near side, not the sky
     assert np.allclose(b[24:40, 24:40], a[24:40, 24:40], rtol=1e-4)

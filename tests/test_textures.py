@@ -5,26 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from conftest import SHARED
+from conftest import SHARED, write_image
 from scenes import sphere_scene
 from stages import layouts, latlong
 from stages.bake import bake
 from stages.radiance import load_radiance_map, read_texels
 
 needs_shared = pytest.mark.skipif(not SHARED.is_dir(), reason="needs ../shared/data")
-
-
-def _write_oiio(path, pixels, fmt="float", attrs=None):
-    import OpenImageIO as oiio
-
-    h, w, c = pixels.shape
-    spec = oiio.ImageSpec(w, h, c, fmt)
-    for k, v in (attrs or {}).items():
-        spec.attribute(k, v)
-    out = oiio.ImageOutput.create(str(path))
-    assert out.open(str(path), spec), oiio.geterror()
-    assert out.write_image(np.ascontiguousarray(pixels))
-    out.close()
 
 
 def _write_exr(path, channels: dict, header=None):
@@ -199,7 +186,7 @@ def test_radiance_hdr_rgbe_and_xyze(tmp_path, rng):
     from stages import color
 
     ref = _ref(rng)
-    _write_oiio(tmp_path / "a.hdr", ref)
+    write_image(tmp_path / "a.hdr", ref)
     rgbe = read_texels(tmp_path / "a.hdr")
     # RGBE: 8 mantissa bits under an exponent shared by the pixel's largest channel.
     assert (np.abs(rgbe - ref) <= ref.max(axis=-1, keepdims=True) / 128).all()
@@ -220,19 +207,19 @@ def test_pfm_png_jpeg_tiff(tmp_path, rng):
     assert np.allclose(read_texels(tmp_path / "a.pfm"), ref)
     code = (rng.random((16, 32, 3)) * 255).astype(np.uint8)
     for ext in ("png", "tif"):
-        _write_oiio(tmp_path / f"a.{ext}", code, "uint8")
+        write_image(tmp_path / f"a.{ext}", code, "uint8")
         assert np.allclose(read_texels(tmp_path / f"a.{ext}"), decode_transfer(code / 255.0, "srgb_rec709_scene"))
     code16 = (rng.random((16, 32, 3)) * 65535).astype(np.uint16)
     for ext in ("png", "tif"):
-        _write_oiio(tmp_path / f"b.{ext}", code16, "uint16")
+        write_image(tmp_path / f"b.{ext}", code16, "uint16")
         assert np.allclose(read_texels(tmp_path / f"b.{ext}"), decode_transfer(code16 / 65535.0, "srgb_rec709_scene"))
     smooth = np.clip(np.linspace(0, 255, 32)[None, :, None] * np.array([1.0, 0.6, 0.3]), 0, 255)
     smooth = np.repeat(smooth, 16, axis=0).astype(np.uint8)
-    _write_oiio(tmp_path / "a.jpg", smooth, "uint8", {"Compression": "jpeg:100"})
+    write_image(tmp_path / "a.jpg", smooth, "uint8", {"Compression": "jpeg:100"})
     got = read_texels(tmp_path / "a.jpg")
     assert np.abs(got - decode_transfer(smooth / 255.0, "srgb_rec709_scene")).max() < 0.02  # lossy
     # A PNG that says it is linear (gAMA 1.0) is not sRGB-decoded.
-    _write_oiio(tmp_path / "lin.png", code, "uint8", {"oiio:ColorSpace": "linear"})
+    write_image(tmp_path / "lin.png", code, "uint8", {"oiio:ColorSpace": "linear"})
     assert np.allclose(read_texels(tmp_path / "lin.png"), code / 255.0)
 
 
@@ -246,7 +233,7 @@ def test_authored_color_space_wins(tmp_path, run_cli, rng):
         d = tmp_path / name
         d.mkdir()
         scene = sphere_scene(d, None)
-        _write_oiio(d / "env.png", code, "uint8")
+        write_image(d / "env.png", code, "uint8")
         st = Usd.Stage.Open(str(scene))
         attr = st.GetPrimAtPath("/World/Dome").GetAttribute("inputs:texture:file")
         attr.Set(Sdf.AssetPath("./env.png"))
@@ -272,7 +259,7 @@ def test_truncated_and_corrupt_files_fail_cleanly(tmp_path, run_cli, rng, ext, f
     if ext == "exr":
         _write_exr(path, {"RGB": big.astype(np.float32)})
     else:
-        _write_oiio(path, big.astype({"uint8": np.uint8, "uint16": np.uint16, "float": np.float32}[fmt]), fmt)
+        write_image(path, big.astype({"uint8": np.uint8, "uint16": np.uint16, "float": np.float32}[fmt]), fmt)
     st = Usd.Stage.Open(str(scene))
     st.GetPrimAtPath("/World/Dome").GetAttribute("inputs:texture:file").Set(Sdf.AssetPath(f"./{path.name}"))
     st.Save()
@@ -410,7 +397,7 @@ def test_color_space_api_on_an_ancestor_is_honoured(tmp_path, run_cli):
         d = tmp_path / name
         d.mkdir()
         scene = sphere_scene(d, None)
-        _write_oiio(d / "env.png", code, "uint8")
+        write_image(d / "env.png", code, "uint8")
         st = Usd.Stage.Open(str(scene))
         st.GetPrimAtPath("/World/Dome").GetAttribute("inputs:texture:file").Set(Sdf.AssetPath("./env.png"))
         if raw:
