@@ -28,6 +28,7 @@ from __future__ import annotations
 import numpy as np
 
 from pipeline.errors import IblError
+from stages import latlong
 
 LAYOUTS = ("latlong", "angular", "mirroredBall", "cubeMapVerticalCross")
 
@@ -171,8 +172,6 @@ def pixel_solid_angles(layout: str, width: int, height: int, supersample: int = 
     ``atan2(s t, √(1 + s² + t²))``); a ``supersample``² quadrature of dω for the disks.
     """
     if layout == "latlong":
-        from stages import latlong
-
         return np.repeat(latlong.row_solid_angles(width, height)[:, None], width, axis=1)
     if layout == "cubeMapVerticalCross":
         w = width // 3

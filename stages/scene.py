@@ -14,6 +14,7 @@ listed as skipped, or, with ``expand_instancers``, expanded into ordinary meshes
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -536,8 +537,9 @@ def _input_value(shader, name, default=None):
     return default
 
 
+@lru_cache(maxsize=1)
 def _temp_dir() -> Path:
-    """A directory removed at exit, for assets copied out of USDZ packages."""
+    """The one directory (per process, removed at exit) for assets copied out of USDZ packages."""
     import atexit
     import shutil
     import tempfile
@@ -562,7 +564,7 @@ def _textured_albedo(tex, prim, path, n_points, counts, textures):
         return np.array(DEFAULT_ALBEDO), "constant", f"{tex.GetPath()} has no file (default 0.18)", None
     file = asset.resolvedPath
     if file and "[" in file:  # inside a USDZ package: copied out once per run
-        file = str(image_io.localize(file, textures.setdefault("__dir__", _temp_dir())))
+        file = str(image_io.localize(file, _temp_dir()))
     if not file or not Path(file).is_file():
         raise IblError(f"mesh {path}: albedo texture {asset.path!r} of {tex.GetPath()} not found")
     source_space = str(_input_value(tex, "sourceColorSpace", "auto"))
