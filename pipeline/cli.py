@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from pathlib import Path
 
@@ -65,6 +66,7 @@ def build_parser() -> argparse.ArgumentParser:
     render.add_argument("--env", type=Path, default=None, help="HDR lat-long file to light a scene without a dome")
     _render_options(render)
     _bake_options(render)
+    _texel_options(render, "working colour space of the bake and of the EXR written")
     render.add_argument("--cache-dir", type=Path, default=None, help="diffuse-map cache")
     bake = sub.add_parser("bake", help="bake a lat-long HDR into a diffuse (irradiance) map EXR",
                           formatter_class=argparse.ArgumentDefaultsHelpFormatter)
@@ -86,6 +88,25 @@ def _render_options(p, flag: str | None = None) -> None:
     p.add_argument("--shading", default="vertex", choices=("vertex", "pixel"),
                    help="vertex: the paper's per-vertex colours; pixel: diffuse-map lookup per fragment")
     p.add_argument("--exposure", type=float, default=0.0, help="display exposure (EV) for the PNG")
+    p.add_argument("--tone", default="none", choices=("none", "filmic"),
+                   help="display tone curve after the exposure: none (clip at 1) or filmic (ACES fit)")
+    p.add_argument("--frames", type=_frames, default=(), metavar="A:B[:STEP]",
+                   help="render time codes A..B (inclusive) as a numbered sequence NAME.####.png")
+    p.add_argument("--turntable", type=int, default=0, metavar="N",
+                   help="render N frames with the camera turning once around the scene's up axis")
+
+
+def _frames(text: str) -> tuple[float, ...]:
+    """``A:B`` or ``A:B:STEP`` -> the time codes A, A+STEP, ..., B (inclusive)."""
+    try:
+        parts = [float(x) for x in text.split(":")]
+    except ValueError:
+        parts = []
+    if len(parts) not in (2, 3) or (len(parts) == 3 and parts[2] <= 0) or parts[1] < parts[0]:
+        raise argparse.ArgumentTypeError(f"expected A:B or A:B:STEP with A <= B and STEP > 0, got {text!r}")
+    a, b, step = parts[0], parts[1], parts[2] if len(parts) == 3 else 1.0
+    n = math.floor((b - a) / step + 1e-9) + 1
+    return tuple(float(a + i * step) for i in range(n))
 
 
 def _texel_options(p, color_space_help: str) -> None:
@@ -130,7 +151,7 @@ def _cmd_run(args, parser) -> int:
         cache_dir=None if args.no_cache else (args.cache_dir or default_cache_dir()),
         dry_run=args.dry_run, expand_instancers=args.expand_instancers,
         render=args.render, render_size=args.size, shading=args.shading, exposure=args.exposure,
-        camera=args.camera,
+        camera=args.camera, frames=args.frames, turntable=args.turntable, tone=args.tone,
     )
     result = run(opts, progress=args.progress)
     if args.dry_run:
@@ -143,6 +164,8 @@ def _cmd_run(args, parser) -> int:
         print(f"note: {note}")
     for path, what in result.expanded:
         print(f"instancer {path}: {what}")
+    for path, what in result.tessellated:
+        print(f"gprim {path}: {what}")
     for path, reason in result.skipped:
         print(f"skipped {path}: {reason}")
     for w in result.warnings:
@@ -160,13 +183,16 @@ def _cmd_render(args, parser) -> int:
         scene=args.scene, env=args.env, resolution=args.resolution, method=args.method, tolerance=args.tolerance,
         sh_order=args.sh_order, sh_window=args.sh_window, cache_dir=args.cache_dir or default_cache_dir(),
         render=args.output, render_only=True, render_size=args.size, shading=args.shading,
-        exposure=args.exposure, camera=args.camera,
+        exposure=args.exposure, camera=args.camera, frames=args.frames, turntable=args.turntable, tone=args.tone,
+        sanitize=args.sanitize, color_space=args.color_space,
     )
     result = run(opts)
     for f in result.images:
         print(f"wrote {f}")
     for note in result.notes:
         print(f"note: {note}")
+    for path, what in result.tessellated:
+        print(f"gprim {path}: {what}")
     for w in result.warnings:
         print(f"warning: {w}")
     return 0

@@ -46,8 +46,11 @@ class Decision:
     reason: str
 
 
-def plan(requested: set[str], stages: tuple[StageSpec, ...] = STAGES) -> list[Decision]:
+def plan(requested: set[str], stages: tuple[StageSpec, ...] = STAGES,
+         why_absent: dict[str, str] | None = None) -> list[Decision]:
     """Decide, in pipeline order, which stages run for the ``requested`` artifacts.
+
+    ``why_absent`` overrides :data:`OUTPUT_FLAGS`, the reason an output was not asked for.
 
     >>> [d.stage.name for d in plan({"map_files"}) if d.run]
     ['scene', 'radiance', 'bake', 'export_maps']
@@ -70,6 +73,6 @@ def plan(requested: set[str], stages: tuple[StageSpec, ...] = STAGES) -> list[De
         if s.name in needed_by:
             decisions.append(Decision(s, True, "needed for " + ", ".join(sorted(needed_by[s.name]))))
         else:
-            why = OUTPUT_FLAGS.get(s.makes, "not requested")
+            why = {**OUTPUT_FLAGS, **(why_absent or {})}.get(s.makes, "not requested")
             decisions.append(Decision(s, False, f"no requested output needs {s.makes} ({why})"))
     return decisions

@@ -48,6 +48,9 @@ class RunOptions:
     shading: str = "vertex"
     exposure: float = 0.0
     camera: str | None = None
+    frames: tuple[float, ...] = ()  # render these time codes as a numbered sequence
+    turntable: int = 0  # render N frames with the camera turning once around the scene
+    tone: str = "none"  # display tone curve for the PNG: none (clip) or filmic
 
     @property
     def output(self) -> Path:
@@ -84,6 +87,7 @@ class RunResult:
     lit: int = 0
     skipped: list[tuple[str, str]] = field(default_factory=list)
     expanded: list[tuple[str, str]] = field(default_factory=list)
+    tessellated: list[tuple[str, str]] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
     images: list[Path] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
@@ -127,7 +131,8 @@ def run(opts: RunOptions, stream: TextIO | None = None, progress: bool | None = 
     stream = sys.stderr if stream is None else stream
     log = _Log(stream)
     result = RunResult()
-    decisions = {d.stage.name: d for d in plan(opts.requested())}
+    why = {"layer": "ibl-pipeline render writes no layer"} if opts.render_only else None
+    decisions = {d.stage.name: d for d in plan(opts.requested(), why_absent=why)}
     if opts.dry_run:
         for d in decisions.values():
             log.stage(StageReport(d.stage.name, "would run" if d.run else "skipped", d.reason, 0.0))
@@ -153,7 +158,9 @@ def run(opts: RunOptions, stream: TextIO | None = None, progress: bool | None = 
         log.stage(rep)
 
     # scene
-    scene = timed("scene", lambda: scene_stage.read_scene(opts.scene, opts.expand_instancers),
+    if opts.frames and opts.turntable:
+        raise IblError("--frames and --turntable: give one of them")
+    scene = timed("scene", lambda: scene_stage.read_scene(opts.scene, opts.expand_instancers, opts.frames),
                   lambda s: f"{len(s.meshes)} meshes, {len(s.domes)} domes, {len(s.skipped)} skipped"
                   + (f", {len(s.expanded)} instancers expanded" if s.expanded else ""))
     dome_edits = []
@@ -176,6 +183,7 @@ def run(opts: RunOptions, stream: TextIO | None = None, progress: bool | None = 
                        (f" ({len(scene.skipped)} prims skipped)" if scene.skipped else ""))
     result.skipped = list(scene.skipped)
     result.expanded = list(scene.expanded)
+    result.tessellated = list(scene.tessellated)
 
     # radiance
     def do_radiance():
@@ -285,48 +293,72 @@ def run(opts: RunOptions, stream: TextIO | None = None, progress: bool | None = 
             hdr_hashes=tuple(d.map.content_hash for d in domes), domes=tuple(d.path for d in domes),
             version=pipeline.__version__, color_space=opts.color_space,
         )
+        writable = [s for s, m in zip(shadings, scene.meshes) if m.gprim is None]
         result.output = timed("write", lambda: write_layer(
-            opts.output, str(opts.scene), scene.metadata, shadings, prov, dome_edits, opts.display_color,
+            opts.output, str(opts.scene), scene.metadata, writable, prov, dome_edits, opts.display_color,
             scene.expansion_layer, dome_shs),
             lambda p: str(p))
-        result.lit = len(shadings)
+        result.lit = len(writable)
     else:
         skip("write")
 
     if decisions["render"].run:
         result.images = timed("render", lambda: _render(opts, scene, domes, maps_by_hash, shadings, result),
-                              lambda paths: ", ".join(str(p) for p in paths))
+                              lambda paths: ", ".join(str(p) for p in paths) if len(paths) <= 2
+                              else f"{len(paths) // 2} frames: {paths[0]} ... {paths[-2]} (+ EXR)")
     else:
         skip("render")
     return result
 
 
 def _render(opts, scene, domes, maps_by_hash, shadings, result) -> list[Path]:
-    """The render stage: camera, OpenGL render, EXR + PNG written atomically."""
+    """The render stage: cameras, OpenGL frames, EXR + PNG per frame written atomically.
+
+    One frame at the first output time; with ``frames``, one per time code (``NAME.0001.png``
+    for frame 1); with ``turntable`` N, N frames with the camera turned 360°/N each time.
+    """
     from stages import render as render_stage
     from stages.export_maps import write_exr
 
     W, H = opts.render_size
     aspect = W / H
     cams = {c.path: c for c in scene.camera_data}
-    if opts.camera is not None:
-        if opts.camera not in cams:
-            raise IblError(f"{opts.scene}: no camera {opts.camera} (cameras: {', '.join(cams) or 'none'})")
-        camera = render_stage.camera_from_usd(cams[opts.camera], aspect)
-    elif scene.camera_data:
-        camera = render_stage.camera_from_usd(scene.camera_data[0], aspect)
-    else:
-        allp = np.concatenate([render_stage.world_points(m) for m in scene.meshes])
-        camera = render_stage.frame_bounds(allp.min(axis=0), allp.max(axis=0), aspect, scene.up_axis)
-        result.notes.append(f"render: the scene has no camera; {camera.source}")
+    if opts.camera is not None and opts.camera not in cams:
+        raise IblError(f"{opts.scene}: no camera {opts.camera} (cameras: {', '.join(cams) or 'none'})")
+    cam_data = cams[opts.camera] if opts.camera is not None else (scene.camera_data or [None])[0]
+    first = min((t for m in scene.meshes for t in m.times if t is not None), default=None)
+    times = list(opts.frames) or [first] * max(opts.turntable, 1)
+
+    def bounds():  # of the lit geometry over every frame, so a framed camera holds still
+        allp = np.concatenate([render_stage.world_points(m, render_stage.time_index(m.times, t))
+                               for m in scene.meshes for t in set(times)])
+        return allp.min(axis=0), allp.max(axis=0)
+
+    lo, hi = bounds()
+
+    def camera_at(t):
+        if cam_data is not None:
+            return render_stage.camera_from_usd(cam_data, aspect, t)
+        return render_stage.frame_bounds(lo, hi, aspect, scene.up_axis)
+
+    if cam_data is None:
+        result.notes.append(f"render: the scene has no camera; {camera_at(times[0]).source}")
     maps = [maps_by_hash[d.map.content_hash][1] for d in domes]
-    img = render_stage.render(scene.meshes, shadings, domes, maps, camera, (W, H), opts.shading,
-                              working_space=opts.color_space)
     png = Path(opts.render)
-    exr = png.with_suffix(".exr")
-    write_exr(exr, img)
-    render_stage.write_png(png, render_stage.to_display(img, opts.exposure))
-    return [png, exr]
+    sequence = len(times) > 1 or bool(opts.frames)
+    written = []
+    with render_stage.Renderer((W, H), domes, maps, opts.shading, opts.color_space) as renderer:
+        for i, t in enumerate(_progress(times, "render", sys.stderr, None)):
+            camera = camera_at(t)
+            if opts.turntable:
+                camera = render_stage.orbit(camera, (lo + hi) / 2, scene.up_axis, 2 * np.pi * i / opts.turntable)
+            img = renderer.frame(scene.meshes, shadings, camera, t)
+            number = i + 1 if opts.turntable or t is None or t != int(t) else int(t)
+            out = png.with_name(f"{png.stem}.{number:04d}.png") if sequence else png
+            write_exr(out.with_suffix(".exr"), img)
+            render_stage.write_png(out, render_stage.to_display(img, opts.exposure, opts.tone))
+            written += [out, out.with_suffix(".exr")]
+    return written
 
 
 def _provenance_method(mkey: str, maps) -> str:

@@ -7,7 +7,7 @@ Writes, into OUTDIR (default: this folder):
   512x256 float32, lat-long;
 * ``sky_sun.usda`` — a sphere and a torus (non-convex) under that sky, Y-up, DomeLight;
 * ``zup_dome1.usda`` — the same sphere on a Z-up stage lit by a ``DomeLight_1``;
-* ``spinning.usda`` — the torus spinning once about +Y over frames 1-48 (the paper's Fig. 6).
+* ``spinning.usda`` — the torus, tilted 60°, spinning once about +Y over frames 1-48 (the paper's Fig. 6).
 
 The builders are importable so tests make their own scenes the same way.
 """
@@ -193,7 +193,8 @@ def make_samples(outdir: Path = ROOT) -> list[Path]:
     op = spin.AddRotateYOp()
     for frame in range(1, 49):
         op.Set(360.0 * (frame - 1) / 48.0, frame)
-    define_mesh(stage, "/World/Spin/Torus", torus(), albedo=(0.7, 0.3, 0.2))
+    mesh = define_mesh(stage, "/World/Spin/Torus", torus(), albedo=(0.7, 0.3, 0.2))
+    mesh.AddRotateXOp().Set(60.0)  # tilted, so the turn about +Y shows in the pictures
     define_dome(stage, "/World/Sky", "./sky_sun.exr")
     stage.GetRootLayer().Save()
     written.append(outdir / "spinning.usda")

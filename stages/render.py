@@ -40,25 +40,67 @@ uniform mat4 view_proj;
 in vec3 in_pos;
 in vec3 in_normal;
 in vec3 in_color;
+in vec2 in_st;
 out vec3 v_normal;
 out vec3 v_color;
+out vec2 v_st;
 void main() {
     gl_Position = view_proj * vec4(in_pos, 1.0);
     v_normal = in_normal;
     v_color = in_color;
+    v_st = in_st;
 }
 """
 
+# Pixel mode: E from the diffuse map at the renormalised normal (bilinear, longitude
+# repeating), times rho/pi. A textured diffuseColor is sampled per fragment exactly as
+# stages.uv_texture does on the CPU: texelFetch bilinear, st (0, 0) at the lower left,
+# wrap modes repeat 0 / mirror 1 / clamp 2 / black 3, then scale and bias, then into the
+# working space.
 _MESH_FS = """
 #version 330
 uniform int pixel_mode;
 uniform sampler2D diffuse_map;
 uniform mat3 world_to_dome;
 uniform vec3 scale;
+uniform int textured;
+uniform sampler2D albedo_tex;
+uniform ivec2 wrap;
+uniform vec3 tex_scale;
+uniform vec3 tex_bias;
+uniform mat3 tex_to_working;
+uniform float diffuse_over_pi;
 in vec3 v_normal;
 in vec3 v_color;
+in vec2 v_st;
 out vec4 frag;
 const float PI = 3.14159265358979;
+
+int wrap_index(int i, int n, int mode, inout float inside) {
+    if (mode == 2) return clamp(i, 0, n - 1);
+    if (mode == 3) { if (i < 0 || i >= n) inside = 0.0; return clamp(i, 0, n - 1); }
+    if (mode == 1) { int p = int(mod(float(i), float(2 * n))); return p < n ? p : 2 * n - 1 - p; }
+    return int(mod(float(i), float(n)));
+}
+
+vec3 albedo_at(vec2 st) {
+    ivec2 n = textureSize(albedo_tex, 0);
+    vec2 xy = vec2(st.x * float(n.x) - 0.5, (1.0 - st.y) * float(n.y) - 0.5);
+    ivec2 i0 = ivec2(floor(xy));
+    vec2 f = xy - vec2(i0);
+    vec3 acc = vec3(0.0);
+    for (int dx = 0; dx < 2; ++dx) {
+        for (int dy = 0; dy < 2; ++dy) {
+            float inside = 1.0;
+            int i = wrap_index(i0.x + dx, n.x, wrap.x, inside);
+            int j = wrap_index(i0.y + dy, n.y, wrap.y, inside);
+            float w = (dx == 0 ? 1.0 - f.x : f.x) * (dy == 0 ? 1.0 - f.y : f.y) * inside;
+            acc += w * texelFetch(albedo_tex, ivec2(i, j), 0).rgb;
+        }
+    }
+    return tex_to_working * (acc * tex_scale + tex_bias);
+}
+
 void main() {
     if (pixel_mode == 0) { frag = vec4(v_color, 1.0); return; }
     vec3 n = normalize(v_normal);
@@ -67,7 +109,8 @@ void main() {
     float u = fract(0.5 - atan(d.x, d.z) / (2.0 * PI));
     float v = acos(clamp(d.y, -1.0, 1.0)) / PI;
     vec3 E = texture(diffuse_map, vec2(u, v)).rgb * scale;
-    frag = vec4(v_color * E, 1.0);   // v_color holds diffuse * rho / pi in pixel mode
+    vec3 rho_d = textured == 1 ? albedo_at(v_st) * diffuse_over_pi : v_color;  // v_color: rho diffuse / pi
+    frag = vec4(rho_d * E, 1.0);
 }
 """
 
@@ -114,13 +157,13 @@ def perspective(fov_y: float, aspect: float, near: float, far: float) -> np.ndar
                      [0, 0, (far + near) / (near - far), 2 * far * near / (near - far)], [0, 0, -1, 0]])
 
 
-def camera_from_usd(cam, aspect: float) -> Camera:
-    """A ``scene.CameraData`` -> :class:`Camera` (USD's camera looks down its local -Z).
+def camera_from_usd(cam, aspect: float, time=None) -> Camera:
+    """A ``scene.CameraData`` at ``time`` -> :class:`Camera` (USD cameras look down local -Z).
 
     The field of view is fit to the image height: ``2 atan(verticalAperture / 2f)``
     with the vertical aperture conformed to the image aspect (USD's default fit).
     """
-    l2w = np.asarray(cam.l2w, dtype=np.float64).T  # USD row-vector -> column-vector
+    l2w = np.asarray(cam.l2w_for(time), dtype=np.float64).T  # USD row-vector -> column-vector
     view = np.linalg.inv(l2w)
     v_ap = cam.horizontal_aperture / aspect if cam.horizontal_aperture / cam.vertical_aperture > aspect \
         else cam.vertical_aperture
@@ -129,15 +172,22 @@ def camera_from_usd(cam, aspect: float) -> Camera:
     return Camera(view, perspective(fov, aspect, near, far), cam.path)
 
 
-def frame_bounds(lo: np.ndarray, hi: np.ndarray, aspect: float, up_axis: str = "Y") -> Camera:
-    """A camera looking at the box [lo, hi] from its front (+Z for Y-up, -Y for Z-up)."""
+def _up(up_axis: str) -> np.ndarray:
+    return np.array([0, 0, 1.0]) if up_axis == "Z" else np.array([0, 1.0, 0])
+
+
+def frame_bounds(lo: np.ndarray, hi: np.ndarray, aspect: float, up_axis: str = "Y",
+                 elevation_deg: float = 15.0) -> Camera:
+    """A camera looking at the box [lo, hi] from its front (+Z for Y-up, -Y for Z-up),
+    raised by ``elevation_deg``, far enough that the box's bounding sphere fits the frame."""
     centre = (lo + hi) / 2
     radius = max(float(np.linalg.norm(hi - lo)) / 2, 1e-6)
     fov = np.radians(40.0)
     dist = radius / np.sin(fov / 2) * (1.0 if aspect >= 1 else 1.0 / aspect)
-    up = np.array([0, 0, 1.0]) if up_axis == "Z" else np.array([0, 1.0, 0])
+    up = _up(up_axis)
     back = np.array([0, -1.0, 0]) if up_axis == "Z" else np.array([0, 0, 1.0])
-    eye = centre + back * dist
+    el = np.radians(elevation_deg)
+    eye = centre + (np.cos(el) * back + np.sin(el) * up) * dist
     f = (centre - eye) / np.linalg.norm(centre - eye)
     s = np.cross(f, up)
     s /= np.linalg.norm(s)
@@ -146,6 +196,18 @@ def frame_bounds(lo: np.ndarray, hi: np.ndarray, aspect: float, up_axis: str = "
     view[0, :3], view[1, :3], view[2, :3] = s, u, -f
     view[:3, 3] = -view[:3, :3] @ eye
     return Camera(view, perspective(fov, aspect, dist / 100, dist * 10), "framed on the lit geometry's bounding box")
+
+
+def orbit(camera: Camera, centre: np.ndarray, up_axis: str, angle: float) -> Camera:
+    """``camera`` turned by ``angle`` (radians, counter-clockwise seen from above) about the
+    up axis through ``centre``: one turntable frame. The scene and the dome stay put."""
+    k = _up(up_axis)
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    rot = np.eye(4)
+    rot[:3, :3] = np.eye(3) - np.sin(angle) * K + (1 - np.cos(angle)) * K @ K  # Rodrigues, by -angle
+    to, back = np.eye(4), np.eye(4)
+    to[:3, 3], back[:3, 3] = centre, -centre
+    return Camera(camera.view @ to @ rot @ back, camera.proj, camera.source)
 
 
 def triangulate(face_counts: np.ndarray) -> np.ndarray:
@@ -158,6 +220,11 @@ def triangulate(face_counts: np.ndarray) -> np.ndarray:
     return np.stack([s, s + k, s + k + 1], axis=1)
 
 
+def time_index(times: list, time) -> int:
+    """Index of ``time`` in an output-time list; 0 (the one value) for static data."""
+    return times.index(time) if time in times else 0
+
+
 def world_points(mesh, k: int = 0) -> np.ndarray:
     """World positions (n_points, 3) of a ``scene.MeshData`` at its time index ``k``."""
     l2w = np.asarray(mesh.l2w[k], dtype=np.float64)
@@ -165,10 +232,8 @@ def world_points(mesh, k: int = 0) -> np.ndarray:
 
 
 def mesh_corners(mesh, shading, k: int, diffuse_scale: float, working_space: str):
-    """World positions, world normals and colours per face-vertex corner for time index k.
-
-    Colour: Lo (vertex mode) and diffuse·ρ/π (pixel mode), both per corner.
-    """
+    """Per face-vertex corner at time index k: world positions, world normals, Lo,
+    ρ·diffuse/π and texture coordinates st (zeros without an albedo texture)."""
     from stages import color
     from stages.shade import face_varying_map, world_normals
 
@@ -188,88 +253,179 @@ def mesh_corners(mesh, shading, k: int, diffuse_scale: float, working_space: str
         rho_c = np.broadcast_to(rho.reshape(-1)[:3], (len(pos), 3))
     else:
         rho_c = rho[face_varying_map(mesh.albedo_interpolation, mesh.face_counts, mesh.face_indices)]
-    return pos, normals, Lo, rho_c * diffuse_scale / np.pi
+    tex = mesh.albedo_texture
+    if tex is not None:
+        st = tex.st[face_varying_map(tex.st_interpolation, mesh.face_counts, mesh.face_indices)]
+    else:
+        st = np.zeros((len(pos), 2))
+    return pos, normals, Lo, rho_c * diffuse_scale / np.pi, st
 
 
-def render(meshes, shadings, domes, maps, camera: Camera, size: tuple[int, int], shading: str = "vertex",
-           working_space: str = "lin_rec709_scene") -> np.ndarray:
-    """Render (H, W, 3) float32 linear radiance at each mesh's first output time."""
-    import moderngl
+_WRAP_CODES = {"repeat": 0, "mirror": 1, "clamp": 2, "black": 3}
 
-    if shading not in SHADING_MODES:
-        raise IblError(f"unknown shading {shading!r} (valid: {', '.join(SHADING_MODES)})")
-    if shading == "pixel" and len(domes) != 1:
-        raise IblError(f"--shading pixel renders one dome; the scene has {len(domes)}")
-    W, H = size
-    try:
-        ctx = moderngl.create_standalone_context(backend="egl")
-    except Exception as exc:  # no EGL / Mesa on this machine
-        raise IblError(f"cannot create a headless OpenGL (EGL) context: {exc}") from None
-    try:
-        fbo = ctx.framebuffer(color_attachments=[ctx.renderbuffer((W, H), 4, dtype="f4")],
-                              depth_attachment=ctx.depth_renderbuffer((W, H)))
-        fbo.use()
-        ctx.viewport = (0, 0, W, H)
-        fbo.clear(0, 0, 0, 1, depth=1.0)
-        vp = camera.proj @ camera.view
+
+class Renderer:
+    """One headless OpenGL context, its programs and dome textures, for many frames.
+
+    >>> # with Renderer((W, H), domes, maps, "vertex", "lin_rec709_scene") as r:
+    >>> #     img = r.frame(meshes, shadings, camera, time)
+    """
+
+    def __init__(self, size: tuple[int, int], domes, maps, shading: str = "vertex",
+                 working_space: str = "lin_rec709_scene"):
+        import moderngl
+
+        if shading not in SHADING_MODES:
+            raise IblError(f"unknown shading {shading!r} (valid: {', '.join(SHADING_MODES)})")
+        if shading == "pixel" and len(domes) != 1:
+            raise IblError(f"--shading pixel renders one dome; the scene has {len(domes)}")
+        self.size, self.domes, self.maps = size, domes, maps
+        self.shading, self.working_space = shading, working_space
+        self._mgl = moderngl
+        try:
+            self.ctx = moderngl.create_standalone_context(backend="egl")
+        except Exception as exc:  # no EGL / Mesa on this machine
+            raise IblError(f"cannot create a headless OpenGL (EGL) context: {exc}") from None
+        ctx = self.ctx
+        W, H = size
+        self.fbo = ctx.framebuffer(color_attachments=[ctx.renderbuffer((W, H), 4, dtype="f4")],
+                                   depth_attachment=ctx.depth_renderbuffer((W, H)))
         dome = domes[0]
-        j = 0
-        w2d = np.asarray(dome.world_to_dome[j], dtype=np.float64)  # row-vector: d = w @ w2d
-        # Background.
         L = np.ascontiguousarray(dome.map.L, dtype=np.float32)
-        tex = ctx.texture((L.shape[1], L.shape[0]), 3, L.tobytes(), dtype="f4")
-        tex.filter = (moderngl.NEAREST, moderngl.NEAREST)
-        tex.repeat_x, tex.repeat_y = True, False
-        bg = ctx.program(vertex_shader=_BG_VS, fragment_shader=_BG_FS)
-        bg["inv_view_proj"].write(np.linalg.inv(vp).T.astype("f4").tobytes())
-        bg["world_to_dome"].write(w2d.astype("f4").tobytes())  # column-major of w2dᵀ = w2d read row-wise
-        bg["scale"].value = tuple(float(x) for x in dome.scale[j])
-        tex.use(0)
-        bg["radiance"].value = 0
+        self.bg_tex = ctx.texture((L.shape[1], L.shape[0]), 3, L.tobytes(), dtype="f4")
+        self.bg_tex.filter = (moderngl.LINEAR, moderngl.LINEAR)
+        self.bg_tex.repeat_x, self.bg_tex.repeat_y = True, False
+        self.bg = ctx.program(vertex_shader=_BG_VS, fragment_shader=_BG_FS)
         quad = ctx.buffer(np.array([-1, -1, 3, -1, -1, 3], dtype="f4").tobytes())
-        ctx.disable(moderngl.DEPTH_TEST)
-        ctx.vertex_array(bg, [(quad, "2f", "in_xy")]).render(moderngl.TRIANGLES)
-        # Meshes.
-        ctx.enable(moderngl.DEPTH_TEST)
-        prog = ctx.program(vertex_shader=_MESH_VS, fragment_shader=_MESH_FS)
-        prog["view_proj"].write(vp.T.astype("f4").tobytes())
-        prog["pixel_mode"].value = 1 if shading == "pixel" else 0
+        self.bg_vao = ctx.vertex_array(self.bg, [(quad, "2f", "in_xy")])
+        self.prog = ctx.program(vertex_shader=_MESH_VS, fragment_shader=_MESH_FS)
+        self.prog["pixel_mode"].value = 1 if shading == "pixel" else 0
         if shading == "pixel":
             E = np.ascontiguousarray(maps[0].E, dtype=np.float32)
-            dtex = ctx.texture((E.shape[1], E.shape[0]), 3, E.tobytes(), dtype="f4")
-            dtex.filter = (moderngl.LINEAR, moderngl.LINEAR)
-            dtex.repeat_x, dtex.repeat_y = True, False
-            dtex.use(1)
+            self.diffuse_tex = ctx.texture((E.shape[1], E.shape[0]), 3, E.tobytes(), dtype="f4")
+            self.diffuse_tex.filter = (moderngl.LINEAR, moderngl.LINEAR)
+            self.diffuse_tex.repeat_x, self.diffuse_tex.repeat_y = True, False
+        self._albedo_textures: dict = {}
+        self._buffers: dict = {}
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.ctx.release()
+
+    def _albedo_texture(self, tex):
+        key = id(tex.image)
+        if key not in self._albedo_textures:
+            img = np.ascontiguousarray(tex.image, dtype=np.float32)
+            t = self.ctx.texture((img.shape[1], img.shape[0]), 3, img.tobytes(), dtype="f4")
+            t.filter = (self._mgl.NEAREST, self._mgl.NEAREST)
+            self._albedo_textures[key] = t
+        return self._albedo_textures[key]
+
+    def _mesh_vao(self, i, mesh, shading, k, diffuse):
+        """Vertex and index buffers of mesh ``i`` at time index ``k`` (kept for static meshes)."""
+        key = (i, k)
+        if key not in self._buffers:
+            pos, nrm, Lo, rho, st = mesh_corners(mesh, shading, k, diffuse, self.working_space)
+            col = Lo if self.shading == "vertex" else rho
+            data = np.concatenate([pos, nrm, col, st], axis=1).astype("f4")
+            tri = triangulate(mesh.face_counts).astype("i4")
+            vbo, ibo = self.ctx.buffer(data.tobytes()), self.ctx.buffer(tri.tobytes())
+            vao = self.ctx.vertex_array(self.prog, [(vbo, "3f 3f 3f 2f", "in_pos", "in_normal", "in_color", "in_st")],
+                                        ibo)
+            if len(mesh.times) > 1:  # animated: rebuilt per frame, not kept
+                return vao
+            self._buffers[key] = vao
+        return self._buffers[key]
+
+    def frame(self, meshes, shadings, camera: Camera, time=None) -> np.ndarray:
+        """(H, W, 3) float32 linear radiance of one frame at output time ``time``."""
+        from stages import color
+
+        mgl, ctx = self._mgl, self.ctx
+        W, H = self.size
+        self.fbo.use()
+        ctx.viewport = (0, 0, W, H)
+        self.fbo.clear(0, 0, 0, 1, depth=1.0)
+        vp = camera.proj @ camera.view
+        dome = self.domes[0]
+        j = time_index(dome.times, time)
+        w2d = np.asarray(dome.world_to_dome[j], dtype=np.float64)  # row-vector: d = w @ w2d
+        # Background: the dome's radiance through the camera, same world -> dome transform.
+        self.bg["inv_view_proj"].write(np.linalg.inv(vp).T.astype("f4").tobytes())
+        self.bg["world_to_dome"].write(w2d.astype("f4").tobytes())  # column-major of w2dᵀ = w2d row-wise
+        self.bg["scale"].value = tuple(float(x) for x in dome.scale[j])
+        self.bg_tex.use(0)
+        self.bg["radiance"].value = 0
+        ctx.disable(mgl.DEPTH_TEST)
+        self.bg_vao.render(mgl.TRIANGLES)
+        # Meshes.
+        ctx.enable(mgl.DEPTH_TEST)
+        prog = self.prog
+        prog["view_proj"].write(vp.T.astype("f4").tobytes())
+        diffuse = float(dome.diffuse[j])
+        if self.shading == "pixel":
+            self.diffuse_tex.use(1)
             prog["diffuse_map"].value = 1
             prog["world_to_dome"].write(w2d.astype("f4").tobytes())
             prog["scale"].value = tuple(float(x) for x in dome.scale[j])
-        for m, s in zip(meshes, shadings):
-            k = 0  # the first output time: --frames is not implemented yet
-            pos, nrm, Lo, rho = mesh_corners(m, s, k, float(dome.diffuse[j]), working_space)
-            col = Lo if shading == "vertex" else rho
-            data = np.concatenate([pos, nrm, col], axis=1).astype("f4")
-            tri = triangulate(m.face_counts).astype("i4")
-            vbo = ctx.buffer(data.tobytes())
-            ibo = ctx.buffer(tri.tobytes())
+            prog["diffuse_over_pi"].value = diffuse / np.pi
+        for i, (m, s) in enumerate(zip(meshes, shadings)):
+            k = time_index(m.times, time)
+            textured = self.shading == "pixel" and m.albedo_texture is not None
+            prog["textured"].value = int(textured)
+            if textured:
+                tex = m.albedo_texture
+                self._albedo_texture(tex).use(2)
+                prog["albedo_tex"].value = 2
+                prog["wrap"].value = (_WRAP_CODES.get(tex.wrap_s, 0), _WRAP_CODES.get(tex.wrap_t, 0))
+                prog["tex_scale"].value = tuple(float(x) for x in tex.scale[:3])
+                prog["tex_bias"].value = tuple(float(x) for x in tex.bias[:3])
+                m2w = color.primaries_matrix(tex.color_space, self.working_space)
+                prog["tex_to_working"].write(np.ascontiguousarray(m2w.T, dtype="f4").tobytes())
             if m.double_sided:
-                ctx.disable(moderngl.CULL_FACE)
+                ctx.disable(mgl.CULL_FACE)
             else:
-                ctx.enable(moderngl.CULL_FACE)
+                ctx.enable(mgl.CULL_FACE)
                 det = np.linalg.det(np.asarray(m.l2w[k])[:3, :3])
                 ccw = (m.orientation == "rightHanded") == (det > 0)  # DESIGN.md §6
                 ctx.front_face = "ccw" if ccw else "cw"
-            vao = ctx.vertex_array(prog, [(vbo, "3f 3f 3f", "in_pos", "in_normal", "in_color")], ibo)
-            vao.render(moderngl.TRIANGLES)
-        raw = fbo.read(components=3, dtype="f4")
-        img = np.frombuffer(raw, dtype=np.float32).reshape(H, W, 3)[::-1].copy()
-    finally:
-        ctx.release()
-    return img
+            self._mesh_vao(i, m, s, k, diffuse).render(mgl.TRIANGLES)
+        raw = self.fbo.read(components=3, dtype="f4")
+        return np.frombuffer(raw, dtype=np.float32).reshape(H, W, 3)[::-1].copy()
 
 
-def to_display(img: np.ndarray, exposure: float = 0.0) -> np.ndarray:
-    """Linear radiance -> 8-bit sRGB display values: ``2^exposure``, clip, sRGB encode."""
-    x = np.clip(np.asarray(img, dtype=np.float64) * 2.0**exposure, 0.0, 1.0)
+def render(meshes, shadings, domes, maps, camera: Camera, size: tuple[int, int], shading: str = "vertex",
+           working_space: str = "lin_rec709_scene", time=None) -> np.ndarray:
+    """Render one (H, W, 3) float32 frame of linear radiance at output time ``time``."""
+    with Renderer(size, domes, maps, shading, working_space) as r:
+        return r.frame(meshes, shadings, camera, time)
+
+
+TONE_CURVES = ("none", "filmic")
+
+
+def filmic(x: np.ndarray) -> np.ndarray:
+    """Narkowicz's fit of the ACES reference tone curve, linear -> [0, 1) display-linear.
+
+    ``f(x) = x (2.51 x + 0.03) / (x (2.43 x + 0.59) + 0.14)``; f(0) = 0, f(∞) = 1.03 (clipped).
+    Reference: K. Narkowicz, *ACES Filmic Tone Mapping Curve* (2016).
+
+    >>> float(filmic(np.array(0.0)))
+    0.0
+    """
+    x = np.maximum(np.asarray(x, dtype=np.float64), 0.0)
+    return x * (2.51 * x + 0.03) / (x * (2.43 * x + 0.59) + 0.14)
+
+
+def to_display(img: np.ndarray, exposure: float = 0.0, tone: str = "none") -> np.ndarray:
+    """Linear radiance -> 8-bit sRGB display values: ``2^exposure``, the tone curve
+    (``none``: clip at 1; ``filmic``: :func:`filmic`), then the sRGB transfer function."""
+    if tone not in TONE_CURVES:
+        raise IblError(f"unknown tone curve {tone!r} (valid: {', '.join(TONE_CURVES)})")
+    x = np.asarray(img, dtype=np.float64) * 2.0**exposure
+    x = np.clip(filmic(x) if tone == "filmic" else x, 0.0, 1.0)
     srgb = np.where(x <= 0.0031308, 12.92 * x, 1.055 * x ** (1 / 2.4) - 0.055)
     return np.round(srgb * 255).astype(np.uint8)
 

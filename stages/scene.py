@@ -20,9 +20,9 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.errors import IblError
+from stages.gprims import GPRIM_TYPES
 
 DEFAULT_ALBEDO = (0.18, 0.18, 0.18)
-IMPLICIT_GPRIMS = ("Sphere", "Cube", "Cylinder", "Cone", "Capsule", "Plane")
 STAGE_METADATA_KEYS = ("upAxis", "metersPerUnit", "timeCodesPerSecond", "framesPerSecond",
                        "startTimeCode", "endTimeCode", "defaultPrim")
 
@@ -82,6 +82,26 @@ class MeshData:
     double_sided: bool = False
     orientation: str = "rightHanded"  # winding of the faces (UsdGeomMesh orientation)
     instance_roots: list[str] = field(default_factory=list)
+    gprim: str | None = None  # the implicit type (Sphere, ...) this mesh tessellates; None for a Mesh
+    albedo_texture: "AlbedoTexture | None" = None  # the UsdUVTexture ρ was sampled from, for per-pixel use
+
+
+@dataclass
+class AlbedoTexture:
+    """A decoded ``UsdUVTexture`` bound to ``diffuseColor``, for per-pixel texturing.
+
+    ``image`` (H, W, 3) float32 is linear in ``color_space``'s primaries; ``st`` holds the
+    texture coordinates per element of ``st_interpolation``; ρ = texel · scale + bias.
+    """
+
+    image: np.ndarray
+    color_space: str
+    st: np.ndarray
+    st_interpolation: str
+    wrap_s: str
+    wrap_t: str
+    scale: tuple
+    bias: tuple
 
 
 @dataclass
@@ -94,6 +114,11 @@ class CameraData:
     horizontal_aperture: float
     vertical_aperture: float
     clipping: tuple[float, float]
+    l2w_at: dict = field(default_factory=dict)  # local-to-world at each requested sample time
+
+    def l2w_for(self, time) -> np.ndarray:
+        """Local-to-world at ``time`` (None: the default time)."""
+        return self.l2w if time is None else self.l2w_at.get(time, self.l2w)
 
 
 @dataclass
@@ -111,6 +136,7 @@ class SceneData:
     expanded: list[tuple[str, str]] = field(default_factory=list)
     expansion_layer: str | None = None  # USDA text the write stage copies into the output
     camera_data: list[CameraData] = field(default_factory=list)
+    tessellated: list[tuple[str, str]] = field(default_factory=list)  # (path, what) per implicit gprim
 
 
 def open_stage(path: str | Path):
@@ -193,8 +219,12 @@ class _XformCaches:
         return _matrix(cache.GetLocalToWorldTransform(prim))
 
 
-def read_scene(path: str | Path, expand_instancers: bool = False) -> SceneData:
+def read_scene(path: str | Path, expand_instancers: bool = False, sample_times=()) -> SceneData:
     """Read ``path`` into :class:`SceneData` (USD -> plain data).
+
+    ``sample_times`` (render frames) are added to the output times of everything that
+    changes over time, and cameras are evaluated at each of them. Implicit gprims are
+    tessellated (:mod:`stages.gprims`) into meshes marked with their type.
 
     With ``expand_instancers``, PointInstancers are expanded (in the stage's session
     layer, never in the input) into per-instance meshes, which are then read like any
@@ -258,10 +288,9 @@ def read_scene(path: str | Path, expand_instancers: bool = False) -> SceneData:
             camera_data.append(CameraData(
                 str(prim.GetPath()), xcache.l2w(prim, code), float(cam.GetFocalLengthAttr().Get(code)),
                 float(cam.GetHorizontalApertureAttr().Get(code)), float(cam.GetVerticalApertureAttr().Get(code)),
-                (float(clip[0]), float(clip[1]))))
-        elif type_name in IMPLICIT_GPRIMS:
-            skipped.append((str(prim.GetPath()), f"implicit {type_name}: primvars cannot be authored on it"))
-        elif prim.IsA(UsdGeom.Mesh):
+                (float(clip[0]), float(clip[1])),
+                {t: xcache.l2w(prim, c) for t, c in zip(sample_times, _codes(list(sample_times)))}))
+        elif type_name in GPRIM_TYPES or prim.IsA(UsdGeom.Mesh):
             img = UsdGeom.Imageable(prim)
             purpose = img.ComputePurpose()
             if purpose not in (UsdGeom.Tokens.default_, UsdGeom.Tokens.render):
@@ -274,8 +303,21 @@ def read_scene(path: str | Path, expand_instancers: bool = False) -> SceneData:
     dome_times = set()
     for prim in dome_prims:
         dome_times |= _dome_times(prim, time_range)
+    frames = set(sample_times)
+    if dome_times and frames:
+        dome_times |= frames
+    tessellated = []
     for prim in mesh_prims:
-        mesh = _read_mesh(prim, time_range, dome_times, xcache, geometry_cache, textures)
+        if prim.GetTypeName() in GPRIM_TYPES:
+            try:
+                mesh = _read_gprim(prim, time_range, dome_times, frames, xcache, textures)
+            except ValueError as exc:
+                skipped.append((str(prim.GetPath()), str(exc)))
+                continue
+            tessellated.append((mesh.path, f"implicit {mesh.gprim} tessellated to {len(mesh.face_counts)} face(s): "
+                                           "lit and rendered; nothing written (it has no vertices for primvars)"))
+        else:
+            mesh = _read_mesh(prim, time_range, dome_times, frames, xcache, geometry_cache, textures)
         if mesh is None:
             skipped.append((str(prim.GetPath()), "mesh has no faces"))
         else:
@@ -290,7 +332,7 @@ def read_scene(path: str | Path, expand_instancers: bool = False) -> SceneData:
         domes=domes, meshes=meshes, cameras=cameras, skipped=skipped,
         expanded=expansion.expanded if expansion else [],
         expansion_layer=expansion.layer_text if expansion and expansion.expanded else None,
-        camera_data=camera_data,
+        camera_data=camera_data, tessellated=tessellated,
     )
 
 
@@ -388,7 +430,51 @@ def element_count(interpolation: str, n_points: int, face_counts: np.ndarray) ->
     }[interpolation]
 
 
-def _read_mesh(prim, time_range, extra_times, xcache, geometry_cache, textures) -> MeshData | None:
+def _output_times(own_times: set, extra_times: set, frames: set) -> list:
+    """A mesh's output times: its own samples and the domes', plus the render frames when
+    anything it depends on changes over time; ``[None]`` (the default time) otherwise."""
+    times = set(own_times) | set(extra_times)
+    if times:
+        times |= frames
+    return sorted(times) or [None]
+
+
+def _read_gprim(prim, time_range, extra_times, frames, xcache, textures) -> MeshData:
+    """An implicit gprim, tessellated at each output time (:mod:`stages.gprims`)."""
+    from pxr import UsdGeom
+
+    from stages import gprims
+
+    type_name = prim.GetTypeName()
+    path = str(prim.GetPath())
+    attrs = [prim.GetAttribute(a) for a in gprims.SHAPE_ATTRS[type_name]]
+    geo_times = _attr_times(attrs, time_range)
+    times = _output_times(geo_times | _xform_times(prim, time_range), extra_times, frames)
+    codes = _codes(times)
+    shapes = []
+    for code in (codes if geo_times else codes[:1]):
+        values = {a.GetName(): a.Get(code) for a in attrs if a.IsValid() and a.Get(code) is not None}
+        shapes.append(gprims.tessellate(type_name, values))
+    if not geo_times:
+        shapes = shapes * len(codes)
+    t0 = shapes[0]
+    albedo, interp, source, space, texture = _read_albedo(prim, path, len(t0.points), t0.face_counts, textures)
+    if interp != "constant":  # an authored per-vertex colour has no tessellated vertices to go with
+        albedo, interp, source = np.asarray(albedo).reshape(-1, 3).mean(axis=0), "constant", source + " (mean)"
+        texture = None
+    gprim = UsdGeom.Gprim(prim)
+    return MeshData(
+        path=path, geometry_key=path, face_counts=t0.face_counts, face_indices=t0.face_indices,
+        n_points=len(t0.points), normals_interpolation="vertex", normal_indices=None,
+        normals_source=f"analytic ({type_name})", times=times, local_normals=[t.normals for t in shapes],
+        local_points=[t.points for t in shapes], double_sided=bool(gprim.GetDoubleSidedAttr().Get()),
+        orientation=str(gprim.GetOrientationAttr().Get()), l2w=[xcache.l2w(prim, c) for c in codes],
+        albedo=albedo, albedo_interpolation=interp, albedo_source=source,
+        albedo_color_space=space or "lin_rec709_scene", gprim=type_name,
+    )
+
+
+def _read_mesh(prim, time_range, extra_times, frames, xcache, geometry_cache, textures) -> MeshData | None:
     from pxr import UsdGeom
 
     path = str(prim.GetPath())
@@ -418,7 +504,7 @@ def _read_mesh(prim, time_range, extra_times, xcache, geometry_cache, textures) 
         if source == "primvars:normals" and normals_pv.IsIndexed():
             geo_attrs.append(normals_pv.GetIndicesAttr())
     geo_times = sorted(_attr_times(geo_attrs, time_range))
-    times = sorted(set(geo_times) | _xform_times(prim, time_range) | set(extra_times)) or [None]
+    times = _output_times(set(geo_times) | _xform_times(prim, time_range), extra_times, frames)
     codes = _codes(times)
 
     proto_key = str(prim.GetPrimInPrototype().GetPath()) if prim.IsInstanceProxy() else path
@@ -479,7 +565,8 @@ def _read_mesh(prim, time_range, extra_times, xcache, geometry_cache, textures) 
     local_normals = per_geo if geo_times else per_geo * len(codes)
     local_points = per_pts if geo_times else per_pts * len(codes)
 
-    albedo, albedo_interp, albedo_source, albedo_space = _read_albedo(prim, path, n_points, counts, textures)
+    albedo, albedo_interp, albedo_source, albedo_space, texture = _read_albedo(
+        prim, path, n_points, counts, textures)
     roots = []
     p = prim
     while p and not p.IsPseudoRoot():
@@ -494,7 +581,7 @@ def _read_mesh(prim, time_range, extra_times, xcache, geometry_cache, textures) 
         l2w=[xcache.l2w(prim, c) for c in codes], albedo=albedo,
         albedo_interpolation=albedo_interp, albedo_source=albedo_source,
         albedo_color_space=albedo_space or "lin_rec709_scene",
-        instance_roots=roots[::-1],
+        instance_roots=roots[::-1], albedo_texture=texture,
     )
 
 
@@ -561,7 +648,7 @@ def _textured_albedo(tex, prim, path, n_points, counts, textures):
 
     asset = _input_value(tex, "file")
     if not isinstance(asset, Sdf.AssetPath) or not asset.path:
-        return np.array(DEFAULT_ALBEDO), "constant", f"{tex.GetPath()} has no file (default 0.18)", None
+        return np.array(DEFAULT_ALBEDO), "constant", f"{tex.GetPath()} has no file (default 0.18)", None, None
     file = asset.resolvedPath
     if file and "[" in file:  # inside a USDZ package: copied out once per run
         file = str(image_io.localize(file, _temp_dir()))
@@ -603,18 +690,21 @@ def _textured_albedo(tex, prim, path, n_points, counts, textures):
         fallback = tuple(src[0].Get())
     if st_values is None:
         st_values, interp = np.array([fallback], dtype=np.float64), "constant"
-    rho = uv_texture.sample(image, st_values, str(_input_value(tex, "wrapS", "repeat")),
-                            str(_input_value(tex, "wrapT", "repeat")),
-                            tuple(_input_value(tex, "scale", (1, 1, 1, 1))),
-                            tuple(_input_value(tex, "bias", (0, 0, 0, 0))))
+    texture = AlbedoTexture(
+        image=np.ascontiguousarray(image[..., :3], dtype=np.float32), color_space=space, st=st_values,
+        st_interpolation=interp, wrap_s=str(_input_value(tex, "wrapS", "repeat")),
+        wrap_t=str(_input_value(tex, "wrapT", "repeat")), scale=tuple(_input_value(tex, "scale", (1, 1, 1, 1))),
+        bias=tuple(_input_value(tex, "bias", (0, 0, 0, 0))))
+    rho = uv_texture.sample(image, st_values, texture.wrap_s, texture.wrap_t, texture.scale, texture.bias)
     if interp == "constant" or len(rho) == 1:
-        return rho[0], "constant", f"{tex.GetPath()} at st", space
-    return rho, interp, f"{tex.GetPath()} ({Path(file).name}) at {interp} st", space
+        return rho[0], "constant", f"{tex.GetPath()} at st", space, None
+    return rho, interp, f"{tex.GetPath()} ({Path(file).name}) at {interp} st", space, texture
 
 
 def _read_albedo(prim, path, n_points, counts, textures=None):
     """ρ: bound UsdPreviewSurface diffuseColor (constant or a UsdUVTexture at st), else
-    displayColor, else 0.18. Returns (ρ, interpolation, source, colour space)."""
+    displayColor, else 0.18. Returns (ρ, interpolation, source, colour space, the
+    :class:`AlbedoTexture` when ρ varies with a texture, else None)."""
     textures = {} if textures is None else textures
     from pxr import UsdGeom, UsdShade
 
@@ -626,11 +716,11 @@ def _read_albedo(prim, path, n_points, counts, textures=None):
             inp = shader.GetInput("diffuseColor")
             attrs = inp.GetValueProducingAttributes() if inp else []
             if not attrs:
-                return np.array(DEFAULT_ALBEDO), "constant", f"{shader.GetPath()} diffuseColor fallback", None
+                return np.array(DEFAULT_ALBEDO), "constant", f"{shader.GetPath()} diffuseColor fallback", None, None
             src = attrs[0]
             if UsdShade.Input.IsInput(src):
                 return (np.array(src.Get(), dtype=np.float64), "constant",
-                        f"{shader.GetPath()}.diffuseColor", authored_color_space(src))
+                        f"{shader.GetPath()}.diffuseColor", authored_color_space(src), None)
             if UsdShade.Output.IsOutput(src):
                 tex = UsdShade.Shader(src.GetPrim())
                 if tex and tex.GetShaderId() == "UsdUVTexture" and src.GetName() == "outputs:rgb":
@@ -649,11 +739,11 @@ def _read_albedo(prim, path, n_points, counts, textures=None):
         space = authored_color_space(pv.GetAttr())
         if interp == "constant" or len(values) == 1:
             if len(values) >= 1:
-                return values[0], "constant", "displayColor" + (f" ({reason})" if reason else ""), space
+                return values[0], "constant", "displayColor" + (f" ({reason})" if reason else ""), space, None
         else:
             need = element_count(interp, n_points, counts)
             if len(values) != need:
                 raise IblError(f"mesh {path}: primvars:displayColor has {len(values)} values "
                                f"but {interp} interpolation needs {need}")
-            return values, interp, "displayColor" + (f" ({reason})" if reason else ""), space
-    return np.array(DEFAULT_ALBEDO), "constant", "default 0.18" + (f" ({reason})" if reason else ""), None
+            return values, interp, "displayColor" + (f" ({reason})" if reason else ""), space, None
+    return np.array(DEFAULT_ALBEDO), "constant", "default 0.18" + (f" ({reason})" if reason else ""), None, None
