@@ -10,7 +10,8 @@ noisy), plus the absolute seconds for the record:
 * end to end: ``ibl-pipeline run`` of McUsd lit by quarry_01_1k, no cache (floor < 5 s),
   against the same run with a warm cache;
 * a 16384x8192 float dome: whole-process peak RSS (floor < 3 GB) and seconds;
-* render: seconds per 1280x720 frame for McUsd and OpenChessSet, vertex and pixel shading.
+* render: seconds per 1280x720 frame for McUsd and OpenChessSet, vertex and pixel shading,
+  against a background-only frame in the same GL context.
 """
 
 from __future__ import annotations
@@ -22,6 +23,8 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+
+import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -100,27 +103,45 @@ def bench_huge_map(results):
 
 
 def bench_render(results):
-    """Render-stage seconds at 1280x720 on this machine's GL (llvmpipe here), per shading mode,
-    for McUsd and OpenChessSet lit by quarry_01_1k; the bake comes from a warm cache."""
-    import io
+    """Seconds per 1280x720 frame on this machine's GL (llvmpipe here), per shading mode, for
+    McUsd and OpenChessSet lit by quarry_01_1k, against a background-only frame of the same
+    size in the same context (clear, dome, read back: the fixed cost of any frame).
 
-    from pipeline.run import RunOptions, run
+    The first frame uploads the meshes; later frames reuse the buffers (static scenes), so
+    both are reported. EXR/PNG writing is not included (see the run's render stage)."""
+    from pipeline.run import RunOptions, authored_dome
+    from stages import bake, radiance
+    from stages.render import Renderer, frame_bounds, world_points
+    from stages.scene import read_scene
+    from stages.shade import shade_mesh
 
+    env = SHARED / "hdr/quarry_01_1k.hdr"
+    ws = RunOptions(scene=env).color_space
     scenes = {"McUsd": SHARED / "usd/McUsd/McUsd.usda", "OpenChessSet": SHARED / "usd/OpenChessSet/chess_set.usda"}
-    with tempfile.TemporaryDirectory() as tmp:
-        for name, path in scenes.items():
-            for mode in ("vertex", "pixel"):
-                opts = RunOptions(scene=path, env=SHARED / "hdr/quarry_01_1k.hdr", cache_dir=Path(tmp),
-                                  render=Path(tmp) / f"{name}_{mode}.png", render_only=True,
-                                  render_size=(1280, 720), shading=mode)
-                secs = []
-                for _ in range(3):
-                    res = run(opts, stream=io.StringIO())
-                    secs.append(next(r.seconds for r in res.stages if r.name == "render"))
-                best = statistics.median(secs)
-                results[f"render_{name}_{mode}_1280x720"] = {"seconds": best, "runs": secs}
-                print(f"render {name} 1280x720 {mode}: {best:.2f} s per frame (median of 3; context, "
-                      f"upload, draw, read back, EXR + PNG)")
+    for name, path in scenes.items():
+        scene = read_scene(path)
+        d = authored_dome(scene, env)
+        m = radiance.load_radiance_map(str(env), "latlong", None, ws)
+        dome = radiance.dome_radiance(d, m, ws)
+        dmap = bake.bake(m.L, (256, 128), "fft")
+        shadings = [shade_mesh(x, [dome], [dmap], ws) for x in scene.meshes]
+        pts = np.concatenate([world_points(x) for x in scene.meshes])
+        camera = frame_bounds(pts.min(axis=0), pts.max(axis=0), 1280 / 720, scene.up_axis)
+        ntri = sum(int((x.face_counts - 2).sum()) for x in scene.meshes)
+        for mode in ("vertex", "pixel"):
+            with Renderer((1280, 720), [dome], [dmap], mode, ws) as r:
+                r.frame([], [], camera)
+                base, _ = timed(lambda: r.frame([], [], camera), repeat=5)
+                t0 = time.perf_counter()
+                r.frame(scene.meshes, shadings, camera)
+                first = time.perf_counter() - t0
+                steady, runs = timed(lambda: r.frame(scene.meshes, shadings, camera), repeat=5)
+            results[f"render_{name}_{mode}_1280x720"] = {
+                "seconds": steady, "first_frame_seconds": first, "background_frame_seconds": base,
+                "ratio_to_background": steady / base, "triangles": ntri, "runs": runs}
+            print(f"render {name} ({ntri} triangles) 1280x720 {mode}: {steady * 1e3:.0f} ms per frame "
+                  f"= {steady / base:.1f}x a background-only frame ({base * 1e3:.0f} ms); "
+                  f"first frame with upload {first * 1e3:.0f} ms")
 
 
 def main(argv=None) -> int:

@@ -103,7 +103,7 @@ class _Log:
         print(f"[{rep.name:<11}] {rep.status:<9} {secs}  {rep.reason}{detail}", file=self.stream, flush=True)
 
 
-def _authored_dome(scene, env: Path):
+def authored_dome(scene, env: Path):
     """DomeData for the DomeLight_1 that ``--env`` authors in a scene without a dome."""
     import schemas
     from stages.scene import DomeData
@@ -173,7 +173,7 @@ def run(opts: RunOptions, stream: TextIO | None = None, progress: bool | None = 
                 d.texture_format = "latlong"
                 dome_edits.append(DomeEdit(d.path, d.texture, define=False))
         else:
-            scene.domes.append(_authored_dome(scene, opts.env))
+            scene.domes.append(authored_dome(scene, opts.env))
             dome_edits.append(DomeEdit(scene.domes[0].path, scene.domes[0].texture, define=True))
     if not scene.domes:
         raise IblError(f"{opts.scene}: scene has no DomeLight or DomeLight_1; pass --env HDR to light it")

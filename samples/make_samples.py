@@ -7,6 +7,7 @@ Writes, into OUTDIR (default: this folder):
   512x256 float32, lat-long;
 * ``sky_sun.usda`` — a sphere and a torus (non-convex) under that sky, Y-up, DomeLight;
 * ``zup_dome1.usda`` — the same sphere on a Z-up stage lit by a ``DomeLight_1``;
+* ``gprims.usda`` — implicit Sphere, Cube, Cylinder, Cone, Capsule and Plane (tessellated by the scene stage).
 * ``spinning.usda`` — the torus, tilted 60°, spinning once about +Y over frames 1-48 (the paper's Fig. 6).
 
 The builders are importable so tests make their own scenes the same way.
@@ -198,6 +199,25 @@ def make_samples(outdir: Path = ROOT) -> list[Path]:
     define_dome(stage, "/World/Sky", "./sky_sun.exr")
     stage.GetRootLayer().Save()
     written.append(outdir / "spinning.usda")
+
+    stage = new_stage(outdir / "gprims.usda")
+    UsdGeom.Xform.Define(stage, "/World")
+    stage.SetDefaultPrim(stage.GetPrimAtPath("/World"))
+    for type_name, name, at, attrs, rgb in (
+            ("Sphere", "Ball", (-3, 0, 0), {"radius": 0.8}, (0.8, 0.8, 0.8)),
+            ("Cube", "Box", (-1, 0, 0), {"size": 1.4}, (0.8, 0.25, 0.2)),
+            ("Cylinder", "Can", (1, 0, 0), {"axis": "Y", "radius": 0.6, "height": 1.5}, (0.25, 0.5, 0.8)),
+            ("Cone", "Cone", (3, 0, 0), {"axis": "Y", "radius": 0.7}, (0.9, 0.75, 0.3)),
+            ("Capsule", "Pill", (0, 1.8, 0), {"axis": "X"}, (0.4, 0.75, 0.4)),
+            ("Plane", "Floor", (0, -1, 0), {"axis": "Y", "width": 10.0, "length": 4.0}, (0.5, 0.5, 0.5))):
+        prim = getattr(UsdGeom, type_name).Define(stage, f"/World/{name}")
+        prim.AddTranslateOp().Set(at)
+        for k, v in attrs.items():
+            prim.GetPrim().GetAttribute(k).Set(v)
+        prim.CreateDisplayColorAttr([rgb])
+    define_dome(stage, "/World/Sky", "./sky_sun.exr")
+    stage.GetRootLayer().Save()
+    written.append(outdir / "gprims.usda")
     return written
 
 

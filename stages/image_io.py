@@ -88,7 +88,10 @@ def _rgbe_copy(path: Path) -> tuple[Path | None, bool]:
 def _open_oiio(path: Path):
     import OpenImageIO as oiio
 
-    inp = oiio.ImageInput.open(str(path))
+    config = oiio.ImageSpec()
+    config.attribute("oiio:UnassociatedAlpha", 1)  # colour as stored in the file, not times alpha
+    config.attribute("pnm:pfmflip", 0)  # PFM rows in file order (bottom up); read_strips flips them
+    inp = oiio.ImageInput.open(str(path), config)
     if inp is None:
         raise IblError(f"{path}: cannot read image: {oiio.geterror().strip() or 'unknown format'}")
     return inp
@@ -174,6 +177,26 @@ def read_pixels(path: str | Path) -> np.ndarray:
     if data.size == 0:
         raise IblError(f"{path}: image has no pixels")
     return data
+
+
+def read_alpha(path: str | Path) -> np.ndarray | None:
+    """The alpha channel (H, W) float64 of an 8/16-bit or float image, or None without one
+    (OpenImageIO's ``alpha_channel``); rows top first, like :func:`read_pixels`."""
+    path = Path(path)
+    if _is_exr(path) or path.suffix.lower() in (".hdr", ".pfm"):
+        return None
+    inp = _open_oiio(path)
+    try:
+        spec = inp.spec()
+        a = spec.alpha_channel
+        if a < 0:
+            return None
+        data = inp.read_image(0, 0, a, a + 1, "float")
+        if data is None:
+            raise IblError(f"{path}: cannot decode alpha: {inp.geterror().strip() or 'truncated or corrupt'}")
+        return np.asarray(data, dtype=np.float64).reshape(spec.height, spec.width)
+    finally:
+        inp.close()
 
 
 def read_strips(path: str | Path, rows: int = 256):

@@ -56,7 +56,7 @@ void main() {
 # repeating), times rho/pi. A textured diffuseColor is sampled per fragment exactly as
 # stages.uv_texture does on the CPU: texelFetch bilinear, st (0, 0) at the lower left,
 # wrap modes repeat 0 / mirror 1 / clamp 2 / black 3, then scale and bias, then into the
-# working space.
+# working space; alpha below opacityThreshold (opacity from the same texture's a) is cut out.
 _MESH_FS = """
 #version 330
 uniform int pixel_mode;
@@ -66,8 +66,9 @@ uniform vec3 scale;
 uniform int textured;
 uniform sampler2D albedo_tex;
 uniform ivec2 wrap;
-uniform vec3 tex_scale;
-uniform vec3 tex_bias;
+uniform vec4 tex_scale;
+uniform vec4 tex_bias;
+uniform float opacity_threshold;
 uniform mat3 tex_to_working;
 uniform float diffuse_over_pi;
 in vec3 v_normal;
@@ -83,22 +84,22 @@ int wrap_index(int i, int n, int mode, inout float inside) {
     return int(mod(float(i), float(n)));
 }
 
-vec3 albedo_at(vec2 st) {
+vec4 texel_at(vec2 st) {
     ivec2 n = textureSize(albedo_tex, 0);
     vec2 xy = vec2(st.x * float(n.x) - 0.5, (1.0 - st.y) * float(n.y) - 0.5);
     ivec2 i0 = ivec2(floor(xy));
     vec2 f = xy - vec2(i0);
-    vec3 acc = vec3(0.0);
+    vec4 acc = vec4(0.0);
     for (int dx = 0; dx < 2; ++dx) {
         for (int dy = 0; dy < 2; ++dy) {
             float inside = 1.0;
             int i = wrap_index(i0.x + dx, n.x, wrap.x, inside);
             int j = wrap_index(i0.y + dy, n.y, wrap.y, inside);
             float w = (dx == 0 ? 1.0 - f.x : f.x) * (dy == 0 ? 1.0 - f.y : f.y) * inside;
-            acc += w * texelFetch(albedo_tex, ivec2(i, j), 0).rgb;
+            acc += w * texelFetch(albedo_tex, ivec2(i, j), 0);
         }
     }
-    return tex_to_working * (acc * tex_scale + tex_bias);
+    return acc * tex_scale + tex_bias;   // rgb: the albedo as stored (decoded); a: opacity
 }
 
 void main() {
@@ -109,7 +110,12 @@ void main() {
     float u = fract(0.5 - atan(d.x, d.z) / (2.0 * PI));
     float v = acos(clamp(d.y, -1.0, 1.0)) / PI;
     vec3 E = texture(diffuse_map, vec2(u, v)).rgb * scale;
-    vec3 rho_d = textured == 1 ? albedo_at(v_st) * diffuse_over_pi : v_color;  // v_color: rho diffuse / pi
+    vec3 rho_d = v_color;  // rho diffuse / pi per corner
+    if (textured == 1) {
+        vec4 t = texel_at(v_st);
+        if (t.a < opacity_threshold) discard;  // UsdPreviewSurface opacityThreshold cut-out
+        rho_d = tex_to_working * t.rgb * diffuse_over_pi;
+    }
     frag = vec4(rho_d * E, 1.0);
 }
 """
@@ -317,8 +323,9 @@ class Renderer:
     def _albedo_texture(self, tex):
         key = id(tex.image)
         if key not in self._albedo_textures:
-            img = np.ascontiguousarray(tex.image, dtype=np.float32)
-            t = self.ctx.texture((img.shape[1], img.shape[0]), 3, img.tobytes(), dtype="f4")
+            a = np.ones(tex.image.shape[:2], np.float32) if tex.alpha is None else tex.alpha
+            img = np.ascontiguousarray(np.dstack([tex.image[..., :3], a]), dtype=np.float32)
+            t = self.ctx.texture((img.shape[1], img.shape[0]), 4, img.tobytes(), dtype="f4")
             t.filter = (self._mgl.NEAREST, self._mgl.NEAREST)
             self._albedo_textures[key] = t
         return self._albedo_textures[key]
@@ -380,8 +387,9 @@ class Renderer:
                 self._albedo_texture(tex).use(2)
                 prog["albedo_tex"].value = 2
                 prog["wrap"].value = (_WRAP_CODES.get(tex.wrap_s, 0), _WRAP_CODES.get(tex.wrap_t, 0))
-                prog["tex_scale"].value = tuple(float(x) for x in tex.scale[:3])
-                prog["tex_bias"].value = tuple(float(x) for x in tex.bias[:3])
+                prog["tex_scale"].value = tuple(float(x) for x in (tuple(tex.scale) + (1, 1, 1, 1))[:4])
+                prog["tex_bias"].value = tuple(float(x) for x in (tuple(tex.bias) + (0, 0, 0, 0))[:4])
+                prog["opacity_threshold"].value = float(tex.opacity_threshold)
                 m2w = color.primaries_matrix(tex.color_space, self.working_space)
                 prog["tex_to_working"].write(np.ascontiguousarray(m2w.T, dtype="f4").tobytes())
             if m.double_sided:

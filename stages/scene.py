@@ -102,6 +102,8 @@ class AlbedoTexture:
     wrap_t: str
     scale: tuple
     bias: tuple
+    alpha: np.ndarray | None = None  # (H, W) float32, when opacity cuts out (opacityThreshold > 0)
+    opacity_threshold: float = 0.0  # fragments with alpha · scale_a + bias_a below this are discarded
 
 
 @dataclass
@@ -636,7 +638,21 @@ def _temp_dir() -> Path:
     return d
 
 
-def _textured_albedo(tex, prim, path, n_points, counts, textures):
+def _cutout_threshold(surface, tex) -> float:
+    """``opacityThreshold`` when ``surface``'s opacity comes from ``tex.outputs:a`` (an alpha
+    cut-out, as on foliage cards); 0 otherwise (opacity is not a cut-out we render)."""
+    from pxr import UsdShade
+
+    threshold = float(_input_value(surface, "opacityThreshold", 0.0))
+    inp = surface.GetInput("opacity")
+    src = inp.GetValueProducingAttributes() if inp else []
+    if threshold > 0 and src and UsdShade.Output.IsOutput(src[0]) and src[0].GetName() == "outputs:a" \
+            and src[0].GetPrim().GetPath() == tex.GetPath():
+        return threshold
+    return 0.0
+
+
+def _textured_albedo(tex, prim, path, n_points, counts, textures, cutout: float = 0.0):
     """ρ from a UsdUVTexture at the mesh's st primvar (interpolation of that primvar).
 
     ``sourceColorSpace``: ``raw`` as stored, ``sRGB`` decoded, ``auto`` (the fallback) as
@@ -655,7 +671,7 @@ def _textured_albedo(tex, prim, path, n_points, counts, textures):
     if not file or not Path(file).is_file():
         raise IblError(f"mesh {path}: albedo texture {asset.path!r} of {tex.GetPath()} not found")
     source_space = str(_input_value(tex, "sourceColorSpace", "auto"))
-    key = (file, source_space)
+    key = (file, source_space, cutout > 0)
     if key not in textures:
         info = image_io.probe(file)
         pixels = image_io.read_pixels(file)
@@ -667,8 +683,9 @@ def _textured_albedo(tex, prim, path, n_points, counts, textures):
             space = color.canonical(info.color_space) if info.color_space else (
                 "srgb_rec709_scene" if info.integer else "lin_rec709_scene")
         rgb = color.decode_transfer(pixels, space)
-        textures[key] = (rgb, color.linear_of(space))  # decoded: linear, same primaries
-    image, space = textures[key]
+        alpha = image_io.read_alpha(file) if cutout > 0 else None
+        textures[key] = (rgb, color.linear_of(space), alpha)  # decoded: linear, same primaries
+    image, space, alpha = textures[key]
     # st: the primvar a UsdPrimvarReader_float2 names, or the reader's fallback.
     st_inp = tex.GetInput("st")
     st_values, interp = None, "constant"
@@ -694,7 +711,8 @@ def _textured_albedo(tex, prim, path, n_points, counts, textures):
         image=np.ascontiguousarray(image[..., :3], dtype=np.float32), color_space=space, st=st_values,
         st_interpolation=interp, wrap_s=str(_input_value(tex, "wrapS", "repeat")),
         wrap_t=str(_input_value(tex, "wrapT", "repeat")), scale=tuple(_input_value(tex, "scale", (1, 1, 1, 1))),
-        bias=tuple(_input_value(tex, "bias", (0, 0, 0, 0))))
+        bias=tuple(_input_value(tex, "bias", (0, 0, 0, 0))),
+        alpha=None if alpha is None else alpha.astype(np.float32), opacity_threshold=cutout if alpha is not None else 0.0)
     rho = uv_texture.sample(image, st_values, texture.wrap_s, texture.wrap_t, texture.scale, texture.bias)
     if interp == "constant" or len(rho) == 1:
         return rho[0], "constant", f"{tex.GetPath()} at st", space, None
@@ -724,7 +742,8 @@ def _read_albedo(prim, path, n_points, counts, textures=None):
             if UsdShade.Output.IsOutput(src):
                 tex = UsdShade.Shader(src.GetPrim())
                 if tex and tex.GetShaderId() == "UsdUVTexture" and src.GetName() == "outputs:rgb":
-                    return _textured_albedo(tex, prim, path, n_points, counts, textures)
+                    return _textured_albedo(tex, prim, path, n_points, counts, textures,
+                                            _cutout_threshold(shader, tex))
                 reason = f"diffuseColor of {shader.GetPath()} comes from {src.GetPath()}, which is not read"
             else:
                 reason = f"diffuseColor of {shader.GetPath()} comes from {src.GetPath()}, which is not read"

@@ -33,3 +33,52 @@ def sphere_scene(tmp: Path, L: np.ndarray | None, *, up_axis="Y", schema="DomeLi
             dome.GetPrim().GetAttribute(k).Set(v)
     stage.GetRootLayer().Save()
     return path
+
+
+def textured_quad_scene(tmp, png, *, source_space="sRGB", wrap="repeat", scale=None, bias=None, st=None,
+                        opacity_threshold=None):
+    """A unit quad [0, 1]² facing +Z with faceVarying st and a UsdUVTexture diffuseColor,
+    under a constant white dome; ``opacity_threshold`` cuts out by the texture's alpha."""
+    from pxr import Gf, Sdf, UsdGeom, UsdShade, Vt
+
+    from samples.make_samples import define_dome, new_stage
+
+    path = tmp / "quad.usda"
+    stage = new_stage(path)
+    mesh = UsdGeom.Mesh.Define(stage, "/World/Quad")
+    mesh.CreatePointsAttr([(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0)])
+    mesh.CreateFaceVertexCountsAttr([4])
+    mesh.CreateFaceVertexIndicesAttr([0, 1, 2, 3])
+    mesh.CreateSubdivisionSchemeAttr("none")
+    mesh.CreateNormalsAttr([(0, 0, 1)] * 4)
+    mesh.SetNormalsInterpolation("vertex")
+    st_pv = UsdGeom.PrimvarsAPI(mesh).CreatePrimvar("st", Sdf.ValueTypeNames.TexCoord2fArray, "faceVarying")
+    st_pv.Set(Vt.Vec2fArray(st if st is not None else [(0.25, 0.25), (0.75, 0.25), (0.75, 0.75), (0.25, 0.75)]))
+    mat = UsdShade.Material.Define(stage, "/World/Looks/M")
+    surf = UsdShade.Shader.Define(stage, "/World/Looks/M/Surface")
+    surf.CreateIdAttr("UsdPreviewSurface")
+    reader = UsdShade.Shader.Define(stage, "/World/Looks/M/St")
+    reader.CreateIdAttr("UsdPrimvarReader_float2")
+    reader.CreateInput("varname", Sdf.ValueTypeNames.Token).Set("st")
+    tex = UsdShade.Shader.Define(stage, "/World/Looks/M/Tex")
+    tex.CreateIdAttr("UsdUVTexture")
+    tex.CreateInput("file", Sdf.ValueTypeNames.Asset).Set(f"./{png.name}")
+    tex.CreateInput("sourceColorSpace", Sdf.ValueTypeNames.Token).Set(source_space)
+    tex.CreateInput("wrapS", Sdf.ValueTypeNames.Token).Set(wrap)
+    tex.CreateInput("wrapT", Sdf.ValueTypeNames.Token).Set(wrap)
+    if scale is not None:
+        tex.CreateInput("scale", Sdf.ValueTypeNames.Float4).Set(Gf.Vec4f(*scale))
+    if bias is not None:
+        tex.CreateInput("bias", Sdf.ValueTypeNames.Float4).Set(Gf.Vec4f(*bias))
+    tex.CreateInput("st", Sdf.ValueTypeNames.Float2).ConnectToSource(reader.ConnectableAPI(), "result")
+    rgb = tex.CreateOutput("rgb", Sdf.ValueTypeNames.Float3)
+    surf.CreateInput("diffuseColor", Sdf.ValueTypeNames.Color3f).ConnectToSource(rgb)
+    if opacity_threshold is not None:
+        a = tex.CreateOutput("a", Sdf.ValueTypeNames.Float)
+        surf.CreateInput("opacity", Sdf.ValueTypeNames.Float).ConnectToSource(a)
+        surf.CreateInput("opacityThreshold", Sdf.ValueTypeNames.Float).Set(opacity_threshold)
+    mat.CreateSurfaceOutput().ConnectToSource(surf.ConnectableAPI(), "surface")
+    UsdShade.MaterialBindingAPI.Apply(mesh.GetPrim()).Bind(mat)
+    define_dome(stage, "/World/Dome", None)
+    stage.GetRootLayer().Save()
+    return path

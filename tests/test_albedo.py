@@ -6,50 +6,8 @@ import numpy as np
 import pytest
 
 from conftest import SHARED, read_primvar, write_image
+from scenes import textured_quad_scene as _quad_scene
 from stages.color import decode_transfer
-
-
-def _quad_scene(tmp, png, *, source_space="sRGB", wrap="repeat", scale=None, bias=None, st=None):
-    """A unit quad facing +Z with faceVarying st, under a constant white dome."""
-    from pxr import Gf, Sdf, UsdGeom, UsdShade, Vt
-
-    from samples.make_samples import define_dome, new_stage
-
-    path = tmp / "quad.usda"
-    stage = new_stage(path)
-    mesh = UsdGeom.Mesh.Define(stage, "/World/Quad")
-    mesh.CreatePointsAttr([(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0)])
-    mesh.CreateFaceVertexCountsAttr([4])
-    mesh.CreateFaceVertexIndicesAttr([0, 1, 2, 3])
-    mesh.CreateSubdivisionSchemeAttr("none")
-    mesh.CreateNormalsAttr([(0, 0, 1)] * 4)
-    mesh.SetNormalsInterpolation("vertex")
-    st_pv = UsdGeom.PrimvarsAPI(mesh).CreatePrimvar("st", Sdf.ValueTypeNames.TexCoord2fArray, "faceVarying")
-    st_pv.Set(Vt.Vec2fArray(st if st is not None else [(0.25, 0.25), (0.75, 0.25), (0.75, 0.75), (0.25, 0.75)]))
-    mat = UsdShade.Material.Define(stage, "/World/Looks/M")
-    surf = UsdShade.Shader.Define(stage, "/World/Looks/M/Surface")
-    surf.CreateIdAttr("UsdPreviewSurface")
-    reader = UsdShade.Shader.Define(stage, "/World/Looks/M/St")
-    reader.CreateIdAttr("UsdPrimvarReader_float2")
-    reader.CreateInput("varname", Sdf.ValueTypeNames.Token).Set("st")
-    tex = UsdShade.Shader.Define(stage, "/World/Looks/M/Tex")
-    tex.CreateIdAttr("UsdUVTexture")
-    tex.CreateInput("file", Sdf.ValueTypeNames.Asset).Set(f"./{png.name}")
-    tex.CreateInput("sourceColorSpace", Sdf.ValueTypeNames.Token).Set(source_space)
-    tex.CreateInput("wrapS", Sdf.ValueTypeNames.Token).Set(wrap)
-    tex.CreateInput("wrapT", Sdf.ValueTypeNames.Token).Set(wrap)
-    if scale is not None:
-        tex.CreateInput("scale", Sdf.ValueTypeNames.Float4).Set(Gf.Vec4f(*scale))
-    if bias is not None:
-        tex.CreateInput("bias", Sdf.ValueTypeNames.Float4).Set(Gf.Vec4f(*bias))
-    tex.CreateInput("st", Sdf.ValueTypeNames.Float2).ConnectToSource(reader.ConnectableAPI(), "result")
-    rgb = tex.CreateOutput("rgb", Sdf.ValueTypeNames.Float3)
-    surf.CreateInput("diffuseColor", Sdf.ValueTypeNames.Color3f).ConnectToSource(rgb)
-    mat.CreateSurfaceOutput().ConnectToSource(surf.ConnectableAPI(), "surface")
-    UsdShade.MaterialBindingAPI.Apply(mesh.GetPrim()).Bind(mat)
-    define_dome(stage, "/World/Dome", None)
-    stage.GetRootLayer().Save()
-    return path
 
 
 # 2x2 texture, rows top to bottom: the bottom-left texel is st (0.25, 0.25).

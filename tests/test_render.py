@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from conftest import read_exr
-from scenes import sphere_scene
+from conftest import ROOT, write_image
+from scenes import sphere_scene, textured_quad_scene
 
 
 def _egl_available() -> str | None:
@@ -24,13 +25,14 @@ _SKIP = _egl_available()
 pytestmark = pytest.mark.skipif(_SKIP is not None, reason=_SKIP or "")
 
 
-def _camera(scene_path, z=4.0):
-    """A USD camera at (0, 0, z) looking down -Z (USD cameras look down their local -Z)."""
+def _camera(scene_path, z=4.0, x=0.0, y=0.0):
+    """A USD camera at (x, y, z) looking down -Z (USD cameras look down their local -Z);
+    field of view 2 atan(12 / 50) both ways."""
     from pxr import Gf, Usd, UsdGeom
 
     st = Usd.Stage.Open(str(scene_path))
     cam = UsdGeom.Camera.Define(st, "/World/Cam")
-    cam.AddTranslateOp().Set(Gf.Vec3d(0, 0, z))
+    cam.AddTranslateOp().Set(Gf.Vec3d(x, y, z))
     cam.CreateFocalLengthAttr(50.0)
     cam.CreateHorizontalApertureAttr(24.0)
     cam.CreateVerticalApertureAttr(24.0)
@@ -120,3 +122,159 @@ def test_left_handed_mesh_is_not_culled_from_the_front(tmp_path, run_cli):
     a, b = read_exr(tmp_path / "right.exr"), read_exr(tmp_path / "left.exr")
     assert a[24:40, 24:40].mean() > 10 * a[2, 2].mean()  # the lit near side, not the sky
     assert np.allclose(b[24:40, 24:40], a[24:40, 24:40], rtol=1e-4)
+
+
+def _read_png(path) -> np.ndarray:
+    import OpenImageIO as oiio
+
+    inp = oiio.ImageInput.open(str(path))
+    px = inp.read_image(0, 0, 0, 3, "uint8")
+    inp.close()
+    return px
+
+
+def test_filmic_tone_curve_compresses_instead_of_clipping(tmp_path, run_cli):
+    from stages.render import filmic
+
+    scene = sphere_scene(tmp_path, np.full((32, 64, 3), 2.0))
+    _camera(scene)
+    assert run_cli("render", scene, "-o", tmp_path / "r.png", "--size", "16x16", "--tone", "filmic")[0] == 0
+    px = _read_png(tmp_path / "r.png")[1, 1]  # background: L = 2, clipped to 255 without a tone curve
+    x = filmic(np.array(2.0))
+    assert abs(int(px[0]) - round(float(1.055 * x ** (1 / 2.4) - 0.055) * 255)) <= 1
+    assert px[0] < 250
+
+
+def _pixel_st(W, H, z, half_fov_tan):
+    """World (x, y) on the plane z = 0 at each pixel centre, for a camera at (0.5, 0.5, z)."""
+    i, j = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
+    x = (i / W * 2 - 1) * z * half_fov_tan * (W / H)
+    y = (1 - j / H * 2) * z * half_fov_tan
+    return x + 0.5, y + 0.5
+
+
+@pytest.mark.parametrize("wrap", ["repeat", "mirror", "clamp", "black"])
+def test_pixel_mode_samples_the_albedo_texture_per_pixel_like_the_cpu(tmp_path, run_cli, wrap):
+    """Each pixel shows ρ(st) · E/π with ρ bilinear in the texture as stages.uv_texture samples
+    it, st (0, 0) at the lower left, for every wrap mode (st spans [-0.5, 1.5])."""
+    from stages.color import decode_transfer
+    from stages.uv_texture import sample
+
+    rng = np.random.default_rng(3)
+    texels = rng.integers(0, 256, (3, 4, 3)).astype(np.uint8)
+    png = write_image(tmp_path / "albedo.png", texels, "uint8")
+    st = [(-0.5, -0.5), (1.5, -0.5), (1.5, 1.5), (-0.5, 1.5)]
+    scene = textured_quad_scene(tmp_path, png, wrap=wrap, st=st)
+    _camera(scene, z=2.0, x=0.5, y=0.5)
+    assert run_cli("render", scene, "-o", tmp_path / "r.png", "--size", "96x96", "--shading", "pixel")[0] == 0
+    img = read_exr(tmp_path / "r.exr")
+    x, y = _pixel_st(96, 96, 2.0, 12 / 50)
+    inside = (x > 0.02) & (x < 0.98) & (y > 0.02) & (y < 0.98)  # on the quad, off its edges
+    s_t = np.stack([x[inside] * 2 - 0.5, y[inside] * 2 - 0.5], axis=1)
+    expect = sample(decode_transfer(texels / 255.0, "srgb_rec709_scene"), s_t, wrap, wrap)
+    assert np.abs(img[inside] - expect).max() < 2e-3  # E = π under the white dome: Lo = ρ
+    assert img[inside].std() > 0.1  # the texture shows
+
+
+def test_opacity_threshold_cuts_out_by_the_texture_alpha(tmp_path, run_cli):
+    """opacity = the texture's a with opacityThreshold 0.5: where alpha < 0.5 the dome shows."""
+    rgba = np.zeros((2, 2, 4), np.uint8)
+    rgba[..., :3] = 64
+    rgba[:, 1, 3] = 255  # right column opaque, left column transparent
+    png = write_image(tmp_path / "albedo.png", rgba, "uint8")
+    st = [(0, 0), (1, 0), (1, 1), (0, 1)]
+    scene = textured_quad_scene(tmp_path, png, st=st, opacity_threshold=0.5)
+    _camera(scene, z=2.0, x=0.5, y=0.5)
+    assert run_cli("render", scene, "-o", tmp_path / "r.png", "--size", "96x96", "--shading", "pixel")[0] == 0
+    img = read_exr(tmp_path / "r.exr")
+    x, y = _pixel_st(96, 96, 2.0, 12 / 50)
+    rows = (y > 0.1) & (y < 0.9)
+    assert np.allclose(img[rows & (x > 0.1) & (x < 0.4)], 1.0, rtol=1e-5)  # the dome, L = 1
+    rho = ((64 / 255 + 0.055) / 1.055) ** 2.4
+    assert np.allclose(img[rows & (x > 0.8) & (x < 0.9)], rho, rtol=1e-3)
+
+
+def test_face_varying_normals_render_faceted(tmp_path, run_cli):
+    """A cube with one normal per face corner (faceVarying) shows flat faces of distinct
+    values; the same cube with shared smooth normals shows gradients across each face."""
+    from pxr import Usd, UsdGeom
+
+    from samples.make_samples import define_dome, new_stage, write_exr
+
+    L = np.full((32, 64, 3), 0.05)
+    L[4:8, 20:24] = 30.0  # a patch up and to one side
+    write_exr(tmp_path / "env.exr", L)
+    pts = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float) * 0.5
+    faces = [[0, 1, 3, 2], [4, 6, 7, 5], [0, 4, 5, 1], [2, 3, 7, 6], [0, 2, 6, 4], [1, 5, 7, 3]]
+    normals = {}
+    for flat in (True, False):
+        path = tmp_path / f"cube_{flat}.usda"
+        st = new_stage(path)
+        define_dome(st, "/World/Dome", "./env.exr")
+        m = UsdGeom.Mesh.Define(st, "/World/Cube")
+        m.CreatePointsAttr(pts.tolist())
+        m.CreateFaceVertexCountsAttr([4] * 6)
+        m.CreateFaceVertexIndicesAttr(sum(faces, []))
+        m.CreateSubdivisionSchemeAttr("none")
+        if flat:
+            fn = [np.cross(pts[f[1]] - pts[f[0]], pts[f[2]] - pts[f[0]]) for f in faces]
+            m.CreateNormalsAttr([tuple(n / np.linalg.norm(n)) for n in fn for _ in range(4)])
+            m.SetNormalsInterpolation("faceVarying")
+        else:
+            m.CreateNormalsAttr([tuple(p / np.linalg.norm(p)) for p in pts])
+            m.SetNormalsInterpolation("vertex")
+        m.AddRotateXYZOp().Set((30.0, 40.0, 0.0))
+        st.Save()
+        _camera(path, z=4.0)
+        assert run_cli("render", path, "-o", tmp_path / f"{flat}.png", "--size", "128x128")[0] == 0
+        normals[flat] = read_exr(tmp_path / f"{flat}.exr").sum(axis=-1)
+    flat, smooth = normals[True], normals[False]
+    cube = flat != flat[0, 0]
+    values = np.unique(np.round(flat[cube], 5))
+    big = [v for v in values if (np.round(flat[cube], 5) == v).sum() > 200]
+    assert 2 <= len(big) <= 3  # two or three visible faces, each one flat value
+    assert sum((np.round(flat[cube], 5) == v).sum() for v in big) > 0.97 * cube.sum()
+    assert len(np.unique(np.round(smooth[cube], 5))) > 200  # smooth: a gradient
+
+
+def test_frames_render_time_samples_as_a_numbered_sequence(tmp_path, run_cli):
+    """The spinning sample (the paper's Fig. 6): a frame per time code, named by frame."""
+    import shutil
+
+    for name in ("spinning.usda", "sky_sun.exr"):
+        shutil.copy(ROOT / "samples" / name, tmp_path / name)
+    scene = tmp_path / "spinning.usda"
+    _camera(scene, z=6.0)
+    code, out, err = run_cli("render", scene, "-o", tmp_path / "spin.png", "--frames", "1:25:12", "--size", "64x36")
+    assert code == 0, err
+    for n in (1, 13, 25):
+        assert (tmp_path / f"spin.{n:04d}.png").is_file() and (tmp_path / f"spin.{n:04d}.exr").is_file()
+    assert not (tmp_path / "spin.png").exists()
+    assert run_cli("render", scene, "-o", tmp_path / "one.png", "--size", "64x36")[0] == 0
+    f1, f13 = read_exr(tmp_path / "spin.0001.exr"), read_exr(tmp_path / "spin.0013.exr")
+    assert np.array_equal(f1, read_exr(tmp_path / "one.exr"))  # no --frames: the first time code
+    assert np.abs(f13 - f1).max() > 0.1  # a quarter turn later the torus looks different
+
+
+def test_turntable_turns_the_camera_counter_clockwise_about_up(tmp_path, run_cli):
+    """A bright texel at world +X: frame 1 (camera on +Z) has it on the right; after a
+    quarter turn the camera is on +X and faces it (centre lit); after half a turn it is
+    on the left. The first frame is the plain render."""
+    L = np.full((32, 64, 3), 0.01)
+    L[15:17, 16] = 100.0  # +X
+    scene = sphere_scene(tmp_path, L)
+    _camera(scene)
+    assert run_cli("render", scene, "-o", tmp_path / "t.png", "--size", "64x64", "--turntable", "4")[0] == 0
+    assert run_cli("render", scene, "-o", tmp_path / "one.png", "--size", "64x64")[0] == 0
+    f = [read_exr(tmp_path / f"t.{n:04d}.exr").sum(axis=-1) for n in range(1, 5)]
+    assert np.array_equal(f[0], read_exr(tmp_path / "one.exr").sum(axis=-1))
+    left, centre, right = (f[2][32, c - 3:c + 3].mean() for c in (22, 32, 42))
+    assert left > 10 * right  # half a turn: +X is on the image's left
+    assert f[1][32, 29:35].mean() > 5 * f[3][32, 29:35].mean()  # quarter turn: facing the texel
+
+
+def test_render_says_why_no_layer_is_written(tmp_path, run_cli):
+    scene = sphere_scene(tmp_path, np.ones((16, 32, 3)))
+    code, out, err = run_cli("render", scene, "-o", tmp_path / "r.png", "--size", "16x16")
+    assert code == 0
+    assert "ibl-pipeline render writes no layer" in err

@@ -1,0 +1,71 @@
+"""Render the pictures under docs/ (``python docs/make_pictures.py``; needs ../shared/data).
+
+Each picture is an ``ibl-pipeline render`` of a bundled sample or a shared scene; the
+sequences (the spinning sample, a turntable) are tiled into one contact sheet.
+"""
+
+from __future__ import annotations
+
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+DOCS = ROOT / "docs"
+SHARED = ROOT.parent / "shared" / "data"
+
+
+def render(*args) -> None:
+    from pipeline.cli import main
+
+    code = main(["render", *[str(a) for a in args]])
+    if code != 0:
+        raise SystemExit(f"render {' '.join(map(str, args))} failed ({code})")
+
+
+def contact_sheet(frames: list[Path], out: Path, columns: int = 4) -> None:
+    """Tile PNG frames (all one size) row by row into ``out``."""
+    import OpenImageIO as oiio
+
+    from stages.render import write_png
+
+    images = []
+    for f in frames:
+        inp = oiio.ImageInput.open(str(f))
+        images.append(inp.read_image(0, 0, 0, 3, "uint8"))
+        inp.close()
+    h, w = images[0].shape[:2]
+    rows = -(-len(images) // columns)
+    sheet = np.zeros((rows * h, columns * w, 3), np.uint8)
+    for k, img in enumerate(images):
+        r, c = divmod(k, columns)
+        sheet[r * h:(r + 1) * h, c * w:(c + 1) * w] = img
+    write_png(out, sheet)
+
+
+def main() -> None:
+    usd = SHARED / "usd"
+    render(ROOT / "samples/sky_sun.usda", "-o", DOCS / "sky_sun_vertex.png", "--size", "640x360")
+    render(ROOT / "samples/gprims.usda", "-o", DOCS / "gprims_pixel.png", "--size", "640x360", "--shading", "pixel")
+    render(usd / "McUsd/McUsd.usda", "-o", DOCS / "mcusd_vertex.png", "--size", "640x360")
+    render(usd / "McUsd/McUsd.usda", "-o", DOCS / "mcusd_pixel.png", "--size", "640x360", "--shading", "pixel")
+    render(usd / "CornellBox/usdpreviewsurface/cornell-box.usda", "--env", SHARED / "hdr/pisa.hdr",
+           "-o", DOCS / "cornellbox_pisa.png", "--size", "360x360")
+    render(usd / "SmallObjectTest/test.usda", "-o", DOCS / "smallobject_pixel.png", "--size", "480x270",
+           "--shading", "pixel")
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        render(ROOT / "samples/spinning.usda", "-o", tmp / "spin.png", "--frames", "1:43:6", "--size", "240x135")
+        contact_sheet(sorted(tmp.glob("spin.*.png")), DOCS / "spinning_frames.png")
+        render(ROOT / "samples/gprims.usda", "-o", tmp / "turn.png", "--turntable", "4", "--size", "320x180",
+               "--tone", "filmic")
+        contact_sheet(sorted(tmp.glob("turn.*.png")), DOCS / "gprims_turntable.png")
+    for p in sorted(DOCS.glob("*.png")):
+        print(p)
+
+
+if __name__ == "__main__":
+    main()
