@@ -460,10 +460,12 @@ def _read_gprim(prim, time_range, extra_times, frames, xcache, textures) -> Mesh
     if not geo_times:
         shapes = shapes * len(codes)
     t0 = shapes[0]
-    albedo, interp, source, space, texture = _read_albedo(prim, path, len(t0.points), t0.face_counts, textures)
+    try:
+        albedo, interp, source, space, _ = _read_albedo(prim, path, len(t0.points), t0.face_counts, textures)
+    except IblError as exc:  # a per-vertex colour sized for some other tessellation than ours
+        albedo, interp, source, space = np.array(DEFAULT_ALBEDO), "constant", f"default 0.18 ({exc})", None
     if interp != "constant":  # an authored per-vertex colour has no tessellated vertices to go with
         albedo, interp, source = np.asarray(albedo).reshape(-1, 3).mean(axis=0), "constant", source + " (mean)"
-        texture = None
     gprim = UsdGeom.Gprim(prim)
     return MeshData(
         path=path, geometry_key=path, face_counts=t0.face_counts, face_indices=t0.face_indices,

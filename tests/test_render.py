@@ -197,7 +197,7 @@ def test_opacity_threshold_cuts_out_by_the_texture_alpha(tmp_path, run_cli):
 def test_face_varying_normals_render_faceted(tmp_path, run_cli):
     """A cube with one normal per face corner (faceVarying) shows flat faces of distinct
     values; the same cube with shared smooth normals shows gradients across each face."""
-    from pxr import Usd, UsdGeom
+    from pxr import UsdGeom
 
     from samples.make_samples import define_dome, new_stage, write_exr
 
