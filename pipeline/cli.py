@@ -68,6 +68,32 @@ def build_parser() -> argparse.ArgumentParser:
     _bake_options(render)
     _texel_options(render, "working colour space of the bake and of the EXR written")
     render.add_argument("--cache-dir", type=Path, default=None, help="diffuse-map cache")
+    val = sub.add_parser("validate", help="judge our per-vertex irradiance against Mitsuba 3 references",
+                         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    val.add_argument("scene", type=Path, help="input .usda/.usdc/.usdz")
+    val.add_argument("-o", "--out", type=Path, default=None, help="report directory (default: SCENE.validate/)")
+    val.add_argument("--env", type=Path, default=None, help="HDR lat-long file to light a scene without a dome")
+    _bake_options(val)
+    _texel_options(val, "working colour space of the bake and the references")
+    val.add_argument("--cache-dir", type=Path, default=None, help="diffuse-map cache")
+    val.add_argument("--spp", type=int, default=4096, help="Mitsuba samples per vertex (each: envmap + cosine, MIS)")
+    val.add_argument("--max-points", type=int, default=1000, help="validate at most this many vertices (random subset)")
+    val.add_argument("--no-occlusion", action="store_true", help="skip the occluded reference (the model error)")
+    val.add_argument("--seed", type=int, default=0, help="seed of the vertex subset and the sample sets")
+    val.add_argument("--image", action="store_true",
+                     help="also compare an OpenGL render with a Mitsuba render of the same camera")
+    val.add_argument("--image-size", type=_size, default="320x180", help="image size WxH for --image")
+    val.add_argument("--image-spp", type=int, default=256, help="Mitsuba samples per pixel for --image")
+    val.add_argument("--shading", default="vertex", choices=("vertex", "pixel"), help="OpenGL shading for --image")
+    val.add_argument("--camera", default=None, help="camera prim path for --image (default: the first camera)")
+    val.add_argument("--sweep", action="store_true",
+                     help="time every bake method and setting and Mitsuba at 16..4096 spp: error_vs_time.png")
+    val.add_argument("--against", type=Path, default=None, metavar="REFDIR",
+                     help="compare with a stored reference; exit 3 when outside its tolerances")
+    val.add_argument("--update-refs", type=Path, default=None, metavar="REFDIR",
+                     help="store this run's reference (refs.npz, refs.json) in REFDIR")
+    val.add_argument("--rms-tolerance", type=float, default=5e-3, help="--update-refs: largest relative RMS error")
+    val.add_argument("--max-tolerance", type=float, default=0.05, help="--update-refs: largest max error (of max E)")
     bake = sub.add_parser("bake", help="bake a lat-long HDR into a diffuse (irradiance) map EXR",
                           formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     bake.add_argument("hdr", type=Path, help="lat-long radiance map (USD dome orientation)")
@@ -198,6 +224,44 @@ def _cmd_render(args, parser) -> int:
     return 0
 
 
+def _cmd_validate(args, parser) -> int:
+    from pipeline.cache import default_cache_dir
+    from validation.validate import ValidateOptions, validate
+
+    opts = ValidateOptions(
+        scene=args.scene, out=args.out, env=args.env, resolution=args.resolution, method=args.method,
+        tolerance=args.tolerance, sh_order=args.sh_order, sh_window=args.sh_window, sanitize=args.sanitize,
+        color_space=args.color_space, cache_dir=args.cache_dir or default_cache_dir(), spp=args.spp,
+        max_points=args.max_points, occluded=not args.no_occlusion, seed=args.seed, image=args.image,
+        image_size=args.image_size, image_spp=args.image_spp, shading=args.shading, camera=args.camera,
+        sweep=args.sweep, against=args.against, update_refs=args.update_refs,
+        rms_tolerance=args.rms_tolerance, max_tolerance=args.max_tolerance,
+    )
+    rep, status = validate(opts)
+    pct = lambda x: f"{100 * x:.3f}%"  # noqa: E731
+    print(f"validated {rep['points']} of {rep['lit_elements']} lit vertices, {rep['spp']} spp, "
+          f"Mitsuba {rep['mitsuba']['variant']}; bake {rep['method']}")
+    m = rep["method_error"]
+    print(f"method error (vs unoccluded reference): {pct(m['rms'])} RMS, {pct(m['max'])} max "
+          f"(reference noise {pct(m['reference_noise_rms'])})")
+    if "model_error" in rep:
+        print(f"model error (vs occluded reference): {pct(rep['model_error']['rms'])} RMS, "
+              f"{pct(rep['model_error']['max'])} max")
+    g = rep["convention_gap"]
+    print(f"convention gap (aligned vs Mitsuba's own texel convention): {pct(g['rms'])} RMS, {pct(g['max'])} max")
+    if "image" in rep:
+        print(f"image: {pct(rep['image']['rms'])} RMS over {rep['image']['pixels']} geometry pixels")
+    if "regression" in rep:
+        for c in rep["regression"]["checks"]:
+            print(f"regression: {c}")
+        print("regression: " + ("passed" if rep["regression"]["passed"] else "FAILED"))
+    for f in rep["files"]:
+        print(f"wrote {f}")
+    for w in rep["warnings"]:
+        print(f"warning: {w}")
+    return status
+
+
 def _cmd_bake(args, parser) -> int:
     import time
 
@@ -264,6 +328,8 @@ def main(argv: list[str] | None = None) -> int:
             return _cmd_bake(args, parser)
         if args.command == "render":
             return _cmd_render(args, parser)
+        if args.command == "validate":
+            return _cmd_validate(args, parser)
     except IblError as exc:
         print(f"ibl-pipeline: error: {exc}", file=sys.stderr)
         return 1

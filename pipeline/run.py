@@ -44,6 +44,7 @@ class RunOptions:
     expand_instancers: bool = False
     render: Path | None = None  # PNG path; an EXR of the radiance is written beside it
     render_only: bool = False  # ibl-pipeline render: no layer
+    values_only: bool = False  # ibl-pipeline validate: per-vertex values in memory, nothing written
     render_size: tuple[int, int] = (640, 360)
     shading: str = "vertex"
     exposure: float = 0.0
@@ -60,6 +61,8 @@ class RunOptions:
         return scene.with_name(scene.name.split(".")[0] + ".ibl.usda")
 
     def requested(self) -> set[str]:
+        if self.values_only:
+            return {"vertex_values"}
         req = set() if (self.maps_only or self.render_only) else {"layer"}
         if self.write_maps is not None:
             req.add("map_files")
@@ -91,6 +94,11 @@ class RunResult:
     notes: list[str] = field(default_factory=list)
     images: list[Path] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
+    # What the stages computed, for callers that go on from here (validation, benches).
+    scene: object = None
+    domes: list = field(default_factory=list)
+    maps: list = field(default_factory=list)  # the DiffuseMap of each dome
+    shadings: list = field(default_factory=list)
 
 
 class _Log:
@@ -131,7 +139,8 @@ def run(opts: RunOptions, stream: TextIO | None = None, progress: bool | None = 
     stream = sys.stderr if stream is None else stream
     log = _Log(stream)
     result = RunResult()
-    why = {"layer": "ibl-pipeline render writes no layer"} if opts.render_only else None
+    why = {"layer": "ibl-pipeline render writes no layer"} if opts.render_only else \
+        {"layer": "ibl-pipeline validate writes no layer"} if opts.values_only else None
     decisions = {d.stage.name: d for d in plan(opts.requested(), why_absent=why)}
     if opts.dry_run:
         for d in decisions.values():
@@ -302,6 +311,8 @@ def run(opts: RunOptions, stream: TextIO | None = None, progress: bool | None = 
     else:
         skip("write")
 
+    result.scene, result.domes, result.shadings = scene, domes, shadings
+    result.maps = [maps_by_hash[d.map.content_hash][1] for d in domes]
     if decisions["render"].run:
         result.images = timed("render", lambda: _render(opts, scene, domes, maps_by_hash, shadings, result),
                               lambda paths: ", ".join(str(p) for p in paths) if len(paths) <= 2
@@ -322,27 +333,12 @@ def _render(opts, scene, domes, maps_by_hash, shadings, result) -> list[Path]:
 
     W, H = opts.render_size
     aspect = W / H
-    cams = {c.path: c for c in scene.camera_data}
-    if opts.camera is not None and opts.camera not in cams:
-        raise IblError(f"{opts.scene}: no camera {opts.camera} (cameras: {', '.join(cams) or 'none'})")
-    cam_data = cams[opts.camera] if opts.camera is not None else (scene.camera_data or [None])[0]
     first = min((t for m in scene.meshes for t in m.times if t is not None), default=None)
     times = list(opts.frames) or [first] * max(opts.turntable, 1)
-
-    def bounds():  # of the lit geometry over every frame, so a framed camera holds still
-        allp = np.concatenate([render_stage.world_points(m, render_stage.time_index(m.times, t))
-                               for m in scene.meshes for t in set(times)])
-        return allp.min(axis=0), allp.max(axis=0)
-
-    lo, hi = bounds()
-
-    def camera_at(t):
-        if cam_data is not None:
-            return render_stage.camera_from_usd(cam_data, aspect, t)
-        return render_stage.frame_bounds(lo, hi, aspect, scene.up_axis)
-
-    if cam_data is None:
-        result.notes.append(f"render: the scene has no camera; {camera_at(times[0]).source}")
+    camera_at, note = render_stage.scene_camera(scene, opts.camera, aspect, times)
+    if note:
+        result.notes.append(f"render: {note}")
+    lo, hi = render_stage.scene_bounds(scene.meshes, times)
     maps = [maps_by_hash[d.map.content_hash][1] for d in domes]
     png = Path(opts.render)
     sequence = len(times) > 1 or bool(opts.frames)

@@ -216,6 +216,26 @@ def orbit(camera: Camera, centre: np.ndarray, up_axis: str, angle: float) -> Cam
     return Camera(camera.view @ to @ rot @ back, camera.proj, camera.source)
 
 
+def scene_bounds(meshes, times=(None,)) -> tuple[np.ndarray, np.ndarray]:
+    """World bounding box (lo, hi) of ``meshes`` over every time in ``times``."""
+    allp = np.concatenate([world_points(m, time_index(m.times, t)) for m in meshes for t in set(times)])
+    return allp.min(axis=0), allp.max(axis=0)
+
+
+def scene_camera(scene, camera_path: str | None, aspect: float, times=(None,)):
+    """The camera a render uses: ``camera_path``, else the scene's first camera, else the lit
+    geometry's bounding box over ``times`` framed (held still). Returns (camera at a time,
+    a note for the run summary or None)."""
+    cams = {c.path: c for c in scene.camera_data}
+    if camera_path is not None and camera_path not in cams:
+        raise IblError(f"{scene.path}: no camera {camera_path} (cameras: {', '.join(cams) or 'none'})")
+    data = cams[camera_path] if camera_path is not None else (scene.camera_data or [None])[0]
+    if data is not None:
+        return (lambda t: camera_from_usd(data, aspect, t)), None
+    framed = frame_bounds(*scene_bounds(scene.meshes, times), aspect, scene.up_axis)
+    return (lambda t: framed), f"the scene has no camera; {framed.source}"
+
+
 def triangulate(face_counts: np.ndarray) -> np.ndarray:
     """Fan triangulation over face-vertex (corner) indices: (n_tri, 3)."""
     starts = np.concatenate([[0], np.cumsum(face_counts)[:-1]])

@@ -1,0 +1,99 @@
+"""Our scene data -> Mitsuba 3 objects: meshes, the dome as an envmap, the camera.
+
+* Meshes are triangulated (fan) and unwelded per face-vertex corner, in world space, with
+  the shading normals the shade stage uses and ρ per corner as a ``vertex_color``
+  attribute read by a ``diffuse`` BSDF (``twosided`` for doubleSided prims; Mitsuba's
+  diffuse is one-sided). Triangles wind so their geometric normal agrees with the
+  shading normal (orientation and negative-determinant transforms, DESIGN.md §6).
+* A dome becomes an ``envmap`` whose ``to_world`` is the inverse of our world -> dome
+  rotation (identity = USD's dome orientation, DESIGN.md §5) and whose texels are the
+  dome's radiance map times its scale (intensity · 2^exposure · colour · temperature).
+* A camera becomes a ``perspective`` sensor: ``to_world = L2W · diag(−1, 1, −1, 1)``
+  (USD looks down −Z with +X right, Mitsuba down +Z with +X left), vertical field of view
+  from our projection matrix; film ``hdrfilm`` float32 RGB with a box filter (the
+  defaults, float16 and gaussian, turn suns into inf and blur edges).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def world_to_dome_to_world(w2d: np.ndarray) -> np.ndarray:
+    """Our row-vector world -> dome 3x3 ``w2d`` (``d = w @ w2d``) -> Mitsuba's 4x4 to_world.
+
+    Column vectors: d = w2dᵀ w, so to_world = (w2dᵀ)⁻¹.
+
+    >>> world_to_dome_to_world(np.eye(3)).tolist()[0]
+    [1.0, 0.0, 0.0, 0.0]
+    """
+    m = np.eye(4)
+    m[:3, :3] = np.linalg.inv(np.asarray(w2d, dtype=np.float64)[:3, :3].T)
+    return m
+
+
+def dome_texels(dome, j: int = 0, aligned: bool = True) -> np.ndarray:
+    """The radiance Mitsuba should see for ``dome`` (radiance.DomeRadiance) at time index j."""
+    from validation.reference import aligned_map
+
+    L = np.maximum(np.asarray(dome.map.L, dtype=np.float64), 0.0) * np.asarray(dome.scale[j], dtype=np.float64)
+    return aligned_map(L) if aligned else L
+
+
+def mesh_triangles(mesh, shading, k: int, working_space: str):
+    """World positions, unit normals and ρ per corner (3 per triangle), triangles wound
+    counter-clockwise about their shading normal: (n_tri·3, 3) arrays each."""
+    from stages.render import mesh_corners, triangulate
+
+    pos, nrm, _, rho, _ = mesh_corners(mesh, shading, k, np.pi, working_space)  # diffuse scale π: ρ itself
+    tri = triangulate(mesh.face_counts)
+    P, N, R = pos[tri], nrm[tri], rho[tri]
+    geo = np.cross(P[:, 1] - P[:, 0], P[:, 2] - P[:, 0])
+    flip = np.einsum("ij,ij->i", geo, N.sum(axis=1)) < 0
+    P[flip], N[flip], R[flip] = P[flip][:, ::-1], N[flip][:, ::-1], R[flip][:, ::-1]
+    return P.reshape(-1, 3), N.reshape(-1, 3), R.reshape(-1, 3)
+
+
+def mitsuba_mesh(mit, name: str, P: np.ndarray, N: np.ndarray, rho: np.ndarray, two_sided: bool):
+    """An unwelded ``mi.Mesh`` (one vertex per corner) with a diffuse BSDF of per-vertex ρ."""
+    mi = mit.mi
+    bsdf = {"type": "diffuse", "reflectance": {"type": "mesh_attribute", "name": "vertex_color"}}
+    props = mi.Properties()
+    props["bsdf"] = mi.load_dict({"type": "twosided", "bsdf": bsdf} if two_sided else bsdf)
+    n = len(P)
+    mesh = mi.Mesh(name, n, n // 3, props=props, has_vertex_normals=True)
+    params = mi.traverse(mesh)
+    params["vertex_positions"] = mi.Float(np.ascontiguousarray(P, dtype=np.float32).ravel())
+    params["faces"] = mi.UInt32(np.arange(n, dtype=np.uint32))
+    params["vertex_normals"] = mi.Float(np.ascontiguousarray(N, dtype=np.float32).ravel())
+    params.update()
+    mesh.add_attribute("vertex_color", 3, mi.Float(np.ascontiguousarray(rho, dtype=np.float32).ravel()))
+    return mesh
+
+
+def scene_shapes(mit, meshes, shadings, working_space: str, k_of=lambda m: 0) -> dict:
+    """Mitsuba meshes for every lit mesh, keyed ``mesh_0000`` ... (for load_dict)."""
+    out = {}
+    for i, (m, s) in enumerate(zip(meshes, shadings)):
+        P, N, R = mesh_triangles(m, s, k_of(m), working_space)
+        if len(P):
+            out[f"mesh_{i:04d}"] = mitsuba_mesh(mit, m.path, P, N, R, m.double_sided)
+    return out
+
+
+def sensor(mit, camera, size: tuple[int, int]) -> dict:
+    """A ``perspective`` sensor dict for our ``render.Camera`` (view, proj) at ``size`` (W, H)."""
+    mi = mit.mi
+    l2w = np.linalg.inv(np.asarray(camera.view, dtype=np.float64)) @ np.diag([-1.0, 1.0, -1.0, 1.0])
+    proj = np.asarray(camera.proj, dtype=np.float64)
+    fov_y = np.degrees(2 * np.arctan(1.0 / proj[1, 1]))
+    a, b = proj[2, 2], proj[2, 3]
+    near, far = b / (a - 1), b / (a + 1)
+    W, H = size
+    return {
+        "type": "perspective", "fov": float(fov_y), "fov_axis": "y",
+        "near_clip": float(near), "far_clip": float(far),
+        "to_world": mi.ScalarTransform4f(l2w.tolist()),
+        "film": {"type": "hdrfilm", "width": int(W), "height": int(H), "pixel_format": "rgb",
+                 "component_format": "float32", "rfilter": {"type": "box"}},
+    }

@@ -1,0 +1,191 @@
+"""Reference irradiance E(p, N) from Mitsuba 3: MIS of envmap and cosine sampling.
+
+For each point p with unit normal N, every sample draws one direction from the envmap's
+own importance sampling and one from the cosine-weighted hemisphere, and combines them
+with the power heuristic (Veach 1997, §9.2):
+
+    F = L(ω_e) cos⁺θ_e / p_e(ω_e) · w_e  +  L(ω_c) cos⁺θ_c / p_c(ω_c) · w_c,
+    w_x = p_x² / (p_e² + p_c²),  p_c = cos⁺θ / π,
+
+an unbiased estimate of E = ∫ L(ω) cos⁺θ dω (W·m⁻²). Cosine sampling alone misses a small
+sun; envmap sampling alone starves the sky; ``irradiancemeter`` is cosine-only (DESIGN.md
+§5). With ``occluded`` each direction is ray-tested against the scene's shapes (the
+paper's no-self-occlusion assumption made visible).
+
+Samples are randomised quasi-Monte Carlo: ``R`` = 8 replicates of a scrambled Sobol' set
+of ``spp/R`` 4-D points (scipy), each shifted by its own uniform offset per point
+(Cranley–Patterson), so every replicate is an unbiased, independent estimate; E is their
+mean and its standard error their standard deviation over √R (the usual RQMC error
+estimate: a per-sample deviation would overstate the error of a low-discrepancy set many
+times over). ``sampler="independent"`` draws plain uniform numbers, with the per-sample
+standard error.
+
+The envmap sees the texels through Mitsuba's convention (columns at (i+½)/W, rows at
+j/(H−1), bilinear); :func:`aligned_map` rewrites a map so that this convention
+reproduces the cell-constant function our texel sums integrate (DESIGN.md §4–5).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass
+class Reference:
+    """E (n, 3) and its standard error (n, 3), W·m⁻²; the settings and the seconds taken."""
+
+    E: np.ndarray
+    stderr: np.ndarray
+    spp: int
+    occluded: bool
+    seconds: float
+    variant: str
+
+
+def aligned_map(L: np.ndarray, factor: int | None = None, max_width: int = 4096) -> np.ndarray:
+    """``L`` (H, W, 3) rewritten so Mitsuba's bilinear envmap approximates its texels as cells.
+
+    Columns are repeated ``factor`` times (Mitsuba's column centres then straddle every
+    cell boundary symmetrically); rows become ``factor·H + 1`` samples at v = r/(factor·H)
+    (Mitsuba's align-corners rows), each the value of its cell, and the average of the
+    two cells on a boundary. The function Mitsuba then sees equals the cell-constant one
+    except in bands of 1/(factor·W) and 1/(factor·H) around the cell edges, where it ramps
+    linearly — symmetric, so the band's first-order contribution cancels.
+
+    >>> aligned_map(np.arange(2.0).reshape(2, 1, 1) * np.ones(3), 2)[:, 0, 0].tolist()
+    [0.0, 0.0, 0.5, 1.0, 1.0]
+    """
+    H, W = L.shape[:2]
+    k = factor or max(1, min(8, max_width // W))
+    r = np.arange(k * H + 1)
+    lower = np.minimum(r // k, H - 1)
+    upper = np.maximum(np.minimum((r - 1) // k, H - 1), 0)
+    boundary = (r % k == 0) & (r > 0) & (r < k * H)
+    rows = np.where(boundary[:, None, None], 0.5 * (L[lower] + L[upper]), L[lower])
+    return np.repeat(rows, k, axis=1)
+
+
+#: RQMC replicates per point (independent random shifts of one Sobol' set).
+REPLICATES = 8
+
+
+def _samples(n: int, spp: int, seed: int, sampler: str, replicates: int) -> np.ndarray:
+    """(n·spp, 4) float32 samples in [0, 1): point-major, ``spp`` consecutive per point, in
+    ``replicates`` consecutive groups of ``spp // replicates`` shifted Sobol' points."""
+    rng = np.random.default_rng(seed)
+    if sampler == "independent":
+        return rng.random((n * spp, 4), dtype=np.float32)
+    from scipy.stats import qmc
+
+    per = spp // replicates
+    base = qmc.Sobol(4, scramble=True, seed=rng).random(per)  # a power of two: a balanced net
+    shift = rng.random((n, replicates, 1, 4))
+    u = np.mod(base[None, None] + shift, 1.0).reshape(-1, 4)
+    return np.minimum(u, np.nextafter(np.float32(1), np.float32(0))).astype(np.float32)
+
+
+def envmap_scene(mit, L: np.ndarray, to_world: np.ndarray | None = None, shapes: dict | None = None):
+    """A Mitsuba scene with ``L`` (H, W, 3, linear, negatives clamped) as its envmap.
+
+    ``to_world`` (4x4, column-vector convention) takes dome-local directions to world;
+    identity is USD's dome orientation (DESIGN.md §5). ``shapes`` adds named shapes."""
+    mi = mit.mi
+    bmp = mi.Bitmap(np.ascontiguousarray(np.maximum(L, 0.0), dtype=np.float32), mi.Bitmap.PixelFormat.RGB)
+    env = {"type": "envmap", "bitmap": bmp}
+    if to_world is not None:
+        env["to_world"] = mi.ScalarTransform4f(np.asarray(to_world, dtype=np.float64).tolist())
+    scene = {"type": "scene", "env": env}
+    scene.update(shapes or {})
+    return mi.load_dict(scene, optimize=False)
+
+
+def _lane_values(mit, scene, emitter, P, N, u, occluded: bool, eps: float):
+    """One MIS sample (both techniques) of E per lane; mi types, vectorised or scalar."""
+    mi, dr = mit.mi, mit.dr
+    it = dr.zeros(mi.Interaction3f)
+    it.p = P
+    # Envmap sampling.
+    ds, w = emitter.sample_direction(it, mi.Point2f(u[0], u[1]))
+    cos_e = dr.maximum(dr.dot(N, ds.d), 0.0)
+    pc_e = cos_e / dr.pi
+    w_e = dr.select(ds.pdf > 0, dr.square(ds.pdf) / (dr.square(ds.pdf) + dr.square(pc_e)), 0.0)
+    val = w * cos_e * w_e
+    if occluded:
+        hit = scene.ray_test(mi.Ray3f(P + N * eps, ds.d))
+        val = dr.select(hit, 0.0, val)
+    # Cosine sampling.
+    local = mi.warp.square_to_cosine_hemisphere(mi.Point2f(u[2], u[3]))
+    d = mi.Frame3f(N).to_world(local)
+    si = dr.zeros(mi.SurfaceInteraction3f)
+    si.p = P
+    si.wi = -d
+    Lc = emitter.eval(si)
+    dsc = dr.zeros(mi.DirectionSample3f)
+    dsc.d = d
+    pe_c = emitter.pdf_direction(it, dsc)
+    pc = local.z / dr.pi
+    w_c = dr.select(pc > 0, dr.square(pc) / (dr.square(pc) + dr.square(pe_c)), 0.0)
+    val_c = Lc * dr.pi * w_c  # L cos / p_c = π L
+    if occluded:
+        hit = scene.ray_test(mi.Ray3f(P + N * eps, d))
+        val_c = dr.select(hit, 0.0, val_c)
+    return val + val_c
+
+
+def _to_numpy(x, lanes: int) -> np.ndarray:
+    a = np.array(x, dtype=np.float64)
+    return a.T if a.shape[0] == 3 and a.shape != (lanes, 3) else a
+
+
+def irradiance(mit, scene, points: np.ndarray, normals: np.ndarray, spp: int = 1024, occluded: bool = False,
+               sampler: str = "rqmc", seed: int = 0, eps: float | None = None, chunk_lanes: int = 1 << 22) -> Reference:
+    """Reference E at ``points`` (n, 3) with unit ``normals`` (n, 3), world space, W·m⁻².
+
+    ``spp`` samples per point (each one envmap and one cosine direction); ``occluded``
+    ray-tests every direction against the scene's shapes from ``p + eps·N`` (``eps``
+    defaults to 1e-4 of the scene's bounding-box diagonal, at least 1e-6).
+    """
+    import time
+
+    mi, dr = mit.mi, mit.dr
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    normals = np.asarray(normals, dtype=np.float64).reshape(-1, 3)
+    n = len(points)
+    if eps is None:
+        bbox = scene.bbox()
+        diag = float(dr.norm(bbox.max - bbox.min)) if bbox.valid() else 0.0
+        eps = max(1e-4 * diag if np.isfinite(diag) else 0.0, 1e-6)
+    emitter = scene.environment()
+    t0 = time.perf_counter()
+    replicates = REPLICATES if sampler != "independent" and spp >= 2 * REPLICATES else 1
+    spp -= spp % replicates
+    u = _samples(n, spp, seed, sampler, replicates)
+    values = np.empty((n * spp, 3))
+    if mit.vectorized:
+        per = max(1, chunk_lanes // spp)
+        for a in range(0, n, per):
+            b = min(n, a + per)
+            lanes = (b - a) * spp
+            idx = np.repeat(np.arange(a, b), spp)
+            P = mi.Point3f(*(mi.Float(points[idx, c]) for c in range(3)))
+            N = mi.Vector3f(*(mi.Float(normals[idx, c]) for c in range(3)))
+            uu = [mi.Float(u[a * spp:b * spp, c]) for c in range(4)]
+            val = _lane_values(mit, scene, emitter, P, N, uu, occluded, eps)
+            values[a * spp:b * spp] = _to_numpy(val, lanes)  # converting waits for the kernels
+    else:
+        for lane in range(n * spp):
+            i = lane // spp
+            val = _lane_values(mit, scene, emitter, mi.Point3f(*points[i]), mi.Vector3f(*normals[i]),
+                               [float(x) for x in u[lane]], occluded, eps)
+            values[lane] = [val[0], val[1], val[2]]
+    if replicates > 1:
+        means = values.reshape(n, replicates, spp // replicates, 3).mean(axis=2)
+        E = means.mean(axis=1)
+        se = means.std(axis=1, ddof=1) / np.sqrt(replicates)
+    else:
+        values = values.reshape(n, spp, 3)
+        E = values.mean(axis=1)
+        se = values.std(axis=1, ddof=1) / np.sqrt(spp) if spp > 1 else np.full_like(E, np.inf)
+    return Reference(E, se, spp, occluded, time.perf_counter() - t0, mit.variant)

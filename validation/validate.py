@@ -1,0 +1,280 @@
+"""``ibl-pipeline validate``: our per-vertex irradiance judged by Mitsuba 3 references.
+
+Three references at the same lit vertices (position, shading normal), each Σ over domes:
+
+* **unoccluded, aligned** — the envmap sees the texels as the cells our texel sums
+  integrate (:func:`validation.reference.aligned_map`); ours minus this is the *method
+  error* of the bake (approximation + map lookup), which should be within the bake's
+  tolerance;
+* **occluded, aligned** — every direction ray-tested against the scene's meshes; ours
+  minus this is the *model error* of the paper's no-self-occlusion assumption;
+* **unoccluded, Mitsuba's own convention** — the raw texels through Mitsuba's bilinear,
+  align-corners envmap; aligned minus this is the *convention gap*, reported separately
+  (DESIGN.md §5) because no bake choice can remove it.
+
+Errors are relative RMS over all vertices and channels, ``√mean|ours − ref|² / √mean ref²``,
+and the worst vertex relative to the largest E. The reference's own noise is reported the
+same way (its standard errors), so an error can be read against it.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.errors import IblError
+
+#: Exit status of ``validate --against`` when a result is outside its tolerance.
+EXIT_REGRESSION = 3
+
+
+@dataclass
+class ValidateOptions:
+    """What ``ibl-pipeline validate`` was asked to do (bake settings as for ``run``)."""
+
+    scene: Path
+    out: Path | None = None
+    env: Path | None = None
+    resolution: tuple[int, int] = (256, 128)
+    method: str = "auto"
+    tolerance: float = 5e-3
+    sh_order: int = 2
+    sh_window: str = "none"
+    sanitize: str | None = None
+    color_space: str = "lin_rec709_scene"
+    cache_dir: Path | None = None
+    spp: int = 4096
+    max_points: int = 1000
+    occluded: bool = True
+    seed: int = 0
+    image: bool = False
+    image_size: tuple[int, int] = (320, 180)
+    image_spp: int = 256
+    shading: str = "vertex"
+    camera: str | None = None
+    sweep: bool = False
+    against: Path | None = None
+    update_refs: Path | None = None
+    rms_tolerance: float = 5e-3
+    max_tolerance: float = 0.05
+
+    @property
+    def out_dir(self) -> Path:
+        if self.out is not None:
+            return Path(self.out)
+        scene = Path(self.scene)
+        return scene.with_name(scene.name.split(".")[0] + ".validate")
+
+
+@dataclass
+class LitPoints:
+    """The vertices validated: world positions, unit normals, our E, and where they come from."""
+
+    points: np.ndarray  # (n, 3)
+    normals: np.ndarray  # (n, 3)
+    E: np.ndarray  # (n, 3) ours, W·m⁻²
+    mesh: np.ndarray  # (n,) index into the scene's meshes
+    element: np.ndarray  # (n,) index of the primvar element within its mesh
+    total: int  # lit elements before subsampling
+
+
+def lit_points(meshes, shadings, max_points: int, seed: int = 0) -> LitPoints:
+    """One (position, normal, E) per irradiance element at the first output time.
+
+    An element's position is the mean of the corners that use it (the point for
+    vertex interpolation, the corner for faceVarying, the centroid for uniform).
+    Zero-length normals are left out. More than ``max_points`` elements are subsampled
+    uniformly at random (``seed``), the same ones on every run of the same scene.
+    """
+    from stages.render import world_points
+    from stages.shade import face_varying_map, world_normals
+
+    P, N, E, M, X = [], [], [], [], []
+    for i, (m, s) in enumerate(zip(meshes, shadings)):
+        emap = face_varying_map(m.normals_interpolation, m.face_counts, m.face_indices)
+        if m.normal_indices is not None:
+            emap = m.normal_indices[emap]
+        n_el = len(m.local_normals[0])
+        corners = world_points(m, 0)[m.face_indices]
+        count = np.bincount(emap, minlength=n_el)
+        pos = np.stack([np.bincount(emap, corners[:, c], minlength=n_el) for c in range(3)], axis=1)
+        pos = pos / np.maximum(count, 1)[:, None]
+        nrm, bad = world_normals(m.local_normals[0], m.l2w[0])
+        keep = (count > 0) & ~bad
+        P.append(pos[keep])
+        N.append(nrm[keep])
+        E.append(np.asarray(s.irradiance[0], dtype=np.float64)[keep])
+        M.append(np.full(int(keep.sum()), i))
+        X.append(np.nonzero(keep)[0])
+    P, N, E, M, X = (np.concatenate(a) if a else np.zeros((0, 3)) for a in (P, N, E, M, X))
+    total = len(P)
+    if total == 0:
+        raise IblError("no lit vertices to validate")
+    if total > max_points:
+        pick = np.sort(np.random.default_rng(seed).choice(total, max_points, replace=False))
+        P, N, E, M, X = P[pick], N[pick], E[pick], M[pick], X[pick]
+    return LitPoints(P, N, E, M.astype(int), X.astype(int), total)
+
+
+def compare(ours: np.ndarray, ref: np.ndarray, stderr: np.ndarray | None = None) -> dict:
+    """Relative RMS and max error of ``ours`` against ``ref`` (same shape), and the
+    reference's own relative RMS noise.
+
+    >>> compare(np.array([[1.0, 1, 1]]), np.array([[1.0, 1, 1]]))["rms"]
+    0.0
+    """
+    ours, ref = np.asarray(ours, dtype=np.float64), np.asarray(ref, dtype=np.float64)
+    scale = np.sqrt(np.mean(ref**2))
+    out = {"rms": float(np.sqrt(np.mean((ours - ref) ** 2)) / scale) if scale > 0 else 0.0,
+           "max": float(np.abs(ours - ref).max() / np.abs(ref).max()) if np.abs(ref).max() > 0 else 0.0}
+    if stderr is not None:
+        out["reference_noise_rms"] = float(np.sqrt(np.mean(np.asarray(stderr) ** 2)) / scale) if scale > 0 else 0.0
+    return out
+
+
+@dataclass
+class References:
+    """Σ-over-domes references at the validated points (each a validation.reference.Reference-like)."""
+
+    unoccluded: object
+    occluded: object | None
+    mitsuba_convention: object
+    seconds: dict = field(default_factory=dict)
+
+
+class _Sum:
+    def __init__(self, refs):
+        self.E = sum(r.E for r in refs)
+        self.stderr = np.sqrt(sum(r.stderr**2 for r in refs))
+        self.spp = refs[0].spp
+        self.seconds = sum(r.seconds for r in refs)
+
+
+def mitsuba_scenes(mit, result, occluded: bool, aligned: bool = True):
+    """One Mitsuba scene per dome: its envmap (texels × scale) plus, for ray tests, the meshes."""
+    from validation import convert, reference
+
+    shapes = convert.scene_shapes(mit, result.scene.meshes, result.shadings, result.scene_color_space) \
+        if occluded else {}
+    return [reference.envmap_scene(mit, convert.dome_texels(d, 0, aligned),
+                                   convert.world_to_dome_to_world(d.world_to_dome[0]), shapes)
+            for d in result.domes]
+
+
+def references(mit, result, pts: LitPoints, spp: int, occluded: bool, seed: int = 0, progress=None) -> References:
+    """The three references of this module's docstring at ``pts``."""
+    from validation import reference
+
+    out = {}
+    timings = {}
+    plans = [("unoccluded", True, False), ("mitsuba_convention", False, False)]
+    if occluded:
+        plans.insert(1, ("occluded", True, True))
+    for name, aligned, occ in plans:
+        t0 = time.perf_counter()
+        scenes = mitsuba_scenes(mit, result, occ, aligned)
+        out[name] = _Sum([reference.irradiance(mit, sc, pts.points, pts.normals, spp, occluded=occ, seed=seed)
+                          for sc in scenes])
+        timings[name] = time.perf_counter() - t0
+        if progress is not None:
+            progress.update(1)
+    return References(out["unoccluded"], out.get("occluded"), out["mitsuba_convention"], timings)
+
+
+def _run_pipeline(opts: ValidateOptions, stream):
+    from pipeline.run import RunOptions, run
+
+    ropts = RunOptions(
+        scene=opts.scene, env=opts.env, resolution=opts.resolution, method=opts.method, tolerance=opts.tolerance,
+        sh_order=opts.sh_order, sh_window=opts.sh_window, sanitize=opts.sanitize, color_space=opts.color_space,
+        cache_dir=opts.cache_dir, values_only=True)
+    t0 = time.perf_counter()
+    result = run(ropts, stream=stream)
+    result.scene_color_space = opts.color_space
+    result.pipeline_seconds = time.perf_counter() - t0
+    return result, ropts
+
+
+def _method_label(result, opts) -> str:
+    from pipeline.run import _provenance_method
+    from stages import bake
+
+    params = bake.option_params(opts.method, opts.tolerance, opts.sh_order, opts.sh_window)
+    return _provenance_method(bake.method_key(opts.method, params), result.maps)
+
+
+def validate(opts: ValidateOptions, stream=None) -> tuple[dict, int]:
+    """Run the pipeline for ``opts.scene``, the references, and the requested reports.
+
+    Returns (the report, the exit status: 0, or :data:`EXIT_REGRESSION` when ``against``
+    finds a result outside its tolerance). Everything is written under ``opts.out_dir``.
+    """
+    import io
+    import sys
+
+    from tqdm import tqdm
+
+    from validation import mitsuba_env, report
+
+    stream = sys.stderr if stream is None else stream
+    if opts.against is not None and opts.update_refs is not None:
+        raise IblError("--against and --update-refs: give one of them")
+    out_dir = opts.out_dir
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise IblError(f"{out_dir}: cannot create the report directory: {exc.strerror}") from None
+    result, _ = _run_pipeline(opts, io.StringIO())
+    mit = mitsuba_env.load()
+    if mit.warning:
+        print(f"warning: {mit.warning}", file=stream)
+    pts = lit_points(result.scene.meshes, result.shadings, opts.max_points, opts.seed)
+    steps = 3 if opts.occluded else 2
+    with tqdm(total=steps, desc="references", file=stream, leave=False, disable=None) as bar:
+        refs = references(mit, result, pts, opts.spp, opts.occluded, opts.seed, bar)
+    rep = {
+        "scene": str(Path(opts.scene).resolve()),
+        "mitsuba": {"variant": mit.variant, "libllvm": mit.libllvm, "warning": mit.warning},
+        "method": _method_label(result, opts), "resolution": list(opts.resolution),
+        "points": int(len(pts.points)), "lit_elements": int(pts.total), "spp": opts.spp,
+        "method_error": compare(pts.E, refs.unoccluded.E, refs.unoccluded.stderr),
+        "convention_gap": compare(refs.unoccluded.E, refs.mitsuba_convention.E, refs.mitsuba_convention.stderr),
+        "seconds": {"pipeline": result.pipeline_seconds, **{f"reference_{k}": v for k, v in refs.seconds.items()}},
+        "warnings": list(result.warnings), "notes": list(result.notes),
+    }
+    if refs.occluded is not None:
+        rep["model_error"] = compare(pts.E, refs.occluded.E, refs.occluded.stderr)
+    rep["per_mesh"] = report.per_mesh(result.scene.meshes, pts, refs)
+    files = [report.scatter_plot(out_dir / "validate.png", pts, refs)]
+    if opts.image:
+        from validation import image
+
+        rep["image"], image_files = image.compare_render(mit, result, opts, out_dir)
+        files += image_files
+    if opts.sweep:
+        from validation import sweep
+
+        rep["sweep"], sweep_files = sweep.sweep(mit, result, pts, opts, out_dir, stream)
+        files += sweep_files
+    status = 0
+    if opts.update_refs is not None:
+        files += report.write_refs(opts.update_refs, pts, refs, rep, opts)
+    if opts.against is not None:
+        rep["regression"] = report.check_refs(opts.against, pts, rep, opts)
+        status = 0 if rep["regression"]["passed"] else EXIT_REGRESSION
+    files += report.write_report(out_dir, rep)
+    rep["files"] = [str(f) for f in files]
+    return rep, status
+
+
+def save_json(path: Path, data) -> Path:
+    """Write ``data`` as indented JSON, atomically."""
+    from pipeline.atomic import atomic_path
+
+    with atomic_path(Path(path)) as tmp:
+        Path(tmp).write_text(json.dumps(data, indent=2, default=float) + "\n")
+    return Path(path)
