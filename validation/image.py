@@ -1,0 +1,100 @@
+"""Image references: our OpenGL render next to a Mitsuba render of the same camera.
+
+Mitsuba renders with the ``direct`` integrator (one bounce of the dome onto diffuse
+surfaces, with shadows: the full model the paper simplifies), the same camera, a box
+filter and float32 film, and the dome as the texel-aligned envmap. It is rendered twice
+with different seeds, so its own noise is measured, not assumed. Errors are taken over
+the pixels where Mitsuba sees geometry (its depth AOV), relative to the reference.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+
+def _mitsuba_image(mit, result, sensor: dict, spp: int, seed: int, aov: bool = False) -> np.ndarray:
+    from validation import convert
+
+    mi = mit.mi
+    d = result.domes[0]
+    texels = convert.dome_texels(d, 0, aligned=True)
+    shapes = convert.scene_shapes(mit, result.scene.meshes, result.shadings, result.scene_color_space)
+    bmp = mi.Bitmap(np.ascontiguousarray(texels, dtype=np.float32), mi.Bitmap.PixelFormat.RGB)
+    scene = {"type": "scene",
+             "env": {"type": "envmap", "bitmap": bmp,
+                     "to_world": mi.ScalarTransform4f(convert.world_to_dome_to_world(d.world_to_dome[0]).tolist())},
+             "sensor": sensor,
+             "integrator": {"type": "aov", "aovs": "dd.y:depth"} if aov else {"type": "direct"}}
+    scene.update(shapes)
+    img = mi.render(mi.load_dict(scene, optimize=False), spp=spp, seed=seed)
+    return np.array(img, dtype=np.float64)
+
+
+def heat_map_figure(path: Path, ours: np.ndarray, ref: np.ndarray, rel: np.ndarray, exposure: float = 0.0) -> Path:
+    """Ours | Mitsuba | relative error (0 to 10%), as one PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from pipeline.atomic import atomic_path
+    from stages.render import to_display
+
+    fig, axes = plt.subplots(1, 3, figsize=(12, 3.2), dpi=100)
+    for ax, img, title in ((axes[0], ours, "ours (OpenGL)"), (axes[1], ref, "Mitsuba direct")):
+        ax.imshow(to_display(img, exposure))
+        ax.set_title(title)
+        ax.axis("off")
+    im = axes[2].imshow(np.where(np.isfinite(rel), rel * 100, np.nan), cmap="magma", vmin=0, vmax=10)
+    axes[2].set_title("|ours − Mitsuba| / Mitsuba (%)")
+    axes[2].axis("off")
+    fig.colorbar(im, ax=axes[2], fraction=0.046, pad=0.04)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png")
+    plt.close(fig)
+    return Path(path)
+
+
+def compare_render(mit, result, opts, out_dir: Path) -> tuple[dict, list[Path]]:
+    """Render ours and Mitsuba's at ``opts.image_size``; the summary and the files written."""
+    from stages import render as render_stage
+    from stages.export_maps import write_exr
+    from validation import convert
+
+    if len(result.domes) != 1:
+        from pipeline.errors import IblError
+
+        raise IblError(f"--image compares one dome; the scene has {len(result.domes)}")
+    W, H = opts.image_size
+    camera_at, _ = render_stage.scene_camera(result.scene, opts.camera, W / H)
+    camera = camera_at(None)
+    ours = render_stage.render(result.scene.meshes, result.shadings, result.domes, result.maps, camera, (W, H),
+                               opts.shading, result.scene_color_space).astype(np.float64)
+    sensor = convert.sensor(mit, camera, (W, H))
+    ref_a = _mitsuba_image(mit, result, sensor, opts.image_spp, seed=1)
+    ref_b = _mitsuba_image(mit, result, sensor, opts.image_spp, seed=2)
+    depth = _mitsuba_image(mit, result, sensor, 1, seed=0, aov=True)[..., 0]
+    ref = 0.5 * (ref_a + ref_b)
+    geo = depth > 0
+    lum = lambda x: x.mean(axis=-1)  # noqa: E731
+    floor = 1e-3 * max(float(lum(ref)[geo].max()) if geo.any() else 1.0, 1e-12)
+    rel = np.abs(lum(ours) - lum(ref)) / np.maximum(lum(ref), floor)
+    rel = np.where(geo, rel, np.nan)
+    scale = np.sqrt(np.mean(ref[geo] ** 2)) if geo.any() else 1.0
+    summary = {
+        "shading": opts.shading, "spp": opts.image_spp, "size": [W, H], "pixels": int(geo.sum()),
+        "camera": camera.source,
+        "rms": float(np.sqrt(np.mean((ours[geo] - ref[geo]) ** 2)) / scale) if geo.any() else 0.0,
+        "median_relative": float(np.nanmedian(rel)) if geo.any() else 0.0,
+        "p95_relative": float(np.nanpercentile(rel, 95)) if geo.any() else 0.0,
+        # The mean of two renders has half the variance of one: its RMS noise is |a − b| / 2.
+        "reference_noise_rms": float(np.sqrt(np.mean((ref_a[geo] - ref_b[geo]) ** 2)) / 2 / scale) if geo.any()
+        else 0.0,
+    }
+    files = [write_exr(out_dir / "image_ours.exr", ours.astype(np.float32)),
+             write_exr(out_dir / "image_mitsuba.exr", ref.astype(np.float32)),
+             heat_map_figure(out_dir / "image_compare.png", ours, ref, rel)]
+    return summary, files

@@ -1,0 +1,137 @@
+"""Error against run time: every bake method and setting, and Mitsuba at 16...4096 spp.
+
+At a subset of the validated vertices, a high-sample reference (:data:`HIGH_SPP`, texel
+aligned, unoccluded) is the judge. Each bake setting is timed from the radiance map to E
+at those vertices (bake + lookup, one call, in this process: a size's first fft call
+builds its kernels), and each Mitsuba setting from the samples to E. One point per
+setting goes on a log-log plot of relative RMS error against seconds; the Pareto front
+(no other setting both faster and more accurate) is marked.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+#: Samples per vertex of the sweep's judge, and the vertices it is computed at.
+HIGH_SPP = 16384
+SWEEP_POINTS = 256
+MITSUBA_SPP = (16, 64, 256, 1024, 4096)
+
+
+def bake_settings() -> list[tuple[str, str, tuple[int, int], dict]]:
+    """(family, label, diffuse-map size, bake parameters) of every bake setting swept."""
+    out = [("brute", f"brute {w}x{w // 2}", (w, w // 2), {"method": "brute"}) for w in (16, 32)]
+    out += [("fft", f"fft {w}x{w // 2}", (w, w // 2), {"method": "fft"}) for w in (32, 64, 128, 256, 512)]
+    for window in ("none", "hann"):
+        out += [("sh" if window == "none" else "sh hann", f"sh {n}{' hann' if window == 'hann' else ''}", (256, 128),
+                 {"method": "sh", "order": n, "window": window}) for n in (2, 4, 8)]
+    out.append(("hybrid", "hybrid", (256, 128), {"method": "hybrid"}))
+    out += [("auto", f"auto {t:g}", (256, 128), {"method": "auto", "tolerance": t}) for t in (0.05, 0.01, 0.005, 0.001)]
+    return out
+
+
+def pareto(seconds: np.ndarray, errors: np.ndarray) -> np.ndarray:
+    """Mask of the settings no other setting beats on both time and error.
+
+    >>> pareto(np.array([1.0, 2.0, 3.0]), np.array([0.5, 0.6, 0.1])).tolist()
+    [True, False, True]
+    """
+    order = np.argsort(seconds, kind="stable")
+    best = np.inf
+    mask = np.zeros(len(seconds), dtype=bool)
+    for i in order:
+        if errors[i] < best:
+            mask[i], best = True, errors[i]
+    return mask
+
+
+def _our_E(result, dmaps, normals) -> np.ndarray:
+    E = np.zeros((len(normals), 3))
+    for d, m in zip(result.domes, dmaps):
+        E += m.lookup(normals @ d.world_to_dome[0]) * d.scale[0]
+    return E
+
+
+def sweep(mit, result, pts, opts, out_dir: Path, stream) -> tuple[dict, list[Path]]:
+    """Run the sweep; its summary (one row per setting) and the files written."""
+    from tqdm import tqdm
+
+    from stages import bake
+    from validation import reference
+    from validation.validate import compare, mitsuba_scenes
+
+    n = min(SWEEP_POINTS, len(pts.points))
+    P, N = pts.points[:n], pts.normals[:n]
+    scenes = mitsuba_scenes(mit, result, occluded=False)
+    settings = bake_settings()
+    rows = []
+    with tqdm(total=1 + len(settings) + len(MITSUBA_SPP), desc="sweep", file=stream, leave=False,
+              disable=None) as bar:
+        high = [reference.irradiance(mit, sc, P, N, HIGH_SPP, seed=opts.seed + 1000) for sc in scenes]
+        judge = sum(r.E for r in high)
+        bar.update(1)
+        for family, label, size, params in settings:
+            params = dict(params)
+            method = params.pop("method")
+            t0 = time.perf_counter()
+            dmaps = [bake.bake(d.map.L, size, method, **params) for d in result.domes]
+            E = _our_E(result, dmaps, N)
+            secs = time.perf_counter() - t0
+            err = compare(E, judge)
+            rows.append({"family": family, "label": label, "seconds": secs, "rms": err["rms"], "max": err["max"]})
+            bar.update(1)
+        for spp in MITSUBA_SPP:
+            refs = [reference.irradiance(mit, sc, P, N, spp, seed=opts.seed + spp) for sc in scenes]
+            err = compare(sum(r.E for r in refs), judge)
+            rows.append({"family": "mitsuba", "label": f"mitsuba {spp} spp", "seconds": sum(r.seconds for r in refs),
+                         "rms": err["rms"], "max": err["max"]})
+            bar.update(1)
+    front = pareto(np.array([r["seconds"] for r in rows]), np.array([r["rms"] for r in rows]))
+    for r, p in zip(rows, front):
+        r["pareto"] = bool(p)
+    judge_noise = compare(judge, judge, np.sqrt(sum(r.stderr**2 for r in high)))["reference_noise_rms"]
+    summary = {"vertices": n, "judge_spp": HIGH_SPP, "judge_noise_rms": judge_noise, "points": rows}
+    return summary, [plot(out_dir / "error_vs_time.png", rows, judge_noise, n)]
+
+
+_COLOURS = {"brute": "tab:gray", "fft": "tab:blue", "sh": "tab:orange", "sh hann": "tab:brown",
+            "hybrid": "tab:green", "auto": "tab:purple", "mitsuba": "tab:red"}
+
+
+def plot(path: Path, rows: list[dict], judge_noise: float, n: int) -> Path:
+    """Log-log error against seconds, one labelled point per setting, the Pareto front drawn."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from pipeline.atomic import atomic_path
+
+    fig, ax = plt.subplots(figsize=(8, 5.5), dpi=100)
+    floor = max(judge_noise, 1e-7)
+    for family, colour in _COLOURS.items():
+        sel = [r for r in rows if r["family"] == family]
+        if sel:
+            ax.scatter([r["seconds"] for r in sel], [max(r["rms"], floor) for r in sel], color=colour, label=family,
+                       s=30, zorder=3)
+    for r in rows:
+        ax.annotate(r["label"], (r["seconds"], max(r["rms"], floor)), fontsize=6, xytext=(3, 3),
+                    textcoords="offset points")
+    front = sorted((r for r in rows if r["pareto"]), key=lambda r: r["seconds"])
+    ax.step([r["seconds"] for r in front], [max(r["rms"], floor) for r in front], where="post", color="k", lw=1,
+            ls="--", label="Pareto front", zorder=2)
+    ax.axhline(judge_noise, color="tab:red", lw=0.6, ls=":", label=f"judge's own noise ({judge_noise:.1e})")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("seconds (bake + lookup at the vertices, or Mitsuba samples)")
+    ax.set_ylabel("relative RMS error of E")
+    ax.set_title(f"error against run time at {n} vertices (judge: Mitsuba {HIGH_SPP} spp)")
+    ax.legend(fontsize=7, loc="lower left")
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png")
+    plt.close(fig)
+    return Path(path)
