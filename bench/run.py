@@ -10,6 +10,8 @@ noisy), plus the absolute seconds for the record:
 * end to end: ``ibl-pipeline run`` of McUsd lit by quarry_01_1k, no cache (floor < 5 s),
   against the same run with a warm cache;
 * a 16384x8192 float dome: whole-process peak RSS (floor < 3 GB) and seconds;
+* reference: Mitsuba's MIS irradiance at 1,000 vertices x 4,096 samples (floor <= 2 s warm),
+  its noise, against our exact bake + lookup at the same vertices;
 * render: seconds per 1280x720 frame for McUsd and OpenChessSet, vertex and pixel shading,
   against a background-only frame in the same GL context.
 """
@@ -144,6 +146,35 @@ def bench_render(results):
                   f"first frame with upload {first * 1e3:.0f} ms")
 
 
+def bench_reference(results):
+    """Mitsuba reference cost: 1,000 vertices x 4,096 MIS samples on quarry_01_1k (floor:
+    <= 2 s warm with LLVM), its noise, and the ratio to our exact bake + lookup at the same
+    vertices, timed in this process."""
+    from stages import bake
+    from stages.radiance import load_radiance_map
+    from validation import mitsuba_env, reference
+
+    mit = mitsuba_env.load()
+    if mit.warning:
+        print(f"reference: {mit.warning}")
+    m = load_radiance_map(str(SHARED / "hdr/quarry_01_1k.hdr"), "latlong", None, "lin_rec709_scene")
+    rng = np.random.default_rng(0)
+    N = rng.normal(size=(1000, 3))
+    N /= np.linalg.norm(N, axis=1, keepdims=True)
+    scene = reference.envmap_scene(mit, reference.aligned_map(m.L))
+    cold = reference.irradiance(mit, scene, np.zeros_like(N), N, spp=4096)
+    warm = [reference.irradiance(mit, scene, np.zeros_like(N), N, spp=4096, seed=s) for s in (1, 2, 3)]
+    secs = statistics.median(r.seconds for r in warm)
+    noise = float(np.median(warm[0].stderr[:, 0] / warm[0].E[:, 0]))
+    ours, _ = timed(lambda: bake.bake(m.L, (256, 128), "fft").lookup(N))
+    results["reference_1000x4096"] = {"seconds_warm": secs, "seconds_cold": cold.seconds, "variant": mit.variant,
+                                      "median_relative_stderr": noise, "ours_seconds": ours,
+                                      "ratio_to_ours": secs / ours}
+    print(f"reference 1000 vertices x 4096 spp ({mit.variant}): {secs:.2f} s warm [floor <= 2 s], "
+          f"{cold.seconds:.2f} s cold (JIT); median relative standard error {noise:.2e}; "
+          f"{secs / ours:.0f}x our fft bake + lookup at the same vertices ({ours:.3f} s)")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--json", type=Path, default=None, help="also write the results as JSON")
@@ -156,6 +187,7 @@ def main(argv=None) -> int:
     bench_end_to_end(results)
     bench_huge_map(results)
     bench_render(results)
+    bench_reference(results)
     if args.json:
         args.json.write_text(json.dumps(results, indent=2))
     return 0

@@ -1,7 +1,8 @@
 """Render the pictures under docs/ (``python docs/make_pictures.py``; needs ../shared/data).
 
 Each picture is an ``ibl-pipeline render`` of a bundled sample or a shared scene; the
-sequences (the spinning sample, a turntable) are tiled into one contact sheet.
+sequences (the spinning sample, a turntable) are tiled into one contact sheet; the
+validation plots are those of ``ibl-pipeline validate samples/sky_sun.usda --image --sweep``.
 """
 
 from __future__ import annotations
@@ -63,6 +64,18 @@ def main() -> None:
         render(ROOT / "samples/gprims.usda", "-o", tmp / "turn.png", "--turntable", "4", "--size", "320x180",
                "--tone", "filmic")
         contact_sheet(sorted(tmp.glob("turn.*.png")), DOCS / "gprims_turntable.png")
+    with tempfile.TemporaryDirectory() as tmp:
+        import shutil
+
+        from pipeline.cli import main as cli
+
+        out = Path(tmp) / "val"
+        if cli(["validate", str(ROOT / "samples/sky_sun.usda"), "-o", str(out), "--image", "--sweep"]) != 0:
+            raise SystemExit("validate failed")
+        for name in ("validate.png", "image_compare.png", "error_vs_time.png"):
+            shutil.copy(out / name, DOCS / f"sky_sun_{name}")
+    for p in DOCS.glob("*.exr"):  # the renders' linear EXRs: not shown here
+        p.unlink()
     for p in sorted(DOCS.glob("*.png")):
         print(p)
 
