@@ -298,3 +298,36 @@ def test_sweep_plots_error_against_time_with_a_pareto_front(tmp_path, run_cli):
     assert rows["mitsuba 4096 spp"]["rms"] < rows["mitsuba 16 spp"]["rms"] / 10  # ~1/√spp
     assert sum(r["pareto"] for r in rows.values()) >= 3
     assert (out / "error_vs_time.png").is_file()
+
+
+@needs_mitsuba
+def test_scalar_fallback_without_libllvm_warns_and_still_estimates(tmp_path):
+    """With no libLLVM >= 16 to be found, validation runs on scalar_rgb, says so, and the
+    same estimator (one lane at a time) still gives πL under a constant dome."""
+    import subprocess
+    import sys
+
+    code = (
+        "import os, sys, numpy as np; sys.path.insert(0, %r)\n"
+        "os.environ.pop('DRJIT_LIBLLVM_PATH', None)\n"
+        "from validation import mitsuba_env, reference\n"
+        "mitsuba_env._SEARCH = ()\n"
+        "mit = mitsuba_env.load()\n"
+        "print(mit.variant, '|', mit.warning)\n"
+        "r = reference.irradiance(mit, reference.envmap_scene(mit, np.full((8, 16, 3), 2.0)),\n"
+        "                         np.zeros((2, 3)), np.array([[0, 1.0, 0], [0.6, 0, 0.8]]), spp=64)\n"
+        "print(np.abs(r.E / (2 * np.pi) - 1).max())\n" % str(ROOT))
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    head, err = out.stdout.strip().splitlines()[-2:]
+    assert head.startswith("scalar_rgb | no libLLVM >= 16 found (apt-get install libllvm19)")
+    assert float(err) < 0.02
+
+
+def test_validate_unwritable_report_directory_is_one_line(tmp_path, run_cli):
+    blocker = tmp_path / "file"
+    blocker.write_text("not a directory")
+    scene = sphere_scene(tmp_path, np.ones((8, 16, 3)))
+    code, out, err = run_cli("validate", scene, "-o", blocker / "report")
+    assert code == 1
+    assert err.count("\n") == 1 and "cannot create the report directory" in err

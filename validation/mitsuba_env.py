@@ -36,10 +36,11 @@ def llvm_version(path: str) -> int | None:
     return int(m.group(1)) if m else None
 
 
-def find_libllvm(patterns=_SEARCH) -> str | None:
-    """The newest libLLVM >= :data:`MIN_LLVM` on this machine, or None."""
+def find_libllvm(patterns=None) -> str | None:
+    """The newest libLLVM >= :data:`MIN_LLVM` matching ``patterns`` (default: the usual
+    system library directories), or None."""
     found = []
-    for pattern in patterns:
+    for pattern in _SEARCH if patterns is None else patterns:
         for path in glob.glob(pattern):
             v = llvm_version(path)
             if v is not None and v >= MIN_LLVM and os.path.isfile(path):

@@ -101,10 +101,15 @@ def envmap_scene(mit, L: np.ndarray, to_world: np.ndarray | None = None, shapes:
     return mi.load_dict(scene, optimize=False)
 
 
+def _zeros(mit, cls):
+    """A zero-initialised Mitsuba record (scalar variants cannot ``dr.zeros`` some of them)."""
+    return mit.dr.zeros(cls) if mit.vectorized else cls()
+
+
 def _lane_values(mit, scene, emitter, P, N, u, occluded: bool, eps: float):
     """One MIS sample (both techniques) of E per lane; mi types, vectorised or scalar."""
     mi, dr = mit.mi, mit.dr
-    it = dr.zeros(mi.Interaction3f)
+    it = _zeros(mit, mi.Interaction3f)
     it.p = P
     # Envmap sampling.
     ds, w = emitter.sample_direction(it, mi.Point2f(u[0], u[1]))
@@ -118,11 +123,11 @@ def _lane_values(mit, scene, emitter, P, N, u, occluded: bool, eps: float):
     # Cosine sampling.
     local = mi.warp.square_to_cosine_hemisphere(mi.Point2f(u[2], u[3]))
     d = mi.Frame3f(N).to_world(local)
-    si = dr.zeros(mi.SurfaceInteraction3f)
+    si = _zeros(mit, mi.SurfaceInteraction3f)
     si.p = P
     si.wi = -d
     Lc = emitter.eval(si)
-    dsc = dr.zeros(mi.DirectionSample3f)
+    dsc = _zeros(mit, mi.DirectionSample3f)
     dsc.d = d
     pe_c = emitter.pdf_direction(it, dsc)
     pc = local.z / dr.pi
