@@ -68,26 +68,46 @@ def shade_mesh(mesh, domes, maps, working_space: str = "lin_rec709_scene") -> Me
     ``maps[k]`` is the :class:`~stages.bake.DiffuseMap` of ``domes[k]``'s texture. E is in
     ``working_space`` (the maps are); ρ is converted there from its own colour space.
     """
-    from stages import color
+    from stages import color, shade_kernel
 
     T = len(mesh.times)
     n_values = mesh.local_normals[0].shape[0]
-    E = np.zeros((T, n_values, 3))
-    Ed = np.zeros((T, n_values, 3))
+    rho = color.to_working(np.asarray(mesh.albedo, dtype=np.float64), mesh.albedo_color_space, working_space)
+    constant_albedo = mesh.albedo_interpolation == "constant" or rho.ndim == 1
     degenerate = 0
-    for k, t in enumerate(mesh.times):
-        N, bad = world_normals(mesh.local_normals[k], mesh.l2w[k])
-        degenerate = max(degenerate, int(bad.sum()))
-        for dome, dmap in zip(domes, maps):
-            j = dome.times.index(t)
-            e = dmap.lookup(N @ dome.world_to_dome[j]) * dome.scale[j]
-            e[bad] = 0.0
-            E[k] += e
-            Ed[k] += e * dome.diffuse[j]
+    if n_values >= shade_kernel.MIN_NORMALS and domes:
+        # One fused float32 pass per dome (stages.shade_kernel); for a constant albedo the
+        # second output is Lo itself, otherwise the diffuse-weighted E.
+        f = rho.reshape(-1)[:3] / np.pi if constant_albedo else np.ones(3)
+        E = np.empty((T, n_values, 3), dtype=np.float32)
+        Ed = np.empty_like(E)
+        for k, t in enumerate(mesh.times):
+            bad = np.zeros(n_values, dtype=bool)
+            for q, (dome, dmap) in enumerate(zip(domes, maps)):
+                j = dome.times.index(t)
+                shade_kernel.shade_dome(mesh.local_normals[k], mesh.l2w[k], dome.world_to_dome[j], dmap,
+                                        dome.scale[j], dome.diffuse[j] * f, q == 0, E[k], Ed[k], bad)
+            degenerate = max(degenerate, int(bad.sum()))
+        lo_done = constant_albedo
+    else:
+        E = np.zeros((T, n_values, 3))
+        Ed = np.zeros((T, n_values, 3))
+        for k, t in enumerate(mesh.times):
+            N, bad = world_normals(mesh.local_normals[k], mesh.l2w[k])
+            degenerate = max(degenerate, int(bad.sum()))
+            for dome, dmap in zip(domes, maps):
+                j = dome.times.index(t)
+                e = dmap.lookup(N @ dome.world_to_dome[j]) * dome.scale[j]
+                e[bad] = 0.0
+                E[k] += e
+                Ed[k] += e * dome.diffuse[j]
+        lo_done = False
 
     interp, indices = mesh.normals_interpolation, mesh.normal_indices
-    rho = color.to_working(np.asarray(mesh.albedo, dtype=np.float64), mesh.albedo_color_space, working_space)
-    if mesh.albedo_interpolation == "constant" or rho.ndim == 1:
+    if lo_done:
+        radiance = Ed
+        r_interp, r_indices = interp, indices
+    elif constant_albedo:
         radiance = Ed * (rho.reshape(-1)[:3] / np.pi)
         r_interp, r_indices = interp, indices
     else:
@@ -100,8 +120,8 @@ def shade_mesh(mesh, domes, maps, working_space: str = "lin_rec709_scene") -> Me
         r_interp, r_indices = "faceVarying", None
     return MeshShading(
         path=mesh.path, times=list(mesh.times), interpolation=interp, indices=indices,
-        irradiance=E.astype(np.float32), radiance_interpolation=r_interp, radiance_indices=r_indices,
-        radiance=radiance.astype(np.float32), instance_roots=list(mesh.instance_roots),
+        irradiance=E.astype(np.float32, copy=False), radiance_interpolation=r_interp, radiance_indices=r_indices,
+        radiance=radiance.astype(np.float32, copy=False), instance_roots=list(mesh.instance_roots),
         degenerate_normals=degenerate, albedo_source=mesh.albedo_source,
         normals_source=mesh.normals_source,
     )

@@ -1,0 +1,69 @@
+"""The compiled shade kernel (large meshes) against the numpy path (small meshes)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from stages import shade_kernel
+from stages.bake import bake
+from stages.scene import MeshData
+from stages.shade import shade_mesh
+
+
+class _Dome:
+    def __init__(self, w2d, scale, diffuse, times=(None,)):
+        self.times = list(times)
+        self.world_to_dome = np.asarray([w2d] * len(self.times))
+        self.scale = np.asarray([scale] * len(self.times), dtype=np.float64)
+        self.diffuse = np.asarray([diffuse] * len(self.times), dtype=np.float64)
+
+
+def _mesh(normals, l2w, albedo, interpolation="constant", n_faces=1):
+    n = len(normals)
+    return MeshData(path="/m", geometry_key="/m", face_counts=np.full(n_faces, 3), face_indices=np.arange(3 * n_faces) % n,
+                    n_points=n, normals_interpolation="vertex", normal_indices=None, normals_source="test",
+                    times=[None], local_normals=[normals], l2w=[l2w], albedo=albedo,
+                    albedo_interpolation=interpolation, albedo_source="test")
+
+
+@pytest.mark.parametrize("albedo_kind", ["constant", "vertex"])
+def test_kernel_equals_the_numpy_path(rng, monkeypatch, albedo_kind):
+    """Two domes (rotated, coloured, one with diffuse 0.5), a sheared and mirrored
+    transform, zero and NaN normals: the same E and Lo to float32 precision."""
+    n = 5000
+    N = rng.normal(size=(n, 3))
+    N[:3] = 0.0
+    N[3] = np.nan
+    l2w = np.eye(4)
+    l2w[:3, :3] = [[1.5, 0.2, 0], [0, -1.0, 0.3], [0.1, 0, 2.0]]
+    c, s = np.cos(0.7), np.sin(0.7)
+    rot = np.array([[c, 0, -s], [0, 1, 0], [s, 0, c]])
+    domes = [_Dome(rot, [1.0, 2.0, 0.5], 1.0), _Dome(np.eye(3), [0.3, 0.3, 0.3], 0.5)]
+    maps = [bake(rng.random((32, 64, 3)) * 5, (64, 32), "fft"), bake(rng.random((16, 32, 3)), (32, 16), "fft")]
+    albedo = np.array([0.8, 0.5, 0.2]) if albedo_kind == "constant" else rng.random((n, 3))
+    mesh = _mesh(N, l2w, albedo, albedo_kind, n_faces=n)
+    monkeypatch.setattr(shade_kernel, "MIN_NORMALS", 10**9)
+    ref = shade_mesh(mesh, domes, maps)
+    monkeypatch.setattr(shade_kernel, "MIN_NORMALS", 0)
+    got = shade_mesh(mesh, domes, maps)
+    assert got.degenerate_normals == ref.degenerate_normals == 4
+    assert got.radiance_interpolation == ref.radiance_interpolation
+    for a, b in ((got.irradiance, ref.irradiance), (got.radiance, ref.radiance)):
+        assert a.shape == b.shape and a.dtype == np.float32
+        assert np.all(np.isfinite(a))
+        assert np.abs(a - b).max() <= 2e-6 * np.abs(b).max()
+    assert np.all(got.irradiance[0, :4] == 0)
+
+
+def test_kernel_is_used_above_the_threshold_only(rng, monkeypatch):
+    calls = []
+    real = shade_kernel.shade_dome
+    monkeypatch.setattr(shade_kernel, "shade_dome", lambda *a: calls.append(1) or real(*a))
+    dmap = bake(np.ones((64, 128, 3)), (16, 8), "fft")  # quadrature error 6e-4 at H = 64
+    small = _mesh(rng.normal(size=(10, 3)), np.eye(4), np.array([0.5, 0.5, 0.5]))
+    shade_mesh(small, [_Dome(np.eye(3), [1, 1, 1], 1.0)], [dmap])
+    assert not calls
+    monkeypatch.setattr(shade_kernel, "MIN_NORMALS", 5)
+    out = shade_mesh(small, [_Dome(np.eye(3), [1, 1, 1], 1.0)], [dmap])
+    assert calls and np.allclose(out.irradiance, np.pi, rtol=1e-3)  # white furnace through the kernel
