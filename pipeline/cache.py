@@ -4,11 +4,14 @@ The key is a sha256 over the radiance texel hash, the texture layout, the bake m
 the map size and the method's code version, so an edited HDR, a new method or a code
 change all miss. Entries are ``.npz`` files written to a temporary name and moved into
 place with ``os.replace``: a reader sees a whole entry or none, and two runs writing the
-same key at once both succeed with identical content.
+same key at once both succeed with identical content. :meth:`DiffuseMapCache.lock`
+serialises the bake of one key across processes (``flock`` on a lock file beside the
+entry), so a batch or a farm sharing the cache bakes each HDR once.
 """
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import io
 import json
@@ -69,3 +72,27 @@ class DiffuseMapCache:
                  info=np.array(json.dumps(dmap.info)))
         with atomic_path(path) as tmp:
             tmp.write_bytes(buf.getvalue())
+
+    @contextlib.contextmanager
+    def lock(self, key: str):
+        """Hold an exclusive lock on ``key`` (across processes and, on a shared file system
+        with POSIX locks, across machines) while baking it; a no-op without a cache or
+        where the lock file cannot be made."""
+        if self.root is None:
+            yield
+            return
+        import fcntl
+
+        path = self._path(key).with_suffix(".lock")
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError:
+            yield
+            return
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX)
+            yield
+        finally:
+            fcntl.flock(fd, fcntl.LOCK_UN)
+            os.close(fd)

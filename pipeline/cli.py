@@ -7,6 +7,8 @@ import math
 import sys
 from pathlib import Path
 
+from pipeline.errors import IblError
+
 
 def _size(text: str) -> tuple[int, int]:
     try:
@@ -34,9 +36,19 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     run = sub.add_parser("run", help="light a USD scene and write the output layer",
                          formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    run.add_argument("scene", type=Path, help="input .usda/.usdc/.usdz (never modified)")
+    run.add_argument("scenes", type=Path, nargs="+", metavar="SCENE",
+                     help="input .usda/.usdc/.usdz (never modified); several run as a batch")
     run.add_argument("-o", "--output", type=Path, default=None,
-                     help="output layer (default: <scene stem>.ibl.usda beside the scene)")
+                     help="output layer (default: <scene stem>.ibl.usda beside the scene); one scene only")
+    run.add_argument("--out-dir", type=Path, default=None, metavar="DIR",
+                     help="batch: write each <scene stem>.ibl.usda into DIR (default: beside each scene)")
+    run.add_argument("--jobs", type=int, default=1, metavar="N",
+                     help="batch: run N assets at once in worker processes (or N LocalCluster workers)")
+    run.add_argument("--dask", default=None, metavar="ADDRESS",
+                     help="batch: run the assets on a Dask cluster (tcp://host:8786), or 'local' for a "
+                          "LocalCluster; --cache-dir must be storage every worker sees")
+    run.add_argument("--dask-timeout", type=float, default=20.0, metavar="SECONDS",
+                     help="batch: how long to wait for the Dask scheduler")
     run.add_argument("--env", type=Path, default=None,
                      help="HDR lat-long file: lights a scene without a dome (authors a DomeLight_1) "
                           "or overrides every dome's texture")
@@ -168,8 +180,16 @@ def _cmd_run(args, parser) -> int:
 
     if args.maps_only and args.write_maps is None:
         parser.error("--maps-only needs --write-maps DIR")
+    batch = len(args.scenes) > 1 or args.jobs > 1 or args.dask is not None or args.out_dir is not None
+    if batch:
+        for flag, value in (("-o", args.output), ("--render", args.render), ("--sh-json", args.sh_json),
+                            ("--dry-run", args.dry_run or None)):
+            if value is not None:
+                parser.error(f"{flag} names one output; with several scenes use --out-dir DIR")
+        if args.jobs < 1:
+            parser.error("--jobs must be at least 1")
     opts = RunOptions(
-        scene=args.scene, out=args.output, env=args.env, display_color=args.display_color,
+        scene=args.scenes[0], out=args.output, env=args.env, display_color=args.display_color,
         resolution=args.resolution, method=args.method, tolerance=args.tolerance, sh_order=args.sh_order,
         sh_window=args.sh_window, sh_json=args.sh_json, write_maps=args.write_maps,
         maps_only=args.maps_only, sanitize=args.sanitize, color_space=args.color_space,
@@ -179,6 +199,8 @@ def _cmd_run(args, parser) -> int:
         render=args.render, render_size=args.size, shading=args.shading, exposure=args.exposure,
         camera=args.camera, frames=args.frames, turntable=args.turntable, tone=args.tone,
     )
+    if batch:
+        return _run_batch(args, opts)
     result = run(opts, progress=args.progress)
     if args.dry_run:
         return 0
@@ -197,6 +219,35 @@ def _cmd_run(args, parser) -> int:
     for w in result.warnings:
         print(f"warning: {w}")
     return 0
+
+
+def _run_batch(args, template) -> int:
+    """``run`` over several scenes: exit 0 if every asset succeeded, 1 otherwise."""
+    import dataclasses
+
+    from pipeline import batch
+
+    if args.out_dir is not None:
+        try:
+            args.out_dir.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise IblError(f"{args.out_dir}: cannot create the output directory: {exc.strerror}") from None
+    opts_list = []
+    for scene in args.scenes:
+        out = args.out_dir / (scene.name.split(".")[0] + ".ibl.usda") if args.out_dir is not None else None
+        opts_list.append(dataclasses.replace(template, scene=scene, out=out))
+    names = [o.output for o in opts_list]
+    if len(set(names)) != len(names):
+        raise IblError("two scenes would write the same output; give them different names or directories")
+    if args.dask is not None:
+        results = batch.run_dask(opts_list, args.dask, args.jobs, sys.stderr, args.dask_timeout)
+    else:
+        results = batch.run_local(opts_list, args.jobs, sys.stderr)
+    print(batch.summary_table(results))
+    for r in results:
+        for w in r.warnings:
+            print(f"warning: {Path(r.scene).name}: {w}")
+    return 0 if all(r.ok for r in results) else 1
 
 
 def _cmd_render(args, parser) -> int:
@@ -273,8 +324,6 @@ def _cmd_bake(args, parser) -> int:
         parser.error(f"unknown bake method {args.method!r}; valid: {', '.join(sorted(bake_stage.BAKE_METHODS))}")
     if args.output.suffix.lower() != ".exr":
         parser.error(f"output must be an .exr file, got {args.output}")
-    from pipeline.errors import IblError
-
     if not args.output.parent.is_dir():
         raise IblError(f"{args.output}: directory does not exist")
     t0 = time.perf_counter()
@@ -319,8 +368,6 @@ def main(argv: list[str] | None = None) -> int:
     """Entry point; returns the exit status (0 ok, 1 runtime error, 2 usage error)."""
     parser = build_parser()
     args = parser.parse_args(argv)
-    from pipeline.errors import IblError
-
     try:
         if args.command == "run":
             return _cmd_run(args, parser)

@@ -94,6 +94,8 @@ class RunResult:
     notes: list[str] = field(default_factory=list)
     images: list[Path] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
+    baked: int = 0  # diffuse maps this run baked (the rest came from the cache)
+    cached: int = 0
     # What the stages computed, for callers that go on from here (validation, benches).
     scene: object = None
     domes: list = field(default_factory=list)
@@ -228,12 +230,17 @@ def run(opts: RunOptions, stream: TextIO | None = None, progress: bool | None = 
         key = cache_key(d.map.content_hash, d.map.layout, mkey, opts.resolution, version)
         dmap = cache.get(key)
         if dmap is None:
-            dmap = bake_stage.bake(d.map.L, opts.resolution, opts.method, **params)
-            baked += 1
-            try:
-                cache.put(key, dmap)
-            except OSError as exc:
-                result.warnings.append(f"cache {opts.cache_dir} not written: {exc.strerror}")
+            with cache.lock(key):  # another process baking the same map: wait for it, then read it
+                dmap = cache.get(key)
+                if dmap is None:
+                    dmap = bake_stage.bake(d.map.L, opts.resolution, opts.method, **params)
+                    baked += 1
+                    try:
+                        cache.put(key, dmap)
+                    except OSError as exc:
+                        result.warnings.append(f"cache {opts.cache_dir} not written: {exc.strerror}")
+                else:
+                    hits += 1
         else:
             hits += 1
         maps_by_hash[d.map.content_hash] = (d.map.source, dmap)
@@ -245,6 +252,7 @@ def run(opts: RunOptions, stream: TextIO | None = None, progress: bool | None = 
         if dmap.info.get("clamped_texels"):
             result.notes.append(f"{Path(d.map.source).name}: SH went negative at {dmap.info['clamped_texels']} "
                                 f"diffuse-map texel(s), clamped to 0")
+    result.baked, result.cached = baked, hits
     size = f"{opts.resolution[0]}x{opts.resolution[1]} {mkey}"
     if baked:
         reason = decisions["bake"].reason + (": no cached map" if opts.cache_dir else ": cache disabled")

@@ -1,0 +1,136 @@
+"""Many assets in one command: a process pool (``--jobs N``) or a Dask cluster (``--dask``).
+
+Each asset is one :func:`run_one` call, a plain function of picklable options, so the same
+work runs in local processes or on Dask workers. Assets share the diffuse-map cache; the
+cache's per-key lock makes the first asset that needs an HDR bake it while the others
+wait and then read it (one HDR, one bake, whatever the number of workers). A failing
+asset is reported and the others go on; the batch exits non-zero if any failed.
+
+On a farm, point ``--cache-dir`` at storage every worker sees (with POSIX locks, e.g. NFS
+v4 or a parallel file system) and ``--dask`` at the studio's scheduler
+(``tcp://scheduler:8786``); ``--dask local`` starts a LocalCluster of ``--jobs`` worker
+processes on this machine.
+"""
+
+from __future__ import annotations
+
+import io
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from pipeline.errors import IblError
+
+
+@dataclass
+class JobResult:
+    """What one asset's run did (picklable: it travels back from workers)."""
+
+    scene: str
+    ok: bool
+    seconds: float
+    output: str | None = None
+    lit: int = 0
+    baked: int = 0
+    cached: int = 0
+    error: str | None = None
+    warnings: list[str] = field(default_factory=list)
+    worker: str = ""
+
+
+def run_one(opts) -> JobResult:
+    """Run one asset (``pipeline.run.RunOptions``); errors become a failed result, never a raise."""
+    import os
+    import socket
+
+    from pipeline.run import run
+
+    t0 = time.perf_counter()
+    worker = f"{socket.gethostname()}:{os.getpid()}"
+    try:
+        res = run(opts, stream=io.StringIO())
+        return JobResult(str(opts.scene), True, time.perf_counter() - t0, str(res.output) if res.output else None,
+                         res.lit, res.baked, res.cached, warnings=list(res.warnings), worker=worker)
+    except IblError as exc:
+        return JobResult(str(opts.scene), False, time.perf_counter() - t0, error=str(exc), worker=worker)
+    except Exception as exc:  # a bug or a library failure on one asset must not stop the batch
+        return JobResult(str(opts.scene), False, time.perf_counter() - t0,
+                         error=f"{type(exc).__name__}: {exc}", worker=worker)
+
+
+def _progress(total: int, stream):
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc="assets", unit="asset", file=stream, leave=False, disable=None)
+
+
+def run_local(opts_list, jobs: int, stream) -> list[JobResult]:
+    """Run the assets in ``jobs`` worker processes (spawned: no state shared but the cache)."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    if jobs <= 1:
+        out = []
+        with _progress(len(opts_list), stream) as bar:
+            for o in opts_list:
+                out.append(run_one(o))
+                bar.update(1)
+        return out
+    results: dict[int, JobResult] = {}
+    with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
+        futures = {pool.submit(run_one, o): i for i, o in enumerate(opts_list)}
+        with _progress(len(opts_list), stream) as bar:
+            for fut in as_completed(futures):
+                results[futures[fut]] = fut.result()
+                bar.update(1)
+    return [results[i] for i in range(len(opts_list))]
+
+
+def run_dask(opts_list, address: str, jobs: int, stream, timeout: float = 20.0) -> list[JobResult]:
+    """Run the assets on a Dask cluster: ``address`` of a scheduler, or ``local`` for a
+    LocalCluster of ``jobs`` single-threaded worker processes on loopback."""
+    try:
+        from distributed import Client, LocalCluster, as_completed
+    except ImportError:
+        raise IblError("--dask needs dask.distributed (pip install 'dask[distributed]')") from None
+    cluster = None
+    try:
+        if address == "local":
+            cluster = LocalCluster(n_workers=max(jobs, 1), threads_per_worker=1, processes=True,
+                                   host="127.0.0.1", dashboard_address=None)
+            client = Client(cluster)
+        else:
+            client = Client(address, timeout=f"{timeout}s")
+    except OSError as exc:
+        raise IblError(f"--dask {address}: cannot reach the scheduler: {exc}") from None
+    try:
+        futures = client.map(run_one, opts_list, pure=False)
+        index = {f.key: i for i, f in enumerate(futures)}
+        results: dict[int, JobResult] = {}
+        with _progress(len(opts_list), stream) as bar:
+            for fut in as_completed(futures):
+                i = index[fut.key]
+                try:
+                    results[i] = fut.result()
+                except Exception as exc:  # the worker died or the task could not run there
+                    results[i] = JobResult(str(opts_list[i].scene), False, 0.0, error=f"on the cluster: {exc}")
+                bar.update(1)
+        return [results[i] for i in range(len(opts_list))]
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+
+
+def summary_table(results: list[JobResult]) -> str:
+    """One line per asset (status, seconds, meshes lit, maps baked/cached, output or error)."""
+    width = max([len(Path(r.scene).name) for r in results] + [5])
+    lines = [f"{'asset':<{width}}  status  seconds  lit  baked  cached  output / error"]
+    for r in results:
+        what = r.output if r.ok else r.error
+        lines.append(f"{Path(r.scene).name:<{width}}  {'ok' if r.ok else 'FAILED':<6}  {r.seconds:7.2f}  "
+                     f"{r.lit:>3}  {r.baked:>5}  {r.cached:>6}  {what}")
+    failed = sum(not r.ok for r in results)
+    lines.append(f"{len(results) - failed} of {len(results)} assets ok, {failed} failed; "
+                 f"{sum(r.baked for r in results)} map(s) baked, {sum(r.cached for r in results)} from the cache")
+    return "\n".join(lines)
