@@ -12,6 +12,9 @@ noisy), plus the absolute seconds for the record:
 * a 16384x8192 float dome: whole-process peak RSS (floor < 3 GB) and seconds;
 * reference: Mitsuba's MIS irradiance at 1,000 vertices x 4,096 samples (floor <= 2 s warm),
   its noise, against our exact bake + lookup at the same vertices;
+* scale (bench/scale.py): bake growth curves with fitted exponents, shade throughput from
+  1e3 to 1e7 normals against a numpy copy, usdc read/write of 1M and 4M points, OpenChessSet
+  end to end with peak RSS; plots in OUT/scale.png;
 * render: seconds per 1280x720 frame for McUsd and OpenChessSet, vertex and pixel shading,
   against a background-only frame in the same GL context.
 """
@@ -175,21 +178,49 @@ def bench_reference(results):
           f"{secs / ours:.0f}x our fft bake + lookup at the same vertices ({ours:.3f} s)")
 
 
+SECTIONS = ("bake", "e2e", "huge", "render", "reference", "scale")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--json", type=Path, default=None, help="also write the results as JSON")
+    ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results",
+                    help="directory for results.json and the plots")
+    ap.add_argument("--json", type=Path, default=None, help="also write the results to this JSON file")
+    ap.add_argument("--only", default=",".join(SECTIONS),
+                    help=f"comma-separated sections to run, of: {', '.join(SECTIONS)}")
     args = ap.parse_args(argv)
     if not SHARED.is_dir():
         print("bench needs ../shared/data", file=sys.stderr)
         return 1
+    only = set(args.only.split(","))
+    unknown = only - set(SECTIONS)
+    if unknown:
+        ap.error(f"unknown sections {sorted(unknown)}")
+    args.out.mkdir(parents=True, exist_ok=True)
     results = {}
-    bench_bake(results)
-    bench_end_to_end(results)
-    bench_huge_map(results)
-    bench_render(results)
-    bench_reference(results)
+    if "bake" in only:
+        bench_bake(results)
+    if "e2e" in only:
+        bench_end_to_end(results)
+    if "huge" in only:
+        bench_huge_map(results)
+    if "render" in only:
+        bench_render(results)
+    if "reference" in only:
+        bench_reference(results)
+    if "scale" in only:
+        from bench import scale
+
+        scale.bench_bake_growth(results)
+        scale.bench_shade(results)
+        scale.bench_usd(results)
+        scale.bench_chess(results)
+        print(f"wrote {scale.plot(args.out / 'scale.png', results)}")
+    text = json.dumps(results, indent=2, default=lambda o: list(o) if isinstance(o, tuple) else float(o))
+    (args.out / "results.json").write_text(text)
+    print(f"wrote {args.out / 'results.json'}")
     if args.json:
-        args.json.write_text(json.dumps(results, indent=2))
+        args.json.write_text(text)
     return 0
 
 
