@@ -286,10 +286,15 @@ def run(opts: RunOptions, stream: TextIO | None = None, progress: bool | None = 
 
         maps = [maps_by_hash[d.map.content_hash][1] for d in domes]
 
+        from stages.shade_kernel import MIN_NORMALS
+
+        # The compiled kernel pays for its load (~0.4 s) once the scene has enough normals.
+        compiled = sum(len(m.local_normals[0]) * len(m.times) for m in scene.meshes) >= MIN_NORMALS
+
         def do_shade():
             out = []
             for m in _progress(scene.meshes, "shade", stream, progress):
-                out.append(shade_mesh(m, domes, maps, opts.color_space))
+                out.append(shade_mesh(m, domes, maps, opts.color_space, compiled))
             return out
 
         shadings = timed("shade", do_shade, lambda s: f"{len(s)} meshes, {sum(x.irradiance[0].shape[0] for x in s)} values")

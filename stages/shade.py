@@ -62,11 +62,14 @@ def world_normals(local: np.ndarray, l2w: np.ndarray) -> tuple[np.ndarray, np.nd
     return n, bad
 
 
-def shade_mesh(mesh, domes, maps, working_space: str = "lin_rec709_scene") -> MeshShading:
+def shade_mesh(mesh, domes, maps, working_space: str = "lin_rec709_scene",
+               compiled: bool | None = None) -> MeshShading:
     """Shade one ``scene.MeshData`` under ``domes`` (radiance.DomeRadiance) with ``maps``.
 
     ``maps[k]`` is the :class:`~stages.bake.DiffuseMap` of ``domes[k]``'s texture. E is in
     ``working_space`` (the maps are); ρ is converted there from its own colour space.
+    ``compiled`` picks the numba kernel (:mod:`stages.shade_kernel`) or numpy; None
+    decides by this mesh's size (a caller shading many meshes decides for all of them).
     """
     from stages import color, shade_kernel
 
@@ -75,7 +78,9 @@ def shade_mesh(mesh, domes, maps, working_space: str = "lin_rec709_scene") -> Me
     rho = color.to_working(np.asarray(mesh.albedo, dtype=np.float64), mesh.albedo_color_space, working_space)
     constant_albedo = mesh.albedo_interpolation == "constant" or rho.ndim == 1
     degenerate = 0
-    if n_values >= shade_kernel.MIN_NORMALS and domes:
+    if compiled is None:
+        compiled = n_values >= shade_kernel.MIN_NORMALS
+    if compiled and domes:
         # One fused float32 pass per dome (stages.shade_kernel); for a constant albedo the
         # second output is Lo itself, otherwise the diffuse-weighted E.
         f = rho.reshape(-1)[:3] / np.pi if constant_albedo else np.ones(3)

@@ -11,15 +11,15 @@ float32): E agrees with the float64 path to about 1e-7 of max E. Threads: numba'
 The numpy path needs about 16 temporary arrays per lookup; this kernel reads each normal
 once and writes its E once, which is what moves shading from ~1 to > 20 million
 normals per second on two cores (bench). numba is imported only when a mesh is large
-enough (:data:`MIN_NORMALS`) for it to pay off: a small run never loads it.
+enough (:data:`MIN_NORMALS` in the scene) for it to pay off: a small run never loads it.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-#: Below this many normals per mesh the numpy path is used (its overhead is lower than
-#: numba's import and dispatch).
+#: Below this many normals (in a scene, for the run; in a mesh, by default) the numpy path
+#: is used: numba's import and cached-kernel load cost about 0.4 s once per process.
 MIN_NORMALS = 200_000
 
 _kernel = None

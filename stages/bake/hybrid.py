@@ -70,8 +70,14 @@ def bake_hybrid(L: np.ndarray, width: int, height: int, order: int = 8, parts=No
     if len(j):
         dirs = np.concatenate([latlong.texel_directions(width, height).reshape(-1, 3), [[0, 1.0, 0], [0, -1.0, 0]]])
         exact = np.empty((len(dirs), 3))
-        for k0 in range(0, len(dirs), 8192):  # (8192 x K) cosines at a time
-            exact[k0:k0 + 8192] = np.maximum(dirs[k0:k0 + 8192] @ d.T, 0.0) @ P
+        rows = max(64, (1 << 21) // max(len(j), 1))  # a cosine block of ~16 MB, reused (no fresh pages)
+        buf = np.empty((rows, len(j)))
+        dT = np.ascontiguousarray(d.T)
+        for k0 in range(0, len(dirs), rows):
+            k1 = min(k0 + rows, len(dirs))
+            cos = np.matmul(dirs[k0:k1], dT, out=buf[:k1 - k0])
+            np.maximum(cos, 0.0, out=cos)
+            exact[k0:k1] = cos @ P
         E += exact[:-2].reshape(height, width, 3)
         north, south = north + exact[-2], south + exact[-1]
     total = (L * omega[:, None, None]).sum(axis=(0, 1))
