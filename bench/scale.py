@@ -8,8 +8,9 @@ timed in the same run:
   4096x2048 at output 128x64 (brute at 32x16), and output 32x16 ... 512x256 at input
   1024x512 (brute from 256x128). Ratios: brute / method where both ran; fitted
   exponents of time against texel count (log-log least squares) for every method.
-* shade: normals per second from 1e3 to 1e7 (numpy path below 200k, compiled kernel
-  above), against a plain numpy copy of the same normals (a memory roofline).
+* shade: normals per second from 1e3 to 1e7, both the numpy path and the compiled kernel
+  (a run uses the kernel from 2M normals), against a plain numpy copy of the same
+  normals (a memory roofline).
 * USD: a grid mesh of 1e6 and 4e6 points written as usdc, read by the scene stage, lit
   and written (usdc); against ``numpy.tofile``/``fromfile`` of the same bytes; peak RSS.
 * OpenChessSet (payloads, PointInstancers expanded) lit with quarry_01_1k, a whole
@@ -141,13 +142,17 @@ def bench_shade(results: dict) -> list:
     rows = []
     for n in (10**3, 10**4, 10**5, 10**6, 10**7):
         m = _mesh(n, rng)
-        first = _timed(lambda: shade_mesh(m, [_Dome], [dmap]))  # numba: compile or cache load
-        secs = _timed(lambda: shade_mesh(m, [_Dome], [dmap]), 3)
-        copy = _timed(lambda: m.local_normals[0].copy(), 3)
-        rows.append({"normals": n, "seconds": secs, "first_call_s": first, "per_second": n / secs,
-                     "copy_s": copy, "ratio_to_copy": secs / copy})
-        print(f"shade {n:>8} normals: {n / secs / 1e6:6.1f} M/s ({secs * 1e3:8.2f} ms; {secs / copy:6.1f}x a numpy "
-              f"copy of the normals; first call {first * 1e3:.0f} ms)" + ("  [floor >= 20 M/s]" if n == 10**7 else ""))
+        row = {"normals": n, "copy_s": _timed(lambda: m.local_normals[0].copy(), 3)}
+        for path, compiled in (("numpy", False), ("compiled", True)):
+            first = _timed(lambda: shade_mesh(m, [_Dome], [dmap], compiled=compiled))  # numba: import + load
+            secs = _timed(lambda: shade_mesh(m, [_Dome], [dmap], compiled=compiled), 3)
+            row[path] = {"seconds": secs, "first_call_s": first, "per_second": n / secs,
+                         "ratio_to_copy": secs / row["copy_s"]}
+        rows.append(row)
+        c, p = row["compiled"], row["numpy"]
+        print(f"shade {n:>8} normals: compiled {c['per_second'] / 1e6:5.1f} M/s ({c['ratio_to_copy']:5.1f}x a numpy "
+              f"copy of the normals), numpy {p['per_second'] / 1e6:4.1f} M/s ({p['ratio_to_copy']:5.0f}x)"
+              + ("  [floor >= 20 M/s]" if n == 10**7 else ""))
     results["shade"] = rows
     return rows
 
@@ -269,13 +274,14 @@ def plot(path: Path, results: dict) -> Path:
         ax.grid(True, which="both", alpha=0.3)
     s = results["shade"]
     ax = axes[2]
-    ax.loglog([r["normals"] for r in s], [r["per_second"] for r in s], "o-", label="shade (normals/s)")
+    ax.loglog([r["normals"] for r in s], [r["compiled"]["per_second"] for r in s], "o-", label="shade, compiled kernel")
+    ax.loglog([r["normals"] for r in s], [r["numpy"]["per_second"] for r in s], "s-", label="shade, numpy")
     ax.loglog([r["normals"] for r in s], [r["normals"] / r["copy_s"] for r in s], "k--",
               label="numpy copy of the normals")
     ax.axhline(20e6, color="tab:red", lw=0.8, ls=":", label="floor 20 M/s")
     ax.set_xlabel("normals per mesh")
     ax.set_ylabel("per second")
-    ax.set_title("shade throughput (numpy below 200k, compiled above)", fontsize=9)
+    ax.set_title("shade throughput (a run uses numpy below 2M normals)", fontsize=9)
     ax.legend(fontsize=7)
     ax.grid(True, which="both", alpha=0.3)
     fig.tight_layout()

@@ -19,8 +19,10 @@ from __future__ import annotations
 import numpy as np
 
 #: Below this many normals (in a scene, for the run; in a mesh, by default) the numpy path
-#: is used: numba's import and cached-kernel load cost about 0.4 s once per process.
-MIN_NORMALS = 200_000
+#: is used: numba's import and cached-kernel load cost about 0.3-0.4 s once per process,
+#: which the kernel (25 vs 4 million normals/s) wins back only past ~1.7 million normals
+#: (OpenChessSet's 714k shade in 0.18 s with numpy, 0.38 s with the kernel's load).
+MIN_NORMALS = 2_000_000
 
 _kernel = None
 
