@@ -8,6 +8,8 @@ timed in the same run:
   4096x2048 at output 128x64 (brute at 32x16), and output 32x16 ... 512x256 at input
   1024x512 (brute from 256x128). Ratios: brute / method where both ran; fitted
   exponents of time against texel count (log-log least squares) for every method.
+* peak memory: numpy-allocated peak (tracemalloc) of each bake and shade call, and the
+  whole-process peak RSS of the USD and end-to-end runs;
 * shade: normals per second from 1e3 to 1e7, both the numpy path and the compiled kernel
   (a run uses the kernel from 2M normals), against a plain numpy copy of the same
   normals (a memory roofline).
@@ -26,21 +28,28 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-SHARED = ROOT.parent / "shared" / "data"
+from bench.run import ROOT, SHARED, timed
 
 INPUTS = [(256, 128), (512, 256), (1024, 512), (2048, 1024), (4096, 2048)]
 OUTPUTS = [(32, 16), (64, 32), (128, 64), (256, 128), (512, 256)]
 BRUTE_BUDGET_S = 5.0  # brute is skipped where its predicted time exceeds this
 
 
-def _timed(fn, repeat=1):
-    out = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
+def _timed(fn, repeat=1) -> float:
+    return timed(fn, repeat)[0]
+
+
+def _peak_mb(fn) -> float:
+    """Peak of numpy-allocated memory (MB) during ``fn``, by tracemalloc (numpy reports its
+    buffers to it; scipy.fft's internal work arrays are not seen). Run apart from timings."""
+    import tracemalloc
+
+    tracemalloc.start()
+    try:
         fn()
-        out.append(time.perf_counter() - t0)
-    return statistics.median(out)
+        return tracemalloc.get_traced_memory()[1] / 2**20
+    finally:
+        tracemalloc.stop()
 
 
 def _quarry_at(w: int, h: int, base: np.ndarray) -> np.ndarray:
@@ -82,7 +91,11 @@ def bench_bake_growth(results: dict) -> dict:
             cold = statistics.median(cold)
             warm = _timed(lambda: bake(L, size_out, "fft"), 3)
             sh = _timed(lambda: bake(L, size_out, "sh", order=8), 1)
-            rows.append({"in": size_in, "out": size_out, "fft_cold_s": cold, "fft_warm_s": warm, "sh8_s": sh})
+            fft._plan.cache_clear()
+            peak_fft = _peak_mb(lambda: bake(L, size_out, "fft"))  # cold: with its kernel spectra
+            peak_sh = _peak_mb(lambda: bake(L, size_out, "sh", order=8))
+            rows.append({"in": size_in, "out": size_out, "fft_cold_s": cold, "fft_warm_s": warm, "sh8_s": sh,
+                         "fft_cold_peak_mb": peak_fft, "sh8_peak_mb": peak_sh})
         brute_rows = []
         predicted = None
         for size_in, size_out in brute_cases:
@@ -105,7 +118,9 @@ def bench_bake_growth(results: dict) -> dict:
         print(f"bake growth over {axis} size: time ~ texels^" + ", ".join(f"{k} {v:.2f}" for k, v in fit.items()))
         for r in rows:
             print(f"  {r['in'][0]}x{r['in'][1]} -> {r['out'][0]}x{r['out'][1]}: fft {r['fft_cold_s']:.3f} s cold, "
-                  f"{r['fft_warm_s']:.3f} s warm ({r['fft_cold_s'] / r['fft_warm_s']:.1f}x), sh8 {r['sh8_s']:.3f} s")
+                  f"{r['fft_warm_s']:.3f} s warm ({r['fft_cold_s'] / r['fft_warm_s']:.1f}x), sh8 {r['sh8_s']:.3f} s; "
+                  f"peak {r['fft_cold_peak_mb']:.0f} / {r['sh8_peak_mb']:.0f} MB (the map: "
+                  f"{r['in'][0] * r['in'][1] * 24 / 2**20:.0f} MB)")
         for r in brute_rows:
             print(f"  brute {r['in'][0]}x{r['in'][1]} -> {r['out'][0]}x{r['out'][1]}: {r['brute_s']:.2f} s = "
                   f"{r['ratio_brute_over_fft']:.0f}x fft warm")
@@ -147,11 +162,13 @@ def bench_shade(results: dict) -> list:
             first = _timed(lambda: shade_mesh(m, [_Dome], [dmap], compiled=compiled))  # numba: import + load
             secs = _timed(lambda: shade_mesh(m, [_Dome], [dmap], compiled=compiled), 3)
             row[path] = {"seconds": secs, "first_call_s": first, "per_second": n / secs,
-                         "ratio_to_copy": secs / row["copy_s"]}
+                         "ratio_to_copy": secs / row["copy_s"],
+                         "peak_mb": _peak_mb(lambda: shade_mesh(m, [_Dome], [dmap], compiled=compiled))}
         rows.append(row)
         c, p = row["compiled"], row["numpy"]
         print(f"shade {n:>8} normals: compiled {c['per_second'] / 1e6:5.1f} M/s ({c['ratio_to_copy']:5.1f}x a numpy "
-              f"copy of the normals), numpy {p['per_second'] / 1e6:4.1f} M/s ({p['ratio_to_copy']:5.0f}x)"
+              f"copy of the normals, peak {c['peak_mb']:.0f} MB), numpy {p['per_second'] / 1e6:4.1f} M/s "
+              f"({p['ratio_to_copy']:5.0f}x, peak {p['peak_mb']:.0f} MB)"
               + ("  [floor >= 20 M/s]" if n == 10**7 else ""))
     results["shade"] = rows
     return rows

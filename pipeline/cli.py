@@ -73,21 +73,13 @@ def build_parser() -> argparse.ArgumentParser:
     _render_options(run, "--render")
     render = sub.add_parser("render", help="render the lit scene with OpenGL (EGL, headless)",
                             formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    render.add_argument("scene", type=Path, help="input .usda/.usdc/.usdz")
+    _scene_options(render, "working colour space of the bake and of the EXR written")
     render.add_argument("-o", "--output", type=Path, required=True, help="PNG to write (an EXR beside it)")
-    render.add_argument("--env", type=Path, default=None, help="HDR lat-long file to light a scene without a dome")
     _render_options(render)
-    _bake_options(render)
-    _texel_options(render, "working colour space of the bake and of the EXR written")
-    render.add_argument("--cache-dir", type=Path, default=None, help="diffuse-map cache")
     val = sub.add_parser("validate", help="judge our per-vertex irradiance against Mitsuba 3 references",
                          formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    val.add_argument("scene", type=Path, help="input .usda/.usdc/.usdz")
+    _scene_options(val, "working colour space of the bake and the references")
     val.add_argument("-o", "--out", type=Path, default=None, help="report directory (default: SCENE.validate/)")
-    val.add_argument("--env", type=Path, default=None, help="HDR lat-long file to light a scene without a dome")
-    _bake_options(val)
-    _texel_options(val, "working colour space of the bake and the references")
-    val.add_argument("--cache-dir", type=Path, default=None, help="diffuse-map cache")
     val.add_argument("--spp", type=int, default=4096, help="Mitsuba samples per vertex (each: envmap + cosine, MIS)")
     val.add_argument("--max-points", type=int, default=1000, help="validate at most this many vertices (random subset)")
     val.add_argument("--no-occlusion", action="store_true", help="skip the occluded reference (the model error)")
@@ -115,6 +107,15 @@ def build_parser() -> argparse.ArgumentParser:
     _texel_options(bake, "working colour space of the map written")
     _bake_options(bake)
     return parser
+
+
+def _scene_options(p, color_space_help: str) -> None:
+    """The scene, its lighting and the bake: what render and validate read like run."""
+    p.add_argument("scene", type=Path, help="input .usda/.usdc/.usdz")
+    p.add_argument("--env", type=Path, default=None, help="HDR lat-long file to light a scene without a dome")
+    _bake_options(p)
+    _texel_options(p, color_space_help)
+    p.add_argument("--cache-dir", type=Path, default=None, help="diffuse-map cache")
 
 
 def _render_options(p, flag: str | None = None) -> None:
