@@ -684,7 +684,7 @@ def _textured_albedo(tex, prim, path, n_points, counts, textures, cutout: float 
         else:
             space = color.canonical(info.color_space) if info.color_space else (
                 "srgb_rec709_scene" if info.integer else "lin_rec709_scene")
-        rgb = color.decode_transfer(pixels, space)
+        rgb = color.decode_levels(pixels, space) if info.integer else color.decode_transfer(pixels, space)
         alpha = image_io.read_alpha(file) if cutout > 0 else None
         textures[key] = (rgb, color.linear_of(space), alpha)  # decoded: linear, same primaries
     image, space, alpha = textures[key]
