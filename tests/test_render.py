@@ -278,3 +278,13 @@ def test_render_says_why_no_layer_is_written(tmp_path, run_cli):
     code, out, err = run_cli("render", scene, "-o", tmp_path / "r.png", "--size", "16x16")
     assert code == 0
     assert "ibl-pipeline render writes no layer" in err
+
+
+@pytest.mark.parametrize("sample", ["sky_sun.usda", "zup_dome1.usda"])
+def test_framed_camera_is_upright_on_y_and_z_up_stages(tmp_path, run_cli, sample):
+    """The bundled sky is bright above the horizon and dark below: framed from the front on
+    a Y-up stage and on a Z-up one (DomeLight_1, poleAxis from the stage), the sky is on top."""
+    assert run_cli("render", ROOT / "samples" / sample, "-o", tmp_path / "r.png", "--size", "64x36",
+                   "--cache-dir", tmp_path / "cache")[0] == 0
+    img = read_exr(tmp_path / "r.exr").mean(axis=-1)
+    assert img[:3].mean() > 2 * img[-3:].mean()

@@ -331,3 +331,24 @@ def test_validate_unwritable_report_directory_is_one_line(tmp_path, run_cli):
     code, out, err = run_cli("validate", scene, "-o", blocker / "report")
     assert code == 1
     assert err.count("\n") == 1 and "cannot create the report directory" in err
+
+
+@needs_mitsuba
+def test_validate_a_turning_dome_at_the_time_it_was_shaded(tmp_path, run_cli):
+    """With a time-sampled dome rotation, the references take the dome at the time our
+    values were shaded at (the first time sample), not at the default time."""
+    from pxr import Usd, UsdGeom
+
+    from samples.make_samples import sky_with_sun
+
+    scene = sphere_scene(tmp_path, sky_with_sun(128, 64, 50.0))
+    st = Usd.Stage.Open(str(scene))
+    op = UsdGeom.Xformable(st.GetPrimAtPath("/World/Dome")).AddRotateZOp()
+    op.Set(70.0, 1.0)
+    op.Set(160.0, 2.0)
+    st.Save()
+    code, out, err = run_cli("validate", scene, "-o", tmp_path / "val", "--max-points", "200", "--spp", "2048",
+                             "--no-occlusion", "--cache-dir", tmp_path / "cache")
+    assert code == 0, err
+    rep = json.loads((tmp_path / "val" / "report.json").read_text())
+    assert rep["method_error"]["rms"] < 5e-3, rep["method_error"]

@@ -16,15 +16,17 @@ import numpy as np
 
 def _mitsuba_image(mit, result, sensor: dict, spp: int, seed: int, aov: bool = False) -> np.ndarray:
     from validation import convert
+    from validation.validate import dome_index
 
     mi = mit.mi
     d = result.domes[0]
-    texels = convert.dome_texels(d, 0, aligned=True)
+    j = dome_index(d, result.scene.meshes)
+    texels = convert.dome_texels(d, j, aligned=True)
     shapes = convert.scene_shapes(mit, result.scene.meshes, result.shadings, result.scene_color_space)
     bmp = mi.Bitmap(np.ascontiguousarray(texels, dtype=np.float32), mi.Bitmap.PixelFormat.RGB)
     scene = {"type": "scene",
              "env": {"type": "envmap", "bitmap": bmp,
-                     "to_world": mi.ScalarTransform4f(convert.world_to_dome_to_world(d.world_to_dome[0]).tolist())},
+                     "to_world": mi.ScalarTransform4f(convert.world_to_dome_to_world(d.world_to_dome[j]).tolist())},
              "sensor": sensor,
              "integrator": {"type": "aov", "aovs": "dd.y:depth"} if aov else {"type": "direct"}}
     scene.update(shapes)
@@ -68,11 +70,14 @@ def compare_render(mit, result, opts, out_dir: Path) -> tuple[dict, list[Path]]:
         from pipeline.errors import IblError
 
         raise IblError(f"--image compares one dome; the scene has {len(result.domes)}")
+    from validation.validate import first_time
+
     W, H = opts.image_size
-    camera_at, _ = render_stage.scene_camera(result.scene, opts.camera, W / H)
-    camera = camera_at(None)
+    t = first_time(result.scene.meshes)
+    camera_at, _ = render_stage.scene_camera(result.scene, opts.camera, W / H, (t,))
+    camera = camera_at(t)
     ours = render_stage.render(result.scene.meshes, result.shadings, result.domes, result.maps, camera, (W, H),
-                               opts.shading, result.scene_color_space).astype(np.float64)
+                               opts.shading, result.scene_color_space, time=t).astype(np.float64)
     sensor = convert.sensor(mit, camera, (W, H))
     ref_a = _mitsuba_image(mit, result, sensor, opts.image_spp, seed=1)
     ref_b = _mitsuba_image(mit, result, sensor, opts.image_spp, seed=2)

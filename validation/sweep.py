@@ -49,9 +49,12 @@ def pareto(seconds: np.ndarray, errors: np.ndarray) -> np.ndarray:
 
 
 def _our_E(result, dmaps, normals) -> np.ndarray:
+    from validation.validate import dome_index
+
     E = np.zeros((len(normals), 3))
     for d, m in zip(result.domes, dmaps):
-        E += m.lookup(normals @ d.world_to_dome[0]) * d.scale[0]
+        j = dome_index(d, result.scene.meshes)
+        E += m.lookup(normals @ d.world_to_dome[j]) * d.scale[j]
     return E
 
 

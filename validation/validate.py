@@ -154,15 +154,32 @@ class _Sum:
         self.seconds = sum(r.seconds for r in refs)
 
 
+def first_time(meshes):
+    """The output time validated: the meshes' first time sample, None (default) if static."""
+    return min((t for m in meshes for t in m.times if t is not None), default=None)
+
+
+def dome_index(dome, meshes) -> int:
+    """Index into ``dome``'s per-time values at :func:`first_time`: the time our values
+    at index 0 of every mesh were shaded at."""
+    from stages.render import time_index
+
+    return time_index(dome.times, first_time(meshes))
+
+
 def mitsuba_scenes(mit, result, occluded: bool, aligned: bool = True):
-    """One Mitsuba scene per dome: its envmap (texels × scale) plus, for ray tests, the meshes."""
+    """One Mitsuba scene per dome at the validated time: its envmap (texels × scale) plus,
+    for ray tests, the meshes."""
     from validation import convert, reference
 
     shapes = convert.scene_shapes(mit, result.scene.meshes, result.shadings, result.scene_color_space) \
         if occluded else {}
-    return [reference.envmap_scene(mit, convert.dome_texels(d, 0, aligned),
-                                   convert.world_to_dome_to_world(d.world_to_dome[0]), shapes)
-            for d in result.domes]
+    scenes = []
+    for d in result.domes:
+        j = dome_index(d, result.scene.meshes)
+        scenes.append(reference.envmap_scene(mit, convert.dome_texels(d, j, aligned),
+                                             convert.world_to_dome_to_world(d.world_to_dome[j]), shapes))
+    return scenes
 
 
 def references(mit, result, pts: LitPoints, spp: int, occluded: bool, seed: int = 0, progress=None) -> References:
