@@ -7,6 +7,7 @@ import math
 import sys
 from pathlib import Path
 
+from pipeline import defaults
 from pipeline.errors import IblError
 
 
@@ -63,7 +64,7 @@ def build_parser() -> argparse.ArgumentParser:
                      help="expand PointInstancers into per-instance meshes in the output layer "
                           "(otherwise they are listed as skipped)")
     _texel_options(run, "working colour space of the bake and of the primvars written")
-    run.add_argument("--max-map-width", type=int, default=4096, metavar="PIXELS",
+    run.add_argument("--max-map-width", type=int, default=defaults.MAX_MAP_WIDTH, metavar="PIXELS",
                      help="lat-long maps wider than this are reduced (power-preserving) while read")
     run.add_argument("--cache-dir", type=Path, default=None,
                      help="diffuse-map cache (default: $IBL_PIPELINE_CACHE or ~/.cache/ibl-pipeline)")
@@ -80,8 +81,8 @@ def build_parser() -> argparse.ArgumentParser:
                          formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     _scene_options(val, "working colour space of the bake and the references")
     val.add_argument("-o", "--out", type=Path, default=None, help="report directory (default: SCENE.validate/)")
-    val.add_argument("--spp", type=int, default=4096, help="Mitsuba samples per vertex (each: envmap + cosine, MIS)")
-    val.add_argument("--max-points", type=int, default=1000, help="validate at most this many vertices (random subset)")
+    val.add_argument("--spp", type=int, default=defaults.VALIDATE_SPP, help="Mitsuba samples per vertex (each: envmap + cosine, MIS)")
+    val.add_argument("--max-points", type=int, default=defaults.VALIDATE_MAX_POINTS, help="validate at most this many vertices (random subset)")
     val.add_argument("--no-occlusion", action="store_true", help="skip the occluded reference (the model error)")
     val.add_argument("--seed", type=int, default=0, help="seed of the vertex subset and the sample sets")
     val.add_argument("--image", action="store_true",
@@ -96,7 +97,7 @@ def build_parser() -> argparse.ArgumentParser:
                      help="compare with a stored reference; exit 3 when outside its tolerances")
     val.add_argument("--update-refs", type=Path, default=None, metavar="REFDIR",
                      help="store this run's reference (refs.npz, refs.json) in REFDIR")
-    val.add_argument("--rms-tolerance", type=float, default=5e-3, help="--update-refs: largest relative RMS error")
+    val.add_argument("--rms-tolerance", type=float, default=defaults.TOLERANCE, help="--update-refs: largest relative RMS error")
     val.add_argument("--max-tolerance", type=float, default=0.05, help="--update-refs: largest max error (of max E)")
     bake = sub.add_parser("bake", help="bake a lat-long HDR into a diffuse (irradiance) map EXR",
                           formatter_class=argparse.ArgumentDefaultsHelpFormatter)
@@ -156,11 +157,12 @@ def _texel_options(p, color_space_help: str) -> None:
 
 
 def _bake_options(p) -> None:
-    p.add_argument("--resolution", type=_size, default="256x128", help="diffuse-map size WxH")
+    p.add_argument("--resolution", type=_size, default="{}x{}".format(*defaults.RESOLUTION),
+                   help="diffuse-map size WxH")
     p.add_argument("--method", default="auto",
                    help="bake method: auto (cheapest within --tolerance), fft or window (exact), "
                         "sh, hybrid (approximate), brute (oracle)")
-    p.add_argument("--tolerance", type=float, default=5e-3,
+    p.add_argument("--tolerance", type=float, default=defaults.TOLERANCE,
                    help="auto: largest relative RMS (and max) error of E over the sphere")
     p.add_argument("--sh-order", type=int, default=2, help="sh: SH order (2 = 9 coefficients)")
     p.add_argument("--sh-window", default="none", choices=("none", "hann", "lanczos", "auto"),

@@ -11,13 +11,12 @@ from typing import Callable, TextIO
 import numpy as np
 
 import pipeline
+from pipeline import defaults
 from pipeline.cache import DiffuseMapCache, cache_key
 from pipeline.errors import IblError
 from pipeline.plan import plan
 
-#: Default diffuse-map size. Measured (README, "Diffuse-map size"): bilinear lookup of a
-#: 256x128 map differs from the exact texel sum by <= 0.05% RMS on all nine shared HDRs.
-DEFAULT_RESOLUTION = (256, 128)
+DEFAULT_RESOLUTION = defaults.RESOLUTION
 
 
 @dataclass
@@ -30,7 +29,7 @@ class RunOptions:
     display_color: bool = False
     resolution: tuple[int, int] = DEFAULT_RESOLUTION
     method: str = "auto"
-    tolerance: float = 5e-3
+    tolerance: float = defaults.TOLERANCE
     sh_order: int = 2
     sh_window: str = "none"
     sh_json: Path | None = None
@@ -38,7 +37,7 @@ class RunOptions:
     maps_only: bool = False
     sanitize: str | None = None  # None (bad texels are an error), "zero" or "mean"
     color_space: str = "lin_rec709_scene"
-    max_map_width: int = 4096
+    max_map_width: int = defaults.MAX_MAP_WIDTH
     cache_dir: Path | None = None
     dry_run: bool = False
     expand_instancers: bool = False

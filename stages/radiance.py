@@ -22,13 +22,15 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline import defaults
 from pipeline.errors import IblError
 from stages import color, image_io, latlong, layouts
 
 #: Lat-long maps wider than this are reduced while they are read (``--max-map-width``).
 #: Measured: halving quarry_01_1k (1024 -> 512) moves E by <= 0.18% (spot1Lux, a one-texel
 #: light, 0.43%), and the error shrinks with the texel size, so 4096 keeps it ~0.05%.
-DEFAULT_MAX_WIDTH = 4096
+#: The number itself lives in :mod:`pipeline.defaults`, with the CLI's other defaults.
+DEFAULT_MAX_WIDTH = defaults.MAX_MAP_WIDTH
 
 SANITIZE_MODES = ("zero", "mean")
 

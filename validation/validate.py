@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline import defaults
 from pipeline.errors import IblError
 
 #: Exit status of ``validate --against`` when a result is outside its tolerance.
@@ -39,16 +40,16 @@ class ValidateOptions:
     scene: Path
     out: Path | None = None
     env: Path | None = None
-    resolution: tuple[int, int] = (256, 128)
+    resolution: tuple[int, int] = defaults.RESOLUTION
     method: str = "auto"
-    tolerance: float = 5e-3
+    tolerance: float = defaults.TOLERANCE
     sh_order: int = 2
     sh_window: str = "none"
     sanitize: str | None = None
     color_space: str = "lin_rec709_scene"
     cache_dir: Path | None = None
-    spp: int = 4096
-    max_points: int = 1000
+    spp: int = defaults.VALIDATE_SPP
+    max_points: int = defaults.VALIDATE_MAX_POINTS
     occluded: bool = True
     seed: int = 0
     image: bool = False
@@ -59,7 +60,7 @@ class ValidateOptions:
     sweep: bool = False
     against: Path | None = None
     update_refs: Path | None = None
-    rms_tolerance: float = 5e-3
+    rms_tolerance: float = defaults.TOLERANCE
     max_tolerance: float = 0.05
 
     @property
