@@ -89,14 +89,6 @@ def _compile():
     return _kernel
 
 
-def padded_rows(dmap) -> np.ndarray:
-    """The map's rows closed by the exact pole values: (H + 2, W, 3) float32."""
-    W = dmap.E.shape[1]
-    return np.ascontiguousarray(np.concatenate(
-        [np.broadcast_to(dmap.north, (1, W, 3)), dmap.E, np.broadcast_to(dmap.south, (1, W, 3))]),
-        dtype=np.float32)
-
-
 def shade_dome(local: np.ndarray, l2w: np.ndarray, w2d: np.ndarray, dmap, scale, weight, first: bool,
                E: np.ndarray, Ed: np.ndarray, bad: np.ndarray) -> None:
     """One dome's ``e = scale · E(N)`` into ``E`` and ``e · weight`` (per channel: the dome's
@@ -111,5 +103,5 @@ def shade_dome(local: np.ndarray, l2w: np.ndarray, w2d: np.ndarray, dmap, scale,
     m = np.asarray(l2w, dtype=np.float64)[:3, :3]
     A = np.ascontiguousarray(np.linalg.inv(m).T @ np.asarray(w2d, dtype=np.float64), dtype=np.float32)
     H, W = dmap.E.shape[:2]
-    kernel(local, A, padded_rows(dmap), H, W, np.asarray(scale, dtype=np.float32),
+    kernel(local, A, np.ascontiguousarray(dmap.closed_rows(), dtype=np.float32), H, W, np.asarray(scale, dtype=np.float32),
            np.asarray(weight, dtype=np.float32), bool(first), E, Ed, bad)

@@ -37,6 +37,13 @@ class DiffuseMap:
         """(width, height) in texels."""
         return self.E.shape[1], self.E.shape[0]
 
+    def closed_rows(self) -> np.ndarray:
+        """The rows closed by the exact pole values: (H + 2, W, 3), north first — the grid
+        :meth:`lookup` (and the compiled shade kernel) interpolate."""
+        W = self.E.shape[1]
+        north, south = (np.broadcast_to(p, (1, W, 3)) for p in (self.north, self.south))
+        return np.concatenate([north, self.E, south])
+
     def lookup(self, d: np.ndarray) -> np.ndarray:
         """Bilinear irradiance for dome-frame normal directions ``d`` (..., 3).
 
@@ -53,9 +60,7 @@ class DiffuseMap:
         fx = (x - x0)[:, None]
         i0 = x0.astype(np.int64) % W
         i1 = (i0 + 1) % W
-        rows = np.concatenate(
-            [np.broadcast_to(self.north, (1, W, 3)), self.E, np.broadcast_to(self.south, (1, W, 3))]
-        )
+        rows = self.closed_rows()
         nodes = np.concatenate([[-0.5], np.arange(H, dtype=np.float64), [H - 0.5]])
         y = v * H - 0.5
         r0 = np.clip(np.searchsorted(nodes, y, side="right") - 1, 0, H)
