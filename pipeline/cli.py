@@ -207,6 +207,13 @@ def _cmd_run(args, parser) -> int:
     result = run(opts, progress=args.progress)
     if args.dry_run:
         return 0
+    _print_result(result)
+    return 0
+
+
+def _print_result(result) -> None:
+    """A run's results on stdout: what was written, notes, what was expanded, tessellated
+    and skipped (with the reason), warnings."""
     if result.output:
         print(f"wrote {result.output}: {result.lit} meshes lit")
     for f in result.map_files + result.images:
@@ -221,7 +228,6 @@ def _cmd_run(args, parser) -> int:
         print(f"skipped {path}: {reason}")
     for w in result.warnings:
         print(f"warning: {w}")
-    return 0
 
 
 def _run_batch(args, template) -> int:
@@ -266,15 +272,7 @@ def _cmd_render(args, parser) -> int:
         exposure=args.exposure, camera=args.camera, frames=args.frames, turntable=args.turntable, tone=args.tone,
         sanitize=args.sanitize, color_space=args.color_space,
     )
-    result = run(opts)
-    for f in result.images:
-        print(f"wrote {f}")
-    for note in result.notes:
-        print(f"note: {note}")
-    for path, what in result.tessellated:
-        print(f"gprim {path}: {what}")
-    for w in result.warnings:
-        print(f"warning: {w}")
+    _print_result(run(opts))
     return 0
 
 
