@@ -114,27 +114,21 @@ def bench_render(results):
 
     The first frame uploads the meshes; later frames reuse the buffers (static scenes), so
     both are reported. EXR/PNG writing is not included (see the run's render stage)."""
-    from pipeline.run import RunOptions, authored_dome
-    from stages import bake, radiance
-    from stages.render import Renderer, frame_bounds, world_points
-    from stages.scene import read_scene
-    from stages.shade import shade_mesh
+    import io
+
+    from pipeline.run import RunOptions, run
+    from stages.render import Renderer, frame_bounds, scene_bounds
 
     env = SHARED / "hdr/quarry_01_1k.hdr"
-    ws = RunOptions(scene=env).color_space
     scenes = {"McUsd": SHARED / "usd/McUsd/McUsd.usda", "OpenChessSet": SHARED / "usd/OpenChessSet/chess_set.usda"}
     for name, path in scenes.items():
-        scene = read_scene(path)
-        d = authored_dome(scene, env)
-        m = radiance.load_radiance_map(str(env), "latlong", None, ws)
-        dome = radiance.dome_radiance(d, m, ws)
-        dmap = bake.bake(m.L, (256, 128), "fft")
-        shadings = [shade_mesh(x, [dome], [dmap], ws) for x in scene.meshes]
-        pts = np.concatenate([world_points(x) for x in scene.meshes])
-        camera = frame_bounds(pts.min(axis=0), pts.max(axis=0), 1280 / 720, scene.up_axis)
+        res = run(RunOptions(scene=path, env=env, values_only=True, method="fft", cache_dir=None),
+                  stream=io.StringIO())
+        scene, shadings, ws = res.scene, res.shadings, res.color_space
+        camera = frame_bounds(*scene_bounds(scene.meshes), 1280 / 720, scene.up_axis)
         ntri = sum(int((x.face_counts - 2).sum()) for x in scene.meshes)
         for mode in ("vertex", "pixel"):
-            with Renderer((1280, 720), [dome], [dmap], mode, ws) as r:
+            with Renderer((1280, 720), res.domes, res.maps, mode, ws) as r:
                 r.frame([], [], camera)
                 base, _ = timed(lambda: r.frame([], [], camera), repeat=5)
                 t0 = time.perf_counter()

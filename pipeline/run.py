@@ -100,6 +100,7 @@ class RunResult:
     domes: list = field(default_factory=list)
     maps: list = field(default_factory=list)  # the DiffuseMap of each dome
     shadings: list = field(default_factory=list)
+    color_space: str = "lin_rec709_scene"  # the working space of everything above
 
 
 class _Log:
@@ -112,7 +113,7 @@ class _Log:
         print(f"[{rep.name:<11}] {rep.status:<9} {secs}  {rep.reason}{detail}", file=self.stream, flush=True)
 
 
-def authored_dome(scene, env: Path):
+def _authored_dome(scene, env: Path):
     """DomeData for the DomeLight_1 that ``--env`` authors in a scene without a dome."""
     import schemas
     from stages.scene import DomeData
@@ -183,7 +184,7 @@ def run(opts: RunOptions, stream: TextIO | None = None, progress: bool | None = 
                 d.texture_format = "latlong"
                 dome_edits.append(DomeEdit(d.path, d.texture, define=False))
         else:
-            scene.domes.append(authored_dome(scene, opts.env))
+            scene.domes.append(_authored_dome(scene, opts.env))
             dome_edits.append(DomeEdit(scene.domes[0].path, scene.domes[0].texture, define=True))
     if not scene.domes:
         raise IblError(f"{opts.scene}: scene has no DomeLight or DomeLight_1; pass --env HDR to light it")
@@ -252,6 +253,7 @@ def run(opts: RunOptions, stream: TextIO | None = None, progress: bool | None = 
             result.notes.append(f"{Path(d.map.source).name}: SH went negative at {dmap.info['clamped_texels']} "
                                 f"diffuse-map texel(s), clamped to 0")
     result.baked, result.cached = baked, hits
+    dome_maps = [maps_by_hash[d.map.content_hash][1] for d in domes]  # the DiffuseMap of each dome
     size = f"{opts.resolution[0]}x{opts.resolution[1]} {mkey}"
     if baked:
         reason = decisions["bake"].reason + (": no cached map" if opts.cache_dir else ": cache disabled")
@@ -282,9 +284,6 @@ def run(opts: RunOptions, stream: TextIO | None = None, progress: bool | None = 
     # shade
     if decisions["shade"].run:
         from stages.shade import shade_mesh
-
-        maps = [maps_by_hash[d.map.content_hash][1] for d in domes]
-
         from stages.shade_kernel import MIN_NORMALS
 
         # The compiled kernel pays for its load (~0.4 s) once the scene has enough normals.
@@ -293,7 +292,7 @@ def run(opts: RunOptions, stream: TextIO | None = None, progress: bool | None = 
         def do_shade():
             out = []
             for m in _progress(scene.meshes, "shade", stream, progress):
-                out.append(shade_mesh(m, domes, maps, opts.color_space, compiled))
+                out.append(shade_mesh(m, domes, dome_maps, opts.color_space, compiled))
             return out
 
         shadings = timed("shade", do_shade, lambda s: f"{len(s)} meshes, {sum(x.irradiance[0].shape[0] for x in s)} values")
@@ -309,7 +308,7 @@ def run(opts: RunOptions, stream: TextIO | None = None, progress: bool | None = 
         from stages.write import Provenance, write_layer
 
         prov = Provenance(
-            method=_provenance_method(mkey, [maps_by_hash[d.map.content_hash][1] for d in domes]),
+            method=_provenance_method(mkey, dome_maps),
             map_size=opts.resolution,
             hdr_hashes=tuple(d.map.content_hash for d in domes), domes=tuple(d.path for d in domes),
             version=pipeline.__version__, color_space=opts.color_space,
@@ -323,10 +322,10 @@ def run(opts: RunOptions, stream: TextIO | None = None, progress: bool | None = 
     else:
         skip("write")
 
-    result.scene, result.domes, result.shadings = scene, domes, shadings
-    result.maps = [maps_by_hash[d.map.content_hash][1] for d in domes]
+    result.scene, result.domes, result.maps, result.shadings = scene, domes, dome_maps, shadings
+    result.color_space = opts.color_space
     if decisions["render"].run:
-        result.images = timed("render", lambda: _render(opts, scene, domes, maps_by_hash, shadings, result),
+        result.images = timed("render", lambda: _render(opts, scene, domes, dome_maps, shadings, result),
                               lambda paths: ", ".join(str(p) for p in paths) if len(paths) <= 2
                               else f"{len(paths) // 2} frames: {paths[0]} ... {paths[-2]} (+ EXR)")
     else:
@@ -334,7 +333,7 @@ def run(opts: RunOptions, stream: TextIO | None = None, progress: bool | None = 
     return result
 
 
-def _render(opts, scene, domes, maps_by_hash, shadings, result) -> list[Path]:
+def _render(opts, scene, domes, maps, shadings, result) -> list[Path]:
     """The render stage: cameras, OpenGL frames, EXR + PNG per frame written atomically.
 
     One frame at the first output time; with ``frames``, one per time code (``NAME.0001.png``
@@ -345,13 +344,12 @@ def _render(opts, scene, domes, maps_by_hash, shadings, result) -> list[Path]:
 
     W, H = opts.render_size
     aspect = W / H
-    first = min((t for m in scene.meshes for t in m.times if t is not None), default=None)
-    times = list(opts.frames) or [first] * max(opts.turntable, 1)
+    times = list(opts.frames) or [render_stage.first_time(scene.meshes)] * max(opts.turntable, 1)
     camera_at, note = render_stage.scene_camera(scene, opts.camera, aspect, times)
     if note:
         result.notes.append(f"render: {note}")
-    lo, hi = render_stage.scene_bounds(scene.meshes, times)
-    maps = [maps_by_hash[d.map.content_hash][1] for d in domes]
+    if opts.turntable:
+        lo, hi = render_stage.scene_bounds(scene.meshes, times)
     png = Path(opts.render)
     sequence = len(times) > 1 or bool(opts.frames)
     written = []

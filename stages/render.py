@@ -246,6 +246,11 @@ def triangulate(face_counts: np.ndarray) -> np.ndarray:
     return np.stack([s, s + k, s + k + 1], axis=1)
 
 
+def first_time(meshes):
+    """The first output time of ``meshes``: their earliest time sample, None if all are static."""
+    return min((t for m in meshes for t in m.times if t is not None), default=None)
+
+
 def time_index(times: list, time) -> int:
     """Index of ``time`` in an output-time list; 0 (the one value) for static data."""
     return times.index(time) if time in times else 0
@@ -333,6 +338,7 @@ class Renderer:
             self.diffuse_tex.repeat_x, self.diffuse_tex.repeat_y = True, False
         self._albedo_textures: dict = {}
         self._buffers: dict = {}
+        self._transient: list = []  # the previous frame's buffers of animated meshes
 
     def __enter__(self):
         return self
@@ -361,7 +367,8 @@ class Renderer:
             vbo, ibo = self.ctx.buffer(data.tobytes()), self.ctx.buffer(tri.tobytes())
             vao = self.ctx.vertex_array(self.prog, [(vbo, "3f 3f 3f 2f", "in_pos", "in_normal", "in_color", "in_st")],
                                         ibo)
-            if len(mesh.times) > 1:  # animated: rebuilt per frame, not kept
+            if len(mesh.times) > 1:  # animated: rebuilt per frame, released at the next one
+                self._transient += [vao, vbo, ibo]
                 return vao
             self._buffers[key] = vao
         return self._buffers[key]
@@ -371,6 +378,9 @@ class Renderer:
         from stages import color
 
         mgl, ctx = self._mgl, self.ctx
+        for obj in self._transient:
+            obj.release()
+        self._transient = []
         W, H = self.size
         self.fbo.use()
         ctx.viewport = (0, 0, W, H)

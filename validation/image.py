@@ -14,24 +14,18 @@ from pathlib import Path
 import numpy as np
 
 
-def _mitsuba_image(mit, result, sensor: dict, spp: int, seed: int, aov: bool = False) -> np.ndarray:
-    from validation import convert
+def _mitsuba_scene(mit, result, sensor: dict):
+    """The Mitsuba scene of an image reference: the texel-aligned dome at the validated
+    time, every mesh, ``sensor`` and the ``direct`` integrator."""
+    from validation import convert, reference
     from validation.validate import dome_index
 
-    mi = mit.mi
     d = result.domes[0]
     j = dome_index(d, result.scene.meshes)
-    texels = convert.dome_texels(d, j, aligned=True)
-    shapes = convert.scene_shapes(mit, result.scene.meshes, result.shadings, result.scene_color_space)
-    bmp = mi.Bitmap(np.ascontiguousarray(texels, dtype=np.float32), mi.Bitmap.PixelFormat.RGB)
-    scene = {"type": "scene",
-             "env": {"type": "envmap", "bitmap": bmp,
-                     "to_world": mi.ScalarTransform4f(convert.world_to_dome_to_world(d.world_to_dome[j]).tolist())},
-             "sensor": sensor,
-             "integrator": {"type": "aov", "aovs": "dd.y:depth"} if aov else {"type": "direct"}}
-    scene.update(shapes)
-    img = mi.render(mi.load_dict(scene, optimize=False), spp=spp, seed=seed)
-    return np.array(img, dtype=np.float64)
+    objects = convert.scene_shapes(mit, result.scene.meshes, result.shadings, result.color_space)
+    objects.update(sensor=sensor, integrator={"type": "direct"})
+    return reference.envmap_scene(mit, convert.dome_texels(d, j, aligned=True),
+                                  convert.world_to_dome_to_world(d.world_to_dome[j]), objects)
 
 
 def heat_map_figure(path: Path, ours: np.ndarray, ref: np.ndarray, rel: np.ndarray, exposure: float = 0.0) -> Path:
@@ -70,18 +64,18 @@ def compare_render(mit, result, opts, out_dir: Path) -> tuple[dict, list[Path]]:
         from pipeline.errors import IblError
 
         raise IblError(f"--image compares one dome; the scene has {len(result.domes)}")
-    from validation.validate import first_time
-
     W, H = opts.image_size
-    t = first_time(result.scene.meshes)
+    t = render_stage.first_time(result.scene.meshes)
     camera_at, _ = render_stage.scene_camera(result.scene, opts.camera, W / H, (t,))
     camera = camera_at(t)
     ours = render_stage.render(result.scene.meshes, result.shadings, result.domes, result.maps, camera, (W, H),
-                               opts.shading, result.scene_color_space, time=t).astype(np.float64)
+                               opts.shading, result.color_space, time=t).astype(np.float64)
     sensor = convert.sensor(mit, camera, (W, H))
-    ref_a = _mitsuba_image(mit, result, sensor, opts.image_spp, seed=1)
-    ref_b = _mitsuba_image(mit, result, sensor, opts.image_spp, seed=2)
-    depth = _mitsuba_image(mit, result, sensor, 1, seed=0, aov=True)[..., 0]
+    mi = mit.mi
+    scene = _mitsuba_scene(mit, result, sensor)
+    ref_a, ref_b = (np.array(mi.render(scene, spp=opts.image_spp, seed=s), dtype=np.float64) for s in (1, 2))
+    depth_aov = mi.load_dict({"type": "aov", "aovs": "dd.y:depth"})
+    depth = np.array(mi.render(scene, integrator=depth_aov, spp=1, seed=0), dtype=np.float64)[..., 0]
     ref = 0.5 * (ref_a + ref_b)
     geo = depth > 0
     lum = lambda x: x.mean(axis=-1)  # noqa: E731

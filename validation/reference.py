@@ -90,7 +90,8 @@ def envmap_scene(mit, L: np.ndarray, to_world: np.ndarray | None = None, shapes:
     """A Mitsuba scene with ``L`` (H, W, 3, linear, negatives clamped) as its envmap.
 
     ``to_world`` (4x4, column-vector convention) takes dome-local directions to world;
-    identity is USD's dome orientation (DESIGN.md §5). ``shapes`` adds named shapes."""
+    identity is USD's dome orientation (DESIGN.md §5). ``shapes`` adds named objects
+    (shapes, and for an image a sensor and an integrator)."""
     mi = mit.mi
     bmp = mi.Bitmap(np.ascontiguousarray(np.maximum(L, 0.0), dtype=np.float32), mi.Bitmap.PixelFormat.RGB)
     env = {"type": "envmap", "bitmap": bmp}

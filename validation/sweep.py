@@ -58,17 +58,17 @@ def _our_E(result, dmaps, normals) -> np.ndarray:
     return E
 
 
-def sweep(mit, result, pts, opts, out_dir: Path, stream) -> tuple[dict, list[Path]]:
-    """Run the sweep; its summary (one row per setting) and the files written."""
+def sweep(mit, result, pts, scenes, opts, out_dir: Path, stream) -> tuple[dict, list[Path]]:
+    """Run the sweep at ``pts`` with the texel-aligned Mitsuba ``scenes`` (one per dome); its
+    summary (one row per setting) and the files written."""
     from tqdm import tqdm
 
     from stages import bake
     from validation import reference
-    from validation.validate import compare, mitsuba_scenes
+    from validation.validate import compare
 
     n = min(SWEEP_POINTS, len(pts.points))
     P, N = pts.points[:n], pts.normals[:n]
-    scenes = mitsuba_scenes(mit, result, occluded=False)
     settings = bake_settings()
     rows = []
     with tqdm(total=1 + len(settings) + len(MITSUBA_SPP), desc="sweep", file=stream, leave=False,

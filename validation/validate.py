@@ -145,6 +145,7 @@ class References:
     occluded: object | None
     mitsuba_convention: object
     seconds: dict = field(default_factory=dict)
+    aligned_scenes: list = field(default_factory=list)  # one Mitsuba scene per dome, texel-aligned
 
 
 class _Sum:
@@ -155,15 +156,10 @@ class _Sum:
         self.seconds = sum(r.seconds for r in refs)
 
 
-def first_time(meshes):
-    """The output time validated: the meshes' first time sample, None (default) if static."""
-    return min((t for m in meshes for t in m.times if t is not None), default=None)
-
-
 def dome_index(dome, meshes) -> int:
-    """Index into ``dome``'s per-time values at :func:`first_time`: the time our values
-    at index 0 of every mesh were shaded at."""
-    from stages.render import time_index
+    """Index into ``dome``'s per-time values at the meshes' first output time
+    (:func:`stages.render.first_time`): the time our values at index 0 were shaded at."""
+    from stages.render import first_time, time_index
 
     return time_index(dome.times, first_time(meshes))
 
@@ -173,7 +169,7 @@ def mitsuba_scenes(mit, result, occluded: bool, aligned: bool = True):
     for ray tests, the meshes."""
     from validation import convert, reference
 
-    shapes = convert.scene_shapes(mit, result.scene.meshes, result.shadings, result.scene_color_space) \
+    shapes = convert.scene_shapes(mit, result.scene.meshes, result.shadings, result.color_space) \
         if occluded else {}
     scenes = []
     for d in result.domes:
@@ -184,26 +180,36 @@ def mitsuba_scenes(mit, result, occluded: bool, aligned: bool = True):
 
 
 def references(mit, result, pts: LitPoints, spp: int, occluded: bool, seed: int = 0, progress=None) -> References:
-    """The three references of this module's docstring at ``pts``."""
+    """The three references of this module's docstring at ``pts``.
+
+    The unoccluded and occluded references share one set of texel-aligned scenes (the
+    meshes are in them when occlusion is asked for; the unoccluded estimate simply casts
+    no rays); Mitsuba's own convention gets scenes of the raw texels."""
     from validation import reference
 
     out = {}
     timings = {}
+    aligned = None
     plans = [("unoccluded", True, False), ("mitsuba_convention", False, False)]
     if occluded:
         plans.insert(1, ("occluded", True, True))
-    for name, aligned, occ in plans:
+    for name, is_aligned, occ in plans:
         t0 = time.perf_counter()
-        scenes = mitsuba_scenes(mit, result, occ, aligned)
+        if is_aligned:
+            aligned = aligned or mitsuba_scenes(mit, result, occluded, aligned=True)
+            scenes = aligned
+        else:
+            scenes = mitsuba_scenes(mit, result, False, aligned=False)
         out[name] = _Sum([reference.irradiance(mit, sc, pts.points, pts.normals, spp, occluded=occ, seed=seed)
                           for sc in scenes])
         timings[name] = time.perf_counter() - t0
         if progress is not None:
             progress.update(1)
-    return References(out["unoccluded"], out.get("occluded"), out["mitsuba_convention"], timings)
+    return References(out["unoccluded"], out.get("occluded"), out["mitsuba_convention"], timings, aligned)
 
 
 def _run_pipeline(opts: ValidateOptions, stream):
+    """The pipeline's stages up to the per-vertex values; (their RunResult, seconds)."""
     from pipeline.run import RunOptions, run
 
     ropts = RunOptions(
@@ -212,9 +218,7 @@ def _run_pipeline(opts: ValidateOptions, stream):
         cache_dir=opts.cache_dir, values_only=True)
     t0 = time.perf_counter()
     result = run(ropts, stream=stream)
-    result.scene_color_space = opts.color_space
-    result.pipeline_seconds = time.perf_counter() - t0
-    return result, ropts
+    return result, time.perf_counter() - t0
 
 
 def _method_label(result, opts) -> str:
@@ -246,7 +250,7 @@ def validate(opts: ValidateOptions, stream=None) -> tuple[dict, int]:
         out_dir.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise IblError(f"{out_dir}: cannot create the report directory: {exc.strerror}") from None
-    result, _ = _run_pipeline(opts, io.StringIO())
+    result, pipeline_seconds = _run_pipeline(opts, io.StringIO())
     mit = mitsuba_env.load()
     if mit.warning:
         print(f"warning: {mit.warning}", file=stream)
@@ -261,7 +265,7 @@ def validate(opts: ValidateOptions, stream=None) -> tuple[dict, int]:
         "points": int(len(pts.points)), "lit_elements": int(pts.total), "spp": opts.spp,
         "method_error": compare(pts.E, refs.unoccluded.E, refs.unoccluded.stderr),
         "convention_gap": compare(refs.unoccluded.E, refs.mitsuba_convention.E, refs.mitsuba_convention.stderr),
-        "seconds": {"pipeline": result.pipeline_seconds, **{f"reference_{k}": v for k, v in refs.seconds.items()}},
+        "seconds": {"pipeline": pipeline_seconds, **{f"reference_{k}": v for k, v in refs.seconds.items()}},
         "warnings": list(result.warnings), "notes": list(result.notes),
     }
     if refs.occluded is not None:
@@ -276,7 +280,7 @@ def validate(opts: ValidateOptions, stream=None) -> tuple[dict, int]:
     if opts.sweep:
         from validation import sweep
 
-        rep["sweep"], sweep_files = sweep.sweep(mit, result, pts, opts, out_dir, stream)
+        rep["sweep"], sweep_files = sweep.sweep(mit, result, pts, refs.aligned_scenes, opts, out_dir, stream)
         files += sweep_files
     status = 0
     if opts.update_refs is not None:
