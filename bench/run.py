@@ -122,13 +122,13 @@ def bench_render(results):
     env = SHARED / "hdr/quarry_01_1k.hdr"
     scenes = {"McUsd": SHARED / "usd/McUsd/McUsd.usda", "OpenChessSet": SHARED / "usd/OpenChessSet/chess_set.usda"}
     for name, path in scenes.items():
-        res = run(RunOptions(scene=path, env=env, values_only=True, method="fft", cache_dir=None),
+        res = run(RunOptions(scene=path, env=env, wants=frozenset({"vertex_values"}), method="fft", cache_dir=None),
                   stream=io.StringIO())
-        scene, shadings, ws = res.scene, res.shadings, res.color_space
+        scene, shadings, ws = res["scene"], res["vertex_values"], res.options.color_space
         camera = frame_bounds(*scene_bounds(scene.meshes), 1280 / 720, scene.up_axis)
         ntri = sum(int((x.face_counts - 2).sum()) for x in scene.meshes)
         for mode in ("vertex", "pixel"):
-            with Renderer((1280, 720), res.domes, res.maps, mode, ws) as r:
+            with Renderer((1280, 720), res["radiance"], res["diffuse_maps"].by_dome, mode, ws) as r:
                 r.frame([], [], camera)
                 base, _ = timed(lambda: r.frame([], [], camera), repeat=5)
                 t0 = time.perf_counter()

@@ -268,7 +268,7 @@ def plot(path: Path, results: dict) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from pipeline.atomic import atomic_path
+    from stages.common.atomic import atomic_path
 
     fig, axes = plt.subplots(1, 3, figsize=(15, 4.5), dpi=100)
     for ax, axis in zip(axes[:2], ("input", "output")):

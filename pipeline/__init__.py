@@ -1,3 +1,5 @@
 """ibl-pipeline: image-based lighting for USD asset pipelines (Unger et al. 2003)."""
 
-__version__ = "0.1.0"
+from stages.common import __version__
+
+__all__ = ["__version__"]

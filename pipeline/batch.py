@@ -19,7 +19,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from pipeline.errors import IblError
+from stages.common.errors import IblError
 
 
 @dataclass

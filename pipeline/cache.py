@@ -1,12 +1,19 @@
-"""Content-addressed on-disk cache of diffuse maps.
+"""One content-addressed on-disk cache for every cacheable stage.
 
-The key is a sha256 over the radiance texel hash, the texture layout, the bake method,
-the map size and the method's code version, so an edited HDR, a new method or a code
-change all miss. Entries are ``.npz`` files written to a temporary name and moved into
-place with ``os.replace``: a reader sees a whole entry or none, and two runs writing the
-same key at once both succeed with identical content. :meth:`DiffuseMapCache.lock`
-serialises the bake of one key across processes (``flock`` on a lock file beside the
-entry), so a batch or a farm sharing the cache bakes each HDR once.
+A stage asks for a result by a *key*: a JSON-able dict of the content hashes of the
+inputs the result depends on and the parameters that change it. The runner adds the
+stage's name and version, so an edited input, a new parameter or a code change all miss.
+The entry file is ``<root>/<hex[:2]>/<hex>.npz`` (hex = sha256 of the canonical key):
+the result's named arrays, its JSON metadata, the key itself, and a sha256 *checksum*
+over the arrays (name, dtype, shape and bytes).
+
+Every read is verified: the file must load, hold the same key, match its checksum, and
+have only finite floating-point values, and the stage's decoder must accept its shapes.
+A bad entry is a miss with a warning naming the file, and the rebuilt result replaces it
+atomically (temporary file, then ``os.replace``), so a reader sees a whole entry or none
+and two runs writing the same key at once both succeed with identical content.
+:meth:`Cache.lock` serialises the computation of one key across processes (``flock`` on a
+lock file beside the entry), so a batch or a farm sharing the cache computes each once.
 """
 
 from __future__ import annotations
@@ -16,12 +23,10 @@ import hashlib
 import io
 import json
 import os
+import zipfile
 from pathlib import Path
 
-import numpy as np
-
-from pipeline.atomic import atomic_path
-from stages.bake import DiffuseMap
+from stages.common.atomic import atomic_path
 
 
 def default_cache_dir() -> Path:
@@ -33,57 +38,96 @@ def default_cache_dir() -> Path:
     return Path(base) / "ibl-pipeline"
 
 
-def cache_key(texel_hash: str, layout: str, method: str, size: tuple[int, int], version: int) -> str:
-    """Hex key for one diffuse map."""
-    text = f"texels={texel_hash};layout={layout};method={method};size={size[0]}x{size[1]};version={version}"
-    return hashlib.sha256(text.encode()).hexdigest()
+def cache_key(stage: str, version: int, key: dict) -> tuple[str, str]:
+    """(hex digest, canonical text) of one entry's key."""
+    text = json.dumps({"stage": stage, "version": version, **key}, sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest(), text
 
 
-class DiffuseMapCache:
-    """Diffuse maps stored under ``root`` by key; ``root=None`` disables the cache."""
+def checksum(arrays: dict) -> str:
+    """sha256 over every array's name, dtype, shape and bytes, in name order."""
+    import numpy as np
+
+    h = hashlib.sha256()
+    for name in sorted(arrays):
+        a = np.ascontiguousarray(arrays[name])
+        h.update(f"{name}|{a.dtype.str}|{a.shape}|".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+class BadEntry(Exception):
+    """A cache entry that exists but cannot be trusted (the message says why)."""
+
+
+class Cache:
+    """Entries stored under ``root`` by key; ``root=None`` disables the cache."""
 
     def __init__(self, root: str | Path | None):
         self.root = Path(root) if root is not None else None
 
-    def _path(self, key: str) -> Path:
-        return self.root / key[:2] / f"{key}.npz"
+    def path(self, digest: str) -> Path:
+        return self.root / digest[:2] / f"{digest}.npz"
 
-    def get(self, key: str) -> DiffuseMap | None:
-        """The cached map for ``key``, or None (missing, disabled or unreadable)."""
+    def get(self, digest: str, text: str, decode) -> object | None:
+        """The decoded entry, or None when there is none. Raises :class:`BadEntry` for an
+        entry that fails verification."""
+        import numpy as np
+
         if self.root is None:
             return None
-        path = self._path(key)
+        path = self.path(digest)
         try:
             with np.load(path, allow_pickle=False) as z:
-                info = json.loads(str(z["info"])) if "info" in z.files else {}
-                return DiffuseMap(E=z["E"], north=z["north"], south=z["south"], method=str(z["method"]), info=info)
-        except (OSError, KeyError, ValueError):
+                files = set(z.files)
+                if not {"__key__", "__meta__", "__checksum__"} <= files:
+                    raise BadEntry("it lacks its key, metadata or checksum (an older or foreign file)")
+                if str(z["__key__"]) != text:
+                    raise BadEntry("its key differs from the file name's")
+                arrays = {k: z[k] for k in files if not k.startswith("__")}
+                meta = json.loads(str(z["__meta__"]))
+                stored = str(z["__checksum__"])
+        except FileNotFoundError:
             return None
+        except BadEntry:
+            raise
+        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, json.JSONDecodeError) as exc:
+            raise BadEntry(f"it cannot be read ({type(exc).__name__}: {exc})") from None
+        if checksum(arrays) != stored:
+            raise BadEntry("its values do not match its checksum")
+        for name, a in arrays.items():
+            if a.dtype.kind == "f" and not np.isfinite(a).all():
+                raise BadEntry(f"array {name!r} holds NaN or Inf")
+        try:
+            return decode(arrays, meta)
+        except (ValueError, KeyError, TypeError) as exc:
+            raise BadEntry(f"it does not have the expected shape: {exc}") from None
 
-    def put(self, key: str, dmap: DiffuseMap) -> None:
-        """Store ``dmap`` atomically; a cache that cannot be written is skipped silently
-        by design (the run still has the map in memory) but reported by the caller."""
+    def put(self, digest: str, text: str, arrays: dict, meta: dict) -> None:
+        """Store an entry atomically."""
+        import numpy as np
+
         if self.root is None:
             return
-        path = self._path(key)
+        path = self.path(digest)
         path.parent.mkdir(parents=True, exist_ok=True)
         buf = io.BytesIO()
-        np.savez(buf, E=dmap.E, north=dmap.north, south=dmap.south, method=np.array(dmap.method),
-                 info=np.array(json.dumps(dmap.info)))
+        np.savez(buf, __key__=np.array(text), __meta__=np.array(json.dumps(meta)),
+                 __checksum__=np.array(checksum(arrays)), **arrays)
         with atomic_path(path) as tmp:
             tmp.write_bytes(buf.getvalue())
 
     @contextlib.contextmanager
-    def lock(self, key: str):
-        """Hold an exclusive lock on ``key`` (across processes and, on a shared file system
-        with POSIX locks, across machines) while baking it; a no-op without a cache or
+    def lock(self, digest: str):
+        """Hold an exclusive lock on ``digest`` (across processes and, on a shared file system
+        with POSIX locks, across machines) while computing it; a no-op without a cache or
         where the lock file cannot be made."""
         if self.root is None:
             yield
             return
         import fcntl
 
-        path = self._path(key).with_suffix(".lock")
+        path = self.path(digest).with_suffix(".lock")
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
             fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
@@ -96,3 +140,32 @@ class DiffuseMapCache:
         finally:
             fcntl.flock(fd, fcntl.LOCK_UN)
             os.close(fd)
+
+    def fetch(self, stage: str, version: int, key: dict, compute, codec, warn) -> tuple[object, bool]:
+        """(the result for ``key``, whether it came from the cache): read and verify the
+        entry, else compute it under the key's lock (another process computing the same key
+        is waited for and then read) and store it. ``warn(text)`` hears of bad entries and
+        of a cache that cannot be written."""
+        digest, text = cache_key(stage, version, key)
+
+        def read():
+            try:
+                return self.get(digest, text, codec.decode)
+            except BadEntry as exc:
+                warn(f"cache entry {self.path(digest)} is bad ({exc}); rebuilt")
+                return None
+
+        value = read()
+        if value is not None:
+            return value, True
+        with self.lock(digest):
+            value = read()
+            if value is not None:
+                return value, True
+            value = compute()
+            if self.root is not None:
+                try:
+                    self.put(digest, text, *codec.encode(value))
+                except OSError as exc:
+                    warn(f"cache {self.root} not written: {exc.strerror or exc}")
+            return value, False

@@ -7,8 +7,8 @@ import math
 import sys
 from pathlib import Path
 
-from pipeline import defaults
-from pipeline.errors import IblError
+from stages.common import defaults
+from stages.common.errors import IblError
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -159,9 +159,10 @@ def _texel_options(p, color_space_help: str) -> None:
 def _bake_options(p) -> None:
     p.add_argument("--resolution", type=_size, default="{}x{}".format(*defaults.RESOLUTION),
                    help="diffuse-map size WxH")
-    p.add_argument("--method", default="auto",
-                   help="bake method: auto (cheapest within --tolerance), fft or window (exact), "
-                        "sh, hybrid (approximate), brute (oracle)")
+    from stages.bake import BAKE_METHODS
+
+    p.add_argument("--method", default="auto", choices=BAKE_METHODS.names,
+                   help="bake method: " + "; ".join(f"{m.name}: {m.help}" for m in BAKE_METHODS.values()))
     p.add_argument("--tolerance", type=float, default=defaults.TOLERANCE,
                    help="auto: largest relative RMS (and max) error of E over the sphere")
     p.add_argument("--sh-order", type=int, default=2, help="sh: SH order (2 = 9 coefficients)")
@@ -172,7 +173,7 @@ def _bake_options(p) -> None:
 
 
 def _version() -> str:
-    from pipeline import __version__
+    from stages.common import __version__
 
     return __version__
 
@@ -216,15 +217,15 @@ def _print_result(result) -> None:
     and skipped (with the reason), warnings."""
     if result.output:
         print(f"wrote {result.output}: {result.lit} meshes lit")
-    for f in result.map_files + result.images:
+    for f in result.files:
         print(f"wrote {f}")
     for note in result.notes:
         print(f"note: {note}")
-    for path, what in result.expanded:
+    for path, what in result.scene_list("expanded"):
         print(f"instancer {path}: {what}")
-    for path, what in result.tessellated:
+    for path, what in result.scene_list("tessellated"):
         print(f"gprim {path}: {what}")
-    for path, reason in result.skipped:
+    for path, reason in result.scene_list("skipped"):
         print(f"skipped {path}: {reason}")
     for w in result.warnings:
         print(f"warning: {w}")
@@ -268,7 +269,8 @@ def _cmd_render(args, parser) -> int:
     opts = RunOptions(
         scene=args.scene, env=args.env, resolution=args.resolution, method=args.method, tolerance=args.tolerance,
         sh_order=args.sh_order, sh_window=args.sh_window, cache_dir=args.cache_dir or default_cache_dir(),
-        render=args.output, render_only=True, render_size=args.size, shading=args.shading,
+        render=args.output, wants=frozenset({"images"}), why_absent={"layer": "ibl-pipeline render writes no layer"},
+        render_size=args.size, shading=args.shading,
         exposure=args.exposure, camera=args.camera, frames=args.frames, turntable=args.turntable, tone=args.tone,
         sanitize=args.sanitize, color_space=args.color_space,
     )
@@ -318,11 +320,9 @@ def _cmd_bake(args, parser) -> int:
     import time
 
     from stages import bake as bake_stage
-    from stages.export_maps import write_exr
+    from stages.image_io import write_exr
     from stages.radiance import load_radiance_map
 
-    if args.method not in bake_stage.BAKE_METHODS:
-        parser.error(f"unknown bake method {args.method!r}; valid: {', '.join(sorted(bake_stage.BAKE_METHODS))}")
     if args.output.suffix.lower() != ".exr":
         parser.error(f"output must be an .exr file, got {args.output}")
     if not args.output.parent.is_dir():
@@ -336,24 +336,7 @@ def _cmd_bake(args, parser) -> int:
     write_exr(args.output, dmap.E)
     for w in m.warnings:
         print(f"warning: {w}")
-    info = dmap.info
-    if args.method == "auto":
-        print(f"method: auto -> {info['reason']}")
-    elif args.method == "sh":
-        from stages.bake.sh import ESTIMATE_DEGREE, estimated_error, project, window
-
-        rms, _ = estimated_error(project(m.L, ESTIMATE_DEGREE), info["order"],
-                                 window(info["order"], info["window"], info.get("cutoff")))
-        print(f"method: sh order {info['order']}, window {info['window']}: estimated error {rms:.2%} RMS"
-              + (f"; negative at {info['clamped_texels']} texel(s), clamped to 0" if info["clamped_texels"] else ""))
-    elif args.method == "hybrid":
-        from stages.bake import auto
-
-        est = [c for c in auto.estimate(m.L) if c["method"] == "hybrid"][0]
-        print(f"method: hybrid: {info['sources']} exact texel(s) with {info['power_fraction']:.1%} of the power, "
-              f"SH {info['order']} remainder: estimated error {est['rms']:.2%} RMS, {est['max']:.2%} max")
-    else:
-        print(f"method: {args.method} (exact texel sum)")
+    print("method: " + bake_stage.BAKE_METHODS[args.method].summary_line(dmap.info, m.L))
     if args.sh_json is not None:
         from stages.sh_export import dome_sh, write_sh_json
 
@@ -369,6 +352,8 @@ def main(argv: list[str] | None = None) -> int:
     """Entry point; returns the exit status (0 ok, 1 runtime error, 2 usage error)."""
     parser = build_parser()
     args = parser.parse_args(argv)
+    if getattr(args, "frames", ()) and getattr(args, "turntable", 0):
+        parser.error("--frames and --turntable: give one of them")
     try:
         if args.command == "run":
             return _cmd_run(args, parser)

@@ -25,7 +25,7 @@ if str(ROOT.parent) not in sys.path:
     sys.path.insert(0, str(ROOT.parent))
 
 from stages import latlong  # noqa: E402
-from stages.export_maps import write_exr  # noqa: E402
+from stages.image_io import write_exr  # noqa: E402
 
 SUN_DIRECTION = np.array([0.55, 0.6, 0.58]) / np.linalg.norm([0.55, 0.6, 0.58])  # dome frame
 

@@ -5,6 +5,8 @@ Stages import these names; none spells a primvar or attribute inline.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 #: Irradiance E(N) = ∫ L(ω) max(0, N·ω) dω (W·m⁻²), color3f[].
 PRIMVAR_IRRADIANCE = "ibl:irradiance"
 #: The paper's vertex colour Lo = diffuse · (ρ/π) · E (W·sr⁻¹·m⁻²), color3f[].
@@ -31,7 +33,30 @@ SH_BASIS = ("real orthonormal spherical harmonics in the dome frame, polar axis 
             "for m > 0 and sqrt2 P_l|m| sin(|m| phi) for m < 0 (orthonormal P, no Condon-Shortley phase); "
             "index l*l + l + m")
 
+
+
+@dataclass(frozen=True)
+class PrimvarSpec:
+    """An output primvar: its USD value type (``Sdf.ValueTypeNames`` spelling), the units of
+    its values and what it means."""
+
+    type: str
+    units: str
+    doc: str
+    element_size: int = 1
+
+
+#: Every primvar the write stage may author, by name: the write stage authors what the
+#: stages put in a mesh's ``primvars`` under these names, nothing else.
+PRIMVARS = {
+    PRIMVAR_IRRADIANCE: PrimvarSpec("color3f[]", "W·m⁻²", "irradiance E(N) = ∫ L(ω) max(0, N·ω) dω"),
+    PRIMVAR_RADIANCE: PrimvarSpec("color3f[]", "W·sr⁻¹·m⁻²", "vertex colour Lo = diffuse · (ρ/π) · E"),
+    PRIMVAR_DISPLAY_COLOR: PrimvarSpec("color3f[]", "W·sr⁻¹·m⁻²", "the radiance, with --display-color"),
+}
+
 __all__ = [
+    "PRIMVARS",
+    "PrimvarSpec",
     "ATTR_SH_IRRADIANCE",
     "ATTR_SH_ORDER",
     "ATTR_SH_RADIANCE",

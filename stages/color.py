@@ -42,7 +42,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from pipeline.errors import IblError
+from stages.common.errors import IblError
 
 DEFAULT_WORKING_SPACE = "lin_rec709_scene"
 

@@ -1,27 +1,17 @@
-"""Export stage: diffuse maps -> float32 lat-long OpenEXR files (``--write-maps DIR``)."""
+"""Export stage: diffuse maps -> float32 lat-long OpenEXR files (``--write-maps DIR``).
+
+Product ``map_files``: the paths written, ``<texture stem>.<hash8>.diffuse.<W>x<H>.exr``,
+one per distinct dome texture.
+"""
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
-
-from pipeline.atomic import atomic_path
-from pipeline.errors import IblError
-
-
-def write_exr(path: str | Path, rgb: np.ndarray) -> Path:
-    """Write (H, W, 3) linear RGB as a float32, ZIP-compressed scanline EXR, atomically."""
-    import OpenEXR
-
-    path = Path(path)
-    if not path.parent.is_dir():
-        raise IblError(f"{path}: directory does not exist")
-    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
-    rgb = np.ascontiguousarray(rgb, dtype=np.float32)
-    with atomic_path(path) as tmp:
-        OpenEXR.File(header, {"RGB": rgb}).write(str(tmp))
-    return path
+from stages.common.contract import Stage
+from stages.common.errors import IblError
+from stages.image_io import write_exr
 
 
 def map_filename(source: str, content_hash: str, size: tuple[int, int]) -> str:
@@ -30,14 +20,37 @@ def map_filename(source: str, content_hash: str, size: tuple[int, int]) -> str:
     return f"{stem}.{content_hash[:8]}.diffuse.{size[0]}x{size[1]}.exr"
 
 
-def export_maps(directory: str | Path, maps: dict) -> list[Path]:
+def export_maps(directory: str | Path, maps: dict, tx=None) -> list[Path]:
     """Write every ``{(source, hash): DiffuseMap}`` into ``directory`` (created if needed)."""
     directory = Path(directory)
     try:
-        directory.mkdir(parents=True, exist_ok=True)
+        if tx is not None:
+            tx.mkdir(directory)
+        else:
+            directory.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise IblError(f"{directory}: cannot create map directory: {exc.strerror}") from None
     out = []
     for (source, content_hash), dmap in maps.items():
-        out.append(write_exr(directory / map_filename(source, content_hash, dmap.size), dmap.E))
+        out.append(write_exr(directory / map_filename(source, content_hash, dmap.size), dmap.E, tx))
     return out
+
+
+@dataclass(frozen=True)
+class Options:
+    """What the export stage reads of a run's options."""
+
+    write_maps: Path | None = None
+
+
+def _run(inputs: dict, opts: Options, ctx) -> dict:
+    maps = inputs["diffuse_maps"]
+    files = export_maps(opts.write_maps, {(src, h): m for h, (src, m) in maps.sources.items()}, ctx.tx)
+    return {"map_files": files}
+
+
+STAGE = Stage(
+    name="export_maps", needs=("diffuse_maps",), makes=("map_files",), options=Options, run=_run,
+    describe=lambda made, o: f"{len(made['map_files'])} EXR", absent="--write-maps DIR not given",
+    summary="diffuse maps -> EXR files",
+)

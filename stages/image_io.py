@@ -1,4 +1,5 @@
-"""Reading dome textures: pixels plus what the file says about them.
+"""Image files: reading dome textures (pixels plus what the file says about them), and
+writing the float32 EXRs and 8-bit PNGs the stages make.
 
 OpenEXR files are read with the OpenEXR bindings (half, float and uint channels; RGB,
 RGBA or Y; the first part that has R, G, B — or the first ``layer.R/G/B`` — of a
@@ -23,7 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.errors import IblError
+from stages.common.atomic import output_path
+from stages.common.errors import IblError
 
 
 @dataclass(frozen=True)
@@ -248,3 +250,32 @@ def _read_strips(path: Path, rows: int):
     finally:
         if copy:
             copy.unlink()
+
+
+def write_exr(path: str | Path, rgb: np.ndarray, tx=None) -> Path:
+    """Write (H, W, 3) linear RGB as a float32, ZIP-compressed scanline EXR, atomically (in
+    the run's transaction ``tx`` when given)."""
+    import OpenEXR
+
+    path = Path(path)
+    if not path.parent.is_dir():
+        raise IblError(f"{path}: directory does not exist")
+    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+    rgb = np.ascontiguousarray(rgb, dtype=np.float32)
+    with output_path(path, tx) as tmp:
+        OpenEXR.File(header, {"RGB": rgb}).write(str(tmp))
+    return path
+
+
+def write_png(path: str | Path, img8: np.ndarray, tx=None) -> Path:
+    """Write an 8-bit RGB PNG atomically (in the run's transaction ``tx`` when given)."""
+    import OpenImageIO as oiio
+
+    path = Path(path)
+    with output_path(path, tx) as tmp:
+        out = oiio.ImageOutput.create(str(path))
+        if out is None or not out.open(str(tmp), oiio.ImageSpec(img8.shape[1], img8.shape[0], 3, "uint8")):
+            raise IblError(f"{path}: cannot write PNG: {oiio.geterror()}")
+        out.write_image(np.ascontiguousarray(img8))
+        out.close()
+    return path

@@ -24,6 +24,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from stages import usd_read
+
 EXPANDED_SUFFIX = "_expanded"
 
 
@@ -37,13 +39,11 @@ class Expansion:
 
 
 def _instancer_times(pi, time_range) -> list:
-    from stages.scene import _attr_times, _xform_times
-
     attrs = [pi.GetPositionsAttr(), pi.GetOrientationsAttr(), pi.GetOrientationsfAttr(),
              pi.GetScalesAttr(), pi.GetProtoIndicesAttr(), pi.GetInvisibleIdsAttr(),
              pi.GetIdsAttr(), pi.GetVelocitiesAttr(), pi.GetAngularVelocitiesAttr()]
-    own = _attr_times([a for a in attrs if a], time_range)
-    return sorted(own), sorted(_xform_times(pi.GetPrim(), time_range) - own)
+    own = usd_read.attr_times([a for a in attrs if a], time_range)
+    return sorted(own), sorted(usd_read.xform_times(pi.GetPrim(), time_range) - own)
 
 
 def _is_nested(prim) -> bool:

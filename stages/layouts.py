@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from pipeline.errors import IblError
+from stages.common.errors import IblError
 from stages import latlong
 
 LAYOUTS = ("latlong", "angular", "mirroredBall", "cubeMapVerticalCross")

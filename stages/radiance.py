@@ -1,15 +1,18 @@
 """Radiance stage: a dome light and its file -> linear lat-long radiance in the dome frame.
 
+Product ``radiance``: one :class:`DomeRadiance` per dome of the scene (a texture shared
+by several domes is read once).
+
 The texture is read once (OpenEXR for .exr, OpenImageIO for everything else), decoded to
 linear values (8- and 16-bit integer images are sRGB-encoded), checked for bad texels, and
-returned with the per-time factors of DESIGN.md §3:
+returned with the per-time factors (docs/conventions.md, "Radiance"):
 
     L(ω) = Tex(uv(d_local)) ⊙ color ⊙ [B(T) if enableColorTemperature] × intensity × 2^exposure
 
 B(T) is ``UsdLux.BlackbodyTemperatureAsRgb`` as renderers use it (6500 K is
 (1.043, 0.984, 1.035), not white): we match renderers rather than divide by B(6500).
 
-World -> dome frame (DESIGN.md §2): ``d_local = w · inverse(domeOffset · L2W)`` (row
+World -> dome frame (docs/conventions.md, "Dome orientation"): ``d_local = w · inverse(domeOffset · L2W)`` (row
 vectors) with only the orthonormal part of the matrix kept; ``domeOffset`` is +90° about X
 for a DomeLight_1 whose pole axis resolves to Z.
 """
@@ -22,14 +25,15 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline import defaults
-from pipeline.errors import IblError
 from stages import color, image_io, latlong, layouts
+from stages.common import defaults
+from stages.common.contract import Stage
+from stages.common.errors import IblError
 
 #: Lat-long maps wider than this are reduced while they are read (``--max-map-width``).
 #: Measured: halving quarry_01_1k (1024 -> 512) moves E by <= 0.18% (spot1Lux, a one-texel
 #: light, 0.43%), and the error shrinks with the texel size, so 4096 keeps it ~0.05%.
-#: The number itself lives in :mod:`pipeline.defaults`, with the CLI's other defaults.
+#: The number itself lives in :mod:`stages.common.defaults`, with the CLI's other defaults.
 DEFAULT_MAX_WIDTH = defaults.MAX_MAP_WIDTH
 
 SANITIZE_MODES = ("zero", "mean")
@@ -304,3 +308,36 @@ def dome_radiance(dome, radiance_map: RadianceMap, working_space: str = color.DE
     w2d = np.stack([world_to_dome(m, dome.pole_axis) for m in dome.l2w])
     return DomeRadiance(path=dome.path, map=radiance_map, times=list(dome.times),
                         world_to_dome=w2d, scale=scale, diffuse=np.asarray(dome.diffuse, dtype=np.float64))
+
+
+@dataclass(frozen=True)
+class Options:
+    """What the radiance stage reads of a run's options."""
+
+    sanitize: str | None = None
+    color_space: str = color.DEFAULT_WORKING_SPACE
+    max_map_width: int = DEFAULT_MAX_WIDTH
+
+
+def _run(inputs: dict, opts: Options, ctx) -> dict:
+    maps, domes = {}, []
+    for d in inputs["scene"].domes:
+        key = (d.texture, d.texture_format, d.texture_color_space)
+        if key not in maps:
+            maps[key] = load_radiance_map(d.texture, d.texture_format, opts.sanitize, opts.color_space,
+                                          d.texture_color_space, opts.max_map_width)
+            for w in maps[key].warnings:
+                ctx.warn(w)
+        domes.append(dome_radiance(d, maps[key], opts.color_space))
+    return {"radiance": domes}
+
+
+def _describe(made: dict, opts: Options) -> str:
+    return ", ".join(sorted({f"{Path(d.map.source).name or 'untextured'} {d.map.L.shape[1]}x{d.map.L.shape[0]}"
+                             for d in made["radiance"]}))
+
+
+STAGE = Stage(
+    name="radiance", needs=("scene",), makes=("radiance",), options=Options, run=_run, describe=_describe,
+    summary="dome textures -> linear lat-long radiance",
+)

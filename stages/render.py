@@ -1,5 +1,8 @@
 """Render stage: the lit scene as pictures, through OpenGL (moderngl on headless EGL).
 
+Product ``images``: the PNG and EXR paths written (``--render IMAGE.png`` or
+``ibl-pipeline render``), one pair per frame.
+
 Mesa's llvmpipe where there is no GPU, the GPU where there is one: the same code path.
 Two shading modes:
 
@@ -27,10 +30,14 @@ moderngl ``create_standalone_context(backend="egl")``.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
-from pipeline.errors import IblError
+from stages.common.contract import Stage
+from stages.common.errors import IblError
+from stages.geometry import face_varying_map, first_time, time_index, triangulate, world_normals, world_points
+from stages.image_io import write_exr, write_png
 
 SHADING_MODES = ("vertex", "pixel")
 
@@ -236,37 +243,10 @@ def scene_camera(scene, camera_path: str | None, aspect: float, times=(None,)):
     return (lambda t: framed), f"the scene has no camera; {framed.source}"
 
 
-def triangulate(face_counts: np.ndarray) -> np.ndarray:
-    """Fan triangulation over face-vertex (corner) indices: (n_tri, 3)."""
-    starts = np.concatenate([[0], np.cumsum(face_counts)[:-1]])
-    ntri = face_counts - 2
-    face = np.repeat(np.arange(len(face_counts)), ntri)
-    k = np.arange(ntri.sum()) - np.repeat(np.cumsum(ntri) - ntri, ntri) + 1
-    s = starts[face]
-    return np.stack([s, s + k, s + k + 1], axis=1)
-
-
-def first_time(meshes):
-    """The first output time of ``meshes``: their earliest time sample, None if all are static."""
-    return min((t for m in meshes for t in m.times if t is not None), default=None)
-
-
-def time_index(times: list, time) -> int:
-    """Index of ``time`` in an output-time list; 0 (the one value) for static data."""
-    return times.index(time) if time in times else 0
-
-
-def world_points(mesh, k: int = 0) -> np.ndarray:
-    """World positions (n_points, 3) of a ``scene.MeshData`` at its time index ``k``."""
-    l2w = np.asarray(mesh.l2w[k], dtype=np.float64)
-    return np.asarray(mesh.local_points[k], dtype=np.float64) @ l2w[:3, :3] + l2w[3, :3]
-
-
 def mesh_corners(mesh, shading, k: int, diffuse_scale: float, working_space: str):
     """Per face-vertex corner at time index k: world positions, world normals, Lo,
     ρ·diffuse/π and texture coordinates st (zeros without an albedo texture)."""
     from stages import color
-    from stages.shade import face_varying_map, world_normals
 
     l2w = np.asarray(mesh.l2w[k], dtype=np.float64)
     pos = world_points(mesh, k)[mesh.face_indices]
@@ -427,7 +407,7 @@ class Renderer:
             else:
                 ctx.enable(mgl.CULL_FACE)
                 det = np.linalg.det(np.asarray(m.l2w[k])[:3, :3])
-                ccw = (m.orientation == "rightHanded") == (det > 0)  # DESIGN.md §6
+                ccw = (m.orientation == "rightHanded") == (det > 0)  # docs/conventions.md, "USD"
                 ctx.front_face = "ccw" if ccw else "cw"
             self._mesh_vao(i, m, s, k, diffuse).render(mgl.TRIANGLES)
         raw = self.fbo.read(components=3, dtype="f4")
@@ -468,19 +448,76 @@ def to_display(img: np.ndarray, exposure: float = 0.0, tone: str = "none") -> np
     return np.round(srgb * 255).astype(np.uint8)
 
 
-def write_png(path, img8: np.ndarray):
-    """Write an 8-bit RGB PNG atomically."""
-    from pathlib import Path
+@dataclass(frozen=True)
+class Options:
+    """What the render stage reads of a run's options."""
 
-    import OpenImageIO as oiio
+    render: Path | None = None  # the PNG; an EXR of the radiance is written beside it
+    render_size: tuple[int, int] = (640, 360)
+    shading: str = "vertex"
+    exposure: float = 0.0
+    camera: str | None = None
+    frames: tuple[float, ...] = ()
+    turntable: int = 0
+    tone: str = "none"
+    color_space: str = "lin_rec709_scene"
 
-    from pipeline.atomic import atomic_path
 
-    path = Path(path)
-    with atomic_path(path) as tmp:
-        out = oiio.ImageOutput.create(str(path))
-        if out is None or not out.open(str(tmp), oiio.ImageSpec(img8.shape[1], img8.shape[0], 3, "uint8")):
-            raise IblError(f"{path}: cannot write PNG: {oiio.geterror()}")
-        out.write_image(np.ascontiguousarray(img8))
-        out.close()
-    return path
+def frame_files(opts: Options, times: list) -> list[Path]:
+    """The PNG of each frame: ``IMAGE.png`` for one frame; ``IMAGE.0001.png``, ... numbered by
+    time code for ``frames`` (by frame for a turntable or fractional codes)."""
+    png = Path(opts.render)
+    if len(times) == 1 and not opts.frames:
+        return [png]
+    out = []
+    for i, t in enumerate(times):
+        number = i + 1 if opts.turntable or t is None or t != int(t) else int(t)
+        out.append(png.with_name(f"{png.stem}.{number:04d}.png"))
+    return out
+
+
+def _destinations(opts: Options) -> list[Path]:
+    times = list(opts.frames) or [None] * max(opts.turntable, 1)
+    return [p for png in frame_files(opts, times) for p in (png, png.with_suffix(".exr"))]
+
+
+def _run(inputs: dict, opts: Options, ctx) -> dict:
+    """Cameras, OpenGL frames, EXR + PNG per frame in the run's transaction.
+
+    One frame at the first output time; with ``frames``, one per time code; with
+    ``turntable`` N, N frames with the camera turned 360°/N each time.
+    """
+    scene, domes, maps, shadings = inputs["scene"], inputs["radiance"], inputs["diffuse_maps"], inputs["vertex_values"]
+    W, H = opts.render_size
+    times = list(opts.frames) or [first_time(scene.meshes)] * max(opts.turntable, 1)
+    camera_at, note = scene_camera(scene, opts.camera, W / H, times)
+    if note:
+        ctx.note(f"render: {note}")
+    if opts.turntable:
+        lo, hi = scene_bounds(scene.meshes, times)
+    pngs = frame_files(opts, times)
+    written = []
+    with Renderer((W, H), domes, maps.by_dome, opts.shading, opts.color_space) as renderer:
+        for i, t in enumerate(ctx.progress(times, "render")):
+            camera = camera_at(t)
+            if opts.turntable:
+                camera = orbit(camera, (lo + hi) / 2, scene.up_axis, 2 * np.pi * i / opts.turntable)
+            img = renderer.frame(scene.meshes, shadings, camera, t)
+            write_exr(pngs[i].with_suffix(".exr"), img, ctx.tx)
+            write_png(pngs[i], to_display(img, opts.exposure, opts.tone), ctx.tx)
+            written += [pngs[i], pngs[i].with_suffix(".exr")]
+    return {"images": written}
+
+
+def _describe(made: dict, opts: Options) -> str:
+    paths = made["images"]
+    if len(paths) <= 2:
+        return ", ".join(str(p) for p in paths)
+    return f"{len(paths) // 2} frames: {paths[0]} ... {paths[-2]} (+ EXR)"
+
+
+STAGE = Stage(
+    name="render", needs=("scene", "radiance", "diffuse_maps", "vertex_values"), makes=("images",),
+    options=Options, run=_run, describe=_describe, destinations=_destinations,
+    absent="--render IMAGE not given", summary="scene + values -> OpenGL render (EXR + PNG)",
+)

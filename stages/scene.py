@@ -1,9 +1,13 @@
 """Scene stage: a USD stage -> plain data (meshes, domes, cameras, stage metadata).
 
+Product ``scene``: a :class:`SceneData`. With ``--env HDR`` every dome's texture is
+replaced by the HDR (lat-long), or, in a scene without a dome, a ``DomeLight_1`` is
+authored for it; the edits travel in ``SceneData.dome_edits`` to the write stage.
+
 Everything later stages need is read here, once, into dataclasses and numpy arrays; no
 later stage touches USD until the write stage authors the output layer.
 
-Conventions follow DESIGN.md §2 and §6: ``primvars:normals`` beats ``normals``; meshes
+Conventions (docs/conventions.md, \"USD\"): ``primvars:normals`` beats ``normals``; meshes
 with a subdivision scheme (the fallback is catmullClark) get computed smooth normals;
 ``displayColor`` is found with inheritance; instance proxies are traversed and reported
 so the write stage can de-instance them; PointInstancer prototypes are pruned and
@@ -14,15 +18,16 @@ listed as skipped, or, with ``expand_instancers``, expanded into ordinary meshes
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
 
-from pipeline.errors import IblError
+from stages import usd_read
+from stages.common.contract import Stage
+from stages.common.errors import IblError
+from stages.geometry import element_count, smooth_normals
 from stages.gprims import GPRIM_TYPES
-
-DEFAULT_ALBEDO = (0.18, 0.18, 0.18)
+from stages.usd_material import DEFAULT_ALBEDO, AlbedoTexture, read_albedo
 STAGE_METADATA_KEYS = ("upAxis", "metersPerUnit", "timeCodesPerSecond", "framesPerSecond",
                        "startTimeCode", "endTimeCode", "defaultPrim")
 
@@ -83,27 +88,7 @@ class MeshData:
     orientation: str = "rightHanded"  # winding of the faces (UsdGeomMesh orientation)
     instance_roots: list[str] = field(default_factory=list)
     gprim: str | None = None  # the implicit type (Sphere, ...) this mesh tessellates; None for a Mesh
-    albedo_texture: "AlbedoTexture | None" = None  # the UsdUVTexture ρ was sampled from, for per-pixel use
-
-
-@dataclass
-class AlbedoTexture:
-    """A decoded ``UsdUVTexture`` bound to ``diffuseColor``, for per-pixel texturing.
-
-    ``image`` (H, W, 3) float32 is linear in ``color_space``'s primaries; ``st`` holds the
-    texture coordinates per element of ``st_interpolation``; ρ = texel · scale + bias.
-    """
-
-    image: np.ndarray
-    color_space: str
-    st: np.ndarray
-    st_interpolation: str
-    wrap_s: str
-    wrap_t: str
-    scale: tuple
-    bias: tuple
-    alpha: np.ndarray | None = None  # (H, W) float32, when opacity cuts out (opacityThreshold > 0)
-    opacity_threshold: float = 0.0  # fragments with alpha · scale_a + bias_a below this are discarded
+    albedo_texture: AlbedoTexture | None = None  # the UsdUVTexture ρ was sampled from, for per-pixel use
 
 
 @dataclass
@@ -139,86 +124,16 @@ class SceneData:
     expansion_layer: str | None = None  # USDA text the write stage copies into the output
     camera_data: list[CameraData] = field(default_factory=list)
     tessellated: list[tuple[str, str]] = field(default_factory=list)  # (path, what) per implicit gprim
+    dome_edits: list[DomeEdit] = field(default_factory=list)  # what --env changed, for the output layer
 
 
-def open_stage(path: str | Path):
-    """Open a USD stage with every payload loaded; IblError on a missing or bad file."""
-    from pxr import Tf, Usd
+@dataclass(frozen=True)
+class DomeEdit:
+    """What the output layer says about a dome: a new DomeLight_1, or a texture override."""
 
-    path = Path(path)
-    if not path.is_file():
-        raise IblError(f"{path}: scene file not found")
-    try:
-        stage = Usd.Stage.Open(str(path), Usd.Stage.LoadAll)
-    except Tf.ErrorException as exc:
-        raise IblError(f"{path}: cannot open USD stage: {_first_line(exc)}") from None
-    if stage is None:
-        raise IblError(f"{path}: cannot open USD stage")
-    return stage
-
-
-def _first_line(exc: Exception) -> str:
-    lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
-    for ln in lines:
-        if ln.startswith("Error") or "Failed" in ln or "error" in ln.lower():
-            return ln
-    return lines[-1] if lines else type(exc).__name__
-
-
-def _matrix(m) -> np.ndarray:
-    return np.array(m, dtype=np.float64).reshape(4, 4)
-
-
-def _xform_times(prim, time_range) -> set[float]:
-    """Authored xform sample times of ``prim`` and its ancestors."""
-    from pxr import UsdGeom
-
-    times: set[float] = set()
-    p = prim
-    while p and not p.IsPseudoRoot():
-        xf = UsdGeom.Xformable(p)
-        if xf:
-            times.update(xf.GetTimeSamples())
-        p = p.GetParent()
-    return _in_range(times, time_range)
-
-
-def _in_range(times, time_range) -> set[float]:
-    if time_range is None:
-        return set(times)
-    lo, hi = time_range
-    return {t for t in times if lo <= t <= hi}
-
-
-def _attr_times(attrs, time_range) -> set[float]:
-    times: set[float] = set()
-    for a in attrs:
-        if a and a.IsValid():
-            times.update(a.GetTimeSamples())
-    return _in_range(times, time_range)
-
-
-def _codes(times: list):
-    """Time codes for a list of times, where None is the default time."""
-    from pxr import Usd
-
-    return [Usd.TimeCode.Default() if t is None else Usd.TimeCode(t) for t in times]
-
-
-class _XformCaches:
-    """One UsdGeom.XformCache per time code, shared by every prim."""
-
-    def __init__(self):
-        self._caches = {}
-
-    def l2w(self, prim, code) -> np.ndarray:
-        from pxr import UsdGeom
-
-        key = None if code.IsDefault() else code.GetValue()
-        cache = self._caches.get(key)
-        if cache is None:
-            cache = self._caches[key] = UsdGeom.XformCache(code)
-        return _matrix(cache.GetLocalToWorldTransform(prim))
+    path: str
+    texture: str
+    define: bool  # True: author `def DomeLight_1`; False: `over` with a new texture
 
 
 def read_scene(path: str | Path, expand_instancers: bool = False, sample_times=()) -> SceneData:
@@ -239,7 +154,7 @@ def read_scene(path: str | Path, expand_instancers: bool = False, sample_times=(
     """
     from pxr import Usd, UsdGeom
 
-    stage = open_stage(path)
+    stage = usd_read.open_stage(path)
     md = {}
     for key in STAGE_METADATA_KEYS:
         if stage.HasAuthoredMetadata(key):
@@ -247,7 +162,7 @@ def read_scene(path: str | Path, expand_instancers: bool = False, sample_times=(
     up_axis = UsdGeom.GetStageUpAxis(stage)
     time_range = (stage.GetStartTimeCode(), stage.GetEndTimeCode()) if stage.HasAuthoredTimeCodeRange() else None
 
-    xcache = _XformCaches()
+    xcache = usd_read.XformCaches()
     domes: list[DomeData] = []
     meshes: list[MeshData] = []
     cameras: list[str] = []
@@ -291,7 +206,7 @@ def read_scene(path: str | Path, expand_instancers: bool = False, sample_times=(
                 str(prim.GetPath()), xcache.l2w(prim, code), float(cam.GetFocalLengthAttr().Get(code)),
                 float(cam.GetHorizontalApertureAttr().Get(code)), float(cam.GetVerticalApertureAttr().Get(code)),
                 (float(clip[0]), float(clip[1])),
-                {t: xcache.l2w(prim, c) for t, c in zip(sample_times, _codes(list(sample_times)))}))
+                {t: xcache.l2w(prim, c) for t, c in zip(sample_times, usd_read.codes(list(sample_times)))}))
         elif type_name in GPRIM_TYPES or prim.IsA(UsdGeom.Mesh):
             img = UsdGeom.Imageable(prim)
             purpose = img.ComputePurpose()
@@ -354,27 +269,7 @@ def _dome_inputs(prim) -> dict:
 
 def _dome_times(prim, time_range) -> set[float]:
     """Times at which a dome's frame or inputs change."""
-    return _xform_times(prim, time_range) | _attr_times(_dome_inputs(prim).values(), time_range)
-
-
-def authored_color_space(attr) -> str | None:
-    """The colour space authored for ``attr``: its own metadata, else the nearest
-    ``Usd.ColorSpaceAPI`` on its prim or an ancestor (USD 26.11); None if neither."""
-    from pxr import Usd
-
-    if not attr:
-        return None
-    if attr.HasColorSpace():
-        return str(attr.GetColorSpace())
-    prim = attr.GetPrim()
-    while prim and not prim.IsPseudoRoot():
-        if prim.HasAPI(Usd.ColorSpaceAPI):
-            name = Usd.ColorSpaceAPI(prim).GetColorSpaceNameAttr().Get()
-            if name:
-                return str(name)
-        prim = prim.GetParent()
-    return None
-
+    return usd_read.xform_times(prim, time_range) | usd_read.attr_times(_dome_inputs(prim).values(), time_range)
 
 def _read_dome(prim, up_axis, times, xcache) -> DomeData:
     from pxr import Sdf
@@ -396,11 +291,11 @@ def _read_dome(prim, up_axis, times, xcache) -> DomeData:
             if texture and "[" in texture:
                 from stages.image_io import localize
 
-                texture = str(localize(texture, _temp_dir()))
+                texture = str(localize(texture, usd_read.temp_dir()))
             if not texture or not Path(texture).is_file():
                 raise IblError(f"dome {prim.GetPath()}: texture {asset.path!r} not found")
     inputs = _dome_inputs(prim)
-    codes = _codes(times)
+    codes = usd_read.codes(times)
     values = {k: [a.Get(c) for c in codes] for k, a in inputs.items()}
     return DomeData(
         path=str(prim.GetPath()),
@@ -416,21 +311,9 @@ def _read_dome(prim, up_axis, times, xcache) -> DomeData:
         enable_color_temperature=[bool(v) for v in values["enable_color_temperature"]],
         color_temperature=[float(v) for v in values["color_temperature"]],
         diffuse=[float(v) for v in values["diffuse"]],
-        texture_color_space=authored_color_space(tex_attr),
-        color_space=authored_color_space(inputs["color"]),
+        texture_color_space=usd_read.authored_color_space(tex_attr),
+        color_space=usd_read.authored_color_space(inputs["color"]),
     )
-
-
-def element_count(interpolation: str, n_points: int, face_counts: np.ndarray) -> int:
-    """Number of primvar elements a mesh needs for ``interpolation``."""
-    return {
-        "constant": 1,
-        "uniform": len(face_counts),
-        "vertex": n_points,
-        "varying": n_points,
-        "faceVarying": int(face_counts.sum()),
-    }[interpolation]
-
 
 def _output_times(own_times: set, extra_times: set, frames: set) -> list:
     """A mesh's output times: its own samples and the domes', plus the render frames when
@@ -450,9 +333,9 @@ def _read_gprim(prim, time_range, extra_times, frames, xcache, textures) -> Mesh
     type_name = prim.GetTypeName()
     path = str(prim.GetPath())
     attrs = [prim.GetAttribute(a) for a in gprims.SHAPE_ATTRS[type_name]]
-    geo_times = _attr_times(attrs, time_range)
-    times = _output_times(geo_times | _xform_times(prim, time_range), extra_times, frames)
-    codes = _codes(times)
+    geo_times = usd_read.attr_times(attrs, time_range)
+    times = _output_times(geo_times | usd_read.xform_times(prim, time_range), extra_times, frames)
+    codes = usd_read.codes(times)
     shapes = []
     for code in (codes if geo_times else codes[:1]):
         values = {a.GetName(): a.Get(code) for a in attrs if a.IsValid() and a.Get(code) is not None}
@@ -461,7 +344,7 @@ def _read_gprim(prim, time_range, extra_times, frames, xcache, textures) -> Mesh
         shapes = shapes * len(codes)
     t0 = shapes[0]
     try:
-        albedo, interp, source, space, _ = _read_albedo(prim, path, len(t0.points), t0.face_counts, textures)
+        albedo, interp, source, space, _ = read_albedo(prim, path, len(t0.points), t0.face_counts, textures)
     except IblError as exc:  # a per-vertex colour sized for some other tessellation than ours
         albedo, interp, source, space = np.array(DEFAULT_ALBEDO), "constant", f"default 0.18 ({exc})", None
     if interp != "constant":  # an authored per-vertex colour has no tessellated vertices to go with
@@ -507,9 +390,9 @@ def _read_mesh(prim, time_range, extra_times, frames, xcache, geometry_cache, te
         geo_attrs.append(normals_attr if source == "normals" else normals_attr.GetAttr())
         if source == "primvars:normals" and normals_pv.IsIndexed():
             geo_attrs.append(normals_pv.GetIndicesAttr())
-    geo_times = sorted(_attr_times(geo_attrs, time_range))
-    times = _output_times(set(geo_times) | _xform_times(prim, time_range), extra_times, frames)
-    codes = _codes(times)
+    geo_times = sorted(usd_read.attr_times(geo_attrs, time_range))
+    times = _output_times(set(geo_times) | usd_read.xform_times(prim, time_range), extra_times, frames)
+    codes = usd_read.codes(times)
 
     proto_key = str(prim.GetPrimInPrototype().GetPath()) if prim.IsInstanceProxy() else path
     geometry_key = proto_key if not geo_times else path
@@ -528,7 +411,7 @@ def _read_mesh(prim, time_range, extra_times, frames, xcache, geometry_cache, te
     interpolation = "vertex"
     n_points = 0
     # Time-varying geometry is evaluated at every output time; static geometry once.
-    geo_codes = codes if geo_times else _codes([None])
+    geo_codes = codes if geo_times else usd_read.codes([None])
     cached = geometry_cache.get(geometry_key)
     if cached is not None:
         n_points, interpolation, normal_indices, per_geo, per_pts = cached
@@ -569,7 +452,7 @@ def _read_mesh(prim, time_range, extra_times, frames, xcache, geometry_cache, te
     local_normals = per_geo if geo_times else per_geo * len(codes)
     local_points = per_pts if geo_times else per_pts * len(codes)
 
-    albedo, albedo_interp, albedo_source, albedo_space, texture = _read_albedo(
+    albedo, albedo_interp, albedo_source, albedo_space, texture = read_albedo(
         prim, path, n_points, counts, textures)
     roots = []
     p = prim
@@ -589,182 +472,63 @@ def _read_mesh(prim, time_range, extra_times, frames, xcache, geometry_cache, te
     )
 
 
-def smooth_normals(points: np.ndarray, counts: np.ndarray, indices: np.ndarray) -> np.ndarray:
-    """Area-weighted vertex normals (unit; zero where a vertex touches no area).
 
-    Each polygon is fanned from its first vertex; the unnormalised cross products
-    (twice the triangle areas) are summed onto the vertices, right-handed winding.
+def authored_dome(scene: SceneData, env: Path) -> DomeData:
+    """The DomeLight_1 that ``--env`` authors in a scene without a dome, at every output time."""
+    import schemas
 
-    >>> pts = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0.]])
-    >>> smooth_normals(pts, np.array([3]), np.array([0, 1, 2])).tolist()[0]
-    [0.0, 0.0, 1.0]
-    """
-    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
-    ntri = counts - 2
-    face_of_tri = np.repeat(np.arange(len(counts)), ntri)
-    k = np.arange(ntri.sum()) - np.repeat(np.cumsum(ntri) - ntri, ntri) + 1
-    s = starts[face_of_tri]
-    i0, i1, i2 = indices[s], indices[s + k], indices[s + k + 1]
-    fn = np.cross(points[i1] - points[i0], points[i2] - points[i0])
-    out = np.zeros_like(points)
-    for corner in (i0, i1, i2):
-        for c in range(3):
-            out[:, c] += np.bincount(corner, weights=fn[:, c], minlength=len(points))
-    norm = np.linalg.norm(out, axis=1, keepdims=True)
-    return np.divide(out, norm, out=np.zeros_like(out), where=norm > 0)
+    times = [None] + sorted({t for m in scene.meshes for t in m.times if t is not None})
+    n = len(times)
+    return DomeData(
+        path=schemas.AUTHORED_DOME_PATH, schema="DomeLight_1", texture=str(Path(env).resolve()),
+        texture_format="latlong", pole_axis="Z" if scene.up_axis == "Z" else "Y", times=times,
+        l2w=[np.eye(4)] * n, intensity=[1.0] * n, exposure=[0.0] * n, color=[np.ones(3)] * n,
+        enable_color_temperature=[False] * n, color_temperature=[6500.0] * n, diffuse=[1.0] * n,
+        authored_by_us=True,
+    )
 
 
-def _input_value(shader, name, default=None):
-    """Value of a shader input, following connections to material interface inputs."""
-    from pxr import UsdShade
-
-    inp = shader.GetInput(name)
-    if not inp:
-        return default
-    attrs = inp.GetValueProducingAttributes()
-    if attrs and UsdShade.Input.IsInput(attrs[0]):
-        v = attrs[0].Get()
-        return default if v is None else v
-    return default
-
-
-@lru_cache(maxsize=1)
-def _temp_dir() -> Path:
-    """The one directory (per process, removed at exit) for assets copied out of USDZ packages."""
-    import atexit
-    import shutil
-    import tempfile
-
-    d = Path(tempfile.mkdtemp(prefix="ibl-usdz-"))
-    atexit.register(shutil.rmtree, d, True)
-    return d
+def apply_env(scene: SceneData, env: Path | None) -> SceneData:
+    """``--env``: override every dome's texture with ``env``, or author a dome for it."""
+    if env is None:
+        return scene
+    if scene.domes:
+        for d in scene.domes:
+            d.texture = str(Path(env).resolve())
+            d.texture_format = "latlong"
+            scene.dome_edits.append(DomeEdit(d.path, d.texture, define=False))
+    else:
+        scene.domes.append(authored_dome(scene, env))
+        scene.dome_edits.append(DomeEdit(scene.domes[0].path, scene.domes[0].texture, define=True))
+    return scene
 
 
-def _cutout_threshold(surface, tex) -> float:
-    """``opacityThreshold`` when ``surface``'s opacity comes from ``tex.outputs:a`` (an alpha
-    cut-out, as on foliage cards); 0 otherwise (opacity is not a cut-out we render)."""
-    from pxr import UsdShade
+@dataclass(frozen=True)
+class Options:
+    """What the scene stage reads of a run's options."""
 
-    threshold = float(_input_value(surface, "opacityThreshold", 0.0))
-    inp = surface.GetInput("opacity")
-    src = inp.GetValueProducingAttributes() if inp else []
-    if threshold > 0 and src and UsdShade.Output.IsOutput(src[0]) and src[0].GetName() == "outputs:a" \
-            and src[0].GetPrim().GetPath() == tex.GetPath():
-        return threshold
-    return 0.0
+    scene: Path
+    env: Path | None = None
+    expand_instancers: bool = False
+    frames: tuple[float, ...] = ()
 
 
-def _textured_albedo(tex, prim, path, n_points, counts, textures, cutout: float = 0.0):
-    """ρ from a UsdUVTexture at the mesh's st primvar (interpolation of that primvar).
-
-    ``sourceColorSpace``: ``raw`` as stored, ``sRGB`` decoded, ``auto`` (the fallback) as
-    the file says, else sRGB for integer images and linear for float ones.
-    """
-    from pxr import Sdf, UsdGeom, UsdShade
-
-    from stages import color, image_io, uv_texture
-
-    asset = _input_value(tex, "file")
-    if not isinstance(asset, Sdf.AssetPath) or not asset.path:
-        return np.array(DEFAULT_ALBEDO), "constant", f"{tex.GetPath()} has no file (default 0.18)", None, None
-    file = asset.resolvedPath
-    if file and "[" in file:  # inside a USDZ package: copied out once per run
-        file = str(image_io.localize(file, _temp_dir()))
-    if not file or not Path(file).is_file():
-        raise IblError(f"mesh {path}: albedo texture {asset.path!r} of {tex.GetPath()} not found")
-    source_space = str(_input_value(tex, "sourceColorSpace", "auto"))
-    key = (file, source_space, cutout > 0)
-    if key not in textures:
-        info = image_io.probe(file)
-        pixels = image_io.read_pixels(file)
-        if source_space == "raw":
-            space = "raw"
-        elif source_space == "sRGB":
-            space = "srgb_rec709_scene"
-        else:
-            space = color.canonical(info.color_space) if info.color_space else (
-                "srgb_rec709_scene" if info.integer else "lin_rec709_scene")
-        rgb = color.decode_levels(pixels, space) if info.integer else color.decode_transfer(pixels, space)
-        alpha = image_io.read_alpha(file) if cutout > 0 else None
-        textures[key] = (rgb, color.linear_of(space), alpha)  # decoded: linear, same primaries
-    image, space, alpha = textures[key]
-    # st: the primvar a UsdPrimvarReader_float2 names, or the reader's fallback.
-    st_inp = tex.GetInput("st")
-    st_values, interp = None, "constant"
-    src = st_inp.GetValueProducingAttributes() if st_inp else []
-    fallback = (0.0, 0.0)
-    if src and UsdShade.Output.IsOutput(src[0]):
-        reader = UsdShade.Shader(src[0].GetPrim())
-        varname = str(_input_value(reader, "varname", "st"))
-        fallback = tuple(_input_value(reader, "fallback", (0.0, 0.0)))
-        pv = UsdGeom.PrimvarsAPI(prim).FindPrimvarWithInheritance(varname)
-        if pv and pv.HasValue():
-            st_values = np.asarray(pv.ComputeFlattened(), dtype=np.float64).reshape(-1, 2)
-            interp = str(pv.GetInterpolation())
-            need = element_count(interp, n_points, counts)
-            if interp != "constant" and len(st_values) != need:
-                raise IblError(f"mesh {path}: primvars:{varname} has {len(st_values)} values "
-                               f"but {interp} interpolation needs {need}")
-    elif src and UsdShade.Input.IsInput(src[0]) and src[0].Get() is not None:
-        fallback = tuple(src[0].Get())
-    if st_values is None:
-        st_values, interp = np.array([fallback], dtype=np.float64), "constant"
-    texture = AlbedoTexture(
-        image=np.ascontiguousarray(image[..., :3], dtype=np.float32), color_space=space, st=st_values,
-        st_interpolation=interp, wrap_s=str(_input_value(tex, "wrapS", "repeat")),
-        wrap_t=str(_input_value(tex, "wrapT", "repeat")), scale=tuple(_input_value(tex, "scale", (1, 1, 1, 1))),
-        bias=tuple(_input_value(tex, "bias", (0, 0, 0, 0))),
-        alpha=None if alpha is None else alpha.astype(np.float32), opacity_threshold=cutout if alpha is not None else 0.0)
-    rho = uv_texture.sample(image, st_values, texture.wrap_s, texture.wrap_t, texture.scale, texture.bias)
-    if interp == "constant" or len(rho) == 1:
-        return rho[0], "constant", f"{tex.GetPath()} at st", space, None
-    return rho, interp, f"{tex.GetPath()} ({Path(file).name}) at {interp} st", space, texture
+def _run(inputs: dict, opts: Options, ctx) -> dict:
+    if opts.env is not None and not Path(opts.env).is_file():
+        raise IblError(f"{opts.env}: --env file not found")
+    scene = apply_env(read_scene(opts.scene, opts.expand_instancers, opts.frames), opts.env)
+    if not scene.domes:
+        raise IblError(f"{opts.scene}: scene has no DomeLight or DomeLight_1; pass --env HDR to light it")
+    return {"scene": scene}
 
 
-def _read_albedo(prim, path, n_points, counts, textures=None):
-    """ρ: bound UsdPreviewSurface diffuseColor (constant or a UsdUVTexture at st), else
-    displayColor, else 0.18. Returns (ρ, interpolation, source, colour space, the
-    :class:`AlbedoTexture` when ρ varies with a texture, else None)."""
-    textures = {} if textures is None else textures
-    from pxr import UsdGeom, UsdShade
+def _describe(made: dict, opts: Options) -> str:
+    s = made["scene"]
+    return (f"{len(s.meshes)} meshes, {len(s.domes)} domes, {len(s.skipped)} skipped"
+            + (f", {len(s.expanded)} instancers expanded" if s.expanded else ""))
 
-    reason = None
-    material, _ = UsdShade.MaterialBindingAPI(prim).ComputeBoundMaterial()
-    if material:
-        shader, _, _ = material.ComputeSurfaceSource()
-        if shader and shader.GetShaderId() == "UsdPreviewSurface":
-            inp = shader.GetInput("diffuseColor")
-            attrs = inp.GetValueProducingAttributes() if inp else []
-            if not attrs:
-                return np.array(DEFAULT_ALBEDO), "constant", f"{shader.GetPath()} diffuseColor fallback", None, None
-            src = attrs[0]
-            if UsdShade.Input.IsInput(src):
-                return (np.array(src.Get(), dtype=np.float64), "constant",
-                        f"{shader.GetPath()}.diffuseColor", authored_color_space(src), None)
-            if UsdShade.Output.IsOutput(src):
-                tex = UsdShade.Shader(src.GetPrim())
-                if tex and tex.GetShaderId() == "UsdUVTexture" and src.GetName() == "outputs:rgb":
-                    return _textured_albedo(tex, prim, path, n_points, counts, textures,
-                                            _cutout_threshold(shader, tex))
-                reason = f"diffuseColor of {shader.GetPath()} comes from {src.GetPath()}, which is not read"
-            else:
-                reason = f"diffuseColor of {shader.GetPath()} comes from {src.GetPath()}, which is not read"
-        elif shader:
-            reason = f"material {material.GetPath()} is not UsdPreviewSurface"
-        else:
-            reason = f"material {material.GetPath()} has no surface readable by usd-core"
-    pv = UsdGeom.PrimvarsAPI(prim).FindPrimvarWithInheritance("displayColor")
-    if pv and pv.HasValue():
-        values = np.asarray(pv.ComputeFlattened() or [], dtype=np.float64).reshape(-1, 3)
-        interp = str(pv.GetInterpolation())
-        space = authored_color_space(pv.GetAttr())
-        if interp == "constant" or len(values) == 1:
-            if len(values) >= 1:
-                return values[0], "constant", "displayColor" + (f" ({reason})" if reason else ""), space, None
-        else:
-            need = element_count(interp, n_points, counts)
-            if len(values) != need:
-                raise IblError(f"mesh {path}: primvars:displayColor has {len(values)} values "
-                               f"but {interp} interpolation needs {need}")
-            return values, interp, "displayColor" + (f" ({reason})" if reason else ""), space, None
-    return np.array(DEFAULT_ALBEDO), "constant", "default 0.18" + (f" ({reason})" if reason else ""), None, None
+
+STAGE = Stage(
+    name="scene", needs=(), makes=("scene",), options=Options, run=_run, describe=_describe,
+    summary="USD -> meshes, domes, cameras, metadata",
+)

@@ -1,4 +1,8 @@
-"""SH coefficients of dome textures for shaders: JSON files and dome attributes.
+"""SH export stage: SH coefficients of dome textures for shaders (JSON and dome attributes).
+
+Product ``dome_sh``: a :class:`DomeSH` per dome, made when ``--sh-json FILE`` asks for
+the file or the bake method is ``sh`` (the write stage then authors them on the domes);
+otherwise the stage declines.
 
 The coefficients are of the texels in the run's working colour space, before the dome's
 own colour, intensity and exposure (``scale`` is stored beside them); the irradiance
@@ -14,8 +18,9 @@ from pathlib import Path
 import numpy as np
 
 import schemas
-from pipeline.atomic import atomic_path
-from pipeline.errors import IblError
+from stages.common.atomic import output_path
+from stages.common.contract import Stage
+from stages.common.errors import IblError
 
 
 @dataclass(frozen=True)
@@ -41,8 +46,9 @@ def dome_sh(path: str, radiance_map, scale, order: int, window: str) -> DomeSH:
                   np.asarray(scale, dtype=np.float64))
 
 
-def write_sh_json(out: str | Path, entries: list[DomeSH], color_space: str) -> Path:
-    """Write ``{"basis", "order", "colorSpace", "domes": [...]}`` atomically."""
+def write_sh_json(out: str | Path, entries: list[DomeSH], color_space: str, tx=None) -> Path:
+    """Write ``{"basis", "order", "colorSpace", "domes": [...]}`` atomically (in the run's
+    transaction ``tx`` when given)."""
     out = Path(out)
     if not out.parent.is_dir():
         raise IblError(f"{out}: directory does not exist")
@@ -54,8 +60,36 @@ def write_sh_json(out: str | Path, entries: list[DomeSH], color_space: str) -> P
                    "radiance": e.radiance.tolist(), "irradiance": e.irradiance.tolist()} for e in entries],
     }
     try:
-        with atomic_path(out) as tmp:
+        with output_path(out, tx) as tmp:
             tmp.write_text(json.dumps(doc, indent=1))
     except OSError as exc:
         raise IblError(f"{out}: cannot write: {exc.strerror}") from None
     return out
+
+
+@dataclass(frozen=True)
+class Options:
+    """What the SH export stage reads of a run's options."""
+
+    sh_json: Path | None = None
+    method: str = "auto"
+    sh_order: int = 2
+    sh_window: str = "none"
+    color_space: str = "lin_rec709_scene"
+
+
+def _run(inputs: dict, opts: Options, ctx) -> dict:
+    entries = [dome_sh(d.path, d.map, d.scale[0], opts.sh_order, opts.sh_window) for d in inputs["radiance"]]
+    files = [write_sh_json(opts.sh_json, entries, opts.color_space, ctx.tx)] if opts.sh_json is not None else []
+    return {"dome_sh": entries, "sh_files": files}
+
+
+def _describe(made: dict, opts: Options) -> str:
+    return f"{len(made['dome_sh'])} dome(s), order {opts.sh_order}" + (f", {opts.sh_json}" if opts.sh_json else "")
+
+
+STAGE = Stage(
+    name="sh_export", needs=("radiance",), makes=("dome_sh", "sh_files"), options=Options, run=_run,
+    describe=_describe, destinations=lambda o: [o.sh_json] if o.sh_json is not None else [],
+    absent="--sh-json FILE not given and the method is not sh", summary="radiance -> SH coefficients (JSON, dome attributes)",
+)

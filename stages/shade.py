@@ -1,65 +1,82 @@
 """Shade stage: diffuse maps + meshes -> per-vertex irradiance and radiance.
 
 For every mesh and output time, world normals ``N_w = N_l · inverse(L2W)ᵀ`` (row vectors,
-normals by the inverse transpose, DESIGN.md §6) are taken into each dome's frame, looked
-up bilinearly in that dome's diffuse map, scaled by the dome's factors and summed:
+normals by the inverse transpose, docs/conventions.md) are taken into each dome's frame,
+looked up bilinearly in that dome's diffuse map, scaled by the dome's factors and summed:
 
     E(N)  = Σ_domes scale_d(t) · E_d(N_d)                          (W·m⁻²)
     Lo(N) = (ρ/π) · Σ_domes diffuse_d(t) · scale_d(t) · E_d(N_d)    (W·sr⁻¹·m⁻²)
 
 the paper's vertex colour for a Lambertian surface of albedo ρ (Unger et al. 2003, §3).
 Zero-length normals have no direction: they get E = 0 and are counted in the notes.
+
+Product ``vertex_values``: one :class:`MeshShading` per mesh of the scene, holding its
+output primvars by schema name (:data:`schemas.PRIMVARS`).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
+
+import schemas
+from stages.common.contract import Stage
+from stages.common.errors import IblError
+from stages.geometry import face_varying_map, world_normals
+
+
+@dataclass
+class Primvar:
+    """One output primvar of a mesh: (T, n, k) float32 values, one slice per output time,
+    with their interpolation and indices (None: not indexed)."""
+
+    values: np.ndarray
+    interpolation: str
+    indices: np.ndarray | None = None
 
 
 @dataclass
 class MeshShading:
-    """Per-vertex results for one mesh, ready to author.
-
-    ``irradiance`` and ``radiance`` are (T, n, 3) float32, one slice per entry of
-    ``times`` (None = the default time).
-    """
+    """Per-vertex results for one mesh, ready to author: ``primvars`` by schema name
+    (``ibl:irradiance``, ``ibl:radiance``, ...), values per entry of ``times`` (None = the
+    default time)."""
 
     path: str
     times: list
-    interpolation: str
-    indices: np.ndarray | None
-    irradiance: np.ndarray
-    radiance_interpolation: str
-    radiance_indices: np.ndarray | None
-    radiance: np.ndarray
+    primvars: dict[str, Primvar]
     instance_roots: list[str]
     degenerate_normals: int
     albedo_source: str
     normals_source: str
+    notes: list[str] = field(default_factory=list)
 
+    @property
+    def irradiance(self) -> np.ndarray:
+        """E (T, n, 3) float32, W·m⁻²."""
+        return self.primvars[schemas.PRIMVAR_IRRADIANCE].values
 
-def face_varying_map(interpolation: str, face_counts: np.ndarray, face_indices: np.ndarray) -> np.ndarray:
-    """For each face-vertex, the index of the element a primvar of ``interpolation`` uses."""
-    if interpolation in ("vertex", "varying"):
-        return face_indices
-    if interpolation == "faceVarying":
-        return np.arange(face_indices.size)
-    if interpolation == "uniform":
-        return np.repeat(np.arange(face_counts.size), face_counts)
-    return np.zeros(face_indices.size, dtype=np.int64)  # constant
+    @property
+    def interpolation(self) -> str:
+        return self.primvars[schemas.PRIMVAR_IRRADIANCE].interpolation
 
+    @property
+    def indices(self) -> np.ndarray | None:
+        return self.primvars[schemas.PRIMVAR_IRRADIANCE].indices
 
-def world_normals(local: np.ndarray, l2w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Unit world normals (n, 3) and a mask of the zero-length ones."""
-    m = np.asarray(l2w, dtype=np.float64)[:3, :3]
-    n = local @ np.linalg.inv(m).T
-    length = np.linalg.norm(n, axis=1, keepdims=True)
-    bad = (length[:, 0] <= 1e-30) | ~np.isfinite(length[:, 0])
-    n = np.divide(n, length, out=np.zeros_like(n), where=~bad[:, None])
-    n[bad] = (0.0, 1.0, 0.0)  # any direction: these get E = 0
-    return n, bad
+    @property
+    def radiance(self) -> np.ndarray:
+        """Lo (T, m, 3) float32, W·sr⁻¹·m⁻²."""
+        return self.primvars[schemas.PRIMVAR_RADIANCE].values
+
+    @property
+    def radiance_interpolation(self) -> str:
+        return self.primvars[schemas.PRIMVAR_RADIANCE].interpolation
+
+    @property
+    def radiance_indices(self) -> np.ndarray | None:
+        return self.primvars[schemas.PRIMVAR_RADIANCE].indices
 
 
 def shade_mesh(mesh, domes, maps, working_space: str = "lin_rec709_scene",
@@ -123,10 +140,44 @@ def shade_mesh(mesh, domes, maps, working_space: str = "lin_rec709_scene",
         amap = face_varying_map(mesh.albedo_interpolation, mesh.face_counts, mesh.face_indices)
         radiance = Ed[:, emap] * (rho[amap] / np.pi)[None]
         r_interp, r_indices = "faceVarying", None
+    primvars = {
+        schemas.PRIMVAR_IRRADIANCE: Primvar(E.astype(np.float32, copy=False), interp, indices),
+        schemas.PRIMVAR_RADIANCE: Primvar(radiance.astype(np.float32, copy=False), r_interp, r_indices),
+    }
     return MeshShading(
-        path=mesh.path, times=list(mesh.times), interpolation=interp, indices=indices,
-        irradiance=E.astype(np.float32, copy=False), radiance_interpolation=r_interp, radiance_indices=r_indices,
-        radiance=radiance.astype(np.float32, copy=False), instance_roots=list(mesh.instance_roots),
-        degenerate_normals=degenerate, albedo_source=mesh.albedo_source,
-        normals_source=mesh.normals_source,
+        path=mesh.path, times=list(mesh.times), primvars=primvars, instance_roots=list(mesh.instance_roots),
+        degenerate_normals=degenerate, albedo_source=mesh.albedo_source, normals_source=mesh.normals_source,
     )
+
+
+@dataclass(frozen=True)
+class Options:
+    """What the shade stage reads of a run's options."""
+
+    scene: Path
+    color_space: str = "lin_rec709_scene"
+
+
+def _run(inputs: dict, opts: Options, ctx) -> dict:
+    from stages.shade_kernel import MIN_NORMALS
+
+    scene, domes, maps = inputs["scene"], inputs["radiance"], inputs["diffuse_maps"]
+    if not scene.meshes:
+        raise IblError(f"{opts.scene}: no meshes to light" +
+                       (f" ({len(scene.skipped)} prims skipped)" if scene.skipped else ""))
+    # The compiled kernel pays for its load (~0.4 s) once the scene has enough normals.
+    compiled = sum(len(m.local_normals[0]) * len(m.times) for m in scene.meshes) >= MIN_NORMALS
+    shadings = [shade_mesh(m, domes, maps.by_dome, opts.color_space, compiled)
+                for m in ctx.progress(scene.meshes, "shade")]
+    degenerate = sum(s.degenerate_normals for s in shadings)
+    if degenerate:
+        ctx.warn(f"{degenerate} zero-length normal(s) got E = 0")
+    return {"vertex_values": shadings}
+
+
+STAGE = Stage(
+    name="shade", needs=("scene", "radiance", "diffuse_maps"), makes=("vertex_values",), options=Options,
+    run=_run, summary="maps + meshes -> per-vertex E, Lo",
+    describe=lambda made, o: (f"{len(made['vertex_values'])} meshes, "
+                              f"{sum(x.irradiance[0].shape[0] for x in made['vertex_values'])} values"),
+)

@@ -1,9 +1,11 @@
 """Write stage: per-vertex values -> a non-destructive USD output layer.
 
+Product ``layer``: a :class:`WrittenLayer` (its path and how many meshes it lights).
+
 The layer sublayers the input scene, holds only ``over`` specs (plus a DomeLight_1 it
 authored for ``--env`` and, with ``--expand-instancers``, the ``def`` prims of the
 PointInstancer expansion from :mod:`stages.instancers`), copies the stage metadata (which is not read through
-sublayers, DESIGN.md §6), and is written atomically: a temporary file beside the target,
+sublayers; docs/conventions.md, "USD"), and is written atomically: a temporary file beside the target,
 then ``os.replace``. Authoring goes through the Sdf API, so no stage is composed and
 instance proxies need no special care beyond ``instanceable = false`` on their roots.
 """
@@ -17,17 +19,9 @@ from pathlib import Path
 import numpy as np
 
 import schemas
-from pipeline.atomic import atomic_path
-from pipeline.errors import IblError
-
-
-@dataclass(frozen=True)
-class DomeEdit:
-    """What the output layer says about a dome: a new DomeLight_1, or a texture override."""
-
-    path: str
-    texture: str
-    define: bool  # True: author `def DomeLight_1`; False: `over` with a new texture
+from stages.common.atomic import check_destinations, output_path
+from stages.common.contract import Stage
+from stages.common.errors import IblError
 
 
 @dataclass(frozen=True)
@@ -51,51 +45,45 @@ def _rel(target: Path, start: Path) -> str:
     return rel if rel.startswith(".") else "./" + rel
 
 
-def check_output_path(out: Path, inputs: list[str]) -> None:
-    """Refuse an output that would overwrite an input or cannot be written."""
-    out = Path(out)
-    resolved = out.resolve()
-    for p in inputs:
-        if p and Path(p).resolve() == resolved:
-            raise IblError(f"{out}: output would overwrite the input file {p}")
-    if not out.parent.is_dir():
-        raise IblError(f"{out}: output directory {out.parent} does not exist")
-    if out.is_dir():
-        raise IblError(f"{out}: output path is a directory")
-    if not os.access(out.parent, os.W_OK) or (out.exists() and not os.access(out, os.W_OK)):
-        raise IblError(f"{out}: output is not writable")
-
-
-def _set_values(layer, attr, times, values: np.ndarray) -> None:
-    from pxr import Vt
-
+def _set_values(layer, attr, times, values: np.ndarray, vt_type) -> None:
     if len(times) == 1 and times[0] is None:
-        attr.default = Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(values[0], dtype=np.float32))
+        attr.default = vt_type.FromNumpy(np.ascontiguousarray(values[0], dtype=np.float32))
         return
     for t, v in zip(times, values):
         if t is not None:
-            layer.SetTimeSample(attr.path, float(t), Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(v, dtype=np.float32)))
+            layer.SetTimeSample(attr.path, float(t), vt_type.FromNumpy(np.ascontiguousarray(v, dtype=np.float32)))
 
 
-def _author_primvar(layer, prim_spec, name, interpolation, indices, times, values, custom,
-                    color_space=schemas.COLOR_SPACE) -> None:
+_VT_TYPES = {"color3f[]": "Vec3fArray", "float3[]": "Vec3fArray", "float[]": "FloatArray"}
+
+
+def _author_primvar(layer, prim_spec, name, primvar, times, custom, color_space=schemas.COLOR_SPACE) -> None:
+    """Author ``primvar`` (a ``shade.Primvar``) as ``primvars:<name>`` with the type
+    :data:`schemas.PRIMVARS` gives it."""
     from pxr import Sdf, Vt
 
-    attr = Sdf.AttributeSpec(prim_spec, "primvars:" + name, Sdf.ValueTypeNames.Color3fArray)
-    attr.SetInfo("interpolation", interpolation)
-    attr.SetInfo("colorSpace", color_space)
+    spec = schemas.PRIMVARS[name]
+    attr = Sdf.AttributeSpec(prim_spec, "primvars:" + name, Sdf.ValueTypeNames.Find(spec.type))
+    attr.SetInfo("interpolation", primvar.interpolation)
+    if spec.type.startswith("color"):
+        attr.SetInfo("colorSpace", color_space)
+    if spec.element_size != 1 or primvar.values.ndim == 3 and spec.type == "float[]" and primvar.values.shape[2] > 1:
+        attr.SetInfo("elementSize", int(primvar.values.shape[2]))
     attr.customData = custom
-    _set_values(layer, attr, times, values)
-    if indices is not None or name == schemas.PRIMVAR_DISPLAY_COLOR:
+    values = primvar.values
+    if spec.type == "float[]":
+        values = values.reshape(values.shape[0], -1)
+    _set_values(layer, attr, times, values, getattr(Vt, _VT_TYPES[spec.type]))
+    if primvar.indices is not None or name == schemas.PRIMVAR_DISPLAY_COLOR:
         # displayColor may be indexed in the input: block its indices when ours are not.
         ia = Sdf.AttributeSpec(prim_spec, "primvars:" + name + ":indices", Sdf.ValueTypeNames.IntArray)
-        ia.default = (Vt.IntArray.FromNumpy(np.asarray(indices, dtype=np.int32))
-                      if indices is not None else Sdf.ValueBlock())
+        ia.default = (Vt.IntArray.FromNumpy(np.asarray(primvar.indices, dtype=np.int32))
+                      if primvar.indices is not None else Sdf.ValueBlock())
 
 
 def write_layer(out: str | Path, scene_path: str, metadata: dict, shadings, provenance: Provenance,
-                dome_edits: list[DomeEdit] = (), display_color: bool = False,
-                expansion_layer: str | None = None, dome_sh=()) -> Path:
+                dome_edits=(), display_color: bool = False, expansion_layer: str | None = None,
+                dome_sh=(), tx=None) -> Path:
     """Author the output layer at ``out`` atomically and return its path.
 
     Parameters
@@ -110,13 +98,17 @@ def write_layer(out: str | Path, scene_path: str, metadata: dict, shadings, prov
         ``shade.MeshShading`` results.
     expansion_layer
         USDA text of a PointInstancer expansion, copied in before the primvars.
+    dome_edits
+        ``scene.DomeEdit`` per dome ``--env`` changed or authored.
     dome_sh
         ``sh_export.DomeSH`` per dome: authored as ``ibl:sh:*`` attributes on the dome.
+    tx
+        The run's output transaction (None: a one-file one).
     """
     from pxr import Vt
 
     out = Path(out)
-    check_output_path(out, [scene_path])
+    check_destinations([out], [scene_path])
     custom = {schemas.CUSTOM_DATA_KEY: {
         "method": provenance.method,
         "diffuseMapSize": f"{provenance.map_size[0]}x{provenance.map_size[1]}",
@@ -127,7 +119,7 @@ def write_layer(out: str | Path, scene_path: str, metadata: dict, shadings, prov
     }}
     try:
         _write(out, scene_path, metadata, shadings, custom, dome_edits, display_color, expansion_layer,
-               provenance.color_space, dome_sh)
+               provenance.color_space, dome_sh, tx)
     except OSError as exc:
         raise IblError(f"{out}: cannot write output: {exc.strerror or exc}") from None
     return out
@@ -158,10 +150,10 @@ def _author_dome_sh(layer, entry, color_space) -> None:
 
 
 def _write(out, scene_path, metadata, shadings, custom, dome_edits, display_color, expansion_layer,
-           color_space, dome_sh=()) -> None:
+           color_space, dome_sh=(), tx=None) -> None:
     from pxr import Sdf
 
-    with atomic_path(out) as tmp:
+    with output_path(out, tx) as tmp:
         layer = Sdf.Layer.CreateNew(str(tmp))
         if layer is None:
             raise IblError(f"{out}: cannot create USD layer")
@@ -187,12 +179,58 @@ def _write(out, scene_path, metadata, shadings, custom, dome_edits, display_colo
                 Sdf.CreatePrimInLayer(layer, root).SetInfo("instanceable", False)
             for s in shadings:
                 spec = Sdf.CreatePrimInLayer(layer, s.path)
-                _author_primvar(layer, spec, schemas.PRIMVAR_IRRADIANCE, s.interpolation, s.indices,
-                                s.times, s.irradiance, custom, color_space)
-                _author_primvar(layer, spec, schemas.PRIMVAR_RADIANCE, s.radiance_interpolation,
-                                s.radiance_indices, s.times, s.radiance, custom, color_space)
+                primvars = dict(s.primvars)
                 if display_color:
-                    _author_primvar(layer, spec, schemas.PRIMVAR_DISPLAY_COLOR, s.radiance_interpolation,
-                                    s.radiance_indices, s.times, s.radiance, custom, color_space)
+                    primvars[schemas.PRIMVAR_DISPLAY_COLOR] = primvars[schemas.PRIMVAR_RADIANCE]
+                for name, pv in primvars.items():
+                    _author_primvar(layer, spec, name, pv, s.times, custom, color_space)
         if not layer.Save():
             raise IblError(f"{out}: cannot save USD layer")
+
+
+@dataclass(frozen=True)
+class WrittenLayer:
+    """Product ``layer``: the output layer's path and how many meshes it lights."""
+
+    path: Path
+    meshes: int
+
+
+def output_for(scene: str | Path, out: str | Path | None) -> Path:
+    """The output layer: ``out``, else ``<scene stem>.ibl.usda`` beside the scene."""
+    if out is not None:
+        return Path(out)
+    scene = Path(scene)
+    return scene.with_name(scene.name.split(".")[0] + ".ibl.usda")
+
+
+@dataclass(frozen=True)
+class Options:
+    """What the write stage reads of a run's options."""
+
+    scene: Path
+    out: Path | None = None
+    display_color: bool = False
+    color_space: str = schemas.COLOR_SPACE
+    method: str = "auto"
+
+
+def _run(inputs: dict, opts: Options, ctx) -> dict:
+    from stages.common import __version__
+
+    scene, domes, maps = inputs["scene"], inputs["radiance"], inputs["diffuse_maps"]
+    prov = Provenance(method=maps.label, map_size=maps.size, hdr_hashes=tuple(d.map.content_hash for d in domes),
+                      domes=tuple(d.path for d in domes), version=__version__,
+                      color_space=opts.color_space)
+    writable = [s for s, m in zip(inputs["vertex_values"], scene.meshes) if m.gprim is None]
+    path = write_layer(output_for(opts.scene, opts.out), str(opts.scene), scene.metadata, writable, prov,
+                       scene.dome_edits, opts.display_color, scene.expansion_layer, inputs["dome_sh"] or (), ctx.tx)
+    return {"layer": WrittenLayer(path, len(writable))}
+
+
+STAGE = Stage(
+    name="write", needs=("scene", "radiance", "diffuse_maps", "vertex_values"), makes=("layer",),
+    may_need={"dome_sh": lambda o: o.method == "sh"}, options=Options, run=_run, describe=lambda made, o: str(made["layer"].path),
+    destinations=lambda o: [output_for(o.scene, o.out)], absent="--maps-only given",
+    summary="per-vertex values -> output USD layer",
+)

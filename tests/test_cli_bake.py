@@ -10,7 +10,7 @@ import pytest
 from conftest import read_exr
 from scenes import sphere_scene
 from stages.bake import bake
-from stages.export_maps import write_exr
+from stages.image_io import write_exr
 from stages.radiance import read_texels
 
 

@@ -21,7 +21,7 @@ SHAPES = [
 
 
 def _triangles(t: gprims.Tessellation):
-    from stages.render import triangulate
+    from stages.geometry import triangulate
 
     corners = triangulate(t.face_counts)
     idx = t.face_indices[corners]
@@ -92,7 +92,7 @@ def _gprim_scene(tmp_path, L):
 
 
 def test_scene_tessellates_with_world_transforms(tmp_path):
-    from stages.render import world_points
+    from stages.geometry import world_points
     from stages.scene import read_scene
 
     path, _ = _gprim_scene(tmp_path, np.ones((16, 32, 3)))
@@ -122,7 +122,7 @@ def test_gprim_sphere_lit_from_plus_x_matches_the_exact_sum(tmp_path):
     from pipeline.run import RunOptions
     from stages import bake, radiance
     from stages.bake.brute import irradiance_at
-    from stages.render import world_points
+    from stages.geometry import world_points
     from stages.scene import read_scene
     from stages.shade import shade_mesh
 

@@ -14,7 +14,7 @@ import pytest
 
 from conftest import read_primvar
 from samples.make_samples import define_dome, define_mesh, new_stage, uv_sphere
-from stages.export_maps import write_exr
+from stages.image_io import write_exr
 
 
 def _instancer_scene(tmp, L, animated=False):

@@ -83,7 +83,7 @@ def test_small_object_sun_lights_the_side_facing_it(tmp_path, run_cli, shared):
     E, _ = read_primvar(tmp_path / "s.usda", "/TestMesh")
     stage = Usd.Stage.Open(str(tmp_path / "s.usda"))
     mesh = UsdGeom.Mesh(stage.GetPrimAtPath("/TestMesh"))
-    from stages.scene import smooth_normals
+    from stages.geometry import smooth_normals
 
     N = smooth_normals(np.array(mesh.GetPointsAttr().Get(), dtype=np.float64),
                        np.array(mesh.GetFaceVertexCountsAttr().Get()), np.array(mesh.GetFaceVertexIndicesAttr().Get()))

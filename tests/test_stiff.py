@@ -17,7 +17,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline.errors import IblError
+from stages.common.errors import IblError
 from stages import latlong
 from stages.bake import bake
 from stages.bake.diffuse_map import DiffuseMap
@@ -129,7 +129,7 @@ def test_half_float_max_and_denormals():
 def test_bad_texels_never_reach_a_bake(tmp_path, bad):
     """The radiance stage refuses them (the count and first texel named) or, with
     --sanitize, replaces them: a bake never sees a NaN, Inf or negative texel."""
-    from stages.export_maps import write_exr
+    from stages.image_io import write_exr
     from stages.radiance import load_radiance_map
 
     L = np.ones((16, 32, 3))
@@ -146,7 +146,7 @@ def test_bad_texels_never_reach_a_bake(tmp_path, bad):
 
 
 def test_normals_at_poles_seam_zero_and_non_unit():
-    from stages.shade import world_normals
+    from stages.geometry import world_normals
 
     rng = np.random.default_rng(1)
     D = bake(rng.random((32, 64, 3)) + 0.5, (32, 16), "fft")

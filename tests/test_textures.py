@@ -35,7 +35,7 @@ LAYOUT_SIZES = {"angular": (512, 512), "mirroredBall": (512, 512), "cubeMapVerti
 @pytest.mark.parametrize("hdr", ["quarry_01_1k", "pisa"])
 def test_layout_round_trip_keeps_irradiance(tmp_path, layout, hdr):
     """Lat-long -> layout (written as EXR) -> read back: E within 0.5% (measured <= 0.08%)."""
-    from stages.export_maps import write_exr
+    from stages.image_io import write_exr
 
     L = read_texels(SHARED / "hdr" / f"{hdr}.hdr")
     img = layouts.resample(L, "latlong", layout, LAYOUT_SIZES[layout])
@@ -91,8 +91,8 @@ def test_one_texel_sun_keeps_its_power_through_every_layout():
 
 
 def test_automatic_layout(tmp_path):
-    from stages.export_maps import write_exr
-    from pipeline.errors import IblError
+    from stages.image_io import write_exr
+    from stages.common.errors import IblError
 
     write_exr(tmp_path / "cross.exr", np.ones((64, 48, 3)))
     assert load_radiance_map(str(tmp_path / "cross.exr")).layout == "cubeMapVerticalCross"
@@ -114,7 +114,7 @@ def test_angular_dome_lights_a_scene_like_its_latlong(tmp_path, run_cli):
     """Through USD: the same environment as lat-long and as an angular map, same primvars."""
     from conftest import read_primvar
     from samples.make_samples import sky_with_sun
-    from stages.export_maps import write_exr
+    from stages.image_io import write_exr
 
     L = sky_with_sun(256, 128, sun_radiance=2e3)
     ref = sphere_scene(tmp_path, L, name="ll")
@@ -331,7 +331,7 @@ def test_color_temperature_6500_matches_usdlux(tmp_path, run_cli):
 # --- bad texels and huge maps ------------------------------------------------------------
 
 def test_sanitize_mean_uses_the_neighbours(tmp_path):
-    from stages.export_maps import write_exr
+    from stages.image_io import write_exr
 
     L = np.full((16, 32, 3), 2.0)
     L[5, 7] = np.nan
@@ -348,7 +348,7 @@ def test_sanitize_mean_uses_the_neighbours(tmp_path):
 def test_wide_latlong_is_reduced_in_strips_keeping_power(tmp_path):
     """A map wider than --max-map-width is read in strips and reduced by an integer factor,
     each block its power over its own solid angle: total power kept to rounding."""
-    from stages.export_maps import write_exr
+    from stages.image_io import write_exr
 
     rng = np.random.default_rng(3)
     L = rng.random((256, 512, 3))

@@ -159,8 +159,8 @@ def test_envmap_to_world_matches_our_dome_transform(mit, tmp_path):
     rng = np.random.default_rng(5)
     L = rng.random((16, 32, 3))
     scene = sphere_scene(tmp_path, L, dome_rotate=(30.0, 90.0, 0.0))
-    res = run(RunOptions(scene=scene, values_only=True, method="fft"), stream=open("/dev/null", "w"))
-    d = res.domes[0]
+    res = run(RunOptions(scene=scene, wants=frozenset({"vertex_values"}), method="fft"), stream=open("/dev/null", "w"))
+    d = res["radiance"][0]
     mi, dr = mit.mi, mit.dr
     sc = reference.envmap_scene(mit, convert.dome_texels(d), convert.world_to_dome_to_world(d.world_to_dome[0]))
     j, i = np.meshgrid(np.arange(16), np.arange(32), indexing="ij")
@@ -216,8 +216,8 @@ def test_mesh_conversion_uses_pxr_world_transforms(mit, tmp_path):
     from validation import convert
 
     scene = sphere_scene(tmp_path, np.ones((8, 16, 3)), mesh_rotate=(20.0, 40.0, 60.0), n_lon=8, n_lat=4)
-    res = run(RunOptions(scene=scene, values_only=True, method="fft"), stream=open("/dev/null", "w"))
-    P, N, R = convert.mesh_triangles(res.scene.meshes[0], res.shadings[0], 0, "lin_rec709_scene")
+    res = run(RunOptions(scene=scene, wants=frozenset({"vertex_values"}), method="fft"), stream=open("/dev/null", "w"))
+    P, N, R = convert.mesh_triangles(res["scene"].meshes[0], res["vertex_values"][0], 0, "lin_rec709_scene")
     st = Usd.Stage.Open(str(scene))
     mesh = UsdGeom.Mesh(st.GetPrimAtPath("/World/Sphere"))
     l2w = mesh.ComputeLocalToWorldTransform(Usd.TimeCode.Default())

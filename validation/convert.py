@@ -43,7 +43,8 @@ def dome_texels(dome, j: int = 0, aligned: bool = True) -> np.ndarray:
 def mesh_triangles(mesh, shading, k: int, working_space: str):
     """World positions, unit normals and ρ per corner (3 per triangle), triangles wound
     counter-clockwise about their shading normal: (n_tri·3, 3) arrays each."""
-    from stages.render import mesh_corners, triangulate
+    from stages.geometry import triangulate
+    from stages.render import mesh_corners
 
     pos, nrm, _, rho, _ = mesh_corners(mesh, shading, k, np.pi, working_space)  # diffuse scale π: ρ itself
     tri = triangulate(mesh.face_counts)

@@ -20,9 +20,9 @@ def _mitsuba_scene(mit, result, sensor: dict):
     from validation import convert, reference
     from validation.validate import dome_index
 
-    d = result.domes[0]
-    j = dome_index(d, result.scene.meshes)
-    objects = convert.scene_shapes(mit, result.scene.meshes, result.shadings, result.color_space)
+    d = result["radiance"][0]
+    j = dome_index(d, result["scene"].meshes)
+    objects = convert.scene_shapes(mit, result["scene"].meshes, result["vertex_values"], result.options.color_space)
     objects.update(sensor=sensor, integrator={"type": "direct"})
     return reference.envmap_scene(mit, convert.dome_texels(d, j, aligned=True),
                                   convert.world_to_dome_to_world(d.world_to_dome[j]), objects)
@@ -35,7 +35,7 @@ def heat_map_figure(path: Path, ours: np.ndarray, ref: np.ndarray, rel: np.ndarr
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from pipeline.atomic import atomic_path
+    from stages.common.atomic import atomic_path
     from stages.render import to_display
 
     fig, axes = plt.subplots(1, 3, figsize=(12, 3.2), dpi=100)
@@ -57,19 +57,21 @@ def heat_map_figure(path: Path, ours: np.ndarray, ref: np.ndarray, rel: np.ndarr
 def compare_render(mit, result, opts, out_dir: Path) -> tuple[dict, list[Path]]:
     """Render ours and Mitsuba's at ``opts.image_size``; the summary and the files written."""
     from stages import render as render_stage
-    from stages.export_maps import write_exr
+    from stages.geometry import first_time
+    from stages.image_io import write_exr
     from validation import convert
 
-    if len(result.domes) != 1:
-        from pipeline.errors import IblError
+    if len(result["radiance"]) != 1:
+        from stages.common.errors import IblError
 
-        raise IblError(f"--image compares one dome; the scene has {len(result.domes)}")
+        raise IblError(f"--image compares one dome; the scene has {len(result['radiance'])}")
     W, H = opts.image_size
-    t = render_stage.first_time(result.scene.meshes)
-    camera_at, _ = render_stage.scene_camera(result.scene, opts.camera, W / H, (t,))
+    t = first_time(result["scene"].meshes)
+    camera_at, _ = render_stage.scene_camera(result["scene"], opts.camera, W / H, (t,))
     camera = camera_at(t)
-    ours = render_stage.render(result.scene.meshes, result.shadings, result.domes, result.maps, camera, (W, H),
-                               opts.shading, result.color_space, time=t).astype(np.float64)
+    ours = render_stage.render(result["scene"].meshes, result["vertex_values"], result["radiance"],
+                               result["diffuse_maps"].by_dome, camera, (W, H), opts.shading,
+                               result.options.color_space, time=t).astype(np.float64)
     sensor = convert.sensor(mit, camera, (W, H))
     mi = mit.mi
     scene = _mitsuba_scene(mit, result, sensor)

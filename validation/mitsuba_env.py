@@ -77,7 +77,7 @@ def load() -> Mitsuba:
         import drjit as dr
         import mitsuba as mi
     except ImportError as exc:
-        from pipeline.errors import IblError
+        from stages.common.errors import IblError
 
         raise IblError(f"validation needs Mitsuba 3 (pip install mitsuba): {exc}") from None
     variant = None

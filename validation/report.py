@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.errors import IblError
+from stages.common.errors import IblError
 
 
 def per_mesh(meshes, pts, refs) -> list[dict]:
@@ -38,7 +38,7 @@ def scatter_plot(path: Path, pts, refs) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from pipeline.atomic import atomic_path
+    from stages.common.atomic import atomic_path
 
     ours = pts.E.mean(axis=1)
     fig, ax = plt.subplots(figsize=(5.5, 5), dpi=100)
@@ -112,7 +112,7 @@ def markdown(rep: dict) -> str:
 
 
 def write_report(out_dir: Path, rep: dict) -> list[Path]:
-    from pipeline.atomic import atomic_path
+    from stages.common.atomic import atomic_path
     from validation.validate import save_json
 
     out_dir = Path(out_dir)
@@ -124,7 +124,7 @@ def write_report(out_dir: Path, rep: dict) -> list[Path]:
 
 def write_refs(refdir: Path, pts, refs, rep: dict, opts) -> list[Path]:
     """Store the reference at the validated points (npz + json), atomically."""
-    from pipeline.atomic import atomic_path
+    from stages.common.atomic import atomic_path
     from validation.validate import save_json
 
     refdir = Path(refdir)

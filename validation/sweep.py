@@ -22,14 +22,18 @@ MITSUBA_SPP = (16, 64, 256, 1024, 4096)
 
 
 def bake_settings() -> list[tuple[str, str, tuple[int, int], dict]]:
-    """(family, label, diffuse-map size, bake parameters) of every bake setting swept."""
-    out = [("brute", f"brute {w}x{w // 2}", (w, w // 2), {"method": "brute"}) for w in (16, 32)]
-    out += [("fft", f"fft {w}x{w // 2}", (w, w // 2), {"method": "fft"}) for w in (32, 64, 128, 256, 512)]
-    for window in ("none", "hann"):
-        out += [("sh" if window == "none" else "sh hann", f"sh {n}{' hann' if window == 'hann' else ''}", (256, 128),
-                 {"method": "sh", "order": n, "window": window}) for n in (2, 4, 8)]
-    out.append(("hybrid", "hybrid", (256, 128), {"method": "hybrid"}))
-    out += [("auto", f"auto {t:g}", (256, 128), {"method": "auto", "tolerance": t}) for t in (0.05, 0.01, 0.005, 0.001)]
+    """(family, label, diffuse-map size, bake parameters) of every bake setting swept: the
+    ``sweep`` entries of :data:`stages.bake.BAKE_METHODS`."""
+    from stages.bake import BAKE_METHODS
+
+    out = []
+    for m in BAKE_METHODS.values():
+        sizes = {size for size, _ in m.sweep}
+        for size, params in m.sweep:
+            words = [m.name] + ([f"{size[0]}x{size[1]}"] if len(sizes) > 1 else [])
+            words += [f"{v:g}" if isinstance(v, float) else str(v) for v in params.values() if v != "none"]
+            family = m.name + (f" {params['window']}" if params.get("window", "none") != "none" else "")
+            out.append((family, " ".join(words), size, {"method": m.name, **params}))
     return out
 
 
@@ -52,8 +56,8 @@ def _our_E(result, dmaps, normals) -> np.ndarray:
     from validation.validate import dome_index
 
     E = np.zeros((len(normals), 3))
-    for d, m in zip(result.domes, dmaps):
-        j = dome_index(d, result.scene.meshes)
+    for d, m in zip(result["radiance"], dmaps):
+        j = dome_index(d, result["scene"].meshes)
         E += m.lookup(normals @ d.world_to_dome[j]) * d.scale[j]
     return E
 
@@ -80,7 +84,7 @@ def sweep(mit, result, pts, scenes, opts, out_dir: Path, stream) -> tuple[dict, 
             params = dict(params)
             method = params.pop("method")
             t0 = time.perf_counter()
-            dmaps = [bake.bake(d.map.L, size, method, **params) for d in result.domes]
+            dmaps = [bake.bake(d.map.L, size, method, **params) for d in result["radiance"]]
             E = _our_E(result, dmaps, N)
             secs = time.perf_counter() - t0
             err = compare(E, judge)
@@ -111,7 +115,7 @@ def plot(path: Path, rows: list[dict], judge_noise: float, n: int) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from pipeline.atomic import atomic_path
+    from stages.common.atomic import atomic_path
 
     fig, ax = plt.subplots(figsize=(8, 5.5), dpi=100)
     floor = max(judge_noise, 1e-7)

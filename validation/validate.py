@@ -26,8 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline import defaults
-from pipeline.errors import IblError
+from stages.common import defaults
+from stages.common.errors import IblError
 
 #: Exit status of ``validate --against`` when a result is outside its tolerance.
 EXIT_REGRESSION = 3
@@ -91,8 +91,7 @@ def lit_points(meshes, shadings, max_points: int, seed: int = 0) -> LitPoints:
     Zero-length normals are left out. More than ``max_points`` elements are subsampled
     uniformly at random (``seed``), the same ones on every run of the same scene.
     """
-    from stages.render import world_points
-    from stages.shade import face_varying_map, world_normals
+    from stages.geometry import face_varying_map, world_normals, world_points
 
     P, N, E, M, X = [], [], [], [], []
     for i, (m, s) in enumerate(zip(meshes, shadings)):
@@ -159,7 +158,7 @@ class _Sum:
 def dome_index(dome, meshes) -> int:
     """Index into ``dome``'s per-time values at the meshes' first output time
     (:func:`stages.render.first_time`): the time our values at index 0 were shaded at."""
-    from stages.render import first_time, time_index
+    from stages.geometry import first_time, time_index
 
     return time_index(dome.times, first_time(meshes))
 
@@ -169,11 +168,11 @@ def mitsuba_scenes(mit, result, occluded: bool, aligned: bool = True):
     for ray tests, the meshes."""
     from validation import convert, reference
 
-    shapes = convert.scene_shapes(mit, result.scene.meshes, result.shadings, result.color_space) \
+    shapes = convert.scene_shapes(mit, result["scene"].meshes, result["vertex_values"], result.options.color_space) \
         if occluded else {}
     scenes = []
-    for d in result.domes:
-        j = dome_index(d, result.scene.meshes)
+    for d in result["radiance"]:
+        j = dome_index(d, result["scene"].meshes)
         scenes.append(reference.envmap_scene(mit, convert.dome_texels(d, j, aligned),
                                              convert.world_to_dome_to_world(d.world_to_dome[j]), shapes))
     return scenes
@@ -215,18 +214,10 @@ def _run_pipeline(opts: ValidateOptions, stream):
     ropts = RunOptions(
         scene=opts.scene, env=opts.env, resolution=opts.resolution, method=opts.method, tolerance=opts.tolerance,
         sh_order=opts.sh_order, sh_window=opts.sh_window, sanitize=opts.sanitize, color_space=opts.color_space,
-        cache_dir=opts.cache_dir, values_only=True)
+        cache_dir=opts.cache_dir, wants=frozenset({"vertex_values"}))
     t0 = time.perf_counter()
     result = run(ropts, stream=stream)
     return result, time.perf_counter() - t0
-
-
-def _method_label(result, opts) -> str:
-    from pipeline.run import _provenance_method
-    from stages import bake
-
-    params = bake.option_params(opts.method, opts.tolerance, opts.sh_order, opts.sh_window)
-    return _provenance_method(bake.method_key(opts.method, params), result.maps)
 
 
 def validate(opts: ValidateOptions, stream=None) -> tuple[dict, int]:
@@ -254,14 +245,14 @@ def validate(opts: ValidateOptions, stream=None) -> tuple[dict, int]:
     mit = mitsuba_env.load()
     if mit.warning:
         print(f"warning: {mit.warning}", file=stream)
-    pts = lit_points(result.scene.meshes, result.shadings, opts.max_points, opts.seed)
+    pts = lit_points(result["scene"].meshes, result["vertex_values"], opts.max_points, opts.seed)
     steps = 3 if opts.occluded else 2
     with tqdm(total=steps, desc="references", file=stream, leave=False, disable=None) as bar:
         refs = references(mit, result, pts, opts.spp, opts.occluded, opts.seed, bar)
     rep = {
         "scene": str(Path(opts.scene).resolve()),
         "mitsuba": {"variant": mit.variant, "libllvm": mit.libllvm, "warning": mit.warning},
-        "method": _method_label(result, opts), "resolution": list(opts.resolution),
+        "method": result["diffuse_maps"].label, "resolution": list(opts.resolution),
         "points": int(len(pts.points)), "lit_elements": int(pts.total), "spp": opts.spp,
         "method_error": compare(pts.E, refs.unoccluded.E, refs.unoccluded.stderr),
         "convention_gap": compare(refs.unoccluded.E, refs.mitsuba_convention.E, refs.mitsuba_convention.stderr),
@@ -270,7 +261,7 @@ def validate(opts: ValidateOptions, stream=None) -> tuple[dict, int]:
     }
     if refs.occluded is not None:
         rep["model_error"] = compare(pts.E, refs.occluded.E, refs.occluded.stderr)
-    rep["per_mesh"] = report.per_mesh(result.scene.meshes, pts, refs)
+    rep["per_mesh"] = report.per_mesh(result["scene"].meshes, pts, refs)
     files = [report.scatter_plot(out_dir / "validate.png", pts, refs)]
     if opts.image:
         from validation import image
@@ -295,7 +286,7 @@ def validate(opts: ValidateOptions, stream=None) -> tuple[dict, int]:
 
 def save_json(path: Path, data) -> Path:
     """Write ``data`` as indented JSON, atomically."""
-    from pipeline.atomic import atomic_path
+    from stages.common.atomic import atomic_path
 
     with atomic_path(Path(path)) as tmp:
         Path(tmp).write_text(json.dumps(data, indent=2, default=float) + "\n")

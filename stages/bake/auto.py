@@ -88,3 +88,8 @@ def bake_auto(L: np.ndarray, width: int, height: int, tolerance: float = DEFAULT
 
 
 bake_auto.version = VERSION
+
+
+def summary(info: dict, L) -> str:
+    """The ``bake`` command's method line: what auto chose and why."""
+    return f"auto -> {info['reason']}"

@@ -87,3 +87,12 @@ def bake_hybrid(L: np.ndarray, width: int, height: int, order: int = 8, parts=No
 
 
 bake_hybrid.version = VERSION
+
+
+def summary(info: dict, L) -> str:
+    """The ``bake`` command's method line: the split and the estimated error."""
+    from stages.bake import auto
+
+    est = [c for c in auto.estimate(L) if c["method"] == "hybrid"][0]
+    return (f"hybrid: {info['sources']} exact texel(s) with {info['power_fraction']:.1%} of the power, "
+            f"SH {info['order']} remainder: estimated error {est['rms']:.2%} RMS, {est['max']:.2%} max")

@@ -239,3 +239,11 @@ def bake_sh_method(L: np.ndarray, width: int, height: int, order: int = 2, windo
 
 
 bake_sh_method.version = VERSION
+
+
+def summary(info: dict, L) -> str:
+    """The ``bake`` command's method line: order, window and the estimated error."""
+    rms, _ = estimated_error(project(L, ESTIMATE_DEGREE), info["order"],
+                             window(info["order"], info["window"], info.get("cutoff")))
+    return (f"sh order {info['order']}, window {info['window']}: estimated error {rms:.2%} RMS"
+            + (f"; negative at {info['clamped_texels']} texel(s), clamped to 0" if info["clamped_texels"] else ""))

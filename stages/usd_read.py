@@ -1,0 +1,139 @@
+"""Reading USD: opening a stage, time samples, transforms, colour spaces, shader inputs.
+
+Helpers for the stages that read the composed stage (scene, materials); the USD facts
+they rely on are in docs/conventions.md ("USD").
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+
+from stages.common.errors import IblError
+
+
+def open_stage(path: str | Path):
+    """Open a USD stage with every payload loaded; IblError on a missing or bad file."""
+    from pxr import Tf, Usd
+
+    path = Path(path)
+    if not path.is_file():
+        raise IblError(f"{path}: scene file not found")
+    try:
+        stage = Usd.Stage.Open(str(path), Usd.Stage.LoadAll)
+    except Tf.ErrorException as exc:
+        raise IblError(f"{path}: cannot open USD stage: {first_line(exc)}") from None
+    if stage is None:
+        raise IblError(f"{path}: cannot open USD stage")
+    return stage
+
+
+def first_line(exc: Exception) -> str:
+    lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
+    for ln in lines:
+        if ln.startswith("Error") or "Failed" in ln or "error" in ln.lower():
+            return ln
+    return lines[-1] if lines else type(exc).__name__
+
+
+def matrix(m) -> np.ndarray:
+    return np.array(m, dtype=np.float64).reshape(4, 4)
+
+
+def xform_times(prim, time_range) -> set[float]:
+    """Authored xform sample times of ``prim`` and its ancestors."""
+    from pxr import UsdGeom
+
+    times: set[float] = set()
+    p = prim
+    while p and not p.IsPseudoRoot():
+        xf = UsdGeom.Xformable(p)
+        if xf:
+            times.update(xf.GetTimeSamples())
+        p = p.GetParent()
+    return in_range(times, time_range)
+
+
+def in_range(times, time_range) -> set[float]:
+    if time_range is None:
+        return set(times)
+    lo, hi = time_range
+    return {t for t in times if lo <= t <= hi}
+
+
+def attr_times(attrs, time_range) -> set[float]:
+    times: set[float] = set()
+    for a in attrs:
+        if a and a.IsValid():
+            times.update(a.GetTimeSamples())
+    return in_range(times, time_range)
+
+
+def codes(times: list):
+    """Time codes for a list of times, where None is the default time."""
+    from pxr import Usd
+
+    return [Usd.TimeCode.Default() if t is None else Usd.TimeCode(t) for t in times]
+
+
+class XformCaches:
+    """One UsdGeom.XformCache per time code, shared by every prim."""
+
+    def __init__(self):
+        self._caches = {}
+
+    def l2w(self, prim, code) -> np.ndarray:
+        from pxr import UsdGeom
+
+        key = None if code.IsDefault() else code.GetValue()
+        cache = self._caches.get(key)
+        if cache is None:
+            cache = self._caches[key] = UsdGeom.XformCache(code)
+        return matrix(cache.GetLocalToWorldTransform(prim))
+
+
+def authored_color_space(attr) -> str | None:
+    """The colour space authored for ``attr``: its own metadata, else the nearest
+    ``Usd.ColorSpaceAPI`` on its prim or an ancestor (USD 26.11); None if neither."""
+    from pxr import Usd
+
+    if not attr:
+        return None
+    if attr.HasColorSpace():
+        return str(attr.GetColorSpace())
+    prim = attr.GetPrim()
+    while prim and not prim.IsPseudoRoot():
+        if prim.HasAPI(Usd.ColorSpaceAPI):
+            name = Usd.ColorSpaceAPI(prim).GetColorSpaceNameAttr().Get()
+            if name:
+                return str(name)
+        prim = prim.GetParent()
+    return None
+
+
+def input_value(shader, name, default=None):
+    """Value of a shader input, following connections to material interface inputs."""
+    from pxr import UsdShade
+
+    inp = shader.GetInput(name)
+    if not inp:
+        return default
+    attrs = inp.GetValueProducingAttributes()
+    if attrs and UsdShade.Input.IsInput(attrs[0]):
+        v = attrs[0].Get()
+        return default if v is None else v
+    return default
+
+
+@lru_cache(maxsize=1)
+def temp_dir() -> Path:
+    """The one directory (per process, removed at exit) for assets copied out of USDZ packages."""
+    import atexit
+    import shutil
+    import tempfile
+
+    d = Path(tempfile.mkdtemp(prefix="ibl-usdz-"))
+    atexit.register(shutil.rmtree, d, True)
+    return d
