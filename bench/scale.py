@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.run import ROOT, SHARED, timed
+from bench.common import ROOT, SHARED, timed
 
 INPUTS = [(256, 128), (512, 256), (1024, 512), (2048, 1024), (4096, 2048)]
 OUTPUTS = [(32, 16), (64, 32), (128, 64), (256, 128), (512, 256)]

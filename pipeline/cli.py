@@ -81,8 +81,10 @@ def build_parser() -> argparse.ArgumentParser:
                          formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     _scene_options(val, "working colour space of the bake and the references")
     val.add_argument("-o", "--out", type=Path, default=None, help="report directory (default: SCENE.validate/)")
-    val.add_argument("--spp", type=int, default=defaults.VALIDATE_SPP, help="Mitsuba samples per vertex (each: envmap + cosine, MIS)")
-    val.add_argument("--max-points", type=int, default=defaults.VALIDATE_MAX_POINTS, help="validate at most this many vertices (random subset)")
+    val.add_argument("--spp", type=int, default=defaults.VALIDATE_SPP,
+                     help="Mitsuba samples per vertex (each: envmap + cosine, MIS)")
+    val.add_argument("--max-points", type=int, default=defaults.VALIDATE_MAX_POINTS,
+                     help="validate at most this many vertices (random subset)")
     val.add_argument("--no-occlusion", action="store_true", help="skip the occluded reference (the model error)")
     val.add_argument("--seed", type=int, default=0, help="seed of the vertex subset and the sample sets")
     val.add_argument("--image", action="store_true",
@@ -103,8 +105,10 @@ def build_parser() -> argparse.ArgumentParser:
                           formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     bake.add_argument("hdr", type=Path, help="lat-long radiance map (USD dome orientation)")
     bake.add_argument("-o", "--output", type=Path, required=True, help="diffuse map EXR to write")
-    bake.add_argument("--layout", default="automatic",
-                      help="texture layout: automatic, latlong, angular, mirroredBall, cubeMapVerticalCross")
+    from stages.layouts import LAYOUTS
+
+    bake.add_argument("--layout", default="automatic", choices=("automatic", *LAYOUTS.names),
+                      help="texture layout (automatic: what the file declares, else 2:1 latlong or 3:4 cross)")
     _texel_options(bake, "working colour space of the map written")
     _bake_options(bake)
     return parser

@@ -196,13 +196,15 @@ def _execute(decision, opts: RunOptions, products: dict, ctx: _Context) -> Stage
     return StageReport(s.name, status, reason, seconds, s.describe(made, sopts), ctx.hits, ctx.misses)
 
 
-def run(opts: RunOptions, stream: TextIO | None = None, progress: bool | None = None) -> RunResult:
+def run(opts: RunOptions, stream: TextIO | None = None, progress: bool | None = None,
+        stages: tuple | None = None) -> RunResult:
     """Plan and run the stages for ``opts``; raises IblError on bad input (nothing written).
 
-    Stage lines go to ``stream`` (default: stderr).
+    Stage lines go to ``stream`` (default: stderr); ``stages`` replaces the registry
+    (:func:`pipeline.plan.registered`), e.g. with an extra stage.
     """
     stream = sys.stderr if stream is None else stream
-    decisions = plan(opts.requested(), opts, why_absent=opts.why_absent)
+    decisions = plan(opts.requested(), opts, stages, why_absent=opts.why_absent)
     result = RunResult(options=opts)
     if opts.dry_run:
         for d in decisions:

@@ -1,6 +1,6 @@
 """The latitude-longitude texel convention shared by every stage.
 
-Conventions (DESIGN.md §2, §4; OpenEXR lat-long spec, UsdLux DomeLight):
+Conventions (docs/conventions.md, "Dome orientation", "Texels and exactness"; OpenEXR lat-long spec, UsdLux DomeLight):
 
 * image coordinates ``u`` in [0, 1) left to right, ``v`` in [0, 1] top to bottom;
   row 0 (``v = 0``) is the +Y pole;

@@ -149,9 +149,8 @@ def check_texels(L: np.ndarray, where: str, sanitize: str | None, row0: int = 0)
         for dj in (-1, 0, 1):
             for di in (-1, 0, 1):
                 if dj or di:
-                    sh = lambda a: np.roll(np.roll(a, di, axis=1), dj, axis=0)  # noqa: E731
-                    total += sh(out * good)
-                    n += sh(good)
+                    total += np.roll(np.roll(out * good, di, axis=1), dj, axis=0)
+                    n += np.roll(np.roll(good, di, axis=1), dj, axis=0)
         mean = np.divide(total, n, out=np.zeros_like(total), where=n > 0)
         out = np.where(nonfinite, mean, out)
     out[negative] = 0.0

@@ -28,6 +28,7 @@ from stages.common.errors import IblError
 from stages.geometry import element_count, smooth_normals
 from stages.gprims import GPRIM_TYPES
 from stages.usd_material import DEFAULT_ALBEDO, AlbedoTexture, read_albedo
+
 STAGE_METADATA_KEYS = ("upAxis", "metersPerUnit", "timeCodesPerSecond", "framesPerSecond",
                        "startTimeCode", "endTimeCode", "defaultPrim")
 
@@ -282,7 +283,7 @@ def _read_dome(prim, up_axis, times, xcache) -> DomeData:
     if schema == "DomeLight_1":
         pole_axis = "Z" if (pole == "Z" or (pole == "scene" and str(up_axis) == "Z")) else "Y"
     else:
-        pole_axis = "Y"  # the legacy DomeLight never applies an offset (DESIGN.md §2)
+        pole_axis = "Y"  # the legacy DomeLight never applies an offset (docs/conventions.md, "Dome orientation")
     texture = None
     if tex_attr and tex_attr.HasAuthoredValue():
         asset = tex_attr.Get()

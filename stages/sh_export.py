@@ -38,10 +38,10 @@ class DomeSH:
 
 def dome_sh(path: str, radiance_map, scale, order: int, window: str) -> DomeSH:
     """Project a dome's map to SH of ``order`` with ``window`` (``auto`` as in bake_sh)."""
-    from stages.bake import sh
+    from stages.spherical_harmonics import sh_irradiance
 
     L = radiance_map.L
-    _, _, _, info = sh.bake_sh(L, 64, 32, order, window)  # the coefficients (auto window checked on 64x32)
+    _, _, _, info = sh_irradiance(L, 64, 32, order, window)  # the coefficients (auto window checked on 64x32)
     return DomeSH(path, radiance_map.source, order, info["window"], info["L_lm"], info["E_lm"],
                   np.asarray(scale, dtype=np.float64))
 

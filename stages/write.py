@@ -230,7 +230,8 @@ def _run(inputs: dict, opts: Options, ctx) -> dict:
 
 STAGE = Stage(
     name="write", needs=("scene", "radiance", "diffuse_maps", "vertex_values"), makes=("layer",),
-    may_need={"dome_sh": lambda o: o.method == "sh"}, options=Options, run=_run, describe=lambda made, o: str(made["layer"].path),
+    may_need={"dome_sh": lambda o: o.method == "sh"}, options=Options, run=_run,
+    describe=lambda made, o: str(made["layer"].path),
     destinations=lambda o: [output_for(o.scene, o.out)], absent="--maps-only given",
     summary="per-vertex values -> output USD layer",
 )

@@ -1,4 +1,4 @@
-"""Bake methods: the fast exact method equals the brute-force texel sum (DESIGN.md §4)."""
+"""Bake methods: the fast exact method equals the brute-force texel sum (docs/conventions.md, "Texels and exactness")."""
 
 from __future__ import annotations
 
@@ -45,19 +45,19 @@ def test_exact_methods_equal_brute_on_odd_grids(rng, method, shape, size):
     assert np.abs(bake(L, size, method).E - bake(L, size, "brute").E).max() < 1e-12 * flux
 
 
-def test_fft_is_not_slower_than_brute_for_incommensurate_widths():
-    """63 output columns on a 1024-wide map: each column has its own phase. The old
-    per-phase kernel spectra took ~10 s here (brute ~4 s); window sums take ~0.2 s.
-    Ratio against brute in the same process, not an absolute time."""
-    import time
+def test_fft_takes_incommensurate_widths_from_the_window_sums(monkeypatch):
+    """63 output columns on a 512-wide map: each column would need a kernel spectrum of its
+    own (the old code took ~10 s here, brute ~4 s), so fft takes them from the window sums
+    (~0.2 s; the time ratio is measured by ``python -m bench.run --only bake``, not here)."""
+    from stages.bake import window
 
-    L = np.random.default_rng(0).random((256, 512, 3))
-    t0 = time.perf_counter()
-    bake(L, (63, 31), "brute")
-    brute_s = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    bake(L, (63, 31), "fft")
-    assert time.perf_counter() - t0 < brute_s / 3
+    calls = []
+    real = window.irradiance_rows
+    monkeypatch.setattr(window, "irradiance_rows", lambda *a, **k: calls.append(len(a[3])) or real(*a, **k))
+    L = np.random.default_rng(0).random((64, 128, 3))
+    E = bake(L, (63, 31), "fft").E
+    assert calls and calls[0] > 0
+    assert np.abs(E - bake(L, (63, 31), "brute").E).max() < 1e-12 * L.sum()
 
 
 @pytest.mark.parametrize("method", sorted(BAKE_METHODS))
@@ -121,7 +121,7 @@ def test_lookup_matches_exact_sum_between_texels(rng):
 
 
 def test_sh_error_table_reproduces_known_figures(shared):
-    """Issue 4's figures: SH order 2 on quarry_01_1k is about 8% RMS (DESIGN.md §4; we
+    """Issue 4's figures: SH order 2 on quarry_01_1k is about 8% RMS (docs/conventions.md; we
     measure 7.2% with clamping), order 2 on a single directional light is 3/32 = 9.4% of
     the peak at worst, windowing raises the error several-fold, and hybrid beats SH 8."""
     from validation.error_table import relative_rms

@@ -65,7 +65,7 @@ def one_texel(u, v, W=128, H=64, value=1.0e4):
 
 
 # Where each local dome axis lands in the world (rows: images of local +X, +Y, +Z),
-# written out by hand from DESIGN.md §2 rather than computed by the code under test.
+# written out by hand from docs/conventions.md, "Dome orientation" rather than computed by the code under test.
 IDENTITY = [[1, 0, 0], [0, 1, 0], [0, 0, 1]]
 ZUP = [[1, 0, 0], [0, 0, 1], [0, -1, 0]]  # domeOffset +90° about X: +Y -> +Z, +Z -> -Y
 ROT_Y90 = [[0, 0, -1], [0, 1, 0], [1, 0, 0]]  # rotateY 90: +Z -> +X, +X -> -Z

@@ -41,7 +41,8 @@ def test_layer_holds_only_overs_and_input_is_untouched(tmp_path, run_cli):
     assert attr.GetInfo("colorSpace") == schemas.COLOR_SPACE
     prov = attr.customData[schemas.CUSTOM_DATA_KEY]
     # The default is auto; provenance names what it chose.
-    assert prov["method"].startswith("auto(tolerance=0.005) -> ") and prov["diffuseMapSize"] == "256x128" and len(prov["hdrHashes"][0]) == 64
+    assert prov["method"].startswith("auto(tolerance=0.005) -> ") and prov["diffuseMapSize"] == "256x128"
+    assert len(prov["hdrHashes"][0]) == 64
     assert not list(tmp_path.glob(".lit.*"))  # no temporary left behind
 
 

@@ -84,13 +84,11 @@ def test_samples_generator_reproduces_committed_samples(tmp_path):
                                                     ("Z", "DomeLight_1", (10, 37, -20))])
 def test_accuracy_floor_against_exact_texel_sum(tmp_path, run_cli, hdr, up_axis, schema, rotate):
     """Per-vertex E within 0.5% of the exact texel sum for its normal (max |ΔE| / max E)."""
-    from pxr import Usd, UsdGeom
+    from pxr import Gf, Usd, UsdGeom
 
+    from samples.make_samples import define_dome, define_mesh, new_stage, uv_sphere
     from stages.bake.brute import irradiance_at
     from stages.radiance import read_texels, world_to_dome
-
-    from samples.make_samples import define_dome, new_stage, uv_sphere, define_mesh
-    from pxr import Gf
 
     path = tmp_path / "s.usda"
     stage = new_stage(path, up_axis)
@@ -120,7 +118,7 @@ def test_two_runs_at_once_share_the_cache_safely(tmp_path):
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE) for k in range(2)]
     assert all(p.wait(timeout=120) == 0 for p in procs)
     entries = list(cache.rglob("*.npz"))
-    assert len(entries) == 1 and not [p for p in cache.rglob(".*")]
+    assert len(entries) == 1 and not list(cache.rglob(".*"))
     a = read_primvar(tmp_path / "out0.usda", "/World/Sphere")[0]
     b = read_primvar(tmp_path / "out1.usda", "/World/Sphere")[0]
     assert np.array_equal(a, b)

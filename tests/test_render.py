@@ -5,8 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from conftest import read_exr
-from conftest import ROOT, write_image
+from conftest import ROOT, read_exr, write_image
 from scenes import sphere_scene, textured_quad_scene
 
 
@@ -58,7 +57,7 @@ def test_bright_texel_at_world_plus_x_lights_the_right_side(tmp_path, run_cli):
     from stages import latlong
 
     L = np.full((32, 64, 3), 0.01)
-    u, v = 0.25, 0.5  # +X in the dome frame (DESIGN.md §2); identity dome = world
+    u, v = 0.25, 0.5  # +X in the dome frame (docs/conventions.md, "Dome orientation"); identity dome = world
     L[int(v * 32) - 1:int(v * 32) + 1, int(u * 64)] = 100.0
     assert latlong.uv_to_direction(np.array(u), np.array(v))[0] > 0.99
     scene = sphere_scene(tmp_path, L)

@@ -70,8 +70,8 @@ def test_small_object_sun_lights_the_side_facing_it(tmp_path, run_cli, shared):
     """SmallObjectTest (Z-up, rotateX:Zup = 90): the brightest vertex faces the sun."""
     from pxr import Usd, UsdGeom
 
-    from stages.radiance import read_texels
     from stages import latlong
+    from stages.radiance import read_texels
 
     code, _, err = run_cli("run", shared / "usd/SmallObjectTest/test.usda", "-o", tmp_path / "s.usda")
     assert code == 0, err

@@ -6,7 +6,7 @@ Bounds, each measured with margin (x3 or more) and named here once:
 * exact methods (fft, window): 1e-9 of max E; and on the side facing away from a 1e9 sun
   the sky's E within 1e-4 relative (measured 2e-10 for fft, 9e-10 for window);
 * sh order n: the worst case for a directional light, 3/32 of the peak for order 2 and
-  6% for order 8 (DESIGN.md §4: 9.4%, 3.4%), plus a little for the discretisation;
+  6% for order 8 (docs/conventions.md: 9.4%, 3.4%), plus a little for the discretisation;
 * hybrid: 1e-3 of max E (the sun is exact; the clipped sky by SH 8), and 1e-3 relative on
   the away side;
 * auto: the tolerance it was given (0.5%), on max E.
@@ -17,10 +17,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from stages.common.errors import IblError
 from stages import latlong
 from stages.bake import bake
 from stages.bake.diffuse_map import DiffuseMap
+from stages.common.errors import IblError
 
 EXACT = ("fft", "window")
 BOUNDS = {"fft": 1e-9, "window": 1e-9, "sh2": 0.1, "sh8": 0.06, "hybrid": 1e-3, "auto": 5e-3}
@@ -87,7 +87,7 @@ def test_constant_map():
     ref, out = _all(np.full((64, 128, 3), 3.0))
     for name, D in out.items():
         assert _rel(D, ref) < max(BOUNDS[name], 1e-9), name
-        # the texel sum of a constant is π L up to 1.3/H² (README, DESIGN.md §4)
+        # the texel sum of a constant is π L up to 1.3/H² (README, docs/conventions.md)
         assert np.abs(D.E / (3.0 * np.pi) - 1).max() < 1.3 / 64**2 + 1e-9, name
 
 
@@ -140,7 +140,7 @@ def test_bad_texels_never_reach_a_bake(tmp_path, bad):
     for mode in ("zero", "mean"):
         m = load_radiance_map(str(tmp_path / "bad.exr"), sanitize=mode)
         assert np.isfinite(m.L).all() and (m.L >= 0).all()
-        for name, (method, kw) in METHODS.items():
+        for _name, (method, kw) in METHODS.items():
             D = bake(m.L, (16, 8), method, **kw)
             assert np.isfinite(D.E).all() and (D.E >= 0).all()
 

@@ -7,7 +7,7 @@ import pytest
 
 from conftest import SHARED, write_image
 from scenes import sphere_scene
-from stages import layouts, latlong
+from stages import latlong, layouts
 from stages.bake import bake
 from stages.radiance import load_radiance_map, read_texels
 
@@ -60,7 +60,7 @@ def test_layout_directions_round_trip_and_cover_the_sphere(rng, layout):
 
 @pytest.mark.parametrize("layout", sorted(LAYOUT_SIZES))
 def test_layout_orientation_matches_design(layout):
-    """DESIGN.md §2: centre = +Z for angular and mirror ball, right = +X; cross centre face +Z."""
+    """docs/conventions.md, "Dome orientation": centre = +Z for angular and mirror ball, right = +X; cross centre face +Z."""
     W, H = LAYOUT_SIZES[layout]
     if layout == "cubeMapVerticalCross":
         centre = (1.5 * W / 3, 1.5 * W / 3)
@@ -91,8 +91,8 @@ def test_one_texel_sun_keeps_its_power_through_every_layout():
 
 
 def test_automatic_layout(tmp_path):
-    from stages.image_io import write_exr
     from stages.common.errors import IblError
+    from stages.image_io import write_exr
 
     write_exr(tmp_path / "cross.exr", np.ones((64, 48, 3)))
     assert load_radiance_map(str(tmp_path / "cross.exr")).layout == "cubeMapVerticalCross"
@@ -225,8 +225,9 @@ def test_pfm_png_jpeg_tiff(tmp_path, rng):
 
 def test_authored_color_space_wins(tmp_path, run_cli, rng):
     """colorSpace = "raw" on inputs:texture:file: an 8-bit PNG is used as stored (not sRGB)."""
-    from conftest import read_primvar
     from pxr import Sdf, Usd
+
+    from conftest import read_primvar
 
     code = np.full((32, 64, 3), 128, np.uint8)
     for name, space in (("srgb", None), ("raw", "raw")):
@@ -314,7 +315,7 @@ def test_working_color_space(tmp_path, run_cli, space):
 
 def test_color_temperature_6500_matches_usdlux(tmp_path, run_cli):
     """enableColorTemperature at 6500 K multiplies by UsdLux's B(6500) = (1.043, 0.984, 1.035),
-    not white: we match renderers (DESIGN.md §3)."""
+    not white: we match renderers (docs/conventions.md, "Radiance")."""
     from pxr import UsdLux
 
     from conftest import read_primvar

@@ -308,7 +308,7 @@ def test_scalar_fallback_without_libllvm_warns_and_still_estimates(tmp_path):
     import sys
 
     code = (
-        "import os, sys, numpy as np; sys.path.insert(0, %r)\n"
+        f"import os, sys, numpy as np; sys.path.insert(0, {str(ROOT)!r})\n"
         "os.environ.pop('DRJIT_LIBLLVM_PATH', None)\n"
         "from validation import mitsuba_env, reference\n"
         "mitsuba_env._SEARCH = ()\n"
@@ -316,7 +316,7 @@ def test_scalar_fallback_without_libllvm_warns_and_still_estimates(tmp_path):
         "print(mit.variant, '|', mit.warning)\n"
         "r = reference.irradiance(mit, reference.envmap_scene(mit, np.full((8, 16, 3), 2.0)),\n"
         "                         np.zeros((2, 3)), np.array([[0, 1.0, 0], [0.6, 0, 0.8]]), spp=64)\n"
-        "print(np.abs(r.E / (2 * np.pi) - 1).max())\n" % str(ROOT))
+        "print(np.abs(r.E / (2 * np.pi) - 1).max())\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr
     head, err = out.stdout.strip().splitlines()[-2:]

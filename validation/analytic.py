@@ -1,4 +1,4 @@
-"""Closed-form irradiance for domes whose integral is known exactly (DESIGN.md §4).
+"""Closed-form irradiance for domes whose integral is known exactly (docs/conventions.md, "Texels and exactness").
 
 These are the physics anchors of the test suite (a white furnace and its relatives);
 they use no code from the bake.

@@ -4,9 +4,9 @@
   the shading normals the shade stage uses and ρ per corner as a ``vertex_color``
   attribute read by a ``diffuse`` BSDF (``twosided`` for doubleSided prims; Mitsuba's
   diffuse is one-sided). Triangles wind so their geometric normal agrees with the
-  shading normal (orientation and negative-determinant transforms, DESIGN.md §6).
+  shading normal (orientation and negative-determinant transforms, docs/conventions.md, "USD").
 * A dome becomes an ``envmap`` whose ``to_world`` is the inverse of our world -> dome
-  rotation (identity = USD's dome orientation, DESIGN.md §5) and whose texels are the
+  rotation (identity = USD's dome orientation, docs/conventions.md, "Mitsuba") and whose texels are the
   dome's radiance map times its scale (intensity · 2^exposure · colour · temperature).
 * A camera becomes a ``perspective`` sensor: ``to_world = L2W · diag(−1, 1, −1, 1)``
   (USD looks down −Z with +X right, Mitsuba down +Z with +X left), vertical field of view

@@ -18,7 +18,7 @@ def _mitsuba_scene(mit, result, sensor: dict):
     """The Mitsuba scene of an image reference: the texel-aligned dome at the validated
     time, every mesh, ``sensor`` and the ``direct`` integrator."""
     from validation import convert, reference
-    from validation.validate import dome_index
+    from validation.common import dome_index
 
     d = result["radiance"][0]
     j = dome_index(d, result["scene"].meshes)

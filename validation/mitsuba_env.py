@@ -1,7 +1,7 @@
 """Mitsuba 3, found not assumed: the newest libLLVM >= 16 for ``llvm_ad_rgb``, else ``scalar_rgb``.
 
 Dr.Jit's LLVM backend crashes on Debian 12's default libLLVM 14/15 ("Cannot select
-fminimum"); ``apt-get install libllvm19`` provides one that works (DESIGN.md §5). This
+fminimum"); ``apt-get install libllvm19`` provides one that works (docs/conventions.md, "Mitsuba"). This
 module finds the newest libLLVM of version >= 16 on the machine, points
 ``DRJIT_LIBLLVM_PATH`` at it *before* mitsuba is imported, and selects ``llvm_ad_rgb``;
 without one it selects ``scalar_rgb`` and says why (about 250x slower per point). Nothing

@@ -8,8 +8,8 @@ with the power heuristic (Veach 1997, §9.2):
     w_x = p_x² / (p_e² + p_c²),  p_c = cos⁺θ / π,
 
 an unbiased estimate of E = ∫ L(ω) cos⁺θ dω (W·m⁻²). Cosine sampling alone misses a small
-sun; envmap sampling alone starves the sky; ``irradiancemeter`` is cosine-only (DESIGN.md
-§5). With ``occluded`` each direction is ray-tested against the scene's shapes (the
+sun; envmap sampling alone starves the sky; ``irradiancemeter`` is cosine-only (docs/conventions.md,
+"Mitsuba"). With ``occluded`` each direction is ray-tested against the scene's shapes (the
 paper's no-self-occlusion assumption made visible).
 
 Samples are randomised quasi-Monte Carlo: ``R`` = 8 replicates of a scrambled Sobol' set
@@ -22,7 +22,7 @@ standard error.
 
 The envmap sees the texels through Mitsuba's convention (columns at (i+½)/W, rows at
 j/(H−1), bilinear); :func:`aligned_map` rewrites a map so that this convention
-reproduces the cell-constant function our texel sums integrate (DESIGN.md §4–5).
+reproduces the cell-constant function our texel sums integrate (docs/conventions.md, "Texels and exactness", "Mitsuba").
 """
 
 from __future__ import annotations
@@ -90,7 +90,7 @@ def envmap_scene(mit, L: np.ndarray, to_world: np.ndarray | None = None, shapes:
     """A Mitsuba scene with ``L`` (H, W, 3, linear, negatives clamped) as its envmap.
 
     ``to_world`` (4x4, column-vector convention) takes dome-local directions to world;
-    identity is USD's dome orientation (DESIGN.md §5). ``shapes`` adds named objects
+    identity is USD's dome orientation (docs/conventions.md, "Mitsuba"). ``shapes`` adds named objects
     (shapes, and for an image a sensor and an integrator)."""
     mi = mit.mi
     bmp = mi.Bitmap(np.ascontiguousarray(np.maximum(L, 0.0), dtype=np.float32), mi.Bitmap.PixelFormat.RGB)

@@ -18,7 +18,7 @@ from stages.common.errors import IblError
 
 def per_mesh(meshes, pts, refs) -> list[dict]:
     """Method (and model) error of each mesh's validated vertices."""
-    from validation.validate import compare
+    from validation.common import compare
 
     rows = []
     for i in np.unique(pts.mesh):
@@ -113,7 +113,7 @@ def markdown(rep: dict) -> str:
 
 def write_report(out_dir: Path, rep: dict) -> list[Path]:
     from stages.common.atomic import atomic_path
-    from validation.validate import save_json
+    from validation.common import save_json
 
     out_dir = Path(out_dir)
     files = [save_json(out_dir / "report.json", rep)]
@@ -125,7 +125,7 @@ def write_report(out_dir: Path, rep: dict) -> list[Path]:
 def write_refs(refdir: Path, pts, refs, rep: dict, opts) -> list[Path]:
     """Store the reference at the validated points (npz + json), atomically."""
     from stages.common.atomic import atomic_path
-    from validation.validate import save_json
+    from validation.common import save_json
 
     refdir = Path(refdir)
     try:
@@ -144,7 +144,7 @@ def write_refs(refdir: Path, pts, refs, rep: dict, opts) -> list[Path]:
 
 def check_refs(refdir: Path, pts, rep: dict, opts) -> dict:
     """Compare our E now with a stored reference at the same points; the checks and a verdict."""
-    from validation.validate import compare
+    from validation.common import compare
 
     refdir = Path(refdir)
     npz, meta_path = refdir / "refs.npz", refdir / "refs.json"

@@ -53,7 +53,7 @@ def pareto(seconds: np.ndarray, errors: np.ndarray) -> np.ndarray:
 
 
 def _our_E(result, dmaps, normals) -> np.ndarray:
-    from validation.validate import dome_index
+    from validation.common import dome_index
 
     E = np.zeros((len(normals), 3))
     for d, m in zip(result["radiance"], dmaps):
@@ -69,7 +69,7 @@ def sweep(mit, result, pts, scenes, opts, out_dir: Path, stream) -> tuple[dict, 
 
     from stages import bake
     from validation import reference
-    from validation.validate import compare
+    from validation.common import compare
 
     n = min(SWEEP_POINTS, len(pts.points))
     P, N = pts.points[:n], pts.normals[:n]

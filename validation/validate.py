@@ -10,7 +10,7 @@ Three references at the same lit vertices (position, shading normal), each Σ ov
   minus this is the *model error* of the paper's no-self-occlusion assumption;
 * **unoccluded, Mitsuba's own convention** — the raw texels through Mitsuba's bilinear,
   align-corners envmap; aligned minus this is the *convention gap*, reported separately
-  (DESIGN.md §5) because no bake choice can remove it.
+  (docs/conventions.md, "Mitsuba") because no bake choice can remove it.
 
 Errors are relative RMS over all vertices and channels, ``√mean|ours − ref|² / √mean ref²``,
 and the worst vertex relative to the largest E. The reference's own noise is reported the
@@ -19,7 +19,6 @@ same way (its standard errors), so an error can be read against it.
 
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -28,6 +27,7 @@ import numpy as np
 
 from stages.common import defaults
 from stages.common.errors import IblError
+from validation.common import compare, dome_index, save_json  # noqa: F401  (re-exported)
 
 #: Exit status of ``validate --against`` when a result is outside its tolerance.
 EXIT_REGRESSION = 3
@@ -120,22 +120,6 @@ def lit_points(meshes, shadings, max_points: int, seed: int = 0) -> LitPoints:
     return LitPoints(P, N, E, M.astype(int), X.astype(int), total)
 
 
-def compare(ours: np.ndarray, ref: np.ndarray, stderr: np.ndarray | None = None) -> dict:
-    """Relative RMS and max error of ``ours`` against ``ref`` (same shape), and the
-    reference's own relative RMS noise.
-
-    >>> compare(np.array([[1.0, 1, 1]]), np.array([[1.0, 1, 1]]))["rms"]
-    0.0
-    """
-    ours, ref = np.asarray(ours, dtype=np.float64), np.asarray(ref, dtype=np.float64)
-    scale = np.sqrt(np.mean(ref**2))
-    out = {"rms": float(np.sqrt(np.mean((ours - ref) ** 2)) / scale) if scale > 0 else 0.0,
-           "max": float(np.abs(ours - ref).max() / np.abs(ref).max()) if np.abs(ref).max() > 0 else 0.0}
-    if stderr is not None:
-        out["reference_noise_rms"] = float(np.sqrt(np.mean(np.asarray(stderr) ** 2)) / scale) if scale > 0 else 0.0
-    return out
-
-
 @dataclass
 class References:
     """Σ-over-domes references at the validated points (each a validation.reference.Reference-like)."""
@@ -153,14 +137,6 @@ class _Sum:
         self.stderr = np.sqrt(sum(r.stderr**2 for r in refs))
         self.spp = refs[0].spp
         self.seconds = sum(r.seconds for r in refs)
-
-
-def dome_index(dome, meshes) -> int:
-    """Index into ``dome``'s per-time values at the meshes' first output time
-    (:func:`stages.render.first_time`): the time our values at index 0 were shaded at."""
-    from stages.geometry import first_time, time_index
-
-    return time_index(dome.times, first_time(meshes))
 
 
 def mitsuba_scenes(mit, result, occluded: bool, aligned: bool = True):
@@ -284,10 +260,3 @@ def validate(opts: ValidateOptions, stream=None) -> tuple[dict, int]:
     return rep, status
 
 
-def save_json(path: Path, data) -> Path:
-    """Write ``data`` as indented JSON, atomically."""
-    from stages.common.atomic import atomic_path
-
-    with atomic_path(Path(path)) as tmp:
-        Path(tmp).write_text(json.dumps(data, indent=2, default=float) + "\n")
-    return Path(path)

@@ -27,8 +27,9 @@ HDR Panoramas*, 2003.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any
 
 from stages.common import defaults
 from stages.common.contract import Codec, Stage

@@ -18,7 +18,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from stages.bake import fft, hybrid, sh
+from stages import spherical_harmonics as sh
+from stages.bake import fft, hybrid
 
 #: Bump when the numbers this method returns change.
 VERSION = 1
@@ -26,21 +27,6 @@ VERSION = 1
 DEFAULT_TOLERANCE = 5e-3
 CANDIDATES = (("sh", 2), ("sh", 4), ("sh", 8), ("hybrid", 8))
 _CHECK = (32, 16)
-
-
-def _tail_errors(L_lm_part: np.ndarray, L_lm_full: np.ndarray, n: int) -> tuple[float, float]:
-    """(RMS, max) relative error of dropping degrees > n of ``L_lm_part``, relative to the
-    E of ``L_lm_full`` (both to the same degree)."""
-    deg = int(round(np.sqrt(L_lm_part.shape[0]))) - 1
-    A = np.repeat([sh.cosine_lobe(l) for l in range(deg + 1)], [2 * l + 1 for l in range(deg + 1)])
-    tail = L_lm_part * A[:, None]
-    tail[: (n + 1) ** 2] = 0.0
-    full = L_lm_full * A[:, None]
-    rms = np.sqrt((tail**2).sum(axis=0)) / np.maximum(np.sqrt((full**2).sum(axis=0)), 1e-300)
-    Et, _, _ = sh.evaluate_grid(tail, deg, *_CHECK)
-    Ef, _, _ = sh.evaluate_grid(full, deg, *_CHECK)
-    mx = np.abs(Et).max(axis=(0, 1)) / np.maximum(Ef.max(axis=(0, 1)), 1e-300)
-    return float(rms.max()), float(mx.max())
 
 
 def _projections(L: np.ndarray):
@@ -54,7 +40,7 @@ def estimate(L: np.ndarray, projections=None) -> list[dict]:
     full, _, rem = _projections(L) if projections is None else projections
     out = []
     for method, order in CANDIDATES:
-        rms, mx = _tail_errors(full if method == "sh" else rem, full, order)
+        rms, mx = sh.tail_errors(full if method == "sh" else rem, full, order, _CHECK)
         out.append({"method": method, "order": order, "rms": rms, "max": mx})
     return out
 
@@ -70,7 +56,7 @@ def bake_auto(L: np.ndarray, width: int, height: int, tolerance: float = DEFAULT
     for c in tried:
         if c["rms"] <= tolerance and c["max"] <= tolerance:
             if c["method"] == "sh":
-                E, north, south, info = sh.bake_sh(L, width, height, c["order"], "none", full)
+                E, north, south, info = sh.sh_irradiance(L, width, height, c["order"], "none", full)
             else:
                 E, north, south, info = hybrid.bake_hybrid(L, width, height, c["order"], parts, rem)
             name = f"sh order {c['order']}" if c["method"] == "sh" else f"hybrid (SH {c['order']} remainder)"

@@ -4,7 +4,7 @@ Every output normal is dotted with every texel direction; the test oracle.
 
 References
 ----------
-Unger et al. (2003), Eq. 1; DESIGN.md §4 (texel sum with exact solid angles).
+Unger et al. (2003), Eq. 1; docs/conventions.md, "Texels and exactness" (texel sum with exact solid angles).
 """
 
 from __future__ import annotations

@@ -8,7 +8,7 @@ instead of O(H_out · W_out · H_in · W_in), and equal to ``brute`` up to float
 
 The kernel is sampled at the true longitude offsets of the output columns (which may lie
 between input columns) rather than phase-shifting the result: the clamped cosine has a
-kink, so trigonometric interpolation would be off by ~2e-4 (DESIGN.md §4). Where an
+kink, so trigonometric interpolation would be off by ~2e-4 (docs/conventions.md, "Texels and exactness"). Where an
 output column sits on an input column or half-way between two (every column, when the
 input width is an even multiple of the output width) the kernel is symmetric and its
 spectrum real, computed by a DCT; the other columns would each need a complex kernel
@@ -18,7 +18,7 @@ memoised.
 
 References
 ----------
-Unger et al. (2003); DESIGN.md §4.
+Unger et al. (2003); docs/conventions.md, "Texels and exactness".
 """
 
 from __future__ import annotations

@@ -10,7 +10,7 @@ The run reports the texel count and the fraction of the power they carry.
 
 Warnings
 --------
-Approximate only through the remainder's SH error, which :func:`stages.bake.sh.estimated_error`
+Approximate only through the remainder's SH error, which :func:`stages.spherical_harmonics.estimated_error`
 gives for the clipped map. E >= 0: the exact part is non-negative and the SH part is
 clamped at 0.
 
@@ -26,7 +26,7 @@ from __future__ import annotations
 import numpy as np
 
 from stages import latlong
-from stages.bake import sh
+from stages import spherical_harmonics as sh
 
 #: Bump when the numbers this method returns change.
 VERSION = 1
@@ -62,7 +62,7 @@ def bake_hybrid(L: np.ndarray, width: int, height: int, order: int = 8, parts=No
     """
     H, W, _ = L.shape
     tau, excess, clipped = split(L) if parts is None else parts
-    E, north, south, info = sh.bake_sh(clipped, width, height, order, "none", rest_lm)
+    E, north, south, info = sh.sh_irradiance(clipped, width, height, order, "none", rest_lm)
     j, i = np.nonzero((excess > 0).any(axis=-1))
     omega = latlong.row_solid_angles(W, H)
     d = latlong.texel_directions(W, H)[j, i]  # (K, 3)
@@ -91,8 +91,7 @@ bake_hybrid.version = VERSION
 
 def summary(info: dict, L) -> str:
     """The ``bake`` command's method line: the split and the estimated error."""
-    from stages.bake import auto
-
-    est = [c for c in auto.estimate(L) if c["method"] == "hybrid"][0]
+    rms, mx = sh.tail_errors(sh.project(split(L)[2], sh.ESTIMATE_DEGREE), sh.project(L, sh.ESTIMATE_DEGREE),
+                             info["order"])
     return (f"hybrid: {info['sources']} exact texel(s) with {info['power_fraction']:.1%} of the power, "
-            f"SH {info['order']} remainder: estimated error {est['rms']:.2%} RMS, {est['max']:.2%} max")
+            f"SH {info['order']} remainder: estimated error {rms:.2%} RMS, {mx:.2%} max")

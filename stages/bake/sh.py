@@ -11,7 +11,7 @@ axis +Y, ``cos θ = d_y`` and azimuth ``φ = atan2(d_x, d_z)`` (the lat-long lon
 ``Y_l0 = N̄_l0 P̄_l(cos θ)``, ``Y_l,m>0 = √2 P̄_lm cos(mφ)``, ``Y_l,m<0 = √2 P̄_l|m| sin(|m|φ)``,
 no Condon-Shortley phase; coefficients ordered by l, then m = -l..l.
 
-Windows ``w_l`` (DESIGN.md §4): ``none``; ``hann`` ``(1 + cos(π l / (n + 1))) / 2``;
+Windows ``w_l`` (:mod:`stages.spherical_harmonics`): ``none``; ``hann`` ``(1 + cos(π l / (n + 1))) / 2``;
 ``lanczos`` ``sinc(l / (n + 1))``; ``auto`` narrows a Hann window (cut-off from 4(n+1)
 down by 10% steps) until the result is non-negative on the output grid, as Filament's
 cmgen does. Without a window that achieves it, negative E is clamped to 0, as engines do.
@@ -31,206 +31,23 @@ Filament ``cmgen`` (``--sh-window``).
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
-import scipy.fft as sfft
 
-from stages import latlong
+from stages.spherical_harmonics import (  # noqa: F401  (the SH library, under the method's name)
+    ESTIMATE_DEGREE,
+    WINDOWS,
+    cosine_lobe,
+    estimated_error,
+    evaluate_grid,
+    irradiance_coefficients,
+    legendre,
+    project,
+    window,
+)
+from stages.spherical_harmonics import sh_irradiance as bake_sh
 
 #: Bump when the numbers this method returns change.
 VERSION = 1
-
-WINDOWS = ("none", "hann", "lanczos", "auto")
-
-#: Degree to which the map is projected for error estimates (A_l l^2 |L_l| is negligible past it).
-ESTIMATE_DEGREE = 64
-
-
-def cosine_lobe(l: int) -> float:
-    """A_l, the SH coefficients of the clamped cosine (DESIGN.md §4).
-
-    >>> [round(cosine_lobe(l), 6) for l in range(3)]
-    [3.141593, 2.094395, 0.785398]
-    """
-    if l == 0:
-        return math.pi
-    if l == 1:
-        return 2.0 * math.pi / 3.0
-    if l % 2:
-        return 0.0
-    return (2.0 * math.pi * (-1) ** (l // 2 - 1) / ((l + 2) * (l - 1))
-            * math.factorial(l) / (2**l * math.factorial(l // 2) ** 2))
-
-
-def legendre(n: int, x: np.ndarray) -> np.ndarray:
-    """Orthonormal associated Legendre functions P̄_lm(x), (n+1, n+1, len(x)); [l, m], m <= l.
-
-    Normalised so that ``P̄_lm(cos θ) · {1, √2 cos mφ, √2 sin mφ}`` are orthonormal on the
-    sphere; the standard stable three-term recursion in l.
-    """
-    x = np.asarray(x, dtype=np.float64)
-    s = np.sqrt(np.maximum(0.0, 1.0 - x * x))
-    P = np.zeros((n + 1, n + 1, x.size))
-    P[0, 0] = 1.0 / math.sqrt(4.0 * math.pi)
-    for m in range(1, n + 1):
-        P[m, m] = math.sqrt((2 * m + 1) / (2 * m)) * s * P[m - 1, m - 1]
-    for m in range(0, n):
-        P[m + 1, m] = math.sqrt(2 * m + 3) * x * P[m, m]
-    for m in range(0, n + 1):
-        for l in range(m + 2, n + 1):
-            a = math.sqrt((4 * l * l - 1) / (l * l - m * m))
-            b = math.sqrt(((l - 1) ** 2 - m * m) / (4 * (l - 1) ** 2 - 1))
-            P[l, m] = a * (x * P[l - 1, m] - b * P[l - 2, m])
-    return P
-
-
-def project(L: np.ndarray, n: int) -> np.ndarray:
-    """SH coefficients of lat-long radiance ``L`` (H, W, 3) up to degree ``n``: ((n+1)², 3).
-
-    The texel sum, exactly: per row, the longitude sums Σ_i L cos(mφ_i), Σ_i L sin(mφ_i)
-    come from one rfft, so the cost is O(H W log W + H n²).
-    """
-    H, W, _ = L.shape
-    omega = latlong.row_solid_angles(W, H)
-    lat = latlong.row_latitudes(H)
-    lon0 = latlong.column_longitudes(W)[0]
-    F = sfft.rfft(L, axis=1)  # (H, W//2+1, 3): Σ_i L e^{-2πi k i / W}
-    m = np.arange(n + 1)
-    # φ_i = lon0 - 2π i / W, so Σ_i L e^{i m φ_i} = e^{i m lon0} F[m] for m < W/2+1.
-    Fm = np.zeros((H, n + 1, 3), dtype=np.complex128)
-    k = min(n + 1, F.shape[1])
-    Fm[:, :k] = np.exp(1j * m[:k] * lon0)[None, :, None] * F[:, :k]
-    # Harmonics m >= W/2+1 alias on a W-point grid: evaluate them directly.
-    if k < n + 1:
-        lon = latlong.column_longitudes(W)
-        E = np.exp(1j * np.outer(m[k:], lon))  # (n+1-k, W)
-        Fm[:, k:] = np.einsum("mw,hwc->hmc", E, L)
-    P = legendre(n, np.sin(lat))  # (l, m, H)
-    weighted = Fm * omega[:, None, None]  # (H, m, 3)
-    C = np.einsum("lmh,hmc->lmc", P, weighted)  # Σ_rows P̄_lm Ω Σ_i L e^{i m φ_i}
-    return _pack(C.real, C.imag, n)
-
-
-def _pack(re: np.ndarray, im: np.ndarray, n: int) -> np.ndarray:
-    """(l, m) cosine and sine parts -> ((n+1)², 3) in the order l, m = -l..l."""
-    out = np.zeros(((n + 1) ** 2, 3))
-    l, m = np.tril_indices(n + 1)
-    idx = l * l + l
-    out[idx[m == 0]] = re[l[m == 0], 0]
-    pos = m > 0
-    out[idx[pos] + m[pos]] = np.sqrt(2.0) * re[l[pos], m[pos]]
-    out[idx[pos] - m[pos]] = np.sqrt(2.0) * im[l[pos], m[pos]]
-    return out
-
-
-def _unpack(E_lm: np.ndarray, n: int):
-    """Inverse of :func:`_pack` without the √2: (cos part, sin part), each (l, m, 3)."""
-    a = np.zeros((n + 1, n + 1, 3))
-    b = np.zeros((n + 1, n + 1, 3))
-    l, m = np.tril_indices(n + 1)
-    idx = l * l + l
-    a[l[m == 0], 0] = E_lm[idx[m == 0]]
-    pos = m > 0
-    a[l[pos], m[pos]] = np.sqrt(2.0) * E_lm[idx[pos] + m[pos]]
-    b[l[pos], m[pos]] = np.sqrt(2.0) * E_lm[idx[pos] - m[pos]]
-    return a, b
-
-
-def window(n: int, kind: str, cutoff: float | None = None) -> np.ndarray:
-    """Window weights w_l for l = 0..n."""
-    l = np.arange(n + 1, dtype=np.float64)
-    c = float(cutoff if cutoff is not None else n + 1)
-    if kind == "none":
-        return np.ones(n + 1)
-    if kind == "hann":
-        return np.where(l < c, 0.5 * (1.0 + np.cos(np.pi * l / c)), 0.0)
-    if kind == "lanczos":
-        return np.sinc(l / c)
-    raise ValueError(f"unknown SH window {kind!r}; valid: {', '.join(WINDOWS)}")
-
-
-def irradiance_coefficients(L_lm: np.ndarray, n: int, w: np.ndarray) -> np.ndarray:
-    """E_lm = A_l w_l L_lm for degrees 0..n."""
-    scale = np.concatenate([[cosine_lobe(l) * w[l]] * (2 * l + 1) for l in range(n + 1)])
-    return L_lm[: (n + 1) ** 2] * scale[:, None]
-
-
-def evaluate_grid(E_lm: np.ndarray, n: int, width: int, height: int):
-    """E at the lat-long texel centres and the two poles: ((H, W, 3), north, south).
-
-    Separable: contract over l per m first, then over m with cos/sin of the longitudes.
-    """
-    lat = latlong.row_latitudes(height)
-    lon = latlong.column_longitudes(width)
-    P = legendre(n, np.concatenate([np.sin(lat), [1.0, -1.0]]))  # (l, m, rows + 2)
-    a, b = _unpack(E_lm, n)
-    Ga = np.einsum("lmr,lmc->rmc", P, a)
-    Gb = np.einsum("lmr,lmc->rmc", P, b)
-    m = np.arange(n + 1)
-    cos, sin = np.cos(np.outer(lon, m)), np.sin(np.outer(lon, m))  # (W, m)
-    E = np.einsum("wm,rmc->rwc", cos, Ga) + np.einsum("wm,rmc->rwc", sin, Gb)
-    return E[:height], E[height, 0], E[height + 1, 0]
-
-
-def estimated_error(L_lm: np.ndarray, n: int, w: np.ndarray | None = None) -> tuple[float, float]:
-    """(relative RMS, relative max) error of E over the sphere for order ``n``.
-
-    ``L_lm`` must go to a higher degree (e.g. :data:`ESTIMATE_DEGREE`). RMS by Parseval:
-    ``sqrt(Σ_{l} A_l² |(1 - w_l) L_l|² / Σ_l A_l² |L_l|²)`` with w_l = 0 past n. Max: the
-    Cauchy-Schwarz bound ``Σ_l A_l |1 - w_l| ‖L_l‖ √((2l+1)/4π)`` over ``max E``, estimated
-    as ``E_00 Y_00 + Σ_l A_l ‖L_l‖ √((2l+1)/4π)`` bounded below by the mean (worst channel).
-    """
-    deg = int(round(math.sqrt(L_lm.shape[0]))) - 1
-    wl = np.zeros(deg + 1)
-    wl[: n + 1] = 1.0 if w is None else w
-    A = np.abs([cosine_lobe(l) for l in range(deg + 1)])
-    per_l = np.array([np.sqrt((L_lm[l * l:(l + 1) ** 2] ** 2).sum(axis=0)) for l in range(deg + 1)])  # (deg+1, 3)
-    total = np.sqrt(((A[:, None] * per_l) ** 2).sum(axis=0))
-    miss = np.sqrt((((A * (1 - wl))[:, None] * per_l) ** 2).sum(axis=0))
-    rms = float(np.max(np.divide(miss, total, out=np.zeros_like(miss), where=total > 0)))
-    bound = ((A * np.abs(1 - wl) * np.sqrt((2 * np.arange(deg + 1) + 1) / (4 * np.pi)))[:, None] * per_l).sum(axis=0)
-    mean_E = A[0] * L_lm[0] / math.sqrt(4 * math.pi)
-    peak = np.maximum(mean_E, 1e-300)
-    mx = float(np.max(np.where(mean_E > 0, bound / peak, 0.0)))
-    return rms, mx
-
-
-def bake_sh(L: np.ndarray, width: int, height: int, order: int = 2, window_kind: str = "none",
-            L_lm: np.ndarray | None = None):
-    """Diffuse map from order-``order`` SH; returns (E, north, south, info).
-
-    ``L_lm``: the map's coefficients to ``order`` or beyond, when the caller has them
-    (``auto`` projects to degree 64 anyway); the first (order+1)² are used.
-
-    ``info`` holds the coefficients (``L_lm``, ``E_lm``), the window used (and the Hann
-    cut-off chosen by ``auto``), the error estimates and how many texels were clamped.
-    """
-    if order < 0:
-        raise ValueError(f"SH order must be >= 0, got {order}")
-    L_lm = project(L, order) if L_lm is None else L_lm[: (order + 1) ** 2]
-    kind, cutoff = window_kind, None
-    if window_kind == "auto":
-        kind, w = "none", window(order, "none")
-        E_lm = irradiance_coefficients(L_lm, order, w)
-        E, north, south = evaluate_grid(E_lm, order, width, height)
-        c = 4.0 * (order + 1)
-        while min(E.min(), north.min(), south.min()) < 0 and c > 0.5:
-            kind, cutoff = "hann", c
-            w = window(order, "hann", c)
-            E_lm = irradiance_coefficients(L_lm, order, w)
-            E, north, south = evaluate_grid(E_lm, order, width, height)
-            c *= 0.9
-    else:
-        w = window(order, window_kind)
-        E_lm = irradiance_coefficients(L_lm, order, w)
-        E, north, south = evaluate_grid(E_lm, order, width, height)
-    negative = int((E < 0).any(axis=-1).sum())
-    np.maximum(E, 0.0, out=E)
-    north, south = np.maximum(north, 0.0), np.maximum(south, 0.0)
-    info = {"order": order, "window": kind, "cutoff": cutoff, "clamped_texels": negative,
-            "L_lm": L_lm, "E_lm": E_lm}
-    return E, north, south, info
 
 
 def bake_sh_method(L: np.ndarray, width: int, height: int, order: int = 2, window: str = "none"):

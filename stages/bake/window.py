@@ -15,7 +15,7 @@ for a 1e9 sun on a 1024x512 map.
 
 References
 ----------
-Unger et al. (2003), the irradiance integral; DESIGN.md §4 (texel sum conventions).
+Unger et al. (2003), the irradiance integral; docs/conventions.md, "Texels and exactness" (texel sum conventions).
 """
 
 from __future__ import annotations

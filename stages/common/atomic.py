@@ -17,8 +17,8 @@ import contextlib
 import os
 import tempfile
 import time
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Iterator
 
 from stages.common.errors import IblError
 
@@ -91,12 +91,14 @@ class Transaction:
         """Rename every temporary onto its target (permissions 0644)."""
         pending, self._pending = self._pending, []
         self._made_dirs = []
+        done = 0
         try:
-            for i, (tmp, target) in enumerate(pending):
+            for tmp, target in pending:
                 os.chmod(tmp, 0o644)
                 os.replace(tmp, target)
+                done += 1
         except BaseException:
-            self._pending = pending[i:]
+            self._pending = pending[done:]
             self.abort()
             raise
 
@@ -112,7 +114,7 @@ class Transaction:
                 d.rmdir()
         self._made_dirs = []
 
-    def __enter__(self) -> "Transaction":
+    def __enter__(self) -> Transaction:
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:

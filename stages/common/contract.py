@@ -18,8 +18,9 @@ cache, for calling a stage on its own (tests, scripts).
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Callable, Protocol
+from typing import Any, Protocol
 
 from stages.common.atomic import Transaction
 

@@ -8,8 +8,8 @@ implementation lazily (``"stages.bake.fft:bake_fft"``) so that the CLI can build
 
 from __future__ import annotations
 
-from collections.abc import Mapping
-from typing import Any, Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
+from typing import Any
 
 from stages.common.errors import IblError
 

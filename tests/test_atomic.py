@@ -1,0 +1,65 @@
+"""Output transactions (stages/common/atomic.py): all files or none, inputs untouched."""
+
+from __future__ import annotations
+
+import os
+import time
+
+import pytest
+
+from stages.common.atomic import TEMP_MARK, Transaction, atomic_path, check_destinations, sweep_stale
+from stages.common.errors import IblError
+
+
+def test_commit_renames_all_and_abort_leaves_nothing(tmp_path):
+    (tmp_path / "b.txt").write_text("old")
+    with Transaction() as tx:
+        for name in ("a.txt", "b.txt"):
+            with tx.path(tmp_path / name) as tmp:
+                tmp.write_text(name)
+        assert (tmp_path / "b.txt").read_text() == "old" and not (tmp_path / "a.txt").exists()
+    assert (tmp_path / "a.txt").read_text() == "a.txt" and (tmp_path / "b.txt").read_text() == "b.txt"
+    before = sorted(os.listdir(tmp_path))
+    with pytest.raises(RuntimeError), Transaction() as tx:
+        tx.mkdir(tmp_path / "new" / "deeper")
+        with tx.path(tmp_path / "new" / "deeper" / "x.exr") as tmp:
+            tmp.write_bytes(b"x")
+        with tx.path(tmp_path / "a.txt") as tmp:
+            tmp.write_text("changed")
+        raise RuntimeError("a later stage failed")
+    assert sorted(os.listdir(tmp_path)) == before and (tmp_path / "a.txt").read_text() == "a.txt"
+
+
+def test_a_failing_writer_leaves_no_temporary(tmp_path):
+    with pytest.raises(ValueError), atomic_path(tmp_path / "x.usda") as tmp:
+        tmp.write_text("half")
+        raise ValueError
+    assert os.listdir(tmp_path) == []
+
+
+def test_destinations_refuse_inputs_through_symlinks_and_duplicates(tmp_path):
+    scene = tmp_path / "scene.usda"
+    scene.write_text("#usda 1.0\n")
+    (tmp_path / "alias.usda").symlink_to(scene)
+    with pytest.raises(IblError, match="overwrite the input"):
+        check_destinations([tmp_path / "alias.usda"], [scene])
+    with pytest.raises(IblError, match="overwrite the input"):
+        check_destinations([tmp_path / "." / "scene.usda"], [scene])
+    with pytest.raises(IblError, match="same file"):
+        check_destinations([tmp_path / "o.usda", tmp_path / "sub" / ".." / "o.usda"], [scene])
+    with pytest.raises(IblError, match="does not exist"):
+        check_destinations([tmp_path / "nodir" / "o.usda"], [scene])
+    check_destinations([tmp_path / "o.usda"], [scene])
+
+
+def test_sweep_removes_only_our_stale_temporaries(tmp_path):
+    ours_old = tmp_path / f".x.usda{TEMP_MARK}abc.usda"
+    ours_new = tmp_path / f".y.usda{TEMP_MARK}def.usda"
+    other = tmp_path / ".hidden_user_file"
+    for p in (ours_old, ours_new, other):
+        p.write_text("x")
+    old = time.time() - 2 * 24 * 3600
+    os.utime(ours_old, (old, old))
+    os.utime(other, (old, old))
+    assert sweep_stale([tmp_path]) == [ours_old]
+    assert ours_new.exists() and other.exists()
