@@ -21,6 +21,71 @@ def _size(text: str) -> tuple[int, int]:
     return w, h
 
 
+def _map_size(text: str) -> tuple[int, int]:
+    """A diffuse-map size within :data:`defaults.MAX_RESOLUTION`."""
+    w, h = _size(text)
+    mw, mh = defaults.MAX_RESOLUTION
+    if max(w, h) > mw or w * h > mw * mh:
+        raise argparse.ArgumentTypeError(
+            f"{text}: at most {mw}x{mh} ({mw * mh:,} texels: the bake would hold {w * h * 24 / 2**20:,.0f} MiB "
+            f"of float64 irradiance plus its kernels)")
+    return w, h
+
+
+def _image_size(text: str) -> tuple[int, int]:
+    """A render size within the OpenGL limits of :mod:`stages.common.defaults`."""
+    w, h = _size(text)
+    if max(w, h) > defaults.MAX_RENDER_SIDE or w * h > defaults.MAX_RENDER_PIXELS:
+        raise argparse.ArgumentTypeError(
+            f"{text}: at most {defaults.MAX_RENDER_SIDE} pixels a side and {defaults.MAX_RENDER_PIXELS:,} in all "
+            f"({w * h * 16 / 2**30:.1f} GiB of float32 RGBA asked)")
+    return w, h
+
+
+def _int_in(lo: int, hi: int | None = None):
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        if v < lo or (hi is not None and v > hi):
+            raise argparse.ArgumentTypeError(f"{v} is outside {lo}..{hi if hi is not None else ''}")
+        return v
+    return parse
+
+
+def _float_in(lo: float | None = None, hi: float | None = None, open_lo: bool = True, open_hi: bool = True):
+    """A finite float within (lo, hi) (ends open unless said otherwise; None: unbounded)."""
+    def parse(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+        if not math.isfinite(v) or (lo is not None and (v <= lo if open_lo else v < lo)) \
+                or (hi is not None and (v >= hi if open_hi else v > hi)):
+            span = f"{'(' if open_lo else '['}{lo if lo is not None else '-inf'}, " \
+                   f"{hi if hi is not None else 'inf'}{')' if open_hi else ']'}"
+            raise argparse.ArgumentTypeError(f"{text} is not a finite number in {span}")
+        return v
+    return parse
+
+
+#: Schemes a Dask scheduler address may have (distributed's comm backends).
+_DASK_SCHEMES = ("tcp", "tls", "ucx", "ws", "wss", "inproc")
+
+
+def _dask_address(text: str) -> str:
+    """``local``, or ``SCHEME://HOST[:PORT]`` (``tcp://scheduler:8786``)."""
+    if text == "local":
+        return text
+    scheme, sep, rest = text.partition("://")
+    host, _, port = rest.rpartition(":") if ":" in rest else (rest, "", "")
+    if not sep or scheme not in _DASK_SCHEMES or not (host or rest) or (port and not port.isdigit()):
+        raise argparse.ArgumentTypeError(
+            f"expected 'local' or SCHEME://HOST[:PORT] with SCHEME one of {', '.join(_DASK_SCHEMES)}, got {text!r}")
+    return text
+
+
 #: Linear working spaces (kept here so --help needs no import of the colour module).
 _WORKING_SPACES = ("lin_rec709_scene", "lin_ap1_scene", "lin_ap0_scene", "lin_rec2020_scene",
                    "lin_p3d65_scene", "lin_adobergb_scene", "lin_ciexyzd65_scene")
@@ -43,12 +108,12 @@ def build_parser() -> argparse.ArgumentParser:
                      help="output layer (default: <scene stem>.ibl.usda beside the scene); one scene only")
     run.add_argument("--out-dir", type=Path, default=None, metavar="DIR",
                      help="batch: write each <scene stem>.ibl.usda into DIR (default: beside each scene)")
-    run.add_argument("--jobs", type=int, default=1, metavar="N",
+    run.add_argument("--jobs", type=_int_in(1, 1024), default=1, metavar="N",
                      help="batch: run N assets at once in worker processes (or N LocalCluster workers)")
-    run.add_argument("--dask", default=None, metavar="ADDRESS",
+    run.add_argument("--dask", type=_dask_address, default=None, metavar="ADDRESS",
                      help="batch: run the assets on a Dask cluster (tcp://host:8786), or 'local' for a "
                           "LocalCluster; --cache-dir must be storage every worker sees")
-    run.add_argument("--dask-timeout", type=float, default=20.0, metavar="SECONDS",
+    run.add_argument("--dask-timeout", type=_float_in(0.0, 86400.0), default=20.0, metavar="SECONDS",
                      help="batch: how long to wait for the Dask scheduler")
     run.add_argument("--env", type=Path, default=None,
                      help="HDR lat-long file: lights a scene without a dome (authors a DomeLight_1) "
@@ -64,7 +129,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help="expand PointInstancers into per-instance meshes in the output layer "
                           "(otherwise they are listed as skipped)")
     _texel_options(run, "working colour space of the bake and of the primvars written")
-    run.add_argument("--max-map-width", type=int, default=defaults.MAX_MAP_WIDTH, metavar="PIXELS",
+    run.add_argument("--max-map-width", type=_int_in(defaults.MIN_MAP_WIDTH, defaults.MAX_MAP_WIDTH_LIMIT),
+                     default=defaults.MAX_MAP_WIDTH, metavar="PIXELS",
                      help="lat-long maps wider than this are reduced (power-preserving) while read")
     run.add_argument("--cache-dir", type=Path, default=None,
                      help="diffuse-map cache (default: $IBL_PIPELINE_CACHE or ~/.cache/ibl-pipeline)")
@@ -81,16 +147,16 @@ def build_parser() -> argparse.ArgumentParser:
                          formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     _scene_options(val, "working colour space of the bake and the references")
     val.add_argument("-o", "--out", type=Path, default=None, help="report directory (default: SCENE.validate/)")
-    val.add_argument("--spp", type=int, default=defaults.VALIDATE_SPP,
+    val.add_argument("--spp", type=_int_in(1, defaults.MAX_SPP), default=defaults.VALIDATE_SPP,
                      help="Mitsuba samples per vertex (each: envmap + cosine, MIS)")
-    val.add_argument("--max-points", type=int, default=defaults.VALIDATE_MAX_POINTS,
+    val.add_argument("--max-points", type=_int_in(1, 10**7), default=defaults.VALIDATE_MAX_POINTS,
                      help="validate at most this many vertices (random subset)")
     val.add_argument("--no-occlusion", action="store_true", help="skip the occluded reference (the model error)")
     val.add_argument("--seed", type=int, default=0, help="seed of the vertex subset and the sample sets")
     val.add_argument("--image", action="store_true",
                      help="also compare an OpenGL render with a Mitsuba render of the same camera")
-    val.add_argument("--image-size", type=_size, default="320x180", help="image size WxH for --image")
-    val.add_argument("--image-spp", type=int, default=256, help="Mitsuba samples per pixel for --image")
+    val.add_argument("--image-size", type=_image_size, default="320x180", help="image size WxH for --image")
+    val.add_argument("--image-spp", type=_int_in(1, defaults.MAX_SPP), default=256, help="Mitsuba samples per pixel for --image")
     val.add_argument("--shading", default="vertex", choices=("vertex", "pixel"), help="OpenGL shading for --image")
     val.add_argument("--camera", default=None, help="camera prim path for --image (default: the first camera)")
     val.add_argument("--sweep", action="store_true",
@@ -99,8 +165,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help="compare with a stored reference; exit 3 when outside its tolerances")
     val.add_argument("--update-refs", type=Path, default=None, metavar="REFDIR",
                      help="store this run's reference (refs.npz, refs.json) in REFDIR")
-    val.add_argument("--rms-tolerance", type=float, default=defaults.TOLERANCE, help="--update-refs: largest relative RMS error")
-    val.add_argument("--max-tolerance", type=float, default=0.05, help="--update-refs: largest max error (of max E)")
+    val.add_argument("--rms-tolerance", type=_float_in(0.0, 1.0), default=defaults.TOLERANCE, help="--update-refs: largest relative RMS error")
+    val.add_argument("--max-tolerance", type=_float_in(0.0, 1.0, open_hi=False), default=0.05, help="--update-refs: largest max error (of max E)")
     bake = sub.add_parser("bake", help="bake a lat-long HDR into a diffuse (irradiance) map EXR",
                           formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     bake.add_argument("hdr", type=Path, help="lat-long radiance map (USD dome orientation)")
@@ -128,15 +194,15 @@ def _render_options(p, flag: str | None = None) -> None:
         p.add_argument(flag, type=Path, default=None, metavar="IMAGE.png",
                        help="also render with OpenGL into IMAGE.png (+ .exr), reusing this run's bake")
     p.add_argument("--camera", default=None, help="camera prim path (default: the first camera)")
-    p.add_argument("--size", type=_size, default="640x360", help="image size WxH")
+    p.add_argument("--size", type=_image_size, default="640x360", help="image size WxH")
     p.add_argument("--shading", default="vertex", choices=("vertex", "pixel"),
                    help="vertex: the paper's per-vertex colours; pixel: diffuse-map lookup per fragment")
-    p.add_argument("--exposure", type=float, default=0.0, help="display exposure (EV) for the PNG")
+    p.add_argument("--exposure", type=_float_in(-64.0, 64.0), default=0.0, help="display exposure (EV) for the PNG")
     p.add_argument("--tone", default="none", choices=("none", "filmic"),
                    help="display tone curve after the exposure: none (clip at 1) or filmic (ACES fit)")
     p.add_argument("--frames", type=_frames, default=(), metavar="A:B[:STEP]",
                    help="render time codes A..B (inclusive) as a numbered sequence NAME.####.png")
-    p.add_argument("--turntable", type=int, default=0, metavar="N",
+    p.add_argument("--turntable", type=_int_in(0, 100_000), default=0, metavar="N",
                    help="render N frames with the camera turning once around the scene's up axis")
 
 
@@ -161,15 +227,16 @@ def _texel_options(p, color_space_help: str) -> None:
 
 
 def _bake_options(p) -> None:
-    p.add_argument("--resolution", type=_size, default="{}x{}".format(*defaults.RESOLUTION),
-                   help="diffuse-map size WxH")
+    p.add_argument("--resolution", type=_map_size, default="{}x{}".format(*defaults.RESOLUTION),
+                   help="diffuse-map size WxH (at most {}x{})".format(*defaults.MAX_RESOLUTION))
     from stages.bake import BAKE_METHODS
 
     p.add_argument("--method", default="auto", choices=BAKE_METHODS.names,
                    help="bake method: " + "; ".join(f"{m.name}: {m.help}" for m in BAKE_METHODS.values()))
-    p.add_argument("--tolerance", type=float, default=defaults.TOLERANCE,
+    p.add_argument("--tolerance", type=_float_in(0.0, 1.0), default=defaults.TOLERANCE,
                    help="auto: largest relative RMS (and max) error of E over the sphere")
-    p.add_argument("--sh-order", type=int, default=2, help="sh: SH order (2 = 9 coefficients)")
+    p.add_argument("--sh-order", type=_int_in(0, defaults.MAX_SH_ORDER), default=2,
+                   help=f"sh: SH order, 0..{defaults.MAX_SH_ORDER} (2 = 9 coefficients)")
     p.add_argument("--sh-window", default="none", choices=("none", "hann", "lanczos", "auto"),
                    help="sh: window on the SH bands (auto: narrow until E >= 0)")
     p.add_argument("--sh-json", type=Path, default=None, metavar="FILE",
@@ -324,53 +391,125 @@ def _cmd_bake(args, parser) -> int:
     import time
 
     from stages import bake as bake_stage
+    from stages.common.atomic import Transaction, check_destinations
     from stages.image_io import write_exr
     from stages.radiance import load_radiance_map
 
     if args.output.suffix.lower() != ".exr":
         parser.error(f"output must be an .exr file, got {args.output}")
-    if not args.output.parent.is_dir():
-        raise IblError(f"{args.output}: directory does not exist")
+    if args.sh_json is not None and args.sh_json.suffix.lower() != ".json":
+        parser.error(f"--sh-json must name a .json file, got {args.sh_json}")
+    check_destinations([args.output] + ([args.sh_json] if args.sh_json is not None else []), [args.hdr])
     t0 = time.perf_counter()
     m = load_radiance_map(str(args.hdr), args.layout, args.sanitize, args.color_space)
     t1 = time.perf_counter()
     params = bake_stage.option_params(args.method, args.tolerance, args.sh_order, args.sh_window)
     dmap = bake_stage.bake(m.L, args.resolution, args.method, **params)
     t2 = time.perf_counter()
-    write_exr(args.output, dmap.E)
-    for w in m.warnings:
-        print(f"warning: {w}")
-    print("method: " + bake_stage.BAKE_METHODS[args.method].summary_line(dmap.info, m.L))
-    if args.sh_json is not None:
-        from stages.sh_export import dome_sh, write_sh_json
+    lines = [f"warning: {w}" for w in m.warnings]
+    lines.append("method: " + bake_stage.BAKE_METHODS[args.method].summary_line(dmap.info, m.L))
+    with Transaction() as tx:
+        write_exr(args.output, dmap.E, tx)
+        if args.sh_json is not None:
+            from stages.sh_export import dome_sh, write_sh_json
 
-        write_sh_json(args.sh_json, [dome_sh("", m, [1.0, 1.0, 1.0], args.sh_order, args.sh_window)],
-                      args.color_space)
-        print(f"wrote {args.sh_json}")
-    print(f"wrote {args.output}: {args.resolution[0]}x{args.resolution[1]} from {m.L.shape[1]}x{m.L.shape[0]}; "
-          f"read {t1 - t0:.2f} s, bake {t2 - t1:.2f} s")
+            write_sh_json(args.sh_json, [dome_sh("", m, [1.0, 1.0, 1.0], args.sh_order, args.sh_window)],
+                          args.color_space, tx)
+            lines.append(f"wrote {args.sh_json}")
+    lines.append(f"wrote {args.output}: {args.resolution[0]}x{args.resolution[1]} from {m.L.shape[1]}x{m.L.shape[0]}; "
+                 f"read {t1 - t0:.2f} s, bake {t2 - t1:.2f} s")
+    print("\n".join(lines))
     return 0
 
 
+#: Exit statuses (OpenUSD tools' convention, plus the shell's for signals).
+EXIT_ERROR, EXIT_USAGE, EXIT_INTERRUPTED, EXIT_TERMINATED = 1, 2, 130, 143
+
+
+class Terminated(BaseException):
+    """SIGTERM (what ``timeout`` and schedulers send), raised in the main thread like Ctrl-C's
+    KeyboardInterrupt so every transaction on the way out is aborted."""
+
+
+def _raise_terminated(signum, frame):
+    raise Terminated()
+
+
+def _fail(text: str) -> int:
+    print(f"ibl-pipeline: error: {text}", file=sys.stderr)
+    return EXIT_ERROR
+
+
+def one_line(exc: BaseException) -> str:
+    """An exception from a library, as the one line a user sees (naming the file where the
+    exception knows it)."""
+    import zipfile
+
+    from stages.usd_read import tf_message
+
+    if isinstance(exc, MemoryError):
+        return "out of memory (an image, mesh or map is too large for this machine)"
+    if isinstance(exc, OSError):
+        where = exc.filename or ""
+        what = exc.strerror or str(exc) or type(exc).__name__
+        return f"{where}: {what}" if where else what
+    if type(exc).__module__.startswith("pxr"):
+        return f"USD: {tf_message(exc)}"
+    if isinstance(exc, zipfile.BadZipFile | EOFError):
+        return f"corrupt archive: {exc}"
+    return f"internal error ({type(exc).__name__}: {exc}); please report it with the command that caused it"
+
+
+def _sweep_stale_temporaries(args) -> None:
+    """Our temporaries left in the directories this command writes to by a killed process."""
+    from stages.common.atomic import sweep_stale
+
+    paths = [getattr(args, name, None) for name in ("output", "out", "render", "sh_json")]
+    dirs = [Path(p).parent for p in paths if p is not None]
+    for name in ("out_dir", "write_maps", "out"):
+        d = getattr(args, name, None)
+        if d is not None:
+            dirs.append(Path(d))
+    for scene in getattr(args, "scenes", None) or [getattr(args, "scene", None)]:
+        if scene is not None:
+            dirs.append(Path(scene).parent)
+    sweep_stale(dirs)
+
+
 def main(argv: list[str] | None = None) -> int:
-    """Entry point; returns the exit status (0 ok, 1 runtime error, 2 usage error)."""
+    """Entry point; returns the exit status (0 ok, 1 runtime error, 2 usage error, 130
+    interrupted, 143 terminated). Every failure is one ``ibl-pipeline: error:`` line on
+    stderr, and no output of a failed command remains."""
+    import signal
+    import threading
+
     parser = build_parser()
     args = parser.parse_args(argv)
     if getattr(args, "frames", ()) and getattr(args, "turntable", 0):
         parser.error("--frames and --turntable: give one of them")
+    commands = {"run": _cmd_run, "bake": _cmd_bake, "render": _cmd_render, "validate": _cmd_validate}
+    main_thread = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _raise_terminated) if main_thread else None
     try:
-        if args.command == "run":
-            return _cmd_run(args, parser)
-        if args.command == "bake":
-            return _cmd_bake(args, parser)
-        if args.command == "render":
-            return _cmd_render(args, parser)
-        if args.command == "validate":
-            return _cmd_validate(args, parser)
+        _sweep_stale_temporaries(args)
+        return commands[args.command](args, parser)
     except IblError as exc:
-        print(f"ibl-pipeline: error: {exc}", file=sys.stderr)
-        return 1
-    return 2
+        return _fail(str(exc))
+    except KeyboardInterrupt:
+        print("ibl-pipeline: interrupted; no output was written", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except Terminated:
+        print("ibl-pipeline: terminated (SIGTERM); no output was written", file=sys.stderr)
+        return EXIT_TERMINATED
+    except Exception as exc:  # a library's failure: one line, never a traceback
+        import os
+
+        if os.environ.get("IBL_PIPELINE_TRACEBACK"):
+            raise
+        return _fail(one_line(exc))
+    finally:
+        if main_thread:
+            signal.signal(signal.SIGTERM, previous)
 
 
 if __name__ == "__main__":

@@ -142,6 +142,10 @@ class _Context:
         self.tx = Transaction()
         self.cache, self.result, self.stream, self.show_progress = cache, result, stream, progress
         self.stage, self.hits, self.misses = None, 0, 0
+        self.inputs: list[Path] = []
+
+    def reads(self, *paths) -> None:
+        self.inputs.extend(Path(p) for p in paths if p)
 
     def begin(self, stage) -> None:
         self.stage, self.hits, self.misses = stage, 0, 0
@@ -217,4 +221,5 @@ def run(opts: RunOptions, stream: TextIO | None = None, progress: bool | None = 
     with ctx.tx:
         for d in decisions:
             result.stages.append(_log(stream, _execute(d, opts, result.products, ctx)))
+        check_destinations(ctx.tx.targets, opts.inputs() + ctx.inputs)  # the inputs the stages found
     return result

@@ -79,6 +79,71 @@ def smooth_normals(points: np.ndarray, counts: np.ndarray, indices: np.ndarray) 
     return np.divide(out, norm, out=np.zeros_like(out), where=norm > 0)
 
 
+def face_normals(points: np.ndarray, counts: np.ndarray, indices: np.ndarray) -> np.ndarray:
+    """Unit geometric normal of each polygon (the sum of its fan's cross products,
+    right-handed; zero for a degenerate face), (n_faces, 3)."""
+    i0, i1, i2, face = fan_triangles(counts, indices)
+    fn = np.cross(points[i1] - points[i0], points[i2] - points[i0])
+    out = np.stack([np.bincount(face, weights=fn[:, c], minlength=len(counts)) for c in range(3)], axis=1)
+    norm = np.linalg.norm(out, axis=1, keepdims=True)
+    return np.divide(out, norm, out=np.zeros_like(out), where=norm > 0)
+
+
+def largest_face_normals(points: np.ndarray, counts: np.ndarray, indices: np.ndarray) -> np.ndarray:
+    """For each point, the unit geometric normal of the largest face that uses it (zero
+    for a point no face with area uses), (n_points, 3)."""
+    i0, i1, i2, face = fan_triangles(counts, indices)
+    fn = np.cross(points[i1] - points[i0], points[i2] - points[i0])
+    area_vec = np.stack([np.bincount(face, weights=fn[:, c], minlength=len(counts)) for c in range(3)], axis=1)
+    area = np.linalg.norm(area_vec, axis=1)
+    corner_face = np.repeat(np.arange(len(counts)), counts)
+    order = np.lexsort((area[corner_face], indices))  # by point, then by face area
+    last = np.ones(len(order), bool)
+    last[:-1] = indices[order][1:] != indices[order][:-1]
+    pick = order[last]
+    out = np.zeros((len(points), 3))
+    f = corner_face[pick]
+    out[indices[pick]] = np.divide(area_vec[f], area[f][:, None], out=np.zeros((len(f), 3)),
+                                   where=area[f][:, None] > 0)
+    return out
+
+
+def repair_normals(normals: np.ndarray, normal_indices: np.ndarray | None, interpolation: str,
+                   points: np.ndarray, counts: np.ndarray, indices: np.ndarray, left_handed: bool):
+    """Normals with zero-length (or non-finite) entries, authored or computed (faces whose
+    area-weighted sum cancels at a vertex): each such entry takes the geometric normal of
+    its face (faceVarying, uniform) or of the largest face using the point (vertex,
+    varying), wound as the mesh is. Indexed normals with a bad referenced value are
+    flattened first. Returns (normals, indices, how many were replaced, how many stay zero:
+    those whose faces have no area either, which cover no surface).
+
+    >>> pts = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0.]])
+    >>> n, _, k, _ = repair_normals(np.zeros((3, 3)), None, "vertex", pts, np.array([3]), np.array([0, 1, 2]), False)
+    >>> k, n[0].tolist()
+    (3, [0.0, 0.0, 1.0])
+    """
+    length = np.linalg.norm(normals, axis=1) if len(normals) else np.zeros(0)
+    bad = ~(length > 1e-30)  # NaN lengths are bad too
+    if not bad.any() or interpolation == "constant":
+        return normals, normal_indices, 0, 0
+    if normal_indices is not None:
+        if not bad[normal_indices].any():
+            return normals, normal_indices, 0, 0
+        normals, bad, normal_indices = normals[normal_indices], bad[normal_indices], None
+    if interpolation in ("vertex", "varying"):
+        geo = largest_face_normals(points, counts, indices)
+    elif interpolation == "uniform":
+        geo = face_normals(points, counts, indices)
+    else:  # faceVarying
+        geo = face_normals(points, counts, indices)[np.repeat(np.arange(len(counts)), counts)]
+    if left_handed:
+        geo = -geo
+    fixed = bad & (np.linalg.norm(geo, axis=1) > 0)
+    normals = normals.copy()
+    normals[fixed] = geo[fixed]
+    return normals, normal_indices, int(fixed.sum()), int((bad & ~fixed).sum())
+
+
 def triangulate(face_counts: np.ndarray) -> np.ndarray:
     """Fan triangulation over face-vertex (corner) indices: (n_tri, 3)."""
     corners = np.arange(int(np.sum(face_counts)))

@@ -85,9 +85,16 @@ def expand_point_instancers(stage, instancers, time_range) -> Expansion:
         for code in codes:
             indices.append(np.asarray(pi.GetProtoIndicesAttr().Get(code) or [], dtype=np.int64))
             xforms.append(np.array(pi.ComputeInstanceTransformsAtTime(
-                code, code, UsdGeom.PointInstancer.ExcludeProtoXform), dtype=np.float64).reshape(-1, 4, 4))
+                code, code, UsdGeom.PointInstancer.ExcludeProtoXform, UsdGeom.PointInstancer.IgnoreMask),
+                dtype=np.float64).reshape(-1, 4, 4))
             mask = pi.ComputeMaskAtTime(code)
             masks.append(np.ones(len(indices[-1]), bool) if not mask else np.asarray(mask, bool))
+        bad = [(len(m), len(i)) for m, i in zip(xforms, indices) if len(m) != len(i)]
+        bad += [(len(k), len(i)) for k, i in zip(masks, indices) if len(k) != len(i)]
+        if bad:
+            skipped.append((str(path), f"PointInstancer arrays disagree in length ({bad[0][0]} transforms or mask "
+                                       f"entries for {bad[0][1]} protoIndices): not expanded"))
+            continue
         counts = {len(i) for i in indices}
         if len(counts) != 1 or any(not np.array_equal(i, indices[0]) for i in indices):
             skipped.append((str(path), "PointInstancer whose instance count or prototypes change over time: "

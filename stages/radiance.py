@@ -37,6 +37,9 @@ from stages.common.errors import IblError
 DEFAULT_MAX_WIDTH = defaults.MAX_MAP_WIDTH
 
 SANITIZE_MODES = ("zero", "mean")
+#: Largest irradiance a dome may give (W·m⁻²): float32's maximum over 16, so that a few
+#: domes summed and a radiance times ρ/π stay finite in the float32 primvars and images.
+FLOAT32_HEADROOM = float(np.finfo(np.float32).max) / 16
 
 @dataclass(frozen=True)
 class RadianceMap:
@@ -280,8 +283,13 @@ def world_to_dome(l2w: np.ndarray, pole_axis: str) -> np.ndarray:
 
 
 def blackbody_rgb(kelvin: float) -> np.ndarray:
-    """UsdLux's blackbody colour (Rec.709, luminance 1) for ``kelvin``."""
+    """UsdLux's blackbody colour (Rec.709, luminance 1) for ``kelvin``, clamped to UsdLux's
+    table (1000-10000 K). A non-finite temperature is refused here too: UsdLux crashes on it."""
     from pxr import UsdLux
+
+    if not np.isfinite(kelvin):
+        raise IblError(f"colour temperature {kelvin} K is not finite")
+    kelvin = float(np.clip(kelvin, 1000.0, 10000.0))
 
     return np.array(UsdLux.BlackbodyTemperatureAsRgb(float(kelvin)), dtype=np.float64)
 
@@ -303,7 +311,17 @@ def dome_radiance(dome, radiance_map: RadianceMap, working_space: str = color.DE
             s = s * (m_bb @ blackbody_rgb(dome.color_temperature[k]))
         scale[k] = s
     if not np.isfinite(scale).all():
-        raise IblError(f"dome {dome.path}: intensity/exposure/color give a non-finite radiance scale")
+        raise IblError(f"dome {dome.path}: inputs:intensity, exposure and color give a non-finite radiance scale")
+    # E <= scale · Σ L Ω (the cosine is at most 1): refuse a scale that would overflow the
+    # float32 primvars and images rather than write inf.
+    W, H = radiance_map.L.shape[1], radiance_map.L.shape[0]
+    power = (radiance_map.L * latlong.row_solid_angles(W, H)[:, None, None]).sum(axis=(0, 1))
+    peak = np.maximum(power, radiance_map.L.max(axis=(0, 1)))
+    worst = int(np.argmax((scale * peak).max(axis=1)))
+    if (scale[worst] * peak).max() > FLOAT32_HEADROOM:
+        raise IblError(f"dome {dome.path}: inputs:intensity = {dome.intensity[worst]:g} and inputs:exposure = "
+                       f"{dome.exposure[worst]:g} scale its texels past what float32 primvars hold "
+                       f"(irradiance up to {(scale[worst] * peak).max():.3g} W/m²)")
     w2d = np.stack([world_to_dome(m, dome.pole_axis) for m in dome.l2w])
     return DomeRadiance(path=dome.path, map=radiance_map, times=list(dome.times),
                         world_to_dome=w2d, scale=scale, diffuse=np.asarray(dome.diffuse, dtype=np.float64))

@@ -25,7 +25,7 @@ import numpy as np
 from stages import usd_read
 from stages.common.contract import Stage
 from stages.common.errors import IblError
-from stages.geometry import element_count, smooth_normals
+from stages.geometry import element_count, repair_normals, smooth_normals
 from stages.gprims import GPRIM_TYPES
 from stages.usd_material import DEFAULT_ALBEDO, AlbedoTexture, read_albedo
 
@@ -58,6 +58,7 @@ class DomeData:
     authored_by_us: bool = False
     texture_color_space: str | None = None  # colorSpace authored on inputs:texture:file
     color_space: str | None = None  # colorSpace authored on inputs:color
+    warnings: list[str] = field(default_factory=list)  # what check_dome_inputs noticed
 
 
 @dataclass
@@ -90,6 +91,8 @@ class MeshData:
     instance_roots: list[str] = field(default_factory=list)
     gprim: str | None = None  # the implicit type (Sphere, ...) this mesh tessellates; None for a Mesh
     albedo_texture: AlbedoTexture | None = None  # the UsdUVTexture ρ was sampled from, for per-pixel use
+    repaired_normals: int = 0  # zero-length normals given their face's geometric normal
+    zero_normals: int = 0  # zero-length normals whose faces have no area either (E = 0; no surface)
 
 
 @dataclass
@@ -126,6 +129,13 @@ class SceneData:
     camera_data: list[CameraData] = field(default_factory=list)
     tessellated: list[tuple[str, str]] = field(default_factory=list)  # (path, what) per implicit gprim
     dome_edits: list[DomeEdit] = field(default_factory=list)  # what --env changed, for the output layer
+    diagnostics: list[str] = field(default_factory=list)  # what USD said while composing and reading
+    inputs: list[str] = field(default_factory=list)  # every file read: layers, dome and albedo textures
+    warnings: list[str] = field(default_factory=list)  # what reading noticed (meshes left out, ...)
+
+
+class SkipPrim(Exception):
+    """A prim that cannot be lit: listed as skipped with the reason (and warned about)."""
 
 
 @dataclass(frozen=True)
@@ -140,6 +150,10 @@ class DomeEdit:
 def read_scene(path: str | Path, expand_instancers: bool = False, sample_times=()) -> SceneData:
     """Read ``path`` into :class:`SceneData` (USD -> plain data).
 
+    USD's own diagnostics (composition warnings, ...) are captured, not streamed, into
+    ``SceneData.diagnostics``; a composition cycle, and any error USD raises while a prim
+    is read, is an IblError naming the file (and the prim).
+
     ``sample_times`` (render frames) are added to the output times of everything that
     changes over time, and cameras are evaluated at each of them. Implicit gprims are
     tessellated (:mod:`stages.gprims`) into meshes marked with their type.
@@ -153,9 +167,24 @@ def read_scene(path: str | Path, expand_instancers: bool = False, sample_times=(
     IblError
         For an unreadable file or a mesh whose primvars do not match its topology.
     """
+    from pxr import Tf
+
+    where = {"prim": None}
+    with usd_read.usd_diagnostics() as diagnostics:
+        stage = usd_read.open_stage(path)
+        usd_read.check_composition(stage, path)
+        try:
+            scene = _read_stage(stage, path, expand_instancers, sample_times, where)
+        except Tf.ErrorException as exc:
+            at = f" at {where['prim']}" if where["prim"] else ""
+            raise IblError(f"{path}: USD could not read the scene{at}: {usd_read.tf_message(exc)}") from None
+    scene.diagnostics = list(diagnostics)
+    return scene
+
+
+def _read_stage(stage, path, expand_instancers: bool, sample_times, where: dict) -> SceneData:
     from pxr import Usd, UsdGeom
 
-    stage = usd_read.open_stage(path)
     md = {}
     for key in STAGE_METADATA_KEYS:
         if stage.HasAuthoredMetadata(key):
@@ -186,6 +215,7 @@ def read_scene(path: str | Path, expand_instancers: bool = False, sample_times=(
     dome_prims, mesh_prims = [], []
     it = iter(Usd.PrimRange.Stage(stage, Usd.TraverseInstanceProxies(Usd.PrimDefaultPredicate)))
     for prim in it:
+        where["prim"] = prim.GetPath()
         type_name = prim.GetTypeName()
         if prim.IsInFamily("DomeLight", 0, Usd.SchemaRegistry.VersionPolicy.GreaterThanOrEqual):
             if UsdGeom.Imageable(prim).ComputeVisibility() == UsdGeom.Tokens.invisible:
@@ -224,8 +254,9 @@ def read_scene(path: str | Path, expand_instancers: bool = False, sample_times=(
     frames = set(sample_times)
     if dome_times and frames:
         dome_times |= frames
-    tessellated = []
+    tessellated, warnings = [], []
     for prim in mesh_prims:
+        where["prim"] = prim.GetPath()
         if prim.GetTypeName() in GPRIM_TYPES:
             try:
                 mesh = _read_gprim(prim, time_range, dome_times, frames, xcache, textures)
@@ -235,7 +266,12 @@ def read_scene(path: str | Path, expand_instancers: bool = False, sample_times=(
             tessellated.append((mesh.path, f"implicit {mesh.gprim} tessellated to {len(mesh.face_counts)} face(s): "
                                            "lit and rendered; nothing written (it has no vertices for primvars)"))
         else:
-            mesh = _read_mesh(prim, time_range, dome_times, frames, xcache, geometry_cache, textures)
+            try:
+                mesh = _read_mesh(prim, time_range, dome_times, frames, xcache, geometry_cache, textures)
+            except SkipPrim as exc:
+                skipped.append((str(prim.GetPath()), str(exc)))
+                warnings.append(f"mesh {prim.GetPath()}: {exc}")
+                continue
         if mesh is None:
             skipped.append((str(prim.GetPath()), "mesh has no faces"))
         else:
@@ -244,13 +280,19 @@ def read_scene(path: str | Path, expand_instancers: bool = False, sample_times=(
     for m in meshes:
         all_times.update(t for t in m.times if t is not None)
     dome_eval_times = [None] + sorted(all_times)
-    domes = [_read_dome(prim, up_axis, dome_eval_times, xcache) for prim in dome_prims]
+    domes = []
+    for prim in dome_prims:
+        where["prim"] = prim.GetPath()
+        domes.append(_read_dome(prim, up_axis, dome_eval_times, xcache))
+    where["prim"] = None
     return SceneData(
         path=str(Path(path).resolve()), metadata=md, up_axis=str(up_axis), time_range=time_range,
         domes=domes, meshes=meshes, cameras=cameras, skipped=skipped,
         expanded=expansion.expanded if expansion else [],
         expansion_layer=expansion.layer_text if expansion and expansion.expanded else None,
-        camera_data=camera_data, tessellated=tessellated,
+        camera_data=camera_data, tessellated=tessellated, warnings=warnings,
+        inputs=sorted({lyr.realPath for lyr in stage.GetUsedLayers() if lyr.realPath}
+                      | {d.texture for d in domes if d.texture} | {key[0] for key in textures}),
     )
 
 
@@ -298,6 +340,7 @@ def _read_dome(prim, up_axis, times, xcache) -> DomeData:
     inputs = _dome_inputs(prim)
     codes = usd_read.codes(times)
     values = {k: [a.Get(c) for c in codes] for k, a in inputs.items()}
+    warnings = check_dome_inputs(str(prim.GetPath()), values, times)
     return DomeData(
         path=str(prim.GetPath()),
         schema=schema,
@@ -314,7 +357,47 @@ def _read_dome(prim, up_axis, times, xcache) -> DomeData:
         diffuse=[float(v) for v in values["diffuse"]],
         texture_color_space=usd_read.authored_color_space(tex_attr),
         color_space=usd_read.authored_color_space(inputs["color"]),
+        warnings=warnings,
     )
+
+
+#: UsdLux's blackbody table spans this range (K); BlackbodyTemperatureAsRgb clamps to it.
+BLACKBODY_RANGE = (1000.0, 10000.0)
+_ATTR = {"intensity": "inputs:intensity", "exposure": "inputs:exposure", "color": "inputs:color",
+         "color_temperature": "inputs:colorTemperature", "diffuse": "inputs:diffuse"}
+
+
+def check_dome_inputs(path: str, values: dict, times: list) -> list[str]:
+    """Refuse dome inputs no renderer can mean, before any library sees them: NaN or
+    infinite values anywhere, a negative intensity, colour or diffuse, a colour
+    temperature <= 0 where it is enabled (UsdLux would crash on NaN and silently map
+    nonsense). Returns warnings: temperatures outside :data:`BLACKBODY_RANGE`, which are
+    clamped to it as UsdLux does."""
+    warnings = []
+
+    def at(k):
+        return "" if times[k] is None else f" at time {times[k]:g}"
+
+    for name in ("intensity", "exposure", "color", "diffuse", "color_temperature"):
+        for k, v in enumerate(values[name]):
+            if name == "color_temperature" and not values["enable_color_temperature"][k]:
+                continue
+            a = np.asarray(v if v is not None else np.nan, dtype=np.float64)
+            if not np.isfinite(a).all():
+                raise IblError(f"dome {path}: {_ATTR[name]} = {v}{at(k)} is not finite")
+            if name in ("intensity", "color", "diffuse") and (a < 0).any():
+                raise IblError(f"dome {path}: {_ATTR[name]} = {v}{at(k)} is negative; a dome cannot emit "
+                               "negative light")
+            if name == "color_temperature":
+                if a <= 0:
+                    raise IblError(f"dome {path}: {_ATTR[name]} = {v}{at(k)} K is not a temperature")
+                lo, hi = BLACKBODY_RANGE
+                if not lo <= a <= hi:
+                    w = (f"dome {path}: {_ATTR[name]} = {float(a):g} K is outside UsdLux's {lo:g}-{hi:g} K; "
+                         f"clamped as renderers do")
+                    if w not in warnings:
+                        warnings.append(w)
+    return warnings
 
 def _output_times(own_times: set, extra_times: set, frames: set) -> list:
     """A mesh's output times: its own samples and the domes', plus the render frames when
@@ -411,22 +494,31 @@ def _read_mesh(prim, time_range, extra_times, frames, xcache, geometry_cache, te
     normal_indices = None
     interpolation = "vertex"
     n_points = 0
+    repaired = unfixable = 0
     # Time-varying geometry is evaluated at every output time; static geometry once.
     geo_codes = codes if geo_times else usd_read.codes([None])
     cached = geometry_cache.get(geometry_key)
     if cached is not None:
-        n_points, interpolation, normal_indices, per_geo, per_pts = cached
+        n_points, interpolation, normal_indices, per_geo, per_pts, repaired, unfixable = cached
     else:
         per_geo, per_pts = [], []
         for code in geo_codes:
             pts = np.asarray(points_attr.Get(code) or [], dtype=np.float64).reshape(-1, 3)
             n_points = len(pts)
             check_topology(n_points)
+            nonfinite = ~np.isfinite(pts).all(axis=1)
+            if nonfinite.any():
+                raise SkipPrim(f"{int(nonfinite.sum())} of its {n_points} points are NaN or infinite (the first "
+                               f"is point {int(np.argmax(nonfinite))}): not lit")
             if normals_attr is None:
                 interpolation = "vertex"
                 n = smooth_normals(pts, counts, indices)
                 if orientation == UsdGeom.Tokens.leftHanded:
                     n = -n
+                n, _, fixed, zero = repair_normals(n, None, "vertex", pts, counts, indices,
+                                                   orientation == UsdGeom.Tokens.leftHanded)
+                repaired = max(repaired, fixed)
+                unfixable = max(unfixable, zero)
             else:
                 idx = None
                 if source == "normals":
@@ -447,9 +539,13 @@ def _read_mesh(prim, time_range, extra_times, frames, xcache, geometry_cache, te
                 elif len(n) != need:
                     raise IblError(f"mesh {path}: {source} has {len(n)} values "
                                    f"but {interpolation} interpolation needs {need}")
+                n, normal_indices, fixed, zero = repair_normals(n, normal_indices, interpolation, pts, counts,
+                                                                indices, orientation == UsdGeom.Tokens.leftHanded)
+                repaired = max(repaired, fixed)
+                unfixable = max(unfixable, zero)
             per_geo.append(n)
             per_pts.append(pts)
-        geometry_cache[geometry_key] = (n_points, interpolation, normal_indices, per_geo, per_pts)
+        geometry_cache[geometry_key] = (n_points, interpolation, normal_indices, per_geo, per_pts, repaired, unfixable)
     local_normals = per_geo if geo_times else per_geo * len(codes)
     local_points = per_pts if geo_times else per_pts * len(codes)
 
@@ -469,7 +565,8 @@ def _read_mesh(prim, time_range, extra_times, frames, xcache, geometry_cache, te
         l2w=[xcache.l2w(prim, c) for c in codes], albedo=albedo,
         albedo_interpolation=albedo_interp, albedo_source=albedo_source,
         albedo_color_space=albedo_space or "lin_rec709_scene",
-        instance_roots=roots[::-1], albedo_texture=texture,
+        instance_roots=roots[::-1], albedo_texture=texture, repaired_normals=repaired,
+        zero_normals=unfixable,
     )
 
 
@@ -517,8 +614,27 @@ class Options:
 def _run(inputs: dict, opts: Options, ctx) -> dict:
     if opts.env is not None and not Path(opts.env).is_file():
         raise IblError(f"{opts.env}: --env file not found")
-    scene = apply_env(read_scene(opts.scene, opts.expand_instancers, opts.frames), opts.env)
+    scene = read_scene(opts.scene, opts.expand_instancers, opts.frames)
+    ctx.reads(*scene.inputs)
+    summary = usd_read.summarise(scene.diagnostics, f"composing {opts.scene}")
+    if summary:
+        ctx.warn(summary)
+    for w in scene.warnings + [w for d in scene.domes for w in d.warnings]:
+        ctx.warn(w)
+    for m in scene.meshes:
+        if m.repaired_normals or m.zero_normals:
+            parts = [f"{m.repaired_normals} replaced by their face's geometric normal"] if m.repaired_normals else []
+            if m.zero_normals:
+                parts.append(f"{m.zero_normals} only on faces of zero area (E = 0; they cover no surface)")
+            ctx.warn(f"mesh {m.path}: {m.repaired_normals + m.zero_normals} zero-length normal(s): "
+                     + ", ".join(parts))
+    scene = apply_env(scene, opts.env)
     if not scene.domes:
+        off = [p for p, why in scene.skipped if why.startswith("dome light is invisible")]
+        if off:
+            raise IblError(f"{opts.scene}: the scene's dome light{'s' if len(off) > 1 else ''} "
+                           f"{', '.join(off)} {'are' if len(off) > 1 else 'is'} invisible (off), so nothing lights "
+                           "it; make one visible or pass --env HDR")
         raise IblError(f"{opts.scene}: scene has no DomeLight or DomeLight_1; pass --env HDR to light it")
     return {"scene": scene}
 

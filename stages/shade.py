@@ -169,9 +169,12 @@ def _run(inputs: dict, opts: Options, ctx) -> dict:
     compiled = sum(len(m.local_normals[0]) * len(m.times) for m in scene.meshes) >= MIN_NORMALS
     shadings = [shade_mesh(m, domes, maps.by_dome, opts.color_space, compiled)
                 for m in ctx.progress(scene.meshes, "shade")]
-    degenerate = sum(s.degenerate_normals for s in shadings)
-    if degenerate:
-        ctx.warn(f"{degenerate} zero-length normal(s) got E = 0")
+    explained = {m.path: m.zero_normals for m in scene.meshes}
+    left = [(s.path, s.degenerate_normals - explained[s.path]) for s in shadings
+            if s.degenerate_normals > explained[s.path]]
+    if left:
+        ctx.warn(f"{sum(n for _, n in left)} normal(s) of zero length in world space got E = 0 "
+                 f"({len(left)} mesh(es), the first {left[0][0]})")
     return {"vertex_values": shadings}
 
 

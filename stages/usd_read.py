@@ -6,6 +6,11 @@ they rely on are in docs/conventions.md ("USD").
 
 from __future__ import annotations
 
+import contextlib
+import os
+import re
+import sys
+import tempfile
 from functools import lru_cache
 from pathlib import Path
 
@@ -28,6 +33,18 @@ def open_stage(path: str | Path):
     if stage is None:
         raise IblError(f"{path}: cannot open USD stage")
     return stage
+
+
+def tf_message(exc: Exception) -> str:
+    """The message of a ``Tf.ErrorException`` without USD's C++ location noise: the quoted
+    text after ``file ...: '...'`` of its first error, else its first meaningful line."""
+    import re
+
+    text = str(exc)
+    m = re.search(r" in file \S+ : '(.*?)'\s*$", text, re.M)
+    if m:
+        return m.group(1)
+    return first_line(exc)
 
 
 def first_line(exc: Exception) -> str:
@@ -137,3 +154,61 @@ def temp_dir() -> Path:
     d = Path(tempfile.mkdtemp(prefix="ibl-usdz-"))
     atexit.register(shutil.rmtree, d, True)
     return d
+
+
+#: The start of each diagnostic USD prints (TfDiagnosticMgr's default output).
+_DIAGNOSTIC = re.compile(r"^(Warning|Error|Coding Error|Runtime Error|Fatal Error|Status): ", re.M)
+
+
+def parse_diagnostics(text: str) -> list[str]:
+    """USD's printed diagnostics -> one message each, without the C++ location prefix.
+
+    >>> parse_diagnostics("Warning: in f at line 3 of x.cpp -- Could not open asset @a@\\n")
+    ['Could not open asset @a@']
+    """
+    starts = [m.start() for m in _DIAGNOSTIC.finditer(text)]
+    out = []
+    for a, b in zip(starts, starts[1:] + [len(text)]):
+        msg = " ".join(text[a:b].split())
+        head, sep, tail = msg.partition(" -- ")
+        out.append(tail if sep else msg.split(": ", 1)[1])
+    return out
+
+
+@contextlib.contextmanager
+def usd_diagnostics():
+    """Capture what USD prints on stderr (file descriptor 2) while the block runs, instead of
+    streaming it to the user; yields a list that holds the messages once the block ends."""
+    messages: list[str] = []
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with tempfile.TemporaryFile() as tmp:
+        os.dup2(tmp.fileno(), 2)
+        try:
+            yield messages
+        finally:
+            with contextlib.suppress(Exception):
+                sys.stderr.flush()
+            os.dup2(saved, 2)
+            os.close(saved)
+            tmp.seek(0)
+            messages.extend(parse_diagnostics(tmp.read().decode("utf-8", "replace")))
+
+
+def summarise(messages: list[str], what: str) -> str | None:
+    """One line for many diagnostics: their count and the first one (None when there are none)."""
+    if not messages:
+        return None
+    first = messages[0] if len(messages[0]) <= 300 else messages[0][:297] + "..."
+    more = f" ({len(messages) - 1} more)" if len(messages) > 1 else ""
+    return f"USD reported {len(messages)} problem(s) {what}; first: {first}{more}"
+
+
+def check_composition(stage, path) -> None:
+    """Refuse a stage whose composition has a cycle (USD only warns and drops the arc)."""
+    from pxr import Pcp
+
+    for err in stage.GetCompositionErrors():
+        if err.errorType == Pcp.ErrorType_ArcCycle:
+            text = " ".join(str(err).split())
+            raise IblError(f"{path}: cyclic composition arc ({text[:240]})")

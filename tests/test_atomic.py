@@ -53,13 +53,22 @@ def test_destinations_refuse_inputs_through_symlinks_and_duplicates(tmp_path):
 
 
 def test_sweep_removes_only_our_stale_temporaries(tmp_path):
-    ours_old = tmp_path / f".x.usda{TEMP_MARK}abc.usda"
-    ours_new = tmp_path / f".y.usda{TEMP_MARK}def.usda"
+    import subprocess
+    import sys
+
+    from stages.common.atomic import _host
+
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    dead_pid = int(dead.stdout)
+    ours_old = tmp_path / f".x.usda{TEMP_MARK}otherhost.1.abc.usda"
+    ours_new = tmp_path / f".y.usda{TEMP_MARK}otherhost.1.def.usda"
+    ours_dead = tmp_path / f".z.usda{TEMP_MARK}{_host()}.{dead_pid}.ghi.usda"
+    ours_alive = tmp_path / f".w.usda{TEMP_MARK}{_host()}.{os.getpid()}.jkl.usda"
     other = tmp_path / ".hidden_user_file"
-    for p in (ours_old, ours_new, other):
+    for p in (ours_old, ours_new, ours_dead, ours_alive, other):
         p.write_text("x")
     old = time.time() - 2 * 24 * 3600
     os.utime(ours_old, (old, old))
     os.utime(other, (old, old))
-    assert sweep_stale([tmp_path]) == [ours_old]
-    assert ours_new.exists() and other.exists()
+    assert sorted(sweep_stale([tmp_path])) == sorted([ours_old, ours_dead])
+    assert ours_new.exists() and ours_alive.exists() and other.exists()

@@ -32,10 +32,10 @@ def dome_index(dome, meshes) -> int:
     return time_index(dome.times, first_time(meshes))
 
 
-def save_json(path: Path, data) -> Path:
+def save_json(path: Path, data, tx=None) -> Path:
     """Write ``data`` as indented JSON, atomically."""
-    from stages.common.atomic import atomic_path
+    from stages.common.atomic import output_path
 
-    with atomic_path(Path(path)) as tmp:
+    with output_path(Path(path), tx) as tmp:
         Path(tmp).write_text(json.dumps(data, indent=2, default=float) + "\n")
     return Path(path)

@@ -28,14 +28,15 @@ def _mitsuba_scene(mit, result, sensor: dict):
                                   convert.world_to_dome_to_world(d.world_to_dome[j]), objects)
 
 
-def heat_map_figure(path: Path, ours: np.ndarray, ref: np.ndarray, rel: np.ndarray, exposure: float = 0.0) -> Path:
+def heat_map_figure(path: Path, ours: np.ndarray, ref: np.ndarray, rel: np.ndarray, exposure: float = 0.0,
+                    tx=None) -> Path:
     """Ours | Mitsuba | relative error (0 to 10%), as one PNG."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from stages.common.atomic import atomic_path
+    from stages.common.atomic import output_path
     from stages.render import to_display
 
     fig, axes = plt.subplots(1, 3, figsize=(12, 3.2), dpi=100)
@@ -48,13 +49,13 @@ def heat_map_figure(path: Path, ours: np.ndarray, ref: np.ndarray, rel: np.ndarr
     axes[2].axis("off")
     fig.colorbar(im, ax=axes[2], fraction=0.046, pad=0.04)
     fig.tight_layout()
-    with atomic_path(path) as tmp:
+    with output_path(path, tx) as tmp:
         fig.savefig(tmp, format="png")
     plt.close(fig)
     return Path(path)
 
 
-def compare_render(mit, result, opts, out_dir: Path) -> tuple[dict, list[Path]]:
+def compare_render(mit, result, opts, out_dir: Path, tx=None) -> tuple[dict, list[Path]]:
     """Render ours and Mitsuba's at ``opts.image_size``; the summary and the files written."""
     from stages import render as render_stage
     from stages.geometry import first_time
@@ -95,7 +96,7 @@ def compare_render(mit, result, opts, out_dir: Path) -> tuple[dict, list[Path]]:
         "reference_noise_rms": float(np.sqrt(np.mean((ref_a[geo] - ref_b[geo]) ** 2)) / 2 / scale) if geo.any()
         else 0.0,
     }
-    files = [write_exr(out_dir / "image_ours.exr", ours.astype(np.float32)),
-             write_exr(out_dir / "image_mitsuba.exr", ref.astype(np.float32)),
-             heat_map_figure(out_dir / "image_compare.png", ours, ref, rel)]
+    files = [write_exr(out_dir / "image_ours.exr", ours.astype(np.float32), tx),
+             write_exr(out_dir / "image_mitsuba.exr", ref.astype(np.float32), tx),
+             heat_map_figure(out_dir / "image_compare.png", ours, ref, rel, tx=tx)]
     return summary, files

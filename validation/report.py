@@ -31,14 +31,14 @@ def per_mesh(meshes, pts, refs) -> list[dict]:
     return rows
 
 
-def scatter_plot(path: Path, pts, refs) -> Path:
+def scatter_plot(path: Path, pts, refs, tx=None) -> Path:
     """Ours against each reference, per vertex (luminance-like mean of RGB), log-log."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from stages.common.atomic import atomic_path
+    from stages.common.atomic import output_path
 
     ours = pts.E.mean(axis=1)
     fig, ax = plt.subplots(figsize=(5.5, 5), dpi=100)
@@ -59,7 +59,7 @@ def scatter_plot(path: Path, pts, refs) -> Path:
     ax.set_title(f"{len(ours)} vertices, {refs.unoccluded.spp} spp")
     ax.legend(loc="upper left", fontsize=8)
     fig.tight_layout()
-    with atomic_path(path) as tmp:
+    with output_path(path, tx) as tmp:
         fig.savefig(tmp, format="png")
     plt.close(fig)
     return Path(path)
@@ -111,35 +111,38 @@ def markdown(rep: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def write_report(out_dir: Path, rep: dict) -> list[Path]:
-    from stages.common.atomic import atomic_path
+def write_report(out_dir: Path, rep: dict, tx=None) -> list[Path]:
+    from stages.common.atomic import output_path
     from validation.common import save_json
 
     out_dir = Path(out_dir)
-    files = [save_json(out_dir / "report.json", rep)]
-    with atomic_path(out_dir / "report.md") as tmp:
+    files = [save_json(out_dir / "report.json", rep, tx)]
+    with output_path(out_dir / "report.md", tx) as tmp:
         Path(tmp).write_text(markdown(rep))
     return files + [out_dir / "report.md"]
 
 
-def write_refs(refdir: Path, pts, refs, rep: dict, opts) -> list[Path]:
+def write_refs(refdir: Path, pts, refs, rep: dict, opts, tx=None) -> list[Path]:
     """Store the reference at the validated points (npz + json), atomically."""
-    from stages.common.atomic import atomic_path
+    from stages.common.atomic import output_path
     from validation.common import save_json
 
     refdir = Path(refdir)
     try:
-        refdir.mkdir(parents=True, exist_ok=True)
+        if tx is not None:
+            tx.mkdir(refdir)
+        else:
+            refdir.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise IblError(f"{refdir}: cannot create the reference directory: {exc.strerror}") from None
-    with atomic_path(refdir / "refs.npz") as tmp:
+    with output_path(refdir / "refs.npz", tx) as tmp:
         with open(tmp, "wb") as f:
             np.savez_compressed(f, points=pts.points, normals=pts.normals, E_ref=refs.unoccluded.E,
                                 stderr=refs.unoccluded.stderr, E_ours=pts.E)
     meta = {"scene": rep["scene"], "method": rep["method"], "spp": rep["spp"], "points": rep["points"],
             "rms_tolerance": opts.rms_tolerance, "max_tolerance": opts.max_tolerance,
             "method_error": rep["method_error"]}
-    return [refdir / "refs.npz", save_json(refdir / "refs.json", meta)]
+    return [refdir / "refs.npz", save_json(refdir / "refs.json", meta, tx)]
 
 
 def check_refs(refdir: Path, pts, rep: dict, opts) -> dict:

@@ -62,7 +62,7 @@ def _our_E(result, dmaps, normals) -> np.ndarray:
     return E
 
 
-def sweep(mit, result, pts, scenes, opts, out_dir: Path, stream) -> tuple[dict, list[Path]]:
+def sweep(mit, result, pts, scenes, opts, out_dir: Path, stream, tx=None) -> tuple[dict, list[Path]]:
     """Run the sweep at ``pts`` with the texel-aligned Mitsuba ``scenes`` (one per dome); its
     summary (one row per setting) and the files written."""
     from tqdm import tqdm
@@ -101,21 +101,21 @@ def sweep(mit, result, pts, scenes, opts, out_dir: Path, stream) -> tuple[dict, 
         r["pareto"] = bool(p)
     judge_noise = compare(judge, judge, np.sqrt(sum(r.stderr**2 for r in high)))["reference_noise_rms"]
     summary = {"vertices": n, "judge_spp": HIGH_SPP, "judge_noise_rms": judge_noise, "points": rows}
-    return summary, [plot(out_dir / "error_vs_time.png", rows, judge_noise, n)]
+    return summary, [plot(out_dir / "error_vs_time.png", rows, judge_noise, n, tx)]
 
 
 _COLOURS = {"brute": "tab:gray", "fft": "tab:blue", "sh": "tab:orange", "sh hann": "tab:brown",
             "hybrid": "tab:green", "auto": "tab:purple", "mitsuba": "tab:red"}
 
 
-def plot(path: Path, rows: list[dict], judge_noise: float, n: int) -> Path:
+def plot(path: Path, rows: list[dict], judge_noise: float, n: int, tx=None) -> Path:
     """Log-log error against seconds, one labelled point per setting, the Pareto front drawn."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from stages.common.atomic import atomic_path
+    from stages.common.atomic import output_path
 
     fig, ax = plt.subplots(figsize=(8, 5.5), dpi=100)
     floor = max(judge_noise, 1e-7)
@@ -138,7 +138,7 @@ def plot(path: Path, rows: list[dict], judge_noise: float, n: int) -> Path:
     ax.set_title(f"error against run time at {n} vertices (judge: Mitsuba {HIGH_SPP} spp)")
     ax.legend(fontsize=7, loc="lower left")
     fig.tight_layout()
-    with atomic_path(path) as tmp:
+    with output_path(path, tx) as tmp:
         fig.savefig(tmp, format="png")
     plt.close(fig)
     return Path(path)

@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from stages.common import defaults
+from stages.common.atomic import Transaction, check_destinations
 from stages.common.errors import IblError
 from validation.common import compare, dome_index, save_json  # noqa: F401  (re-exported)
 
@@ -202,21 +203,34 @@ def validate(opts: ValidateOptions, stream=None) -> tuple[dict, int]:
     Returns (the report, the exit status: 0, or :data:`EXIT_REGRESSION` when ``against``
     finds a result outside its tolerance). Everything is written under ``opts.out_dir``.
     """
-    import io
     import sys
-
-    from tqdm import tqdm
-
-    from validation import mitsuba_env, report
 
     stream = sys.stderr if stream is None else stream
     if opts.against is not None and opts.update_refs is not None:
         raise IblError("--against and --update-refs: give one of them")
     out_dir = opts.out_dir
-    try:
-        out_dir.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise IblError(f"{out_dir}: cannot create the report directory: {exc.strerror}") from None
+    report_files = ["report.json", "report.md", "validate.png"]
+    report_files += ["image_ours.exr", "image_mitsuba.exr", "image_compare.png"] if opts.image else []
+    report_files += ["error_vs_time.png"] if opts.sweep else []
+    inputs = [p for p in (opts.scene, opts.env) if p is not None]
+    if out_dir.exists() and not out_dir.is_dir():
+        raise IblError(f"{out_dir}: the report directory is a file")
+    with Transaction() as tx:
+        try:
+            tx.mkdir(out_dir)
+        except OSError as exc:
+            raise IblError(f"{out_dir}: cannot create the report directory: {exc.strerror}") from None
+        check_destinations([out_dir / f for f in report_files], inputs)
+        return _validate(opts, stream, out_dir, tx)
+
+
+def _validate(opts: ValidateOptions, stream, out_dir: Path, tx) -> tuple[dict, int]:
+    import io
+
+    from tqdm import tqdm
+
+    from validation import mitsuba_env, report
+
     result, pipeline_seconds = _run_pipeline(opts, io.StringIO())
     mit = mitsuba_env.load()
     if mit.warning:
@@ -238,24 +252,24 @@ def validate(opts: ValidateOptions, stream=None) -> tuple[dict, int]:
     if refs.occluded is not None:
         rep["model_error"] = compare(pts.E, refs.occluded.E, refs.occluded.stderr)
     rep["per_mesh"] = report.per_mesh(result["scene"].meshes, pts, refs)
-    files = [report.scatter_plot(out_dir / "validate.png", pts, refs)]
+    files = [report.scatter_plot(out_dir / "validate.png", pts, refs, tx)]
     if opts.image:
         from validation import image
 
-        rep["image"], image_files = image.compare_render(mit, result, opts, out_dir)
+        rep["image"], image_files = image.compare_render(mit, result, opts, out_dir, tx)
         files += image_files
     if opts.sweep:
         from validation import sweep
 
-        rep["sweep"], sweep_files = sweep.sweep(mit, result, pts, refs.aligned_scenes, opts, out_dir, stream)
+        rep["sweep"], sweep_files = sweep.sweep(mit, result, pts, refs.aligned_scenes, opts, out_dir, stream, tx)
         files += sweep_files
     status = 0
     if opts.update_refs is not None:
-        files += report.write_refs(opts.update_refs, pts, refs, rep, opts)
+        files += report.write_refs(opts.update_refs, pts, refs, rep, opts, tx)
     if opts.against is not None:
         rep["regression"] = report.check_refs(opts.against, pts, rep, opts)
         status = 0 if rep["regression"]["passed"] else EXIT_REGRESSION
-    files += report.write_report(out_dir, rep)
+    files += report.write_report(out_dir, rep, tx)
     rep["files"] = [str(f) for f in files]
     return rep, status
 

@@ -6,9 +6,10 @@ A :class:`Transaction` collects the temporaries of a run (the layer, maps, image
 SIGTERM turned into an exception by the CLI) :meth:`Transaction.abort` removes them, so
 no output of a failed run remains. :func:`atomic_path` is the one-file transaction.
 
-Temporaries are named ``.<target name>.ibl-tmp.<random><suffix>`` in the target's
-directory (same file system, so the rename is atomic); :func:`sweep_stale` removes ours
-that a killed process (SIGKILL cannot be caught) left behind.
+Temporaries are named ``.<target name>.ibl-tmp.<host>.<pid>.<random><suffix>`` in the
+target's directory (same file system, so the rename is atomic); :func:`sweep_stale`
+removes ours that a killed process (SIGKILL cannot be caught) left behind: those of a
+process of this host that no longer runs, and any older than a day.
 """
 
 from __future__ import annotations
@@ -29,11 +30,35 @@ TEMP_MARK = ".ibl-tmp."
 STALE_AFTER = 24 * 3600.0
 
 
+def _host() -> str:
+    import socket
+
+    return "".join(c if c.isalnum() or c == "-" else "-" for c in socket.gethostname()) or "host"
+
+
 def _temp_for(target: Path, suffix: str | None) -> Path:
-    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}{TEMP_MARK}", suffix=suffix or target.suffix,
-                               dir=target.parent)
+    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}{TEMP_MARK}{_host()}.{os.getpid()}.",
+                               suffix=suffix or target.suffix, dir=target.parent)
     os.close(fd)
     return Path(tmp)
+
+
+def _owner_gone(name: str, host: str) -> bool:
+    """True when the temporary ``name`` was made by a process of this host that has ended."""
+    try:
+        their_host, pid = name.split(TEMP_MARK, 1)[1].split(".")[:2]
+        pid = int(pid)
+    except (IndexError, ValueError):
+        return False
+    if their_host != host:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    except PermissionError:
+        return False
+    return False
 
 
 class Transaction:
@@ -147,9 +172,11 @@ def output_path(target: str | os.PathLike, tx: Transaction | None = None,
 
 
 def sweep_stale(directories, older_than: float = STALE_AFTER, now: float | None = None) -> list[Path]:
-    """Remove our own temporaries (by :data:`TEMP_MARK`) older than ``older_than`` seconds
-    from ``directories``; returns what was removed. Unreadable directories are passed over."""
+    """Remove our own temporaries (by :data:`TEMP_MARK`) from ``directories``: those whose
+    process (on this host) has ended, and those older than ``older_than`` seconds; returns
+    what was removed. Unreadable directories are passed over."""
     now = time.time() if now is None else now
+    host = _host()
     removed = []
     for d in {Path(x) for x in directories}:
         try:
@@ -160,7 +187,7 @@ def sweep_stale(directories, older_than: float = STALE_AFTER, now: float | None 
             if not (e.name.startswith(".") and TEMP_MARK in e.name) or not e.is_file(follow_symlinks=False):
                 continue
             with contextlib.suppress(OSError):
-                if now - e.stat(follow_symlinks=False).st_mtime > older_than:
+                if _owner_gone(e.name, host) or now - e.stat(follow_symlinks=False).st_mtime > older_than:
                     os.unlink(e.path)
                     removed.append(Path(e.path))
     return removed
@@ -183,7 +210,7 @@ def check_destinations(outputs, inputs) -> None:
             raise IblError(f"{out}: two outputs would be written to the same file")
         seen[resolved] = out
         if not out.parent.is_dir():
-            raise IblError(f"{out}: output directory {out.parent} does not exist")
+            raise IblError(f"{out}: directory does not exist ({out.parent})")
         if out.is_dir():
             raise IblError(f"{out}: output path is a directory")
         if not os.access(out.parent, os.W_OK) or (out.exists() and not os.access(out, os.W_OK)):

@@ -57,6 +57,9 @@ class Context(Protocol):
     def progress(self, items, desc: str):
         """``items`` wrapped in a progress bar when the run shows progress."""
 
+    def reads(self, *paths) -> None:
+        """Say which files the stage read: no output of the run may replace one of them."""
+
 
 def _no_detail(made: dict, options) -> str:
     return ""
@@ -150,3 +153,6 @@ class LocalContext:
 
     def progress(self, items, desc: str):
         return items
+
+    def reads(self, *paths) -> None:
+        pass

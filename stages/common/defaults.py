@@ -15,3 +15,18 @@ MAX_MAP_WIDTH = 4096
 #: ``validate``: Mitsuba samples per vertex, and the most vertices validated (a fixed subset).
 VALIDATE_SPP = 4096
 VALIDATE_MAX_POINTS = 1000
+
+#: Largest diffuse-map side and texel count ``--resolution`` accepts. A bake holds E as
+#: float64 (24 bytes a texel: 201 MB at 4096x2048) plus, for fft, kernel spectra of the
+#: same order; larger maps buy nothing for a smooth irradiance function.
+MAX_RESOLUTION = (4096, 2048)
+#: Largest ``--sh-order`` (the degree ``auto`` projects to for its estimates).
+MAX_SH_ORDER = 64
+#: ``--max-map-width`` range: below 64 columns a dome is not an environment.
+MIN_MAP_WIDTH, MAX_MAP_WIDTH_LIMIT = 64, 65536
+#: Largest render side (the OpenGL limit drivers commonly give; the context's own
+#: GL_MAX_RENDERBUFFER_SIZE is checked too) and pixel count (1.1 GB of float32 RGBA).
+MAX_RENDER_SIDE = 16384
+MAX_RENDER_PIXELS = 8192 * 8192
+#: Largest ``validate --spp`` and ``--image-spp``.
+MAX_SPP = 1 << 20
