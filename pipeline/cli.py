@@ -165,8 +165,10 @@ def build_parser() -> argparse.ArgumentParser:
                      help="compare with a stored reference; exit 3 when outside its tolerances")
     val.add_argument("--update-refs", type=Path, default=None, metavar="REFDIR",
                      help="store this run's reference (refs.npz, refs.json) in REFDIR")
-    val.add_argument("--rms-tolerance", type=_float_in(0.0, 1.0), default=defaults.TOLERANCE, help="--update-refs: largest relative RMS error")
-    val.add_argument("--max-tolerance", type=_float_in(0.0, 1.0, open_hi=False), default=0.05, help="--update-refs: largest max error (of max E)")
+    val.add_argument("--rms-tolerance", type=_float_in(0.0, 1.0), default=defaults.TOLERANCE,
+                     help="--update-refs: largest relative RMS error")
+    val.add_argument("--max-tolerance", type=_float_in(0.0, 1.0, open_hi=False), default=0.05,
+                     help="--update-refs: largest max error (of max E)")
     bake = sub.add_parser("bake", help="bake a lat-long HDR into a diffuse (irradiance) map EXR",
                           formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     bake.add_argument("hdr", type=Path, help="lat-long radiance map (USD dome orientation)")
