@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from stages.common.atomic import output_path
+from stages.common.capture import captured_stderr
 from stages.common.errors import IblError
 
 
@@ -151,20 +152,27 @@ def _exr_pixels(path: Path) -> np.ndarray:
     import OpenEXR
 
     try:
-        with OpenEXR.File(str(path), separate_channels=True) as f:
-            parts = [{name: np.asarray(ch.pixels) for name, ch in p.channels.items()} for p in f.parts]
+        with captured_stderr() as said:  # OpenEXR prints its read errors: they become our one line
+            with OpenEXR.File(str(path), separate_channels=True) as f:
+                parts = [{name: np.asarray(ch.pixels) for name, ch in p.channels.items()} for p in f.parts]
     except Exception as exc:  # OpenEXR raises RuntimeError/ValueError with no path context
         raise IblError(f"{path}: cannot read EXR: {exc}") from None
+    complaint = " ".join(said[0].split()) if said and said[0].strip() else ""
     for channels in parts:
         for names in (("R", "G", "B"), ("Y", "Y", "Y")):
             if all(n in channels for n in names):
-                return np.stack([channels[n] for n in names], axis=-1).astype(np.float64)
+                with np.errstate(invalid="ignore", over="ignore"):  # bad texels: check_texels' business
+                    return np.stack([channels[n] for n in names], axis=-1).astype(np.float64)
     for channels in parts:  # layered names: "<layer>.R"
         for layer in sorted({n.rsplit(".", 1)[0] for n in channels if "." in n}):
             names = [f"{layer}.{c}" for c in "RGB"]
             if all(n in channels for n in names):
-                return np.stack([channels[n] for n in names], axis=-1).astype(np.float64)
+                with np.errstate(invalid="ignore", over="ignore"):
+                    return np.stack([channels[n] for n in names], axis=-1).astype(np.float64)
     found = sorted({n for ch in parts for n in ch})
+    if not found:
+        why = f" ({complaint[:200]})" if complaint else ""
+        raise IblError(f"{path}: cannot read EXR: no pixel data could be read; the file is truncated or corrupt{why}")
     raise IblError(f"{path}: EXR has no R,G,B or Y channels (has {', '.join(found)})")
 
 
@@ -243,7 +251,8 @@ def _read_strips(path: Path, rows: int):
                 err = inp.geterror()
                 if data is None or err:
                     raise IblError(f"{path}: cannot decode image at row {j}: {err.strip() or 'truncated or corrupt'}")
-                data = np.asarray(data, dtype=np.float64).reshape(j1 - j, spec.width, hi - lo)
+                with np.errstate(invalid="ignore", over="ignore"):  # bad texels: check_texels' business
+                    data = np.asarray(data, dtype=np.float64).reshape(j1 - j, spec.width, hi - lo)
                 yield j, data[..., [c - lo for c in chans]]
         finally:
             inp.close()

@@ -299,6 +299,16 @@ class Renderer:
             raise IblError(f"cannot create a headless OpenGL (EGL) context: {exc}") from None
         ctx = self.ctx
         W, H = size
+        limit = min(int(ctx.info.get("GL_MAX_RENDERBUFFER_SIZE", 16384)), *ctx.info.get("GL_MAX_VIEWPORT_DIMS", (16384,)))
+        if max(W, H) > limit:
+            ctx.release()
+            raise IblError(f"render size {W}x{H} exceeds this OpenGL's limit of {limit} pixels a side")
+        tex_limit = int(ctx.info.get("GL_MAX_TEXTURE_SIZE", 16384))
+        big = [m.L.shape[1] for m in (d.map for d in domes) if m.L.shape[1] > tex_limit]
+        if big:
+            ctx.release()
+            raise IblError(f"a dome map {big[0]} texels wide exceeds this OpenGL's texture limit of {tex_limit}; "
+                           "lower --max-map-width")
         self.fbo = ctx.framebuffer(color_attachments=[ctx.renderbuffer((W, H), 4, dtype="f4")],
                                    depth_attachment=ctx.depth_renderbuffer((W, H)))
         dome = domes[0]

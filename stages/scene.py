@@ -178,6 +178,11 @@ def read_scene(path: str | Path, expand_instancers: bool = False, sample_times=(
         except Tf.ErrorException as exc:
             at = f" at {where['prim']}" if where["prim"] else ""
             raise IblError(f"{path}: USD could not read the scene{at}: {usd_read.tf_message(exc)}") from None
+        except (TypeError, ValueError, KeyError, IndexError, OverflowError) as exc:
+            # An attribute of the wrong type or shape (a fuzzed or hand-edited file): USD
+            # returns what it parsed, and it does not convert to what the schema says.
+            at = f" at {where['prim']}" if where["prim"] else ""
+            raise IblError(f"{path}: a malformed value{at} ({type(exc).__name__}: {str(exc)[:160]})") from None
     scene.diagnostics = list(diagnostics)
     return scene
 
@@ -613,7 +618,8 @@ class Options:
 
 def _run(inputs: dict, opts: Options, ctx) -> dict:
     if opts.env is not None and not Path(opts.env).is_file():
-        raise IblError(f"{opts.env}: --env file not found")
+        raise IblError(f"{opts.env}: --env " + ("is a directory, not an image" if Path(opts.env).is_dir()
+                                                 else "file not found"))
     scene = read_scene(opts.scene, opts.expand_instancers, opts.frames)
     ctx.reads(*scene.inputs)
     summary = usd_read.summarise(scene.diagnostics, f"composing {opts.scene}")

@@ -7,15 +7,13 @@ they rely on are in docs/conventions.md ("USD").
 from __future__ import annotations
 
 import contextlib
-import os
 import re
-import sys
-import tempfile
 from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
 
+from stages.common.capture import captured_stderr
 from stages.common.errors import IblError
 
 
@@ -24,31 +22,48 @@ def open_stage(path: str | Path):
     from pxr import Tf, Usd
 
     path = Path(path)
-    if not path.is_file():
+    if not path.exists():
         raise IblError(f"{path}: scene file not found")
+    if path.is_dir():
+        raise IblError(f"{path}: the scene is a directory, not a USD file")
     try:
         stage = Usd.Stage.Open(str(path), Usd.Stage.LoadAll)
     except Tf.ErrorException as exc:
-        raise IblError(f"{path}: cannot open USD stage: {first_line(exc)}") from None
+        raise IblError(f"{path}: cannot open USD stage: {tf_message(exc)}") from None
     if stage is None:
         raise IblError(f"{path}: cannot open USD stage")
     return stage
 
 
 def tf_message(exc: Exception) -> str:
-    """The message of a ``Tf.ErrorException`` without USD's C++ location noise: the quoted
-    text after ``file ...: '...'`` of its first error, else its first meaningful line."""
+    """The message of a ``Tf.ErrorException`` without USD's C++ location noise: of each
+    ``Error in 'fn' at line N in file F : 'message'`` the message, the first (most
+    specific) one, without the ``pxrInternal_...::`` namespace.
+
+    >>> tf_message(Exception("\\n\\tError in 'f' at line 4 in file x.cpp : 'Failed to open layer @a@'"))
+    'Failed to open layer @a@'
+    """
     import re
 
-    text = str(exc)
-    m = re.search(r" in file \S+ : '(.*?)'\s*$", text, re.M)
-    if m:
-        return m.group(1)
-    return first_line(exc)
+    try:
+        text = str(exc)
+    except UnicodeDecodeError:  # USD's message quotes the file's own bytes, which are not UTF-8
+        return "the file holds bytes that are not UTF-8 text where USD expects text"
+    messages = []
+    for part in re.split(r"\n?\s*Error in '", text):
+        m = re.search(r" in file \S+ : '(.*)'\s*$", part, re.S)
+        if m:
+            messages.append(" ".join(m.group(1).split()))
+    text = messages[0] if messages else first_line(exc)
+    return re.sub(r"pxrInternal_v[\d_]+__pxrReserved__::", "", text)
 
 
 def first_line(exc: Exception) -> str:
-    lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
+    try:
+        text = str(exc)
+    except UnicodeDecodeError:
+        return type(exc).__name__
+    lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
     for ln in lines:
         if ln.startswith("Error") or "Failed" in ln or "error" in ln.lower():
             return ln
@@ -177,22 +192,12 @@ def parse_diagnostics(text: str) -> list[str]:
 
 @contextlib.contextmanager
 def usd_diagnostics():
-    """Capture what USD prints on stderr (file descriptor 2) while the block runs, instead of
-    streaming it to the user; yields a list that holds the messages once the block ends."""
+    """Capture what USD prints on stderr while the block runs, instead of streaming it to
+    the user; yields a list that holds the messages once the block ends."""
     messages: list[str] = []
-    sys.stderr.flush()
-    saved = os.dup(2)
-    with tempfile.TemporaryFile() as tmp:
-        os.dup2(tmp.fileno(), 2)
-        try:
-            yield messages
-        finally:
-            with contextlib.suppress(Exception):
-                sys.stderr.flush()
-            os.dup2(saved, 2)
-            os.close(saved)
-            tmp.seek(0)
-            messages.extend(parse_diagnostics(tmp.read().decode("utf-8", "replace")))
+    with captured_stderr() as text:
+        yield messages
+    messages.extend(parse_diagnostics(text[0] if text else ""))
 
 
 def summarise(messages: list[str], what: str) -> str | None:

@@ -117,12 +117,35 @@ def write_layer(out: str | Path, scene_path: str, metadata: dict, shadings, prov
         "version": provenance.version,
         **provenance.extra,
     }}
+    check_values(shadings)
+    from pxr import Tf
+
+    from stages import usd_read
+
     try:
-        _write(out, scene_path, metadata, shadings, custom, dome_edits, display_color, expansion_layer,
-               provenance.color_space, dome_sh, tx)
+        with usd_read.usd_diagnostics() as diagnostics:
+            _write(out, scene_path, metadata, shadings, custom, dome_edits, display_color, expansion_layer,
+                   provenance.color_space, dome_sh, tx)
     except OSError as exc:
         raise IblError(f"{out}: cannot write output: {exc.strerror or exc}") from None
+    except Tf.ErrorException as exc:
+        raise IblError(f"{out}: cannot write output: {usd_read.tf_message(exc)}") from None
+    except IblError as exc:
+        said = usd_read.summarise(diagnostics, "writing it")
+        raise IblError(f"{exc}" + (f" ({said})" if said else "")) from None
     return out
+
+
+def check_values(shadings) -> None:
+    """Never author a non-finite or negative value: the stages before guarantee it, and a
+    primvar that broke it would mislead every renderer downstream, so it is an error."""
+    for s in shadings:
+        for name, pv in s.primvars.items():
+            v = pv.values
+            bad = ~np.isfinite(v) | (v < 0)
+            if bad.any():
+                raise IblError(f"mesh {s.path}: primvars:{name} would hold {int(bad.any(axis=-1).sum())} non-finite "
+                               "or negative value(s); nothing was written")
 
 
 def _copy_expansion(layer, text: str) -> None:

@@ -324,6 +324,33 @@ def test_scalar_fallback_without_libllvm_warns_and_still_estimates(tmp_path):
     assert float(err) < 0.02
 
 
+@needs_mitsuba
+def test_validate_end_to_end_on_the_scalar_variant(tmp_path):
+    """The whole ``validate`` command (meshes converted, occluded and unoccluded references,
+    report) on scalar_rgb, as on a machine without libLLVM >= 16: the mesh buffers are
+    filled with the variant's own array types (mi.Float is a plain float there)."""
+    import json
+    import subprocess
+    import sys
+
+    scene = sphere_scene(tmp_path, np.ones((8, 16, 3)), n_lon=8, n_lat=4)
+    code = (
+        f"import os, sys; sys.path.insert(0, {str(ROOT)!r})\n"
+        "os.environ.pop('DRJIT_LIBLLVM_PATH', None)\n"
+        "from validation import mitsuba_env\n"
+        "mitsuba_env._SEARCH = ()\n"
+        "from pipeline.cli import main\n"
+        f"sys.exit(main(['validate', {str(scene)!r}, '-o', {str(tmp_path / 'rep')!r}, '--spp', '256',\n"
+        f"               '--max-points', '20', '--cache-dir', {str(tmp_path / 'cache')!r}]))\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr
+    assert "Traceback" not in out.stderr and "scalar_rgb" in out.stdout
+    rep = json.loads((tmp_path / "rep" / "report.json").read_text())
+    assert rep["mitsuba"]["variant"] == "scalar_rgb" and rep["points"] == 20
+    m = rep["method_error"]  # a constant dome: ours is exact, the reference is noise alone
+    assert m["rms"] < 3 * m["reference_noise_rms"] + 2e-3
+
+
 def test_validate_unwritable_report_directory_is_one_line(tmp_path, run_cli):
     blocker = tmp_path / "file"
     blocker.write_text("not a directory")

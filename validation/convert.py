@@ -64,11 +64,14 @@ def mitsuba_mesh(mit, name: str, P: np.ndarray, N: np.ndarray, rho: np.ndarray, 
     n = len(P)
     mesh = mi.Mesh(name, n, n // 3, props=props, has_vertex_normals=True)
     params = mi.traverse(mesh)
-    params["vertex_positions"] = mi.Float(np.ascontiguousarray(P, dtype=np.float32).ravel())
-    params["faces"] = mi.UInt32(np.arange(n, dtype=np.uint32))
-    params["vertex_normals"] = mi.Float(np.ascontiguousarray(N, dtype=np.float32).ravel())
+    # The buffers' own types: mi.Float is an array under llvm/cuda variants but a plain
+    # float under scalar ones, whose mesh buffers are drjit.scalar.ArrayXf/ArrayXu.
+    Floats, UInts = type(params["vertex_positions"]), type(params["faces"])
+    params["vertex_positions"] = Floats(np.ascontiguousarray(P, dtype=np.float32).ravel())
+    params["faces"] = UInts(np.arange(n, dtype=np.uint32))
+    params["vertex_normals"] = Floats(np.ascontiguousarray(N, dtype=np.float32).ravel())
     params.update()
-    mesh.add_attribute("vertex_color", 3, mi.Float(np.ascontiguousarray(rho, dtype=np.float32).ravel()))
+    mesh.add_attribute("vertex_color", 3, Floats(np.ascontiguousarray(rho, dtype=np.float32).ravel()))
     return mesh
 
 

@@ -1,0 +1,584 @@
+"""Every bad input and every fault, table-driven: the right exit code, exactly one error
+line (never a traceback), no new file anywhere the command could write, inputs
+byte-identical.
+
+Each case builds its inputs in a fresh directory and returns the command line; cases
+that need a fresh process (signals, a full disk simulated with RLIMIT_FSIZE) run one.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from conftest import ROOT, SHARED, read_primvar
+from scenes import sphere_scene, textured_quad_scene
+
+
+@dataclass(frozen=True)
+class Case:
+    id: str
+    build: Callable[[Path], list]  # tmp -> argv (the inputs are written into tmp)
+    code: int = 1
+    needle: str = ""  # in the error line (or, for code 0, in stdout)
+    fresh_process: bool = False
+    fsize: int | None = None  # RLIMIT_FSIZE bytes: a file written past it fails (EFBIG)
+    disk: int | None = None  # bytes of a tmpfs mounted at work/out, where the outputs go (ENOSPC)
+    send: int | None = None  # signal sent once the radiance stage has run (the bake is under way)
+
+
+def _sphere(tmp, **kw):
+    kw.setdefault("n_lon", 16)
+    kw.setdefault("n_lat", 8)
+    return sphere_scene(tmp, kw.pop("L", np.ones((8, 16, 3))), **kw)
+
+
+def _dome(**attrs):
+    def build(tmp):
+        from pxr import Sdf, Usd
+
+        scene = _sphere(tmp)
+        stage = Usd.Stage.Open(str(scene))
+        prim = stage.GetPrimAtPath("/World/Dome")
+        for name, value in attrs.items():
+            attr = prim.GetAttribute(name)
+            if not attr:
+                attr = prim.CreateAttribute(name, Sdf.ValueTypeNames.Float)
+            if isinstance(value, dict):
+                for t, v in value.items():
+                    attr.Set(v, t)
+            else:
+                attr.Set(value)
+        stage.GetRootLayer().Save()
+        return ["run", scene, "--no-cache"]
+    return build
+
+
+def _with(cmd_build, *extra):
+    return lambda tmp: [*cmd_build(tmp), *extra]
+
+
+def _run(*extra):
+    return lambda tmp: ["run", _sphere(tmp), "--no-cache", *extra]
+
+
+def _render(*extra):
+    return lambda tmp: ["render", _sphere(tmp), "-o", tmp / "r.png", "--cache-dir", tmp.parent / "cache", *extra]
+
+
+def _validate(*extra):
+    return lambda tmp: ["validate", _sphere(tmp), "-o", tmp / "rep", "--cache-dir", tmp.parent / "cache", *extra]
+
+
+def _bake(*extra):
+    def build(tmp):
+        from stages.image_io import write_exr
+
+        write_exr(tmp / "sky.exr", np.ones((8, 16, 3)))
+        return ["bake", tmp / "sky.exr", "-o", tmp / "d.exr", *extra]
+    return build
+
+
+def _two_scenes(*extra):
+    def build(tmp):
+        a = _sphere(tmp, name="a")
+        b = _sphere(tmp, name="b")
+        return ["run", a, b, "--no-cache", *extra]
+    return build
+
+
+def _symlink_output(tmp):
+    scene = _sphere(tmp)
+    (tmp / "alias.usda").symlink_to(scene)
+    return ["run", scene, "-o", tmp / "alias.usda", "--no-cache"]
+
+
+def _bake_over_input(tmp):
+    from stages.image_io import write_exr
+
+    write_exr(tmp / "sky.exr", np.ones((8, 16, 3)))
+    return ["bake", tmp / "sky.exr", "-o", tmp / "sky.exr"]
+
+
+def _bake_over_link(tmp):
+    _bake_over_input(tmp)
+    (tmp / "link.exr").symlink_to(tmp / "sky.exr")
+    return ["bake", tmp / "sky.exr", "-o", tmp / "link.exr"]
+
+
+def _render_over_texture(tmp):
+    from conftest import write_image
+
+    png = write_image(tmp / "albedo.png", np.full((4, 4, 3), 128, np.uint8), "uint8")
+    scene = textured_quad_scene(tmp, png)
+    return ["render", scene, "-o", png, "--cache-dir", tmp.parent / "cache"]
+
+
+def _over_sublayer(tmp):
+    from pxr import Sdf
+
+    scene = _sphere(tmp)
+    sub = Sdf.Layer.CreateNew(str(tmp / "sub.usda"))
+    sub.Save()
+    root = Sdf.Layer.FindOrOpen(str(scene))
+    root.subLayerPaths.append("./sub.usda")
+    root.Save()
+    return ["run", scene, "-o", tmp / "sub.usda", "--no-cache"]
+
+
+def _env_over_itself(tmp):
+    from stages.image_io import write_exr
+
+    scene = _sphere(tmp, with_dome=False)
+    write_exr(tmp / "env.exr", np.ones((8, 16, 3)))
+    return ["run", scene, "--env", tmp / "env.exr", "-o", tmp / "env.exr", "--no-cache"]
+
+
+def _report_dir_is_a_file(tmp):
+    scene = _sphere(tmp)
+    (tmp / "rep").write_text("a file")
+    return ["validate", scene, "-o", tmp / "rep", "--cache-dir", tmp.parent / "cache"]
+
+
+def _maps_dir_is_a_file(tmp):
+    scene = _sphere(tmp)
+    (tmp / "maps").write_text("a file")
+    return ["run", scene, "--write-maps", tmp / "maps", "--no-cache"]
+
+
+def _forged_usdc(tmp):
+    import struct
+
+    from pxr import Usd, UsdGeom
+
+    path = tmp / "m.usdc"
+    stage = Usd.Stage.CreateNew(str(path))
+    m = UsdGeom.Mesh.Define(stage, "/M")
+    m.CreatePointsAttr([(0.123, 0.456, 0.789), (1.5, 2.5, 3.5), (4.25, 5.25, 6.25), (7.75, 8.75, 9.75)])
+    m.CreateFaceVertexCountsAttr([4])
+    m.CreateFaceVertexIndicesAttr([0, 1, 2, 3])
+    stage.GetRootLayer().Save()
+    data = bytearray(path.read_bytes())
+    at = data.find(struct.pack("<f", 0.123))
+    count = data.rfind(struct.pack("<Q", 4), 0, at)
+    data[count:count + 8] = struct.pack("<Q", 1 << 40)  # a trillion points, in an 800-byte file
+    path.write_bytes(bytes(data))
+    from stages.image_io import write_exr
+
+    write_exr(tmp / "env.exr", np.ones((8, 16, 3)))
+    return ["run", path, "--env", tmp / "env.exr", "--no-cache"]
+
+
+def _instancer(tmp, lengths_agree=True, proto_index=0):
+    from pxr import Gf, Sdf, Usd, UsdGeom
+
+    scene = _sphere(tmp)
+    stage = Usd.Stage.Open(str(scene))
+    pi = UsdGeom.PointInstancer.Define(stage, "/World/Rocks")
+    UsdGeom.Cube.Define(stage, "/World/Rocks/Protos/Box")
+    pi.CreatePrototypesRel().SetTargets([Sdf.Path("/World/Rocks/Protos/Box")])
+    pi.CreateProtoIndicesAttr([proto_index] * 3)
+    pi.CreatePositionsAttr([Gf.Vec3f(i, 0, 0) for i in range(3 if lengths_agree else 2)])
+    stage.GetRootLayer().Save()
+    return ["run", scene, "--expand-instancers", "--no-cache"]
+
+
+def _hdr_header(tmp):
+    scene = _sphere(tmp, with_dome=False)
+    (tmp / "bomb.hdr").write_bytes(b"#?RADIANCE\nFORMAT=32-bit_rle_rgbe\n\n-Y 100000 +X 200000\n" + b"\x02\x02" * 16)
+    return ["run", scene, "--env", tmp / "bomb.hdr", "--no-cache"]
+
+
+def _exr_data_window(tmp):
+    import OpenEXR
+
+    scene = _sphere(tmp, with_dome=False)
+    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+    OpenEXR.File(header, {"RGB": np.ones((4, 8, 3), np.float32)}).write(str(tmp / "big.exr"))
+    data = bytearray((tmp / "big.exr").read_bytes())
+    import struct
+
+    key = b"dataWindow\x00box2i\x00"
+    at = data.find(key) + len(key) + 4
+    data[at:at + 16] = struct.pack("<iiii", 0, 0, 2_000_000, 1_000_000)
+    (tmp / "big.exr").write_bytes(bytes(data))
+    return ["run", scene, "--env", tmp / "big.exr", "--no-cache"]
+
+
+def _truncated_exr(tmp):
+    scene = _sphere(tmp, L=np.random.default_rng(0).random((64, 128, 3)))
+    data = (tmp / "scene.exr").read_bytes()
+    (tmp / "scene.exr").write_bytes(data[: len(data) // 2])
+    return ["run", scene, "--no-cache"]
+
+
+def _cycle(tmp):
+    (tmp / "a.usda").write_text('#usda 1.0\ndef Xform "A" (references = @./b.usda@</B>) {}\n')
+    (tmp / "b.usda").write_text('#usda 1.0\ndef Xform "B" (references = @./a.usda@</A>) {}\n')
+    return ["run", tmp / "a.usda", "--no-cache"]
+
+
+def _bad_points(value):
+    def build(tmp):
+        from pxr import Usd, UsdGeom
+
+        scene = _sphere(tmp)
+        stage = Usd.Stage.Open(str(scene))
+        from samples.make_samples import define_mesh, uv_sphere
+
+        define_mesh(stage, "/World/Bad", uv_sphere(8, 4))
+        attr = UsdGeom.Mesh(stage.GetPrimAtPath("/World/Bad")).GetPointsAttr()
+        pts = np.array(attr.Get())
+        pts[3] = value
+        attr.Set(pts.tolist())
+        stage.GetRootLayer().Save()
+        return ["run", scene, "--no-cache"]
+    return build
+
+
+def _invisible_dome(tmp):
+    from pxr import Usd, UsdGeom
+
+    scene = _sphere(tmp)
+    stage = Usd.Stage.Open(str(scene))
+    UsdGeom.Imageable(stage.GetPrimAtPath("/World/Dome")).MakeInvisible()
+    stage.GetRootLayer().Save()
+    return ["run", scene, "--no-cache"]
+
+
+def _corrupt_albedo(tmp):
+    (tmp / "albedo.png").write_bytes(b"\x89PNG\r\n\x1a\n" + b"garbage" * 10)
+    return ["run", textured_quad_scene(tmp, tmp / "albedo.png"), "--no-cache"]
+
+
+def _missing_albedo(tmp):
+    scene = textured_quad_scene(tmp, tmp / "gone.png")
+    return ["run", scene, "--no-cache"]
+
+
+def _text_scene(content: bytes, name="bad.usda"):
+    def build(tmp):
+        (tmp / name).write_bytes(content)
+        return ["run", tmp / name, "--no-cache"]
+    return build
+
+
+def _dir_scene(tmp):
+    (tmp / "dir.usda").mkdir()
+    return ["run", tmp / "dir.usda", "--no-cache"]
+
+
+def _dir_texture(tmp):
+    scene = _sphere(tmp, with_dome=False)
+    (tmp / "env.exr").mkdir()
+    return ["run", scene, "--env", tmp / "env.exr", "--no-cache"]
+
+
+def _small_face(tmp):
+    from pxr import Usd, UsdGeom
+
+    scene = _sphere(tmp)
+    stage = Usd.Stage.Open(str(scene))
+    mesh = UsdGeom.Mesh(stage.GetPrimAtPath("/World/Sphere"))
+    counts = list(mesh.GetFaceVertexCountsAttr().Get())
+    idx = list(mesh.GetFaceVertexIndicesAttr().Get())
+    mesh.GetFaceVertexCountsAttr().Set([2, 1] + counts[1:])
+    mesh.GetFaceVertexIndicesAttr().Set(idx)
+    stage.GetRootLayer().Save()
+    return ["run", scene, "--no-cache"]
+
+
+def _missing_sublayer(tmp):
+    from pxr import Sdf
+
+    scene = _sphere(tmp)
+    root = Sdf.Layer.FindOrOpen(str(scene))
+    root.subLayerPaths.append("./not_there.usda")
+    root.Save()
+    return ["run", scene, "--no-cache"]
+
+
+def _zero_normals(tmp):
+    from pxr import Usd, UsdGeom
+
+    scene = _sphere(tmp)
+    stage = Usd.Stage.Open(str(scene))
+    pv = UsdGeom.PrimvarsAPI(stage.GetPrimAtPath("/World/Sphere")).GetPrimvar("normals")
+    n = np.array(pv.Get())
+    n[[5, 20, 40]] = 0.0
+    pv.Set(n.tolist())
+    stage.GetRootLayer().Save()
+    return ["run", scene, "--no-cache"]
+
+
+def _cache_is_a_file(tmp):
+    scene = _sphere(tmp)
+    (tmp.parent / "cachefile").write_text("not a directory")
+    return ["run", scene, "--cache-dir", tmp.parent / "cachefile"]
+
+
+def _stale_temporary(tmp):
+    scene = _sphere(tmp)
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    from stages.common.atomic import TEMP_MARK, _host
+
+    (tmp / f".scene.ibl.usda{TEMP_MARK}{_host()}.{int(dead.stdout)}.xyz.usda").write_text("left by a SIGKILL")
+    return ["run", scene, "--no-cache"]
+
+
+def _slow_run(tmp):
+    """A run that takes seconds in its bake (brute force), long enough to be interrupted."""
+    scene = _sphere(tmp, L=np.random.default_rng(1).random((128, 256, 3)), n_lon=32, n_lat=16)
+    return ["run", scene, "--method", "brute", "--resolution", "256x128", "--no-cache"]
+
+
+def _frames_scene(tmp):
+    scene = _sphere(tmp, L=np.random.default_rng(2).random((64, 128, 3)))
+    return ["render", scene, "-o", tmp / "out" / "f.png", "--frames", "1:6", "--size", "256x256",
+            "--cache-dir", tmp.parent / "cache"]
+
+
+def _maps_on_full_disk(tmp):
+    scene = _sphere(tmp, L=np.random.default_rng(3).random((64, 128, 3)))
+    return ["run", scene, "-o", tmp / "out" / "s.usda", "--write-maps", tmp / "out" / "maps",
+            "--resolution", "512x256", "--no-cache"]
+
+
+def _chess(tmp):
+    return ["run", SHARED / "usd/OpenChessSet/chess_set.usda", "--env", SHARED / "hdr/quarry_01_1k.hdr",
+            "-o", tmp / "chess.ibl.usda", "--no-cache"]
+
+
+CASES = [
+    # options checked at parse time: exit 2 before any file is read
+    Case("resolution-huge", _run("--resolution", "100000x50000"), 2, "at most 4096x2048"),
+    Case("resolution-zero", _run("--resolution", "0x5"), 2, "positive"),
+    Case("resolution-text", _run("--resolution", "abc"), 2, "WIDTHxHEIGHT"),
+    Case("sh-order-negative", _run("--sh-order", "-1"), 2, "outside 0..64"),
+    Case("sh-order-huge", _run("--sh-order", "1000"), 2, "outside 0..64"),
+    Case("tolerance-negative", _run("--tolerance", "-1"), 2, "(0.0, 1.0)"),
+    Case("tolerance-nan", _run("--tolerance", "nan"), 2, "not a finite number"),
+    Case("tolerance-above-1", _run("--tolerance", "1.5"), 2, "(0.0, 1.0)"),
+    Case("max-map-width-zero", _run("--max-map-width", "0"), 2, "outside 64..65536"),
+    Case("jobs-zero", _two_scenes("--jobs", "0"), 2, "outside 1..1024"),
+    Case("dask-not-an-address", _two_scenes("--dask", "notaurl"), 2, "SCHEME://HOST[:PORT]"),
+    Case("render-size-huge", _render("--size", "100000x100000"), 2, "at most 16384 pixels a side"),
+    Case("render-size-zero", _render("--size", "0x10"), 2, "positive"),
+    Case("method-bogus", _run("--method", "bogus"), 2, "invalid choice: 'bogus'"),
+    Case("sh-window-bogus", _run("--sh-window", "bogus"), 2, "invalid choice"),
+    Case("layout-bogus", _bake("--layout", "bogus"), 2, "invalid choice"),
+    Case("frames-backwards", _render("--frames", "5:1"), 2, "A <= B"),
+    Case("frames-and-turntable", _render("--frames", "1:3", "--turntable", "4"), 2, "give one of them"),
+    Case("turntable-negative", _render("--turntable", "-1"), 2, "outside 0..100000"),
+    Case("color-space-bogus", _run("--color-space", "bogus"), 2, "invalid choice"),
+    Case("validate-spp-zero", _validate("--spp", "0"), 2, "outside 1..1048576"),
+    Case("validate-points-zero", _validate("--max-points", "0"), 2, "outside 1.."),
+    Case("render-not-png", lambda t: ["render", _sphere(t), "-o", t / "x.jpg"], 2, "must be a .png"),
+    Case("bake-not-exr", lambda t: _bake()(t)[:2] + ["-o", t / "x.png"], 2, "must be an .exr"),
+    Case("display-exposure-nan", _render("--exposure", "nan"), 2, "not a finite number"),
+    Case("maps-only-alone", _run("--maps-only"), 2, "--maps-only needs --write-maps"),
+    Case("batch-with-one-output", _two_scenes("-o", "x.usda"), 2, "names one output"),
+    Case("image-size-huge", _validate("--image-size", "99999x99999"), 2, "at most 16384"),
+    Case("image-spp-zero", _validate("--image-spp", "0"), 2, "outside 1.."),
+    Case("rms-tolerance-negative", _validate("--rms-tolerance", "-1"), 2, "(0.0, 1.0)"),
+    Case("dask-timeout-zero", _two_scenes("--dask-timeout", "0"), 2, "(0.0, 86400.0)"),
+    Case("sh-json-not-json", _bake("--sh-json", "x.txt"), 2, "must name a .json"),
+    Case("no-command", lambda t: [], 2, "required: COMMAND"),
+    Case("run-without-scene", lambda t: ["run"], 2, "required: SCENE"),
+    # dome inputs: checked before any library sees them
+    Case("temperature-nan", _dome(**{"inputs:enableColorTemperature": True, "inputs:colorTemperature": float("nan")}),
+         1, "inputs:colorTemperature = nan is not finite"),
+    Case("temperature-inf", _dome(**{"inputs:enableColorTemperature": True, "inputs:colorTemperature": float("inf")}),
+         1, "is not finite"),
+    Case("temperature-negative", _dome(**{"inputs:enableColorTemperature": True, "inputs:colorTemperature": -5.0}),
+         1, "K is not a temperature"),
+    Case("intensity-nan", _dome(**{"inputs:intensity": float("nan")}), 1, "inputs:intensity = nan is not finite"),
+    Case("intensity-negative", _dome(**{"inputs:intensity": -1.0}), 1, "inputs:intensity = -1.0 is negative"),
+    Case("exposure-overflow", _dome(**{"inputs:exposure": 1000.0}), 1, "past what float32 primvars hold"),
+    Case("exposure-nan", _dome(**{"inputs:exposure": float("nan")}), 1, "inputs:exposure = nan is not finite"),
+    Case("color-negative", _dome(**{"inputs:color": (-1.0, 0.0, 0.0)}), 1, "inputs:color"),
+    Case("color-nan", _dome(**{"inputs:color": (float("nan"), 1.0, 1.0)}), 1, "inputs:color"),
+    Case("diffuse-negative", _dome(**{"inputs:diffuse": -1.0}), 1, "inputs:diffuse = -1.0 is negative"),
+    Case("diffuse-nan", _dome(**{"inputs:diffuse": float("nan")}), 1, "inputs:diffuse = nan"),
+    Case("intensity-negative-at-a-time", _dome(**{"inputs:intensity": {1.0: 1.0, 5.0: -2.0}}), 1,
+         "is negative"),
+    Case("temperature-nan-render",
+         lambda t: ["render", _dome(**{"inputs:enableColorTemperature": True,
+                                       "inputs:colorTemperature": float("nan")})(t)[1], "-o", t / "r.png"],
+         1, "is not finite"),
+    Case("temperature-nan-validate",
+         lambda t: ["validate", _dome(**{"inputs:enableColorTemperature": True,
+                                         "inputs:colorTemperature": float("nan")})(t)[1], "-o", t / "rep"],
+         1, "is not finite"),
+    # outputs never replace inputs (symlinks and aliases resolved)
+    Case("bake-over-its-input", _bake_over_input, 1, "overwrite the input"),
+    Case("bake-over-a-link-to-its-input", _bake_over_link, 1, "overwrite the input"),
+    Case("run-over-a-link-to-the-scene", _symlink_output, 1, "overwrite the input"),
+    Case("render-over-an-albedo-texture", _render_over_texture, 1, "overwrite the input"),
+    Case("sh-json-over-the-scene", lambda t: ["run", _sphere(t), "--sh-json", t / "scene.usda", "--no-cache"], 1,
+         "overwrite the input"),
+    Case("run-over-a-sublayer", _over_sublayer, 1, "overwrite the input"),
+    Case("two-outputs-one-file", _run("--render", "x.png", "--sh-json", "x.exr"), 1, "same file"),
+    Case("layer-over-the-env-hdr", _env_over_itself, 1, "overwrite the input"),
+    Case("report-dir-is-a-file", _report_dir_is_a_file, 1, "is a file"),
+    Case("maps-dir-is-a-file", _maps_dir_is_a_file, 1, "maps"),
+    # outputs are one transaction
+    Case("render-into-a-missing-directory", _run("--render", "nodir/x.png"), 1, "directory does not exist"),
+    Case("sh-json-into-a-missing-directory", _bake("--sh-json", "nodir/x.json"), 1, "directory does not exist"),
+    Case("full-disk-layer", _chess, 1, "cannot write output", fresh_process=True, fsize=1_000_000),
+    Case("full-disk-frames", _frames_scene, 1, "No space left on device", disk=1_500_000),
+    Case("full-disk-maps", _maps_on_full_disk, 1, "No space left on device", disk=600_000),
+    # library failures become one line naming the file
+    Case("forged-usdc-array-count", _forged_usdc, 1, "m.usdc"),
+    Case("instancer-arrays-disagree", lambda t: _instancer(t, lengths_agree=False), 0, "arrays disagree in length"),
+    Case("instancer-missing-prototype", lambda t: _instancer(t, proto_index=5), 0, "reference prototype 5"),
+    Case("scene-is-a-directory", _dir_scene, 1, "dir.usda"),
+    Case("corrupt-usdz", _text_scene(b"PK\x03\x04 not a zip at all", "pkg.usdz"), 1, "pkg.usdz"),
+    Case("texture-is-a-directory", _dir_texture, 1, "env.exr"),
+    Case("hdr-memory-bomb-header", _hdr_header, 1, "bomb.hdr"),
+    Case("exr-memory-bomb-data-window", _exr_data_window, 1, "big.exr"),
+    Case("truncated-exr", _truncated_exr, 1, "truncated or corrupt"),
+    Case("cyclic-reference", _cycle, 1, "cyclic composition"),
+    Case("nan-points", _bad_points(np.nan), 0, "NaN or infinite"),
+    Case("inf-points", _bad_points(np.inf), 0, "NaN or infinite"),
+    Case("invisible-dome", _invisible_dome, 1, "/World/Dome is invisible"),
+    Case("corrupt-albedo-texture", _corrupt_albedo, 1, "albedo.png"),
+    Case("missing-albedo-texture", _missing_albedo, 1, "gone.png"),
+    Case("garbage-usda", _text_scene(b"#usda 1.0\n def Mesh \"A\" { int[] x = [1,, }\n"), 1, "bad.usda"),
+    Case("binary-garbage", _text_scene(bytes(range(256)) * 4), 1, "bad.usda"),
+    Case("empty-scene-file", _text_scene(b""), 1, "bad.usda"),
+    Case("env-missing", _run("--env", "nope.hdr"), 1, "nope.hdr"),
+    Case("face-with-two-vertices", _small_face, 1, "fewer than 3 vertices"),
+    Case("unreachable-scheduler", _two_scenes("--dask", "tcp://127.0.0.1:1", "--dask-timeout", "2"), 1,
+         "cannot reach the scheduler"),
+    Case("missing-sublayer", _missing_sublayer, 0, "USD reported 1 problem(s)"),
+    Case("cache-is-a-file", _cache_is_a_file, 0, "not written"),
+    # signals and what a killed process leaves
+    Case("sigterm", _slow_run, 143, "terminated (SIGTERM)", fresh_process=True, send=signal.SIGTERM),
+    Case("sigint", _slow_run, 130, "interrupted", fresh_process=True, send=signal.SIGINT),
+    Case("stale-temporary-swept", _stale_temporary, 0, "wrote"),
+    # misleading messages, now clear
+    Case("zero-length-normals", _zero_normals, 0, "3 zero-length normal(s): 3 replaced by their face's geometric"),
+]
+
+
+_MOUNTED: list[Path] = []
+
+
+def _mount_tmpfs(where: Path, size: int) -> Path:
+    """A small tmpfs at ``where`` (a full disk that fails with ENOSPC); skip where mounting is
+    not allowed (not root, or a container without CAP_SYS_ADMIN)."""
+    where.mkdir()
+    p = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(where)], capture_output=True)
+    if p.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {p.stderr.decode().strip() or 'mount failed'}")
+    _MOUNTED.append(where)
+    return where
+
+
+@pytest.fixture(autouse=True)
+def _unmount():
+    yield
+    while _MOUNTED:
+        subprocess.run(["umount", str(_MOUNTED.pop())], capture_output=True)
+
+
+def _snapshot(root: Path) -> dict:
+    """Every path below ``root``: a file's bytes, None for a directory or link."""
+    return {p: (p.read_bytes() if p.is_file() and not p.is_symlink() else None) for p in sorted(root.rglob("*"))}
+
+
+def _in_process(argv, capfd):
+    """Run in this process; stdout and stderr captured at the file-descriptor level, so what a
+    C library prints (USD, OpenEXR) is seen as a user would see it."""
+    from pipeline.cli import main
+
+    try:
+        code = main([str(a) for a in argv])
+    except SystemExit as exc:  # argparse
+        code = exc.code
+    out, err = capfd.readouterr()
+    return code, out, err
+
+
+_CHILD = ("import resource, signal, sys\n"
+          "lim = int(sys.argv[1])\n"
+          "if lim: signal.signal(signal.SIGXFSZ, signal.SIG_IGN); resource.setrlimit(resource.RLIMIT_FSIZE, (lim, lim))\n"
+          "from pipeline.cli import main\n"
+          "sys.exit(main(sys.argv[2:]))\n")
+
+
+def _fresh(argv, case: Case, cwd: Path):
+    cmd = [sys.executable, "-c", _CHILD, str(case.fsize or 0), *map(str, argv)]
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    if case.send is None:
+        p = subprocess.run(cmd, capture_output=True, text=True, cwd=cwd, env=env, timeout=300)
+        return p.returncode, p.stdout, p.stderr
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=cwd, env=env)
+    err_lines = []
+    deadline = time.time() + 120
+    while time.time() < deadline:  # wait until the stage lines show the slow stage has started
+        line = p.stderr.readline()
+        err_lines.append(line)
+        if line.startswith("[radiance"):
+            break
+    time.sleep(0.3)
+    p.send_signal(case.send)
+    out, err = p.communicate(timeout=120)
+    return p.returncode, out, "".join(err_lines) + err
+
+
+@pytest.mark.parametrize("case", CASES, ids=[c.id for c in CASES])
+def test_bad_input(case: Case, tmp_path, capfd, monkeypatch):
+    if "chess" in case.build.__name__ and not SHARED.is_dir():
+        pytest.skip("../shared/data is absent")
+    work = tmp_path / "work"
+    work.mkdir()
+    monkeypatch.chdir(work)
+    if case.disk is not None:
+        _mount_tmpfs(work / "out", case.disk)
+    argv = case.build(work)
+    before = _snapshot(work)
+    if case.fresh_process:
+        code, out, err = _fresh(argv, case, work)
+    else:
+        code, out, err = _in_process(argv, capfd)
+    assert "Traceback" not in err + out, err
+    assert code == case.code, (out, err)
+    after = _snapshot(work)
+    for p, data in before.items():  # inputs byte-identical (and still there); a stale temporary is swept
+        assert after.get(p) == data or ".ibl-tmp." in p.name, f"{p} changed"
+    if case.code == 0:
+        assert case.needle in out, out
+        assert not [ln for ln in err.splitlines() if ln.strip() and not ln.startswith("[")], err
+        new = [p for p in after if p not in before and ".ibl-tmp." not in p.name]
+        assert new, "a successful run writes its output"
+        if case.id == "stale-temporary-swept":
+            assert not [p for p in work.iterdir() if ".ibl-tmp." in p.name]
+        return
+    errors = [ln for ln in err.splitlines() if "error:" in ln or ln.startswith("ibl-pipeline: ")]
+    assert len(errors) == 1 and case.needle in errors[0], err
+    if case.code != 2:  # nothing else but stage lines (argparse's usage block precedes its one error line)
+        assert [ln for ln in err.splitlines() if ln.strip() and not ln.startswith("[")] == errors, err
+
+    assert set(after) == set(before), f"left behind: {sorted(set(after) - set(before))}"
+
+
+def test_there_are_at_least_sixty_cases():
+    assert len(CASES) >= 60 and len({c.id for c in CASES}) == len(CASES)
+
+
+def test_zero_length_normals_are_lit_by_their_face(tmp_path, run_cli):
+    argv = _zero_normals(tmp_path)
+    assert run_cli(*argv)[0] == 0
+    E, _ = read_primvar(tmp_path / "scene.ibl.usda", "/World/Sphere")
+    assert np.isfinite(E).all() and (E[[5, 20, 40]] > 0.1).all()
