@@ -121,6 +121,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--display-color", action="store_true",
                      help="also override primvars:displayColor with the radiance")
     _bake_options(run)
+    _occlusion_options(run)
+    run.add_argument("--write-transfer", action="store_true",
+                     help="with --occlusion transfer: also write the transfer vectors (primvars:ibl:transfer)")
     run.add_argument("--write-maps", type=Path, default=None, metavar="DIR",
                      help="also write the diffuse maps as EXR into DIR")
     run.add_argument("--maps-only", action="store_true",
@@ -182,11 +185,22 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _occlusion_options(p) -> None:
+    p.add_argument("--occlusion", default="none", choices=("none", "ao", "transfer"),
+                   help="none: the paper's unoccluded lookup; ao: visible fraction x E(bent normal); "
+                        "transfer: shadowed SH transfer plus shadow rays for the bright sources")
+    p.add_argument("--occlusion-rays", type=_int_in(1, defaults.MAX_OCCLUSION_RAYS), default=defaults.OCCLUSION_RAYS,
+                   metavar="K", help="rays per vertex for --occlusion")
+    p.add_argument("--occlusion-order", type=_int_in(0, defaults.MAX_OCCLUSION_ORDER),
+                   default=defaults.OCCLUSION_ORDER, metavar="N", help="SH order of --occlusion transfer")
+
+
 def _scene_options(p, color_space_help: str) -> None:
     """The scene, its lighting and the bake: what render and validate read like run."""
     p.add_argument("scene", type=Path, help="input .usda/.usdc/.usdz")
     p.add_argument("--env", type=Path, default=None, help="HDR lat-long file to light a scene without a dome")
     _bake_options(p)
+    _occlusion_options(p)
     _texel_options(p, color_space_help)
     p.add_argument("--cache-dir", type=Path, default=None, help="diffuse-map cache")
 
@@ -257,6 +271,8 @@ def _cmd_run(args, parser) -> int:
 
     if args.maps_only and args.write_maps is None:
         parser.error("--maps-only needs --write-maps DIR")
+    if args.write_transfer and args.occlusion != "transfer":
+        parser.error("--write-transfer needs --occlusion transfer")
     batch = len(args.scenes) > 1 or args.jobs > 1 or args.dask is not None or args.out_dir is not None
     if batch:
         for flag, value in (("-o", args.output), ("--render", args.render), ("--sh-json", args.sh_json),
@@ -275,6 +291,8 @@ def _cmd_run(args, parser) -> int:
         dry_run=args.dry_run, expand_instancers=args.expand_instancers,
         render=args.render, render_size=args.size, shading=args.shading, exposure=args.exposure,
         camera=args.camera, frames=args.frames, turntable=args.turntable, tone=args.tone,
+        occlusion=args.occlusion, occlusion_rays=args.occlusion_rays, occlusion_order=args.occlusion_order,
+        write_transfer=args.write_transfer,
     )
     if batch:
         return _run_batch(args, opts)
@@ -345,7 +363,8 @@ def _cmd_render(args, parser) -> int:
         render=args.output, wants=frozenset({"images"}), why_absent={"layer": "ibl-pipeline render writes no layer"},
         render_size=args.size, shading=args.shading,
         exposure=args.exposure, camera=args.camera, frames=args.frames, turntable=args.turntable, tone=args.tone,
-        sanitize=args.sanitize, color_space=args.color_space,
+        sanitize=args.sanitize, color_space=args.color_space, occlusion=args.occlusion,
+        occlusion_rays=args.occlusion_rays, occlusion_order=args.occlusion_order,
     )
     _print_result(run(opts))
     return 0
@@ -362,13 +381,18 @@ def _cmd_validate(args, parser) -> int:
         max_points=args.max_points, occluded=not args.no_occlusion, seed=args.seed, image=args.image,
         image_size=args.image_size, image_spp=args.image_spp, shading=args.shading, camera=args.camera,
         sweep=args.sweep, against=args.against, update_refs=args.update_refs,
-        rms_tolerance=args.rms_tolerance, max_tolerance=args.max_tolerance,
+        rms_tolerance=args.rms_tolerance, max_tolerance=args.max_tolerance, occlusion=args.occlusion,
+        occlusion_rays=args.occlusion_rays, occlusion_order=args.occlusion_order,
     )
     rep, status = validate(opts)
     pct = lambda x: f"{100 * x:.3f}%"  # noqa: E731
     print(f"validated {rep['points']} of {rep['lit_elements']} lit vertices, {rep['spp']} spp, "
           f"Mitsuba {rep['mitsuba']['variant']}; bake {rep['method']}")
     m = rep["method_error"]
+    if "total_error" in rep:
+        t = rep["total_error"]
+        print(f"total error (--occlusion {rep['occlusion']['model']} vs Mitsuba's occluded reference): "
+              f"{pct(t['rms'])} RMS, {pct(t['max'])} max (reference noise {pct(t['reference_noise_rms'])})")
     print(f"method error (vs unoccluded reference): {pct(m['rms'])} RMS, {pct(m['max'])} max "
           f"(reference noise {pct(m['reference_noise_rms'])})")
     if "model_error" in rep:

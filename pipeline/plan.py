@@ -22,6 +22,8 @@ STAGE_MODULES = (
     "stages.bake",
     "stages.sh_export",
     "stages.export_maps",
+    "stages.visibility",
+    "stages.shadows",
     "stages.shade",
     "stages.write",
     "stages.render",

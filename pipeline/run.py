@@ -53,6 +53,10 @@ class RunOptions:
     frames: tuple[float, ...] = ()  # render these time codes as a numbered sequence
     turntable: int = 0  # render N frames with the camera turning once around the scene
     tone: str = "none"  # display tone curve for the PNG: none (clip) or filmic
+    occlusion: str = "none"  # none (the paper), ao or transfer
+    occlusion_rays: int = defaults.OCCLUSION_RAYS  # rays per vertex for the visibility stage
+    occlusion_order: int = defaults.OCCLUSION_ORDER  # SH order of the transfer
+    write_transfer: bool = False  # also write the transfer vectors as a primvar
     wants: frozenset[str] | None = None  # the products asked for (None: from the flags above)
     why_absent: dict = field(default_factory=dict)  # product -> why it was not asked for
 

@@ -11,6 +11,12 @@ from dataclasses import dataclass
 PRIMVAR_IRRADIANCE = "ibl:irradiance"
 #: The paper's vertex colour Lo = diffuse · (ρ/π) · E (W·sr⁻¹·m⁻²), color3f[].
 PRIMVAR_RADIANCE = "ibl:radiance"
+#: With ``--occlusion``: the cosine-weighted visible fraction of the hemisphere, float[].
+PRIMVAR_OCCLUSION = "ibl:occlusion"
+#: With ``--write-transfer``: the shadowed diffuse transfer vector per vertex, float[] of
+#: elementSize (order+1)², in :data:`TRANSFER_BASIS`; E = Σ_j T_j L_j for a dome's SH
+#: radiance coefficients L_j in the same basis.
+PRIMVAR_TRANSFER = "ibl:transfer"
 #: Overridden with the radiance when ``--display-color`` is given.
 PRIMVAR_DISPLAY_COLOR = "displayColor"
 #: colorSpace metadata authored on both primvars.
@@ -27,6 +33,11 @@ ATTR_SH_IRRADIANCE = "ibl:sh:irradiance"
 #: int: the SH order; token: the window.
 ATTR_SH_ORDER = "ibl:sh:order"
 ATTR_SH_WINDOW = "ibl:sh:window"
+#: The basis of the transfer primvar: the SH basis below, in *world* axes.
+TRANSFER_BASIS = ("real orthonormal spherical harmonics in world axes, polar axis +Y (cos theta = w.y), "
+                  "azimuth phi = atan2(w.x, w.z); Y_l0 = P_l0, Y_lm = sqrt2 P_lm cos(m phi) for m > 0 and "
+                  "sqrt2 P_l|m| sin(|m| phi) for m < 0 (orthonormal P, no Condon-Shortley phase); index l*l + l + m; "
+                  "T_j = integral of V(w) max(0, N.w) Y_j(w) dw, so that E = sum_j T_j L_j")
 #: The SH basis, stated in the JSON and in the attributes' documentation.
 SH_BASIS = ("real orthonormal spherical harmonics in the dome frame, polar axis +Y "
             "(cos theta = d.y), azimuth phi = atan2(d.x, d.z); Y_l0 = P_l0, Y_lm = sqrt2 P_lm cos(m phi) "
@@ -44,6 +55,7 @@ class PrimvarSpec:
     units: str
     doc: str
     element_size: int = 1
+    nonnegative: bool = True  # a physical quantity: a negative value would be a bug
 
 
 #: Every primvar the write stage may author, by name: the write stage authors what the
@@ -52,10 +64,16 @@ PRIMVARS = {
     PRIMVAR_IRRADIANCE: PrimvarSpec("color3f[]", "W·m⁻²", "irradiance E(N) = ∫ L(ω) max(0, N·ω) dω"),
     PRIMVAR_RADIANCE: PrimvarSpec("color3f[]", "W·sr⁻¹·m⁻²", "vertex colour Lo = diffuse · (ρ/π) · E"),
     PRIMVAR_DISPLAY_COLOR: PrimvarSpec("color3f[]", "W·sr⁻¹·m⁻²", "the radiance, with --display-color"),
+    PRIMVAR_OCCLUSION: PrimvarSpec("float[]", "1", "cosine-weighted visible fraction of the hemisphere"),
+    PRIMVAR_TRANSFER: PrimvarSpec("float[]", "sr", "shadowed diffuse transfer vector (elementSize (order+1)²)",
+                                  nonnegative=False),
 }
 
 __all__ = [
     "PRIMVARS",
+    "PRIMVAR_OCCLUSION",
+    "PRIMVAR_TRANSFER",
+    "TRANSFER_BASIS",
     "PrimvarSpec",
     "ATTR_SH_IRRADIANCE",
     "ATTR_SH_ORDER",

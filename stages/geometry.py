@@ -156,6 +156,11 @@ def first_time(meshes):
     return min((t for m in meshes for t in m.times if t is not None), default=None)
 
 
+def scene_times(meshes) -> list:
+    """The times at which any mesh's geometry may change: their time samples, or [None]."""
+    return sorted({t for m in meshes for t in m.times if t is not None}) or [None]
+
+
 def time_index(times: list, time) -> int:
     """Index of ``time`` in an output-time list; 0 (the one value) for static data."""
     return times.index(time) if time in times else 0
@@ -165,3 +170,75 @@ def world_points(mesh, k: int = 0) -> np.ndarray:
     """World positions (n_points, 3) of a ``scene.MeshData`` at its time index ``k``."""
     l2w = np.asarray(mesh.l2w[k], dtype=np.float64)
     return np.asarray(mesh.local_points[k], dtype=np.float64) @ l2w[:3, :3] + l2w[3, :3]
+
+
+def element_map(mesh) -> np.ndarray:
+    """For each face-vertex of ``mesh`` (a ``scene.MeshData``), the index of its normal
+    element (the irradiance primvar's element)."""
+    emap = face_varying_map(mesh.normals_interpolation, mesh.face_counts, mesh.face_indices)
+    return emap if mesh.normal_indices is None else mesh.normal_indices[emap]
+
+
+#: Where an element's light is measured: this fraction of the way from its position to
+#: the mean centroid of its faces. A vertex on an edge or in a corner, where another
+#: surface meets it (a wall on the floor, a piece on the board), lies on that surface's
+#: plane; moved this little into its own faces it lies above it, so rays from it neither
+#: hit that plane at t = 0 nor start behind it (no acne, no leak). An element that is its
+#: face's centroid already (uniform, or one faceVarying value per face) moves towards the
+#: face's first corner instead: a foliage card's two crossing quads meet at their
+#: centroids, where the other quad's plane would pass through the receiver. 1e-3 of a
+#: face's size moves E by far less than any bake error.
+INSET = 1e-3
+
+
+def element_positions(mesh, k: int = 0, inset: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """World position of each normal element at time index ``k``: the mean of the corners
+    that use it (the point for vertex interpolation, the corner for faceVarying, the
+    centroid for uniform), moved ``inset`` of the way towards the mean centroid of the
+    faces that use it; and how many corners use it (0: unused)."""
+    emap = element_map(mesh)
+    n_el = len(mesh.local_normals[k])
+    pts = world_points(mesh, k)
+    corners = pts[mesh.face_indices]
+    count = np.bincount(emap, minlength=n_el)
+    pos = np.stack([np.bincount(emap, corners[:, c], minlength=n_el) for c in range(3)], axis=1)
+    pos /= np.maximum(count, 1)[:, None]
+    if inset:
+        corner_face = np.repeat(np.arange(len(mesh.face_counts)), mesh.face_counts)
+        centroid = np.stack([np.bincount(corner_face, corners[:, c], minlength=len(mesh.face_counts))
+                             for c in range(3)], axis=1) / mesh.face_counts[:, None]
+        mean_c = np.stack([np.bincount(emap, centroid[corner_face, c], minlength=n_el) for c in range(3)], axis=1)
+        mean_c /= np.maximum(count, 1)[:, None]
+        target = mean_c
+        size = np.linalg.norm(corners - centroid[corner_face], axis=1)
+        reach = np.zeros(n_el)
+        np.maximum.at(reach, emap, size)
+        at_centroid = np.linalg.norm(mean_c - pos, axis=1) <= 1e-6 * np.maximum(reach, 1e-300)
+        if at_centroid.any():
+            first = np.full(n_el, -1)
+            starts = np.concatenate([[0], np.cumsum(mesh.face_counts)[:-1]])
+            first[emap[starts][::-1]] = starts[::-1]  # the first corner of the first face using it
+            sel = at_centroid & (first >= 0)
+            target = target.copy()
+            target[sel] = corners[first[sel]]
+        pos += inset * (target - pos)
+    return pos, count
+
+
+def element_geometric_normals(mesh, k: int = 0) -> np.ndarray:
+    """Unit world-space geometric normal of each normal element at time index ``k``: the
+    area-weighted sum of the normals of the faces that use it, wound as the mesh is (zero
+    where those faces have no area)."""
+    pts = world_points(mesh, k)
+    i0, i1, i2, face = fan_triangles(mesh.face_counts, mesh.face_indices)
+    fn = np.cross(pts[i1] - pts[i0], pts[i2] - pts[i0])
+    area = np.stack([np.bincount(face, weights=fn[:, c], minlength=len(mesh.face_counts)) for c in range(3)], axis=1)
+    det = np.linalg.det(np.asarray(mesh.l2w[k], dtype=np.float64)[:3, :3])
+    if (mesh.orientation == "leftHanded") != (det < 0):
+        area = -area
+    emap = element_map(mesh)
+    n_el = len(mesh.local_normals[k])
+    corner_face = np.repeat(np.arange(len(mesh.face_counts)), mesh.face_counts)
+    g = np.stack([np.bincount(emap, area[corner_face, c], minlength=n_el) for c in range(3)], axis=1)
+    norm = np.linalg.norm(g, axis=1, keepdims=True)
+    return np.divide(g, norm, out=np.zeros_like(g), where=norm > 0)

@@ -22,9 +22,11 @@ from pathlib import Path
 import numpy as np
 
 import schemas
+from stages import spherical_harmonics as sh
+from stages.common import defaults
 from stages.common.contract import Stage
 from stages.common.errors import IblError
-from stages.geometry import face_varying_map, world_normals
+from stages.geometry import face_varying_map, time_index, world_normals
 
 
 @dataclass
@@ -51,6 +53,8 @@ class MeshShading:
     albedo_source: str
     normals_source: str
     notes: list[str] = field(default_factory=list)
+    occlusion_ratio: np.ndarray | None = None  # (T, n, 3) occluded / unoccluded E, for per-pixel renders
+    clamped: int = 0  # values where the transfer took more light away than there was (E clamped to 0)
 
     @property
     def irradiance(self) -> np.ndarray:
@@ -79,25 +83,91 @@ class MeshShading:
         return self.primvars[schemas.PRIMVAR_RADIANCE].indices
 
 
+@dataclass
+class Occlusion:
+    """What shading with occlusion needs of the occlusion stages, for one mesh: its
+    ``visibility.MeshVisibility``, the model, and for ``transfer`` the ``shadows.Shadows``
+    product (cluster visibility of this mesh per dome, and each dome's sources)."""
+
+    model: str
+    visibility: object
+    shadows: object | None = None
+    path: str = ""
+    write_transfer: bool = False
+    order: int = 0
+
+
+def _shade_occluded(mesh, domes, maps, occ: Occlusion):
+    """E, diffuse-weighted E, the unoccluded E, zero normals, clamped values and the extra
+    primvars of one mesh under the ``ao`` or ``transfer`` model, at every traced time."""
+    vis = occ.visibility
+    times = vis.times
+    T, n = len(times), mesh.local_normals[0].shape[0]
+    E, Ed, Eu = (np.zeros((T, n, 3)) for _ in range(3))
+    degenerate = clamped = 0
+    transfer = np.zeros((T, n, (occ.order + 1) ** 2), np.float32) if occ.write_transfer else None
+    for ti, t in enumerate(times):
+        k = time_index(mesh.times, t)
+        N, bad = world_normals(mesh.local_normals[k], mesh.l2w[k])
+        degenerate = max(degenerate, int(bad.sum()))
+        for q, (dome, dmap) in enumerate(zip(domes, maps)):
+            j = dome.times.index(t) if t in dome.times else 0
+            w2d = dome.world_to_dome[j]
+            full = dmap.lookup(N @ w2d)
+            if occ.model == "ao":
+                e = vis.occlusion[ti][:, None] * dmap.lookup(vis.bent[ti] @ w2d)
+            else:
+                src = occ.shadows.domes[q]
+                lost = vis.transfer_occluded[ti] @ src.rest_world_lm[j]
+                V = occ.shadows.meshes[occ.path][q][ti]
+                for c, cmap in enumerate(src.maps):
+                    lost += (~V[:, c])[:, None] * cmap.lookup(N @ w2d)
+                e = full - lost
+                clamped += int((e < 0).any(axis=1).sum())
+                np.maximum(e, 0.0, out=e)
+            e *= dome.scale[j]
+            e[bad] = 0.0
+            u = full * dome.scale[j]
+            u[bad] = 0.0
+            E[ti] += e
+            Ed[ti] += e * dome.diffuse[j]
+            Eu[ti] += u
+        if transfer is not None:
+            lobe = sh.lobe_vector(occ.order)
+            transfer[ti] = (sh.basis(N, occ.order) * lobe[:, None]).T - vis.transfer_occluded[ti]
+    extra = {schemas.PRIMVAR_OCCLUSION: vis.occlusion[:, :, None]}
+    if transfer is not None:
+        extra[schemas.PRIMVAR_TRANSFER] = transfer
+    return E, Ed, Eu, degenerate, clamped, extra
+
+
 def shade_mesh(mesh, domes, maps, working_space: str = "lin_rec709_scene",
-               compiled: bool | None = None) -> MeshShading:
+               compiled: bool | None = None, occlusion: Occlusion | None = None) -> MeshShading:
     """Shade one ``scene.MeshData`` under ``domes`` (radiance.DomeRadiance) with ``maps``.
 
-    ``maps[k]`` is the :class:`~stages.bake.DiffuseMap` of ``domes[k]``'s texture. E is in
+    ``maps[k]`` is the :class:`~stages.diffuse_map.DiffuseMap` of ``domes[k]``'s texture. E is in
     ``working_space`` (the maps are); ρ is converted there from its own colour space.
     ``compiled`` picks the numba kernel (:mod:`stages.shade_kernel`) or numpy; None
     decides by this mesh's size (a caller shading many meshes decides for all of them).
+    ``occlusion`` shades with the ``ao`` or ``transfer`` model instead of the paper's
+    unoccluded lookup (docs/conventions.md, "Occlusion").
     """
     from stages import color, shade_kernel
 
-    T = len(mesh.times)
+    times = list(mesh.times) if occlusion is None else list(occlusion.visibility.times)
+    T = len(times)
     n_values = mesh.local_normals[0].shape[0]
     rho = color.to_working(np.asarray(mesh.albedo, dtype=np.float64), mesh.albedo_color_space, working_space)
     constant_albedo = mesh.albedo_interpolation == "constant" or rho.ndim == 1
     degenerate = 0
     if compiled is None:
         compiled = n_values >= shade_kernel.MIN_NORMALS
-    if compiled and domes:
+    extra, ratio, clamped = {}, None, 0
+    if occlusion is not None:
+        E, Ed, Eu, degenerate, clamped, extra = _shade_occluded(mesh, domes, maps, occlusion)
+        ratio = np.divide(E, Eu, out=np.ones_like(E), where=Eu > 1e-30).astype(np.float32)
+        lo_done = False
+    elif compiled and domes:
         # One fused float32 pass per dome (stages.shade_kernel); for a constant albedo the
         # second output is Lo itself, otherwise the diffuse-weighted E.
         f = rho.reshape(-1)[:3] / np.pi if constant_albedo else np.ones(3)
@@ -144,9 +214,12 @@ def shade_mesh(mesh, domes, maps, working_space: str = "lin_rec709_scene",
         schemas.PRIMVAR_IRRADIANCE: Primvar(E.astype(np.float32, copy=False), interp, indices),
         schemas.PRIMVAR_RADIANCE: Primvar(radiance.astype(np.float32, copy=False), r_interp, r_indices),
     }
+    for name, values in extra.items():
+        primvars[name] = Primvar(np.asarray(values, np.float32), interp, indices)
     return MeshShading(
-        path=mesh.path, times=list(mesh.times), primvars=primvars, instance_roots=list(mesh.instance_roots),
+        path=mesh.path, times=times, primvars=primvars, instance_roots=list(mesh.instance_roots),
         degenerate_normals=degenerate, albedo_source=mesh.albedo_source, normals_source=mesh.normals_source,
+        occlusion_ratio=ratio, clamped=clamped,
     )
 
 
@@ -156,6 +229,9 @@ class Options:
 
     scene: Path
     color_space: str = "lin_rec709_scene"
+    occlusion: str = "none"
+    occlusion_order: int = defaults.OCCLUSION_ORDER
+    write_transfer: bool = False
 
 
 def _run(inputs: dict, opts: Options, ctx) -> dict:
@@ -167,8 +243,19 @@ def _run(inputs: dict, opts: Options, ctx) -> dict:
                        (f" ({len(scene.skipped)} prims skipped)" if scene.skipped else ""))
     # The compiled kernel pays for its load (~0.4 s) once the scene has enough normals.
     compiled = sum(len(m.local_normals[0]) * len(m.times) for m in scene.meshes) >= MIN_NORMALS
-    shadings = [shade_mesh(m, domes, maps.by_dome, opts.color_space, compiled)
+    vis = inputs.get("visibility")
+
+    def occlusion_of(m):
+        if vis is None:
+            return None
+        return Occlusion(opts.occlusion, vis.meshes[m.path], inputs.get("shadows"), m.path,
+                         opts.write_transfer and opts.occlusion == "transfer", vis.order)
+
+    shadings = [shade_mesh(m, domes, maps.by_dome, opts.color_space, compiled, occlusion_of(m))
                 for m in ctx.progress(scene.meshes, "shade")]
+    clamped = sum(s.clamped for s in shadings)
+    if clamped:
+        ctx.warn(f"transfer took more light than there was at {clamped} value(s); E clamped to 0 there")
     explained = {m.path: m.zero_normals for m in scene.meshes}
     left = [(s.path, s.degenerate_normals - explained[s.path]) for s in shadings
             if s.degenerate_normals > explained[s.path]]
@@ -180,6 +267,7 @@ def _run(inputs: dict, opts: Options, ctx) -> dict:
 
 STAGE = Stage(
     name="shade", needs=("scene", "radiance", "diffuse_maps"), makes=("vertex_values",), options=Options,
+    may_need={"visibility": lambda o: o.occlusion != "none", "shadows": lambda o: o.occlusion == "transfer"},
     run=_run, summary="maps + meshes -> per-vertex E, Lo",
     describe=lambda made, o: (f"{len(made['vertex_values'])} meshes, "
                               f"{sum(x.irradiance[0].shape[0] for x in made['vertex_values'])} values"),

@@ -3,7 +3,7 @@
 One fused pass per dome over the normals: transform by the inverse-transpose of the
 local-to-world matrix, normalise (zero length: flagged, E = 0), rotate into the dome
 frame, find (u, v) (docs/conventions.md, "Dome orientation"), and look the diffuse map up bilinearly with the same
-pole-closed rows and repeating longitude as :meth:`stages.bake.DiffuseMap.lookup`, the
+pole-closed rows and repeating longitude as :meth:`stages.diffuse_map.DiffuseMap.lookup`, the
 numpy reference it is tested against. The arithmetic is float32 (the primvars are
 float32): E agrees with the float64 path to about 1e-7 of max E. Threads: numba's
 ``prange`` over the normals, as many as numba's default (the cores).

@@ -236,3 +236,33 @@ def tail_errors(L_lm_part: np.ndarray, L_lm_full: np.ndarray, n: int, grid=(32, 
     Ef, _, _ = evaluate_grid(full, deg, *grid)
     mx = np.abs(Et).max(axis=(0, 1)) / np.maximum(Ef.max(axis=(0, 1)), 1e-300)
     return float(rms.max()), float(mx.max())
+
+
+def basis(d: np.ndarray, n: int) -> np.ndarray:
+    """The real SH basis of this module (polar axis +Y, φ = atan2(x, z)) up to degree ``n``
+    at unit directions ``d`` (M, 3): ((n+1)², M), index l² + l + m.
+
+    >>> Y = basis(np.array([[0.0, 1.0, 0.0]]), 1)
+    >>> [round(float(v), 6) for v in Y[:, 0]]
+    [0.282095, 0.0, 0.488603, 0.0]
+    """
+    d = np.asarray(d, dtype=np.float64)
+    P = legendre(n, np.clip(d[:, 1], -1.0, 1.0))  # (l, m, M)
+    phi = np.arctan2(d[:, 0], d[:, 2])
+    out = np.empty(((n + 1) ** 2, len(d)))
+    root2 = np.sqrt(2.0)
+    for m in range(n + 1):
+        if m == 0:
+            for l in range(n + 1):
+                out[l * l + l] = P[l, 0]
+            continue
+        c, s = root2 * np.cos(m * phi), root2 * np.sin(m * phi)
+        for l in range(m, n + 1):
+            out[l * l + l + m] = P[l, m] * c
+            out[l * l + l - m] = P[l, m] * s
+    return out
+
+
+def lobe_vector(n: int) -> np.ndarray:
+    """A_l repeated over each degree's 2l + 1 coefficients, ((n+1)²,)."""
+    return np.repeat([cosine_lobe(l) for l in range(n + 1)], [2 * l + 1 for l in range(n + 1)])

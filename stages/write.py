@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 import schemas
+from stages.common import defaults
 from stages.common.atomic import check_destinations, output_path
 from stages.common.contract import Stage
 from stages.common.errors import IblError
@@ -67,7 +68,7 @@ def _author_primvar(layer, prim_spec, name, primvar, times, custom, color_space=
     attr.SetInfo("interpolation", primvar.interpolation)
     if spec.type.startswith("color"):
         attr.SetInfo("colorSpace", color_space)
-    if spec.element_size != 1 or primvar.values.ndim == 3 and spec.type == "float[]" and primvar.values.shape[2] > 1:
+    if spec.type == "float[]" and primvar.values.shape[2] > 1:
         attr.SetInfo("elementSize", int(primvar.values.shape[2]))
     attr.customData = custom
     values = primvar.values
@@ -142,7 +143,7 @@ def check_values(shadings) -> None:
     for s in shadings:
         for name, pv in s.primvars.items():
             v = pv.values
-            bad = ~np.isfinite(v) | (v < 0)
+            bad = ~np.isfinite(v) | ((v < 0) if schemas.PRIMVARS[name].nonnegative else False)
             if bad.any():
                 raise IblError(f"mesh {s.path}: primvars:{name} would hold {int(bad.any(axis=-1).sum())} non-finite "
                                "or negative value(s); nothing was written")
@@ -236,15 +237,23 @@ class Options:
     display_color: bool = False
     color_space: str = schemas.COLOR_SPACE
     method: str = "auto"
+    occlusion: str = "none"
+    occlusion_rays: int = defaults.OCCLUSION_RAYS
+    occlusion_order: int = defaults.OCCLUSION_ORDER
 
 
 def _run(inputs: dict, opts: Options, ctx) -> dict:
     from stages.common import __version__
 
     scene, domes, maps = inputs["scene"], inputs["radiance"], inputs["diffuse_maps"]
+    extra = {}
+    if opts.occlusion != "none":
+        extra["occlusion"] = {"model": opts.occlusion, "rays": opts.occlusion_rays}
+        if opts.occlusion == "transfer":
+            extra["occlusion"].update(shOrder=opts.occlusion_order, transferBasis=schemas.TRANSFER_BASIS)
     prov = Provenance(method=maps.label, map_size=maps.size, hdr_hashes=tuple(d.map.content_hash for d in domes),
                       domes=tuple(d.path for d in domes), version=__version__,
-                      color_space=opts.color_space)
+                      color_space=opts.color_space, extra=extra)
     writable = [s for s, m in zip(inputs["vertex_values"], scene.meshes) if m.gprim is None]
     path = write_layer(output_for(opts.scene, opts.out), str(opts.scene), scene.metadata, writable, prov,
                        scene.dome_edits, opts.display_color, scene.expansion_layer, inputs["dome_sh"] or (), ctx.tx)

@@ -19,8 +19,8 @@ import pytest
 
 from stages import latlong
 from stages.bake import bake
-from stages.bake.diffuse_map import DiffuseMap
 from stages.common.errors import IblError
+from stages.diffuse_map import DiffuseMap
 
 EXACT = ("fft", "window")
 BOUNDS = {"fft": 1e-9, "window": 1e-9, "sh2": 0.1, "sh8": 0.06, "hybrid": 1e-3, "auto": 5e-3}

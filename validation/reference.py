@@ -162,7 +162,7 @@ def irradiance(mit, scene, points: np.ndarray, normals: np.ndarray, spp: int = 1
     if eps is None:
         bbox = scene.bbox()
         diag = float(dr.norm(bbox.max - bbox.min)) if bbox.valid() else 0.0
-        eps = max(1e-4 * diag if np.isfinite(diag) else 0.0, 1e-6)
+        eps = max(1e-5 * diag if np.isfinite(diag) else 0.0, 1e-6)
     emitter = scene.environment()
     t0 = time.perf_counter()
     replicates = REPLICATES if sampler != "independent" and spp >= 2 * REPLICATES else 1

@@ -63,6 +63,9 @@ class ValidateOptions:
     update_refs: Path | None = None
     rms_tolerance: float = defaults.TOLERANCE
     max_tolerance: float = 0.05
+    occlusion: str = "none"
+    occlusion_rays: int = defaults.OCCLUSION_RAYS
+    occlusion_order: int = defaults.OCCLUSION_ORDER
 
     @property
     def out_dir(self) -> Path:
@@ -88,22 +91,16 @@ def lit_points(meshes, shadings, max_points: int, seed: int = 0) -> LitPoints:
     """One (position, normal, E) per irradiance element at the first output time.
 
     An element's position is the mean of the corners that use it (the point for
-    vertex interpolation, the corner for faceVarying, the centroid for uniform).
+    vertex interpolation, the corner for faceVarying, the centroid for uniform), moved
+    :data:`stages.geometry.INSET` into its faces, as the occlusion stages place it.
     Zero-length normals are left out. More than ``max_points`` elements are subsampled
     uniformly at random (``seed``), the same ones on every run of the same scene.
     """
-    from stages.geometry import face_varying_map, world_normals, world_points
+    from stages.geometry import INSET, element_positions, world_normals
 
     P, N, E, M, X = [], [], [], [], []
     for i, (m, s) in enumerate(zip(meshes, shadings)):
-        emap = face_varying_map(m.normals_interpolation, m.face_counts, m.face_indices)
-        if m.normal_indices is not None:
-            emap = m.normal_indices[emap]
-        n_el = len(m.local_normals[0])
-        corners = world_points(m, 0)[m.face_indices]
-        count = np.bincount(emap, minlength=n_el)
-        pos = np.stack([np.bincount(emap, corners[:, c], minlength=n_el) for c in range(3)], axis=1)
-        pos = pos / np.maximum(count, 1)[:, None]
+        pos, count = element_positions(m, 0, INSET)  # where the occlusion stages measure it too
         nrm, bad = world_normals(m.local_normals[0], m.l2w[0])
         keep = (count > 0) & ~bad
         P.append(pos[keep])
@@ -191,7 +188,8 @@ def _run_pipeline(opts: ValidateOptions, stream):
     ropts = RunOptions(
         scene=opts.scene, env=opts.env, resolution=opts.resolution, method=opts.method, tolerance=opts.tolerance,
         sh_order=opts.sh_order, sh_window=opts.sh_window, sanitize=opts.sanitize, color_space=opts.color_space,
-        cache_dir=opts.cache_dir, wants=frozenset({"vertex_values"}))
+        cache_dir=opts.cache_dir, wants=frozenset({"vertex_values"}), occlusion=opts.occlusion,
+        occlusion_rays=opts.occlusion_rays, occlusion_order=opts.occlusion_order)
     t0 = time.perf_counter()
     result = run(ropts, stream=stream)
     return result, time.perf_counter() - t0
@@ -250,7 +248,9 @@ def _validate(opts: ValidateOptions, stream, out_dir: Path, tx) -> tuple[dict, i
         "warnings": list(result.warnings), "notes": list(result.notes),
     }
     if refs.occluded is not None:
-        rep["model_error"] = compare(pts.E, refs.occluded.E, refs.occluded.stderr)
+        key = "total_error" if opts.occlusion != "none" else "model_error"
+        rep[key] = compare(pts.E, refs.occluded.E, refs.occluded.stderr)
+    rep["occlusion"] = {"model": opts.occlusion, "rays": opts.occlusion_rays, "order": opts.occlusion_order}
     rep["per_mesh"] = report.per_mesh(result["scene"].meshes, pts, refs)
     files = [report.scatter_plot(out_dir / "validate.png", pts, refs, tx)]
     if opts.image:

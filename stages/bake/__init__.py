@@ -187,7 +187,7 @@ def bake(L, size: tuple[int, int], method: str = DEFAULT_METHOD, **params):
     """
     import numpy as np
 
-    from stages.bake.diffuse_map import DiffuseMap
+    from stages.diffuse_map import DiffuseMap
 
     if method not in BAKE_METHODS:
         raise ValueError(f"unknown bake method {method!r}; valid: {', '.join(sorted(BAKE_METHODS))}")
@@ -207,7 +207,7 @@ def bake(L, size: tuple[int, int], method: str = DEFAULT_METHOD, **params):
 
 def __getattr__(name: str):
     if name == "DiffuseMap":  # the type, without importing numpy for the CLI's registry
-        from stages.bake.diffuse_map import DiffuseMap
+        from stages.diffuse_map import DiffuseMap
 
         return DiffuseMap
     raise AttributeError(name)
@@ -253,7 +253,7 @@ def _encode(dmap) -> tuple[dict, dict]:
 
 def _decoder(size: tuple[int, int]):
     def decode(arrays: dict, meta: dict):
-        from stages.bake.diffuse_map import DiffuseMap
+        from stages.diffuse_map import DiffuseMap
 
         W, H = size
         if arrays["E"].shape != (H, W, 3) or arrays["north"].shape != (3,) or arrays["south"].shape != (3,):

@@ -20,6 +20,7 @@ import numpy as np
 
 from stages import spherical_harmonics as sh
 from stages.bake import fft, hybrid
+from stages.sources import split
 
 #: Bump when the numbers this method returns change.
 VERSION = 1
@@ -31,7 +32,7 @@ _CHECK = (32, 16)
 
 def _projections(L: np.ndarray):
     """(full map's L_lm, hybrid split, clipped map's L_lm), both projected to ESTIMATE_DEGREE."""
-    parts = hybrid.split(L)
+    parts = split(L)
     return sh.project(L, sh.ESTIMATE_DEGREE), parts, sh.project(parts[2], sh.ESTIMATE_DEGREE)
 
 

@@ -1,12 +1,10 @@
 """``hybrid``: the brightest texels exactly, the smooth remainder by low-order SH.
 
-The split is by radiance: ``tau`` is the larger of 10x the map's median radiance (per
-channel, solid-angle weighted; the median, because a sun drags the mean up with it) and
-the radiance above which lies 1% of the sphere's solid angle (so at most ~1% of the
-texels become discrete sources). The excess ``max(L - tau, 0)`` — a sun — is integrated exactly as discrete
-sources, ``E(N) = Σ_k (L_k - tau) Ω_k max(0, N·d_k)``, over the few texels that have one;
-the clipped map ``min(L, tau)`` is smooth enough for SH of order ``order`` (default 8).
-The run reports the texel count and the fraction of the power they carry.
+The split (:func:`stages.sources.split`) takes the texels above ``tau`` — the larger of
+10x the map's median radiance and the level above which lies 1% of the sphere — as
+discrete sources, integrated exactly, ``E(N) = Σ_k (L_k - tau) Ω_k max(0, N·d_k)``; the
+clipped map ``min(L, tau)`` goes to SH of order ``order`` (default 8). The run reports
+the texel count and the fraction of the power they carry.
 
 Warnings
 --------
@@ -16,9 +14,7 @@ clamped at 0.
 
 References
 ----------
-Unger et al. (2003) for the texel sum; Ramamoorthi & Hanrahan (2001) for the remainder;
-the sun/sky split is common practice in production IBL (e.g. importance-sampled
-"sun + environment" in path tracers).
+Unger et al. (2003) for the texel sum; Ramamoorthi & Hanrahan (2001) for the remainder.
 """
 
 from __future__ import annotations
@@ -27,29 +23,10 @@ import numpy as np
 
 from stages import latlong
 from stages import spherical_harmonics as sh
+from stages.sources import exact_map, source_texels, split
 
 #: Bump when the numbers this method returns change.
 VERSION = 1
-
-MEDIAN_FACTOR = 10.0
-TOP_SOLID_ANGLE = 1e-2  # fraction of 4π
-
-
-def split(L: np.ndarray):
-    """(tau (3,), excess (H, W, 3), clipped (H, W, 3)) — see the module docstring."""
-    H, W, _ = L.shape
-    omega = latlong.row_solid_angles(W, H)
-    om = np.repeat(omega[:, None], W, axis=1).ravel()
-    flat = L.reshape(-1, 3)
-    tau = np.empty(3)
-    for c in range(3):
-        order = np.argsort(flat[:, c])[::-1]
-        cum = np.cumsum(om[order]) / (4 * np.pi)
-        median = flat[order[min(int(np.searchsorted(cum, 0.5)), len(order) - 1)], c]
-        top = flat[order[min(int(np.searchsorted(cum, TOP_SOLID_ANGLE)), len(order) - 1)], c]
-        tau[c] = max(MEDIAN_FACTOR * median, top)
-    excess = np.maximum(L - tau, 0.0)
-    return tau, excess, L - excess
 
 
 def bake_hybrid(L: np.ndarray, width: int, height: int, order: int = 8, parts=None, rest_lm=None):
@@ -63,23 +40,12 @@ def bake_hybrid(L: np.ndarray, width: int, height: int, order: int = 8, parts=No
     H, W, _ = L.shape
     tau, excess, clipped = split(L) if parts is None else parts
     E, north, south, info = sh.sh_irradiance(clipped, width, height, order, "none", rest_lm)
-    j, i = np.nonzero((excess > 0).any(axis=-1))
-    omega = latlong.row_solid_angles(W, H)
-    d = latlong.texel_directions(W, H)[j, i]  # (K, 3)
-    P = excess[j, i] * omega[j][:, None]  # power (K, 3)
+    j, _, d, P = source_texels(excess)
     if len(j):
-        dirs = np.concatenate([latlong.texel_directions(width, height).reshape(-1, 3), [[0, 1.0, 0], [0, -1.0, 0]]])
-        exact = np.empty((len(dirs), 3))
-        rows = max(64, (1 << 21) // max(len(j), 1))  # a cosine block of ~16 MB, reused (no fresh pages)
-        buf = np.empty((rows, len(j)))
-        dT = np.ascontiguousarray(d.T)
-        for k0 in range(0, len(dirs), rows):
-            k1 = min(k0 + rows, len(dirs))
-            cos = np.matmul(dirs[k0:k1], dT, out=buf[:k1 - k0])
-            np.maximum(cos, 0.0, out=cos)
-            exact[k0:k1] = cos @ P
-        E += exact[:-2].reshape(height, width, 3)
-        north, south = north + exact[-2], south + exact[-1]
+        Es, ns, ss = exact_map(d, P, width, height)
+        E += Es
+        north, south = north + ns, south + ss
+    omega = latlong.row_solid_angles(W, H)
     total = (L * omega[:, None, None]).sum(axis=(0, 1))
     info.update({"tau": tau, "sources": int(len(j)),
                  "power_fraction": float(np.max(P.sum(axis=0) / np.maximum(total, 1e-300))) if len(j) else 0.0})

@@ -1,4 +1,5 @@
-"""The diffuse-map type every bake method returns, and its bilinear lookup."""
+"""The diffuse-map type: irradiance on a lat-long grid of normals (every bake method returns
+one; the occlusion stages make one per bright source), and its bilinear lookup."""
 
 from __future__ import annotations
 
