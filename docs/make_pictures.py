@@ -1,4 +1,5 @@
-"""Render the pictures under docs/ (``python docs/make_pictures.py``; needs ../shared/data).
+"""Render the pictures under docs/ (``python docs/make_pictures.py [--only occlusion]``;
+needs ../shared/data).
 
 Each picture is an ``ibl-pipeline render`` of a bundled sample or a shared scene; the
 sequences (the spinning sample, a turntable) are tiled into one contact sheet; the
@@ -47,7 +48,29 @@ def contact_sheet(frames: list[Path], out: Path, columns: int = 4) -> None:
     write_png(out, sheet)
 
 
+def occlusion_pictures() -> None:
+    """The paper's unoccluded model beside ``--occlusion transfer``, pixel shading: the
+    CornellBox under quarry, McUsd under its own dome, OpenChessSet under quarry."""
+    usd, quarry = SHARED / "usd", SHARED / "hdr/quarry_01_1k.hdr"
+    cases = [
+        ("cornellbox_occlusion.png", usd / "CornellBox/usdpreviewsurface/cornell-box.usda", ["--env", quarry], "360x360"),
+        ("mcusd_occlusion.png", usd / "McUsd/McUsd.usda", [], "480x270"),
+        ("chess_occlusion.png", usd / "OpenChessSet/chess_set.usda", ["--env", quarry, "--expand-instancers"], "480x270"),
+    ]
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        for name, scene, extra, size in cases:
+            frames = []
+            for model in ("none", "transfer"):
+                frames.append(tmp / f"{model}.png")
+                render(scene, *extra, "-o", frames[-1], "--size", size, "--shading", "pixel", "--occlusion", model)
+            contact_sheet(frames, DOCS / name, columns=2)
+
+
 def main() -> None:
+    if "--only" in sys.argv and sys.argv[sys.argv.index("--only") + 1] == "occlusion":
+        occlusion_pictures()
+        return
     usd = SHARED / "usd"
     render(ROOT / "samples/sky_sun.usda", "-o", DOCS / "sky_sun_vertex.png", "--size", "640x360")
     render(ROOT / "samples/gprims.usda", "-o", DOCS / "gprims_pixel.png", "--size", "640x360", "--shading", "pixel")
@@ -74,6 +97,7 @@ def main() -> None:
             raise SystemExit("validate failed")
         for name in ("validate.png", "image_compare.png", "error_vs_time.png"):
             shutil.copy(out / name, DOCS / f"sky_sun_{name}")
+    occlusion_pictures()
     for p in DOCS.glob("*.exr"):  # the renders' linear EXRs: not shown here
         p.unlink()
     for p in sorted(DOCS.glob("*.png")):

@@ -199,6 +199,8 @@ def _scene_options(p, color_space_help: str) -> None:
     """The scene, its lighting and the bake: what render and validate read like run."""
     p.add_argument("scene", type=Path, help="input .usda/.usdc/.usdz")
     p.add_argument("--env", type=Path, default=None, help="HDR lat-long file to light a scene without a dome")
+    p.add_argument("--expand-instancers", action="store_true",
+                   help="expand PointInstancers into per-instance meshes (otherwise they are skipped)")
     _bake_options(p)
     _occlusion_options(p)
     _texel_options(p, color_space_help)
@@ -365,6 +367,7 @@ def _cmd_render(args, parser) -> int:
         exposure=args.exposure, camera=args.camera, frames=args.frames, turntable=args.turntable, tone=args.tone,
         sanitize=args.sanitize, color_space=args.color_space, occlusion=args.occlusion,
         occlusion_rays=args.occlusion_rays, occlusion_order=args.occlusion_order,
+        expand_instancers=args.expand_instancers,
     )
     _print_result(run(opts))
     return 0
@@ -383,6 +386,7 @@ def _cmd_validate(args, parser) -> int:
         sweep=args.sweep, against=args.against, update_refs=args.update_refs,
         rms_tolerance=args.rms_tolerance, max_tolerance=args.max_tolerance, occlusion=args.occlusion,
         occlusion_rays=args.occlusion_rays, occlusion_order=args.occlusion_order,
+        expand_instancers=args.expand_instancers,
     )
     rep, status = validate(opts)
     pct = lambda x: f"{100 * x:.3f}%"  # noqa: E731

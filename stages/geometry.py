@@ -191,6 +191,22 @@ def element_map(mesh) -> np.ndarray:
 INSET = 1e-3
 
 
+def per_position(mesh):
+    """``mesh`` (a ``scene.MeshData``) with one normal element per position, for lighting
+    that varies over a surface (occlusion): vertex normals stay as they are; indexed,
+    uniform, constant or faceVarying-indexed normals (one value shared by far-apart corners,
+    such as a ground plane's single normal) become one faceVarying element per corner."""
+    import dataclasses
+
+    if mesh.normals_interpolation in ("vertex", "varying") and mesh.normal_indices is None:
+        return mesh
+    if mesh.normals_interpolation == "faceVarying" and mesh.normal_indices is None:
+        return mesh
+    emap = element_map(mesh)
+    return dataclasses.replace(mesh, normals_interpolation="faceVarying", normal_indices=None,
+                               local_normals=[np.asarray(n)[emap] for n in mesh.local_normals])
+
+
 def element_positions(mesh, k: int = 0, inset: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """World position of each normal element at time index ``k``: the mean of the corners
     that use it (the point for vertex interpolation, the corner for faceVarying, the

@@ -48,14 +48,17 @@ in vec3 in_pos;
 in vec3 in_normal;
 in vec3 in_color;
 in vec2 in_st;
+in vec3 in_ratio;
 out vec3 v_normal;
 out vec3 v_color;
 out vec2 v_st;
+out vec3 v_ratio;
 void main() {
     gl_Position = view_proj * vec4(in_pos, 1.0);
     v_normal = in_normal;
     v_color = in_color;
     v_st = in_st;
+    v_ratio = in_ratio;
 }
 """
 
@@ -81,6 +84,7 @@ uniform float diffuse_over_pi;
 in vec3 v_normal;
 in vec3 v_color;
 in vec2 v_st;
+in vec3 v_ratio;
 out vec4 frag;
 const float PI = 3.14159265358979;
 
@@ -116,7 +120,7 @@ void main() {
     vec3 d = world_to_dome * n;
     float u = fract(0.5 - atan(d.x, d.z) / (2.0 * PI));
     float v = acos(clamp(d.y, -1.0, 1.0)) / PI;
-    vec3 E = texture(diffuse_map, vec2(u, v)).rgb * scale;
+    vec3 E = texture(diffuse_map, vec2(u, v)).rgb * scale * v_ratio;  // occlusion: the vertices' ratio
     vec3 rho_d = v_color;  // rho diffuse / pi per corner
     if (textured == 1) {
         vec4 t = texel_at(v_st);
@@ -243,11 +247,14 @@ def scene_camera(scene, camera_path: str | None, aspect: float, times=(None,)):
     return (lambda t: framed), f"the scene has no camera; {framed.source}"
 
 
-def mesh_corners(mesh, shading, k: int, diffuse_scale: float, working_space: str):
-    """Per face-vertex corner at time index k: world positions, world normals, Lo,
-    ρ·diffuse/π and texture coordinates st (zeros without an albedo texture)."""
+def mesh_corners(mesh, shading, k: int, diffuse_scale: float, working_space: str, time=None):
+    """Per face-vertex corner at the mesh's time index k (and the shading's values at
+    ``time``): world positions, world normals, Lo, ρ·diffuse/π, texture coordinates st
+    (zeros without an albedo texture) and the occlusion ratio (occluded / unoccluded E;
+    ones without occlusion)."""
     from stages import color
 
+    ks = time_index(shading.times, time) if time is not None else min(k, len(shading.times) - 1)
     l2w = np.asarray(mesh.l2w[k], dtype=np.float64)
     pos = world_points(mesh, k)[mesh.face_indices]
     nmap = face_varying_map(mesh.normals_interpolation, mesh.face_counts, mesh.face_indices)
@@ -258,7 +265,7 @@ def mesh_corners(mesh, shading, k: int, diffuse_scale: float, working_space: str
     rmap = face_varying_map(shading.radiance_interpolation, mesh.face_counts, mesh.face_indices)
     if shading.radiance_indices is not None:
         rmap = shading.radiance_indices[rmap]
-    Lo = shading.radiance[k][rmap]
+    Lo = shading.radiance[ks][rmap]
     rho = color.to_working(np.asarray(mesh.albedo, dtype=np.float64), mesh.albedo_color_space, working_space)
     if rho.ndim == 1 or mesh.albedo_interpolation == "constant":
         rho_c = np.broadcast_to(rho.reshape(-1)[:3], (len(pos), 3))
@@ -269,7 +276,12 @@ def mesh_corners(mesh, shading, k: int, diffuse_scale: float, working_space: str
         st = tex.st[face_varying_map(tex.st_interpolation, mesh.face_counts, mesh.face_indices)]
     else:
         st = np.zeros((len(pos), 2))
-    return pos, normals, Lo, rho_c * diffuse_scale / np.pi, st
+    if shading.occlusion_ratio is not None:  # its elements are the irradiance primvar's
+        emap = face_varying_map(shading.interpolation, mesh.face_counts, mesh.face_indices)
+        ratio = shading.occlusion_ratio[ks][emap if shading.indices is None else shading.indices[emap]]
+    else:
+        ratio = np.ones((len(pos), 3))
+    return pos, normals, Lo, rho_c * diffuse_scale / np.pi, st, ratio
 
 
 _WRAP_CODES = {"repeat": 0, "mirror": 1, "clamp": 2, "black": 3}
@@ -346,18 +358,18 @@ class Renderer:
             self._albedo_textures[key] = t
         return self._albedo_textures[key]
 
-    def _mesh_vao(self, i, mesh, shading, k, diffuse):
+    def _mesh_vao(self, i, mesh, shading, k, diffuse, time=None):
         """Vertex and index buffers of mesh ``i`` at time index ``k`` (kept for static meshes)."""
         key = (i, k)
         if key not in self._buffers:
-            pos, nrm, Lo, rho, st = mesh_corners(mesh, shading, k, diffuse, self.working_space)
+            pos, nrm, Lo, rho, st, ratio = mesh_corners(mesh, shading, k, diffuse, self.working_space, time)
             col = Lo if self.shading == "vertex" else rho
-            data = np.concatenate([pos, nrm, col, st], axis=1).astype("f4")
+            data = np.concatenate([pos, nrm, col, st, ratio], axis=1).astype("f4")
             tri = triangulate(mesh.face_counts).astype("i4")
             vbo, ibo = self.ctx.buffer(data.tobytes()), self.ctx.buffer(tri.tobytes())
-            vao = self.ctx.vertex_array(self.prog, [(vbo, "3f 3f 3f 2f", "in_pos", "in_normal", "in_color", "in_st")],
-                                        ibo)
-            if len(mesh.times) > 1:  # animated: rebuilt per frame, released at the next one
+            vao = self.ctx.vertex_array(self.prog, [(vbo, "3f 3f 3f 2f 3f", "in_pos", "in_normal", "in_color", "in_st",
+                                                     "in_ratio")], ibo)
+            if len(mesh.times) > 1 or len(shading.times) > 1:  # animated: rebuilt per frame, released at the next one
                 self._transient += [vao, vbo, ibo]
                 return vao
             self._buffers[key] = vao
@@ -419,7 +431,7 @@ class Renderer:
                 det = np.linalg.det(np.asarray(m.l2w[k])[:3, :3])
                 ccw = (m.orientation == "rightHanded") == (det > 0)  # docs/conventions.md, "USD"
                 ctx.front_face = "ccw" if ccw else "cw"
-            self._mesh_vao(i, m, s, k, diffuse).render(mgl.TRIANGLES)
+            self._mesh_vao(i, m, s, k, diffuse, time).render(mgl.TRIANGLES)
         raw = self.fbo.read(components=3, dtype="f4")
         return np.frombuffer(raw, dtype=np.float32).reshape(H, W, 3)[::-1].copy()
 

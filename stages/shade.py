@@ -26,7 +26,7 @@ from stages import spherical_harmonics as sh
 from stages.common import defaults
 from stages.common.contract import Stage
 from stages.common.errors import IblError
-from stages.geometry import face_varying_map, time_index, world_normals
+from stages.geometry import face_varying_map, per_position, time_index, world_normals
 
 
 @dataclass
@@ -123,7 +123,9 @@ def _shade_occluded(mesh, domes, maps, occ: Occlusion):
                 for c, cmap in enumerate(src.maps):
                     lost += (~V[:, c])[:, None] * cmap.lookup(N @ w2d)
                 e = full - lost
-                clamped += int((e < 0).any(axis=1).sum())
+                # Below zero by a sliver: the order-n SH of the sky overestimating what was
+                # lost where nearly everything is; beyond 1% of the unoccluded E: counted.
+                clamped += int((e < -0.01 * np.abs(full)).any(axis=1).sum())
                 np.maximum(e, 0.0, out=e)
             e *= dome.scale[j]
             e[bad] = 0.0
@@ -251,12 +253,16 @@ def _run(inputs: dict, opts: Options, ctx) -> dict:
         return Occlusion(opts.occlusion, vis.meshes[m.path], inputs.get("shadows"), m.path,
                          opts.write_transfer and opts.occlusion == "transfer", vis.order)
 
+    meshes = scene.meshes if vis is None else [per_position(m) for m in scene.meshes]
     shadings = [shade_mesh(m, domes, maps.by_dome, opts.color_space, compiled, occlusion_of(m))
-                for m in ctx.progress(scene.meshes, "shade")]
+                for m in ctx.progress(meshes, "shade")]
     clamped = sum(s.clamped for s in shadings)
     if clamped:
-        ctx.warn(f"transfer took more light than there was at {clamped} value(s); E clamped to 0 there")
-    explained = {m.path: m.zero_normals for m in scene.meshes}
+        ctx.note(f"transfer estimated more lost light than there was at {clamped} of "
+                 f"{sum(len(s.irradiance[0]) for s in shadings)} value(s), nearly fully occluded ones (the order-"
+                 f"{opts.occlusion_order} SH of the sky and {vis.rays} rays overshoot there by > 1% of their unoccluded "
+                 "E); E clamped to 0 there")
+    explained = {m.path: m.zero_normals for m in meshes}
     left = [(s.path, s.degenerate_normals - explained[s.path]) for s in shadings
             if s.degenerate_normals > explained[s.path]]
     if left:

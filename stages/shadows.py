@@ -30,7 +30,7 @@ from stages import spherical_harmonics as sh
 from stages.common import defaults
 from stages.common.contract import Stage
 from stages.diffuse_map import DiffuseMap
-from stages.geometry import scene_times, time_index
+from stages.geometry import per_position, scene_times, time_index
 
 #: The remainder is projected onto SH from a map at most this wide (it is smooth, and
 #: the order is low): power-preserving block means.
@@ -106,6 +106,7 @@ def split_dome(dome, order: int, size: tuple[int, int]) -> DomeSources:
 
 def _run(inputs: dict, opts: Options, ctx) -> dict:
     scene, domes = inputs["scene"], inputs["radiance"]
+    meshes = [per_position(m) for m in scene.meshes]
     split_by_hash: dict = {}
     dome_sources = []
     for dome in domes:
@@ -113,14 +114,14 @@ def _run(inputs: dict, opts: Options, ctx) -> dict:
         if key not in split_by_hash:
             split_by_hash[key] = split_dome(dome, opts.occlusion_order, opts.resolution)
         dome_sources.append(split_by_hash[key])
-    times = scene_times(scene.meshes)
+    times = scene_times(meshes)
     out = Shadows(dome_sources, times)
     per_time = []
     for t in ctx.progress(times, "shadows"):
-        verts, tris = rays_mod.world_triangles(scene.meshes, lambda m, t=t: time_index(m.times, t))
+        verts, tris = rays_mod.world_triangles(meshes, lambda m, t=t: time_index(m.times, t))
         occl = rays_mod.Occluders(verts, tris)
         row = []
-        for m in scene.meshes:
+        for m in meshes:
             k = time_index(m.times, t)
             P, N, G, ok = rays_mod.receivers(m, k)
             per_dome = []
@@ -138,7 +139,7 @@ def _run(inputs: dict, opts: Options, ctx) -> dict:
             row.append(per_dome)
         out.traced += occl.rays
         per_time.append(row)
-    for i, m in enumerate(scene.meshes):
+    for i, m in enumerate(meshes):
         out.meshes[m.path] = [np.stack([per_time[t][i][q] for t in range(len(times))]) for q in range(len(domes))]
     for src, dome in zip(dome_sources, domes):
         name = dome.map.source.rsplit("/", 1)[-1] or "untextured dome"

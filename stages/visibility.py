@@ -17,6 +17,10 @@ geometric normal). From the occluded rays ω_k (pdf cos/π):
   light that occluders take away is ``T_occ · L_world`` for the dome's SH radiance
   ``L_world`` (docs/conventions.md, "Spherical harmonics", in world axes).
 
+Receivers are one per position (:func:`stages.geometry.per_position`): normals shared by
+far-apart corners (indexed or uniform ones, a ground plane's single normal) become one
+element per corner, so that occlusion can vary over the surface.
+
 Product ``visibility``: a :class:`Visibility`. Cacheable, keyed on the geometry (every
 mesh's world triangles and shading normals at each time) and the ray settings, never on
 a dome: relighting an asset with another HDR reuses it. Only the times at which some
@@ -40,7 +44,7 @@ from stages import rays as rays_mod
 from stages import rays_kernel
 from stages.common import defaults
 from stages.common.contract import Codec, Stage
-from stages.geometry import scene_times, time_index
+from stages.geometry import per_position, scene_times, time_index
 
 #: Occlusion models: ``none`` is the paper's unoccluded lookup, unchanged.
 MODELS = ("none", "ao", "transfer")
@@ -145,7 +149,7 @@ def _codec(meshes, nc: int | None) -> Codec:
 
 
 def _run(inputs: dict, opts: Options, ctx) -> dict:
-    meshes = inputs["scene"].meshes
+    meshes = [per_position(m) for m in inputs["scene"].meshes]
     order = opts.occlusion_order if opts.occlusion == "transfer" else None
     nc = None if order is None else (order + 1) ** 2
     times = scene_times(meshes)
@@ -189,6 +193,6 @@ def _describe(made: dict, opts: Options) -> str:
 
 STAGE = Stage(
     name="visibility", needs=("scene",), makes=("visibility",), options=Options, run=_run, describe=_describe,
-    cacheable=True, version=5, cache_unit=("configuration", "geometry, normals, ray settings"),
+    cacheable=True, version=6, cache_unit=("configuration", "geometry, normals, ray settings"),
     absent="--occlusion none: the paper's unoccluded model", summary="rays against the scene -> visibility per vertex",
 )

@@ -46,7 +46,7 @@ def mesh_triangles(mesh, shading, k: int, working_space: str):
     from stages.geometry import triangulate
     from stages.render import mesh_corners
 
-    pos, nrm, _, rho, _ = mesh_corners(mesh, shading, k, np.pi, working_space)  # diffuse scale π: ρ itself
+    pos, nrm, _, rho, _, _ = mesh_corners(mesh, shading, k, np.pi, working_space)  # diffuse scale π: ρ itself
     tri = triangulate(mesh.face_counts)
     P, N, R = pos[tri], nrm[tri], rho[tri]
     geo = np.cross(P[:, 1] - P[:, 0], P[:, 2] - P[:, 0])

@@ -66,6 +66,7 @@ class ValidateOptions:
     occlusion: str = "none"
     occlusion_rays: int = defaults.OCCLUSION_RAYS
     occlusion_order: int = defaults.OCCLUSION_ORDER
+    expand_instancers: bool = False
 
     @property
     def out_dir(self) -> Path:
@@ -189,7 +190,8 @@ def _run_pipeline(opts: ValidateOptions, stream):
         scene=opts.scene, env=opts.env, resolution=opts.resolution, method=opts.method, tolerance=opts.tolerance,
         sh_order=opts.sh_order, sh_window=opts.sh_window, sanitize=opts.sanitize, color_space=opts.color_space,
         cache_dir=opts.cache_dir, wants=frozenset({"vertex_values"}), occlusion=opts.occlusion,
-        occlusion_rays=opts.occlusion_rays, occlusion_order=opts.occlusion_order)
+        occlusion_rays=opts.occlusion_rays, occlusion_order=opts.occlusion_order,
+        expand_instancers=opts.expand_instancers)
     t0 = time.perf_counter()
     result = run(ropts, stream=stream)
     return result, time.perf_counter() - t0
@@ -233,7 +235,12 @@ def _validate(opts: ValidateOptions, stream, out_dir: Path, tx) -> tuple[dict, i
     mit = mitsuba_env.load()
     if mit.warning:
         print(f"warning: {mit.warning}", file=stream)
-    pts = lit_points(result["scene"].meshes, result["vertex_values"], opts.max_points, opts.seed)
+    meshes = result["scene"].meshes
+    if opts.occlusion != "none":  # the occlusion stages light one element per position
+        from stages.geometry import per_position
+
+        meshes = [per_position(m) for m in meshes]
+    pts = lit_points(meshes, result["vertex_values"], opts.max_points, opts.seed)
     steps = 3 if opts.occluded else 2
     with tqdm(total=steps, desc="references", file=stream, leave=False, disable=None) as bar:
         refs = references(mit, result, pts, opts.spp, opts.occluded, opts.seed, bar)
@@ -251,7 +258,7 @@ def _validate(opts: ValidateOptions, stream, out_dir: Path, tx) -> tuple[dict, i
         key = "total_error" if opts.occlusion != "none" else "model_error"
         rep[key] = compare(pts.E, refs.occluded.E, refs.occluded.stderr)
     rep["occlusion"] = {"model": opts.occlusion, "rays": opts.occlusion_rays, "order": opts.occlusion_order}
-    rep["per_mesh"] = report.per_mesh(result["scene"].meshes, pts, refs)
+    rep["per_mesh"] = report.per_mesh(meshes, pts, refs)
     files = [report.scatter_plot(out_dir / "validate.png", pts, refs, tx)]
     if opts.image:
         from validation import image
