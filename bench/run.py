@@ -161,7 +161,7 @@ def bench_reference(results):
           f"{secs / ours:.0f}x our fft bake + lookup at the same vertices ({ours:.3f} s)")
 
 
-SECTIONS = ("bake", "e2e", "huge", "render", "reference", "scale")
+SECTIONS = ("bake", "e2e", "huge", "render", "reference", "scale", "occlusion")
 
 
 def main(argv=None) -> int:
@@ -191,6 +191,11 @@ def main(argv=None) -> int:
         bench_render(results)
     if "reference" in only:
         bench_reference(results)
+    if "occlusion" in only:
+        from bench import occlusion
+
+        occlusion.bench_chess(results)
+        occlusion.bench_growth(results)
     if "scale" in only:
         from bench import scale
 

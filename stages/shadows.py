@@ -120,25 +120,23 @@ def _run(inputs: dict, opts: Options, ctx) -> dict:
     for t in ctx.progress(times, "shadows"):
         verts, tris = rays_mod.world_triangles(meshes, lambda m, t=t: time_index(m.times, t))
         occl = rays_mod.Occluders(verts, tris)
-        row = []
-        for m in meshes:
-            k = time_index(m.times, t)
-            P, N, G, ok = rays_mod.receivers(m, k)
-            per_dome = []
-            for dome, src in zip(domes, dome_sources):
-                j = dome.times.index(t) if t in dome.times else 0
-                world = src.directions @ np.linalg.inv(dome.world_to_dome[j])
-                world /= np.maximum(np.linalg.norm(world, axis=1, keepdims=True), 1e-30)
-                V = np.ones((len(P), len(world)), bool)
-                for c, dw in enumerate(world):
-                    facing = ok & (N @ dw > 0)
-                    sel = np.nonzero(facing)[0]
-                    d = np.broadcast_to(dw, (len(sel), 3))
-                    V[sel, c] = ~occl.occluded(occl.origins(P[sel], G[sel]), d)
-                per_dome.append(V)
-            row.append(per_dome)
+        # Every mesh's receivers in one batch: one Embree call per cluster, not per mesh.
+        rec = [rays_mod.receivers(m, time_index(m.times, t)) for m in meshes]
+        P, N, G, ok = (np.concatenate([r[i] for r in rec]) for i in range(4))
+        O = occl.origins(P, G)
+        bounds = np.cumsum([0] + [len(r[0]) for r in rec])
+        per_dome = []
+        for dome, src in zip(domes, dome_sources):
+            j = dome.times.index(t) if t in dome.times else 0
+            world = src.directions @ np.linalg.inv(dome.world_to_dome[j])
+            world /= np.maximum(np.linalg.norm(world, axis=1, keepdims=True), 1e-30)
+            V = np.ones((len(P), len(world)), bool)
+            for c, dw in enumerate(world):
+                sel = np.nonzero(ok & (N @ dw > 0))[0]
+                V[sel, c] = ~occl.occluded(O[sel], np.broadcast_to(dw, (len(sel), 3)))
+            per_dome.append(V)
+        per_time.append([[V[bounds[i]:bounds[i + 1]] for V in per_dome] for i in range(len(meshes))])
         out.traced += occl.rays
-        per_time.append(row)
     for i, m in enumerate(meshes):
         out.meshes[m.path] = [np.stack([per_time[t][i][q] for t in range(len(times))]) for q in range(len(domes))]
     for src, dome in zip(dome_sources, domes):

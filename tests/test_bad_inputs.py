@@ -392,6 +392,10 @@ CASES = [
     Case("rms-tolerance-negative", _validate("--rms-tolerance", "-1"), 2, "(0.0, 1.0)"),
     Case("dask-timeout-zero", _two_scenes("--dask-timeout", "0"), 2, "(0.0, 86400.0)"),
     Case("sh-json-not-json", _bake("--sh-json", "x.txt"), 2, "must name a .json"),
+    Case("occlusion-rays-zero", _run("--occlusion", "transfer", "--occlusion-rays", "0"), 2, "outside 1..16384"),
+    Case("occlusion-order-huge", _run("--occlusion", "transfer", "--occlusion-order", "40"), 2, "outside 0..12"),
+    Case("occlusion-bogus", _run("--occlusion", "shadows"), 2, "invalid choice"),
+    Case("write-transfer-without-transfer", _run("--write-transfer"), 2, "--write-transfer needs --occlusion transfer"),
     Case("no-command", lambda t: [], 2, "required: COMMAND"),
     Case("run-without-scene", lambda t: ["run"], 2, "required: SCENE"),
     # dome inputs: checked before any library sees them

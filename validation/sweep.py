@@ -19,6 +19,10 @@ import numpy as np
 HIGH_SPP = 16384
 SWEEP_POINTS = 256
 MITSUBA_SPP = (16, 64, 256, 1024, 4096)
+#: With ``--occlusion``: (model, rays, SH order) of every occlusion setting swept, judged
+#: against the occluded reference at the same vertices.
+OCCLUSION_SETTINGS = ([("ao", k, 0) for k in (32, 128, 512)]
+                      + [("transfer", k, n) for n in (2, 4, 8) for k in (32, 128, 512)])
 
 
 def bake_settings() -> list[tuple[str, str, tuple[int, int], dict]]:
@@ -52,6 +56,31 @@ def pareto(seconds: np.ndarray, errors: np.ndarray) -> np.ndarray:
     return mask
 
 
+def _occlusion_rows(result, pts, n, judge, opts, bar) -> list[dict]:
+    """One row per :data:`OCCLUSION_SETTINGS`: the pipeline rerun with that setting (no
+    cache, so the stages' seconds are the tracing's own), its E at the first ``n``
+    validated vertices against the occluded ``judge``."""
+    import io
+
+    from pipeline.run import run
+    from validation.common import compare
+    from validation.validate import run_options
+
+    rows = []
+    for model, rays, order in OCCLUSION_SETTINGS:
+        res = run(run_options(opts, occlusion=model, occlusion_rays=rays, cache_dir=None,
+                              occlusion_order=order or opts.occlusion_order), stream=io.StringIO())
+        secs = sum(s.seconds for s in res.stages if s.name in ("visibility", "shadows", "shade"))
+        values = res["vertex_values"]
+        E = np.array([values[m].irradiance[0][x] for m, x in zip(pts.mesh[:n], pts.element[:n])], dtype=np.float64)
+        err = compare(E, judge)
+        label = f"{model} {rays} rays" + (f" SH {order}" if model == "transfer" else "")
+        rows.append({"family": model, "label": label, "seconds": secs, "rms": err["rms"], "max": err["max"],
+                     "judge": "occluded"})
+        bar.update(1)
+    return rows
+
+
 def _our_E(result, dmaps, normals) -> np.ndarray:
     from validation.common import dome_index
 
@@ -74,12 +103,17 @@ def sweep(mit, result, pts, scenes, opts, out_dir: Path, stream, tx=None) -> tup
     n = min(SWEEP_POINTS, len(pts.points))
     P, N = pts.points[:n], pts.normals[:n]
     settings = bake_settings()
+    occlusion = OCCLUSION_SETTINGS if opts.occlusion != "none" else []
     rows = []
-    with tqdm(total=1 + len(settings) + len(MITSUBA_SPP), desc="sweep", file=stream, leave=False,
+    with tqdm(total=1 + len(settings) + len(MITSUBA_SPP) + len(occlusion), desc="sweep", file=stream, leave=False,
               disable=None) as bar:
         high = [reference.irradiance(mit, sc, P, N, HIGH_SPP, seed=opts.seed + 1000) for sc in scenes]
         judge = sum(r.E for r in high)
         bar.update(1)
+        if occlusion:
+            occluded_judge = sum(reference.irradiance(mit, sc, P, N, HIGH_SPP, occluded=True, seed=opts.seed + 2000).E
+                                 for sc in scenes)
+            rows += _occlusion_rows(result, pts, n, occluded_judge, opts, bar)
         for family, label, size, params in settings:
             params = dict(params)
             method = params.pop("method")
@@ -96,15 +130,19 @@ def sweep(mit, result, pts, scenes, opts, out_dir: Path, stream, tx=None) -> tup
             rows.append({"family": "mitsuba", "label": f"mitsuba {spp} spp", "seconds": sum(r.seconds for r in refs),
                          "rms": err["rms"], "max": err["max"]})
             bar.update(1)
-    front = pareto(np.array([r["seconds"] for r in rows]), np.array([r["rms"] for r in rows]))
-    for r, p in zip(rows, front):
-        r["pareto"] = bool(p)
+    for occluded in (False, True):  # each judge has its own front
+        group = [r for r in rows if (r.get("judge") == "occluded") == occluded]
+        if group:
+            front = pareto(np.array([r["seconds"] for r in group]), np.array([r["rms"] for r in group]))
+            for r, p in zip(group, front):
+                r["pareto"] = bool(p)
     judge_noise = compare(judge, judge, np.sqrt(sum(r.stderr**2 for r in high)))["reference_noise_rms"]
     summary = {"vertices": n, "judge_spp": HIGH_SPP, "judge_noise_rms": judge_noise, "points": rows}
     return summary, [plot(out_dir / "error_vs_time.png", rows, judge_noise, n, tx)]
 
 
-_COLOURS = {"brute": "tab:gray", "fft": "tab:blue", "sh": "tab:orange", "sh hann": "tab:brown",
+_COLOURS = {"ao": "tab:olive", "transfer": "tab:cyan", "brute": "tab:gray", "fft": "tab:blue", "sh": "tab:orange",
+            "sh hann": "tab:brown",
             "hybrid": "tab:green", "auto": "tab:purple", "mitsuba": "tab:red"}
 
 
@@ -122,18 +160,23 @@ def plot(path: Path, rows: list[dict], judge_noise: float, n: int, tx=None) -> P
     for family, colour in _COLOURS.items():
         sel = [r for r in rows if r["family"] == family]
         if sel:
-            ax.scatter([r["seconds"] for r in sel], [max(r["rms"], floor) for r in sel], color=colour, label=family,
-                       s=30, zorder=3)
+            occluded = sel[0].get("judge") == "occluded"
+            ax.scatter([r["seconds"] for r in sel], [max(r["rms"], floor) for r in sel], color=colour, s=30, zorder=3,
+                       marker="s" if occluded else "o",
+                       label=f"--occlusion {family} (vs occluded judge)" if occluded else family)
     for r in rows:
         ax.annotate(r["label"], (r["seconds"], max(r["rms"], floor)), fontsize=6, xytext=(3, 3),
                     textcoords="offset points")
-    front = sorted((r for r in rows if r["pareto"]), key=lambda r: r["seconds"])
-    ax.step([r["seconds"] for r in front], [max(r["rms"], floor) for r in front], where="post", color="k", lw=1,
-            ls="--", label="Pareto front", zorder=2)
+    for occluded, style in ((False, "--"), (True, ":")):
+        front = sorted((r for r in rows if r["pareto"] and (r.get("judge") == "occluded") == occluded),
+                       key=lambda r: r["seconds"])
+        if front:
+            ax.step([r["seconds"] for r in front], [max(r["rms"], floor) for r in front], where="post", color="k",
+                    lw=1, ls=style, label="Pareto front" + (" (occlusion)" if occluded else ""), zorder=2)
     ax.axhline(judge_noise, color="tab:red", lw=0.6, ls=":", label=f"judge's own noise ({judge_noise:.1e})")
     ax.set_xscale("log")
     ax.set_yscale("log")
-    ax.set_xlabel("seconds (bake + lookup at the vertices, or Mitsuba samples)")
+    ax.set_xlabel("seconds (bake + lookup at the vertices, Mitsuba samples, or the occlusion stages)")
     ax.set_ylabel("relative RMS error of E")
     ax.set_title(f"error against run time at {n} vertices (judge: Mitsuba {HIGH_SPP} spp)")
     ax.legend(fontsize=7, loc="lower left")

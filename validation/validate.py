@@ -182,9 +182,11 @@ def references(mit, result, pts: LitPoints, spp: int, occluded: bool, seed: int 
     return References(out["unoccluded"], out.get("occluded"), out["mitsuba_convention"], timings, aligned)
 
 
-def _run_pipeline(opts: ValidateOptions, stream):
-    """The pipeline's stages up to the per-vertex values; (their RunResult, seconds)."""
-    from pipeline.run import RunOptions, run
+def run_options(opts: ValidateOptions, **overrides):
+    """The ``pipeline.run.RunOptions`` that give validation its per-vertex values."""
+    import dataclasses
+
+    from pipeline.run import RunOptions
 
     ropts = RunOptions(
         scene=opts.scene, env=opts.env, resolution=opts.resolution, method=opts.method, tolerance=opts.tolerance,
@@ -192,6 +194,14 @@ def _run_pipeline(opts: ValidateOptions, stream):
         cache_dir=opts.cache_dir, wants=frozenset({"vertex_values"}), occlusion=opts.occlusion,
         occlusion_rays=opts.occlusion_rays, occlusion_order=opts.occlusion_order,
         expand_instancers=opts.expand_instancers)
+    return dataclasses.replace(ropts, **overrides)
+
+
+def _run_pipeline(opts: ValidateOptions, stream):
+    """The pipeline's stages up to the per-vertex values; (their RunResult, seconds)."""
+    from pipeline.run import run
+
+    ropts = run_options(opts)
     t0 = time.perf_counter()
     result = run(ropts, stream=stream)
     return result, time.perf_counter() - t0

@@ -1,0 +1,107 @@
+"""Occlusion benchmarks (``python -m bench.run --only occlusion``).
+
+* OpenChessSet, instancers expanded, ``--occlusion transfer`` at the default rays and
+  order, in a fresh process: seconds (floor <= 60 s), peak RSS (floor <= 4 GB), rays/s,
+  and the same scene relit by another HDR with the cache warm: the second run's tracing
+  (visibility + shadows seconds) against the first's (floor <= 10%).
+* Growth with the receiver count: a sphere on a floor tessellated from 10k to 640k
+  vertices, visibility seconds and rays/s, with the fitted exponent.
+"""
+
+from __future__ import annotations
+
+import re
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from bench.common import ROOT, SHARED
+
+
+def _stage_seconds(stderr: str) -> dict:
+    out = {}
+    for line in stderr.splitlines():
+        m = re.match(r"\[(\w+)\s*\]\s+(ran|cached)\s+([\d.]+) s", line)
+        if m:
+            out[m.group(1)] = float(m.group(3))
+    return out
+
+
+def _traced(stderr: str) -> float:
+    """Millions of rays the stage lines say were traced (visibility + shadows)."""
+    total = 0.0
+    for pattern in (r"([\d.]+)M rays traced", r"([\d.]+)M shadow rays"):
+        total += sum(float(x) for x in re.findall(pattern, stderr))
+    return total
+
+
+def bench_chess(results):
+    from pipeline.measure import run_measuring_peak
+
+    scene = SHARED / "usd/OpenChessSet/chess_set.usda"
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        args = ["run", scene, "--expand-instancers", "--occlusion", "transfer", "--cache-dir", tmp / "cache"]
+        t0 = time.perf_counter()
+        first, peak_kb = run_measuring_peak(args + ["--env", SHARED / "hdr/quarry_01_1k.hdr", "-o", tmp / "a.usd"],
+                                            ROOT)
+        first_s = time.perf_counter() - t0
+        if first.returncode:
+            raise RuntimeError(first.stderr)
+        t0 = time.perf_counter()
+        second, _ = run_measuring_peak(args + ["--env", SHARED / "hdr/venice_sunset_1k.hdr", "-o", tmp / "b.usd"],
+                                       ROOT)
+        second_s = time.perf_counter() - t0
+        if second.returncode:
+            raise RuntimeError(second.stderr)
+    s1, s2 = _stage_seconds(first.stderr), _stage_seconds(second.stderr)
+    trace1 = s1.get("visibility", 0) + s1.get("shadows", 0)
+    trace2 = s2.get("visibility", 0) + s2.get("shadows", 0)
+    rays = _traced(first.stderr) * 1e6
+    row = {"seconds": first_s, "peak_rss_gb": peak_kb / 2**20, "stages": s1, "rays": rays,
+           "rays_per_second": rays / max(trace1, 1e-9), "relit_seconds": second_s, "relit_stages": s2,
+           "relit_tracing_ratio": trace2 / max(trace1, 1e-9)}
+    results["occlusion_chess_transfer"] = row
+    print(f"occlusion: OpenChessSet + quarry, instancers expanded, transfer (128 rays, SH 8), fresh process: "
+          f"{first_s:.1f} s [floor <= 60 s], peak RSS {row['peak_rss_gb']:.2f} GB [floor <= 4 GB]; "
+          f"{rays / 1e6:.0f}M rays at {row['rays_per_second'] / 1e6:.1f}M rays/s (visibility {s1.get('visibility', 0):.1f} s, "
+          f"shadows {s1.get('shadows', 0):.1f} s)")
+    print(f"occlusion: relit with venice_sunset_1k (cache warm): {second_s:.1f} s; tracing {trace2:.2f} s = "
+          f"{100 * row['relit_tracing_ratio']:.1f}% of the first run's {trace1:.1f} s [floor <= 10%]")
+
+
+def bench_growth(results):
+    import io
+
+    from pipeline.run import RunOptions, run
+    from samples.make_samples import define_dome, define_mesh, new_stage, uv_sphere
+
+    rows = []
+    for n_lon in (50, 100, 200, 400, 800):  # the first warms the compiled kernels up, and is dropped
+        with tempfile.TemporaryDirectory() as tmp:
+            tmp = Path(tmp)
+            stage = new_stage(tmp / "s.usda", "Y")
+            define_mesh(stage, "/Ball", uv_sphere(n_lon, n_lon // 2))
+            s = 4.0
+            floor = (np.array([[-s, -1, -s], [s, -1, -s], [s, -1, s], [-s, -1, s]]), np.array([4]),
+                     np.array([0, 3, 2, 1]), np.tile([0, 1.0, 0], (4, 1)))
+            define_mesh(stage, "/Floor", floor)
+            define_dome(stage, "/Dome", None)
+            stage.GetRootLayer().Save()
+            res = run(RunOptions(scene=tmp / "s.usda", out=tmp / "o.usda", cache_dir=None, occlusion="transfer"),
+                      stream=io.StringIO())
+            vis = next(r for r in res.stages if r.name == "visibility")
+            receivers = sum(len(m.local_normals[0]) for m in res["scene"].meshes)
+            rows.append({"receivers": receivers, "visibility_s": vis.seconds,
+                         "rays_per_second": res["visibility"].traced / vis.seconds})
+    rows = rows[1:]
+    x = np.log([r["receivers"] for r in rows])
+    y = np.log([r["visibility_s"] for r in rows])
+    exponent = float(np.polyfit(x, y, 1)[0])
+    results["occlusion_growth"] = {"rows": rows, "exponent": exponent}
+    for r in rows:
+        print(f"occlusion growth: {r['receivers']:>7} receivers: visibility {r['visibility_s']:.2f} s, "
+              f"{r['rays_per_second'] / 1e6:.1f}M rays/s")
+    print(f"occlusion growth: seconds ~ receivers^{exponent:.2f}")
