@@ -39,3 +39,19 @@ def save_json(path: Path, data, tx=None) -> Path:
     with output_path(Path(path), tx) as tmp:
         Path(tmp).write_text(json.dumps(data, indent=2, default=float) + "\n")
     return Path(path)
+
+
+def run_options(opts, **overrides):
+    """The ``pipeline.run.RunOptions`` that give validation (a ``ValidateOptions``) its
+    per-vertex values, with ``overrides``."""
+    import dataclasses
+
+    from pipeline.run import RunOptions
+
+    ropts = RunOptions(
+        scene=opts.scene, env=opts.env, resolution=opts.resolution, method=opts.method, tolerance=opts.tolerance,
+        sh_order=opts.sh_order, sh_window=opts.sh_window, sanitize=opts.sanitize, color_space=opts.color_space,
+        cache_dir=opts.cache_dir, wants=frozenset({"vertex_values"}), occlusion=opts.occlusion,
+        occlusion_rays=opts.occlusion_rays, occlusion_order=opts.occlusion_order,
+        expand_instancers=opts.expand_instancers)
+    return dataclasses.replace(ropts, **overrides)

@@ -28,7 +28,7 @@ import numpy as np
 from stages.common import defaults
 from stages.common.atomic import Transaction, check_destinations
 from stages.common.errors import IblError
-from validation.common import compare, dome_index, save_json  # noqa: F401  (re-exported)
+from validation.common import compare, dome_index, run_options, save_json  # noqa: F401  (re-exported)
 
 #: Exit status of ``validate --against`` when a result is outside its tolerance.
 EXIT_REGRESSION = 3
@@ -180,21 +180,6 @@ def references(mit, result, pts: LitPoints, spp: int, occluded: bool, seed: int 
         if progress is not None:
             progress.update(1)
     return References(out["unoccluded"], out.get("occluded"), out["mitsuba_convention"], timings, aligned)
-
-
-def run_options(opts: ValidateOptions, **overrides):
-    """The ``pipeline.run.RunOptions`` that give validation its per-vertex values."""
-    import dataclasses
-
-    from pipeline.run import RunOptions
-
-    ropts = RunOptions(
-        scene=opts.scene, env=opts.env, resolution=opts.resolution, method=opts.method, tolerance=opts.tolerance,
-        sh_order=opts.sh_order, sh_window=opts.sh_window, sanitize=opts.sanitize, color_space=opts.color_space,
-        cache_dir=opts.cache_dir, wants=frozenset({"vertex_values"}), occlusion=opts.occlusion,
-        occlusion_rays=opts.occlusion_rays, occlusion_order=opts.occlusion_order,
-        expand_instancers=opts.expand_instancers)
-    return dataclasses.replace(ropts, **overrides)
 
 
 def _run_pipeline(opts: ValidateOptions, stream):
