@@ -63,8 +63,7 @@ def _occlusion_rows(result, pts, n, judge, opts, bar) -> list[dict]:
     import io
 
     from pipeline.run import run
-    from validation.common import compare
-    from validation.common import run_options
+    from validation.common import compare, run_options
 
     rows = []
     for model, rays, order in OCCLUSION_SETTINGS:
