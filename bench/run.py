@@ -16,7 +16,9 @@ noisy), plus the absolute seconds for the record:
   1e3 to 1e7 normals against a numpy copy, usdc read/write of 1M and 4M points, OpenChessSet
   end to end with peak RSS; plots in OUT/scale.png;
 * render: seconds per 1280x720 frame for McUsd and OpenChessSet, vertex and pixel shading,
-  against a background-only frame in the same GL context.
+  against a background-only frame in the same GL context;
+* materials (bench/materials.py): OpenChessSet's MaterialX looks read, their textures
+  decoded and sampled, in fresh processes, against the whole run.
 """
 
 from __future__ import annotations
@@ -118,12 +120,12 @@ def bench_render(results):
         ntri = sum(int((x.face_counts - 2).sum()) for x in scene.meshes)
         for mode in ("vertex", "pixel"):
             with Renderer((1280, 720), res["radiance"], res["diffuse_maps"].by_dome, mode, ws) as r:
-                r.frame([], [], camera)
-                base, _ = timed(lambda: r.frame([], [], camera), repeat=5)
+                r.frame([], [], camera, {})
+                base, _ = timed(lambda: r.frame([], [], camera, {}), repeat=5)
                 t0 = time.perf_counter()
-                r.frame(scene.meshes, shadings, camera)
+                r.frame(scene.meshes, shadings, camera, res["materials"])
                 first = time.perf_counter() - t0
-                steady, runs = timed(lambda: r.frame(scene.meshes, shadings, camera), repeat=5)
+                steady, runs = timed(lambda: r.frame(scene.meshes, shadings, camera, res["materials"]), repeat=5)
             results[f"render_{name}_{mode}_1280x720"] = {
                 "seconds": steady, "first_frame_seconds": first, "background_frame_seconds": base,
                 "ratio_to_background": steady / base, "triangles": ntri, "runs": runs}
@@ -161,7 +163,7 @@ def bench_reference(results):
           f"{secs / ours:.0f}x our fft bake + lookup at the same vertices ({ours:.3f} s)")
 
 
-SECTIONS = ("bake", "e2e", "huge", "render", "reference", "scale", "occlusion")
+SECTIONS = ("bake", "e2e", "huge", "render", "reference", "scale", "occlusion", "materials")
 
 
 def main(argv=None) -> int:
@@ -196,6 +198,10 @@ def main(argv=None) -> int:
 
         occlusion.bench_chess(results)
         occlusion.bench_growth(results)
+    if "materials" in only:
+        from bench import materials
+
+        materials.bench_chess(results)
     if "scale" in only:
         from bench import scale
 

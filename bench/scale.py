@@ -137,8 +137,7 @@ def _mesh(n: int, rng):
     N = rng.normal(size=(n, 3))
     return MeshData(path="/m", geometry_key="/m", face_counts=np.array([3]), face_indices=np.array([0, 1, 2]),
                     n_points=n, normals_interpolation="vertex", normal_indices=None, normals_source="bench",
-                    times=[None], local_normals=[N], l2w=[np.eye(4)], albedo=np.array([0.5, 0.5, 0.5]),
-                    albedo_interpolation="constant", albedo_source="bench")
+                    times=[None], local_normals=[N], l2w=[np.eye(4)])
 
 
 def bench_shade(results: dict) -> list:

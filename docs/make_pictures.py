@@ -1,4 +1,4 @@
-"""Render the pictures under docs/ (``python docs/make_pictures.py [--only occlusion]``;
+"""Render the pictures under docs/ (``python docs/make_pictures.py [--only occlusion|materials]``;
 needs ../shared/data).
 
 Each picture is an ``ibl-pipeline render`` of a bundled sample or a shared scene; the
@@ -59,6 +59,7 @@ def occlusion_pictures() -> None:
     ]
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
+        cases[2] = (cases[2][0], chess_camera_layer(tmp), *cases[2][2:])  # the board seen from its side
         for name, scene, extra, size in cases:
             frames = []
             for model in ("none", "transfer"):
@@ -67,9 +68,52 @@ def occlusion_pictures() -> None:
             contact_sheet(frames, DOCS / name, columns=2)
 
 
+def chess_camera_layer(tmp: Path) -> Path:
+    """OpenChessSet seen from the side of the board, a little above it: a layer with a
+    Camera that sublayers the asset (the asset has no camera of its own)."""
+    from pxr import Gf
+
+    view = Gf.Matrix4d().SetLookAt(Gf.Vec3d(0.62, 0.30, 0.22), Gf.Vec3d(0.0, 0.04, 0.0), Gf.Vec3d(0, 1, 0))
+    m = view.GetInverse()
+    rows = ", ".join("(" + ", ".join(f"{m[i][j]:.9g}" for j in range(4)) + ")" for i in range(4))
+    layer = tmp / "chess_camera.usda"
+    layer.write_text(f"""#usda 1.0
+(
+    subLayers = [@{SHARED / 'usd/OpenChessSet/chess_set.usda'}@]
+    upAxis = "Y"
+)
+
+def Camera "Camera"
+{{
+    float focalLength = 30
+    float horizontalAperture = 36
+    float verticalAperture = 20.25
+    float2 clippingRange = (0.01, 100)
+    matrix4d xformOp:transform = ({rows})
+    uniform token[] xformOpOrder = ["xformOp:transform"]
+}}
+""")
+    return layer
+
+
+def material_pictures() -> None:
+    """OpenChessSet's MaterialX looks under quarry_01_1k: per-vertex albedo (the paper's
+    model) beside per-pixel albedo, the pawns expanded."""
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        layer = chess_camera_layer(tmp)
+        frames = []
+        for mode in ("vertex", "pixel"):
+            frames.append(tmp / f"{mode}.png")
+            render(layer, "--env", SHARED / "hdr/quarry_01_1k.hdr", "--expand-instancers", "-o", frames[-1],
+                   "--size", "640x360", "--shading", mode)
+        contact_sheet(frames, DOCS / "chess_materials.png", columns=2)
+
+
 def main() -> None:
-    if "--only" in sys.argv and sys.argv[sys.argv.index("--only") + 1] == "occlusion":
-        occlusion_pictures()
+    only = sys.argv[sys.argv.index("--only") + 1] if "--only" in sys.argv else None
+    if only in ("occlusion", "materials"):
+        {"occlusion": occlusion_pictures, "materials": material_pictures}[only]()
         return
     usd = SHARED / "usd"
     render(ROOT / "samples/sky_sun.usda", "-o", DOCS / "sky_sun_vertex.png", "--size", "640x360")
@@ -98,6 +142,7 @@ def main() -> None:
         for name in ("validate.png", "image_compare.png", "error_vs_time.png"):
             shutil.copy(out / name, DOCS / f"sky_sun_{name}")
     occlusion_pictures()
+    material_pictures()
     for p in DOCS.glob("*.exr"):  # the renders' linear EXRs: not shown here
         p.unlink()
     for p in sorted(DOCS.glob("*.png")):

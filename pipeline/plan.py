@@ -18,6 +18,7 @@ from stages.common.contract import Stage
 #: earlier one; :func:`registered` checks it).
 STAGE_MODULES = (
     "stages.scene",
+    "stages.materials",
     "stages.radiance",
     "stages.bake",
     "stages.sh_export",

@@ -288,3 +288,39 @@ def write_png(path: str | Path, img8: np.ndarray, tx=None) -> Path:
         out.write_image(np.ascontiguousarray(img8))
         out.close()
     return path
+
+
+def read_texture(path: str | Path, want_alpha: bool = False) -> tuple[np.ndarray, np.ndarray | None, int]:
+    """A material texture as stored: (colour channels (H, W, C) in the file's own type —
+    uint8/uint16 for integer files, float32 otherwise —, alpha (H, W) float32 or None, the
+    integer bit depth or 0). Read whole, in one OpenImageIO call (no float64 copy: a 2048²
+    JPEG is 4 MB, not 100)."""
+    import OpenImageIO as oiio
+
+    path = Path(path)
+    _check_file(path)
+    if _is_exr(path) or path.suffix.lower() in (".hdr", ".pfm"):
+        return read_pixels(path).astype(np.float32), None, 0
+    inp = _open_oiio(path)
+    try:
+        spec = inp.spec()
+        if spec.width <= 0 or spec.height <= 0:
+            raise IblError(f"{path}: image has no pixels ({spec.width}x{spec.height})")
+        base = spec.format.basetype
+        bits = 8 if base in (oiio.UINT8, oiio.INT8) else 16 if base in (oiio.UINT16, oiio.INT16) else 0
+        kind = "uint8" if bits == 8 else "uint16" if bits == 16 else "float"
+        data = inp.read_image(0, 0, 0, spec.nchannels, kind)
+        if data is None or inp.geterror():
+            raise IblError(f"{path}: cannot decode image: {inp.geterror().strip() or 'truncated or corrupt'}")
+        data = np.asarray(data).reshape(spec.height, spec.width, spec.nchannels)
+        a = spec.alpha_channel
+        alpha = None
+        if want_alpha and a >= 0:
+            alpha = data[..., a].astype(np.float32) / (255.0 if bits == 8 else 65535.0 if bits == 16 else 1.0)
+        colour = [c for c in range(spec.nchannels) if c != a][:3] or [0]
+        if colour == list(range(len(colour))):  # the first channels: a view, no copy unless needed
+            return (data if len(colour) == spec.nchannels else np.ascontiguousarray(data[..., :len(colour)])), \
+                alpha, bits
+        return np.ascontiguousarray(data[..., colour]), alpha, bits
+    finally:
+        inp.close()

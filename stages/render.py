@@ -247,11 +247,12 @@ def scene_camera(scene, camera_path: str | None, aspect: float, times=(None,)):
     return (lambda t: framed), f"the scene has no camera; {framed.source}"
 
 
-def mesh_corners(mesh, shading, k: int, diffuse_scale: float, working_space: str, time=None):
+def mesh_corners(mesh, shading, material, k: int, diffuse_scale: float, working_space: str, time=None,
+                 textured: bool = False):
     """Per face-vertex corner at the mesh's time index k (and the shading's values at
     ``time``): world positions, world normals, Lo, ρ·diffuse/π, texture coordinates st
-    (zeros without an albedo texture) and the occlusion ratio (occluded / unoccluded E;
-    ones without occlusion)."""
+    of the albedo texture (zeros unless ``textured``: a per-pixel render that samples it)
+    and the occlusion ratio (occluded / unoccluded E; ones without occlusion)."""
     from stages import color
 
     ks = time_index(shading.times, time) if time is not None else min(k, len(shading.times) - 1)
@@ -266,12 +267,12 @@ def mesh_corners(mesh, shading, k: int, diffuse_scale: float, working_space: str
     if shading.radiance_indices is not None:
         rmap = shading.radiance_indices[rmap]
     Lo = shading.radiance[ks][rmap]
-    rho = color.to_working(np.asarray(mesh.albedo, dtype=np.float64), mesh.albedo_color_space, working_space)
-    if rho.ndim == 1 or mesh.albedo_interpolation == "constant":
+    rho = color.to_working(np.asarray(material.albedo, dtype=np.float64), material.albedo_color_space, working_space)
+    if rho.ndim == 1 or material.albedo_interpolation == "constant":
         rho_c = np.broadcast_to(rho.reshape(-1)[:3], (len(pos), 3))
     else:
-        rho_c = rho[face_varying_map(mesh.albedo_interpolation, mesh.face_counts, mesh.face_indices)]
-    tex = mesh.albedo_texture
+        rho_c = rho[face_varying_map(material.albedo_interpolation, mesh.face_counts, mesh.face_indices)]
+    tex = material.albedo_texture if textured else None
     if tex is not None:
         st = tex.st[face_varying_map(tex.st_interpolation, mesh.face_counts, mesh.face_indices)]
     else:
@@ -291,7 +292,7 @@ class Renderer:
     """One headless OpenGL context, its programs and dome textures, for many frames.
 
     >>> # with Renderer((W, H), domes, maps, "vertex", "lin_rec709_scene") as r:
-    >>> #     img = r.frame(meshes, shadings, camera, time)
+    >>> #     img = r.frame(meshes, shadings, camera, materials, time)
     """
 
     def __init__(self, size: tuple[int, int], domes, maps, shading: str = "vertex",
@@ -358,11 +359,13 @@ class Renderer:
             self._albedo_textures[key] = t
         return self._albedo_textures[key]
 
-    def _mesh_vao(self, i, mesh, shading, k, diffuse, time=None):
+    def _mesh_vao(self, i, mesh, shading, material, k, diffuse, time=None):
         """Vertex and index buffers of mesh ``i`` at time index ``k`` (kept for static meshes)."""
         key = (i, k)
         if key not in self._buffers:
-            pos, nrm, Lo, rho, st, ratio = mesh_corners(mesh, shading, k, diffuse, self.working_space, time)
+            textured = self.shading == "pixel" and material.albedo_texture is not None
+            pos, nrm, Lo, rho, st, ratio = mesh_corners(mesh, shading, material, k, diffuse, self.working_space, time,
+                                                        textured)
             col = Lo if self.shading == "vertex" else rho
             data = np.concatenate([pos, nrm, col, st, ratio], axis=1).astype("f4")
             tri = triangulate(mesh.face_counts).astype("i4")
@@ -375,8 +378,10 @@ class Renderer:
             self._buffers[key] = vao
         return self._buffers[key]
 
-    def frame(self, meshes, shadings, camera: Camera, time=None) -> np.ndarray:
-        """(H, W, 3) float32 linear radiance of one frame at output time ``time``."""
+    def frame(self, meshes, shadings, camera: Camera, materials: dict, time=None) -> np.ndarray:
+        """(H, W, 3) float32 linear radiance of one frame at output time ``time``; ``materials``
+        (mesh path -> ``material_graph.MeshMaterial``, the materials stage's product) gives
+        each mesh's albedo."""
         from stages import color
 
         mgl, ctx = self._mgl, self.ctx
@@ -412,10 +417,11 @@ class Renderer:
             prog["diffuse_over_pi"].value = diffuse / np.pi
         for i, (m, s) in enumerate(zip(meshes, shadings)):
             k = time_index(m.times, time)
-            textured = self.shading == "pixel" and m.albedo_texture is not None
+            mat = materials[m.path]
+            textured = self.shading == "pixel" and mat.albedo_texture is not None
             prog["textured"].value = int(textured)
             if textured:
-                tex = m.albedo_texture
+                tex = mat.albedo_texture
                 self._albedo_texture(tex).use(2)
                 prog["albedo_tex"].value = 2
                 prog["wrap"].value = (_WRAP_CODES.get(tex.wrap_s, 0), _WRAP_CODES.get(tex.wrap_t, 0))
@@ -431,16 +437,16 @@ class Renderer:
                 det = np.linalg.det(np.asarray(m.l2w[k])[:3, :3])
                 ccw = (m.orientation == "rightHanded") == (det > 0)  # docs/conventions.md, "USD"
                 ctx.front_face = "ccw" if ccw else "cw"
-            self._mesh_vao(i, m, s, k, diffuse, time).render(mgl.TRIANGLES)
+            self._mesh_vao(i, m, s, mat, k, diffuse, time).render(mgl.TRIANGLES)
         raw = self.fbo.read(components=3, dtype="f4")
         return np.frombuffer(raw, dtype=np.float32).reshape(H, W, 3)[::-1].copy()
 
 
-def render(meshes, shadings, domes, maps, camera: Camera, size: tuple[int, int], shading: str = "vertex",
-           working_space: str = "lin_rec709_scene", time=None) -> np.ndarray:
+def render(meshes, shadings, domes, maps, camera: Camera, size: tuple[int, int], materials: dict,
+           shading: str = "vertex", working_space: str = "lin_rec709_scene", time=None) -> np.ndarray:
     """Render one (H, W, 3) float32 frame of linear radiance at output time ``time``."""
     with Renderer(size, domes, maps, shading, working_space) as r:
-        return r.frame(meshes, shadings, camera, time)
+        return r.frame(meshes, shadings, camera, materials, time)
 
 
 TONE_CURVES = ("none", "filmic")
@@ -524,7 +530,7 @@ def _run(inputs: dict, opts: Options, ctx) -> dict:
             camera = camera_at(t)
             if opts.turntable:
                 camera = orbit(camera, (lo + hi) / 2, scene.up_axis, 2 * np.pi * i / opts.turntable)
-            img = renderer.frame(scene.meshes, shadings, camera, t)
+            img = renderer.frame(scene.meshes, shadings, camera, inputs["materials"], t)
             write_exr(pngs[i].with_suffix(".exr"), img, ctx.tx)
             write_png(pngs[i], to_display(img, opts.exposure, opts.tone), ctx.tx)
             written += [pngs[i], pngs[i].with_suffix(".exr")]
@@ -539,7 +545,7 @@ def _describe(made: dict, opts: Options) -> str:
 
 
 STAGE = Stage(
-    name="render", needs=("scene", "radiance", "diffuse_maps", "vertex_values"), makes=("images",),
+    name="render", needs=("scene", "materials", "radiance", "diffuse_maps", "vertex_values"), makes=("images",),
     options=Options, run=_run, describe=_describe, destinations=_destinations,
     absent="--render IMAGE not given", summary="scene + values -> OpenGL render (EXR + PNG)",
 )

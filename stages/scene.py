@@ -27,7 +27,6 @@ from stages.common.contract import Stage
 from stages.common.errors import IblError
 from stages.geometry import element_count, repair_normals, smooth_normals
 from stages.gprims import GPRIM_TYPES
-from stages.usd_material import DEFAULT_ALBEDO, AlbedoTexture, read_albedo
 
 STAGE_METADATA_KEYS = ("upAxis", "metersPerUnit", "timeCodesPerSecond", "framesPerSecond",
                        "startTimeCode", "endTimeCode", "defaultPrim")
@@ -81,16 +80,11 @@ class MeshData:
     times: list
     local_normals: list[np.ndarray]
     l2w: list[np.ndarray]
-    albedo: np.ndarray  # (3,) or (k, 3) per element of albedo_interpolation
-    albedo_interpolation: str
-    albedo_source: str
-    albedo_color_space: str = "lin_rec709_scene"
     local_points: list = field(default_factory=list)  # (n_points, 3) per time, for rendering
     double_sided: bool = False
     orientation: str = "rightHanded"  # winding of the faces (UsdGeomMesh orientation)
     instance_roots: list[str] = field(default_factory=list)
     gprim: str | None = None  # the implicit type (Sphere, ...) this mesh tessellates; None for a Mesh
-    albedo_texture: AlbedoTexture | None = None  # the UsdUVTexture ρ was sampled from, for per-pixel use
     repaired_normals: int = 0  # zero-length normals given their face's geometric normal
     zero_normals: int = 0  # zero-length normals whose faces have no area either (E = 0; no surface)
 
@@ -130,7 +124,9 @@ class SceneData:
     tessellated: list[tuple[str, str]] = field(default_factory=list)  # (path, what) per implicit gprim
     dome_edits: list[DomeEdit] = field(default_factory=list)  # what --env changed, for the output layer
     diagnostics: list[str] = field(default_factory=list)  # what USD said while composing and reading
-    inputs: list[str] = field(default_factory=list)  # every file read: layers, dome and albedo textures
+    inputs: list[str] = field(default_factory=list)  # every file read: layers and dome textures
+    usd_stage: object = field(default=None, repr=False)  # the composed stage, for the materials stage
+    mtlx_arcs: int = 0  # USD's warnings about .mtlx arcs it cannot compose (the materials stage reads them)
     warnings: list[str] = field(default_factory=list)  # what reading noticed (meshes left out, ...)
 
 
@@ -204,7 +200,6 @@ def _read_stage(stage, path, expand_instancers: bool, sample_times, where: dict)
     camera_data: list[CameraData] = []
     skipped: list[tuple[str, str]] = []
     geometry_cache: dict = {}
-    textures: dict = {}  # albedo textures, decoded once per run
     expansion = None
     if expand_instancers:
         from stages.instancers import expand_point_instancers
@@ -264,7 +259,7 @@ def _read_stage(stage, path, expand_instancers: bool, sample_times, where: dict)
         where["prim"] = prim.GetPath()
         if prim.GetTypeName() in GPRIM_TYPES:
             try:
-                mesh = _read_gprim(prim, time_range, dome_times, frames, xcache, textures)
+                mesh = _read_gprim(prim, time_range, dome_times, frames, xcache)
             except ValueError as exc:
                 skipped.append((str(prim.GetPath()), str(exc)))
                 continue
@@ -272,7 +267,7 @@ def _read_stage(stage, path, expand_instancers: bool, sample_times, where: dict)
                                            "lit and rendered; nothing written (it has no vertices for primvars)"))
         else:
             try:
-                mesh = _read_mesh(prim, time_range, dome_times, frames, xcache, geometry_cache, textures)
+                mesh = _read_mesh(prim, time_range, dome_times, frames, xcache, geometry_cache)
             except SkipPrim as exc:
                 skipped.append((str(prim.GetPath()), str(exc)))
                 warnings.append(f"mesh {prim.GetPath()}: {exc}")
@@ -297,7 +292,8 @@ def _read_stage(stage, path, expand_instancers: bool, sample_times, where: dict)
         expansion_layer=expansion.layer_text if expansion and expansion.expanded else None,
         camera_data=camera_data, tessellated=tessellated, warnings=warnings,
         inputs=sorted({lyr.realPath for lyr in stage.GetUsedLayers() if lyr.realPath}
-                      | {d.texture for d in domes if d.texture} | {key[0] for key in textures}),
+                      | {d.texture for d in domes if d.texture}),
+        usd_stage=stage,
     )
 
 
@@ -413,7 +409,7 @@ def _output_times(own_times: set, extra_times: set, frames: set) -> list:
     return sorted(times) or [None]
 
 
-def _read_gprim(prim, time_range, extra_times, frames, xcache, textures) -> MeshData:
+def _read_gprim(prim, time_range, extra_times, frames, xcache) -> MeshData:
     """An implicit gprim, tessellated at each output time (:mod:`stages.gprims`)."""
     from pxr import UsdGeom
 
@@ -432,12 +428,6 @@ def _read_gprim(prim, time_range, extra_times, frames, xcache, textures) -> Mesh
     if not geo_times:
         shapes = shapes * len(codes)
     t0 = shapes[0]
-    try:
-        albedo, interp, source, space, _ = read_albedo(prim, path, len(t0.points), t0.face_counts, textures)
-    except IblError as exc:  # a per-vertex colour sized for some other tessellation than ours
-        albedo, interp, source, space = np.array(DEFAULT_ALBEDO), "constant", f"default 0.18 ({exc})", None
-    if interp != "constant":  # an authored per-vertex colour has no tessellated vertices to go with
-        albedo, interp, source = np.asarray(albedo).reshape(-1, 3).mean(axis=0), "constant", source + " (mean)"
     gprim = UsdGeom.Gprim(prim)
     return MeshData(
         path=path, geometry_key=path, face_counts=t0.face_counts, face_indices=t0.face_indices,
@@ -445,12 +435,11 @@ def _read_gprim(prim, time_range, extra_times, frames, xcache, textures) -> Mesh
         normals_source=f"analytic ({type_name})", times=times, local_normals=[t.normals for t in shapes],
         local_points=[t.points for t in shapes], double_sided=bool(gprim.GetDoubleSidedAttr().Get()),
         orientation=str(gprim.GetOrientationAttr().Get()), l2w=[xcache.l2w(prim, c) for c in codes],
-        albedo=albedo, albedo_interpolation=interp, albedo_source=source,
-        albedo_color_space=space or "lin_rec709_scene", gprim=type_name,
+        gprim=type_name,
     )
 
 
-def _read_mesh(prim, time_range, extra_times, frames, xcache, geometry_cache, textures) -> MeshData | None:
+def _read_mesh(prim, time_range, extra_times, frames, xcache, geometry_cache) -> MeshData | None:
     from pxr import UsdGeom
 
     path = str(prim.GetPath())
@@ -554,8 +543,6 @@ def _read_mesh(prim, time_range, extra_times, frames, xcache, geometry_cache, te
     local_normals = per_geo if geo_times else per_geo * len(codes)
     local_points = per_pts if geo_times else per_pts * len(codes)
 
-    albedo, albedo_interp, albedo_source, albedo_space, texture = read_albedo(
-        prim, path, n_points, counts, textures)
     roots = []
     p = prim
     while p and not p.IsPseudoRoot():
@@ -567,10 +554,8 @@ def _read_mesh(prim, time_range, extra_times, frames, xcache, geometry_cache, te
         n_points=n_points, normals_interpolation=interpolation, normal_indices=normal_indices,
         normals_source=source, times=times, local_normals=local_normals, local_points=local_points,
         double_sided=bool(mesh.GetDoubleSidedAttr().Get()), orientation=str(orientation),
-        l2w=[xcache.l2w(prim, c) for c in codes], albedo=albedo,
-        albedo_interpolation=albedo_interp, albedo_source=albedo_source,
-        albedo_color_space=albedo_space or "lin_rec709_scene",
-        instance_roots=roots[::-1], albedo_texture=texture, repaired_normals=repaired,
+        l2w=[xcache.l2w(prim, c) for c in codes],
+        instance_roots=roots[::-1], repaired_normals=repaired,
         zero_normals=unfixable,
     )
 
@@ -622,7 +607,11 @@ def _run(inputs: dict, opts: Options, ctx) -> dict:
                                                  else "file not found"))
     scene = read_scene(opts.scene, opts.expand_instancers, opts.frames)
     ctx.reads(*scene.inputs)
-    summary = usd_read.summarise(scene.diagnostics, f"composing {opts.scene}")
+    # usd-core cannot compose .mtlx arcs: the materials stage reads them and says so.
+    mtlx = [d for d in scene.diagnostics if ".mtlx" in d and ("Cannot determine file format" in d
+                                                              or "Could not open asset" in d)]
+    scene.mtlx_arcs = len(mtlx)
+    summary = usd_read.summarise([d for d in scene.diagnostics if d not in mtlx], f"composing {opts.scene}")
     if summary:
         ctx.warn(summary)
     for w in scene.warnings + [w for d in scene.domes for w in d.warnings]:

@@ -27,6 +27,7 @@ from stages.common import defaults
 from stages.common.contract import Stage
 from stages.common.errors import IblError
 from stages.geometry import face_varying_map, per_position, time_index, world_normals
+from stages.material_graph import constant_material
 
 
 @dataclass
@@ -144,7 +145,7 @@ def _shade_occluded(mesh, domes, maps, occ: Occlusion):
 
 
 def shade_mesh(mesh, domes, maps, working_space: str = "lin_rec709_scene",
-               compiled: bool | None = None, occlusion: Occlusion | None = None) -> MeshShading:
+               compiled: bool | None = None, occlusion: Occlusion | None = None, material=None) -> MeshShading:
     """Shade one ``scene.MeshData`` under ``domes`` (radiance.DomeRadiance) with ``maps``.
 
     ``maps[k]`` is the :class:`~stages.diffuse_map.DiffuseMap` of ``domes[k]``'s texture. E is in
@@ -152,15 +153,17 @@ def shade_mesh(mesh, domes, maps, working_space: str = "lin_rec709_scene",
     ``compiled`` picks the numba kernel (:mod:`stages.shade_kernel`) or numpy; None
     decides by this mesh's size (a caller shading many meshes decides for all of them).
     ``occlusion`` shades with the ``ao`` or ``transfer`` model instead of the paper's
-    unoccluded lookup (docs/conventions.md, "Occlusion").
+    unoccluded lookup (docs/conventions.md, "Occlusion"). ``material`` (a
+    ``material_graph.MeshMaterial``; None: ρ = 0.18) gives the diffuse albedo.
     """
     from stages import color, shade_kernel
 
     times = list(mesh.times) if occlusion is None else list(occlusion.visibility.times)
     T = len(times)
     n_values = mesh.local_normals[0].shape[0]
-    rho = color.to_working(np.asarray(mesh.albedo, dtype=np.float64), mesh.albedo_color_space, working_space)
-    constant_albedo = mesh.albedo_interpolation == "constant" or rho.ndim == 1
+    material = constant_material() if material is None else material
+    rho = color.to_working(np.asarray(material.albedo, dtype=np.float64), material.albedo_color_space, working_space)
+    constant_albedo = material.albedo_interpolation == "constant" or rho.ndim == 1
     degenerate = 0
     if compiled is None:
         compiled = n_values >= shade_kernel.MIN_NORMALS
@@ -209,7 +212,7 @@ def shade_mesh(mesh, domes, maps, working_space: str = "lin_rec709_scene",
         emap = face_varying_map(interp, mesh.face_counts, mesh.face_indices)
         if indices is not None:
             emap = indices[emap]
-        amap = face_varying_map(mesh.albedo_interpolation, mesh.face_counts, mesh.face_indices)
+        amap = face_varying_map(material.albedo_interpolation, mesh.face_counts, mesh.face_indices)
         radiance = Ed[:, emap] * (rho[amap] / np.pi)[None]
         r_interp, r_indices = "faceVarying", None
     primvars = {
@@ -220,7 +223,7 @@ def shade_mesh(mesh, domes, maps, working_space: str = "lin_rec709_scene",
         primvars[name] = Primvar(np.asarray(values, np.float32), interp, indices)
     return MeshShading(
         path=mesh.path, times=times, primvars=primvars, instance_roots=list(mesh.instance_roots),
-        degenerate_normals=degenerate, albedo_source=mesh.albedo_source, normals_source=mesh.normals_source,
+        degenerate_normals=degenerate, albedo_source=material.albedo_source, normals_source=mesh.normals_source,
         occlusion_ratio=ratio, clamped=clamped,
     )
 
@@ -254,7 +257,8 @@ def _run(inputs: dict, opts: Options, ctx) -> dict:
                          opts.write_transfer and opts.occlusion == "transfer", vis.order)
 
     meshes = scene.meshes if vis is None else [per_position(m) for m in scene.meshes]
-    shadings = [shade_mesh(m, domes, maps.by_dome, opts.color_space, compiled, occlusion_of(m))
+    materials = inputs["materials"]
+    shadings = [shade_mesh(m, domes, maps.by_dome, opts.color_space, compiled, occlusion_of(m), materials[m.path])
                 for m in ctx.progress(meshes, "shade")]
     clamped = sum(s.clamped for s in shadings)
     if clamped:
@@ -272,7 +276,7 @@ def _run(inputs: dict, opts: Options, ctx) -> dict:
 
 
 STAGE = Stage(
-    name="shade", needs=("scene", "radiance", "diffuse_maps"), makes=("vertex_values",), options=Options,
+    name="shade", needs=("scene", "materials", "radiance", "diffuse_maps"), makes=("vertex_values",), options=Options,
     may_need={"visibility": lambda o: o.occlusion != "none", "shadows": lambda o: o.occlusion == "transfer"},
     run=_run, summary="maps + meshes -> per-vertex E, Lo",
     describe=lambda made, o: (f"{len(made['vertex_values'])} meshes, "

@@ -1,8 +1,19 @@
-"""Reading a mesh's diffuse albedo from its bound material (UsdPreviewSurface) or displayColor.
+"""UsdPreviewSurface networks in USD, read into a :class:`~stages.material_graph.Surface`.
 
-ρ is the bound UsdPreviewSurface's ``diffuseColor`` (a constant, or a ``UsdUVTexture``
-sampled at the mesh's st), else ``displayColor`` (with inheritance), else 0.18
-(docs/conventions.md, "Materials").
+Every input of the surface (diffuseColor, metallic, roughness, specularColor,
+useSpecularWorkflow, ior, clearcoat, clearcoatRoughness, opacity, opacityThreshold,
+normal) is a constant — its own value or the material interface's, through
+``GetValueProducingAttributes`` — or a ``UsdUVTexture`` output (r, g, b, a or rgb) at the
+texture coordinates a ``UsdPrimvarReader_float2`` names (with its fallback), with
+``wrapS/T``, ``scale``, ``bias`` and ``sourceColorSpace`` (raw, sRGB, auto: as the file
+says, else sRGB for integer images, linear for float ones). The diffuse albedo is
+``diffuseColor · (1 − metallic)`` in the metalness workflow and ``diffuseColor`` in the
+specular one (docs/conventions.md, "Materials"); an ``opacity`` wired to the albedo
+texture's ``a`` with ``opacityThreshold > 0`` is an alpha cut-out.
+
+References
+----------
+OpenUSD, *UsdPreviewSurface Specification* (``docs/spec_usdpreviewsurface.rst``).
 """
 
 from __future__ import annotations
@@ -12,16 +23,27 @@ from pathlib import Path
 
 import numpy as np
 
-from stages import usd_read
+from stages import color, usd_read
 from stages.common.errors import IblError
-from stages.geometry import element_count
+from stages.material_graph import Const, Field, Images, Surface, combine, image_field, scaled
 
 DEFAULT_ALBEDO = (0.18, 0.18, 0.18)
+
+#: UsdPreviewSurface input -> (our canonical name, channels).
+PREVIEW_INPUTS = {
+    "diffuseColor": ("base_color", 3), "metallic": ("metallic", 1), "roughness": ("roughness", 1),
+    "specularColor": ("specular_color", 3), "useSpecularWorkflow": ("use_specular_workflow", 1),
+    "ior": ("ior", 1), "clearcoat": ("clearcoat", 1), "clearcoatRoughness": ("clearcoat_roughness", 1),
+    "opacity": ("opacity", 1),
+}
+#: The spec's fallbacks where they differ from ours (specularColor is black there).
+PREVIEW_DEFAULTS = {"specular_color": (0.0, 0.0, 0.0)}
+_OUTPUT_CHANNEL = {"r": 0, "g": 1, "b": 2, "a": 3}
 
 
 @dataclass
 class AlbedoTexture:
-    """A decoded ``UsdUVTexture`` bound to ``diffuseColor``, for per-pixel texturing.
+    """A decoded texture the diffuse albedo varies with, for per-pixel texturing.
 
     ``image`` (H, W, 3) float32 is linear in ``color_space``'s primaries; ``st`` holds the
     texture coordinates per element of ``st_interpolation``; ρ = texel · scale + bias.
@@ -39,131 +61,124 @@ class AlbedoTexture:
     opacity_threshold: float = 0.0  # fragments with alpha · scale_a + bias_a below this are discarded
 
 
-def cutout_threshold(surface, tex) -> float:
-    """``opacityThreshold`` when ``surface``'s opacity comes from ``tex.outputs:a`` (an alpha
-    cut-out, as on foliage cards); 0 otherwise (opacity is not a cut-out we render)."""
-    from pxr import UsdShade
+def _file_of(tex, where: str) -> str | None:
+    from pxr import Sdf
 
-    threshold = float(usd_read.input_value(surface, "opacityThreshold", 0.0))
-    inp = surface.GetInput("opacity")
-    src = inp.GetValueProducingAttributes() if inp else []
-    if threshold > 0 and src and UsdShade.Output.IsOutput(src[0]) and src[0].GetName() == "outputs:a" \
-            and src[0].GetPrim().GetPath() == tex.GetPath():
-        return threshold
-    return 0.0
-
-
-def textured_albedo(tex, prim, path, n_points, counts, textures, cutout: float = 0.0):
-    """ρ from a UsdUVTexture at the mesh's st primvar (interpolation of that primvar).
-
-    ``sourceColorSpace``: ``raw`` as stored, ``sRGB`` decoded, ``auto`` (the fallback) as
-    the file says, else sRGB for integer images and linear for float ones.
-    """
-    from pxr import Sdf, UsdGeom, UsdShade
-
-    from stages import color, image_io, uv_texture
+    from stages import image_io
 
     asset = usd_read.input_value(tex, "file")
     if not isinstance(asset, Sdf.AssetPath) or not asset.path:
-        return np.array(DEFAULT_ALBEDO), "constant", f"{tex.GetPath()} has no file (default 0.18)", None, None
+        return None
     file = asset.resolvedPath
     if file and "[" in file:  # inside a USDZ package: copied out once per run
         file = str(image_io.localize(file, usd_read.temp_dir()))
     if not file or not Path(file).is_file():
-        raise IblError(f"mesh {path}: albedo texture {asset.path!r} of {tex.GetPath()} not found")
-    source_space = str(usd_read.input_value(tex, "sourceColorSpace", "auto"))
-    key = (file, source_space, cutout > 0)
-    if key not in textures:
-        info = image_io.probe(file)
-        pixels = image_io.read_pixels(file)
-        if source_space == "raw":
-            space = "raw"
-        elif source_space == "sRGB":
-            space = "srgb_rec709_scene"
-        else:
-            space = color.canonical(info.color_space) if info.color_space else (
-                "srgb_rec709_scene" if info.integer else "lin_rec709_scene")
-        rgb = color.decode_levels(pixels, space) if info.integer else color.decode_transfer(pixels, space)
-        alpha = image_io.read_alpha(file) if cutout > 0 else None
-        textures[key] = (rgb, color.linear_of(space), alpha)  # decoded: linear, same primaries
-    image, space, alpha = textures[key]
-    # st: the primvar a UsdPrimvarReader_float2 names, or the reader's fallback.
+        raise IblError(f"{where}: albedo texture {asset.path!r} of {tex.GetPath()} not found")
+    return file
+
+
+def _st_name(tex) -> tuple[str, tuple]:
+    """The primvar a texture's st reads (through a UsdPrimvarReader_float2) and the fallback."""
+    from pxr import UsdShade
+
     st_inp = tex.GetInput("st")
-    st_values, interp = None, "constant"
     src = st_inp.GetValueProducingAttributes() if st_inp else []
-    fallback = (0.0, 0.0)
     if src and UsdShade.Output.IsOutput(src[0]):
         reader = UsdShade.Shader(src[0].GetPrim())
-        varname = str(usd_read.input_value(reader, "varname", "st"))
-        fallback = tuple(usd_read.input_value(reader, "fallback", (0.0, 0.0)))
-        pv = UsdGeom.PrimvarsAPI(prim).FindPrimvarWithInheritance(varname)
-        if pv and pv.HasValue():
-            st_values = np.asarray(pv.ComputeFlattened(), dtype=np.float64).reshape(-1, 2)
-            interp = str(pv.GetInterpolation())
-            need = element_count(interp, n_points, counts)
-            if interp != "constant" and len(st_values) != need:
-                raise IblError(f"mesh {path}: primvars:{varname} has {len(st_values)} values "
-                               f"but {interp} interpolation needs {need}")
-    elif src and UsdShade.Input.IsInput(src[0]) and src[0].Get() is not None:
-        fallback = tuple(src[0].Get())
-    if st_values is None:
-        st_values, interp = np.array([fallback], dtype=np.float64), "constant"
-    texture = AlbedoTexture(
-        image=np.ascontiguousarray(image[..., :3], dtype=np.float32), color_space=space, st=st_values,
-        st_interpolation=interp, wrap_s=str(usd_read.input_value(tex, "wrapS", "repeat")),
-        wrap_t=str(usd_read.input_value(tex, "wrapT", "repeat")), scale=tuple(usd_read.input_value(tex, "scale", (1, 1, 1, 1))),
-        bias=tuple(usd_read.input_value(tex, "bias", (0, 0, 0, 0))),
-        alpha=None if alpha is None else alpha.astype(np.float32), opacity_threshold=cutout if alpha is not None else 0.0)
-    rho = uv_texture.sample(image, st_values, texture.wrap_s, texture.wrap_t, texture.scale, texture.bias)
-    if interp == "constant" or len(rho) == 1:
-        return rho[0], "constant", f"{tex.GetPath()} at st", space, None
-    return rho, interp, f"{tex.GetPath()} ({Path(file).name}) at {interp} st", space, texture
+        return str(usd_read.input_value(reader, "varname", "st")), tuple(usd_read.input_value(reader, "fallback",
+                                                                                                 (0.0, 0.0)))
+    if src and UsdShade.Input.IsInput(src[0]) and src[0].Get() is not None:
+        return "", tuple(src[0].Get())
+    return "", (0.0, 0.0)
 
 
-def read_albedo(prim, path, n_points, counts, textures=None):
-    """ρ: bound UsdPreviewSurface diffuseColor (constant or a UsdUVTexture at st), else
-    displayColor, else 0.18. Returns (ρ, interpolation, source, colour space, the
-    :class:`AlbedoTexture` when ρ varies with a texture, else None)."""
-    textures = {} if textures is None else textures
-    from pxr import UsdGeom, UsdShade
+def _space(tex) -> str:
+    source = str(usd_read.input_value(tex, "sourceColorSpace", "auto"))
+    return {"raw": "raw", "sRGB": "srgb_rec709_scene"}.get(source, "auto")
 
-    reason = None
-    material, _ = UsdShade.MaterialBindingAPI(prim).ComputeBoundMaterial()
-    if material:
-        shader, _, _ = material.ComputeSurfaceSource()
-        if shader and shader.GetShaderId() == "UsdPreviewSurface":
-            inp = shader.GetInput("diffuseColor")
-            attrs = inp.GetValueProducingAttributes() if inp else []
-            if not attrs:
-                return np.array(DEFAULT_ALBEDO), "constant", f"{shader.GetPath()} diffuseColor fallback", None, None
-            src = attrs[0]
-            if UsdShade.Input.IsInput(src):
-                return (np.array(src.Get(), dtype=np.float64), "constant",
-                        f"{shader.GetPath()}.diffuseColor", usd_read.authored_color_space(src), None)
-            if UsdShade.Output.IsOutput(src):
-                tex = UsdShade.Shader(src.GetPrim())
-                if tex and tex.GetShaderId() == "UsdUVTexture" and src.GetName() == "outputs:rgb":
-                    return textured_albedo(tex, prim, path, n_points, counts, textures,
-                                            cutout_threshold(shader, tex))
-                reason = f"diffuseColor of {shader.GetPath()} comes from {src.GetPath()}, which is not read"
+
+def _texture_value(tex, output: str, channels: int, images: Images, working: str, where: str) -> Const | Field:
+    """A UsdUVTexture's output (``rgb``, ``r``, ``g``, ``b`` or ``a``) as a Field, or its
+    ``fallback`` as a Const when it names no file."""
+    from stages import uv_texture
+
+    file = _file_of(tex, where)
+    scale = tuple(usd_read.input_value(tex, "scale", (1, 1, 1, 1)))
+    bias = tuple(usd_read.input_value(tex, "bias", (0, 0, 0, 0)))
+    pick = None if output == "rgb" else _OUTPUT_CHANNEL.get(output, 0)
+    if file is None:
+        v = np.asarray(usd_read.input_value(tex, "fallback", (0.0, 0.0, 0.0, 1.0)), float)
+        return Const(v[:3] if pick is None else v[pick:pick + 1])
+    st_name, fallback = _st_name(tex)
+    wrap_s = str(usd_read.input_value(tex, "wrapS", "repeat"))
+    wrap_t = str(usd_read.input_value(tex, "wrapT", "repeat"))
+    space = _space(tex)
+    if pick == 3:  # alpha: the file's alpha channel (1 without one), times scale.a, plus bias.a
+
+        def fn(st):
+            a = images.get(file, space, True).alpha
+            if a is None:
+                return np.full((len(st), 1), float(scale[3]) + float(bias[3]))
+            return uv_texture.sample(a[..., None], st, wrap_s, wrap_t, scale[3:], bias[3:])
+
+        return Field(fn, 1, lambda: images.get(file, space, True).size, st_name, None, ((file, space, True),),
+                     tuple(fallback))
+    return image_field(images, file, space, channels, wrap_s, wrap_t, scale, bias, st_name, pick, working=working,
+                       st_fallback=fallback)
+
+
+def preview_surface(shader, images: Images, working: str, where: str) -> Surface:
+    """The :class:`Surface` of a UsdPreviewSurface shader (module docstring)."""
+    from pxr import UsdShade
+
+    params, notes = {}, []
+    cut_source = None
+    for usd_name, (name, channels) in PREVIEW_INPUTS.items():
+        inp = shader.GetInput(usd_name)
+        attrs = inp.GetValueProducingAttributes() if inp else []
+        if not attrs:
+            continue
+        src = attrs[0]
+        if UsdShade.Input.IsInput(src):
+            v = src.Get()
+            if v is None:
+                continue
+            value = np.atleast_1d(np.asarray(v, dtype=np.float64))
+            if channels == 3:
+                value = color.to_working(value, usd_read.authored_color_space(src) or "lin_rec709_scene", working)
+            params[name] = Const(value)
+        elif UsdShade.Output.IsOutput(src):
+            tex = UsdShade.Shader(src.GetPrim())
+            out = src.GetName().split(":")[-1]
+            if tex and tex.GetShaderId() == "UsdUVTexture" and (out == "rgb" or out in _OUTPUT_CHANNEL):
+                params[name] = _texture_value(tex, out, channels, images, working, where)
+                if usd_name == "opacity" and out == "a":
+                    cut_source = tex.GetPath()
             else:
-                reason = f"diffuseColor of {shader.GetPath()} comes from {src.GetPath()}, which is not read"
-        elif shader:
-            reason = f"material {material.GetPath()} is not UsdPreviewSurface"
-        else:
-            reason = f"material {material.GetPath()} has no surface readable by usd-core"
-    pv = UsdGeom.PrimvarsAPI(prim).FindPrimvarWithInheritance("displayColor")
-    if pv and pv.HasValue():
-        values = np.asarray(pv.ComputeFlattened() or [], dtype=np.float64).reshape(-1, 3)
-        interp = str(pv.GetInterpolation())
-        space = usd_read.authored_color_space(pv.GetAttr())
-        if interp == "constant" or len(values) == 1:
-            if len(values) >= 1:
-                return values[0], "constant", "displayColor" + (f" ({reason})" if reason else ""), space, None
-        else:
-            need = element_count(interp, n_points, counts)
-            if len(values) != need:
-                raise IblError(f"mesh {path}: primvars:displayColor has {len(values)} values "
-                               f"but {interp} interpolation needs {need}")
-            return values, interp, "displayColor" + (f" ({reason})" if reason else ""), space, None
-    return np.array(DEFAULT_ALBEDO), "constant", "default 0.18" + (f" ({reason})" if reason else ""), None, None
+                notes.append(f"{usd_name} of {shader.GetPath()} comes from {src.GetPath()}, which is not read")
+    threshold = float(usd_read.input_value(shader, "opacityThreshold", 0.0) or 0.0)
+    cutout = None
+    if threshold > 0 and cut_source is not None and cut_source == _base_texture_path(shader):
+        cutout = (params["opacity"], threshold)  # an alpha cut-out of the albedo texture (foliage cards)
+    for name, default in PREVIEW_DEFAULTS.items():
+        params.setdefault(name, Const(np.asarray(default, float)))
+    surface = Surface("UsdPreviewSurface", str(shader.GetPath()), params, Const(np.zeros(3)), None, cutout, notes)
+    base, metallic = surface.param("base_color"), surface.param("metallic")
+    workflow = surface.param("use_specular_workflow")
+    if isinstance(workflow, Const) and workflow.value[0] >= 0.5:
+        surface.diffuse_albedo = base
+    elif isinstance(metallic, Const):
+        surface.diffuse_albedo = scaled(base, Const(1.0 - metallic.value))
+    else:
+        surface.diffuse_albedo = combine(lambda b, m: b * (1.0 - m[..., :1]), base, metallic, channels=3)
+    return surface
+
+
+def _base_texture_path(shader):
+    from pxr import UsdShade
+
+    inp = shader.GetInput("diffuseColor")
+    attrs = inp.GetValueProducingAttributes() if inp else []
+    if attrs and UsdShade.Output.IsOutput(attrs[0]):
+        return attrs[0].GetPrim().GetPath()
+    return None

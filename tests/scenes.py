@@ -82,3 +82,49 @@ def textured_quad_scene(tmp, png, *, source_space="sRGB", wrap="repeat", scale=N
     define_dome(stage, "/World/Dome", None)
     stage.GetRootLayer().Save()
     return path
+
+
+def mtlx_quad_scene(tmp, document: str, material: str = "M", *, st=None, primvars: dict | None = None,
+                    name: str = "look.mtlx", target: str = "/MaterialX/Materials", binding: str | None = None) -> Path:
+    """A unit quad facing +Z (faceVarying st at the texel centres of a 2x2 image unless
+    ``st`` is given) under a constant white dome (E = π, so Lo = ρ), bound to ``material``
+    of the MaterialX ``document`` written beside it and referenced as OpenChessSet does:
+    ``def Scope "Looks" (references = @./look.mtlx@</MaterialX/Materials>)``."""
+    st = st if st is not None else [(0.25, 0.25), (0.75, 0.25), (0.75, 0.75), (0.25, 0.75)]
+    (tmp / name).write_text(document)
+    extra = "".join(
+        f'        texCoord2f[] primvars:{k} = [{", ".join(f"({u}, {v})" for u, v in vals)}] (interpolation = "faceVarying")\n'
+        for k, vals in (primvars or {}).items())
+    path = tmp / "mtlx_quad.usda"
+    path.write_text(f'''#usda 1.0
+(
+    upAxis = "Y"
+)
+
+def Xform "World"
+{{
+    def Mesh "Quad" (
+        prepend apiSchemas = ["MaterialBindingAPI"]
+    )
+    {{
+        int[] faceVertexCounts = [4]
+        int[] faceVertexIndices = [0, 1, 2, 3]
+        point3f[] points = [(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0)]
+        normal3f[] normals = [(0, 0, 1), (0, 0, 1), (0, 0, 1), (0, 0, 1)] (interpolation = "vertex")
+        uniform token subdivisionScheme = "none"
+        texCoord2f[] primvars:st = [{", ".join(f"({u}, {v})" for u, v in st)}] (interpolation = "faceVarying")
+{extra}        rel material:binding = <{binding or f"/World/Looks/{material}"}>
+    }}
+
+    def Scope "Looks" (
+        references = @./{name}@<{target}>
+    )
+    {{
+    }}
+
+    def DomeLight "Dome"
+    {{
+    }}
+}}
+''')
+    return path

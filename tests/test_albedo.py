@@ -64,32 +64,40 @@ def test_missing_albedo_texture_is_a_clear_error(tmp_path, run_cli):
 
 @pytest.mark.skipif(not SHARED.is_dir(), reason="needs ../shared/data")
 def test_mcusd_blocks_take_their_texture(tmp_path, run_cli):
-    """McUsd's diamond block: ρ at every face-vertex is the sRGB-decoded texel of
-    diamond_block.png at its st (read here with OpenImageIO and indexed by hand)."""
+    """McUsd's iron block: ρ at every face-vertex is diffuseColor · (1 − metallic)
+    (the metalness workflow), each the texel of its own PNG at st, sRGB-decoded for the
+    colour and raw for the metallic map (read here with OpenImageIO and indexed by hand)."""
     import OpenImageIO as oiio
     from pxr import Usd, UsdGeom
 
     code, out, err = run_cli("run", SHARED / "usd/McUsd/McUsd.usda", "-o", tmp_path / "m.usda")
     assert code == 0, err
-    Lo, interp = read_primvar(tmp_path / "m.usda", "/McUsd/Geom/diamond_block", "ibl:radiance")
-    E, e_interp = read_primvar(tmp_path / "m.usda", "/McUsd/Geom/diamond_block")
+    prim = "/McUsd/Geom/iron_block"
+    Lo, interp = read_primvar(tmp_path / "m.usda", prim, "ibl:radiance")
+    E, e_interp = read_primvar(tmp_path / "m.usda", prim)
     assert interp == "faceVarying"
     stage = Usd.Stage.Open(str(SHARED / "usd/McUsd/McUsd.usda"))
-    mesh = stage.GetPrimAtPath("/McUsd/Geom/diamond_block")
+    mesh = stage.GetPrimAtPath(prim)
     st = np.array(UsdGeom.PrimvarsAPI(mesh).GetPrimvar("st").ComputeFlattened(), dtype=np.float64)
-    img = oiio.ImageInput.open(str(SHARED / "usd/McUsd/McUsd_materials/tex/diamond_block.png"))
-    px = img.read_image(0, 0, 0, 3, "uint8").astype(np.float64) / 255
-    img.close()
-    h, w = px.shape[:2]
-    # Bilinear at st with the lower-left origin and repeat (st at texel corners: average of 4).
-    x, y = st[:, 0] * w - 0.5, (1 - st[:, 1]) * h - 0.5
-    x0, y0 = np.floor(x).astype(int), np.floor(y).astype(int)
-    fx, fy = x - x0, y - y0
-    lin = decode_transfer(px, "srgb_rec709_scene")
-    rho = sum(((1 - fx) if dx == 0 else fx)[:, None] * ((1 - fy) if dy == 0 else fy)[:, None]
-              * lin[(y0 + dy) % h, (x0 + dx) % w] for dx in (0, 1) for dy in (0, 1))
+
+    def texel(name, channels):
+        img = oiio.ImageInput.open(str(SHARED / f"usd/McUsd/McUsd_materials/tex/{name}.png"))
+        px = img.read_image(0, 0, 0, channels, "uint8").astype(np.float64) / 255
+        img.close()
+        h, w = px.shape[:2]
+        # Bilinear at st with the lower-left origin and repeat (st at texel corners: average of 4).
+        x, y = st[:, 0] * w - 0.5, (1 - st[:, 1]) * h - 0.5
+        x0, y0 = np.floor(x).astype(int), np.floor(y).astype(int)
+        fx, fy = x - x0, y - y0
+        return sum(((1 - fx) if dx == 0 else fx)[:, None] * ((1 - fy) if dy == 0 else fy)[:, None]
+                   * px[(y0 + dy) % h, (x0 + dx) % w] for dx in (0, 1) for dy in (0, 1))
+
+    colour = decode_transfer(texel("iron_block", 3), "srgb_rec709_scene")
+    metallic = texel("iron_block_m", 1)
+    rho = colour * (1 - metallic)
     if e_interp != "faceVarying":
         idx = np.array(mesh.GetAttribute("faceVertexIndices").Get())
         E = E[idx]
     assert np.allclose(Lo, rho * E / np.pi, rtol=1e-4, atol=1e-7)
+    assert 0.5 < metallic.min() and metallic.max() < 1  # ρ is neither the colour texel nor black
     assert not np.allclose(rho, 0.18)  # a real texture, not the 0.18 fallback

@@ -265,6 +265,30 @@ def _missing_albedo(tmp):
     return ["run", scene, "--no-cache"]
 
 
+_MTLX_SURFACE = ('<standard_surface name="S" type="surfaceshader"><input name="base_color" type="color3" '
+                 'nodegraph="NG" output="out" /></standard_surface><surfacematerial name="M" type="material">'
+                 '<input name="surfaceshader" type="surfaceshader" nodename="S" /></surfacematerial>')
+
+
+def _mtlx(document: str | None, reference: str = "look.mtlx"):
+    """A quad bound to a MaterialX look: ``document`` written as look.mtlx (None: not
+    written), referenced as ``reference``."""
+    def build(tmp):
+        from scenes import mtlx_quad_scene
+
+        scene = mtlx_quad_scene(tmp, document or "", name="look.mtlx")
+        if document is None:
+            (tmp / "look.mtlx").unlink()
+        if reference != "look.mtlx":
+            scene.write_text(scene.read_text().replace("@./look.mtlx@", f"@./{reference}@"))
+        return ["run", scene, "--no-cache"]
+    return build
+
+
+_IMAGE_GRAPH = ('<nodegraph name="NG"><image name="img" type="color3"><input name="file" type="filename" '
+                'value="tex/gone.png" /></image><output name="out" type="color3" nodename="img" /></nodegraph>')
+
+
 def _text_scene(content: bytes, name="bad.usda"):
     def build(tmp):
         (tmp / name).write_bytes(content)
@@ -457,6 +481,12 @@ CASES = [
     Case("invisible-dome", _invisible_dome, 1, "/World/Dome is invisible"),
     Case("corrupt-albedo-texture", _corrupt_albedo, 1, "albedo.png"),
     Case("missing-albedo-texture", _missing_albedo, 1, "gone.png"),
+    Case("mtlx-missing", _mtlx(None), 1, "look.mtlx: MaterialX document not found"),
+    Case("mtlx-malformed", _mtlx('<?xml version="1.0"?>\n<materialx version="1.39"><nodegraph name="NG">'), 1,
+         "look.mtlx: cannot read MaterialX document"),
+    Case("mtlx-not-xml", _mtlx("\x00\x01 binary junk"), 1, "look.mtlx: cannot read MaterialX document"),
+    Case("mtlx-texture-missing", _mtlx(f'<?xml version="1.0"?>\n<materialx version="1.39">{_IMAGE_GRAPH}'
+                                       f'{_MTLX_SURFACE}</materialx>'), 1, "tex/gone.png: texture of MaterialX image"),
     Case("garbage-usda", _text_scene(b"#usda 1.0\n def Mesh \"A\" { int[] x = [1,, }\n"), 1, "bad.usda"),
     Case("binary-garbage", _text_scene(bytes(range(256)) * 4), 1, "bad.usda"),
     Case("empty-scene-file", _text_scene(b""), 1, "bad.usda"),

@@ -75,7 +75,8 @@ def test_a_stage_added_to_the_registry_runs_from_its_declaration_alone(tmp_path)
     assert [ln[1:12].strip() for ln in lines] == [s.name for s in stages]
     assert "ran" in lines[-1] and "needed for vertex_counts: no cached entry" in lines[-1]
     assert int(res["vertex_counts"][0]) == len(res["scene"].meshes[0].local_normals[0])
-    assert "skipped" in lines[2] and "no requested output needs diffuse_maps" in lines[2]  # bake: not needed
+    bake = next(ln for ln in lines if ln[1:12].strip() == "bake")
+    assert "skipped" in bake and "no requested output needs diffuse_maps" in bake  # not needed
     err2 = io.StringIO()
     run(opts, stream=err2, stages=stages)
     assert "cached: 1 entry(s)" in err2.getvalue().splitlines()[-1] and calls == [1]

@@ -98,13 +98,25 @@ def test_scene_tessellates_with_world_transforms(tmp_path):
     path, _ = _gprim_scene(tmp_path, np.ones((16, 32, 3)))
     scene = read_scene(path)
     ball = next(m for m in scene.meshes if m.path == "/World/Ball")
-    assert ball.gprim == "Sphere" and ball.albedo_source == "displayColor"
+    assert ball.gprim == "Sphere"
     r = np.linalg.norm(world_points(ball) - [2, 1, 0], axis=1)
     assert np.allclose(r, 0.5)
     can = next(m for m in scene.meshes if m.path == "/World/Can")
     ext = np.ptp(world_points(can), axis=0)
     assert ext == pytest.approx([2.0, 2.0, 2.0])  # height 2 along Y, turned onto Z; radius 1
     assert [p for p, _ in scene.tessellated] == ["/World/Ball", "/World/Can"]
+
+
+def test_gprims_take_their_display_color(tmp_path):
+    import io
+
+    from pipeline.run import RunOptions, run
+
+    path, _ = _gprim_scene(tmp_path, np.ones((16, 32, 3)))
+    res = run(RunOptions(scene=path, wants=frozenset({"materials"})), stream=io.StringIO())
+    ball, can = res["materials"]["/World/Ball"], res["materials"]["/World/Can"]
+    assert ball.albedo_source == "displayColor" and np.allclose(ball.albedo, (0.5, 0.25, 0.125))
+    assert can.albedo_source.startswith("default 0.18") and np.allclose(can.albedo, 0.18)
 
 
 def test_run_lists_gprims_and_writes_no_primvars_on_them(tmp_path, run_cli):

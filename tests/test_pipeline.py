@@ -16,7 +16,7 @@ def stage_lines(err):
 
 def test_plan_runs_only_what_outputs_need():
     runs = {d.stage.name: d for d in plan({"layer"})}
-    assert [n for n, d in runs.items() if d.run] == ["scene", "radiance", "bake", "shade", "write"]
+    assert [n for n, d in runs.items() if d.run] == ["scene", "materials", "radiance", "bake", "shade", "write"]
     assert "--write-maps" in runs["export_maps"].reason
     maps_only = {d.stage.name: d for d in plan({"map_files"})}
     assert not maps_only["shade"].run and "--maps-only" in maps_only["write"].reason

@@ -7,6 +7,7 @@ import pytest
 
 from stages import shade_kernel
 from stages.bake import bake
+from stages.material_graph import MeshMaterial
 from stages.scene import MeshData
 from stages.shade import shade_mesh
 
@@ -23,8 +24,7 @@ def _mesh(normals, l2w, albedo, interpolation="constant", n_faces=1):
     n = len(normals)
     return MeshData(path="/m", geometry_key="/m", face_counts=np.full(n_faces, 3), face_indices=np.arange(3 * n_faces) % n,
                     n_points=n, normals_interpolation="vertex", normal_indices=None, normals_source="test",
-                    times=[None], local_normals=[normals], l2w=[l2w], albedo=albedo,
-                    albedo_interpolation=interpolation, albedo_source="test")
+                    times=[None], local_normals=[normals], l2w=[l2w]), MeshMaterial(albedo, interpolation, "test")
 
 
 @pytest.mark.parametrize("albedo_kind", ["constant", "vertex"])
@@ -42,11 +42,11 @@ def test_kernel_equals_the_numpy_path(rng, monkeypatch, albedo_kind):
     domes = [_Dome(rot, [1.0, 2.0, 0.5], 1.0), _Dome(np.eye(3), [0.3, 0.3, 0.3], 0.5)]
     maps = [bake(rng.random((32, 64, 3)) * 5, (64, 32), "fft"), bake(rng.random((16, 32, 3)), (32, 16), "fft")]
     albedo = np.array([0.8, 0.5, 0.2]) if albedo_kind == "constant" else rng.random((n, 3))
-    mesh = _mesh(N, l2w, albedo, albedo_kind, n_faces=n)
+    mesh, material = _mesh(N, l2w, albedo, albedo_kind, n_faces=n)
     monkeypatch.setattr(shade_kernel, "MIN_NORMALS", 10**9)
-    ref = shade_mesh(mesh, domes, maps)
+    ref = shade_mesh(mesh, domes, maps, material=material)
     monkeypatch.setattr(shade_kernel, "MIN_NORMALS", 0)
-    got = shade_mesh(mesh, domes, maps)
+    got = shade_mesh(mesh, domes, maps, material=material)
     assert got.degenerate_normals == ref.degenerate_normals == 4
     assert got.radiance_interpolation == ref.radiance_interpolation
     for a, b in ((got.irradiance, ref.irradiance), (got.radiance, ref.radiance)):
@@ -61,9 +61,9 @@ def test_kernel_is_used_above_the_threshold_only(rng, monkeypatch):
     real = shade_kernel.shade_dome
     monkeypatch.setattr(shade_kernel, "shade_dome", lambda *a: calls.append(1) or real(*a))
     dmap = bake(np.ones((64, 128, 3)), (16, 8), "fft")  # quadrature error 6e-4 at H = 64
-    small = _mesh(rng.normal(size=(10, 3)), np.eye(4), np.array([0.5, 0.5, 0.5]))
-    shade_mesh(small, [_Dome(np.eye(3), [1, 1, 1], 1.0)], [dmap])
+    small, material = _mesh(rng.normal(size=(10, 3)), np.eye(4), np.array([0.5, 0.5, 0.5]))
+    shade_mesh(small, [_Dome(np.eye(3), [1, 1, 1], 1.0)], [dmap], material=material)
     assert not calls
     monkeypatch.setattr(shade_kernel, "MIN_NORMALS", 5)
-    out = shade_mesh(small, [_Dome(np.eye(3), [1, 1, 1], 1.0)], [dmap])
+    out = shade_mesh(small, [_Dome(np.eye(3), [1, 1, 1], 1.0)], [dmap], material=material)
     assert calls and np.allclose(out.irradiance, np.pi, rtol=1e-3)  # white furnace through the kernel

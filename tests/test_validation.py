@@ -217,7 +217,9 @@ def test_mesh_conversion_uses_pxr_world_transforms(mit, tmp_path):
 
     scene = sphere_scene(tmp_path, np.ones((8, 16, 3)), mesh_rotate=(20.0, 40.0, 60.0), n_lon=8, n_lat=4)
     res = run(RunOptions(scene=scene, wants=frozenset({"vertex_values"}), method="fft"), stream=open("/dev/null", "w"))
-    P, N, R = convert.mesh_triangles(res["scene"].meshes[0], res["vertex_values"][0], 0, "lin_rec709_scene")
+    mesh0 = res["scene"].meshes[0]
+    P, N, R = convert.mesh_triangles(mesh0, res["vertex_values"][0], res["materials"][mesh0.path], 0,
+                                     "lin_rec709_scene")
     st = Usd.Stage.Open(str(scene))
     mesh = UsdGeom.Mesh(st.GetPrimAtPath("/World/Sphere"))
     l2w = mesh.ComputeLocalToWorldTransform(Usd.TimeCode.Default())

@@ -40,13 +40,13 @@ def dome_texels(dome, j: int = 0, aligned: bool = True) -> np.ndarray:
     return aligned_map(L) if aligned else L
 
 
-def mesh_triangles(mesh, shading, k: int, working_space: str):
+def mesh_triangles(mesh, shading, material, k: int, working_space: str):
     """World positions, unit normals and ρ per corner (3 per triangle), triangles wound
     counter-clockwise about their shading normal: (n_tri·3, 3) arrays each."""
     from stages.geometry import triangulate
     from stages.render import mesh_corners
 
-    pos, nrm, _, rho, _, _ = mesh_corners(mesh, shading, k, np.pi, working_space)  # diffuse scale π: ρ itself
+    pos, nrm, _, rho, _, _ = mesh_corners(mesh, shading, material, k, np.pi, working_space)  # scale π: ρ
     tri = triangulate(mesh.face_counts)
     P, N, R = pos[tri], nrm[tri], rho[tri]
     geo = np.cross(P[:, 1] - P[:, 0], P[:, 2] - P[:, 0])
@@ -75,11 +75,12 @@ def mitsuba_mesh(mit, name: str, P: np.ndarray, N: np.ndarray, rho: np.ndarray, 
     return mesh
 
 
-def scene_shapes(mit, meshes, shadings, working_space: str, k_of=lambda m: 0) -> dict:
-    """Mitsuba meshes for every lit mesh, keyed ``mesh_0000`` ... (for load_dict)."""
+def scene_shapes(mit, meshes, shadings, materials: dict, working_space: str, k_of=lambda m: 0) -> dict:
+    """Mitsuba meshes for every lit mesh, keyed ``mesh_0000`` ... (for load_dict); ρ from
+    ``materials`` (mesh path -> MeshMaterial)."""
     out = {}
     for i, (m, s) in enumerate(zip(meshes, shadings)):
-        P, N, R = mesh_triangles(m, s, k_of(m), working_space)
+        P, N, R = mesh_triangles(m, s, materials[m.path], k_of(m), working_space)
         if len(P):
             out[f"mesh_{i:04d}"] = mitsuba_mesh(mit, m.path, P, N, R, m.double_sided)
     return out

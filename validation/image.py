@@ -22,7 +22,8 @@ def _mitsuba_scene(mit, result, sensor: dict):
 
     d = result["radiance"][0]
     j = dome_index(d, result["scene"].meshes)
-    objects = convert.scene_shapes(mit, result["scene"].meshes, result["vertex_values"], result.options.color_space)
+    objects = convert.scene_shapes(mit, result["scene"].meshes, result["vertex_values"], result["materials"],
+                                  result.options.color_space)
     objects.update(sensor=sensor, integrator={"type": "direct"})
     return reference.envmap_scene(mit, convert.dome_texels(d, j, aligned=True),
                                   convert.world_to_dome_to_world(d.world_to_dome[j]), objects)
@@ -71,8 +72,8 @@ def compare_render(mit, result, opts, out_dir: Path, tx=None) -> tuple[dict, lis
     camera_at, _ = render_stage.scene_camera(result["scene"], opts.camera, W / H, (t,))
     camera = camera_at(t)
     ours = render_stage.render(result["scene"].meshes, result["vertex_values"], result["radiance"],
-                               result["diffuse_maps"].by_dome, camera, (W, H), opts.shading,
-                               result.options.color_space, time=t).astype(np.float64)
+                               result["diffuse_maps"].by_dome, camera, (W, H), result["materials"],
+                               opts.shading, result.options.color_space, time=t).astype(np.float64)
     sensor = convert.sensor(mit, camera, (W, H))
     mi = mit.mi
     scene = _mitsuba_scene(mit, result, sensor)

@@ -143,7 +143,8 @@ def mitsuba_scenes(mit, result, occluded: bool, aligned: bool = True):
     for ray tests, the meshes."""
     from validation import convert, reference
 
-    shapes = convert.scene_shapes(mit, result["scene"].meshes, result["vertex_values"], result.options.color_space) \
+    shapes = convert.scene_shapes(mit, result["scene"].meshes, result["vertex_values"], result["materials"],
+                                  result.options.color_space) \
         if occluded else {}
     scenes = []
     for d in result["radiance"]:

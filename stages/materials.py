@@ -1,0 +1,240 @@
+"""Materials stage: each lit mesh's bound look -> its diffuse albedo, and its surface.
+
+The material a mesh is bound to is UsdShade's answer (``ComputeBoundMaterial`` for the
+``full`` purpose, falling back to all-purpose: binding strength, inheritance and
+collections as UsdShade computes them; variant selections are already composed). Its
+surface is read from the USD shading network (UsdPreviewSurface,
+:mod:`stages.usd_material`) or from the MaterialX document the material came from
+(:mod:`stages.mtlx`: usd-core cannot compose ``.mtlx`` arcs, so their materials are
+mapped into the scene as UsdMtlx would, and stubbed so the bindings resolve).
+
+The **diffuse albedo** ρ of the paper's vertex colour ``Lo = (ρ/π) E`` is what the surface
+model implies (docs/conventions.md, "Materials"); a textured ρ is sampled at each
+vertex's texture coordinates (the primvar the texture reads, with the interpolation that
+primvar has), exactly as each image is sampled bilinearly and then combined. Without a
+readable material, ρ is ``displayColor`` (with inheritance), else 0.18; the reason is
+kept as the albedo's source. Everything else of the surface (metalness, roughness,
+specular colour and IOR, coat, opacity, normal map) stays in its
+:class:`~stages.material_graph.Surface` for the renderer.
+
+Product ``materials``: ``{mesh path: MeshMaterial}``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+
+import numpy as np
+
+from stages import usd_read
+from stages.common.contract import Stage
+from stages.common.errors import IblError
+from stages.geometry import element_count
+from stages.material_graph import Const, Field, Images, MeshMaterial, Surface
+from stages.usd_material import DEFAULT_ALBEDO, AlbedoTexture, preview_surface
+
+#: The per-pixel albedo of a node graph (more than one image, or math on one) is baked
+#: onto a grid of its finest image's resolution, at most this many texels a side.
+BAKE_SIDE = 1024
+
+
+@dataclass(frozen=True)
+class Options:
+    """What the materials stage reads of a run's options."""
+
+    color_space: str = "lin_rec709_scene"
+
+
+def _bound_surfaces(scene, images: Images, working: str, ctx) -> dict:
+    """{mesh path: (Surface or None, why there is none)} for every mesh of ``scene``."""
+    from pxr import UsdShade
+
+    from stages import mtlx
+
+    stage = scene.usd_stage
+    arcs = mtlx.find_arcs(stage) if scene.mtlx_arcs else []
+    index = {}
+    ctx.reads(*{a.document for a in arcs})
+    if arcs:
+        looks, docs, notes = mtlx.looks(arcs)
+        mtlx.stub(stage, looks)
+        for look in looks:
+            for path, node in look.materials.items():
+                index[path] = (node, look.document)
+        for n in notes:
+            ctx.note(n)
+        ctx.note(f"read {len(docs)} MaterialX document(s), {len({n.getName() for n, _ in index.values()})} "
+                 f"material(s) mapped to {len(index)} prim(s), with MaterialX {mtlx.version()}"
+                 + (f"; usd-core's {scene.mtlx_arcs} warning(s) about composing them are answered by this"
+                    if scene.mtlx_arcs else ""))
+    surfaces, out = {}, {}
+    for mesh in scene.meshes:
+        prim = stage.GetPrimAtPath(mesh.path)
+        material, _ = UsdShade.MaterialBindingAPI(prim).ComputeBoundMaterial(UsdShade.Tokens.full)
+        if not material:
+            out[mesh.path] = (None, None)
+            continue
+        key = str(material.GetPath())
+        if key in index:  # one surface per document material, however many prims it was mapped to
+            node, document = index[key]
+            key = (document, node.getName())
+        if key not in surfaces:
+            if isinstance(key, tuple):
+                surfaces[key] = (mtlx.surface(node, document, images, working), None)
+            else:
+                shader, _, _ = material.ComputeSurfaceSource()
+                if shader and shader.GetShaderId() == "UsdPreviewSurface":
+                    surfaces[key] = (preview_surface(shader, images, working, f"mesh {mesh.path}"), None)
+                elif shader:
+                    surfaces[key] = (None, f"material {key} is not UsdPreviewSurface")
+                else:
+                    surfaces[key] = (None, f"material {key} has no surface readable by usd-core")
+            for note in (surfaces[key][0].notes if surfaces[key][0] is not None else []):
+                ctx.note(note)
+        out[mesh.path] = surfaces[key]
+    return out
+
+
+def _st(prim, mesh, name: str, fallback) -> tuple[np.ndarray, str]:
+    """The texture coordinates (n, 2) a field reads on ``mesh``, and their interpolation."""
+    from pxr import UsdGeom
+
+    pv = UsdGeom.PrimvarsAPI(prim).FindPrimvarWithInheritance(name) if name else None
+    if pv and pv.HasValue() and mesh.gprim is None:
+        values = np.asarray(pv.ComputeFlattened())
+        values = values.reshape(-1, 2) if values.dtype in (np.float32, np.float64) else values.astype(
+            np.float64).reshape(-1, 2)
+        interp = str(pv.GetInterpolation())
+        need = element_count(interp, mesh.n_points, mesh.face_counts)
+        if interp != "constant" and len(values) != need:
+            raise IblError(f"mesh {mesh.path}: primvars:{name} has {len(values)} values but {interp} "
+                           f"interpolation needs {need}")
+        if interp != "constant" and len(values) > 1:
+            return values, interp
+        return values[:1], "constant"
+    return np.asarray([fallback], dtype=np.float64), "constant"
+
+
+def _sample(field: Field, st: np.ndarray, memo: dict) -> np.ndarray:
+    """``field`` at ``st`` (n, 2), (n, 3) float64: sampled once per distinct coordinate pair
+    (a face-varying st repeats each value about four times) and once per distinct array
+    (OpenChessSet's left and right pieces share one), ``memo`` holding what was sampled."""
+    a = np.ascontiguousarray(st)
+    key = (id(field), hashlib.blake2b(a.tobytes(), digest_size=16).digest(), a.dtype.str)
+    if key not in memo:
+        rows = a.view(np.uint64).ravel() if a.dtype == np.float32 else a.view(
+            np.dtype((np.void, 2 * a.dtype.itemsize))).ravel()
+        _, first, inverse = np.unique(rows, return_index=True, return_inverse=True)
+        memo[key] = field.sample(a[first].astype(np.float64))[:, :3][inverse.ravel()]
+    return memo[key]
+
+
+def _texture(field: Field, surface: Surface, st: np.ndarray, interp: str, working: str,
+             images: Images) -> AlbedoTexture:
+    """The per-pixel texture of a textured ρ: the image itself when ρ is one image (its own
+    wrap, scale and bias, sampled exactly; an alpha cut-out of the same image kept), else
+    the graph baked to a grid once per surface."""
+    if field.texture is not None:
+        t = field.texture()
+        img = t["texture"].linear()[..., :3]
+        if img.shape[2] == 1:
+            img = np.repeat(img, 3, axis=2)
+        alpha, threshold = None, 0.0
+        if surface.cutout is not None and surface.cutout[0].images:
+            path, space, _ = surface.cutout[0].images[0]
+            alpha, threshold = images.get(path, space, True).alpha, surface.cutout[1]
+        return AlbedoTexture(np.ascontiguousarray(img, np.float32), t["color_space"], st, interp, t["wrap_s"],
+                             t["wrap_t"], t["scale"], t["bias"], alpha, threshold if alpha is not None else 0.0)
+    if "albedo" not in surface.baked:
+        surface.baked["albedo"] = np.ascontiguousarray(field.bake(BAKE_SIDE)[..., :3], np.float32)
+    return AlbedoTexture(surface.baked["albedo"], working, st, interp, "repeat", "repeat",
+                         (1.0, 1.0, 1.0, 1.0), (0.0, 0.0, 0.0, 0.0))
+
+
+def _display_color(prim, mesh, reason: str | None) -> MeshMaterial:
+    from pxr import UsdGeom
+
+    pv = UsdGeom.PrimvarsAPI(prim).FindPrimvarWithInheritance("displayColor")
+    why = f" ({reason})" if reason else ""
+    if pv and pv.HasValue():
+        values = np.asarray(pv.ComputeFlattened() or [], dtype=np.float64).reshape(-1, 3)
+        interp = str(pv.GetInterpolation())
+        space = usd_read.authored_color_space(pv.GetAttr()) or "lin_rec709_scene"
+        if (interp == "constant" or len(values) == 1) and len(values) >= 1:
+            return MeshMaterial(values[0], "constant", "displayColor" + why, space)
+        if interp != "constant":
+            need = element_count(interp, mesh.n_points, mesh.face_counts)
+            if len(values) != need:
+                if mesh.gprim is not None:  # a per-vertex colour sized for another tessellation than ours
+                    return MeshMaterial(np.asarray(DEFAULT_ALBEDO), "constant",
+                                        f"default 0.18 (mesh {mesh.path}: primvars:displayColor has {len(values)} "
+                                        f"values but {interp} interpolation needs {need})")
+                raise IblError(f"mesh {mesh.path}: primvars:displayColor has {len(values)} values "
+                               f"but {interp} interpolation needs {need}")
+            if mesh.gprim is not None:  # an authored per-vertex colour has no tessellated vertices to go with
+                return MeshMaterial(values.mean(axis=0), "constant", "displayColor" + why + " (mean)", space)
+            return MeshMaterial(values, interp, "displayColor" + why, space)
+    return MeshMaterial(np.asarray(DEFAULT_ALBEDO), "constant", "default 0.18" + why)
+
+
+def material_of(prim, mesh, surface: Surface | None, reason: str | None, working: str,
+                images: Images, memo: dict | None = None, note=None) -> MeshMaterial:
+    """A mesh's :class:`MeshMaterial` from its bound surface (module docstring)."""
+    if surface is None:
+        return _display_color(prim, mesh, reason)
+    rho = surface.diffuse_albedo
+    if isinstance(rho, Const):
+        if rho.value.min() < 0 and note is not None:
+            note(f"{surface.model} {surface.material}: albedo {tuple(np.round(rho.value[:3], 4))} lies outside "
+                 f"{working}'s gamut and was clamped to 0 (a wider --color-space keeps it)")
+        return MeshMaterial(np.maximum(rho.value[:3], 0.0), "constant", f"{surface.model} {surface.material}", working,
+                            surface=surface)
+    st, interp = _st(prim, mesh, rho.st_name, rho.st_fallback)
+    values = _sample(rho, st, {} if memo is None else memo)
+    if values.min() < 0:  # a wider gamut's colours outside the working space's (ACEScg in Rec.709)
+        out_of_gamut = int((values < 0).any(axis=1).sum())
+        values = np.maximum(values, 0.0)
+        if note is not None:
+            note(f"{surface.model} {surface.material}: {out_of_gamut} albedo value(s) on {mesh.path} lie outside "
+                 f"{working}'s gamut and were clamped to 0 (a wider --color-space keeps them)")
+    st = st.astype(np.float64)
+    source = f"{surface.model} {surface.material} at {interp} {rho.st_name or 'fallback st'}"
+    if interp == "constant" or len(values) == 1:
+        return MeshMaterial(values[0], "constant", source, working, surface=surface)
+    return MeshMaterial(values, interp, source, working,
+                        lambda: _texture(rho, surface, st, interp, working, images), surface)
+
+
+def _run(inputs: dict, opts: Options, ctx) -> dict:
+    scene = inputs["scene"]
+    images = Images()
+    out, memo = {}, {}
+    with images.decoding() as said:
+        bound = _bound_surfaces(scene, images, opts.color_space, ctx)
+        wanted = []
+        for surface, _ in bound.values():
+            if surface is not None and isinstance(surface.diffuse_albedo, Field):
+                wanted += list(surface.diffuse_albedo.images)
+        images.prefetch(wanted)  # every texture the albedo needs, decoded in the background meanwhile
+        ctx.reads(*{w[0] for w in wanted})
+        for mesh in scene.meshes:  # no progress bar: stderr is captured while images decode
+            prim = scene.usd_stage.GetPrimAtPath(mesh.path)
+            surface, reason = bound[mesh.path]
+            out[mesh.path] = material_of(prim, mesh, surface, reason, opts.color_space, images, memo, ctx.note)
+    if said:
+        ctx.warn(f"decoding textures: {' '.join(' '.join(said).split())[:300]}")
+    return {"materials": out}
+
+
+def _describe(made: dict, opts: Options) -> str:
+    m = made["materials"]
+    models = sorted({x.surface.model for x in m.values() if x.surface is not None})
+    textured = sum(x.albedo_interpolation != "constant" for x in m.values())
+    return f"{len(m)} meshes, {textured} textured" + (f", {', '.join(models)}" if models else "")
+
+
+STAGE = Stage(
+    name="materials", needs=("scene",), makes=("materials",), options=Options, run=_run, describe=_describe,
+    summary="bound looks (UsdPreviewSurface, MaterialX) -> diffuse albedo per vertex, surfaces",
+)
