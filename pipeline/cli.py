@@ -161,6 +161,8 @@ def build_parser() -> argparse.ArgumentParser:
     val.add_argument("--image-size", type=_image_size, default="320x180", help="image size WxH for --image")
     val.add_argument("--image-spp", type=_int_in(1, defaults.MAX_SPP), default=256, help="Mitsuba samples per pixel for --image")
     val.add_argument("--shading", default="vertex", choices=("vertex", "pixel"), help="OpenGL shading for --image")
+    val.add_argument("--specular", default="on", choices=("on", "off"),
+                     help="--image with --shading pixel: the materials' specular lobes, against matching Mitsuba BSDFs")
     val.add_argument("--camera", default=None, help="camera prim path for --image (default: the first camera)")
     val.add_argument("--sweep", action="store_true",
                      help="time every bake method and setting and Mitsuba at 16..4096 spp: error_vs_time.png")
@@ -215,6 +217,9 @@ def _render_options(p, flag: str | None = None) -> None:
     p.add_argument("--size", type=_image_size, default="640x360", help="image size WxH")
     p.add_argument("--shading", default="vertex", choices=("vertex", "pixel"),
                    help="vertex: the paper's per-vertex colours; pixel: diffuse-map lookup per fragment")
+    p.add_argument("--specular", default="on", choices=("on", "off"),
+                   help="pixel shading: the materials' specular lobes from the dome's prefiltered ladder (on), "
+                        "or diffuse only (off)")
     p.add_argument("--exposure", type=_float_in(-64.0, 64.0), default=0.0, help="display exposure (EV) for the PNG")
     p.add_argument("--tone", default="none", choices=("none", "filmic"),
                    help="display tone curve after the exposure: none (clip at 1) or filmic (ACES fit)")
@@ -291,8 +296,8 @@ def _cmd_run(args, parser) -> int:
         max_map_width=args.max_map_width,
         cache_dir=None if args.no_cache else (args.cache_dir or default_cache_dir()),
         dry_run=args.dry_run, expand_instancers=args.expand_instancers,
-        render=args.render, render_size=args.size, shading=args.shading, exposure=args.exposure,
-        camera=args.camera, frames=args.frames, turntable=args.turntable, tone=args.tone,
+        render=args.render, render_size=args.size, shading=args.shading, specular=args.specular,
+        exposure=args.exposure, camera=args.camera, frames=args.frames, turntable=args.turntable, tone=args.tone,
         occlusion=args.occlusion, occlusion_rays=args.occlusion_rays, occlusion_order=args.occlusion_order,
         write_transfer=args.write_transfer,
     )
@@ -363,7 +368,7 @@ def _cmd_render(args, parser) -> int:
         scene=args.scene, env=args.env, resolution=args.resolution, method=args.method, tolerance=args.tolerance,
         sh_order=args.sh_order, sh_window=args.sh_window, cache_dir=args.cache_dir or default_cache_dir(),
         render=args.output, wants=frozenset({"images"}), why_absent={"layer": "ibl-pipeline render writes no layer"},
-        render_size=args.size, shading=args.shading,
+        render_size=args.size, shading=args.shading, specular=args.specular,
         exposure=args.exposure, camera=args.camera, frames=args.frames, turntable=args.turntable, tone=args.tone,
         sanitize=args.sanitize, color_space=args.color_space, occlusion=args.occlusion,
         occlusion_rays=args.occlusion_rays, occlusion_order=args.occlusion_order,
@@ -382,7 +387,8 @@ def _cmd_validate(args, parser) -> int:
         tolerance=args.tolerance, sh_order=args.sh_order, sh_window=args.sh_window, sanitize=args.sanitize,
         color_space=args.color_space, cache_dir=args.cache_dir or default_cache_dir(), spp=args.spp,
         max_points=args.max_points, occluded=not args.no_occlusion, seed=args.seed, image=args.image,
-        image_size=args.image_size, image_spp=args.image_spp, shading=args.shading, camera=args.camera,
+        image_size=args.image_size, image_spp=args.image_spp, shading=args.shading, specular=args.specular,
+        camera=args.camera,
         sweep=args.sweep, against=args.against, update_refs=args.update_refs,
         rms_tolerance=args.rms_tolerance, max_tolerance=args.max_tolerance, occlusion=args.occlusion,
         occlusion_rays=args.occlusion_rays, occlusion_order=args.occlusion_order,

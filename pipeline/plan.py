@@ -21,6 +21,7 @@ STAGE_MODULES = (
     "stages.materials",
     "stages.radiance",
     "stages.bake",
+    "stages.specular",
     "stages.sh_export",
     "stages.export_maps",
     "stages.visibility",

@@ -48,6 +48,7 @@ class RunOptions:
     render: Path | None = None  # PNG path; an EXR of the radiance is written beside it
     render_size: tuple[int, int] = (640, 360)
     shading: str = "vertex"
+    specular: str = "on"  # pixel renders: specular lobes from the prefiltered ladder (on) or diffuse only (off)
     exposure: float = 0.0
     camera: str | None = None
     frames: tuple[float, ...] = ()  # render these time codes as a numbered sequence

@@ -320,12 +320,45 @@ class Surface:
     def param(self, name: str) -> Value:
         return self.params.get(name, Const(np.asarray(SURFACE_DEFAULTS[name], float)))
 
+    def f0(self) -> Value:
+        """The base specular lobe's normal-incidence reflectance F0 (3 channels), by model
+        (docs/conventions.md, "Specular"): UsdPreviewSurface's specular workflow takes
+        specularColor; otherwise a dielectric ``((1 − ior)/(1 + ior))²`` (times specular
+        weight and colour for standard_surface / open_pbr_surface, untinted for
+        UsdPreviewSurface) mixed towards the base colour by metalness."""
+        workflow = self.param("use_specular_workflow")
+        if self.model == "UsdPreviewSurface" and isinstance(workflow, Const) and workflow.value[0] >= 0.5:
+            return as_colour(self.param("specular_color"))
+        ior = self.param("ior")
+        dielectric = combine(lambda i: ((1 - i[..., :1]) / (1 + i[..., :1])) ** 2, ior, channels=1)
+        if self.model != "UsdPreviewSurface":
+            dielectric = combine(lambda d, w, c: d[..., :1] * w[..., :1] * broadcast(c, 3), dielectric,
+                                 self.param("specular"), self.param("specular_color"), channels=3)
+        return combine(lambda d, b, m: broadcast(d, 3) + (broadcast(b, 3) - broadcast(d, 3)) * m[..., :1], dielectric,
+                       self.param("base_color"), self.param("metallic"), channels=3)
+
     @property
     def has_specular(self) -> bool:
         """Whether the surface reflects anything specularly (a specular weight above 0, or metal)."""
         spec, metal = self.param("specular"), self.param("metallic")
         return not (isinstance(spec, Const) and spec.value.max() <= 0 and isinstance(metal, Const)
                     and metal.value.max() <= 0)
+
+
+@dataclass
+class SpecularParams:
+    """What the pixel renderer's specular lobe reads for one mesh: F0 (3,) and perceptual
+    roughness as constants, or ``texture`` (H, W, 4) float32 holding both per texel (F0 rgb,
+    roughness a; st (0, 0) at the lower left, repeating) with the texture coordinates per
+    element of ``st_interpolation``; the clearcoat weight and roughness (constants)."""
+
+    f0: np.ndarray | None
+    roughness: float | None
+    texture: np.ndarray | None = None
+    st: np.ndarray | None = None
+    st_interpolation: str = "constant"
+    clearcoat: float = 0.0
+    clearcoat_roughness: float = 0.01
 
 
 @dataclass
@@ -342,13 +375,23 @@ class MeshMaterial:
     albedo_color_space: str = "lin_rec709_scene"
     texture_fn: Callable | None = None
     surface: Surface | None = None
+    specular_fn: Callable | None = None
     _texture: object = field(default=None, repr=False)
+    _specular: object = field(default=None, repr=False)
 
     @property
     def albedo_texture(self):
         if self._texture is None and self.texture_fn is not None:
             self._texture = self.texture_fn()
         return self._texture
+
+    @property
+    def specular(self) -> SpecularParams | None:
+        """The specular lobe's inputs (None without a surface: displayColor or the 0.18
+        default is lit as diffuse only), made when first asked for."""
+        if self._specular is None and self.specular_fn is not None:
+            self._specular = self.specular_fn()
+        return self._specular
 
 
 def constant_material(rho=(0.18, 0.18, 0.18), source: str = "default 0.18") -> MeshMaterial:

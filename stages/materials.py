@@ -31,7 +31,7 @@ from stages import usd_read
 from stages.common.contract import Stage
 from stages.common.errors import IblError
 from stages.geometry import element_count
-from stages.material_graph import Const, Field, Images, MeshMaterial, Surface
+from stages.material_graph import Const, Field, Images, MeshMaterial, SpecularParams, Surface, broadcast, combine, scalar
 from stages.usd_material import DEFAULT_ALBEDO, AlbedoTexture, preview_surface
 
 #: The per-pixel albedo of a node graph (more than one image, or math on one) is baked
@@ -178,11 +178,43 @@ def _display_color(prim, mesh, reason: str | None) -> MeshMaterial:
     return MeshMaterial(np.asarray(DEFAULT_ALBEDO), "constant", "default 0.18" + why)
 
 
+def _specular(prim, mesh, surface: Surface, note) -> SpecularParams:
+    """The specular lobe's inputs of ``surface`` on ``mesh``: constants, or F0 and roughness
+    baked together onto one texel grid when either is textured (as the albedo's graph is)."""
+    f0, rough = surface.f0(), scalar(surface.param("roughness"))
+    coat, coat_r = (_constant(surface, surface.param(n), n, note) for n in ("clearcoat", "clearcoat_roughness"))
+    if isinstance(f0, Const) and isinstance(rough, Const):
+        return SpecularParams(np.clip(f0.value[:3], 0.0, 1.0), float(np.clip(rough.value[0], 0.0, 1.0)),
+                              clearcoat=coat, clearcoat_roughness=coat_r)
+    both = combine(lambda f, r: np.concatenate([broadcast(f, 3), r[..., :1]], axis=-1), f0, rough, channels=4)
+    if "specular" not in surface.baked:
+        surface.baked["specular"] = np.ascontiguousarray(np.clip(both.bake(BAKE_SIDE), 0.0, 1.0), np.float32)
+    st, interp = _st(prim, mesh, both.st_name, both.st_fallback)
+    return SpecularParams(None, None, surface.baked["specular"], st.astype(np.float64), interp, coat, coat_r)
+
+
+def _constant(surface: Surface, v, name: str, note) -> float:
+    """A surface input the renderer takes as one number: its value, or a textured one's mean
+    over its texels (said once)."""
+    if isinstance(v, Const):
+        return float(v.value[0])
+    if note is not None:
+        note(f"{surface.model} {surface.material}: a textured {name} is rendered as its mean over the texture")
+    return float(np.mean(v.bake(256)[..., 0]))
+
+
 def material_of(prim, mesh, surface: Surface | None, reason: str | None, working: str,
                 images: Images, memo: dict | None = None, note=None) -> MeshMaterial:
     """A mesh's :class:`MeshMaterial` from its bound surface (module docstring)."""
     if surface is None:
         return _display_color(prim, mesh, reason)
+    out = _material_of(prim, mesh, surface, working, images, memo, note)
+    out.specular_fn = lambda: _specular(prim, mesh, surface, note)
+    return out
+
+
+def _material_of(prim, mesh, surface: Surface, working: str, images: Images, memo: dict | None,
+                 note) -> MeshMaterial:
     rho = surface.diffuse_albedo
     if isinstance(rho, Const):
         if rho.value.min() < 0 and note is not None:
@@ -209,7 +241,13 @@ def material_of(prim, mesh, surface: Surface | None, reason: str | None, working
 def _run(inputs: dict, opts: Options, ctx) -> dict:
     scene = inputs["scene"]
     images = Images()
-    out, memo = {}, {}
+    out, memo, said_once = {}, {}, set()
+
+    def note(text: str) -> None:
+        if text not in said_once:
+            said_once.add(text)
+            ctx.note(text)
+
     with images.decoding() as said:
         bound = _bound_surfaces(scene, images, opts.color_space, ctx)
         wanted = []
@@ -221,7 +259,7 @@ def _run(inputs: dict, opts: Options, ctx) -> dict:
         for mesh in scene.meshes:  # no progress bar: stderr is captured while images decode
             prim = scene.usd_stage.GetPrimAtPath(mesh.path)
             surface, reason = bound[mesh.path]
-            out[mesh.path] = material_of(prim, mesh, surface, reason, opts.color_space, images, memo, ctx.note)
+            out[mesh.path] = material_of(prim, mesh, surface, reason, opts.color_space, images, memo, note)
     if said:
         ctx.warn(f"decoding textures: {' '.join(' '.join(said).split())[:300]}")
     return {"materials": out}

@@ -80,6 +80,7 @@ class DomeRadiance:
     world_to_dome: np.ndarray  # (T, 3, 3): d_local = w @ world_to_dome[t]
     scale: np.ndarray  # (T, 3): color ⊙ B(T) × intensity × 2^exposure
     diffuse: np.ndarray  # (T,)
+    specular: np.ndarray | None = None  # (T,): inputs:specular, the specular lobes' factor (ones if None)
     notes: tuple[str, ...] = field(default=())
 
 
@@ -324,7 +325,8 @@ def dome_radiance(dome, radiance_map: RadianceMap, working_space: str = color.DE
                        f"(irradiance up to {(scale[worst] * peak).max():.3g} W/m²)")
     w2d = np.stack([world_to_dome(m, dome.pole_axis) for m in dome.l2w])
     return DomeRadiance(path=dome.path, map=radiance_map, times=list(dome.times),
-                        world_to_dome=w2d, scale=scale, diffuse=np.asarray(dome.diffuse, dtype=np.float64))
+                        world_to_dome=w2d, scale=scale, diffuse=np.asarray(dome.diffuse, dtype=np.float64),
+                        specular=np.asarray(dome.specular, dtype=np.float64))
 
 
 @dataclass(frozen=True)

@@ -53,8 +53,10 @@ out vec3 v_normal;
 out vec3 v_color;
 out vec2 v_st;
 out vec3 v_ratio;
+out vec3 v_pos;
 void main() {
     gl_Position = view_proj * vec4(in_pos, 1.0);
+    v_pos = in_pos;
     v_normal = in_normal;
     v_color = in_color;
     v_st = in_st;
@@ -67,6 +69,9 @@ void main() {
 # stages.uv_texture does on the CPU: texelFetch bilinear, st (0, 0) at the lower left,
 # wrap modes repeat 0 / mirror 1 / clamp 2 / black 3, then scale and bias, then into the
 # working space; alpha below opacityThreshold (opacity from the same texture's a) is cut out.
+# With a specular lobe: the split sum of stages.specular_maps (the ladder blended between
+# its two levels around alpha, the (A, B) table, Fdez-Aguera's multiple scattering, a
+# clearcoat lobe on top), line for line as specular_maps.split_sum on the CPU.
 _MESH_FS = """
 #version 330
 uniform int pixel_mode;
@@ -81,10 +86,28 @@ uniform vec4 tex_bias;
 uniform float opacity_threshold;
 uniform mat3 tex_to_working;
 uniform float diffuse_over_pi;
+uniform int specular;            // 0: diffuse only; 1: constant F0 and roughness; 2: from spec_tex
+uniform sampler2D spec_tex;      // F0 rgb, perceptual roughness a
+uniform vec3 f0_const;
+uniform float rough_const;
+uniform float coat;
+uniform float coat_rough;
+uniform float specular_factor;   // the dome's inputs:specular
+uniform vec3 eye;
+uniform sampler2D brdf_table;    // (A, B): x = roughness, y = n.v
+uniform sampler2D level0;        // the ladder: level 0 is the dome itself
+uniform sampler2D level1;
+uniform sampler2D level2;
+uniform sampler2D level3;
+uniform sampler2D level4;
+uniform sampler2D level5;
+uniform sampler2D level6;
+uniform float alphas[7];
 in vec3 v_normal;
 in vec3 v_color;
 in vec2 v_st;
 in vec3 v_ratio;
+in vec3 v_pos;
 out vec4 frag;
 const float PI = 3.14159265358979;
 
@@ -95,8 +118,8 @@ int wrap_index(int i, int n, int mode, inout float inside) {
     return int(mod(float(i), float(n)));
 }
 
-vec4 texel_at(vec2 st) {
-    ivec2 n = textureSize(albedo_tex, 0);
+vec4 texel_at(sampler2D tex, ivec2 modes, vec2 st) {
+    ivec2 n = textureSize(tex, 0);
     vec2 xy = vec2(st.x * float(n.x) - 0.5, (1.0 - st.y) * float(n.y) - 0.5);
     ivec2 i0 = ivec2(floor(xy));
     vec2 f = xy - vec2(i0);
@@ -104,30 +127,73 @@ vec4 texel_at(vec2 st) {
     for (int dx = 0; dx < 2; ++dx) {
         for (int dy = 0; dy < 2; ++dy) {
             float inside = 1.0;
-            int i = wrap_index(i0.x + dx, n.x, wrap.x, inside);
-            int j = wrap_index(i0.y + dy, n.y, wrap.y, inside);
+            int i = wrap_index(i0.x + dx, n.x, modes.x, inside);
+            int j = wrap_index(i0.y + dy, n.y, modes.y, inside);
             float w = (dx == 0 ? 1.0 - f.x : f.x) * (dy == 0 ? 1.0 - f.y : f.y) * inside;
-            acc += w * texelFetch(albedo_tex, ivec2(i, j), 0);
+            acc += w * texelFetch(tex, ivec2(i, j), 0);
         }
     }
-    return acc * tex_scale + tex_bias;   // rgb: the albedo as stored (decoded); a: opacity
+    return acc;
+}
+
+vec2 latlong_uv(vec3 d) {
+    return vec2(fract(0.5 - atan(d.x, d.z) / (2.0 * PI)), acos(clamp(d.y, -1.0, 1.0)) / PI);
+}
+
+vec3 level(int k, vec2 uv) {
+    if (k == 0) return texture(level0, uv).rgb;
+    if (k == 1) return texture(level1, uv).rgb;
+    if (k == 2) return texture(level2, uv).rgb;
+    if (k == 3) return texture(level3, uv).rgb;
+    if (k == 4) return texture(level4, uv).rgb;
+    if (k == 5) return texture(level5, uv).rgb;
+    return texture(level6, uv).rgb;
+}
+
+vec3 prefiltered(vec3 d, float alpha) {   // specular_maps.level_weights, then the two levels blended
+    vec2 uv = latlong_uv(d);
+    alpha = clamp(alpha, 0.0, alphas[6]);
+    int hi = 1;
+    while (hi < 6 && alphas[hi] <= alpha) ++hi;
+    int lo = hi - 1;
+    float f = lo == 0 ? alpha / alphas[1] : log(max(alpha, 1e-12) / alphas[lo]) / log(alphas[hi] / alphas[lo]);
+    f = clamp(f, 0.0, 1.0);
+    return mix(level(lo, uv), level(hi, uv), f);
 }
 
 void main() {
     if (pixel_mode == 0) { frag = vec4(v_color, 1.0); return; }
     vec3 n = normalize(v_normal);
     if (!gl_FrontFacing) n = -n;
-    vec3 d = world_to_dome * n;
-    float u = fract(0.5 - atan(d.x, d.z) / (2.0 * PI));
-    float v = acos(clamp(d.y, -1.0, 1.0)) / PI;
-    vec3 E = texture(diffuse_map, vec2(u, v)).rgb * scale * v_ratio;  // occlusion: the vertices' ratio
+    vec3 E = texture(diffuse_map, latlong_uv(world_to_dome * n)).rgb * scale * v_ratio;  // occlusion: the vertices' ratio
     vec3 rho_d = v_color;  // rho diffuse / pi per corner
     if (textured == 1) {
-        vec4 t = texel_at(v_st);
+        vec4 t = texel_at(albedo_tex, wrap, v_st) * tex_scale + tex_bias;  // rgb: the albedo as stored; a: opacity
         if (t.a < opacity_threshold) discard;  // UsdPreviewSurface opacityThreshold cut-out
         rho_d = tex_to_working * t.rgb * diffuse_over_pi;
     }
-    frag = vec4(rho_d * E, 1.0);
+    if (specular == 0) { frag = vec4(rho_d * E, 1.0); return; }
+    vec4 sp = specular == 2 ? texel_at(spec_tex, ivec2(0, 0), v_st) : vec4(f0_const, rough_const);
+    vec3 f0 = sp.rgb;
+    float r = clamp(sp.a, 0.0, 1.0);
+    vec3 V = normalize(eye - v_pos);
+    float nv = dot(n, V);
+    if (nv < 1e-4) { n = normalize(n + (1e-4 - nv) * V); nv = 1e-4; }  // a normal facing away: turned to the eye
+    vec3 R = 2.0 * nv * n - V;
+    vec2 ab = texture(brdf_table, vec2(r, nv)).rg;
+    vec3 fss_ess = f0 * ab.x + ab.y;
+    float e_ms = 1.0 - (ab.x + ab.y);
+    vec3 f_avg = f0 + (1.0 - f0) / 21.0;
+    vec3 f_ms = fss_ess * f_avg / (1.0 - e_ms * f_avg);
+    vec3 P = prefiltered(world_to_dome * R, r * r) * scale * specular_factor;
+    vec3 Lo = fss_ess * P + f_ms * e_ms * E / PI * specular_factor + rho_d * E * (1.0 - fss_ess - f_ms * e_ms);
+    if (coat > 0.0) {
+        vec2 cab = texture(brdf_table, vec2(coat_rough, nv)).rg;
+        float fc = 0.04 * cab.x + cab.y;
+        vec3 Pc = prefiltered(world_to_dome * R, coat_rough * coat_rough) * scale * specular_factor;
+        Lo = Lo * (1.0 - coat * fc) + coat * fc * Pc;
+    }
+    frag = vec4(Lo, 1.0);
 }
 """
 
@@ -248,11 +314,11 @@ def scene_camera(scene, camera_path: str | None, aspect: float, times=(None,)):
 
 
 def mesh_corners(mesh, shading, material, k: int, diffuse_scale: float, working_space: str, time=None,
-                 textured: bool = False):
+                 st_source: tuple | None = None):
     """Per face-vertex corner at the mesh's time index k (and the shading's values at
     ``time``): world positions, world normals, Lo, ρ·diffuse/π, texture coordinates st
-    of the albedo texture (zeros unless ``textured``: a per-pixel render that samples it)
-    and the occlusion ratio (occluded / unoccluded E; ones without occlusion)."""
+    (``st_source`` = (st, interpolation) of the textures a per-pixel render samples;
+    zeros without) and the occlusion ratio (occluded / unoccluded E; ones without occlusion)."""
     from stages import color
 
     ks = time_index(shading.times, time) if time is not None else min(k, len(shading.times) - 1)
@@ -272,9 +338,8 @@ def mesh_corners(mesh, shading, material, k: int, diffuse_scale: float, working_
         rho_c = np.broadcast_to(rho.reshape(-1)[:3], (len(pos), 3))
     else:
         rho_c = rho[face_varying_map(material.albedo_interpolation, mesh.face_counts, mesh.face_indices)]
-    tex = material.albedo_texture if textured else None
-    if tex is not None:
-        st = tex.st[face_varying_map(tex.st_interpolation, mesh.face_counts, mesh.face_indices)]
+    if st_source is not None:
+        st = st_source[0][face_varying_map(st_source[1], mesh.face_counts, mesh.face_indices)]
     else:
         st = np.zeros((len(pos), 2))
     if shading.occlusion_ratio is not None:  # its elements are the irradiance primvar's
@@ -296,7 +361,7 @@ class Renderer:
     """
 
     def __init__(self, size: tuple[int, int], domes, maps, shading: str = "vertex",
-                 working_space: str = "lin_rec709_scene"):
+                 working_space: str = "lin_rec709_scene", specular_maps=None):
         import moderngl
 
         if shading not in SHADING_MODES:
@@ -339,9 +404,31 @@ class Renderer:
             self.diffuse_tex = ctx.texture((E.shape[1], E.shape[0]), 3, E.tobytes(), dtype="f4")
             self.diffuse_tex.filter = (moderngl.LINEAR, moderngl.LINEAR)
             self.diffuse_tex.repeat_x, self.diffuse_tex.repeat_y = True, False
+        self.specular_maps = specular_maps if shading == "pixel" else None
+        if self.specular_maps is not None:
+            self._upload_specular(self.specular_maps)
         self._albedo_textures: dict = {}
         self._buffers: dict = {}
         self._transient: list = []  # the previous frame's buffers of animated meshes
+
+    def _float_texture(self, img: np.ndarray, components: int, linear: bool = True, repeat_x: bool = True):
+        img = np.ascontiguousarray(img, dtype=np.float32)
+        t = self.ctx.texture((img.shape[1], img.shape[0]), components, img.tobytes(), dtype="f4")
+        mode = self._mgl.LINEAR if linear else self._mgl.NEAREST
+        t.filter = (mode, mode)
+        t.repeat_x, t.repeat_y = repeat_x, False
+        return t
+
+    def _upload_specular(self, spec) -> None:
+        """The first dome's ladder (level 0 is the background's texture) and the (A, B) table."""
+        ladder = spec.by_dome[0]
+        if len(ladder.levels) != 7:
+            raise IblError(f"the renderer samples a 7-level ladder; this one has {len(ladder.levels)}")
+        self.ladder_tex = [self.bg_tex] + [self._float_texture(lv, 3) for lv in ladder.levels[1:]]
+        table = np.asarray(spec.table, dtype=np.float32)  # (n·v rows, roughness columns, 2)
+        self.table_tex = self._float_texture(table, 2, repeat_x=False)
+        self.table_tex.repeat_x = False
+        self.prog["alphas"].value = tuple(float(a) for a in ladder.alphas)
 
     def __enter__(self):
         return self
@@ -359,13 +446,45 @@ class Renderer:
             self._albedo_textures[key] = t
         return self._albedo_textures[key]
 
+    def _set_specular(self, prog, material) -> None:
+        """This mesh's specular uniforms: off without ladder or surface, else constants or
+        the F0 + roughness texture."""
+        spec = material.specular if self.specular_maps is not None else None
+        if spec is None or material.surface is None or not material.surface.has_specular:
+            prog["specular"].value = 0
+            return
+        if spec.texture is not None:
+            key = id(spec.texture)
+            if key not in self._albedo_textures:
+                self._albedo_textures[key] = self._float_texture(spec.texture, 4, linear=False)
+            self._albedo_textures[key].use(3)
+            prog["spec_tex"].value = 3
+            prog["specular"].value = 2
+        else:
+            prog["specular"].value = 1
+            prog["f0_const"].value = tuple(float(x) for x in spec.f0)
+            prog["rough_const"].value = float(spec.roughness)
+        prog["coat"].value = float(np.clip(spec.clearcoat, 0.0, 1.0))
+        prog["coat_rough"].value = float(np.clip(spec.clearcoat_roughness, 0.0, 1.0))
+
+    def _st_source(self, material):
+        """The texture coordinates a per-pixel frame samples this material's textures at."""
+        if self.shading != "pixel":
+            return None
+        tex = material.albedo_texture
+        if tex is not None:
+            return tex.st, tex.st_interpolation
+        spec = material.specular if self.specular_maps is not None else None
+        if spec is not None and spec.texture is not None:
+            return spec.st, spec.st_interpolation
+        return None
+
     def _mesh_vao(self, i, mesh, shading, material, k, diffuse, time=None):
         """Vertex and index buffers of mesh ``i`` at time index ``k`` (kept for static meshes)."""
         key = (i, k)
         if key not in self._buffers:
-            textured = self.shading == "pixel" and material.albedo_texture is not None
             pos, nrm, Lo, rho, st, ratio = mesh_corners(mesh, shading, material, k, diffuse, self.working_space, time,
-                                                        textured)
+                                                        self._st_source(material))
             col = Lo if self.shading == "vertex" else rho
             data = np.concatenate([pos, nrm, col, st, ratio], axis=1).astype("f4")
             tri = triangulate(mesh.face_counts).astype("i4")
@@ -415,6 +534,15 @@ class Renderer:
             prog["world_to_dome"].write(w2d.astype("f4").tobytes())
             prog["scale"].value = tuple(float(x) for x in dome.scale[j])
             prog["diffuse_over_pi"].value = diffuse / np.pi
+            if self.specular_maps is not None:
+                for unit, tex in enumerate(self.ladder_tex, start=4):
+                    tex.use(unit)
+                    prog[f"level{unit - 4}"].value = unit
+                self.table_tex.use(11)
+                prog["brdf_table"].value = 11
+                prog["eye"].value = tuple(float(x) for x in np.linalg.inv(camera.view)[:3, 3])
+                spec_factor = dome.specular[j] if dome.specular is not None else 1.0
+                prog["specular_factor"].value = float(spec_factor)
         for i, (m, s) in enumerate(zip(meshes, shadings)):
             k = time_index(m.times, time)
             mat = materials[m.path]
@@ -430,6 +558,8 @@ class Renderer:
                 prog["opacity_threshold"].value = float(tex.opacity_threshold)
                 m2w = color.primaries_matrix(tex.color_space, self.working_space)
                 prog["tex_to_working"].write(np.ascontiguousarray(m2w.T, dtype="f4").tobytes())
+            if self.shading == "pixel":
+                self._set_specular(prog, mat)
             if m.double_sided:
                 ctx.disable(mgl.CULL_FACE)
             else:
@@ -443,9 +573,12 @@ class Renderer:
 
 
 def render(meshes, shadings, domes, maps, camera: Camera, size: tuple[int, int], materials: dict,
-           shading: str = "vertex", working_space: str = "lin_rec709_scene", time=None) -> np.ndarray:
-    """Render one (H, W, 3) float32 frame of linear radiance at output time ``time``."""
-    with Renderer(size, domes, maps, shading, working_space) as r:
+           shading: str = "vertex", working_space: str = "lin_rec709_scene", time=None,
+           specular_maps=None) -> np.ndarray:
+    """Render one (H, W, 3) float32 frame of linear radiance at output time ``time``;
+    ``specular_maps`` (the specular stage's product) adds the surfaces' specular lobes in
+    pixel mode."""
+    with Renderer(size, domes, maps, shading, working_space, specular_maps) as r:
         return r.frame(meshes, shadings, camera, materials, time)
 
 
@@ -483,6 +616,7 @@ class Options:
     render: Path | None = None  # the PNG; an EXR of the radiance is written beside it
     render_size: tuple[int, int] = (640, 360)
     shading: str = "vertex"
+    specular: str = "on"  # pixel mode: the surfaces' specular lobes from the prefiltered ladder
     exposure: float = 0.0
     camera: str | None = None
     frames: tuple[float, ...] = ()
@@ -525,7 +659,8 @@ def _run(inputs: dict, opts: Options, ctx) -> dict:
         lo, hi = scene_bounds(scene.meshes, times)
     pngs = frame_files(opts, times)
     written = []
-    with Renderer((W, H), domes, maps.by_dome, opts.shading, opts.color_space) as renderer:
+    with Renderer((W, H), domes, maps.by_dome, opts.shading, opts.color_space,
+                  inputs.get("specular_maps")) as renderer:
         for i, t in enumerate(ctx.progress(times, "render")):
             camera = camera_at(t)
             if opts.turntable:
@@ -546,6 +681,7 @@ def _describe(made: dict, opts: Options) -> str:
 
 STAGE = Stage(
     name="render", needs=("scene", "materials", "radiance", "diffuse_maps", "vertex_values"), makes=("images",),
+    may_need={"specular_maps": lambda o: o.shading == "pixel" and o.specular == "on"},
     options=Options, run=_run, describe=_describe, destinations=_destinations,
     absent="--render IMAGE not given", summary="scene + values -> OpenGL render (EXR + PNG)",
 )

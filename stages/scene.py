@@ -54,6 +54,7 @@ class DomeData:
     enable_color_temperature: list[bool]
     color_temperature: list[float]
     diffuse: list[float]
+    specular: list[float] = field(default_factory=lambda: [1.0])
     authored_by_us: bool = False
     texture_color_space: str | None = None  # colorSpace authored on inputs:texture:file
     color_space: str | None = None  # colorSpace authored on inputs:color
@@ -308,6 +309,7 @@ def _dome_inputs(prim) -> dict:
         "enable_color_temperature": light.GetEnableColorTemperatureAttr(),
         "color_temperature": light.GetColorTemperatureAttr(),
         "diffuse": light.GetDiffuseAttr(),
+        "specular": light.GetSpecularAttr(),
     }
 
 
@@ -356,6 +358,7 @@ def _read_dome(prim, up_axis, times, xcache) -> DomeData:
         enable_color_temperature=[bool(v) for v in values["enable_color_temperature"]],
         color_temperature=[float(v) for v in values["color_temperature"]],
         diffuse=[float(v) for v in values["diffuse"]],
+        specular=[float(v) for v in values["specular"]],
         texture_color_space=usd_read.authored_color_space(tex_attr),
         color_space=usd_read.authored_color_space(inputs["color"]),
         warnings=warnings,
@@ -365,7 +368,7 @@ def _read_dome(prim, up_axis, times, xcache) -> DomeData:
 #: UsdLux's blackbody table spans this range (K); BlackbodyTemperatureAsRgb clamps to it.
 BLACKBODY_RANGE = (1000.0, 10000.0)
 _ATTR = {"intensity": "inputs:intensity", "exposure": "inputs:exposure", "color": "inputs:color",
-         "color_temperature": "inputs:colorTemperature", "diffuse": "inputs:diffuse"}
+         "color_temperature": "inputs:colorTemperature", "diffuse": "inputs:diffuse", "specular": "inputs:specular"}
 
 
 def check_dome_inputs(path: str, values: dict, times: list) -> list[str]:
@@ -379,14 +382,14 @@ def check_dome_inputs(path: str, values: dict, times: list) -> list[str]:
     def at(k):
         return "" if times[k] is None else f" at time {times[k]:g}"
 
-    for name in ("intensity", "exposure", "color", "diffuse", "color_temperature"):
+    for name in ("intensity", "exposure", "color", "diffuse", "specular", "color_temperature"):
         for k, v in enumerate(values[name]):
             if name == "color_temperature" and not values["enable_color_temperature"][k]:
                 continue
             a = np.asarray(v if v is not None else np.nan, dtype=np.float64)
             if not np.isfinite(a).all():
                 raise IblError(f"dome {path}: {_ATTR[name]} = {v}{at(k)} is not finite")
-            if name in ("intensity", "color", "diffuse") and (a < 0).any():
+            if name in ("intensity", "color", "diffuse", "specular") and (a < 0).any():
                 raise IblError(f"dome {path}: {_ATTR[name]} = {v}{at(k)} is negative; a dome cannot emit "
                                "negative light")
             if name == "color_temperature":
@@ -571,7 +574,7 @@ def authored_dome(scene: SceneData, env: Path) -> DomeData:
         path=schemas.AUTHORED_DOME_PATH, schema="DomeLight_1", texture=str(Path(env).resolve()),
         texture_format="latlong", pole_axis="Z" if scene.up_axis == "Z" else "Y", times=times,
         l2w=[np.eye(4)] * n, intensity=[1.0] * n, exposure=[0.0] * n, color=[np.ones(3)] * n,
-        enable_color_temperature=[False] * n, color_temperature=[6500.0] * n, diffuse=[1.0] * n,
+        enable_color_temperature=[False] * n, color_temperature=[6500.0] * n, diffuse=[1.0] * n, specular=[1.0] * n,
         authored_by_us=True,
     )
 

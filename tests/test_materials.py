@@ -265,20 +265,22 @@ def test_per_pixel_render_of_a_graph_matches_the_image_scaled(tmp_path, run_cli)
     samples it as the GPU samples the image alone: the render is half the single-image one."""
     from test_render import _camera, read_exr
 
-    write_image(tmp_path / "tex.png", TEXELS, "uint8")
-    write_image(tmp_path / "grey.exr", np.full((2, 2, 3), 0.5, np.float32), "float")
     renders = {}
     for name, body, out in (("single", "", "img"),
                             ("graph", '<image name="g" type="color3"><input name="file" type="filename" '
                                       'value="grey.exr" /></image><multiply name="n" type="color3">'
                                       '<input name="in1" type="color3" nodename="img" />'
                                       '<input name="in2" type="color3" nodename="g" /></multiply>', "n")):
-        scene = mtlx_quad_scene(tmp_path, _math_doc(body, out))
+        d = tmp_path / name  # a scene file of its own: USD keeps an opened layer registered
+        d.mkdir()
+        write_image(d / "tex.png", TEXELS, "uint8")
+        write_image(d / "grey.exr", np.full((2, 2, 3), 0.5, np.float32), "float")
+        scene = mtlx_quad_scene(d, _math_doc(body, out))
         _camera(scene, z=2.0, x=0.5, y=0.5)
-        code, _, err = run_cli("render", scene, "-o", tmp_path / f"{name}.png", "--size", "64x64", "--shading",
-                               "pixel")
+        code, _, err = run_cli("render", scene, "-o", d / "r.png", "--size", "64x64", "--shading", "pixel",
+                               "--specular", "off")
         assert code == 0, err
-        renders[name] = read_exr(tmp_path / f"{name}.exr")
+        renders[name] = read_exr(d / "r.exr")
     quad = renders["single"].std(axis=-1) > 1e-3  # the textured pixels (the dome is white)
     assert quad.sum() > 500
     assert np.abs(renders["graph"][quad] - 0.5 * renders["single"][quad]).max() < 2e-3

@@ -41,10 +41,12 @@ def _camera(scene_path, z=4.0, x=0.0, y=0.0):
 
 @pytest.mark.parametrize("shading", ["vertex", "pixel"])
 def test_constant_dome_renders_a_uniform_disc_of_albedo(tmp_path, run_cli, shading):
-    """White furnace: L = 1 everywhere, so Lo = ρ on the sphere and the background is 1."""
+    """White furnace: L = 1 everywhere, so Lo = ρ on the sphere (the paper's diffuse model:
+    ``--specular off``) and the background is 1."""
     scene = sphere_scene(tmp_path, np.ones((64, 128, 3)), albedo=(0.5, 0.25, 0.125), n_lon=96, n_lat=48)
     _camera(scene)
-    code, out, err = run_cli("render", scene, "-o", tmp_path / "r.png", "--size", "96x96", "--shading", shading)
+    code, out, err = run_cli("render", scene, "-o", tmp_path / "r.png", "--size", "96x96", "--shading", shading,
+                             "--specular", "off")
     assert code == 0, err
     img = read_exr(tmp_path / "r.exr")
     centre = img[40:56, 40:56]
@@ -74,7 +76,7 @@ def test_vertex_and_pixel_shading_agree_on_a_fine_sphere(tmp_path, run_cli):
     _camera(scene)
     for mode in ("vertex", "pixel"):
         assert run_cli("render", scene, "-o", tmp_path / f"{mode}.png", "--size", "128x128",
-                       "--shading", mode)[0] == 0
+                       "--shading", mode, "--specular", "off")[0] == 0
     a, b = read_exr(tmp_path / "vertex.exr"), read_exr(tmp_path / "pixel.exr")
     disc = (slice(44, 84), slice(44, 84))  # well inside the sphere's silhouette
     assert np.abs(a[disc] - b[disc]).max() / b[disc].max() < 0.02
@@ -165,7 +167,8 @@ def test_pixel_mode_samples_the_albedo_texture_per_pixel_like_the_cpu(tmp_path, 
     st = [(-0.5, -0.5), (1.5, -0.5), (1.5, 1.5), (-0.5, 1.5)]
     scene = textured_quad_scene(tmp_path, png, wrap=wrap, st=st)
     _camera(scene, z=2.0, x=0.5, y=0.5)
-    assert run_cli("render", scene, "-o", tmp_path / "r.png", "--size", "96x96", "--shading", "pixel")[0] == 0
+    assert run_cli("render", scene, "-o", tmp_path / "r.png", "--size", "96x96", "--shading", "pixel",
+                   "--specular", "off")[0] == 0
     img = read_exr(tmp_path / "r.exr")
     x, y = _pixel_st(96, 96, 2.0, 12 / 50)
     inside = (x > 0.02) & (x < 0.98) & (y > 0.02) & (y < 0.98)  # on the quad, off its edges
@@ -184,7 +187,8 @@ def test_opacity_threshold_cuts_out_by_the_texture_alpha(tmp_path, run_cli):
     st = [(0, 0), (1, 0), (1, 1), (0, 1)]
     scene = textured_quad_scene(tmp_path, png, st=st, opacity_threshold=0.5)
     _camera(scene, z=2.0, x=0.5, y=0.5)
-    assert run_cli("render", scene, "-o", tmp_path / "r.png", "--size", "96x96", "--shading", "pixel")[0] == 0
+    assert run_cli("render", scene, "-o", tmp_path / "r.png", "--size", "96x96", "--shading", "pixel",
+                   "--specular", "off")[0] == 0
     img = read_exr(tmp_path / "r.exr")
     x, y = _pixel_st(96, 96, 2.0, 12 / 50)
     rows = (y > 0.1) & (y < 0.9)

@@ -57,6 +57,7 @@ class ValidateOptions:
     image_size: tuple[int, int] = (320, 180)
     image_spp: int = 256
     shading: str = "vertex"
+    specular: str = "on"
     camera: str | None = None
     sweep: bool = False
     against: Path | None = None
