@@ -1,7 +1,17 @@
-"""Export stage: diffuse maps -> float32 lat-long OpenEXR files (``--write-maps DIR``).
+"""Export stage: diffuse maps and the specular ladder -> float32 lat-long OpenEXR files
+(``--write-maps DIR``), for engines.
 
-Product ``map_files``: the paths written, ``<texture stem>.<hash8>.diffuse.<W>x<H>.exr``,
-one per distinct dome texture.
+Product ``map_files``: the paths written. Per distinct dome texture:
+
+* ``<stem>.<hash8>.diffuse.<W>x<H>.exr`` — the irradiance E (W·m⁻²);
+* ``<stem>.<hash8>.specular.<k>.<W>x<H>.exr`` for levels k = 1..6 — the GGX prefiltered
+  radiance P(R, α) (W·sr⁻¹·m⁻², the dome's texels before its intensity; level 0 is the
+  dome's own texture);
+* ``<stem>.<hash8>.specular.json`` — the index: each level's file, GGX α and perceptual
+  roughness √α, size, the orientation and units, the lookup rule;
+
+and once, ``brdf_lut.<n>x<n>.exr``: the split-sum table (R = A, G = B, B = A + B; x = perceptual
+roughness, y = n·v, cell centres, row 0 at n·v = 1/(2n)).
 """
 
 from __future__ import annotations
@@ -20,8 +30,10 @@ def map_filename(source: str, content_hash: str, size: tuple[int, int]) -> str:
     return f"{stem}.{content_hash[:8]}.diffuse.{size[0]}x{size[1]}.exr"
 
 
-def export_maps(directory: str | Path, maps: dict, tx=None) -> list[Path]:
-    """Write every ``{(source, hash): DiffuseMap}`` into ``directory`` (created if needed)."""
+def export_maps(directory: str | Path, maps: dict, tx=None, specular=None) -> list[Path]:
+    """Write every ``{(source, hash): DiffuseMap}`` into ``directory`` (created if needed),
+    and with ``specular`` (the specular stage's product) each dome's ladder, its index and
+    the split-sum table."""
     directory = Path(directory)
     try:
         if tx is not None:
@@ -33,7 +45,49 @@ def export_maps(directory: str | Path, maps: dict, tx=None) -> list[Path]:
     out = []
     for (source, content_hash), dmap in maps.items():
         out.append(write_exr(directory / map_filename(source, content_hash, dmap.size), dmap.E, tx))
+    if specular is not None:
+        for content_hash, (source, ladder) in specular.sources.items():
+            out += _write_ladder(directory, source, content_hash, ladder, tx)
+        import numpy as np
+
+        t = np.asarray(specular.table)
+        n = t.shape[0]
+        out.append(write_exr(directory / f"brdf_lut.{n}x{n}.exr",
+                             np.dstack([t[..., 0], t[..., 1], t.sum(axis=-1)])[::-1], tx))
     return out
+
+
+def _write_ladder(directory: Path, source: str, content_hash: str, ladder, tx) -> list[Path]:
+    import json
+
+    from stages.common.atomic import output_path
+
+    stem = Path(source).stem if source else "untextured"
+    base = f"{stem}.{content_hash[:8]}.specular"
+    files, levels = [], []
+    for k, (alpha, lvl) in enumerate(zip(ladder.alphas, ladder.levels)):
+        h, w = lvl.shape[:2]
+        entry = {"level": k, "alpha": alpha, "roughness": alpha ** 0.5, "width": w, "height": h}
+        if k == 0:
+            entry["file"] = Path(source).name if source else None
+            entry["note"] = "the mirror: the dome's own texture"
+        else:
+            name = f"{base}.{k}.{w}x{h}.exr"
+            files.append(write_exr(directory / name, lvl, tx))
+            entry["file"] = name
+        levels.append(entry)
+    index = {
+        "format": "ibl-pipeline specular ladder", "version": 1, "dome_texture": source, "texels_sha256": content_hash,
+        "layout": "latlong: row 0 at the +Y pole, u = 0.25 at +X, the image centre at +Z (docs/conventions.md)",
+        "units": "radiance, W sr^-1 m^-2, before the dome's intensity, exposure and colour",
+        "filter": "GGX D(h) (n.l) with N = V = R, normalised; exact texel sums over the dome",
+        "lookup": "level by alpha = roughness^2: linear in alpha from level 0 to 1, in log alpha above; "
+                  "bilinear within a level, longitude repeating",
+        "levels": levels,
+    }
+    with output_path(directory / f"{base}.json", tx) as tmp:
+        tmp.write_text(json.dumps(index, indent=2) + "\n")
+    return files + [directory / f"{base}.json"]
 
 
 @dataclass(frozen=True)
@@ -45,12 +99,17 @@ class Options:
 
 def _run(inputs: dict, opts: Options, ctx) -> dict:
     maps = inputs["diffuse_maps"]
-    files = export_maps(opts.write_maps, {(src, h): m for h, (src, m) in maps.sources.items()}, ctx.tx)
+    files = export_maps(opts.write_maps, {(src, h): m for h, (src, m) in maps.sources.items()}, ctx.tx,
+                        inputs.get("specular_maps"))
     return {"map_files": files}
 
 
 STAGE = Stage(
     name="export_maps", needs=("diffuse_maps",), makes=("map_files",), options=Options, run=_run,
-    describe=lambda made, o: f"{len(made['map_files'])} EXR", absent="--write-maps DIR not given",
-    summary="diffuse maps -> EXR files",
+    may_need={"specular_maps": lambda o: o.write_maps is not None},
+    describe=lambda made, o: (f"{sum(p.suffix == '.exr' for p in made['map_files'])} EXR"
+                              + "".join(f", {n} JSON index" for n in [sum(p.suffix == '.json'
+                                                                          for p in made['map_files'])] if n)),
+    absent="--write-maps DIR not given",
+    summary="diffuse maps and the specular ladder -> EXR files (+ JSON index, split-sum table)",
 )

@@ -76,3 +76,18 @@ def texel_directions(width: int, height: int) -> np.ndarray:
     lon = column_longitudes(width)[None, :]
     cl = np.cos(lat)
     return np.stack(np.broadcast_arrays(np.sin(lon) * cl, np.sin(lat), np.cos(lon) * cl), axis=-1)
+
+
+def block_mean(L: np.ndarray, width: int) -> np.ndarray:
+    """A lat-long map reduced by an integer factor to at most ``width`` columns, each block
+    its power over its own solid angle (power kept exactly)."""
+    H, W, _ = L.shape
+    k = 1
+    while W // k > width and W % (2 * k) == 0 and H % (2 * k) == 0:
+        k *= 2
+    if k == 1:
+        return L
+    omega = row_solid_angles(W, H)
+    P = (L * omega[:, None, None]).reshape(H // k, k, W // k, k, L.shape[2]).sum(axis=(1, 3))
+    om = omega.reshape(H // k, k).sum(axis=1) * k
+    return P / om[:, None, None]

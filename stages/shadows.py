@@ -68,21 +68,6 @@ class Options:
     resolution: tuple[int, int] = defaults.RESOLUTION
 
 
-def block_mean(L: np.ndarray, width: int) -> np.ndarray:
-    """A lat-long map reduced by an integer factor to at most ``width`` columns, each block
-    its power over its own solid angle (power kept exactly)."""
-    H, W, _ = L.shape
-    k = 1
-    while W // k > width and W % (2 * k) == 0 and H % (2 * k) == 0:
-        k *= 2
-    if k == 1:
-        return L
-    omega = latlong.row_solid_angles(W, H)
-    P = (L * omega[:, None, None]).reshape(H // k, k, W // k, k, 3).sum(axis=(1, 3))
-    om = omega.reshape(H // k, k).sum(axis=1) * k
-    return P / om[:, None, None]
-
-
 def split_dome(dome, order: int, size: tuple[int, int]) -> DomeSources:
     """Cluster one dome's bright sources and project the rest (module docstring)."""
     L = dome.map.L
@@ -93,7 +78,7 @@ def split_dome(dome, order: int, size: tuple[int, int]) -> DomeSources:
     rest_map[j[rest], i[rest]] += excess[j[rest], i[rest]]
     W, H = size
     maps = [DiffuseMap(*sources.exact_map(c.directions, c.powers, W, H), method="sources") for c in clusters]
-    small = block_mean(rest_map, REMAINDER_WIDTH)
+    small = latlong.block_mean(rest_map, REMAINDER_WIDTH)
     h, w, _ = small.shape
     dirs = latlong.texel_directions(w, h).reshape(-1, 3)
     weighted = small.reshape(-1, 3) * np.repeat(latlong.row_solid_angles(w, h), w)[:, None]

@@ -99,7 +99,7 @@ def prefilter(L, alpha: float, width: int) -> np.ndarray:
     ``L`` a map (H_in, W_in, C) or a :class:`stages.zonal.Convolver` of one."""
     conv = L if isinstance(L, zonal.Convolver) else zonal.Convolver(L)
     sums, weights = conv.convolve(width, max(1, width // 2), ggx_kernel(alpha), zero_below=0.0)
-    return sums / weights[:, None, None]
+    return np.maximum(sums, 0.0) / weights[:, None, None]  # a non-negative sum, rounding aside
 
 
 @dataclass(frozen=True)
