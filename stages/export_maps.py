@@ -4,7 +4,7 @@
 Product ``map_files``: the paths written. Per distinct dome texture:
 
 * ``<stem>.<hash8>.diffuse.<W>x<H>.exr`` — the irradiance E (W·m⁻²);
-* ``<stem>.<hash8>.specular.<k>.<W>x<H>.exr`` for levels k = 1..6 — the GGX prefiltered
+* ``<stem>.<hash8>.specular.<k>.<W>x<H>.exr`` for levels k = 1..7 — the GGX prefiltered
   radiance P(R, α) (W·sr⁻¹·m⁻², the dome's texels before its intensity; level 0 is the
   dome's own texture);
 * ``<stem>.<hash8>.specular.json`` — the index: each level's file, GGX α and perceptual

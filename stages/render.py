@@ -102,7 +102,8 @@ uniform sampler2D level3;
 uniform sampler2D level4;
 uniform sampler2D level5;
 uniform sampler2D level6;
-uniform float alphas[7];
+uniform sampler2D level7;
+uniform float alphas[8];
 in vec3 v_normal;
 in vec3 v_color;
 in vec2 v_st;
@@ -147,14 +148,15 @@ vec3 level(int k, vec2 uv) {
     if (k == 3) return texture(level3, uv).rgb;
     if (k == 4) return texture(level4, uv).rgb;
     if (k == 5) return texture(level5, uv).rgb;
-    return texture(level6, uv).rgb;
+    if (k == 6) return texture(level6, uv).rgb;
+    return texture(level7, uv).rgb;
 }
 
 vec3 prefiltered(vec3 d, float alpha) {   // specular_maps.level_weights, then the two levels blended
     vec2 uv = latlong_uv(d);
-    alpha = clamp(alpha, 0.0, alphas[6]);
+    alpha = clamp(alpha, 0.0, alphas[7]);
     int hi = 1;
-    while (hi < 6 && alphas[hi] <= alpha) ++hi;
+    while (hi < 7 && alphas[hi] <= alpha) ++hi;
     int lo = hi - 1;
     float f = lo == 0 ? alpha / alphas[1] : log(max(alpha, 1e-12) / alphas[lo]) / log(alphas[hi] / alphas[lo]);
     f = clamp(f, 0.0, 1.0);
@@ -422,8 +424,8 @@ class Renderer:
     def _upload_specular(self, spec) -> None:
         """The first dome's ladder (level 0 is the background's texture) and the (A, B) table."""
         ladder = spec.by_dome[0]
-        if len(ladder.levels) != 7:
-            raise IblError(f"the renderer samples a 7-level ladder; this one has {len(ladder.levels)}")
+        if len(ladder.levels) != 8:
+            raise IblError(f"the renderer samples an 8-level ladder; this one has {len(ladder.levels)}")
         self.ladder_tex = [self.bg_tex] + [self._float_texture(lv, 3) for lv in ladder.levels[1:]]
         table = np.asarray(spec.table, dtype=np.float32)  # (n·v rows, roughness columns, 2)
         self.table_tex = self._float_texture(table, 2, repeat_x=False)
@@ -538,8 +540,8 @@ class Renderer:
                 for unit, tex in enumerate(self.ladder_tex, start=4):
                     tex.use(unit)
                     prog[f"level{unit - 4}"].value = unit
-                self.table_tex.use(11)
-                prog["brdf_table"].value = 11
+                self.table_tex.use(12)
+                prog["brdf_table"].value = 12
                 prog["eye"].value = tuple(float(x) for x in np.linalg.inv(camera.view)[:3, 3])
                 spec_factor = dome.specular[j] if dome.specular is not None else 1.0
                 prog["specular_factor"].value = float(spec_factor)

@@ -31,11 +31,14 @@ does not darken as a single-scattering lobe does.
 (F0 = 0.04, its own roughness) on top; the layers below are scaled by ``1 − c · Fc`` with
 ``Fc = 0.04 A_c + B_c``.
 
-**The ladder.** Level 0 is the dome itself (the mirror, α = 0); levels 1–6 are ``P`` at
-α = 0.04, 0.08, 0.16, 0.32, 0.64, 1 on lat-long grids of 256, 128, 64, 32, 32 and 32
-columns, each an exact texel sum over the dome's own texels (about two output texels per
-lobe half-width). A lookup at α blends the two levels around it, linearly in α below 0.04
-and in log α above (α = roughness², roughness perceptual).
+**The ladder.** Level 0 is the dome itself (the mirror, α = 0); levels 1–7 are ``P`` at
+α = 0.02, 0.04, 0.08, 0.16, 0.32, 0.64, 1 on lat-long grids of 512, 256, 128, 64, 32, 32
+and 32 columns, each an exact texel sum over the dome's own texels (about two output
+texels per lobe half-width). A lookup at α blends the two levels around it, linearly in α
+below 0.02 and in log α above (α = roughness², roughness perceptual). The level at
+α = 0.02 is what makes a smooth metal's sun highlight right: blending the mirror with
+α = 0.04 for a roughness of 0.15 left a 56% error at the highlight (validate's prefilter
+error), 9% with it.
 
 References
 ----------
@@ -55,8 +58,8 @@ import numpy as np
 from stages import zonal
 
 #: GGX α of each prefiltered level after the mirror, and its lat-long width (height: half).
-LADDER_ALPHAS = (0.04, 0.08, 0.16, 0.32, 0.64, 1.0)
-LADDER_WIDTHS = (256, 128, 64, 32, 32, 32)
+LADDER_ALPHAS = (0.02, 0.04, 0.08, 0.16, 0.32, 0.64, 1.0)
+LADDER_WIDTHS = (512, 256, 128, 64, 32, 32, 32)
 #: The BRDF table's size: n·v by perceptual roughness, sampled at cell centres.
 LUT_SIZE = 32
 #: Bump when the numbers of the ladder or the table change (part of their cache keys).

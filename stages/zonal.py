@@ -34,7 +34,7 @@ import scipy.fft as sfft
 
 from stages import latlong
 
-_BLOCK_BYTES = 1 << 25  # target size of one block of kernel samples (32 MiB)
+_BLOCK_BYTES = 1 << 23  # target size of one block of kernel samples (8 MiB: smaller blocks fault fewer fresh pages)
 
 
 class Convolver:

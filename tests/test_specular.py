@@ -377,3 +377,40 @@ def test_ladder_of_a_real_hdr_is_finite_and_non_negative():
     ladder = sm.build_ladder(read_texels(HDRS[0]))
     for lv in ladder.levels:
         assert np.all(np.isfinite(lv)) and lv.min() >= 0
+
+
+# ---- against Mitsuba ------------------------------------------------------------------------
+
+def _validate_sphere(tmp_path, run_cli, metallic, roughness, colour):
+    from test_validation import _run_validate
+
+    scene = sphere_scene(tmp_path, None, albedo=colour, n_lon=192, n_lat=96)
+    _material(scene, metallic=metallic, roughness=roughness)
+    _camera(scene)
+    out = tmp_path / "val"
+    code, _, err = _run_validate(run_cli, scene, "--env", QUARRY, "-o", out, "--image", "--image-size", "96x96",
+                                 "--image-spp", "256", "--shading", "pixel", "--max-points", "50", "--spp", "64",
+                                 "--no-occlusion")
+    assert code == 0, err
+    return json.loads((out / "report.json").read_text())["image"]
+
+
+@pytest.mark.slow
+@needs_gl
+@pytest.mark.skipif(not QUARRY.is_file(), reason="needs ../shared/data")
+@pytest.mark.parametrize("metallic,roughness,colour,target", [
+    (0.0, 0.5, (0.8, 0.5, 0.3), 0.05),    # a rough dielectric: <= 5% RMS (the issue's target)
+    (1.0, 0.15, (0.95, 0.8, 0.4), 0.10),  # a smooth metal: <= 10%
+])
+def test_pixel_render_against_mitsuba_with_the_same_brdf(tmp_path, run_cli, metallic, roughness, colour, target):
+    """validate --image --shading pixel renders Mitsuba with our BRDF (validation.mitsuba_bsdf)
+    under the same dome: the image error stays within the target beyond Mitsuba's noise, the
+    split-sum and prefilter errors are reported apart, and Mitsuba's own principled BSDF
+    (another model) is further off than our BRDF."""
+    im = _validate_sphere(tmp_path, run_cli, metallic, roughness, colour)
+    noise = im["reference_noise_rms"]
+    assert np.sqrt(max(im["rms"] ** 2 - noise ** 2, 0.0)) <= target, im
+    spec = im["specular"]
+    assert spec["points"] > 10 and spec["roughness"] == [roughness]
+    assert spec["split_sum_rms"] < 0.05 and spec["prefilter_rms"] < 0.02, spec
+    assert spec["principled_rms"] > im["rms"]

@@ -55,10 +55,13 @@ def mesh_triangles(mesh, shading, material, k: int, working_space: str):
     return P.reshape(-1, 3), N.reshape(-1, 3), R.reshape(-1, 3)
 
 
-def mitsuba_mesh(mit, name: str, P: np.ndarray, N: np.ndarray, rho: np.ndarray, two_sided: bool):
-    """An unwelded ``mi.Mesh`` (one vertex per corner) with a diffuse BSDF of per-vertex ρ."""
+def mitsuba_mesh(mit, name: str, P: np.ndarray, N: np.ndarray, rho: np.ndarray, two_sided: bool,
+                 bsdf: dict | None = None):
+    """An unwelded ``mi.Mesh`` (one vertex per corner) with a diffuse BSDF of per-vertex ρ,
+    or ``bsdf`` (a dict whose colour input is the per-vertex ``vertex_color`` attribute)."""
     mi = mit.mi
-    bsdf = {"type": "diffuse", "reflectance": {"type": "mesh_attribute", "name": "vertex_color"}}
+    if bsdf is None:
+        bsdf = {"type": "diffuse", "reflectance": {"type": "mesh_attribute", "name": "vertex_color"}}
     props = mi.Properties()
     props["bsdf"] = mi.load_dict({"type": "twosided", "bsdf": bsdf} if two_sided else bsdf)
     n = len(P)
@@ -75,14 +78,36 @@ def mitsuba_mesh(mit, name: str, P: np.ndarray, N: np.ndarray, rho: np.ndarray, 
     return mesh
 
 
-def scene_shapes(mit, meshes, shadings, materials: dict, working_space: str, k_of=lambda m: 0) -> dict:
+def scene_shapes(mit, meshes, shadings, materials: dict, working_space: str, k_of=lambda m: 0,
+                 specular=None) -> dict:
     """Mitsuba meshes for every lit mesh, keyed ``mesh_0000`` ... (for load_dict); ρ from
-    ``materials`` (mesh path -> MeshMaterial)."""
+    ``materials`` (mesh path -> MeshMaterial). ``specular`` (the split-sum table, or
+    ``("principled", table)``) gives each mesh with a lobe our model as a Mitsuba BSDF
+    (validation.mitsuba_bsdf), or Mitsuba's own ``principled`` (validation.specular)."""
+    from validation import specular as spec_check
+
     out = {}
+    principled = isinstance(specular, tuple)
+    table = specular[1] if principled else specular
+    if table is not None and not principled:
+        from validation import mitsuba_bsdf
+
+        mitsuba_bsdf.register(mit)
     for i, (m, s) in enumerate(zip(meshes, shadings)):
-        P, N, R = mesh_triangles(m, s, materials[m.path], k_of(m), working_space)
+        mat = materials[m.path]
+        P, N, R = mesh_triangles(m, s, mat, k_of(m), working_space)
+        bsdf = spec_check.principled(mat) if table is not None else None
+        if bsdf is not None and principled:
+            R = spec_check.base_colours(mat, R, bsdf)
+            bsdf = {k: v for k, v in bsdf.items() if not k.startswith("_")}
+            bsdf["base_color"] = {"type": "mesh_attribute", "name": "vertex_color"}
+        elif bsdf is not None:
+            from validation import mitsuba_bsdf
+
+            f0, rough = spec_check._specular_constants(mat.specular)
+            bsdf = mitsuba_bsdf.bsdf_dict(f0, rough, np.asarray(table))
         if len(P):
-            out[f"mesh_{i:04d}"] = mitsuba_mesh(mit, m.path, P, N, R, m.double_sided)
+            out[f"mesh_{i:04d}"] = mitsuba_mesh(mit, m.path, P, N, R, m.double_sided, bsdf)
     return out
 
 

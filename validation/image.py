@@ -14,16 +14,18 @@ from pathlib import Path
 import numpy as np
 
 
-def _mitsuba_scene(mit, result, sensor: dict):
+def _mitsuba_scene(mit, result, sensor: dict, specular=None):
     """The Mitsuba scene of an image reference: the texel-aligned dome at the validated
-    time, every mesh, ``sensor`` and the ``direct`` integrator."""
+    time, every mesh (with its material's specular lobe when ``specular``, the split-sum
+    table or ``("principled", table)``: see convert.scene_shapes), ``sensor`` and the
+    ``direct`` integrator."""
     from validation import convert, reference
     from validation.common import dome_index
 
     d = result["radiance"][0]
     j = dome_index(d, result["scene"].meshes)
     objects = convert.scene_shapes(mit, result["scene"].meshes, result["vertex_values"], result["materials"],
-                                  result.options.color_space)
+                                  result.options.color_space, specular=specular)
     objects.update(sensor=sensor, integrator={"type": "direct"})
     return reference.envmap_scene(mit, convert.dome_texels(d, j, aligned=True),
                                   convert.world_to_dome_to_world(d.world_to_dome[j]), objects)
@@ -71,12 +73,14 @@ def compare_render(mit, result, opts, out_dir: Path, tx=None) -> tuple[dict, lis
     t = first_time(result["scene"].meshes)
     camera_at, _ = render_stage.scene_camera(result["scene"], opts.camera, W / H, (t,))
     camera = camera_at(t)
+    spec_maps = result.products.get("specular_maps") if opts.shading == "pixel" and opts.specular == "on" else None
     ours = render_stage.render(result["scene"].meshes, result["vertex_values"], result["radiance"],
                                result["diffuse_maps"].by_dome, camera, (W, H), result["materials"],
-                               opts.shading, result.options.color_space, time=t).astype(np.float64)
+                               opts.shading, result.options.color_space, time=t,
+                               specular_maps=spec_maps).astype(np.float64)
     sensor = convert.sensor(mit, camera, (W, H))
     mi = mit.mi
-    scene = _mitsuba_scene(mit, result, sensor)
+    scene = _mitsuba_scene(mit, result, sensor, specular=spec_maps.table if spec_maps is not None else None)
     ref_a, ref_b = (np.array(mi.render(scene, spp=opts.image_spp, seed=s), dtype=np.float64) for s in (1, 2))
     depth_aov = mi.load_dict({"type": "aov", "aovs": "dd.y:depth"})
     depth = np.array(mi.render(scene, integrator=depth_aov, spp=1, seed=0), dtype=np.float64)[..., 0]
@@ -97,6 +101,15 @@ def compare_render(mit, result, opts, out_dir: Path, tx=None) -> tuple[dict, lis
         "reference_noise_rms": float(np.sqrt(np.mean((ref_a[geo] - ref_b[geo]) ** 2)) / 2 / scale) if geo.any()
         else 0.0,
     }
+    if spec_maps is not None:
+        from validation.specular import split_sum_check
+
+        summary["specular"] = split_sum_check(result, camera, seed=opts.seed)
+        # Mitsuba's own principled BSDF, for scale: a different model (Disney diffuse, single scattering)
+        pscene = _mitsuba_scene(mit, result, sensor, specular=("principled", spec_maps.table))
+        pref = np.array(mi.render(pscene, spp=opts.image_spp, seed=3), dtype=np.float64)
+        summary["specular"]["principled_rms"] = float(np.sqrt(np.mean((ours[geo] - pref[geo]) ** 2)) / scale) \
+            if geo.any() else 0.0
     files = [write_exr(out_dir / "image_ours.exr", ours.astype(np.float32), tx),
              write_exr(out_dir / "image_mitsuba.exr", ref.astype(np.float32), tx),
              heat_map_figure(out_dir / "image_compare.png", ours, ref, rel, tx=tx)]
