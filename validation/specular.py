@@ -133,7 +133,7 @@ def split_sum_check(result, camera, points: int = 64, seed: int = 0) -> dict:
         return {"points": 0}
     f0s, rough = [], []
     ss_err, pre_err, totals, ms_share = [], [], [], []
-    for n, v, mat, bsdf in rows[:points]:
+    for n, v, mat, _bsdf in rows[:points]:
         f0, r = _specular_constants(mat.specular)
         alpha = max(r * r, 1e-4)
         nv = float(n @ v)
