@@ -18,7 +18,9 @@ noisy), plus the absolute seconds for the record:
 * render: seconds per 1280x720 frame for McUsd and OpenChessSet, vertex and pixel shading,
   against a background-only frame in the same GL context;
 * materials (bench/materials.py): OpenChessSet's MaterialX looks read, their textures
-  decoded and sampled, in fresh processes, against the whole run.
+  decoded and sampled, in fresh processes, against the whole run;
+* specular (bench/specular.py): the prefiltered ladder in fresh processes, and a pixel
+  frame with specular lobes against the diffuse-only frame.
 """
 
 from __future__ import annotations
@@ -163,7 +165,7 @@ def bench_reference(results):
           f"{secs / ours:.0f}x our fft bake + lookup at the same vertices ({ours:.3f} s)")
 
 
-SECTIONS = ("bake", "e2e", "huge", "render", "reference", "scale", "occlusion", "materials")
+SECTIONS = ("bake", "e2e", "huge", "render", "reference", "scale", "occlusion", "materials", "specular")
 
 
 def main(argv=None) -> int:
@@ -202,6 +204,11 @@ def main(argv=None) -> int:
         from bench import materials
 
         materials.bench_chess(results)
+    if "specular" in only:
+        from bench import specular
+
+        specular.bench_ladder(results)
+        specular.bench_frames(results)
     if "scale" in only:
         from bench import scale
 

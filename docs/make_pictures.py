@@ -1,4 +1,4 @@
-"""Render the pictures under docs/ (``python docs/make_pictures.py [--only occlusion|materials]``;
+"""Render the pictures under docs/ (``python docs/make_pictures.py [--only occlusion|materials|specular]``;
 needs ../shared/data).
 
 Each picture is an ``ibl-pipeline render`` of a bundled sample or a shared scene; the
@@ -110,10 +110,31 @@ def material_pictures() -> None:
         contact_sheet(frames, DOCS / "chess_materials.png", columns=2)
 
 
+def specular_pictures() -> None:
+    """Specular reflections (pixel shading) under quarry_01_1k: the sphere sample (a grey
+    dielectric and a gold metal, roughness 0 to 1: Storm's sphereRough / sphereMetallic),
+    and OpenChessSet diffuse only beside the same with its materials' lobes."""
+    quarry = SHARED / "hdr/quarry_01_1k.hdr"
+    render(ROOT / "samples/spheres.usda", "--env", quarry, "-o", DOCS / "spheres_specular.png", "--size", "960x320",
+           "--shading", "pixel")
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        layer = chess_camera_layer(tmp)
+        frames = []
+        for spec in ("off", "on"):
+            frames.append(tmp / f"{spec}.png")
+            render(layer, "--env", quarry, "--expand-instancers", "-o", frames[-1], "--size", "640x360", "--shading",
+                   "pixel", "--specular", spec)
+        contact_sheet(frames, DOCS / "chess_specular.png", columns=2)
+
+
 def main() -> None:
     only = sys.argv[sys.argv.index("--only") + 1] if "--only" in sys.argv else None
-    if only in ("occlusion", "materials"):
-        {"occlusion": occlusion_pictures, "materials": material_pictures}[only]()
+    pictures = {"occlusion": occlusion_pictures, "materials": material_pictures, "specular": specular_pictures}
+    if only in pictures:
+        pictures[only]()
+        for p in DOCS.glob("*.exr"):
+            p.unlink()
         return
     usd = SHARED / "usd"
     render(ROOT / "samples/sky_sun.usda", "-o", DOCS / "sky_sun_vertex.png", "--size", "640x360")
@@ -143,6 +164,7 @@ def main() -> None:
             shutil.copy(out / name, DOCS / f"sky_sun_{name}")
     occlusion_pictures()
     material_pictures()
+    specular_pictures()
     for p in DOCS.glob("*.exr"):  # the renders' linear EXRs: not shown here
         p.unlink()
     for p in sorted(DOCS.glob("*.png")):

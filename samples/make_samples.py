@@ -218,7 +218,43 @@ def make_samples(outdir: Path = ROOT) -> list[Path]:
     define_dome(stage, "/World/Sky", "./sky_sun.exr")
     stage.GetRootLayer().Save()
     written.append(outdir / "gprims.usda")
+
+    written.append(material_spheres(outdir / "spheres.usda"))
     return written
+
+
+#: The roughness of each column of spheres.usda (Storm's sphereRough / sphereMetallic rows).
+SPHERE_ROUGHNESS = (0.0, 0.1, 0.25, 0.4, 0.6, 0.8, 1.0)
+
+
+def material_spheres(path: Path) -> Path:
+    """Two rows of UsdPreviewSurface spheres under the bundled sky: a grey dielectric and a
+    gold metal, roughness 0 to 1 left to right, with a camera in front."""
+    from pxr import Gf, Sdf, UsdGeom, UsdShade
+
+    stage = new_stage(path)
+    UsdGeom.Xform.Define(stage, "/World")
+    stage.SetDefaultPrim(stage.GetPrimAtPath("/World"))
+    sphere = uv_sphere(96, 48, radius=0.45)
+    for row, (name, metallic, colour) in enumerate((("Plastic", 0.0, (0.3, 0.3, 0.35)), ("Gold", 1.0, (1.0, 0.78, 0.34)))):
+        for i, rough in enumerate(SPHERE_ROUGHNESS):
+            mesh = define_mesh(stage, f"/World/{name}_{i}", sphere, translate=(i - 3.0, 0.55 - 1.1 * row, 0.0))
+            mat = UsdShade.Material.Define(stage, f"/World/Looks/{name}_{i}")
+            sh = UsdShade.Shader.Define(stage, f"/World/Looks/{name}_{i}/Surface")
+            sh.CreateIdAttr("UsdPreviewSurface")
+            sh.CreateInput("diffuseColor", Sdf.ValueTypeNames.Color3f).Set(Gf.Vec3f(*colour))
+            sh.CreateInput("metallic", Sdf.ValueTypeNames.Float).Set(metallic)
+            sh.CreateInput("roughness", Sdf.ValueTypeNames.Float).Set(rough)
+            mat.CreateSurfaceOutput().ConnectToSource(sh.ConnectableAPI(), "surface")
+            UsdShade.MaterialBindingAPI.Apply(mesh.GetPrim()).Bind(mat)
+    cam = UsdGeom.Camera.Define(stage, "/World/Camera")
+    cam.AddTranslateOp().Set(Gf.Vec3d(0.0, 0.0, 11.5))
+    cam.CreateFocalLengthAttr(50.0)
+    cam.CreateHorizontalApertureAttr(36.0)
+    cam.CreateVerticalApertureAttr(12.0)
+    define_dome(stage, "/World/Sky", "./sky_sun.exr")
+    stage.GetRootLayer().Save()
+    return path
 
 
 if __name__ == "__main__":

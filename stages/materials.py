@@ -186,7 +186,11 @@ def _specular(prim, mesh, surface: Surface, note) -> SpecularParams:
     if isinstance(f0, Const) and isinstance(rough, Const):
         return SpecularParams(np.clip(f0.value[:3], 0.0, 1.0), float(np.clip(rough.value[0], 0.0, 1.0)),
                               clearcoat=coat, clearcoat_roughness=coat_r)
-    both = combine(lambda f, r: np.concatenate([broadcast(f, 3), r[..., :1]], axis=-1), f0, rough, channels=4)
+    def pack(f, r):  # a constant is one row (1, C): broadcast to the field's rows
+        n = max(len(f), len(r))
+        return np.concatenate([np.broadcast_to(broadcast(f, 3), (n, 3)), np.broadcast_to(r[..., :1], (n, 1))], axis=-1)
+
+    both = combine(pack, f0, rough, channels=4)
     if "specular" not in surface.baked:
         surface.baked["specular"] = np.ascontiguousarray(np.clip(both.bake(BAKE_SIDE), 0.0, 1.0), np.float32)
     st, interp = _st(prim, mesh, both.st_name, both.st_fallback)

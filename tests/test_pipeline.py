@@ -61,7 +61,7 @@ def test_write_maps_and_maps_only(tmp_path, run_cli):
                              "--method", "fft")
     assert code == 0, err
     assert "skipped" in stage_lines(err)["shade"] and not (tmp_path / "scene.ibl.usda").exists()
-    (exr,) = (tmp_path / "maps").glob("*.exr")
+    (exr,) = (tmp_path / "maps").glob("*.diffuse.*.exr")
     rgb = read_exr(exr)
     assert np.allclose(rgb, bake(L.astype(np.float32).astype(np.float64), (32, 16)).E, rtol=1e-6)
 
