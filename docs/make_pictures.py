@@ -96,36 +96,35 @@ def Camera "Camera"
     return layer
 
 
-def material_pictures() -> None:
-    """OpenChessSet's MaterialX looks under quarry_01_1k: per-vertex albedo (the paper's
-    model) beside per-pixel albedo, the pawns expanded."""
+def chess_side_by_side(out: Path, variants: list[list[str]]) -> None:
+    """OpenChessSet under quarry_01_1k from the side of the board, pawns expanded, one
+    640x360 pixel render per list of extra render options, side by side in ``out``."""
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         layer = chess_camera_layer(tmp)
         frames = []
-        for mode in ("vertex", "pixel"):
-            frames.append(tmp / f"{mode}.png")
+        for k, extra in enumerate(variants):
+            frames.append(tmp / f"{k}.png")
             render(layer, "--env", SHARED / "hdr/quarry_01_1k.hdr", "--expand-instancers", "-o", frames[-1],
-                   "--size", "640x360", "--shading", mode)
-        contact_sheet(frames, DOCS / "chess_materials.png", columns=2)
+                   "--size", "640x360", *extra)
+        contact_sheet(frames, out, columns=len(variants))
+
+
+def material_pictures() -> None:
+    """OpenChessSet's MaterialX looks: per-vertex albedo (the paper's model) beside
+    per-pixel albedo (diffuse only, the materials issue's picture)."""
+    chess_side_by_side(DOCS / "chess_materials.png", [["--shading", "vertex"],
+                                                      ["--shading", "pixel", "--specular", "off"]])
 
 
 def specular_pictures() -> None:
     """Specular reflections (pixel shading) under quarry_01_1k: the sphere sample (a grey
     dielectric and a gold metal, roughness 0 to 1: Storm's sphereRough / sphereMetallic),
     and OpenChessSet diffuse only beside the same with its materials' lobes."""
-    quarry = SHARED / "hdr/quarry_01_1k.hdr"
-    render(ROOT / "samples/spheres.usda", "--env", quarry, "-o", DOCS / "spheres_specular.png", "--size", "960x320",
-           "--shading", "pixel")
-    with tempfile.TemporaryDirectory() as tmp:
-        tmp = Path(tmp)
-        layer = chess_camera_layer(tmp)
-        frames = []
-        for spec in ("off", "on"):
-            frames.append(tmp / f"{spec}.png")
-            render(layer, "--env", quarry, "--expand-instancers", "-o", frames[-1], "--size", "640x360", "--shading",
-                   "pixel", "--specular", spec)
-        contact_sheet(frames, DOCS / "chess_specular.png", columns=2)
+    render(ROOT / "samples/spheres.usda", "--env", SHARED / "hdr/quarry_01_1k.hdr", "-o", DOCS / "spheres_specular.png",
+           "--size", "960x320", "--shading", "pixel")
+    chess_side_by_side(DOCS / "chess_specular.png", [["--shading", "pixel", "--specular", "off"],
+                                                     ["--shading", "pixel", "--specular", "on"]])
 
 
 def main() -> None:
