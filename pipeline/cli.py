@@ -105,9 +105,10 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("scenes", type=Path, nargs="+", metavar="SCENE",
                      help="input .usda/.usdc/.usdz (never modified); several run as a batch")
     run.add_argument("-o", "--output", type=Path, default=None,
-                     help="output layer (default: <scene stem>.ibl.usda beside the scene); one scene only")
+                     help="output layer (default: <scene stem>.ibl.usd beside the scene, binary usdc; "
+                          "a .usda name writes text); one scene only")
     run.add_argument("--out-dir", type=Path, default=None, metavar="DIR",
-                     help="batch: write each <scene stem>.ibl.usda into DIR (default: beside each scene)")
+                     help="batch: write each <scene stem>.ibl.usd into DIR (default: beside each scene)")
     run.add_argument("--jobs", type=_int_in(1, 1024), default=1, metavar="N",
                      help="batch: run N assets at once in worker processes (or N LocalCluster workers)")
     run.add_argument("--dask", type=_dask_address, default=None, metavar="ADDRESS",
@@ -334,6 +335,7 @@ def _run_batch(args, template) -> int:
     import dataclasses
 
     from pipeline import batch
+    from stages.write import DEFAULT_SUFFIX
 
     if args.out_dir is not None:
         try:
@@ -342,7 +344,7 @@ def _run_batch(args, template) -> int:
             raise IblError(f"{args.out_dir}: cannot create the output directory: {exc.strerror}") from None
     opts_list = []
     for scene in args.scenes:
-        out = args.out_dir / (scene.name.split(".")[0] + ".ibl.usda") if args.out_dir is not None else None
+        out = args.out_dir / (scene.name.split(".")[0] + DEFAULT_SUFFIX) if args.out_dir is not None else None
         opts_list.append(dataclasses.replace(template, scene=scene, out=out))
     names = [o.output for o in opts_list]
     if len(set(names)) != len(names):

@@ -178,7 +178,7 @@ def _write(out, scene_path, metadata, shadings, custom, dome_edits, display_colo
     from pxr import Sdf
 
     with output_path(out, tx) as tmp:
-        layer = Sdf.Layer.CreateNew(str(tmp))
+        layer = Sdf.Layer.CreateNew(str(tmp), args={"format": layer_format(out)})
         if layer is None:
             raise IblError(f"{out}: cannot create USD layer")
         layer.subLayerPaths.append(_rel(Path(scene_path), out.parent.resolve()))
@@ -220,12 +220,22 @@ class WrittenLayer:
     meshes: int
 
 
+#: The default output's suffix: a binary crate (``usdc``) layer; ``-o NAME.usda`` writes text.
+DEFAULT_SUFFIX = ".ibl.usd"
+
+
 def output_for(scene: str | Path, out: str | Path | None) -> Path:
-    """The output layer: ``out``, else ``<scene stem>.ibl.usda`` beside the scene."""
+    """The output layer: ``out``, else ``<scene stem>.ibl.usd`` (usdc) beside the scene."""
     if out is not None:
         return Path(out)
     scene = Path(scene)
-    return scene.with_name(scene.name.split(".")[0] + ".ibl.usda")
+    return scene.with_name(scene.name.split(".")[0] + DEFAULT_SUFFIX)
+
+
+def layer_format(path: Path) -> str:
+    """The file format a layer is written in: usda for ``.usda``, else usdc (``.usd`` would
+    otherwise follow USD_DEFAULT_FILE_FORMAT; crate is 4-13x smaller and faster to write)."""
+    return "usda" if Path(path).suffix.lower() == ".usda" else "usdc"
 
 
 @dataclass(frozen=True)

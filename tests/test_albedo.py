@@ -20,11 +20,11 @@ def test_uv_texture_is_sampled_at_st_lower_left_origin(tmp_path, run_cli):
     scene = _quad_scene(tmp_path, write_image(tmp_path / "albedo.png", TEXELS, "uint8"))
     code, out, err = run_cli("run", scene)
     assert code == 0, err
-    Lo, interp = read_primvar(tmp_path / "quad.ibl.usda", "/World/Quad", "ibl:radiance")
+    Lo, interp = read_primvar(tmp_path / "quad.ibl.usd", "/World/Quad", "ibl:radiance")
     assert interp == "faceVarying"
     lin = decode_transfer(TEXELS / 255.0, "srgb_rec709_scene")
     expect = np.stack([lin[1, 0], lin[1, 1], lin[0, 1], lin[0, 0]])  # st (.25,.25) (.75,.25) (.75,.75) (.25,.75)
-    E, _ = read_primvar(tmp_path / "quad.ibl.usda", "/World/Quad")  # uniform dome: E = π (texel sum)
+    E, _ = read_primvar(tmp_path / "quad.ibl.usd", "/World/Quad")  # uniform dome: E = π (texel sum)
     assert np.allclose(Lo, expect * E.mean(axis=0) / np.pi, rtol=1e-5)
 
 
@@ -32,8 +32,8 @@ def test_raw_source_color_space_scale_and_bias(tmp_path, run_cli):
     scene = _quad_scene(tmp_path, write_image(tmp_path / "albedo.png", TEXELS, "uint8"), source_space="raw",
                         scale=(0.5, 0.5, 0.5, 1), bias=(0.1, 0.0, 0.0, 0))
     assert run_cli("run", scene)[0] == 0
-    Lo, _ = read_primvar(tmp_path / "quad.ibl.usda", "/World/Quad", "ibl:radiance")
-    E, _ = read_primvar(tmp_path / "quad.ibl.usda", "/World/Quad")
+    Lo, _ = read_primvar(tmp_path / "quad.ibl.usd", "/World/Quad", "ibl:radiance")
+    E, _ = read_primvar(tmp_path / "quad.ibl.usd", "/World/Quad")
     raw = TEXELS / 255.0
     expect = np.stack([raw[1, 0], raw[1, 1], raw[0, 1], raw[0, 0]]) * 0.5 + [0.1, 0, 0]
     assert np.allclose(Lo, expect * E / np.pi, rtol=1e-5)
@@ -47,8 +47,8 @@ def test_wrap_modes(tmp_path, run_cli, wrap, expect_texel):
     st = [(1.25, 0.25)] * 4
     scene = _quad_scene(tmp_path, write_image(tmp_path / "albedo.png", TEXELS, "uint8"), source_space="raw", wrap=wrap, st=st)
     assert run_cli("run", scene)[0] == 0
-    Lo, _ = read_primvar(tmp_path / "quad.ibl.usda", "/World/Quad", "ibl:radiance")
-    E, _ = read_primvar(tmp_path / "quad.ibl.usda", "/World/Quad")
+    Lo, _ = read_primvar(tmp_path / "quad.ibl.usd", "/World/Quad", "ibl:radiance")
+    E, _ = read_primvar(tmp_path / "quad.ibl.usd", "/World/Quad")
     rho = Lo / (E / np.pi)
     want = np.zeros(3) if expect_texel is None else TEXELS[expect_texel] / 255.0
     assert np.allclose(rho, want, atol=1e-5), rho
@@ -59,7 +59,7 @@ def test_missing_albedo_texture_is_a_clear_error(tmp_path, run_cli):
     (tmp_path / "albedo.png").unlink()
     code, out, err = run_cli("run", scene)
     assert code == 1 and "albedo texture './albedo.png'" in err and "/World/Quad" in err
-    assert not (tmp_path / "quad.ibl.usda").exists()
+    assert not (tmp_path / "quad.ibl.usd").exists()
 
 
 @pytest.mark.skipif(not SHARED.is_dir(), reason="needs ../shared/data")

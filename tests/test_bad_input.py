@@ -16,7 +16,7 @@ def assert_clean_failure(tmp_path, run_cli, args, needle):
     assert code == 1, (out, err)
     lines = [ln for ln in err.splitlines() if ln.startswith("ibl-pipeline: error:")]
     assert len(lines) == 1 and needle in lines[0], err
-    assert not list(tmp_path.glob("*.ibl.usda")) and not list(tmp_path.glob(".*.usda"))
+    assert not list(tmp_path.glob("*.ibl.usd")) and not list(tmp_path.glob(".*.usda"))
     for p, data in before.items():  # inputs byte-identical
         assert p.read_bytes() == data, p
     return lines[0]
@@ -62,7 +62,7 @@ def test_bad_texels_error_unless_sanitized(tmp_path, run_cli, bad):
     assert "replaced 2 bad texel(s)" in out
     from conftest import read_primvar
 
-    E, _ = read_primvar(tmp_path / "scene.ibl.usda", "/World/Sphere")
+    E, _ = read_primvar(tmp_path / "scene.ibl.usd", "/World/Sphere")
     assert np.isfinite(E).all() and (E >= 0).all()
 
 

@@ -355,7 +355,7 @@ def _stale_temporary(tmp):
     dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
     from stages.common.atomic import TEMP_MARK, _host
 
-    (tmp / f".scene.ibl.usda{TEMP_MARK}{_host()}.{int(dead.stdout)}.xyz.usda").write_text("left by a SIGKILL")
+    (tmp / f".scene.ibl.usd{TEMP_MARK}{_host()}.{int(dead.stdout)}.xyz.usda").write_text("left by a SIGKILL")
     return ["run", scene, "--no-cache"]
 
 
@@ -614,5 +614,5 @@ def test_there_are_at_least_sixty_cases():
 def test_zero_length_normals_are_lit_by_their_face(tmp_path, run_cli):
     argv = _zero_normals(tmp_path)
     assert run_cli(*argv)[0] == 0
-    E, _ = read_primvar(tmp_path / "scene.ibl.usda", "/World/Sphere")
+    E, _ = read_primvar(tmp_path / "scene.ibl.usd", "/World/Sphere")
     assert np.isfinite(E).all() and (E[[5, 20, 40]] > 0.1).all()

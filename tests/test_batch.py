@@ -41,8 +41,8 @@ def test_jobs_share_the_cache_keep_going_and_fail_the_batch(tmp_path, run_cli):
     assert sum(" ok " in ln for ln in lines) == 3
     assert "3 of 4 assets ok, 1 failed; 1 map(s) baked, 2 from the cache" in out  # one HDR, one bake
     for i in range(3):
-        assert (tmp_path / "out" / f"asset{i}.ibl.usda").is_file()
-    assert not (tmp_path / "out" / "broken.ibl.usda").exists()
+        assert (tmp_path / "out" / f"asset{i}.ibl.usd").is_file()
+    assert not (tmp_path / "out" / "broken.ibl.usd").exists()
     assert _digest(scenes) == before  # inputs untouched
 
 
@@ -54,7 +54,7 @@ def test_dask_local_cluster_runs_the_same_work(tmp_path, run_cli):
     assert code == 0, out + err
     assert "3 of 3 assets ok, 0 failed; 1 map(s) baked, 2 from the cache" in out
     for i in range(3):
-        assert (tmp_path / "out" / f"asset{i}.ibl.usda").is_file()
+        assert (tmp_path / "out" / f"asset{i}.ibl.usd").is_file()
 
 
 def test_unreachable_scheduler_is_one_line(tmp_path, run_cli):

@@ -58,14 +58,14 @@ def test_a_bad_entry_is_a_warned_miss_and_is_rebuilt(tmp_path, run_cli, kind):
     scene = sphere_scene(tmp_path, np.random.default_rng(1).random((16, 32, 3)), n_lon=16, n_lat=8)
     cache = tmp_path / "cache"
     assert run_cli("run", scene, "--method", "fft", "--resolution", "32x16")[0] == 0
-    good = read_primvar(tmp_path / "scene.ibl.usda", "/World/Sphere")[0]
+    good = read_primvar(tmp_path / "scene.ibl.usd", "/World/Sphere")[0]
     entry = _entry(cache)
     CORRUPTIONS[kind](entry)
     code, out, err = run_cli("run", scene, "--method", "fft", "--resolution", "32x16")
     assert code == 0
     assert f"warning: cache entry {entry} is bad" in out and "rebuilt" in out
     assert "ran" in [ln for ln in err.splitlines() if ln.startswith("[bake")][0]
-    assert np.array_equal(read_primvar(tmp_path / "scene.ibl.usda", "/World/Sphere")[0], good)
+    assert np.array_equal(read_primvar(tmp_path / "scene.ibl.usd", "/World/Sphere")[0], good)
     code, out, err = run_cli("run", scene, "--method", "fft", "--resolution", "32x16")
     assert "cached" in [ln for ln in err.splitlines() if ln.startswith("[bake")][0] and "warning" not in out
 

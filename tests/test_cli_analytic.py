@@ -28,8 +28,8 @@ def test_constant_dome_gives_pi_L(tmp_path, run_cli):
                          dome_attrs={"inputs:intensity": 2.0, "inputs:exposure": 1.0})
     code, out, err = run_cli("run", scene, "--resolution", "64x32")
     assert code == 0, err
-    E, _ = read_primvar(tmp_path / "scene.ibl.usda", "/World/Sphere")
-    Lo, _ = read_primvar(tmp_path / "scene.ibl.usda", "/World/Sphere", "ibl:radiance")
+    E, _ = read_primvar(tmp_path / "scene.ibl.usd", "/World/Sphere")
+    Lo, _ = read_primvar(tmp_path / "scene.ibl.usd", "/World/Sphere", "ibl:radiance")
     # The texel sum of a constant differs from π by the midpoint rule in latitude, worst
     # at the poles: 1.28/H² (0.5% at H = 16, 3.1e-4 at H = 64, measured).
     bound = 1.3 / 64**2
@@ -40,7 +40,7 @@ def test_constant_dome_gives_pi_L(tmp_path, run_cli):
 def test_untextured_dome_gives_pi(tmp_path, run_cli):
     scene = sphere_scene(tmp_path, None)
     assert run_cli("run", scene)[0] == 0
-    E, _ = read_primvar(tmp_path / "scene.ibl.usda", "/World/Sphere")
+    E, _ = read_primvar(tmp_path / "scene.ibl.usd", "/World/Sphere")
     assert np.abs(E / np.pi - 1).max() < 1e-4
 
 
@@ -50,8 +50,8 @@ def test_upper_hemisphere_dome(tmp_path, run_cli):
     L[:128] = 1.0
     scene = sphere_scene(tmp_path, L)
     assert run_cli("run", scene)[0] == 0
-    E, _ = read_primvar(tmp_path / "scene.ibl.usda", "/World/Sphere")
-    expect = analytic.upper_hemisphere(world_normals(tmp_path / "scene.ibl.usda"), [0, 1, 0])
+    E, _ = read_primvar(tmp_path / "scene.ibl.usd", "/World/Sphere")
+    expect = analytic.upper_hemisphere(world_normals(tmp_path / "scene.ibl.usd"), [0, 1, 0])
     # Bound: quadrature (~1e-4 of π) plus bilinear lookup of the 256x128 map (~1e-3 of π).
     assert np.abs(E[:, 1] - expect).max() < 2e-3 * np.pi
 
@@ -91,7 +91,7 @@ def test_one_bright_texel_lights_the_vertex_facing_it(tmp_path, run_cli, case, k
     scene = sphere_scene(tmp_path, L, n_lon=128, n_lat=64, **kwargs)
     code, _, err = run_cli("run", scene)
     assert code == 0, err
-    layer = tmp_path / "scene.ibl.usda"
+    layer = tmp_path / "scene.ibl.usd"
     E, _ = read_primvar(layer, "/World/Sphere")
     N = world_normals(layer)
     lit = int(np.argmax(E[:, 0]))

@@ -52,7 +52,7 @@ def test_run_with_sh_authors_coefficients_on_the_dome(tmp_path, run_cli):
     scene = sphere_scene(tmp_path, np.random.default_rng(4).random((32, 64, 3)))
     code, out, err = run_cli("run", scene, "--method", "sh", "--sh-order", "4")
     assert code == 0, err
-    layer = Sdf.Layer.FindOrOpen(str(tmp_path / "scene.ibl.usda"))
+    layer = Sdf.Layer.FindOrOpen(str(tmp_path / "scene.ibl.usd"))
     spec = layer.GetPrimAtPath("/World/Dome")
     assert spec.specifier == Sdf.SpecifierOver
     assert len(spec.attributes["ibl:sh:irradiance"].default) == 25

@@ -49,7 +49,7 @@ def test_layer_holds_only_overs_and_input_is_untouched(tmp_path, run_cli):
 def test_display_color_override_and_interpolation(tmp_path, run_cli):
     scene = sphere_scene(tmp_path, np.ones((32, 64, 3)))
     assert run_cli("run", scene, "--display-color")[0] == 0
-    out = tmp_path / "scene.ibl.usda"
+    out = tmp_path / "scene.ibl.usd"
     dc, interp = read_primvar(out, "/World/Sphere", "displayColor")
     Lo, interp_lo = read_primvar(out, "/World/Sphere", "ibl:radiance")
     assert np.allclose(dc, Lo) and interp == "vertex" == interp_lo
@@ -63,7 +63,7 @@ def test_env_authors_a_dome_when_the_scene_has_none(tmp_path, run_cli):
     assert code == 1 and "no DomeLight" in err and "--env" in err
     code, _, err = run_cli("run", scene, "--env", tmp_path / "scene.exr")
     assert code == 0, err
-    out = tmp_path / "scene.ibl.usda"
+    out = tmp_path / "scene.ibl.usd"
     layer = Sdf.Layer.FindOrOpen(str(out))
     spec = layer.GetPrimAtPath(schemas.AUTHORED_DOME_PATH)
     assert spec.specifier == Sdf.SpecifierDef and spec.typeName == "DomeLight_1"

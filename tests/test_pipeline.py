@@ -25,13 +25,13 @@ def test_plan_runs_only_what_outputs_need():
 def test_second_run_hits_the_cache_and_dry_run_writes_nothing(tmp_path, run_cli):
     scene = sphere_scene(tmp_path, np.ones((16, 32, 3)))
     code, _, err = run_cli("run", scene, "--dry-run")
-    assert code == 0 and "would run" in stage_lines(err)["bake"] and not (tmp_path / "scene.ibl.usda").exists()
+    assert code == 0 and "would run" in stage_lines(err)["bake"] and not (tmp_path / "scene.ibl.usd").exists()
     _, _, err1 = run_cli("run", scene)
     assert "ran" in stage_lines(err1)["bake"] and "no cached map" in stage_lines(err1)["bake"]
-    first = read_primvar(tmp_path / "scene.ibl.usda", "/World/Sphere")[0]
+    first = read_primvar(tmp_path / "scene.ibl.usd", "/World/Sphere")[0]
     _, _, err2 = run_cli("run", scene)
     assert "cached" in stage_lines(err2)["bake"]
-    assert np.array_equal(first, read_primvar(tmp_path / "scene.ibl.usda", "/World/Sphere")[0])
+    assert np.array_equal(first, read_primvar(tmp_path / "scene.ibl.usd", "/World/Sphere")[0])
     _, _, err3 = run_cli("run", scene, "--resolution", "64x32")  # a parameter changed: rebake
     assert "no cached map" in stage_lines(err3)["bake"]
 
@@ -47,7 +47,7 @@ def test_repeated_domes_bake_once(tmp_path, run_cli):
     stage.GetRootLayer().Save()
     code, _, err = run_cli("run", scene)
     assert code == 0 and "1 baked" in stage_lines(err)["bake"]
-    E, _ = read_primvar(tmp_path / "scene.ibl.usda", "/World/Sphere")
+    E, _ = read_primvar(tmp_path / "scene.ibl.usd", "/World/Sphere")
     assert np.abs(E / (2 * np.pi) - 1).max() < 1.3 / 16**2  # two unit domes add up (16-row quadrature)
 
 
@@ -60,7 +60,7 @@ def test_write_maps_and_maps_only(tmp_path, run_cli):
     code, out, err = run_cli("run", scene, "--write-maps", tmp_path / "maps", "--maps-only", "--resolution", "32x16",
                              "--method", "fft")
     assert code == 0, err
-    assert "skipped" in stage_lines(err)["shade"] and not (tmp_path / "scene.ibl.usda").exists()
+    assert "skipped" in stage_lines(err)["shade"] and not (tmp_path / "scene.ibl.usd").exists()
     (exr,) = (tmp_path / "maps").glob("*.diffuse.*.exr")
     rgb = read_exr(exr)
     assert np.allclose(rgb, bake(L.astype(np.float32).astype(np.float64), (32, 16)).E, rtol=1e-6)
@@ -97,7 +97,7 @@ def test_accuracy_floor_against_exact_texel_sum(tmp_path, run_cli, hdr, up_axis,
     dome.AddRotateXYZOp().Set(Gf.Vec3f(*rotate))
     stage.GetRootLayer().Save()
     assert run_cli("run", path)[0] == 0
-    E, _ = read_primvar(tmp_path / "s.ibl.usda", "/S")
+    E, _ = read_primvar(tmp_path / "s.ibl.usd", "/S")
     st = Usd.Stage.Open(str(path))
     n = np.array(UsdGeom.PrimvarsAPI(st.GetPrimAtPath("/S")).GetPrimvar("normals").Get(), dtype=np.float64)
     l2w = np.array(UsdGeom.Xformable(st.GetPrimAtPath("/D")).ComputeLocalToWorldTransform(Usd.TimeCode.Default()))

@@ -130,8 +130,8 @@ def test_angular_dome_lights_a_scene_like_its_latlong(tmp_path, run_cli):
     code, out, err = run_cli("run", ang)
     assert code == 0, err
     assert "angular 512x512 resampled to lat-long" in out
-    E0, _ = read_primvar(tmp_path / "ll.ibl.usda", "/World/Sphere")
-    E1, _ = read_primvar(tmp_path / "ang" / "ang.ibl.usda", "/World/Sphere")
+    E0, _ = read_primvar(tmp_path / "ll.ibl.usd", "/World/Sphere")
+    E1, _ = read_primvar(tmp_path / "ang" / "ang.ibl.usd", "/World/Sphere")
     assert np.abs(E1 - E0).max() / E0.max() < 5e-3
 
 
@@ -242,8 +242,8 @@ def test_authored_color_space_wins(tmp_path, run_cli, rng):
             attr.SetColorSpace(space)
         st.Save()
         assert run_cli("run", scene)[0] == 0
-    E_srgb = read_primvar(tmp_path / "srgb/scene.ibl.usda", "/World/Sphere")[0]
-    E_raw = read_primvar(tmp_path / "raw/scene.ibl.usda", "/World/Sphere")[0]
+    E_srgb = read_primvar(tmp_path / "srgb/scene.ibl.usd", "/World/Sphere")[0]
+    E_raw = read_primvar(tmp_path / "raw/scene.ibl.usd", "/World/Sphere")[0]
     from stages.color import decode_transfer
 
     assert np.allclose(E_raw / E_srgb, (128 / 255) / decode_transfer(128 / 255, "srgb_rec709_scene"), rtol=2e-3)
@@ -270,7 +270,7 @@ def test_truncated_and_corrupt_files_fail_cleanly(tmp_path, run_cli, rng, ext, f
         code, out, err = run_cli("run", scene)
         lines = [ln for ln in err.splitlines() if ln.startswith("ibl-pipeline: error:")]
         assert code == 1 and len(lines) == 1 and path.name in lines[0], (ext, err)
-        assert not (tmp_path / "scene.ibl.usda").exists()
+        assert not (tmp_path / "scene.ibl.usd").exists()
 
 
 # --- colour spaces -----------------------------------------------------------------------
@@ -323,7 +323,7 @@ def test_color_temperature_6500_matches_usdlux(tmp_path, run_cli):
     scene = sphere_scene(tmp_path, np.ones((32, 64, 3)),
                          dome_attrs={"inputs:enableColorTemperature": True, "inputs:colorTemperature": 6500.0})
     assert run_cli("run", scene)[0] == 0
-    E, _ = read_primvar(tmp_path / "scene.ibl.usda", "/World/Sphere")
+    E, _ = read_primvar(tmp_path / "scene.ibl.usd", "/World/Sphere")
     B = np.array(UsdLux.BlackbodyTemperatureAsRgb(6500.0))
     assert np.allclose(B, [1.043, 0.984, 1.035], atol=2e-3)
     assert np.allclose(E.mean(axis=0) / np.pi, B, rtol=2e-3)
@@ -382,7 +382,7 @@ def test_huge_map_runs_in_bounded_memory(tmp_path):
     assert proc.returncode == 0, proc.stderr
     assert 0 < peak_kb < 3 * 2**20, peak_kb
     assert "16384x8192 reduced to 4096x2048 while read" in proc.stdout
-    E, _ = read_primvar(tmp_path / "huge.ibl.usda", "/S")
+    E, _ = read_primvar(tmp_path / "huge.ibl.usd", "/S")
     assert np.isfinite(E).all() and E.min() > 0
 
 
@@ -406,8 +406,8 @@ def test_color_space_api_on_an_ancestor_is_honoured(tmp_path, run_cli):
             api.CreateColorSpaceNameAttr().Set("raw")
         st.Save()
         assert run_cli("run", scene)[0] == 0
-    E_srgb = read_primvar(tmp_path / "srgb/scene.ibl.usda", "/World/Sphere")[0]
-    E_api = read_primvar(tmp_path / "api/scene.ibl.usda", "/World/Sphere")[0]
+    E_srgb = read_primvar(tmp_path / "srgb/scene.ibl.usd", "/World/Sphere")[0]
+    E_api = read_primvar(tmp_path / "api/scene.ibl.usd", "/World/Sphere")[0]
     from stages.color import decode_transfer
 
     assert np.allclose(E_api / E_srgb, (128 / 255) / decode_transfer(128 / 255, "srgb_rec709_scene"), rtol=2e-3)
