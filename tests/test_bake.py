@@ -33,6 +33,25 @@ def test_exact_methods_equal_brute_on_shared_hdrs(hdr):
             assert rel_max(np.stack([fast.north, fast.south]), np.stack([slow.north, slow.south])) < 1e-5
 
 
+@pytest.mark.parametrize("hdr", HDRS, ids=lambda p: p.stem)
+def test_fft_is_exact_per_texel_at_the_default_size(hdr):
+    """The definition of exact that ``fft`` meets (docs/conventions.md, "Texels and
+    exactness"): every texel within 1e-6 of the float64 brute sum relative to that texel,
+    plus 1e-12 of the map's peak for texels whose true E is 0 (spot1Lux lights one
+    hemisphere only). Brute at 256x128 is O(H W h w): it runs on the brute's own
+    row-by-row oracle for a band of rows through the equator, the poles and the rows where
+    the closed-form windows change most; measured 1e-13 per texel. float32 spectra were
+    tried and refused: 5e-6 on quarry_01_1k, 7e6 on spot1Lux's dark texels, and no faster."""
+    L = read_texels(hdr)
+    W, H = 256, 128
+    D = bake(L, (W, H), "fft")
+    rows = sorted({0, 1, H // 4, H // 2 - 1, H // 2, 3 * H // 4, H - 2, H - 1})
+    d = latlong.uv_to_direction(*np.meshgrid((np.arange(W) + 0.5) / W, (np.asarray(rows) + 0.5) / H)).reshape(-1, 3)
+    slow = irradiance_at(L, d).reshape(len(rows), W, 3)
+    err = np.abs(D.E[rows] - slow)
+    assert (err <= 1e-6 * slow + 1e-12 * slow.max()).all(), float((err / np.maximum(slow, 1e-300)).max())
+
+
 @pytest.mark.parametrize("method", ["fft", "window"])
 @pytest.mark.parametrize("shape", [(1, 2), (2, 4), (3, 6), (7, 13), (8, 12), (16, 32)])
 @pytest.mark.parametrize("size", [(1, 1), (2, 1), (5, 3), (8, 4), (13, 7), (24, 12), (64, 32)])

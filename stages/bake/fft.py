@@ -1,20 +1,35 @@
 """``fft``: the exact texel sum as circular convolutions along longitude.
 
 For a fixed pair of rows (output latitude ``a_o``, input latitude ``a_i``) the clamped
-cosine ``max(0, cos a_o cos a_i cos(dlon) + sin a_o sin a_i)`` depends only on the
-longitude difference, so each output row is a sum over input rows of circular
-correlations, evaluated with real FFTs of length ``W_in``: O(H_out · H_in · W_in log W_in)
-instead of O(H_out · W_out · H_in · W_in), and equal to ``brute`` up to float64 rounding.
+cosine ``max(0, a cos(dlon) + b)`` (``a = cos a_o cos a_i``, ``b = sin a_o sin a_i``)
+depends only on the longitude difference, so each output row is a sum over input rows of
+circular correlations, evaluated with real FFTs of length ``W_in``:
+O(H_out · H_in · W_in) products after O(H_in · W_in log W_in) transforms, instead of
+O(H_out · W_out · H_in · W_in), and equal to ``brute`` up to float64 rounding.
 
 The kernel is sampled at the true longitude offsets of the output columns (which may lie
 between input columns) rather than phase-shifting the result: the clamped cosine has a
-kink, so trigonometric interpolation would be off by ~2e-4 (docs/conventions.md, "Texels and exactness"). Where an
-output column sits on an input column or half-way between two (every column, when the
-input width is an even multiple of the output width) the kernel is symmetric and its
-spectrum real, computed by a DCT; the other columns would each need a complex kernel
-spectrum of their own, so they are taken from :mod:`stages.bake.window` instead, exact as
-well. The kernel spectra depend only on the grid sizes, never on the map, and are
-memoised.
+kink, so trigonometric interpolation would be off by ~2e-4 (docs/conventions.md, "Texels
+and exactness"). Where an output column sits on an input column or half-way between two
+(every column, when the input width is an even multiple of the output width) the sampled
+kernel is symmetric and its spectrum real, and it has a closed form: the positive samples
+form one window of ``n`` samples either side, so
+
+    K[k] = a/2 (D_n[k-1] + D_n[k+1]) + b D_n[k],   D_n[k] = sum over the window of cos(k x_m)
+
+with ``D_n`` a Dirichlet kernel, ``sin(n δk) / sin(δk/2)`` (half-way columns) or
+``sin((n+½) δk) / sin(δk/2)`` (on-column), ``δ = 2π/W_in``. ``a`` and ``b`` are products of
+an output-row and an input-row factor, so the input rows are weighted by ``cos a_i`` and
+``sin a_i`` once and the only per-pair work is one lookup of ``D`` at the pair's ``n``
+followed by one batched matrix product: no kernel is ever sampled or transformed, and
+nothing depends on the map but the products. The other columns (widths not commensurate
+with the map's) would each need a complex kernel spectrum of their own, so they are taken
+from :mod:`stages.bake.window` instead, exact as well.
+
+Cost, measured on 2 cores (1024x512 -> 256x128): 0.18-0.21 s in a fresh process, 0.09-0.12 s
+warm, 41 MB peak (the map's spectra; the DCT-built kernel spectra this replaced took
+0.43-0.9 s cold and 208 MB). float32 products were tried: no faster, and 7e6 relative error
+on the dark texels of a one-hemisphere map, so everything stays float64 (1e-13 per texel).
 
 References
 ----------
@@ -23,19 +38,20 @@ Unger et al. (2003); docs/conventions.md, "Texels and exactness".
 
 from __future__ import annotations
 
+import os
 from functools import lru_cache
 
 import numpy as np
-import scipy.fft as sfft
 
 from stages import latlong
 from stages.bake import window
 
 #: Bump when the numbers this method returns change.
-VERSION = 3
+VERSION = 4
 
-_KERNEL_BYTES = 1 << 28  # cap on memoised kernel spectra per grid (256 MiB)
-_BLOCK_BYTES = 1 << 26  # target size of one block's kernel spectrum (64 MiB)
+_CHUNK_BYTES = 1 << 20  # gathered values per product (1 MiB: in cache)
+_MIN_STEP = 14  # frequencies per chunk at least (the 2 overlap rows: at most 1/8 extra)
+_ROWS_PER_BLOCK = 16  # output rows per block (32 with their flips: GEMMs near full speed, bands still narrow)
 
 
 def _column_phases(w_in: int, w_out: int) -> tuple[np.ndarray, np.ndarray]:
@@ -57,32 +73,53 @@ def _is_symmetric(w_in: int, frac: float) -> bool:
     return w_in % 2 == 0 and frac in (0.0, 0.5)
 
 
-def nbytes_per_group(h_out: int, h_in: int, w_in: int) -> int:
-    """Memory (bytes) of one phase group's (real) kernel spectra."""
-    return h_out * h_in * (w_in // 2 + 1) * 8
+@lru_cache(maxsize=8)
+def _dirichlet(w_in: int, frac: float) -> np.ndarray:
+    """D[k + 1, n] for k = -1 .. w_in/2 + 1 and window index n (see the module docstring).
 
-
-def _kernel_spectrum(a: np.ndarray, b: np.ndarray, w_in: int, frac: float) -> np.ndarray:
-    """Real spectrum over m of the kernel k[m] = max(0, a cos(2 pi (m - frac)/w_in) + b).
-
-    ``a`` and ``b`` are (rows, cols) weights of the row pairs; ``frac`` is 0 or 1/2, where
-    the kernel is symmetric about ``frac`` and its spectrum is real after the phase
-    ``exp(2 pi i k frac / w_in)``. Returns that real part, (w_in//2 + 1, rows, cols)
-    float64, computed with a DCT over half the samples (type I for frac = 0, type II for
-    1/2) along the first axis, so the result needs no transpose.
+    Columns ``n = 0 .. w_in/2`` are the windows of ``n`` samples either side (for ``frac =
+    0`` the centre sample plus ``n`` either side); column ``w_in/2 + 1`` is the empty
+    window (the kernel is zero), ``w_in/2 + 2`` the whole circle (the clamp never acts).
+    Values from the closed form with exact integer argument reduction; (F + 2, N + 2) float64.
     """
-    nfreq = w_in // 2 + 1
     half = w_in // 2
-    m = np.arange(half + 1) if frac == 0.0 else np.arange(half) + 0.5
-    c = np.cos(2.0 * np.pi * m / w_in)
-    k = np.multiply(c[:, None, None], a[None], out=np.empty((len(c),) + a.shape))
-    k += b[None]
-    np.maximum(k, 0.0, out=k)
-    if frac == 0.0:
-        return sfft.dct(k, type=1, axis=0, workers=-1, overwrite_x=True)
-    R = np.zeros((nfreq,) + a.shape)
-    R[:half] = sfft.dct(k, type=2, axis=0, workers=-1, overwrite_x=True)
-    return R
+    k = np.arange(-1, half + 2, dtype=np.int64)[:, None]
+    n = np.arange(half + 1, dtype=np.int64)[None, :]
+    odd = 2 * n if frac else 2 * n + 1  # sin(odd · πk / w_in) / sin(πk / w_in)
+    num = np.sin(np.pi * np.mod(odd * k, 2 * w_in) / w_in)
+    den = np.sin(np.pi * np.mod(k, 2 * w_in) / w_in)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        D = np.where(k == 0, odd.astype(np.float64), num / den)
+    out = np.zeros((len(k), half + 3))
+    out[:, :half + 1] = D
+    out[1, half + 2] = w_in  # the whole circle: w_in at k = 0 only
+    return out
+
+
+def _window_index(a: np.ndarray, b: np.ndarray, w_in: int, frac: float) -> np.ndarray:
+    """The column of :func:`_dirichlet` for each row pair: how many samples either side of
+    the centre have ``a cos(δ(m - frac)) + b > 0`` (m = 1, 2, ... for frac 0; m - ½ = ½,
+    3/2, ... for frac ½), or the empty / whole-circle column."""
+    half = w_in // 2
+    d = 2.0 * np.pi / w_in
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.where(a > 0, -b / np.where(a > 0, a, 1.0), 0.0)
+    theta = np.arccos(np.clip(t, -1.0, 1.0))  # the positive part is |x| < theta
+    n = np.clip(np.ceil(theta / d + frac).astype(np.int64) - 1, 0, half)
+    # The count is decided by the samples themselves, not by arccos's rounding: the n-th
+    # sample right of the centre sits at δ(n - frac).
+    val = lambda m: a * np.cos(d * (m - frac)) + b  # noqa: E731
+    n = np.where((n > 0) & (val(n) <= 0), n - 1, n)
+    n = np.where((n < half) & (val(n + 1) > 0), n + 1, n)
+    return np.where(b >= a, half + 2, np.where(b <= -a, half + 1, n))
+
+
+def _threads() -> int:
+    """Worker threads for the blocks: the cores this process may use (at most 8)."""
+    try:
+        return max(1, min(8, len(os.sched_getaffinity(0))))
+    except (AttributeError, OSError):  # not on Linux
+        return max(1, min(8, os.cpu_count() or 1))
 
 
 def _blocks(lat_out: np.ndarray, lat_in: np.ndarray, rows_per_block: int = 8):
@@ -112,41 +149,25 @@ def _blocks(lat_out: np.ndarray, lat_in: np.ndarray, rows_per_block: int = 8):
     return blocks, np.where(full, a, 0.0), np.where(full, b, 0.0)
 
 
-def _rows_per_block(h_in: int, w_in: int) -> int:
-    """Output rows per block: 8, fewer where one block's kernel (built on the fly when the
-    memoised spectra would pass the cap) would exceed 64 MiB — 1 row for a 4096x2048 map."""
-    per_row = 2 * h_in * (w_in // 2 + 1) * 8  # bytes: the row and its flip, full band
-    return int(max(1, min(8, _BLOCK_BYTES // per_row)))
-
-
 @lru_cache(maxsize=4)
 def _plan(h_half: int, h_out: int, w_out: int, h_in: int, w_in: int):
-    """Memoised kernel spectra and harmonic weights for one grid pair (map-independent).
-
-    Each block's spectrum is stacked with its copy for the row-flipped map, (F, 2 rows,
-    band): the band is symmetric about the equator, so the flipped map's band is the
-    band of the map with the kernel's input rows reversed, and the map's spectrum is used
-    as it is. Spectra are None (built on the fly, block by block) over the cap.
-    """
+    """Map-independent part for one grid pair: column phases, blocks, harmonic weights and,
+    per symmetric phase and block, the Dirichlet column of every row pair, stacked with
+    the row-flipped map's (2 rows, band): the band is symmetric about the equator, so the
+    flipped map's pairs are the map's with ``b`` negated. A few MB at most."""
     q, frac = _column_phases(w_in, w_out)
     groups = tuple(float(f) for f in np.unique(frac) if _is_symmetric(w_in, float(f)))
     lat_out = latlong.row_latitudes(h_out)[:h_half]
     lat_in = latlong.row_latitudes(h_in)
-    blocks, A, B = _blocks(lat_out, lat_in, _rows_per_block(h_in, w_in))
-    nbytes = 2 * sum(nbytes_per_group(r1 - r0, hi - lo, w_in) for _ in groups for r0, r1, lo, hi in blocks)
-    spectra = None
-    if nbytes <= _KERNEL_BYTES:
-        spectra = {(f, blk): _stacked_spectrum(lat_out, lat_in, blk, w_in, f) for f in groups for blk in blocks}
-    return q, frac, groups, lat_out, blocks, A, B, spectra
-
-
-def _stacked_spectrum(lat_out, lat_in, blk, w_in, frac) -> np.ndarray:
-    """[K; K with input rows reversed] for one block: (F, 2 (r1 - r0), hi - lo)."""
-    r0, r1, lo, hi = blk
-    a = np.cos(lat_out[r0:r1])[:, None] * np.cos(lat_in[lo:hi])[None, :]
-    b = np.sin(lat_out[r0:r1])[:, None] * np.sin(lat_in[lo:hi])[None, :]
-    # Reversing the (symmetric) band's input rows keeps a and negates b.
-    return _kernel_spectrum(np.concatenate([a, a]), np.concatenate([b, -b]), w_in, frac)
+    blocks, A, B = _blocks(lat_out, lat_in, _ROWS_PER_BLOCK)
+    index = {}
+    for f in groups:
+        for blk in blocks:
+            r0, r1, lo, hi = blk
+            a = np.cos(lat_out[r0:r1])[:, None] * np.cos(lat_in[lo:hi])[None, :]
+            b = np.sin(lat_out[r0:r1])[:, None] * np.sin(lat_in[lo:hi])[None, :]
+            index[(f, blk)] = _window_index(a, b, w_in, f)
+    return q, frac, groups, lat_out, blocks, A, B, index
 
 
 def _phase(n_freq: int, w_in: int, frac: float) -> np.ndarray:
@@ -154,11 +175,95 @@ def _phase(n_freq: int, w_in: int, frac: float) -> np.ndarray:
     return np.exp(2j * np.pi * np.arange(n_freq) * frac / w_in)
 
 
+def _spectra(D: dict, index: dict, X: np.ndarray, lat_out: np.ndarray, lat_in: np.ndarray,
+             tasks: list) -> dict:
+    """``sum_i K_oi[k] X[k, i]`` for every block ``key = (frac, (r0, r1, lo, hi))`` of
+    ``tasks``, for the map and for the map flipped upside down: (F, 2 rows, 6) per block,
+    the flipped map's rows after the map's.
+
+    ``K_oi[k] = cos_o cos_i (D[k-1] + D[k+1]) / 2 + sin_o sin_i D[k]`` at the pair's window
+    ``n`` (``index[key]``). Per frequency chunk, the map's spectra become three shifted
+    right-hand sides ``Z[j] = [cos_i X[j], sin_i X[j-1], cos_i X[j-2]]`` (row ``j`` is
+    frequency ``k = j - 1`` of D), beside the same of the flipped map (the band is
+    symmetric about the equator), and each block's gathered Dirichlet values times ``Z``
+    give the three terms of both maps in one product. Chunks are a few frequencies wide so
+    that the gathered values stay in cache (~1 MB) in buffers each thread reuses, and are
+    shared out over :func:`_threads` threads, since BLAS runs GEMMs this small on one core.
+    """
+    F, h_in = X.shape[:2]
+    out = {key: np.empty((F, 2 * (key[1][1] - key[1][0]), 6)) for key in tasks}
+    widest = max(index[key].size for key in tasks)
+    step = min(F, max(_MIN_STEP, _CHUNK_BYTES // (8 * widest) - 2))  # the 2 overlap rows: at most 1/8 extra
+    ci, si = np.cos(lat_in)[None, :, None], np.sin(lat_in)[None, :, None]
+    Xf = X[:, ::-1]  # the flipped map's rows (cos_i, sin_i are those of the unflipped rows)
+    factors = {}
+    for key in tasks:
+        lat_o = lat_out[key[1][0]:key[1][1]]
+        factors[key] = (0.5 * np.cos(lat_o)[None, :, None], np.sin(lat_o)[None, :, None])
+
+    def run(chunks):
+        G = np.empty((step + 2) * widest)
+        Z = np.empty((step + 2, h_in, 36))
+        for k0 in chunks:
+            k1 = min(F, k0 + step)
+            m = k1 - k0  # rows j = k0 .. k1 + 1 of D and Z serve frequencies k0 .. k1 - 1
+            Zc = Z[:m + 2]
+            for col, shift, w in ((0, 0, ci), (6, 1, si), (12, 2, ci)):  # Z[j] holds X[j - shift]
+                j_lo, j_hi = max(k0, shift), min(k1 + 2, F + shift)  # rows with 0 <= j - shift < F
+                for c0 in (col, 18 + col):
+                    Zc[:j_lo - k0, :, c0:c0 + 6] = 0.0
+                    Zc[j_hi - k0:, :, c0:c0 + 6] = 0.0
+                rows, src = slice(j_lo - k0, j_hi - k0), slice(j_lo - shift, j_hi - shift)
+                np.multiply(X[src], w, out=Zc[rows, :, col:col + 6])
+                np.multiply(Xf[src], w, out=Zc[rows, :, 18 + col:24 + col])
+            for key in tasks:
+                n = index[key]
+                lo, hi = key[1][2:]
+                r = n.shape[0]
+                Gk = np.take(D[key[0]][k0:k1 + 2], n.ravel(), axis=1,
+                             out=G[:(m + 2) * n.size].reshape(m + 2, -1)).reshape((m + 2,) + n.shape)
+                Y = np.matmul(Gk, Zc[:, lo:hi])  # (m + 2, rows, 36): the map's 18, the flipped map's
+                c, s_o = factors[key]
+                for half, base in ((slice(0, r), 0), (slice(r, 2 * r), 18)):
+                    Yo = out[key][k0:k1, half]
+                    np.add(Y[:m, :, base:base + 6], Y[2:, :, base + 12:base + 18], out=Yo)
+                    Yo *= c
+                    Yo += s_o * Y[1:m + 1, :, base + 6:base + 12]
+
+    chunks = list(range(0, F, step))
+    _in_threads(run, [chunks[t::_threads()] for t in range(min(len(chunks), _threads()))])
+    return out
+
+
+def _in_threads(fn, parts: list) -> None:
+    """``fn(part)`` for each part, the first in this thread and the rest in threads of
+    their own; re-raises the first exception."""
+    import threading
+
+    errors = []
+
+    def guarded(part):
+        try:
+            fn(part)
+        except BaseException as e:
+            errors.append(e)
+
+    threads = [threading.Thread(target=guarded, args=(p,), daemon=True) for p in parts[1:]]
+    for t in threads:
+        t.start()
+    if parts:
+        guarded(parts[0])
+    for t in threads:
+        t.join()
+    if errors:
+        raise errors[0]
+
+
 def bake_fft(L: np.ndarray, width: int, height: int):
     """Diffuse map by longitude-FFT convolution; returns (E (height, width, 3), north, south).
 
     Only output rows with latitude >= 0 are computed: a row at -lat sees the map flipped
-    upside down exactly as the row at +lat sees the map, which the stacked kernels
+    upside down exactly as the row at +lat sees the map, which the stacked rows
     (:func:`_plan`) give in the same product. Row pairs where the clamp is inactive use
     two harmonics.
     """
@@ -166,11 +271,11 @@ def bake_fft(L: np.ndarray, width: int, height: int):
     omega = latlong.row_solid_angles(w_in, h_in)
     Lw = np.empty((h_in, 3, w_in))  # rows contiguous along longitude: the fastest rfft layout
     np.multiply(L.transpose(0, 2, 1), omega[:, None, None], out=Lw)
-    Lhat = np.ascontiguousarray(sfft.rfft(Lw, axis=-1, workers=-1).transpose(2, 0, 1))  # (F, H_in, 3)
+    Lhat = np.ascontiguousarray(np.fft.rfft(Lw, axis=-1).transpose(2, 0, 1))  # (F, H_in, 3)
     X = Lhat.view(np.float64)  # (F, H_in, 6), re and im interleaved: what a real kernel multiplies
     n_freq = Lhat.shape[0]
     h_half = (height + 1) // 2
-    q, frac, groups, lat_out, blocks, A, B, spectra = _plan(h_half, height, width, h_in, w_in)
+    q, frac, groups, lat_out, blocks, A, B, index = _plan(h_half, height, width, h_in, w_in)
     lat_in = latlong.row_latitudes(h_in)
 
     # Harmonic part, exact for every pair outside the FFT bands: the DC and first
@@ -188,17 +293,16 @@ def bake_fft(L: np.ndarray, width: int, height: int):
             + (B @ flip(Z0))[:, None, :])
 
     # FFT part, block by block: rows r0:r1 for the map and for its flip in one product.
-    for f in groups:
-        cols = np.nonzero(frac == f)[0]
-        phase = _phase(n_freq, w_in, f)[:, None, None] if f else None
-        for blk in blocks:
-            r0, r1, lo, hi = blk
-            K = spectra[(f, blk)] if spectra is not None else _stacked_spectrum(lat_out, lat_in, blk, w_in, f)
-            Ehat = np.matmul(K, X[:, lo:hi]).view(np.complex128)  # (F, 2 rows, 3)
-            if phase is not None:
-                Ehat *= phase
-            C = sfft.irfft(Ehat, n=w_in, axis=0, workers=-1)  # (w_in, 2 rows, 3)
-            n = r1 - r0
+    if groups and w_in >= 4:
+        tasks = [(f, blk) for f in groups for blk in blocks]
+        spectra = _spectra({f: _dirichlet(w_in, f) for f in groups}, index, X, lat_out, lat_in, tasks)
+        for f, (r0, r1, lo, hi) in tasks:
+            Ehat = spectra[(f, (r0, r1, lo, hi))]
+            Ehat = Ehat.view(np.complex128)  # (F, 2 rows, 3)
+            if f:
+                Ehat *= _phase(n_freq, w_in, f)[:, None, None]
+            C = np.fft.irfft(Ehat, n=w_in, axis=0)  # (w_in, 2 rows, 3)
+            cols, n = np.nonzero(frac == f)[0], r1 - r0
             half[r0:r1, cols, :3] += C[q[cols], :n].transpose(1, 0, 2)
             half[r0:r1, cols, 3:] += C[q[cols], n:].transpose(1, 0, 2)
 
@@ -206,9 +310,9 @@ def bake_fft(L: np.ndarray, width: int, height: int):
     E[:h_half] = half[:, :, :3]
     n_mirror = height // 2
     E[height - n_mirror:] = half[:n_mirror, :, 3:][::-1]
-    # Columns whose kernel is not symmetric (widths not commensurate with the map's):
-    # one kernel spectrum per column would cost more than brute; window sums are exact.
-    other = np.nonzero(~np.isin(frac, groups))[0]
+    # Columns whose kernel is not symmetric (widths not commensurate with the map's), and
+    # maps too narrow for the closed form: window sums are exact.
+    other = np.nonzero(~np.isin(frac, groups) | (w_in < 4))[0]
     if other.size:
         P = window.prefix_sums(L)
         E[:, other] = window.irradiance_rows(P, w_in, latlong.row_latitudes(height), lon_out[other])
