@@ -25,6 +25,7 @@ Filament ``cmgen`` (``--sh-window``).
 from __future__ import annotations
 
 import math
+from functools import lru_cache
 
 import numpy as np
 
@@ -34,6 +35,7 @@ WINDOWS = ("none", "hann", "lanczos", "auto")
 
 #: Degree to which the map is projected for error estimates (A_l l^2 |L_l| is negligible past it).
 ESTIMATE_DEGREE = 64
+PEAK_GRID = (64, 32)  # where tail_errors takes the peak of E (a lower bound of the true peak)
 
 
 def cosine_lobe(l: int) -> float:
@@ -222,19 +224,53 @@ def sh_irradiance(L: np.ndarray, width: int, height: int, order: int = 2, window
     return E, north, south, info
 
 
-def tail_errors(L_lm_part: np.ndarray, L_lm_full: np.ndarray, n: int, grid=(32, 16)) -> tuple[float, float]:
-    """(RMS, max) relative error of dropping degrees > n of ``L_lm_part``, relative to the
-    E of ``L_lm_full`` (both to the same degree): RMS by Parseval, max evaluated on ``grid``."""
-    deg = int(round(np.sqrt(L_lm_part.shape[0]))) - 1
-    A = np.repeat([cosine_lobe(l) for l in range(deg + 1)], [2 * l + 1 for l in range(deg + 1)])
-    tail = L_lm_part * A[:, None]
-    tail[: (n + 1) ** 2] = 0.0
-    full = L_lm_full * A[:, None]
-    rms = np.sqrt((tail**2).sum(axis=0)) / np.maximum(np.sqrt((full**2).sum(axis=0)), 1e-300)
-    Et, _, _ = evaluate_grid(tail, deg, *grid)
-    Ef, _, _ = evaluate_grid(full, deg, *grid)
-    mx = np.abs(Et).max(axis=(0, 1)) / np.maximum(Ef.max(axis=(0, 1)), 1e-300)
+@lru_cache(maxsize=4)
+def _bound_past(degree: int) -> float:
+    """sqrt(Σ_{l > degree} A_l² (2l+1)/4π): the Cauchy-Schwarz factor of the SH tail of E
+    past ``degree`` for a map whose power past that degree is known (A_l ~ l^-5/2)."""
+    ls = np.arange(degree + 1, 20000)
+    even = ls % 2 == 0
+    lg = np.array([math.lgamma(l + 1) - l * math.log(2) - 2 * math.lgamma(l / 2 + 1) for l in ls[even]])
+    A = 2 * math.pi / ((ls[even] + 2) * (ls[even] - 1)) * np.exp(lg)
+    return float(np.sqrt((A**2 * (2 * ls[even] + 1) / (4 * math.pi)).sum()))
+
+
+def tail_errors(part_lm: np.ndarray, part_norm2: np.ndarray, full_lm: np.ndarray, n: int,
+                peak: np.ndarray | None = None) -> tuple[float, float]:
+    """(RMS, max) relative error of dropping the degrees > n of a map part.
+
+    ``part_lm``: the part's SH coefficients to the estimate's degree D; ``part_norm2``:
+    its squared L2 norm (Σ L² Ω per channel), for the power past D; ``full_lm``: the
+    whole map's, for the scale. RMS: Parseval over degrees (n, D], relative to the RMS of
+    E. Max: ``Σ_{n<l<=D} A_l ‖L_l‖ √((2l+1)/4π) + bound_past(D) √(‖L‖² - Σ_{l<=D} ‖L_l‖²)``
+    over the peak of E on a 64x32 grid (at most the true peak; :func:`peak_of` gives it,
+    pass it as ``peak`` when calling for several orders), worst channel.
+    """
+    deg = int(round(math.sqrt(part_lm.shape[0]))) - 1
+    A = np.abs([cosine_lobe(l) for l in range(deg + 1)])
+    per_l = np.array([np.sqrt((part_lm[l * l:(l + 1) ** 2] ** 2).sum(axis=0)) for l in range(deg + 1)])
+    full_l = np.array([np.sqrt((full_lm[l * l:(l + 1) ** 2] ** 2).sum(axis=0)) for l in range(deg + 1)])
+    tail_rms = np.sqrt(((A[n + 1:, None] * per_l[n + 1:]) ** 2).sum(axis=0))
+    rms = tail_rms / np.maximum(np.sqrt(((A[:, None] * full_l) ** 2).sum(axis=0)), 1e-300)
+    g = np.sqrt((2 * np.arange(deg + 1) + 1) / (4 * math.pi))
+    cs = ((A * g)[n + 1:, None] * per_l[n + 1:]).sum(axis=0)
+    past = _bound_past(deg) * np.sqrt(np.maximum(part_norm2 - (per_l**2).sum(axis=0), 0.0))
+    peak = peak_of(full_lm) if peak is None else peak
+    mx = np.where(peak > 0, (cs + past) / np.maximum(peak, 1e-300), 0.0)
     return float(rms.max()), float(mx.max())
+
+
+def peak_of(L_lm: np.ndarray) -> np.ndarray:
+    """The peak of E on the :data:`PEAK_GRID` normals from radiance coefficients, per channel."""
+    deg = int(round(math.sqrt(L_lm.shape[0]))) - 1
+    E, north, south = evaluate_grid(L_lm * lobe_vector(deg)[:, None], deg, *PEAK_GRID)
+    return np.maximum(E.max(axis=(0, 1)), np.maximum(north, south))
+
+
+def norm2(L: np.ndarray) -> np.ndarray:
+    """Σ L² Ω per channel: the map's squared L2 norm on the sphere."""
+    omega = latlong.row_solid_angles(L.shape[1], L.shape[0])
+    return np.einsum("hwc,h->c", L * L, omega)
 
 
 def basis(d: np.ndarray, n: int) -> np.ndarray:

@@ -173,10 +173,51 @@ def test_sh_estimates_match_the_measured_error(shared):
             assert abs(c["rms"] - measured) < 0.15 * measured + 2e-4, (name, c, measured)
 
 
-def test_auto_reports_its_choice(shared):
+def test_auto_reports_its_choice(shared, monkeypatch):
+    """Where estimating would cost more than a share of the exact bake, auto is the exact
+    bake and says so; where the estimates are allowed to run, it takes the cheapest
+    candidate within the tolerance, or fft when none is."""
+    from stages.bake import auto
+
     L = read_texels(shared / "hdr/pisa.hdr")
     D = bake(L, (64, 32), "auto", tolerance=5e-3)
+    assert D.info["chosen"] == "fft" and "the cheapest path" in D.info["reason"] and not D.info["candidates"]
+    assert np.array_equal(D.E, bake(L, (64, 32), "fft").E)
+    monkeypatch.setattr(auto, "ESTIMATE_SHARE", 1e9)
+    venice = read_texels(shared / "hdr/venice_sunset_1k.hdr")
+    D = bake(venice, (64, 32), "auto", tolerance=5e-3)
     assert D.info["chosen"] == "sh" and D.info["chosen_order"] == 8 and "<= tolerance" in D.info["reason"]
-    D = bake(L, (64, 32), "auto", tolerance=1e-6)
-    assert D.info["chosen"] == "fft" and "no approximation within" in D.info["reason"]
-    assert np.allclose(D.E, bake(L, (64, 32), "fft").E)
+    D = bake(read_texels(shared / "hdr/grace.hdr"), (64, 32), "auto", tolerance=5e-3)
+    assert D.info["chosen"] == "hybrid" and len(D.info["candidates"]) == 4
+    D = bake(venice, (64, 32), "auto", tolerance=1e-6)
+    assert D.info["chosen"] == "fft" and "no approximation tried was within" in D.info["reason"]
+    assert np.allclose(D.E, bake(venice, (64, 32), "fft").E)
+
+
+@pytest.mark.parametrize("hdr", HDRS, ids=lambda p: p.stem)
+def test_auto_max_estimate_never_undershoots(hdr):
+    """The max-error estimate of every candidate is at least the error measured against
+    the exact bake at 256x128 (the old grid-sampled estimate undershot on every shared HDR,
+    uffizi's SH 8 by half: 0.16% estimated, 0.34% measured). Measured margin: 1.2-10x."""
+    from stages.bake import auto
+
+    L = read_texels(hdr)
+    exact = bake(L, (256, 128), "fft").E
+    peak = exact.max(axis=(0, 1))
+    for c in auto.estimate(L):
+        E = bake(L, (256, 128), c["method"], order=c["order"], window="none").E
+        measured = float((np.abs(E - exact).max(axis=(0, 1)) / peak).max())
+        assert c["max"] + 1e-12 >= measured, (hdr.stem, c, measured)  # 1e-12: float64 rounding of both bakes
+
+
+def test_auto_is_the_exact_bake_at_the_default_size(shared):
+    """A 1k map at the default 256x128: the exact bake is predicted cheaper than even the
+    projection an estimate needs, so auto returns fft's map itself (the time ratio is
+    measured by ``python -m bench.run --only fast``)."""
+    from stages.bake import auto
+
+    L = read_texels(shared / "hdr/quarry_01_1k.hdr")
+    cost = auto.predicted_seconds(*L.shape[:2], 256, 128)
+    assert cost["project"] > auto.ESTIMATE_SHARE * cost["fft"]
+    D = bake(L, (256, 128), "auto")
+    assert D.info["chosen"] == "fft" and np.array_equal(D.E, bake(L, (256, 128), "fft").E)

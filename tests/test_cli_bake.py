@@ -27,8 +27,10 @@ def test_bake_writes_the_diffuse_map_and_says_what_it_did(tmp_path, run_cli, met
     expect = bake(read_texels(tmp_path / "env.exr"), (32, 16), method).E
     assert np.allclose(got, expect, rtol=1e-6)
     assert out.splitlines()[0].startswith("method: ") and "bake " in out.splitlines()[-1]
-    if method in ("auto", "sh", "hybrid"):
+    if method in ("sh", "hybrid"):
         assert "estimated error" in out
+    if method == "auto":  # a 128x64 map: the exact bake is the cheapest path, and the line says why
+        assert "auto -> fft (exact): the cheapest path (predicted" in out
 
 
 def test_bake_sh_json_has_the_coefficients(tmp_path, run_cli):

@@ -1,17 +1,31 @@
-"""``auto``: the cheapest method whose estimated error meets a tolerance.
+"""``auto``: the exact bake unless an approximation within the tolerance is cheaper.
 
-Candidates, cheapest first: SH order 2, 4, 8, hybrid (exact sun + SH 8 remainder), then
-``fft`` (exact: always acceptable). Each approximate candidate's error is *estimated*,
-without running the exact bake, from one SH projection of the map to degree
-:data:`stages.bake.sh.ESTIMATE_DEGREE`:
+The decision is made in microseconds from the grid sizes, before any estimate runs, by a
+cost model of each path (:func:`predicted_seconds`, fitted on the 2-core machine the
+benchmarks run on; ``python -m bench.run --only auto`` prints predicted against measured):
 
-* relative RMS of E over the sphere, by Parseval over the SH tail past the order (for
-  hybrid: the tail of the clipped remainder, relative to the whole map's E);
-* relative max, the tail evaluated on a 32x16 grid of normals over the peak of E there.
+1. The exact ``fft`` costs ``t_fft``. An approximation needs its error estimated first,
+   from a projection of the map to degree :data:`stages.spherical_harmonics.ESTIMATE_DEGREE`
+   (and, for hybrid, the sun/sky split and the remainder's projection). Estimating is
+   only tried while its predicted cost stays within :data:`ESTIMATE_SHARE` of ``t_fft``,
+   so a failed estimate costs at most that share on top of the exact bake, and where the
+   exact bake is the cheaper path the default *is* the exact bake (1k maps at the
+   default 256x128: fft ~0.1 s against 0.09 s for the projection alone).
+2. Candidates, cheapest first: SH order 2, 4, 8, hybrid (exact sun + SH 8 remainder).
+   Each one's error is estimated without the exact bake:
 
-A candidate is chosen when both are within ``tolerance`` (default 0.5%): the RMS is what
-the tolerance means; the max keeps the 0.5% per-vertex accuracy floor of ``run``. The
-choice, the estimates of every candidate tried and the reason are returned in ``info``.
+   * relative RMS of E over the sphere, by Parseval over the SH tail past the order;
+   * relative max, by a bound that does not undershoot (:func:`stages.spherical_harmonics.tail_errors`): the
+     Cauchy-Schwarz bound of the tail to the estimate's degree, ``Σ_l A_l ‖L_l‖
+     √((2l+1)/4π)``, plus the part past that degree bounded from the power the projection
+     did not capture, over the peak of E on a grid (a lower bound of the true peak).
+
+   A candidate is chosen when both are within ``tolerance`` (default 0.5%). The max is
+   what the 0.5% per-vertex floor of ``run`` means; it is conservative by 1.2-10x on the
+   shared HDRs (tests/test_bake.py), so auto errs toward the exact bake.
+
+The choice, the predicted costs, the estimates of every candidate tried and the reason
+are returned in ``info``.
 """
 
 from __future__ import annotations
@@ -20,58 +34,100 @@ import numpy as np
 
 from stages import spherical_harmonics as sh
 from stages.bake import fft, hybrid
-from stages.sources import split
 
 #: Bump when the numbers this method returns change.
-VERSION = 1
+VERSION = 2
 
 DEFAULT_TOLERANCE = 5e-3
 CANDIDATES = (("sh", 2), ("sh", 4), ("sh", 8), ("hybrid", 8))
-_CHECK = (32, 16)
+#: Estimating may cost at most this share of the predicted exact bake.
+ESTIMATE_SHARE = 0.25
+
+# Cost model (seconds), fitted on the benchmark machine (2 cores, AMD EPYC): each term is
+# an operation count times the time one operation took there.
+_FFT = {"base": 0.010, "pair_freq": 12e-9, "texel": 60e-9, "window_triple": 150e-9}
+_PROJECT = {"base": 0.040, "texel": 80e-9}  # projection to ESTIMATE_DEGREE, with the peak of E
+_SPLIT_TEXEL = 450e-9
+_EXACT_SOURCE_NORMAL = 3e-9
+_SH_EVAL = {"base": 0.002, "coefficient_texel": 0.3e-9}
 
 
-def _projections(L: np.ndarray):
-    """(full map's L_lm, hybrid split, clipped map's L_lm), both projected to ESTIMATE_DEGREE."""
-    parts = split(L)
-    return sh.project(L, sh.ESTIMATE_DEGREE), parts, sh.project(parts[2], sh.ESTIMATE_DEGREE)
+def predicted_seconds(h_in: int, w_in: int, width: int, height: int) -> dict:
+    """Predicted run time (s) of each path for a ``w_in`` x ``h_in`` map and a ``width`` x
+    ``height`` diffuse map, from the sizes alone (microseconds to compute): ``fft``,
+    ``project`` (one projection to the estimate's degree), ``split`` and ``sh_eval`` (order 8)."""
+    pair_freq, window_cols = fft.work(h_in, w_in, width, height)
+    texels = h_in * w_in
+    return {
+        "fft": (_FFT["base"] + _FFT["pair_freq"] * pair_freq + _FFT["texel"] * texels
+                + _FFT["window_triple"] * height * window_cols * h_in),
+        "project": _PROJECT["base"] + _PROJECT["texel"] * texels,
+        "split": _SPLIT_TEXEL * texels,
+        "sh_eval": _SH_EVAL["base"] + _SH_EVAL["coefficient_texel"] * 81 * width * height,
+    }
 
 
-def estimate(L: np.ndarray, projections=None) -> list[dict]:
-    """Estimated (rms, max) error of each approximate candidate, cheapest first."""
-    full, _, rem = _projections(L) if projections is None else projections
+def estimate(L: np.ndarray, candidates=CANDIDATES, state: dict | None = None) -> list[dict]:
+    """Estimated (rms, max) error of each candidate (cheapest first). ``state`` keeps the
+    projections and the split for the bake of the one chosen."""
+    from stages.sources import split
+
+    state = {} if state is None else state
     out = []
-    for method, order in CANDIDATES:
-        rms, mx = sh.tail_errors(full if method == "sh" else rem, full, order, _CHECK)
+    for method, order in candidates:
+        if "full" not in state:
+            state["full"] = sh.project(L, sh.ESTIMATE_DEGREE)
+            state["full_norm2"] = sh.norm2(L)
+            state["peak"] = sh.peak_of(state["full"])
+        if method == "sh":
+            rms, mx = sh.tail_errors(state["full"], state["full_norm2"], state["full"], order, state["peak"])
+        else:
+            if "parts" not in state:
+                state["parts"] = split(L)
+                state["rem"] = sh.project(state["parts"][2], sh.ESTIMATE_DEGREE)
+            rms, mx = sh.tail_errors(state["rem"], sh.norm2(state["parts"][2]), state["full"], order, state["peak"])
         out.append({"method": method, "order": order, "rms": rms, "max": mx})
     return out
 
 
 def bake_auto(L: np.ndarray, width: int, height: int, tolerance: float = DEFAULT_TOLERANCE):
-    """Diffuse map by the cheapest candidate within ``tolerance``; returns (E, north, south, info).
-
-    The projections and the split made for the estimates are reused by the bake chosen.
-    """
-    proj = _projections(L)
-    full, parts, rem = proj
-    tried = estimate(L, proj)
-    for c in tried:
+    """Diffuse map by the cheapest path within ``tolerance``; returns (E, north, south, info)."""
+    h_in, w_in, _ = L.shape
+    cost = predicted_seconds(h_in, w_in, width, height)
+    budget = ESTIMATE_SHARE * cost["fft"]
+    spent, tried, state = 0.0, [], {}
+    for method, order in CANDIDATES:
+        step = 0.0 if "full" in state else cost["project"]
+        if method == "hybrid" and "parts" not in state:
+            step += cost["split"] + cost["project"]
+        if spent + step + cost["sh_eval"] > budget:
+            break
+        spent += step
+        c = estimate(L, [(method, order)], state)[0]
+        tried.append(c)
         if c["rms"] <= tolerance and c["max"] <= tolerance:
-            if c["method"] == "sh":
-                E, north, south, info = sh.sh_irradiance(L, width, height, c["order"], "none", full)
+            if method == "sh":
+                E, north, south, info = sh.sh_irradiance(L, width, height, order, "none", state["full"])
+                name = f"sh order {order}"
             else:
-                E, north, south, info = hybrid.bake_hybrid(L, width, height, c["order"], parts, rem)
-            name = f"sh order {c['order']}" if c["method"] == "sh" else f"hybrid (SH {c['order']} remainder)"
-            reason = (f"{name}: estimated error {c['rms']:.2%} RMS, {c['max']:.2%} max "
+                E, north, south, info = hybrid.bake_hybrid(L, width, height, order, state["parts"], state["rem"])
+                name = f"hybrid (SH {order} remainder)"
+            reason = (f"{name}: estimated error {c['rms']:.2%} RMS, at most {c['max']:.2%} max "
                       f"<= tolerance {tolerance:.2%}")
-            info.update({"chosen": c["method"], "chosen_order": c["order"], "estimated_rms": c["rms"],
-                         "estimated_max": c["max"], "reason": reason, "candidates": tried})
+            info.update({"chosen": method, "chosen_order": order, "estimated_rms": c["rms"],
+                         "estimated_max": c["max"], "reason": reason, "candidates": tried,
+                         "predicted_s": cost})
             return E, north, south, info
     E, north, south = fft.bake_fft(L, width, height)
-    best = min(tried, key=lambda c: max(c["rms"], c["max"]))
-    reason = (f"fft (exact): no approximation within {tolerance:.2%} (best: {best['method']} "
-              f"order {best['order']}, {best['rms']:.2%} RMS, {best['max']:.2%} max)")
+    if tried:
+        best = min(tried, key=lambda c: max(c["rms"], c["max"]))
+        reason = (f"fft (exact): no approximation tried was within {tolerance:.2%} (best: {best['method']} "
+                  f"order {best['order']}, {best['rms']:.2%} RMS, at most {best['max']:.2%} max)")
+    else:
+        reason = (f"fft (exact): the cheapest path (predicted {cost['fft'] * 1e3:.0f} ms; estimating an "
+                  f"approximation's error alone would take {(cost['project'] + cost['sh_eval']) * 1e3:.0f} ms)")
     return E, north, south, {"chosen": "fft", "chosen_order": None, "estimated_rms": 0.0,
-                             "estimated_max": 0.0, "reason": reason, "candidates": tried}
+                             "estimated_max": 0.0, "reason": reason, "candidates": tried, "predicted_s": cost}
 
 
 bake_auto.version = VERSION

@@ -323,3 +323,15 @@ def bake_fft(L: np.ndarray, width: int, height: int):
 
 
 bake_fft.version = VERSION
+
+
+def work(h_in: int, w_in: int, width: int, height: int) -> tuple[int, int]:
+    """The operation counts of :func:`bake_fft` for these sizes, for cost models: (row
+    pairs x frequencies of the closed-form products, output columns left to the window
+    sums). O(height x h_in), no map needed."""
+    q, frac = _column_phases(w_in, width)
+    groups = [f for f in np.unique(frac) if _is_symmetric(w_in, float(f))] if w_in >= 4 else []
+    h_half = (height + 1) // 2
+    blocks, _, _ = _blocks(latlong.row_latitudes(height)[:h_half], latlong.row_latitudes(h_in), _ROWS_PER_BLOCK)
+    pairs = sum((r1 - r0) * (hi - lo) for r0, r1, lo, hi in blocks)
+    return pairs * (w_in // 2 + 1) * len(groups), int((~np.isin(frac, groups)).sum())

@@ -8,7 +8,7 @@ the texel count and the fraction of the power they carry.
 
 Warnings
 --------
-Approximate only through the remainder's SH error, which :func:`stages.spherical_harmonics.estimated_error`
+Approximate only through the remainder's SH error, which :func:`stages.spherical_harmonics.tail_errors`
 gives for the clipped map. E >= 0: the exact part is non-negative and the SH part is
 clamped at 0.
 
@@ -57,7 +57,8 @@ bake_hybrid.version = VERSION
 
 def summary(info: dict, L) -> str:
     """The ``bake`` command's method line: the split and the estimated error."""
-    rms, mx = sh.tail_errors(sh.project(split(L)[2], sh.ESTIMATE_DEGREE), sh.project(L, sh.ESTIMATE_DEGREE),
-                             info["order"])
+    full = sh.project(L, sh.ESTIMATE_DEGREE)
+    clipped = split(L)[2]
+    rms, mx = sh.tail_errors(sh.project(clipped, sh.ESTIMATE_DEGREE), sh.norm2(clipped), full, info["order"])
     return (f"hybrid: {info['sources']} exact texel(s) with {info['power_fraction']:.1%} of the power, "
-            f"SH {info['order']} remainder: estimated error {rms:.2%} RMS, {mx:.2%} max")
+            f"SH {info['order']} remainder: estimated error {rms:.2%} RMS, at most {mx:.2%} max")
