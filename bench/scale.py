@@ -10,8 +10,8 @@ timed in the same run:
   exponents of time against texel count (log-log least squares) for every method.
 * peak memory: numpy-allocated peak (tracemalloc) of each bake and shade call, and the
   whole-process peak RSS of the USD and end-to-end runs;
-* shade: normals per second from 1e3 to 1e7, both the numpy path and the compiled kernel
-  (a run uses the kernel from 2M normals), against a plain numpy copy of the same
+* shade: normals per second from 1e3 to 1e7, both the float64 reference lookup and the
+  blocked float32 kernel every run uses, against a plain numpy copy of the same
   normals (a memory roofline).
 * USD: a grid mesh of 1e6 and 4e6 points written as usdc, read by the scene stage, lit
   and written (usdc); against ``numpy.tofile``/``fromfile`` of the same bytes; peak RSS.
@@ -157,18 +157,17 @@ def bench_shade(results: dict) -> list:
     for n in (10**3, 10**4, 10**5, 10**6, 10**7):
         m = _mesh(n, rng)
         row = {"normals": n, "copy_s": _timed(lambda: m.local_normals[0].copy(), 3)}
-        for path, compiled in (("numpy", False), ("compiled", True)):
-            first = _timed(lambda: shade_mesh(m, [_Dome], [dmap], compiled=compiled))  # numba: import + load
-            secs = _timed(lambda: shade_mesh(m, [_Dome], [dmap], compiled=compiled), 3)
+        for path, reference in (("numpy", True), ("compiled", False)):
+            first = _timed(lambda: shade_mesh(m, [_Dome], [dmap], reference=reference))
+            secs = _timed(lambda: shade_mesh(m, [_Dome], [dmap], reference=reference), 3)
             row[path] = {"seconds": secs, "first_call_s": first, "per_second": n / secs,
                          "ratio_to_copy": secs / row["copy_s"],
-                         "peak_mb": _peak_mb(lambda: shade_mesh(m, [_Dome], [dmap], compiled=compiled))}
+                         "peak_mb": _peak_mb(lambda: shade_mesh(m, [_Dome], [dmap], reference=reference))}
         rows.append(row)
         c, p = row["compiled"], row["numpy"]
-        print(f"shade {n:>8} normals: compiled {c['per_second'] / 1e6:5.1f} M/s ({c['ratio_to_copy']:5.1f}x a numpy "
-              f"copy of the normals, peak {c['peak_mb']:.0f} MB), numpy {p['per_second'] / 1e6:4.1f} M/s "
-              f"({p['ratio_to_copy']:5.0f}x, peak {p['peak_mb']:.0f} MB)"
-              + ("  [floor >= 20 M/s]" if n == 10**7 else ""))
+        print(f"shade {n:>8} normals: blocked kernel {c['per_second'] / 1e6:5.1f} M/s ({c['ratio_to_copy']:5.1f}x a "
+              f"numpy copy of the normals, peak {c['peak_mb']:.0f} MB), float64 reference {p['per_second'] / 1e6:4.1f} "
+              f"M/s ({p['ratio_to_copy']:5.0f}x, peak {p['peak_mb']:.0f} MB)")
     results["shade"] = rows
     return rows
 
@@ -290,14 +289,14 @@ def plot(path: Path, results: dict) -> Path:
         ax.grid(True, which="both", alpha=0.3)
     s = results["shade"]
     ax = axes[2]
-    ax.loglog([r["normals"] for r in s], [r["compiled"]["per_second"] for r in s], "o-", label="shade, compiled kernel")
-    ax.loglog([r["normals"] for r in s], [r["numpy"]["per_second"] for r in s], "s-", label="shade, numpy")
+    ax.loglog([r["normals"] for r in s], [r["compiled"]["per_second"] for r in s], "o-", label="shade, blocked kernel")
+    ax.loglog([r["normals"] for r in s], [r["numpy"]["per_second"] for r in s], "s-", label="shade, float64 reference")
     ax.loglog([r["normals"] for r in s], [r["normals"] / r["copy_s"] for r in s], "k--",
               label="numpy copy of the normals")
     ax.axhline(20e6, color="tab:red", lw=0.8, ls=":", label="floor 20 M/s")
     ax.set_xlabel("normals per mesh")
     ax.set_ylabel("per second")
-    ax.set_title("shade throughput (a run uses numpy below 2M normals)", fontsize=9)
+    ax.set_title("shade throughput (a run uses the blocked kernel)", fontsize=9)
     ax.legend(fontsize=7)
     ax.grid(True, which="both", alpha=0.3)
     fig.tight_layout()

@@ -145,13 +145,14 @@ def _shade_occluded(mesh, domes, maps, occ: Occlusion):
 
 
 def shade_mesh(mesh, domes, maps, working_space: str = "lin_rec709_scene",
-               compiled: bool | None = None, occlusion: Occlusion | None = None, material=None) -> MeshShading:
+               reference: bool = False, occlusion: Occlusion | None = None, material=None) -> MeshShading:
     """Shade one ``scene.MeshData`` under ``domes`` (radiance.DomeRadiance) with ``maps``.
 
     ``maps[k]`` is the :class:`~stages.diffuse_map.DiffuseMap` of ``domes[k]``'s texture. E is in
     ``working_space`` (the maps are); ρ is converted there from its own colour space.
-    ``compiled`` picks the numba kernel (:mod:`stages.shade_kernel`) or numpy; None
-    decides by this mesh's size (a caller shading many meshes decides for all of them).
+    The unoccluded lookup runs in :mod:`stages.shade_kernel` (blocked float32, every core);
+    ``reference`` takes the float64 :meth:`~stages.diffuse_map.DiffuseMap.lookup` instead
+    (what the tests compare the kernel against).
     ``occlusion`` shades with the ``ao`` or ``transfer`` model instead of the paper's
     unoccluded lookup (docs/conventions.md, "Occlusion"). ``material`` (a
     ``material_graph.MeshMaterial``; None: ρ = 0.18) gives the diffuse albedo.
@@ -165,14 +166,12 @@ def shade_mesh(mesh, domes, maps, working_space: str = "lin_rec709_scene",
     rho = color.to_working(np.asarray(material.albedo, dtype=np.float64), material.albedo_color_space, working_space)
     constant_albedo = material.albedo_interpolation == "constant" or rho.ndim == 1
     degenerate = 0
-    if compiled is None:
-        compiled = n_values >= shade_kernel.MIN_NORMALS
     extra, ratio, clamped = {}, None, 0
     if occlusion is not None:
         E, Ed, Eu, degenerate, clamped, extra = _shade_occluded(mesh, domes, maps, occlusion)
         ratio = np.divide(E, Eu, out=np.ones_like(E), where=Eu > 1e-30).astype(np.float32)
         lo_done = False
-    elif compiled and domes:
+    elif not reference and domes:
         # One fused float32 pass per dome (stages.shade_kernel); for a constant albedo the
         # second output is Lo itself, otherwise the diffuse-weighted E.
         f = rho.reshape(-1)[:3] / np.pi if constant_albedo else np.ones(3)
@@ -240,14 +239,10 @@ class Options:
 
 
 def _run(inputs: dict, opts: Options, ctx) -> dict:
-    from stages.shade_kernel import MIN_NORMALS
-
     scene, domes, maps = inputs["scene"], inputs["radiance"], inputs["diffuse_maps"]
     if not scene.meshes:
         raise IblError(f"{opts.scene}: no meshes to light" +
                        (f" ({len(scene.skipped)} prims skipped)" if scene.skipped else ""))
-    # The compiled kernel pays for its load (~0.4 s) once the scene has enough normals.
-    compiled = sum(len(m.local_normals[0]) * len(m.times) for m in scene.meshes) >= MIN_NORMALS
     vis = inputs.get("visibility")
 
     def occlusion_of(m):
@@ -258,7 +253,7 @@ def _run(inputs: dict, opts: Options, ctx) -> dict:
 
     meshes = scene.meshes if vis is None else [per_position(m) for m in scene.meshes]
     materials = inputs["materials"]
-    shadings = [shade_mesh(m, domes, maps.by_dome, opts.color_space, compiled, occlusion_of(m), materials[m.path])
+    shadings = [shade_mesh(m, domes, maps.by_dome, opts.color_space, False, occlusion_of(m), materials[m.path])
                 for m in ctx.progress(meshes, "shade")]
     clamped = sum(s.clamped for s in shadings)
     if clamped:

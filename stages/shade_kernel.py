@@ -1,92 +1,53 @@
-"""The shade stage's hot loop, compiled (numba), for meshes with many normals.
+"""The shade stage's hot loop: normals -> E, blocked so that it runs near memory speed.
 
-One fused pass per dome over the normals: transform by the inverse-transpose of the
-local-to-world matrix, normalise (zero length: flagged, E = 0), rotate into the dome
-frame, find (u, v) (docs/conventions.md, "Dome orientation"), and look the diffuse map up bilinearly with the same
-pole-closed rows and repeating longitude as :meth:`stages.diffuse_map.DiffuseMap.lookup`, the
-numpy reference it is tested against. The arithmetic is float32 (the primvars are
-float32): E agrees with the float64 path to about 1e-7 of max E. Threads: numba's
-``prange`` over the normals, as many as numba's default (the cores).
+One pass per dome over the normals, a block of 65,536 at a time so that every temporary
+stays in cache, the blocks shared out over the cores (numpy releases the GIL): transform
+by the inverse-transpose of the local-to-world matrix and the world-to-dome rotation (one
+3x3 matrix), find (u, v) (docs/conventions.md, "Dome orientation") with a float32
+polynomial ``atan2`` (numpy's costs 25-40 ns an element here, this one ~10), and look the
+diffuse map up bilinearly with the same pole-closed rows and repeating longitude as
+:meth:`stages.diffuse_map.DiffuseMap.lookup`, the float64 reference it is tested against,
+one 64-byte gather per normal from a table of every cell's four corners. The arithmetic is
+float32 (the primvars are float32): E agrees with the float64 path to ~5e-7 of max E.
 
-The numpy path needs about 16 temporary arrays per lookup; this kernel reads each normal
-once and writes its E once, which is what moves shading from ~1 to > 20 million
-normals per second on two cores (bench). numba is imported only when a mesh is large
-enough (:data:`MIN_NORMALS` in the scene) for it to pay off: a small run never loads it.
+This replaced a numba kernel that was faster per normal but cost 0.35 s to import in every
+process that used it (so it was only used past 2M normals); this path has no load cost
+and meets 5x a numpy copy of its inputs and outputs at every size (bench --only fast).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-#: Below this many normals (in a scene, for the run; in a mesh, by default) the numpy path
-#: is used: numba's import and cached-kernel load cost about 0.3-0.4 s once per process,
-#: which the kernel (25 vs 4 million normals/s) wins back only past ~1.7 million normals
-#: (OpenChessSet's 714k shade in 0.18 s with numpy, 0.38 s with the kernel's load).
-MIN_NORMALS = 2_000_000
+_BLOCK = 1 << 16  # normals per block: every temporary stays in cache (L2 and the shared L3)
 
-_kernel = None
+#: atan(t) / t as a polynomial in t², t in [0, 1]: fitted (weighted least squares towards
+#: minimax) for this module; 4e-8 rad in float64, 1.2e-7 rad (float32 rounding) in float32.
+_ATAN = np.array([0.9999993356690404, -0.3332986110686612, 0.19946569225687516, -0.1390864737305813,
+                  0.09642243139354381, -0.05591295654539469, 0.02186339739227111, -0.004054689466961567],
+                 dtype=np.float32)
 
 
-def _compile():
-    global _kernel
-    if _kernel is not None:
-        return _kernel
-    import numba
-
-    f4 = np.float32
-
-    @numba.njit(parallel=True, cache=True, fastmath=True)
-    def shade_dome(local, A, rows, H, W, scale, weight, first, E, Ed, bad):  # pragma: no cover - compiled
-        n = local.shape[0]
-        inv2pi, invpi = f4(1.0 / (2.0 * np.pi)), f4(1.0 / np.pi)
-        Wf, Hf = f4(W), f4(H)
-        for i in numba.prange(n):
-            a, b, c = f4(local[i, 0]), f4(local[i, 1]), f4(local[i, 2])
-            dx = a * A[0, 0] + b * A[1, 0] + c * A[2, 0]
-            dy = a * A[0, 1] + b * A[1, 1] + c * A[2, 1]
-            dz = a * A[0, 2] + b * A[1, 2] + c * A[2, 2]
-            length = np.sqrt(dx * dx + dy * dy + dz * dz)
-            if not (length > f4(1e-30)) or not np.isfinite(length):
-                bad[i] = True
-                for ch in range(3):
-                    if first:
-                        E[i, ch] = 0
-                        Ed[i, ch] = 0
-                continue
-            u = f4(0.5) - np.arctan2(dx, dz) * inv2pi
-            u = u - np.floor(u)
-            v = np.arccos(min(f4(1.0), max(f4(-1.0), dy / length))) * invpi
-            # Columns: centres at (i + 0.5) / W, repeating.
-            fxw = u * Wf - f4(0.5)
-            x0 = np.floor(fxw)
-            fx = fxw - x0
-            i0 = int(x0) % W
-            i1 = (i0 + 1) % W
-            # Rows: node 0 is the north pole (y = -0.5), nodes 1..H the row centres,
-            # node H + 1 the south pole (y = H - 0.5).
-            fyh = v * Hf - f4(0.5)
-            if fyh < 0:
-                r0 = 0
-                fy = (fyh + f4(0.5)) * f4(2.0)
-            elif fyh >= Hf - 1:
-                r0 = H
-                fy = (fyh - (Hf - 1)) * f4(2.0)
-            else:
-                r0 = int(fyh) + 1
-                fy = fyh - f4(r0 - 1)
-            for ch in range(3):
-                top = rows[r0, i0, ch] * (1 - fx) + rows[r0, i1, ch] * fx
-                bottom = rows[r0 + 1, i0, ch] * (1 - fx) + rows[r0 + 1, i1, ch] * fx
-                e = (top * (1 - fy) + bottom * fy) * scale[ch]
-                if first:
-                    E[i, ch] = e
-                    Ed[i, ch] = e * weight[ch]
-                else:
-                    E[i, ch] += e
-                    Ed[i, ch] += e * weight[ch]
-
-    _kernel = shade_dome
-    return _kernel
+def atan2(y: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """``arctan2(y, x)`` for float32 arrays, to 1.2e-7 rad, in ~10 ns an element against
+    numpy's 25-40 (a polynomial after reduction to [0, 1]; atan2(0, 0) = 0)."""
+    ax, ay = np.abs(x), np.abs(y)
+    t = np.minimum(ax, ay)
+    t /= np.maximum(np.maximum(ax, ay), np.float32(1e-30))  # atan2(0, 0) = 0
+    s = t * t
+    p = np.full_like(s, _ATAN[-1])
+    for c in _ATAN[-2::-1]:
+        p *= s
+        p += c
+    p *= t
+    # Octant by arithmetic (a ufunc's where= is ~10 ns an element here, these are ~0.3 each).
+    swap = (ay > ax).astype(np.float32)  # atan(y/x) = π/2 - atan(x/y)
+    p *= 1 - 2 * swap
+    p += swap * np.float32(np.pi / 2)
+    back = np.signbit(x).astype(np.float32)  # the left half-plane (and -0, as numpy): π - atan
+    p *= 1 - 2 * back
+    p += back * np.float32(np.pi)
+    return np.copysign(p, y, out=p)
 
 
 def shade_dome(local: np.ndarray, l2w: np.ndarray, w2d: np.ndarray, dmap, scale, weight, first: bool,
@@ -99,9 +60,79 @@ def shade_dome(local: np.ndarray, l2w: np.ndarray, w2d: np.ndarray, dmap, scale,
     The direction into the dome frame is ``N_l · inverse(L2W)ᵀ · world_to_dome``, one
     matrix: normalising before or after the rotation gives the same (u, v).
     """
-    kernel = _compile()
+    from stages.common.threads import in_threads, split_among_cores
+
     m = np.asarray(l2w, dtype=np.float64)[:3, :3]
-    A = np.ascontiguousarray(np.linalg.inv(m).T @ np.asarray(w2d, dtype=np.float64), dtype=np.float32)
+    At = np.ascontiguousarray((np.linalg.inv(m).T @ np.asarray(w2d, dtype=np.float64)).T, dtype=np.float32)
     H, W = dmap.E.shape[:2]
-    kernel(local, A, np.ascontiguousarray(dmap.closed_rows(), dtype=np.float32), H, W, np.asarray(scale, dtype=np.float32),
-           np.asarray(weight, dtype=np.float32), bool(first), E, Ed, bad)
+    # The four corners of every bilinear cell in one 64-byte record, so that a cell is one
+    # gather: quad[r, j] = rows (r, r + 1) x columns (j - 1, j) mod W, RGB + pad each, for
+    # j = 0 .. W (column coordinates from -0.5 to W - 0.5 need no modulo).
+    rows = dmap.closed_rows().astype(np.float32)  # (H + 2, W, 3)
+    left = np.concatenate([rows[:, -1:], rows], axis=1)  # columns -1 .. W - 1
+    right = np.concatenate([rows, rows[:, :1]], axis=1)  # columns 0 .. W
+    quad = np.zeros((H + 1, W + 1, 4, 4), dtype=np.float32)
+    quad[:, :, 0, :3], quad[:, :, 1, :3] = left[:-1], right[:-1]
+    quad[:, :, 2, :3], quad[:, :, 3, :3] = left[1:], right[1:]
+    cells = quad.reshape(-1, 16).view(np.dtype("V64")).reshape(-1)
+    # Row segments: node 0 is the north pole (y = -0.5), nodes 1..H the row centres, node
+    # H + 1 the south pole (y = H - 0.5); segment r spans nodes r .. r + 1.
+    nodes = np.concatenate([[-0.5], np.arange(H, dtype=np.float64), [H - 0.5]])
+    base = nodes[:-1].astype(np.float32)
+    inv = (1.0 / np.diff(nodes)).astype(np.float32)
+    scale = np.asarray(scale, dtype=np.float32)
+    sw = scale * np.asarray(weight, dtype=np.float32)
+    n = local.shape[0]
+    f32 = np.float32
+
+    def run(starts):
+        for s in starts:
+            t = slice(s, min(n, s + _BLOCK))
+            dx, dy, dz = At @ np.asarray(local[t], dtype=np.float32).T  # dome frame, unnormalised
+            h2 = dx * dx
+            h2 += dz * dz
+            len2 = h2 + dy * dy
+            ok = (len2 > 0) & np.isfinite(len2)
+            bad[t] = ~ok
+            # u = 1/2 - lon / 2π with lon = atan2(x, z); v = 1/2 - lat / π with
+            # lat = atan2(y, |(x, z)|), well conditioned at the poles (docs/conventions.md).
+            x = atan2(dx, dz)
+            x *= f32(-W / (2.0 * np.pi))
+            x += f32(0.5 * W - 0.5)  # column coordinate: centres at (i + 0.5) / W, repeating
+            y = atan2(dy, np.sqrt(h2, out=h2))
+            y *= f32(-H / np.pi)
+            y += f32(0.5 * H - 0.5)
+            np.nan_to_num(x, copy=False)  # NaN normals (flagged, given no light) index cell 0
+            np.nan_to_num(y, copy=False)
+            x0 = np.floor(x)
+            fx = x - x0
+            i0 = x0.astype(np.int32)
+            i0 += 1  # the quad table's column: x0 from -1 to W - 1
+            r0 = np.floor(y).astype(np.int32)
+            r0 += 1
+            np.maximum(r0, 0, out=r0)
+            np.minimum(r0, H, out=r0)
+            fy = y - np.take(base, r0)
+            fy *= np.take(inv, r0)
+            np.maximum(fy, 0.0, out=fy)  # |lat| a rounding past 90 degrees: the pole itself
+            np.minimum(fy, 1.0, out=fy)
+            r0 *= W + 1
+            r0 += i0
+            okf = ok.astype(np.float32)  # zero-length normals get no light
+            gx = (1 - fx) * okf
+            fx *= okf
+            gy = 1 - fy
+            weights = (gx * gy, fx * gy, gx * fy, fx * fy)
+            G = np.take(cells, r0).view(np.float32).reshape(-1, 16).T  # (16, k): corner-major RGB + pad
+            for c in range(3):
+                e = G[c] * weights[0]
+                for q in (1, 2, 3):
+                    e += G[4 * q + c] * weights[q]
+                if first:
+                    np.multiply(e, scale[c], out=E[t, c])
+                    np.multiply(e, sw[c], out=Ed[t, c])
+                else:
+                    E[t, c] += e * scale[c]
+                    Ed[t, c] += e * sw[c]
+
+    in_threads(run, split_among_cores(list(range(0, n, _BLOCK))))

@@ -1,4 +1,4 @@
-"""The compiled shade kernel (large meshes) against the numpy path (small meshes)."""
+"""The blocked float32 shade kernel (every run) against the float64 reference lookup."""
 
 from __future__ import annotations
 
@@ -43,9 +43,8 @@ def test_kernel_equals_the_numpy_path(rng, monkeypatch, albedo_kind):
     maps = [bake(rng.random((32, 64, 3)) * 5, (64, 32), "fft"), bake(rng.random((16, 32, 3)), (32, 16), "fft")]
     albedo = np.array([0.8, 0.5, 0.2]) if albedo_kind == "constant" else rng.random((n, 3))
     mesh, material = _mesh(N, l2w, albedo, albedo_kind, n_faces=n)
-    monkeypatch.setattr(shade_kernel, "MIN_NORMALS", 10**9)
-    ref = shade_mesh(mesh, domes, maps, material=material)
-    monkeypatch.setattr(shade_kernel, "MIN_NORMALS", 0)
+    monkeypatch.setattr(shade_kernel, "_BLOCK", 1000)  # several blocks, shared out over the threads
+    ref = shade_mesh(mesh, domes, maps, reference=True, material=material)
     got = shade_mesh(mesh, domes, maps, material=material)
     assert got.degenerate_normals == ref.degenerate_normals == 4
     assert got.radiance_interpolation == ref.radiance_interpolation
@@ -56,14 +55,21 @@ def test_kernel_equals_the_numpy_path(rng, monkeypatch, albedo_kind):
     assert np.all(got.irradiance[0, :4] == 0)
 
 
-def test_kernel_is_used_above_the_threshold_only(rng, monkeypatch):
+def test_kernel_is_used_for_every_mesh_and_keeps_the_furnace(rng, monkeypatch):
     calls = []
     real = shade_kernel.shade_dome
     monkeypatch.setattr(shade_kernel, "shade_dome", lambda *a: calls.append(1) or real(*a))
     dmap = bake(np.ones((64, 128, 3)), (16, 8), "fft")  # quadrature error 6e-4 at H = 64
     small, material = _mesh(rng.normal(size=(10, 3)), np.eye(4), np.array([0.5, 0.5, 0.5]))
-    shade_mesh(small, [_Dome(np.eye(3), [1, 1, 1], 1.0)], [dmap], material=material)
-    assert not calls
-    monkeypatch.setattr(shade_kernel, "MIN_NORMALS", 5)
     out = shade_mesh(small, [_Dome(np.eye(3), [1, 1, 1], 1.0)], [dmap], material=material)
     assert calls and np.allclose(out.irradiance, np.pi, rtol=1e-3)  # white furnace through the kernel
+    shade_mesh(small, [_Dome(np.eye(3), [1, 1, 1], 1.0)], [dmap], reference=True, material=material)
+    assert len(calls) == 1
+
+
+def test_atan2_polynomial_matches_numpy(rng):
+    """Every octant, the axes, signed zeros and huge / tiny magnitudes: within 3e-7 rad."""
+    x = np.concatenate([rng.normal(size=20000), [0, 0, -0.0, 1, -1, 0, 1e30, -1e-30, 3]]).astype(np.float32)
+    y = np.concatenate([rng.normal(size=20000), [0, 1, -0.0, 0, 0, -1, 1e-30, 1e30, -3]]).astype(np.float32)
+    d = np.abs(shade_kernel.atan2(y, x).astype(np.float64) - np.arctan2(y.astype(np.float64), x.astype(np.float64)))
+    assert np.minimum(d, 2 * np.pi - d).max() < 3e-7

@@ -38,13 +38,13 @@ Unger et al. (2003); docs/conventions.md, "Texels and exactness".
 
 from __future__ import annotations
 
-import os
 from functools import lru_cache
 
 import numpy as np
 
 from stages import latlong
 from stages.bake import window
+from stages.common.threads import in_threads, split_among_cores
 
 #: Bump when the numbers this method returns change.
 VERSION = 4
@@ -114,14 +114,6 @@ def _window_index(a: np.ndarray, b: np.ndarray, w_in: int, frac: float) -> np.nd
     return np.where(b >= a, half + 2, np.where(b <= -a, half + 1, n))
 
 
-def _threads() -> int:
-    """Worker threads for the blocks: the cores this process may use (at most 8)."""
-    try:
-        return max(1, min(8, len(os.sched_getaffinity(0))))
-    except (AttributeError, OSError):  # not on Linux
-        return max(1, min(8, os.cpu_count() or 1))
-
-
 def _blocks(lat_out: np.ndarray, lat_in: np.ndarray, rows_per_block: int = 8):
     """Split output rows (all with lat >= 0) into blocks and give each its FFT band.
 
@@ -188,7 +180,7 @@ def _spectra(D: dict, index: dict, X: np.ndarray, lat_out: np.ndarray, lat_in: n
     symmetric about the equator), and each block's gathered Dirichlet values times ``Z``
     give the three terms of both maps in one product. Chunks are a few frequencies wide so
     that the gathered values stay in cache (~1 MB) in buffers each thread reuses, and are
-    shared out over :func:`_threads` threads, since BLAS runs GEMMs this small on one core.
+    shared out over :func:`stages.common.threads.cores` threads, since BLAS runs GEMMs this small on one core.
     """
     F, h_in = X.shape[:2]
     out = {key: np.empty((F, 2 * (key[1][1] - key[1][0]), 6)) for key in tasks}
@@ -231,32 +223,8 @@ def _spectra(D: dict, index: dict, X: np.ndarray, lat_out: np.ndarray, lat_in: n
                     Yo += s_o * Y[1:m + 1, :, base + 6:base + 12]
 
     chunks = list(range(0, F, step))
-    _in_threads(run, [chunks[t::_threads()] for t in range(min(len(chunks), _threads()))])
+    in_threads(run, split_among_cores(chunks))
     return out
-
-
-def _in_threads(fn, parts: list) -> None:
-    """``fn(part)`` for each part, the first in this thread and the rest in threads of
-    their own; re-raises the first exception."""
-    import threading
-
-    errors = []
-
-    def guarded(part):
-        try:
-            fn(part)
-        except BaseException as e:
-            errors.append(e)
-
-    threads = [threading.Thread(target=guarded, args=(p,), daemon=True) for p in parts[1:]]
-    for t in threads:
-        t.start()
-    if parts:
-        guarded(parts[0])
-    for t in threads:
-        t.join()
-    if errors:
-        raise errors[0]
 
 
 def bake_fft(L: np.ndarray, width: int, height: int):
@@ -310,6 +278,7 @@ def bake_fft(L: np.ndarray, width: int, height: int):
     E[:h_half] = half[:, :, :3]
     n_mirror = height // 2
     E[height - n_mirror:] = half[:n_mirror, :, 3:][::-1]
+    np.maximum(E, 0.0, out=E)  # every term is >= 0: what is below is FFT rounding (~1e-14 of the peak)
     # Columns whose kernel is not symmetric (widths not commensurate with the map's), and
     # maps too narrow for the closed form: window sums are exact.
     other = np.nonzero(~np.isin(frac, groups) | (w_in < 4))[0]

@@ -1,0 +1,45 @@
+"""Running numpy work on every core: the cores this process may use, and one call per
+part in threads (numpy's ufuncs, ``take`` and BLAS release the GIL, so work split into
+parts that each stay in cache scales with the cores without numba's 0.35 s import)."""
+
+from __future__ import annotations
+
+import os
+
+
+def cores(cap: int = 8) -> int:
+    """The cores this process may use (its CPU affinity), at most ``cap``."""
+    try:
+        return max(1, min(cap, len(os.sched_getaffinity(0))))
+    except (AttributeError, OSError):  # not on Linux
+        return max(1, min(cap, os.cpu_count() or 1))
+
+
+def in_threads(fn, parts: list) -> None:
+    """``fn(part)`` for each part, the first in this thread and each other in a thread of
+    its own; waits for all, then re-raises the first exception any of them raised."""
+    import threading
+
+    errors = []
+
+    def guarded(part):
+        try:
+            fn(part)
+        except BaseException as e:  # re-raised in the caller's thread
+            errors.append(e)
+
+    threads = [threading.Thread(target=guarded, args=(p,), daemon=True) for p in parts[1:]]
+    for t in threads:
+        t.start()
+    if parts:
+        guarded(parts[0])
+    for t in threads:
+        t.join()
+    if errors:
+        raise errors[0]
+
+
+def split_among_cores(items: list, cap: int = 8) -> list[list]:
+    """``items`` dealt round-robin into one list per core (fewer when there are fewer items)."""
+    n = min(len(items), cores(cap))
+    return [items[t::n] for t in range(n)]
