@@ -36,12 +36,19 @@ def face_varying_map(interpolation: str, face_counts: np.ndarray, face_indices: 
     return np.zeros(face_indices.size, dtype=np.int64)  # constant
 
 
+def row_norms(a: np.ndarray) -> np.ndarray:
+    """Euclidean length of each row of (n, 3) ``a``: ``np.linalg.norm(a, axis=1)`` without
+    its reduction over a short axis (0.3 s against 0.02 s for 4M rows). No rescaling: for
+    coordinates and normals, whose squares do not overflow."""
+    return np.sqrt(np.einsum("ij,ij->i", a, a))
+
+
 def world_normals(local: np.ndarray, l2w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Unit world normals (n, 3) and a mask of the zero-length (or non-finite) ones, which
     are set to +Y (any direction: callers give them no light)."""
     m = np.asarray(l2w, dtype=np.float64)[:3, :3]
     n = local @ np.linalg.inv(m).T
-    length = np.linalg.norm(n, axis=1, keepdims=True)
+    length = row_norms(n)[:, None]
     bad = (length[:, 0] <= 1e-30) | ~np.isfinite(length[:, 0])
     n = np.divide(n, length, out=np.zeros_like(n), where=~bad[:, None])
     n[bad] = (0.0, 1.0, 0.0)
@@ -56,7 +63,7 @@ def fan_triangles(counts: np.ndarray, indices: np.ndarray) -> tuple[np.ndarray, 
     face_of_tri = np.repeat(np.arange(len(counts)), ntri)
     k = np.arange(ntri.sum()) - np.repeat(np.cumsum(ntri) - ntri, ntri) + 1
     s = starts[face_of_tri]
-    return indices[s], indices[s + k], indices[s + k + 1], face_of_tri
+    return np.take(indices, s), np.take(indices, s + k), np.take(indices, s + k + 1), face_of_tri
 
 
 def smooth_normals(points: np.ndarray, counts: np.ndarray, indices: np.ndarray) -> np.ndarray:
@@ -70,12 +77,13 @@ def smooth_normals(points: np.ndarray, counts: np.ndarray, indices: np.ndarray) 
     [0.0, 0.0, 1.0]
     """
     i0, i1, i2, _ = fan_triangles(counts, indices)
-    fn = np.cross(points[i1] - points[i0], points[i2] - points[i0])
+    p0 = np.take(points, i0, axis=0)  # take: 4x faster than fancy indexing of rows
+    fn = np.cross(np.take(points, i1, axis=0) - p0, np.take(points, i2, axis=0) - p0)
     out = np.zeros_like(points)
     for corner in (i0, i1, i2):
         for c in range(3):
             out[:, c] += np.bincount(corner, weights=fn[:, c], minlength=len(points))
-    norm = np.linalg.norm(out, axis=1, keepdims=True)
+    norm = row_norms(out)[:, None]
     return np.divide(out, norm, out=np.zeros_like(out), where=norm > 0)
 
 
@@ -85,7 +93,7 @@ def face_normals(points: np.ndarray, counts: np.ndarray, indices: np.ndarray) ->
     i0, i1, i2, face = fan_triangles(counts, indices)
     fn = np.cross(points[i1] - points[i0], points[i2] - points[i0])
     out = np.stack([np.bincount(face, weights=fn[:, c], minlength=len(counts)) for c in range(3)], axis=1)
-    norm = np.linalg.norm(out, axis=1, keepdims=True)
+    norm = row_norms(out)[:, None]
     return np.divide(out, norm, out=np.zeros_like(out), where=norm > 0)
 
 
@@ -95,7 +103,7 @@ def largest_face_normals(points: np.ndarray, counts: np.ndarray, indices: np.nda
     i0, i1, i2, face = fan_triangles(counts, indices)
     fn = np.cross(points[i1] - points[i0], points[i2] - points[i0])
     area_vec = np.stack([np.bincount(face, weights=fn[:, c], minlength=len(counts)) for c in range(3)], axis=1)
-    area = np.linalg.norm(area_vec, axis=1)
+    area = row_norms(area_vec)
     corner_face = np.repeat(np.arange(len(counts)), counts)
     order = np.lexsort((area[corner_face], indices))  # by point, then by face area
     last = np.ones(len(order), bool)
@@ -122,7 +130,7 @@ def repair_normals(normals: np.ndarray, normal_indices: np.ndarray | None, inter
     >>> k, n[0].tolist()
     (3, [0.0, 0.0, 1.0])
     """
-    length = np.linalg.norm(normals, axis=1) if len(normals) else np.zeros(0)
+    length = row_norms(normals) if len(normals) else np.zeros(0)
     bad = ~(length > 1e-30)  # NaN lengths are bad too
     if not bad.any() or interpolation == "constant":
         return normals, normal_indices, 0, 0
@@ -138,7 +146,7 @@ def repair_normals(normals: np.ndarray, normal_indices: np.ndarray | None, inter
         geo = face_normals(points, counts, indices)[np.repeat(np.arange(len(counts)), counts)]
     if left_handed:
         geo = -geo
-    fixed = bad & (np.linalg.norm(geo, axis=1) > 0)
+    fixed = bad & (row_norms(geo) > 0)
     normals = normals.copy()
     normals[fixed] = geo[fixed]
     return normals, normal_indices, int(fixed.sum()), int((bad & ~fixed).sum())
@@ -256,5 +264,5 @@ def element_geometric_normals(mesh, k: int = 0) -> np.ndarray:
     n_el = len(mesh.local_normals[k])
     corner_face = np.repeat(np.arange(len(mesh.face_counts)), mesh.face_counts)
     g = np.stack([np.bincount(emap, area[corner_face, c], minlength=n_el) for c in range(3)], axis=1)
-    norm = np.linalg.norm(g, axis=1, keepdims=True)
+    norm = row_norms(g)[:, None]
     return np.divide(g, norm, out=np.zeros_like(g), where=norm > 0)

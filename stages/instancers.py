@@ -83,7 +83,7 @@ def expand_point_instancers(stage, instancers, time_range) -> Expansion:
         codes = [Usd.TimeCode(t) for t in own_times] or [Usd.TimeCode.Default()]
         masks, xforms, indices = [], [], []
         for code in codes:
-            indices.append(np.asarray(pi.GetProtoIndicesAttr().Get(code) or [], dtype=np.int64))
+            indices.append(usd_read.array(pi.GetProtoIndicesAttr().Get(code), np.int64))
             xforms.append(np.array(pi.ComputeInstanceTransformsAtTime(
                 code, code, UsdGeom.PointInstancer.ExcludeProtoXform, UsdGeom.PointInstancer.IgnoreMask),
                 dtype=np.float64).reshape(-1, 4, 4))

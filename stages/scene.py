@@ -442,14 +442,29 @@ def _read_gprim(prim, time_range, extra_times, frames, xcache) -> MeshData:
     )
 
 
+def _spec_key(attrs, path: str) -> str:
+    """A key shared by meshes whose static geometry comes from the same authored opinions:
+    the layer and path of the strongest spec of each geometry attribute (a referenced
+    asset's mesh, used many times: OpenChessSet's pawns, expanded instancers). Value
+    resolution takes the strongest opinion, so equal keys mean equal values; an attribute
+    without one falls back to the prim's own path (no sharing)."""
+    parts = []
+    for attr in attrs:
+        stack = attr.GetPropertyStack()
+        if not stack:
+            return path
+        parts.append(f"{stack[0].layer.identifier}<{stack[0].path}>")
+    return "|".join(parts)
+
+
 def _read_mesh(prim, time_range, extra_times, frames, xcache, geometry_cache) -> MeshData | None:
     from pxr import UsdGeom
 
     path = str(prim.GetPath())
     mesh = UsdGeom.Mesh(prim)
     pv_api = UsdGeom.PrimvarsAPI(prim)
-    counts = np.asarray(mesh.GetFaceVertexCountsAttr().Get() or [], dtype=np.int64)
-    indices = np.asarray(mesh.GetFaceVertexIndicesAttr().Get() or [], dtype=np.int64)
+    counts = usd_read.array(mesh.GetFaceVertexCountsAttr().Get(), np.int64)
+    indices = usd_read.array(mesh.GetFaceVertexIndicesAttr().Get(), np.int64)
     if counts.size == 0:
         return None
     points_attr = mesh.GetPointsAttr()
@@ -475,7 +490,8 @@ def _read_mesh(prim, time_range, extra_times, frames, xcache, geometry_cache) ->
     times = _output_times(set(geo_times) | usd_read.xform_times(prim, time_range), extra_times, frames)
     codes = usd_read.codes(times)
 
-    proto_key = str(prim.GetPrimInPrototype().GetPath()) if prim.IsInstanceProxy() else path
+    proto_key = str(prim.GetPrimInPrototype().GetPath()) if prim.IsInstanceProxy() else \
+        _spec_key(geo_attrs, path) + f"|{orientation}|{scheme}"
     geometry_key = proto_key if not geo_times else path
 
     def check_topology(n_points):
@@ -500,7 +516,7 @@ def _read_mesh(prim, time_range, extra_times, frames, xcache, geometry_cache) ->
     else:
         per_geo, per_pts = [], []
         for code in geo_codes:
-            pts = np.asarray(points_attr.Get(code) or [], dtype=np.float64).reshape(-1, 3)
+            pts = usd_read.array(points_attr.Get(code), np.float64).reshape(-1, 3)
             n_points = len(pts)
             check_topology(n_points)
             nonfinite = ~np.isfinite(pts).all(axis=1)
@@ -524,10 +540,10 @@ def _read_mesh(prim, time_range, extra_times, frames, xcache, geometry_cache) ->
                     interpolation = str(normals_attr.GetInterpolation())
                     idx = normals_attr.GetIndices(code) if normals_attr.IsIndexed() else None
                 raw = normals_attr.Get(code)
-                n = np.asarray(raw if raw is not None else [], dtype=np.float64).reshape(-1, 3)
+                n = usd_read.array(raw, np.float64).reshape(-1, 3)
                 need = element_count(interpolation, n_points, counts)
                 if idx is not None:
-                    normal_indices = np.asarray(idx, dtype=np.int64)
+                    normal_indices = usd_read.array(idx, np.int64)
                     if normal_indices.size != need:
                         raise IblError(f"mesh {path}: {source} indices have {normal_indices.size} entries "
                                        f"but {interpolation} needs {need}")

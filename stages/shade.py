@@ -212,7 +212,7 @@ def shade_mesh(mesh, domes, maps, working_space: str = "lin_rec709_scene",
         if indices is not None:
             emap = indices[emap]
         amap = face_varying_map(material.albedo_interpolation, mesh.face_counts, mesh.face_indices)
-        radiance = Ed[:, emap] * (rho[amap] / np.pi)[None]
+        radiance = np.take(Ed, emap, axis=1) * (np.take(rho, amap, axis=0) / np.pi)[None]
         r_interp, r_indices = "faceVarying", None
     primvars = {
         schemas.PRIMVAR_IRRADIANCE: Primvar(E.astype(np.float32, copy=False), interp, indices),

@@ -50,6 +50,38 @@ def atan2(y: np.ndarray, x: np.ndarray) -> np.ndarray:
     return np.copysign(p, y, out=p)
 
 
+_TABLES: dict = {}  # id(map) -> (weak reference to it, its tables): built once per map, not per mesh
+
+
+def _tables(dmap):
+    """The lookup tables of one diffuse map, memoised while the map lives.
+
+    ``cells``: the four corners of every bilinear cell in one 64-byte record, so that a
+    cell is one gather: cell [r, j] = rows (r, r + 1) x columns (j - 1, j) mod W, RGB + pad
+    each, for j = 0 .. W (column coordinates from -0.5 to W - 0.5 need no modulo).
+    ``base``, ``inv``: the row segments: node 0 is the north pole (y = -0.5), nodes 1..H
+    the row centres, node H + 1 the south pole (y = H - 0.5); segment r spans nodes r .. r + 1.
+    """
+    import weakref
+
+    hit = _TABLES.get(id(dmap))
+    if hit is not None and hit[0]() is dmap:
+        return hit[1]
+    H, W = dmap.E.shape[:2]
+    rows = dmap.closed_rows().astype(np.float32)  # (H + 2, W, 3)
+    left = np.concatenate([rows[:, -1:], rows], axis=1)  # columns -1 .. W - 1
+    right = np.concatenate([rows, rows[:, :1]], axis=1)  # columns 0 .. W
+    quad = np.zeros((H + 1, W + 1, 4, 4), dtype=np.float32)
+    quad[:, :, 0, :3], quad[:, :, 1, :3] = left[:-1], right[:-1]
+    quad[:, :, 2, :3], quad[:, :, 3, :3] = left[1:], right[1:]
+    nodes = np.concatenate([[-0.5], np.arange(H, dtype=np.float64), [H - 0.5]])
+    tables = (quad.reshape(-1, 16).view(np.dtype("V64")).reshape(-1), nodes[:-1].astype(np.float32),
+              (1.0 / np.diff(nodes)).astype(np.float32))
+    key = id(dmap)
+    _TABLES[key] = (weakref.ref(dmap, lambda _, k=key: _TABLES.pop(k, None)), tables)
+    return tables
+
+
 def shade_dome(local: np.ndarray, l2w: np.ndarray, w2d: np.ndarray, dmap, scale, weight, first: bool,
                E: np.ndarray, Ed: np.ndarray, bad: np.ndarray) -> None:
     """One dome's ``e = scale · E(N)`` into ``E`` and ``e · weight`` (per channel: the dome's
@@ -65,21 +97,7 @@ def shade_dome(local: np.ndarray, l2w: np.ndarray, w2d: np.ndarray, dmap, scale,
     m = np.asarray(l2w, dtype=np.float64)[:3, :3]
     At = np.ascontiguousarray((np.linalg.inv(m).T @ np.asarray(w2d, dtype=np.float64)).T, dtype=np.float32)
     H, W = dmap.E.shape[:2]
-    # The four corners of every bilinear cell in one 64-byte record, so that a cell is one
-    # gather: quad[r, j] = rows (r, r + 1) x columns (j - 1, j) mod W, RGB + pad each, for
-    # j = 0 .. W (column coordinates from -0.5 to W - 0.5 need no modulo).
-    rows = dmap.closed_rows().astype(np.float32)  # (H + 2, W, 3)
-    left = np.concatenate([rows[:, -1:], rows], axis=1)  # columns -1 .. W - 1
-    right = np.concatenate([rows, rows[:, :1]], axis=1)  # columns 0 .. W
-    quad = np.zeros((H + 1, W + 1, 4, 4), dtype=np.float32)
-    quad[:, :, 0, :3], quad[:, :, 1, :3] = left[:-1], right[:-1]
-    quad[:, :, 2, :3], quad[:, :, 3, :3] = left[1:], right[1:]
-    cells = quad.reshape(-1, 16).view(np.dtype("V64")).reshape(-1)
-    # Row segments: node 0 is the north pole (y = -0.5), nodes 1..H the row centres, node
-    # H + 1 the south pole (y = H - 0.5); segment r spans nodes r .. r + 1.
-    nodes = np.concatenate([[-0.5], np.arange(H, dtype=np.float64), [H - 0.5]])
-    base = nodes[:-1].astype(np.float32)
-    inv = (1.0 / np.diff(nodes)).astype(np.float32)
+    cells, base, inv = _tables(dmap)
     scale = np.asarray(scale, dtype=np.float32)
     sw = scale * np.asarray(weight, dtype=np.float32)
     n = local.shape[0]
