@@ -126,7 +126,7 @@ def _sample(field: Field, st: np.ndarray, memo: dict) -> np.ndarray:
         rows = a.view(np.uint64).ravel() if a.dtype == np.float32 else a.view(
             np.dtype((np.void, 2 * a.dtype.itemsize))).ravel()
         _, first, inverse = np.unique(rows, return_index=True, return_inverse=True)
-        memo[key] = field.sample(a[first].astype(np.float64))[:, :3][inverse.ravel()]
+        memo[key] = np.take(field.sample(np.take(a, first, axis=0).astype(np.float64))[:, :3], inverse.ravel(), axis=0)
     return memo[key]
 
 

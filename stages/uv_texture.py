@@ -68,7 +68,7 @@ def sample(image: np.ndarray, st: np.ndarray, wrap_s: str = "repeat", wrap_t: st
     taps = np.stack([j0 + i0, j1 + i0, j0 + i1, j1 + i1])  # (4, n)
     texels = np.take(flat, taps, axis=0)  # one gather of the flattened image for all four taps
     if lut is not None:
-        texels = lut[texels]
+        texels = np.take(lut, texels)  # take: several times faster than fancy indexing
     gx, gy = 1.0 - fx, 1.0 - fy
     weights = np.stack([gx * gy, gx * fy, fx * gy, fx * fy]).astype(texels.dtype if texels.dtype == np.float32
                                                                       else np.float64)
