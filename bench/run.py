@@ -5,8 +5,8 @@ noisy), plus the absolute seconds for the record:
 
 * bake: brute / fft time on quarry_01_1k at 64x32 and 128x64 output (floor: fft >= 100x),
   and at 63x31, whose columns fall between input columns (fft uses window sums there);
-  fft is reported cold (first call, kernel spectra built) and warm (kernel memoised,
-  as on every later map of the same size in a run or a farm worker);
+  fft is reported cold (first call in the process) and warm (as on every later map
+  of the same size in a run or a farm worker);
 * end to end: ``ibl-pipeline run`` of McUsd lit by quarry_01_1k, no cache (floor < 5 s),
   against the same run with a warm cache;
 * a 16384x8192 float dome: whole-process peak RSS (floor < 3 GB) and seconds;
@@ -20,7 +20,10 @@ noisy), plus the absolute seconds for the record:
 * materials (bench/materials.py): OpenChessSet's MaterialX looks read, their textures
   decoded and sampled, in fresh processes, against the whole run;
 * specular (bench/specular.py): the prefiltered ladder in fresh processes, and a pixel
-  frame with specular lobes against the diffuse-only frame.
+  frame with specular lobes against the diffuse-only frame;
+* fast (bench/fast.py): the exact bake in fresh processes against the HDR read, the
+  default auto against fft on every shared HDR, shade on a 4M-vertex grid against a
+  numpy copy, and McUsd / OpenChessSet whole processes against an import-only process.
 """
 
 from __future__ import annotations
@@ -165,7 +168,7 @@ def bench_reference(results):
           f"{secs / ours:.0f}x our fft bake + lookup at the same vertices ({ours:.3f} s)")
 
 
-SECTIONS = ("bake", "e2e", "huge", "render", "reference", "scale", "occlusion", "materials", "specular")
+SECTIONS = ("bake", "e2e", "huge", "render", "reference", "scale", "occlusion", "materials", "specular", "fast")
 
 
 def main(argv=None) -> int:
@@ -209,6 +212,13 @@ def main(argv=None) -> int:
 
         specular.bench_ladder(results)
         specular.bench_frames(results)
+    if "fast" in only:
+        from bench import fast
+
+        fast.bench_fresh_bake(results)
+        fast.bench_auto(results)
+        fast.bench_shade(results)
+        fast.bench_processes(results)
     if "scale" in only:
         from bench import scale
 

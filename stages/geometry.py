@@ -57,13 +57,61 @@ def world_normals(local: np.ndarray, l2w: np.ndarray) -> tuple[np.ndarray, np.nd
 
 def fan_triangles(counts: np.ndarray, indices: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Fan triangulation of polygons: (i0, i1, i2) point indices per triangle and the face
-    each triangle comes from."""
+    each triangle comes from. A mesh of one polygon size (all quads, all triangles: most
+    meshes) is a reshape; mixed sizes take the general path."""
+    counts = np.asarray(counts)
+    if counts.size and counts.min() == counts.max():
+        c = int(counts[0])
+        corners = np.asarray(indices).reshape(-1, c)
+        if c == 3:
+            return corners[:, 0].copy(), corners[:, 1].copy(), corners[:, 2].copy(), np.arange(len(counts))
+        return (np.repeat(corners[:, 0], c - 2), corners[:, 1:-1].ravel(), corners[:, 2:].ravel(),
+                np.repeat(np.arange(len(counts)), c - 2))
     starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
     ntri = counts - 2
     face_of_tri = np.repeat(np.arange(len(counts)), ntri)
     k = np.arange(ntri.sum()) - np.repeat(np.cumsum(ntri) - ntri, ntri) + 1
-    s = starts[face_of_tri]
+    s = np.take(starts, face_of_tri)
     return np.take(indices, s), np.take(indices, s + k), np.take(indices, s + k + 1), face_of_tri
+
+
+def _fan_cross(points: np.ndarray, i0: np.ndarray, i1: np.ndarray, i2: np.ndarray) -> list[np.ndarray]:
+    """The fan triangles' unnormalised normals ``(p1 - p0) x (p2 - p0)`` (twice their area
+    vectors), as three component arrays: per-component gathers and products in blocks
+    that stay in cache, over the cores (np.cross and row gathers on millions of
+    triangles cost 5-10x more: every temporary of theirs goes through memory)."""
+    from stages.common.threads import in_threads, split_among_cores
+
+    P = np.ascontiguousarray(np.asarray(points, dtype=np.float64).T)
+    m = len(i0)
+    out = [np.empty(m) for _ in range(3)]
+    block = 1 << 15
+
+    def run(starts):
+        for s0 in starts:
+            t = slice(s0, min(m, s0 + block))
+            j0, j1, j2 = i0[t], i1[t], i2[t]
+            a, b = [], []
+            for c in range(3):
+                p0 = np.take(P[c], j0)
+                a.append(np.take(P[c], j1) - p0)
+                b.append(np.take(P[c], j2) - p0)
+            np.subtract(a[1] * b[2], a[2] * b[1], out=out[0][t])
+            np.subtract(a[2] * b[0], a[0] * b[2], out=out[1][t])
+            np.subtract(a[0] * b[1], a[1] * b[0], out=out[2][t])
+
+    in_threads(run, split_among_cores(list(range(0, m, block))))
+    return out
+
+
+def _unit_rows(out: np.ndarray) -> np.ndarray:
+    """Rows scaled to unit length; zero rows stay zero."""
+    norm = row_norms(out)
+    zero = ~(norm > 0)
+    norm[zero] = 1.0
+    out /= norm[:, None]
+    out[zero] = 0.0
+    return out
 
 
 def smooth_normals(points: np.ndarray, counts: np.ndarray, indices: np.ndarray) -> np.ndarray:
@@ -77,24 +125,21 @@ def smooth_normals(points: np.ndarray, counts: np.ndarray, indices: np.ndarray) 
     [0.0, 0.0, 1.0]
     """
     i0, i1, i2, _ = fan_triangles(counts, indices)
-    p0 = np.take(points, i0, axis=0)  # take: 4x faster than fancy indexing of rows
-    fn = np.cross(np.take(points, i1, axis=0) - p0, np.take(points, i2, axis=0) - p0)
-    out = np.zeros_like(points)
-    for corner in (i0, i1, i2):
-        for c in range(3):
-            out[:, c] += np.bincount(corner, weights=fn[:, c], minlength=len(points))
-    norm = row_norms(out)[:, None]
-    return np.divide(out, norm, out=np.zeros_like(out), where=norm > 0)
+    fn = _fan_cross(points, i0, i1, i2)
+    n = len(points)
+    out = np.empty((n, 3))
+    for c in range(3):
+        out[:, c] = (np.bincount(i0, weights=fn[c], minlength=n) + np.bincount(i1, weights=fn[c], minlength=n)
+                     + np.bincount(i2, weights=fn[c], minlength=n))
+    return _unit_rows(out)
 
 
 def face_normals(points: np.ndarray, counts: np.ndarray, indices: np.ndarray) -> np.ndarray:
     """Unit geometric normal of each polygon (the sum of its fan's cross products,
     right-handed; zero for a degenerate face), (n_faces, 3)."""
     i0, i1, i2, face = fan_triangles(counts, indices)
-    fn = np.cross(points[i1] - points[i0], points[i2] - points[i0])
-    out = np.stack([np.bincount(face, weights=fn[:, c], minlength=len(counts)) for c in range(3)], axis=1)
-    norm = row_norms(out)[:, None]
-    return np.divide(out, norm, out=np.zeros_like(out), where=norm > 0)
+    fn = _fan_cross(points, i0, i1, i2)
+    return _unit_rows(np.stack([np.bincount(face, weights=fn[c], minlength=len(counts)) for c in range(3)], axis=1))
 
 
 def largest_face_normals(points: np.ndarray, counts: np.ndarray, indices: np.ndarray) -> np.ndarray:

@@ -1,0 +1,175 @@
+"""Fast by default (``python -m bench.run --only fast``): what a fresh process pays.
+
+Every figure is a ratio against a baseline timed in the same run (these machines are
+noisy; the absolute seconds are printed for the record):
+
+* the exact bake of quarry_01_1k (1024x512 -> 256x128) in fresh processes, against the
+  time the same process took to read the HDR (target: bake <= read);
+* the default ``auto`` against the exact ``fft`` on every shared HDR at 256x128, in one
+  process (target: never slower, never outside the 0.5% tolerance), and auto's
+  predicted exact-bake time against the measured one;
+* the shade stage's work on a 4M-vertex grid without authored normals (smooth normals
+  from the faces, then E and Lo), against a numpy copy of the normals in and the two
+  float3 primvars out (target: <= 5x);
+* whole processes with the default output (``<stem>.ibl.usd``, usdc) and a warm cache:
+  McUsd and OpenChessSet with its instancers expanded, against a process that only
+  imports numpy and USD (the floor no run can go under), with the stage seconds.
+"""
+
+from __future__ import annotations
+
+import json
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from bench.common import ROOT, SHARED, timed
+
+_FRESH_BAKE = """
+import json, sys, time
+t0 = time.perf_counter()
+from stages.radiance import read_texels
+L = read_texels(sys.argv[1])
+t1 = time.perf_counter()
+from stages.bake import bake
+D = bake(L, (256, 128), sys.argv[2])
+t2 = time.perf_counter()
+print(json.dumps({"read_s": t1 - t0, "bake_s": t2 - t1, "chosen": D.info.get("chosen", sys.argv[2])}))
+"""
+
+
+def _fresh(code: str, *args) -> dict:
+    out = subprocess.run([sys.executable, "-c", code, *map(str, args)], capture_output=True, text=True, cwd=ROOT,
+                         check=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def bench_fresh_bake(results: dict, repeat: int = 5) -> dict:
+    hdr = SHARED / "hdr/quarry_01_1k.hdr"
+    row = {}
+    for method in ("fft", "auto"):
+        runs = [_fresh(_FRESH_BAKE, hdr, method) for _ in range(repeat)]
+        read = statistics.median(r["read_s"] for r in runs)
+        bake = statistics.median(r["bake_s"] for r in runs)
+        row[method] = {"read_s": read, "bake_s": bake, "ratio_bake_to_read": bake / read,
+                       "chosen": runs[0]["chosen"]}
+        print(f"fresh process, {method} quarry_01_1k 1024x512 -> 256x128: bake {bake:.3f} s, read {read:.3f} s "
+              f"= {bake / read:.2f}x the read [target <= 1]" + (f" (chose {runs[0]['chosen']})" if method == "auto"
+                                                                   else ""))
+    results["fresh_bake"] = row
+    return row
+
+
+def bench_auto(results: dict) -> list:
+    from stages.bake import auto, bake
+    from stages.radiance import read_texels
+
+    rows = []
+    for hdr in sorted((SHARED / "hdr").glob("*.hdr")):
+        L = read_texels(hdr)
+        bake(L, (256, 128), "fft")  # first touch of this size in the process
+        t_auto, _ = timed(lambda L=L: bake(L, (256, 128), "auto"), 3)
+        t_fft, _ = timed(lambda L=L: bake(L, (256, 128), "fft"), 3)
+        D, X = bake(L, (256, 128), "auto"), bake(L, (256, 128), "fft")
+        err = float((np.abs(D.E - X.E).max(axis=(0, 1)) / X.E.max(axis=(0, 1))).max())
+        predicted = auto.predicted_seconds(*L.shape[:2], 256, 128)["fft"]
+        rows.append({"hdr": hdr.stem, "size": [L.shape[1], L.shape[0]], "auto_s": t_auto, "fft_s": t_fft,
+                     "ratio_auto_to_fft": t_auto / t_fft, "max_error": err, "chosen": D.info["chosen"],
+                     "predicted_fft_s": predicted})
+        print(f"auto {hdr.stem:18s} {L.shape[1]}x{L.shape[0]}: {t_auto * 1e3:5.0f} ms vs fft {t_fft * 1e3:5.0f} ms "
+              f"= {t_auto / t_fft:.2f}x [target <= 1], chose {D.info['chosen']}, max error {err:.2%} "
+              f"[<= 0.50%], fft predicted {predicted * 1e3:.0f} ms")
+    results["auto_vs_fft"] = rows
+    return rows
+
+
+def bench_shade(results: dict, side: int = 2048) -> dict:
+    """A flat side x side grid of quads (4.2M points at 2048) without authored normals."""
+    from stages.bake import bake
+    from stages.geometry import smooth_normals
+    from stages.radiance import read_texels
+    from stages.scene import MeshData
+    from stages.shade import shade_mesh
+
+    class _Dome:
+        times = [None]
+        world_to_dome = np.eye(3)[None]
+        scale = np.ones((1, 3))
+        diffuse = np.ones(1)
+
+    dmap = bake(read_texels(SHARED / "hdr/quarry_01_1k.hdr"), (256, 128), "fft")
+    u, v = np.meshgrid(np.linspace(0, 1, side), np.linspace(0, 1, side))
+    pts = np.stack([u.ravel(), 0.05 * np.sin(8 * u.ravel()) * np.cos(8 * v.ravel()), v.ravel()], axis=1)
+    q = (np.arange(side - 1)[None, :] + side * np.arange(side - 1)[:, None]).ravel()
+    indices = np.stack([q, q + side, q + side + 1, q + 1], axis=1).ravel()
+    counts = np.full(len(q), 4)
+    n = len(pts)
+
+    def work():
+        N = smooth_normals(pts, counts, indices)
+        m = MeshData(path="/grid", geometry_key="/grid", face_counts=counts, face_indices=indices, n_points=n,
+                     normals_interpolation="vertex", normal_indices=None, normals_source="computed",
+                     times=[None], local_normals=[N], l2w=[np.eye(4)])
+        return shade_mesh(m, [_Dome], [dmap])
+
+    def copy_floor():
+        c = pts.copy()
+        a = np.empty((n, 3), np.float32)
+        b = np.empty((n, 3), np.float32)
+        a[:] = c
+        b[:] = c
+        return a, b
+
+    work()
+    t_work, _ = timed(work, 3)
+    t_copy, _ = timed(copy_floor, 5)
+    normals_s, _ = timed(lambda: smooth_normals(pts, counts, indices), 3)
+    row = {"points": n, "shade_with_normals_s": t_work, "smooth_normals_s": normals_s, "copy_floor_s": t_copy,
+           "ratio_to_copy": t_work / t_copy}
+    print(f"shade {n / 1e6:.1f}M-point grid without normals: {t_work:.3f} s ({normals_s:.3f} s of it smooth "
+          f"normals) = {t_work / t_copy:.1f}x the copy floor ({t_copy:.3f} s) [target <= 5x]")
+    results["shade_4m"] = row
+    return row
+
+
+def _process(args) -> tuple[float, dict]:
+    import re
+
+    t0 = time.perf_counter()
+    proc = subprocess.run([str(a) for a in args], capture_output=True, text=True, cwd=ROOT)
+    secs = time.perf_counter() - t0
+    if proc.returncode != 0:
+        raise RuntimeError(proc.stderr[-2000:])
+    stages = {m.group(1): float(m.group(2))
+              for m in re.finditer(r"^\[(\w+)\s*\]\s+(?:ran|cached)\s+([\d.]+) s", proc.stderr, re.M)}
+    return secs, stages
+
+
+def bench_processes(results: dict, repeat: int = 5) -> list:
+    exe = Path(sys.executable).with_name("ibl-pipeline")
+    floor_code = "import numpy; from pxr import Usd, UsdGeom, UsdShade, UsdLux, Sdf"
+    floor = statistics.median(_process([sys.executable, "-c", floor_code])[0] for _ in range(repeat))
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        cases = [("McUsd", SHARED / "usd/McUsd/McUsd.usda", [], 0.6),
+                 ("OpenChessSet --expand-instancers", SHARED / "usd/OpenChessSet/chess_set.usda",
+                  ["--expand-instancers"], 1.5)]
+        for name, scene, extra, target in cases:
+            args = [exe, "run", scene, "--env", SHARED / "hdr/quarry_01_1k.hdr", *extra,
+                    "-o", Path(tmp) / (scene.stem + ".ibl.usd"), "--cache-dir", Path(tmp) / "cache"]
+            _process(args)  # the cache warm, as on every later run of a pipeline
+            runs = [_process(args) for _ in range(repeat)]
+            secs = statistics.median(r[0] for r in runs)
+            stages = {k: statistics.median(r[1].get(k, 0.0) for r in runs) for k in runs[0][1]}
+            rows.append({"scene": name, "process_s": secs, "import_floor_s": floor, "ratio_to_floor": secs / floor,
+                         "target_s": target, "stages_s": stages})
+            print(f"process {name}: {secs:.2f} s [target {target} s] = {secs / floor:.1f}x a process that only "
+                  f"imports numpy and USD ({floor:.2f} s); stages " +
+                  ", ".join(f"{k} {v:.2f}" for k, v in stages.items() if v >= 0.005))
+    results["processes"] = rows
+    return rows
