@@ -24,11 +24,12 @@ from __future__ import annotations
 
 import hashlib
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
 from stages import usd_read
-from stages.common.contract import Stage
+from stages.common.contract import Codec, Stage
 from stages.common.errors import IblError
 from stages.geometry import element_count
 from stages.material_graph import Const, Field, Images, MeshMaterial, SpecularParams, Surface, broadcast, combine, scalar
@@ -39,6 +40,10 @@ from stages.usd_material import DEFAULT_ALBEDO, AlbedoTexture, preview_surface
 BAKE_SIDE = 1024
 
 
+#: Bump when the sampled albedo values change: part of the stage cache's key.
+ALBEDO_CACHE_VERSION = 1
+
+
 @dataclass(frozen=True)
 class Options:
     """What the materials stage reads of a run's options."""
@@ -46,8 +51,9 @@ class Options:
     color_space: str = "lin_rec709_scene"
 
 
-def _bound_surfaces(scene, images: Images, working: str, ctx) -> dict:
-    """{mesh path: (Surface or None, why there is none)} for every mesh of ``scene``."""
+def _bound_surfaces(scene, images: Images, working: str, ctx) -> tuple[dict, list[str]]:
+    """({mesh path: (Surface or None, why there is none)} for every mesh of ``scene``, the
+    MaterialX documents read)."""
     from pxr import UsdShade
 
     from stages import mtlx
@@ -93,7 +99,7 @@ def _bound_surfaces(scene, images: Images, working: str, ctx) -> dict:
             for note in (surfaces[key][0].notes if surfaces[key][0] is not None else []):
                 ctx.note(note)
         out[mesh.path] = surfaces[key]
-    return out
+    return out, sorted({a.document for a in arcs})
 
 
 def _st(prim, mesh, name: str, fallback) -> tuple[np.ndarray, str]:
@@ -208,17 +214,18 @@ def _constant(surface: Surface, v, name: str, note) -> float:
 
 
 def material_of(prim, mesh, surface: Surface | None, reason: str | None, working: str,
-                images: Images, memo: dict | None = None, note=None) -> MeshMaterial:
-    """A mesh's :class:`MeshMaterial` from its bound surface (module docstring)."""
+                images: Images, memo: dict | None = None, note=None, sampled: np.ndarray | None = None) -> MeshMaterial:
+    """A mesh's :class:`MeshMaterial` from its bound surface (module docstring); ``sampled``:
+    its textured albedo at its st, when the stage's cache had it."""
     if surface is None:
         return _display_color(prim, mesh, reason)
-    out = _material_of(prim, mesh, surface, working, images, memo, note)
+    out = _material_of(prim, mesh, surface, working, images, memo, note, sampled)
     out.specular_fn = lambda: _specular(prim, mesh, surface, note)
     return out
 
 
 def _material_of(prim, mesh, surface: Surface, working: str, images: Images, memo: dict | None,
-                 note) -> MeshMaterial:
+                 note, sampled: np.ndarray | None = None) -> MeshMaterial:
     rho = surface.diffuse_albedo
     if isinstance(rho, Const):
         if rho.value.min() < 0 and note is not None:
@@ -227,7 +234,7 @@ def _material_of(prim, mesh, surface: Surface, working: str, images: Images, mem
         return MeshMaterial(np.maximum(rho.value[:3], 0.0), "constant", f"{surface.model} {surface.material}", working,
                             surface=surface)
     st, interp = _st(prim, mesh, rho.st_name, rho.st_fallback)
-    values = _sample(rho, st, {} if memo is None else memo)
+    values = sampled.astype(np.float64) if sampled is not None else _sample(rho, st, {} if memo is None else memo)
     if values.min() < 0:  # a wider gamut's colours outside the working space's (ACEScg in Rec.709)
         out_of_gamut = int((values < 0).any(axis=1).sum())
         values = np.maximum(values, 0.0)
@@ -242,6 +249,33 @@ def _material_of(prim, mesh, surface: Surface, working: str, images: Images, mem
                         lambda: _texture(rho, surface, st, interp, working, images), surface)
 
 
+def _file_hash(path: str) -> str:
+    """blake2b of a file's bytes (the cache key's content of an input)."""
+    h = hashlib.blake2b(digest_size=20)
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 22), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _albedo_codec(paths: list[str]) -> Codec:
+    """The sampled per-vertex albedo of the textured meshes: one array per mesh path."""
+    def encode(values: dict):
+        return {f"a{i}": values[p] for i, p in enumerate(paths)}, {"paths": paths}
+
+    def decode(arrays: dict, meta: dict):
+        if list(meta.get("paths", [])) != paths:
+            raise ValueError("the entry holds other meshes")
+        out = {}
+        for i, p in enumerate(paths):
+            a = np.asarray(arrays[f"a{i}"])
+            if a.dtype != np.float32 or a.ndim != 2 or a.shape[1] != 3 or not np.isfinite(a).all():
+                raise ValueError(f"albedo of {p} has shape {a.shape} or non-finite values")
+            out[p] = a
+        return out
+    return Codec(encode, decode)
+
+
 def _run(inputs: dict, opts: Options, ctx) -> dict:
     scene = inputs["scene"]
     images = Images()
@@ -253,17 +287,39 @@ def _run(inputs: dict, opts: Options, ctx) -> dict:
             ctx.note(text)
 
     with images.decoding() as said:
-        bound = _bound_surfaces(scene, images, opts.color_space, ctx)
-        wanted = []
-        for surface, _ in bound.values():
-            if surface is not None and isinstance(surface.diffuse_albedo, Field):
-                wanted += list(surface.diffuse_albedo.images)
-        images.prefetch(wanted)  # every texture the albedo needs, decoded in the background meanwhile
+        bound, docs = _bound_surfaces(scene, images, opts.color_space, ctx)
+        textured = [m for m in scene.meshes if bound[m.path][0] is not None
+                    and isinstance(bound[m.path][0].diffuse_albedo, Field)]
+        wanted = sorted({w for m in textured for w in bound[m.path][0].diffuse_albedo.images})
         ctx.reads(*{w[0] for w in wanted})
+
+        def sample_all() -> dict:
+            images.prefetch(wanted)  # every texture the albedo needs, decoded in the background meanwhile
+            values = {}
+            for mesh in textured:
+                rho = bound[mesh.path][0].diffuse_albedo
+                st, _ = _st(scene.usd_stage.GetPrimAtPath(mesh.path), mesh, rho.st_name, rho.st_fallback)
+                # float32, stored and fresh alike, so that a cached run equals a fresh one bit for bit
+                values[mesh.path] = _sample(rho, st, memo).astype(np.float32)
+            return values
+
+        sampled = {}
+        if textured:
+            # Sampling the textures (and decoding them) is most of this stage: cached on the
+            # content of every file the values depend on (the layers with the meshes, st and
+            # bindings; the MaterialX documents; the textures) and the working space.
+            key = {"layers": [(p, _file_hash(p)) for p in sorted(scene.inputs) if Path(p).is_file()],
+                   "documents": [(str(p), _file_hash(p)) for p in docs],
+                   "textures": [(w[0], w[1], _file_hash(w[0])) for w in wanted],
+                   "expansion": hashlib.blake2b((scene.expansion_layer or "").encode(), digest_size=16).hexdigest(),
+                   "space": opts.color_space, "code": ALBEDO_CACHE_VERSION}
+            sampled = ctx.cached(key, sample_all, _albedo_codec([m.path for m in textured]),
+                                 what=f"albedo of {len(textured)} textured mesh(es)")
         for mesh in scene.meshes:  # no progress bar: stderr is captured while images decode
             prim = scene.usd_stage.GetPrimAtPath(mesh.path)
             surface, reason = bound[mesh.path]
-            out[mesh.path] = material_of(prim, mesh, surface, reason, opts.color_space, images, memo, note)
+            out[mesh.path] = material_of(prim, mesh, surface, reason, opts.color_space, images, memo, note,
+                                         sampled.get(mesh.path))
     if said:
         ctx.warn(f"decoding textures: {' '.join(' '.join(said).split())[:300]}")
     return {"materials": out}
@@ -278,5 +334,6 @@ def _describe(made: dict, opts: Options) -> str:
 
 STAGE = Stage(
     name="materials", needs=("scene",), makes=("materials",), options=Options, run=_run, describe=_describe,
+    cacheable=True, cache_unit=("albedo set", "layers, MaterialX documents, textures, colour space"),
     summary="bound looks (UsdPreviewSurface, MaterialX) -> diffuse albedo per vertex, surfaces",
 )

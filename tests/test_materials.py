@@ -525,3 +525,29 @@ def test_binding_purpose_and_strength_as_usdshade_computes_them(tmp_path):
                materialPurpose=UsdShade.Tokens.full)
     stage.Save()
     assert np.allclose(rho(), (0.5, 0.5, 0.5))
+
+
+def test_textured_albedo_is_cached_on_the_content_of_every_input(tmp_path, run_cli):
+    """The materials stage's sampled albedo comes from the cache on a second run (same
+    values, bit for bit), and a texture rewritten in place (same path, other texels) or a
+    document edited is a miss that samples again."""
+    def stage_lines(err):
+        return {m.group(1): m.group(2) for m in re.finditer(r"^\[(\w+)\s*\]\s+(.*)$", err, re.M)}
+
+    write_image(tmp_path / "tex.png", TEXELS, "uint8")
+    doc = HEAD + _image_graph("tex.png", "lin_rec709") + shader("standard_surface", graph_input("base_color", "color3")) \
+        + MATERIAL
+    scene = mtlx_quad_scene(tmp_path, doc)
+    first, _ = lo(run_cli, tmp_path, scene)
+    code, _, err = run_cli("run", scene, "-o", tmp_path / "again.usda")
+    assert code == 0 and stage_lines(err)["materials"].startswith("cached")
+    again, _ = read_primvar(tmp_path / "again.usda", "/World/Quad", "ibl:radiance")
+    assert np.array_equal(again, first)
+    write_image(tmp_path / "tex.png", 255 - TEXELS, "uint8")
+    code, _, err = run_cli("run", scene, "-o", tmp_path / "other.usda")
+    assert code == 0 and stage_lines(err)["materials"].startswith("ran")
+    other, _ = read_primvar(tmp_path / "other.usda", "/World/Quad", "ibl:radiance")
+    assert np.allclose(other, corners((255 - TEXELS) / 255.0), rtol=2e-3, atol=2e-4)
+    (tmp_path / "look.mtlx").write_text(doc + "<!-- edited -->")
+    code, _, err = run_cli("run", scene, "-o", tmp_path / "edited.usda")
+    assert code == 0 and stage_lines(err)["materials"].startswith("ran")
