@@ -93,6 +93,8 @@ def find_arcs(stage) -> list[Arc]:
 
     arcs, seen = [], set()
     for prim in Usd.PrimRange.Stage(stage, Usd.TraverseInstanceProxies(Usd.PrimAllPrimsPredicate)):
+        if not (prim.HasAuthoredReferences() or prim.HasAuthoredPayloads()):
+            continue  # no arc in any spec of its stack (a cheap query; the stack walk is not)
         for spec in prim.GetPrimStack():
             items = []
             for listop in (spec.referenceList, spec.payloadList):
