@@ -41,7 +41,7 @@ BAKE_SIDE = 1024
 
 
 #: Bump when the sampled albedo values change: part of the stage cache's key.
-ALBEDO_CACHE_VERSION = 1
+ALBEDO_CACHE_VERSION = 2
 
 
 @dataclass(frozen=True)
@@ -233,20 +233,36 @@ def _material_of(prim, mesh, surface: Surface, working: str, images: Images, mem
                  f"{working}'s gamut and was clamped to 0 (a wider --color-space keeps it)")
         return MeshMaterial(np.maximum(rho.value[:3], 0.0), "constant", f"{surface.model} {surface.material}", working,
                             surface=surface)
-    st, interp = _st(prim, mesh, rho.st_name, rho.st_fallback)
-    values = sampled.astype(np.float64) if sampled is not None else _sample(rho, st, {} if memo is None else memo)
+    if sampled is not None:  # the stage sampled (or its cache had) the values: st only for a pixel render
+        values = sampled  # float32 (what is cached); shade converts
+        interp = "constant" if len(values) == 1 else _st_interpolation(prim, rho.st_name)
+        st = None
+    else:
+        st, interp = _st(prim, mesh, rho.st_name, rho.st_fallback)
+        values = _sample(rho, st, {} if memo is None else memo)
     if values.min() < 0:  # a wider gamut's colours outside the working space's (ACEScg in Rec.709)
         out_of_gamut = int((values < 0).any(axis=1).sum())
         values = np.maximum(values, 0.0)
         if note is not None:
             note(f"{surface.model} {surface.material}: {out_of_gamut} albedo value(s) on {mesh.path} lie outside "
                  f"{working}'s gamut and were clamped to 0 (a wider --color-space keeps them)")
-    st = st.astype(np.float64)
     source = f"{surface.model} {surface.material} at {interp} {rho.st_name or 'fallback st'}"
     if interp == "constant" or len(values) == 1:
         return MeshMaterial(values[0], "constant", source, working, surface=surface)
-    return MeshMaterial(values, interp, source, working,
-                        lambda: _texture(rho, surface, st, interp, working, images), surface)
+
+    def texture():
+        coords = st if st is not None else _st(prim, mesh, rho.st_name, rho.st_fallback)[0]
+        return _texture(rho, surface, coords.astype(np.float64), interp, working, images)
+
+    return MeshMaterial(values, interp, source, working, texture, surface)
+
+
+def _st_interpolation(prim, name: str) -> str:
+    """The interpolation of the st primvar ``name`` (without reading its values)."""
+    from pxr import UsdGeom
+
+    pv = UsdGeom.PrimvarsAPI(prim).FindPrimvarWithInheritance(name) if name else None
+    return str(pv.GetInterpolation()) if pv and pv.HasValue() else "constant"
 
 
 def _file_hash(path: str) -> str:
@@ -259,18 +275,25 @@ def _file_hash(path: str) -> str:
 
 
 def _albedo_codec(paths: list[str]) -> Codec:
-    """The sampled per-vertex albedo of the textured meshes: one array per mesh path."""
+    """The sampled per-vertex albedo of the textured meshes by mesh path, each distinct
+    array stored once (instances of one asset sample the same st: OpenChessSet's 16 pawns
+    are one array)."""
     def encode(values: dict):
-        return {f"a{i}": values[p] for i, p in enumerate(paths)}, {"paths": paths}
+        arrays, slot, order = {}, {}, []
+        for p in paths:
+            k = slot.setdefault(id(values[p]), len(slot))
+            arrays.setdefault(f"a{k}", values[p])
+            order.append(k)
+        return arrays, {"paths": paths, "slots": order}
 
     def decode(arrays: dict, meta: dict):
-        if list(meta.get("paths", [])) != paths:
+        if list(meta.get("paths", [])) != paths or len(meta.get("slots", [])) != len(paths):
             raise ValueError("the entry holds other meshes")
         out = {}
-        for i, p in enumerate(paths):
-            a = np.asarray(arrays[f"a{i}"])
-            if a.dtype != np.float32 or a.ndim != 2 or a.shape[1] != 3 or not np.isfinite(a).all():
-                raise ValueError(f"albedo of {p} has shape {a.shape} or non-finite values")
+        for p, k in zip(paths, meta["slots"]):
+            a = arrays.get(f"a{int(k)}")
+            if a is None or a.dtype != np.float32 or a.ndim != 2 or a.shape[1] != 3:
+                raise ValueError(f"albedo of {p} is missing or has shape {getattr(a, 'shape', None)}")
             out[p] = a
         return out
     return Codec(encode, decode)
@@ -295,12 +318,13 @@ def _run(inputs: dict, opts: Options, ctx) -> dict:
 
         def sample_all() -> dict:
             images.prefetch(wanted)  # every texture the albedo needs, decoded in the background meanwhile
-            values = {}
+            values, shared = {}, {}
             for mesh in textured:
                 rho = bound[mesh.path][0].diffuse_albedo
                 st, _ = _st(scene.usd_stage.GetPrimAtPath(mesh.path), mesh, rho.st_name, rho.st_fallback)
                 # float32, stored and fresh alike, so that a cached run equals a fresh one bit for bit
-                values[mesh.path] = _sample(rho, st, memo).astype(np.float32)
+                v = _sample(rho, st, memo)  # one array per distinct (field, st): shared by instances
+                values[mesh.path] = shared.setdefault(id(v), v.astype(np.float32))
             return values
 
         sampled = {}
