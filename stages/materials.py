@@ -265,6 +265,12 @@ def _st_interpolation(prim, name: str) -> str:
     return str(pv.GetInterpolation()) if pv and pv.HasValue() else "constant"
 
 
+def _mtlx_version() -> str:
+    from stages import mtlx
+
+    return mtlx.version()
+
+
 def _file_hash(path: str) -> str:
     """blake2b of a file's bytes (the cache key's content of an input)."""
     h = hashlib.blake2b(digest_size=20)
@@ -334,6 +340,7 @@ def _run(inputs: dict, opts: Options, ctx) -> dict:
             # bindings; the MaterialX documents; the textures) and the working space.
             key = {"layers": [(p, _file_hash(p)) for p in sorted(scene.inputs) if Path(p).is_file()],
                    "documents": [(str(p), _file_hash(p)) for p in docs],
+                   "materialx": _mtlx_version() if docs else None,  # its standard libraries define the nodes
                    "textures": [(w[0], w[1], _file_hash(w[0])) for w in wanted],
                    "expansion": hashlib.blake2b((scene.expansion_layer or "").encode(), digest_size=16).hexdigest(),
                    "space": opts.color_space, "code": ALBEDO_CACHE_VERSION}
