@@ -23,7 +23,6 @@ import statistics
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
@@ -137,35 +136,23 @@ def bench_shade(results: dict, side: int = 2048) -> dict:
     return row
 
 
-def _process(args) -> tuple[float, dict]:
-    import re
-
-    t0 = time.perf_counter()
-    proc = subprocess.run([str(a) for a in args], capture_output=True, text=True, cwd=ROOT)
-    secs = time.perf_counter() - t0
-    if proc.returncode != 0:
-        raise RuntimeError(proc.stderr[-2000:])
-    stages = {m.group(1): float(m.group(2))
-              for m in re.finditer(r"^\[(\w+)\s*\]\s+(?:ran|cached)\s+([\d.]+) s", proc.stderr, re.M)}
-    return secs, stages
-
-
 def bench_processes(results: dict, repeat: int = 5) -> list:
-    exe = Path(sys.executable).with_name("ibl-pipeline")
+    from bench.scale import _process  # seconds, peak RSS, stage seconds of one ibl-pipeline process
+
     floor_code = "import numpy; from pxr import Usd, UsdGeom, UsdShade, UsdLux, Sdf"
-    floor = statistics.median(_process([sys.executable, "-c", floor_code])[0] for _ in range(repeat))
+    floor, _ = timed(lambda: subprocess.run([sys.executable, "-c", floor_code], check=True), repeat)
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         cases = [("McUsd", SHARED / "usd/McUsd/McUsd.usda", [], 0.6),
                  ("OpenChessSet --expand-instancers", SHARED / "usd/OpenChessSet/chess_set.usda",
                   ["--expand-instancers"], 1.5)]
         for name, scene, extra, target in cases:
-            args = [exe, "run", scene, "--env", SHARED / "hdr/quarry_01_1k.hdr", *extra,
+            args = ["run", scene, "--env", SHARED / "hdr/quarry_01_1k.hdr", *extra,
                     "-o", Path(tmp) / (scene.stem + ".ibl.usd"), "--cache-dir", Path(tmp) / "cache"]
-            _process(args)  # the cache warm, as on every later run of a pipeline
-            runs = [_process(args) for _ in range(repeat)]
+            _process(args, ROOT)  # the cache warm, as on every later run of a pipeline
+            runs = [_process(args, ROOT) for _ in range(repeat)]
             secs = statistics.median(r[0] for r in runs)
-            stages = {k: statistics.median(r[1].get(k, 0.0) for r in runs) for k in runs[0][1]}
+            stages = {k: statistics.median(r[2].get(k, 0.0) for r in runs) for k in runs[0][2]}
             rows.append({"scene": name, "process_s": secs, "import_floor_s": floor, "ratio_to_floor": secs / floor,
                          "target_s": target, "stages_s": stages})
             print(f"process {name}: {secs:.2f} s [target {target} s] = {secs / floor:.1f}x a process that only "

@@ -134,20 +134,24 @@ def smooth_normals(points: np.ndarray, counts: np.ndarray, indices: np.ndarray) 
     return _unit_rows(out)
 
 
+def face_area_vectors(points: np.ndarray, counts: np.ndarray, indices: np.ndarray) -> np.ndarray:
+    """Each polygon's sum of its fan's cross products (twice its area vector for a planar
+    polygon), right-handed, (n_faces, 3)."""
+    i0, i1, i2, face = fan_triangles(counts, indices)
+    fn = _fan_cross(points, i0, i1, i2)
+    return np.stack([np.bincount(face, weights=fn[c], minlength=len(counts)) for c in range(3)], axis=1)
+
+
 def face_normals(points: np.ndarray, counts: np.ndarray, indices: np.ndarray) -> np.ndarray:
     """Unit geometric normal of each polygon (the sum of its fan's cross products,
     right-handed; zero for a degenerate face), (n_faces, 3)."""
-    i0, i1, i2, face = fan_triangles(counts, indices)
-    fn = _fan_cross(points, i0, i1, i2)
-    return _unit_rows(np.stack([np.bincount(face, weights=fn[c], minlength=len(counts)) for c in range(3)], axis=1))
+    return _unit_rows(face_area_vectors(points, counts, indices))
 
 
 def largest_face_normals(points: np.ndarray, counts: np.ndarray, indices: np.ndarray) -> np.ndarray:
     """For each point, the unit geometric normal of the largest face that uses it (zero
     for a point no face with area uses), (n_points, 3)."""
-    i0, i1, i2, face = fan_triangles(counts, indices)
-    fn = np.cross(points[i1] - points[i0], points[i2] - points[i0])
-    area_vec = np.stack([np.bincount(face, weights=fn[:, c], minlength=len(counts)) for c in range(3)], axis=1)
+    area_vec = face_area_vectors(points, counts, indices)
     area = row_norms(area_vec)
     corner_face = np.repeat(np.arange(len(counts)), counts)
     order = np.lexsort((area[corner_face], indices))  # by point, then by face area
@@ -299,9 +303,7 @@ def element_geometric_normals(mesh, k: int = 0) -> np.ndarray:
     area-weighted sum of the normals of the faces that use it, wound as the mesh is (zero
     where those faces have no area)."""
     pts = world_points(mesh, k)
-    i0, i1, i2, face = fan_triangles(mesh.face_counts, mesh.face_indices)
-    fn = np.cross(pts[i1] - pts[i0], pts[i2] - pts[i0])
-    area = np.stack([np.bincount(face, weights=fn[:, c], minlength=len(mesh.face_counts)) for c in range(3)], axis=1)
+    area = face_area_vectors(pts, mesh.face_counts, mesh.face_indices)
     det = np.linalg.det(np.asarray(mesh.l2w[k], dtype=np.float64)[:3, :3])
     if (mesh.orientation == "leftHanded") != (det < 0):
         area = -area

@@ -253,7 +253,8 @@ def _run(inputs: dict, opts: Options, ctx) -> dict:
 
     meshes = scene.meshes if vis is None else [per_position(m) for m in scene.meshes]
     materials = inputs["materials"]
-    shadings = [shade_mesh(m, domes, maps.by_dome, opts.color_space, False, occlusion_of(m), materials[m.path])
+    shadings = [shade_mesh(m, domes, maps.by_dome, opts.color_space, occlusion=occlusion_of(m),
+                           material=materials[m.path])
                 for m in ctx.progress(meshes, "shade")]
     clamped = sum(s.clamped for s in shadings)
     if clamped:

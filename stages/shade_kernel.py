@@ -12,7 +12,7 @@ float32 (the primvars are float32): E agrees with the float64 path to ~5e-7 of m
 
 This replaced a numba kernel that was faster per normal but cost 0.35 s to import in every
 process that used it (so it was only used past 2M normals); this path has no load cost
-and meets 5x a numpy copy of its inputs and outputs at every size (bench --only fast).
+(4.2M normals: ~2.4x a numpy copy of its inputs and outputs, ``bench --only fast``).
 """
 
 from __future__ import annotations

@@ -164,6 +164,11 @@ def evaluate_grid(E_lm: np.ndarray, n: int, width: int, height: int):
     return E[:height], E[height, 0], E[height + 1, 0]
 
 
+def _degree_norms(L_lm: np.ndarray, deg: int) -> np.ndarray:
+    """‖L_l‖ per degree l = 0..deg and channel: (deg + 1, 3)."""
+    return np.array([np.sqrt((L_lm[l * l:(l + 1) ** 2] ** 2).sum(axis=0)) for l in range(deg + 1)])
+
+
 def estimated_error(L_lm: np.ndarray, n: int, w: np.ndarray | None = None) -> tuple[float, float]:
     """(relative RMS, relative max) error of E over the sphere for order ``n``.
 
@@ -176,7 +181,7 @@ def estimated_error(L_lm: np.ndarray, n: int, w: np.ndarray | None = None) -> tu
     wl = np.zeros(deg + 1)
     wl[: n + 1] = 1.0 if w is None else w
     A = np.abs([cosine_lobe(l) for l in range(deg + 1)])
-    per_l = np.array([np.sqrt((L_lm[l * l:(l + 1) ** 2] ** 2).sum(axis=0)) for l in range(deg + 1)])  # (deg+1, 3)
+    per_l = _degree_norms(L_lm, deg)
     total = np.sqrt(((A[:, None] * per_l) ** 2).sum(axis=0))
     miss = np.sqrt((((A * (1 - wl))[:, None] * per_l) ** 2).sum(axis=0))
     rms = float(np.max(np.divide(miss, total, out=np.zeros_like(miss), where=total > 0)))
@@ -248,8 +253,7 @@ def tail_errors(part_lm: np.ndarray, part_norm2: np.ndarray, full_lm: np.ndarray
     """
     deg = int(round(math.sqrt(part_lm.shape[0]))) - 1
     A = np.abs([cosine_lobe(l) for l in range(deg + 1)])
-    per_l = np.array([np.sqrt((part_lm[l * l:(l + 1) ** 2] ** 2).sum(axis=0)) for l in range(deg + 1)])
-    full_l = np.array([np.sqrt((full_lm[l * l:(l + 1) ** 2] ** 2).sum(axis=0)) for l in range(deg + 1)])
+    per_l, full_l = _degree_norms(part_lm, deg), _degree_norms(full_lm, deg)
     tail_rms = np.sqrt(((A[n + 1:, None] * per_l[n + 1:]) ** 2).sum(axis=0))
     rms = tail_rms / np.maximum(np.sqrt(((A[:, None] * full_l) ** 2).sum(axis=0)), 1e-300)
     g = np.sqrt((2 * np.arange(deg + 1) + 1) / (4 * math.pi))

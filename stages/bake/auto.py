@@ -2,7 +2,7 @@
 
 The decision is made in microseconds from the grid sizes, before any estimate runs, by a
 cost model of each path (:func:`predicted_seconds`, fitted on the 2-core machine the
-benchmarks run on; ``python -m bench.run --only auto`` prints predicted against measured):
+benchmarks run on; ``python -m bench.run --only fast`` prints predicted against measured):
 
 1. The exact ``fft`` costs ``t_fft``. An approximation needs its error estimated first,
    from a projection of the map to degree :data:`stages.spherical_harmonics.ESTIMATE_DEGREE`
@@ -48,7 +48,6 @@ ESTIMATE_SHARE = 0.25
 _FFT = {"base": 0.010, "pair_freq": 12e-9, "texel": 60e-9, "window_triple": 150e-9}
 _PROJECT = {"base": 0.040, "texel": 80e-9}  # projection to ESTIMATE_DEGREE, with the peak of E
 _SPLIT_TEXEL = 450e-9
-_EXACT_SOURCE_NORMAL = 3e-9
 _SH_EVAL = {"base": 0.002, "coefficient_texel": 0.3e-9}
 
 

@@ -73,6 +73,14 @@ def _is_symmetric(w_in: int, frac: float) -> bool:
     return w_in % 2 == 0 and frac in (0.0, 0.5)
 
 
+def _groups(frac: np.ndarray, w_in: int) -> tuple[float, ...]:
+    """The column phases the closed form serves (symmetric kernels; maps at least 4 wide);
+    every other column is left to the window sums."""
+    if w_in < 4:
+        return ()
+    return tuple(float(f) for f in np.unique(frac) if _is_symmetric(w_in, float(f)))
+
+
 @lru_cache(maxsize=8)
 def _dirichlet(w_in: int, frac: float) -> np.ndarray:
     """D[k + 1, n] for k = -1 .. w_in/2 + 1 and window index n (see the module docstring).
@@ -148,7 +156,7 @@ def _plan(h_half: int, h_out: int, w_out: int, h_in: int, w_in: int):
     the row-flipped map's (2 rows, band): the band is symmetric about the equator, so the
     flipped map's pairs are the map's with ``b`` negated. A few MB at most."""
     q, frac = _column_phases(w_in, w_out)
-    groups = tuple(float(f) for f in np.unique(frac) if _is_symmetric(w_in, float(f)))
+    groups = _groups(frac, w_in)
     lat_out = latlong.row_latitudes(h_out)[:h_half]
     lat_in = latlong.row_latitudes(h_in)
     blocks, A, B = _blocks(lat_out, lat_in, _ROWS_PER_BLOCK)
@@ -261,7 +269,7 @@ def bake_fft(L: np.ndarray, width: int, height: int):
             + (B @ flip(Z0))[:, None, :])
 
     # FFT part, block by block: rows r0:r1 for the map and for its flip in one product.
-    if groups and w_in >= 4:
+    if groups:
         tasks = [(f, blk) for f in groups for blk in blocks]
         spectra = _spectra({f: _dirichlet(w_in, f) for f in groups}, index, X, lat_out, lat_in, tasks)
         for f, (r0, r1, lo, hi) in tasks:
@@ -281,7 +289,7 @@ def bake_fft(L: np.ndarray, width: int, height: int):
     np.maximum(E, 0.0, out=E)  # every term is >= 0: what is below is FFT rounding (~1e-14 of the peak)
     # Columns whose kernel is not symmetric (widths not commensurate with the map's), and
     # maps too narrow for the closed form: window sums are exact.
-    other = np.nonzero(~np.isin(frac, groups) | (w_in < 4))[0]
+    other = np.nonzero(~np.isin(frac, groups))[0]
     if other.size:
         P = window.prefix_sums(L)
         E[:, other] = window.irradiance_rows(P, w_in, latlong.row_latitudes(height), lon_out[other])
@@ -299,7 +307,7 @@ def work(h_in: int, w_in: int, width: int, height: int) -> tuple[int, int]:
     pairs x frequencies of the closed-form products, output columns left to the window
     sums). O(height x h_in), no map needed."""
     q, frac = _column_phases(w_in, width)
-    groups = [f for f in np.unique(frac) if _is_symmetric(w_in, float(f))] if w_in >= 4 else []
+    groups = _groups(frac, w_in)
     h_half = (height + 1) // 2
     blocks, _, _ = _blocks(latlong.row_latitudes(height)[:h_half], latlong.row_latitudes(h_in), _ROWS_PER_BLOCK)
     pairs = sum((r1 - r0) * (hi - lo) for r0, r1, lo, hi in blocks)
