@@ -27,7 +27,7 @@ import numpy as np
 
 from stages import color, image_io, latlong, layouts
 from stages.common import defaults
-from stages.common.contract import Stage
+from stages.common.contract import Codec, Stage
 from stages.common.errors import IblError
 
 #: Lat-long maps wider than this are reduced while they are read (``--max-map-width``).
@@ -59,6 +59,10 @@ class RadianceMap:
         The colour space the texels were decoded from; ``L`` is in the run's working space.
     warnings, sanitized
         What the reader noticed, and how many bad texels ``sanitize`` replaced.
+    bound
+        Per channel, the larger of the map's power ``Σ L Ω`` (W·m⁻², an upper bound of the
+        irradiance it gives) and its brightest texel; from :func:`irradiance_bound` when
+        not given (kept with a cached map).
     """
 
     L: np.ndarray
@@ -68,6 +72,21 @@ class RadianceMap:
     color_space: str = "lin_rec709_scene"
     warnings: tuple[str, ...] = ()
     sanitized: int = 0
+    bound: tuple[float, float, float] | None = None
+
+    def __post_init__(self):
+        if self.bound is None:
+            object.__setattr__(self, "bound", irradiance_bound(self.L))
+
+
+def irradiance_bound(L: np.ndarray) -> tuple[float, float, float]:
+    """Per channel ``max(Σ L Ω, max L)`` of a lat-long map (H, W, 3): E <= scale · Σ L Ω
+    for any normal, since the cosine is at most 1. One matrix-vector product and three
+    strided maxima (reductions over (0, 1) with 3 channels last are ~4x slower)."""
+    H, W = L.shape[:2]
+    power = (latlong.row_solid_angles(W, H) @ L.reshape(H, W * 3)).reshape(W, 3).sum(axis=0)
+    flat = L.reshape(-1, 3)
+    return tuple(float(max(power[c], flat[:, c].max())) for c in range(3))
 
 
 @dataclass(frozen=True)
@@ -254,6 +273,9 @@ def load_radiance_map(path: str | None, layout: str = "automatic", sanitize: str
     if out_of_gamut:
         L = np.maximum(L, 0.0)
         warnings.append(f"{path}: {out_of_gamut} texel(s) outside the {working_space} gamut clamped to 0")
+    # Held at float32 precision (what the files give: RGBE has 8 mantissa bits, half 11,
+    # float 24), so that the cached map (stored as float32) equals a fresh read bit for bit.
+    L = L.astype(np.float32).astype(np.float64)
     return RadianceMap(L=L, source=str(path), content_hash=_hash(L), layout=fmt, color_space=space,
                        warnings=tuple(warnings), sanitized=replaced)
 
@@ -315,9 +337,7 @@ def dome_radiance(dome, radiance_map: RadianceMap, working_space: str = color.DE
         raise IblError(f"dome {dome.path}: inputs:intensity, exposure and color give a non-finite radiance scale")
     # E <= scale · Σ L Ω (the cosine is at most 1): refuse a scale that would overflow the
     # float32 primvars and images rather than write inf.
-    W, H = radiance_map.L.shape[1], radiance_map.L.shape[0]
-    power = (radiance_map.L * latlong.row_solid_angles(W, H)[:, None, None]).sum(axis=(0, 1))
-    peak = np.maximum(power, radiance_map.L.max(axis=(0, 1)))
+    peak = np.asarray(radiance_map.bound)
     worst = int(np.argmax((scale * peak).max(axis=1)))
     if (scale[worst] * peak).max() > FLOAT32_HEADROOM:
         raise IblError(f"dome {dome.path}: inputs:intensity = {dome.intensity[worst]:g} and inputs:exposure = "
@@ -338,13 +358,70 @@ class Options:
     max_map_width: int = DEFAULT_MAX_WIDTH
 
 
+#: Bump when what the reader makes of a file changes (the cache key of every read map).
+READER_VERSION = 1
+
+
+def _reader_fingerprint() -> str:
+    """The installed OpenImageIO's distribution name (with its version), found without
+    importing it (0.05 s): its decoding is part of what a cached map depends on."""
+    import importlib.util
+
+    spec = importlib.util.find_spec("OpenImageIO")
+    if spec is None or not spec.origin:
+        return "none"
+    site = Path(spec.origin).parent.parent
+    return ",".join(sorted(p.name for p in site.glob("[Oo]pen[Ii]mage[Ii][Oo]-*.dist-info"))) or "unknown"
+
+
+def _file_digest(path: str) -> str:
+    """blake2b of a file's bytes."""
+    h = hashlib.blake2b(digest_size=20)
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 22), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _encode_map(m: RadianceMap) -> tuple[dict, dict]:
+    return ({"L": m.L.astype(np.float32)},
+            {"source": m.source, "content_hash": m.content_hash, "layout": m.layout, "color_space": m.color_space,
+             "warnings": list(m.warnings), "sanitized": m.sanitized, "bound": list(m.bound)})
+
+
+def _decode_map(arrays: dict, meta: dict) -> RadianceMap:
+    L = arrays["L"]
+    if L.dtype != np.float32 or L.ndim != 3 or L.shape[2] != 3 or L.shape[1] < 1 or (L < 0).any():
+        raise ValueError(f"a float32 (H, W, 3) map of non-negative radiance was expected, not {L.dtype} {L.shape}")
+    if len(meta["bound"]) != 3:
+        raise ValueError("the map's irradiance bound should have 3 channels")
+    return RadianceMap(L=L.astype(np.float64), source=str(meta["source"]), content_hash=str(meta["content_hash"]),
+                       layout=str(meta["layout"]), color_space=str(meta["color_space"]),
+                       warnings=tuple(str(w) for w in meta["warnings"]), sanitized=int(meta["sanitized"]),
+                       bound=tuple(float(b) for b in meta["bound"]))
+
+
+_MAP_CODEC = Codec(_encode_map, _decode_map)
+
+
 def _run(inputs: dict, opts: Options, ctx) -> dict:
     maps, domes = {}, []
     for d in inputs["scene"].domes:
         key = (d.texture, d.texture_format, d.texture_color_space)
         if key not in maps:
-            maps[key] = load_radiance_map(d.texture, d.texture_format, opts.sanitize, opts.color_space,
-                                          d.texture_color_space, opts.max_map_width)
+            def read(d=d):
+                return load_radiance_map(d.texture, d.texture_format, opts.sanitize, opts.color_space,
+                                         d.texture_color_space, opts.max_map_width)
+            if d.texture is None or not Path(d.texture).is_file():
+                maps[key] = read()  # untextured (a constant), or the reader's own error
+            else:
+                # Cached on the file's bytes and every option the reader reads: a warm run
+                # neither imports OpenImageIO nor decodes (quarry_01_1k: 0.08-0.12 s -> ~0.02 s).
+                maps[key] = ctx.cached({"file": str(d.texture), "bytes": _file_digest(d.texture),
+                                        "layout": d.texture_format, "texture_space": d.texture_color_space,
+                                        "sanitize": opts.sanitize, "space": opts.color_space,
+                                        "max_width": opts.max_map_width, "reader": _reader_fingerprint(),
+                                        "code": READER_VERSION}, read, _MAP_CODEC, what=Path(d.texture).name)
             for w in maps[key].warnings:
                 ctx.warn(w)
         domes.append(dome_radiance(d, maps[key], opts.color_space))
@@ -358,5 +435,6 @@ def _describe(made: dict, opts: Options) -> str:
 
 STAGE = Stage(
     name="radiance", needs=("scene",), makes=("radiance",), options=Options, run=_run, describe=_describe,
-    summary="dome textures -> linear lat-long radiance",
+    summary="dome textures -> linear lat-long radiance", cacheable=True,
+    cache_unit=("map", "file content, reader options"),
 )

@@ -14,8 +14,12 @@ from scenes import sphere_scene
 from stages.common.contract import Codec
 
 
-def _entry(cache_dir):
-    (path,) = list(cache_dir.rglob("*.npz"))
+def _entry(cache_dir, stage="bake"):
+    """The one entry of ``stage`` (the radiance stage keeps the read map beside it)."""
+    def of(path):
+        with np.load(path, allow_pickle=False) as z:
+            return f'"stage":"{stage}"' in str(z["__key__"])
+    (path,) = [p for p in cache_dir.rglob("*.npz") if of(p)]
     return path
 
 
@@ -96,3 +100,42 @@ def test_an_unwritable_cache_warns_and_the_run_goes_on(tmp_path):
     value, hit = Cache(blocker / "cache").fetch("s", 1, {"k": 1}, lambda: np.ones(2), codec,
                                                 lambda w: print(w, file=warnings))
     assert not hit and value.sum() == 2 and "not written" in warnings.getvalue()
+
+
+def test_the_read_map_is_cached_on_the_file_content_and_the_reader_options(tmp_path, run_cli):
+    """A warm run takes the dome's map from the cache: the same values bit for bit, the
+    reader's warnings said again, and neither image library imported (a fresh process);
+    the file rewritten in place, or a reader option changed, is a miss that reads again."""
+    import re
+    import subprocess
+    import sys
+
+    from conftest import ROOT
+    from scenes import write_exr
+
+    def radiance_line(err):
+        return re.search(r"^\[radiance\s*\]\s+(.*)$", err, re.M).group(1)
+
+    L = np.random.default_rng(3).random((16, 48, 3))  # 3:1, so the reader warns
+    scene = sphere_scene(tmp_path, L, n_lon=16, n_lat=8)
+    code, out, err = run_cli("run", scene, "--method", "fft", "--resolution", "32x16")
+    assert code == 0 and radiance_line(err).startswith("ran") and "not 2:1" in out
+    first = read_primvar(tmp_path / "scene.ibl.usd", "/World/Sphere")[0]
+    code, out, err = run_cli("run", scene, "--method", "fft", "--resolution", "32x16", "-o", tmp_path / "b.usd")
+    assert code == 0 and radiance_line(err).startswith("cached") and "not 2:1" in out
+    assert np.array_equal(read_primvar(tmp_path / "b.usd", "/World/Sphere")[0], first)
+
+    probe = ("import sys; from pipeline.cli import main; code = main(sys.argv[1:]); "
+             "print(code, 'OpenImageIO' in sys.modules, 'OpenEXR' in sys.modules)")
+    args = ["run", str(scene), "--method", "fft", "--resolution", "32x16", "-o", str(tmp_path / "c.usd"),
+            "--cache-dir", str(tmp_path / "cache")]
+    done = subprocess.run([sys.executable, "-c", probe, *args], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert done.stdout.split()[-3:] == ["0", "False", "False"], done.stdout + done.stderr
+
+    code, _, err = run_cli("run", scene, "--method", "fft", "--resolution", "32x16", "--sanitize", "zero",
+                           "-o", tmp_path / "d.usd")
+    assert code == 0 and radiance_line(err).startswith("ran")
+    write_exr(tmp_path / "scene.exr", 2.0 * L)  # same path and size, other texels
+    code, _, err = run_cli("run", scene, "--method", "fft", "--resolution", "32x16", "-o", tmp_path / "e.usd")
+    assert code == 0 and radiance_line(err).startswith("ran")
+    assert np.allclose(read_primvar(tmp_path / "e.usd", "/World/Sphere")[0], 2.0 * first, rtol=1e-6)

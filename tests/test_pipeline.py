@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -107,7 +109,8 @@ def test_accuracy_floor_against_exact_texel_sum(tmp_path, run_cli, hdr, up_axis,
 
 
 def test_two_runs_at_once_share_the_cache_safely(tmp_path):
-    """Two processes baking the same map into one cache: both succeed, one whole entry."""
+    """Two processes baking the same map into one cache: both succeed, one whole entry per
+    cached result (the read map and its bake)."""
     import subprocess
     import sys
 
@@ -117,8 +120,11 @@ def test_two_runs_at_once_share_the_cache_safely(tmp_path):
     procs = [subprocess.Popen(cmd + ["-o", str(tmp_path / f"out{k}.usda")], cwd=ROOT,
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE) for k in range(2)]
     assert all(p.wait(timeout=120) == 0 for p in procs)
-    entries = list(cache.rglob("*.npz"))
-    assert len(entries) == 1 and not list(cache.rglob(".*"))
+    stages = []
+    for entry in cache.rglob("*.npz"):
+        with np.load(entry, allow_pickle=False) as z:
+            stages.append(json.loads(str(z["__key__"]))["stage"])
+    assert sorted(stages) == ["bake", "radiance"] and not list(cache.rglob(".*"))
     a = read_primvar(tmp_path / "out0.usda", "/World/Sphere")[0]
     b = read_primvar(tmp_path / "out1.usda", "/World/Sphere")[0]
     assert np.array_equal(a, b)

@@ -78,7 +78,8 @@ def _groups(frac: np.ndarray, w_in: int) -> tuple[float, ...]:
     every other column is left to the window sums."""
     if w_in < 4:
         return ()
-    return tuple(float(f) for f in np.unique(frac) if _is_symmetric(w_in, float(f)))
+    # sorted(set()), not np.unique: that imports numpy.ma (0.03-0.05 s of a fresh process)
+    return tuple(f for f in sorted(set(frac.tolist())) if _is_symmetric(w_in, f))
 
 
 @lru_cache(maxsize=8)
