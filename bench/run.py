@@ -10,7 +10,7 @@ noisy), plus the absolute seconds for the record:
 * end to end: ``ibl-pipeline run`` of McUsd lit by quarry_01_1k, no cache (floor < 5 s),
   against the same run with a warm cache;
 * a 16384x8192 float dome: whole-process peak RSS (floor < 3 GB) and seconds;
-* reference: Mitsuba's MIS irradiance at 1,000 vertices x 4,096 samples (floor <= 2 s warm),
+* reference: Mitsuba's MIS irradiance at 1,000 vertices x 4,096 samples (target <= 1 s warm),
   its noise, against our exact bake + lookup at the same vertices;
 * scale (bench/scale.py): bake growth curves with fitted exponents, shade throughput from
   1e3 to 1e7 normals against a numpy copy, usdc read/write of 1M and 4M points, OpenChessSet
@@ -140,8 +140,8 @@ def bench_render(results):
 
 
 def bench_reference(results):
-    """Mitsuba reference cost: 1,000 vertices x 4,096 MIS samples on quarry_01_1k (floor:
-    <= 2 s warm with LLVM), its noise, and the ratio to our exact bake + lookup at the same
+    """Mitsuba reference cost: 1,000 vertices x 4,096 MIS samples on quarry_01_1k (target:
+    <= 1 s warm with LLVM), its noise, and the ratio to our exact bake + lookup at the same
     vertices, timed in this process."""
     from stages import bake
     from stages.radiance import load_radiance_map
@@ -163,7 +163,7 @@ def bench_reference(results):
     results["reference_1000x4096"] = {"seconds_warm": secs, "seconds_cold": cold.seconds, "variant": mit.variant,
                                       "median_relative_stderr": noise, "ours_seconds": ours,
                                       "ratio_to_ours": secs / ours}
-    print(f"reference 1000 vertices x 4096 spp ({mit.variant}): {secs:.2f} s warm [floor <= 2 s], "
+    print(f"reference 1000 vertices x 4096 spp ({mit.variant}): {secs:.2f} s warm [target <= 1 s], "
           f"{cold.seconds:.2f} s cold (JIT); median relative standard error {noise:.2e}; "
           f"{secs / ours:.0f}x our fft bake + lookup at the same vertices ({ours:.3f} s)")
 

@@ -187,19 +187,17 @@ class Images:
 
     @contextlib.contextmanager
     def decoding(self):
-        import os
-        from concurrent.futures import ThreadPoolExecutor
-
         from stages.common.capture import captured_stderr
 
         said: list[str] = []
-        with captured_stderr() as out, ThreadPoolExecutor(os.cpu_count() or 1) as pool:
-            self._pool = pool
+        with captured_stderr() as out:
+            self._pool = False  # started by the first prefetch (a cached run decodes nothing)
             try:
                 yield said
             finally:
-                self._pool = None
-                pool.shutdown(wait=True, cancel_futures=True)
+                pool, self._pool = self._pool, None
+                if pool:
+                    pool.shutdown(wait=True, cancel_futures=True)
                 for key, v in list(self.decoded.items()):
                     if not isinstance(v, Texture):
                         del self.decoded[key]  # cancelled or failed: decoded again if asked for
@@ -207,16 +205,25 @@ class Images:
 
     def prefetch(self, requests) -> None:
         """Start decoding ``[(path, space, alpha)]`` not yet decoded."""
+        if self._pool is None:
+            return
         for r in dict.fromkeys(requests):
-            if r not in self.decoded and self._pool is not None:
+            if r not in self.decoded:
+                if self._pool is False:
+                    import os
+                    from concurrent.futures import ThreadPoolExecutor
+
+                    self._pool = ThreadPoolExecutor(os.cpu_count() or 1)
                 self.decoded[r] = self._pool.submit(_decode, *r)
 
     def get(self, path: str, space: str, alpha: bool = False) -> Texture:
         key = (path, space, alpha)
         v = self.decoded.get(key)
         if v is None:
-            if self._pool is not None:
+            if self._pool:
                 v = self.decoded[key] = self._pool.submit(_decode, *key)
+            elif self._pool is False:  # inside decoding(), nothing prefetched: stderr is captured already
+                v = _decode(*key)
             else:
                 from stages.common.capture import captured_stderr
 

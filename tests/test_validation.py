@@ -128,6 +128,32 @@ def test_standard_errors_match_the_observed_spread(mit, sampler):
 
 
 @needs_mitsuba
+def test_in_kernel_replicate_sums_equal_the_host_samples_path(mit):
+    """The kernel gathers each lane's point, normal and RQMC sample and sums each replicate
+    itself; fed instead with the host's samples (:func:`reference._samples`) and lanes,
+    with the means taken in numpy, the same estimator gives the same numbers (one chunk
+    and many chunks)."""
+    from samples.make_samples import sky_with_sun
+    from validation import reference
+
+    mi = mit.mi
+    scene = reference.envmap_scene(mit, reference.aligned_map(sky_with_sun(64, 32, 50.0)))
+    N = _fibonacci(40)
+    P = np.random.default_rng(2).normal(size=(40, 3))
+    spp, R = 256, reference.REPLICATES
+    u = reference._samples(40, spp, 7, "rqmc", R)
+    idx = np.repeat(np.arange(40), spp)
+    lanes = reference._lane_values(mit, scene, scene.environment(), mi.Point3f(*(mi.Float(P[idx, c]) for c in range(3))),
+                                   mi.Vector3f(*(mi.Float(N[idx, c]) for c in range(3))),
+                                   [mi.Float(np.ascontiguousarray(u[:, c])) for c in range(4)], False, 1e-6)
+    host = np.stack([np.array(lanes[c], dtype=np.float64) for c in range(3)], axis=1)
+    expect = host.reshape(40, R, spp // R, 3).mean(axis=2)
+    for chunk in (1 << 22, 8 * spp):
+        got = reference._replicate_means(mit, scene, scene.environment(), P, N, spp, 7, R, False, 1e-6, chunk)
+        assert np.allclose(got, expect, rtol=1e-12, atol=0)
+
+
+@needs_mitsuba
 @pytest.mark.parametrize("hdr", HDRS, ids=[p.stem for p in HDRS])
 def test_our_bake_matches_mitsuba_on_every_shared_hdr(mit, hdr):
     """The pipeline's E (exact fft bake at 256x128, bilinear lookup) within 0.5% relative

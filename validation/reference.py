@@ -17,8 +17,10 @@ of ``spp/R`` 4-D points (scipy), each shifted by its own uniform offset per poin
 (Cranley–Patterson), so every replicate is an unbiased, independent estimate; E is their
 mean and its standard error their standard deviation over √R (the usual RQMC error
 estimate: a per-sample deviation would overstate the error of a low-discrepancy set many
-times over). ``sampler="independent"`` draws plain uniform numbers, with the per-sample
-standard error.
+times over). On the vectorized variants the lanes build their samples in the kernel and
+each replicate is summed there (:func:`_replicate_means`): 1,000 points x 4,096 samples
+take 0.9-1.0 s warm, where host-side samples and per-lane values took 1.8 s.
+``sampler="independent"`` draws plain uniform numbers, with the per-sample standard error.
 
 The envmap sees the texels through Mitsuba's convention (columns at (i+½)/W, rows at
 j/(H−1), bilinear); :func:`aligned_map` rewrites a map so that this convention
@@ -71,19 +73,27 @@ def aligned_map(L: np.ndarray, factor: int | None = None, max_width: int = 4096)
 REPLICATES = 8
 
 
+_BELOW_ONE = float(np.nextafter(np.float32(1), np.float32(0)))
+
+
+def _rqmc_parts(n: int, spp: int, seed: int, replicates: int) -> tuple[np.ndarray, np.ndarray]:
+    """The scrambled Sobol' set (spp // replicates, 4) and the per-point, per-replicate
+    shifts (n, replicates, 4), float64, drawn from ``seed``."""
+    from scipy.stats import qmc
+
+    rng = np.random.default_rng(seed)
+    base = qmc.Sobol(4, scramble=True, seed=rng).random(spp // replicates)  # a power of two: a balanced net
+    return base, rng.random((n, replicates, 4))
+
+
 def _samples(n: int, spp: int, seed: int, sampler: str, replicates: int) -> np.ndarray:
     """(n·spp, 4) float32 samples in [0, 1): point-major, ``spp`` consecutive per point, in
     ``replicates`` consecutive groups of ``spp // replicates`` shifted Sobol' points."""
-    rng = np.random.default_rng(seed)
     if sampler == "independent":
-        return rng.random((n * spp, 4), dtype=np.float32)
-    from scipy.stats import qmc
-
-    per = spp // replicates
-    base = qmc.Sobol(4, scramble=True, seed=rng).random(per)  # a power of two: a balanced net
-    shift = rng.random((n, replicates, 1, 4))
-    u = np.mod(base[None, None] + shift, 1.0).reshape(-1, 4)
-    return np.minimum(u, np.nextafter(np.float32(1), np.float32(0))).astype(np.float32)
+        return np.random.default_rng(seed).random((n * spp, 4), dtype=np.float32)
+    base, shift = _rqmc_parts(n, spp, seed, replicates)
+    u = np.mod(base[None, None] + shift[:, :, None], 1.0).reshape(-1, 4)
+    return np.minimum(u, _BELOW_ONE).astype(np.float32)
 
 
 def envmap_scene(mit, L: np.ndarray, to_world: np.ndarray | None = None, shapes: dict | None = None):
@@ -167,6 +177,12 @@ def irradiance(mit, scene, points: np.ndarray, normals: np.ndarray, spp: int = 1
     t0 = time.perf_counter()
     replicates = REPLICATES if sampler != "independent" and spp >= 2 * REPLICATES else 1
     spp -= spp % replicates
+    if mit.vectorized and replicates > 1:
+        means = _replicate_means(mit, scene, emitter, points, normals, spp, seed, replicates, occluded, eps,
+                                 chunk_lanes)
+        E = means.mean(axis=1)
+        se = means.std(axis=1, ddof=1) / np.sqrt(replicates)
+        return Reference(E, se, spp, occluded, time.perf_counter() - t0, mit.variant)
     u = _samples(n, spp, seed, sampler, replicates)
     values = np.empty((n * spp, 3))
     if mit.vectorized:
@@ -195,3 +211,42 @@ def irradiance(mit, scene, points: np.ndarray, normals: np.ndarray, spp: int = 1
         E = values.mean(axis=1)
         se = values.std(axis=1, ddof=1) / np.sqrt(spp) if spp > 1 else np.full_like(E, np.inf)
     return Reference(E, se, spp, occluded, time.perf_counter() - t0, mit.variant)
+
+
+def _replicate_means(mit, scene, emitter, points, normals, spp: int, seed: int, replicates: int, occluded: bool,
+                     eps: float, chunk_lanes: int) -> np.ndarray:
+    """Each point's mean of each RQMC replicate, (n, replicates, 3), computed in the kernel:
+    the lanes gather their point, normal and sample (the Sobol' point plus its replicate's
+    shift, mod 1: the values :func:`_samples` gives) from arrays of n and spp/R entries,
+    and each replicate is summed there (float64) — so only n·R·3 numbers come back, not
+    n·spp·3 (the host-side samples, lanes and sums took 0.8 s of 1.8 at 1,000 x 4,096)."""
+    mi, dr = mit.mi, mit.dr
+    n = len(points)
+    per_rep = spp // replicates
+    base, shift = _rqmc_parts(n, spp, seed, replicates)
+    base_d = [mi.Float64(np.ascontiguousarray(base[:, c])) for c in range(4)]
+    out = np.empty((n, replicates, 3))
+    per = max(1, chunk_lanes // spp)
+    for a in range(0, n, per):
+        b = min(n, a + per)
+        lane = dr.arange(mi.UInt32, (b - a) * spp)
+        point = lane // spp
+        group, within = lane // per_rep, lane % per_rep  # group = point · R + replicate
+        P = dr.gather(mi.Point3f, mi.Point3f(*(mi.Float(np.ascontiguousarray(points[a:b, c])) for c in range(3))),
+                      point)
+        N = dr.gather(mi.Vector3f, mi.Vector3f(*(mi.Float(np.ascontiguousarray(normals[a:b, c])) for c in range(3))),
+                      point)
+        sh = shift[a:b].reshape(-1, 4)
+        u = []
+        for c in range(4):
+            x = dr.gather(mi.Float64, base_d[c], within) + dr.gather(mi.Float64, mi.Float64(np.ascontiguousarray(sh[:, c])),
+                                                                      group)
+            x = dr.select(x >= 1.0, x - 1.0, x)  # np.mod(x, 1) for x in [0, 2)
+            u.append(mi.Float(dr.minimum(x, _BELOW_ONE)))
+        val = _lane_values(mit, scene, emitter, P, N, u, occluded, eps)
+        val = [mi.Float64(val[c]) for c in range(3)]
+        dr.eval(*val)  # one kernel for the three channels
+        sums = [dr.block_sum(x, per_rep) for x in val]
+        dr.eval(*sums)
+        out[a:b] = np.stack([np.array(x, dtype=np.float64) for x in sums], axis=1).reshape(b - a, replicates, 3)
+    return out / per_rep

@@ -31,9 +31,9 @@ STALE_AFTER = 24 * 3600.0
 
 
 def _host() -> str:
-    import socket
-
-    return "".join(c if c.isalnum() or c == "-" else "-" for c in socket.gethostname()) or "host"
+    # os.uname().nodename is socket.gethostname() on POSIX, without importing socket (7 ms)
+    name = os.uname().nodename if hasattr(os, "uname") else os.environ.get("COMPUTERNAME", "")
+    return "".join(c if c.isalnum() or c == "-" else "-" for c in name) or "host"
 
 
 def _temp_for(target: Path, suffix: str | None) -> Path:
