@@ -18,15 +18,15 @@ form one window of ``n`` samples either side, so
     K[k] = a/2 (D_n[k-1] + D_n[k+1]) + b D_n[k],   D_n[k] = sum over the window of cos(k x_m)
 
 with ``D_n`` a Dirichlet kernel, ``sin(n δk) / sin(δk/2)`` (half-way columns) or
-``sin((n+½) δk) / sin(δk/2)`` (on-column), ``δ = 2π/W_in``. ``a`` and ``b`` are products of
-an output-row and an input-row factor, so the input rows are weighted by ``cos a_i`` and
-``sin a_i`` once and the only per-pair work is one lookup of ``D`` at the pair's ``n``
-followed by one batched matrix product: no kernel is ever sampled or transformed, and
-nothing depends on the map but the products. The other columns (widths not commensurate
-with the map's) would each need a complex kernel spectrum of their own, so they are taken
-from :mod:`stages.bake.window` instead, exact as well.
+``sin((n+½) δk) / sin(δk/2)`` (on-column), ``δ = 2π/W_in``, tabulated once per map width.
+The only per-pair work is one lookup of ``D`` at the pair's ``n``, combined into ``K``
+with the pair's ``a/2`` and ``b`` (map-independent, once per grid pair), and one batched
+matrix product of ``K`` with the map's spectra: no kernel is ever sampled or transformed,
+and nothing depends on the map but the products. The other columns (widths not
+commensurate with the map's) would each need a complex kernel spectrum of their own, so
+they are taken from :mod:`stages.bake.window` instead, exact as well.
 
-Cost, measured on 2 cores (1024x512 -> 256x128): 0.18-0.21 s in a fresh process, 0.09-0.12 s
+Cost, measured on 2 cores (1024x512 -> 256x128): 0.13-0.21 s in a fresh process, 0.09-0.10 s
 warm, 41 MB peak (the map's spectra; the DCT-built kernel spectra this replaced took
 0.43-0.9 s cold and 208 MB). float32 products were tried: no faster, and 7e6 relative error
 on the dark texels of a one-hemisphere map, so everything stays float64 (1e-13 per texel).
@@ -176,60 +176,52 @@ def _phase(n_freq: int, w_in: int, frac: float) -> np.ndarray:
     return np.exp(2j * np.pi * np.arange(n_freq) * frac / w_in)
 
 
-def _spectra(D: dict, index: dict, X: np.ndarray, lat_out: np.ndarray, lat_in: np.ndarray,
+def _spectra(D: dict, index: dict, Z: np.ndarray, lat_out: np.ndarray, lat_in: np.ndarray,
              tasks: list) -> dict:
-    """``sum_i K_oi[k] X[k, i]`` for every block ``key = (frac, (r0, r1, lo, hi))`` of
-    ``tasks``, for the map and for the map flipped upside down: (F, 2 rows, 6) per block,
-    the flipped map's rows after the map's.
+    """``sum_i K_oi[k] Z[k, i]`` for every block ``key = (frac, (r0, r1, lo, hi))`` of
+    ``tasks``: (F, rows, 12) per block. ``Z`` (F, H_in, 12) holds the map's spectra (re, im
+    of RGB) and, in columns 6-11, the map's flipped upside down.
 
-    ``K_oi[k] = cos_o cos_i (D[k-1] + D[k+1]) / 2 + sin_o sin_i D[k]`` at the pair's window
-    ``n`` (``index[key]``). Per frequency chunk, the map's spectra become three shifted
-    right-hand sides ``Z[j] = [cos_i X[j], sin_i X[j-1], cos_i X[j-2]]`` (row ``j`` is
-    frequency ``k = j - 1`` of D), beside the same of the flipped map (the band is
-    symmetric about the equator), and each block's gathered Dirichlet values times ``Z``
-    give the three terms of both maps in one product. Chunks are a few frequencies wide so
-    that the gathered values stay in cache (~1 MB) in buffers each thread reuses, and are
-    shared out over :func:`stages.common.threads.cores` threads, since BLAS runs GEMMs this small on one core.
+    ``K_oi[k] = a_oi (D[k-1] + D[k+1]) / 2 + b_oi D[k]`` at the pair's window ``n``
+    (``index[key]``), ``a = cos_o cos_i``, ``b = sin_o sin_i``. Per frequency chunk, each
+    block gathers its pairs' Dirichlet values once, combines them into K in place, and
+    multiplies K by the map's spectra beside the flipped map's (the band is symmetric about
+    the equator, so the flipped map's pairs are the map's): one product of 12 columns per
+    frequency, written straight into the result. Chunks are a few frequencies wide so that
+    the gathered values stay in cache (~1 MB) in buffers each thread reuses, and are
+    shared out over :func:`stages.common.threads.cores` threads, since BLAS runs GEMMs
+    this small on one core. (Multiplying the gathered values by three shifted right-hand
+    sides instead, 36 columns, and combining after, took 1.6x as long.)
     """
-    F, h_in = X.shape[:2]
-    out = {key: np.empty((F, 2 * (key[1][1] - key[1][0]), 6)) for key in tasks}
+    F = Z.shape[0]
+    out = {key: np.empty((F, key[1][1] - key[1][0], 12)) for key in tasks}
     widest = max(index[key].size for key in tasks)
     step = min(F, max(_MIN_STEP, _CHUNK_BYTES // (8 * widest) - 2))  # the 2 overlap rows: at most 1/8 extra
-    ci, si = np.cos(lat_in)[None, :, None], np.sin(lat_in)[None, :, None]
-    Xf = X[:, ::-1]  # the flipped map's rows (cos_i, sin_i are those of the unflipped rows)
+    ci, si = np.cos(lat_in), np.sin(lat_in)
     factors = {}
     for key in tasks:
-        lat_o = lat_out[key[1][0]:key[1][1]]
-        factors[key] = (0.5 * np.cos(lat_o)[None, :, None], np.sin(lat_o)[None, :, None])
+        r0, r1, lo, hi = key[1]
+        factors[key] = (0.5 * np.cos(lat_out[r0:r1])[:, None] * ci[None, lo:hi],
+                        np.sin(lat_out[r0:r1])[:, None] * si[None, lo:hi])
 
     def run(chunks):
         G = np.empty((step + 2) * widest)
-        Z = np.empty((step + 2, h_in, 36))
+        K = np.empty(step * widest)
+        T = np.empty(step * widest)
         for k0 in chunks:
             k1 = min(F, k0 + step)
-            m = k1 - k0  # rows j = k0 .. k1 + 1 of D and Z serve frequencies k0 .. k1 - 1
-            Zc = Z[:m + 2]
-            for col, shift, w in ((0, 0, ci), (6, 1, si), (12, 2, ci)):  # Z[j] holds X[j - shift]
-                j_lo, j_hi = max(k0, shift), min(k1 + 2, F + shift)  # rows with 0 <= j - shift < F
-                for c0 in (col, 18 + col):
-                    Zc[:j_lo - k0, :, c0:c0 + 6] = 0.0
-                    Zc[j_hi - k0:, :, c0:c0 + 6] = 0.0
-                rows, src = slice(j_lo - k0, j_hi - k0), slice(j_lo - shift, j_hi - shift)
-                np.multiply(X[src], w, out=Zc[rows, :, col:col + 6])
-                np.multiply(Xf[src], w, out=Zc[rows, :, 18 + col:24 + col])
+            m = k1 - k0  # rows k0 .. k1 + 1 of D are frequencies k0 - 1 .. k1
             for key in tasks:
                 n = index[key]
                 lo, hi = key[1][2:]
-                r = n.shape[0]
+                shape = (m,) + n.shape
                 Gk = np.take(D[key[0]][k0:k1 + 2], n.ravel(), axis=1,
                              out=G[:(m + 2) * n.size].reshape(m + 2, -1)).reshape((m + 2,) + n.shape)
-                Y = np.matmul(Gk, Zc[:, lo:hi])  # (m + 2, rows, 36): the map's 18, the flipped map's
-                c, s_o = factors[key]
-                for half, base in ((slice(0, r), 0), (slice(r, 2 * r), 18)):
-                    Yo = out[key][k0:k1, half]
-                    np.add(Y[:m, :, base:base + 6], Y[2:, :, base + 12:base + 18], out=Yo)
-                    Yo *= c
-                    Yo += s_o * Y[1:m + 1, :, base + 6:base + 12]
+                half_a, b = factors[key]
+                Kk = np.add(Gk[:m], Gk[2:], out=K[:m * n.size].reshape(shape))  # D[k - 1] + D[k + 1]
+                Kk *= half_a
+                Kk += np.multiply(Gk[1:m + 1], b, out=T[:m * n.size].reshape(shape))  # + b D[k]
+                np.matmul(Kk, Z[k0:k1, lo:hi], out=out[key][k0:k1])
 
     chunks = list(range(0, F, step))
     in_threads(run, split_among_cores(chunks))
@@ -248,9 +240,15 @@ def bake_fft(L: np.ndarray, width: int, height: int):
     omega = latlong.row_solid_angles(w_in, h_in)
     Lw = np.empty((h_in, 3, w_in))  # rows contiguous along longitude: the fastest rfft layout
     np.multiply(L.transpose(0, 2, 1), omega[:, None, None], out=Lw)
-    Lhat = np.ascontiguousarray(np.fft.rfft(Lw, axis=-1).transpose(2, 0, 1))  # (F, H_in, 3)
-    X = Lhat.view(np.float64)  # (F, H_in, 6), re and im interleaved: what a real kernel multiplies
-    n_freq = Lhat.shape[0]
+    R = np.fft.rfft(Lw, axis=-1)  # (H_in, 3, F)
+    n_freq = R.shape[2]
+    # (F, H_in, 12): re and im of RGB interleaved (what a real kernel multiplies), the map's
+    # rows then the flipped map's, written in place of a transposed copy plus a concatenation.
+    Z = np.empty((n_freq, h_in, 12))
+    Zcomplex = Z.view(np.complex128)
+    Zcomplex[:, :, :3] = R.transpose(2, 0, 1)
+    Zcomplex[:, :, 3:] = Zcomplex[:, ::-1, :3]
+    Lhat = Zcomplex[:, :, :3]  # (F, H_in, 3)
     h_half = (height + 1) // 2
     q, frac, groups, lat_out, blocks, A, B, index = _plan(h_half, height, width, h_in, w_in)
     lat_in = latlong.row_latitudes(h_in)
@@ -272,16 +270,14 @@ def bake_fft(L: np.ndarray, width: int, height: int):
     # FFT part, block by block: rows r0:r1 for the map and for its flip in one product.
     if groups:
         tasks = [(f, blk) for f in groups for blk in blocks]
-        spectra = _spectra({f: _dirichlet(w_in, f) for f in groups}, index, X, lat_out, lat_in, tasks)
+        spectra = _spectra({f: _dirichlet(w_in, f) for f in groups}, index, Z, lat_out, lat_in, tasks)
         for f, (r0, r1, lo, hi) in tasks:
-            Ehat = spectra[(f, (r0, r1, lo, hi))]
-            Ehat = Ehat.view(np.complex128)  # (F, 2 rows, 3)
+            Ehat = spectra[(f, (r0, r1, lo, hi))].view(np.complex128)  # (F, rows, 6): map RGB, flipped map RGB
             if f:
                 Ehat *= _phase(n_freq, w_in, f)[:, None, None]
-            C = np.fft.irfft(Ehat, n=w_in, axis=0)  # (w_in, 2 rows, 3)
-            cols, n = np.nonzero(frac == f)[0], r1 - r0
-            half[r0:r1, cols, :3] += C[q[cols], :n].transpose(1, 0, 2)
-            half[r0:r1, cols, 3:] += C[q[cols], n:].transpose(1, 0, 2)
+            C = np.fft.irfft(Ehat, n=w_in, axis=0)  # (w_in, rows, 6)
+            cols = np.nonzero(frac == f)[0]
+            half[r0:r1, cols] += C[q[cols]].transpose(1, 0, 2)
 
     E = np.empty((height, width, 3))
     E[:h_half] = half[:, :, :3]
