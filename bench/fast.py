@@ -5,6 +5,8 @@ noisy; the absolute seconds are printed for the record):
 
 * the exact bake of quarry_01_1k (1024x512 -> 256x128) in fresh processes, against the
   time the same process took to read the HDR (target: bake <= read);
+* the exact bake into a map twice as wide as the dome's (the complex closed form) against
+  the window sums those columns took before;
 * the default ``auto`` against the exact ``fft`` on every shared HDR at 256x128, in one
   process (target: never slower, never outside the 0.5% tolerance), and auto's
   predicted exact-bake time against the measured one;
@@ -23,6 +25,7 @@ import statistics
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
@@ -85,6 +88,28 @@ def bench_auto(results: dict) -> list:
               f"[<= 0.50%], fft predicted {predicted * 1e3:.0f} ms")
     results["auto_vs_fft"] = rows
     return rows
+
+
+def bench_upsampled(results: dict) -> dict:
+    """The exact bake of a map twice as wide as the dome's (every output column a quarter
+    texel off the input grid: the complex closed form), against the window sums the same
+    columns took before, in one process: ennis 256x128 -> 512x256."""
+    from stages.bake import bake
+    from stages.radiance import read_texels
+
+    L = read_texels(SHARED / "hdr/ennis.hdr")
+    size = (2 * L.shape[1], 2 * L.shape[0])
+    D = bake(L, size, "fft")
+    t_fft, _ = timed(lambda: bake(L, size, "fft"), 3)
+    t0 = time.perf_counter()
+    X = bake(L, size, "window")
+    t_win = time.perf_counter() - t0
+    err = float(np.abs(D.E - X.E).max() / X.E.max())
+    row = {"size": list(size), "fft_s": t_fft, "window_s": t_win, "speedup": t_win / t_fft, "max_difference": err}
+    print(f"exact bake, ennis {L.shape[1]}x{L.shape[0]} -> {size[0]}x{size[1]} (2x wider): fft {t_fft:.3f} s, "
+          f"window sums {t_win:.2f} s = {t_win / t_fft:.0f}x faster, equal to {err:.0e}")
+    results["upsampled_bake"] = row
+    return row
 
 
 def bench_shade(results: dict, side: int = 2048) -> dict:

@@ -216,6 +216,7 @@ def main(argv=None) -> int:
         from bench import fast
 
         fast.bench_fresh_bake(results)
+        fast.bench_upsampled(results)
         fast.bench_auto(results)
         fast.bench_shade(results)
         fast.bench_processes(results)

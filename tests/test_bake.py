@@ -221,3 +221,40 @@ def test_auto_is_the_exact_bake_at_the_default_size(shared):
     assert cost["project"] > auto.ESTIMATE_SHARE * cost["fft"]
     D = bake(L, (256, 128), "auto")
     assert D.info["chosen"] == "fft" and np.array_equal(D.E, bake(L, (256, 128), "fft").E)
+
+
+@pytest.mark.parametrize("hdr", [h for h in HDRS if h.stem in ("ennis", "uffizi", "wells")] or HDRS[:1],
+                         ids=lambda p: p.stem)
+def test_fft_upsampled_map_is_exact_per_texel_without_window_sums(hdr, monkeypatch):
+    """A diffuse map twice as wide as the dome's map puts every output column a quarter
+    texel off the input grid: no symmetric kernel, so the complex closed form serves both
+    phases (the window sums took 2 s at 512x256 from 256x128 and 124 s at 2048x1024 from
+    1024x512; now 0.05 s and 2 s). Exact per texel as at the default size, against the
+    brute oracle on rows through the poles, the equator and between."""
+    from stages.bake import fft, window
+
+    calls = []
+    real = window.irradiance_rows
+    monkeypatch.setattr(window, "irradiance_rows", lambda *a, **k: calls.append(len(a[3])) or real(*a, **k))
+    L = read_texels(hdr)
+    W, H = 2 * L.shape[1], 2 * L.shape[0]
+    fft._plan.cache_clear()
+    D = bake(L, (W, H), "fft")
+    assert not calls
+    rows = sorted({0, 1, H // 4, H // 2 - 1, H // 2, 3 * H // 4 + 3, H - 1})
+    d = latlong.uv_to_direction(*np.meshgrid((np.arange(W) + 0.5) / W, (np.asarray(rows) + 0.5) / H)).reshape(-1, 3)
+    slow = irradiance_at(L, d).reshape(len(rows), W, 3)
+    err = np.abs(D.E[rows] - slow)
+    assert (err <= 1e-6 * slow + 1e-12 * slow.max()).all(), float((err / np.maximum(slow, 1e-300)).max())
+
+
+def test_fft_serves_a_phase_by_the_cheaper_exact_path():
+    """The complex closed form costs the same per phase whatever the number of columns that
+    share it, the window sums cost per column: a 2x-upsampled width has 2 phases (closed
+    form), 300 columns on a 1024-wide map have 75 phases of 4 columns (window sums)."""
+    from stages.bake import fft
+
+    q, frac = fft._column_phases(1024, 2048)
+    assert fft._general_groups(frac, 1024, 1024, 512, 512 * 300 * 513) == (0.25, 0.75)
+    q, frac = fft._column_phases(1024, 300)
+    assert fft._general_groups(frac, 1024, 150, 512, 75 * 300 * 513) == ()

@@ -22,9 +22,16 @@ with ``D_n`` a Dirichlet kernel, ``sin(n δk) / sin(δk/2)`` (half-way columns) 
 The only per-pair work is one lookup of ``D`` at the pair's ``n``, combined into ``K``
 with the pair's ``a/2`` and ``b`` (map-independent, once per grid pair), and one batched
 matrix product of ``K`` with the map's spectra: no kernel is ever sampled or transformed,
-and nothing depends on the map but the products. The other columns (widths not
-commensurate with the map's) would each need a complex kernel spectrum of their own, so
-they are taken from :mod:`stages.bake.window` instead, exact as well.
+and nothing depends on the map but the products.
+
+Any other phase ``f`` (a diffuse map wider than the dome's map, or a width sharing few
+factors with it) has a complex closed form instead: the lit samples are a run ``lo..hi``
+whose sum of ``e^{iδkm}`` is geometric, so ``K[k] = a/2 (e^{-iδf} S[k+1] + e^{iδf}
+S[k-1]) + b S[k]`` with ``S`` two lookups per pair (:func:`_general_spectra`). Its cost
+is per phase, the window sums' (:mod:`stages.bake.window`, exact as well) per column, so
+each phase takes the cheaper (:func:`_general_groups`): 1024x512 -> 2048x1024 (two
+phases) 2 s instead of 124 s; 300 columns on a 1024-wide map (75 phases of 4) stay with
+the window sums.
 
 Cost, measured on 2 cores (1024x512 -> 256x128): 0.13-0.21 s in a fresh process, 0.09-0.10 s
 warm, 41 MB peak (the map's spectra; the DCT-built kernel spectra this replaced took
@@ -47,7 +54,7 @@ from stages.bake import window
 from stages.common.threads import in_threads, split_among_cores
 
 #: Bump when the numbers this method returns change.
-VERSION = 4
+VERSION = 5
 
 _CHUNK_BYTES = 1 << 20  # gathered values per product (1 MiB: in cache)
 _MIN_STEP = 14  # frequencies per chunk at least (the 2 overlap rows: at most 1/8 extra)
@@ -74,12 +81,34 @@ def _is_symmetric(w_in: int, frac: float) -> bool:
 
 
 def _groups(frac: np.ndarray, w_in: int) -> tuple[float, ...]:
-    """The column phases the closed form serves (symmetric kernels; maps at least 4 wide);
-    every other column is left to the window sums."""
+    """The column phases the real closed form serves (symmetric kernels; maps at least 4
+    wide)."""
     if w_in < 4:
         return ()
     # sorted(set()), not np.unique: that imports numpy.ma (0.03-0.05 s of a fresh process)
     return tuple(f for f in sorted(set(frac.tolist())) if _is_symmetric(w_in, f))
+
+
+#: Cost of one (pair, frequency) of the complex closed form, in units of the real one's
+#: (measured: gathers and products of complex values, zgemm), and of one (output row,
+#: column, input row) window triple in the same units.
+_GENERAL_COST, _WINDOW_COST = 2.0, 35.0
+
+
+def _general_groups(frac: np.ndarray, w_in: int, h_out: int, h_in: int, pair_freq: int) -> tuple[float, ...]:
+    """The other phases that the complex closed form serves, each where it costs less than
+    the window sums of its columns (``pair_freq``: pairs x frequencies of one phase):
+    phases shared by many columns (a map upsampled 2x or 4x has two or four), not the
+    dozens of phases of a width that shares few factors with the map's."""
+    if w_in < 4:
+        return ()
+    symmetric = set(_groups(frac, w_in))
+    counts: dict[float, int] = {}
+    for f in frac.tolist():
+        if f not in symmetric:
+            counts[f] = counts.get(f, 0) + 1
+    return tuple(f for f in sorted(counts)
+                 if _GENERAL_COST * pair_freq < _WINDOW_COST * h_out * counts[f] * h_in)
 
 
 @lru_cache(maxsize=8)
@@ -123,6 +152,28 @@ def _window_index(a: np.ndarray, b: np.ndarray, w_in: int, frac: float) -> np.nd
     return np.where(b >= a, half + 2, np.where(b <= -a, half + 1, n))
 
 
+def _window_ends(a: np.ndarray, b: np.ndarray, w_in: int, frac: float) -> tuple[np.ndarray, np.ndarray]:
+    """For any phase: the first and last lit sample ``m`` (``a cos(δ(m - frac)) + b > 0``,
+    ``m`` counted from the output column's input texel) of each row pair, int64; an empty
+    window has ``hi = lo - 1``, a whole circle ``hi = lo + w_in - 1``. As in
+    :func:`_window_index`, the samples decide, not arccos's rounding."""
+    d = 2.0 * np.pi / w_in
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.where(a > 0, -b / np.where(a > 0, a, 1.0), 0.0)
+    r = np.arccos(np.clip(t, -1.0, 1.0)) / d  # lit where |m - frac| < r
+    lo = np.floor(frac - r).astype(np.int64) + 1
+    hi = np.ceil(frac + r).astype(np.int64) - 1
+    val = lambda m: a * np.cos(d * (m - frac)) + b  # noqa: E731
+    lo = np.where(val(lo - 1) > 0, lo - 1, lo)
+    lo = np.where((lo <= hi) & (val(lo) <= 0), lo + 1, lo)
+    hi = np.where(val(hi + 1) > 0, hi + 1, hi)
+    hi = np.where((hi >= lo) & (val(hi) <= 0), hi - 1, hi)
+    full, empty = b >= a, b <= -a
+    lo = np.where(full | empty, 0, lo)
+    hi = np.where(full, w_in - 1, np.where(empty, -1, np.minimum(hi, lo + w_in - 1)))
+    return lo, hi
+
+
 def _blocks(lat_out: np.ndarray, lat_in: np.ndarray, rows_per_block: int = 8):
     """Split output rows (all with lat >= 0) into blocks and give each its FFT band.
 
@@ -161,14 +212,16 @@ def _plan(h_half: int, h_out: int, w_out: int, h_in: int, w_in: int):
     lat_out = latlong.row_latitudes(h_out)[:h_half]
     lat_in = latlong.row_latitudes(h_in)
     blocks, A, B = _blocks(lat_out, lat_in, _ROWS_PER_BLOCK)
+    pair_freq = sum((r1 - r0) * (hi - lo) for r0, r1, lo, hi in blocks) * (w_in // 2 + 1)
+    general = _general_groups(frac, w_in, h_out, h_in, pair_freq)
     index = {}
-    for f in groups:
+    for f in groups + general:
         for blk in blocks:
             r0, r1, lo, hi = blk
             a = np.cos(lat_out[r0:r1])[:, None] * np.cos(lat_in[lo:hi])[None, :]
             b = np.sin(lat_out[r0:r1])[:, None] * np.sin(lat_in[lo:hi])[None, :]
-            index[(f, blk)] = _window_index(a, b, w_in, f)
-    return q, frac, groups, lat_out, blocks, A, B, index
+            index[(f, blk)] = _window_index(a, b, w_in, f) if f in groups else _window_ends(a, b, w_in, f)
+    return q, frac, groups, general, lat_out, blocks, A, B, index
 
 
 def _phase(n_freq: int, w_in: int, frac: float) -> np.ndarray:
@@ -228,6 +281,60 @@ def _spectra(D: dict, index: dict, Z: np.ndarray, lat_out: np.ndarray, lat_in: n
     return out
 
 
+def _general_spectra(ends: dict, Zc: np.ndarray, lat_out: np.ndarray, lat_in: np.ndarray, w_in: int,
+                     tasks: list) -> dict:
+    """The complex closed form, for a phase ``f`` whose kernel is not symmetric: (F, rows, 6)
+    complex per block ``key = (f, (r0, r1, lo, hi))`` of ``tasks``, the map's RGB then the
+    flipped map's (``Zc`` (F, H_in, 6) complex, the same columns).
+
+    The output column's sum ``C[q] = sum_m κ(m) L(q + m)``, ``κ(m) = a cos(δ(m - f)) + b``
+    on the pair's lit samples ``lo..hi`` (:func:`_window_ends`), has the spectrum
+    ``G[k] L̂[k]`` with ``G[k] = a/2 (e^{-iδf} S[k+1] + e^{iδf} S[k-1]) + b S[k]`` and
+    ``S[k] = sum_{m=lo}^{hi} e^{iδkm} = P[k, hi+1] - P[k, lo]``, ``P[k, m] = e^{iδkm} /
+    (e^{iδk} - 1)`` (``P[0, m] = m``): a geometric sum, so two lookups per pair and
+    frequency, then one complex product per frequency. ``e^{iδkm}`` comes from a table of
+    the ``w_in`` roots of unity at ``km mod w_in`` (exact integer reduction).
+    """
+    F = Zc.shape[0]
+    d = 2.0 * np.pi / w_in
+    roots = np.exp(1j * d * np.arange(w_in))
+    m_min = min(int(ends[key][0].min()) for key in tasks)
+    m_max = max(int(ends[key][1].max()) for key in tasks) + 1
+    m_vals = np.arange(m_min, m_max + 1, dtype=np.int64)
+    out = {key: np.empty((F, key[1][1] - key[1][0], 6), np.complex128) for key in tasks}
+    pick = {key: ((ends[key][1] + 1 - m_min).ravel(), (ends[key][0] - m_min).ravel()) for key in tasks}
+    factors = {}
+    for key in tasks:
+        r0, r1, lo, hi = key[1]
+        factors[key] = (0.5 * np.cos(lat_out[r0:r1])[:, None] * np.cos(lat_in[None, lo:hi]),
+                        np.sin(lat_out[r0:r1])[:, None] * np.sin(lat_in[None, lo:hi]))
+    widest = max(ends[key][0].size for key in tasks)
+    step = min(F, max(8, _CHUNK_BYTES // (16 * max(widest, len(m_vals))) - 2))
+
+    def run(chunks):
+        for k0 in chunks:
+            k1 = min(F, k0 + step)
+            m = k1 - k0
+            k = np.arange(k0 - 1, k1 + 1, dtype=np.int64)  # rows of P: frequencies k0 - 1 .. k1
+            r = roots[np.mod(k, w_in)] - 1.0
+            r[k == 0] = 1.0
+            P = roots[np.mod(k[:, None] * m_vals[None, :], w_in)] / r[:, None]
+            P[k == 0] = m_vals  # S[0] = hi + 1 - lo: the window's length
+            for key in tasks:
+                f = key[0]
+                shape = (m + 2,) + ends[key][0].shape
+                S = (np.take(P, pick[key][0], axis=1) - np.take(P, pick[key][1], axis=1)).reshape(shape)
+                half_a, b = factors[key]
+                G = S[2:] * np.exp(-1j * d * f)
+                G += S[:m] * np.exp(1j * d * f)
+                G *= half_a
+                G += S[1:m + 1] * b
+                np.matmul(G, Zc[k0:k1, key[1][2]:key[1][3]], out=out[key][k0:k1])
+
+    in_threads(run, split_among_cores(list(range(0, F, step))))
+    return out
+
+
 def bake_fft(L: np.ndarray, width: int, height: int):
     """Diffuse map by longitude-FFT convolution; returns (E (height, width, 3), north, south).
 
@@ -250,7 +357,7 @@ def bake_fft(L: np.ndarray, width: int, height: int):
     Zcomplex[:, :, 3:] = Zcomplex[:, ::-1, :3]
     Lhat = Zcomplex[:, :, :3]  # (F, H_in, 3)
     h_half = (height + 1) // 2
-    q, frac, groups, lat_out, blocks, A, B, index = _plan(h_half, height, width, h_in, w_in)
+    q, frac, groups, general, lat_out, blocks, A, B, index = _plan(h_half, height, width, h_in, w_in)
     lat_in = latlong.row_latitudes(h_in)
 
     # Harmonic part, exact for every pair outside the FFT bands: the DC and first
@@ -278,15 +385,22 @@ def bake_fft(L: np.ndarray, width: int, height: int):
             C = np.fft.irfft(Ehat, n=w_in, axis=0)  # (w_in, rows, 6)
             cols = np.nonzero(frac == f)[0]
             half[r0:r1, cols] += C[q[cols]].transpose(1, 0, 2)
+    if general:
+        tasks = [(f, blk) for f in general for blk in blocks]
+        spectra = _general_spectra(index, Zcomplex, lat_out, lat_in, w_in, tasks)
+        for f, (r0, r1, lo, hi) in tasks:
+            C = np.fft.irfft(spectra[(f, (r0, r1, lo, hi))], n=w_in, axis=0)  # (w_in, rows, 6)
+            cols = np.nonzero(frac == f)[0]
+            half[r0:r1, cols] += C[q[cols]].transpose(1, 0, 2)
 
     E = np.empty((height, width, 3))
     E[:h_half] = half[:, :, :3]
     n_mirror = height // 2
     E[height - n_mirror:] = half[:n_mirror, :, 3:][::-1]
     np.maximum(E, 0.0, out=E)  # every term is >= 0: what is below is FFT rounding (~1e-14 of the peak)
-    # Columns whose kernel is not symmetric (widths not commensurate with the map's), and
-    # maps too narrow for the closed form: window sums are exact.
-    other = np.nonzero(~np.isin(frac, groups))[0]
+    # Columns of phases shared by too few columns for the closed form to pay, and maps
+    # too narrow for it: window sums are exact.
+    other = np.nonzero(~np.isin(frac, groups + general))[0]
     if other.size:
         P = window.prefix_sums(L)
         E[:, other] = window.irradiance_rows(P, w_in, latlong.row_latitudes(height), lon_out[other])
@@ -307,5 +421,7 @@ def work(h_in: int, w_in: int, width: int, height: int) -> tuple[int, int]:
     groups = _groups(frac, w_in)
     h_half = (height + 1) // 2
     blocks, _, _ = _blocks(latlong.row_latitudes(height)[:h_half], latlong.row_latitudes(h_in), _ROWS_PER_BLOCK)
-    pairs = sum((r1 - r0) * (hi - lo) for r0, r1, lo, hi in blocks)
-    return pairs * (w_in // 2 + 1) * len(groups), int((~np.isin(frac, groups)).sum())
+    pair_freq = sum((r1 - r0) * (hi - lo) for r0, r1, lo, hi in blocks) * (w_in // 2 + 1)
+    general = _general_groups(frac, w_in, height, h_in, pair_freq)
+    return (int(pair_freq * (len(groups) + _GENERAL_COST * len(general))),
+            int((~np.isin(frac, groups + general)).sum()))
