@@ -33,9 +33,10 @@ each phase takes the cheaper (:func:`_general_groups`): 1024x512 -> 2048x1024 (t
 phases) 2 s instead of 124 s; 300 columns on a 1024-wide map (75 phases of 4) stay with
 the window sums.
 
-Cost, measured on 2 cores (1024x512 -> 256x128): 0.13-0.21 s in a fresh process, 0.09-0.10 s
-warm, 41 MB peak (the map's spectra; the DCT-built kernel spectra this replaced took
-0.43-0.9 s cold and 208 MB). float32 products were tried: no faster, and 7e6 relative error
+Cost, measured on 2 cores (1024x512 -> 256x128): 0.11-0.13 s in a fresh process, 0.07-0.085 s
+warm, 26 MB peak (the rows' spectra, read where the FFT leaves them: fresh pages cost
+~1.5 ms per MB on these machines; the DCT-built kernel spectra this replaced took 0.43-0.9
+s cold and 208 MB). float32 products were tried: no faster, and 7e6 relative error
 on the dark texels of a one-hemisphere map, so everything stays float64 (1e-13 per texel).
 
 References
@@ -229,28 +230,34 @@ def _phase(n_freq: int, w_in: int, frac: float) -> np.ndarray:
     return np.exp(2j * np.pi * np.arange(n_freq) * frac / w_in)
 
 
-def _spectra(D: dict, index: dict, Z: np.ndarray, lat_out: np.ndarray, lat_in: np.ndarray,
+def _spectra(D: dict, index: dict, R64: np.ndarray, lat_out: np.ndarray, lat_in: np.ndarray, omega: np.ndarray,
              tasks: list) -> dict:
-    """``sum_i K_oi[k] Z[k, i]`` for every block ``key = (frac, (r0, r1, lo, hi))`` of
-    ``tasks``: (F, rows, 12) per block. ``Z`` (F, H_in, 12) holds the map's spectra (re, im
-    of RGB) and, in columns 6-11, the map's flipped upside down.
+    """``sum_i K_oi[k] ω_i L̂_i[k]`` for every block ``key = (frac, (r0, r1, lo, hi))`` of
+    ``tasks``, for the map and for the map flipped upside down: (F, rows, 12) per block,
+    the map's 6 values (re, im of RGB) then the flipped map's. ``R64`` (H_in, F, 6) holds the rows' spectra
+    (re, im of RGB), ``omega`` (H_in,) the rows' texel solid angles (sr).
 
     ``K_oi[k] = a_oi (D[k-1] + D[k+1]) / 2 + b_oi D[k]`` at the pair's window ``n``
-    (``index[key]``), ``a = cos_o cos_i``, ``b = sin_o sin_i``. Per frequency chunk, each
-    block gathers its pairs' Dirichlet values once, combines them into K in place, and
-    multiplies K by the map's spectra beside the flipped map's (the band is symmetric about
-    the equator, so the flipped map's pairs are the map's): one product of 12 columns per
+    (``index[key]``), ``a = cos_o cos_i``, ``b = sin_o sin_i``. Per frequency chunk, the
+    spectra of the widest band are copied beside the flipped map's (the bands are
+    symmetric about the equator and nested, so the flipped map's pairs are the map's), and
+    each block gathers its pairs' Dirichlet values once, combines them into K (with ω_i)
+    in place and multiplies K by its part of the copy: one product of 12 columns per
     frequency, written straight into the result. Chunks are a few frequencies wide so that
     the gathered values stay in cache (~1 MB) in buffers each thread reuses, and are
     shared out over :func:`stages.common.threads.cores` threads, since BLAS runs GEMMs
     this small on one core. (Multiplying the gathered values by three shifted right-hand
-    sides instead, 36 columns, and combining after, took 1.6x as long.)
+    sides, 36 columns, and combining after took 1.6x as long; a transposed copy of all the
+    spectra beside a flipped one cost 25 MB of fresh pages and 30 ms; K stacked over its
+    own reverse, 6 columns, 1.3x.)
     """
-    F = Z.shape[0]
+    F = R64.shape[1]
     out = {key: np.empty((F, key[1][1] - key[1][0], 12)) for key in tasks}
     widest = max(index[key].size for key in tasks)
     step = min(F, max(_MIN_STEP, _CHUNK_BYTES // (8 * widest) - 2))  # the 2 overlap rows: at most 1/8 extra
-    ci, si = np.cos(lat_in), np.sin(lat_in)
+    b_lo = min(key[1][2] for key in tasks)
+    b_hi = R64.shape[0] - b_lo
+    ci, si = np.cos(lat_in) * omega, np.sin(lat_in) * omega
     factors = {}
     for key in tasks:
         r0, r1, lo, hi = key[1]
@@ -261,9 +268,13 @@ def _spectra(D: dict, index: dict, Z: np.ndarray, lat_out: np.ndarray, lat_in: n
         G = np.empty((step + 2) * widest)
         K = np.empty(step * widest)
         T = np.empty(step * widest)
+        X = np.empty((step, b_hi - b_lo, 12))
         for k0 in chunks:
             k1 = min(F, k0 + step)
             m = k1 - k0  # rows k0 .. k1 + 1 of D are frequencies k0 - 1 .. k1
+            band = R64[b_lo:b_hi, k0:k1]
+            X[:m, :, :6] = band.transpose(1, 0, 2)
+            X[:m, :, 6:] = band[::-1].transpose(1, 0, 2)
             for key in tasks:
                 n = index[key]
                 lo, hi = key[1][2:]
@@ -274,18 +285,19 @@ def _spectra(D: dict, index: dict, Z: np.ndarray, lat_out: np.ndarray, lat_in: n
                 Kk = np.add(Gk[:m], Gk[2:], out=K[:m * n.size].reshape(shape))  # D[k - 1] + D[k + 1]
                 Kk *= half_a
                 Kk += np.multiply(Gk[1:m + 1], b, out=T[:m * n.size].reshape(shape))  # + b D[k]
-                np.matmul(Kk, Z[k0:k1, lo:hi], out=out[key][k0:k1])
+                np.matmul(Kk, X[:m, lo - b_lo:hi - b_lo], out=out[key][k0:k1])
 
     chunks = list(range(0, F, step))
     in_threads(run, split_among_cores(chunks))
     return out
 
 
-def _general_spectra(ends: dict, Zc: np.ndarray, lat_out: np.ndarray, lat_in: np.ndarray, w_in: int,
-                     tasks: list) -> dict:
-    """The complex closed form, for a phase ``f`` whose kernel is not symmetric: (F, rows, 6)
-    complex per block ``key = (f, (r0, r1, lo, hi))`` of ``tasks``, the map's RGB then the
-    flipped map's (``Zc`` (F, H_in, 6) complex, the same columns).
+def _general_spectra(ends: dict, R: np.ndarray, lat_out: np.ndarray, lat_in: np.ndarray, omega: np.ndarray,
+                     w_in: int, tasks: list) -> dict:
+    """The complex closed form, for a phase ``f`` whose kernel is not symmetric: (F, 2 rows,
+    3) complex per block ``key = (f, (r0, r1, lo, hi))`` of ``tasks``, the flipped map's
+    rows after the map's (``R`` (H_in, F, 3) complex: the rows' spectra; ``omega`` their
+    solid angles; the flipped map by G's columns reversed, as in :func:`_spectra`).
 
     The output column's sum ``C[q] = sum_m κ(m) L(q + m)``, ``κ(m) = a cos(δ(m - f)) + b``
     on the pair's lit samples ``lo..hi`` (:func:`_window_ends`), has the spectrum
@@ -295,19 +307,19 @@ def _general_spectra(ends: dict, Zc: np.ndarray, lat_out: np.ndarray, lat_in: np
     frequency, then one complex product per frequency. ``e^{iδkm}`` comes from a table of
     the ``w_in`` roots of unity at ``km mod w_in`` (exact integer reduction).
     """
-    F = Zc.shape[0]
+    F = R.shape[1]
     d = 2.0 * np.pi / w_in
     roots = np.exp(1j * d * np.arange(w_in))
     m_min = min(int(ends[key][0].min()) for key in tasks)
     m_max = max(int(ends[key][1].max()) for key in tasks) + 1
     m_vals = np.arange(m_min, m_max + 1, dtype=np.int64)
-    out = {key: np.empty((F, key[1][1] - key[1][0], 6), np.complex128) for key in tasks}
+    out = {key: np.empty((F, 2 * (key[1][1] - key[1][0]), 3), np.complex128) for key in tasks}
     pick = {key: ((ends[key][1] + 1 - m_min).ravel(), (ends[key][0] - m_min).ravel()) for key in tasks}
     factors = {}
     for key in tasks:
         r0, r1, lo, hi = key[1]
-        factors[key] = (0.5 * np.cos(lat_out[r0:r1])[:, None] * np.cos(lat_in[None, lo:hi]),
-                        np.sin(lat_out[r0:r1])[:, None] * np.sin(lat_in[None, lo:hi]))
+        factors[key] = (0.5 * np.cos(lat_out[r0:r1])[:, None] * (np.cos(lat_in) * omega)[None, lo:hi],
+                        np.sin(lat_out[r0:r1])[:, None] * (np.sin(lat_in) * omega)[None, lo:hi])
     widest = max(ends[key][0].size for key in tasks)
     step = min(F, max(8, _CHUNK_BYTES // (16 * max(widest, len(m_vals))) - 2))
 
@@ -325,14 +337,26 @@ def _general_spectra(ends: dict, Zc: np.ndarray, lat_out: np.ndarray, lat_in: np
                 shape = (m + 2,) + ends[key][0].shape
                 S = (np.take(P, pick[key][0], axis=1) - np.take(P, pick[key][1], axis=1)).reshape(shape)
                 half_a, b = factors[key]
-                G = S[2:] * np.exp(-1j * d * f)
+                r = shape[1]
+                GG = np.empty((m, 2 * r, shape[2]), np.complex128)
+                G = np.multiply(S[2:], np.exp(-1j * d * f), out=GG[:, :r])
                 G += S[:m] * np.exp(1j * d * f)
                 G *= half_a
                 G += S[1:m + 1] * b
-                np.matmul(G, Zc[k0:k1, key[1][2]:key[1][3]], out=out[key][k0:k1])
+                GG[:, r:] = G[:, :, ::-1]  # the flipped map's rows
+                lo, hi = key[1][2:]
+                np.matmul(GG, R[lo:hi, k0:k1].transpose(1, 0, 2), out=out[key][k0:k1])
 
     in_threads(run, split_among_cores(list(range(0, F, step))))
     return out
+
+
+def _add_columns(half: np.ndarray, C: np.ndarray, r0: int, r1: int, q: np.ndarray, cols: np.ndarray) -> None:
+    """Add a block's circular sums ``C`` (w_in, 2 rows, 3) at the input texels ``q`` of the
+    output columns ``cols`` to ``half`` (rows, width, 6: the map's RGB, the flipped map's)."""
+    n = r1 - r0
+    half[r0:r1, cols, :3] += C[q[cols], :n].transpose(1, 0, 2)
+    half[r0:r1, cols, 3:] += C[q[cols], n:].transpose(1, 0, 2)
 
 
 def bake_fft(L: np.ndarray, width: int, height: int):
@@ -345,26 +369,19 @@ def bake_fft(L: np.ndarray, width: int, height: int):
     """
     h_in, w_in, _ = L.shape
     omega = latlong.row_solid_angles(w_in, h_in)
-    Lw = np.empty((h_in, 3, w_in))  # rows contiguous along longitude: the fastest rfft layout
-    np.multiply(L.transpose(0, 2, 1), omega[:, None, None], out=Lw)
-    R = np.fft.rfft(Lw, axis=-1)  # (H_in, 3, F)
-    n_freq = R.shape[2]
-    # (F, H_in, 12): re and im of RGB interleaved (what a real kernel multiplies), the map's
-    # rows then the flipped map's, written in place of a transposed copy plus a concatenation.
-    Z = np.empty((n_freq, h_in, 12))
-    Zcomplex = Z.view(np.complex128)
-    Zcomplex[:, :, :3] = R.transpose(2, 0, 1)
-    Zcomplex[:, :, 3:] = Zcomplex[:, ::-1, :3]
-    Lhat = Zcomplex[:, :, :3]  # (F, H_in, 3)
+    # The rows' spectra, unweighted (the solid angles go into the kernels' row factors):
+    # (H_in, F, 3), the only map-sized array made (fresh pages cost ~1.5 ms per MB here).
+    R = np.fft.rfft(L, axis=1, out=np.empty((h_in, w_in // 2 + 1, 3), np.complex128))  # C order, whatever L's
+    n_freq = R.shape[1]
     h_half = (height + 1) // 2
     q, frac, groups, general, lat_out, blocks, A, B, index = _plan(h_half, height, width, h_in, w_in)
     lat_in = latlong.row_latitudes(h_in)
 
     # Harmonic part, exact for every pair outside the FFT bands: the DC and first
     # longitude harmonic of each row, sum_i L_i (1, cos lon_i, sin lon_i).
-    Z0 = Lhat[0].real
+    Z0 = R[:, 0].real * omega[:, None]
     if w_in >= 2:
-        Z1 = Lhat[1] * np.exp(1j * np.pi * (1.0 - 1.0 / w_in))  # sum_i L_i exp(i lon_i)
+        Z1 = R[:, 1] * omega[:, None] * np.exp(1j * np.pi * (1.0 - 1.0 / w_in))  # sum_i L_i exp(i lon_i)
         Zc, Zs = Z1.real, Z1.imag
     else:
         Zc, Zs = Z0, np.zeros_like(Z0)
@@ -377,21 +394,20 @@ def bake_fft(L: np.ndarray, width: int, height: int):
     # FFT part, block by block: rows r0:r1 for the map and for its flip in one product.
     if groups:
         tasks = [(f, blk) for f in groups for blk in blocks]
-        spectra = _spectra({f: _dirichlet(w_in, f) for f in groups}, index, Z, lat_out, lat_in, tasks)
+        spectra = _spectra({f: _dirichlet(w_in, f) for f in groups}, index, R.view(np.float64), lat_out, lat_in,
+                           omega, tasks)
         for f, (r0, r1, lo, hi) in tasks:
-            Ehat = spectra[(f, (r0, r1, lo, hi))].view(np.complex128)  # (F, rows, 6): map RGB, flipped map RGB
+            Ehat = spectra[(f, (r0, r1, lo, hi))].view(np.complex128)  # (F, rows, 6): the map's RGB, the flip's
             if f:
                 Ehat *= _phase(n_freq, w_in, f)[:, None, None]
-            C = np.fft.irfft(Ehat, n=w_in, axis=0)  # (w_in, rows, 6)
             cols = np.nonzero(frac == f)[0]
-            half[r0:r1, cols] += C[q[cols]].transpose(1, 0, 2)
+            half[r0:r1, cols] += np.fft.irfft(Ehat, n=w_in, axis=0)[q[cols]].transpose(1, 0, 2)
     if general:
         tasks = [(f, blk) for f in general for blk in blocks]
-        spectra = _general_spectra(index, Zcomplex, lat_out, lat_in, w_in, tasks)
+        spectra = _general_spectra(index, R, lat_out, lat_in, omega, w_in, tasks)
         for f, (r0, r1, lo, hi) in tasks:
-            C = np.fft.irfft(spectra[(f, (r0, r1, lo, hi))], n=w_in, axis=0)  # (w_in, rows, 6)
-            cols = np.nonzero(frac == f)[0]
-            half[r0:r1, cols] += C[q[cols]].transpose(1, 0, 2)
+            C = np.fft.irfft(spectra[(f, (r0, r1, lo, hi))], n=w_in, axis=0)
+            _add_columns(half, C, r0, r1, q, np.nonzero(frac == f)[0])
 
     E = np.empty((height, width, 3))
     E[:h_half] = half[:, :, :3]
