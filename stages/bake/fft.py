@@ -34,8 +34,8 @@ phases) 2 s instead of 124 s; 300 columns on a 1024-wide map (75 phases of 4) st
 the window sums.
 
 Cost, measured on 2 cores (1024x512 -> 256x128): 0.11-0.13 s in a fresh process, 0.07-0.085 s
-warm, 26 MB peak (the rows' spectra, read where the FFT leaves them: fresh pages cost
-~1.5 ms per MB on these machines; the DCT-built kernel spectra this replaced took 0.43-0.9
+warm, 26 MB peak (the rows' spectra, read where the FFT leaves them: a fresh page costs
+0.2-1.5 ms per MB on these machines; the DCT-built kernel spectra this replaced took 0.43-0.9
 s cold and 208 MB). float32 products were tried: no faster, and 7e6 relative error
 on the dark texels of a one-hemisphere map, so everything stays float64 (1e-13 per texel).
 
@@ -370,7 +370,7 @@ def bake_fft(L: np.ndarray, width: int, height: int):
     h_in, w_in, _ = L.shape
     omega = latlong.row_solid_angles(w_in, h_in)
     # The rows' spectra, unweighted (the solid angles go into the kernels' row factors):
-    # (H_in, F, 3), the only map-sized array made (fresh pages cost ~1.5 ms per MB here).
+    # (H_in, F, 3), the only map-sized array made (fresh pages cost 0.2-1.5 ms per MB here).
     R = np.fft.rfft(L, axis=1, out=np.empty((h_in, w_in // 2 + 1, 3), np.complex128))  # C order, whatever L's
     n_freq = R.shape[1]
     h_half = (height + 1) // 2
@@ -429,10 +429,11 @@ def bake_fft(L: np.ndarray, width: int, height: int):
 bake_fft.version = VERSION
 
 
+@lru_cache(maxsize=64)
 def work(h_in: int, w_in: int, width: int, height: int) -> tuple[int, int]:
     """The operation counts of :func:`bake_fft` for these sizes, for cost models: (row
     pairs x frequencies of the closed-form products, output columns left to the window
-    sums). O(height x h_in), no map needed."""
+    sums). O(height x h_in), no map needed; memoised (µs on a repeat)."""
     q, frac = _column_phases(w_in, width)
     groups = _groups(frac, w_in)
     h_half = (height + 1) // 2
