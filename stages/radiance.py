@@ -275,7 +275,7 @@ def load_radiance_map(path: str | None, layout: str = "automatic", sanitize: str
         warnings.append(f"{path}: {out_of_gamut} texel(s) outside the {working_space} gamut clamped to 0")
     # Held at float32 precision (what the files give: RGBE has 8 mantissa bits, half 11,
     # float 24), so that the cached map (stored as float32) equals a fresh read bit for bit.
-    L = L.astype(np.float32).astype(np.float64)
+    L = np.ascontiguousarray(L.astype(np.float32), dtype=np.float64)  # row-major, as the cached map is
     return RadianceMap(L=L, source=str(path), content_hash=_hash(L), layout=fmt, color_space=space,
                        warnings=tuple(warnings), sanitized=replaced)
 
