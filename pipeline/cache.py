@@ -4,8 +4,10 @@ A stage asks for a result by a *key*: a JSON-able dict of the content hashes of 
 inputs the result depends on and the parameters that change it. The runner adds the
 stage's name and version, so an edited input, a new parameter or a code change all miss.
 The entry file is ``<root>/<hex[:2]>/<hex>.npz`` (hex = sha256 of the canonical key):
-the result's named arrays, its JSON metadata, the key itself, and a sha256 *checksum*
-over the arrays (name, dtype, shape and bytes).
+the result's named arrays, its JSON metadata, the key itself, and a *checksum* over the
+arrays (name, dtype, shape and bytes): CRC-32, the integrity check zip and PNG use — an
+entry's check against its own bytes needs no collision resistance, unlike the keys, which
+are content hashes (blake2b, sha256).
 
 Every read is verified: the file must load, hold the same key, match its checksum, and
 have only finite floating-point values, and the stage's decoder must accept its shapes.
@@ -44,12 +46,22 @@ def cache_key(stage: str, version: int, key: dict) -> tuple[str, str]:
     return hashlib.sha256(text.encode()).hexdigest(), text
 
 
-def checksum(arrays: dict, algorithm: str = "blake2b") -> str:
+def checksum(arrays: dict, algorithm: str = "crc32") -> str:
     """A digest over every array's name, dtype, shape and bytes, in name order:
-    ``blake2b:<hex>`` (4-5x faster than sha256 here: 17 MB verify in 0.03 s, not 0.13 s);
-    ``algorithm="sha256"`` gives the bare hex digest the entries written before used."""
+    ``crc32:<hex>`` (2.3 GB/s here: a 13.5 MB entry verifies in 6 ms; blake2b took 25 ms,
+    sha256 10-60 ms by machine); ``"blake2b"`` and ``"sha256"`` (bare hex) give the forms
+    entries written before used, which still verify."""
     import numpy as np
 
+    if algorithm == "crc32":
+        import zlib
+
+        crc = 0
+        for name in sorted(arrays):
+            a = np.ascontiguousarray(arrays[name])
+            crc = zlib.crc32(f"{name}|{a.dtype.str}|{a.shape}|".encode(), crc)
+            crc = zlib.crc32(a.reshape(-1).view(np.uint8), crc)
+        return f"crc32:{crc:08x}"
     h = hashlib.blake2b(digest_size=32) if algorithm == "blake2b" else hashlib.sha256()
     for name in sorted(arrays):
         a = np.ascontiguousarray(arrays[name])
@@ -59,8 +71,9 @@ def checksum(arrays: dict, algorithm: str = "blake2b") -> str:
 
 
 def verify(arrays: dict, stored: str) -> bool:
-    """Whether ``stored`` (either form of :func:`checksum`) matches ``arrays``."""
-    return checksum(arrays, "blake2b" if stored.startswith("blake2b:") else "sha256") == stored
+    """Whether ``stored`` (any form of :func:`checksum`) matches ``arrays``."""
+    algorithm = stored.split(":", 1)[0] if ":" in stored else "sha256"
+    return algorithm in ("crc32", "blake2b", "sha256") and checksum(arrays, algorithm) == stored
 
 
 class BadEntry(Exception):

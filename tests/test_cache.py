@@ -82,6 +82,23 @@ def test_key_and_checksum_are_canonical():
     assert checksum(x) != checksum({"E": np.zeros((4,))})  # same bytes, another shape
 
 
+def test_every_checksum_form_verifies_and_catches_one_changed_byte():
+    """New entries carry a CRC-32; entries written by earlier versions (blake2b, bare
+    sha256) still verify; one changed byte, a renamed array or an unknown form fails."""
+    from pipeline.cache import verify
+
+    arrays = {"E": np.random.default_rng(0).random((64, 32, 3)), "n": np.arange(3.0)}
+    forms = [checksum(arrays), checksum(arrays, "blake2b"), checksum(arrays, "sha256")]
+    assert forms[0].startswith("crc32:") and forms[1].startswith("blake2b:") and ":" not in forms[2]
+    changed = {"E": arrays["E"].copy(), "n": arrays["n"]}
+    changed["E"].reshape(-1).view(np.uint8)[12345] ^= 1
+    for stored in forms:
+        assert verify(arrays, stored)
+        assert not verify(changed, stored)
+        assert not verify({"F": arrays["E"], "n": arrays["n"]}, stored)
+    assert not verify(arrays, "md5:" + forms[2][:32])
+
+
 def test_fetch_without_a_cache_computes_every_time():
     calls = []
     codec = Codec(lambda v: ({"v": v}, {}), lambda a, m: a["v"])
