@@ -30,6 +30,7 @@ import numpy as np
 
 from stages import usd_read
 from stages.common.contract import Codec, Stage
+from stages.common.digest import file_digest
 from stages.common.errors import IblError
 from stages.geometry import element_count
 from stages.material_graph import Const, Field, Images, MeshMaterial, SpecularParams, Surface, broadcast, combine, scalar
@@ -271,15 +272,6 @@ def _mtlx_version() -> str:
     return mtlx.version()
 
 
-def _file_hash(path: str) -> str:
-    """blake2b of a file's bytes (the cache key's content of an input)."""
-    h = hashlib.blake2b(digest_size=20)
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 22), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 def _albedo_codec(paths: list[str]) -> Codec:
     """The sampled per-vertex albedo of the textured meshes by mesh path, each distinct
     array stored once (instances of one asset sample the same st: OpenChessSet's 16 pawns
@@ -338,10 +330,10 @@ def _run(inputs: dict, opts: Options, ctx) -> dict:
             # Sampling the textures (and decoding them) is most of this stage: cached on the
             # content of every file the values depend on (the layers with the meshes, st and
             # bindings; the MaterialX documents; the textures) and the working space.
-            key = {"layers": [(p, _file_hash(p)) for p in sorted(scene.inputs) if Path(p).is_file()],
-                   "documents": [(str(p), _file_hash(p)) for p in docs],
+            key = {"layers": [(p, file_digest(p)) for p in sorted(scene.inputs) if Path(p).is_file()],
+                   "documents": [(str(p), file_digest(p)) for p in docs],
                    "materialx": _mtlx_version() if docs else None,  # its standard libraries define the nodes
-                   "textures": [(w[0], w[1], _file_hash(w[0])) for w in wanted],
+                   "textures": [(w[0], w[1], file_digest(w[0])) for w in wanted],
                    "expansion": hashlib.blake2b((scene.expansion_layer or "").encode(), digest_size=16).hexdigest(),
                    "space": opts.color_space, "code": ALBEDO_CACHE_VERSION}
             sampled = ctx.cached(key, sample_all, _albedo_codec([m.path for m in textured]),

@@ -28,6 +28,7 @@ import numpy as np
 from stages import color, image_io, latlong, layouts
 from stages.common import defaults
 from stages.common.contract import Codec, Stage
+from stages.common.digest import file_digest
 from stages.common.errors import IblError
 
 #: Lat-long maps wider than this are reduced while they are read (``--max-map-width``).
@@ -374,15 +375,6 @@ def _reader_fingerprint() -> str:
     return ",".join(sorted(p.name for p in site.glob("[Oo]pen[Ii]mage[Ii][Oo]-*.dist-info"))) or "unknown"
 
 
-def _file_digest(path: str) -> str:
-    """blake2b of a file's bytes."""
-    h = hashlib.blake2b(digest_size=20)
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 22), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 def _encode_map(m: RadianceMap) -> tuple[dict, dict]:
     return ({"L": m.L.astype(np.float32)},
             {"source": m.source, "content_hash": m.content_hash, "layout": m.layout, "color_space": m.color_space,
@@ -417,7 +409,7 @@ def _run(inputs: dict, opts: Options, ctx) -> dict:
             else:
                 # Cached on the file's bytes and every option the reader reads: a warm run
                 # neither imports OpenImageIO nor decodes (quarry_01_1k: 0.08-0.12 s -> ~0.02 s).
-                maps[key] = ctx.cached({"file": str(d.texture), "bytes": _file_digest(d.texture),
+                maps[key] = ctx.cached({"file": str(d.texture), "bytes": file_digest(d.texture),
                                         "layout": d.texture_format, "texture_space": d.texture_color_space,
                                         "sanitize": opts.sanitize, "space": opts.color_space,
                                         "max_width": opts.max_map_width, "reader": _reader_fingerprint(),
