@@ -125,12 +125,12 @@ def _dirichlet(w_in: int, frac: float) -> np.ndarray:
     k = np.arange(-1, half + 2, dtype=np.int64)[:, None]
     n = np.arange(half + 1, dtype=np.int64)[None, :]
     odd = 2 * n if frac else 2 * n + 1  # sin(odd · πk / w_in) / sin(πk / w_in)
-    num = np.sin(np.pi * np.mod(odd * k, 2 * w_in) / w_in)
-    den = np.sin(np.pi * np.mod(k, 2 * w_in) / w_in)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        D = np.where(k == 0, odd.astype(np.float64), num / den)
+    sines = np.sin(np.pi * np.arange(2 * w_in) / w_in)  # sin(πj / w_in), j mod 2 w_in: a lookup, not a sine each
+    num = sines[np.mod(odd * k, 2 * w_in)]
+    den = sines[np.mod(k, 2 * w_in)]
     out = np.zeros((len(k), half + 3))
-    out[:, :half + 1] = D
+    np.divide(num, den, out=out[:, :half + 1], where=k != 0)
+    out[1, :half + 1] = odd[0]  # k = 0: the window's length
     out[1, half + 2] = w_in  # the whole circle: w_in at k = 0 only
     return out
 
