@@ -4,7 +4,8 @@ Every figure is a ratio against a baseline timed in the same run (these machines
 noisy; the absolute seconds are printed for the record):
 
 * the exact bake of quarry_01_1k (1024x512 -> 256x128) in fresh processes, against the
-  time the same process took to read the HDR (target: bake <= read);
+  time the same process took to read the HDR once its libraries were imported (target:
+  bake <= read), and against the read with its imports;
 * the exact bake into a map twice as wide as the dome's (the complex closed form) against
   the window sums those columns took before;
 * the default ``auto`` against the exact ``fft`` on every shared HDR at 256x128, in one
@@ -36,12 +37,15 @@ _FRESH_BAKE = """
 import json, sys, time
 t0 = time.perf_counter()
 from stages.radiance import read_texels
+import OpenImageIO
+t_imported = time.perf_counter()
 L = read_texels(sys.argv[1])
 t1 = time.perf_counter()
 from stages.bake import bake
 D = bake(L, (256, 128), sys.argv[2])
 t2 = time.perf_counter()
-print(json.dumps({"read_s": t1 - t0, "bake_s": t2 - t1, "chosen": D.info.get("chosen", sys.argv[2])}))
+print(json.dumps({"read_s": t1 - t0, "bare_read_s": t1 - t_imported, "bake_s": t2 - t1,
+                  "chosen": D.info.get("chosen", sys.argv[2])}))
 """
 
 
@@ -57,12 +61,13 @@ def bench_fresh_bake(results: dict, repeat: int = 5) -> dict:
     for method in ("fft", "auto"):
         runs = [_fresh(_FRESH_BAKE, hdr, method) for _ in range(repeat)]
         read = statistics.median(r["read_s"] for r in runs)
+        bare = statistics.median(r["bare_read_s"] for r in runs)
         bake = statistics.median(r["bake_s"] for r in runs)
-        row[method] = {"read_s": read, "bake_s": bake, "ratio_bake_to_read": bake / read,
-                       "chosen": runs[0]["chosen"]}
-        print(f"fresh process, {method} quarry_01_1k 1024x512 -> 256x128: bake {bake:.3f} s, read {read:.3f} s "
-              f"= {bake / read:.2f}x the read [target <= 1]" + (f" (chose {runs[0]['chosen']})" if method == "auto"
-                                                                   else ""))
+        row[method] = {"read_s": read, "bare_read_s": bare, "bake_s": bake, "ratio_bake_to_read": bake / read,
+                       "ratio_bake_to_bare_read": bake / bare, "chosen": runs[0]["chosen"]}
+        print(f"fresh process, {method} quarry_01_1k 1024x512 -> 256x128: bake {bake:.3f} s = {bake / bare:.2f}x "
+              f"the read of the HDR ({bare:.3f} s, its libraries imported) [target <= 1], {bake / read:.2f}x the "
+              f"read with its imports ({read:.3f} s)" + (f" (chose {runs[0]['chosen']})" if method == "auto" else ""))
     results["fresh_bake"] = row
     return row
 

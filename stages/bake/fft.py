@@ -264,17 +264,23 @@ def _spectra(D: dict, index: dict, R64: np.ndarray, lat_out: np.ndarray, lat_in:
         factors[key] = (0.5 * np.cos(lat_out[r0:r1])[:, None] * ci[None, lo:hi],
                         np.sin(lat_out[r0:r1])[:, None] * si[None, lo:hi])
 
+    # A texel row's 6 values at one frequency as one 48-byte record: the band copies below
+    # move records, 2x faster than 6-element inner loops.
+    record = np.dtype((np.void, 48))
+    Rv = R64.view(record).reshape(R64.shape[:2])
+
     def run(chunks):
         G = np.empty((step + 2) * widest)
         K = np.empty(step * widest)
         T = np.empty(step * widest)
         X = np.empty((step, b_hi - b_lo, 12))
+        Xv = X.view(record).reshape(step, b_hi - b_lo, 2)
         for k0 in chunks:
             k1 = min(F, k0 + step)
             m = k1 - k0  # rows k0 .. k1 + 1 of D are frequencies k0 - 1 .. k1
-            band = R64[b_lo:b_hi, k0:k1]
-            X[:m, :, :6] = band.transpose(1, 0, 2)
-            X[:m, :, 6:] = band[::-1].transpose(1, 0, 2)
+            band = Rv[b_lo:b_hi, k0:k1]
+            Xv[:m, :, 0] = band.T
+            Xv[:m, :, 1] = band[::-1].T
             for key in tasks:
                 n = index[key]
                 lo, hi = key[1][2:]
