@@ -33,7 +33,7 @@ each phase takes the cheaper (:func:`_general_groups`): 1024x512 -> 2048x1024 (t
 phases) 2 s instead of 124 s; 300 columns on a 1024-wide map (75 phases of 4) stay with
 the window sums.
 
-Cost, measured on 2 cores (1024x512 -> 256x128): 0.11-0.13 s in a fresh process, 0.07-0.085 s
+Cost, measured on 2 cores (1024x512 -> 256x128): 0.08-0.11 s in a fresh process, 0.046-0.056 s
 warm, 26 MB peak (the rows' spectra, read where the FFT leaves them: a fresh page costs
 0.2-1.5 ms per MB on these machines; the DCT-built kernel spectra this replaced took 0.43-0.9
 s cold and 208 MB). float32 products were tried: no faster, and 7e6 relative error
