@@ -200,7 +200,7 @@ def _execute(decision, opts: RunOptions, products: dict, ctx: _Context) -> Stage
         unit, basis = s.cache_unit
         if ctx.hits and not ctx.misses:
             status, reason = "cached", f"cached: {ctx.hits} {unit}(s) with the same {basis} and code version"
-        else:
+        elif ctx.misses:  # (neither: nothing to cache this run, e.g. no textured mesh)
             reason += f": no cached {unit}" if ctx.cache.root is not None else ": cache disabled"
     return StageReport(s.name, status, reason, seconds, s.describe(made, sopts), ctx.hits, ctx.misses)
 
