@@ -148,12 +148,18 @@ def face_normals(points: np.ndarray, counts: np.ndarray, indices: np.ndarray) ->
     return _unit_rows(face_area_vectors(points, counts, indices))
 
 
-def largest_face_normals(points: np.ndarray, counts: np.ndarray, indices: np.ndarray) -> np.ndarray:
+def largest_face_normals(points: np.ndarray, counts: np.ndarray, indices: np.ndarray,
+                         only: np.ndarray | None = None) -> np.ndarray:
     """For each point, the unit geometric normal of the largest face that uses it (zero
-    for a point no face with area uses), (n_points, 3)."""
+    for a point no face with area uses), (n_points, 3). ``only`` (a mask over the points)
+    limits the work to those points (the others get zero): the sort is over their corners
+    alone (OpenChessSet's two meshes with cancelling normals: 0.044 s -> a few ms)."""
     area_vec = face_area_vectors(points, counts, indices)
     area = row_norms(area_vec)
     corner_face = np.repeat(np.arange(len(counts)), counts)
+    if only is not None:
+        keep = np.nonzero(only[indices])[0]  # in corner order, so ties resolve as over all corners
+        corner_face, indices = corner_face[keep], indices[keep]
     order = np.lexsort((area[corner_face], indices))  # by point, then by face area
     last = np.ones(len(order), bool)
     last[:-1] = indices[order][1:] != indices[order][:-1]
@@ -188,7 +194,7 @@ def repair_normals(normals: np.ndarray, normal_indices: np.ndarray | None, inter
             return normals, normal_indices, 0, 0
         normals, bad, normal_indices = normals[normal_indices], bad[normal_indices], None
     if interpolation in ("vertex", "varying"):
-        geo = largest_face_normals(points, counts, indices)
+        geo = largest_face_normals(points, counts, indices, only=bad)
     elif interpolation == "uniform":
         geo = face_normals(points, counts, indices)
     else:  # faceVarying
