@@ -36,6 +36,24 @@ def test_second_run_hits_the_cache_and_dry_run_writes_nothing(tmp_path, run_cli)
     assert np.array_equal(first, read_primvar(tmp_path / "scene.ibl.usd", "/World/Sphere")[0])
     _, _, err3 = run_cli("run", scene, "--resolution", "64x32")  # a parameter changed: rebake
     assert "no cached map" in stage_lines(err3)["bake"]
+    # Nothing textured, so nothing for the materials stage to cache: its line says only why it ran.
+    assert "] ran " in stage_lines(err1)["materials"] and "cached" not in stage_lines(err1)["materials"]
+
+
+def test_maps_are_row_major_fresh_and_cached():
+    """The reader hands maps over row-major, as the cache stores them (they came
+    channel-planar from the strips: every pass over rows was 2-3x slower), so a cached map
+    and a fresh one are the same array, layout included."""
+    from conftest import HDRS
+    from stages import image_io
+    from stages.radiance import _decode_map, _encode_map, load_radiance_map
+
+    for hdr in HDRS[:3]:
+        assert image_io.read_pixels(hdr).flags.c_contiguous
+        m = load_radiance_map(str(hdr), "latlong", None, "lin_rec709_scene")
+        again = _decode_map(*_encode_map(m))
+        assert m.L.flags.c_contiguous and again.L.flags.c_contiguous and np.array_equal(m.L, again.L)
+        assert again.bound == m.bound and again.content_hash == m.content_hash
 
 
 def test_repeated_domes_bake_once(tmp_path, run_cli):
