@@ -359,10 +359,6 @@ class Options:
     max_map_width: int = DEFAULT_MAX_WIDTH
 
 
-#: Bump when what the reader makes of a file changes (the cache key of every read map).
-READER_VERSION = 1
-
-
 def _reader_fingerprint() -> str:
     """The installed OpenImageIO's distribution name (with its version), found without
     importing it (0.05 s): its decoding is part of what a cached map depends on."""
@@ -412,8 +408,8 @@ def _run(inputs: dict, opts: Options, ctx) -> dict:
                 maps[key] = ctx.cached({"file": str(d.texture), "bytes": file_digest(d.texture),
                                         "layout": d.texture_format, "texture_space": d.texture_color_space,
                                         "sanitize": opts.sanitize, "space": opts.color_space,
-                                        "max_width": opts.max_map_width, "reader": _reader_fingerprint(),
-                                        "code": READER_VERSION}, read, _MAP_CODEC, what=Path(d.texture).name)
+                                        "max_width": opts.max_map_width, "reader": _reader_fingerprint()},
+                                       read, _MAP_CODEC, what=Path(d.texture).name)
             for w in maps[key].warnings:
                 ctx.warn(w)
         domes.append(dome_radiance(d, maps[key], opts.color_space))
@@ -429,4 +425,5 @@ STAGE = Stage(
     name="radiance", needs=("scene",), makes=("radiance",), options=Options, run=_run, describe=_describe,
     summary="dome textures -> linear lat-long radiance", cacheable=True,
     cache_unit=("map", "file content, reader options"),
+    version=1,  # bump when what the reader makes of a file changes: the key of every cached map
 )
