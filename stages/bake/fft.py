@@ -91,9 +91,11 @@ def _groups(frac: np.ndarray, w_in: int) -> tuple[float, ...]:
 
 
 #: Cost of one (pair, frequency) of the complex closed form, in units of the real one's
-#: (measured: gathers and products of complex values, zgemm), and of one (output row,
-#: column, input row) window triple in the same units.
-_GENERAL_COST, _WINDOW_COST = 2.0, 35.0
+#: (measured: gathers and products of complex values, zgemm; 3x on 1k maps, more on small
+#: ones), and of one (output row, column, input row) window triple in the same units
+#: (130-490 ns: dense columns are cheap, a phase's spread-out columns dear). Their ratio
+#: is set where 1000x500 from 1024x512 keeps the window sums (32 s, the complex form 44 s).
+_GENERAL_COST, _WINDOW_COST = 3.0, 52.5
 
 
 def _general_groups(frac: np.ndarray, w_in: int, h_out: int, h_in: int, pair_freq: int) -> tuple[float, ...]:
