@@ -317,5 +317,4 @@ def element_geometric_normals(mesh, k: int = 0) -> np.ndarray:
     n_el = len(mesh.local_normals[k])
     corner_face = np.repeat(np.arange(len(mesh.face_counts)), mesh.face_counts)
     g = np.stack([np.bincount(emap, area[corner_face, c], minlength=n_el) for c in range(3)], axis=1)
-    norm = row_norms(g)[:, None]
-    return np.divide(g, norm, out=np.zeros_like(g), where=norm > 0)
+    return _unit_rows(g)

@@ -41,10 +41,6 @@ from stages.usd_material import DEFAULT_ALBEDO, AlbedoTexture, preview_surface
 BAKE_SIDE = 1024
 
 
-#: Bump when the sampled albedo values change: part of the stage cache's key.
-ALBEDO_CACHE_VERSION = 2
-
-
 @dataclass(frozen=True)
 class Options:
     """What the materials stage reads of a run's options."""
@@ -335,7 +331,7 @@ def _run(inputs: dict, opts: Options, ctx) -> dict:
                    "materialx": _mtlx_version() if docs else None,  # its standard libraries define the nodes
                    "textures": [(w[0], w[1], file_digest(w[0])) for w in wanted],
                    "expansion": hashlib.blake2b((scene.expansion_layer or "").encode(), digest_size=16).hexdigest(),
-                   "space": opts.color_space, "code": ALBEDO_CACHE_VERSION}
+                   "space": opts.color_space}
             sampled = ctx.cached(key, sample_all, _albedo_codec([m.path for m in textured]),
                                  what=f"albedo of {len(textured)} textured mesh(es)")
         for mesh in scene.meshes:  # no progress bar: stderr is captured while images decode
@@ -358,5 +354,6 @@ def _describe(made: dict, opts: Options) -> str:
 STAGE = Stage(
     name="materials", needs=("scene",), makes=("materials",), options=Options, run=_run, describe=_describe,
     cacheable=True, cache_unit=("albedo set", "layers, MaterialX documents, textures, colour space"),
+    version=2,  # bump when the sampled albedo values change: the key of every cached albedo set
     summary="bound looks (UsdPreviewSurface, MaterialX) -> diffuse albedo per vertex, surfaces",
 )

@@ -12,7 +12,8 @@ float32 (the primvars are float32): E agrees with the float64 path to ~5e-7 of m
 
 This replaced a numba kernel that was faster per normal but cost 0.35 s to import in every
 process that used it (so it was only used past 2M normals); this path has no load cost
-(4.2M normals: ~2.4x a numpy copy of its inputs and outputs, ``bench --only fast``).
+(4.2M normals: 0.47 s in :func:`stages.shade.shade_mesh`, ~8x the numpy copy of its inputs
+and outputs that ``bench --only fast`` times).
 """
 
 from __future__ import annotations

@@ -10,7 +10,7 @@ benchmarks run on; ``python -m bench.run --only fast`` prints predicted against 
    only tried while its predicted cost stays within :data:`ESTIMATE_SHARE` of ``t_fft``,
    so a failed estimate costs at most that share on top of the exact bake, and where the
    exact bake is the cheaper path the default *is* the exact bake (1k maps at the
-   default 256x128: fft ~0.1 s against 0.09 s for the projection alone).
+   default 256x128: fft 0.05-0.08 s against 0.09 s for the projection alone).
 2. Candidates, cheapest first: SH order 2, 4, 8, hybrid (exact sun + SH 8 remainder).
    Each one's error is estimated without the exact bake:
 

@@ -204,12 +204,11 @@ def _blocks(lat_out: np.ndarray, lat_in: np.ndarray, rows_per_block: int = 8):
     return blocks, np.where(full, a, 0.0), np.where(full, b, 0.0)
 
 
-@lru_cache(maxsize=4)
-def _plan(h_half: int, h_out: int, w_out: int, h_in: int, w_in: int):
-    """Map-independent part for one grid pair: column phases, blocks, harmonic weights and,
-    per symmetric phase and block, the Dirichlet column of every row pair, stacked with
-    the row-flipped map's (2 rows, band): the band is symmetric about the equator, so the
-    flipped map's pairs are the map's with ``b`` negated. A few MB at most."""
+@lru_cache(maxsize=8)
+def _layout(h_half: int, h_out: int, w_out: int, h_in: int, w_in: int):
+    """What the sizes alone decide, for the bake and the cost model: column phases, the
+    real (symmetric) and complex phase groups, the output rows' latitudes, the blocks with
+    their FFT bands, the harmonic weights and the pairs x frequencies of one phase."""
     q, frac = _column_phases(w_in, w_out)
     groups = _groups(frac, w_in)
     lat_out = latlong.row_latitudes(h_out)[:h_half]
@@ -217,6 +216,17 @@ def _plan(h_half: int, h_out: int, w_out: int, h_in: int, w_in: int):
     blocks, A, B = _blocks(lat_out, lat_in, _ROWS_PER_BLOCK)
     pair_freq = sum((r1 - r0) * (hi - lo) for r0, r1, lo, hi in blocks) * (w_in // 2 + 1)
     general = _general_groups(frac, w_in, h_out, h_in, pair_freq)
+    return q, frac, groups, general, lat_out, blocks, A, B, pair_freq
+
+
+@lru_cache(maxsize=4)
+def _plan(h_half: int, h_out: int, w_out: int, h_in: int, w_in: int):
+    """Map-independent part for one grid pair: :func:`_layout` and, per phase and block,
+    each row pair's window: its Dirichlet column for a symmetric phase
+    (:func:`_window_index`), its first and last lit sample for any other
+    (:func:`_window_ends`). A few MB at most."""
+    q, frac, groups, general, lat_out, blocks, A, B, _ = _layout(h_half, h_out, w_out, h_in, w_in)
+    lat_in = latlong.row_latitudes(h_in)
     index = {}
     for f in groups + general:
         for blk in blocks:
@@ -225,6 +235,18 @@ def _plan(h_half: int, h_out: int, w_out: int, h_in: int, w_in: int):
             b = np.sin(lat_out[r0:r1])[:, None] * np.sin(lat_in[lo:hi])[None, :]
             index[(f, blk)] = _window_index(a, b, w_in, f) if f in groups else _window_ends(a, b, w_in, f)
     return q, frac, groups, general, lat_out, blocks, A, B, index
+
+
+def _pair_factors(tasks: list, lat_out: np.ndarray, lat_in: np.ndarray, omega: np.ndarray) -> dict:
+    """Per block ``key = (frac, (r0, r1, lo, hi))``: the row pairs' ``a/2`` and ``b`` with the
+    input rows' solid angles in them, ``(cos_o cos_i ω_i / 2, sin_o sin_i ω_i)`` (rows, band)."""
+    ci, si = np.cos(lat_in) * omega, np.sin(lat_in) * omega
+    out = {}
+    for key in tasks:
+        r0, r1, lo, hi = key[1]
+        out[key] = (0.5 * np.cos(lat_out[r0:r1])[:, None] * ci[None, lo:hi],
+                    np.sin(lat_out[r0:r1])[:, None] * si[None, lo:hi])
+    return out
 
 
 def _phase(n_freq: int, w_in: int, frac: float) -> np.ndarray:
@@ -259,12 +281,7 @@ def _spectra(D: dict, index: dict, R64: np.ndarray, lat_out: np.ndarray, lat_in:
     step = min(F, max(_MIN_STEP, _CHUNK_BYTES // (8 * widest) - 2))  # the 2 overlap rows: at most 1/8 extra
     b_lo = min(key[1][2] for key in tasks)
     b_hi = R64.shape[0] - b_lo
-    ci, si = np.cos(lat_in) * omega, np.sin(lat_in) * omega
-    factors = {}
-    for key in tasks:
-        r0, r1, lo, hi = key[1]
-        factors[key] = (0.5 * np.cos(lat_out[r0:r1])[:, None] * ci[None, lo:hi],
-                        np.sin(lat_out[r0:r1])[:, None] * si[None, lo:hi])
+    factors = _pair_factors(tasks, lat_out, lat_in, omega)
 
     # A texel row's 6 values at one frequency as one 48-byte record: the band copies below
     # move records, 2x faster than 6-element inner loops.
@@ -323,11 +340,7 @@ def _general_spectra(ends: dict, R: np.ndarray, lat_out: np.ndarray, lat_in: np.
     m_vals = np.arange(m_min, m_max + 1, dtype=np.int64)
     out = {key: np.empty((F, 2 * (key[1][1] - key[1][0]), 3), np.complex128) for key in tasks}
     pick = {key: ((ends[key][1] + 1 - m_min).ravel(), (ends[key][0] - m_min).ravel()) for key in tasks}
-    factors = {}
-    for key in tasks:
-        r0, r1, lo, hi = key[1]
-        factors[key] = (0.5 * np.cos(lat_out[r0:r1])[:, None] * (np.cos(lat_in) * omega)[None, lo:hi],
-                        np.sin(lat_out[r0:r1])[:, None] * (np.sin(lat_in) * omega)[None, lo:hi])
+    factors = _pair_factors(tasks, lat_out, lat_in, omega)
     widest = max(ends[key][0].size for key in tasks)
     step = min(F, max(8, _CHUNK_BYTES // (16 * max(widest, len(m_vals))) - 2))
 
@@ -371,8 +384,8 @@ def bake_fft(L: np.ndarray, width: int, height: int):
     """Diffuse map by longitude-FFT convolution; returns (E (height, width, 3), north, south).
 
     Only output rows with latitude >= 0 are computed: a row at -lat sees the map flipped
-    upside down exactly as the row at +lat sees the map, which the stacked rows
-    (:func:`_plan`) give in the same product. Row pairs where the clamp is inactive use
+    upside down exactly as the row at +lat sees the map, which the flipped band beside the
+    map's (:func:`_spectra`) gives in the same product. Row pairs where the clamp is inactive use
     two harmonics.
     """
     h_in, w_in, _ = L.shape
@@ -442,11 +455,6 @@ def work(h_in: int, w_in: int, width: int, height: int) -> tuple[int, int]:
     """The operation counts of :func:`bake_fft` for these sizes, for cost models: (row
     pairs x frequencies of the closed-form products, output columns left to the window
     sums). O(height x h_in), no map needed; memoised (µs on a repeat)."""
-    q, frac = _column_phases(w_in, width)
-    groups = _groups(frac, w_in)
-    h_half = (height + 1) // 2
-    blocks, _, _ = _blocks(latlong.row_latitudes(height)[:h_half], latlong.row_latitudes(h_in), _ROWS_PER_BLOCK)
-    pair_freq = sum((r1 - r0) * (hi - lo) for r0, r1, lo, hi in blocks) * (w_in // 2 + 1)
-    general = _general_groups(frac, w_in, height, h_in, pair_freq)
+    _, frac, groups, general, _, _, _, _, pair_freq = _layout((height + 1) // 2, height, width, h_in, w_in)
     return (int(pair_freq * (len(groups) + _GENERAL_COST * len(general))),
             int((~np.isin(frac, groups + general)).sum()))
