@@ -115,23 +115,30 @@ def _unit_rows(out: np.ndarray) -> np.ndarray:
 
 
 def smooth_normals(points: np.ndarray, counts: np.ndarray, indices: np.ndarray) -> np.ndarray:
-    """Area-weighted vertex normals (unit; zero where a vertex touches no area).
+    """Area-weighted vertex normals (unit; zero where a vertex touches no area), (n, 3) float64.
 
     Each polygon is fanned from its first vertex; the unnormalised cross products
-    (twice the triangle areas) are summed onto the vertices, right-handed winding.
+    (twice the triangle areas) are summed onto the vertices, right-handed winding. One
+    compiled pass (:func:`stages.native.fan_normals`; 4.2M points of quads ~0.1 s, the numpy
+    gathers and bincounts it replaced ~1 s). Counts that do not add up to the indices, or
+    an index outside the points, raise ValueError.
 
     >>> pts = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0.]])
     >>> smooth_normals(pts, np.array([3]), np.array([0, 1, 2])).tolist()[0]
     [0.0, 0.0, 1.0]
     """
-    i0, i1, i2, _ = fan_triangles(counts, indices)
-    fn = _fan_cross(points, i0, i1, i2)
-    n = len(points)
-    out = np.empty((n, 3))
-    for c in range(3):
-        out[:, c] = (np.bincount(i0, weights=fn[c], minlength=n) + np.bincount(i1, weights=fn[c], minlength=n)
-                     + np.bincount(i2, weights=fn[c], minlength=n))
-    return _unit_rows(out)
+    from stages import native
+
+    P = np.ascontiguousarray(points, dtype=np.float64)
+    out = np.empty_like(P)
+    native.fan_normals(P, _indices(counts), _indices(indices), out)  # one pass over the faces, compiled
+    return out
+
+
+def _indices(a) -> np.ndarray:
+    """Integer indices as a contiguous int32 or int64 array (USD's int32 stays as it is)."""
+    a = np.asarray(a)
+    return np.ascontiguousarray(a if a.dtype in (np.int32, np.int64) else a.astype(np.int64))
 
 
 def face_area_vectors(points: np.ndarray, counts: np.ndarray, indices: np.ndarray) -> np.ndarray:

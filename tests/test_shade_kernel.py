@@ -43,7 +43,7 @@ def test_kernel_equals_the_numpy_path(rng, monkeypatch, albedo_kind):
     maps = [bake(rng.random((32, 64, 3)) * 5, (64, 32), "fft"), bake(rng.random((16, 32, 3)), (32, 16), "fft")]
     albedo = np.array([0.8, 0.5, 0.2]) if albedo_kind == "constant" else rng.random((n, 3))
     mesh, material = _mesh(N, l2w, albedo, albedo_kind, n_faces=n)
-    monkeypatch.setattr(shade_kernel, "_BLOCK", 1000)  # several blocks, shared out over the threads
+    monkeypatch.setattr(shade_kernel, "_MIN_PART", 1000)  # shared out over the threads
     ref = shade_mesh(mesh, domes, maps, reference=True, material=material)
     got = shade_mesh(mesh, domes, maps, material=material)
     assert got.degenerate_normals == ref.degenerate_normals == 4

@@ -52,7 +52,7 @@ import numpy as np
 
 from stages import latlong
 from stages.bake import window
-from stages.common.threads import in_threads, split_among_cores
+from stages.common.threads import cores, in_threads, split_among_cores
 
 #: Bump when the numbers this method returns change.
 VERSION = 5
@@ -114,31 +114,8 @@ def _general_groups(frac: np.ndarray, w_in: int, h_out: int, h_in: int, pair_fre
                  if _GENERAL_COST * pair_freq < _WINDOW_COST * h_out * counts[f] * h_in)
 
 
-@lru_cache(maxsize=8)
-def _dirichlet(w_in: int, frac: float) -> np.ndarray:
-    """D[k + 1, n] for k = -1 .. w_in/2 + 1 and window index n (see the module docstring).
-
-    Columns ``n = 0 .. w_in/2`` are the windows of ``n`` samples either side (for ``frac =
-    0`` the centre sample plus ``n`` either side); column ``w_in/2 + 1`` is the empty
-    window (the kernel is zero), ``w_in/2 + 2`` the whole circle (the clamp never acts).
-    Values from the closed form with exact integer argument reduction; (F + 2, N + 2) float64.
-    """
-    half = w_in // 2
-    k = np.arange(-1, half + 2, dtype=np.int64)[:, None]
-    n = np.arange(half + 1, dtype=np.int64)[None, :]
-    odd = 2 * n if frac else 2 * n + 1  # sin(odd · πk / w_in) / sin(πk / w_in)
-    sines = np.sin(np.pi * np.arange(2 * w_in) / w_in)  # sin(πj / w_in), j mod 2 w_in: a lookup, not a sine each
-    num = sines[np.mod(odd * k, 2 * w_in)]
-    den = sines[np.mod(k, 2 * w_in)]
-    out = np.zeros((len(k), half + 3))
-    np.divide(num, den, out=out[:, :half + 1], where=k != 0)
-    out[1, :half + 1] = odd[0]  # k = 0: the window's length
-    out[1, half + 2] = w_in  # the whole circle: w_in at k = 0 only
-    return out
-
-
 def _window_index(a: np.ndarray, b: np.ndarray, w_in: int, frac: float) -> np.ndarray:
-    """The column of :func:`_dirichlet` for each row pair: how many samples either side of
+    """The Dirichlet kernel's column (module docstring) for each row pair: how many samples either side of
     the centre have ``a cos(δ(m - frac)) + b > 0`` (m = 1, 2, ... for frac 0; m - ½ = ½,
     3/2, ... for frac ½), or the empty / whole-circle column."""
     half = w_in // 2
@@ -254,7 +231,7 @@ def _phase(n_freq: int, w_in: int, frac: float) -> np.ndarray:
     return np.exp(2j * np.pi * np.arange(n_freq) * frac / w_in)
 
 
-def _spectra(D: dict, index: dict, R64: np.ndarray, lat_out: np.ndarray, lat_in: np.ndarray, omega: np.ndarray,
+def _spectra(w_in: int, index: dict, R64: np.ndarray, lat_out: np.ndarray, lat_in: np.ndarray, omega: np.ndarray,
              tasks: list) -> dict:
     """``sum_i K_oi[k] ω_i L̂_i[k]`` for every block ``key = (frac, (r0, r1, lo, hi))`` of
     ``tasks``, for the map and for the map flipped upside down: (F, rows, 12) per block,
@@ -262,58 +239,31 @@ def _spectra(D: dict, index: dict, R64: np.ndarray, lat_out: np.ndarray, lat_in:
     (re, im of RGB), ``omega`` (H_in,) the rows' texel solid angles (sr).
 
     ``K_oi[k] = a_oi (D[k-1] + D[k+1]) / 2 + b_oi D[k]`` at the pair's window ``n``
-    (``index[key]``), ``a = cos_o cos_i``, ``b = sin_o sin_i``. Per frequency chunk, the
-    spectra of the widest band are copied beside the flipped map's (the bands are
-    symmetric about the equator and nested, so the flipped map's pairs are the map's), and
-    each block gathers its pairs' Dirichlet values once, combines them into K (with ω_i)
-    in place and multiplies K by its part of the copy: one product of 12 columns per
-    frequency, written straight into the result. Chunks are a few frequencies wide so that
-    the gathered values stay in cache (~1 MB) in buffers each thread reuses, and are
-    shared out over :func:`stages.common.threads.cores` threads, since BLAS runs GEMMs
-    this small on one core. (Multiplying the gathered values by three shifted right-hand
-    sides, 36 columns, and combining after took 1.6x as long; a transposed copy of all the
-    spectra beside a flipped one cost 25 MB of fresh pages and 30 ms; K stacked over its
-    own reverse, 6 columns, 1.3x.)
+    (``index[key]``), ``a = cos_o cos_i``, ``b = sin_o sin_i``, with ω_i in the pair's
+    factors. The flipped map's pairs are the map's (the bands are symmetric about the
+    equator), so each K multiplies both rows' spectra. K is never stored: one compiled
+    pass per block (:func:`stages.native.dirichlet_spectra`) combines the pair's three
+    Dirichlet values and adds K times the 12 values into accumulators that stay in cache,
+    a few frequencies at a time; the frequencies are shared out over the cores. (It
+    replaced gathers of the Dirichlet values, their combination into K and a 12-column
+    matrix product per frequency: 0.046-0.056 s warm for 1024x512 -> 256x128, most of it
+    the gathers and combinations going through memory.)
     """
+    from stages import native
+
     F = R64.shape[1]
     out = {key: np.empty((F, key[1][1] - key[1][0], 12)) for key in tasks}
-    widest = max(index[key].size for key in tasks)
-    step = min(F, max(_MIN_STEP, _CHUNK_BYTES // (8 * widest) - 2))  # the 2 overlap rows: at most 1/8 extra
-    b_lo = min(key[1][2] for key in tasks)
-    b_hi = R64.shape[0] - b_lo
     factors = _pair_factors(tasks, lat_out, lat_in, omega)
+    parts = min(cores(), F)
+    cuts = [F * p // parts for p in range(parts + 1)]
 
-    # A texel row's 6 values at one frequency as one 48-byte record: the band copies below
-    # move records, 2x faster than 6-element inner loops.
-    record = np.dtype((np.void, 48))
-    Rv = R64.view(record).reshape(R64.shape[:2])
+    def run(part):
+        k0, k1 = part
+        for key in tasks:
+            half_a, b = factors[key]
+            native.dirichlet_spectra(w_in, key[0] == 0.0, index[key], half_a, b, R64, key[1][2], out[key], k0, k1)
 
-    def run(chunks):
-        G = np.empty((step + 2) * widest)
-        K = np.empty(step * widest)
-        T = np.empty(step * widest)
-        X = np.empty((step, b_hi - b_lo, 12))
-        Xv = X.view(record).reshape(step, b_hi - b_lo, 2)
-        for k0 in chunks:
-            k1 = min(F, k0 + step)
-            m = k1 - k0  # rows k0 .. k1 + 1 of D are frequencies k0 - 1 .. k1
-            band = Rv[b_lo:b_hi, k0:k1]
-            Xv[:m, :, 0] = band.T
-            Xv[:m, :, 1] = band[::-1].T
-            for key in tasks:
-                n = index[key]
-                lo, hi = key[1][2:]
-                shape = (m,) + n.shape
-                Gk = np.take(D[key[0]][k0:k1 + 2], n.ravel(), axis=1,
-                             out=G[:(m + 2) * n.size].reshape(m + 2, -1)).reshape((m + 2,) + n.shape)
-                half_a, b = factors[key]
-                Kk = np.add(Gk[:m], Gk[2:], out=K[:m * n.size].reshape(shape))  # D[k - 1] + D[k + 1]
-                Kk *= half_a
-                Kk += np.multiply(Gk[1:m + 1], b, out=T[:m * n.size].reshape(shape))  # + b D[k]
-                np.matmul(Kk, X[:m, lo - b_lo:hi - b_lo], out=out[key][k0:k1])
-
-    chunks = list(range(0, F, step))
-    in_threads(run, split_among_cores(chunks))
+    in_threads(run, list(zip(cuts[:-1], cuts[1:])))
     return out
 
 
@@ -392,7 +342,10 @@ def bake_fft(L: np.ndarray, width: int, height: int):
     omega = latlong.row_solid_angles(w_in, h_in)
     # The rows' spectra, unweighted (the solid angles go into the kernels' row factors):
     # (H_in, F, 3), the only map-sized array made (fresh pages cost 0.2-1.5 ms per MB here).
-    R = np.fft.rfft(L, axis=1, out=np.empty((h_in, w_in // 2 + 1, 3), np.complex128))  # C order, whatever L's
+    R = np.empty((h_in, w_in // 2 + 1, 3), np.complex128)  # C order, whatever L's
+    parts = min(cores(), max(1, h_in // 64))  # numpy's FFT releases the GIL: rows shared out over the cores
+    cuts = [h_in * p // parts for p in range(parts + 1)]
+    in_threads(lambda p: np.fft.rfft(L[p[0]:p[1]], axis=1, out=R[p[0]:p[1]]), list(zip(cuts[:-1], cuts[1:])))
     n_freq = R.shape[1]
     h_half = (height + 1) // 2
     q, frac, groups, general, lat_out, blocks, A, B, index = _plan(h_half, height, width, h_in, w_in)
@@ -415,8 +368,8 @@ def bake_fft(L: np.ndarray, width: int, height: int):
     # FFT part, block by block: rows r0:r1 for the map and for its flip in one product.
     if groups:
         tasks = [(f, blk) for f in groups for blk in blocks]
-        spectra = _spectra({f: _dirichlet(w_in, f) for f in groups}, index, R.view(np.float64), lat_out, lat_in,
-                           omega, tasks)
+        spectra = _spectra(w_in, index, R.view(np.float64), lat_out,
+                           lat_in, omega, tasks)
         for f, (r0, r1, lo, hi) in tasks:
             Ehat = spectra[(f, (r0, r1, lo, hi))].view(np.complex128)  # (F, rows, 6): the map's RGB, the flip's
             if f:

@@ -1,0 +1,581 @@
+/* stages._native: the compiled inner loops of stages.native (see that module).
+ *
+ * Three loops that numpy can only run as chains of whole-array passes, each a few lines of
+ * arithmetic per element: the fan normals of a polygon mesh, the shade stage's bilinear
+ * lookup of a diffuse map, and the fft bake's per-frequency sum of kernel x spectrum. Plain
+ * C99 on contiguous buffers; every index read from the caller is checked; the GIL is
+ * released while they run (the callers split the work over threads). Loading this module
+ * costs well under a millisecond: the point of it, against numba's 0.35 s import.
+ *
+ * Bump ABI when an entry point's arguments or results change: stages.native checks it, so
+ * a stale build left by an older checkout is an error that says to reinstall.
+ */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+#include <math.h>
+#include <stdint.h>
+#include <stdlib.h>
+#include <string.h>
+
+#define ABI 1
+#define PI 3.14159265358979323846
+
+#if defined(__GNUC__) && defined(__x86_64__) && !defined(__clang__)
+#define CLONES __attribute__((target_clones("arch=x86-64-v3", "default")))
+#else
+#define CLONES
+#endif
+
+/* One argument as a C-contiguous buffer of the given item size and format letters. */
+static int
+arg(PyObject *o, Py_buffer *v, int writable, Py_ssize_t itemsize, const char *formats, const char *name)
+{
+    if (PyObject_GetBuffer(o, v, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0)) < 0)
+        return -1;
+    const char *f = v->format ? v->format : "B";
+    if (*f == '<' || *f == '=' || *f == '@')
+        f++;
+    if (v->itemsize != itemsize || f[0] == 0 || f[1] != 0 || strchr(formats, f[0]) == NULL) {
+        PyErr_Format(PyExc_TypeError, "%s: wrong element type (format %s, %zd bytes)", name,
+                     v->format ? v->format : "B", v->itemsize);
+        PyBuffer_Release(v);
+        return -1;
+    }
+    return 0;
+}
+
+static Py_ssize_t
+count(Py_buffer *v) { return v->len / v->itemsize; }
+
+static void
+release(Py_buffer *v, int n)
+{
+    for (int i = 0; i < n; i++)
+        if (v[i].obj)
+            PyBuffer_Release(&v[i]);
+}
+
+/* ---------------------------------------------------------------- fan normals */
+
+#define FAN_BODY(CT, IT)                                                                  \
+    {                                                                                     \
+        const CT *cnt = (const CT *)vc.buf;                                               \
+        const IT *idx = (const IT *)vi.buf;                                               \
+        Py_ssize_t s = 0;                                                                 \
+        for (Py_ssize_t f = 0; f < n_faces && !bad; f++) {                                \
+            Py_ssize_t c = (Py_ssize_t)cnt[f];                                            \
+            if (c < 0 || s + c > n_idx) { bad = 1; break; }                               \
+            for (Py_ssize_t j = s; j < s + c; j++)                                        \
+                if (idx[j] < 0 || (Py_ssize_t)idx[j] >= n_pts) { bad = 2; break; }        \
+            if (bad) break;                                                               \
+            if (c >= 3) { /* each vertex written once per face: its fan triangles summed here */ \
+                const double *p0 = P + 3 * (Py_ssize_t)idx[s];                            \
+                double t0 = 0, t1 = 0, t2 = 0, q0 = 0, q1 = 0, q2 = 0; /* total, previous */ \
+                for (Py_ssize_t j = s + 1; j + 1 < s + c; j++) {                          \
+                    const double *p1 = P + 3 * (Py_ssize_t)idx[j];                        \
+                    const double *p2 = P + 3 * (Py_ssize_t)idx[j + 1];                    \
+                    double a0 = p1[0] - p0[0], a1 = p1[1] - p0[1], a2 = p1[2] - p0[2];    \
+                    double b0 = p2[0] - p0[0], b1 = p2[1] - p0[1], b2 = p2[2] - p0[2];    \
+                    double x = a1 * b2 - a2 * b1, y = a2 * b0 - a0 * b2, z = a0 * b1 - a1 * b0; \
+                    double *o1 = N + 3 * (Py_ssize_t)idx[j];                              \
+                    o1[0] += q0 + x; o1[1] += q1 + y; o1[2] += q2 + z;                    \
+                    q0 = x; q1 = y; q2 = z;                                               \
+                    t0 += x; t1 += y; t2 += z;                                            \
+                }                                                                         \
+                double *ol = N + 3 * (Py_ssize_t)idx[s + c - 1], *o0 = N + 3 * (Py_ssize_t)idx[s]; \
+                ol[0] += q0; ol[1] += q1; ol[2] += q2;                                    \
+                o0[0] += t0; o0[1] += t1; o0[2] += t2;                                    \
+            }                                                                             \
+            s += c;                                                                       \
+        }                                                                                 \
+        if (!bad && s != n_idx) bad = 1;                                                  \
+    }
+
+PyDoc_STRVAR(fan_normals_doc,
+"fan_normals(points, counts, indices, out)\n\n"
+"Area-weighted unit vertex normals into out (n, 3) float64: each polygon fanned from its\n"
+"first vertex, the cross products (p1 - p0) x (p2 - p0) summed onto the triangles' three\n"
+"vertices, each sum scaled to unit length (zero, or not finite: 0). points (n, 3)\n"
+"float64; counts and indices int32 or int64. ValueError when the counts do not add up\n"
+"to the indices or an index is outside the points.");
+
+static PyObject *
+fan_normals(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    Py_buffer v[4] = {{0}};
+    if (nargs != 4) {
+        PyErr_SetString(PyExc_TypeError, "fan_normals takes 4 arguments");
+        return NULL;
+    }
+    if (arg(args[0], &v[0], 0, 8, "d", "points") < 0)
+        goto fail;
+    if (PyObject_GetBuffer(args[1], &v[1], PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0 ||
+        PyObject_GetBuffer(args[2], &v[2], PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0)
+        goto fail;
+    if ((v[1].itemsize != 4 && v[1].itemsize != 8) || (v[2].itemsize != 4 && v[2].itemsize != 8) ||
+        !v[1].format || !strchr("ilq", v[1].format[strlen(v[1].format) - 1]) ||
+        !v[2].format || !strchr("ilq", v[2].format[strlen(v[2].format) - 1])) {
+        PyErr_SetString(PyExc_TypeError, "fan_normals: counts and indices must be int32 or int64");
+        goto fail;
+    }
+    if (arg(args[3], &v[3], 1, 8, "d", "out") < 0)
+        goto fail;
+    if (v[3].len != v[0].len || count(&v[0]) % 3) {
+        PyErr_SetString(PyExc_ValueError, "fan_normals: out must be (n, 3) like points");
+        goto fail;
+    }
+    {
+        const double *P = (const double *)v[0].buf;
+        double *N = (double *)v[3].buf;
+        Py_ssize_t n_pts = count(&v[0]) / 3, n_faces = count(&v[1]), n_idx = count(&v[2]);
+        Py_buffer vc = v[1], vi = v[2];
+        int bad = 0;
+        Py_BEGIN_ALLOW_THREADS
+        memset(N, 0, (size_t)v[3].len);
+        if (vc.itemsize == 4 && vi.itemsize == 4) FAN_BODY(int32_t, int32_t)
+        else if (vc.itemsize == 4) FAN_BODY(int32_t, int64_t)
+        else if (vi.itemsize == 4) FAN_BODY(int64_t, int32_t)
+        else FAN_BODY(int64_t, int64_t)
+        if (!bad) {
+            for (Py_ssize_t i = 0; i < n_pts; i++) {
+                double *o = N + 3 * i;
+                double len = sqrt(o[0] * o[0] + o[1] * o[1] + o[2] * o[2]);
+                if (len > 0 && isfinite(len)) {
+                    double r = 1.0 / len;
+                    o[0] *= r; o[1] *= r; o[2] *= r;
+                } else {
+                    o[0] = o[1] = o[2] = 0.0;
+                }
+            }
+        }
+        Py_END_ALLOW_THREADS
+        if (bad) {
+            PyErr_SetString(PyExc_ValueError, bad == 1 ? "face vertex counts do not add up to the face vertex indices"
+                                                       : "a face vertex index is outside the points");
+            goto fail;
+        }
+    }
+    release(v, 4);
+    Py_RETURN_NONE;
+fail:
+    release(v, 4);
+    return NULL;
+}
+
+/* ---------------------------------------------------------------- shade lookup */
+
+/* atan(t)/t as a polynomial in t^2, t in [0, 1], fitted (weighted least squares towards
+ * minimax) for this module: 4e-8 rad in float64, 1.2e-7 rad (float32 rounding) in float32. */
+static const float ATAN_C[8] = {0.9999993356690404f, -0.3332986110686612f, 0.19946569225687516f,
+                                -0.1390864737305813f, 0.09642243139354381f, -0.05591295654539469f,
+                                0.02186339739227111f, -0.004054689466961567f};
+
+static inline float
+atan2_poly(float y, float x)
+{
+    /* branch-free (selects), so that the loops calling it vectorise */
+    float ax = fabsf(x), ay = fabsf(y);
+    float mx = ax > ay ? ax : ay, mn = ax > ay ? ay : ax;
+    float t = mn / (mx > 1e-30f ? mx : 1e-30f);
+    float s = t * t, s2 = s * s;
+    /* Estrin's scheme: four levels of products instead of Horner's eight */
+    float p01 = ATAN_C[0] + ATAN_C[1] * s, p23 = ATAN_C[2] + ATAN_C[3] * s;
+    float p45 = ATAN_C[4] + ATAN_C[5] * s, p67 = ATAN_C[6] + ATAN_C[7] * s;
+    float p = ((p01 + p23 * s2) + (p45 + p67 * s2) * (s2 * s2)) * t;
+    p = ay > ax ? (float)(PI / 2) - p : p;
+    p = copysignf(1.0f, x) < 0.0f ? (float)PI - p : p; /* the left half-plane, -0 included */
+    return copysignf(p, y);
+}
+
+PyDoc_STRVAR(atan2_doc,
+"atan2(y, x, out)\n\n"
+"The shade lookup's float32 atan2 (a polynomial after reduction to [0, 1], 1.2e-7 rad;\n"
+"atan2(0, 0) = 0) elementwise into out; y, x, out float32 of one size.");
+
+CLONES static void
+atan2_loop(const float *y, const float *x, float *o, Py_ssize_t n)
+{
+    for (Py_ssize_t i = 0; i < n; i++)
+        o[i] = atan2_poly(y[i], x[i]);
+}
+
+static PyObject *
+atan2_f32(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    Py_buffer v[3] = {{0}};
+    if (nargs != 3) {
+        PyErr_SetString(PyExc_TypeError, "atan2 takes 3 arguments");
+        return NULL;
+    }
+    if (arg(args[0], &v[0], 0, 4, "f", "y") || arg(args[1], &v[1], 0, 4, "f", "x") ||
+        arg(args[2], &v[2], 1, 4, "f", "out"))
+        goto fail;
+    if (v[0].len != v[1].len || v[0].len != v[2].len) {
+        PyErr_SetString(PyExc_ValueError, "atan2: y, x and out differ in size");
+        goto fail;
+    }
+    atan2_loop(v[0].buf, v[1].buf, v[2].buf, count(&v[0]));
+    release(v, 3);
+    Py_RETURN_NONE;
+fail:
+    release(v, 3);
+    return NULL;
+}
+
+#define SB 256 /* normals per block: phase 1 (vectorised arithmetic) then phase 2 (reads) */
+
+/* Per normal: the dome-frame direction, its texel coordinates, the bilinear cell and its
+ * four weights (0 for a zero-length or non-finite normal); then E from the cell. */
+#define SHADE_LOOP(NAME, T)                                                               \
+    CLONES static void NAME(const T *L, const float *A, const float *cells, const float *base, \
+        const float *inv, const float *scale, const float *sw, int first, float *E, float *Ed, char *bad, \
+        Py_ssize_t H, Py_ssize_t W, float xs, float xo, float ys, float yo, Py_ssize_t start, Py_ssize_t stop) \
+    {                                                                                     \
+        float wt[4][SB], okv[SB];                                                          \
+        int cell[SB];                                                                     \
+        for (Py_ssize_t b0 = start; b0 < stop; b0 += SB) {                                \
+            const int m = (int)(stop - b0 < SB ? stop - b0 : SB);                         \
+            const T *Lb = L + 3 * b0;                                                     \
+            for (int j = 0; j < m; j++) {                                                 \
+                float lx = (float)Lb[3 * j], ly = (float)Lb[3 * j + 1], lz = (float)Lb[3 * j + 2]; \
+                float dx = A[0] * lx + A[1] * ly + A[2] * lz;                             \
+                float dy = A[3] * lx + A[4] * ly + A[5] * lz;                             \
+                float dz = A[6] * lx + A[7] * ly + A[8] * lz;                             \
+                float h2 = dx * dx + dz * dz, len2 = h2 + dy * dy;                        \
+                float ok = (len2 > 0.0f && len2 <= 3.4e38f) ? 1.0f : 0.0f;                \
+                dx = ok > 0.0f ? dx : 0.0f; dy = ok > 0.0f ? dy : 0.0f;                    \
+                dz = ok > 0.0f ? dz : 1.0f; h2 = ok > 0.0f ? h2 : 1.0f;                    \
+                float x = atan2_poly(dx, dz) * xs + xo;                                   \
+                float y = atan2_poly(dy, sqrtf(h2)) * ys + yo;                            \
+                float x0 = floorf(x), fx = x - x0, y0 = floorf(y) + 1.0f;                 \
+                x0 += 1.0f;                                                               \
+                x0 = x0 < 0.0f ? 0.0f : (x0 > (float)W ? (float)W : x0);                  \
+                y0 = y0 < 0.0f ? 0.0f : (y0 > (float)H ? (float)H : y0);                  \
+                int r0 = (int)y0;                                                         \
+                cell[j] = r0 * (int)(W + 1) + (int)x0;                                    \
+                wt[0][j] = y; wt[1][j] = fx; okv[j] = ok;                                 \
+            }                                                                             \
+            for (int j = 0; j < m; j++) { /* the row segment: one small-table read each */ \
+                int r0 = cell[j] / (int)(W + 1);                                          \
+                float fy = (wt[0][j] - base[r0]) * inv[r0];                               \
+                fy = fy < 0.0f ? 0.0f : (fy > 1.0f ? 1.0f : fy);                          \
+                float fx = wt[1][j] * okv[j], gx = (1.0f - wt[1][j]) * okv[j], gy = 1.0f - fy; \
+                wt[0][j] = gx * gy; wt[1][j] = fx * gy; wt[2][j] = gx * fy; wt[3][j] = fx * fy; \
+            }                                                                             \
+            for (int j = 0; j < m; j++) {                                                 \
+                const float *q = cells + 16 * (Py_ssize_t)cell[j];                        \
+                const Py_ssize_t i = b0 + j;                                              \
+                bad[i] = okv[j] == 0.0f;                                                  \
+                for (int c = 0; c < 3; c++) {                                             \
+                    float e = q[c] * wt[0][j] + q[4 + c] * wt[1][j] + q[8 + c] * wt[2][j] + q[12 + c] * wt[3][j]; \
+                    if (first) {                                                          \
+                        E[3 * i + c] = e * scale[c];                                      \
+                        Ed[3 * i + c] = e * sw[c];                                        \
+                    } else {                                                              \
+                        E[3 * i + c] += e * scale[c];                                     \
+                        Ed[3 * i + c] += e * sw[c];                                       \
+                    }                                                                     \
+                }                                                                         \
+            }                                                                             \
+        }                                                                                 \
+    }
+
+SHADE_LOOP(shade_f32, float)
+SHADE_LOOP(shade_f64, double)
+
+PyDoc_STRVAR(shade_rows_doc,
+"shade_rows(local, At, cells, base, inv, scale, sw, first, E, Ed, bad, start, stop)\n\n"
+"stages.shade_kernel.shade_dome's loop for normals start..stop: local (n, 3) float32 or\n"
+"float64; At (3, 3) float32 (dome-frame direction = At @ normal); cells ((H + 1) (W + 1),\n"
+"16) float32, base and inv (H + 1,) float32 (shade_kernel._tables); scale, sw (3,) float32;\n"
+"E, Ed (n, 3) float32 and bad (n,) bool written (first) or added to.");
+
+static PyObject *
+shade_rows(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    Py_buffer v[11] = {{0}};
+    if (nargs != 13) {
+        PyErr_SetString(PyExc_TypeError, "shade_rows takes 13 arguments");
+        return NULL;
+    }
+    int first = PyObject_IsTrue(args[7]);
+    Py_ssize_t start = PyLong_AsSsize_t(args[11]), stop = PyLong_AsSsize_t(args[12]);
+    if (first < 0 || PyErr_Occurred())
+        return NULL;
+    if (PyObject_GetBuffer(args[0], &v[0], PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0)
+        goto fail;
+    if (!v[0].format || (v[0].itemsize != 4 && v[0].itemsize != 8) ||
+        !strchr("fd", v[0].format[strlen(v[0].format) - 1])) {
+        PyErr_SetString(PyExc_TypeError, "shade_rows: normals must be float32 or float64");
+        goto fail;
+    }
+    if (arg(args[1], &v[1], 0, 4, "f", "At") || arg(args[2], &v[2], 0, 4, "f", "cells") ||
+        arg(args[3], &v[3], 0, 4, "f", "base") || arg(args[4], &v[4], 0, 4, "f", "inv") ||
+        arg(args[5], &v[5], 0, 4, "f", "scale") || arg(args[6], &v[6], 0, 4, "f", "sw") ||
+        arg(args[8], &v[7], 1, 4, "f", "E") || arg(args[9], &v[8], 1, 4, "f", "Ed") ||
+        arg(args[10], &v[9], 1, 1, "?", "bad"))
+        goto fail;
+    {
+        Py_ssize_t n = count(&v[0]) / 3, H = count(&v[3]) - 1;
+        Py_ssize_t W = H >= 1 ? count(&v[2]) / 16 / (H + 1) - 1 : -1;
+        if (count(&v[0]) % 3 || count(&v[1]) != 9 || H < 1 || W < 1 || count(&v[2]) != 16 * (H + 1) * (W + 1) ||
+            count(&v[4]) != H + 1 || count(&v[5]) != 3 || count(&v[6]) != 3 || count(&v[7]) != 3 * n ||
+            count(&v[8]) != 3 * n || count(&v[9]) != n || start < 0 || stop > n || start > stop) {
+            PyErr_SetString(PyExc_ValueError, "shade_rows: inconsistent sizes");
+            goto fail;
+        }
+        const float *A = v[1].buf, *cells = v[2].buf, *base = v[3].buf, *inv = v[4].buf;
+        const float *scale = v[5].buf, *sw = v[6].buf;
+        float *E = v[7].buf, *Ed = v[8].buf;
+        char *bad = v[9].buf;
+        /* u = 1/2 - lon / 2pi, v = 1/2 - lat / pi, as texel coordinates (shade_kernel) */
+        const float xs = (float)(-(double)W / (2.0 * PI)), xo = (float)(0.5 * (double)W - 0.5);
+        const float ys = (float)(-(double)H / PI), yo = (float)(0.5 * (double)H - 0.5);
+        Py_BEGIN_ALLOW_THREADS
+        if (v[0].itemsize == 4)
+            shade_f32(v[0].buf, A, cells, base, inv, scale, sw, first, E, Ed, bad, H, W, xs, xo, ys, yo, start, stop);
+        else
+            shade_f64(v[0].buf, A, cells, base, inv, scale, sw, first, E, Ed, bad, H, W, xs, xo, ys, yo, start, stop);
+        Py_END_ALLOW_THREADS
+    }
+    release(v, 11);
+    Py_RETURN_NONE;
+fail:
+    release(v, 11);
+    return NULL;
+}
+
+/* ---------------------------------------------------------------- fft bake: kernel x spectra */
+
+#define KT 8 /* frequencies per tile of R copied pair-major: band x 4 pairs x 96 bytes, in L2 */
+
+/* Two frequencies (k, k + 1) of output row o of one block: 24 accumulators in six 4-wide
+ * vectors (the registers hold them and one row's operands). T holds the band's texel rows at
+ * the two frequencies, 12 contiguous doubles each (6 at k, then 6 at k + 1), row lo first:
+ * each vector of them is multiplied by K at k, K at k + 1, or K at k for its first two lanes
+ * and K at k + 1 for its last two. Output row o pairs input row lo + i with the flipped map's
+ * row h_in - 1 - lo - i, i.e. the band's row band - 1 - i (the band is symmetric). out gets
+ * the map's 6 values then the flipped map's, at k and at k + 1. SIMD is 4 doubles (AVX2 and
+ * FMA, where the CPU has them) or 2 (SSE2, every x86-64). */
+#define SPECTRA_PAIR(NAME, ATTR, V, LOAD, SET1, SET2, FMA, STORE, W)                        \
+    ATTR static void NAME(const double *Dk, Py_ssize_t Nd, const int64_t *nidx, const double *ha, \
+                          const double *hb, const double *T, Py_ssize_t rows, Py_ssize_t band, \
+                          Py_ssize_t o, Py_ssize_t k, double *out)                         \
+    {                                                                                     \
+        const double *D = Dk; /* the table's rows for k - 1 .. k + 2 */                     \
+        V acc[2][12 / W];                                                                 \
+        for (int j = 0; j < 12 / W; j++) acc[0][j] = acc[1][j] = SET1(0.0);              \
+        const int64_t *n = nidx + o * band;                                               \
+        const double *pa = ha + o * band, *pb = hb + o * band;                            \
+        const double *x = T, *y = T + (band - 1) * 12;                                    \
+        for (Py_ssize_t i = 0; i < band; i++, x += 12, y -= 12) {                         \
+            const double *d = D + n[i];                                                   \
+            const double d0 = d[0], d1 = d[Nd], d2 = d[2 * Nd], d3 = d[3 * Nd];           \
+            const double K0 = pa[i] * (d0 + d2) + pb[i] * d1, K1 = pa[i] * (d1 + d3) + pb[i] * d2; \
+            for (int j = 0; j < 12 / W; j++) {                                            \
+                const int f0 = j * W < 6, f1 = j * W + W - 1 < 6; /* lanes at k or k + 1 */  \
+                const V m = SET2(f0 ? K0 : K1, f1 ? K0 : K1);                             \
+                acc[0][j] = FMA(m, LOAD(x + j * W), acc[0][j]);                           \
+                acc[1][j] = FMA(m, LOAD(y + j * W), acc[1][j]);                           \
+            }                                                                             \
+        }                                                                                 \
+        double t[2][12];                                                                  \
+        for (int j = 0; j < 12 / W; j++) {                                                \
+            STORE(t[0] + j * W, acc[0][j]);                                               \
+            STORE(t[1] + j * W, acc[1][j]);                                               \
+        }                                                                                 \
+        double *ok0 = out + (k * rows + o) * 12, *ok1 = out + ((k + 1) * rows + o) * 12;  \
+        memcpy(ok0, t[0], 6 * sizeof(double));                                           \
+        memcpy(ok0 + 6, t[1], 6 * sizeof(double));                                       \
+        memcpy(ok1, t[0] + 6, 6 * sizeof(double));                                        \
+        memcpy(ok1 + 6, t[1] + 6, 6 * sizeof(double));                                    \
+    }
+
+#if defined(__x86_64__) && defined(__GNUC__)
+#include <immintrin.h>
+/* (lo lanes = a, hi lanes = b): two lanes each for 4-wide, one each for 2-wide */
+#define SET2_256(a, b) _mm256_set_pd((b), (b), (a), (a))
+#define FMA_256(m, x, acc) _mm256_fmadd_pd((m), (x), (acc))
+SPECTRA_PAIR(spectra_pair_avx2, __attribute__((target("avx2,fma"))), __m256d, _mm256_loadu_pd, _mm256_set1_pd,
+             SET2_256, FMA_256, _mm256_storeu_pd, 4)
+#define SET2_128(a, b) _mm_set_pd((b), (a))
+#define FMA_128(m, x, acc) _mm_add_pd(_mm_mul_pd((m), (x)), (acc))
+SPECTRA_PAIR(spectra_pair_sse2, , __m128d, _mm_loadu_pd, _mm_set1_pd, SET2_128, FMA_128, _mm_storeu_pd, 2)
+typedef void (*pair_fn)(const double *, Py_ssize_t, const int64_t *, const double *, const double *,
+                        const double *, Py_ssize_t, Py_ssize_t, Py_ssize_t, Py_ssize_t, double *);
+static pair_fn
+spectra_pair_for_cpu(void)
+{
+    __builtin_cpu_init();
+    return __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma") ? spectra_pair_avx2 : spectra_pair_sse2;
+}
+#else
+typedef double s1;
+#define SET1_S(a) (a)
+#define SET2_S(a, b) (a)
+#define LOAD_S(p) (*(p))
+#define STORE_S(p, v) (*(p) = (v))
+#define FMA_S(m, x, acc) ((m) * (x) + (acc))
+SPECTRA_PAIR(spectra_pair_c, , s1, LOAD_S, SET1_S, SET2_S, FMA_S, STORE_S, 1)
+typedef void (*pair_fn)(const double *, Py_ssize_t, const int64_t *, const double *, const double *,
+                        const double *, Py_ssize_t, Py_ssize_t, Py_ssize_t, Py_ssize_t, double *);
+static pair_fn
+spectra_pair_for_cpu(void) { return spectra_pair_c; }
+#endif
+
+/* One frequency k of one row: the last frequency of an odd range. D: the table's row for k - 1. */
+static void
+spectra_one(const double *D, Py_ssize_t Nd, const int64_t *nidx, const double *ha, const double *hb,
+            const double *R, Py_ssize_t F, Py_ssize_t h_in, Py_ssize_t band, Py_ssize_t lo, Py_ssize_t o,
+            Py_ssize_t rows, Py_ssize_t k, double *out)
+{
+    double acc[12] = {0};
+    for (Py_ssize_t i = 0; i < band; i++) {
+        const Py_ssize_t p = o * band + i;
+        const double *d = D + nidx[p];
+        const double K = ha[p] * (d[0] + d[2 * Nd]) + hb[p] * d[Nd];
+        const double *x = R + ((lo + i) * F + k) * 6, *y = R + ((h_in - 1 - lo - i) * F + k) * 6;
+        for (int c = 0; c < 6; c++) {
+            acc[c] += K * x[c];
+            acc[6 + c] += K * y[c];
+        }
+    }
+    memcpy(out + (k * rows + o) * 12, acc, sizeof acc);
+}
+
+/* Rows k = kfirst .. kfirst + nrows - 1 of the Dirichlet table D[k, n] (N = w/2 + 3 columns):
+ * for n = 0 .. w/2, sin(m πk / w) / sin(πk / w) with m = 2n + odd0 (the window's length; the
+ * value at k = 0), from the table of sin(πj / w), j = 0 .. 2w - 1, at mk mod 2w (exact integer
+ * reduction, stepped by 2k along n); column w/2 + 1 the empty window (0), w/2 + 2 the whole
+ * circle (w at k = 0, else 0). */
+static void
+dirichlet_rows(const double *sines, Py_ssize_t w, Py_ssize_t odd0, Py_ssize_t kfirst, Py_ssize_t nrows, double *D)
+{
+    const Py_ssize_t half = w / 2, N = half + 3, w2 = 2 * w;
+    for (Py_ssize_t r = 0; r < nrows; r++) {
+        const Py_ssize_t k = kfirst + r, km = ((k % w2) + w2) % w2;
+        double *row = D + r * N;
+        row[half + 1] = 0.0;
+        row[half + 2] = k == 0 ? (double)w : 0.0;
+        if (k == 0) {
+            for (Py_ssize_t n = 0; n <= half; n++)
+                row[n] = (double)(2 * n + odd0);
+            continue;
+        }
+        const double den = sines[km];
+        const Py_ssize_t step = (2 * km) % w2;
+        Py_ssize_t j = (odd0 * km) % w2;
+        for (Py_ssize_t n = 0; n <= half; n++) {
+            row[n] = sines[j] / den;
+            j += step;
+            if (j >= w2)
+                j -= w2;
+        }
+    }
+}
+
+PyDoc_STRVAR(dirichlet_spectra_doc,
+"dirichlet_spectra(w_in, on_column, n, half_a, b, R, lo, out, k0, k1)\n\n"
+"stages.bake.fft._spectra's product for one block and frequencies k0..k1, for a map w_in\n"
+"wide (even, >= 4) and output columns on input columns (on_column true) or half-way between:\n"
+"out[k, o, :6] = sum_i K[k, o, i] R[lo + i, k], out[k, o, 6:] = the same with R's row\n"
+"H_in - 1 - lo - i (the map flipped; the band lo .. H_in - lo is symmetric about the equator),\n"
+"K[k, o, i] = half_a[o, i] (D[k - 1, n] + D[k + 1, n]) + b[o, i] D[k, n], n = n[o, i], D the\n"
+"Dirichlet kernel of the pair's window (stages.bake.fft; computed here a few frequencies at a\n"
+"time). n (rows, band) int64 in 0 .. w_in/2 + 2; half_a, b (rows, band) float64; R (H_in,\n"
+"w_in/2 + 1, 6) float64 (re, im of RGB); out (w_in/2 + 1, rows, 12) float64.");
+
+static PyObject *
+dirichlet_spectra(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    Py_buffer v[5] = {{0}};
+    if (nargs != 10) {
+        PyErr_SetString(PyExc_TypeError, "dirichlet_spectra takes 10 arguments");
+        return NULL;
+    }
+    const Py_ssize_t w = PyLong_AsSsize_t(args[0]);
+    const int on_column = PyObject_IsTrue(args[1]);
+    const Py_ssize_t lo = PyLong_AsSsize_t(args[6]), k0 = PyLong_AsSsize_t(args[8]), k1 = PyLong_AsSsize_t(args[9]);
+    if (on_column < 0 || PyErr_Occurred())
+        return NULL;
+    if (arg(args[2], &v[0], 0, 8, "lq", "n") || arg(args[3], &v[1], 0, 8, "d", "half_a") ||
+        arg(args[4], &v[2], 0, 8, "d", "b") || arg(args[5], &v[3], 0, 8, "d", "R") ||
+        arg(args[7], &v[4], 1, 8, "d", "out"))
+        goto fail;
+    if (v[0].ndim != 2 || v[3].ndim != 3 || v[4].ndim != 3) {
+        PyErr_SetString(PyExc_ValueError, "dirichlet_spectra: n, R and out need their shapes");
+        goto fail;
+    }
+    {
+        const Py_ssize_t rows = v[0].shape[0], band = v[0].shape[1], h_in = v[3].shape[0], F = v[3].shape[1];
+        const Py_ssize_t N = w / 2 + 3;
+        if (w < 4 || w % 2 || F != w / 2 + 1 || v[3].shape[2] != 6 || count(&v[1]) != rows * band ||
+            count(&v[2]) != rows * band || v[4].shape[0] != F || v[4].shape[1] != rows || v[4].shape[2] != 12 ||
+            lo < 0 || 2 * lo + band != h_in || k0 < 0 || k1 > F || k0 > k1) {
+            PyErr_SetString(PyExc_ValueError, "dirichlet_spectra: inconsistent sizes");
+            goto fail;
+        }
+        const int64_t *nidx = v[0].buf;
+        for (Py_ssize_t p = 0; p < rows * band; p++)
+            if (nidx[p] < 0 || nidx[p] >= N) {
+                PyErr_SetString(PyExc_ValueError, "dirichlet_spectra: a window index is outside the table");
+                goto fail;
+            }
+        const double *ha = v[1].buf, *hb = v[2].buf, *R = v[3].buf;
+        double *out = v[4].buf;
+        /* scratch: the tile of R (pair-major), the table's rows for the tile, the sines */
+        double *T = malloc(((size_t)band * KT * 6 + (size_t)(KT + 2) * N + 2 * (size_t)w) * sizeof(double));
+        if (!T) {
+            PyErr_NoMemory();
+            goto fail;
+        }
+        double *Dt = T + (size_t)band * KT * 6, *sines = Dt + (size_t)(KT + 2) * N;
+        const pair_fn spectra_pair = spectra_pair_for_cpu();
+        Py_BEGIN_ALLOW_THREADS
+        for (Py_ssize_t j = 0; j < 2 * w; j++)
+            sines[j] = sin(PI * (double)j / (double)w);
+        for (Py_ssize_t t0 = k0; t0 < k1; t0 += KT) {
+            const Py_ssize_t t1 = t0 + KT < k1 ? t0 + KT : k1, pairs = (t1 - t0) / 2;
+            dirichlet_rows(sines, w, on_column ? 1 : 0, t0 - 1, t1 - t0 + 2, Dt); /* frequencies t0 - 1 .. t1 */
+            for (Py_ssize_t i = 0; i < band; i++) /* the tile, pair-major: T[p][i] = R[lo + i, t0 + 2p .. + 2] */
+                for (Py_ssize_t p = 0; p < pairs; p++)
+                    memcpy(T + (p * band + i) * 12, R + ((lo + i) * F + t0 + 2 * p) * 6, 12 * sizeof(double));
+            for (Py_ssize_t p = 0; p < pairs; p++)
+                for (Py_ssize_t o = 0; o < rows; o++)
+                    spectra_pair(Dt + 2 * p * N, N, nidx, ha, hb, T + p * band * 12, rows, band, o, t0 + 2 * p, out);
+            if ((t1 - t0) % 2) /* the range's last frequency, alone */
+                for (Py_ssize_t o = 0; o < rows; o++)
+                    spectra_one(Dt + (t1 - 1 - t0) * N, N, nidx, ha, hb, R, F, h_in, band, lo, o, rows, t1 - 1, out);
+        }
+        Py_END_ALLOW_THREADS
+        free(T);
+    }
+    release(v, 5);
+    Py_RETURN_NONE;
+fail:
+    release(v, 5);
+    return NULL;
+}
+
+static PyMethodDef methods[] = {
+    {"fan_normals", (PyCFunction)(void (*)(void))fan_normals, METH_FASTCALL, fan_normals_doc},
+    {"atan2", (PyCFunction)(void (*)(void))atan2_f32, METH_FASTCALL, atan2_doc},
+    {"shade_rows", (PyCFunction)(void (*)(void))shade_rows, METH_FASTCALL, shade_rows_doc},
+    {"dirichlet_spectra", (PyCFunction)(void (*)(void))dirichlet_spectra, METH_FASTCALL, dirichlet_spectra_doc},
+    {NULL, NULL, 0, NULL},
+};
+
+static struct PyModuleDef module = {
+    PyModuleDef_HEAD_INIT, "_native", "Compiled inner loops of stages.native.", -1, methods, NULL, NULL, NULL, NULL,
+};
+
+PyMODINIT_FUNC
+PyInit__native(void)
+{
+    PyObject *m = PyModule_Create(&module);
+    if (m && PyModule_AddIntConstant(m, "ABI", ABI) < 0) {
+        Py_DECREF(m);
+        return NULL;
+    }
+    return m;
+}
