@@ -349,42 +349,39 @@ fail:
 
 #define KT 8 /* frequencies per tile of R copied pair-major: band x 4 pairs x 96 bytes, in L2 */
 
-/* Two frequencies (k, k + 1) of output row o of one block: 24 accumulators in six 4-wide
- * vectors (the registers hold them and one row's operands). T holds the band's texel rows at
- * the two frequencies, 12 contiguous doubles each (6 at k, then 6 at k + 1), row lo first:
- * each vector of them is multiplied by K at k, K at k + 1, or K at k for its first two lanes
- * and K at k + 1 for its last two. Output row o pairs input row lo + i with the flipped map's
- * row h_in - 1 - lo - i, i.e. the band's row band - 1 - i (the band is symmetric). out gets
- * the map's 6 values then the flipped map's, at k and at k + 1. SIMD is 4 doubles (AVX2 and
- * FMA, where the CPU has them) or 2 (SSE2, every x86-64). */
+/* Two frequencies (k, k + 1) of one output row: 24 accumulators in six 4-wide vectors (the
+ * registers hold them and the row's operands). T holds the texel rows of the widest band at
+ * the two frequencies, 12 contiguous doubles each (6 at k, then 6 at k + 1), its first row
+ * first: each vector of them is multiplied by K at k, K at k + 1, or K at k for its first two
+ * lanes and K at k + 1 for its last two. Input row i pairs with the flipped map's row
+ * h_in - 1 - i, both in the row's band lo .. h_in - lo (symmetric about the equator). D[4n + j]
+ * is the Dirichlet table at window n and frequency k - 1 + j; n, pa, pb the row's windows and
+ * factors by input row. out gets the map's 6 values then the flipped map's, at k and at k + 1.
+ * SIMD is 4 doubles (AVX2 and FMA, where the CPU has them) or 2 (SSE2, every x86-64). */
 #define SPECTRA_PAIR(NAME, ATTR, V, LOAD, SET1, SET2, FMA, STORE, W)                        \
-    ATTR static void NAME(const double *Dk, Py_ssize_t Nd, const int64_t *nidx, const double *ha, \
-                          const double *hb, const double *T, Py_ssize_t rows, Py_ssize_t band, \
-                          Py_ssize_t o, Py_ssize_t k, double *out)                         \
+    ATTR static void NAME(const double *D, const int64_t *n, const double *pa, const double *pb, \
+                          const double *T, Py_ssize_t t_lo, Py_ssize_t h_in, Py_ssize_t lo, double *ok0, \
+                          double *ok1)                                                    \
     {                                                                                     \
-        const double *D = Dk; /* the table's rows for k - 1 .. k + 2 */                     \
-        V acc[2][12 / W];                                                                 \
-        for (int j = 0; j < 12 / W; j++) acc[0][j] = acc[1][j] = SET1(0.0);              \
-        const int64_t *n = nidx + o * band;                                               \
-        const double *pa = ha + o * band, *pb = hb + o * band;                            \
-        const double *x = T, *y = T + (band - 1) * 12;                                    \
-        for (Py_ssize_t i = 0; i < band; i++, x += 12, y -= 12) {                         \
-            const double *d = D + n[i];                                                   \
-            const double d0 = d[0], d1 = d[Nd], d2 = d[2 * Nd], d3 = d[3 * Nd];           \
+        V ax[12 / W], ay[12 / W];                                                         \
+        for (int j = 0; j < 12 / W; j++) ax[j] = ay[j] = SET1(0.0);                      \
+        const double *x = T + (lo - t_lo) * 12, *y = T + (h_in - 1 - lo - t_lo) * 12;    \
+        for (Py_ssize_t i = lo; i < h_in - lo; i++, x += 12, y -= 12) {                   \
+            const double *d = D + 4 * n[i]; /* one 32-byte read */                        \
+            const double d0 = d[0], d1 = d[1], d2 = d[2], d3 = d[3];                      \
             const double K0 = pa[i] * (d0 + d2) + pb[i] * d1, K1 = pa[i] * (d1 + d3) + pb[i] * d2; \
             for (int j = 0; j < 12 / W; j++) {                                            \
                 const int f0 = j * W < 6, f1 = j * W + W - 1 < 6; /* lanes at k or k + 1 */  \
                 const V m = SET2(f0 ? K0 : K1, f1 ? K0 : K1);                             \
-                acc[0][j] = FMA(m, LOAD(x + j * W), acc[0][j]);                           \
-                acc[1][j] = FMA(m, LOAD(y + j * W), acc[1][j]);                           \
+                ax[j] = FMA(m, LOAD(x + j * W), ax[j]);                                   \
+                ay[j] = FMA(m, LOAD(y + j * W), ay[j]);                                   \
             }                                                                             \
         }                                                                                 \
         double t[2][12];                                                                  \
         for (int j = 0; j < 12 / W; j++) {                                                \
-            STORE(t[0] + j * W, acc[0][j]);                                               \
-            STORE(t[1] + j * W, acc[1][j]);                                               \
+            STORE(t[0] + j * W, ax[j]);                                                   \
+            STORE(t[1] + j * W, ay[j]);                                                   \
         }                                                                                 \
-        double *ok0 = out + (k * rows + o) * 12, *ok1 = out + ((k + 1) * rows + o) * 12;  \
         memcpy(ok0, t[0], 6 * sizeof(double));                                           \
         memcpy(ok0 + 6, t[1], 6 * sizeof(double));                                       \
         memcpy(ok1, t[0] + 6, 6 * sizeof(double));                                        \
@@ -401,8 +398,8 @@ SPECTRA_PAIR(spectra_pair_avx2, __attribute__((target("avx2,fma"))), __m256d, _m
 #define SET2_128(a, b) _mm_set_pd((b), (a))
 #define FMA_128(m, x, acc) _mm_add_pd(_mm_mul_pd((m), (x)), (acc))
 SPECTRA_PAIR(spectra_pair_sse2, , __m128d, _mm_loadu_pd, _mm_set1_pd, SET2_128, FMA_128, _mm_storeu_pd, 2)
-typedef void (*pair_fn)(const double *, Py_ssize_t, const int64_t *, const double *, const double *,
-                        const double *, Py_ssize_t, Py_ssize_t, Py_ssize_t, Py_ssize_t, double *);
+typedef void (*pair_fn)(const double *, const int64_t *, const double *, const double *, const double *,
+                        Py_ssize_t, Py_ssize_t, Py_ssize_t, double *, double *);
 static pair_fn
 spectra_pair_for_cpu(void)
 {
@@ -417,30 +414,29 @@ typedef double s1;
 #define STORE_S(p, v) (*(p) = (v))
 #define FMA_S(m, x, acc) ((m) * (x) + (acc))
 SPECTRA_PAIR(spectra_pair_c, , s1, LOAD_S, SET1_S, SET2_S, FMA_S, STORE_S, 1)
-typedef void (*pair_fn)(const double *, Py_ssize_t, const int64_t *, const double *, const double *,
-                        const double *, Py_ssize_t, Py_ssize_t, Py_ssize_t, Py_ssize_t, double *);
+typedef void (*pair_fn)(const double *, const int64_t *, const double *, const double *, const double *,
+                        Py_ssize_t, Py_ssize_t, Py_ssize_t, double *, double *);
 static pair_fn
 spectra_pair_for_cpu(void) { return spectra_pair_c; }
 #endif
 
-/* One frequency k of one row: the last frequency of an odd range. D: the table's row for k - 1. */
+/* One frequency k of one row: the last frequency of an odd range. D: the table's row for
+ * k - 1 (N columns); n, pa, pb: the row's windows and factors by input row; out: its 12 values. */
 static void
-spectra_one(const double *D, Py_ssize_t Nd, const int64_t *nidx, const double *ha, const double *hb,
-            const double *R, Py_ssize_t F, Py_ssize_t h_in, Py_ssize_t band, Py_ssize_t lo, Py_ssize_t o,
-            Py_ssize_t rows, Py_ssize_t k, double *out)
+spectra_one(const double *D, Py_ssize_t Nd, const int64_t *n, const double *pa, const double *pb,
+            const double *R, Py_ssize_t F, Py_ssize_t h_in, Py_ssize_t lo, Py_ssize_t k, double *out)
 {
     double acc[12] = {0};
-    for (Py_ssize_t i = 0; i < band; i++) {
-        const Py_ssize_t p = o * band + i;
-        const double *d = D + nidx[p];
-        const double K = ha[p] * (d[0] + d[2 * Nd]) + hb[p] * d[Nd];
-        const double *x = R + ((lo + i) * F + k) * 6, *y = R + ((h_in - 1 - lo - i) * F + k) * 6;
+    for (Py_ssize_t i = lo; i < h_in - lo; i++) {
+        const double *d = D + n[i];
+        const double K = pa[i] * (d[0] + d[2 * Nd]) + pb[i] * d[Nd];
+        const double *x = R + (i * F + k) * 6, *y = R + ((h_in - 1 - i) * F + k) * 6;
         for (int c = 0; c < 6; c++) {
             acc[c] += K * x[c];
             acc[6 + c] += K * y[c];
         }
     }
-    memcpy(out + (k * rows + o) * 12, acc, sizeof acc);
+    memcpy(out, acc, sizeof acc);
 }
 
 /* Rows k = kfirst .. kfirst + nrows - 1 of the Dirichlet table D[k, n] (N = w/2 + 3 columns):
@@ -475,61 +471,73 @@ dirichlet_rows(const double *sines, Py_ssize_t w, Py_ssize_t odd0, Py_ssize_t kf
 }
 
 PyDoc_STRVAR(dirichlet_spectra_doc,
-"dirichlet_spectra(w_in, on_column, n, half_a, b, R, lo, out, k0, k1)\n\n"
-"stages.bake.fft._spectra's product for one block and frequencies k0..k1, for a map w_in\n"
-"wide (even, >= 4) and output columns on input columns (on_column true) or half-way between:\n"
-"out[k, o, :6] = sum_i K[k, o, i] R[lo + i, k], out[k, o, 6:] = the same with R's row\n"
-"H_in - 1 - lo - i (the map flipped; the band lo .. H_in - lo is symmetric about the equator),\n"
-"K[k, o, i] = half_a[o, i] (D[k - 1, n] + D[k + 1, n]) + b[o, i] D[k, n], n = n[o, i], D the\n"
-"Dirichlet kernel of the pair's window (stages.bake.fft; computed here a few frequencies at a\n"
-"time). n (rows, band) int64 in 0 .. w_in/2 + 2; half_a, b (rows, band) float64; R (H_in,\n"
-"w_in/2 + 1, 6) float64 (re, im of RGB); out (w_in/2 + 1, rows, 12) float64.");
+"dirichlet_spectra(w_in, on_column, lo, n, half_a, b, R, out, k0, k1)\n\n"
+"stages.bake.fft._spectra's product for frequencies k0..k1, for a map w_in wide (even,\n"
+">= 4) and output columns on input columns (on_column true) or half-way between: for each\n"
+"output row o, out[k, o, :6] = sum_i K[k, o, i] R[i, k] and out[k, o, 6:] = the same with\n"
+"R's row H_in - 1 - i (the map flipped), over the row's band i = lo[o] .. H_in - lo[o]\n"
+"(symmetric about the equator; lo[o] >= H_in / 2: none, out 0), K[k, o, i] = half_a[o, i]\n"
+"(D[k - 1, n] + D[k + 1, n]) + b[o, i] D[k, n], n = n[o, i], D the Dirichlet kernel of the\n"
+"pair's window (stages.bake.fft; computed here a few frequencies at a time). lo (rows,)\n"
+"int64; n (rows, H_in) int64 in 0 .. w_in/2 + 2 in the bands; half_a, b (rows, H_in) float64;\n"
+"R (H_in, w_in/2 + 1, 6) float64 (re, im of RGB); out (w_in/2 + 1, rows, 12) float64.");
 
 static PyObject *
 dirichlet_spectra(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 {
-    Py_buffer v[5] = {{0}};
+    Py_buffer v[6] = {{0}};
     if (nargs != 10) {
         PyErr_SetString(PyExc_TypeError, "dirichlet_spectra takes 10 arguments");
         return NULL;
     }
     const Py_ssize_t w = PyLong_AsSsize_t(args[0]);
     const int on_column = PyObject_IsTrue(args[1]);
-    const Py_ssize_t lo = PyLong_AsSsize_t(args[6]), k0 = PyLong_AsSsize_t(args[8]), k1 = PyLong_AsSsize_t(args[9]);
+    const Py_ssize_t k0 = PyLong_AsSsize_t(args[8]), k1 = PyLong_AsSsize_t(args[9]);
     if (on_column < 0 || PyErr_Occurred())
         return NULL;
-    if (arg(args[2], &v[0], 0, 8, "lq", "n") || arg(args[3], &v[1], 0, 8, "d", "half_a") ||
-        arg(args[4], &v[2], 0, 8, "d", "b") || arg(args[5], &v[3], 0, 8, "d", "R") ||
-        arg(args[7], &v[4], 1, 8, "d", "out"))
+    if (arg(args[2], &v[0], 0, 8, "lq", "lo") || arg(args[3], &v[1], 0, 8, "lq", "n") ||
+        arg(args[4], &v[2], 0, 8, "d", "half_a") || arg(args[5], &v[3], 0, 8, "d", "b") ||
+        arg(args[6], &v[4], 0, 8, "d", "R") || arg(args[7], &v[5], 1, 8, "d", "out"))
         goto fail;
-    if (v[0].ndim != 2 || v[3].ndim != 3 || v[4].ndim != 3) {
-        PyErr_SetString(PyExc_ValueError, "dirichlet_spectra: n, R and out need their shapes");
+    if (v[4].ndim != 3 || v[5].ndim != 3) {
+        PyErr_SetString(PyExc_ValueError, "dirichlet_spectra: R and out need their shapes");
         goto fail;
     }
     {
-        const Py_ssize_t rows = v[0].shape[0], band = v[0].shape[1], h_in = v[3].shape[0], F = v[3].shape[1];
-        const Py_ssize_t N = w / 2 + 3;
-        if (w < 4 || w % 2 || F != w / 2 + 1 || v[3].shape[2] != 6 || count(&v[1]) != rows * band ||
-            count(&v[2]) != rows * band || v[4].shape[0] != F || v[4].shape[1] != rows || v[4].shape[2] != 12 ||
-            lo < 0 || 2 * lo + band != h_in || k0 < 0 || k1 > F || k0 > k1) {
+        const Py_ssize_t rows = count(&v[0]), h_in = v[4].shape[0], F = v[4].shape[1], N = w / 2 + 3;
+        if (w < 4 || w % 2 || F != w / 2 + 1 || v[4].shape[2] != 6 || count(&v[1]) != rows * h_in ||
+            count(&v[2]) != rows * h_in || count(&v[3]) != rows * h_in || v[5].shape[0] != F ||
+            v[5].shape[1] != rows || v[5].shape[2] != 12 || k0 < 0 || k1 > F || k0 > k1) {
             PyErr_SetString(PyExc_ValueError, "dirichlet_spectra: inconsistent sizes");
             goto fail;
         }
-        const int64_t *nidx = v[0].buf;
-        for (Py_ssize_t p = 0; p < rows * band; p++)
-            if (nidx[p] < 0 || nidx[p] >= N) {
-                PyErr_SetString(PyExc_ValueError, "dirichlet_spectra: a window index is outside the table");
+        const int64_t *lo = v[0].buf, *nidx = v[1].buf;
+        Py_ssize_t t_lo = h_in; /* the widest band's first row */
+        for (Py_ssize_t o = 0; o < rows; o++) {
+            if (lo[o] < 0) {
+                PyErr_SetString(PyExc_ValueError, "dirichlet_spectra: a band starts before row 0");
                 goto fail;
             }
-        const double *ha = v[1].buf, *hb = v[2].buf, *R = v[3].buf;
-        double *out = v[4].buf;
-        /* scratch: the tile of R (pair-major), the table's rows for the tile, the sines */
-        double *T = malloc(((size_t)band * KT * 6 + (size_t)(KT + 2) * N + 2 * (size_t)w) * sizeof(double));
+            for (Py_ssize_t i = lo[o]; i < h_in - lo[o]; i++)
+                if (nidx[o * h_in + i] < 0 || nidx[o * h_in + i] >= N) {
+                    PyErr_SetString(PyExc_ValueError, "dirichlet_spectra: a window index is outside the table");
+                    goto fail;
+                }
+            if (2 * lo[o] < h_in && lo[o] < t_lo)
+                t_lo = lo[o];
+        }
+        const Py_ssize_t t_rows = t_lo < h_in ? h_in - 2 * t_lo : 0;
+        const double *ha = v[2].buf, *hb = v[3].buf, *R = v[4].buf;
+        double *out = v[5].buf;
+        /* scratch: the tile of R (pair-major), the table's rows for the tile and their pairs
+         * interleaved, the sines */
+        double *T = malloc(((size_t)t_rows * KT * 6 + (size_t)(KT + 2) * N + 2 * (size_t)N * KT + 2 * (size_t)w) *
+                           sizeof(double));
         if (!T) {
             PyErr_NoMemory();
             goto fail;
         }
-        double *Dt = T + (size_t)band * KT * 6, *sines = Dt + (size_t)(KT + 2) * N;
+        double *Dt = T + (size_t)t_rows * KT * 6, *Q = Dt + (size_t)(KT + 2) * N, *sines = Q + 2 * (size_t)N * KT;
         const pair_fn spectra_pair = spectra_pair_for_cpu();
         Py_BEGIN_ALLOW_THREADS
         for (Py_ssize_t j = 0; j < 2 * w; j++)
@@ -537,23 +545,36 @@ dirichlet_spectra(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
         for (Py_ssize_t t0 = k0; t0 < k1; t0 += KT) {
             const Py_ssize_t t1 = t0 + KT < k1 ? t0 + KT : k1, pairs = (t1 - t0) / 2;
             dirichlet_rows(sines, w, on_column ? 1 : 0, t0 - 1, t1 - t0 + 2, Dt); /* frequencies t0 - 1 .. t1 */
-            for (Py_ssize_t i = 0; i < band; i++) /* the tile, pair-major: T[p][i] = R[lo + i, t0 + 2p .. + 2] */
+            for (Py_ssize_t p = 0; p < pairs; p++) /* a pair's four table rows interleaved: Q[p][n][j] */
+                for (Py_ssize_t m = 0; m < N; m++)
+                    for (int j = 0; j < 4; j++)
+                        Q[(p * N + m) * 4 + j] = Dt[(2 * p + j) * N + m];
+            for (Py_ssize_t i = 0; i < t_rows; i++) /* the tile, pair-major: T[p][i] = R[t_lo + i, t0 + 2p .. + 2] */
                 for (Py_ssize_t p = 0; p < pairs; p++)
-                    memcpy(T + (p * band + i) * 12, R + ((lo + i) * F + t0 + 2 * p) * 6, 12 * sizeof(double));
-            for (Py_ssize_t p = 0; p < pairs; p++)
-                for (Py_ssize_t o = 0; o < rows; o++)
-                    spectra_pair(Dt + 2 * p * N, N, nidx, ha, hb, T + p * band * 12, rows, band, o, t0 + 2 * p, out);
+                    memcpy(T + (p * t_rows + i) * 12, R + ((t_lo + i) * F + t0 + 2 * p) * 6, 12 * sizeof(double));
+            for (Py_ssize_t p = 0; p < pairs; p++) {
+                const Py_ssize_t k = t0 + 2 * p;
+                for (Py_ssize_t o = 0; o < rows; o++) {
+                    double *ok0 = out + (k * rows + o) * 12, *ok1 = out + ((k + 1) * rows + o) * 12;
+                    if (2 * lo[o] < h_in)
+                        spectra_pair(Q + p * N * 4, nidx + o * h_in, ha + o * h_in, hb + o * h_in, T + p * t_rows * 12,
+                                     t_lo, h_in, lo[o], ok0, ok1);
+                    else /* no band: every pair of the row is in the harmonic part */
+                        memset(ok0, 0, 12 * sizeof(double)), memset(ok1, 0, 12 * sizeof(double));
+                }
+            }
             if ((t1 - t0) % 2) /* the range's last frequency, alone */
                 for (Py_ssize_t o = 0; o < rows; o++)
-                    spectra_one(Dt + (t1 - 1 - t0) * N, N, nidx, ha, hb, R, F, h_in, band, lo, o, rows, t1 - 1, out);
+                    spectra_one(Dt + (t1 - 1 - t0) * N, N, nidx + o * h_in, ha + o * h_in, hb + o * h_in, R, F, h_in,
+                                2 * lo[o] < h_in ? lo[o] : h_in, t1 - 1, out + ((t1 - 1) * rows + o) * 12);
         }
         Py_END_ALLOW_THREADS
         free(T);
     }
-    release(v, 5);
+    release(v, 6);
     Py_RETURN_NONE;
 fail:
-    release(v, 5);
+    release(v, 6);
     return NULL;
 }
 

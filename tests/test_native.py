@@ -90,3 +90,60 @@ def test_shade_rows_checks_sizes():
         native.shade_rows(local, A, cells, base, inv, s, s, True, E, Ed.astype(np.float64), bad, 0, n)
     with pytest.raises(ValueError, match="read-only"):
         native.shade_rows(local, A, cells, base, inv, s, s, True, E, Ed, np.broadcast_to(bad, (n,)), 0, n)
+
+
+def _dirichlet_reference(w: int, on_column: bool) -> np.ndarray:
+    """D[k + 1, n], k = -1 .. w/2 + 1: sin(m πk/w) / sin(πk/w) with m = 2n + 1 (on a
+    column) or 2n, summed directly as the window's cosines; column w/2 + 1 empty, w/2 + 2
+    the whole circle."""
+    half = w // 2
+    k = np.arange(-1, half + 2)[:, None]
+    D = np.zeros((len(k), half + 3))
+    for n in range(half + 1):
+        offsets = np.arange(-n, n + 1) if on_column else np.arange(-n, n) + 0.5  # the window's samples
+        D[:, n] = np.cos(2 * np.pi * k[:, 0, None] * offsets[None, :] / w).sum(axis=1)
+    D[1, half + 2] = w
+    return D
+
+
+@pytest.mark.parametrize("on_column", [True, False])
+def test_dirichlet_spectra_equal_the_direct_sums(rng, on_column):
+    """Random windows and factors, bands of every width (none, one row of an odd map, all),
+    an odd frequency range: each K summed from cosines of the window's samples."""
+    w, h_in, rows = 12, 9, 5
+    F, N = w // 2 + 1, w // 2 + 3
+    lo = np.array([0, 2, 4, 9, 3], dtype=np.int64)  # 4: the middle row alone; 9: no band
+    n = rng.integers(0, N, (rows, h_in))
+    half_a, b = rng.normal(size=(rows, h_in)), rng.normal(size=(rows, h_in))
+    R = rng.normal(size=(h_in, F, 6))
+    out = np.full((F, rows, 12), np.nan)
+    native.dirichlet_spectra(w, on_column, lo, n, half_a, b, R, out, 0, F)
+    D = _dirichlet_reference(w, on_column)
+    want = np.zeros_like(out)
+    for o in range(rows):
+        for i in range(lo[o], h_in - lo[o]):
+            K = half_a[o, i] * (D[:-2, n[o, i]] + D[2:, n[o, i]]) + b[o, i] * D[1:-1, n[o, i]]
+            want[:, o, :6] += K[:, None] * R[i]
+            want[:, o, 6:] += K[:, None] * R[h_in - 1 - i]
+    assert np.abs(out - want).max() < 1e-12 * np.abs(want).max()
+    part = np.full_like(out, np.nan)
+    native.dirichlet_spectra(w, on_column, lo, n, half_a, b, R, part, 2, 5)  # 3 frequencies: a pair and one alone
+    assert np.abs(part[2:5] - want[2:5]).max() < 1e-12 * np.abs(want).max() and np.isnan(part[:2]).all()
+
+
+def test_dirichlet_spectra_check_their_inputs(rng):
+    w, h_in, rows = 8, 6, 2
+    F = w // 2 + 1
+    lo, n = np.zeros(rows, np.int64), np.zeros((rows, h_in), np.int64)
+    a, R, out = np.zeros((rows, h_in)), np.zeros((h_in, F, 6)), np.empty((F, rows, 12))
+    native.dirichlet_spectra(w, True, lo, n, a, a, R, out, 0, F)
+    with pytest.raises(ValueError, match="outside the table"):
+        native.dirichlet_spectra(w, True, lo, n + w // 2 + 3, a, a, R, out, 0, F)
+    with pytest.raises(ValueError, match="before row 0"):
+        native.dirichlet_spectra(w, True, lo - 1, n, a, a, R, out, 0, F)
+    with pytest.raises(ValueError, match="inconsistent sizes"):
+        native.dirichlet_spectra(w + 2, True, lo, n, a, a, R, out, 0, F)
+    with pytest.raises(ValueError, match="inconsistent sizes"):
+        native.dirichlet_spectra(w, True, lo, n, a, a, R, out, 0, F + 1)
+    with pytest.raises(TypeError, match="half_a"):
+        native.dirichlet_spectra(w, True, lo, n, a.astype(np.float32), a, R, out, 0, F)

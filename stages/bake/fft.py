@@ -57,9 +57,8 @@ from stages.common.threads import cores, in_threads, split_among_cores
 #: Bump when the numbers this method returns change.
 VERSION = 5
 
-_CHUNK_BYTES = 1 << 20  # gathered values per product (1 MiB: in cache)
-_MIN_STEP = 14  # frequencies per chunk at least (the 2 overlap rows: at most 1/8 extra)
-_ROWS_PER_BLOCK = 16  # output rows per block (32 with their flips: GEMMs near full speed, bands still narrow)
+_CHUNK_BYTES = 1 << 20  # the complex closed form's gathered values per product (1 MiB: in cache)
+_ROWS_PER_BLOCK = 16  # output rows per block of the complex closed form (32 with their flips: zgemms near full speed)
 
 
 def _column_phases(w_in: int, w_out: int) -> tuple[np.ndarray, np.ndarray]:
@@ -155,75 +154,84 @@ def _window_ends(a: np.ndarray, b: np.ndarray, w_in: int, frac: float) -> tuple[
 
 
 def _blocks(lat_out: np.ndarray, lat_in: np.ndarray, rows_per_block: int = 8):
-    """Split output rows (all with lat >= 0) into blocks and give each its FFT band.
+    """Give each output row (all with lat >= 0) its FFT band, and group the rows into blocks.
 
     A row pair needs the full kernel spectrum only when the clamp is active somewhere
     along longitude, ``|b| < a``; otherwise the kernel is ``a cos + b`` (``b >= a``) or
-    zero (``a + b <= 0``) and two harmonics give it exactly. Returns a list of
-    ``(row_start, row_stop, band_lo, band_hi)`` and the harmonic weights ``A, B``
-    (H_out_half, H_in) for every pair outside the blocks' bands.
+    zero (``a + b <= 0``) and two harmonics give it exactly. A row's band is the input rows
+    ``lo .. H_in - lo`` around its partial pairs, symmetric about the equator (so that the
+    flipped map shares it; ``lo = H_in``: no band). Returns the rows' ``lo`` (int64), the
+    blocks ``(row_start, row_stop, lo, hi)`` of ``rows_per_block`` rows with the union of
+    their bands (for the complex closed form's products; pairs outside a row's own band get
+    no kernel there), the mask of the pairs in the bands and the harmonic weights ``A, B``
+    (H_out_half, H_in) for every pair outside them.
     """
     a = np.cos(lat_out)[:, None] * np.cos(lat_in)[None, :]
     b = np.sin(lat_out)[:, None] * np.sin(lat_in)[None, :]
     partial = np.abs(b) < a
+    h_in = len(lat_in)
+    any_partial = partial.any(axis=1)
+    first = np.argmax(partial, axis=1)
+    last = h_in - 1 - np.argmax(partial[:, ::-1], axis=1)
+    lo = np.where(any_partial, np.minimum(first, h_in - 1 - last), h_in).astype(np.int64)
+    cols = np.arange(h_in)
+    in_fft = (cols[None, :] >= lo[:, None]) & (cols[None, :] < h_in - lo[:, None])
     blocks = []
-    in_fft = np.zeros_like(partial)
     for r0 in range(0, len(lat_out), rows_per_block):
         r1 = min(r0 + rows_per_block, len(lat_out))
-        cols = np.nonzero(partial[r0:r1].any(axis=0))[0]
-        if cols.size:
-            # Symmetric about the equator (so the flipped map shares the band).
-            lo = min(int(cols[0]), len(lat_in) - 1 - int(cols[-1]))
-            hi = len(lat_in) - lo
-            blocks.append((r0, r1, lo, hi))
-            in_fft[r0:r1, lo:hi] = True
+        b_lo = int(lo[r0:r1].min())
+        if 2 * b_lo < h_in:
+            blocks.append((r0, r1, b_lo, h_in - b_lo))
     full = (b >= a) & ~in_fft
-    return blocks, np.where(full, a, 0.0), np.where(full, b, 0.0)
+    return lo, blocks, in_fft, np.where(full, a, 0.0), np.where(full, b, 0.0)
 
 
 @lru_cache(maxsize=8)
 def _layout(h_half: int, h_out: int, w_out: int, h_in: int, w_in: int):
     """What the sizes alone decide, for the bake and the cost model: column phases, the
-    real (symmetric) and complex phase groups, the output rows' latitudes, the blocks with
-    their FFT bands, the harmonic weights and the pairs x frequencies of one phase."""
+    real (symmetric) and complex phase groups, the output rows' latitudes, the rows' bands
+    and the blocks (:func:`_blocks`), the harmonic weights and the pairs x frequencies of
+    one phase: in the rows' bands (the real closed form) and in the blocks (the complex)."""
     q, frac = _column_phases(w_in, w_out)
     groups = _groups(frac, w_in)
     lat_out = latlong.row_latitudes(h_out)[:h_half]
     lat_in = latlong.row_latitudes(h_in)
-    blocks, A, B = _blocks(lat_out, lat_in, _ROWS_PER_BLOCK)
-    pair_freq = sum((r1 - r0) * (hi - lo) for r0, r1, lo, hi in blocks) * (w_in // 2 + 1)
-    general = _general_groups(frac, w_in, h_out, h_in, pair_freq)
-    return q, frac, groups, general, lat_out, blocks, A, B, pair_freq
+    lo, blocks, in_fft, A, B = _blocks(lat_out, lat_in, _ROWS_PER_BLOCK)
+    n_freq = w_in // 2 + 1
+    pf_rows = int(np.maximum(h_in - 2 * lo, 0).sum()) * n_freq
+    pf_blocks = sum((r1 - r0) * (hi - b_lo) for r0, r1, b_lo, hi in blocks) * n_freq
+    general = _general_groups(frac, w_in, h_out, h_in, pf_blocks)
+    return q, frac, groups, general, lat_out, lo, blocks, in_fft, A, B, pf_rows, pf_blocks
 
 
 @lru_cache(maxsize=4)
 def _plan(h_half: int, h_out: int, w_out: int, h_in: int, w_in: int):
-    """Map-independent part for one grid pair: :func:`_layout` and, per phase and block,
-    each row pair's window: its Dirichlet column for a symmetric phase
-    (:func:`_window_index`), its first and last lit sample for any other
-    (:func:`_window_ends`). A few MB at most."""
-    q, frac, groups, general, lat_out, blocks, A, B, _ = _layout(h_half, h_out, w_out, h_in, w_in)
+    """Map-independent part for one grid pair: :func:`_layout` and each row pair's window:
+    its Dirichlet column for a symmetric phase (:func:`_window_index`, every pair of the
+    half grid), its first and last lit sample for any other (:func:`_window_ends`, per
+    block). A few MB at most."""
+    q, frac, groups, general, lat_out, lo, blocks, in_fft, A, B, _, _ = _layout(h_half, h_out, w_out, h_in, w_in)
     lat_in = latlong.row_latitudes(h_in)
     index = {}
-    for f in groups + general:
+    if groups:
+        a = np.cos(lat_out)[:, None] * np.cos(lat_in)[None, :]
+        b = np.sin(lat_out)[:, None] * np.sin(lat_in)[None, :]
+        for f in groups:
+            index[f] = _window_index(a, b, w_in, f)
+    for f in general:
         for blk in blocks:
-            r0, r1, lo, hi = blk
-            a = np.cos(lat_out[r0:r1])[:, None] * np.cos(lat_in[lo:hi])[None, :]
-            b = np.sin(lat_out[r0:r1])[:, None] * np.sin(lat_in[lo:hi])[None, :]
-            index[(f, blk)] = _window_index(a, b, w_in, f) if f in groups else _window_ends(a, b, w_in, f)
-    return q, frac, groups, general, lat_out, blocks, A, B, index
+            r0, r1, b_lo, hi = blk
+            a = np.cos(lat_out[r0:r1])[:, None] * np.cos(lat_in[b_lo:hi])[None, :]
+            b = np.sin(lat_out[r0:r1])[:, None] * np.sin(lat_in[b_lo:hi])[None, :]
+            index[(f, blk)] = _window_ends(a, b, w_in, f)
+    return q, frac, groups, general, lat_out, lo, blocks, in_fft, A, B, index
 
 
-def _pair_factors(tasks: list, lat_out: np.ndarray, lat_in: np.ndarray, omega: np.ndarray) -> dict:
-    """Per block ``key = (frac, (r0, r1, lo, hi))``: the row pairs' ``a/2`` and ``b`` with the
-    input rows' solid angles in them, ``(cos_o cos_i ω_i / 2, sin_o sin_i ω_i)`` (rows, band)."""
-    ci, si = np.cos(lat_in) * omega, np.sin(lat_in) * omega
-    out = {}
-    for key in tasks:
-        r0, r1, lo, hi = key[1]
-        out[key] = (0.5 * np.cos(lat_out[r0:r1])[:, None] * ci[None, lo:hi],
-                    np.sin(lat_out[r0:r1])[:, None] * si[None, lo:hi])
-    return out
+def _pair_factors(lat_out: np.ndarray, lat_in: np.ndarray, omega: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The row pairs' ``a/2`` and ``b`` with the input rows' solid angles in them,
+    ``(cos_o cos_i ω_i / 2, sin_o sin_i ω_i)``, (H_out_half, H_in) each."""
+    return (0.5 * np.cos(lat_out)[:, None] * (np.cos(lat_in) * omega)[None, :],
+            np.sin(lat_out)[:, None] * (np.sin(lat_in) * omega)[None, :])
 
 
 def _phase(n_freq: int, w_in: int, frac: float) -> np.ndarray:
@@ -231,48 +239,44 @@ def _phase(n_freq: int, w_in: int, frac: float) -> np.ndarray:
     return np.exp(2j * np.pi * np.arange(n_freq) * frac / w_in)
 
 
-def _spectra(w_in: int, index: dict, R64: np.ndarray, lat_out: np.ndarray, lat_in: np.ndarray, omega: np.ndarray,
-             tasks: list) -> dict:
-    """``sum_i K_oi[k] ω_i L̂_i[k]`` for every block ``key = (frac, (r0, r1, lo, hi))`` of
-    ``tasks``, for the map and for the map flipped upside down: (F, rows, 12) per block,
-    the map's 6 values (re, im of RGB) then the flipped map's. ``R64`` (H_in, F, 6) holds the rows' spectra
-    (re, im of RGB), ``omega`` (H_in,) the rows' texel solid angles (sr).
+def _spectra(w_in: int, index: np.ndarray, lo: np.ndarray, R64: np.ndarray, factors: tuple, f: float) -> np.ndarray:
+    """``sum_i K_oi[k] ω_i L̂_i[k]`` over each output row's band (``lo``, :func:`_blocks`),
+    for the map and for the map flipped upside down, for the symmetric phase ``f``:
+    (F, H_out_half, 12), the map's 6 values (re, im of RGB) then the flipped map's.
+    ``R64`` (H_in, F, 6) holds the rows' spectra (re, im of RGB), ``index`` (H_out_half,
+    H_in) each pair's window, ``factors`` the pairs' ``a/2, b`` with ω_i in them
+    (:func:`_pair_factors`).
 
-    ``K_oi[k] = a_oi (D[k-1] + D[k+1]) / 2 + b_oi D[k]`` at the pair's window ``n``
-    (``index[key]``), ``a = cos_o cos_i``, ``b = sin_o sin_i``, with ω_i in the pair's
-    factors. The flipped map's pairs are the map's (the bands are symmetric about the
-    equator), so each K multiplies both rows' spectra. K is never stored: one compiled
-    pass per block (:func:`stages.native.dirichlet_spectra`) combines the pair's three
-    Dirichlet values and adds K times the 12 values into accumulators that stay in cache,
-    a few frequencies at a time; the frequencies are shared out over the cores. (It
-    replaced gathers of the Dirichlet values, their combination into K and a 12-column
-    matrix product per frequency: 0.046-0.056 s warm for 1024x512 -> 256x128, most of it
-    the gathers and combinations going through memory.)
+    ``K_oi[k] = a_oi (D[k-1] + D[k+1]) / 2 + b_oi D[k]`` at the pair's window ``n``,
+    ``a = cos_o cos_i``, ``b = sin_o sin_i``. The flipped map's pairs are the map's (the
+    bands are symmetric about the equator), so each K multiplies both rows' spectra. K is
+    never stored: one compiled pass (:func:`stages.native.dirichlet_spectra`) computes D a
+    few frequencies at a time, combines the pair's three values and adds K times the 12
+    values into accumulators held in registers; the frequencies are shared out over the
+    cores. (It replaced gathers of the Dirichlet values from a table, their combination
+    into K and a 12-column matrix product per frequency and block of 16 rows: 0.046-0.056 s
+    warm for 1024x512 -> 256x128, most of it the gathers and combinations going through
+    memory, and the blocks' bands 23% wider than the rows'.)
     """
     from stages import native
 
     F = R64.shape[1]
-    out = {key: np.empty((F, key[1][1] - key[1][0], 12)) for key in tasks}
-    factors = _pair_factors(tasks, lat_out, lat_in, omega)
+    out = np.empty((F, len(lo), 12))
+    half_a, b = factors
     parts = min(cores(), F)
     cuts = [F * p // parts for p in range(parts + 1)]
-
-    def run(part):
-        k0, k1 = part
-        for key in tasks:
-            half_a, b = factors[key]
-            native.dirichlet_spectra(w_in, key[0] == 0.0, index[key], half_a, b, R64, key[1][2], out[key], k0, k1)
-
-    in_threads(run, list(zip(cuts[:-1], cuts[1:])))
+    in_threads(lambda p: native.dirichlet_spectra(w_in, f == 0.0, lo, index, half_a, b, R64, out, *p),
+               list(zip(cuts[:-1], cuts[1:])))
     return out
 
 
-def _general_spectra(ends: dict, R: np.ndarray, lat_out: np.ndarray, lat_in: np.ndarray, omega: np.ndarray,
-                     w_in: int, tasks: list) -> dict:
+def _general_spectra(ends: dict, R: np.ndarray, factors: tuple, in_fft: np.ndarray, w_in: int, tasks: list) -> dict:
     """The complex closed form, for a phase ``f`` whose kernel is not symmetric: (F, 2 rows,
     3) complex per block ``key = (f, (r0, r1, lo, hi))`` of ``tasks``, the flipped map's
-    rows after the map's (``R`` (H_in, F, 3) complex: the rows' spectra; ``omega`` their
-    solid angles; the flipped map by G's columns reversed, as in :func:`_spectra`).
+    rows after the map's (``R`` (H_in, F, 3) complex: the rows' spectra; ``factors`` the
+    pairs' ``a/2, b`` with the solid angles in them (:func:`_pair_factors`), zero outside
+    each row's own band (``in_fft``: those pairs are in the harmonic part); the flipped map
+    by G's columns reversed, as in :func:`_spectra`).
 
     The output column's sum ``C[q] = sum_m κ(m) L(q + m)``, ``κ(m) = a cos(δ(m - f)) + b``
     on the pair's lit samples ``lo..hi`` (:func:`_window_ends`), has the spectrum
@@ -290,7 +294,10 @@ def _general_spectra(ends: dict, R: np.ndarray, lat_out: np.ndarray, lat_in: np.
     m_vals = np.arange(m_min, m_max + 1, dtype=np.int64)
     out = {key: np.empty((F, 2 * (key[1][1] - key[1][0]), 3), np.complex128) for key in tasks}
     pick = {key: ((ends[key][1] + 1 - m_min).ravel(), (ends[key][0] - m_min).ravel()) for key in tasks}
-    factors = _pair_factors(tasks, lat_out, lat_in, omega)
+    masked = {}
+    for key in tasks:
+        r0, r1, lo, hi = key[1]
+        masked[key[1]] = tuple(np.where(in_fft[r0:r1, lo:hi], x[r0:r1, lo:hi], 0.0) for x in factors)
     widest = max(ends[key][0].size for key in tasks)
     step = min(F, max(8, _CHUNK_BYTES // (16 * max(widest, len(m_vals))) - 2))
 
@@ -307,7 +314,7 @@ def _general_spectra(ends: dict, R: np.ndarray, lat_out: np.ndarray, lat_in: np.
                 f = key[0]
                 shape = (m + 2,) + ends[key][0].shape
                 S = (np.take(P, pick[key][0], axis=1) - np.take(P, pick[key][1], axis=1)).reshape(shape)
-                half_a, b = factors[key]
+                half_a, b = masked[key[1]]
                 r = shape[1]
                 GG = np.empty((m, 2 * r, shape[2]), np.complex128)
                 G = np.multiply(S[2:], np.exp(-1j * d * f), out=GG[:, :r])
@@ -348,7 +355,7 @@ def bake_fft(L: np.ndarray, width: int, height: int):
     in_threads(lambda p: np.fft.rfft(L[p[0]:p[1]], axis=1, out=R[p[0]:p[1]]), list(zip(cuts[:-1], cuts[1:])))
     n_freq = R.shape[1]
     h_half = (height + 1) // 2
-    q, frac, groups, general, lat_out, blocks, A, B, index = _plan(h_half, height, width, h_in, w_in)
+    q, frac, groups, general, lat_out, lo, blocks, in_fft, A, B, index = _plan(h_half, height, width, h_in, w_in)
     lat_in = latlong.row_latitudes(h_in)
 
     # Harmonic part, exact for every pair outside the FFT bands: the DC and first
@@ -365,22 +372,19 @@ def bake_fft(L: np.ndarray, width: int, height: int):
             + (A @ flip(Zs))[:, None, :] * np.sin(lon_out)[None, :, None]
             + (B @ flip(Z0))[:, None, :])
 
-    # FFT part, block by block: rows r0:r1 for the map and for its flip in one product.
-    if groups:
-        tasks = [(f, blk) for f in groups for blk in blocks]
-        spectra = _spectra(w_in, index, R.view(np.float64), lat_out,
-                           lat_in, omega, tasks)
-        for f, (r0, r1, lo, hi) in tasks:
-            Ehat = spectra[(f, (r0, r1, lo, hi))].view(np.complex128)  # (F, rows, 6): the map's RGB, the flip's
-            if f:
-                Ehat *= _phase(n_freq, w_in, f)[:, None, None]
-            cols = np.nonzero(frac == f)[0]
-            half[r0:r1, cols] += np.fft.irfft(Ehat, n=w_in, axis=0)[q[cols]].transpose(1, 0, 2)
+    # FFT part: every row's band, for the map and for its flip in one pass.
+    factors = _pair_factors(lat_out, lat_in, omega)
+    for f in groups:
+        Ehat = _spectra(w_in, index[f], lo, R.view(np.float64), factors, f).view(np.complex128)  # (F, rows, 6)
+        if f:
+            Ehat *= _phase(n_freq, w_in, f)[:, None, None]
+        cols = np.nonzero(frac == f)[0]
+        half[:, cols] += np.fft.irfft(Ehat, n=w_in, axis=0)[q[cols]].transpose(1, 0, 2)
     if general:
         tasks = [(f, blk) for f in general for blk in blocks]
-        spectra = _general_spectra(index, R, lat_out, lat_in, omega, w_in, tasks)
-        for f, (r0, r1, lo, hi) in tasks:
-            C = np.fft.irfft(spectra[(f, (r0, r1, lo, hi))], n=w_in, axis=0)
+        spectra = _general_spectra(index, R, factors, in_fft, w_in, tasks)
+        for f, (r0, r1, b_lo, hi) in tasks:
+            C = np.fft.irfft(spectra[(f, (r0, r1, b_lo, hi))], n=w_in, axis=0)
             _add_columns(half, C, r0, r1, q, np.nonzero(frac == f)[0])
 
     E = np.empty((height, width, 3))
@@ -408,6 +412,7 @@ def work(h_in: int, w_in: int, width: int, height: int) -> tuple[int, int]:
     """The operation counts of :func:`bake_fft` for these sizes, for cost models: (row
     pairs x frequencies of the closed-form products, output columns left to the window
     sums). O(height x h_in), no map needed; memoised (µs on a repeat)."""
-    _, frac, groups, general, _, _, _, _, pair_freq = _layout((height + 1) // 2, height, width, h_in, w_in)
-    return (int(pair_freq * (len(groups) + _GENERAL_COST * len(general))),
+    layout = _layout((height + 1) // 2, height, width, h_in, w_in)
+    frac, groups, general, pf_rows, pf_blocks = layout[1], layout[2], layout[3], layout[10], layout[11]
+    return (int(pf_rows * len(groups) + _GENERAL_COST * pf_blocks * len(general)),
             int((~np.isin(frac, groups + general)).sum()))
