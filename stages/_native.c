@@ -578,10 +578,64 @@ fail:
     return NULL;
 }
 
+PyDoc_STRVAR(window_index_doc,
+"window_index(a, b, w_in, frac, out)\n\n"
+"stages.bake.fft._window_index for (rows, cols) float64 a = cos_o cos_i and b = sin_o sin_i:\n"
+"into out (int64, same size) the number n of samples either side of the centre with\n"
+"a cos(d (m - frac)) + b > 0, d = 2 pi / w_in (m = 1, 2, ... for frac 0; m - 1/2 for frac\n"
+"1/2), decided by the samples, not by acos's rounding; w_in/2 + 2 where b >= a (the whole\n"
+"circle), w_in/2 + 1 where b <= -a (none).");
+
+static PyObject *
+window_index(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    Py_buffer v[3] = {{0}};
+    if (nargs != 5) {
+        PyErr_SetString(PyExc_TypeError, "window_index takes 5 arguments");
+        return NULL;
+    }
+    const Py_ssize_t w = PyLong_AsSsize_t(args[2]);
+    const double frac = PyFloat_AsDouble(args[3]);
+    if (PyErr_Occurred())
+        return NULL;
+    if (arg(args[0], &v[0], 0, 8, "d", "a") || arg(args[1], &v[1], 0, 8, "d", "b") ||
+        arg(args[4], &v[2], 1, 8, "lq", "out"))
+        goto fail;
+    if (w < 2 || v[0].len != v[1].len || v[0].len != v[2].len) {
+        PyErr_SetString(PyExc_ValueError, "window_index: a, b and out differ in size, or w_in < 2");
+        goto fail;
+    }
+    {
+        const double *A = v[0].buf, *B = v[1].buf, d = 2.0 * PI / (double)w;
+        int64_t *out = v[2].buf;
+        const Py_ssize_t half = w / 2;
+        for (Py_ssize_t p = 0; p < count(&v[0]); p++) {
+            const double a = A[p], b = B[p];
+            if (b >= a) { out[p] = half + 2; continue; }
+            if (b <= -a) { out[p] = half + 1; continue; }
+            double t = a > 0 ? -b / a : 0.0;
+            t = t < -1.0 ? -1.0 : (t > 1.0 ? 1.0 : t);
+            Py_ssize_t n = (Py_ssize_t)ceil(acos(t) / d + frac) - 1; /* the positive part is |x| < acos(t) */
+            n = n < 0 ? 0 : (n > half ? half : n);
+            if (n > 0 && a * cos(d * ((double)n - frac)) + b <= 0)
+                n -= 1;
+            if (n < half && a * cos(d * ((double)(n + 1) - frac)) + b > 0)
+                n += 1;
+            out[p] = n;
+        }
+    }
+    release(v, 3);
+    Py_RETURN_NONE;
+fail:
+    release(v, 3);
+    return NULL;
+}
+
 static PyMethodDef methods[] = {
     {"fan_normals", (PyCFunction)(void (*)(void))fan_normals, METH_FASTCALL, fan_normals_doc},
     {"atan2", (PyCFunction)(void (*)(void))atan2_f32, METH_FASTCALL, atan2_doc},
     {"shade_rows", (PyCFunction)(void (*)(void))shade_rows, METH_FASTCALL, shade_rows_doc},
+    {"window_index", (PyCFunction)(void (*)(void))window_index, METH_FASTCALL, window_index_doc},
     {"dirichlet_spectra", (PyCFunction)(void (*)(void))dirichlet_spectra, METH_FASTCALL, dirichlet_spectra_doc},
     {NULL, NULL, 0, NULL},
 };

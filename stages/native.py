@@ -30,3 +30,4 @@ fan_normals = _native.fan_normals
 shade_rows = _native.shade_rows
 atan2 = _native.atan2
 dirichlet_spectra = _native.dirichlet_spectra
+window_index = _native.window_index

@@ -147,3 +147,35 @@ def test_dirichlet_spectra_check_their_inputs(rng):
         native.dirichlet_spectra(w, True, lo, n, a, a, R, out, 0, F + 1)
     with pytest.raises(TypeError, match="half_a"):
         native.dirichlet_spectra(w, True, lo, n, a.astype(np.float32), a, R, out, 0, F)
+
+
+def _window_index_reference(a, b, w_in, frac):
+    """The window count in numpy: arccos's estimate, then the samples' own signs."""
+    half, d = w_in // 2, 2.0 * np.pi / w_in
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.where(a > 0, -b / np.where(a > 0, a, 1.0), 0.0)
+    n = np.clip(np.ceil(np.arccos(np.clip(t, -1.0, 1.0)) / d + frac).astype(np.int64) - 1, 0, half)
+    val = lambda m: a * np.cos(d * (m - frac)) + b  # noqa: E731
+    n = np.where((n > 0) & (val(n) <= 0), n - 1, n)
+    n = np.where((n < half) & (val(n + 1) > 0), n + 1, n)
+    return np.where(b >= a, half + 2, np.where(b <= -a, half + 1, n))
+
+
+@pytest.mark.parametrize("frac", [0.0, 0.5])
+def test_window_index_counts_the_lit_samples(rng, frac):
+    """Random pairs and pairs whose window ends on a sample (a cos(δ(m - frac)) + b = 0 to
+    rounding): the numpy count, and directly the lit samples' count."""
+    w = 64
+    a = rng.uniform(0, 1, 4000)
+    b = rng.uniform(-1.2, 1.2, 4000)
+    d = 2 * np.pi / w
+    m = rng.integers(1, w // 2, 1000)
+    b[:1000] = -a[:1000] * np.cos(d * (m - frac))  # boundary cases
+    out = np.empty(a.shape, np.int64)
+    native.window_index(a, b, w, frac, out)
+    assert np.array_equal(out, _window_index_reference(a, b, w, frac))
+    partial = np.abs(b) < a
+    samples = np.arange(1, w // 2 + 1) - frac  # right of the centre, at δ(m - frac)
+    lit = (a[:, None] * np.cos(d * samples[None, :]) + b[:, None] > 0).sum(axis=1)
+    assert np.array_equal(out[partial], lit[partial])
+    assert np.all(out[b >= a] == w // 2 + 2) and np.all(out[(b <= -a) & (b < a)] == w // 2 + 1)

@@ -32,8 +32,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from stages import spherical_harmonics as sh
-from stages.bake import fft, hybrid
+# spherical_harmonics and hybrid are imported where an estimate is made: a fresh process that
+# bakes exactly (the default at the default size) does not import them (3 ms)
+from stages.bake import fft
 
 #: Bump when the numbers this method returns change.
 VERSION = 2
@@ -69,6 +70,7 @@ def predicted_seconds(h_in: int, w_in: int, width: int, height: int) -> dict:
 def estimate(L: np.ndarray, candidates=CANDIDATES, state: dict | None = None) -> list[dict]:
     """Estimated (rms, max) error of each candidate (cheapest first). ``state`` keeps the
     projections and the split for the bake of the one chosen."""
+    from stages import spherical_harmonics as sh
     from stages.sources import split
 
     state = {} if state is None else state
@@ -106,9 +108,13 @@ def bake_auto(L: np.ndarray, width: int, height: int, tolerance: float = DEFAULT
         tried.append(c)
         if c["rms"] <= tolerance and c["max"] <= tolerance:
             if method == "sh":
+                from stages import spherical_harmonics as sh
+
                 E, north, south, info = sh.sh_irradiance(L, width, height, order, "none", state["full"])
                 name = f"sh order {order}"
             else:
+                from stages.bake import hybrid
+
                 E, north, south, info = hybrid.bake_hybrid(L, width, height, order, state["parts"], state["rem"])
                 name = f"hybrid (SH {order} remainder)"
             reason = (f"{name}: estimated error {c['rms']:.2%} RMS, at most {c['max']:.2%} max "

@@ -114,21 +114,17 @@ def _general_groups(frac: np.ndarray, w_in: int, h_out: int, h_in: int, pair_fre
 
 
 def _window_index(a: np.ndarray, b: np.ndarray, w_in: int, frac: float) -> np.ndarray:
-    """The Dirichlet kernel's column (module docstring) for each row pair: how many samples either side of
-    the centre have ``a cos(δ(m - frac)) + b > 0`` (m = 1, 2, ... for frac 0; m - ½ = ½,
-    3/2, ... for frac ½), or the empty / whole-circle column."""
-    half = w_in // 2
-    d = 2.0 * np.pi / w_in
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t = np.where(a > 0, -b / np.where(a > 0, a, 1.0), 0.0)
-    theta = np.arccos(np.clip(t, -1.0, 1.0))  # the positive part is |x| < theta
-    n = np.clip(np.ceil(theta / d + frac).astype(np.int64) - 1, 0, half)
-    # The count is decided by the samples themselves, not by arccos's rounding: the n-th
-    # sample right of the centre sits at δ(n - frac).
-    val = lambda m: a * np.cos(d * (m - frac)) + b  # noqa: E731
-    n = np.where((n > 0) & (val(n) <= 0), n - 1, n)
-    n = np.where((n < half) & (val(n + 1) > 0), n + 1, n)
-    return np.where(b >= a, half + 2, np.where(b <= -a, half + 1, n))
+    """The Dirichlet kernel's column (module docstring) for each row pair: how many samples
+    either side of the centre have ``a cos(δ(m - frac)) + b > 0`` (m = 1, 2, ... for frac 0;
+    m - ½ = ½, 3/2, ... for frac ½), or the empty / whole-circle column. The count starts
+    from ``arccos(-b/a) / δ`` and is decided by the samples themselves, not by arccos's
+    rounding (:func:`stages.native.window_index`: compiled, 30x the numpy passes)."""
+    from stages import native
+
+    a, b = np.ascontiguousarray(a, dtype=np.float64), np.ascontiguousarray(b, dtype=np.float64)
+    out = np.empty(a.shape, np.int64)
+    native.window_index(a, b, w_in, float(frac), out)
+    return out
 
 
 def _window_ends(a: np.ndarray, b: np.ndarray, w_in: int, frac: float) -> tuple[np.ndarray, np.ndarray]:
@@ -232,6 +228,18 @@ def _pair_factors(lat_out: np.ndarray, lat_in: np.ndarray, omega: np.ndarray) ->
     ``(cos_o cos_i ω_i / 2, sin_o sin_i ω_i)``, (H_out_half, H_in) each."""
     return (0.5 * np.cos(lat_out)[:, None] * (np.cos(lat_in) * omega)[None, :],
             np.sin(lat_out)[:, None] * (np.sin(lat_in) * omega)[None, :])
+
+
+def _irfft_rows(Ehat: np.ndarray, w_in: int) -> np.ndarray:
+    """``np.fft.irfft(Ehat, n=w_in, axis=0)`` for (F, rows, 6) spectra, the rows shared out
+    over the cores (numpy's FFT releases the GIL)."""
+    rows = Ehat.shape[1]
+    out = np.empty((w_in,) + Ehat.shape[1:])
+    parts = min(cores(), max(1, rows // 8))
+    cuts = [rows * p // parts for p in range(parts + 1)]
+    in_threads(lambda p: np.fft.irfft(Ehat[:, p[0]:p[1]], n=w_in, axis=0, out=out[:, p[0]:p[1]]),
+               list(zip(cuts[:-1], cuts[1:])))
+    return out
 
 
 def _phase(n_freq: int, w_in: int, frac: float) -> np.ndarray:
@@ -379,7 +387,9 @@ def bake_fft(L: np.ndarray, width: int, height: int):
         if f:
             Ehat *= _phase(n_freq, w_in, f)[:, None, None]
         cols = np.nonzero(frac == f)[0]
-        half[:, cols] += np.fft.irfft(Ehat, n=w_in, axis=0)[q[cols]].transpose(1, 0, 2)
+        if cols.size == width:  # every column (the usual case): a slice, not a fancy-indexed add (10x slower)
+            cols = slice(None)
+        half[:, cols] += _irfft_rows(Ehat, w_in)[q[cols]].transpose(1, 0, 2)
     if general:
         tasks = [(f, blk) for f in general for blk in blocks]
         spectra = _general_spectra(index, R, factors, in_fft, w_in, tasks)
