@@ -165,7 +165,9 @@ fail:
 /* ---------------------------------------------------------------- shade lookup */
 
 /* atan(t)/t as a polynomial in t^2, t in [0, 1], fitted (weighted least squares towards
- * minimax) for this module: 4e-8 rad in float64, 1.2e-7 rad (float32 rounding) in float32. */
+ * minimax) for this module: 4e-8 rad in float64; evaluated in float32 with the octant's
+ * reflections, atan2 is within 3.5e-7 rad (a few float32 roundings; a 256-wide map's texel
+ * is 2.5e-2 rad). */
 static const float ATAN_C[8] = {0.9999993356690404f, -0.3332986110686612f, 0.19946569225687516f,
                                 -0.1390864737305813f, 0.09642243139354381f, -0.05591295654539469f,
                                 0.02186339739227111f, -0.004054689466961567f};
@@ -177,11 +179,10 @@ atan2_poly(float y, float x)
     float ax = fabsf(x), ay = fabsf(y);
     float mx = ax > ay ? ax : ay, mn = ax > ay ? ay : ax;
     float t = mn / (mx > 1e-30f ? mx : 1e-30f);
-    float s = t * t, s2 = s * s;
-    /* Estrin's scheme: four levels of products instead of Horner's eight */
-    float p01 = ATAN_C[0] + ATAN_C[1] * s, p23 = ATAN_C[2] + ATAN_C[3] * s;
-    float p45 = ATAN_C[4] + ATAN_C[5] * s, p67 = ATAN_C[6] + ATAN_C[7] * s;
-    float p = ((p01 + p23 * s2) + (p45 + p67 * s2) * (s2 * s2)) * t;
+    float s = t * t, p = ATAN_C[7];
+    for (int c = 6; c >= 0; c--) /* Horner (vectorised, so its latency is hidden) */
+        p = p * s + ATAN_C[c];
+    p *= t;
     p = ay > ax ? (float)(PI / 2) - p : p;
     p = copysignf(1.0f, x) < 0.0f ? (float)PI - p : p; /* the left half-plane, -0 included */
     return copysignf(p, y);
@@ -189,7 +190,7 @@ atan2_poly(float y, float x)
 
 PyDoc_STRVAR(atan2_doc,
 "atan2(y, x, out)\n\n"
-"The shade lookup's float32 atan2 (a polynomial after reduction to [0, 1], 1.2e-7 rad;\n"
+"The shade lookup's float32 atan2 (a polynomial after reduction to [0, 1], 3.5e-7 rad;\n"
 "atan2(0, 0) = 0) elementwise into out; y, x, out float32 of one size.");
 
 CLONES static void

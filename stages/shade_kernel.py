@@ -3,7 +3,7 @@
 Per normal (:func:`stages.native.shade_rows`, the normals shared out over the cores in
 contiguous ranges): transform by the inverse-transpose of the local-to-world matrix and the
 world-to-dome rotation (one 3x3 matrix), find (u, v) (docs/conventions.md, "Dome
-orientation") with a float32 polynomial ``atan2`` (1.2e-7 rad), and look the diffuse map
+orientation") with a float32 polynomial ``atan2`` (3.5e-7 rad), and look the diffuse map
 up bilinearly with the same pole-closed rows and repeating longitude as
 :meth:`stages.diffuse_map.DiffuseMap.lookup`, the float64 reference it is tested against,
 one 64-byte read per normal from a table of every cell's four corners. The arithmetic is
@@ -24,7 +24,7 @@ _MIN_PART = 1 << 15  # normals per thread at least (a thread costs ~0.1 ms)
 
 
 def atan2(y: np.ndarray, x: np.ndarray) -> np.ndarray:
-    """The lookup's ``arctan2(y, x)`` for float32 arrays of one shape, to 1.2e-7 rad
+    """The lookup's ``arctan2(y, x)`` for float32 arrays of one shape, to 3.5e-7 rad
     (atan2(0, 0) = 0): what :func:`shade_dome` computes per normal, for tests."""
     y = np.ascontiguousarray(y, dtype=np.float32)
     out = np.empty_like(y)
