@@ -17,7 +17,7 @@
 #include <stdlib.h>
 #include <string.h>
 
-#define ABI 1
+#define ABI 2
 #define PI 3.14159265358979323846
 
 #if defined(__GNUC__) && defined(__x86_64__) && !defined(__clang__)
@@ -632,10 +632,181 @@ fail:
     return NULL;
 }
 
+PyDoc_STRVAR(prefix_sums_doc,
+"prefix_sums(L, omega, cos_lon, sin_lon, P)\n\n"
+"stages.bake.window.prefix_sums into P (H_in, W_in + 1, 9) float64: P[i, k] = sum over columns\n"
+"m < k of omega[i] L[i, m] (1, cos_lon[m], sin_lon[m]) per channel. L (H_in, W_in, 3) float32\n"
+"or float64, C order.");
+
+#define PREFIX_LOOP(NAME, T)                                                              \
+    CLONES static void NAME(const T *L, const double *om, const double *cl, const double *sl, \
+                            Py_ssize_t h, Py_ssize_t w, double *P)                        \
+    {                                                                                     \
+        for (Py_ssize_t i = 0; i < h; i++) {                                              \
+            double acc[9] = {0}, *out = P + i * (w + 1) * 9;                              \
+            const T *row = L + i * w * 3;                                                 \
+            memcpy(out, acc, sizeof acc);                                                 \
+            for (Py_ssize_t m = 0; m < w; m++) {                                          \
+                for (int c = 0; c < 3; c++) {                                             \
+                    const double v = om[i] * (double)row[3 * m + c];                      \
+                    acc[c] += v;                                                          \
+                    acc[3 + c] += v * cl[m];                                              \
+                    acc[6 + c] += v * sl[m];                                              \
+                }                                                                         \
+                memcpy(out + (m + 1) * 9, acc, sizeof acc);                               \
+            }                                                                             \
+        }                                                                                 \
+    }
+PREFIX_LOOP(prefix_f32, float)
+PREFIX_LOOP(prefix_f64, double)
+
+static PyObject *
+prefix_sums(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    Py_buffer v[5] = {{0}};
+    if (nargs != 5) {
+        PyErr_SetString(PyExc_TypeError, "prefix_sums takes 5 arguments");
+        return NULL;
+    }
+    if (PyObject_GetBuffer(args[0], &v[0], PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | PyBUF_ND) < 0)
+        goto fail;
+    if (!v[0].format || (v[0].itemsize != 4 && v[0].itemsize != 8) ||
+        !strchr("fd", v[0].format[strlen(v[0].format) - 1]) || v[0].ndim != 3 || v[0].shape[2] != 3) {
+        PyErr_SetString(PyExc_TypeError, "prefix_sums: L must be (H, W, 3) float32 or float64");
+        goto fail;
+    }
+    if (arg(args[1], &v[1], 0, 8, "d", "omega") || arg(args[2], &v[2], 0, 8, "d", "cos_lon") ||
+        arg(args[3], &v[3], 0, 8, "d", "sin_lon") || arg(args[4], &v[4], 1, 8, "d", "P"))
+        goto fail;
+    {
+        const Py_ssize_t h = v[0].shape[0], w = v[0].shape[1];
+        if (count(&v[1]) != h || count(&v[2]) != w || count(&v[3]) != w || count(&v[4]) != h * (w + 1) * 9) {
+            PyErr_SetString(PyExc_ValueError, "prefix_sums: inconsistent sizes");
+            goto fail;
+        }
+        Py_BEGIN_ALLOW_THREADS
+        if (v[0].itemsize == 4)
+            prefix_f32(v[0].buf, v[1].buf, v[2].buf, v[3].buf, h, w, v[4].buf);
+        else
+            prefix_f64(v[0].buf, v[1].buf, v[2].buf, v[3].buf, h, w, v[4].buf);
+        Py_END_ALLOW_THREADS
+    }
+    release(v, 5);
+    Py_RETURN_NONE;
+fail:
+    release(v, 5);
+    return NULL;
+}
+
+PyDoc_STRVAR(window_rows_doc,
+"window_rows(P, half_width, a, b, x, cos_o, sin_o, E, r0, r1)\n\n"
+"stages.bake.window.irradiance_rows for output rows r0..r1: E[o, j] = sum_i a[o, i] (cos_o[j]\n"
+"S[3:6] + sin_o[j] S[6:9]) + b[o, i] S[0:3], S the window sum of input row i's prefix sums P\n"
+"over the columns lo .. lo + count (mod W_in), lo = floor(x[j] - hw) + 1, count = ceil(x[j] +\n"
+"hw) - lo clipped to 0 .. W_in, hw = half_width[o, i] (texels). P (H_in, W_in + 1, 9) float64;\n"
+"half_width, a, b (rows, H_in) float64; x, cos_o, sin_o (W_out,) float64; E (rows, W_out, 3)\n"
+"float64, written.");
+
+CLONES static void
+window_loop(const double *P, Py_ssize_t h_in, Py_ssize_t w_in, const double *hw, const double *A, const double *B,
+            const double *x, const double *co, const double *so, Py_ssize_t w_out, double *E, Py_ssize_t r0,
+            Py_ssize_t r1)
+{
+    const Py_ssize_t stride = (w_in + 1) * 9;
+    for (Py_ssize_t o = r0; o < r1; o++) {
+        double *Eo = E + o * w_out * 3;
+        for (Py_ssize_t j = 0; j < w_out * 3; j++)
+            Eo[j] = 0.0;
+        for (Py_ssize_t i = 0; i < h_in; i++) {
+            const double h = hw[o * h_in + i], a = A[o * h_in + i], b = B[o * h_in + i];
+            if (a == 0.0 && b == 0.0)
+                continue;
+            const double *Pi = P + i * stride;
+            for (Py_ssize_t j = 0; j < w_out; j++) {
+                Py_ssize_t lo = (Py_ssize_t)floor(x[j] - h) + 1;
+                Py_ssize_t cnt = (Py_ssize_t)ceil(x[j] + h) - lo;
+                cnt = cnt < 0 ? 0 : (cnt > w_in ? w_in : cnt);
+                lo %= w_in;
+                if (lo < 0)
+                    lo += w_in;
+                double S[9]; /* the window's sums: the row's tail plus its head where it wraps */
+                const double *p0 = Pi + lo * 9;
+                if (lo + cnt <= w_in) {
+                    const double *p1 = Pi + (lo + cnt) * 9;
+                    for (int c = 0; c < 9; c++)
+                        S[c] = p1[c] - p0[c];
+                } else {
+                    const double *pw = Pi + w_in * 9, *p1 = Pi + (lo + cnt - w_in) * 9;
+                    for (int c = 0; c < 9; c++)
+                        S[c] = (pw[c] - p0[c]) + p1[c];
+                }
+                double *e = Eo + 3 * j;
+                for (int c = 0; c < 3; c++)
+                    e[c] += a * (co[j] * S[3 + c] + so[j] * S[6 + c]) + b * S[c];
+            }
+        }
+        for (Py_ssize_t j = 0; j < w_out * 3; j++) /* rounding of prefix differences only: every term is >= 0 */
+            Eo[j] = Eo[j] > 0.0 ? Eo[j] : 0.0;
+    }
+}
+
+static PyObject *
+window_rows(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    Py_buffer v[8] = {{0}};
+    if (nargs != 10) {
+        PyErr_SetString(PyExc_TypeError, "window_rows takes 10 arguments");
+        return NULL;
+    }
+    const Py_ssize_t r0 = PyLong_AsSsize_t(args[8]), r1 = PyLong_AsSsize_t(args[9]);
+    if (PyErr_Occurred())
+        return NULL;
+    if (arg(args[0], &v[0], 0, 8, "d", "P") || arg(args[1], &v[1], 0, 8, "d", "half_width") ||
+        arg(args[2], &v[2], 0, 8, "d", "a") || arg(args[3], &v[3], 0, 8, "d", "b") ||
+        arg(args[4], &v[4], 0, 8, "d", "x") || arg(args[5], &v[5], 0, 8, "d", "cos_o") ||
+        arg(args[6], &v[6], 0, 8, "d", "sin_o") || arg(args[7], &v[7], 1, 8, "d", "E"))
+        goto fail;
+    if (v[0].ndim != 3 || v[0].shape[2] != 9 || v[0].shape[1] < 2) {
+        PyErr_SetString(PyExc_ValueError, "window_rows: P must be (H_in, W_in + 1, 9)");
+        goto fail;
+    }
+    {
+        const Py_ssize_t h_in = v[0].shape[0], w_in = v[0].shape[1] - 1, w_out = count(&v[4]);
+        const Py_ssize_t rows = h_in ? count(&v[1]) / h_in : 0;
+        if (count(&v[1]) != rows * h_in || count(&v[2]) != rows * h_in || count(&v[3]) != rows * h_in ||
+            count(&v[5]) != w_out || count(&v[6]) != w_out || count(&v[7]) != rows * w_out * 3 || r0 < 0 ||
+            r1 > rows || r0 > r1) {
+            PyErr_SetString(PyExc_ValueError, "window_rows: inconsistent sizes");
+            goto fail;
+        }
+        const double *hw = v[1].buf, *x = v[4].buf;
+        for (Py_ssize_t p = 0; p < rows * h_in; p++) /* finite half widths: the windows stay in the rows */
+            if (!(hw[p] >= 0.0 && hw[p] <= (double)w_in)) {
+                PyErr_SetString(PyExc_ValueError, "window_rows: a half width outside 0 .. W_in");
+                goto fail;
+            }
+        for (Py_ssize_t j = 0; j < w_out; j++)
+            if (!(fabs(x[j]) <= 4.0 * (double)w_in)) {
+                PyErr_SetString(PyExc_ValueError, "window_rows: an output longitude far outside the map");
+                goto fail;
+            }
+        Py_BEGIN_ALLOW_THREADS
+        window_loop(v[0].buf, h_in, w_in, hw, v[2].buf, v[3].buf, x, v[5].buf, v[6].buf, w_out, v[7].buf, r0, r1);
+        Py_END_ALLOW_THREADS
+    }
+    release(v, 8);
+    Py_RETURN_NONE;
+fail:
+    release(v, 8);
+    return NULL;
+}
+
 static PyMethodDef methods[] = {
     {"fan_normals", (PyCFunction)(void (*)(void))fan_normals, METH_FASTCALL, fan_normals_doc},
     {"atan2", (PyCFunction)(void (*)(void))atan2_f32, METH_FASTCALL, atan2_doc},
     {"shade_rows", (PyCFunction)(void (*)(void))shade_rows, METH_FASTCALL, shade_rows_doc},
+    {"prefix_sums", (PyCFunction)(void (*)(void))prefix_sums, METH_FASTCALL, prefix_sums_doc},
+    {"window_rows", (PyCFunction)(void (*)(void))window_rows, METH_FASTCALL, window_rows_doc},
     {"window_index", (PyCFunction)(void (*)(void))window_index, METH_FASTCALL, window_index_doc},
     {"dirichlet_spectra", (PyCFunction)(void (*)(void))dirichlet_spectra, METH_FASTCALL, dirichlet_spectra_doc},
     {NULL, NULL, 0, NULL},

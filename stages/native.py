@@ -16,7 +16,7 @@ from __future__ import annotations
 from stages.common.errors import IblError
 
 #: The ABI this module's callers expect of the extension (``ABI`` in stages/_native.c).
-ABI = 1
+ABI = 2
 
 try:
     from stages import _native
@@ -31,3 +31,5 @@ shade_rows = _native.shade_rows
 atan2 = _native.atan2
 dirichlet_spectra = _native.dirichlet_spectra
 window_index = _native.window_index
+window_rows = _native.window_rows
+prefix_sums = _native.prefix_sums

@@ -179,3 +179,28 @@ def test_window_index_counts_the_lit_samples(rng, frac):
     lit = (a[:, None] * np.cos(d * samples[None, :]) + b[:, None] > 0).sum(axis=1)
     assert np.array_equal(out[partial], lit[partial])
     assert np.all(out[b >= a] == w // 2 + 2) and np.all(out[(b <= -a) & (b < a)] == w // 2 + 1)
+
+
+def test_window_and_prefix_loops_check_their_inputs(rng):
+    from stages import latlong
+    from stages.bake import window
+
+    L = rng.random((4, 8, 3)).astype(np.float32)
+    P = window.prefix_sums(L)
+    assert P.shape == (4, 9, 9) and np.allclose(P[:, -1, :3], L.sum(axis=1) * latlong.row_solid_angles(8, 4)[:, None])
+    hw, a = np.ones((2, 4)), np.ones((2, 4))
+    x, c = np.zeros(5), np.ones(5)
+    E = np.empty((2, 5, 3))
+    native.window_rows(P, hw, a, a, x, c, c, E, 0, 2)
+    with pytest.raises(ValueError, match="half width"):
+        native.window_rows(P, hw * 9, a, a, x, c, c, E, 0, 2)  # wider than the row
+    with pytest.raises(ValueError, match="half width"):
+        native.window_rows(P, hw * np.nan, a, a, x, c, c, E, 0, 2)
+    with pytest.raises(ValueError, match="far outside"):
+        native.window_rows(P, hw, a, a, x + 1e9, c, c, E, 0, 2)
+    with pytest.raises(ValueError, match="inconsistent sizes"):
+        native.window_rows(P, hw, a, a, x, c, c, E, 0, 3)
+    with pytest.raises(ValueError, match="inconsistent sizes"):
+        native.prefix_sums(L, np.ones(4), np.ones(7), np.ones(8), np.empty((4, 9, 9)))
+    with pytest.raises(TypeError, match="float32 or float64"):
+        native.prefix_sums(L.astype(np.float16), np.ones(4), np.ones(8), np.ones(8), np.empty((4, 9, 9)))

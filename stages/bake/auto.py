@@ -46,7 +46,7 @@ ESTIMATE_SHARE = 0.25
 
 # Cost model (seconds), fitted on the benchmark machine (2 cores, AMD EPYC): each term is
 # an operation count times the time one operation took there.
-_FFT = {"base": 0.007, "pair_freq": 2.2e-9, "texel": 5e-9, "window_triple": 300e-9}
+_FFT = {"base": 0.007, "pair_freq": 2.2e-9, "texel": 5e-9, "window_triple": 8e-9}
 _PROJECT = {"base": 0.040, "texel": 80e-9}  # projection to ESTIMATE_DEGREE, with the peak of E
 _SPLIT_TEXEL = 450e-9
 _SH_EVAL = {"base": 0.002, "coefficient_texel": 0.3e-9}

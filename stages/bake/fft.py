@@ -80,21 +80,33 @@ def _is_symmetric(w_in: int, frac: float) -> bool:
     return w_in % 2 == 0 and frac in (0.0, 0.5)
 
 
-def _groups(frac: np.ndarray, w_in: int) -> tuple[float, ...]:
-    """The column phases the real closed form serves (symmetric kernels; maps at least 4
-    wide)."""
-    if w_in < 4:
-        return ()
-    # sorted(set()), not np.unique: that imports numpy.ma (0.03-0.05 s of a fresh process)
-    return tuple(f for f in sorted(set(frac.tolist())) if _is_symmetric(w_in, f))
+def _counts(frac: np.ndarray) -> dict[float, int]:
+    """How many output columns each phase has (sorted; a dict, not np.unique: that imports
+    numpy.ma, 0.03-0.05 s of a fresh process)."""
+    counts: dict[float, int] = {}
+    for f in frac.tolist():
+        counts[f] = counts.get(f, 0) + 1
+    return dict(sorted(counts.items()))
 
 
 #: Cost of one (pair, frequency) of the complex closed form, in units of the real one's
-#: (measured: gathers and products of complex values, zgemm; 3x on 1k maps, more on small
-#: ones), and of one (output row, column, input row) window triple in the same units
-#: (130-490 ns: dense columns are cheap, a phase's spread-out columns dear). Their ratio
-#: is set where 1000x500 from 1024x512 keeps the window sums (32 s, the complex form 44 s).
-_GENERAL_COST, _WINDOW_COST = 3.0, 52.5
+#: (measured on 2 cores: 14 ns against 2.2 ns, the complex form being numpy gathers and
+#: zgemms, the real one compiled), and of one (output row, column, input row) window
+#: triple (compiled: 6-8 ns where a phase's columns are dense, up to 28 ns where they are
+#: spread out). Each phase takes the cheaper of its closed form and the window sums of its
+#: columns: 1000x500 from 1024x512 (125 phases of 8 columns) is window sums, 2048x1024
+#: (two phases of 1024) the complex form.
+_GENERAL_COST, _WINDOW_COST = 6.5, 3.6
+
+
+def _groups(frac: np.ndarray, w_in: int, h_out: int, h_in: int, pair_freq: int) -> tuple[float, ...]:
+    """The column phases the real closed form serves: symmetric kernels (maps at least 4
+    wide), each where it costs less than the window sums of its columns (``pair_freq``:
+    pairs x frequencies of one phase)."""
+    if w_in < 4:
+        return ()
+    return tuple(f for f, n in _counts(frac).items()
+                 if _is_symmetric(w_in, f) and pair_freq < _WINDOW_COST * h_out * n * h_in)
 
 
 def _general_groups(frac: np.ndarray, w_in: int, h_out: int, h_in: int, pair_freq: int) -> tuple[float, ...]:
@@ -104,13 +116,8 @@ def _general_groups(frac: np.ndarray, w_in: int, h_out: int, h_in: int, pair_fre
     dozens of phases of a width that shares few factors with the map's."""
     if w_in < 4:
         return ()
-    symmetric = set(_groups(frac, w_in))
-    counts: dict[float, int] = {}
-    for f in frac.tolist():
-        if f not in symmetric:
-            counts[f] = counts.get(f, 0) + 1
-    return tuple(f for f in sorted(counts)
-                 if _GENERAL_COST * pair_freq < _WINDOW_COST * h_out * counts[f] * h_in)
+    return tuple(f for f, n in _counts(frac).items()
+                 if not _is_symmetric(w_in, f) and _GENERAL_COST * pair_freq < _WINDOW_COST * h_out * n * h_in)
 
 
 def _window_index(a: np.ndarray, b: np.ndarray, w_in: int, frac: float) -> np.ndarray:
@@ -189,13 +196,13 @@ def _layout(h_half: int, h_out: int, w_out: int, h_in: int, w_in: int):
     and the blocks (:func:`_blocks`), the harmonic weights and the pairs x frequencies of
     one phase: in the rows' bands (the real closed form) and in the blocks (the complex)."""
     q, frac = _column_phases(w_in, w_out)
-    groups = _groups(frac, w_in)
     lat_out = latlong.row_latitudes(h_out)[:h_half]
     lat_in = latlong.row_latitudes(h_in)
     lo, blocks, in_fft, A, B = _blocks(lat_out, lat_in, _ROWS_PER_BLOCK)
     n_freq = w_in // 2 + 1
     pf_rows = int(np.maximum(h_in - 2 * lo, 0).sum()) * n_freq
     pf_blocks = sum((r1 - r0) * (hi - b_lo) for r0, r1, b_lo, hi in blocks) * n_freq
+    groups = _groups(frac, w_in, h_out, h_in, pf_rows)
     general = _general_groups(frac, w_in, h_out, h_in, pf_blocks)
     return q, frac, groups, general, lat_out, lo, blocks, in_fft, A, B, pf_rows, pf_blocks
 

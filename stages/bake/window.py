@@ -27,26 +27,21 @@ from stages import latlong
 #: Bump when the numbers this method returns change.
 VERSION = 1
 
-_CHUNK = 1 << 16  # (output row, input row, output column) triples per gather: 4.7 MiB, cache-sized
-
-
 def prefix_sums(L: np.ndarray) -> np.ndarray:
-    """Prefix sums along longitude of ω·L·(1, cos lon, sin lon), rows doubled for wrap.
+    """Prefix sums along longitude of ω·L·(1, cos lon, sin lon).
 
-    Returns (H_in, 2 W_in + 1, 9): channels [L(3), L cos lon(3), L sin lon(3)], each
-    weighted by the texel solid angle, summed over columns [0, k) of the row repeated twice.
+    Returns (H_in, W_in + 1, 9): channels [L(3), L cos lon(3), L sin lon(3)], each weighted
+    by the texel solid angle, summed over columns [0, k) of the row (a window that wraps
+    past the last column is the row's tail plus its head).
     """
+    from stages import native
+
     h_in, w_in, _ = L.shape
-    omega = latlong.row_solid_angles(w_in, h_in)
     lon = latlong.column_longitudes(w_in)
-    V = np.empty((h_in, w_in, 9))
-    np.multiply(L, omega[:, None, None], out=V[..., 0:3])
-    np.multiply(V[..., 0:3], np.cos(lon)[None, :, None], out=V[..., 3:6])
-    np.multiply(V[..., 0:3], np.sin(lon)[None, :, None], out=V[..., 6:9])
-    P = np.empty((h_in, 2 * w_in + 1, 9))
-    P[:, 0] = 0.0
-    np.cumsum(V, axis=1, out=P[:, 1:w_in + 1])
-    np.add(P[:, w_in:w_in + 1], P[:, 1:w_in + 1], out=P[:, w_in + 1:])
+    P = np.empty((h_in, w_in + 1, 9))
+    L = np.ascontiguousarray(L if L.dtype in (np.float32, np.float64) else L.astype(np.float64))
+    native.prefix_sums(L, np.ascontiguousarray(latlong.row_solid_angles(w_in, h_in), dtype=np.float64),
+                       np.cos(lon), np.sin(lon), P)  # one compiled pass (numpy's cumsum: a 2x-sized temporary)
     return P
 
 
@@ -54,7 +49,14 @@ def irradiance_rows(P: np.ndarray, w_in: int, lat_out: np.ndarray, lon_out: np.n
     """Exact texel-sum E (len(lat_out), len(lon_out), 3) at the given output directions.
 
     ``P`` comes from :func:`prefix_sums`; ``lat_out`` and ``lon_out`` (radians) span a grid.
+    Per (output row, input row) the window's half width in texels, then per output column
+    its two prefix-sum rows: one compiled pass (:func:`stages.native.window_rows`, ~5 ns a
+    triple against the ~300 of the numpy gathers it replaced), the output rows shared out
+    over the cores.
     """
+    from stages import native
+    from stages.common.threads import cores, in_threads
+
     h_in = P.shape[0]
     lat_in = latlong.row_latitudes(h_in)
     a = np.cos(lat_out)[:, None] * np.cos(lat_in)[None, :]
@@ -64,25 +66,15 @@ def irradiance_rows(P: np.ndarray, w_in: int, lat_out: np.ndarray, lon_out: np.n
     half_width = np.arccos(np.clip(t, -1.0, 1.0)) * (w_in / (2.0 * np.pi))  # texels
     half_width[t <= -1.0] = w_in  # the whole row
     half_width[t >= 1.0] = 0.0  # nothing
-    x = (np.pi - lon_out) * (w_in / (2.0 * np.pi)) - 0.5  # output longitude in input-column units
-    Pf = P.reshape(-1, 9)
-    base = (np.arange(h_in) * (2 * w_in + 1))[None, :, None]
-    cos_o, sin_o = np.cos(lon_out), np.sin(lon_out)
-    E = np.empty((len(lat_out), len(lon_out), 3))
-    rows = max(1, _CHUNK // max(1, h_in * len(lon_out)))
-    for r0 in range(0, len(lat_out), rows):
-        r1 = min(len(lat_out), r0 + rows)
-        hw = half_width[r0:r1, :, None]
-        lo = np.floor(x[None, None, :] - hw).astype(np.int64) + 1
-        count = np.clip(np.ceil(x[None, None, :] + hw).astype(np.int64) - lo, 0, w_in)
-        start = base + np.mod(lo, w_in)
-        S = Pf[start + count] - Pf[start]  # (rows, H_in, W_out, 9) window sums
-        S = S.reshape(r1 - r0, h_in, -1)
-        Sa = np.matmul(a[r0:r1, None, :], S).reshape(r1 - r0, len(lon_out), 9)
-        Sb = np.matmul(b[r0:r1, None, :], S).reshape(r1 - r0, len(lon_out), 9)
-        E[r0:r1] = (cos_o[None, :, None] * Sa[..., 3:6] + sin_o[None, :, None] * Sa[..., 6:9]
-                    + Sb[..., 0:3])
-    np.maximum(E, 0.0, out=E)  # rounding of prefix differences only; every term is >= 0
+    x = np.ascontiguousarray((np.pi - lon_out) * (w_in / (2.0 * np.pi)) - 0.5)  # in input-column units
+    n = len(lat_out)
+    E = np.empty((n, len(lon_out), 3))
+    P = np.ascontiguousarray(P, dtype=np.float64)
+    args = (P, half_width, np.ascontiguousarray(a), np.ascontiguousarray(b), x,
+            np.ascontiguousarray(np.cos(lon_out)), np.ascontiguousarray(np.sin(lon_out)), E)
+    parts = max(1, min(cores(), n))
+    cuts = [n * p // parts for p in range(parts + 1)]
+    in_threads(lambda p: native.window_rows(*args, *p), list(zip(cuts[:-1], cuts[1:])))
     return E
 
 
