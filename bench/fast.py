@@ -96,8 +96,11 @@ def bench_auto(results: dict) -> list:
     for hdr in sorted((SHARED / "hdr").glob("*.hdr")):
         L = read_texels(hdr)
         bake(L, (256, 128), "fft")  # first touch of this size in the process
-        t_auto, _ = timed(lambda L=L: bake(L, (256, 128), "auto"), 3)
-        t_fft, _ = timed(lambda L=L: bake(L, (256, 128), "fft"), 3)
+        runs = {"auto": [], "fft": []}
+        for _ in range(9):  # interleaved, so that a noisy moment costs both alike (bakes of a few ms)
+            for method in runs:
+                runs[method].append(timed(lambda L=L, m=method: bake(L, (256, 128), m), 1)[0])
+        t_auto, t_fft = statistics.median(runs["auto"]), statistics.median(runs["fft"])
         D, X = bake(L, (256, 128), "auto"), bake(L, (256, 128), "fft")
         err = float((np.abs(D.E - X.E).max(axis=(0, 1)) / X.E.max(axis=(0, 1))).max())
         predicted = auto.predicted_seconds(*L.shape[:2], 256, 128)["fft"]

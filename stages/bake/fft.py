@@ -242,7 +242,7 @@ def _irfft_rows(Ehat: np.ndarray, w_in: int) -> np.ndarray:
     over the cores (numpy's FFT releases the GIL)."""
     rows = Ehat.shape[1]
     out = np.empty((w_in,) + Ehat.shape[1:])
-    parts = min(cores(), max(1, rows // 8))
+    parts = min(cores(), max(1, rows * w_in // 32768))  # a thread pays for itself past ~32k outputs
     cuts = [rows * p // parts for p in range(parts + 1)]
     in_threads(lambda p: np.fft.irfft(Ehat[:, p[0]:p[1]], n=w_in, axis=0, out=out[:, p[0]:p[1]]),
                list(zip(cuts[:-1], cuts[1:])))
@@ -383,9 +383,10 @@ def bake_fft(L: np.ndarray, width: int, height: int):
         Zc, Zs = Z0, np.zeros_like(Z0)
     flip = lambda Z: np.concatenate([Z, Z[::-1]], axis=1)  # noqa: E731  (H_in, 6)
     lon_out = latlong.column_longitudes(width)
-    half = ((A @ flip(Zc))[:, None, :] * np.cos(lon_out)[None, :, None]
-            + (A @ flip(Zs))[:, None, :] * np.sin(lon_out)[None, :, None]
-            + (B @ flip(Z0))[:, None, :])
+    # per output row (cos, sin, 1) coefficients (rows, 3, 6), times (cos lon, sin lon, 1) of
+    # each output column: one product into (rows, width, 6), no broadcast temporaries
+    coef = np.stack([A @ flip(Zc), A @ flip(Zs), B @ flip(Z0)], axis=1)
+    half = np.stack([np.cos(lon_out), np.sin(lon_out), np.ones(width)], axis=1) @ coef
 
     # FFT part: every row's band, for the map and for its flip in one pass.
     factors = _pair_factors(lat_out, lat_in, omega)
@@ -394,9 +395,12 @@ def bake_fft(L: np.ndarray, width: int, height: int):
         if f:
             Ehat *= _phase(n_freq, w_in, f)[:, None, None]
         cols = np.nonzero(frac == f)[0]
-        if cols.size == width:  # every column (the usual case): a slice, not a fancy-indexed add (10x slower)
-            cols = slice(None)
-        half[:, cols] += _irfft_rows(Ehat, w_in)[q[cols]].transpose(1, 0, 2)
+        C = _irfft_rows(Ehat, w_in)  # (w_in, rows, 6): the circular sums at every input column
+        step = w_in // width
+        if cols.size == width and np.array_equal(q, q[0] + step * np.arange(width)):
+            half += C[q[0]::step][:width].transpose(1, 0, 2)  # every column (the usual case): strided, no gather
+        else:
+            half[:, cols] += C[q[cols]].transpose(1, 0, 2)
     if general:
         tasks = [(f, blk) for f in general for blk in blocks]
         spectra = _general_spectra(index, R, factors, in_fft, w_in, tasks)
