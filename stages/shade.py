@@ -212,7 +212,9 @@ def shade_mesh(mesh, domes, maps, working_space: str = "lin_rec709_scene",
         if indices is not None:
             emap = indices[emap]
         amap = face_varying_map(material.albedo_interpolation, mesh.face_counts, mesh.face_indices)
-        radiance = np.take(Ed, emap, axis=1) * (np.take(rho, amap, axis=0) / np.pi)[None]
+        # float32 throughout (Ed is, on the kernel's path; the primvar is): half the bytes
+        radiance = np.take(Ed.astype(np.float32, copy=False), emap, axis=1)
+        radiance *= np.take((rho / np.pi).astype(np.float32), amap, axis=0)[None]
         r_interp, r_indices = "faceVarying", None
     primvars = {
         schemas.PRIMVAR_IRRADIANCE: Primvar(E.astype(np.float32, copy=False), interp, indices),
