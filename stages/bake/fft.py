@@ -18,25 +18,26 @@ form one window of ``n`` samples either side, so
     K[k] = a/2 (D_n[k-1] + D_n[k+1]) + b D_n[k],   D_n[k] = sum over the window of cos(k x_m)
 
 with ``D_n`` a Dirichlet kernel, ``sin(n δk) / sin(δk/2)`` (half-way columns) or
-``sin((n+½) δk) / sin(δk/2)`` (on-column), ``δ = 2π/W_in``, tabulated once per map width.
-The only per-pair work is one lookup of ``D`` at the pair's ``n``, combined into ``K``
-with the pair's ``a/2`` and ``b`` (map-independent, once per grid pair), and one batched
-matrix product of ``K`` with the map's spectra: no kernel is ever sampled or transformed,
-and nothing depends on the map but the products.
+``sin((n+½) δk) / sin(δk/2)`` (on-column), ``δ = 2π/W_in``. The per-pair work is the
+pair's window ``n`` (map-independent, once per grid pair) and, per frequency, ``K`` from
+three values of ``D`` and the pair's ``a/2`` and ``b``, times the map's spectra: one
+compiled pass (:func:`_spectra`) that computes ``D`` a few frequencies at a time. No
+kernel is ever sampled, transformed or stored.
 
 Any other phase ``f`` (a diffuse map wider than the dome's map, or a width sharing few
 factors with it) has a complex closed form instead: the lit samples are a run ``lo..hi``
 whose sum of ``e^{iδkm}`` is geometric, so ``K[k] = a/2 (e^{-iδf} S[k+1] + e^{iδf}
 S[k-1]) + b S[k]`` with ``S`` two lookups per pair (:func:`_general_spectra`). Its cost
 is per phase, the window sums' (:mod:`stages.bake.window`, exact as well) per column, so
-each phase takes the cheaper (:func:`_general_groups`): 1024x512 -> 2048x1024 (two
-phases) 2 s instead of 124 s; 300 columns on a 1024-wide map (75 phases of 4) stay with
-the window sums.
+each phase takes the cheaper (:func:`_general_groups`; a symmetric phase of few columns
+likewise, :func:`_groups`): 1024x512 -> 2048x1024 (two phases) 2 s instead of 124 s;
+1000 columns on a 1024-wide map (125 phases of 8) take the window sums, 1.7-2.1 s.
 
-Cost, measured on 2 cores (1024x512 -> 256x128): 0.08-0.11 s in a fresh process, 0.046-0.056 s
-warm, 26 MB peak (the rows' spectra, read where the FFT leaves them: a fresh page costs
-0.2-1.5 ms per MB on these machines; the DCT-built kernel spectra this replaced took 0.43-0.9
-s cold and 208 MB). float32 products were tried: no faster, and 7e6 relative error
+Cost, measured on 2 cores (1024x512 -> 256x128): 0.047-0.056 s in a fresh process, 0.018-0.03
+s warm, of which the compiled product 12-18 ms (2.2 ns a pair-frequency) and the rows'
+FFTs 7-11 ms; the rows' spectra (6 MB) are read where the FFT leaves them (a fresh page
+costs 0.2-1.5 ms per MB on these machines; the DCT-built kernel spectra of two rounds ago
+took 0.43-0.9 s cold and 208 MB). float32 products were tried: no faster, and 7e6 relative error
 on the dark texels of a one-hemisphere map, so everything stays float64 (1e-13 per texel).
 
 References
