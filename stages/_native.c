@@ -17,7 +17,7 @@
 #include <stdlib.h>
 #include <string.h>
 
-#define ABI 2
+#define ABI 3
 #define PI 3.14159265358979323846
 
 #if defined(__GNUC__) && defined(__x86_64__) && !defined(__clang__)
@@ -801,10 +801,192 @@ fail:
     return NULL;
 }
 
+/* ---------------------------------------------------------------- visibility rays */
+
+PyDoc_STRVAR(make_rays_doc,
+"make_rays(P, N, G, eps, index, u0, v0, r2a, r2b, out_o, out_d, i0, i1)\n\n"
+"stages.rays_kernel.make_rays for receivers i0..i1: receiver i's K cosine-weighted\n"
+"directions (the lattice u0, v0 (K,) shifted by frac(index[i] (r2a, r2b)), about N[i] in the\n"
+"branchless orthonormal frame of Duff et al. 2017) and its origin P[i] + eps[i] G[i], into\n"
+"rows i K .. i K + K of out_d, out_o (m K, 3) float32. P, N, G (m, 3), eps, index (m,) float64.");
+
+static PyObject *
+make_rays(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    Py_buffer v[9] = {{0}};
+    if (nargs != 13) {
+        PyErr_SetString(PyExc_TypeError, "make_rays takes 13 arguments");
+        return NULL;
+    }
+    const double r2a = PyFloat_AsDouble(args[7]), r2b = PyFloat_AsDouble(args[8]);
+    const Py_ssize_t i0 = PyLong_AsSsize_t(args[11]), i1 = PyLong_AsSsize_t(args[12]);
+    if (PyErr_Occurred())
+        return NULL;
+    if (arg(args[0], &v[0], 0, 8, "d", "P") || arg(args[1], &v[1], 0, 8, "d", "N") ||
+        arg(args[2], &v[2], 0, 8, "d", "G") || arg(args[3], &v[3], 0, 8, "d", "eps") ||
+        arg(args[4], &v[4], 0, 8, "d", "index") || arg(args[5], &v[5], 0, 8, "d", "u0") ||
+        arg(args[6], &v[6], 0, 8, "d", "v0") || arg(args[9], &v[7], 1, 4, "f", "out_o") ||
+        arg(args[10], &v[8], 1, 4, "f", "out_d"))
+        goto fail;
+    {
+        const Py_ssize_t m = count(&v[3]), K = count(&v[5]);
+        if (count(&v[0]) != 3 * m || count(&v[1]) != 3 * m || count(&v[2]) != 3 * m || count(&v[4]) != m ||
+            count(&v[6]) != K || count(&v[7]) != 3 * m * K || count(&v[8]) != 3 * m * K || i0 < 0 || i1 > m ||
+            i0 > i1) {
+            PyErr_SetString(PyExc_ValueError, "make_rays: inconsistent sizes");
+            goto fail;
+        }
+        const double *P = v[0].buf, *N = v[1].buf, *G = v[2].buf, *eps = v[3].buf, *index = v[4].buf;
+        const double *u0 = v[5].buf, *v0 = v[6].buf;
+        float *oo = v[7].buf, *od = v[8].buf;
+        Py_BEGIN_ALLOW_THREADS
+        for (Py_ssize_t i = i0; i < i1; i++) {
+            const double nx = N[3 * i], ny = N[3 * i + 1], nz = N[3 * i + 2];
+            const double sign = nz >= 0 ? 1.0 : -1.0, a = -1.0 / (sign + nz), b = nx * ny * a;
+            const double tx = 1.0 + sign * nx * nx * a, ty = sign * b, tz = -sign * nx;
+            const double bx = b, by = sign + ny * ny * a, bz = -ny;
+            const double su = fmod(index[i] * r2a, 1.0), sv = fmod(index[i] * r2b, 1.0);
+            const double ox = P[3 * i] + eps[i] * G[3 * i], oy = P[3 * i + 1] + eps[i] * G[3 * i + 1];
+            const double oz = P[3 * i + 2] + eps[i] * G[3 * i + 2];
+            for (Py_ssize_t k = 0; k < K; k++) {
+                const double u = fmod(u0[k] + su, 1.0), w = fmod(v0[k] + sv, 1.0);
+                const double r = sqrt(u), phi = 2.0 * PI * w, x = r * cos(phi), y = r * sin(phi);
+                const double z = sqrt(1.0 - u > 0.0 ? 1.0 - u : 0.0);
+                const Py_ssize_t j = 3 * (i * K + k);
+                od[j] = (float)(x * tx + y * bx + z * nx);
+                od[j + 1] = (float)(x * ty + y * by + z * ny);
+                od[j + 2] = (float)(x * tz + y * bz + z * nz);
+                oo[j] = (float)ox, oo[j + 1] = (float)oy, oo[j + 2] = (float)oz;
+            }
+        }
+        Py_END_ALLOW_THREADS
+    }
+    release(v, 9);
+    Py_RETURN_NONE;
+fail:
+    release(v, 9);
+    return NULL;
+}
+
+/* The real SH basis of stages.spherical_harmonics to order n at the unit direction (x, y, z)
+ * into Y ((n + 1)^2): P̄_lm(cos θ), cos θ = y, by the orthonormal Legendre recursion, then
+ * Y_l0 = P̄_l0, Y_l,±m = √2 P̄_lm {cos, sin}(m φ), φ = atan2(x, z). P: (n + 1)^2 scratch. */
+static void
+sh_basis(double x, double y, double z, int n, double *P, double *Y)
+{
+    const int w = n + 1;
+    const double ct = y < -1.0 ? -1.0 : (y > 1.0 ? 1.0 : y);
+    const double st = sqrt(1.0 - ct * ct > 0.0 ? 1.0 - ct * ct : 0.0), phi = atan2(x, z);
+    P[0] = 1.0 / sqrt(4.0 * PI);
+    for (int m = 1; m <= n; m++)
+        P[m * w + m] = sqrt((2.0 * m + 1) / (2.0 * m)) * st * P[(m - 1) * w + m - 1];
+    for (int m = 0; m < n; m++)
+        P[(m + 1) * w + m] = sqrt(2.0 * m + 3) * ct * P[m * w + m];
+    for (int m = 0; m <= n; m++)
+        for (int l = m + 2; l <= n; l++) {
+            const double a = sqrt((4.0 * l * l - 1) / ((double)l * l - (double)m * m));
+            const double b = sqrt(((double)(l - 1) * (l - 1) - (double)m * m) / (4.0 * (l - 1) * (l - 1) - 1));
+            P[l * w + m] = a * (ct * P[(l - 1) * w + m] - b * P[(l - 2) * w + m]);
+        }
+    for (int l = 0; l <= n; l++)
+        Y[l * l + l] = P[l * w];
+    for (int m = 1; m <= n; m++) {
+        const double c = sqrt(2.0) * cos(m * phi), s = sqrt(2.0) * sin(m * phi);
+        for (int l = m; l <= n; l++) {
+            Y[l * l + l + m] = P[l * w + m] * c;
+            Y[l * l + l - m] = P[l * w + m] * s;
+        }
+    }
+}
+
+PyDoc_STRVAR(accumulate_doc,
+"accumulate(hit, D, N, K, order, out_vis, out_bent, out_t, i0, i1)\n\n"
+"stages.rays_kernel.accumulate for receivers i0..i1: from Embree's hit (m K,) int32 (-1: the\n"
+"ray is free) and the rays' directions D (m K, 3) float32, the visible fraction, the bent\n"
+"normal (the hemisphere's expectation (2/3) K N less the occluded rays, normalised; N where\n"
+"nothing is free) and the occluded transfer (pi / K) sum over occluded rays of Y_j(D) to SH\n"
+"order ``order`` (out_t (m, nc), nc = 0 for none). N (m, 3) float64; outputs float32.");
+
+static PyObject *
+accumulate(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    Py_buffer v[6] = {{0}};
+    if (nargs != 10) {
+        PyErr_SetString(PyExc_TypeError, "accumulate takes 10 arguments");
+        return NULL;
+    }
+    const Py_ssize_t K = PyLong_AsSsize_t(args[3]), order = PyLong_AsSsize_t(args[4]);
+    const Py_ssize_t i0 = PyLong_AsSsize_t(args[8]), i1 = PyLong_AsSsize_t(args[9]);
+    if (PyErr_Occurred())
+        return NULL;
+    if (arg(args[0], &v[0], 0, 4, "i", "hit") || arg(args[1], &v[1], 0, 4, "f", "D") ||
+        arg(args[2], &v[2], 0, 8, "d", "N") || arg(args[5], &v[3], 1, 4, "f", "out_vis") ||
+        arg(args[6], &v[4], 1, 4, "f", "out_bent") || arg(args[7], &v[5], 1, 4, "f", "out_t"))
+        goto fail;
+    {
+        const Py_ssize_t m = count(&v[3]), nc = m ? count(&v[5]) / m : 0;
+        if (K < 1 || order < 0 || order > 64 || count(&v[0]) != m * K || count(&v[1]) != 3 * m * K ||
+            count(&v[2]) != 3 * m || count(&v[4]) != 3 * m || count(&v[5]) != m * nc ||
+            (nc && nc != (order + 1) * (order + 1)) || i0 < 0 || i1 > m || i0 > i1) {
+            PyErr_SetString(PyExc_ValueError, "accumulate: inconsistent sizes");
+            goto fail;
+        }
+        const int32_t *hit = v[0].buf;
+        const float *D = v[1].buf;
+        const double *N = v[2].buf;
+        float *vis = v[3].buf, *bent = v[4].buf, *T = v[5].buf;
+        double *scratch = malloc(((size_t)(order + 1) * (order + 1) * 3 + 1) * sizeof(double));
+        if (!scratch) {
+            PyErr_NoMemory();
+            goto fail;
+        }
+        double *Y = scratch + (order + 1) * (order + 1), *acc = Y + (order + 1) * (order + 1);
+        Py_BEGIN_ALLOW_THREADS
+        for (Py_ssize_t i = i0; i < i1; i++) {
+            Py_ssize_t free_rays = 0;
+            double bx = (2.0 / 3.0) * K * N[3 * i], by = (2.0 / 3.0) * K * N[3 * i + 1];
+            double bz = (2.0 / 3.0) * K * N[3 * i + 2];
+            for (Py_ssize_t c = 0; c < nc; c++)
+                acc[c] = 0.0;
+            for (Py_ssize_t k = 0; k < K; k++) {
+                const Py_ssize_t j = i * K + k;
+                if (hit[j] == -1) {
+                    free_rays++;
+                    continue;
+                }
+                const double dx = D[3 * j], dy = D[3 * j + 1], dz = D[3 * j + 2];
+                bx -= dx, by -= dy, bz -= dz;
+                if (nc) {
+                    sh_basis(dx, dy, dz, (int)order, scratch, Y);
+                    for (Py_ssize_t c = 0; c < nc; c++)
+                        acc[c] += Y[c];
+                }
+            }
+            vis[i] = (float)((double)free_rays / (double)K);
+            const double len = sqrt(bx * bx + by * by + bz * bz);
+            if (len > 0 && free_rays > 0)
+                bent[3 * i] = (float)(bx / len), bent[3 * i + 1] = (float)(by / len), bent[3 * i + 2] = (float)(bz / len);
+            else
+                bent[3 * i] = (float)N[3 * i], bent[3 * i + 1] = (float)N[3 * i + 1], bent[3 * i + 2] = (float)N[3 * i + 2];
+            for (Py_ssize_t c = 0; c < nc; c++)
+                T[i * nc + c] = (float)(acc[c] * (PI / (double)K));
+        }
+        Py_END_ALLOW_THREADS
+        free(scratch);
+    }
+    release(v, 6);
+    Py_RETURN_NONE;
+fail:
+    release(v, 6);
+    return NULL;
+}
+
 static PyMethodDef methods[] = {
     {"fan_normals", (PyCFunction)(void (*)(void))fan_normals, METH_FASTCALL, fan_normals_doc},
     {"atan2", (PyCFunction)(void (*)(void))atan2_f32, METH_FASTCALL, atan2_doc},
     {"shade_rows", (PyCFunction)(void (*)(void))shade_rows, METH_FASTCALL, shade_rows_doc},
+    {"make_rays", (PyCFunction)(void (*)(void))make_rays, METH_FASTCALL, make_rays_doc},
+    {"accumulate", (PyCFunction)(void (*)(void))accumulate, METH_FASTCALL, accumulate_doc},
     {"prefix_sums", (PyCFunction)(void (*)(void))prefix_sums, METH_FASTCALL, prefix_sums_doc},
     {"window_rows", (PyCFunction)(void (*)(void))window_rows, METH_FASTCALL, window_rows_doc},
     {"window_index", (PyCFunction)(void (*)(void))window_index, METH_FASTCALL, window_index_doc},

@@ -16,7 +16,7 @@ from __future__ import annotations
 from stages.common.errors import IblError
 
 #: The ABI this module's callers expect of the extension (``ABI`` in stages/_native.c).
-ABI = 2
+ABI = 3
 
 try:
     from stages import _native
@@ -33,3 +33,5 @@ dirichlet_spectra = _native.dirichlet_spectra
 window_index = _native.window_index
 window_rows = _native.window_rows
 prefix_sums = _native.prefix_sums
+make_rays = _native.make_rays
+accumulate = _native.accumulate

@@ -204,3 +204,24 @@ def test_window_and_prefix_loops_check_their_inputs(rng):
         native.prefix_sums(L, np.ones(4), np.ones(7), np.ones(8), np.empty((4, 9, 9)))
     with pytest.raises(TypeError, match="float32 or float64"):
         native.prefix_sums(L.astype(np.float16), np.ones(4), np.ones(8), np.ones(8), np.empty((4, 9, 9)))
+
+
+def test_ray_loops_check_their_inputs():
+    m, K = 3, 4
+    P = np.zeros((m, 3))
+    one, u = np.zeros(m), np.linspace(0.1, 0.9, K)
+    O, D = np.empty((m * K, 3), np.float32), np.empty((m * K, 3), np.float32)
+    native.make_rays(P, P + [0, 0, 1], P, one, one, u, u, 0.7, 0.5, O, D, 0, m)
+    assert np.allclose(np.linalg.norm(D, axis=1), 1, atol=1e-6) and (D[:, 2] > 0).all()
+    with pytest.raises(ValueError, match="inconsistent sizes"):
+        native.make_rays(P, P, P, one, one, u, u[:-1], 0.7, 0.5, O, D, 0, m)
+    with pytest.raises(ValueError, match="inconsistent sizes"):
+        native.make_rays(P, P, P, one, one, u, u, 0.7, 0.5, O, D, 0, m + 1)
+    hit = np.full(m * K, -1, np.int32)
+    vis, bent, T = np.empty(m, np.float32), np.empty((m, 3), np.float32), np.empty((m, 9), np.float32)
+    native.accumulate(hit, D, P + [0, 0, 1], K, 2, vis, bent, T, 0, m)
+    assert np.all(vis == 1) and np.all(T == 0) and np.allclose(bent, [0, 0, 1])
+    with pytest.raises(ValueError, match="inconsistent sizes"):
+        native.accumulate(hit, D, P, K, 3, vis, bent, T, 0, m)  # 9 coefficients are order 2
+    with pytest.raises(TypeError, match="hit"):
+        native.accumulate(hit.astype(np.int64), D, P, K, 2, vis, bent, T, 0, m)

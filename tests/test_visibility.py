@@ -121,9 +121,9 @@ def test_default_run_is_the_paper_and_loads_no_ray_tracer(tmp_path):
     scene = _scene(tmp_path, {"Receiver": _quad(1.0), "Disk": _disk(1.0, 1.0)})
     code = (f"import sys; sys.path.insert(0, {str(ROOT)!r}); from pipeline.cli import main\n"
             f"rc = main(['run', {str(scene)!r}, '-o', {str(tmp_path / 'd.usda')!r}, '--no-cache'])\n"
-            "print('embreex' in sys.modules, 'numba' in sys.modules); sys.exit(rc)")
+            "print('embreex' in sys.modules); sys.exit(rc)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
-    assert out.returncode == 0 and out.stdout.split()[-2:] == ["False", "False"], out.stderr
+    assert out.returncode == 0 and out.stdout.split()[-1:] == ["False"], out.stderr
     E_default = read_primvar(tmp_path / "d.usda", "/World/Receiver")[0]
     E_none, _ = _E(scene, tmp_path, occlusion="none")
     assert np.array_equal(E_default, E_none) and np.allclose(E_default, np.pi, rtol=2e-3)
