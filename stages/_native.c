@@ -868,33 +868,54 @@ fail:
     return NULL;
 }
 
-/* The real SH basis of stages.spherical_harmonics to order n at the unit direction (x, y, z)
- * into Y ((n + 1)^2): P̄_lm(cos θ), cos θ = y, by the orthonormal Legendre recursion, then
- * Y_l0 = P̄_l0, Y_l,±m = √2 P̄_lm {cos, sin}(m φ), φ = atan2(x, z). P: (n + 1)^2 scratch. */
+/* The recursion's coefficients for order n into C: diag[m] = sqrt((2m + 1) / 2m), sub[m] =
+ * sqrt(2m + 3), and per (l, m) a, b; (n + 1)^2 * 2 + 2 (n + 1) doubles. */
 static void
-sh_basis(double x, double y, double z, int n, double *P, double *Y)
+sh_coefficients(int n, double *C)
 {
     const int w = n + 1;
+    double *diag = C, *sub = C + w, *A = C + 2 * w, *B = A + w * w;
+    for (int m = 0; m <= n; m++) {
+        diag[m] = m ? sqrt((2.0 * m + 1) / (2.0 * m)) : 0.0;
+        sub[m] = sqrt(2.0 * m + 3);
+        for (int l = m + 2; l <= n; l++) {
+            A[l * w + m] = sqrt((4.0 * l * l - 1) / ((double)l * l - (double)m * m));
+            B[l * w + m] = sqrt(((double)(l - 1) * (l - 1) - (double)m * m) / (4.0 * (l - 1) * (l - 1) - 1));
+        }
+    }
+}
+
+/* The real SH basis of stages.spherical_harmonics to order n at the unit direction (x, y, z)
+ * into Y ((n + 1)^2): P̄_lm(cos θ), cos θ = y, by the orthonormal Legendre recursion
+ * (coefficients C from sh_coefficients), then Y_l0 = P̄_l0, Y_l,±m = √2 P̄_lm {cos, sin}(m φ),
+ * φ = atan2(x, z), the multiples of φ by the angle-addition recurrence. P: (n + 1)^2 scratch. */
+static void
+sh_basis(double x, double y, double z, int n, const double *C, double *P, double *Y)
+{
+    const int w = n + 1;
+    const double *diag = C, *sub = C + w, *A = C + 2 * w, *B = A + w * w;
     const double ct = y < -1.0 ? -1.0 : (y > 1.0 ? 1.0 : y);
-    const double st = sqrt(1.0 - ct * ct > 0.0 ? 1.0 - ct * ct : 0.0), phi = atan2(x, z);
+    const double st = sqrt(1.0 - ct * ct > 0.0 ? 1.0 - ct * ct : 0.0);
     P[0] = 1.0 / sqrt(4.0 * PI);
     for (int m = 1; m <= n; m++)
-        P[m * w + m] = sqrt((2.0 * m + 1) / (2.0 * m)) * st * P[(m - 1) * w + m - 1];
+        P[m * w + m] = diag[m] * st * P[(m - 1) * w + m - 1];
     for (int m = 0; m < n; m++)
-        P[(m + 1) * w + m] = sqrt(2.0 * m + 3) * ct * P[m * w + m];
+        P[(m + 1) * w + m] = sub[m] * ct * P[m * w + m];
     for (int m = 0; m <= n; m++)
-        for (int l = m + 2; l <= n; l++) {
-            const double a = sqrt((4.0 * l * l - 1) / ((double)l * l - (double)m * m));
-            const double b = sqrt(((double)(l - 1) * (l - 1) - (double)m * m) / (4.0 * (l - 1) * (l - 1) - 1));
-            P[l * w + m] = a * (ct * P[(l - 1) * w + m] - b * P[(l - 2) * w + m]);
-        }
+        for (int l = m + 2; l <= n; l++)
+            P[l * w + m] = A[l * w + m] * (ct * P[(l - 1) * w + m] - B[l * w + m] * P[(l - 2) * w + m]);
     for (int l = 0; l <= n; l++)
         Y[l * l + l] = P[l * w];
+    const double rho = sqrt(x * x + z * z);
+    const double c1 = rho > 0 ? z / rho : 1.0, s1 = rho > 0 ? x / rho : 0.0; /* atan2(0, 0) = 0 */
+    double cm = 1.0, sm = 0.0;
     for (int m = 1; m <= n; m++) {
-        const double c = sqrt(2.0) * cos(m * phi), s = sqrt(2.0) * sin(m * phi);
+        const double c = cm * c1 - sm * s1, sn = sm * c1 + cm * s1; /* cos, sin of m φ */
+        cm = c, sm = sn;
+        const double rc = sqrt(2.0) * cm, rs = sqrt(2.0) * sm;
         for (int l = m; l <= n; l++) {
-            Y[l * l + l + m] = P[l * w + m] * c;
-            Y[l * l + l - m] = P[l * w + m] * s;
+            Y[l * l + l + m] = P[l * w + m] * rc;
+            Y[l * l + l - m] = P[l * w + m] * rs;
         }
     }
 }
@@ -935,12 +956,14 @@ accumulate(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
         const float *D = v[1].buf;
         const double *N = v[2].buf;
         float *vis = v[3].buf, *bent = v[4].buf, *T = v[5].buf;
-        double *scratch = malloc(((size_t)(order + 1) * (order + 1) * 3 + 1) * sizeof(double));
+        const size_t w2 = (size_t)(order + 1) * (order + 1);
+        double *scratch = malloc((w2 * 5 + 2 * (size_t)(order + 1) + 1) * sizeof(double));
         if (!scratch) {
             PyErr_NoMemory();
             goto fail;
         }
-        double *Y = scratch + (order + 1) * (order + 1), *acc = Y + (order + 1) * (order + 1);
+        double *Y = scratch + w2, *acc = Y + w2, *C = acc + w2;
+        sh_coefficients((int)order, C);
         Py_BEGIN_ALLOW_THREADS
         for (Py_ssize_t i = i0; i < i1; i++) {
             Py_ssize_t free_rays = 0;
@@ -957,7 +980,7 @@ accumulate(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
                 const double dx = D[3 * j], dy = D[3 * j + 1], dz = D[3 * j + 2];
                 bx -= dx, by -= dy, bz -= dz;
                 if (nc) {
-                    sh_basis(dx, dy, dz, (int)order, scratch, Y);
+                    sh_basis(dx, dy, dz, (int)order, C, scratch, Y);
                     for (Py_ssize_t c = 0; c < nc; c++)
                         acc[c] += Y[c];
                 }
