@@ -98,6 +98,18 @@ class Occlusion:
     order: int = 0
 
 
+def _lookup(dmap, dirs: np.ndarray, w2d: np.ndarray) -> np.ndarray:
+    """E (n, 3) float64 of ``dmap`` at world directions ``dirs`` (n, 3) taken into the dome's
+    frame by ``w2d``: the compiled float32 lookup (:mod:`stages.shade_kernel`, within ~5e-7
+    of max E of :meth:`~stages.diffuse_map.DiffuseMap.lookup`; zero-length directions get 0)."""
+    from stages import shade_kernel
+
+    n = len(dirs)
+    E, Ed, bad = np.empty((n, 3), np.float32), np.empty((n, 3), np.float32), np.empty(n, bool)
+    shade_kernel.shade_dome(dirs, np.eye(4), w2d, dmap, 1.0, 1.0, True, E, Ed, bad)
+    return E.astype(np.float64)
+
+
 def _shade_occluded(mesh, domes, maps, occ: Occlusion):
     """E, diffuse-weighted E, the unoccluded E, zero normals, clamped values and the extra
     primvars of one mesh under the ``ao`` or ``transfer`` model, at every traced time."""
@@ -114,15 +126,15 @@ def _shade_occluded(mesh, domes, maps, occ: Occlusion):
         for q, (dome, dmap) in enumerate(zip(domes, maps)):
             j = dome.times.index(t) if t in dome.times else 0
             w2d = dome.world_to_dome[j]
-            full = dmap.lookup(N @ w2d)
+            full = _lookup(dmap, N, w2d)
             if occ.model == "ao":
-                e = vis.occlusion[ti][:, None] * dmap.lookup(vis.bent[ti] @ w2d)
+                e = vis.occlusion[ti][:, None] * _lookup(dmap, vis.bent[ti], w2d)
             else:
                 src = occ.shadows.domes[q]
                 lost = vis.transfer_occluded[ti] @ src.rest_world_lm[j]
                 V = occ.shadows.meshes[occ.path][q][ti]
                 for c, cmap in enumerate(src.maps):
-                    lost += (~V[:, c])[:, None] * cmap.lookup(N @ w2d)
+                    lost += (~V[:, c])[:, None] * _lookup(cmap, N, w2d)
                 e = full - lost
                 # Below zero by a sliver: the order-n SH of the sky overestimating what was
                 # lost where nearly everything is; beyond 1% of the unoccluded E: counted.
