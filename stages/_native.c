@@ -1,11 +1,13 @@
 /* stages._native: the compiled inner loops of stages.native (see that module).
  *
- * Three loops that numpy can only run as chains of whole-array passes, each a few lines of
+ * Loops that numpy can only run as chains of whole-array passes, each a few lines of
  * arithmetic per element: the fan normals of a polygon mesh, the shade stage's bilinear
- * lookup of a diffuse map, and the fft bake's per-frequency sum of kernel x spectrum. Plain
- * C99 on contiguous buffers; every index read from the caller is checked; the GIL is
- * released while they run (the callers split the work over threads). Loading this module
- * costs well under a millisecond: the point of it, against numba's 0.35 s import.
+ * lookup of a diffuse map, the fft bake's per-frequency sum of kernel x spectrum and its
+ * window counts, the window sums with their prefix sums, and the visibility rays' setup and
+ * accumulation. Plain C99 on contiguous buffers; every index read from the caller is
+ * checked; the GIL is released while they run (the callers split the work over threads).
+ * Loading this module costs well under a millisecond: the point of it, against numba's
+ * 0.35 s import.
  *
  * Bump ABI when an entry point's arguments or results change: stages.native checks it, so
  * a stale build left by an older checkout is an error that says to reinstall.

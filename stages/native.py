@@ -1,14 +1,17 @@
 """The compiled inner loops (``stages/_native.c``), with the checks their callers rely on.
 
-Three loops that numpy runs only as chains of whole-array passes, each a few lines of
-arithmetic per element, so that memory traffic, not arithmetic, set their cost: the fan
-normals of a mesh (:func:`stages.geometry.smooth_normals`), the shade stage's bilinear
-lookup (:mod:`stages.shade_kernel`) and the fft bake's kernel x spectrum sums
-(:mod:`stages.bake.fft`). The extension is built by ``pip install`` with the machine's C
-compiler and loads in well under a millisecond (numba, which compiled such loops before,
-cost 0.35 s to import in every process); it releases the GIL, and the callers share the
-work out over the cores with :mod:`stages.common.threads`. Each loop is tested against
-the numpy or float64 computation it replaces (tests/test_native.py).
+Loops that numpy runs only as chains of whole-array passes (or not at all), each a few
+lines of arithmetic per element, so that memory traffic, not arithmetic, set their cost:
+the fan normals of a mesh (:func:`stages.geometry.smooth_normals`), the shade stage's
+bilinear lookup (:mod:`stages.shade_kernel`), the fft bake's kernel x spectrum sums and
+window counts (:mod:`stages.bake.fft`), the window sums and their prefix sums
+(:mod:`stages.bake.window`), and the visibility stage's ray setup and hit accumulation
+(:mod:`stages.rays_kernel`). The extension is built by ``pip install`` with the machine's
+C compiler and loads in well under a millisecond (numba, which compiled some of these
+before, cost 0.35 s to import in every process that used it); it releases the GIL, and the
+callers share the work out over the cores with :mod:`stages.common.threads`. Each loop is
+tested against the numpy or float64 computation it replaces (tests/test_native.py and the
+callers' tests).
 """
 
 from __future__ import annotations
