@@ -19,25 +19,17 @@ import numpy as np
 _MIN_PART = 256  # receivers per thread at least
 
 
-def _parts(m: int) -> list[tuple[int, int]]:
-    from stages.common.threads import cores
-
-    n = max(1, min(cores(), m // _MIN_PART))
-    cuts = [m * p // n for p in range(n + 1)]
-    return list(zip(cuts[:-1], cuts[1:]))
-
-
 def make_rays(P, N, G, eps, index, u0, v0, r2):
     """(origins (m·K, 3), directions (m·K, 3)) float32 for receivers (P, N, G, eps, index)."""
     from stages import native
-    from stages.common.threads import in_threads
+    from stages.common.threads import in_threads, ranges
 
     m, K = len(P), len(u0)
     out_o = np.empty((m * K, 3), np.float32)
     out_d = np.empty((m * K, 3), np.float32)
     f64 = lambda a: np.ascontiguousarray(a, np.float64)  # noqa: E731
     args = (f64(P), f64(N), f64(G), f64(eps), f64(index), f64(u0), f64(v0), float(r2[0]), float(r2[1]), out_o, out_d)
-    in_threads(lambda p: native.make_rays(*args, *p), _parts(m))
+    in_threads(lambda p: native.make_rays(*args, *p), ranges(m, _MIN_PART))
     return out_o, out_d
 
 
@@ -45,7 +37,7 @@ def accumulate(hit, D, N, K: int, order: int | None):
     """(visible fraction (m,), bent normal (m, 3), occluded transfer (m, nc)) float32 from a
     batch's Embree results ``hit`` (m·K,) int32, -1 where the ray is free."""
     from stages import native
-    from stages.common.threads import in_threads
+    from stages.common.threads import in_threads, ranges
 
     m = len(N)
     nc = 0 if order is None else (order + 1) ** 2
@@ -54,5 +46,5 @@ def accumulate(hit, D, N, K: int, order: int | None):
     t = np.empty((m, nc), np.float32)
     args = (np.ascontiguousarray(hit, np.int32), np.ascontiguousarray(D, np.float32), np.ascontiguousarray(N, np.float64),
             int(K), 0 if order is None else int(order), vis, bent, t)
-    in_threads(lambda p: native.accumulate(*args, *p), _parts(m))
+    in_threads(lambda p: native.accumulate(*args, *p), ranges(m, _MIN_PART))
     return vis, bent, (t if order is not None else None)

@@ -73,7 +73,7 @@ def shade_dome(local: np.ndarray, l2w: np.ndarray, w2d: np.ndarray, dmap, scale,
     The direction into the dome frame is ``N_l · inverse(L2W)ᵀ · world_to_dome``, one
     matrix: normalising before or after the rotation gives the same (u, v).
     """
-    from stages.common.threads import cores, in_threads
+    from stages.common.threads import in_threads, ranges
 
     m = np.asarray(l2w, dtype=np.float64)[:3, :3]
     At = np.ascontiguousarray((np.linalg.inv(m).T @ np.asarray(w2d, dtype=np.float64)).T, dtype=np.float32)
@@ -83,7 +83,5 @@ def shade_dome(local: np.ndarray, l2w: np.ndarray, w2d: np.ndarray, dmap, scale,
     local = np.asarray(local)
     local = np.ascontiguousarray(local if local.dtype in (np.float32, np.float64) else local.astype(np.float64))
     n = local.shape[0]
-    parts = max(1, min(cores(), n // _MIN_PART))
-    cuts = [n * p // parts for p in range(parts + 1)]
     in_threads(lambda p: native.shade_rows(local, At, cells, base, inv, scale, sw, first, E, Ed, bad, *p),
-               list(zip(cuts[:-1], cuts[1:])))
+               ranges(n, _MIN_PART))

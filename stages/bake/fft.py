@@ -48,12 +48,13 @@ Unger et al. (2003); docs/conventions.md, "Texels and exactness".
 from __future__ import annotations
 
 from functools import lru_cache
+from typing import NamedTuple
 
 import numpy as np
 
 from stages import latlong
 from stages.bake import window
-from stages.common.threads import cores, in_threads, split_among_cores
+from stages.common.threads import in_threads, ranges, split_among_cores
 
 #: Bump when the numbers this method returns change.
 VERSION = 5
@@ -170,8 +171,7 @@ def _blocks(lat_out: np.ndarray, lat_in: np.ndarray, rows_per_block: int = 8):
     no kernel there), the mask of the pairs in the bands and the harmonic weights ``A, B``
     (H_out_half, H_in) for every pair outside them.
     """
-    a = np.cos(lat_out)[:, None] * np.cos(lat_in)[None, :]
-    b = np.sin(lat_out)[:, None] * np.sin(lat_in)[None, :]
+    a, b = window.pair_terms(lat_out, lat_in)
     partial = np.abs(b) < a
     h_in = len(lat_in)
     any_partial = partial.any(axis=1)
@@ -190,12 +190,26 @@ def _blocks(lat_out: np.ndarray, lat_in: np.ndarray, rows_per_block: int = 8):
     return lo, blocks, in_fft, np.where(full, a, 0.0), np.where(full, b, 0.0)
 
 
+class _Layout(NamedTuple):
+    """What the sizes alone decide (:func:`_layout`)."""
+
+    q: np.ndarray  # each output column's input texel (:func:`_column_phases`)
+    frac: np.ndarray  # and its phase
+    groups: tuple  # the phases of the real closed form (:func:`_groups`)
+    general: tuple  # the phases of the complex closed form (:func:`_general_groups`)
+    lat_out: np.ndarray  # the output rows with lat >= 0
+    lo: np.ndarray  # the rows' bands, the blocks, the pairs in the bands and the harmonic
+    blocks: list  # weights A, B outside them (:func:`_blocks`)
+    in_fft: np.ndarray
+    A: np.ndarray
+    B: np.ndarray
+    pf_rows: int  # pairs x frequencies of one phase in the rows' bands (the real closed form)
+    pf_blocks: int  # and in the blocks (the complex)
+
+
 @lru_cache(maxsize=8)
-def _layout(h_half: int, h_out: int, w_out: int, h_in: int, w_in: int):
-    """What the sizes alone decide, for the bake and the cost model: column phases, the
-    real (symmetric) and complex phase groups, the output rows' latitudes, the rows' bands
-    and the blocks (:func:`_blocks`), the harmonic weights and the pairs x frequencies of
-    one phase: in the rows' bands (the real closed form) and in the blocks (the complex)."""
+def _layout(h_half: int, h_out: int, w_out: int, h_in: int, w_in: int) -> _Layout:
+    """What the sizes alone decide, for the bake and the cost model (:class:`_Layout`)."""
     q, frac = _column_phases(w_in, w_out)
     lat_out = latlong.row_latitudes(h_out)[:h_half]
     lat_in = latlong.row_latitudes(h_in)
@@ -205,7 +219,7 @@ def _layout(h_half: int, h_out: int, w_out: int, h_in: int, w_in: int):
     pf_blocks = sum((r1 - r0) * (hi - b_lo) for r0, r1, b_lo, hi in blocks) * n_freq
     groups = _groups(frac, w_in, h_out, h_in, pf_rows)
     general = _general_groups(frac, w_in, h_out, h_in, pf_blocks)
-    return q, frac, groups, general, lat_out, lo, blocks, in_fft, A, B, pf_rows, pf_blocks
+    return _Layout(q, frac, groups, general, lat_out, lo, blocks, in_fft, A, B, pf_rows, pf_blocks)
 
 
 @lru_cache(maxsize=4)
@@ -214,21 +228,14 @@ def _plan(h_half: int, h_out: int, w_out: int, h_in: int, w_in: int):
     its Dirichlet column for a symmetric phase (:func:`_window_index`, every pair of the
     half grid), its first and last lit sample for any other (:func:`_window_ends`, per
     block). A few MB at most."""
-    q, frac, groups, general, lat_out, lo, blocks, in_fft, A, B, _, _ = _layout(h_half, h_out, w_out, h_in, w_in)
-    lat_in = latlong.row_latitudes(h_in)
-    index = {}
-    if groups:
-        a = np.cos(lat_out)[:, None] * np.cos(lat_in)[None, :]
-        b = np.sin(lat_out)[:, None] * np.sin(lat_in)[None, :]
-        for f in groups:
-            index[f] = _window_index(a, b, w_in, f)
-    for f in general:
-        for blk in blocks:
+    layout = _layout(h_half, h_out, w_out, h_in, w_in)
+    a, b = window.pair_terms(layout.lat_out, latlong.row_latitudes(h_in))
+    index = {f: _window_index(a, b, w_in, f) for f in layout.groups}
+    for f in layout.general:
+        for blk in layout.blocks:
             r0, r1, b_lo, hi = blk
-            a = np.cos(lat_out[r0:r1])[:, None] * np.cos(lat_in[b_lo:hi])[None, :]
-            b = np.sin(lat_out[r0:r1])[:, None] * np.sin(lat_in[b_lo:hi])[None, :]
-            index[(f, blk)] = _window_ends(a, b, w_in, f)
-    return q, frac, groups, general, lat_out, lo, blocks, in_fft, A, B, index
+            index[(f, blk)] = _window_ends(a[r0:r1, b_lo:hi], b[r0:r1, b_lo:hi], w_in, f)
+    return layout, index
 
 
 def _pair_factors(lat_out: np.ndarray, lat_in: np.ndarray, omega: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -243,10 +250,8 @@ def _irfft_rows(Ehat: np.ndarray, w_in: int) -> np.ndarray:
     over the cores (numpy's FFT releases the GIL)."""
     rows = Ehat.shape[1]
     out = np.empty((w_in,) + Ehat.shape[1:])
-    parts = min(cores(), max(1, rows * w_in // 32768))  # a thread pays for itself past ~32k outputs
-    cuts = [rows * p // parts for p in range(parts + 1)]
     in_threads(lambda p: np.fft.irfft(Ehat[:, p[0]:p[1]], n=w_in, axis=0, out=out[:, p[0]:p[1]]),
-               list(zip(cuts[:-1], cuts[1:])))
+               ranges(rows, 32768 // w_in))  # a thread pays for itself past ~32k outputs
     return out
 
 
@@ -279,10 +284,7 @@ def _spectra(w_in: int, index: np.ndarray, lo: np.ndarray, R64: np.ndarray, fact
     F = R64.shape[1]
     out = np.empty((F, len(lo), 12))
     half_a, b = factors
-    parts = min(cores(), F)
-    cuts = [F * p // parts for p in range(parts + 1)]
-    in_threads(lambda p: native.dirichlet_spectra(w_in, f == 0.0, lo, index, half_a, b, R64, out, *p),
-               list(zip(cuts[:-1], cuts[1:])))
+    in_threads(lambda p: native.dirichlet_spectra(w_in, f == 0.0, lo, index, half_a, b, R64, out, *p), ranges(F))
     return out
 
 
@@ -366,12 +368,12 @@ def bake_fft(L: np.ndarray, width: int, height: int):
     # The rows' spectra, unweighted (the solid angles go into the kernels' row factors):
     # (H_in, F, 3), the only map-sized array made (fresh pages cost 0.2-1.5 ms per MB here).
     R = np.empty((h_in, w_in // 2 + 1, 3), np.complex128)  # C order, whatever L's
-    parts = min(cores(), max(1, h_in // 64))  # numpy's FFT releases the GIL: rows shared out over the cores
-    cuts = [h_in * p // parts for p in range(parts + 1)]
-    in_threads(lambda p: np.fft.rfft(L[p[0]:p[1]], axis=1, out=R[p[0]:p[1]]), list(zip(cuts[:-1], cuts[1:])))
+    # numpy's FFT releases the GIL: the rows shared out over the cores
+    in_threads(lambda p: np.fft.rfft(L[p[0]:p[1]], axis=1, out=R[p[0]:p[1]]), ranges(h_in, 64))
     n_freq = R.shape[1]
     h_half = (height + 1) // 2
-    q, frac, groups, general, lat_out, lo, blocks, in_fft, A, B, index = _plan(h_half, height, width, h_in, w_in)
+    layout, index = _plan(h_half, height, width, h_in, w_in)
+    q, frac, groups, general, lat_out = layout.q, layout.frac, layout.groups, layout.general, layout.lat_out
     lat_in = latlong.row_latitudes(h_in)
 
     # Harmonic part, exact for every pair outside the FFT bands: the DC and first
@@ -386,13 +388,13 @@ def bake_fft(L: np.ndarray, width: int, height: int):
     lon_out = latlong.column_longitudes(width)
     # per output row (cos, sin, 1) coefficients (rows, 3, 6), times (cos lon, sin lon, 1) of
     # each output column: one product into (rows, width, 6), no broadcast temporaries
-    coef = np.stack([A @ flip(Zc), A @ flip(Zs), B @ flip(Z0)], axis=1)
+    coef = np.stack([layout.A @ flip(Zc), layout.A @ flip(Zs), layout.B @ flip(Z0)], axis=1)
     half = np.stack([np.cos(lon_out), np.sin(lon_out), np.ones(width)], axis=1) @ coef
 
     # FFT part: every row's band, for the map and for its flip in one pass.
     factors = _pair_factors(lat_out, lat_in, omega)
     for f in groups:
-        Ehat = _spectra(w_in, index[f], lo, R.view(np.float64), factors, f).view(np.complex128)  # (F, rows, 6)
+        Ehat = _spectra(w_in, index[f], layout.lo, R.view(np.float64), factors, f).view(np.complex128)  # (F, rows, 6)
         if f:
             Ehat *= _phase(n_freq, w_in, f)[:, None, None]
         cols = np.nonzero(frac == f)[0]
@@ -403,8 +405,8 @@ def bake_fft(L: np.ndarray, width: int, height: int):
         else:
             half[:, cols] += C[q[cols]].transpose(1, 0, 2)
     if general:
-        tasks = [(f, blk) for f in general for blk in blocks]
-        spectra = _general_spectra(index, R, factors, in_fft, w_in, tasks)
+        tasks = [(f, blk) for f in general for blk in layout.blocks]
+        spectra = _general_spectra(index, R, factors, layout.in_fft, w_in, tasks)
         for f, (r0, r1, b_lo, hi) in tasks:
             C = np.fft.irfft(spectra[(f, (r0, r1, b_lo, hi))], n=w_in, axis=0)
             _add_columns(half, C, r0, r1, q, np.nonzero(frac == f)[0])
@@ -434,7 +436,6 @@ def work(h_in: int, w_in: int, width: int, height: int) -> tuple[int, int]:
     """The operation counts of :func:`bake_fft` for these sizes, for cost models: (row
     pairs x frequencies of the closed-form products, output columns left to the window
     sums). O(height x h_in), no map needed; memoised (µs on a repeat)."""
-    layout = _layout((height + 1) // 2, height, width, h_in, w_in)
-    frac, groups, general, pf_rows, pf_blocks = layout[1], layout[2], layout[3], layout[10], layout[11]
-    return (int(pf_rows * len(groups) + _GENERAL_COST * pf_blocks * len(general)),
-            int((~np.isin(frac, groups + general)).sum()))
+    lay = _layout((height + 1) // 2, height, width, h_in, w_in)
+    return (int(lay.pf_rows * len(lay.groups) + _GENERAL_COST * lay.pf_blocks * len(lay.general)),
+            int((~np.isin(lay.frac, lay.groups + lay.general)).sum()))

@@ -27,6 +27,12 @@ from stages import latlong
 #: Bump when the numbers this method returns change.
 VERSION = 1
 
+def pair_terms(lat_out: np.ndarray, lat_in: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The clamped cosine's two coefficients for every (output row, input row) pair:
+    ``a = cos lat_o cos lat_i`` and ``b = sin lat_o sin lat_i``, (len(lat_out), len(lat_in))."""
+    return np.cos(lat_out)[:, None] * np.cos(lat_in)[None, :], np.sin(lat_out)[:, None] * np.sin(lat_in)[None, :]
+
+
 def prefix_sums(L: np.ndarray) -> np.ndarray:
     """Prefix sums along longitude of ω·L·(1, cos lon, sin lon).
 
@@ -55,12 +61,11 @@ def irradiance_rows(P: np.ndarray, w_in: int, lat_out: np.ndarray, lon_out: np.n
     over the cores.
     """
     from stages import native
-    from stages.common.threads import cores, in_threads
+    from stages.common.threads import in_threads, ranges
 
     h_in = P.shape[0]
     lat_in = latlong.row_latitudes(h_in)
-    a = np.cos(lat_out)[:, None] * np.cos(lat_in)[None, :]
-    b = np.sin(lat_out)[:, None] * np.sin(lat_in)[None, :]
+    a, b = pair_terms(lat_out, lat_in)
     with np.errstate(divide="ignore", invalid="ignore"):
         t = np.where(a > 0, -b / a, np.where(b > 0, -np.inf, np.inf))
     half_width = np.arccos(np.clip(t, -1.0, 1.0)) * (w_in / (2.0 * np.pi))  # texels
@@ -72,9 +77,7 @@ def irradiance_rows(P: np.ndarray, w_in: int, lat_out: np.ndarray, lon_out: np.n
     P = np.ascontiguousarray(P, dtype=np.float64)
     args = (P, half_width, np.ascontiguousarray(a), np.ascontiguousarray(b), x,
             np.ascontiguousarray(np.cos(lon_out)), np.ascontiguousarray(np.sin(lon_out)), E)
-    parts = max(1, min(cores(), n))
-    cuts = [n * p // parts for p in range(parts + 1)]
-    in_threads(lambda p: native.window_rows(*args, *p), list(zip(cuts[:-1], cuts[1:])))
+    in_threads(lambda p: native.window_rows(*args, *p), ranges(n))
     return E
 
 

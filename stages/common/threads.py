@@ -39,6 +39,20 @@ def in_threads(fn, parts: list) -> None:
         raise errors[0]
 
 
+def ranges(n: int, min_size: int = 1, cap: int = 8) -> list[tuple[int, int]]:
+    """``[0, n)`` cut into one contiguous ``(start, stop)`` per core, each at least
+    ``min_size`` long (fewer parts when ``n`` is small; one, possibly empty, at least).
+
+    >>> ranges(10, 4, cap=2)
+    [(0, 5), (5, 10)]
+    >>> ranges(5, 4, cap=2)
+    [(0, 5)]
+    """
+    parts = max(1, min(cores(cap), n // max(1, min_size)))
+    cuts = [n * p // parts for p in range(parts + 1)]
+    return list(zip(cuts[:-1], cuts[1:]))
+
+
 def split_among_cores(items: list, cap: int = 8) -> list[list]:
     """``items`` dealt round-robin into one list per core (fewer when there are fewer items)."""
     n = min(len(items), cores(cap))
