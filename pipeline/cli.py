@@ -550,5 +550,31 @@ def main(argv: list[str] | None = None) -> int:
             signal.signal(signal.SIGTERM, previous)
 
 
+def entry() -> None:
+    """The ``ibl-pipeline`` console script: :func:`main`, then :func:`quick_exit`."""
+    quick_exit(main())
+
+
+def quick_exit(code: int) -> None:
+    """End the process with ``code`` without the interpreter's teardown, which frees
+    numpy's and USD's objects one by one (35-45 ms of a 0.6 s run here): stdout and
+    stderr are flushed and every ``atexit`` handler runs (the USDZ temporary directory,
+    logging), then ``os._exit``. Where another thread is still alive, the normal exit
+    (which joins it) is taken instead."""
+    import atexit
+    import os
+    import threading
+
+    if threading.active_count() > 1:
+        sys.exit(code)
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # a closed pipe or stream: nothing more can reach it
+            pass
+    atexit._run_exitfuncs()  # the handlers sys.exit would have run (CPython's own hook)
+    os._exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    entry()

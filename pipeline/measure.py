@@ -12,7 +12,7 @@ from pathlib import Path
 
 _CODE = ("import sys; from pipeline.cli import main; rc = main(sys.argv[1:]); "
          "print([l for l in open('/proc/self/status') if l.startswith('VmHWM')][0], file=sys.stderr); "
-         "sys.exit(rc)")
+         "from pipeline.cli import quick_exit; quick_exit(rc)")
 
 
 def run_measuring_peak(args: list[str], cwd: str | Path) -> tuple[subprocess.CompletedProcess, int]:

@@ -146,3 +146,39 @@ def test_two_runs_at_once_share_the_cache_safely(tmp_path):
     a = read_primvar(tmp_path / "out0.usda", "/World/Sphere")[0]
     b = read_primvar(tmp_path / "out1.usda", "/World/Sphere")[0]
     assert np.array_equal(a, b)
+
+
+def test_quick_exit_flushes_and_runs_exit_handlers(tmp_path):
+    """The console script leaves by os._exit, skipping the interpreter's teardown: what was
+    printed (unflushed, to a pipe) still arrives, the status is kept, every atexit handler
+    runs (the USDZ temporary directory is one), and a live thread takes the normal exit."""
+    import subprocess
+    import sys
+
+    marker = tmp_path / "handler-ran"
+    code = ("import atexit, sys, pathlib\n"
+            f"atexit.register(pathlib.Path({str(marker)!r}).write_text, 'yes')\n"
+            "sys.stdout.write('unflushed'); sys.stderr.write('err')\n"
+            "from pipeline.cli import quick_exit\n"
+            "quick_exit(3)\n"
+            "print('not reached')\n")
+    p = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True)
+    assert (p.returncode, p.stdout, p.stderr) == (3, "unflushed", "err")
+    assert marker.read_text() == "yes"
+    # a non-daemon thread still running: sys.exit, which waits for it (its output arrives)
+    code = ("import threading, time, sys\n"
+            "t = threading.Thread(target=lambda: (time.sleep(0.2), print('thread done', flush=True)))\n"
+            "t.start()\n"
+            "from pipeline.cli import quick_exit\n"
+            "quick_exit(4)\n")
+    p = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True)
+    assert (p.returncode, p.stdout) == (4, "thread done\n")
+
+
+def test_console_script_is_the_quick_exit_entry():
+    import tomllib
+
+    from pipeline import cli
+
+    scripts = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["scripts"]
+    assert scripts["ibl-pipeline"] == "pipeline.cli:entry" and callable(cli.entry)
