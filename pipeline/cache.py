@@ -3,14 +3,22 @@
 A stage asks for a result by a *key*: a JSON-able dict of the content hashes of the
 inputs the result depends on and the parameters that change it. The runner adds the
 stage's name and version, so an edited input, a new parameter or a code change all miss.
-The entry file is ``<root>/<hex[:2]>/<hex>.npz`` (hex = sha256 of the canonical key):
-the result's named arrays, its JSON metadata, the key itself, and a *checksum* over the
-arrays (name, dtype, shape and bytes): CRC-32, the integrity check zip and PNG use — an
-entry's check against its own bytes needs no collision resistance, unlike the keys, which
-are content hashes (blake2b, sha256).
+The entry file is ``<root>/<hex[:2]>/<hex>.ibc`` (hex = sha256 of the canonical key):
 
-Every read is verified: the file must load, hold the same key, match its checksum, and
-have only finite floating-point values, and the stage's decoder must accept its shapes.
+    b"IBLCACHE1\n" | header length (8 bytes, little-endian) | CRC-32 of the header (4 bytes)
+    | header: JSON {"key", "meta", "arrays": {name: {"dtype", "shape", "offset", "crc32"}}}
+    | each array's bytes (C order) at its offset from the end of the header, 64-aligned
+
+Each array carries its own CRC-32 (over its name, dtype, shape and bytes: the integrity
+check zip and PNG use; an entry's check against its own bytes needs no collision
+resistance, unlike the keys, which are content hashes). One ``read`` of the header and
+one ``readinto`` per array, with no archive layer: the former ``.npz`` entries paid
+zipfile's import (7 ms) and a second CRC on every read.
+
+Every read is verified: the header must parse and match its CRC and hold the same key;
+each array must match its CRC and have only finite floating-point values, and the
+stage's decoder must accept the shapes. An array is read when the decoder (or later, the
+product) first asks for it, so a map a run never needs is never read (:class:`Arrays`).
 A bad entry is a miss with a warning naming the file, and the rebuilt result replaces it
 atomically (temporary file, then ``os.replace``), so a reader sees a whole entry or none
 and two runs writing the same key at once both succeed with identical content.
@@ -21,14 +29,17 @@ lock file beside the entry), so a batch or a farm sharing the cache computes eac
 from __future__ import annotations
 
 import contextlib
-import hashlib
-import io
 import json
 import os
-import zipfile
+import zlib
+from collections.abc import Mapping
 from pathlib import Path
 
 from stages.common.atomic import atomic_path
+
+MAGIC = b"IBLCACHE1\n"
+_PREFIX = len(MAGIC) + 12  # magic, header length, header CRC
+_ALIGN = 64
 
 
 def default_cache_dir() -> Path:
@@ -42,42 +53,147 @@ def default_cache_dir() -> Path:
 
 def cache_key(stage: str, version: int, key: dict) -> tuple[str, str]:
     """(hex digest, canonical text) of one entry's key."""
+    from stages.common.digest import sha256
+
     text = json.dumps({"stage": stage, "version": version, **key}, sort_keys=True, separators=(",", ":"))
-    return hashlib.sha256(text.encode()).hexdigest(), text
+    return sha256(text.encode()).hexdigest(), text
 
 
-def checksum(arrays: dict, algorithm: str = "crc32") -> str:
-    """A digest over every array's name, dtype, shape and bytes, in name order:
-    ``crc32:<hex>`` (2.3 GB/s here: a 13.5 MB entry verifies in 6 ms; blake2b took 25 ms,
-    sha256 10-60 ms by machine); ``"blake2b"`` and ``"sha256"`` (bare hex) give the forms
-    entries written before used, which still verify."""
+def array_crc(name: str, a) -> str:
+    """CRC-32 (8 hex digits) of one array's name, dtype, shape and bytes (2.3 GB/s here: a
+    13.5 MB entry verifies in 6 ms)."""
     import numpy as np
 
-    if algorithm == "crc32":
-        import zlib
+    a = _c_order(a)
+    crc = zlib.crc32(f"{name}|{a.dtype.str}|{a.shape}|".encode())
+    return f"{zlib.crc32(a.reshape(-1).view(np.uint8), crc):08x}"
 
-        crc = 0
-        for name in sorted(arrays):
-            a = np.ascontiguousarray(arrays[name])
-            crc = zlib.crc32(f"{name}|{a.dtype.str}|{a.shape}|".encode(), crc)
-            crc = zlib.crc32(a.reshape(-1).view(np.uint8), crc)
-        return f"crc32:{crc:08x}"
-    h = hashlib.blake2b(digest_size=32) if algorithm == "blake2b" else hashlib.sha256()
+
+def _c_order(a):
+    """``a`` as a C-ordered array of its own shape (``np.ascontiguousarray`` makes 0-d 1-d)."""
+    import numpy as np
+
+    a = np.asarray(a)
+    return a if a.flags.c_contiguous else a.copy(order="C")
+
+
+def encode_entry(text: str, meta: dict, arrays: dict) -> bytes:
+    """The bytes of an entry (module docstring) holding ``arrays`` under key ``text``."""
+    import numpy as np
+
+    specs, blobs, offset = {}, [], 0
     for name in sorted(arrays):
-        a = np.ascontiguousarray(arrays[name])
-        h.update(f"{name}|{a.dtype.str}|{a.shape}|".encode())
-        h.update(a.reshape(-1).view(np.uint8))
-    return ("blake2b:" if algorithm == "blake2b" else "") + h.hexdigest()
+        a = _c_order(arrays[name])
+        specs[name] = {"dtype": a.dtype.str, "shape": list(a.shape), "offset": offset, "crc32": array_crc(name, a)}
+        raw = a.reshape(-1).view(np.uint8).tobytes()
+        blobs.append(raw + bytes(-len(raw) % _ALIGN))
+        offset += len(blobs[-1])
+    header = json.dumps({"key": text, "meta": meta, "arrays": specs}, separators=(",", ":")).encode()
+    header += b" " * (-(_PREFIX + len(header)) % _ALIGN)
+    return b"".join([MAGIC, len(header).to_bytes(8, "little"), zlib.crc32(header).to_bytes(4, "little"),
+                     header, *blobs])
 
 
-def verify(arrays: dict, stored: str) -> bool:
-    """Whether ``stored`` (any form of :func:`checksum`) matches ``arrays``."""
-    algorithm = stored.split(":", 1)[0] if ":" in stored else "sha256"
-    return algorithm in ("crc32", "blake2b", "sha256") and checksum(arrays, algorithm) == stored
+def _read_header(f) -> tuple[bytes, dict]:
+    prefix = f.read(_PREFIX)
+    if len(prefix) < _PREFIX or not prefix.startswith(MAGIC):
+        raise BadEntry("it is not a cache entry (an older or foreign file)")
+    n = int.from_bytes(prefix[len(MAGIC):len(MAGIC) + 8], "little")
+    header = f.read(n) if n < 1 << 28 else b""
+    if len(header) != n or zlib.crc32(header) != int.from_bytes(prefix[-4:], "little"):
+        raise BadEntry("its header is cut short or does not match its CRC")
+    try:
+        parsed = json.loads(header)
+        if not (isinstance(parsed, dict) and isinstance(parsed.get("arrays"), dict)
+                and isinstance(parsed.get("meta"), dict) and isinstance(parsed.get("key"), str)):
+            raise ValueError("not an entry header")
+    except ValueError as exc:
+        raise BadEntry(f"its header cannot be read ({exc})") from None
+    return header, parsed
+
+
+def read_entry(path: str | Path) -> tuple[str, dict, Arrays]:
+    """(key text, metadata, :class:`Arrays`) of the entry file ``path``; raises
+    :class:`BadEntry` when its header is not a verified entry header."""
+    path = Path(path)
+    try:
+        with open(path, "rb") as f:
+            header, parsed = _read_header(f)
+    except OSError as exc:
+        raise BadEntry(f"it cannot be read ({exc.strerror or exc})") from None
+    return parsed["key"], parsed["meta"], Arrays(path, header, parsed["arrays"])
 
 
 class BadEntry(Exception):
     """A cache entry that exists but cannot be trusted (the message says why)."""
+
+
+class Arrays(Mapping):
+    """An entry's arrays by name, each read from the file and verified (its CRC-32, finite
+    floats) when first asked for; :meth:`spec` gives a dtype and shape without reading.
+
+    Raises :class:`BadEntry` for an array that fails. Once the entry has been handed to
+    its stage (``rebuild`` set by :meth:`Cache.fetch`), a failing array is instead
+    rebuilt: ``rebuild(name, reason)`` recomputes the result, stores it and returns that
+    array.
+    """
+
+    def __init__(self, path: Path, header: bytes, specs: dict):
+        self.path, self._header, self._specs = path, header, specs
+        self._loaded: dict = {}
+        self.rebuild = None
+
+    def __iter__(self):
+        return iter(self._specs)
+
+    def __len__(self) -> int:
+        return len(self._specs)
+
+    def spec(self, name: str) -> tuple:
+        """(numpy dtype, shape) of array ``name``, from the header."""
+        import numpy as np
+
+        s = self._specs[name]
+        try:
+            return np.dtype(s["dtype"]), tuple(int(d) for d in s["shape"])
+        except (TypeError, ValueError, KeyError) as exc:
+            raise BadEntry(f"array {name!r} has a bad description ({exc})") from None
+
+    def __getitem__(self, name: str):
+        if name not in self._loaded:
+            if name not in self._specs:
+                raise KeyError(name)
+            try:
+                self._loaded[name] = self._read(name)
+            except BadEntry as exc:
+                if self.rebuild is None:
+                    raise
+                self._loaded[name] = self.rebuild(name, str(exc))
+        return self._loaded[name]
+
+    def _read(self, name: str):
+        import numpy as np
+
+        dtype, shape = self.spec(name)
+        if dtype.hasobject:
+            raise BadEntry(f"array {name!r} holds Python objects")
+        a = np.empty(shape, dtype)
+        try:
+            with open(self.path, "rb") as f:
+                header = _read_header(f)[0]
+                if header != self._header:
+                    raise BadEntry("it changed while it was read")
+                f.seek(int(self._specs[name]["offset"]), os.SEEK_CUR)
+                got = f.readinto(memoryview(a.reshape(-1).view(np.uint8))) if a.nbytes else 0
+        except OSError as exc:
+            raise BadEntry(f"it cannot be read ({exc.strerror or exc})") from None
+        if got != a.nbytes:
+            raise BadEntry(f"array {name!r} is cut short")
+        if array_crc(name, a) != self._specs[name].get("crc32"):
+            raise BadEntry(f"array {name!r} does not match its CRC")
+        if a.dtype.kind == "f" and not np.isfinite(a).all():
+            raise BadEntry(f"array {name!r} holds NaN or Inf")
+        return a
 
 
 class Cache:
@@ -87,55 +203,34 @@ class Cache:
         self.root = Path(root) if root is not None else None
 
     def path(self, digest: str) -> Path:
-        return self.root / digest[:2] / f"{digest}.npz"
+        return self.root / digest[:2] / f"{digest}.ibc"
 
     def get(self, digest: str, text: str, decode) -> object | None:
-        """The decoded entry, or None when there is none. Raises :class:`BadEntry` for an
-        entry that fails verification."""
-        import numpy as np
-
+        """(the decoded entry, its :class:`Arrays`), or None when there is none. Raises
+        :class:`BadEntry` for an entry that fails verification (the arrays the decoder reads
+        are verified now; the rest when first used)."""
         if self.root is None:
             return None
         path = self.path(digest)
-        try:
-            with np.load(path, allow_pickle=False) as z:
-                files = set(z.files)
-                if not {"__key__", "__meta__", "__checksum__"} <= files:
-                    raise BadEntry("it lacks its key, metadata or checksum (an older or foreign file)")
-                if str(z["__key__"]) != text:
-                    raise BadEntry("its key differs from the file name's")
-                arrays = {k: z[k] for k in files if not k.startswith("__")}
-                meta = json.loads(str(z["__meta__"]))
-                stored = str(z["__checksum__"])
-        except FileNotFoundError:
+        if not path.is_file():
             return None
-        except BadEntry:
-            raise
-        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, json.JSONDecodeError) as exc:
-            raise BadEntry(f"it cannot be read ({type(exc).__name__}: {exc})") from None
-        if not verify(arrays, stored):
-            raise BadEntry("its values do not match its checksum")
-        for name, a in arrays.items():
-            if a.dtype.kind == "f" and not np.isfinite(a).all():
-                raise BadEntry(f"array {name!r} holds NaN or Inf")
+        stored, meta, arrays = read_entry(path)
+        if stored != text:
+            raise BadEntry("its key differs from the file name's")
         try:
-            return decode(arrays, meta)
+            return decode(arrays, meta), arrays
         except (ValueError, KeyError, TypeError) as exc:
             raise BadEntry(f"it does not have the expected shape: {exc}") from None
 
     def put(self, digest: str, text: str, arrays: dict, meta: dict) -> None:
         """Store an entry atomically."""
-        import numpy as np
-
         if self.root is None:
             return
         path = self.path(digest)
         path.parent.mkdir(parents=True, exist_ok=True)
-        buf = io.BytesIO()
-        np.savez(buf, __key__=np.array(text), __meta__=np.array(json.dumps(meta)),
-                 __checksum__=np.array(checksum(arrays)), **arrays)
+        data = encode_entry(text, meta, arrays)
         with atomic_path(path) as tmp:
-            tmp.write_bytes(buf.getvalue())
+            tmp.write_bytes(data)
 
     @contextlib.contextmanager
     def lock(self, digest: str):
@@ -165,15 +260,35 @@ class Cache:
         """(the result for ``key``, whether it came from the cache): read and verify the
         entry, else compute it under the key's lock (another process computing the same key
         is waited for and then read) and store it. ``warn(text)`` hears of bad entries and
-        of a cache that cannot be written."""
+        of a cache that cannot be written. An array of a read entry that fails when first
+        used later is rebuilt the same way (:class:`Arrays`)."""
         digest, text = cache_key(stage, version, key)
+
+        def store(value):
+            encoded = codec.encode(value)
+            if self.root is not None:
+                try:
+                    self.put(digest, text, *encoded)
+                except OSError as exc:
+                    warn(f"cache {self.root} not written: {exc.strerror or exc}")
+            return encoded
+
+        def rebuild(name, reason):
+            warn(f"cache entry {self.path(digest)} is bad ({reason}); rebuilt")
+            with self.lock(digest):
+                return store(compute())[0][name]
 
         def read():
             try:
-                return self.get(digest, text, codec.decode)
+                got = self.get(digest, text, codec.decode)
             except BadEntry as exc:
                 warn(f"cache entry {self.path(digest)} is bad ({exc}); rebuilt")
                 return None
+            if got is None:
+                return None
+            value, arrays = got
+            arrays.rebuild = rebuild
+            return value
 
         value = read()
         if value is not None:
@@ -183,9 +298,5 @@ class Cache:
             if value is not None:
                 return value, True
             value = compute()
-            if self.root is not None:
-                try:
-                    self.put(digest, text, *codec.encode(value))
-                except OSError as exc:
-                    warn(f"cache {self.root} not written: {exc.strerror or exc}")
+            store(value)
             return value, False

@@ -22,7 +22,6 @@ Product ``materials``: ``{mesh path: MeshMaterial}``.
 
 from __future__ import annotations
 
-import hashlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -30,7 +29,7 @@ import numpy as np
 
 from stages import usd_read
 from stages.common.contract import Codec, Stage
-from stages.common.digest import file_digest
+from stages.common.digest import blake2b, file_digest
 from stages.common.errors import IblError
 from stages.geometry import element_count
 from stages.material_graph import Const, Field, Images, MeshMaterial, SpecularParams, Surface, broadcast, combine, scalar
@@ -124,7 +123,7 @@ def _sample(field: Field, st: np.ndarray, memo: dict) -> np.ndarray:
     (a face-varying st repeats each value about four times) and once per distinct array
     (OpenChessSet's left and right pieces share one), ``memo`` holding what was sampled."""
     a = np.ascontiguousarray(st)
-    key = (id(field), hashlib.blake2b(a.tobytes(), digest_size=16).digest(), a.dtype.str)
+    key = (id(field), blake2b(a.tobytes(), digest_size=16).digest(), a.dtype.str)
     if key not in memo:
         rows = a.view(np.uint64).ravel() if a.dtype == np.float32 else a.view(
             np.dtype((np.void, 2 * a.dtype.itemsize))).ravel()
@@ -330,7 +329,7 @@ def _run(inputs: dict, opts: Options, ctx) -> dict:
                    "documents": [(str(p), file_digest(p)) for p in docs],
                    "materialx": _mtlx_version() if docs else None,  # its standard libraries define the nodes
                    "textures": [(w[0], w[1], file_digest(w[0])) for w in wanted],
-                   "expansion": hashlib.blake2b((scene.expansion_layer or "").encode(), digest_size=16).hexdigest(),
+                   "expansion": blake2b((scene.expansion_layer or "").encode(), digest_size=16).hexdigest(),
                    "space": opts.color_space}
             sampled = ctx.cached(key, sample_all, _albedo_codec([m.path for m in textured]),
                                  what=f"albedo of {len(textured)} textured mesh(es)")

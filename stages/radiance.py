@@ -19,8 +19,9 @@ for a DomeLight_1 whose pole axis resolves to Z.
 
 from __future__ import annotations
 
-import hashlib
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -28,7 +29,7 @@ import numpy as np
 from stages import color, image_io, latlong, layouts
 from stages.common import defaults
 from stages.common.contract import Codec, Stage
-from stages.common.digest import file_digest
+from stages.common.digest import file_digest, sha256
 from stages.common.errors import IblError
 
 #: Lat-long maps wider than this are reduced while they are read (``--max-map-width``).
@@ -50,6 +51,11 @@ class RadianceMap:
     ----------
     L
         Radiance (W·sr⁻¹·m⁻²), (H, W, 3) float64, lat-long, row 0 = +Y of the dome frame.
+        Built from ``texels``: the array itself, or, for a map from the cache, a function
+        that reads it when ``L`` is first used (a warm run whose bake is cached never reads
+        the 12 MB of quarry_01_1k's map).
+    shape
+        ``L.shape``, known without reading it.
     source
         The file it came from ("" for an untextured dome, Tex = 1).
     content_hash
@@ -66,7 +72,7 @@ class RadianceMap:
         not given (kept with a cached map).
     """
 
-    L: np.ndarray
+    texels: np.ndarray | Callable[[], np.ndarray] = field(repr=False)
     source: str
     content_hash: str
     layout: str = "latlong"
@@ -74,10 +80,17 @@ class RadianceMap:
     warnings: tuple[str, ...] = ()
     sanitized: int = 0
     bound: tuple[float, float, float] | None = None
+    shape: tuple[int, int, int] | None = None
 
     def __post_init__(self):
+        if self.shape is None:
+            object.__setattr__(self, "shape", tuple(self.L.shape))
         if self.bound is None:
             object.__setattr__(self, "bound", irradiance_bound(self.L))
+
+    @cached_property
+    def L(self) -> np.ndarray:
+        return self.texels if isinstance(self.texels, np.ndarray) else self.texels()
 
 
 def irradiance_bound(L: np.ndarray) -> tuple[float, float, float]:
@@ -227,7 +240,7 @@ def load_radiance_map(path: str | None, layout: str = "automatic", sanitize: str
     warnings: list[str] = []
     if path is None:
         L = np.ones((256, 512, 3))  # fine enough that the texel quadrature of E = π is ~2e-5
-        return RadianceMap(L=L, source="", content_hash=_hash(L), layout="latlong", color_space="")
+        return RadianceMap(texels=L, source="", content_hash=_hash(L), layout="latlong", color_space="")
     info = image_io.probe(path)
     W, H = info.width, info.height
     if layout == "automatic":
@@ -277,12 +290,12 @@ def load_radiance_map(path: str | None, layout: str = "automatic", sanitize: str
     # Held at float32 precision (what the files give: RGBE has 8 mantissa bits, half 11,
     # float 24), so that the cached map (stored as float32) equals a fresh read bit for bit.
     L = np.ascontiguousarray(L.astype(np.float32), dtype=np.float64)  # row-major, as the cached map is
-    return RadianceMap(L=L, source=str(path), content_hash=_hash(L), layout=fmt, color_space=space,
+    return RadianceMap(texels=L, source=str(path), content_hash=_hash(L), layout=fmt, color_space=space,
                        warnings=tuple(warnings), sanitized=replaced)
 
 
 def _hash(L: np.ndarray) -> str:
-    h = hashlib.sha256(np.ascontiguousarray(L, dtype=np.float32).tobytes())
+    h = sha256(np.ascontiguousarray(L, dtype=np.float32).tobytes())
     h.update(repr(L.shape).encode())  # the working space is in the values themselves
     return h.hexdigest()
 
@@ -377,16 +390,17 @@ def _encode_map(m: RadianceMap) -> tuple[dict, dict]:
              "warnings": list(m.warnings), "sanitized": m.sanitized, "bound": list(m.bound)})
 
 
-def _decode_map(arrays: dict, meta: dict) -> RadianceMap:
-    L = arrays["L"]
-    if L.dtype != np.float32 or L.ndim != 3 or L.shape[2] != 3 or L.shape[1] < 1 or (L < 0).any():
-        raise ValueError(f"a float32 (H, W, 3) map of non-negative radiance was expected, not {L.dtype} {L.shape}")
+def _decode_map(arrays, meta: dict) -> RadianceMap:
+    """A cached map, its texels read when first used (their dtype and shape checked now)."""
+    dtype, shape = arrays.spec("L")
+    if dtype != np.float32 or len(shape) != 3 or shape[2] != 3 or shape[1] < 1:
+        raise ValueError(f"a float32 (H, W, 3) map of radiance was expected, not {dtype} {shape}")
     if len(meta["bound"]) != 3:
         raise ValueError("the map's irradiance bound should have 3 channels")
-    return RadianceMap(L=L.astype(np.float64), source=str(meta["source"]), content_hash=str(meta["content_hash"]),
-                       layout=str(meta["layout"]), color_space=str(meta["color_space"]),
-                       warnings=tuple(str(w) for w in meta["warnings"]), sanitized=int(meta["sanitized"]),
-                       bound=tuple(float(b) for b in meta["bound"]))
+    return RadianceMap(texels=lambda: arrays["L"].astype(np.float64), source=str(meta["source"]),
+                       content_hash=str(meta["content_hash"]), layout=str(meta["layout"]),
+                       color_space=str(meta["color_space"]), warnings=tuple(str(w) for w in meta["warnings"]),
+                       sanitized=int(meta["sanitized"]), bound=tuple(float(b) for b in meta["bound"]), shape=shape)
 
 
 _MAP_CODEC = Codec(_encode_map, _decode_map)
@@ -417,7 +431,7 @@ def _run(inputs: dict, opts: Options, ctx) -> dict:
 
 
 def _describe(made: dict, opts: Options) -> str:
-    return ", ".join(sorted({f"{Path(d.map.source).name or 'untextured'} {d.map.L.shape[1]}x{d.map.L.shape[0]}"
+    return ", ".join(sorted({f"{Path(d.map.source).name or 'untextured'} {d.map.shape[1]}x{d.map.shape[0]}"
                              for d in made["radiance"]}))
 
 

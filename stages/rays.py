@@ -28,11 +28,11 @@ Unreasonable Effectiveness of Quasirandom Sequences* (2018, the R2 sequence).
 
 from __future__ import annotations
 
-import hashlib
 import os
 
 import numpy as np
 
+from stages.common.digest import sha256
 from stages.common.errors import IblError
 from stages.geometry import (
     INSET,
@@ -74,7 +74,7 @@ def world_triangles(meshes, index_of) -> tuple[np.ndarray, np.ndarray]:
 
 def geometry_hash(verts: np.ndarray, tris: np.ndarray) -> str:
     """sha256 of world vertices and triangles: the occluders' identity for the cache."""
-    h = hashlib.sha256(np.ascontiguousarray(verts, np.float32).tobytes())
+    h = sha256(np.ascontiguousarray(verts, np.float32).tobytes())
     h.update(np.ascontiguousarray(tris, np.int32).tobytes())
     return h.hexdigest()
 

@@ -74,14 +74,14 @@ def _run(inputs: dict, opts: Options, ctx) -> dict:
         if h in sources:
             continue
 
-        def compute(L=d.map.L):
+        def compute(m=d.map):
             counts["built"] += 1
-            return sm.build_ladder(L)
+            return sm.build_ladder(m.L)
 
         before = counts["built"]
         name = Path(d.map.source).name or "untextured dome"
         ladder = ctx.cached({"texels": h, "layout": d.map.layout, "ladder_version": sm.VERSION,
-                             "alphas": list(sm.LADDER_ALPHAS), "widths": list(sm.level_widths(d.map.L.shape[1]))},
+                             "alphas": list(sm.LADDER_ALPHAS), "widths": list(sm.level_widths(d.map.shape[1]))},
                             compute, Codec(_encode_ladder, _decode_ladder(d.map.L)), what=f"{name} ladder")
         counts["cached"] += counts["built"] == before
         sources[h] = (d.map.source, ladder)

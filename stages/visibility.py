@@ -35,7 +35,6 @@ Illumination*, SIGGRAPH course 2002 (ambient occlusion and bent normals).
 
 from __future__ import annotations
 
-import hashlib
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -44,6 +43,7 @@ from stages import rays as rays_mod
 from stages import rays_kernel
 from stages.common import defaults
 from stages.common.contract import Codec, Stage
+from stages.common.digest import sha256
 from stages.geometry import per_position, scene_times, time_index
 
 #: Occlusion models: ``none`` is the paper's unoccluded lookup, unchanged.
@@ -89,7 +89,7 @@ class Options:
 
 
 def _normals_hash(meshes, index_of) -> str:
-    h = hashlib.sha256()
+    h = sha256()
     for m in meshes:
         k = index_of(m)
         h.update(np.ascontiguousarray(m.local_normals[k], np.float32).tobytes())

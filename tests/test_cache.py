@@ -9,26 +9,28 @@ import numpy as np
 import pytest
 
 from conftest import read_primvar
-from pipeline.cache import Cache, cache_key, checksum
+from pipeline.cache import Cache, array_crc, cache_key, encode_entry, read_entry
 from scenes import sphere_scene
 from stages.common.contract import Codec
 
 
+def _read(path):
+    """(key text, meta, {name: array}) of an entry, every array read and verified."""
+    text, meta, arrays = read_entry(path)
+    return text, meta, {k: arrays[k] for k in arrays}
+
+
 def _entry(cache_dir, stage="bake"):
     """The one entry of ``stage`` (the radiance stage keeps the read map beside it)."""
-    def of(path):
-        with np.load(path, allow_pickle=False) as z:
-            return f'"stage":"{stage}"' in str(z["__key__"])
-    (path,) = [p for p in cache_dir.rglob("*.npz") if of(p)]
+    (path,) = [p for p in cache_dir.rglob("*.ibc") if f'"stage":"{stage}"' in _read(p)[0]]
     return path
 
 
 def _rewrite(path, change):
-    with np.load(path, allow_pickle=False) as z:
-        data = {k: z[k] for k in z.files}
+    """Re-encode an entry after ``change(arrays)``: a well-formed entry with valid CRCs."""
+    text, meta, data = _read(path)
     change(data)
-    with open(path, "wb") as f:
-        np.savez(f, **data)
+    path.write_bytes(encode_entry(text, meta, data))
 
 
 def _nan(d):
@@ -36,24 +38,44 @@ def _nan(d):
     d["E"][0, 0, 0] = np.nan
 
 
-def _altered(d):
-    d["E"] = d["E"] * 1.01  # well-formed, finite, wrong
+def _flip(path, at):
+    b = bytearray(path.read_bytes())
+    b[at] ^= 0x10
+    path.write_bytes(bytes(b))
 
 
-def _shape(d):
-    d["E"] = d["E"][:, :-1]
-    from pipeline.cache import checksum as cs
+def _data_start(path):
+    """Where an entry's first array (the map, E: names sort upper case first) begins."""
+    from pipeline.cache import MAGIC
 
-    d["__checksum__"] = np.array(cs({k: v for k, v in d.items() if not k.startswith("__")}))
+    return len(MAGIC) + 12 + int.from_bytes(path.read_bytes()[len(MAGIC):len(MAGIC) + 8], "little")
+
+
+def _no_crc(path):
+    """The header rewritten without the map's CRC (and its own CRC made to match)."""
+    import json
+    import zlib
+
+    from pipeline.cache import MAGIC, _read_header
+
+    with open(path, "rb") as f:
+        header, parsed = _read_header(f)
+    del parsed["arrays"]["E"]["crc32"]
+    new = json.dumps(parsed, separators=(",", ":")).encode().ljust(len(header))
+    data = path.read_bytes()
+    path.write_bytes(data[:len(MAGIC) + 8] + zlib.crc32(new).to_bytes(4, "little") + new
+                     + data[len(MAGIC) + 12 + len(header):])
 
 
 CORRUPTIONS = {
     "truncated": lambda p: p.write_bytes(p.read_bytes()[:100]),
-    "not a zip": lambda p: p.write_bytes(b"hello"),
+    "not an entry": lambda p: p.write_bytes(b"hello"),
+    "header byte": lambda p: _flip(p, 40),
     "NaN": lambda p: _rewrite(p, _nan),
-    "altered values": lambda p: _rewrite(p, _altered),
-    "wrong shape": lambda p: _rewrite(p, _shape),
-    "no checksum": lambda p: _rewrite(p, lambda d: d.pop("__checksum__")),
+    "altered values": lambda p: _flip(p, _data_start(p) + 101),  # a byte of the map, its CRC unchanged
+    "wrong shape": lambda p: _rewrite(p, lambda d: d.update(E=d["E"][:, :-1])),
+    "no checksum": _no_crc,
+    "cut in the arrays": lambda p: p.write_bytes(p.read_bytes()[:-200]),
 }
 
 
@@ -78,25 +100,75 @@ def test_key_and_checksum_are_canonical():
     a, text = cache_key("bake", 1, {"b": 2, "a": [1, 2]})
     assert a == cache_key("bake", 1, {"a": [1, 2], "b": 2})[0] and a != cache_key("bake", 2, {"a": [1, 2], "b": 2})[0]
     assert '"stage":"bake"' in text
-    x = {"E": np.zeros((2, 2))}
-    assert checksum(x) != checksum({"E": np.zeros((4,))})  # same bytes, another shape
+    x = np.zeros((2, 2))
+    assert array_crc("E", x) != array_crc("E", np.zeros((4,)))  # same bytes, another shape
+    assert array_crc("E", x) != array_crc("F", x) and array_crc("E", x) == array_crc("E", x.copy())
 
 
-def test_every_checksum_form_verifies_and_catches_one_changed_byte():
-    """New entries carry a CRC-32; entries written by earlier versions (blake2b, bare
-    sha256) still verify; one changed byte, a renamed array or an unknown form fails."""
-    from pipeline.cache import verify
+def test_an_entry_round_trips_and_one_changed_byte_of_an_array_fails(tmp_path):
+    """encode -> read gives the same arrays, dtypes and shapes (empty and 0-d ones too), and
+    the metadata; flipping any one byte of an array's data is caught by its CRC."""
+    from pipeline.cache import Arrays, BadEntry, _read_header
 
-    arrays = {"E": np.random.default_rng(0).random((64, 32, 3)), "n": np.arange(3.0)}
-    forms = [checksum(arrays), checksum(arrays, "blake2b"), checksum(arrays, "sha256")]
-    assert forms[0].startswith("crc32:") and forms[1].startswith("blake2b:") and ":" not in forms[2]
-    changed = {"E": arrays["E"].copy(), "n": arrays["n"]}
-    changed["E"].reshape(-1).view(np.uint8)[12345] ^= 1
-    for stored in forms:
-        assert verify(arrays, stored)
-        assert not verify(changed, stored)
-        assert not verify({"F": arrays["E"], "n": arrays["n"]}, stored)
-    assert not verify(arrays, "md5:" + forms[2][:32])
+    rng = np.random.default_rng(0)
+    arrays = {"E": rng.random((64, 32, 3)).astype(np.float32), "n": np.arange(3, dtype=np.int64),
+              "empty": np.zeros((0, 3)), "s": np.array(2.5)}
+    path = tmp_path / "e.ibc"
+    path.write_bytes(encode_entry("k", {"a": [1, "b"]}, arrays))
+    text, meta, got = _read(path)
+    assert text == "k" and meta == {"a": [1, "b"]} and set(got) == set(arrays)
+    for k, a in arrays.items():
+        assert got[k].dtype == a.dtype and got[k].shape == a.shape and np.array_equal(got[k], a)
+        assert got[k].flags.writeable
+    with open(path, "rb") as f:
+        header, parsed = _read_header(f)
+    start = len(path.read_bytes()) - sum(a.nbytes + (-a.nbytes % 64) for a in arrays.values())
+    for at in rng.integers(start, path.stat().st_size, 20):
+        b = bytearray(path.read_bytes())
+        b[at] ^= 1
+        bad = tmp_path / "bad.ibc"
+        bad.write_bytes(bytes(b))
+        lazy = Arrays(bad, header, parsed["arrays"])
+        spec = next(k for k, s in parsed["arrays"].items()
+                    if s["offset"] <= at - start < s["offset"] + max(arrays[k].nbytes, 1))
+        if at - start >= parsed["arrays"][spec]["offset"] + arrays[spec].nbytes:
+            continue  # padding between arrays
+        with pytest.raises(BadEntry, match="CRC"):
+            lazy[spec]
+
+
+def test_a_cached_map_is_read_only_when_used(tmp_path):
+    """A warm run whose bake is cached never reads the radiance entry's texels: a damaged
+    map goes unread (and unreported) there; a run that needs the texels (another map size)
+    finds the damage, warns, rebuilds the entry and bakes the same values as a fresh run."""
+    import io
+
+    from pipeline.run import RunOptions, run
+
+    scene = sphere_scene(tmp_path, np.random.default_rng(7).random((32, 64, 3)), n_lon=16, n_lat=8)
+    cache = tmp_path / "cache"
+
+    def go(size, out):
+        opts = RunOptions(scene=scene, out=tmp_path / out, cache_dir=cache, method="fft", resolution=size)
+        return run(opts, stream=io.StringIO())
+
+    first = go((32, 16), "a.usda")
+    go((16, 8), "fresh.usda")
+    for p in cache.rglob("*.ibc"):
+        p.unlink()
+    first = go((32, 16), "a.usda")
+    entry = _entry(cache, "radiance")
+    _flip(entry, _data_start(entry) + 1001)
+    warm = go((32, 16), "b.usda")
+    assert "L" not in vars(warm["radiance"][0].map) and not warm.warnings
+    assert np.array_equal(read_primvar(tmp_path / "b.usda", "/World/Sphere")[0],
+                          read_primvar(tmp_path / "a.usda", "/World/Sphere")[0])
+    other = go((16, 8), "c.usda")
+    assert [w for w in other.warnings if f"cache entry {entry} is bad" in w and "CRC" in w and "rebuilt" in w]
+    assert np.array_equal(read_primvar(tmp_path / "c.usda", "/World/Sphere")[0],
+                          read_primvar(tmp_path / "fresh.usda", "/World/Sphere")[0])
+    _read(entry)  # the rebuilt entry verifies
+    assert first.output.is_file()
 
 
 def test_fetch_without_a_cache_computes_every_time():

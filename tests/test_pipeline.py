@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from conftest import HDRS, ROOT, read_primvar
+from pipeline.cache import encode_entry, read_entry
 from pipeline.plan import plan
 from scenes import sphere_scene
 
@@ -40,7 +41,7 @@ def test_second_run_hits_the_cache_and_dry_run_writes_nothing(tmp_path, run_cli)
     assert "] ran " in stage_lines(err1)["materials"] and "cached" not in stage_lines(err1)["materials"]
 
 
-def test_maps_are_row_major_fresh_and_cached():
+def test_maps_are_row_major_fresh_and_cached(tmp_path):
     """The reader hands maps over row-major, as the cache stores them (they came
     channel-planar from the strips: every pass over rows was 2-3x slower), so a cached map
     and a fresh one are the same array, layout included."""
@@ -51,7 +52,10 @@ def test_maps_are_row_major_fresh_and_cached():
     for hdr in HDRS[:3]:
         assert image_io.read_pixels(hdr).flags.c_contiguous
         m = load_radiance_map(str(hdr), "latlong", None, "lin_rec709_scene")
-        again = _decode_map(*_encode_map(m))
+        arrays, meta = _encode_map(m)
+        (tmp_path / "m.ibc").write_bytes(encode_entry("k", meta, arrays))
+        again = _decode_map(read_entry(tmp_path / "m.ibc")[2], meta)
+        assert again.shape == m.shape and "L" not in vars(again)  # read when first used
         assert m.L.flags.c_contiguous and again.L.flags.c_contiguous and np.array_equal(m.L, again.L)
         assert again.bound == m.bound and again.content_hash == m.content_hash
 
@@ -139,9 +143,8 @@ def test_two_runs_at_once_share_the_cache_safely(tmp_path):
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE) for k in range(2)]
     assert all(p.wait(timeout=120) == 0 for p in procs)
     stages = []
-    for entry in cache.rglob("*.npz"):
-        with np.load(entry, allow_pickle=False) as z:
-            stages.append(json.loads(str(z["__key__"]))["stage"])
+    for entry in cache.rglob("*.ibc"):
+        stages.append(json.loads(read_entry(entry)[0])["stage"])
     assert sorted(stages) == ["bake", "radiance"] and not list(cache.rglob(".*"))
     a = read_primvar(tmp_path / "out0.usda", "/World/Sphere")[0]
     b = read_primvar(tmp_path / "out1.usda", "/World/Sphere")[0]

@@ -277,9 +277,9 @@ def _run(inputs: dict, opts: Options, ctx) -> dict:
         if h in sources:
             continue
 
-        def compute(L=d.map.L):
+        def compute(m=d.map):  # reads the texels only here: a cached bake never loads them
             counts["baked"] += 1
-            return bake(L, opts.resolution, opts.method, **params)
+            return bake(m.L, opts.resolution, opts.method, **params)
 
         key = {"texels": h, "layout": d.map.layout, "method": mkey, "size": list(opts.resolution),
                "method_version": entry.version}
