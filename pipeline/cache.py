@@ -31,6 +31,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import time
 import zlib
 from collections.abc import Mapping
 from pathlib import Path
@@ -38,6 +39,9 @@ from pathlib import Path
 from stages.common.atomic import atomic_path
 
 MAGIC = b"IBLCACHE1\n"
+#: Seconds a file must have been unchanged before its digest is remembered (Linux stamps
+#: files from a coarse clock: two writes a few ms apart can share an mtime).
+RACY_S = 2.0
 _PREFIX = len(MAGIC) + 12  # magic, header length, header CRC
 _ALIGN = 64
 
@@ -231,6 +235,38 @@ class Cache:
         data = encode_entry(text, meta, arrays)
         with atomic_path(path) as tmp:
             tmp.write_bytes(data)
+
+    def file_digest(self, path: str | Path) -> str:
+        """:func:`stages.common.digest.file_digest` of ``path``, remembered in
+        ``<root>/digests/`` (one small entry per file, named by the sha256 of its real path)
+        by the file's device, inode, size, mtime and ctime, as git's index and ccache's
+        direct mode remember theirs: a file with the same five has the same digest (writing
+        a file moves its ctime, which no program can set back). A file changed within
+        :data:`RACY_S` of being hashed is not remembered (its next change could share the
+        clock tick), nor one that changed while it was read. Without a cache: hashed every
+        time."""
+        from stages.common.digest import file_digest, sha256
+
+        if self.root is None:
+            return file_digest(path)
+        real = os.path.realpath(path)
+        before = os.stat(real)
+        ident = [before.st_dev, before.st_ino, before.st_size, before.st_mtime_ns, before.st_ctime_ns]
+        name = sha256(real.encode()).hexdigest()
+        memo = self.root / "digests" / name[:2] / f"{name}.ibc"
+        with contextlib.suppress(BadEntry, OSError, KeyError, TypeError):
+            text, meta, _ = read_entry(memo)
+            if text == real and meta["stat"] == ident and isinstance(meta["digest"], str):
+                return meta["digest"]
+        digest = file_digest(real)
+        after = os.stat(real)
+        settled = time.time_ns() - max(after.st_mtime_ns, after.st_ctime_ns) > RACY_S * 1e9
+        if settled and [after.st_dev, after.st_ino, after.st_size, after.st_mtime_ns, after.st_ctime_ns] == ident:
+            with contextlib.suppress(OSError):
+                memo.parent.mkdir(parents=True, exist_ok=True)
+                with atomic_path(memo) as tmp:
+                    tmp.write_bytes(encode_entry(real, {"stat": ident, "digest": digest}, {}))
+        return digest
 
     @contextlib.contextmanager
     def lock(self, digest: str):

@@ -161,6 +161,9 @@ class _Context:
         self.misses += not hit
         return value
 
+    def file_digest(self, path) -> str:
+        return self.cache.file_digest(path)
+
     def note(self, text: str) -> None:
         self.result.notes.append(text)
 

@@ -29,7 +29,7 @@ import numpy as np
 
 from stages import usd_read
 from stages.common.contract import Codec, Stage
-from stages.common.digest import blake2b, file_digest
+from stages.common.digest import blake2b
 from stages.common.errors import IblError
 from stages.geometry import element_count
 from stages.material_graph import Const, Field, Images, MeshMaterial, SpecularParams, Surface, broadcast, combine, scalar
@@ -325,10 +325,10 @@ def _run(inputs: dict, opts: Options, ctx) -> dict:
             # Sampling the textures (and decoding them) is most of this stage: cached on the
             # content of every file the values depend on (the layers with the meshes, st and
             # bindings; the MaterialX documents; the textures) and the working space.
-            key = {"layers": [(p, file_digest(p)) for p in sorted(scene.inputs) if Path(p).is_file()],
-                   "documents": [(str(p), file_digest(p)) for p in docs],
+            key = {"layers": [(p, ctx.file_digest(p)) for p in sorted(scene.inputs) if Path(p).is_file()],
+                   "documents": [(str(p), ctx.file_digest(p)) for p in docs],
                    "materialx": _mtlx_version() if docs else None,  # its standard libraries define the nodes
-                   "textures": [(w[0], w[1], file_digest(w[0])) for w in wanted],
+                   "textures": [(w[0], w[1], ctx.file_digest(w[0])) for w in wanted],
                    "expansion": blake2b((scene.expansion_layer or "").encode(), digest_size=16).hexdigest(),
                    "space": opts.color_space}
             sampled = ctx.cached(key, sample_all, _albedo_codec([m.path for m in textured]),

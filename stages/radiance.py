@@ -29,7 +29,7 @@ import numpy as np
 from stages import color, image_io, latlong, layouts
 from stages.common import defaults
 from stages.common.contract import Codec, Stage
-from stages.common.digest import file_digest, sha256
+from stages.common.digest import sha256
 from stages.common.errors import IblError
 
 #: Lat-long maps wider than this are reduced while they are read (``--max-map-width``).
@@ -419,7 +419,7 @@ def _run(inputs: dict, opts: Options, ctx) -> dict:
             else:
                 # Cached on the file's bytes and every option the reader reads: a warm run
                 # neither imports OpenImageIO nor decodes (quarry_01_1k: 0.08-0.12 s -> ~0.02 s).
-                maps[key] = ctx.cached({"file": str(d.texture), "bytes": file_digest(d.texture),
+                maps[key] = ctx.cached({"file": str(d.texture), "bytes": ctx.file_digest(d.texture),
                                         "layout": d.texture_format, "texture_space": d.texture_color_space,
                                         "sanitize": opts.sanitize, "space": opts.color_space,
                                         "max_width": opts.max_map_width, "reader": _reader_fingerprint()},

@@ -228,3 +228,43 @@ def test_the_read_map_is_cached_on_the_file_content_and_the_reader_options(tmp_p
     code, _, err = run_cli("run", scene, "--method", "fft", "--resolution", "32x16", "-o", tmp_path / "e.usd")
     assert code == 0 and radiance_line(err).startswith("ran")
     assert np.allclose(read_primvar(tmp_path / "e.usd", "/World/Sphere")[0], 2.0 * first, rtol=1e-6)
+
+
+def test_file_digests_are_remembered_by_identity_and_times(tmp_path, monkeypatch):
+    """A settled, unchanged file's digest comes from the memo (the file is not read); any
+    write (same size, mtime set back: the ctime moves), a file just written (racy) or a
+    damaged memo entry gives the digest of the bytes as they are now."""
+    import os
+
+    import pipeline.cache as pc
+    from stages.common import digest
+
+    f = tmp_path / "tex.png"
+    f.write_bytes(b"a" * 1000)
+    old = os.stat(f).st_mtime_ns - 10 * 10**9
+    os.utime(f, ns=(old, old))
+    cache = Cache(tmp_path / "cache")
+    reads = []
+    real = digest.file_digest
+    monkeypatch.setattr(digest, "file_digest", lambda p: reads.append(p) or real(p))
+    monkeypatch.setattr(pc, "RACY_S", 0.0)  # the ctime is "now": settle at once for this test
+    first = cache.file_digest(f)
+    assert first == real(f) and len(reads) == 1
+    assert cache.file_digest(f) == first and len(reads) == 1  # remembered
+    assert Cache(tmp_path / "cache").file_digest(str(f)) == first and len(reads) == 1  # across runs
+
+    f.write_bytes(b"b" * 1000)  # same size
+    os.utime(f, ns=(old, old))  # same mtime: only the ctime tells
+    assert cache.file_digest(f) == real(f) != first and len(reads) == 2
+
+    (memo,) = (tmp_path / "cache" / "digests").rglob("*.ibc")
+    memo.write_bytes(memo.read_bytes()[:-3] + b"xyz")
+    assert cache.file_digest(f) == real(f) and len(reads) == 3
+
+    monkeypatch.setattr(pc, "RACY_S", 3600.0)  # everything is "just written": never remembered
+    g = tmp_path / "new.png"
+    g.write_bytes(b"c")
+    cache.file_digest(g)
+    cache.file_digest(g)
+    assert len(reads) == 5
+    assert Cache(None).file_digest(f) == real(f) and len(reads) == 6

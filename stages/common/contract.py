@@ -48,6 +48,11 @@ class Context(Protocol):
         content hashes of the inputs it depends on and its parameters; the stage's name and
         version are added) exists and verifies; computed once across processes otherwise."""
 
+    def file_digest(self, path) -> str:
+        """The content digest of an input file, for a cache key
+        (:func:`stages.common.digest.file_digest`; the cache remembers it by the file's
+        identity and times, so an unchanged file is not read again)."""
+
     def note(self, text: str) -> None:
         """A line for the run summary (``note: ...``)."""
 
@@ -143,6 +148,11 @@ class LocalContext:
 
     def cached(self, key: dict, compute: Callable[[], Any], codec: Codec, what: str = "") -> Any:
         return compute()
+
+    def file_digest(self, path) -> str:
+        from stages.common.digest import file_digest
+
+        return file_digest(path)
 
     def note(self, text: str) -> None:
         self.notes.append(text)
