@@ -52,11 +52,12 @@ def _bound_surfaces(scene, images: Images, working: str, ctx) -> tuple[dict, lis
     MaterialX documents read)."""
     from pxr import UsdShade
 
-    from stages import mtlx
-
     stage = scene.usd_stage
-    arcs = mtlx.find_arcs(stage) if scene.mtlx_arcs else []
-    index = {}
+    arcs, index = [], {}
+    if scene.mtlx_arcs:  # USD warned about .mtlx arcs: MaterialX's bindings are needed (imported only then)
+        from stages import mtlx
+
+        arcs = mtlx.find_arcs(stage)
     ctx.reads(*{a.document for a in arcs})
     if arcs:
         looks, docs, notes = mtlx.looks(arcs)

@@ -88,7 +88,8 @@ def version() -> str:
 
 
 def find_arcs(stage) -> list[Arc]:
-    """Every reference or payload to a ``.mtlx`` asset in the composed prim stacks."""
+    """Every reference or payload to a ``.mtlx`` asset in the composed prim stacks
+    (prepended, appended, explicit and legacy ``add`` items alike)."""
     from pxr import Sdf, Usd
 
     arcs, seen = [], set()
@@ -97,8 +98,11 @@ def find_arcs(stage) -> list[Arc]:
             continue  # no arc in any spec of its stack (a cheap query; the stack walk is not)
         for spec in prim.GetPrimStack():
             items = []
-            for listop in (spec.referenceList, spec.payloadList):
-                items += list(listop.prependedItems) + list(listop.appendedItems) + list(listop.explicitItems)
+            # the list op as one value: its proxies (spec.referenceList.prependedItems, ...)
+            # cost 30 µs an access, 50 ms on OpenChessSet with its instancers expanded
+            for key, has in (("references", spec.hasReferences), ("payload", spec.hasPayloads)):
+                if has:
+                    items += spec.GetInfo(key).GetAddedOrExplicitItems()
             for item in items:
                 if not item.assetPath.lower().endswith(".mtlx"):
                     continue

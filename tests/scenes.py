@@ -85,11 +85,13 @@ def textured_quad_scene(tmp, png, *, source_space="sRGB", wrap="repeat", scale=N
 
 
 def mtlx_quad_scene(tmp, document: str, material: str = "M", *, st=None, primvars: dict | None = None,
-                    name: str = "look.mtlx", target: str = "/MaterialX/Materials", binding: str | None = None) -> Path:
+                    name: str = "look.mtlx", target: str = "/MaterialX/Materials", binding: str | None = None,
+                    arc: str = "references") -> Path:
     """A unit quad facing +Z (faceVarying st at the texel centres of a 2x2 image unless
     ``st`` is given) under a constant white dome (E = π, so Lo = ρ), bound to ``material``
     of the MaterialX ``document`` written beside it and referenced as OpenChessSet does:
-    ``def Scope "Looks" (references = @./look.mtlx@</MaterialX/Materials>)``."""
+    ``def Scope "Looks" (references = @./look.mtlx@</MaterialX/Materials>)`` (``arc``: another
+    list-op form, e.g. ``add references`` or ``prepend payload``)."""
     st = st if st is not None else [(0.25, 0.25), (0.75, 0.25), (0.75, 0.75), (0.25, 0.75)]
     (tmp / name).write_text(document)
     extra = "".join(
@@ -117,7 +119,7 @@ def Xform "World"
     }}
 
     def Scope "Looks" (
-        references = @./{name}@<{target}>
+        {arc} = @./{name}@<{target}>
     )
     {{
     }}

@@ -102,6 +102,17 @@ def test_constant_surfaces_give_the_model_albedo(tmp_path, run_cli, case):
     assert "read 1 MaterialX document(s)" in err and "Cannot determine file format" not in err
 
 
+@pytest.mark.parametrize("arc", ["prepend references", "append references", "add references", "payload",
+                                 "prepend payload"])
+def test_every_list_op_form_of_a_mtlx_arc_is_found(tmp_path, run_cli, arc):
+    """The .mtlx arc read from the list op's prepended, appended, explicit or legacy added
+    items, reference or payload: the same look as ``references =``."""
+    xml, rho = CONSTANT_CASES["standard_surface base x colour x (1 - metalness)(1 - transmission)"]
+    values, err = lo(run_cli, tmp_path, mtlx_quad_scene(tmp_path, HEAD + xml + MATERIAL, arc=arc))
+    assert np.allclose(values, rho, rtol=2e-3, atol=1e-6), (arc, values[0], rho)
+    assert "read 1 MaterialX document(s)" in err
+
+
 def test_usd_preview_surface_metallic_turns_the_diffuse_lobe_off(tmp_path, run_cli):
     """The same in USD's own UsdPreviewSurface: metallic = 1 is black in a diffuse bake."""
     from pxr import Sdf, Usd, UsdShade
