@@ -175,7 +175,9 @@ def shade_mesh(mesh, domes, maps, working_space: str = "lin_rec709_scene",
     T = len(times)
     n_values = mesh.local_normals[0].shape[0]
     material = constant_material() if material is None else material
-    rho = color.to_working(np.asarray(material.albedo, dtype=np.float64), material.albedo_color_space, working_space)
+    albedo = np.asarray(material.albedo)  # float32 when sampled from textures: kept so (half the bytes)
+    albedo = albedo if albedo.dtype == np.float32 else albedo.astype(np.float64)
+    rho = color.to_working(albedo, material.albedo_color_space, working_space)
     constant_albedo = material.albedo_interpolation == "constant" or rho.ndim == 1
     degenerate = 0
     extra, ratio, clamped = {}, None, 0
@@ -219,14 +221,19 @@ def shade_mesh(mesh, domes, maps, working_space: str = "lin_rec709_scene",
         radiance = Ed * (rho.reshape(-1)[:3] / np.pi)
         r_interp, r_indices = interp, indices
     else:
-        # Different interpolations: expand both to faceVarying and multiply there.
-        emap = face_varying_map(interp, mesh.face_counts, mesh.face_indices)
-        if indices is not None:
-            emap = indices[emap]
-        amap = face_varying_map(material.albedo_interpolation, mesh.face_counts, mesh.face_indices)
+        # Different interpolations: expand both to faceVarying and multiply there (a
+        # faceVarying side is already in face-vertex order: no gather).
         # float32 throughout (Ed is, on the kernel's path; the primvar is): half the bytes
-        radiance = np.take(Ed.astype(np.float32, copy=False), emap, axis=1)
-        radiance *= np.take((rho / np.pi).astype(np.float32), amap, axis=0)[None]
+        Ed = Ed.astype(np.float32, copy=False)
+        if interp == "faceVarying" and indices is None:
+            radiance = Ed.copy()
+        else:
+            emap = face_varying_map(interp, mesh.face_counts, mesh.face_indices)
+            radiance = np.take(Ed, emap if indices is None else indices[emap], axis=1)
+        r = (rho / np.pi).astype(np.float32, copy=False)
+        if material.albedo_interpolation != "faceVarying":
+            r = np.take(r, face_varying_map(material.albedo_interpolation, mesh.face_counts, mesh.face_indices), axis=0)
+        radiance *= r[None]
         r_interp, r_indices = "faceVarying", None
     primvars = {
         schemas.PRIMVAR_IRRADIANCE: Primvar(E.astype(np.float32, copy=False), interp, indices),
