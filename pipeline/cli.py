@@ -91,7 +91,10 @@ _WORKING_SPACES = ("lin_rec709_scene", "lin_ap1_scene", "lin_ap0_scene", "lin_re
                    "lin_p3d65_scene", "lin_adobergb_scene", "lin_ciexyzd65_scene")
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The CLI's parser. With ``command`` (the one the arguments name), only that
+    subcommand's options are added (argparse's option objects and help formatting: ~5 ms of
+    a fresh process for the three it would not use); None adds every one."""
     parser = argparse.ArgumentParser(
         prog="ibl-pipeline",
         description="Image-based lighting for USD scenes: bake diffuse maps from HDR dome lights "
@@ -100,8 +103,20 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    run = sub.add_parser("run", help="light a USD scene and write the output layer",
-                         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    for name, help_text, add_options in _COMMANDS:
+        p = sub.add_parser(name, help=help_text, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+        if command is None or command == name:
+            add_options(p)
+    return parser
+
+
+def _command_of(argv: list[str]) -> str | None:
+    """The subcommand ``argv`` names (its first word that is not an option), if it is one."""
+    first = next((a for a in argv if not a.startswith("-")), None)
+    return first if first in {name for name, _, _ in _COMMANDS} else None
+
+
+def _run_options(run) -> None:
     run.add_argument("scenes", type=Path, nargs="+", metavar="SCENE",
                      help="input .usda/.usdc/.usdz (never modified); several run as a batch")
     run.add_argument("-o", "--output", type=Path, default=None,
@@ -142,13 +157,15 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--dry-run", action="store_true", help="print the plan and exit")
     run.add_argument("--progress", action="store_true", default=None, help="force progress bars")
     _render_options(run, "--render")
-    render = sub.add_parser("render", help="render the lit scene with OpenGL (EGL, headless)",
-                            formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+
+
+def _render_command_options(render) -> None:
     _scene_options(render, "working colour space of the bake and of the EXR written")
     render.add_argument("-o", "--output", type=Path, required=True, help="PNG to write (an EXR beside it)")
     _render_options(render)
-    val = sub.add_parser("validate", help="judge our per-vertex irradiance against Mitsuba 3 references",
-                         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+
+
+def _validate_options(val) -> None:
     _scene_options(val, "working colour space of the bake and the references")
     val.add_argument("-o", "--out", type=Path, default=None, help="report directory (default: SCENE.validate/)")
     val.add_argument("--spp", type=_int_in(1, defaults.MAX_SPP), default=defaults.VALIDATE_SPP,
@@ -175,8 +192,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="--update-refs: largest relative RMS error")
     val.add_argument("--max-tolerance", type=_float_in(0.0, 1.0, open_hi=False), default=0.05,
                      help="--update-refs: largest max error (of max E)")
-    bake = sub.add_parser("bake", help="bake a lat-long HDR into a diffuse (irradiance) map EXR",
-                          formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+
+
+def _bake_command_options(bake) -> None:
     bake.add_argument("hdr", type=Path, help="lat-long radiance map (USD dome orientation)")
     bake.add_argument("-o", "--output", type=Path, required=True, help="diffuse map EXR to write")
     from stages.layouts import LAYOUTS
@@ -185,7 +203,14 @@ def build_parser() -> argparse.ArgumentParser:
                       help="texture layout (automatic: what the file declares, else 2:1 latlong or 3:4 cross)")
     _texel_options(bake, "working colour space of the map written")
     _bake_options(bake)
-    return parser
+
+
+_COMMANDS = (
+    ("run", "light a USD scene and write the output layer", _run_options),
+    ("render", "render the lit scene with OpenGL (EGL, headless)", _render_command_options),
+    ("validate", "judge our per-vertex irradiance against Mitsuba 3 references", _validate_options),
+    ("bake", "bake a lat-long HDR into a diffuse (irradiance) map EXR", _bake_command_options),
+)
 
 
 def _occlusion_options(p) -> None:
@@ -521,7 +546,8 @@ def main(argv: list[str] | None = None) -> int:
     import signal
     import threading
 
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = build_parser(_command_of(argv))
     args = parser.parse_args(argv)
     if getattr(args, "frames", ()) and getattr(args, "turntable", 0):
         parser.error("--frames and --turntable: give one of them")

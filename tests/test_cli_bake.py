@@ -70,3 +70,16 @@ def test_bake_bad_input(tmp_path, run_cli, monkeypatch, args, needle):
     write_exr(tmp_path / "env.exr", np.ones((8, 16, 3)))
     code, out, err = run_cli("bake", *args)
     assert code == 1 and needle in err and not (tmp_path / "d.exr").exists()
+
+
+@pytest.mark.parametrize("argv", [
+    ["run", "a.usda"], ["run", "a.usda", "b.usda", "--jobs", "2", "--method", "sh", "--sh-order", "4"],
+    ["render", "a.usda", "-o", "x.png", "--shading", "pixel"], ["validate", "a.usda", "--spp", "64"],
+    ["bake", "x.hdr", "-o", "y.exr", "--resolution", "64x32"]])
+def test_the_parser_built_for_one_command_reads_it_as_the_whole_parser_does(argv):
+    """main builds only the named subcommand's options; every command's arguments parse to
+    the same values as with the parser of every command."""
+    from pipeline.cli import _command_of, build_parser
+
+    assert _command_of(argv) == argv[0]
+    assert vars(build_parser(argv[0]).parse_args(argv)) == vars(build_parser().parse_args(argv))
