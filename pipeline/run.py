@@ -94,7 +94,7 @@ class StageReport:
     misses: int = 0  # cache entries computed
 
 
-@dataclass
+@dataclass(eq=False)
 class RunResult:
     """What a run made (products by name), its stage reports, notes and warnings."""
 

@@ -10,7 +10,7 @@ import numpy as np
 from stages import latlong
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class DiffuseMap:
     """Irradiance on a lat-long grid of normals in the dome frame.
 

@@ -34,7 +34,7 @@ HALF_CIRCLE = 32
 GPRIM_TYPES = ("Sphere", "Cube", "Cylinder", "Cylinder_1", "Cone", "Capsule", "Capsule_1", "Plane")
 
 
-@dataclass
+@dataclass(eq=False)
 class Tessellation:
     """Points (n, 3), unit normals per point (n, 3), faceVertexCounts and faceVertexIndices."""
 

@@ -29,7 +29,7 @@ from stages import usd_read
 EXPANDED_SUFFIX = "_expanded"
 
 
-@dataclass
+@dataclass(eq=False)
 class Expansion:
     """What expansion did: the USDA text of its layer, what it expanded and what it could not."""
 

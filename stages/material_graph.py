@@ -24,7 +24,7 @@ import numpy as np
 from stages import color, uv_texture
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Const:
     """A constant input: value (C,) float64 (C = 1 for a float, 3 for a colour)."""
 
@@ -35,7 +35,7 @@ class Const:
         return len(self.value)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Field:
     """An input that varies over texture space: ``fn(st (n, 2)) -> (n, C)``, the texture
     coordinate primvar it reads, the images it samples (decoded on first use:
@@ -152,7 +152,7 @@ def as_colour(v: Value) -> Value:
     return combine(lambda a: broadcast(a, 3), v, channels=3)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Texture:
     """A decoded texture: its stored levels (or float32 values), the float32 table decoding
     them (None for float files) into linear values of ``space``, and its alpha (or None).
@@ -172,7 +172,7 @@ class Texture:
         return self.raw.astype(np.float32) if self.lut is None else self.lut[self.raw]
 
 
-@dataclass
+@dataclass(eq=False)
 class Images:
     """Textures decoded once per run: ``(path, colour space, want alpha)`` -> :class:`Texture`.
 
@@ -307,7 +307,7 @@ SURFACE_DEFAULTS = {
 }
 
 
-@dataclass
+@dataclass(eq=False)
 class Surface:
     """A bound material reduced to what lighting needs: the ``model`` it came from
     (``UsdPreviewSurface``, ``standard_surface``, ``open_pbr_surface``), the material's
@@ -368,7 +368,7 @@ class SpecularParams:
     clearcoat_roughness: float = 0.01
 
 
-@dataclass
+@dataclass(eq=False)
 class MeshMaterial:
     """One mesh's look: ρ (3,) or (k, 3) per element of ``albedo_interpolation`` (linear
     in ``albedo_color_space``), where it came from, the surface (None without a readable

@@ -43,7 +43,7 @@ SANITIZE_MODES = ("zero", "mean")
 #: domes summed and a radiance times ρ/π stay finite in the float32 primvars and images.
 FLOAT32_HEADROOM = float(np.finfo(np.float32).max) / 16
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class RadianceMap:
     """Linear radiance texels of one dome texture (before the dome's own factors).
 
@@ -103,7 +103,7 @@ def irradiance_bound(L: np.ndarray) -> tuple[float, float, float]:
     return tuple(float(max(power[c], flat[:, c].max())) for c in range(3))
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class DomeRadiance:
     """A dome's radiance, ready for shading: its map plus per-time frame and factors."""
 

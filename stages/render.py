@@ -227,7 +227,7 @@ void main() {
 """
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Camera:
     """A pinhole camera: world-to-view and projection matrices (column-vector convention)."""
 

@@ -32,7 +32,7 @@ STAGE_METADATA_KEYS = ("upAxis", "metersPerUnit", "timeCodesPerSecond", "framesP
                        "startTimeCode", "endTimeCode", "defaultPrim")
 
 
-@dataclass
+@dataclass(eq=False)
 class DomeData:
     """A dome light's inputs, one entry per time of ``times`` (None = the default time).
 
@@ -61,7 +61,7 @@ class DomeData:
     warnings: list[str] = field(default_factory=list)  # what check_dome_inputs noticed
 
 
-@dataclass
+@dataclass(eq=False)
 class MeshData:
     """A mesh to light, with everything the shade stage needs.
 
@@ -90,7 +90,7 @@ class MeshData:
     zero_normals: int = 0  # zero-length normals whose faces have no area either (E = 0; no surface)
 
 
-@dataclass
+@dataclass(eq=False)
 class CameraData:
     """A USD camera at the default time: local-to-world (row vectors) and its lens (scene units)."""
 
@@ -107,7 +107,7 @@ class CameraData:
         return self.l2w if time is None else self.l2w_at.get(time, self.l2w)
 
 
-@dataclass
+@dataclass(eq=False)
 class SceneData:
     """Plain data read from one USD stage."""
 

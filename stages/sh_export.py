@@ -23,7 +23,7 @@ from stages.common.contract import Stage
 from stages.common.errors import IblError
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class DomeSH:
     """One dome's SH coefficients."""
 

@@ -30,7 +30,7 @@ from stages.geometry import face_varying_map, per_position, time_index, world_no
 from stages.material_graph import constant_material
 
 
-@dataclass
+@dataclass(eq=False)
 class Primvar:
     """One output primvar of a mesh: (T, n, k) float32 values, one slice per output time,
     with their interpolation and indices (None: not indexed)."""
@@ -40,7 +40,7 @@ class Primvar:
     indices: np.ndarray | None = None
 
 
-@dataclass
+@dataclass(eq=False)
 class MeshShading:
     """Per-vertex results for one mesh, ready to author: ``primvars`` by schema name
     (``ibl:irradiance``, ``ibl:radiance``, ...), values per entry of ``times`` (None = the
@@ -84,7 +84,7 @@ class MeshShading:
         return self.primvars[schemas.PRIMVAR_RADIANCE].indices
 
 
-@dataclass
+@dataclass(eq=False)
 class Occlusion:
     """What shading with occlusion needs of the occlusion stages, for one mesh: its
     ``visibility.MeshVisibility``, the model, and for ``transfer`` the ``shadows.Shadows``

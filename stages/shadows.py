@@ -37,7 +37,7 @@ from stages.geometry import per_position, scene_times, time_index
 REMAINDER_WIDTH = 256
 
 
-@dataclass
+@dataclass(eq=False)
 class DomeSources:
     """One dome's split: cluster directions (C, 3) in the dome frame, their exact diffuse
     maps, and the rest's SH coefficients in world axes per dome time (T, nc, 3)."""
@@ -48,7 +48,7 @@ class DomeSources:
     power_share: float  # of the dome's power held by the clusters
 
 
-@dataclass
+@dataclass(eq=False)
 class Shadows:
     """Product ``shadows``: per dome, its :class:`DomeSources`; per mesh path, the cluster
     visibility per traced time, per dome: ``meshes[path][q]`` (T, n, C_q) bool."""

@@ -84,7 +84,7 @@ def exact_map(d: np.ndarray, P: np.ndarray, width: int, height: int):
     return E[:-2].reshape(height, width, 3), E[-2], E[-1]
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Cluster:
     """Sources lumped for shadowing: their power-weighted mean direction (dome frame), the
     texels they hold and their total power (W·m⁻²)."""

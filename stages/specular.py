@@ -17,7 +17,7 @@ from pathlib import Path
 from stages.common.contract import Codec, Stage
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class SpecularMaps:
     """``by_dome[k]``: the ``specular_maps.Ladder`` of ``radiance[k]``; ``table``: (n, n, 2)
     split-sum (A, B); ``sources``: content hash -> (texture path, Ladder); counts."""

@@ -105,7 +105,7 @@ def prefilter(L, alpha: float, width: int) -> np.ndarray:
     return np.maximum(sums, 0.0) / weights[:, None, None]  # a non-negative sum, rounding aside
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Ladder:
     """A dome's prefiltered ladder: ``levels[k]`` (H_k, W_k, 3) at GGX ``alphas[k]``, level 0
     the dome's own radiance (α = 0, not copied)."""

@@ -41,7 +41,7 @@ PREVIEW_DEFAULTS = {"specular_color": (0.0, 0.0, 0.0)}
 _OUTPUT_CHANNEL = {"r": 0, "g": 1, "b": 2, "a": 3}
 
 
-@dataclass
+@dataclass(eq=False)
 class AlbedoTexture:
     """A decoded texture the diffuse albedo varies with, for per-pixel texturing.
 

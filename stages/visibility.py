@@ -50,7 +50,7 @@ from stages.geometry import per_position, scene_times, time_index
 MODELS = ("none", "ao", "transfer")
 
 
-@dataclass
+@dataclass(eq=False)
 class MeshVisibility:
     """One mesh's visibility per traced time (``times[k]``, None = the default time):
     visible fraction (T, n) float32, bent normal (T, n, 3) float32 (world), occluded
@@ -65,7 +65,7 @@ class MeshVisibility:
         return time_index(self.times, time)
 
 
-@dataclass
+@dataclass(eq=False)
 class Visibility:
     """Product ``visibility``: per mesh path, its :class:`MeshVisibility`; the settings; the
     times traced and how many rays were cast."""

@@ -215,7 +215,7 @@ def __getattr__(name: str):
 
 # ---- the stage ----------------------------------------------------------------------
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class DomeMaps:
     """Product ``diffuse_maps``: the :class:`DiffuseMap` of each dome (``by_dome[k]`` for
     ``radiance[k]``), the method key and map size they were baked with, and how many were
