@@ -40,13 +40,57 @@ def split(L: np.ndarray):
     flat = L.reshape(-1, 3)
     tau = np.empty(3)
     for c in range(3):
-        order = np.argsort(flat[:, c])[::-1]
-        cum = np.cumsum(om[order]) / (4 * np.pi)
-        median = flat[order[min(int(np.searchsorted(cum, 0.5)), len(order) - 1)], c]
-        top = flat[order[min(int(np.searchsorted(cum, TOP_SOLID_ANGLE)), len(order) - 1)], c]
+        v = flat[:, c]
+        median = value_at_weight(v, om, 0.5 * 4 * np.pi)
+        top = value_at_weight(v, om, TOP_SOLID_ANGLE * 4 * np.pi)
         tau[c] = max(MEDIAN_FACTOR * median, top)
-    excess = np.maximum(L - tau, 0.0)
+    excess = L - tau
+    np.maximum(excess, 0.0, out=excess)
     return tau, excess, L - excess
+
+
+def value_at_weight(v: np.ndarray, w: np.ndarray, target: float, sample: int = 64) -> float:
+    """The value at which the weights of ``v`` taken in decreasing order first add up to
+    ``target`` or more (the last value if they never do): a weighted quantile from the top,
+    exactly as a full descending sort and cumulative sum give it, in O(n).
+
+    A strided sample (every ``sample``-th value) brackets the answer; the bracket is
+    checked against the whole array (the weight strictly above it must be below
+    ``target``, the weight at or above its low end must reach it) and only the values
+    inside it are sorted. A bracket that fails the check widens; the last resort is the
+    full sort.
+
+    >>> v, w = np.array([3.0, 1.0, 2.0, 5.0]), np.array([1.0, 1.0, 2.0, 1.0])
+    >>> value_at_weight(v, w, 2.0), value_at_weight(v, w, 2.5), value_at_weight(v, w, 99.0)
+    (3.0, 2.0, 1.0)
+    """
+    n = len(v)
+    if n <= 4 * sample * sample:
+        return _value_at_weight_sorted(v, w, target)
+    sv, sw = v[::sample], w[::sample]
+    order = np.argsort(sv)[::-1]
+    cum = np.cumsum(sw[order]) * (n / len(sv))  # the sample's weights stand for the whole
+    k = int(np.searchsorted(cum, target))
+    for margin in (0.01, 0.05, 0.25):
+        m = max(8, int(margin * len(sv)))
+        hi = sv[order[k - m]] if k - m > 0 else np.inf  # open ends: past the sample's range
+        lo = sv[order[k + m]] if k + m < len(sv) - 1 else -np.inf
+        above = float(np.sum(w, where=v > hi))
+        inside = (v >= lo) & (v <= hi)
+        if above >= target or not inside.any():
+            continue  # the answer lies above hi
+        if lo > -np.inf and above + float(np.sum(w, where=inside)) < target:
+            continue  # ... or below lo
+        if lo == hi:
+            return float(hi)  # quantised texels (RGBE's 8-bit mantissas): one value fills the bracket
+        return _value_at_weight_sorted(v[inside], w[inside], target - above)
+    return _value_at_weight_sorted(v, w, target)
+
+
+def _value_at_weight_sorted(v: np.ndarray, w: np.ndarray, target: float) -> float:
+    order = np.argsort(v)[::-1]
+    cum = np.cumsum(w[order])
+    return float(v[order[min(int(np.searchsorted(cum, target)), len(order) - 1)]])
 
 
 def source_texels(excess: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
