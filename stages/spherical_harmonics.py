@@ -169,29 +169,6 @@ def _degree_norms(L_lm: np.ndarray, deg: int) -> np.ndarray:
     return np.array([np.sqrt((L_lm[l * l:(l + 1) ** 2] ** 2).sum(axis=0)) for l in range(deg + 1)])
 
 
-def estimated_error(L_lm: np.ndarray, n: int, w: np.ndarray | None = None) -> tuple[float, float]:
-    """(relative RMS, relative max) error of E over the sphere for order ``n``.
-
-    ``L_lm`` must go to a higher degree (e.g. :data:`ESTIMATE_DEGREE`). RMS by Parseval:
-    ``sqrt(Σ_{l} A_l² |(1 - w_l) L_l|² / Σ_l A_l² |L_l|²)`` with w_l = 0 past n. Max: the
-    Cauchy-Schwarz bound ``Σ_l A_l |1 - w_l| ‖L_l‖ √((2l+1)/4π)`` over ``max E``, estimated
-    as ``E_00 Y_00 + Σ_l A_l ‖L_l‖ √((2l+1)/4π)`` bounded below by the mean (worst channel).
-    """
-    deg = int(round(math.sqrt(L_lm.shape[0]))) - 1
-    wl = np.zeros(deg + 1)
-    wl[: n + 1] = 1.0 if w is None else w
-    A = np.abs([cosine_lobe(l) for l in range(deg + 1)])
-    per_l = _degree_norms(L_lm, deg)
-    total = np.sqrt(((A[:, None] * per_l) ** 2).sum(axis=0))
-    miss = np.sqrt((((A * (1 - wl))[:, None] * per_l) ** 2).sum(axis=0))
-    rms = float(np.max(np.divide(miss, total, out=np.zeros_like(miss), where=total > 0)))
-    bound = ((A * np.abs(1 - wl) * np.sqrt((2 * np.arange(deg + 1) + 1) / (4 * np.pi)))[:, None] * per_l).sum(axis=0)
-    mean_E = A[0] * L_lm[0] / math.sqrt(4 * math.pi)
-    peak = np.maximum(mean_E, 1e-300)
-    mx = float(np.max(np.where(mean_E > 0, bound / peak, 0.0)))
-    return rms, mx
-
-
 def sh_irradiance(L: np.ndarray, width: int, height: int, order: int = 2, window_kind: str = "none",
             L_lm: np.ndarray | None = None):
     """Diffuse map from order-``order`` SH; returns (E, north, south, info).
@@ -241,23 +218,27 @@ def _bound_past(degree: int) -> float:
 
 
 def tail_errors(part_lm: np.ndarray, part_norm2: np.ndarray, full_lm: np.ndarray, n: int,
-                peak: np.ndarray | None = None) -> tuple[float, float]:
-    """(RMS, max) relative error of dropping the degrees > n of a map part.
+                peak: np.ndarray | None = None, w: np.ndarray | None = None) -> tuple[float, float]:
+    """(RMS, max) relative error of E when a map part keeps only its degrees <= n, each
+    degree l scaled by the window ``w[l]`` (None: 1, no window).
 
     ``part_lm``: the part's SH coefficients to the estimate's degree D; ``part_norm2``:
     its squared L2 norm (Σ L² Ω per channel), for the power past D; ``full_lm``: the
-    whole map's, for the scale. RMS: Parseval over degrees (n, D], relative to the RMS of
-    E. Max: ``Σ_{n<l<=D} A_l ‖L_l‖ √((2l+1)/4π) + bound_past(D) √(‖L‖² - Σ_{l<=D} ‖L_l‖²)``
+    whole map's, for the scale. With f_l = 1 - w_l for l <= n and 1 past n, RMS: Parseval,
+    ``sqrt(Σ_l (A_l f_l)² ‖L_l‖²)`` relative to the RMS of E. Max (Cauchy-Schwarz):
+    ``Σ_{l<=D} A_l |f_l| ‖L_l‖ √((2l+1)/4π) + bound_past(D) √(‖L‖² - Σ_{l<=D} ‖L_l‖²)``
     over the peak of E on a 64x32 grid (at most the true peak; :func:`peak_of` gives it,
     pass it as ``peak`` when calling for several orders), worst channel.
     """
     deg = int(round(math.sqrt(part_lm.shape[0]))) - 1
     A = np.abs([cosine_lobe(l) for l in range(deg + 1)])
+    f = np.ones(deg + 1)
+    f[: n + 1] = 0.0 if w is None else 1.0 - np.asarray(w, dtype=np.float64)[: n + 1]
     per_l, full_l = _degree_norms(part_lm, deg), _degree_norms(full_lm, deg)
-    tail_rms = np.sqrt(((A[n + 1:, None] * per_l[n + 1:]) ** 2).sum(axis=0))
+    tail_rms = np.sqrt((((A * f)[:, None] * per_l) ** 2).sum(axis=0))
     rms = tail_rms / np.maximum(np.sqrt(((A[:, None] * full_l) ** 2).sum(axis=0)), 1e-300)
     g = np.sqrt((2 * np.arange(deg + 1) + 1) / (4 * math.pi))
-    cs = ((A * g)[n + 1:, None] * per_l[n + 1:]).sum(axis=0)
+    cs = ((A * np.abs(f) * g)[:, None] * per_l).sum(axis=0)
     past = _bound_past(deg) * np.sqrt(np.maximum(part_norm2 - (per_l**2).sum(axis=0), 0.0))
     peak = peak_of(full_lm) if peak is None else peak
     mx = np.where(peak > 0, (cs + past) / np.maximum(peak, 1e-300), 0.0)

@@ -173,6 +173,25 @@ def test_sh_estimates_match_the_measured_error(shared):
             assert abs(c["rms"] - measured) < 0.15 * measured + 2e-4, (name, c, measured)
 
 
+@pytest.mark.parametrize("hdr", HDRS, ids=lambda p: p.stem)
+def test_windowed_sh_tail_estimates_match_the_measured_error(hdr):
+    """tail_errors with a window (what ``bake --method sh`` prints): the Parseval RMS is the
+    measured RMS error of the SH bake against the exact one (the bake clamps negative E,
+    which only lowers it: within 15% above), and the max is a bound, for each window."""
+    from stages import spherical_harmonics as sh
+    from validation.error_table import relative_rms
+
+    L = read_texels(hdr)
+    exact = bake(L, (128, 64), "fft").E
+    L_lm = sh.project(L, sh.ESTIMATE_DEGREE)
+    for order, kind in ((2, "none"), (4, "hann"), (8, "lanczos")):
+        E = bake(L, (128, 64), "sh", order=order, window=kind).E
+        rms, mx = sh.tail_errors(L_lm, sh.norm2(L), L_lm, order, w=sh.window(order, kind))
+        measured = relative_rms(E, exact)
+        assert measured * (1 - 1e-3) <= rms <= 1.15 * measured + 1e-4, (order, kind, rms, measured)
+        assert mx >= (np.abs(E - exact).max(axis=(0, 1)) / exact.max(axis=(0, 1))).max(), (order, kind)
+
+
 def test_auto_reports_its_choice(shared, monkeypatch):
     """Where estimating would cost more than a share of the exact bake, auto is the exact
     bake and says so; where the estimates are allowed to run, it takes the cheapest

@@ -20,7 +20,8 @@ Warnings
 --------
 Approximate. Order 2 has, for a directional light, a worst error of 9.4% of the peak and
 goes negative (-4%); on quarry_01_1k (an unclipped sun) about 8% relative RMS. Use
-:func:`estimated_error` (Parseval over the SH tail) before trusting it.
+:func:`~stages.spherical_harmonics.tail_errors` (Parseval over the SH tail, and a
+Cauchy-Schwarz bound of the max) before trusting it.
 
 References
 ----------
@@ -37,11 +38,12 @@ from stages.spherical_harmonics import (  # noqa: F401  (the SH library, under t
     ESTIMATE_DEGREE,
     WINDOWS,
     cosine_lobe,
-    estimated_error,
     evaluate_grid,
     irradiance_coefficients,
     legendre,
+    norm2,
     project,
+    tail_errors,
     window,
 )
 from stages.spherical_harmonics import sh_irradiance as bake_sh
@@ -60,7 +62,8 @@ bake_sh_method.version = VERSION
 
 def summary(info: dict, L) -> str:
     """The ``bake`` command's method line: order, window and the estimated error."""
-    rms, _ = estimated_error(project(L, ESTIMATE_DEGREE), info["order"],
-                             window(info["order"], info["window"], info.get("cutoff")))
+    L_lm = project(L, ESTIMATE_DEGREE)
+    rms, _ = tail_errors(L_lm, norm2(L), L_lm, info["order"],
+                         w=window(info["order"], info["window"], info.get("cutoff")))
     return (f"sh order {info['order']}, window {info['window']}: estimated error {rms:.2%} RMS"
             + (f"; negative at {info['clamped_texels']} texel(s), clamped to 0" if info["clamped_texels"] else ""))
