@@ -11,7 +11,7 @@ timed in the same run:
 * peak memory: numpy-allocated peak (tracemalloc) of each bake and shade call, and the
   whole-process peak RSS of the USD and end-to-end runs;
 * shade: normals per second from 1e3 to 1e7, both the float64 reference lookup and the
-  blocked float32 kernel every run uses, against a plain numpy copy of the same
+  compiled float32 kernel every run uses, against a plain numpy copy of the same
   normals (a memory roofline).
 * USD: a grid mesh of 1e6 and 4e6 points written as usdc, read by the scene stage, lit
   and written (usdc); against ``numpy.tofile``/``fromfile`` of the same bytes; peak RSS.
@@ -165,7 +165,7 @@ def bench_shade(results: dict) -> list:
                          "peak_mb": _peak_mb(lambda: shade_mesh(m, [_Dome], [dmap], reference=reference))}
         rows.append(row)
         c, p = row["compiled"], row["numpy"]
-        print(f"shade {n:>8} normals: blocked kernel {c['per_second'] / 1e6:5.1f} M/s ({c['ratio_to_copy']:5.1f}x a "
+        print(f"shade {n:>8} normals: compiled kernel {c['per_second'] / 1e6:5.1f} M/s ({c['ratio_to_copy']:5.1f}x a "
               f"numpy copy of the normals, peak {c['peak_mb']:.0f} MB), float64 reference {p['per_second'] / 1e6:4.1f} "
               f"M/s ({p['ratio_to_copy']:5.0f}x, peak {p['peak_mb']:.0f} MB)")
     results["shade"] = rows
@@ -246,14 +246,15 @@ def bench_chess(results: dict) -> dict:
     scene = SHARED / "usd/OpenChessSet/chess_set.usda"
     with tempfile.TemporaryDirectory() as tmp:
         args = ["run", scene, "--env", SHARED / "hdr/quarry_01_1k.hdr", "--expand-instancers", "-o",
-                Path(tmp) / "chess.ibl.usda"]
+                Path(tmp) / "chess.ibl.usd"]  # the default output: usdc
         cold, peak, stages = _process(args + ["--no-cache"], ROOT)
         _process(args + ["--cache-dir", Path(tmp) / "c"], ROOT)
         warm, peak_warm, _ = _process(args + ["--cache-dir", Path(tmp) / "c"], ROOT)
     r = {"seconds": cold, "peak_rss_gb": peak, "stages_s": stages, "cached_seconds": warm,
          "cached_peak_rss_gb": peak_warm, "ratio_to_cached": cold / warm}
     results["run_openchessset_quarry"] = r
-    print(f"run OpenChessSet (49 meshes, 714k normals, instancers expanded) + quarry, no cache: {cold:.2f} s, "
+    print(f"run OpenChessSet (49 meshes, 714k normals, instancers expanded) + quarry, default usdc output, "
+          f"no cache: {cold:.2f} s, "
           f"peak RSS {peak:.2f} GB  [floor <= 20 s]; {cold / warm:.2f}x the warm-cache run ({warm:.2f} s); "
           "stages " + ", ".join(f"{k} {v:.2f} s" for k, v in stages.items()))
     return r
@@ -289,14 +290,14 @@ def plot(path: Path, results: dict) -> Path:
         ax.grid(True, which="both", alpha=0.3)
     s = results["shade"]
     ax = axes[2]
-    ax.loglog([r["normals"] for r in s], [r["compiled"]["per_second"] for r in s], "o-", label="shade, blocked kernel")
+    ax.loglog([r["normals"] for r in s], [r["compiled"]["per_second"] for r in s], "o-", label="shade, compiled kernel")
     ax.loglog([r["normals"] for r in s], [r["numpy"]["per_second"] for r in s], "s-", label="shade, float64 reference")
     ax.loglog([r["normals"] for r in s], [r["normals"] / r["copy_s"] for r in s], "k--",
               label="numpy copy of the normals")
     ax.axhline(20e6, color="tab:red", lw=0.8, ls=":", label="floor 20 M/s")
     ax.set_xlabel("normals per mesh")
     ax.set_ylabel("per second")
-    ax.set_title("shade throughput (a run uses the blocked kernel)", fontsize=9)
+    ax.set_title("shade throughput (a run uses the compiled kernel)", fontsize=9)
     ax.legend(fontsize=7)
     ax.grid(True, which="both", alpha=0.3)
     fig.tight_layout()
