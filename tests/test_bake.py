@@ -79,6 +79,24 @@ def test_fft_takes_incommensurate_widths_from_the_window_sums(monkeypatch):
     assert np.abs(E - bake(L, (63, 31), "brute").E).max() < 1e-12 * L.sum()
 
 
+def test_fft_counts_the_window_sums_prefix_sums_before_taking_them(monkeypatch, shared):
+    """A small map from a large dome (1024x512 -> 32x16): the window sums' per-column cost
+    is below the closed form's, but their prefix sums (the whole map x 9 doubles, fresh
+    pages) are not: the closed form takes the columns (2048x1024 -> 64x32 took 0.087 s
+    the other way, 0.048 s so), and gives the window sums' values."""
+    from stages.bake import fft, window
+
+    calls = []
+    real = window.prefix_sums
+    monkeypatch.setattr(window, "prefix_sums", lambda L: calls.append(L.shape) or real(L))
+    L = read_texels(shared / "hdr/quarry_01_1k.hdr")
+    assert fft.work(512, 1024, 32, 16)[1] == 0
+    E = bake(L, (32, 16), "fft").E
+    assert not calls
+    flux = (L * latlong.row_solid_angles(1024, 512)[:, None, None]).sum()
+    assert np.abs(E - bake(L, (32, 16), "window").E).max() < 1e-12 * flux
+
+
 @pytest.mark.parametrize("method", sorted(BAKE_METHODS))
 def test_white_furnace(method):
     """Constant L gives E = πL for every normal, up to the texel quadrature of the cosine.

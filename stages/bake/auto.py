@@ -37,7 +37,7 @@ import numpy as np
 from stages.bake import fft
 
 #: Bump when the numbers this method returns change.
-VERSION = 2
+VERSION = 3
 
 DEFAULT_TOLERANCE = 5e-3
 CANDIDATES = (("sh", 2), ("sh", 4), ("sh", 8), ("hybrid", 8))
@@ -46,9 +46,9 @@ ESTIMATE_SHARE = 0.25
 
 # Cost model (seconds), fitted on the benchmark machine (2 cores, AMD EPYC): each term is
 # an operation count times the time one operation took there.
-_FFT = {"base": 0.007, "pair_freq": 2.2e-9, "texel": 5e-9, "window_triple": 8e-9}
+_FFT = {"base": 0.007, "pair_freq": 2.2e-9, "texel": 5e-9, "window_triple": 8e-9, "prefix_texel": 5.5e-8}
 _PROJECT = {"base": 0.040, "texel": 80e-9}  # projection to ESTIMATE_DEGREE, with the peak of E
-_SPLIT_TEXEL = 450e-9
+_SPLIT_TEXEL = 170e-9  # sources.split, O(n) since its quantiles are selected, not sorted: 47-164 ns a texel
 _SH_EVAL = {"base": 0.002, "coefficient_texel": 0.3e-9}
 
 
@@ -60,7 +60,8 @@ def predicted_seconds(h_in: int, w_in: int, width: int, height: int) -> dict:
     texels = h_in * w_in
     return {
         "fft": (_FFT["base"] + _FFT["pair_freq"] * pair_freq + _FFT["texel"] * texels
-                + _FFT["window_triple"] * height * window_cols * h_in),
+                + _FFT["window_triple"] * height * window_cols * h_in
+                + (_FFT["prefix_texel"] * texels if window_cols else 0.0)),
         "project": _PROJECT["base"] + _PROJECT["texel"] * texels,
         "split": _SPLIT_TEXEL * texels,
         "sh_eval": _SH_EVAL["base"] + _SH_EVAL["coefficient_texel"] * 81 * width * height,

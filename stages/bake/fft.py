@@ -57,7 +57,7 @@ from stages.bake import window
 from stages.common.threads import in_threads, ranges, split_among_cores
 
 #: Bump when the numbers this method returns change.
-VERSION = 5
+VERSION = 6
 
 _CHUNK_BYTES = 1 << 20  # the complex closed form's gathered values per product (1 MiB: in cache)
 _ROWS_PER_BLOCK = 16  # output rows per block of the complex closed form (32 with their flips: zgemms near full speed)
@@ -99,6 +99,11 @@ def _counts(frac: np.ndarray) -> dict[float, int]:
 #: columns: 1000x500 from 1024x512 (125 phases of 8 columns) is window sums, 2048x1024
 #: (two phases of 1024) the complex form.
 _GENERAL_COST, _WINDOW_COST = 6.5, 3.6
+#: ... and the prefix sums the window sums read, once per bake that takes any, per input
+#: texel: (H, W + 1, 9) float64 on fresh pages, ~1 ms a MB in a fresh process (4096x2048:
+#: 604 MB, 0.59 s; a phase of 128 columns from that map had taken window sums at 1.2 s
+#: against 0.21 s of the closed form before this term was counted).
+_PREFIX_COST = 25.0
 
 
 def _groups(frac: np.ndarray, w_in: int, h_out: int, h_in: int, pair_freq: int) -> tuple[float, ...]:
@@ -219,6 +224,15 @@ def _layout(h_half: int, h_out: int, w_out: int, h_in: int, w_in: int) -> _Layou
     pf_blocks = sum((r1 - r0) * (hi - b_lo) for r0, r1, b_lo, hi in blocks) * n_freq
     groups = _groups(frac, w_in, h_out, h_in, pf_rows)
     general = _general_groups(frac, w_in, h_out, h_in, pf_blocks)
+    left = {f: n for f, n in _counts(frac).items() if f not in groups + general}
+    if left and w_in >= 4:
+        # The window sums' own cost includes their prefix sums, paid once for every phase
+        # left to them: where the closed forms cost less than all of it, they take those phases.
+        windows = _PREFIX_COST * h_in * w_in + sum(_WINDOW_COST * h_out * n * h_in for n in left.values())
+        closed = sum(pf_rows if _is_symmetric(w_in, f) else _GENERAL_COST * pf_blocks for f in left)
+        if closed < windows:
+            groups += tuple(f for f in left if _is_symmetric(w_in, f))
+            general += tuple(f for f in left if not _is_symmetric(w_in, f))
     return _Layout(q, frac, groups, general, lat_out, lo, blocks, in_fft, A, B, pf_rows, pf_blocks)
 
 
