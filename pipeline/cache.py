@@ -123,9 +123,10 @@ def read_entry(path: str | Path) -> tuple[str, dict, Arrays]:
     try:
         with open(path, "rb") as f:
             header, parsed = _read_header(f)
+            size = os.fstat(f.fileno()).st_size - f.tell()
     except OSError as exc:
         raise BadEntry(f"it cannot be read ({exc.strerror or exc})") from None
-    return parsed["key"], parsed["meta"], Arrays(path, header, parsed["arrays"])
+    return parsed["key"], parsed["meta"], Arrays(path, header, parsed["arrays"], size)
 
 
 class BadEntry(Exception):
@@ -142,8 +143,9 @@ class Arrays(Mapping):
     array.
     """
 
-    def __init__(self, path: Path, header: bytes, specs: dict):
+    def __init__(self, path: Path, header: bytes, specs: dict, size: int):
         self.path, self._header, self._specs = path, header, specs
+        self.size = size  # bytes after the header: where the arrays are
         self._loaded: dict = {}
         self.rebuild = None
 
@@ -154,14 +156,30 @@ class Arrays(Mapping):
         return len(self._specs)
 
     def spec(self, name: str) -> tuple:
-        """(numpy dtype, shape) of array ``name``, from the header."""
+        """(numpy dtype, shape) of array ``name``, from the header; :class:`BadEntry` for a
+        description that is not one (an unknown or object dtype, a negative or non-integer
+        size, an offset or size past the file's end)."""
+        return self._layout(name)[:2]
+
+    def _layout(self, name: str) -> tuple:
+        """(dtype, shape, offset, nbytes) of array ``name``, checked (see :meth:`spec`)."""
         import numpy as np
 
         s = self._specs[name]
         try:
-            return np.dtype(s["dtype"]), tuple(int(d) for d in s["shape"])
-        except (TypeError, ValueError, KeyError) as exc:
+            dtype = np.dtype(s["dtype"])
+            shape = tuple(s["shape"])
+            offset = s["offset"]
+            if not all(type(d) is int and d >= 0 for d in shape) or type(offset) is not int or offset < 0:
+                raise ValueError("sizes and offset must be non-negative integers")
+            if dtype.hasobject or dtype.itemsize == 0 or dtype.shape:
+                raise ValueError(f"dtype {dtype} is not a plain array element")
+            nbytes = dtype.itemsize * int(np.prod(shape, dtype=object))
+            if offset + nbytes > self.size:
+                raise ValueError("it reaches past the end of the file")
+        except (TypeError, ValueError, KeyError, AttributeError) as exc:
             raise BadEntry(f"array {name!r} has a bad description ({exc})") from None
+        return dtype, shape, offset, nbytes
 
     def __getitem__(self, name: str):
         if name not in self._loaded:
@@ -178,24 +196,22 @@ class Arrays(Mapping):
     def _read(self, name: str):
         import numpy as np
 
-        dtype, shape = self.spec(name)
-        if dtype.hasobject:
-            raise BadEntry(f"array {name!r} holds Python objects")
+        dtype, shape, offset, nbytes = self._layout(name)
         a = np.empty(shape, dtype)
         try:
             with open(self.path, "rb") as f:
                 header = _read_header(f)[0]
                 if header != self._header:
                     raise BadEntry("it changed while it was read")
-                f.seek(int(self._specs[name]["offset"]), os.SEEK_CUR)
-                got = f.readinto(memoryview(a.reshape(-1).view(np.uint8))) if a.nbytes else 0
+                f.seek(offset, os.SEEK_CUR)
+                got = f.readinto(memoryview(a.reshape(-1).view(np.uint8))) if nbytes else 0
         except OSError as exc:
             raise BadEntry(f"it cannot be read ({exc.strerror or exc})") from None
-        if got != a.nbytes:
+        if got != nbytes:
             raise BadEntry(f"array {name!r} is cut short")
         if array_crc(name, a) != self._specs[name].get("crc32"):
             raise BadEntry(f"array {name!r} does not match its CRC")
-        if a.dtype.kind == "f" and not np.isfinite(a).all():
+        if a.dtype.kind in "fc" and not np.isfinite(a).all():
             raise BadEntry(f"array {name!r} holds NaN or Inf")
         return a
 

@@ -7,6 +7,8 @@ import io
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from conftest import read_primvar
 from pipeline.cache import Cache, array_crc, cache_key, encode_entry, read_entry
@@ -108,7 +110,7 @@ def test_key_and_checksum_are_canonical():
 def test_an_entry_round_trips_and_one_changed_byte_of_an_array_fails(tmp_path):
     """encode -> read gives the same arrays, dtypes and shapes (empty and 0-d ones too), and
     the metadata; flipping any one byte of an array's data is caught by its CRC."""
-    from pipeline.cache import Arrays, BadEntry, _read_header
+    from pipeline.cache import BadEntry, _read_header
 
     rng = np.random.default_rng(0)
     arrays = {"E": rng.random((64, 32, 3)).astype(np.float32), "n": np.arange(3, dtype=np.int64),
@@ -128,13 +130,63 @@ def test_an_entry_round_trips_and_one_changed_byte_of_an_array_fails(tmp_path):
         b[at] ^= 1
         bad = tmp_path / "bad.ibc"
         bad.write_bytes(bytes(b))
-        lazy = Arrays(bad, header, parsed["arrays"])
+        lazy = read_entry(bad)[2]
         spec = next(k for k, s in parsed["arrays"].items()
                     if s["offset"] <= at - start < s["offset"] + max(arrays[k].nbytes, 1))
         if at - start >= parsed["arrays"][spec]["offset"] + arrays[spec].nbytes:
             continue  # padding between arrays
         with pytest.raises(BadEntry, match="CRC"):
             lazy[spec]
+
+
+def _forged(path, edit):
+    """The entry at ``path`` with its header JSON edited by ``edit`` and its header CRC made
+    to match: a well-formed file that lies about its arrays."""
+    import json
+    import zlib
+
+    from pipeline.cache import MAGIC, _read_header
+
+    data = path.read_bytes()
+    with open(path, "rb") as f:
+        header, parsed = _read_header(f)
+    edit(parsed)
+    new = json.dumps(parsed, separators=(",", ":")).encode()
+    new += b" " * (-(len(MAGIC) + 12 + len(new)) % 64)
+    return (MAGIC + len(new).to_bytes(8, "little") + zlib.crc32(new).to_bytes(4, "little") + new
+            + data[len(MAGIC) + 12 + len(header):])
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(field=st.sampled_from(["dtype", "shape", "offset", "crc32", "whole"]),
+       value=st.one_of(st.none(), st.booleans(), st.integers(-2**70, 2**70), st.floats(allow_nan=True),
+                       st.text(max_size=8), st.lists(st.integers(-5, 2**40), max_size=4),
+                       st.sampled_from(["|O", "V0", "<f8", "<c16", "(2,)f4", "<U3", "M8[s]"]),
+                       st.dictionaries(st.text(max_size=3), st.integers(), max_size=2)))
+def test_a_forged_header_is_a_bad_entry_never_a_crash(tmp_path, field, value):
+    """Whatever an entry's header says of an array (a header with a valid CRC but an
+    object, empty or subarray dtype, negative, fractional, huge or non-integer sizes and
+    offsets, or no description at all), reading it gives the array it holds or
+    BadEntry: nothing else escapes to the run."""
+    from pipeline.cache import BadEntry
+
+    path = tmp_path / "e.ibc"
+    path.write_bytes(encode_entry("k", {}, {"E": np.arange(12.0).reshape(4, 3), "n": np.arange(5)}))
+
+    def edit(parsed):
+        if field == "whole":
+            parsed["arrays"]["E"] = value
+        else:
+            parsed["arrays"]["E"][field] = value
+
+    path.write_bytes(_forged(path, edit))
+    try:
+        _, _, arrays = read_entry(path)
+        for name in arrays:
+            a = arrays[name]
+            assert a.shape in ((4, 3), (5,))
+    except BadEntry:
+        pass
 
 
 def test_a_cached_map_is_read_only_when_used(tmp_path):
