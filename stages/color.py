@@ -185,6 +185,19 @@ def chromaticities_matrix(chroma, dst: str) -> np.ndarray:
                                                chromatic_adaptation_transform="Bradford"))
 
 
+@lru_cache(maxsize=64)
+def is_identity(space: str, working: str) -> bool:
+    """Whether :func:`to_working` from ``space`` to ``working`` leaves values unchanged (a
+    linear transfer and the same primaries), so that callers may skip it.
+
+    >>> is_identity("lin_rec709_scene", "lin_rec709_scene"), is_identity("srgb_rec709_scene", "lin_rec709_scene")
+    (True, False)
+    """
+    c = canonical(space)
+    linear = c in PASSTHROUGH or _SPACES[c][1] == "linear"
+    return linear and np.array_equal(primaries_matrix(space, working), np.eye(3))
+
+
 def to_working(rgb: np.ndarray, space: str, working: str) -> np.ndarray:
     """Encoded colour(s) in ``space`` -> linear ``working`` values (last axis RGB).
 

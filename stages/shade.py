@@ -176,8 +176,10 @@ def shade_mesh(mesh, domes, maps, working_space: str = "lin_rec709_scene",
     n_values = mesh.local_normals[0].shape[0]
     material = constant_material() if material is None else material
     albedo = np.asarray(material.albedo)  # float32 when sampled from textures: kept so (half the bytes)
-    albedo = albedo if albedo.dtype == np.float32 else albedo.astype(np.float64)
-    rho = color.to_working(albedo, material.albedo_color_space, working_space)
+    if color.is_identity(material.albedo_color_space, working_space):
+        rho = albedo if albedo.dtype == np.float32 else albedo.astype(np.float64)
+    else:
+        rho = color.to_working(albedo, material.albedo_color_space, working_space)
     constant_albedo = material.albedo_interpolation == "constant" or rho.ndim == 1
     degenerate = 0
     extra, ratio, clamped = {}, None, 0

@@ -16,6 +16,8 @@ outputs); the compiled pass loads in under a millisecond.
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numpy as np
 
 from stages import native
@@ -63,6 +65,18 @@ def _tables(dmap):
     return tables
 
 
+@lru_cache(maxsize=256)
+def _normal_matrix(l2w3: bytes, w2d: bytes) -> np.ndarray:
+    """``(inverse(L2W)ᵀ · world_to_dome)ᵀ`` as float32 (3, 3), from the two float64 3x3
+    matrices' bytes: memoised, since most meshes of a scene share a few transforms and
+    numpy's 3x3 inverse alone took ~20 µs of a ~95 µs shade call for a small mesh."""
+    m = np.frombuffer(l2w3, np.float64).reshape(3, 3)
+    w = np.frombuffer(w2d, np.float64).reshape(3, 3)
+    At = np.ascontiguousarray((np.linalg.inv(m).T @ w).T, dtype=np.float32)
+    At.flags.writeable = False
+    return At
+
+
 def shade_dome(local: np.ndarray, l2w: np.ndarray, w2d: np.ndarray, dmap, scale, weight, first: bool,
                E: np.ndarray, Ed: np.ndarray, bad: np.ndarray) -> None:
     """One dome's ``e = scale · E(N)`` into ``E`` and ``e · weight`` (per channel: the dome's
@@ -75,11 +89,14 @@ def shade_dome(local: np.ndarray, l2w: np.ndarray, w2d: np.ndarray, dmap, scale,
     """
     from stages.common.threads import in_threads, ranges
 
-    m = np.asarray(l2w, dtype=np.float64)[:3, :3]
-    At = np.ascontiguousarray((np.linalg.inv(m).T @ np.asarray(w2d, dtype=np.float64)).T, dtype=np.float32)
+    At = _normal_matrix(np.asarray(l2w, dtype=np.float64)[:3, :3].tobytes(), np.asarray(w2d, dtype=np.float64).tobytes())
     cells, base, inv = _tables(dmap)
-    scale = np.ascontiguousarray(np.broadcast_to(np.asarray(scale, dtype=np.float32), (3,)))
-    sw = np.ascontiguousarray(np.broadcast_to(scale * np.asarray(weight, dtype=np.float32), (3,)))
+    s3 = np.empty(3, np.float32)
+    s3[:] = scale  # a scalar or 3 values (a broadcast assignment: µs, where np.broadcast_to took 18)
+    sw = np.empty(3, np.float32)
+    sw[:] = weight
+    sw *= s3
+    scale = s3
     local = np.asarray(local)
     local = np.ascontiguousarray(local if local.dtype in (np.float32, np.float64) else local.astype(np.float64))
     n = local.shape[0]

@@ -5,14 +5,20 @@ parts that each stay in cache scales with the cores without numba's 0.35 s impor
 from __future__ import annotations
 
 import os
+from functools import lru_cache
 
 
 def cores(cap: int = 8) -> int:
-    """The cores this process may use (its CPU affinity), at most ``cap``."""
+    """The cores this process may use (its CPU affinity, read once), at most ``cap``."""
+    return max(1, min(cap, _affinity()))
+
+
+@lru_cache(maxsize=1)
+def _affinity() -> int:
     try:
-        return max(1, min(cap, len(os.sched_getaffinity(0))))
+        return len(os.sched_getaffinity(0))
     except (AttributeError, OSError):  # not on Linux
-        return max(1, min(cap, os.cpu_count() or 1))
+        return os.cpu_count() or 1
 
 
 def in_threads(fn, parts: list) -> None:
