@@ -259,11 +259,14 @@ def _pair_factors(lat_out: np.ndarray, lat_in: np.ndarray, omega: np.ndarray) ->
             np.sin(lat_out)[:, None] * (np.sin(lat_in) * omega)[None, :])
 
 
-def _irfft_rows(Ehat: np.ndarray, w_in: int) -> np.ndarray:
+def _irfft_rows(Ehat: np.ndarray, w_in: int, room: np.ndarray | None = None) -> np.ndarray:
     """``np.fft.irfft(Ehat, n=w_in, axis=0)`` for (F, rows, 6) spectra, the rows shared out
-    over the cores (numpy's FFT releases the GIL)."""
+    over the cores (numpy's FFT releases the GIL). ``room``: a float64 array no longer
+    needed and large enough, to write into instead of fresh pages (~0.3 ms a MB here)."""
     rows = Ehat.shape[1]
-    out = np.empty((w_in,) + Ehat.shape[1:])
+    shape = (w_in,) + Ehat.shape[1:]
+    n = int(np.prod(shape))
+    out = room.reshape(-1)[:n].reshape(shape) if room is not None and room.size >= n else np.empty(shape)
     in_threads(lambda p: np.fft.irfft(Ehat[:, p[0]:p[1]], n=w_in, axis=0, out=out[:, p[0]:p[1]]),
                ranges(rows, 32768 // w_in))  # a thread pays for itself past ~32k outputs
     return out
@@ -412,7 +415,10 @@ def bake_fft(L: np.ndarray, width: int, height: int):
         if f:
             Ehat *= _phase(n_freq, w_in, f)[:, None, None]
         cols = np.nonzero(frac == f)[0]
-        C = _irfft_rows(Ehat, w_in)  # (w_in, rows, 6): the circular sums at every input column
+        # (w_in, rows, 6): the circular sums at every input column; into R's pages once the
+        # last phase has read R (3 MB of the 14 a fresh bake of quarry touched)
+        last = f == groups[-1] and not general
+        C = _irfft_rows(Ehat, w_in, R.view(np.float64) if last else None)
         step = w_in // width
         if cols.size == width and np.array_equal(q, q[0] + step * np.arange(width)):
             half += C[q[0]::step][:width].transpose(1, 0, 2)  # every column (the usual case): strided, no gather
