@@ -53,20 +53,27 @@ def _data_start(path):
     return len(MAGIC) + 12 + int.from_bytes(path.read_bytes()[len(MAGIC):len(MAGIC) + 8], "little")
 
 
-def _no_crc(path):
-    """The header rewritten without the map's CRC (and its own CRC made to match)."""
+def _forged(path, edit):
+    """The entry at ``path`` with its header JSON edited by ``edit`` and its header CRC made
+    to match: a well-formed file that lies about its arrays."""
     import json
     import zlib
 
     from pipeline.cache import MAGIC, _read_header
 
+    data = path.read_bytes()
     with open(path, "rb") as f:
         header, parsed = _read_header(f)
-    del parsed["arrays"]["E"]["crc32"]
-    new = json.dumps(parsed, separators=(",", ":")).encode().ljust(len(header))
-    data = path.read_bytes()
-    path.write_bytes(data[:len(MAGIC) + 8] + zlib.crc32(new).to_bytes(4, "little") + new
-                     + data[len(MAGIC) + 12 + len(header):])
+    edit(parsed)
+    new = json.dumps(parsed, separators=(",", ":")).encode()
+    new += b" " * (-(len(MAGIC) + 12 + len(new)) % 64)
+    return (MAGIC + len(new).to_bytes(8, "little") + zlib.crc32(new).to_bytes(4, "little") + new
+            + data[len(MAGIC) + 12 + len(header):])
+
+
+def _no_crc(path):
+    """The header rewritten without the map's CRC (and its own CRC made to match)."""
+    path.write_bytes(_forged(path, lambda parsed: parsed["arrays"]["E"].pop("crc32")))
 
 
 CORRUPTIONS = {
@@ -137,24 +144,6 @@ def test_an_entry_round_trips_and_one_changed_byte_of_an_array_fails(tmp_path):
             continue  # padding between arrays
         with pytest.raises(BadEntry, match="CRC"):
             lazy[spec]
-
-
-def _forged(path, edit):
-    """The entry at ``path`` with its header JSON edited by ``edit`` and its header CRC made
-    to match: a well-formed file that lies about its arrays."""
-    import json
-    import zlib
-
-    from pipeline.cache import MAGIC, _read_header
-
-    data = path.read_bytes()
-    with open(path, "rb") as f:
-        header, parsed = _read_header(f)
-    edit(parsed)
-    new = json.dumps(parsed, separators=(",", ":")).encode()
-    new += b" " * (-(len(MAGIC) + 12 + len(new)) % 64)
-    return (MAGIC + len(new).to_bytes(8, "little") + zlib.crc32(new).to_bytes(4, "little") + new
-            + data[len(MAGIC) + 12 + len(header):])
 
 
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
