@@ -24,6 +24,9 @@ atomically (temporary file, then ``os.replace``), so a reader sees a whole entry
 and two runs writing the same key at once both succeed with identical content.
 :meth:`Cache.lock` serialises the computation of one key across processes (``flock`` on a
 lock file beside the entry), so a batch or a farm sharing the cache computes each once.
+The cache also remembers the content digests of input files for the keys
+(:meth:`Cache.file_digest`, under ``<root>/digests/``), so an unchanged file is not read
+again to make one.
 """
 
 from __future__ import annotations
@@ -111,8 +114,8 @@ def _read_header(f) -> tuple[bytes, dict]:
         if not (isinstance(parsed, dict) and isinstance(parsed.get("arrays"), dict)
                 and isinstance(parsed.get("meta"), dict) and isinstance(parsed.get("key"), str)):
             raise ValueError("not an entry header")
-    except ValueError as exc:
-        raise BadEntry(f"its header cannot be read ({exc})") from None
+    except (ValueError, RecursionError) as exc:  # RecursionError: JSON nested past the parser's depth
+        raise BadEntry(f"its header cannot be read ({type(exc).__name__}: {exc})") from None
     return header, parsed
 
 

@@ -178,6 +178,18 @@ def test_a_forged_header_is_a_bad_entry_never_a_crash(tmp_path, field, value):
         pass
 
 
+def test_a_header_nested_past_the_json_parser_is_a_bad_entry(tmp_path):
+    import zlib
+
+    from pipeline.cache import MAGIC, BadEntry
+
+    text = b"[" * 100_000 + b"]" * 100_000  # a valid CRC, and deeper than json.loads recurses
+    path = tmp_path / "deep.ibc"
+    path.write_bytes(MAGIC + len(text).to_bytes(8, "little") + zlib.crc32(text).to_bytes(4, "little") + text)
+    with pytest.raises(BadEntry, match="RecursionError"):
+        read_entry(path)
+
+
 def test_a_cached_map_is_read_only_when_used(tmp_path):
     """A warm run whose bake is cached never reads the radiance entry's texels: a damaged
     map goes unread (and unreported) there; a run that needs the texels (another map size)
