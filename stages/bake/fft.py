@@ -225,14 +225,15 @@ def _layout(h_half: int, h_out: int, w_out: int, h_in: int, w_in: int) -> _Layou
     groups = _groups(frac, w_in, h_out, h_in, pf_rows)
     general = _general_groups(frac, w_in, h_out, h_in, pf_blocks)
     left = {f: n for f, n in _counts(frac).items() if f not in groups + general}
-    if left and w_in >= 4:
+    if left and w_in >= 4 and all(_is_symmetric(w_in, f) for f in left):
         # The window sums' own cost includes their prefix sums, paid once for every phase
-        # left to them: where the closed forms cost less than all of it, they take those phases.
+        # left to them: where the real closed form costs less than all of it, it takes
+        # those phases. (Not the complex form: for the few columns this is about, its
+        # fixed costs exceed its model; a phase only it could take keeps the prefix sums
+        # paid for anyway.)
         windows = _PREFIX_COST * h_in * w_in + sum(_WINDOW_COST * h_out * n * h_in for n in left.values())
-        closed = sum(pf_rows if _is_symmetric(w_in, f) else _GENERAL_COST * pf_blocks for f in left)
-        if closed < windows:
-            groups += tuple(f for f in left if _is_symmetric(w_in, f))
-            general += tuple(f for f in left if not _is_symmetric(w_in, f))
+        if pf_rows * len(left) < windows:
+            groups += tuple(left)
     return _Layout(q, frac, groups, general, lat_out, lo, blocks, in_fft, A, B, pf_rows, pf_blocks)
 
 
