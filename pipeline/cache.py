@@ -196,6 +196,13 @@ class Arrays(Mapping):
                 self._loaded[name] = self.rebuild(name, str(exc))
         return self._loaded[name]
 
+    def take(self, name: str):
+        """``self[name]``, not kept here: for a decoder that converts the array and keeps
+        only the result (a cached radiance map's float32 texels become float64)."""
+        a = self[name]
+        self._loaded.pop(name, None)
+        return a
+
     def _read(self, name: str):
         import numpy as np
 

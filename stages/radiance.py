@@ -397,7 +397,7 @@ def _decode_map(arrays, meta: dict) -> RadianceMap:
         raise ValueError(f"a float32 (H, W, 3) map of radiance was expected, not {dtype} {shape}")
     if len(meta["bound"]) != 3:
         raise ValueError("the map's irradiance bound should have 3 channels")
-    return RadianceMap(texels=lambda: arrays["L"].astype(np.float64), source=str(meta["source"]),
+    return RadianceMap(texels=lambda: arrays.take("L").astype(np.float64), source=str(meta["source"]),
                        content_hash=str(meta["content_hash"]), layout=str(meta["layout"]),
                        color_space=str(meta["color_space"]), warnings=tuple(str(w) for w in meta["warnings"]),
                        sanitized=int(meta["sanitized"]), bound=tuple(float(b) for b in meta["bound"]), shape=shape)

@@ -129,6 +129,8 @@ def test_an_entry_round_trips_and_one_changed_byte_of_an_array_fails(tmp_path):
     for k, a in arrays.items():
         assert got[k].dtype == a.dtype and got[k].shape == a.shape and np.array_equal(got[k], a)
         assert got[k].flags.writeable
+    lazy = read_entry(path)[2]
+    assert np.array_equal(lazy.take("E"), arrays["E"]) and "E" not in lazy._loaded  # take keeps no copy
     with open(path, "rb") as f:
         header, parsed = _read_header(f)
     start = len(path.read_bytes()) - sum(a.nbytes + (-a.nbytes % 64) for a in arrays.values())
