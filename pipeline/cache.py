@@ -261,6 +261,8 @@ class Cache:
         data = encode_entry(text, meta, arrays)
         with atomic_path(path) as tmp:
             tmp.write_bytes(data)
+        with contextlib.suppress(OSError):  # the same key's entry in the format before (.npz): superseded
+            path.with_suffix(".npz").unlink()
 
     def file_digest(self, path: str | Path) -> str:
         """:func:`stages.common.digest.file_digest` of ``path``, remembered in

@@ -226,6 +226,19 @@ def test_a_cached_map_is_read_only_when_used(tmp_path):
     assert first.output.is_file()
 
 
+def test_an_entry_supersedes_the_same_keys_npz_of_the_format_before(tmp_path):
+    codec = Codec(lambda v: ({"v": v}, {}), lambda a, m: a["v"])
+    cache = Cache(tmp_path)
+    digest, _ = cache_key("s", 1, {"k": 1})
+    old = cache.path(digest).with_suffix(".npz")
+    old.parent.mkdir(parents=True)
+    old.write_bytes(b"an entry of the format before")
+    other = old.with_name("0" * 64 + ".npz")
+    other.write_bytes(b"another key's")
+    value, hit = cache.fetch("s", 1, {"k": 1}, lambda: np.ones(2), codec, print)
+    assert not hit and cache.path(digest).is_file() and not old.exists() and other.exists()
+
+
 def test_fetch_without_a_cache_computes_every_time():
     calls = []
     codec = Codec(lambda v: ({"v": v}, {}), lambda a, m: a["v"])
