@@ -43,12 +43,21 @@ def _check_thresholds(L):
        zeros=st.floats(0.0, 0.99), fraction=st.sampled_from([0.0, 1e-6, 0.01, 0.5, 0.999, 1.0, 2.0]))
 def test_value_at_weight_is_the_full_sort_on_any_data(seed, n, levels, zeros, fraction):
     """Ties (values quantised to a few levels, many zeros), weights spanning 12 decades,
-    targets at 0, at and past the total weight: the same value as the full sort."""
+    targets at 0, inside, at and past the total weight: the same value as the full sort,
+    and where the target is the total weight itself (which of the last values reaches it is
+    then decided by the order of the floating-point sums, the full sort's or ours), a value
+    that meets the definition to within that rounding."""
     rng = np.random.default_rng(seed)
     v = rng.lognormal(0.0, 3.0, n)
     if levels:
         v = np.round(v * levels) / levels
     v[rng.random(n) < zeros] = 0.0
     w = 10.0 ** rng.uniform(-12, 0, n)
-    target = fraction * float(w.sum())
-    assert sources.value_at_weight(v, w, target, sample=8) == _by_full_sort(v, w, target)
+    total = float(w.sum())
+    target = fraction * total
+    got = sources.value_at_weight(v, w, target, sample=8)
+    if fraction != 1.0:
+        assert got == _by_full_sort(v, w, target)
+    eps = 1e-9 * total
+    assert w[v > got].sum() < target + eps  # the weight strictly above it has not reached the target
+    assert w[v >= got].sum() >= target - eps or got == v.min()  # with it, the target is reached (or never is)
