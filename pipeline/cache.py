@@ -132,6 +132,11 @@ def read_entry(path: str | Path) -> tuple[str, dict, Arrays]:
     return parsed["key"], parsed["meta"], Arrays(path, header, parsed["arrays"], size)
 
 
+def _identity(st: os.stat_result) -> list[int]:
+    """What :meth:`Cache.file_digest` remembers a file by: device, inode, size, mtime, ctime."""
+    return [st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns]
+
+
 class BadEntry(Exception):
     """A cache entry that exists but cannot be trusted (the message says why)."""
 
@@ -186,22 +191,29 @@ class Arrays(Mapping):
 
     def __getitem__(self, name: str):
         if name not in self._loaded:
-            if name not in self._specs:
-                raise KeyError(name)
-            try:
-                self._loaded[name] = self._read(name)
-            except BadEntry as exc:
-                if self.rebuild is None:
-                    raise
-                self._loaded[name] = self.rebuild(name, str(exc))
+            self._loaded[name] = self._load(name)
         return self._loaded[name]
 
-    def take(self, name: str):
+    def take(self, name: str, check=None):
         """``self[name]``, not kept here: for a decoder that converts the array and keeps
-        only the result (a cached radiance map's float32 texels become float64)."""
-        a = self[name]
-        self._loaded.pop(name, None)
-        return a
+        only the result (a cached radiance map's float32 texels become float64).
+        ``check(array)``: why the array does not hold what the stage wrote (a str), or
+        None; an array it refuses is a bad entry like one that fails its CRC."""
+        return self._loaded.pop(name) if name in self._loaded and check is None else self._load(name, check)
+
+    def _load(self, name: str, check=None):
+        if name not in self._specs:
+            raise KeyError(name)
+        try:
+            a = self._read(name)
+            why = check(a) if check is not None else None
+            if why:
+                raise BadEntry(f"array {name!r} {why}")
+            return a
+        except BadEntry as exc:
+            if self.rebuild is None:
+                raise
+            return self.rebuild(name, str(exc))
 
     def _read(self, name: str):
         import numpy as np
@@ -278,8 +290,7 @@ class Cache:
         if self.root is None:
             return file_digest(path)
         real = os.path.realpath(path)
-        before = os.stat(real)
-        ident = [before.st_dev, before.st_ino, before.st_size, before.st_mtime_ns, before.st_ctime_ns]
+        ident = _identity(os.stat(real))
         name = sha256(real.encode()).hexdigest()
         memo = self.root / "digests" / name[:2] / f"{name}.ibc"
         with contextlib.suppress(BadEntry, OSError, KeyError, TypeError):
@@ -289,7 +300,7 @@ class Cache:
         digest = file_digest(real)
         after = os.stat(real)
         settled = time.time_ns() - max(after.st_mtime_ns, after.st_ctime_ns) > RACY_S * 1e9
-        if settled and [after.st_dev, after.st_ino, after.st_size, after.st_mtime_ns, after.st_ctime_ns] == ident:
+        if settled and _identity(after) == ident:
             with contextlib.suppress(OSError):
                 memo.parent.mkdir(parents=True, exist_ok=True)
                 with atomic_path(memo) as tmp:
@@ -328,13 +339,12 @@ class Cache:
         used later is rebuilt the same way (:class:`Arrays`)."""
         digest, text = cache_key(stage, version, key)
 
-        def store(value):
+        def store(value):  # (with a cache only: encoding a map costs a copy of it)
             encoded = codec.encode(value)
-            if self.root is not None:
-                try:
-                    self.put(digest, text, *encoded)
-                except OSError as exc:
-                    warn(f"cache {self.root} not written: {exc.strerror or exc}")
+            try:
+                self.put(digest, text, *encoded)
+            except OSError as exc:
+                warn(f"cache {self.root} not written: {exc.strerror or exc}")
             return encoded
 
         def rebuild(name, reason):
@@ -362,5 +372,6 @@ class Cache:
             if value is not None:
                 return value, True
             value = compute()
-            store(value)
+            if self.root is not None:
+                store(value)
             return value, False

@@ -391,13 +391,18 @@ def _encode_map(m: RadianceMap) -> tuple[dict, dict]:
 
 
 def _decode_map(arrays, meta: dict) -> RadianceMap:
-    """A cached map, its texels read when first used (their dtype and shape checked now)."""
+    """A cached map, its texels read when first used (their dtype and shape checked now,
+    their sign then: a map with negative texels is a bad entry, rebuilt)."""
     dtype, shape = arrays.spec("L")
     if dtype != np.float32 or len(shape) != 3 or shape[2] != 3 or shape[1] < 1:
         raise ValueError(f"a float32 (H, W, 3) map of radiance was expected, not {dtype} {shape}")
     if len(meta["bound"]) != 3:
         raise ValueError("the map's irradiance bound should have 3 channels")
-    return RadianceMap(texels=lambda: arrays.take("L").astype(np.float64), source=str(meta["source"]),
+    def texels():
+        L = arrays.take("L", lambda a: "holds negative radiance" if (a < 0).any() else None)
+        return L.astype(np.float64)
+
+    return RadianceMap(texels=texels, source=str(meta["source"]),
                        content_hash=str(meta["content_hash"]), layout=str(meta["layout"]),
                        color_space=str(meta["color_space"]), warnings=tuple(str(w) for w in meta["warnings"]),
                        sanitized=int(meta["sanitized"]), bound=tuple(float(b) for b in meta["bound"]), shape=shape)

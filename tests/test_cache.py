@@ -226,6 +226,38 @@ def test_a_cached_map_is_read_only_when_used(tmp_path):
     assert first.output.is_file()
 
 
+def test_a_cached_map_with_negative_texels_is_a_bad_entry_when_used(tmp_path):
+    """A radiance entry rewritten with a negative texel and valid CRCs (the reader never
+    stores one): the run that reads the texels warns, rebuilds and bakes the fresh values."""
+    import io
+
+    from pipeline.run import RunOptions, run
+
+    scene = sphere_scene(tmp_path, np.random.default_rng(8).random((32, 64, 3)), n_lon=16, n_lat=8)
+    cache = tmp_path / "cache"
+
+    def go(size, out):
+        opts = RunOptions(scene=scene, out=tmp_path / out, cache_dir=cache, method="fft", resolution=size)
+        return run(opts, stream=io.StringIO())
+
+    go((16, 8), "fresh.usda")
+    for p in cache.rglob("*.ibc"):
+        p.unlink()
+    go((32, 16), "a.usda")
+    entry = _entry(cache, "radiance")
+
+    def negative(d):
+        d["L"] = d["L"].copy()
+        d["L"][3, 5, 1] = -1.0
+
+    _rewrite(entry, negative)
+    other = go((16, 8), "c.usda")
+    assert [w for w in other.warnings if f"cache entry {entry} is bad" in w and "negative" in w and "rebuilt" in w]
+    assert np.array_equal(read_primvar(tmp_path / "c.usda", "/World/Sphere")[0],
+                          read_primvar(tmp_path / "fresh.usda", "/World/Sphere")[0])
+    assert (_read(entry)[2]["L"] >= 0).all()  # the rebuilt entry
+
+
 def test_an_entry_supersedes_the_same_keys_npz_of_the_format_before(tmp_path):
     codec = Codec(lambda v: ({"v": v}, {}), lambda a, m: a["v"])
     cache = Cache(tmp_path)
