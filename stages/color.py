@@ -194,8 +194,12 @@ def is_identity(space: str, working: str) -> bool:
     (True, False)
     """
     c = canonical(space)
-    linear = c in PASSTHROUGH or _SPACES[c][1] == "linear"
-    return linear and np.array_equal(primaries_matrix(space, working), np.eye(3))
+    return (c in PASSTHROUGH or _SPACES[c][1] == "linear") and _same_primaries(space, working)
+
+
+@lru_cache(maxsize=64)
+def _same_primaries(space: str, working: str) -> bool:
+    return bool(np.array_equal(primaries_matrix(space, working), np.eye(3)))
 
 
 def to_working(rgb: np.ndarray, space: str, working: str) -> np.ndarray:
@@ -205,5 +209,4 @@ def to_working(rgb: np.ndarray, space: str, working: str) -> np.ndarray:
     [1.0, 1.0, 1.0]
     """
     lin = decode_transfer(rgb, space)
-    m = primaries_matrix(space, working)
-    return lin if np.array_equal(m, np.eye(3)) else lin @ m.T
+    return lin if _same_primaries(space, working) else lin @ primaries_matrix(space, working).T
