@@ -33,11 +33,12 @@ each phase takes the cheaper (:func:`_general_groups`; a symmetric phase of few 
 likewise, :func:`_groups`): 1024x512 -> 2048x1024 (two phases) 2 s instead of 124 s;
 1000 columns on a 1024-wide map (125 phases of 8) take the window sums, 1.7-2.1 s.
 
-Cost, measured on 2 cores (1024x512 -> 256x128): 0.047-0.056 s in a fresh process, 0.018-0.03
-s warm, of which the compiled product 12-18 ms (2.2 ns a pair-frequency) and the rows'
-FFTs 7-11 ms; the rows' spectra (6 MB) are read where the FFT leaves them (a fresh page
-costs 0.2-1.5 ms per MB on these machines; the DCT-built kernel spectra of two rounds ago
-took 0.43-0.9 s cold and 208 MB). float32 products were tried: no faster, and 7e6 relative error
+Cost, measured on 2 cores (1024x512 -> 256x128): 0.028-0.048 s in a fresh process
+(imports included), 0.015-0.03 s warm, of which the compiled product and inverse FFT
+~12 ms (2.2 ns a pair-frequency) and the rows' FFTs 5-11 ms; the rows' spectra (6 MB) are
+read where the FFT leaves them, and the last inverse FFT writes into their pages (a fresh
+page costs ~3 µs here; the DCT-built kernel spectra of two rounds ago took 0.43-0.9 s
+cold and 208 MB). float32 products were tried: no faster, and 7e6 relative error
 on the dark texels of a one-hemisphere map, so everything stays float64 (1e-13 per texel).
 
 References
