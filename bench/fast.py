@@ -38,12 +38,12 @@ from bench.common import ROOT, SHARED, timed
 _FRESH_BAKE = """
 import json, sys, time
 t0 = time.perf_counter()
-from stages.radiance import read_texels
+from stages.envmap.radiance import read_texels
 import OpenImageIO
 t_imported = time.perf_counter()
 L = read_texels(sys.argv[1])
 t1 = time.perf_counter()
-from stages.bake import bake
+from stages.envmap.bake import bake
 D = bake(L, (256, 128), sys.argv[2])
 t2 = time.perf_counter()
 print(json.dumps({"read_s": t1 - t0, "bare_read_s": t1 - t_imported, "bake_s": t2 - t1,
@@ -63,7 +63,7 @@ def _bytecode_cached():
     set on the bench machines, makes every process recompile the project: ~0.12 s)."""
     saved = os.environ.pop("PYTHONDONTWRITEBYTECODE", None)
     try:
-        subprocess.run([sys.executable, "-c", "import pipeline.cli, stages.bake, stages.scene"], cwd=ROOT, check=True)
+        subprocess.run([sys.executable, "-c", "import pipeline.cli, stages.envmap.bake, stages.usd.scene"], cwd=ROOT, check=True)
         yield
     finally:
         if saved is not None:
@@ -89,8 +89,8 @@ def bench_fresh_bake(results: dict, repeat: int = 5) -> dict:
 
 
 def bench_auto(results: dict) -> list:
-    from stages.bake import auto, bake
-    from stages.radiance import read_texels
+    from stages.envmap.bake import auto, bake
+    from stages.envmap.radiance import read_texels
 
     rows = []
     for hdr in sorted((SHARED / "hdr").glob("*.hdr")):
@@ -118,8 +118,8 @@ def bench_upsampled(results: dict) -> dict:
     """The exact bake of a map twice as wide as the dome's (every output column a quarter
     texel off the input grid: the complex closed form), against the window sums the same
     columns took before, in one process: ennis 256x128 -> 512x256."""
-    from stages.bake import bake
-    from stages.radiance import read_texels
+    from stages.envmap.bake import bake
+    from stages.envmap.radiance import read_texels
 
     L = read_texels(SHARED / "hdr/ennis.hdr")
     size = (2 * L.shape[1], 2 * L.shape[0])
@@ -138,11 +138,11 @@ def bench_upsampled(results: dict) -> dict:
 
 def bench_shade(results: dict, side: int = 2048) -> dict:
     """A flat side x side grid of quads (4.2M points at 2048) without authored normals."""
-    from stages.bake import bake
-    from stages.geometry import smooth_normals
-    from stages.radiance import read_texels
-    from stages.scene import MeshData
-    from stages.shade import shade_mesh
+    from stages.envmap.bake import bake
+    from stages.envmap.radiance import read_texels
+    from stages.geometry.mesh import smooth_normals
+    from stages.lighting.shade import shade_mesh
+    from stages.usd.scene import MeshData
 
     class _Dome:
         times = [None]

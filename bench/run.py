@@ -42,8 +42,8 @@ from bench.common import ROOT, SHARED, timed
 
 
 def bench_bake(results):
-    from stages.bake import bake, fft
-    from stages.radiance import read_texels
+    from stages.envmap.bake import bake, fft
+    from stages.envmap.radiance import read_texels
 
     L = read_texels(SHARED / "hdr/quarry_01_1k.hdr")
     for size in [(64, 32), (128, 64), (63, 31)]:  # 63x31: not commensurate, window-sum columns
@@ -113,7 +113,8 @@ def bench_render(results):
     import io
 
     from pipeline.run import RunOptions, run
-    from stages.render import Renderer, frame_bounds, scene_bounds
+    from stages.gl.camera import frame_bounds, scene_bounds
+    from stages.gl.render import Renderer
 
     env = SHARED / "hdr/quarry_01_1k.hdr"
     scenes = {"McUsd": SHARED / "usd/McUsd/McUsd.usda", "OpenChessSet": SHARED / "usd/OpenChessSet/chess_set.usda"}
@@ -143,8 +144,8 @@ def bench_reference(results):
     """Mitsuba reference cost: 1,000 vertices x 4,096 MIS samples on quarry_01_1k (target:
     <= 1 s warm with LLVM), its noise, and the ratio to our exact bake + lookup at the same
     vertices, timed in this process."""
-    from stages import bake
-    from stages.radiance import load_radiance_map
+    from stages.envmap import bake
+    from stages.envmap.radiance import load_radiance_map
     from validation import mitsuba_env, reference
 
     mit = mitsuba_env.load()

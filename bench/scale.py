@@ -73,8 +73,8 @@ def exponent(sizes, seconds) -> float:
 
 
 def bench_bake_growth(results: dict) -> dict:
-    from stages.bake import bake, fft
-    from stages.radiance import read_texels
+    from stages.envmap.bake import bake, fft
+    from stages.envmap.radiance import read_texels
 
     base = read_texels(SHARED / "hdr/quarry_01_1k.hdr")
     curves = {}
@@ -132,7 +132,7 @@ def bench_bake_growth(results: dict) -> dict:
 
 
 def _mesh(n: int, rng):
-    from stages.scene import MeshData
+    from stages.usd.scene import MeshData
 
     N = rng.normal(size=(n, 3))
     return MeshData(path="/m", geometry_key="/m", face_counts=np.array([3]), face_indices=np.array([0, 1, 2]),
@@ -141,9 +141,9 @@ def _mesh(n: int, rng):
 
 
 def bench_shade(results: dict) -> list:
-    from stages.bake import bake
-    from stages.radiance import read_texels
-    from stages.shade import shade_mesh
+    from stages.envmap.bake import bake
+    from stages.envmap.radiance import read_texels
+    from stages.lighting.shade import shade_mesh
 
     class _Dome:
         times = [None]

@@ -20,8 +20,8 @@ from bench.common import ROOT, SHARED, timed
 _LADDER = """
 import json, sys, time, tracemalloc
 t0 = time.perf_counter()
-from stages.radiance import read_texels
-from stages import specular_maps as sm
+from stages.envmap.radiance import read_texels
+from stages.envmap import ladder as sm
 L = read_texels(sys.argv[1])
 t1 = time.perf_counter()
 if sys.argv[2] == "mem":
@@ -56,7 +56,8 @@ def bench_frames(results):
     import io
 
     from pipeline.run import RunOptions, run
-    from stages.render import Renderer, frame_bounds, scene_bounds, scene_camera
+    from stages.gl.camera import frame_bounds, scene_bounds, scene_camera
+    from stages.gl.render import Renderer
 
     quarry = SHARED / "hdr/quarry_01_1k.hdr"
     scenes = {"spheres": (ROOT / "samples/spheres.usda", False),

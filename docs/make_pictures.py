@@ -32,7 +32,7 @@ def contact_sheet(frames: list[Path], out: Path, columns: int = 4) -> None:
     """Tile PNG frames (all one size) row by row into ``out``."""
     import OpenImageIO as oiio
 
-    from stages.image_io import write_png
+    from stages.images.io import write_png
 
     images = []
     for f in frames:

@@ -197,7 +197,7 @@ def _validate_options(val) -> None:
 def _bake_command_options(bake) -> None:
     bake.add_argument("hdr", type=Path, help="lat-long radiance map (USD dome orientation)")
     bake.add_argument("-o", "--output", type=Path, required=True, help="diffuse map EXR to write")
-    from stages.layouts import LAYOUTS
+    from stages.envmap.layouts import LAYOUTS
 
     bake.add_argument("--layout", default="automatic", choices=("automatic", *LAYOUTS.names),
                       help="texture layout (automatic: what the file declares, else 2:1 latlong or 3:4 cross)")
@@ -278,7 +278,7 @@ def _texel_options(p, color_space_help: str) -> None:
 def _bake_options(p) -> None:
     p.add_argument("--resolution", type=_map_size, default="{}x{}".format(*defaults.RESOLUTION),
                    help="diffuse-map size WxH (at most {}x{})".format(*defaults.MAX_RESOLUTION))
-    from stages.bake import BAKE_METHODS
+    from stages.envmap.bake import BAKE_METHODS
 
     p.add_argument("--method", default="auto", choices=BAKE_METHODS.names,
                    help="bake method: " + "; ".join(f"{m.name}: {m.help}" for m in BAKE_METHODS.values()))
@@ -360,7 +360,7 @@ def _run_batch(args, template) -> int:
     import dataclasses
 
     from pipeline import batch
-    from stages.write import DEFAULT_SUFFIX
+    from stages.usd.layer import DEFAULT_SUFFIX
 
     if args.out_dir is not None:
         try:
@@ -453,10 +453,10 @@ def _cmd_validate(args, parser) -> int:
 def _cmd_bake(args, parser) -> int:
     import time
 
-    from stages import bake as bake_stage
     from stages.common.atomic import Transaction, check_destinations
-    from stages.image_io import write_exr
-    from stages.radiance import load_radiance_map
+    from stages.envmap import bake as bake_stage
+    from stages.envmap.radiance import load_radiance_map
+    from stages.images.io import write_exr
 
     if args.output.suffix.lower() != ".exr":
         parser.error(f"output must be an .exr file, got {args.output}")
@@ -474,7 +474,7 @@ def _cmd_bake(args, parser) -> int:
     with Transaction() as tx:
         write_exr(args.output, dmap.E, tx)
         if args.sh_json is not None:
-            from stages.sh_export import dome_sh, write_sh_json
+            from stages.envmap.sh_json import dome_sh, write_sh_json
 
             write_sh_json(args.sh_json, [dome_sh("", m, [1.0, 1.0, 1.0], args.sh_order, args.sh_window)],
                           args.color_space, tx)
@@ -508,7 +508,7 @@ def one_line(exc: BaseException) -> str:
     exception knows it)."""
     import zipfile
 
-    from stages.usd_read import tf_message
+    from stages.usd.read import tf_message
 
     if isinstance(exc, MemoryError):
         return "out of memory (an image, mesh or map is too large for this machine)"

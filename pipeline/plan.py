@@ -85,7 +85,7 @@ def plan(requested: set[str], options=None, stages: tuple[Stage, ...] | None = N
     unknown = set(requested) - set(by_product)
     if unknown:
         raise ValueError(f"unknown products {sorted(unknown)}; known: {sorted(by_product)}")
-    needs = {s.name: s.needs_for(None if options is None else s.options_from(options)) for s in stages}
+    needs = {s.name: s.needs_for(options) for s in stages}
     needed_by: dict[str, set[str]] = {}
     todo = [(p, p) for p in requested]
     while todo:

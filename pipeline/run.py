@@ -63,7 +63,7 @@ class RunOptions:
 
     @property
     def output(self) -> Path:
-        from stages.write import output_for
+        from stages.usd.layer import output_for
 
         return output_for(self.scene, self.out)
 

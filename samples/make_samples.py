@@ -24,8 +24,8 @@ ROOT = Path(__file__).resolve().parent
 if str(ROOT.parent) not in sys.path:
     sys.path.insert(0, str(ROOT.parent))
 
-from stages import latlong  # noqa: E402
-from stages.image_io import write_exr  # noqa: E402
+from stages.envmap import latlong  # noqa: E402
+from stages.images.io import write_exr  # noqa: E402
 
 SUN_DIRECTION = np.array([0.55, 0.6, 0.58]) / np.linalg.norm([0.55, 0.6, 0.58])  # dome frame
 

@@ -1,90 +1,29 @@
-"""SH export stage: SH coefficients of dome textures for shaders (JSON and dome attributes).
+"""SH export stage: each dome's radiance -> its spherical-harmonic coefficients.
 
-Product ``dome_sh``: a :class:`DomeSH` per dome, made when ``--sh-json FILE`` asks for
-the file or the bake method is ``sh`` (the write stage then authors them on the domes);
-otherwise the stage declines.
-
-The coefficients are of the texels in the run's working colour space, before the dome's
-own colour, intensity and exposure (``scale`` is stored beside them); the irradiance
-coefficients include the cosine lobe and the window. Basis: :data:`schemas.SH_BASIS`.
+Products ``dome_sh`` (a list of :class:`stages.envmap.sh_json.DomeSH`, authored on the
+domes of the layer for ``--method sh``) and ``sh_files`` (the ``--sh-json`` file).
 """
 
 from __future__ import annotations
 
-import json
-from dataclasses import dataclass
-from pathlib import Path
-
-import numpy as np
-
-import schemas
-from stages.common.atomic import output_path
 from stages.common.contract import Stage
-from stages.common.errors import IblError
+from stages.common.options import BAKE, COLOR_SPACE, METHOD, SH_ORDER, SH_WINDOW, Option, options_class, path
+
+SH_JSON = Option("sh_json", None, "also write the SH coefficients (--sh-order, --sh-window) as JSON", parse=path,
+                 metavar="FILE", commands=("run", BAKE))
+
+Options = options_class("ShExportOptions", SH_JSON, METHOD, SH_ORDER, SH_WINDOW, COLOR_SPACE)
 
 
-@dataclass(frozen=True, eq=False)
-class DomeSH:
-    """One dome's SH coefficients."""
+def _run(inputs: dict, opts, ctx) -> dict:
+    from stages.envmap.sh_json import dome_sh, write_sh_json
 
-    path: str
-    texture: str
-    order: int
-    window: str
-    radiance: np.ndarray  # ((order+1)², 3)
-    irradiance: np.ndarray  # ((order+1)², 3)
-    scale: np.ndarray  # (3,) the dome's colour · intensity · 2^exposure at the default time
-
-
-def dome_sh(path: str, radiance_map, scale, order: int, window: str) -> DomeSH:
-    """Project a dome's map to SH of ``order`` with ``window`` (``auto`` as in bake_sh)."""
-    from stages.spherical_harmonics import sh_irradiance
-
-    L = radiance_map.L
-    _, _, _, info = sh_irradiance(L, 64, 32, order, window)  # the coefficients (auto window checked on 64x32)
-    return DomeSH(path, radiance_map.source, order, info["window"], info["L_lm"], info["E_lm"],
-                  np.asarray(scale, dtype=np.float64))
-
-
-def write_sh_json(out: str | Path, entries: list[DomeSH], color_space: str, tx=None) -> Path:
-    """Write ``{"basis", "order", "colorSpace", "domes": [...]}`` atomically (in the run's
-    transaction ``tx`` when given)."""
-    out = Path(out)
-    if not out.parent.is_dir():
-        raise IblError(f"{out}: directory does not exist")
-    doc = {
-        "basis": schemas.SH_BASIS,
-        "order": entries[0].order if entries else None,
-        "colorSpace": color_space,
-        "domes": [{"path": e.path, "texture": e.texture, "windowUsed": e.window, "scale": e.scale.tolist(),
-                   "radiance": e.radiance.tolist(), "irradiance": e.irradiance.tolist()} for e in entries],
-    }
-    try:
-        with output_path(out, tx) as tmp:
-            tmp.write_text(json.dumps(doc, indent=1))
-    except OSError as exc:
-        raise IblError(f"{out}: cannot write: {exc.strerror}") from None
-    return out
-
-
-@dataclass(frozen=True)
-class Options:
-    """What the SH export stage reads of a run's options."""
-
-    sh_json: Path | None = None
-    method: str = "auto"
-    sh_order: int = 2
-    sh_window: str = "none"
-    color_space: str = "lin_rec709_scene"
-
-
-def _run(inputs: dict, opts: Options, ctx) -> dict:
     entries = [dome_sh(d.path, d.map, d.scale[0], opts.sh_order, opts.sh_window) for d in inputs["radiance"]]
     files = [write_sh_json(opts.sh_json, entries, opts.color_space, ctx.tx)] if opts.sh_json is not None else []
     return {"dome_sh": entries, "sh_files": files}
 
 
-def _describe(made: dict, opts: Options) -> str:
+def _describe(made: dict, opts) -> str:
     return f"{len(made['dome_sh'])} dome(s), order {opts.sh_order}" + (f", {opts.sh_json}" if opts.sh_json else "")
 
 

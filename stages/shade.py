@@ -1,302 +1,34 @@
-"""Shade stage: diffuse maps + meshes -> per-vertex irradiance and radiance.
+"""Shade stage: the diffuse maps and the meshes -> every vertex's irradiance and radiance.
 
-For every mesh and output time, world normals ``N_w = N_l · inverse(L2W)ᵀ`` (row vectors,
-normals by the inverse transpose, docs/conventions.md) are taken into each dome's frame,
-looked up bilinearly in that dome's diffuse map, scaled by the dome's factors and summed:
-
-    E(N)  = Σ_domes scale_d(t) · E_d(N_d)                          (W·m⁻²)
-    Lo(N) = (ρ/π) · Σ_domes diffuse_d(t) · scale_d(t) · E_d(N_d)    (W·sr⁻¹·m⁻²)
-
-the paper's vertex colour for a Lambertian surface of albedo ρ (Unger et al. 2003, §3).
-Zero-length normals have no direction: they get E = 0 and are counted in the notes.
-
-Product ``vertex_values``: one :class:`MeshShading` per mesh of the scene, holding its
-output primvars by schema name (:data:`schemas.PRIMVARS`).
+Product ``vertex_values``: a list of :class:`stages.lighting.shade.MeshShading`, one per lit
+mesh: E(N) looked up for each world normal in each dome's map (times its factors), the
+paper's vertex colour Lo = (ρ/π) E, and with occlusion (the visibility product's model)
+the occluded E, the visible fraction and, with ``--write-transfer``, the transfer vectors.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-from pathlib import Path
-
-import numpy as np
-
-import schemas
-from stages import spherical_harmonics as sh
-from stages.common import defaults
 from stages.common.contract import Stage
-from stages.common.errors import IblError
-from stages.geometry import face_varying_map, per_position, time_index, world_normals
-from stages.material_graph import constant_material
+from stages.common.options import COLOR_SPACE, SCENE, Option, options_class
+
+WRITE_TRANSFER = Option("write_transfer", False, "with --occlusion transfer: also write the transfer vectors "
+                        "(primvars:ibl:transfer)")
+
+Options = options_class("ShadeOptions", SCENE, COLOR_SPACE, WRITE_TRANSFER)
 
 
-@dataclass(eq=False)
-class Primvar:
-    """One output primvar of a mesh: (T, n, k) float32 values, one slice per output time,
-    with their interpolation and indices (None: not indexed)."""
+def _run(inputs: dict, opts, ctx) -> dict:
+    from stages.lighting.shade import shade_scene
 
-    values: np.ndarray
-    interpolation: str
-    indices: np.ndarray | None = None
-
-
-@dataclass(eq=False)
-class MeshShading:
-    """Per-vertex results for one mesh, ready to author: ``primvars`` by schema name
-    (``ibl:irradiance``, ``ibl:radiance``, ...), values per entry of ``times`` (None = the
-    default time)."""
-
-    path: str
-    times: list
-    primvars: dict[str, Primvar]
-    instance_roots: list[str]
-    degenerate_normals: int
-    albedo_source: str
-    normals_source: str
-    notes: list[str] = field(default_factory=list)
-    occlusion_ratio: np.ndarray | None = None  # (T, n, 3) occluded / unoccluded E, for per-pixel renders
-    clamped: int = 0  # values where the transfer took more light away than there was (E clamped to 0)
-
-    @property
-    def irradiance(self) -> np.ndarray:
-        """E (T, n, 3) float32, W·m⁻²."""
-        return self.primvars[schemas.PRIMVAR_IRRADIANCE].values
-
-    @property
-    def interpolation(self) -> str:
-        return self.primvars[schemas.PRIMVAR_IRRADIANCE].interpolation
-
-    @property
-    def indices(self) -> np.ndarray | None:
-        return self.primvars[schemas.PRIMVAR_IRRADIANCE].indices
-
-    @property
-    def radiance(self) -> np.ndarray:
-        """Lo (T, m, 3) float32, W·sr⁻¹·m⁻²."""
-        return self.primvars[schemas.PRIMVAR_RADIANCE].values
-
-    @property
-    def radiance_interpolation(self) -> str:
-        return self.primvars[schemas.PRIMVAR_RADIANCE].interpolation
-
-    @property
-    def radiance_indices(self) -> np.ndarray | None:
-        return self.primvars[schemas.PRIMVAR_RADIANCE].indices
-
-
-@dataclass(eq=False)
-class Occlusion:
-    """What shading with occlusion needs of the occlusion stages, for one mesh: its
-    ``visibility.MeshVisibility``, the model, and for ``transfer`` the ``shadows.Shadows``
-    product (cluster visibility of this mesh per dome, and each dome's sources)."""
-
-    model: str
-    visibility: object
-    shadows: object | None = None
-    path: str = ""
-    write_transfer: bool = False
-    order: int = 0
-
-
-def _lookup(dmap, dirs: np.ndarray, w2d: np.ndarray) -> np.ndarray:
-    """E (n, 3) float64 of ``dmap`` at world directions ``dirs`` (n, 3) taken into the dome's
-    frame by ``w2d``: the compiled float32 lookup (:mod:`stages.shade_kernel`, within ~5e-7
-    of max E of :meth:`~stages.diffuse_map.DiffuseMap.lookup`; zero-length directions get 0)."""
-    from stages import shade_kernel
-
-    n = len(dirs)
-    E, Ed, bad = np.empty((n, 3), np.float32), np.empty((n, 3), np.float32), np.empty(n, bool)
-    shade_kernel.shade_dome(dirs, np.eye(4), w2d, dmap, 1.0, 1.0, True, E, Ed, bad)
-    return E.astype(np.float64)
-
-
-def _shade_occluded(mesh, domes, maps, occ: Occlusion):
-    """E, diffuse-weighted E, the unoccluded E, zero normals, clamped values and the extra
-    primvars of one mesh under the ``ao`` or ``transfer`` model, at every traced time."""
-    vis = occ.visibility
-    times = vis.times
-    T, n = len(times), mesh.local_normals[0].shape[0]
-    E, Ed, Eu = (np.zeros((T, n, 3)) for _ in range(3))
-    degenerate = clamped = 0
-    transfer = np.zeros((T, n, (occ.order + 1) ** 2), np.float32) if occ.write_transfer else None
-    for ti, t in enumerate(times):
-        k = time_index(mesh.times, t)
-        N, bad = world_normals(mesh.local_normals[k], mesh.l2w[k])
-        degenerate = max(degenerate, int(bad.sum()))
-        for q, (dome, dmap) in enumerate(zip(domes, maps)):
-            j = dome.times.index(t) if t in dome.times else 0
-            w2d = dome.world_to_dome[j]
-            full = _lookup(dmap, N, w2d)
-            if occ.model == "ao":
-                e = vis.occlusion[ti][:, None] * _lookup(dmap, vis.bent[ti], w2d)
-            else:
-                src = occ.shadows.domes[q]
-                lost = vis.transfer_occluded[ti] @ src.rest_world_lm[j]
-                V = occ.shadows.meshes[occ.path][q][ti]
-                for c, cmap in enumerate(src.maps):
-                    lost += (~V[:, c])[:, None] * _lookup(cmap, N, w2d)
-                e = full - lost
-                # Below zero by a sliver: the order-n SH of the sky overestimating what was
-                # lost where nearly everything is; beyond 1% of the unoccluded E: counted.
-                clamped += int((e < -0.01 * np.abs(full)).any(axis=1).sum())
-                np.maximum(e, 0.0, out=e)
-            e *= dome.scale[j]
-            e[bad] = 0.0
-            u = full * dome.scale[j]
-            u[bad] = 0.0
-            E[ti] += e
-            Ed[ti] += e * dome.diffuse[j]
-            Eu[ti] += u
-        if transfer is not None:
-            lobe = sh.lobe_vector(occ.order)
-            transfer[ti] = (sh.basis(N, occ.order) * lobe[:, None]).T - vis.transfer_occluded[ti]
-    extra = {schemas.PRIMVAR_OCCLUSION: vis.occlusion[:, :, None]}
-    if transfer is not None:
-        extra[schemas.PRIMVAR_TRANSFER] = transfer
-    return E, Ed, Eu, degenerate, clamped, extra
-
-
-def shade_mesh(mesh, domes, maps, working_space: str = "lin_rec709_scene",
-               reference: bool = False, occlusion: Occlusion | None = None, material=None) -> MeshShading:
-    """Shade one ``scene.MeshData`` under ``domes`` (radiance.DomeRadiance) with ``maps``.
-
-    ``maps[k]`` is the :class:`~stages.diffuse_map.DiffuseMap` of ``domes[k]``'s texture. E is in
-    ``working_space`` (the maps are); ρ is converted there from its own colour space.
-    The unoccluded lookup runs in :mod:`stages.shade_kernel` (blocked float32, every core);
-    ``reference`` takes the float64 :meth:`~stages.diffuse_map.DiffuseMap.lookup` instead
-    (what the tests compare the kernel against).
-    ``occlusion`` shades with the ``ao`` or ``transfer`` model instead of the paper's
-    unoccluded lookup (docs/conventions.md, "Occlusion"). ``material`` (a
-    ``material_graph.MeshMaterial``; None: ρ = 0.18) gives the diffuse albedo.
-    """
-    from stages import color, shade_kernel
-
-    times = list(mesh.times) if occlusion is None else list(occlusion.visibility.times)
-    T = len(times)
-    n_values = mesh.local_normals[0].shape[0]
-    material = constant_material() if material is None else material
-    albedo = np.asarray(material.albedo)  # float32 when sampled from textures: kept so (half the bytes)
-    if color.is_identity(material.albedo_color_space, working_space):
-        rho = albedo if albedo.dtype == np.float32 else albedo.astype(np.float64)
-    else:
-        rho = color.to_working(albedo, material.albedo_color_space, working_space)
-    constant_albedo = material.albedo_interpolation == "constant" or rho.ndim == 1
-    degenerate = 0
-    extra, ratio, clamped = {}, None, 0
-    if occlusion is not None:
-        E, Ed, Eu, degenerate, clamped, extra = _shade_occluded(mesh, domes, maps, occlusion)
-        ratio = np.divide(E, Eu, out=np.ones_like(E), where=Eu > 1e-30).astype(np.float32)
-        lo_done = False
-    elif not reference and domes:
-        # One fused float32 pass per dome (stages.shade_kernel); for a constant albedo the
-        # second output is Lo itself, otherwise the diffuse-weighted E.
-        f = rho.reshape(-1)[:3] / np.pi if constant_albedo else np.ones(3)
-        E = np.empty((T, n_values, 3), dtype=np.float32)
-        Ed = np.empty_like(E)
-        for k, t in enumerate(mesh.times):
-            bad = np.zeros(n_values, dtype=bool)
-            for q, (dome, dmap) in enumerate(zip(domes, maps)):
-                j = dome.times.index(t)
-                shade_kernel.shade_dome(mesh.local_normals[k], mesh.l2w[k], dome.world_to_dome[j], dmap,
-                                        dome.scale[j], dome.diffuse[j] * f, q == 0, E[k], Ed[k], bad)
-            degenerate = max(degenerate, int(bad.sum()))
-        lo_done = constant_albedo
-    else:
-        E = np.zeros((T, n_values, 3))
-        Ed = np.zeros((T, n_values, 3))
-        for k, t in enumerate(mesh.times):
-            N, bad = world_normals(mesh.local_normals[k], mesh.l2w[k])
-            degenerate = max(degenerate, int(bad.sum()))
-            for dome, dmap in zip(domes, maps):
-                j = dome.times.index(t)
-                e = dmap.lookup(N @ dome.world_to_dome[j]) * dome.scale[j]
-                e[bad] = 0.0
-                E[k] += e
-                Ed[k] += e * dome.diffuse[j]
-        lo_done = False
-
-    interp, indices = mesh.normals_interpolation, mesh.normal_indices
-    if lo_done:
-        radiance = Ed
-        r_interp, r_indices = interp, indices
-    elif constant_albedo:
-        radiance = Ed * (rho.reshape(-1)[:3] / np.pi)
-        r_interp, r_indices = interp, indices
-    else:
-        # Different interpolations: expand both to faceVarying and multiply there (a
-        # faceVarying side is already in face-vertex order: no gather).
-        # float32 throughout (Ed is, on the kernel's path; the primvar is): half the bytes
-        Ed = Ed.astype(np.float32, copy=False)
-        if interp == "faceVarying" and indices is None:
-            radiance = Ed.copy()
-        else:
-            emap = face_varying_map(interp, mesh.face_counts, mesh.face_indices)
-            radiance = np.take(Ed, emap if indices is None else indices[emap], axis=1)
-        r = (rho / np.pi).astype(np.float32, copy=False)
-        if material.albedo_interpolation != "faceVarying":
-            r = np.take(r, face_varying_map(material.albedo_interpolation, mesh.face_counts, mesh.face_indices), axis=0)
-        radiance *= r[None]
-        r_interp, r_indices = "faceVarying", None
-    primvars = {
-        schemas.PRIMVAR_IRRADIANCE: Primvar(E.astype(np.float32, copy=False), interp, indices),
-        schemas.PRIMVAR_RADIANCE: Primvar(radiance.astype(np.float32, copy=False), r_interp, r_indices),
-    }
-    for name, values in extra.items():
-        primvars[name] = Primvar(np.asarray(values, np.float32), interp, indices)
-    return MeshShading(
-        path=mesh.path, times=times, primvars=primvars, instance_roots=list(mesh.instance_roots),
-        degenerate_normals=degenerate, albedo_source=material.albedo_source, normals_source=mesh.normals_source,
-        occlusion_ratio=ratio, clamped=clamped,
-    )
-
-
-@dataclass(frozen=True)
-class Options:
-    """What the shade stage reads of a run's options."""
-
-    scene: Path
-    color_space: str = "lin_rec709_scene"
-    occlusion: str = "none"
-    occlusion_order: int = defaults.OCCLUSION_ORDER
-    write_transfer: bool = False
-
-
-def _run(inputs: dict, opts: Options, ctx) -> dict:
-    scene, domes, maps = inputs["scene"], inputs["radiance"], inputs["diffuse_maps"]
-    if not scene.meshes:
-        raise IblError(f"{opts.scene}: no meshes to light" +
-                       (f" ({len(scene.skipped)} prims skipped)" if scene.skipped else ""))
-    vis = inputs.get("visibility")
-
-    def occlusion_of(m):
-        if vis is None:
-            return None
-        return Occlusion(opts.occlusion, vis.meshes[m.path], inputs.get("shadows"), m.path,
-                         opts.write_transfer and opts.occlusion == "transfer", vis.order)
-
-    meshes = scene.meshes if vis is None else [per_position(m) for m in scene.meshes]
-    materials = inputs["materials"]
-    shadings = [shade_mesh(m, domes, maps.by_dome, opts.color_space, occlusion=occlusion_of(m),
-                           material=materials[m.path])
-                for m in ctx.progress(meshes, "shade")]
-    clamped = sum(s.clamped for s in shadings)
-    if clamped:
-        ctx.note(f"transfer estimated more lost light than there was at {clamped} of "
-                 f"{sum(len(s.irradiance[0]) for s in shadings)} value(s), nearly fully occluded ones (the order-"
-                 f"{opts.occlusion_order} SH of the sky and {vis.rays} rays overshoot there by > 1% of their unoccluded "
-                 "E); E clamped to 0 there")
-    explained = {m.path: m.zero_normals for m in meshes}
-    left = [(s.path, s.degenerate_normals - explained[s.path]) for s in shadings
-            if s.degenerate_normals > explained[s.path]]
-    if left:
-        ctx.warn(f"{sum(n for _, n in left)} normal(s) of zero length in world space got E = 0 "
-                 f"({len(left)} mesh(es), the first {left[0][0]})")
-    return {"vertex_values": shadings}
+    values = shade_scene(str(opts.scene), inputs["scene"], inputs["materials"], inputs["radiance"],
+                         inputs["diffuse_maps"], inputs.get("visibility"), inputs.get("shadows"), opts.color_space,
+                         opts.write_transfer, ctx)
+    return {"vertex_values": values}
 
 
 STAGE = Stage(
     name="shade", needs=("scene", "materials", "radiance", "diffuse_maps"), makes=("vertex_values",), options=Options,
-    may_need={"visibility": lambda o: o.occlusion != "none", "shadows": lambda o: o.occlusion == "transfer"},
+    may_need={"visibility": lambda run: run.occlusion != "none", "shadows": lambda run: run.occlusion == "transfer"},
     run=_run, summary="maps + meshes -> per-vertex E, Lo",
     describe=lambda made, o: (f"{len(made['vertex_values'])} meshes, "
                               f"{sum(x.irradiance[0].shape[0] for x in made['vertex_values'])} values"),

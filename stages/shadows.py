@@ -1,143 +1,39 @@
 """Shadows stage: the dome's bright sources (a sun) cast their own shadows.
 
-A low-order SH transfer blurs a sun's shadow to nothing, so for ``--occlusion transfer``
-each dome's bright texels (:func:`stages.sources.split`, the part ``hybrid`` integrates
-exactly) are clustered into a few directions (:func:`stages.sources.cluster`: within 4°,
-at most 8, holding 99% of their power), and every receiver casts one shadow ray per
-cluster it faces, at every time the geometry or the dome turns. Each cluster keeps its
-exact diffuse map ``E_c(N) = Σ_{t ∈ c} P_t max(0, N·d_t)``; the rest of the dome (its
-clipped remainder and the unclustered sources) is projected onto SH in world axes at each
-dome time, for the visibility stage's occluded transfer. The shade stage then lights
-
-    E = E_dome(N) − T_occ · L_rest,world − Σ_c (1 − V_c) E_c(N)
-
-(all three terms per dome, times the dome's scale): the exact bake, less the sky light
-the occluders take away, less the sunlight the shadow rays find blocked.
-
-Product ``shadows``: a :class:`Shadows`. Not cached: a sun costs a few rays per vertex
-(the visibility stage's K rays are what the cache saves).
+Product ``shadows``: a :class:`stages.lighting.shadows.Shadows` (docs/occlusion.md): each
+dome's bright texels clustered into a few directions with their exact diffuse maps, the
+rest projected onto SH, and one shadow ray per receiver and cluster. Made for the
+``transfer`` model of the visibility product only; not cached.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-
-import numpy as np
-
-from stages import latlong, sources
-from stages import rays as rays_mod
-from stages import spherical_harmonics as sh
-from stages.common import defaults
 from stages.common.contract import Stage
-from stages.diffuse_map import DiffuseMap
-from stages.geometry import per_position, scene_times, time_index
+from stages.common.options import RESOLUTION, options_class
 
-#: The remainder is projected onto SH from a map at most this wide (it is smooth, and
-#: the order is low): power-preserving block means.
-REMAINDER_WIDTH = 256
+Options = options_class("ShadowsOptions", RESOLUTION)
 
 
-@dataclass(eq=False)
-class DomeSources:
-    """One dome's split: cluster directions (C, 3) in the dome frame, their exact diffuse
-    maps, and the rest's SH coefficients in world axes per dome time (T, nc, 3)."""
-
-    directions: np.ndarray
-    maps: list
-    rest_world_lm: np.ndarray
-    power_share: float  # of the dome's power held by the clusters
+def _decline(inputs: dict, opts) -> str | None:
+    vis = inputs["visibility"]
+    return None if vis is not None and vis.model == "transfer" else "only --occlusion transfer gives the sun " \
+        "its own shadow rays"
 
 
-@dataclass(eq=False)
-class Shadows:
-    """Product ``shadows``: per dome, its :class:`DomeSources`; per mesh path, the cluster
-    visibility per traced time, per dome: ``meshes[path][q]`` (T, n, C_q) bool."""
+def _run(inputs: dict, opts, ctx) -> dict:
+    from stages.lighting.shadows import cast_shadows
 
-    domes: list[DomeSources]
-    times: list
-    meshes: dict[str, list] = field(default_factory=dict)
-    traced: int = 0
+    return {"shadows": cast_shadows(inputs["scene"], inputs["radiance"], inputs["visibility"].order, opts.resolution,
+                                    ctx)}
 
 
-@dataclass(frozen=True)
-class Options:
-    """What the shadows stage reads of a run's options."""
-
-    occlusion: str = "none"
-    occlusion_order: int = defaults.OCCLUSION_ORDER
-    resolution: tuple[int, int] = defaults.RESOLUTION
-
-
-def split_dome(dome, order: int, size: tuple[int, int]) -> DomeSources:
-    """Cluster one dome's bright sources and project the rest (module docstring)."""
-    L = dome.map.L
-    tau, excess, clipped = sources.split(L)
-    j, i, d, P = sources.source_texels(excess)
-    clusters, rest = sources.cluster(d, P)
-    rest_map = clipped.copy()
-    rest_map[j[rest], i[rest]] += excess[j[rest], i[rest]]
-    W, H = size
-    maps = [DiffuseMap(*sources.exact_map(c.directions, c.powers, W, H), method="sources") for c in clusters]
-    small = latlong.block_mean(rest_map, REMAINDER_WIDTH)
-    h, w, _ = small.shape
-    dirs = latlong.texel_directions(w, h).reshape(-1, 3)
-    weighted = small.reshape(-1, 3) * np.repeat(latlong.row_solid_angles(w, h), w)[:, None]
-    rest_lm = np.stack([sh.basis(dirs @ np.linalg.inv(m), order) @ weighted for m in dome.world_to_dome])
-    total = (L * latlong.row_solid_angles(L.shape[1], L.shape[0])[:, None, None]).sum(axis=(0, 1))
-    held = sum((c.power for c in clusters), np.zeros(3))
-    dirs_c = np.array([c.direction for c in clusters]).reshape(-1, 3)
-    return DomeSources(dirs_c, maps, rest_lm, float(np.max(held / np.maximum(total, 1e-300))))
-
-
-def _run(inputs: dict, opts: Options, ctx) -> dict:
-    scene, domes = inputs["scene"], inputs["radiance"]
-    meshes = [per_position(m) for m in scene.meshes]
-    split_by_hash: dict = {}
-    dome_sources = []
-    for dome in domes:
-        key = (dome.map.content_hash, dome.path)
-        if key not in split_by_hash:
-            split_by_hash[key] = split_dome(dome, opts.occlusion_order, opts.resolution)
-        dome_sources.append(split_by_hash[key])
-    times = scene_times(meshes)
-    out = Shadows(dome_sources, times)
-    per_time = []
-    for t in ctx.progress(times, "shadows"):
-        verts, tris = rays_mod.world_triangles(meshes, lambda m, t=t: time_index(m.times, t))
-        occl = rays_mod.Occluders(verts, tris)
-        # Every mesh's receivers in one batch: one Embree call per cluster, not per mesh.
-        rec = [rays_mod.receivers(m, time_index(m.times, t)) for m in meshes]
-        P, N, G, ok = (np.concatenate([r[i] for r in rec]) for i in range(4))
-        O = occl.origins(P, G)
-        bounds = np.cumsum([0] + [len(r[0]) for r in rec])
-        per_dome = []
-        for dome, src in zip(domes, dome_sources):
-            j = dome.times.index(t) if t in dome.times else 0
-            world = src.directions @ np.linalg.inv(dome.world_to_dome[j])
-            world /= np.maximum(np.linalg.norm(world, axis=1, keepdims=True), 1e-30)
-            V = np.ones((len(P), len(world)), bool)
-            for c, dw in enumerate(world):
-                sel = np.nonzero(ok & (N @ dw > 0))[0]
-                V[sel, c] = ~occl.occluded(O[sel], np.broadcast_to(dw, (len(sel), 3)))
-            per_dome.append(V)
-        per_time.append([[V[bounds[i]:bounds[i + 1]] for V in per_dome] for i in range(len(meshes))])
-        out.traced += occl.rays
-    for i, m in enumerate(meshes):
-        out.meshes[m.path] = [np.stack([per_time[t][i][q] for t in range(len(times))]) for q in range(len(domes))]
-    for src, dome in zip(dome_sources, domes):
-        name = dome.map.source.rsplit("/", 1)[-1] or "untextured dome"
-        ctx.note(f"{name}: {len(src.maps)} bright source cluster(s) with {src.power_share:.1%} of the power cast "
-                 "their own shadow rays")
-    return {"shadows": out}
-
-
-def _describe(made: dict, opts: Options) -> str:
+def _describe(made: dict, opts) -> str:
     s = made["shadows"]
     return f"{sum(len(d.maps) for d in s.domes)} source cluster(s), {s.traced / 1e6:.2f}M shadow rays"
 
 
 STAGE = Stage(
-    name="shadows", needs=("scene", "radiance"), makes=("shadows",), options=Options, run=_run,
-    describe=_describe, absent="only --occlusion transfer gives the sun its own shadow rays",
+    name="shadows", needs=("scene", "radiance", "visibility"), makes=("shadows",), options=Options, run=_run,
+    describe=_describe, decline=_decline, absent="only --occlusion transfer gives the sun its own shadow rays",
     summary="the dome's bright sources -> their shadow rays",
 )

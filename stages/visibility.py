@@ -1,190 +1,45 @@
 """Visibility stage: what each lit vertex sees of the sky, by rays against the scene.
 
-For every irradiance element (receiver) and every time at which the geometry changes,
-K cosine-weighted low-discrepancy rays about the shading normal are traced against every
-lit mesh (:mod:`stages.rays`: Embree, back faces block, origins offset along the
-geometric normal). From the occluded rays ω_k (pdf cos/π):
-
-* the **visible fraction** ``V̄ = 1 − (occluded count)/K``, the cosine-weighted share of
-  the hemisphere that reaches the sky (``primvars:ibl:occlusion``);
-* the **bent normal**, the mean of the visible directions, estimated as the hemisphere's
-  mean ``(2/3) N`` less the occluded rays' (so exactly N where nothing blocks; ``ao``:
-  E = V̄ · E(bent));
-* the **occluded transfer** ``T_occ,j = (π/K) Σ_{occluded k} Y_j(ω_k)`` (``transfer``): the
-  SH projection of (1 − V) × clamped cosine (Sloan, Kautz and Snyder 2002) in world
-  orientation. The full transfer vector is ``T_j = A_l Y_j(N) − T_occ,j`` (analytic where
-  nothing blocks, so a convex object's transfer has no sampling noise at all), and the sky
-  light that occluders take away is ``T_occ · L_world`` for the dome's SH radiance
-  ``L_world`` (docs/conventions.md, "Spherical harmonics", in world axes).
-
-Receivers are one per position (:func:`stages.geometry.per_position`): normals shared by
-far-apart corners (indexed or uniform ones, a ground plane's single normal) become one
-element per corner, so that occlusion can vary over the surface.
-
-Product ``visibility``: a :class:`Visibility`. Cacheable, keyed on the geometry (every
-mesh's world triangles and shading normals at each time) and the ray settings, never on
-a dome: relighting an asset with another HDR reuses it. Only the times at which some
-geometry changes are traced; others reuse the previous result.
-
-References
-----------
-Sloan, Kautz, Snyder, *Precomputed Radiance Transfer for Real-Time Rendering in Dynamic,
-Low-Frequency Lighting Environments*, SIGGRAPH 2002; Landis, *Production-Ready Global
-Illumination*, SIGGRAPH course 2002 (ambient occlusion and bent normals).
+Product ``visibility``: a :class:`stages.lighting.visibility.Visibility` (docs/occlusion.md):
+per receiver, the visible fraction, the bent normal and, for ``--occlusion transfer``, the
+occluded SH transfer. It carries the model and ray settings to the stages that use it
+(shadows, shade, write), so the ``--occlusion*`` options are declared and read here alone.
+Cached on the geometry and the ray settings, never on a dome.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-
-import numpy as np
-
-from stages import rays as rays_mod
-from stages import rays_kernel
 from stages.common import defaults
-from stages.common.contract import Codec, Stage
-from stages.common.digest import sha256
-from stages.geometry import per_position, scene_times, time_index
+from stages.common.contract import Stage
+from stages.common.options import SCENE_COMMANDS, Option, int_in, options_class
 
 #: Occlusion models: ``none`` is the paper's unoccluded lookup, unchanged.
 MODELS = ("none", "ao", "transfer")
 
+OCCLUSION = Option(
+    "occlusion", "none", "none: the paper's unoccluded lookup; ao: visible fraction x E(bent normal); "
+    "transfer: shadowed SH transfer plus shadow rays for the bright sources", choices=MODELS, commands=SCENE_COMMANDS,
+    check=lambda o: "--write-transfer needs --occlusion transfer"
+    if getattr(o, "write_transfer", False) and o.occlusion != "transfer" else None)
+OCCLUSION_RAYS = Option("occlusion_rays", defaults.OCCLUSION_RAYS, "rays per vertex for --occlusion",
+                        parse=int_in(1, defaults.MAX_OCCLUSION_RAYS), metavar="K", commands=SCENE_COMMANDS)
+OCCLUSION_ORDER = Option("occlusion_order", defaults.OCCLUSION_ORDER, "SH order of --occlusion transfer",
+                         parse=int_in(0, defaults.MAX_OCCLUSION_ORDER), metavar="N", commands=SCENE_COMMANDS)
 
-@dataclass(eq=False)
-class MeshVisibility:
-    """One mesh's visibility per traced time (``times[k]``, None = the default time):
-    visible fraction (T, n) float32, bent normal (T, n, 3) float32 (world), occluded
-    transfer (T, n, (order+1)²) float32 or None (``ao``)."""
-
-    times: list
-    occlusion: np.ndarray
-    bent: np.ndarray
-    transfer_occluded: np.ndarray | None = None
-
-    def at(self, time) -> int:
-        return time_index(self.times, time)
+Options = options_class("VisibilityOptions", OCCLUSION, OCCLUSION_RAYS, OCCLUSION_ORDER)
 
 
-@dataclass(eq=False)
-class Visibility:
-    """Product ``visibility``: per mesh path, its :class:`MeshVisibility`; the settings; the
-    times traced and how many rays were cast."""
-
-    model: str
-    rays: int
-    order: int
-    meshes: dict[str, MeshVisibility] = field(default_factory=dict)
-    times: list = field(default_factory=list)
-    traced: int = 0  # rays this run cast (0 when every configuration came from the cache)
-    configurations: int = 0
+def _decline(inputs: dict, opts) -> str | None:
+    return "--occlusion none: the paper's unoccluded model" if opts.occlusion == "none" else None
 
 
-@dataclass(frozen=True)
-class Options:
-    """What the visibility stage reads of a run's options."""
+def _run(inputs: dict, opts, ctx) -> dict:
+    from stages.lighting.visibility import trace_scene
 
-    occlusion: str = "none"
-    occlusion_rays: int = defaults.OCCLUSION_RAYS
-    occlusion_order: int = defaults.OCCLUSION_ORDER
+    return {"visibility": trace_scene(inputs["scene"], opts.occlusion, opts.occlusion_rays, opts.occlusion_order, ctx)}
 
 
-def _normals_hash(meshes, index_of) -> str:
-    h = sha256()
-    for m in meshes:
-        k = index_of(m)
-        h.update(np.ascontiguousarray(m.local_normals[k], np.float32).tobytes())
-        h.update(np.ascontiguousarray(m.l2w[k], np.float64).tobytes())
-        h.update(repr((m.normals_interpolation, m.orientation)).encode())
-        if m.normal_indices is not None:
-            h.update(np.ascontiguousarray(m.normal_indices, np.int64).tobytes())
-    return h.hexdigest()
-
-
-def trace_mesh(occl: rays_mod.Occluders, mesh, k: int, K: int, order: int | None):
-    """(visible fraction (n,), bent normal (n, 3), occluded transfer (n, nc) or None) of
-    one mesh at time index ``k`` (:mod:`stages.visibility` docstring)."""
-    P, N, G, ok = rays_mod.receivers(mesh, k)
-    n = len(P)
-    occ_frac = np.ones(n, np.float32)
-    bent = N.astype(np.float32)
-    nc = None if order is None else (order + 1) ** 2
-    t_occ = None if nc is None else np.zeros((n, nc), np.float32)
-    idx = np.nonzero(ok)[0]
-    eps = occl.epsilon(P)
-    u0, v0 = rays_mod.lattice(K)
-    per_chunk = max(1, rays_mod.RAYS_PER_CALL * occl.threads // K)
-    for a in range(0, len(idx), per_chunk):
-        sel = idx[a:a + per_chunk]
-        O, D = rays_kernel.make_rays(P[sel], N[sel], G[sel], eps[sel], sel, u0, v0, rays_mod.R2)
-        v, b, t = rays_kernel.accumulate(occl.hits(O, D), D, N[sel], K, order)
-        occ_frac[sel], bent[sel] = v, b
-        if t is not None:
-            t_occ[sel] = t
-    return occ_frac, bent, t_occ
-
-
-def _codec(meshes, nc: int | None) -> Codec:
-    def encode(per_mesh: list) -> tuple[dict, dict]:
-        arrays = {}
-        for i, (o, b, t) in enumerate(per_mesh):
-            arrays[f"{i}.occlusion"], arrays[f"{i}.bent"] = o, b
-            if t is not None:
-                arrays[f"{i}.transfer"] = t
-        return arrays, {"meshes": [m.path for m in meshes]}
-
-    def decode(arrays: dict, meta: dict) -> list:
-        if meta.get("meshes") != [m.path for m in meshes]:
-            raise ValueError("the entry is of other meshes")
-        out = []
-        for i, m in enumerate(meshes):
-            n = len(m.local_normals[0])
-            o, b = arrays[f"{i}.occlusion"], arrays[f"{i}.bent"]
-            t = arrays.get(f"{i}.transfer") if nc is not None else None
-            if o.shape != (n,) or b.shape != (n, 3) or (nc is not None and (t is None or t.shape != (n, nc))):
-                raise ValueError(f"mesh {m.path}: {n} elements expected")
-            out.append((o, b, t))
-        return out
-
-    return Codec(encode, decode)
-
-
-def _run(inputs: dict, opts: Options, ctx) -> dict:
-    meshes = [per_position(m) for m in inputs["scene"].meshes]
-    order = opts.occlusion_order if opts.occlusion == "transfer" else None
-    nc = None if order is None else (order + 1) ** 2
-    times = scene_times(meshes)
-    vis = Visibility(opts.occlusion, opts.occlusion_rays, opts.occlusion_order if order is not None else 0, times=times)
-    results, previous = [], None
-    for t in ctx.progress(times, "visibility"):
-        def index_of(m, t=t):
-            return time_index(m.times, t)
-
-        verts, tris = rays_mod.world_triangles(meshes, index_of)
-        key = {"geometry": rays_mod.geometry_hash(verts, tris), "normals": _normals_hash(meshes, index_of),
-               "model": opts.occlusion, "rays": opts.occlusion_rays, "order": order}
-        if previous is not None and key == previous[0]:
-            results.append(previous[1])
-            continue
-
-        def compute(verts=verts, tris=tris, index_of=index_of):
-            occl = rays_mod.Occluders(verts, tris)
-            out = [trace_mesh(occl, m, index_of(m), opts.occlusion_rays, order) for m in meshes]
-            vis.traced += occl.rays
-            return out
-
-        per_mesh = ctx.cached(key, compute, _codec(meshes, nc))
-        vis.configurations += 1
-        results.append(per_mesh)
-        previous = (key, per_mesh)
-    for i, m in enumerate(meshes):
-        vis.meshes[m.path] = MeshVisibility(
-            times=list(times), occlusion=np.stack([r[i][0] for r in results]),
-            bent=np.stack([r[i][1] for r in results]),
-            transfer_occluded=None if nc is None else np.stack([r[i][2] for r in results]))
-    return {"visibility": vis}
-
-
-def _describe(made: dict, opts: Options) -> str:
+def _describe(made: dict, opts) -> str:
     v = made["visibility"]
     what = f"{opts.occlusion}, {opts.occlusion_rays} rays" + (f", SH {v.order}" if opts.occlusion == "transfer" else "")
     traced = f", {v.traced / 1e6:.1f}M rays traced" if v.traced else ""
@@ -193,6 +48,6 @@ def _describe(made: dict, opts: Options) -> str:
 
 STAGE = Stage(
     name="visibility", needs=("scene",), makes=("visibility",), options=Options, run=_run, describe=_describe,
-    cacheable=True, version=6, cache_unit=("configuration", "geometry, normals, ray settings"),
+    decline=_decline, cacheable=True, version=6, cache_unit=("configuration", "geometry, normals, ray settings"),
     absent="--occlusion none: the paper's unoccluded model", summary="rays against the scene -> visibility per vertex",
 )

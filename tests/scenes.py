@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from samples.make_samples import define_dome, define_mesh, new_stage, uv_sphere
-from stages.image_io import write_exr
+from stages.images.io import write_exr
 
 
 def sphere_scene(tmp: Path, L: np.ndarray | None, *, up_axis="Y", schema="DomeLight", dome_rotate=None,

@@ -7,7 +7,7 @@ import pytest
 
 from conftest import SHARED, read_primvar, write_image
 from scenes import textured_quad_scene as _quad_scene
-from stages.color import decode_transfer
+from stages.images.color import decode_transfer
 
 # 2x2 texture, rows top to bottom: the bottom-left texel is st (0.25, 0.25).
 TEXELS = np.array([[[200, 0, 0], [0, 200, 0]],      # top-left red, top-right green

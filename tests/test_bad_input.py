@@ -68,7 +68,7 @@ def test_bad_texels_error_unless_sanitized(tmp_path, run_cli, bad):
 
 def test_no_meshes(tmp_path, run_cli):
     from samples.make_samples import define_dome, new_stage
-    from stages.image_io import write_exr
+    from stages.images.io import write_exr
 
     write_exr(tmp_path / "sky.exr", np.ones((8, 16, 3)))
     stage = new_stage(tmp_path / "empty.usda")

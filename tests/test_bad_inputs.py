@@ -81,7 +81,7 @@ def _validate(*extra):
 
 def _bake(*extra):
     def build(tmp):
-        from stages.image_io import write_exr
+        from stages.images.io import write_exr
 
         write_exr(tmp / "sky.exr", np.ones((8, 16, 3)))
         return ["bake", tmp / "sky.exr", "-o", tmp / "d.exr", *extra]
@@ -103,7 +103,7 @@ def _symlink_output(tmp):
 
 
 def _bake_over_input(tmp):
-    from stages.image_io import write_exr
+    from stages.images.io import write_exr
 
     write_exr(tmp / "sky.exr", np.ones((8, 16, 3)))
     return ["bake", tmp / "sky.exr", "-o", tmp / "sky.exr"]
@@ -136,7 +136,7 @@ def _over_sublayer(tmp):
 
 
 def _env_over_itself(tmp):
-    from stages.image_io import write_exr
+    from stages.images.io import write_exr
 
     scene = _sphere(tmp, with_dome=False)
     write_exr(tmp / "env.exr", np.ones((8, 16, 3)))
@@ -172,7 +172,7 @@ def _forged_usdc(tmp):
     count = data.rfind(struct.pack("<Q", 4), 0, at)
     data[count:count + 8] = struct.pack("<Q", 1 << 40)  # a trillion points, in an 800-byte file
     path.write_bytes(bytes(data))
-    from stages.image_io import write_exr
+    from stages.images.io import write_exr
 
     write_exr(tmp / "env.exr", np.ones((8, 16, 3)))
     return ["run", path, "--env", tmp / "env.exr", "--no-cache"]

@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 
 from conftest import HDRS
-from stages import latlong
-from stages.bake import BAKE_METHODS, bake
-from stages.bake.brute import irradiance_at
-from stages.radiance import read_texels
+from stages.envmap import latlong
+from stages.envmap.bake import BAKE_METHODS, bake
+from stages.envmap.bake.brute import irradiance_at
+from stages.envmap.radiance import read_texels
 from validation import analytic
 
 
@@ -68,7 +68,7 @@ def test_fft_takes_incommensurate_widths_from_the_window_sums(monkeypatch):
     """63 output columns on a 512-wide map: each column would need a kernel spectrum of its
     own (the old code took ~10 s here, brute ~4 s), so fft takes them from the window sums
     (~0.2 s; the time ratio is measured by ``python -m bench.run --only bake``, not here)."""
-    from stages.bake import window
+    from stages.envmap.bake import window
 
     calls = []
     real = window.irradiance_rows
@@ -84,7 +84,7 @@ def test_fft_counts_the_window_sums_prefix_sums_before_taking_them(monkeypatch, 
     is below the closed form's, but their prefix sums (the whole map x 9 doubles, fresh
     pages) are not: the closed form takes the columns (2048x1024 -> 64x32 took 0.087 s
     the other way, 0.048 s so), and gives the window sums' values."""
-    from stages.bake import fft, window
+    from stages.envmap.bake import fft, window
 
     calls = []
     real = window.prefix_sums
@@ -179,7 +179,7 @@ def test_sh_error_table_reproduces_known_figures(shared):
 
 def test_sh_estimates_match_the_measured_error(shared):
     """auto's estimates (Parseval RMS, tail max) against the measured error of the bake."""
-    from stages.bake import auto
+    from stages.envmap.bake import auto
     from validation.error_table import relative_rms
 
     for name in ("quarry_01_1k", "pisa", "grace"):
@@ -196,7 +196,7 @@ def test_windowed_sh_tail_estimates_match_the_measured_error(hdr):
     """tail_errors with a window (what ``bake --method sh`` prints): the Parseval RMS is the
     measured RMS error of the SH bake against the exact one (the bake clamps negative E,
     which only lowers it: within 15% above), and the max is a bound, for each window."""
-    from stages import spherical_harmonics as sh
+    from stages.envmap import sh
     from validation.error_table import relative_rms
 
     L = read_texels(hdr)
@@ -214,7 +214,7 @@ def test_auto_reports_its_choice(shared, monkeypatch):
     """Where estimating would cost more than a share of the exact bake, auto is the exact
     bake and says so; where the estimates are allowed to run, it takes the cheapest
     candidate within the tolerance, or fft when none is."""
-    from stages.bake import auto
+    from stages.envmap.bake import auto
 
     L = read_texels(shared / "hdr/pisa.hdr")
     D = bake(L, (64, 32), "auto", tolerance=5e-3)
@@ -236,7 +236,7 @@ def test_auto_max_estimate_never_undershoots(hdr):
     """The max-error estimate of every candidate is at least the error measured against
     the exact bake at 256x128 (the old grid-sampled estimate undershot on every shared HDR,
     uffizi's SH 8 by half: 0.16% estimated, 0.34% measured). Measured margin: 1.2-10x."""
-    from stages.bake import auto
+    from stages.envmap.bake import auto
 
     L = read_texels(hdr)
     exact = bake(L, (256, 128), "fft").E
@@ -251,7 +251,7 @@ def test_auto_is_the_exact_bake_at_the_default_size(shared):
     """A 1k map at the default 256x128: the exact bake is predicted cheaper than even the
     projection an estimate needs, so auto returns fft's map itself (the time ratio is
     measured by ``python -m bench.run --only fast``)."""
-    from stages.bake import auto
+    from stages.envmap.bake import auto
 
     L = read_texels(shared / "hdr/quarry_01_1k.hdr")
     cost = auto.predicted_seconds(*L.shape[:2], 256, 128)
@@ -268,7 +268,7 @@ def test_fft_upsampled_map_is_exact_per_texel_without_window_sums(hdr, monkeypat
     phases (the window sums took 2 s at 512x256 from 256x128 and 124 s at 2048x1024 from
     1024x512; now 0.05 s and 2 s). Exact per texel as at the default size, against the
     brute oracle on rows through the poles, the equator and between."""
-    from stages.bake import fft, window
+    from stages.envmap.bake import fft, window
 
     calls = []
     real = window.irradiance_rows
@@ -289,7 +289,7 @@ def test_fft_serves_a_phase_by_the_cheaper_exact_path():
     """The complex closed form costs the same per phase whatever the number of columns that
     share it, the window sums cost per column: a 2x-upsampled width has 2 phases (closed
     form), 300 columns on a 1024-wide map have 75 phases of 4 columns (window sums)."""
-    from stages.bake import fft
+    from stages.envmap.bake import fft
 
     q, frac = fft._column_phases(1024, 2048)
     assert fft._general_groups(frac, 1024, 1024, 512, 512 * 300 * 513) == (0.25, 0.75)

@@ -7,7 +7,7 @@ import pytest
 
 from conftest import read_primvar
 from scenes import sphere_scene
-from stages import latlong
+from stages.envmap import latlong
 from validation import analytic
 
 

@@ -9,9 +9,9 @@ import pytest
 
 from conftest import read_exr
 from scenes import sphere_scene
-from stages.bake import bake
-from stages.image_io import write_exr
-from stages.radiance import read_texels
+from stages.envmap.bake import bake
+from stages.envmap.radiance import read_texels
+from stages.images.io import write_exr
 
 
 @pytest.mark.parametrize("method", ["auto", "fft", "sh", "hybrid"])
@@ -34,7 +34,7 @@ def test_bake_writes_the_diffuse_map_and_says_what_it_did(tmp_path, run_cli, met
 
 
 def test_bake_sh_json_has_the_coefficients(tmp_path, run_cli):
-    from stages.bake import sh
+    from stages.envmap.bake import sh
 
     L = np.random.default_rng(2).random((32, 64, 3))
     write_exr(tmp_path / "env.exr", L)

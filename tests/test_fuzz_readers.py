@@ -21,7 +21,7 @@ FUZZ = settings(max_examples=100, deadline=None, derandomize=True,
 def _seed_images(d):
     """One small valid file per format the radiance stage reads."""
     from conftest import write_image
-    from stages.image_io import write_exr
+    from stages.images.io import write_exr
 
     rng = np.random.default_rng(7)
     L = rng.random((8, 16, 3)).astype(np.float32)
@@ -61,7 +61,7 @@ def seeds(tmp_path_factory):
 
 @pytest.mark.parametrize("ext", ["exr", "hdr", "pfm", "tif", "png", "jpg"])
 def test_image_reader_gives_a_map_or_one_error(ext, seeds, tmp_path):
-    from stages.radiance import load_radiance_map
+    from stages.envmap.radiance import load_radiance_map
 
     @FUZZ
     @given(data=_mutated(seeds[ext]))
@@ -114,7 +114,7 @@ def Xform "World"
 
 
 def test_usd_reader_gives_a_scene_or_one_error(tmp_path):
-    from stages.scene import read_scene
+    from stages.usd.scene import read_scene
 
     @FUZZ
     @given(data=_mutated(_SCENE))
@@ -134,7 +134,7 @@ def test_usd_reader_gives_a_scene_or_one_error(tmp_path):
 def test_usdc_reader_gives_a_scene_or_one_error(tmp_path):
     from pxr import Sdf
 
-    from stages.scene import read_scene
+    from stages.usd.scene import read_scene
 
     text = tmp_path / "seed.usda"
     text.write_bytes(_SCENE)

@@ -1,4 +1,4 @@
-"""Mesh arithmetic (stages/geometry.py) checked against its own full computations."""
+"""Mesh arithmetic (stages/geometry/mesh.py) checked against its own full computations."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from conftest import SHARED
-from stages.geometry import largest_face_normals, repair_normals, smooth_normals
+from stages.geometry.mesh import largest_face_normals, repair_normals, smooth_normals
 
 
 def _meshes():

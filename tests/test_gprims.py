@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from stages import gprims
+from stages.usd import gprims
 
 # (type, attrs, analytic surface area)
 SHAPES = [
@@ -21,7 +21,7 @@ SHAPES = [
 
 
 def _triangles(t: gprims.Tessellation):
-    from stages.geometry import triangulate
+    from stages.geometry.mesh import triangulate
 
     corners = triangulate(t.face_counts)
     idx = t.face_indices[corners]
@@ -92,8 +92,8 @@ def _gprim_scene(tmp_path, L):
 
 
 def test_scene_tessellates_with_world_transforms(tmp_path):
-    from stages.geometry import world_points
-    from stages.scene import read_scene
+    from stages.geometry.mesh import world_points
+    from stages.usd.scene import read_scene
 
     path, _ = _gprim_scene(tmp_path, np.ones((16, 32, 3)))
     scene = read_scene(path)
@@ -132,11 +132,11 @@ def test_run_lists_gprims_and_writes_no_primvars_on_them(tmp_path, run_cli):
 def test_gprim_sphere_lit_from_plus_x_matches_the_exact_sum(tmp_path):
     """E at the tessellated sphere's vertices equals the texel sum at their normals."""
     from pipeline.run import RunOptions
-    from stages import bake, radiance
-    from stages.bake.brute import irradiance_at
-    from stages.geometry import world_points
-    from stages.scene import read_scene
-    from stages.shade import shade_mesh
+    from stages.envmap import bake, radiance
+    from stages.envmap.bake.brute import irradiance_at
+    from stages.geometry.mesh import world_points
+    from stages.lighting.shade import shade_mesh
+    from stages.usd.scene import read_scene
 
     L = np.full((16, 32, 3), 0.05)
     L[7:9, 8] = 50.0  # +X

@@ -14,7 +14,7 @@ import pytest
 
 from conftest import read_primvar
 from samples.make_samples import define_dome, define_mesh, new_stage, uv_sphere
-from stages.image_io import write_exr
+from stages.images.io import write_exr
 
 
 def _instancer_scene(tmp, L, animated=False):
@@ -86,8 +86,8 @@ def test_instancer_is_skipped_without_the_flag(tmp_path, run_cli, env):
 def test_expanded_instances_are_lit_for_their_own_pose(tmp_path, run_cli, env):
     from pxr import Sdf, Usd, UsdGeom
 
-    from stages.bake.brute import irradiance_at
-    from stages.radiance import read_texels
+    from stages.envmap.bake.brute import irradiance_at
+    from stages.envmap.radiance import read_texels
 
     scene = _instancer_scene(tmp_path, env)
     before = hashlib.sha256(scene.read_bytes()).hexdigest()
@@ -124,8 +124,8 @@ def test_expanded_instances_are_lit_for_their_own_pose(tmp_path, run_cli, env):
 
 
 def test_animated_instancer_gives_time_sampled_transforms_and_primvars(tmp_path, run_cli, env):
-    from stages.bake.brute import irradiance_at
-    from stages.radiance import read_texels
+    from stages.envmap.bake.brute import irradiance_at
+    from stages.envmap.radiance import read_texels
 
     scene = _instancer_scene(tmp_path, env, animated=True)
     out = tmp_path / "out.usda"

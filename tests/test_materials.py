@@ -300,7 +300,7 @@ def test_per_pixel_render_of_a_graph_matches_the_image_scaled(tmp_path, run_cli)
 def test_field_bake_from_texels_equals_sampling(rng):
     """The grid fast path (texels at each block's centre) equals bilinear sampling at the
     grid's texel centres, for blocks of 1, 2, 3 and 4 texels."""
-    from stages.material_graph import Images, image_field
+    from stages.looks.graph import Images, image_field
 
     for k in (1, 2, 3, 4):
         img = rng.integers(0, 256, (4 * k, 6 * k, 3)).astype(np.uint8)

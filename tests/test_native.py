@@ -1,4 +1,4 @@
-"""The compiled loops (stages/_native.c) against the numpy computations they replace, and
+"""The compiled loops (stages/kernels/_native.c) against the numpy computations they replace, and
 their checks: bad sizes, types and indices raise, never read or write out of bounds."""
 
 from __future__ import annotations
@@ -6,8 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from stages import native
-from stages.geometry import fan_triangles, smooth_normals
+from stages.geometry.mesh import fan_triangles, smooth_normals
+from stages.kernels import native
 
 
 def _fan_reference(points, counts, indices):
@@ -182,8 +182,8 @@ def test_window_index_counts_the_lit_samples(rng, frac):
 
 
 def test_window_and_prefix_loops_check_their_inputs(rng):
-    from stages import latlong
-    from stages.bake import window
+    from stages.envmap import latlong
+    from stages.envmap.bake import window
 
     L = rng.random((4, 8, 3)).astype(np.float32)
     P = window.prefix_sums(L)

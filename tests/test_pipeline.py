@@ -46,8 +46,8 @@ def test_maps_are_row_major_fresh_and_cached(tmp_path):
     channel-planar from the strips: every pass over rows was 2-3x slower), so a cached map
     and a fresh one are the same array, layout included."""
     from conftest import HDRS
-    from stages import image_io
-    from stages.radiance import _decode_map, _encode_map, load_radiance_map
+    from stages.envmap.radiance import _decode_map, _encode_map, load_radiance_map
+    from stages.images import io as image_io
 
     for hdr in HDRS[:3]:
         assert image_io.read_pixels(hdr).flags.c_contiguous
@@ -77,7 +77,7 @@ def test_repeated_domes_bake_once(tmp_path, run_cli):
 
 def test_write_maps_and_maps_only(tmp_path, run_cli):
     from conftest import read_exr
-    from stages.bake import bake
+    from stages.envmap.bake import bake
 
     L = np.random.default_rng(3).random((16, 32, 3))
     scene = sphere_scene(tmp_path, L)
@@ -92,7 +92,7 @@ def test_write_maps_and_maps_only(tmp_path, run_cli):
 
 def test_samples_generator_reproduces_committed_samples(tmp_path):
     from samples.make_samples import make_samples
-    from stages.radiance import read_texels
+    from stages.envmap.radiance import read_texels
 
     for p in make_samples(tmp_path):
         committed = ROOT / "samples" / p.name
@@ -111,8 +111,8 @@ def test_accuracy_floor_against_exact_texel_sum(tmp_path, run_cli, hdr, up_axis,
     from pxr import Gf, Usd, UsdGeom
 
     from samples.make_samples import define_dome, define_mesh, new_stage, uv_sphere
-    from stages.bake.brute import irradiance_at
-    from stages.radiance import read_texels, world_to_dome
+    from stages.envmap.bake.brute import irradiance_at
+    from stages.envmap.radiance import read_texels, world_to_dome
 
     path = tmp_path / "s.usda"
     stage = new_stage(path, up_axis)

@@ -56,7 +56,7 @@ def test_constant_dome_renders_a_uniform_disc_of_albedo(tmp_path, run_cli, shadi
 
 def test_bright_texel_at_world_plus_x_lights_the_right_side(tmp_path, run_cli):
     """A camera looking down -Z has world +X on the image's right."""
-    from stages import latlong
+    from stages.envmap import latlong
 
     L = np.full((32, 64, 3), 0.01)
     u, v = 0.25, 0.5  # +X in the dome frame (docs/conventions.md, "Dome orientation"); identity dome = world
@@ -135,7 +135,7 @@ def _read_png(path) -> np.ndarray:
 
 
 def test_filmic_tone_curve_compresses_instead_of_clipping(tmp_path, run_cli):
-    from stages.render import filmic
+    from stages.images.display import filmic
 
     scene = sphere_scene(tmp_path, np.full((32, 64, 3), 2.0))
     _camera(scene)
@@ -156,10 +156,10 @@ def _pixel_st(W, H, z, half_fov_tan):
 
 @pytest.mark.parametrize("wrap", ["repeat", "mirror", "clamp", "black"])
 def test_pixel_mode_samples_the_albedo_texture_per_pixel_like_the_cpu(tmp_path, run_cli, wrap):
-    """Each pixel shows ρ(st) · E/π with ρ bilinear in the texture as stages.uv_texture samples
+    """Each pixel shows ρ(st) · E/π with ρ bilinear in the texture as stages.looks.uv samples
     it, st (0, 0) at the lower left, for every wrap mode (st spans [-0.5, 1.5])."""
-    from stages.color import decode_transfer
-    from stages.uv_texture import sample
+    from stages.images.color import decode_transfer
+    from stages.looks.uv import sample
 
     rng = np.random.default_rng(3)
     texels = rng.integers(0, 256, (3, 4, 3)).astype(np.uint8)

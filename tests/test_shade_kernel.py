@@ -5,11 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from stages import shade_kernel
-from stages.bake import bake
-from stages.material_graph import MeshMaterial
-from stages.scene import MeshData
-from stages.shade import shade_mesh
+from stages.envmap.bake import bake
+from stages.kernels import shade as shade_kernel
+from stages.lighting.shade import shade_mesh
+from stages.looks.graph import MeshMaterial
+from stages.usd.scene import MeshData
 
 
 class _Dome:

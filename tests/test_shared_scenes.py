@@ -45,7 +45,7 @@ def test_shared_scene_runs(tmp_path, run_cli, shared, rel, needs_env):
 
 
 def test_mcusd_dome_is_stretched_with_a_warning_and_srgb_decoded(tmp_path, run_cli, shared):
-    from stages.radiance import load_radiance_map, read_texels
+    from stages.envmap.radiance import load_radiance_map, read_texels
 
     code, out, err = run_cli("run", shared / "usd/McUsd/McUsd.usda", "-o", tmp_path / "m.usda")
     assert code == 0 and "not 2:1" in out and "stretched" in out
@@ -70,8 +70,8 @@ def test_small_object_sun_lights_the_side_facing_it(tmp_path, run_cli, shared):
     """SmallObjectTest (Z-up, rotateX:Zup = 90): the brightest vertex faces the sun."""
     from pxr import Usd, UsdGeom
 
-    from stages import latlong
-    from stages.radiance import read_texels
+    from stages.envmap import latlong
+    from stages.envmap.radiance import read_texels
 
     code, _, err = run_cli("run", shared / "usd/SmallObjectTest/test.usda", "-o", tmp_path / "s.usda")
     assert code == 0, err
@@ -83,7 +83,7 @@ def test_small_object_sun_lights_the_side_facing_it(tmp_path, run_cli, shared):
     E, _ = read_primvar(tmp_path / "s.usda", "/TestMesh")
     stage = Usd.Stage.Open(str(tmp_path / "s.usda"))
     mesh = UsdGeom.Mesh(stage.GetPrimAtPath("/TestMesh"))
-    from stages.geometry import smooth_normals
+    from stages.geometry.mesh import smooth_normals
 
     N = smooth_normals(np.array(mesh.GetPointsAttr().Get(), dtype=np.float64),
                        np.array(mesh.GetFaceVertexCountsAttr().Get()), np.array(mesh.GetFaceVertexIndicesAttr().Get()))

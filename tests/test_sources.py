@@ -1,4 +1,4 @@
-"""The sun/sky split's weighted quantiles (stages/sources.py): the O(n) bracketed selection
+"""The sun/sky split's weighted quantiles (stages/envmap/sources.py): the O(n) bracketed selection
 against the full descending sort it replaced, on the shared HDRs and on adversarial data."""
 
 from __future__ import annotations
@@ -9,7 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from conftest import HDRS
-from stages import latlong, sources
+from stages.envmap import latlong, sources
 
 
 def _by_full_sort(v, w, target):
@@ -22,7 +22,7 @@ def _by_full_sort(v, w, target):
 
 @pytest.mark.parametrize("hdr", HDRS, ids=lambda p: p.stem)
 def test_split_thresholds_equal_the_full_sort_on_the_shared_hdrs(hdr):
-    from stages.radiance import read_texels
+    from stages.envmap.radiance import read_texels
 
     L = read_texels(hdr)
     _check_thresholds(L)  # as read: RGBE's quantised texels tie

@@ -12,8 +12,8 @@ from test_render import _SKIP, _camera
 
 from conftest import HDRS, SHARED, read_exr
 from scenes import sphere_scene
-from stages import latlong, zonal
-from stages import specular_maps as sm
+from stages.envmap import ladder as sm
+from stages.envmap import latlong, zonal
 
 needs_gl = pytest.mark.skipif(_SKIP is not None, reason=_SKIP or "")
 QUARRY = SHARED / "hdr/quarry_01_1k.hdr"
@@ -47,7 +47,7 @@ def test_zonal_convolution_refuses_grids_that_do_not_divide_the_map(rng):
 def test_ladder_levels_equal_brute_force_on_a_real_hdr(rng):
     """Every level of quarry_01_1k's ladder at 40 random texel centres of its grid: the
     exact texel sum over all 1024x512 texels, to 1e-10 of the level's largest value."""
-    from stages.radiance import read_texels
+    from stages.envmap.radiance import read_texels
 
     L = read_texels(QUARRY)
     ladder = sm.build_ladder(L)
@@ -110,7 +110,7 @@ def test_the_roughest_level_is_the_cosine_weighted_mean(rng):
     """α = 1: GGX at N = V = R is D = 1/π, so P(R) is the cosine-weighted mean: the
     diffuse map E over the diffuse map of a constant dome (≈ E/π; the texel sums' own
     normalisation), from an independent method (the brute bake)."""
-    from stages.bake import bake
+    from stages.envmap.bake import bake
 
     L = _linear_map(1.0, np.array([0.2, 0.5, -0.1]), 256) + 0.1 * rng.random((128, 256, 3))
     L = latlong.block_mean(L, 256)
@@ -196,7 +196,7 @@ def test_white_furnace_within_the_compensation_bound(roughness):
 def test_metal_has_no_diffuse_lobe_and_f0_by_model():
     """UsdPreviewSurface: metallic 1 makes F0 the diffuse colour and ρ 0; metallic 0 gives
     the ior's dielectric F0; the specular workflow takes specularColor."""
-    from stages.material_graph import Const, Surface
+    from stages.looks.graph import Const, Surface
 
     def preview(**kw):
         params = {k: Const(np.atleast_1d(np.asarray(v, float))) for k, v in kw.items()}
@@ -372,7 +372,7 @@ def test_write_maps_writes_the_ladder_its_index_and_the_table(tmp_path, run_cli)
 @pytest.mark.skipif(not HDRS, reason="needs ../shared/data")
 def test_ladder_of_a_real_hdr_is_finite_and_non_negative():
     """Every level of a real HDR's ladder (its cost is the bench's business, bench/specular.py)."""
-    from stages.radiance import read_texels
+    from stages.envmap.radiance import read_texels
 
     ladder = sm.build_ladder(read_texels(HDRS[0]))
     for lv in ladder.levels:

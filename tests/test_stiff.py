@@ -17,10 +17,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from stages import latlong
-from stages.bake import bake
 from stages.common.errors import IblError
-from stages.diffuse_map import DiffuseMap
+from stages.envmap import latlong
+from stages.envmap.bake import bake
+from stages.envmap.diffuse_map import DiffuseMap
 
 EXACT = ("fft", "window")
 BOUNDS = {"fft": 1e-9, "window": 1e-9, "sh2": 0.1, "sh8": 0.06, "hybrid": 1e-3, "auto": 5e-3}
@@ -129,8 +129,8 @@ def test_half_float_max_and_denormals():
 def test_bad_texels_never_reach_a_bake(tmp_path, bad):
     """The radiance stage refuses them (the count and first texel named) or, with
     --sanitize, replaces them: a bake never sees a NaN, Inf or negative texel."""
-    from stages.image_io import write_exr
-    from stages.radiance import load_radiance_map
+    from stages.envmap.radiance import load_radiance_map
+    from stages.images.io import write_exr
 
     L = np.ones((16, 32, 3))
     L[4, 6, 2] = bad
@@ -146,7 +146,7 @@ def test_bad_texels_never_reach_a_bake(tmp_path, bad):
 
 
 def test_normals_at_poles_seam_zero_and_non_unit():
-    from stages.geometry import world_normals
+    from stages.geometry.mesh import world_normals
 
     rng = np.random.default_rng(1)
     D = bake(rng.random((32, 64, 3)) + 0.5, (32, 16), "fft")

@@ -7,9 +7,9 @@ import pytest
 
 from conftest import SHARED, write_image
 from scenes import sphere_scene
-from stages import latlong, layouts
-from stages.bake import bake
-from stages.radiance import load_radiance_map, read_texels
+from stages.envmap import latlong, layouts
+from stages.envmap.bake import bake
+from stages.envmap.radiance import load_radiance_map, read_texels
 
 needs_shared = pytest.mark.skipif(not SHARED.is_dir(), reason="needs ../shared/data")
 
@@ -35,7 +35,7 @@ LAYOUT_SIZES = {"angular": (512, 512), "mirroredBall": (512, 512), "cubeMapVerti
 @pytest.mark.parametrize("hdr", ["quarry_01_1k", "pisa"])
 def test_layout_round_trip_keeps_irradiance(tmp_path, layout, hdr):
     """Lat-long -> layout (written as EXR) -> read back: E within 0.5% (measured <= 0.08%)."""
-    from stages.image_io import write_exr
+    from stages.images.io import write_exr
 
     L = read_texels(SHARED / "hdr" / f"{hdr}.hdr")
     img = layouts.resample(L, "latlong", layout, LAYOUT_SIZES[layout])
@@ -92,7 +92,7 @@ def test_one_texel_sun_keeps_its_power_through_every_layout():
 
 def test_automatic_layout(tmp_path):
     from stages.common.errors import IblError
-    from stages.image_io import write_exr
+    from stages.images.io import write_exr
 
     write_exr(tmp_path / "cross.exr", np.ones((64, 48, 3)))
     assert load_radiance_map(str(tmp_path / "cross.exr")).layout == "cubeMapVerticalCross"
@@ -114,7 +114,7 @@ def test_angular_dome_lights_a_scene_like_its_latlong(tmp_path, run_cli):
     """Through USD: the same environment as lat-long and as an angular map, same primvars."""
     from conftest import read_primvar
     from samples.make_samples import sky_with_sun
-    from stages.image_io import write_exr
+    from stages.images.io import write_exr
 
     L = sky_with_sun(256, 128, sun_radiance=2e3)
     ref = sphere_scene(tmp_path, L, name="ll")
@@ -183,7 +183,7 @@ def test_exr_chromaticities_are_honoured(tmp_path, rng):
 
 
 def test_radiance_hdr_rgbe_and_xyze(tmp_path, rng):
-    from stages import color
+    from stages.images import color
 
     ref = _ref(rng)
     write_image(tmp_path / "a.hdr", ref)
@@ -199,7 +199,7 @@ def test_radiance_hdr_rgbe_and_xyze(tmp_path, rng):
 
 
 def test_pfm_png_jpeg_tiff(tmp_path, rng):
-    from stages.color import decode_transfer
+    from stages.images.color import decode_transfer
 
     ref = _ref(rng)
     # PFM by its definition: scanlines stored bottom to top, little-endian for a negative scale.
@@ -244,7 +244,7 @@ def test_authored_color_space_wins(tmp_path, run_cli, rng):
         assert run_cli("run", scene)[0] == 0
     E_srgb = read_primvar(tmp_path / "srgb/scene.ibl.usd", "/World/Sphere")[0]
     E_raw = read_primvar(tmp_path / "raw/scene.ibl.usd", "/World/Sphere")[0]
-    from stages.color import decode_transfer
+    from stages.images.color import decode_transfer
 
     assert np.allclose(E_raw / E_srgb, (128 / 255) / decode_transfer(128 / 255, "srgb_rec709_scene"), rtol=2e-3)
 
@@ -278,7 +278,7 @@ def test_truncated_and_corrupt_files_fail_cleanly(tmp_path, run_cli, rng, ext, f
 def test_color_conversions_match_gf(rng):
     from pxr import Gf
 
-    from stages import color
+    from stages.images import color
 
     for src in color._SPACES:
         for dst in color.WORKING_SPACES:
@@ -332,7 +332,7 @@ def test_color_temperature_6500_matches_usdlux(tmp_path, run_cli):
 # --- bad texels and huge maps ------------------------------------------------------------
 
 def test_sanitize_mean_uses_the_neighbours(tmp_path):
-    from stages.image_io import write_exr
+    from stages.images.io import write_exr
 
     L = np.full((16, 32, 3), 2.0)
     L[5, 7] = np.nan
@@ -349,7 +349,7 @@ def test_sanitize_mean_uses_the_neighbours(tmp_path):
 def test_wide_latlong_is_reduced_in_strips_keeping_power(tmp_path):
     """A map wider than --max-map-width is read in strips and reduced by an integer factor,
     each block its power over its own solid angle: total power kept to rounding."""
-    from stages.image_io import write_exr
+    from stages.images.io import write_exr
 
     rng = np.random.default_rng(3)
     L = rng.random((256, 512, 3))
@@ -408,7 +408,7 @@ def test_color_space_api_on_an_ancestor_is_honoured(tmp_path, run_cli):
         assert run_cli("run", scene)[0] == 0
     E_srgb = read_primvar(tmp_path / "srgb/scene.ibl.usd", "/World/Sphere")[0]
     E_api = read_primvar(tmp_path / "api/scene.ibl.usd", "/World/Sphere")[0]
-    from stages.color import decode_transfer
+    from stages.images.color import decode_transfer
 
     assert np.allclose(E_api / E_srgb, (128 / 255) / decode_transfer(128 / 255, "srgb_rec709_scene"), rtol=2e-3)
 
@@ -416,6 +416,6 @@ def test_color_space_api_on_an_ancestor_is_honoured(tmp_path, run_cli):
 def test_cli_lists_the_working_spaces_the_colour_stage_converts_to():
     """The CLI keeps its own copy (so --help imports nothing); it must not drift."""
     from pipeline.cli import _WORKING_SPACES
-    from stages.color import WORKING_SPACES
+    from stages.images.color import WORKING_SPACES
 
     assert sorted(_WORKING_SPACES) == sorted(WORKING_SPACES)

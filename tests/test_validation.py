@@ -158,8 +158,8 @@ def test_in_kernel_replicate_sums_equal_the_host_samples_path(mit):
 def test_our_bake_matches_mitsuba_on_every_shared_hdr(mit, hdr):
     """The pipeline's E (exact fft bake at 256x128, bilinear lookup) within 0.5% relative
     RMS of the texel-aligned Mitsuba reference, whose noise is far below that."""
-    from stages import bake
-    from stages.radiance import load_radiance_map
+    from stages.envmap import bake
+    from stages.envmap.radiance import load_radiance_map
     from validation import reference
     from validation.validate import compare
 
@@ -179,7 +179,7 @@ def test_envmap_to_world_matches_our_dome_transform(mit, tmp_path):
     """For a rotated dome, Mitsuba's envmap radiance in world direction w equals the texel
     our dome frame puts there: the texel at uv(w · world_to_dome)."""
     from pipeline.run import RunOptions, run
-    from stages import latlong
+    from stages.envmap import latlong
     from validation import convert, reference
 
     rng = np.random.default_rng(5)
@@ -205,8 +205,8 @@ def test_mitsuba_camera_matches_pxr_projection(mit, tmp_path):
     the ray Mitsuba's sensor shoots through (x, y)."""
     from pxr import Gf, Usd, UsdGeom
 
-    from stages.render import camera_from_usd
-    from stages.scene import read_scene
+    from stages.gl.camera import camera_from_usd
+    from stages.usd.scene import read_scene
     from validation import convert
 
     scene = sphere_scene(tmp_path, np.ones((8, 16, 3)))

@@ -1,4 +1,4 @@
-"""Occlusion (stages/visibility.py, stages/shadows.py, stages/rays.py): physics first.
+"""Occlusion (stages/lighting/visibility.py, stages/lighting/shadows.py, stages/geometry/rays.py): physics first.
 
 Closed forms under a constant dome of radiance L: a unit disk at height h over an
 upward-facing point leaves E = πL h²/(1 + h²); inside a closed box E = 0; beside an
@@ -65,7 +65,7 @@ def test_disk_at_height_h(tmp_path, h, model):
 def test_inside_a_closed_box_is_dark(tmp_path):
     """Every ray is blocked, the sun's too: E = 0, up to the order-8 SH truncation of the
     sky (what the exact bake has and its SH does not: 2e-5 of E here)."""
-    from stages.image_io import write_exr
+    from stages.images.io import write_exr
 
     L = np.ones((64, 128, 3))
     L[20, 40] = 5e4  # a sun
@@ -97,8 +97,8 @@ def test_a_lone_convex_object_is_the_unoccluded_bake(tmp_path, model, shared):
     """A sphere alone under quarry (sun included): no ray finds an occluder beyond the
     facets' own grazing angles, so E equals the unoccluded bake (transfer: exactly where no
     ray was blocked; ao: through the bent normal, = N there)."""
-    from stages.image_io import write_exr
-    from stages.radiance import read_texels
+    from stages.envmap.radiance import read_texels
+    from stages.images.io import write_exr
 
     write_exr(tmp_path / "q.exr", read_texels(shared / "hdr/quarry_01_1k.hdr"))
     scene = _scene(tmp_path, {"Receiver": uv_sphere(96, 48)}, "./q.exr")
@@ -153,8 +153,8 @@ def test_occlusion_primvars_and_provenance(tmp_path):
 
 
 def test_relighting_with_another_hdr_reuses_the_tracing(tmp_path, shared):
-    from stages.image_io import write_exr
-    from stages.radiance import read_texels
+    from stages.envmap.radiance import read_texels
+    from stages.images.io import write_exr
 
     for name in ("quarry_01_1k", "venice_sunset_1k"):
         write_exr(tmp_path / f"{name}.exr", read_texels(shared / f"hdr/{name}.hdr"))
@@ -218,7 +218,8 @@ def test_degenerate_triangles_and_huge_coordinates(tmp_path, run_cli):
 
 
 def test_kernel_rays_equal_the_numpy_reference():
-    from stages import rays, rays_kernel
+    from stages.geometry import rays
+    from stages.kernels import rays as rays_kernel
 
     rng = np.random.default_rng(5)
     N = rng.standard_normal((50, 3))
@@ -230,7 +231,7 @@ def test_kernel_rays_equal_the_numpy_reference():
     ref = rays.cosine_directions(N, idx, 64).reshape(-1, 3)
     assert np.abs(D - ref).max() < 1e-6 and np.allclose(O, np.repeat(P + 1e-3 * G, 64, axis=0), atol=1e-6)
     assert ((D.reshape(50, 64, 3) * N[:, None]).sum(-1) >= -1e-6).all()  # the upper hemisphere
-    from stages import spherical_harmonics as sh
+    from stages.envmap import sh
 
     hit = np.where(rng.random(50 * 64) < 0.4, 0, -1).astype(np.int32)
     vis, bent, T = rays_kernel.accumulate(hit, D, N, 64, 4)

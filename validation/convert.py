@@ -43,8 +43,8 @@ def dome_texels(dome, j: int = 0, aligned: bool = True) -> np.ndarray:
 def mesh_triangles(mesh, shading, material, k: int, working_space: str):
     """World positions, unit normals and ρ per corner (3 per triangle), triangles wound
     counter-clockwise about their shading normal: (n_tri·3, 3) arrays each."""
-    from stages.geometry import triangulate
-    from stages.render import mesh_corners
+    from stages.geometry.mesh import triangulate
+    from stages.gl.render import mesh_corners
 
     pos, nrm, _, rho, _, _ = mesh_corners(mesh, shading, material, k, np.pi, working_space)  # scale π: ρ
     tri = triangulate(mesh.face_counts)

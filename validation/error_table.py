@@ -26,7 +26,7 @@ SETTINGS = [("sh", 2, "none"), ("sh", 2, "hann"), ("sh", 2, "lanczos"), ("sh", 2
 
 def relative_rms(E: np.ndarray, E_exact: np.ndarray) -> float:
     """Solid-angle weighted relative RMS over a lat-long grid, worst channel."""
-    from stages import latlong
+    from stages.envmap import latlong
 
     H, W, _ = E.shape
     om = latlong.row_solid_angles(W, H)[:, None, None]
@@ -37,8 +37,8 @@ def relative_rms(E: np.ndarray, E_exact: np.ndarray) -> float:
 
 def table(hdr_dir: Path, size=(128, 64)) -> list[dict]:
     """One row per (probe, setting): rms, max relative error and negative texels before clamping."""
-    from stages.bake import bake
-    from stages.radiance import read_texels
+    from stages.envmap.bake import bake
+    from stages.envmap.radiance import read_texels
 
     rows = []
     for name in PROBES:

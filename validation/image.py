@@ -40,7 +40,7 @@ def heat_map_figure(path: Path, ours: np.ndarray, ref: np.ndarray, rel: np.ndarr
     import matplotlib.pyplot as plt
 
     from stages.common.atomic import output_path
-    from stages.render import to_display
+    from stages.images.display import to_display
 
     fig, axes = plt.subplots(1, 3, figsize=(12, 3.2), dpi=100)
     for ax, img, title in ((axes[0], ours, "ours (OpenGL)"), (axes[1], ref, "Mitsuba direct")):
@@ -60,9 +60,9 @@ def heat_map_figure(path: Path, ours: np.ndarray, ref: np.ndarray, rel: np.ndarr
 
 def compare_render(mit, result, opts, out_dir: Path, tx=None) -> tuple[dict, list[Path]]:
     """Render ours and Mitsuba's at ``opts.image_size``; the summary and the files written."""
-    from stages import render as render_stage
-    from stages.geometry import first_time
-    from stages.image_io import write_exr
+    from stages.geometry.mesh import first_time
+    from stages.gl import render as render_stage
+    from stages.images.io import write_exr
     from validation import convert
 
     if len(result["radiance"]) != 1:

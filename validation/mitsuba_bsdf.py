@@ -118,7 +118,7 @@ def register(mit) -> None:
 def bsdf_dict(f0, roughness: float, table: np.ndarray) -> dict:
     """The ``ibl_surface`` dict of one material (its ρ from the mesh's ``vertex_color``): F0,
     α = roughness² and its row of the split-sum table (n·v by the material's roughness)."""
-    from stages.specular_maps import table_lookup
+    from stages.envmap.ladder import table_lookup
 
     n = table.shape[0]
     nv = (np.arange(n) + 0.5) / n

@@ -53,13 +53,13 @@ def _specular_constants(spec) -> tuple[np.ndarray, float]:
 
 
 def _constant(v) -> float:
-    from stages.material_graph import Const
+    from stages.looks.graph import Const
 
     return float(v.value[0]) if isinstance(v, Const) else float(np.mean(v.bake(256)[..., 0]))
 
 
 def _dielectric_f0(surface) -> float:
-    from stages.specular_maps import f0_from_ior
+    from stages.envmap.ladder import f0_from_ior
 
     f0 = float(f0_from_ior(_constant(surface.param("ior"))))
     if surface.model != "UsdPreviewSurface":
@@ -80,7 +80,7 @@ def base_colours(material, rho: np.ndarray, bsdf: dict) -> np.ndarray:
 def _ggx_single(n, v, ls, f0, alpha):
     """f_ss(l, v) (n·l) for unit n, v (3,) and directions ls (k, 3): GGX D, separable Smith
     G, Schlick F (what the split sum approximates), (k, 3)."""
-    from stages.specular_maps import smith_g1
+    from stages.envmap.ladder import smith_g1
 
     nl = ls @ n
     nv = float(n @ v)
@@ -100,9 +100,9 @@ def split_sum_check(result, camera, points: int = 64, seed: int = 0) -> dict:
     """The split sum's two errors at up to ``points`` vertices of the specular meshes that
     face the camera (module docstring): RMS relative to the pixel's whole radiance, and the
     share of the multiple-scattering term."""
-    from stages import latlong, zonal
-    from stages import specular_maps as sm
-    from stages.geometry import world_normals, world_points
+    from stages.envmap import ladder as sm
+    from stages.envmap import latlong, zonal
+    from stages.geometry.mesh import world_normals, world_points
 
     spec_maps = result["specular_maps"]
     dome, dmap = result["radiance"][0], result["diffuse_maps"].by_dome[0]

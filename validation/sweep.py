@@ -27,8 +27,8 @@ OCCLUSION_SETTINGS = ([("ao", k, 0) for k in (32, 128, 512)]
 
 def bake_settings() -> list[tuple[str, str, tuple[int, int], dict]]:
     """(family, label, diffuse-map size, bake parameters) of every bake setting swept: the
-    ``sweep`` entries of :data:`stages.bake.BAKE_METHODS`."""
-    from stages.bake import BAKE_METHODS
+    ``sweep`` entries of :data:`stages.envmap.bake.BAKE_METHODS`."""
+    from stages.envmap.bake import BAKE_METHODS
 
     out = []
     for m in BAKE_METHODS.values():
@@ -95,7 +95,7 @@ def sweep(mit, result, pts, scenes, opts, out_dir: Path, stream, tx=None) -> tup
     summary (one row per setting) and the files written."""
     from tqdm import tqdm
 
-    from stages import bake
+    from stages.envmap import bake
     from validation import reference
     from validation.common import compare
 

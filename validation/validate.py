@@ -94,11 +94,11 @@ def lit_points(meshes, shadings, max_points: int, seed: int = 0) -> LitPoints:
 
     An element's position is the mean of the corners that use it (the point for
     vertex interpolation, the corner for faceVarying, the centroid for uniform), moved
-    :data:`stages.geometry.INSET` into its faces, as the occlusion stages place it.
+    :data:`stages.geometry.mesh.INSET` into its faces, as the occlusion stages place it.
     Zero-length normals are left out. More than ``max_points`` elements are subsampled
     uniformly at random (``seed``), the same ones on every run of the same scene.
     """
-    from stages.geometry import INSET, element_positions, world_normals
+    from stages.geometry.mesh import INSET, element_positions, world_normals
 
     P, N, E, M, X = [], [], [], [], []
     for i, (m, s) in enumerate(zip(meshes, shadings)):
@@ -234,7 +234,7 @@ def _validate(opts: ValidateOptions, stream, out_dir: Path, tx) -> tuple[dict, i
         print(f"warning: {mit.warning}", file=stream)
     meshes = result["scene"].meshes
     if opts.occlusion != "none":  # the occlusion stages light one element per position
-        from stages.geometry import per_position
+        from stages.geometry.mesh import per_position
 
         meshes = [per_position(m) for m in meshes]
     pts = lit_points(meshes, result["vertex_values"], opts.max_points, opts.seed)

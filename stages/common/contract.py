@@ -82,9 +82,10 @@ class Stage:
         Product names (docs/stages.md lists them). Each product is made by exactly one
         stage; a stage runs when a requested product depends on what it makes.
     may_need
-        Products it uses only under some options: ``{product: wanted(options) -> bool}``
-        (the write stage wants ``dome_sh`` only for ``--method sh``). Unwanted ones are not
-        made for it and its inputs hold None for them.
+        Products it uses only under some options: ``{product: wanted(run options) -> bool}``
+        (the write stage wants ``dome_sh`` only for ``--method sh``); the predicate reads the
+        *run's* options, so a stage can follow an option another stage declares without
+        declaring it. Unwanted ones are not made for it and its inputs hold None for them.
     options
         A frozen dataclass; each field is read from the run's options of the same name.
     run
@@ -127,8 +128,8 @@ class Stage:
     cache_unit: tuple[str, str] = ("entry", "inputs, parameters")
 
     def needs_for(self, options) -> tuple[str, ...]:
-        """The products it needs under ``options`` (its own options dataclass, or None for
-        the static plan: only :attr:`needs`)."""
+        """The products it needs under ``options`` (the run's options, or None for the
+        static plan: only :attr:`needs`)."""
         if options is None:
             return self.needs
         return self.needs + tuple(p for p, wanted in self.may_need.items() if wanted(options))

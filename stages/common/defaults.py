@@ -1,7 +1,15 @@
 """The defaults a user sees in ``--help`` and gets from the Python API, spelled once.
 
-No imports: the CLI reads these without loading numpy or USD.
+No heavy imports: the CLI reads these without loading numpy or USD.
 """
+
+from schemas import COLOR_SPACE as DEFAULT_WORKING_SPACE
+
+#: The linear working spaces (``--color-space``): every colour the pipeline computes is in
+#: one of these; :mod:`stages.images.color` holds their primaries (tested to agree).
+WORKING_SPACES = ("lin_rec709_scene", "lin_ap1_scene", "lin_ap0_scene", "lin_rec2020_scene",
+                  "lin_p3d65_scene", "lin_adobergb_scene", "lin_ciexyzd65_scene")
+assert DEFAULT_WORKING_SPACE in WORKING_SPACES
 
 #: Diffuse-map (width, height). Measured (README, "Diffuse-map size"): bilinear lookup of
 #: a 256x128 map differs from the exact texel sum by <= 0.05% RMS on all nine shared HDRs.
@@ -10,7 +18,7 @@ RESOLUTION = (256, 128)
 #: --update-refs``'s relative RMS tolerance.
 TOLERANCE = 5e-3
 #: Lat-long maps wider than this are reduced, power-preserving, while they are read
-#: (stages.radiance explains the choice).
+#: (stages.envmap.radiance explains the choice).
 MAX_MAP_WIDTH = 4096
 #: ``validate``: Mitsuba samples per vertex, and the most vertices validated (a fixed subset).
 VALIDATE_SPP = 4096

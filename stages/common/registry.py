@@ -2,7 +2,7 @@
 
 In the manner of colour-science's ``*_METHODS`` mappings: a read-only mapping from name to
 entry, whose lookup of an unknown name lists the valid ones. Entries may name their
-implementation lazily (``"stages.bake.fft:bake_fft"``) so that the CLI can build its
+implementation lazily (``"stages.envmap.bake.fft:bake_fft"``) so that the CLI can build its
 ``choices=`` from a registry without importing numpy.
 """
 

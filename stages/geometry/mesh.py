@@ -1,0 +1,327 @@
+"""Mesh arithmetic shared by the stages: primvar element maps, normals, triangles, times.
+
+Conventions (docs/conventions.md): USD row vectors (``p_world = p_local · L2W``), normals
+by the inverse transpose of L2W, faces wound right-handed unless ``orientation`` says
+leftHanded, polygons fanned from their first vertex.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def element_count(interpolation: str, n_points: int, face_counts: np.ndarray) -> int:
+    """Number of primvar elements a mesh needs for ``interpolation``.
+
+    >>> element_count("faceVarying", 4, np.array([3, 3]))
+    6
+    """
+    return {
+        "constant": 1,
+        "uniform": len(face_counts),
+        "vertex": n_points,
+        "varying": n_points,
+        "faceVarying": int(face_counts.sum()),
+    }[interpolation]
+
+
+def face_varying_map(interpolation: str, face_counts: np.ndarray, face_indices: np.ndarray) -> np.ndarray:
+    """For each face-vertex, the index of the element a primvar of ``interpolation`` uses."""
+    if interpolation in ("vertex", "varying"):
+        return face_indices
+    if interpolation == "faceVarying":
+        return np.arange(face_indices.size)
+    if interpolation == "uniform":
+        return np.repeat(np.arange(face_counts.size), face_counts)
+    return np.zeros(face_indices.size, dtype=np.int64)  # constant
+
+
+def row_norms(a: np.ndarray) -> np.ndarray:
+    """Euclidean length of each row of (n, 3) ``a``: ``np.linalg.norm(a, axis=1)`` without
+    its reduction over a short axis (0.3 s against 0.02 s for 4M rows). No rescaling: for
+    coordinates and normals, whose squares do not overflow."""
+    return np.sqrt(np.einsum("ij,ij->i", a, a))
+
+
+def world_normals(local: np.ndarray, l2w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Unit world normals (n, 3) and a mask of the zero-length (or non-finite) ones, which
+    are set to +Y (any direction: callers give them no light)."""
+    m = np.asarray(l2w, dtype=np.float64)[:3, :3]
+    n = local @ np.linalg.inv(m).T
+    length = row_norms(n)[:, None]
+    bad = (length[:, 0] <= 1e-30) | ~np.isfinite(length[:, 0])
+    n = np.divide(n, length, out=np.zeros_like(n), where=~bad[:, None])
+    n[bad] = (0.0, 1.0, 0.0)
+    return n, bad
+
+
+def fan_triangles(counts: np.ndarray, indices: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Fan triangulation of polygons: (i0, i1, i2) point indices per triangle and the face
+    each triangle comes from. A mesh of one polygon size (all quads, all triangles: most
+    meshes) is a reshape; mixed sizes take the general path."""
+    counts = np.asarray(counts)
+    if counts.size and counts.min() == counts.max():
+        c = int(counts[0])
+        corners = np.asarray(indices).reshape(-1, c)
+        if c == 3:
+            return corners[:, 0].copy(), corners[:, 1].copy(), corners[:, 2].copy(), np.arange(len(counts))
+        return (np.repeat(corners[:, 0], c - 2), corners[:, 1:-1].ravel(), corners[:, 2:].ravel(),
+                np.repeat(np.arange(len(counts)), c - 2))
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    ntri = counts - 2
+    face_of_tri = np.repeat(np.arange(len(counts)), ntri)
+    k = np.arange(ntri.sum()) - np.repeat(np.cumsum(ntri) - ntri, ntri) + 1
+    s = np.take(starts, face_of_tri)
+    return np.take(indices, s), np.take(indices, s + k), np.take(indices, s + k + 1), face_of_tri
+
+
+def _fan_cross(points: np.ndarray, i0: np.ndarray, i1: np.ndarray, i2: np.ndarray) -> list[np.ndarray]:
+    """The fan triangles' unnormalised normals ``(p1 - p0) x (p2 - p0)`` (twice their area
+    vectors), as three component arrays: per-component gathers and products in blocks
+    that stay in cache, over the cores (np.cross and row gathers on millions of
+    triangles cost 5-10x more: every temporary of theirs goes through memory)."""
+    from stages.common.threads import in_threads, split_among_cores
+
+    P = np.ascontiguousarray(np.asarray(points, dtype=np.float64).T)
+    m = len(i0)
+    out = [np.empty(m) for _ in range(3)]
+    block = 1 << 15
+
+    def run(starts):
+        for s0 in starts:
+            t = slice(s0, min(m, s0 + block))
+            j0, j1, j2 = i0[t], i1[t], i2[t]
+            a, b = [], []
+            for c in range(3):
+                p0 = np.take(P[c], j0)
+                a.append(np.take(P[c], j1) - p0)
+                b.append(np.take(P[c], j2) - p0)
+            np.subtract(a[1] * b[2], a[2] * b[1], out=out[0][t])
+            np.subtract(a[2] * b[0], a[0] * b[2], out=out[1][t])
+            np.subtract(a[0] * b[1], a[1] * b[0], out=out[2][t])
+
+    in_threads(run, split_among_cores(list(range(0, m, block))))
+    return out
+
+
+def _unit_rows(out: np.ndarray) -> np.ndarray:
+    """Rows scaled to unit length; zero rows stay zero."""
+    norm = row_norms(out)
+    zero = ~(norm > 0)
+    norm[zero] = 1.0
+    out /= norm[:, None]
+    out[zero] = 0.0
+    return out
+
+
+def smooth_normals(points: np.ndarray, counts: np.ndarray, indices: np.ndarray) -> np.ndarray:
+    """Area-weighted vertex normals (unit; zero where a vertex touches no area), (n, 3) float64.
+
+    Each polygon is fanned from its first vertex; the unnormalised cross products
+    (twice the triangle areas) are summed onto the vertices, right-handed winding. One
+    compiled pass (:func:`stages.kernels.native.fan_normals`; 4.2M points of quads ~0.1 s, the numpy
+    gathers and bincounts it replaced ~1 s). Counts that do not add up to the indices, or
+    an index outside the points, raise ValueError.
+
+    >>> pts = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0.]])
+    >>> smooth_normals(pts, np.array([3]), np.array([0, 1, 2])).tolist()[0]
+    [0.0, 0.0, 1.0]
+    """
+    from stages.kernels import native
+
+    P = np.ascontiguousarray(points, dtype=np.float64)
+    out = np.empty_like(P)
+    native.fan_normals(P, _indices(counts), _indices(indices), out)  # one pass over the faces, compiled
+    return out
+
+
+def _indices(a) -> np.ndarray:
+    """Integer indices as a contiguous int32 or int64 array (USD's int32 stays as it is)."""
+    a = np.asarray(a)
+    return np.ascontiguousarray(a if a.dtype in (np.int32, np.int64) else a.astype(np.int64))
+
+
+def face_area_vectors(points: np.ndarray, counts: np.ndarray, indices: np.ndarray) -> np.ndarray:
+    """Each polygon's sum of its fan's cross products (twice its area vector for a planar
+    polygon), right-handed, (n_faces, 3)."""
+    i0, i1, i2, face = fan_triangles(counts, indices)
+    fn = _fan_cross(points, i0, i1, i2)
+    return np.stack([np.bincount(face, weights=fn[c], minlength=len(counts)) for c in range(3)], axis=1)
+
+
+def face_normals(points: np.ndarray, counts: np.ndarray, indices: np.ndarray) -> np.ndarray:
+    """Unit geometric normal of each polygon (the sum of its fan's cross products,
+    right-handed; zero for a degenerate face), (n_faces, 3)."""
+    return _unit_rows(face_area_vectors(points, counts, indices))
+
+
+def largest_face_normals(points: np.ndarray, counts: np.ndarray, indices: np.ndarray,
+                         only: np.ndarray | None = None) -> np.ndarray:
+    """For each point, the unit geometric normal of the largest face that uses it (zero
+    for a point no face with area uses), (n_points, 3). ``only`` (a mask over the points)
+    limits the work to those points (the others get zero): the sort is over their corners
+    alone (OpenChessSet's two meshes with cancelling normals: 0.044 s -> a few ms)."""
+    area_vec = face_area_vectors(points, counts, indices)
+    area = row_norms(area_vec)
+    corner_face = np.repeat(np.arange(len(counts)), counts)
+    if only is not None:
+        keep = np.nonzero(only[indices])[0]  # in corner order, so ties resolve as over all corners
+        corner_face, indices = corner_face[keep], indices[keep]
+    order = np.lexsort((area[corner_face], indices))  # by point, then by face area
+    last = np.ones(len(order), bool)
+    last[:-1] = indices[order][1:] != indices[order][:-1]
+    pick = order[last]
+    out = np.zeros((len(points), 3))
+    f = corner_face[pick]
+    out[indices[pick]] = np.divide(area_vec[f], area[f][:, None], out=np.zeros((len(f), 3)),
+                                   where=area[f][:, None] > 0)
+    return out
+
+
+def repair_normals(normals: np.ndarray, normal_indices: np.ndarray | None, interpolation: str,
+                   points: np.ndarray, counts: np.ndarray, indices: np.ndarray, left_handed: bool):
+    """Normals with zero-length (or non-finite) entries, authored or computed (faces whose
+    area-weighted sum cancels at a vertex): each such entry takes the geometric normal of
+    its face (faceVarying, uniform) or of the largest face using the point (vertex,
+    varying), wound as the mesh is. Indexed normals with a bad referenced value are
+    flattened first. Returns (normals, indices, how many were replaced, how many stay zero:
+    those whose faces have no area either, which cover no surface).
+
+    >>> pts = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0.]])
+    >>> n, _, k, _ = repair_normals(np.zeros((3, 3)), None, "vertex", pts, np.array([3]), np.array([0, 1, 2]), False)
+    >>> k, n[0].tolist()
+    (3, [0.0, 0.0, 1.0])
+    """
+    length = row_norms(normals) if len(normals) else np.zeros(0)
+    bad = ~(length > 1e-30)  # NaN lengths are bad too
+    if not bad.any() or interpolation == "constant":
+        return normals, normal_indices, 0, 0
+    if normal_indices is not None:
+        if not bad[normal_indices].any():
+            return normals, normal_indices, 0, 0
+        normals, bad, normal_indices = normals[normal_indices], bad[normal_indices], None
+    if interpolation in ("vertex", "varying"):
+        geo = largest_face_normals(points, counts, indices, only=bad)
+    elif interpolation == "uniform":
+        geo = face_normals(points, counts, indices)
+    else:  # faceVarying
+        geo = face_normals(points, counts, indices)[np.repeat(np.arange(len(counts)), counts)]
+    if left_handed:
+        geo = -geo
+    fixed = bad & (row_norms(geo) > 0)
+    normals = normals.copy()
+    normals[fixed] = geo[fixed]
+    return normals, normal_indices, int(fixed.sum()), int((bad & ~fixed).sum())
+
+
+def triangulate(face_counts: np.ndarray) -> np.ndarray:
+    """Fan triangulation over face-vertex (corner) indices: (n_tri, 3)."""
+    corners = np.arange(int(np.sum(face_counts)))
+    i0, i1, i2, _ = fan_triangles(face_counts, corners)
+    return np.stack([i0, i1, i2], axis=1)
+
+
+def first_time(meshes):
+    """The first output time of ``meshes``: their earliest time sample, None if all are static."""
+    return min((t for m in meshes for t in m.times if t is not None), default=None)
+
+
+def scene_times(meshes) -> list:
+    """The times at which any mesh's geometry may change: their time samples, or [None]."""
+    return sorted({t for m in meshes for t in m.times if t is not None}) or [None]
+
+
+def time_index(times: list, time) -> int:
+    """Index of ``time`` in an output-time list; 0 (the one value) for static data."""
+    return times.index(time) if time in times else 0
+
+
+def world_points(mesh, k: int = 0) -> np.ndarray:
+    """World positions (n_points, 3) of a ``scene.MeshData`` at its time index ``k``."""
+    l2w = np.asarray(mesh.l2w[k], dtype=np.float64)
+    return np.asarray(mesh.local_points[k], dtype=np.float64) @ l2w[:3, :3] + l2w[3, :3]
+
+
+def element_map(mesh) -> np.ndarray:
+    """For each face-vertex of ``mesh`` (a ``scene.MeshData``), the index of its normal
+    element (the irradiance primvar's element)."""
+    emap = face_varying_map(mesh.normals_interpolation, mesh.face_counts, mesh.face_indices)
+    return emap if mesh.normal_indices is None else mesh.normal_indices[emap]
+
+
+#: Where an element's light is measured: this fraction of the way from its position to
+#: the mean centroid of its faces. A vertex on an edge or in a corner, where another
+#: surface meets it (a wall on the floor, a piece on the board), lies on that surface's
+#: plane; moved this little into its own faces it lies above it, so rays from it neither
+#: hit that plane at t = 0 nor start behind it (no acne, no leak). An element that is its
+#: face's centroid already (uniform, or one faceVarying value per face) moves towards the
+#: face's first corner instead: a foliage card's two crossing quads meet at their
+#: centroids, where the other quad's plane would pass through the receiver. 1e-3 of a
+#: face's size moves E by far less than any bake error.
+INSET = 1e-3
+
+
+def per_position(mesh):
+    """``mesh`` (a ``scene.MeshData``) with one normal element per position, for lighting
+    that varies over a surface (occlusion): vertex normals stay as they are; indexed,
+    uniform, constant or faceVarying-indexed normals (one value shared by far-apart corners,
+    such as a ground plane's single normal) become one faceVarying element per corner."""
+    import dataclasses
+
+    if mesh.normals_interpolation in ("vertex", "varying") and mesh.normal_indices is None:
+        return mesh
+    if mesh.normals_interpolation == "faceVarying" and mesh.normal_indices is None:
+        return mesh
+    emap = element_map(mesh)
+    return dataclasses.replace(mesh, normals_interpolation="faceVarying", normal_indices=None,
+                               local_normals=[np.asarray(n)[emap] for n in mesh.local_normals])
+
+
+def element_positions(mesh, k: int = 0, inset: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """World position of each normal element at time index ``k``: the mean of the corners
+    that use it (the point for vertex interpolation, the corner for faceVarying, the
+    centroid for uniform), moved ``inset`` of the way towards the mean centroid of the
+    faces that use it; and how many corners use it (0: unused)."""
+    emap = element_map(mesh)
+    n_el = len(mesh.local_normals[k])
+    pts = world_points(mesh, k)
+    corners = pts[mesh.face_indices]
+    count = np.bincount(emap, minlength=n_el)
+    pos = np.stack([np.bincount(emap, corners[:, c], minlength=n_el) for c in range(3)], axis=1)
+    pos /= np.maximum(count, 1)[:, None]
+    if inset:
+        corner_face = np.repeat(np.arange(len(mesh.face_counts)), mesh.face_counts)
+        centroid = np.stack([np.bincount(corner_face, corners[:, c], minlength=len(mesh.face_counts))
+                             for c in range(3)], axis=1) / mesh.face_counts[:, None]
+        mean_c = np.stack([np.bincount(emap, centroid[corner_face, c], minlength=n_el) for c in range(3)], axis=1)
+        mean_c /= np.maximum(count, 1)[:, None]
+        target = mean_c
+        size = np.linalg.norm(corners - centroid[corner_face], axis=1)
+        reach = np.zeros(n_el)
+        np.maximum.at(reach, emap, size)
+        at_centroid = np.linalg.norm(mean_c - pos, axis=1) <= 1e-6 * np.maximum(reach, 1e-300)
+        if at_centroid.any():
+            first = np.full(n_el, -1)
+            starts = np.concatenate([[0], np.cumsum(mesh.face_counts)[:-1]])
+            first[emap[starts][::-1]] = starts[::-1]  # the first corner of the first face using it
+            sel = at_centroid & (first >= 0)
+            target = target.copy()
+            target[sel] = corners[first[sel]]
+        pos += inset * (target - pos)
+    return pos, count
+
+
+def element_geometric_normals(mesh, k: int = 0) -> np.ndarray:
+    """Unit world-space geometric normal of each normal element at time index ``k``: the
+    area-weighted sum of the normals of the faces that use it, wound as the mesh is (zero
+    where those faces have no area)."""
+    pts = world_points(mesh, k)
+    area = face_area_vectors(pts, mesh.face_counts, mesh.face_indices)
+    det = np.linalg.det(np.asarray(mesh.l2w[k], dtype=np.float64)[:3, :3])
+    if (mesh.orientation == "leftHanded") != (det < 0):
+        area = -area
+    emap = element_map(mesh)
+    n_el = len(mesh.local_normals[k])
+    corner_face = np.repeat(np.arange(len(mesh.face_counts)), mesh.face_counts)
+    g = np.stack([np.bincount(emap, area[corner_face, c], minlength=n_el) for c in range(3)], axis=1)
+    return _unit_rows(g)

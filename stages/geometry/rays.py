@@ -1,0 +1,178 @@
+"""Rays against the scene's geometry: Intel Embree (``embreex``) on every core.
+
+What the occlusion stages share: the occluders (every lit mesh's world triangles at one
+time, back faces blocking too, as Embree does by default), the receivers (one per
+irradiance element: its position, shading normal and geometric normal), cosine-weighted
+low-discrepancy ray sets around each receiver's shading normal, and batched occlusion
+queries split over threads (embreex releases the GIL).
+
+A receiver sits :data:`stages.geometry.mesh.INSET` of the way into its own faces (off any other
+surface that meets its edge or corner), and each ray starts ``eps`` along the element's
+geometric normal, ``eps = 1e-5 · (scene diagonal) + 2e-6 · |p|∞``: scaled to the scene, so
+a flat floor and a curved sphere show no acne (origins clear their own surface), contacts
+do not leak (the offset is far below any gap a model resolves), and never below float32's
+resolution at ``p``.
+
+The ray set of a receiver is a Fibonacci lattice of K points in the unit square,
+``(u_k, v_k) = ((k + ½)/K, frac(k φ))``, shifted per receiver by the R2 sequence
+(Cranley-Patterson rotation), mapped to the cosine-weighted hemisphere about N
+(pdf cos θ / π) in the orthonormal frame of Duff et al. (2017). Deterministic: the same
+scene gives the same rays, which the cache relies on.
+
+References
+----------
+Wald et al., *Embree: A Kernel Framework for Efficient CPU Ray Tracing*, SIGGRAPH 2014;
+Duff et al., *Building an Orthonormal Basis, Revisited*, JCGT 2017; Roberts, *The
+Unreasonable Effectiveness of Quasirandom Sequences* (2018, the R2 sequence).
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+from stages.common.digest import sha256
+from stages.common.errors import IblError
+from stages.geometry.mesh import (
+    INSET,
+    element_geometric_normals,
+    element_positions,
+    fan_triangles,
+    world_normals,
+    world_points,
+)
+
+#: Rays per Embree call (per thread): large enough to amortise the Python call, small
+#: enough that origins and directions stay in cache-friendly tens of megabytes.
+RAYS_PER_CALL = 1 << 18
+#: World coordinates beyond this are refused: float32 ray arithmetic cannot resolve
+#: offsets there (the ulp at 1e15 is 1e8).
+MAX_COORDINATE = 1e15
+_GOLDEN = (np.sqrt(5.0) - 1.0) / 2.0
+R2 = (0.7548776662466927, 0.5698402909980532)
+
+
+def world_triangles(meshes, index_of) -> tuple[np.ndarray, np.ndarray]:
+    """Every mesh's world triangles at its time index ``index_of(mesh)``: (vertices (V, 3)
+    float32, triangles (F, 3) int32)."""
+    verts, tris, base = [], [], 0
+    for m in meshes:
+        k = index_of(m)
+        p = world_points(m, k)
+        if p.size and np.abs(p).max() > MAX_COORDINATE:
+            raise IblError(f"mesh {m.path}: coordinates up to {np.abs(p).max():.3g} are beyond what float32 ray "
+                           f"tracing resolves (occlusion needs |coordinates| < {MAX_COORDINATE:g})")
+        i0, i1, i2, _ = fan_triangles(m.face_counts, m.face_indices)
+        verts.append(p.astype(np.float32))
+        tris.append(np.stack([i0, i1, i2], axis=1) + base)
+        base += len(p)
+    if not verts:
+        return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int32)
+    return np.concatenate(verts), np.concatenate(tris).astype(np.int32)
+
+
+def geometry_hash(verts: np.ndarray, tris: np.ndarray) -> str:
+    """sha256 of world vertices and triangles: the occluders' identity for the cache."""
+    h = sha256(np.ascontiguousarray(verts, np.float32).tobytes())
+    h.update(np.ascontiguousarray(tris, np.int32).tobytes())
+    return h.hexdigest()
+
+
+class Occluders:
+    """An Embree scene of triangles; :meth:`occluded` answers batches of rays on every core."""
+
+    def __init__(self, verts: np.ndarray, tris: np.ndarray):
+        from embreex import rtcore_scene
+        from embreex.mesh_construction import TriangleMesh
+
+        self.verts, self.tris = verts, tris
+        lo, hi = (verts.min(axis=0), verts.max(axis=0)) if len(verts) else (np.zeros(3), np.zeros(3))
+        self.diagonal = float(np.linalg.norm(hi - lo))
+        self._scene = rtcore_scene.EmbreeScene()
+        if len(tris):
+            self._mesh = TriangleMesh(self._scene, np.ascontiguousarray(verts), np.ascontiguousarray(tris))
+        self.rays = 0
+        self.threads = max(1, os.cpu_count() or 1)
+
+    def epsilon(self, P: np.ndarray) -> np.ndarray:
+        """The origin offset at points ``P`` (n, 3) (module docstring)."""
+        return 1e-5 * self.diagonal + 2e-6 * np.abs(P).max(axis=1)
+
+    def origins(self, P: np.ndarray, G: np.ndarray) -> np.ndarray:
+        """Ray origins for receivers ``P`` with geometric normals ``G`` (each (n, 3)): ``P + eps G``."""
+        return P + self.epsilon(P)[:, None] * G
+
+    def occluded(self, origins: np.ndarray, dirs: np.ndarray, tfar: np.ndarray | None = None) -> np.ndarray:
+        """Whether each ray (origin, unit direction, up to ``tfar``) hits a triangle: (n,) bool."""
+        return self.hits(origins, dirs, tfar) != -1
+
+    def hits(self, origins: np.ndarray, dirs: np.ndarray, tfar: np.ndarray | None = None) -> np.ndarray:
+        """Embree's answer per ray: (n,) int32, -1 where the ray reaches the sky."""
+        from concurrent.futures import ThreadPoolExecutor
+
+        n = len(origins)
+        self.rays += n
+        if n == 0 or not len(self.tris):
+            return np.full(n, -1, np.int32)
+        origins = np.ascontiguousarray(origins, np.float32)
+        dirs = np.ascontiguousarray(dirs, np.float32)
+        tf = None if tfar is None else np.ascontiguousarray(tfar, np.float32)
+        step = max(1, min(RAYS_PER_CALL, -(-n // self.threads)))
+        spans = [(a, min(n, a + step)) for a in range(0, n, step)]
+
+        def one(span):
+            a, b = span
+            kw = {} if tf is None else {"dists": tf[a:b].copy()}
+            return self._scene.run(origins[a:b], dirs[a:b], query="OCCLUDED", **kw)
+
+        if len(spans) == 1:
+            hits = [one(spans[0])]
+        else:
+            with ThreadPoolExecutor(self.threads) as pool:
+                hits = list(pool.map(one, spans))
+        return np.concatenate(hits).astype(np.int32, copy=False)
+
+
+def receivers(mesh, k: int = 0):
+    """Per irradiance element at time index ``k``: world position P (n, 3) (moved
+    :data:`stages.geometry.mesh.INSET` into its faces), unit shading normal N, geometric normal
+    G oriented to N's side, and whether it receives (used by a face, with a normal)."""
+    P, count = element_positions(mesh, k, INSET)
+    N, bad = world_normals(mesh.local_normals[k], mesh.l2w[k])
+    G = element_geometric_normals(mesh, k)
+    flat = np.linalg.norm(G, axis=1) == 0
+    G[flat] = N[flat]
+    G *= np.where((G * N).sum(axis=1) < 0, -1.0, 1.0)[:, None]
+    return P, N, G, (count > 0) & ~bad
+
+
+def lattice(K: int) -> tuple[np.ndarray, np.ndarray]:
+    """The Fibonacci lattice of ``K`` points in [0, 1)²."""
+    k = np.arange(K, dtype=np.float64)
+    return (k + 0.5) / K, np.mod(k * _GOLDEN, 1.0)
+
+
+def frames(N: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Two unit tangents (T, B) completing each unit normal to a right-handed frame
+    (Duff et al. 2017, branch-free)."""
+    x, y, z = N[:, 0], N[:, 1], N[:, 2]
+    sign = np.where(z >= 0, 1.0, -1.0)
+    a = -1.0 / (sign + z)
+    b = x * y * a
+    T = np.stack([1.0 + sign * x * x * a, sign * b, -sign * x], axis=1)
+    B = np.stack([b, sign + y * y * a, -y], axis=1)
+    return T, B
+
+
+def cosine_directions(N: np.ndarray, index: np.ndarray, K: int) -> np.ndarray:
+    """The K cosine-weighted directions of each receiver (``index``, the receivers' own
+    indices, picks each one's shift): (n, K, 3) unit vectors."""
+    u0, v0 = lattice(K)
+    i = np.asarray(index, dtype=np.float64)[:, None]
+    u = np.mod(u0[None, :] + np.mod(i * R2[0], 1.0), 1.0)
+    v = np.mod(v0[None, :] + np.mod(i * R2[1], 1.0), 1.0)
+    r, phi = np.sqrt(u), 2.0 * np.pi * v
+    x, y, z = r * np.cos(phi), r * np.sin(phi), np.sqrt(np.maximum(0.0, 1.0 - u))
+    T, B = frames(N)
+    return x[..., None] * T[:, None] + y[..., None] * B[:, None] + z[..., None] * N[:, None]

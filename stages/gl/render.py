@@ -1,0 +1,342 @@
+"""Render stage: the lit scene as pictures, through OpenGL (moderngl on headless EGL).
+
+Product ``images``: the PNG and EXR paths written (``--render IMAGE.png`` or
+``ibl-pipeline render``), one pair per frame.
+
+Mesa's llvmpipe where there is no GPU, the GPU where there is one: the same code path.
+Two shading modes:
+
+* ``vertex`` — the paper's method: the per-vertex radiance Lo from the shade stage,
+  interpolated across triangles (Gouraud);
+* ``pixel`` — the paper's future work: per fragment, the interpolated and renormalised
+  world normal looks up the diffuse map (bilinear, longitude repeating), times ρ/π and
+  the dome's factors.
+
+The background is the dome's radiance through the camera, with the same world -> dome
+transform as the bake (texels sampled nearest, as the texel sum sees them). Output: a
+linear float32 EXR of the radiance and a display PNG (``2^exposure``, then the sRGB
+transfer function), both written atomically.
+
+Cameras follow USD: ``verticalAperture / focalLength`` gives the field of view, clipping
+from ``clippingRange``; a scene without a camera is framed on the bounding box of the lit
+geometry, looking along -Z of the stage's up axis frame, and the stage says so.
+
+References
+----------
+Unger et al. (2003), §3 (per-vertex) and §6 (per-pixel future work); UsdGeomCamera;
+moderngl ``create_standalone_context(backend="egl")``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from stages.common.defaults import DEFAULT_WORKING_SPACE
+from stages.common.errors import IblError
+from stages.geometry.mesh import face_varying_map, first_time, time_index, triangulate, world_normals, world_points
+from stages.gl import shaders
+from stages.gl.camera import Camera, orbit, scene_bounds, scene_camera
+from stages.images.display import to_display
+from stages.images.io import write_exr, write_png
+
+SHADING_MODES = ("vertex", "pixel")
+
+def mesh_corners(mesh, shading, material, k: int, diffuse_scale: float, working_space: str, time=None,
+                 st_source: tuple | None = None):
+    """Per face-vertex corner at the mesh's time index k (and the shading's values at
+    ``time``): world positions, world normals, Lo, ρ·diffuse/π, texture coordinates st
+    (``st_source`` = (st, interpolation) of the textures a per-pixel render samples;
+    zeros without) and the occlusion ratio (occluded / unoccluded E; ones without occlusion)."""
+    from stages.images import color
+
+    ks = time_index(shading.times, time) if time is not None else min(k, len(shading.times) - 1)
+    l2w = np.asarray(mesh.l2w[k], dtype=np.float64)
+    pos = world_points(mesh, k)[mesh.face_indices]
+    nmap = face_varying_map(mesh.normals_interpolation, mesh.face_counts, mesh.face_indices)
+    if mesh.normal_indices is not None:
+        nmap = mesh.normal_indices[nmap]
+    N, _ = world_normals(mesh.local_normals[k], l2w)
+    normals = N[nmap]
+    rmap = face_varying_map(shading.radiance_interpolation, mesh.face_counts, mesh.face_indices)
+    if shading.radiance_indices is not None:
+        rmap = shading.radiance_indices[rmap]
+    Lo = shading.radiance[ks][rmap]
+    rho = color.to_working(np.asarray(material.albedo, dtype=np.float64), material.albedo_color_space, working_space)
+    if rho.ndim == 1 or material.albedo_interpolation == "constant":
+        rho_c = np.broadcast_to(rho.reshape(-1)[:3], (len(pos), 3))
+    else:
+        rho_c = rho[face_varying_map(material.albedo_interpolation, mesh.face_counts, mesh.face_indices)]
+    if st_source is not None:
+        st = st_source[0][face_varying_map(st_source[1], mesh.face_counts, mesh.face_indices)]
+    else:
+        st = np.zeros((len(pos), 2))
+    if shading.occlusion_ratio is not None:  # its elements are the irradiance primvar's
+        emap = face_varying_map(shading.interpolation, mesh.face_counts, mesh.face_indices)
+        ratio = shading.occlusion_ratio[ks][emap if shading.indices is None else shading.indices[emap]]
+    else:
+        ratio = np.ones((len(pos), 3))
+    return pos, normals, Lo, rho_c * diffuse_scale / np.pi, st, ratio
+
+
+_WRAP_CODES = {"repeat": 0, "mirror": 1, "clamp": 2, "black": 3}
+
+
+class Renderer:
+    """One headless OpenGL context, its programs and dome textures, for many frames.
+
+    >>> # with Renderer((W, H), domes, maps, "vertex", "lin_rec709_scene") as r:
+    >>> #     img = r.frame(meshes, shadings, camera, materials, time)
+    """
+
+    def __init__(self, size: tuple[int, int], domes, maps, shading: str = "vertex",
+                 working_space: str = DEFAULT_WORKING_SPACE, specular_maps=None):
+        import moderngl
+
+        if shading not in SHADING_MODES:
+            raise IblError(f"unknown shading {shading!r} (valid: {', '.join(SHADING_MODES)})")
+        if shading == "pixel" and len(domes) != 1:
+            raise IblError(f"--shading pixel renders one dome; the scene has {len(domes)}")
+        self.size, self.domes, self.maps = size, domes, maps
+        self.shading, self.working_space = shading, working_space
+        self._mgl = moderngl
+        try:
+            self.ctx = moderngl.create_standalone_context(backend="egl")
+        except Exception as exc:  # no EGL / Mesa on this machine
+            raise IblError(f"cannot create a headless OpenGL (EGL) context: {exc}") from None
+        ctx = self.ctx
+        W, H = size
+        limit = min(int(ctx.info.get("GL_MAX_RENDERBUFFER_SIZE", 16384)), *ctx.info.get("GL_MAX_VIEWPORT_DIMS", (16384,)))
+        if max(W, H) > limit:
+            ctx.release()
+            raise IblError(f"render size {W}x{H} exceeds this OpenGL's limit of {limit} pixels a side")
+        tex_limit = int(ctx.info.get("GL_MAX_TEXTURE_SIZE", 16384))
+        big = [m.L.shape[1] for m in (d.map for d in domes) if m.L.shape[1] > tex_limit]
+        if big:
+            ctx.release()
+            raise IblError(f"a dome map {big[0]} texels wide exceeds this OpenGL's texture limit of {tex_limit}; "
+                           "lower --max-map-width")
+        self.fbo = ctx.framebuffer(color_attachments=[ctx.renderbuffer((W, H), 4, dtype="f4")],
+                                   depth_attachment=ctx.depth_renderbuffer((W, H)))
+        dome = domes[0]
+        L = np.ascontiguousarray(dome.map.L, dtype=np.float32)
+        self.bg_tex = ctx.texture((L.shape[1], L.shape[0]), 3, L.tobytes(), dtype="f4")
+        self.bg_tex.filter = (moderngl.LINEAR, moderngl.LINEAR)
+        self.bg_tex.repeat_x, self.bg_tex.repeat_y = True, False
+        self.bg = ctx.program(vertex_shader=shaders.BG_VS, fragment_shader=shaders.BG_FS)
+        quad = ctx.buffer(np.array([-1, -1, 3, -1, -1, 3], dtype="f4").tobytes())
+        self.bg_vao = ctx.vertex_array(self.bg, [(quad, "2f", "in_xy")])
+        self.prog = ctx.program(vertex_shader=shaders.MESH_VS, fragment_shader=shaders.MESH_FS)
+        self.prog["pixel_mode"].value = 1 if shading == "pixel" else 0
+        if shading == "pixel":
+            E = np.ascontiguousarray(maps[0].E, dtype=np.float32)
+            self.diffuse_tex = ctx.texture((E.shape[1], E.shape[0]), 3, E.tobytes(), dtype="f4")
+            self.diffuse_tex.filter = (moderngl.LINEAR, moderngl.LINEAR)
+            self.diffuse_tex.repeat_x, self.diffuse_tex.repeat_y = True, False
+        self.specular_maps = specular_maps if shading == "pixel" else None
+        if self.specular_maps is not None:
+            self._upload_specular(self.specular_maps)
+        self._albedo_textures: dict = {}
+        self._buffers: dict = {}
+        self._transient: list = []  # the previous frame's buffers of animated meshes
+
+    def _float_texture(self, img: np.ndarray, components: int, linear: bool = True, repeat_x: bool = True):
+        img = np.ascontiguousarray(img, dtype=np.float32)
+        t = self.ctx.texture((img.shape[1], img.shape[0]), components, img.tobytes(), dtype="f4")
+        mode = self._mgl.LINEAR if linear else self._mgl.NEAREST
+        t.filter = (mode, mode)
+        t.repeat_x, t.repeat_y = repeat_x, False
+        return t
+
+    def _upload_specular(self, spec) -> None:
+        """The first dome's ladder (level 0 is the background's texture) and the (A, B) table."""
+        ladder = spec.by_dome[0]
+        if len(ladder.levels) != 8:
+            raise IblError(f"the renderer samples an 8-level ladder; this one has {len(ladder.levels)}")
+        self.ladder_tex = [self.bg_tex] + [self._float_texture(lv, 3) for lv in ladder.levels[1:]]
+        table = np.asarray(spec.table, dtype=np.float32)  # (n·v rows, roughness columns, 2)
+        self.table_tex = self._float_texture(table, 2, repeat_x=False)
+        self.table_tex.repeat_x = False
+        self.prog["alphas"].value = tuple(float(a) for a in ladder.alphas)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.ctx.release()
+
+    def _albedo_texture(self, tex):
+        key = id(tex.image)
+        if key not in self._albedo_textures:
+            a = np.ones(tex.image.shape[:2], np.float32) if tex.alpha is None else tex.alpha
+            img = np.ascontiguousarray(np.dstack([tex.image[..., :3], a]), dtype=np.float32)
+            t = self.ctx.texture((img.shape[1], img.shape[0]), 4, img.tobytes(), dtype="f4")
+            t.filter = (self._mgl.NEAREST, self._mgl.NEAREST)
+            self._albedo_textures[key] = t
+        return self._albedo_textures[key]
+
+    def _set_specular(self, prog, material) -> None:
+        """This mesh's specular uniforms: off without ladder or surface, else constants or
+        the F0 + roughness texture."""
+        spec = material.specular if self.specular_maps is not None else None
+        if spec is None or material.surface is None or not material.surface.has_specular:
+            prog["specular"].value = 0
+            return
+        if spec.texture is not None:
+            key = id(spec.texture)
+            if key not in self._albedo_textures:
+                self._albedo_textures[key] = self._float_texture(spec.texture, 4, linear=False)
+            self._albedo_textures[key].use(3)
+            prog["spec_tex"].value = 3
+            prog["specular"].value = 2
+        else:
+            prog["specular"].value = 1
+            prog["f0_const"].value = tuple(float(x) for x in spec.f0)
+            prog["rough_const"].value = float(spec.roughness)
+        prog["coat"].value = float(np.clip(spec.clearcoat, 0.0, 1.0))
+        prog["coat_rough"].value = float(np.clip(spec.clearcoat_roughness, 0.0, 1.0))
+
+    def _st_source(self, material):
+        """The texture coordinates a per-pixel frame samples this material's textures at."""
+        if self.shading != "pixel":
+            return None
+        tex = material.albedo_texture
+        if tex is not None:
+            return tex.st, tex.st_interpolation
+        spec = material.specular if self.specular_maps is not None else None
+        if spec is not None and spec.texture is not None:
+            return spec.st, spec.st_interpolation
+        return None
+
+    def _mesh_vao(self, i, mesh, shading, material, k, diffuse, time=None):
+        """Vertex and index buffers of mesh ``i`` at time index ``k`` (kept for static meshes)."""
+        key = (i, k)
+        if key not in self._buffers:
+            pos, nrm, Lo, rho, st, ratio = mesh_corners(mesh, shading, material, k, diffuse, self.working_space, time,
+                                                        self._st_source(material))
+            col = Lo if self.shading == "vertex" else rho
+            data = np.concatenate([pos, nrm, col, st, ratio], axis=1).astype("f4")
+            tri = triangulate(mesh.face_counts).astype("i4")
+            vbo, ibo = self.ctx.buffer(data.tobytes()), self.ctx.buffer(tri.tobytes())
+            vao = self.ctx.vertex_array(self.prog, [(vbo, "3f 3f 3f 2f 3f", "in_pos", "in_normal", "in_color", "in_st",
+                                                     "in_ratio")], ibo)
+            if len(mesh.times) > 1 or len(shading.times) > 1:  # animated: rebuilt per frame, released at the next one
+                self._transient += [vao, vbo, ibo]
+                return vao
+            self._buffers[key] = vao
+        return self._buffers[key]
+
+    def frame(self, meshes, shadings, camera: Camera, materials: dict, time=None) -> np.ndarray:
+        """(H, W, 3) float32 linear radiance of one frame at output time ``time``; ``materials``
+        (mesh path -> ``material_graph.MeshMaterial``, the materials stage's product) gives
+        each mesh's albedo."""
+        from stages.images import color
+
+        mgl, ctx = self._mgl, self.ctx
+        for obj in self._transient:
+            obj.release()
+        self._transient = []
+        W, H = self.size
+        self.fbo.use()
+        ctx.viewport = (0, 0, W, H)
+        self.fbo.clear(0, 0, 0, 1, depth=1.0)
+        vp = camera.proj @ camera.view
+        dome = self.domes[0]
+        j = time_index(dome.times, time)
+        w2d = np.asarray(dome.world_to_dome[j], dtype=np.float64)  # row-vector: d = w @ w2d
+        # Background: the dome's radiance through the camera, same world -> dome transform.
+        self.bg["inv_view_proj"].write(np.linalg.inv(vp).T.astype("f4").tobytes())
+        self.bg["world_to_dome"].write(w2d.astype("f4").tobytes())  # column-major of w2dᵀ = w2d row-wise
+        self.bg["scale"].value = tuple(float(x) for x in dome.scale[j])
+        self.bg_tex.use(0)
+        self.bg["radiance"].value = 0
+        ctx.disable(mgl.DEPTH_TEST)
+        self.bg_vao.render(mgl.TRIANGLES)
+        # Meshes.
+        ctx.enable(mgl.DEPTH_TEST)
+        prog = self.prog
+        prog["view_proj"].write(vp.T.astype("f4").tobytes())
+        diffuse = float(dome.diffuse[j])
+        if self.shading == "pixel":
+            self.diffuse_tex.use(1)
+            prog["diffuse_map"].value = 1
+            prog["world_to_dome"].write(w2d.astype("f4").tobytes())
+            prog["scale"].value = tuple(float(x) for x in dome.scale[j])
+            prog["diffuse_over_pi"].value = diffuse / np.pi
+            if self.specular_maps is not None:
+                for unit, tex in enumerate(self.ladder_tex, start=4):
+                    tex.use(unit)
+                    prog[f"level{unit - 4}"].value = unit
+                self.table_tex.use(12)
+                prog["brdf_table"].value = 12
+                prog["eye"].value = tuple(float(x) for x in np.linalg.inv(camera.view)[:3, 3])
+                spec_factor = dome.specular[j] if dome.specular is not None else 1.0
+                prog["specular_factor"].value = float(spec_factor)
+        for i, (m, s) in enumerate(zip(meshes, shadings)):
+            k = time_index(m.times, time)
+            mat = materials[m.path]
+            textured = self.shading == "pixel" and mat.albedo_texture is not None
+            prog["textured"].value = int(textured)
+            if textured:
+                tex = mat.albedo_texture
+                self._albedo_texture(tex).use(2)
+                prog["albedo_tex"].value = 2
+                prog["wrap"].value = (_WRAP_CODES.get(tex.wrap_s, 0), _WRAP_CODES.get(tex.wrap_t, 0))
+                prog["tex_scale"].value = tuple(float(x) for x in (tuple(tex.scale) + (1, 1, 1, 1))[:4])
+                prog["tex_bias"].value = tuple(float(x) for x in (tuple(tex.bias) + (0, 0, 0, 0))[:4])
+                prog["opacity_threshold"].value = float(tex.opacity_threshold)
+                m2w = color.primaries_matrix(tex.color_space, self.working_space)
+                prog["tex_to_working"].write(np.ascontiguousarray(m2w.T, dtype="f4").tobytes())
+            if self.shading == "pixel":
+                self._set_specular(prog, mat)
+            if m.double_sided:
+                ctx.disable(mgl.CULL_FACE)
+            else:
+                ctx.enable(mgl.CULL_FACE)
+                det = np.linalg.det(np.asarray(m.l2w[k])[:3, :3])
+                ccw = (m.orientation == "rightHanded") == (det > 0)  # docs/conventions.md, "USD"
+                ctx.front_face = "ccw" if ccw else "cw"
+            self._mesh_vao(i, m, s, mat, k, diffuse, time).render(mgl.TRIANGLES)
+        raw = self.fbo.read(components=3, dtype="f4")
+        return np.frombuffer(raw, dtype=np.float32).reshape(H, W, 3)[::-1].copy()
+
+
+def render(meshes, shadings, domes, maps, camera: Camera, size: tuple[int, int], materials: dict,
+           shading: str = "vertex", working_space: str = DEFAULT_WORKING_SPACE, time=None,
+           specular_maps=None) -> np.ndarray:
+    """Render one (H, W, 3) float32 frame of linear radiance at output time ``time``;
+    ``specular_maps`` (the specular stage's product) adds the surfaces' specular lobes in
+    pixel mode."""
+    with Renderer(size, domes, maps, shading, working_space, specular_maps) as r:
+        return r.frame(meshes, shadings, camera, materials, time)
+
+
+def render_frames(scene, materials: dict, domes, maps, shadings, specular_maps, size: tuple[int, int],
+                  shading: str, working: str, camera_path: str | None, frames, turntable: int, exposure: float,
+                  tone: str, frame_files, ctx) -> list[Path]:
+    """The render stage's product: cameras, OpenGL frames, EXR + PNG per frame in the run's
+    transaction (``frame_files(times)`` names each frame's PNG).
+
+    One frame at the first output time; with ``frames``, one per time code; with
+    ``turntable`` N, N frames with the camera turned 360°/N each time.
+    """
+    W, H = size
+    times = list(frames) or [first_time(scene.meshes)] * max(turntable, 1)
+    camera_at, note = scene_camera(scene, camera_path, W / H, times)
+    if note:
+        ctx.note(f"render: {note}")
+    if turntable:
+        lo, hi = scene_bounds(scene.meshes, times)
+    pngs = frame_files(times)
+    written = []
+    with Renderer((W, H), domes, maps.by_dome, shading, working, specular_maps) as renderer:
+        for i, t in enumerate(ctx.progress(times, "render")):
+            camera = camera_at(t)
+            if turntable:
+                camera = orbit(camera, (lo + hi) / 2, scene.up_axis, 2 * np.pi * i / turntable)
+            img = renderer.frame(scene.meshes, shadings, camera, materials, t)
+            write_exr(pngs[i].with_suffix(".exr"), img, ctx.tx)
+            write_png(pngs[i], to_display(img, exposure, tone), ctx.tx)
+            written += [pngs[i], pngs[i].with_suffix(".exr")]
+    return written

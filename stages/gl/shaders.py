@@ -1,0 +1,193 @@
+"""The GLSL of the OpenGL renderer (GLSL 3.30 core): the mesh pass (per-vertex colours, or
+per-fragment diffuse-map and specular-ladder lookups: docs/rendering.md) and the
+background pass (the dome seen through the camera).
+
+The lat-long lookups follow the dome convention of docs/conventions.md exactly as
+:mod:`stages.envmap.latlong` does on the CPU (tested: a render of a uniform dome equals π
+times the albedo over π, and a mirror sphere reflects where geometry says).
+"""
+
+MESH_VS = """
+#version 330
+uniform mat4 view_proj;
+in vec3 in_pos;
+in vec3 in_normal;
+in vec3 in_color;
+in vec2 in_st;
+in vec3 in_ratio;
+out vec3 v_normal;
+out vec3 v_color;
+out vec2 v_st;
+out vec3 v_ratio;
+out vec3 v_pos;
+void main() {
+    gl_Position = view_proj * vec4(in_pos, 1.0);
+    v_pos = in_pos;
+    v_normal = in_normal;
+    v_color = in_color;
+    v_st = in_st;
+    v_ratio = in_ratio;
+}
+"""
+
+# Pixel mode: E from the diffuse map at the renormalised normal (bilinear, longitude
+# repeating), times rho/pi. A textured diffuseColor is sampled per fragment exactly as
+# stages.looks.uv does on the CPU: texelFetch bilinear, st (0, 0) at the lower left,
+# wrap modes repeat 0 / mirror 1 / clamp 2 / black 3, then scale and bias, then into the
+# working space; alpha below opacityThreshold (opacity from the same texture's a) is cut out.
+# With a specular lobe: the split sum of stages.envmap.ladder (the ladder blended between
+# its two levels around alpha, the (A, B) table, Fdez-Aguera's multiple scattering, a
+# clearcoat lobe on top), line for line as specular_maps.split_sum on the CPU.
+MESH_FS = """
+#version 330
+uniform int pixel_mode;
+uniform sampler2D diffuse_map;
+uniform mat3 world_to_dome;
+uniform vec3 scale;
+uniform int textured;
+uniform sampler2D albedo_tex;
+uniform ivec2 wrap;
+uniform vec4 tex_scale;
+uniform vec4 tex_bias;
+uniform float opacity_threshold;
+uniform mat3 tex_to_working;
+uniform float diffuse_over_pi;
+uniform int specular;            // 0: diffuse only; 1: constant F0 and roughness; 2: from spec_tex
+uniform sampler2D spec_tex;      // F0 rgb, perceptual roughness a
+uniform vec3 f0_const;
+uniform float rough_const;
+uniform float coat;
+uniform float coat_rough;
+uniform float specular_factor;   // the dome's inputs:specular
+uniform vec3 eye;
+uniform sampler2D brdf_table;    // (A, B): x = roughness, y = n.v
+uniform sampler2D level0;        // the ladder: level 0 is the dome itself
+uniform sampler2D level1;
+uniform sampler2D level2;
+uniform sampler2D level3;
+uniform sampler2D level4;
+uniform sampler2D level5;
+uniform sampler2D level6;
+uniform sampler2D level7;
+uniform float alphas[8];
+in vec3 v_normal;
+in vec3 v_color;
+in vec2 v_st;
+in vec3 v_ratio;
+in vec3 v_pos;
+out vec4 frag;
+const float PI = 3.14159265358979;
+
+int wrap_index(int i, int n, int mode, inout float inside) {
+    if (mode == 2) return clamp(i, 0, n - 1);
+    if (mode == 3) { if (i < 0 || i >= n) inside = 0.0; return clamp(i, 0, n - 1); }
+    if (mode == 1) { int p = int(mod(float(i), float(2 * n))); return p < n ? p : 2 * n - 1 - p; }
+    return int(mod(float(i), float(n)));
+}
+
+vec4 texel_at(sampler2D tex, ivec2 modes, vec2 st) {
+    ivec2 n = textureSize(tex, 0);
+    vec2 xy = vec2(st.x * float(n.x) - 0.5, (1.0 - st.y) * float(n.y) - 0.5);
+    ivec2 i0 = ivec2(floor(xy));
+    vec2 f = xy - vec2(i0);
+    vec4 acc = vec4(0.0);
+    for (int dx = 0; dx < 2; ++dx) {
+        for (int dy = 0; dy < 2; ++dy) {
+            float inside = 1.0;
+            int i = wrap_index(i0.x + dx, n.x, modes.x, inside);
+            int j = wrap_index(i0.y + dy, n.y, modes.y, inside);
+            float w = (dx == 0 ? 1.0 - f.x : f.x) * (dy == 0 ? 1.0 - f.y : f.y) * inside;
+            acc += w * texelFetch(tex, ivec2(i, j), 0);
+        }
+    }
+    return acc;
+}
+
+vec2 latlong_uv(vec3 d) {
+    return vec2(fract(0.5 - atan(d.x, d.z) / (2.0 * PI)), acos(clamp(d.y, -1.0, 1.0)) / PI);
+}
+
+vec3 level(int k, vec2 uv) {
+    if (k == 0) return texture(level0, uv).rgb;
+    if (k == 1) return texture(level1, uv).rgb;
+    if (k == 2) return texture(level2, uv).rgb;
+    if (k == 3) return texture(level3, uv).rgb;
+    if (k == 4) return texture(level4, uv).rgb;
+    if (k == 5) return texture(level5, uv).rgb;
+    if (k == 6) return texture(level6, uv).rgb;
+    return texture(level7, uv).rgb;
+}
+
+vec3 prefiltered(vec3 d, float alpha) {   // specular_maps.level_weights, then the two levels blended
+    vec2 uv = latlong_uv(d);
+    alpha = clamp(alpha, 0.0, alphas[7]);
+    int hi = 1;
+    while (hi < 7 && alphas[hi] <= alpha) ++hi;
+    int lo = hi - 1;
+    float f = lo == 0 ? alpha / alphas[1] : log(max(alpha, 1e-12) / alphas[lo]) / log(alphas[hi] / alphas[lo]);
+    f = clamp(f, 0.0, 1.0);
+    return mix(level(lo, uv), level(hi, uv), f);
+}
+
+void main() {
+    if (pixel_mode == 0) { frag = vec4(v_color, 1.0); return; }
+    vec3 n = normalize(v_normal);
+    if (!gl_FrontFacing) n = -n;
+    vec3 E = texture(diffuse_map, latlong_uv(world_to_dome * n)).rgb * scale * v_ratio;  // occlusion: the vertices' ratio
+    vec3 rho_d = v_color;  // rho diffuse / pi per corner
+    if (textured == 1) {
+        vec4 t = texel_at(albedo_tex, wrap, v_st) * tex_scale + tex_bias;  // rgb: the albedo as stored; a: opacity
+        if (t.a < opacity_threshold) discard;  // UsdPreviewSurface opacityThreshold cut-out
+        rho_d = tex_to_working * t.rgb * diffuse_over_pi;
+    }
+    if (specular == 0) { frag = vec4(rho_d * E, 1.0); return; }
+    vec4 sp = specular == 2 ? texel_at(spec_tex, ivec2(0, 0), v_st) : vec4(f0_const, rough_const);
+    vec3 f0 = sp.rgb;
+    float r = clamp(sp.a, 0.0, 1.0);
+    vec3 V = normalize(eye - v_pos);
+    float nv = dot(n, V);
+    if (nv < 1e-4) { n = normalize(n + (1e-4 - nv) * V); nv = 1e-4; }  // a normal facing away: turned to the eye
+    vec3 R = 2.0 * nv * n - V;
+    vec2 ab = texture(brdf_table, vec2(r, nv)).rg;
+    vec3 fss_ess = f0 * ab.x + ab.y;
+    float e_ms = 1.0 - (ab.x + ab.y);
+    vec3 f_avg = f0 + (1.0 - f0) / 21.0;
+    vec3 f_ms = fss_ess * f_avg / (1.0 - e_ms * f_avg);
+    vec3 P = prefiltered(world_to_dome * R, r * r) * scale * specular_factor;
+    vec3 Lo = fss_ess * P + f_ms * e_ms * E / PI * specular_factor + rho_d * E * (1.0 - fss_ess - f_ms * e_ms);
+    if (coat > 0.0) {
+        vec2 cab = texture(brdf_table, vec2(coat_rough, nv)).rg;
+        float fc = 0.04 * cab.x + cab.y;
+        vec3 Pc = prefiltered(world_to_dome * R, coat_rough * coat_rough) * scale * specular_factor;
+        Lo = Lo * (1.0 - coat * fc) + coat * fc * Pc;
+    }
+    frag = vec4(Lo, 1.0);
+}
+"""
+
+BG_VS = """
+#version 330
+in vec2 in_xy;
+out vec2 v_xy;
+void main() { v_xy = in_xy; gl_Position = vec4(in_xy, 1.0, 1.0); }
+"""
+
+BG_FS = """
+#version 330
+uniform mat4 inv_view_proj;
+uniform sampler2D radiance;
+uniform mat3 world_to_dome;
+uniform vec3 scale;
+in vec2 v_xy;
+out vec4 frag;
+const float PI = 3.14159265358979;
+void main() {
+    vec4 a = inv_view_proj * vec4(v_xy, -1.0, 1.0);
+    vec4 b = inv_view_proj * vec4(v_xy, 1.0, 1.0);
+    vec3 w = normalize(b.xyz / b.w - a.xyz / a.w);
+    vec3 d = world_to_dome * w;
+    float u = fract(0.5 - atan(d.x, d.z) / (2.0 * PI));
+    float v = acos(clamp(d.y, -1.0, 1.0)) / PI;
+    frag = vec4(texture(radiance, vec2(u, v)).rgb * scale, 1.0);
+}
+"""

@@ -1,0 +1,1035 @@
+/* stages.kernels._native: the compiled inner loops of stages.kernels.native (see that module).
+ *
+ * Loops that numpy can only run as chains of whole-array passes, each a few lines of
+ * arithmetic per element: the fan normals of a polygon mesh, the shade stage's bilinear
+ * lookup of a diffuse map, the fft bake's per-frequency sum of kernel x spectrum and its
+ * window counts, the window sums with their prefix sums, and the visibility rays' setup and
+ * accumulation. Plain C99 on contiguous buffers; every index read from the caller is
+ * checked; the GIL is released while they run (the callers split the work over threads).
+ * Loading this module costs well under a millisecond: the point of it, against numba's
+ * 0.35 s import.
+ *
+ * Bump ABI when an entry point's arguments or results change: stages.kernels.native checks it, so
+ * a stale build left by an older checkout is an error that says to reinstall.
+ */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+#include <math.h>
+#include <stdint.h>
+#include <stdlib.h>
+#include <string.h>
+
+#define ABI 3
+#define PI 3.14159265358979323846
+
+#if defined(__GNUC__) && defined(__x86_64__) && !defined(__clang__)
+#define CLONES __attribute__((target_clones("arch=x86-64-v3", "default")))
+#else
+#define CLONES
+#endif
+
+/* One argument as a C-contiguous buffer of the given item size and format letters. */
+static int
+arg(PyObject *o, Py_buffer *v, int writable, Py_ssize_t itemsize, const char *formats, const char *name)
+{
+    if (PyObject_GetBuffer(o, v, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0)) < 0)
+        return -1;
+    const char *f = v->format ? v->format : "B";
+    if (*f == '<' || *f == '=' || *f == '@')
+        f++;
+    if (v->itemsize != itemsize || f[0] == 0 || f[1] != 0 || strchr(formats, f[0]) == NULL) {
+        PyErr_Format(PyExc_TypeError, "%s: wrong element type (format %s, %zd bytes)", name,
+                     v->format ? v->format : "B", v->itemsize);
+        PyBuffer_Release(v);
+        return -1;
+    }
+    return 0;
+}
+
+static Py_ssize_t
+count(Py_buffer *v) { return v->len / v->itemsize; }
+
+static void
+release(Py_buffer *v, int n)
+{
+    for (int i = 0; i < n; i++)
+        if (v[i].obj)
+            PyBuffer_Release(&v[i]);
+}
+
+/* ---------------------------------------------------------------- fan normals */
+
+#define FAN_BODY(CT, IT)                                                                  \
+    {                                                                                     \
+        const CT *cnt = (const CT *)vc.buf;                                               \
+        const IT *idx = (const IT *)vi.buf;                                               \
+        Py_ssize_t s = 0;                                                                 \
+        for (Py_ssize_t f = 0; f < n_faces && !bad; f++) {                                \
+            Py_ssize_t c = (Py_ssize_t)cnt[f];                                            \
+            if (c < 0 || s + c > n_idx) { bad = 1; break; }                               \
+            for (Py_ssize_t j = s; j < s + c; j++)                                        \
+                if (idx[j] < 0 || (Py_ssize_t)idx[j] >= n_pts) { bad = 2; break; }        \
+            if (bad) break;                                                               \
+            if (c >= 3) { /* each vertex written once per face: its fan triangles summed here */ \
+                const double *p0 = P + 3 * (Py_ssize_t)idx[s];                            \
+                double t0 = 0, t1 = 0, t2 = 0, q0 = 0, q1 = 0, q2 = 0; /* total, previous */ \
+                for (Py_ssize_t j = s + 1; j + 1 < s + c; j++) {                          \
+                    const double *p1 = P + 3 * (Py_ssize_t)idx[j];                        \
+                    const double *p2 = P + 3 * (Py_ssize_t)idx[j + 1];                    \
+                    double a0 = p1[0] - p0[0], a1 = p1[1] - p0[1], a2 = p1[2] - p0[2];    \
+                    double b0 = p2[0] - p0[0], b1 = p2[1] - p0[1], b2 = p2[2] - p0[2];    \
+                    double x = a1 * b2 - a2 * b1, y = a2 * b0 - a0 * b2, z = a0 * b1 - a1 * b0; \
+                    double *o1 = N + 3 * (Py_ssize_t)idx[j];                              \
+                    o1[0] += q0 + x; o1[1] += q1 + y; o1[2] += q2 + z;                    \
+                    q0 = x; q1 = y; q2 = z;                                               \
+                    t0 += x; t1 += y; t2 += z;                                            \
+                }                                                                         \
+                double *ol = N + 3 * (Py_ssize_t)idx[s + c - 1], *o0 = N + 3 * (Py_ssize_t)idx[s]; \
+                ol[0] += q0; ol[1] += q1; ol[2] += q2;                                    \
+                o0[0] += t0; o0[1] += t1; o0[2] += t2;                                    \
+            }                                                                             \
+            s += c;                                                                       \
+        }                                                                                 \
+        if (!bad && s != n_idx) bad = 1;                                                  \
+    }
+
+PyDoc_STRVAR(fan_normals_doc,
+"fan_normals(points, counts, indices, out)\n\n"
+"Area-weighted unit vertex normals into out (n, 3) float64: each polygon fanned from its\n"
+"first vertex, the cross products (p1 - p0) x (p2 - p0) summed onto the triangles' three\n"
+"vertices, each sum scaled to unit length (zero, or not finite: 0). points (n, 3)\n"
+"float64; counts and indices int32 or int64. ValueError when the counts do not add up\n"
+"to the indices or an index is outside the points.");
+
+static PyObject *
+fan_normals(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    Py_buffer v[4] = {{0}};
+    if (nargs != 4) {
+        PyErr_SetString(PyExc_TypeError, "fan_normals takes 4 arguments");
+        return NULL;
+    }
+    if (arg(args[0], &v[0], 0, 8, "d", "points") < 0)
+        goto fail;
+    if (PyObject_GetBuffer(args[1], &v[1], PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0 ||
+        PyObject_GetBuffer(args[2], &v[2], PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0)
+        goto fail;
+    if ((v[1].itemsize != 4 && v[1].itemsize != 8) || (v[2].itemsize != 4 && v[2].itemsize != 8) ||
+        !v[1].format || !strchr("ilq", v[1].format[strlen(v[1].format) - 1]) ||
+        !v[2].format || !strchr("ilq", v[2].format[strlen(v[2].format) - 1])) {
+        PyErr_SetString(PyExc_TypeError, "fan_normals: counts and indices must be int32 or int64");
+        goto fail;
+    }
+    if (arg(args[3], &v[3], 1, 8, "d", "out") < 0)
+        goto fail;
+    if (v[3].len != v[0].len || count(&v[0]) % 3) {
+        PyErr_SetString(PyExc_ValueError, "fan_normals: out must be (n, 3) like points");
+        goto fail;
+    }
+    {
+        const double *P = (const double *)v[0].buf;
+        double *N = (double *)v[3].buf;
+        Py_ssize_t n_pts = count(&v[0]) / 3, n_faces = count(&v[1]), n_idx = count(&v[2]);
+        Py_buffer vc = v[1], vi = v[2];
+        int bad = 0;
+        Py_BEGIN_ALLOW_THREADS
+        memset(N, 0, (size_t)v[3].len);
+        if (vc.itemsize == 4 && vi.itemsize == 4) FAN_BODY(int32_t, int32_t)
+        else if (vc.itemsize == 4) FAN_BODY(int32_t, int64_t)
+        else if (vi.itemsize == 4) FAN_BODY(int64_t, int32_t)
+        else FAN_BODY(int64_t, int64_t)
+        if (!bad) {
+            for (Py_ssize_t i = 0; i < n_pts; i++) {
+                double *o = N + 3 * i;
+                double len = sqrt(o[0] * o[0] + o[1] * o[1] + o[2] * o[2]);
+                if (len > 0 && isfinite(len)) {
+                    double r = 1.0 / len;
+                    o[0] *= r; o[1] *= r; o[2] *= r;
+                } else {
+                    o[0] = o[1] = o[2] = 0.0;
+                }
+            }
+        }
+        Py_END_ALLOW_THREADS
+        if (bad) {
+            PyErr_SetString(PyExc_ValueError, bad == 1 ? "face vertex counts do not add up to the face vertex indices"
+                                                       : "a face vertex index is outside the points");
+            goto fail;
+        }
+    }
+    release(v, 4);
+    Py_RETURN_NONE;
+fail:
+    release(v, 4);
+    return NULL;
+}
+
+/* ---------------------------------------------------------------- shade lookup */
+
+/* atan(t)/t as a polynomial in t^2, t in [0, 1], fitted (weighted least squares towards
+ * minimax) for this module: 4e-8 rad in float64; evaluated in float32 with the octant's
+ * reflections, atan2 is within 3.5e-7 rad (a few float32 roundings; a 256-wide map's texel
+ * is 2.5e-2 rad). */
+static const float ATAN_C[8] = {0.9999993356690404f, -0.3332986110686612f, 0.19946569225687516f,
+                                -0.1390864737305813f, 0.09642243139354381f, -0.05591295654539469f,
+                                0.02186339739227111f, -0.004054689466961567f};
+
+static inline float
+atan2_poly(float y, float x)
+{
+    /* branch-free (selects), so that the loops calling it vectorise */
+    float ax = fabsf(x), ay = fabsf(y);
+    float mx = ax > ay ? ax : ay, mn = ax > ay ? ay : ax;
+    float t = mn / (mx > 1e-30f ? mx : 1e-30f);
+    float s = t * t, p = ATAN_C[7];
+    for (int c = 6; c >= 0; c--) /* Horner (vectorised, so its latency is hidden) */
+        p = p * s + ATAN_C[c];
+    p *= t;
+    p = ay > ax ? (float)(PI / 2) - p : p;
+    p = copysignf(1.0f, x) < 0.0f ? (float)PI - p : p; /* the left half-plane, -0 included */
+    return copysignf(p, y);
+}
+
+PyDoc_STRVAR(atan2_doc,
+"atan2(y, x, out)\n\n"
+"The shade lookup's float32 atan2 (a polynomial after reduction to [0, 1], 3.5e-7 rad;\n"
+"atan2(0, 0) = 0) elementwise into out; y, x, out float32 of one size.");
+
+CLONES static void
+atan2_loop(const float *y, const float *x, float *o, Py_ssize_t n)
+{
+    for (Py_ssize_t i = 0; i < n; i++)
+        o[i] = atan2_poly(y[i], x[i]);
+}
+
+static PyObject *
+atan2_f32(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    Py_buffer v[3] = {{0}};
+    if (nargs != 3) {
+        PyErr_SetString(PyExc_TypeError, "atan2 takes 3 arguments");
+        return NULL;
+    }
+    if (arg(args[0], &v[0], 0, 4, "f", "y") || arg(args[1], &v[1], 0, 4, "f", "x") ||
+        arg(args[2], &v[2], 1, 4, "f", "out"))
+        goto fail;
+    if (v[0].len != v[1].len || v[0].len != v[2].len) {
+        PyErr_SetString(PyExc_ValueError, "atan2: y, x and out differ in size");
+        goto fail;
+    }
+    atan2_loop(v[0].buf, v[1].buf, v[2].buf, count(&v[0]));
+    release(v, 3);
+    Py_RETURN_NONE;
+fail:
+    release(v, 3);
+    return NULL;
+}
+
+#define SB 256 /* normals per block: phase 1 (vectorised arithmetic) then phase 2 (reads) */
+
+/* Per normal: the dome-frame direction, its texel coordinates, the bilinear cell and its
+ * four weights (0 for a zero-length or non-finite normal); then E from the cell. */
+#define SHADE_LOOP(NAME, T)                                                               \
+    CLONES static void NAME(const T *L, const float *A, const float *cells, const float *base, \
+        const float *inv, const float *scale, const float *sw, int first, float *E, float *Ed, char *bad, \
+        Py_ssize_t H, Py_ssize_t W, float xs, float xo, float ys, float yo, Py_ssize_t start, Py_ssize_t stop) \
+    {                                                                                     \
+        float wt[4][SB], okv[SB];                                                          \
+        int cell[SB];                                                                     \
+        for (Py_ssize_t b0 = start; b0 < stop; b0 += SB) {                                \
+            const int m = (int)(stop - b0 < SB ? stop - b0 : SB);                         \
+            const T *Lb = L + 3 * b0;                                                     \
+            for (int j = 0; j < m; j++) {                                                 \
+                float lx = (float)Lb[3 * j], ly = (float)Lb[3 * j + 1], lz = (float)Lb[3 * j + 2]; \
+                float dx = A[0] * lx + A[1] * ly + A[2] * lz;                             \
+                float dy = A[3] * lx + A[4] * ly + A[5] * lz;                             \
+                float dz = A[6] * lx + A[7] * ly + A[8] * lz;                             \
+                float h2 = dx * dx + dz * dz, len2 = h2 + dy * dy;                        \
+                float ok = (len2 > 0.0f && len2 <= 3.4e38f) ? 1.0f : 0.0f;                \
+                dx = ok > 0.0f ? dx : 0.0f; dy = ok > 0.0f ? dy : 0.0f;                    \
+                dz = ok > 0.0f ? dz : 1.0f; h2 = ok > 0.0f ? h2 : 1.0f;                    \
+                float x = atan2_poly(dx, dz) * xs + xo;                                   \
+                float y = atan2_poly(dy, sqrtf(h2)) * ys + yo;                            \
+                float x0 = floorf(x), fx = x - x0, y0 = floorf(y) + 1.0f;                 \
+                x0 += 1.0f;                                                               \
+                x0 = x0 < 0.0f ? 0.0f : (x0 > (float)W ? (float)W : x0);                  \
+                y0 = y0 < 0.0f ? 0.0f : (y0 > (float)H ? (float)H : y0);                  \
+                int r0 = (int)y0;                                                         \
+                cell[j] = r0 * (int)(W + 1) + (int)x0;                                    \
+                wt[0][j] = y; wt[1][j] = fx; okv[j] = ok;                                 \
+            }                                                                             \
+            for (int j = 0; j < m; j++) { /* the row segment: one small-table read each */ \
+                int r0 = cell[j] / (int)(W + 1);                                          \
+                float fy = (wt[0][j] - base[r0]) * inv[r0];                               \
+                fy = fy < 0.0f ? 0.0f : (fy > 1.0f ? 1.0f : fy);                          \
+                float fx = wt[1][j] * okv[j], gx = (1.0f - wt[1][j]) * okv[j], gy = 1.0f - fy; \
+                wt[0][j] = gx * gy; wt[1][j] = fx * gy; wt[2][j] = gx * fy; wt[3][j] = fx * fy; \
+            }                                                                             \
+            for (int j = 0; j < m; j++) {                                                 \
+                const float *q = cells + 16 * (Py_ssize_t)cell[j];                        \
+                const Py_ssize_t i = b0 + j;                                              \
+                bad[i] = okv[j] == 0.0f;                                                  \
+                for (int c = 0; c < 3; c++) {                                             \
+                    float e = q[c] * wt[0][j] + q[4 + c] * wt[1][j] + q[8 + c] * wt[2][j] + q[12 + c] * wt[3][j]; \
+                    if (first) {                                                          \
+                        E[3 * i + c] = e * scale[c];                                      \
+                        Ed[3 * i + c] = e * sw[c];                                        \
+                    } else {                                                              \
+                        E[3 * i + c] += e * scale[c];                                     \
+                        Ed[3 * i + c] += e * sw[c];                                       \
+                    }                                                                     \
+                }                                                                         \
+            }                                                                             \
+        }                                                                                 \
+    }
+
+SHADE_LOOP(shade_f32, float)
+SHADE_LOOP(shade_f64, double)
+
+PyDoc_STRVAR(shade_rows_doc,
+"shade_rows(local, At, cells, base, inv, scale, sw, first, E, Ed, bad, start, stop)\n\n"
+"stages.kernels.shade.shade_dome's loop for normals start..stop: local (n, 3) float32 or\n"
+"float64; At (3, 3) float32 (dome-frame direction = At @ normal); cells ((H + 1) (W + 1),\n"
+"16) float32, base and inv (H + 1,) float32 (shade_kernel._tables); scale, sw (3,) float32;\n"
+"E, Ed (n, 3) float32 and bad (n,) bool written (first) or added to.");
+
+static PyObject *
+shade_rows(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    Py_buffer v[11] = {{0}};
+    if (nargs != 13) {
+        PyErr_SetString(PyExc_TypeError, "shade_rows takes 13 arguments");
+        return NULL;
+    }
+    int first = PyObject_IsTrue(args[7]);
+    Py_ssize_t start = PyLong_AsSsize_t(args[11]), stop = PyLong_AsSsize_t(args[12]);
+    if (first < 0 || PyErr_Occurred())
+        return NULL;
+    if (PyObject_GetBuffer(args[0], &v[0], PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0)
+        goto fail;
+    if (!v[0].format || (v[0].itemsize != 4 && v[0].itemsize != 8) ||
+        !strchr("fd", v[0].format[strlen(v[0].format) - 1])) {
+        PyErr_SetString(PyExc_TypeError, "shade_rows: normals must be float32 or float64");
+        goto fail;
+    }
+    if (arg(args[1], &v[1], 0, 4, "f", "At") || arg(args[2], &v[2], 0, 4, "f", "cells") ||
+        arg(args[3], &v[3], 0, 4, "f", "base") || arg(args[4], &v[4], 0, 4, "f", "inv") ||
+        arg(args[5], &v[5], 0, 4, "f", "scale") || arg(args[6], &v[6], 0, 4, "f", "sw") ||
+        arg(args[8], &v[7], 1, 4, "f", "E") || arg(args[9], &v[8], 1, 4, "f", "Ed") ||
+        arg(args[10], &v[9], 1, 1, "?", "bad"))
+        goto fail;
+    {
+        Py_ssize_t n = count(&v[0]) / 3, H = count(&v[3]) - 1;
+        Py_ssize_t W = H >= 1 ? count(&v[2]) / 16 / (H + 1) - 1 : -1;
+        if (count(&v[0]) % 3 || count(&v[1]) != 9 || H < 1 || W < 1 || count(&v[2]) != 16 * (H + 1) * (W + 1) ||
+            count(&v[4]) != H + 1 || count(&v[5]) != 3 || count(&v[6]) != 3 || count(&v[7]) != 3 * n ||
+            count(&v[8]) != 3 * n || count(&v[9]) != n || start < 0 || stop > n || start > stop) {
+            PyErr_SetString(PyExc_ValueError, "shade_rows: inconsistent sizes");
+            goto fail;
+        }
+        const float *A = v[1].buf, *cells = v[2].buf, *base = v[3].buf, *inv = v[4].buf;
+        const float *scale = v[5].buf, *sw = v[6].buf;
+        float *E = v[7].buf, *Ed = v[8].buf;
+        char *bad = v[9].buf;
+        /* u = 1/2 - lon / 2pi, v = 1/2 - lat / pi, as texel coordinates (shade_kernel) */
+        const float xs = (float)(-(double)W / (2.0 * PI)), xo = (float)(0.5 * (double)W - 0.5);
+        const float ys = (float)(-(double)H / PI), yo = (float)(0.5 * (double)H - 0.5);
+        Py_BEGIN_ALLOW_THREADS
+        if (v[0].itemsize == 4)
+            shade_f32(v[0].buf, A, cells, base, inv, scale, sw, first, E, Ed, bad, H, W, xs, xo, ys, yo, start, stop);
+        else
+            shade_f64(v[0].buf, A, cells, base, inv, scale, sw, first, E, Ed, bad, H, W, xs, xo, ys, yo, start, stop);
+        Py_END_ALLOW_THREADS
+    }
+    release(v, 11);
+    Py_RETURN_NONE;
+fail:
+    release(v, 11);
+    return NULL;
+}
+
+/* ---------------------------------------------------------------- fft bake: kernel x spectra */
+
+#define KT 8 /* frequencies per tile of R copied pair-major: band x 4 pairs x 96 bytes, in L2 */
+
+/* Two frequencies (k, k + 1) of one output row: 24 accumulators in six 4-wide vectors (the
+ * registers hold them and the row's operands). T holds the texel rows of the widest band at
+ * the two frequencies, 12 contiguous doubles each (6 at k, then 6 at k + 1), its first row
+ * first: each vector of them is multiplied by K at k, K at k + 1, or K at k for its first two
+ * lanes and K at k + 1 for its last two. Input row i pairs with the flipped map's row
+ * h_in - 1 - i, both in the row's band lo .. h_in - lo (symmetric about the equator). D[4n + j]
+ * is the Dirichlet table at window n and frequency k - 1 + j; n, pa, pb the row's windows and
+ * factors by input row. out gets the map's 6 values then the flipped map's, at k and at k + 1.
+ * SIMD is 4 doubles (AVX2 and FMA, where the CPU has them) or 2 (SSE2, every x86-64). */
+#define SPECTRA_PAIR(NAME, ATTR, V, LOAD, SET1, SET2, FMA, STORE, W)                        \
+    ATTR static void NAME(const double *D, const int64_t *n, const double *pa, const double *pb, \
+                          const double *T, Py_ssize_t t_lo, Py_ssize_t h_in, Py_ssize_t lo, double *ok0, \
+                          double *ok1)                                                    \
+    {                                                                                     \
+        V ax[12 / W], ay[12 / W];                                                         \
+        for (int j = 0; j < 12 / W; j++) ax[j] = ay[j] = SET1(0.0);                      \
+        const double *x = T + (lo - t_lo) * 12, *y = T + (h_in - 1 - lo - t_lo) * 12;    \
+        for (Py_ssize_t i = lo; i < h_in - lo; i++, x += 12, y -= 12) {                   \
+            const double *d = D + 4 * n[i]; /* one 32-byte read */                        \
+            const double d0 = d[0], d1 = d[1], d2 = d[2], d3 = d[3];                      \
+            const double K0 = pa[i] * (d0 + d2) + pb[i] * d1, K1 = pa[i] * (d1 + d3) + pb[i] * d2; \
+            for (int j = 0; j < 12 / W; j++) {                                            \
+                const int f0 = j * W < 6, f1 = j * W + W - 1 < 6; /* lanes at k or k + 1 */  \
+                const V m = SET2(f0 ? K0 : K1, f1 ? K0 : K1);                             \
+                ax[j] = FMA(m, LOAD(x + j * W), ax[j]);                                   \
+                ay[j] = FMA(m, LOAD(y + j * W), ay[j]);                                   \
+            }                                                                             \
+        }                                                                                 \
+        double t[2][12];                                                                  \
+        for (int j = 0; j < 12 / W; j++) {                                                \
+            STORE(t[0] + j * W, ax[j]);                                                   \
+            STORE(t[1] + j * W, ay[j]);                                                   \
+        }                                                                                 \
+        memcpy(ok0, t[0], 6 * sizeof(double));                                           \
+        memcpy(ok0 + 6, t[1], 6 * sizeof(double));                                       \
+        memcpy(ok1, t[0] + 6, 6 * sizeof(double));                                        \
+        memcpy(ok1 + 6, t[1] + 6, 6 * sizeof(double));                                    \
+    }
+
+#if defined(__x86_64__) && defined(__GNUC__)
+#include <immintrin.h>
+/* (lo lanes = a, hi lanes = b): two lanes each for 4-wide, one each for 2-wide */
+#define SET2_256(a, b) _mm256_set_pd((b), (b), (a), (a))
+#define FMA_256(m, x, acc) _mm256_fmadd_pd((m), (x), (acc))
+SPECTRA_PAIR(spectra_pair_avx2, __attribute__((target("avx2,fma"))), __m256d, _mm256_loadu_pd, _mm256_set1_pd,
+             SET2_256, FMA_256, _mm256_storeu_pd, 4)
+#define SET2_128(a, b) _mm_set_pd((b), (a))
+#define FMA_128(m, x, acc) _mm_add_pd(_mm_mul_pd((m), (x)), (acc))
+SPECTRA_PAIR(spectra_pair_sse2, , __m128d, _mm_loadu_pd, _mm_set1_pd, SET2_128, FMA_128, _mm_storeu_pd, 2)
+typedef void (*pair_fn)(const double *, const int64_t *, const double *, const double *, const double *,
+                        Py_ssize_t, Py_ssize_t, Py_ssize_t, double *, double *);
+static pair_fn
+spectra_pair_for_cpu(void)
+{
+    __builtin_cpu_init();
+    return __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma") ? spectra_pair_avx2 : spectra_pair_sse2;
+}
+#else
+typedef double s1;
+#define SET1_S(a) (a)
+#define SET2_S(a, b) (a)
+#define LOAD_S(p) (*(p))
+#define STORE_S(p, v) (*(p) = (v))
+#define FMA_S(m, x, acc) ((m) * (x) + (acc))
+SPECTRA_PAIR(spectra_pair_c, , s1, LOAD_S, SET1_S, SET2_S, FMA_S, STORE_S, 1)
+typedef void (*pair_fn)(const double *, const int64_t *, const double *, const double *, const double *,
+                        Py_ssize_t, Py_ssize_t, Py_ssize_t, double *, double *);
+static pair_fn
+spectra_pair_for_cpu(void) { return spectra_pair_c; }
+#endif
+
+/* One frequency k of one row: the last frequency of an odd range. D: the table's row for
+ * k - 1 (N columns); n, pa, pb: the row's windows and factors by input row; out: its 12 values. */
+static void
+spectra_one(const double *D, Py_ssize_t Nd, const int64_t *n, const double *pa, const double *pb,
+            const double *R, Py_ssize_t F, Py_ssize_t h_in, Py_ssize_t lo, Py_ssize_t k, double *out)
+{
+    double acc[12] = {0};
+    for (Py_ssize_t i = lo; i < h_in - lo; i++) {
+        const double *d = D + n[i];
+        const double K = pa[i] * (d[0] + d[2 * Nd]) + pb[i] * d[Nd];
+        const double *x = R + (i * F + k) * 6, *y = R + ((h_in - 1 - i) * F + k) * 6;
+        for (int c = 0; c < 6; c++) {
+            acc[c] += K * x[c];
+            acc[6 + c] += K * y[c];
+        }
+    }
+    memcpy(out, acc, sizeof acc);
+}
+
+/* Rows k = kfirst .. kfirst + nrows - 1 of the Dirichlet table D[k, n] (N = w/2 + 3 columns):
+ * for n = 0 .. w/2, sin(m πk / w) / sin(πk / w) with m = 2n + odd0 (the window's length; the
+ * value at k = 0), from the table of sin(πj / w), j = 0 .. 2w - 1, at mk mod 2w (exact integer
+ * reduction, stepped by 2k along n); column w/2 + 1 the empty window (0), w/2 + 2 the whole
+ * circle (w at k = 0, else 0). */
+static void
+dirichlet_rows(const double *sines, Py_ssize_t w, Py_ssize_t odd0, Py_ssize_t kfirst, Py_ssize_t nrows, double *D)
+{
+    const Py_ssize_t half = w / 2, N = half + 3, w2 = 2 * w;
+    for (Py_ssize_t r = 0; r < nrows; r++) {
+        const Py_ssize_t k = kfirst + r, km = ((k % w2) + w2) % w2;
+        double *row = D + r * N;
+        row[half + 1] = 0.0;
+        row[half + 2] = k == 0 ? (double)w : 0.0;
+        if (k == 0) {
+            for (Py_ssize_t n = 0; n <= half; n++)
+                row[n] = (double)(2 * n + odd0);
+            continue;
+        }
+        const double den = sines[km];
+        const Py_ssize_t step = (2 * km) % w2;
+        Py_ssize_t j = (odd0 * km) % w2;
+        for (Py_ssize_t n = 0; n <= half; n++) {
+            row[n] = sines[j] / den;
+            j += step;
+            if (j >= w2)
+                j -= w2;
+        }
+    }
+}
+
+PyDoc_STRVAR(dirichlet_spectra_doc,
+"dirichlet_spectra(w_in, on_column, lo, n, half_a, b, R, out, k0, k1)\n\n"
+"stages.envmap.bake.fft._spectra's product for frequencies k0..k1, for a map w_in wide (even,\n"
+">= 4) and output columns on input columns (on_column true) or half-way between: for each\n"
+"output row o, out[k, o, :6] = sum_i K[k, o, i] R[i, k] and out[k, o, 6:] = the same with\n"
+"R's row H_in - 1 - i (the map flipped), over the row's band i = lo[o] .. H_in - lo[o]\n"
+"(symmetric about the equator; lo[o] >= H_in / 2: none, out 0), K[k, o, i] = half_a[o, i]\n"
+"(D[k - 1, n] + D[k + 1, n]) + b[o, i] D[k, n], n = n[o, i], D the Dirichlet kernel of the\n"
+"pair's window (stages.envmap.bake.fft; computed here a few frequencies at a time). lo (rows,)\n"
+"int64; n (rows, H_in) int64 in 0 .. w_in/2 + 2 in the bands; half_a, b (rows, H_in) float64;\n"
+"R (H_in, w_in/2 + 1, 6) float64 (re, im of RGB); out (w_in/2 + 1, rows, 12) float64.");
+
+static PyObject *
+dirichlet_spectra(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    Py_buffer v[6] = {{0}};
+    if (nargs != 10) {
+        PyErr_SetString(PyExc_TypeError, "dirichlet_spectra takes 10 arguments");
+        return NULL;
+    }
+    const Py_ssize_t w = PyLong_AsSsize_t(args[0]);
+    const int on_column = PyObject_IsTrue(args[1]);
+    const Py_ssize_t k0 = PyLong_AsSsize_t(args[8]), k1 = PyLong_AsSsize_t(args[9]);
+    if (on_column < 0 || PyErr_Occurred())
+        return NULL;
+    if (arg(args[2], &v[0], 0, 8, "lq", "lo") || arg(args[3], &v[1], 0, 8, "lq", "n") ||
+        arg(args[4], &v[2], 0, 8, "d", "half_a") || arg(args[5], &v[3], 0, 8, "d", "b") ||
+        arg(args[6], &v[4], 0, 8, "d", "R") || arg(args[7], &v[5], 1, 8, "d", "out"))
+        goto fail;
+    if (v[4].ndim != 3 || v[5].ndim != 3) {
+        PyErr_SetString(PyExc_ValueError, "dirichlet_spectra: R and out need their shapes");
+        goto fail;
+    }
+    {
+        const Py_ssize_t rows = count(&v[0]), h_in = v[4].shape[0], F = v[4].shape[1], N = w / 2 + 3;
+        if (w < 4 || w % 2 || F != w / 2 + 1 || v[4].shape[2] != 6 || count(&v[1]) != rows * h_in ||
+            count(&v[2]) != rows * h_in || count(&v[3]) != rows * h_in || v[5].shape[0] != F ||
+            v[5].shape[1] != rows || v[5].shape[2] != 12 || k0 < 0 || k1 > F || k0 > k1) {
+            PyErr_SetString(PyExc_ValueError, "dirichlet_spectra: inconsistent sizes");
+            goto fail;
+        }
+        const int64_t *lo = v[0].buf, *nidx = v[1].buf;
+        Py_ssize_t t_lo = h_in; /* the widest band's first row */
+        for (Py_ssize_t o = 0; o < rows; o++) {
+            if (lo[o] < 0) {
+                PyErr_SetString(PyExc_ValueError, "dirichlet_spectra: a band starts before row 0");
+                goto fail;
+            }
+            for (Py_ssize_t i = lo[o]; i < h_in - lo[o]; i++)
+                if (nidx[o * h_in + i] < 0 || nidx[o * h_in + i] >= N) {
+                    PyErr_SetString(PyExc_ValueError, "dirichlet_spectra: a window index is outside the table");
+                    goto fail;
+                }
+            if (2 * lo[o] < h_in && lo[o] < t_lo)
+                t_lo = lo[o];
+        }
+        const Py_ssize_t t_rows = t_lo < h_in ? h_in - 2 * t_lo : 0;
+        const double *ha = v[2].buf, *hb = v[3].buf, *R = v[4].buf;
+        double *out = v[5].buf;
+        /* scratch: the tile of R (pair-major), the table's rows for the tile and their pairs
+         * interleaved, the sines */
+        double *T = malloc(((size_t)t_rows * KT * 6 + (size_t)(KT + 2) * N + 2 * (size_t)N * KT + 2 * (size_t)w) *
+                           sizeof(double));
+        if (!T) {
+            PyErr_NoMemory();
+            goto fail;
+        }
+        double *Dt = T + (size_t)t_rows * KT * 6, *Q = Dt + (size_t)(KT + 2) * N, *sines = Q + 2 * (size_t)N * KT;
+        const pair_fn spectra_pair = spectra_pair_for_cpu();
+        Py_BEGIN_ALLOW_THREADS
+        for (Py_ssize_t j = 0; j < 2 * w; j++)
+            sines[j] = sin(PI * (double)j / (double)w);
+        for (Py_ssize_t t0 = k0; t0 < k1; t0 += KT) {
+            const Py_ssize_t t1 = t0 + KT < k1 ? t0 + KT : k1, pairs = (t1 - t0) / 2;
+            dirichlet_rows(sines, w, on_column ? 1 : 0, t0 - 1, t1 - t0 + 2, Dt); /* frequencies t0 - 1 .. t1 */
+            for (Py_ssize_t p = 0; p < pairs; p++) /* a pair's four table rows interleaved: Q[p][n][j] */
+                for (Py_ssize_t m = 0; m < N; m++)
+                    for (int j = 0; j < 4; j++)
+                        Q[(p * N + m) * 4 + j] = Dt[(2 * p + j) * N + m];
+            for (Py_ssize_t i = 0; i < t_rows; i++) /* the tile, pair-major: T[p][i] = R[t_lo + i, t0 + 2p .. + 2] */
+                for (Py_ssize_t p = 0; p < pairs; p++)
+                    memcpy(T + (p * t_rows + i) * 12, R + ((t_lo + i) * F + t0 + 2 * p) * 6, 12 * sizeof(double));
+            for (Py_ssize_t p = 0; p < pairs; p++) {
+                const Py_ssize_t k = t0 + 2 * p;
+                for (Py_ssize_t o = 0; o < rows; o++) {
+                    double *ok0 = out + (k * rows + o) * 12, *ok1 = out + ((k + 1) * rows + o) * 12;
+                    if (2 * lo[o] < h_in)
+                        spectra_pair(Q + p * N * 4, nidx + o * h_in, ha + o * h_in, hb + o * h_in, T + p * t_rows * 12,
+                                     t_lo, h_in, lo[o], ok0, ok1);
+                    else /* no band: every pair of the row is in the harmonic part */
+                        memset(ok0, 0, 12 * sizeof(double)), memset(ok1, 0, 12 * sizeof(double));
+                }
+            }
+            if ((t1 - t0) % 2) /* the range's last frequency, alone */
+                for (Py_ssize_t o = 0; o < rows; o++)
+                    spectra_one(Dt + (t1 - 1 - t0) * N, N, nidx + o * h_in, ha + o * h_in, hb + o * h_in, R, F, h_in,
+                                2 * lo[o] < h_in ? lo[o] : h_in, t1 - 1, out + ((t1 - 1) * rows + o) * 12);
+        }
+        Py_END_ALLOW_THREADS
+        free(T);
+    }
+    release(v, 6);
+    Py_RETURN_NONE;
+fail:
+    release(v, 6);
+    return NULL;
+}
+
+PyDoc_STRVAR(window_index_doc,
+"window_index(a, b, w_in, frac, out)\n\n"
+"stages.envmap.bake.fft._window_index for (rows, cols) float64 a = cos_o cos_i and b = sin_o sin_i:\n"
+"into out (int64, same size) the number n of samples either side of the centre with\n"
+"a cos(d (m - frac)) + b > 0, d = 2 pi / w_in (m = 1, 2, ... for frac 0; m - 1/2 for frac\n"
+"1/2), decided by the samples, not by acos's rounding; w_in/2 + 2 where b >= a (the whole\n"
+"circle), w_in/2 + 1 where b <= -a (none).");
+
+static PyObject *
+window_index(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    Py_buffer v[3] = {{0}};
+    if (nargs != 5) {
+        PyErr_SetString(PyExc_TypeError, "window_index takes 5 arguments");
+        return NULL;
+    }
+    const Py_ssize_t w = PyLong_AsSsize_t(args[2]);
+    const double frac = PyFloat_AsDouble(args[3]);
+    if (PyErr_Occurred())
+        return NULL;
+    if (arg(args[0], &v[0], 0, 8, "d", "a") || arg(args[1], &v[1], 0, 8, "d", "b") ||
+        arg(args[4], &v[2], 1, 8, "lq", "out"))
+        goto fail;
+    if (w < 2 || v[0].len != v[1].len || v[0].len != v[2].len) {
+        PyErr_SetString(PyExc_ValueError, "window_index: a, b and out differ in size, or w_in < 2");
+        goto fail;
+    }
+    {
+        const double *A = v[0].buf, *B = v[1].buf, d = 2.0 * PI / (double)w;
+        int64_t *out = v[2].buf;
+        const Py_ssize_t half = w / 2;
+        for (Py_ssize_t p = 0; p < count(&v[0]); p++) {
+            const double a = A[p], b = B[p];
+            if (b >= a) { out[p] = half + 2; continue; }
+            if (b <= -a) { out[p] = half + 1; continue; }
+            double t = a > 0 ? -b / a : 0.0;
+            t = t < -1.0 ? -1.0 : (t > 1.0 ? 1.0 : t);
+            Py_ssize_t n = (Py_ssize_t)ceil(acos(t) / d + frac) - 1; /* the positive part is |x| < acos(t) */
+            n = n < 0 ? 0 : (n > half ? half : n);
+            if (n > 0 && a * cos(d * ((double)n - frac)) + b <= 0)
+                n -= 1;
+            if (n < half && a * cos(d * ((double)(n + 1) - frac)) + b > 0)
+                n += 1;
+            out[p] = n;
+        }
+    }
+    release(v, 3);
+    Py_RETURN_NONE;
+fail:
+    release(v, 3);
+    return NULL;
+}
+
+PyDoc_STRVAR(prefix_sums_doc,
+"prefix_sums(L, omega, cos_lon, sin_lon, P)\n\n"
+"stages.envmap.bake.window.prefix_sums into P (H_in, W_in + 1, 9) float64: P[i, k] = sum over columns\n"
+"m < k of omega[i] L[i, m] (1, cos_lon[m], sin_lon[m]) per channel. L (H_in, W_in, 3) float32\n"
+"or float64, C order.");
+
+#define PREFIX_LOOP(NAME, T)                                                              \
+    CLONES static void NAME(const T *L, const double *om, const double *cl, const double *sl, \
+                            Py_ssize_t h, Py_ssize_t w, double *P)                        \
+    {                                                                                     \
+        for (Py_ssize_t i = 0; i < h; i++) {                                              \
+            double acc[9] = {0}, *out = P + i * (w + 1) * 9;                              \
+            const T *row = L + i * w * 3;                                                 \
+            memcpy(out, acc, sizeof acc);                                                 \
+            for (Py_ssize_t m = 0; m < w; m++) {                                          \
+                for (int c = 0; c < 3; c++) {                                             \
+                    const double v = om[i] * (double)row[3 * m + c];                      \
+                    acc[c] += v;                                                          \
+                    acc[3 + c] += v * cl[m];                                              \
+                    acc[6 + c] += v * sl[m];                                              \
+                }                                                                         \
+                memcpy(out + (m + 1) * 9, acc, sizeof acc);                               \
+            }                                                                             \
+        }                                                                                 \
+    }
+PREFIX_LOOP(prefix_f32, float)
+PREFIX_LOOP(prefix_f64, double)
+
+static PyObject *
+prefix_sums(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    Py_buffer v[5] = {{0}};
+    if (nargs != 5) {
+        PyErr_SetString(PyExc_TypeError, "prefix_sums takes 5 arguments");
+        return NULL;
+    }
+    if (PyObject_GetBuffer(args[0], &v[0], PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | PyBUF_ND) < 0)
+        goto fail;
+    if (!v[0].format || (v[0].itemsize != 4 && v[0].itemsize != 8) ||
+        !strchr("fd", v[0].format[strlen(v[0].format) - 1]) || v[0].ndim != 3 || v[0].shape[2] != 3) {
+        PyErr_SetString(PyExc_TypeError, "prefix_sums: L must be (H, W, 3) float32 or float64");
+        goto fail;
+    }
+    if (arg(args[1], &v[1], 0, 8, "d", "omega") || arg(args[2], &v[2], 0, 8, "d", "cos_lon") ||
+        arg(args[3], &v[3], 0, 8, "d", "sin_lon") || arg(args[4], &v[4], 1, 8, "d", "P"))
+        goto fail;
+    {
+        const Py_ssize_t h = v[0].shape[0], w = v[0].shape[1];
+        if (count(&v[1]) != h || count(&v[2]) != w || count(&v[3]) != w || count(&v[4]) != h * (w + 1) * 9) {
+            PyErr_SetString(PyExc_ValueError, "prefix_sums: inconsistent sizes");
+            goto fail;
+        }
+        Py_BEGIN_ALLOW_THREADS
+        if (v[0].itemsize == 4)
+            prefix_f32(v[0].buf, v[1].buf, v[2].buf, v[3].buf, h, w, v[4].buf);
+        else
+            prefix_f64(v[0].buf, v[1].buf, v[2].buf, v[3].buf, h, w, v[4].buf);
+        Py_END_ALLOW_THREADS
+    }
+    release(v, 5);
+    Py_RETURN_NONE;
+fail:
+    release(v, 5);
+    return NULL;
+}
+
+PyDoc_STRVAR(window_rows_doc,
+"window_rows(P, half_width, a, b, x, cos_o, sin_o, E, r0, r1)\n\n"
+"stages.envmap.bake.window.irradiance_rows for output rows r0..r1: E[o, j] = sum_i a[o, i] (cos_o[j]\n"
+"S[3:6] + sin_o[j] S[6:9]) + b[o, i] S[0:3], S the window sum of input row i's prefix sums P\n"
+"over the columns lo .. lo + count (mod W_in), lo = floor(x[j] - hw) + 1, count = ceil(x[j] +\n"
+"hw) - lo clipped to 0 .. W_in, hw = half_width[o, i] (texels). P (H_in, W_in + 1, 9) float64;\n"
+"half_width, a, b (rows, H_in) float64; x, cos_o, sin_o (W_out,) float64; E (rows, W_out, 3)\n"
+"float64, written.");
+
+CLONES static void
+window_loop(const double *P, Py_ssize_t h_in, Py_ssize_t w_in, const double *hw, const double *A, const double *B,
+            const double *x, const double *co, const double *so, Py_ssize_t w_out, double *E, Py_ssize_t r0,
+            Py_ssize_t r1)
+{
+    const Py_ssize_t stride = (w_in + 1) * 9;
+    for (Py_ssize_t o = r0; o < r1; o++) {
+        double *Eo = E + o * w_out * 3;
+        for (Py_ssize_t j = 0; j < w_out * 3; j++)
+            Eo[j] = 0.0;
+        for (Py_ssize_t i = 0; i < h_in; i++) {
+            const double h = hw[o * h_in + i], a = A[o * h_in + i], b = B[o * h_in + i];
+            if (a == 0.0 && b == 0.0)
+                continue;
+            const double *Pi = P + i * stride;
+            for (Py_ssize_t j = 0; j < w_out; j++) {
+                Py_ssize_t lo = (Py_ssize_t)floor(x[j] - h) + 1;
+                Py_ssize_t cnt = (Py_ssize_t)ceil(x[j] + h) - lo;
+                cnt = cnt < 0 ? 0 : (cnt > w_in ? w_in : cnt);
+                lo %= w_in;
+                if (lo < 0)
+                    lo += w_in;
+                double S[9]; /* the window's sums: the row's tail plus its head where it wraps */
+                const double *p0 = Pi + lo * 9;
+                if (lo + cnt <= w_in) {
+                    const double *p1 = Pi + (lo + cnt) * 9;
+                    for (int c = 0; c < 9; c++)
+                        S[c] = p1[c] - p0[c];
+                } else {
+                    const double *pw = Pi + w_in * 9, *p1 = Pi + (lo + cnt - w_in) * 9;
+                    for (int c = 0; c < 9; c++)
+                        S[c] = (pw[c] - p0[c]) + p1[c];
+                }
+                double *e = Eo + 3 * j;
+                for (int c = 0; c < 3; c++)
+                    e[c] += a * (co[j] * S[3 + c] + so[j] * S[6 + c]) + b * S[c];
+            }
+        }
+        for (Py_ssize_t j = 0; j < w_out * 3; j++) /* rounding of prefix differences only: every term is >= 0 */
+            Eo[j] = Eo[j] > 0.0 ? Eo[j] : 0.0;
+    }
+}
+
+static PyObject *
+window_rows(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    Py_buffer v[8] = {{0}};
+    if (nargs != 10) {
+        PyErr_SetString(PyExc_TypeError, "window_rows takes 10 arguments");
+        return NULL;
+    }
+    const Py_ssize_t r0 = PyLong_AsSsize_t(args[8]), r1 = PyLong_AsSsize_t(args[9]);
+    if (PyErr_Occurred())
+        return NULL;
+    if (arg(args[0], &v[0], 0, 8, "d", "P") || arg(args[1], &v[1], 0, 8, "d", "half_width") ||
+        arg(args[2], &v[2], 0, 8, "d", "a") || arg(args[3], &v[3], 0, 8, "d", "b") ||
+        arg(args[4], &v[4], 0, 8, "d", "x") || arg(args[5], &v[5], 0, 8, "d", "cos_o") ||
+        arg(args[6], &v[6], 0, 8, "d", "sin_o") || arg(args[7], &v[7], 1, 8, "d", "E"))
+        goto fail;
+    if (v[0].ndim != 3 || v[0].shape[2] != 9 || v[0].shape[1] < 2) {
+        PyErr_SetString(PyExc_ValueError, "window_rows: P must be (H_in, W_in + 1, 9)");
+        goto fail;
+    }
+    {
+        const Py_ssize_t h_in = v[0].shape[0], w_in = v[0].shape[1] - 1, w_out = count(&v[4]);
+        const Py_ssize_t rows = h_in ? count(&v[1]) / h_in : 0;
+        if (count(&v[1]) != rows * h_in || count(&v[2]) != rows * h_in || count(&v[3]) != rows * h_in ||
+            count(&v[5]) != w_out || count(&v[6]) != w_out || count(&v[7]) != rows * w_out * 3 || r0 < 0 ||
+            r1 > rows || r0 > r1) {
+            PyErr_SetString(PyExc_ValueError, "window_rows: inconsistent sizes");
+            goto fail;
+        }
+        const double *hw = v[1].buf, *x = v[4].buf;
+        for (Py_ssize_t p = 0; p < rows * h_in; p++) /* finite half widths: the windows stay in the rows */
+            if (!(hw[p] >= 0.0 && hw[p] <= (double)w_in)) {
+                PyErr_SetString(PyExc_ValueError, "window_rows: a half width outside 0 .. W_in");
+                goto fail;
+            }
+        for (Py_ssize_t j = 0; j < w_out; j++)
+            if (!(fabs(x[j]) <= 4.0 * (double)w_in)) {
+                PyErr_SetString(PyExc_ValueError, "window_rows: an output longitude far outside the map");
+                goto fail;
+            }
+        Py_BEGIN_ALLOW_THREADS
+        window_loop(v[0].buf, h_in, w_in, hw, v[2].buf, v[3].buf, x, v[5].buf, v[6].buf, w_out, v[7].buf, r0, r1);
+        Py_END_ALLOW_THREADS
+    }
+    release(v, 8);
+    Py_RETURN_NONE;
+fail:
+    release(v, 8);
+    return NULL;
+}
+
+/* ---------------------------------------------------------------- visibility rays */
+
+PyDoc_STRVAR(make_rays_doc,
+"make_rays(P, N, G, eps, index, u0, v0, r2a, r2b, out_o, out_d, i0, i1)\n\n"
+"stages.kernels.rays.make_rays for receivers i0..i1: receiver i's K cosine-weighted\n"
+"directions (the lattice u0, v0 (K,) shifted by frac(index[i] (r2a, r2b)), about N[i] in the\n"
+"branchless orthonormal frame of Duff et al. 2017) and its origin P[i] + eps[i] G[i], into\n"
+"rows i K .. i K + K of out_d, out_o (m K, 3) float32. P, N, G (m, 3), eps, index (m,) float64.");
+
+static PyObject *
+make_rays(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    Py_buffer v[9] = {{0}};
+    if (nargs != 13) {
+        PyErr_SetString(PyExc_TypeError, "make_rays takes 13 arguments");
+        return NULL;
+    }
+    const double r2a = PyFloat_AsDouble(args[7]), r2b = PyFloat_AsDouble(args[8]);
+    const Py_ssize_t i0 = PyLong_AsSsize_t(args[11]), i1 = PyLong_AsSsize_t(args[12]);
+    if (PyErr_Occurred())
+        return NULL;
+    if (arg(args[0], &v[0], 0, 8, "d", "P") || arg(args[1], &v[1], 0, 8, "d", "N") ||
+        arg(args[2], &v[2], 0, 8, "d", "G") || arg(args[3], &v[3], 0, 8, "d", "eps") ||
+        arg(args[4], &v[4], 0, 8, "d", "index") || arg(args[5], &v[5], 0, 8, "d", "u0") ||
+        arg(args[6], &v[6], 0, 8, "d", "v0") || arg(args[9], &v[7], 1, 4, "f", "out_o") ||
+        arg(args[10], &v[8], 1, 4, "f", "out_d"))
+        goto fail;
+    {
+        const Py_ssize_t m = count(&v[3]), K = count(&v[5]);
+        if (count(&v[0]) != 3 * m || count(&v[1]) != 3 * m || count(&v[2]) != 3 * m || count(&v[4]) != m ||
+            count(&v[6]) != K || count(&v[7]) != 3 * m * K || count(&v[8]) != 3 * m * K || i0 < 0 || i1 > m ||
+            i0 > i1) {
+            PyErr_SetString(PyExc_ValueError, "make_rays: inconsistent sizes");
+            goto fail;
+        }
+        const double *P = v[0].buf, *N = v[1].buf, *G = v[2].buf, *eps = v[3].buf, *index = v[4].buf;
+        const double *u0 = v[5].buf, *v0 = v[6].buf;
+        float *oo = v[7].buf, *od = v[8].buf;
+        Py_BEGIN_ALLOW_THREADS
+        for (Py_ssize_t i = i0; i < i1; i++) {
+            const double nx = N[3 * i], ny = N[3 * i + 1], nz = N[3 * i + 2];
+            const double sign = nz >= 0 ? 1.0 : -1.0, a = -1.0 / (sign + nz), b = nx * ny * a;
+            const double tx = 1.0 + sign * nx * nx * a, ty = sign * b, tz = -sign * nx;
+            const double bx = b, by = sign + ny * ny * a, bz = -ny;
+            const double su = fmod(index[i] * r2a, 1.0), sv = fmod(index[i] * r2b, 1.0);
+            const double ox = P[3 * i] + eps[i] * G[3 * i], oy = P[3 * i + 1] + eps[i] * G[3 * i + 1];
+            const double oz = P[3 * i + 2] + eps[i] * G[3 * i + 2];
+            for (Py_ssize_t k = 0; k < K; k++) {
+                const double u = fmod(u0[k] + su, 1.0), w = fmod(v0[k] + sv, 1.0);
+                const double r = sqrt(u), phi = 2.0 * PI * w, x = r * cos(phi), y = r * sin(phi);
+                const double z = sqrt(1.0 - u > 0.0 ? 1.0 - u : 0.0);
+                const Py_ssize_t j = 3 * (i * K + k);
+                od[j] = (float)(x * tx + y * bx + z * nx);
+                od[j + 1] = (float)(x * ty + y * by + z * ny);
+                od[j + 2] = (float)(x * tz + y * bz + z * nz);
+                oo[j] = (float)ox, oo[j + 1] = (float)oy, oo[j + 2] = (float)oz;
+            }
+        }
+        Py_END_ALLOW_THREADS
+    }
+    release(v, 9);
+    Py_RETURN_NONE;
+fail:
+    release(v, 9);
+    return NULL;
+}
+
+/* The recursion's coefficients for order n into C: diag[m] = sqrt((2m + 1) / 2m), sub[m] =
+ * sqrt(2m + 3), and per (l, m) a, b; (n + 1)^2 * 2 + 2 (n + 1) doubles. */
+static void
+sh_coefficients(int n, double *C)
+{
+    const int w = n + 1;
+    double *diag = C, *sub = C + w, *A = C + 2 * w, *B = A + w * w;
+    for (int m = 0; m <= n; m++) {
+        diag[m] = m ? sqrt((2.0 * m + 1) / (2.0 * m)) : 0.0;
+        sub[m] = sqrt(2.0 * m + 3);
+        for (int l = m + 2; l <= n; l++) {
+            A[l * w + m] = sqrt((4.0 * l * l - 1) / ((double)l * l - (double)m * m));
+            B[l * w + m] = sqrt(((double)(l - 1) * (l - 1) - (double)m * m) / (4.0 * (l - 1) * (l - 1) - 1));
+        }
+    }
+}
+
+/* The real SH basis of stages.envmap.sh to order n at the unit direction (x, y, z)
+ * into Y ((n + 1)^2): P̄_lm(cos θ), cos θ = y, by the orthonormal Legendre recursion
+ * (coefficients C from sh_coefficients), then Y_l0 = P̄_l0, Y_l,±m = √2 P̄_lm {cos, sin}(m φ),
+ * φ = atan2(x, z), the multiples of φ by the angle-addition recurrence. P: (n + 1)^2 scratch. */
+static void
+sh_basis(double x, double y, double z, int n, const double *C, double *P, double *Y)
+{
+    const int w = n + 1;
+    const double *diag = C, *sub = C + w, *A = C + 2 * w, *B = A + w * w;
+    const double ct = y < -1.0 ? -1.0 : (y > 1.0 ? 1.0 : y);
+    const double st = sqrt(1.0 - ct * ct > 0.0 ? 1.0 - ct * ct : 0.0);
+    P[0] = 1.0 / sqrt(4.0 * PI);
+    for (int m = 1; m <= n; m++)
+        P[m * w + m] = diag[m] * st * P[(m - 1) * w + m - 1];
+    for (int m = 0; m < n; m++)
+        P[(m + 1) * w + m] = sub[m] * ct * P[m * w + m];
+    for (int m = 0; m <= n; m++)
+        for (int l = m + 2; l <= n; l++)
+            P[l * w + m] = A[l * w + m] * (ct * P[(l - 1) * w + m] - B[l * w + m] * P[(l - 2) * w + m]);
+    for (int l = 0; l <= n; l++)
+        Y[l * l + l] = P[l * w];
+    const double rho = sqrt(x * x + z * z);
+    const double c1 = rho > 0 ? z / rho : 1.0, s1 = rho > 0 ? x / rho : 0.0; /* atan2(0, 0) = 0 */
+    double cm = 1.0, sm = 0.0;
+    for (int m = 1; m <= n; m++) {
+        const double c = cm * c1 - sm * s1, sn = sm * c1 + cm * s1; /* cos, sin of m φ */
+        cm = c, sm = sn;
+        const double rc = sqrt(2.0) * cm, rs = sqrt(2.0) * sm;
+        for (int l = m; l <= n; l++) {
+            Y[l * l + l + m] = P[l * w + m] * rc;
+            Y[l * l + l - m] = P[l * w + m] * rs;
+        }
+    }
+}
+
+PyDoc_STRVAR(accumulate_doc,
+"accumulate(hit, D, N, K, order, out_vis, out_bent, out_t, i0, i1)\n\n"
+"stages.kernels.rays.accumulate for receivers i0..i1: from Embree's hit (m K,) int32 (-1: the\n"
+"ray is free) and the rays' directions D (m K, 3) float32, the visible fraction, the bent\n"
+"normal (the hemisphere's expectation (2/3) K N less the occluded rays, normalised; N where\n"
+"nothing is free) and the occluded transfer (pi / K) sum over occluded rays of Y_j(D) to SH\n"
+"order ``order`` (out_t (m, nc), nc = 0 for none). N (m, 3) float64; outputs float32.");
+
+static PyObject *
+accumulate(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    Py_buffer v[6] = {{0}};
+    if (nargs != 10) {
+        PyErr_SetString(PyExc_TypeError, "accumulate takes 10 arguments");
+        return NULL;
+    }
+    const Py_ssize_t K = PyLong_AsSsize_t(args[3]), order = PyLong_AsSsize_t(args[4]);
+    const Py_ssize_t i0 = PyLong_AsSsize_t(args[8]), i1 = PyLong_AsSsize_t(args[9]);
+    if (PyErr_Occurred())
+        return NULL;
+    if (arg(args[0], &v[0], 0, 4, "i", "hit") || arg(args[1], &v[1], 0, 4, "f", "D") ||
+        arg(args[2], &v[2], 0, 8, "d", "N") || arg(args[5], &v[3], 1, 4, "f", "out_vis") ||
+        arg(args[6], &v[4], 1, 4, "f", "out_bent") || arg(args[7], &v[5], 1, 4, "f", "out_t"))
+        goto fail;
+    {
+        const Py_ssize_t m = count(&v[3]), nc = m ? count(&v[5]) / m : 0;
+        if (K < 1 || order < 0 || order > 64 || count(&v[0]) != m * K || count(&v[1]) != 3 * m * K ||
+            count(&v[2]) != 3 * m || count(&v[4]) != 3 * m || count(&v[5]) != m * nc ||
+            (nc && nc != (order + 1) * (order + 1)) || i0 < 0 || i1 > m || i0 > i1) {
+            PyErr_SetString(PyExc_ValueError, "accumulate: inconsistent sizes");
+            goto fail;
+        }
+        const int32_t *hit = v[0].buf;
+        const float *D = v[1].buf;
+        const double *N = v[2].buf;
+        float *vis = v[3].buf, *bent = v[4].buf, *T = v[5].buf;
+        const size_t w2 = (size_t)(order + 1) * (order + 1);
+        double *scratch = malloc((w2 * 5 + 2 * (size_t)(order + 1) + 1) * sizeof(double));
+        if (!scratch) {
+            PyErr_NoMemory();
+            goto fail;
+        }
+        double *Y = scratch + w2, *acc = Y + w2, *C = acc + w2;
+        sh_coefficients((int)order, C);
+        Py_BEGIN_ALLOW_THREADS
+        for (Py_ssize_t i = i0; i < i1; i++) {
+            Py_ssize_t free_rays = 0;
+            double bx = (2.0 / 3.0) * K * N[3 * i], by = (2.0 / 3.0) * K * N[3 * i + 1];
+            double bz = (2.0 / 3.0) * K * N[3 * i + 2];
+            for (Py_ssize_t c = 0; c < nc; c++)
+                acc[c] = 0.0;
+            for (Py_ssize_t k = 0; k < K; k++) {
+                const Py_ssize_t j = i * K + k;
+                if (hit[j] == -1) {
+                    free_rays++;
+                    continue;
+                }
+                const double dx = D[3 * j], dy = D[3 * j + 1], dz = D[3 * j + 2];
+                bx -= dx, by -= dy, bz -= dz;
+                if (nc) {
+                    sh_basis(dx, dy, dz, (int)order, C, scratch, Y);
+                    for (Py_ssize_t c = 0; c < nc; c++)
+                        acc[c] += Y[c];
+                }
+            }
+            vis[i] = (float)((double)free_rays / (double)K);
+            const double len = sqrt(bx * bx + by * by + bz * bz);
+            if (len > 0 && free_rays > 0)
+                bent[3 * i] = (float)(bx / len), bent[3 * i + 1] = (float)(by / len), bent[3 * i + 2] = (float)(bz / len);
+            else
+                bent[3 * i] = (float)N[3 * i], bent[3 * i + 1] = (float)N[3 * i + 1], bent[3 * i + 2] = (float)N[3 * i + 2];
+            for (Py_ssize_t c = 0; c < nc; c++)
+                T[i * nc + c] = (float)(acc[c] * (PI / (double)K));
+        }
+        Py_END_ALLOW_THREADS
+        free(scratch);
+    }
+    release(v, 6);
+    Py_RETURN_NONE;
+fail:
+    release(v, 6);
+    return NULL;
+}
+
+static PyMethodDef methods[] = {
+    {"fan_normals", (PyCFunction)(void (*)(void))fan_normals, METH_FASTCALL, fan_normals_doc},
+    {"atan2", (PyCFunction)(void (*)(void))atan2_f32, METH_FASTCALL, atan2_doc},
+    {"shade_rows", (PyCFunction)(void (*)(void))shade_rows, METH_FASTCALL, shade_rows_doc},
+    {"make_rays", (PyCFunction)(void (*)(void))make_rays, METH_FASTCALL, make_rays_doc},
+    {"accumulate", (PyCFunction)(void (*)(void))accumulate, METH_FASTCALL, accumulate_doc},
+    {"prefix_sums", (PyCFunction)(void (*)(void))prefix_sums, METH_FASTCALL, prefix_sums_doc},
+    {"window_rows", (PyCFunction)(void (*)(void))window_rows, METH_FASTCALL, window_rows_doc},
+    {"window_index", (PyCFunction)(void (*)(void))window_index, METH_FASTCALL, window_index_doc},
+    {"dirichlet_spectra", (PyCFunction)(void (*)(void))dirichlet_spectra, METH_FASTCALL, dirichlet_spectra_doc},
+    {NULL, NULL, 0, NULL},
+};
+
+static struct PyModuleDef module = {
+    PyModuleDef_HEAD_INIT, "_native", "Compiled inner loops of stages.kernels.native.", -1, methods, NULL, NULL, NULL, NULL,
+};
+
+PyMODINIT_FUNC
+PyInit__native(void)
+{
+    PyObject *m = PyModule_Create(&module);
+    if (m && PyModule_AddIntConstant(m, "ABI", ABI) < 0) {
+        Py_DECREF(m);
+        return NULL;
+    }
+    return m;
+}

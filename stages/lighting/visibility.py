@@ -1,0 +1,174 @@
+"""Visibility stage: what each lit vertex sees of the sky, by rays against the scene.
+
+For every irradiance element (receiver) and every time at which the geometry changes,
+K cosine-weighted low-discrepancy rays about the shading normal are traced against every
+lit mesh (:mod:`stages.geometry.rays`: Embree, back faces block, origins offset along the
+geometric normal). From the occluded rays ω_k (pdf cos/π):
+
+* the **visible fraction** ``V̄ = 1 − (occluded count)/K``, the cosine-weighted share of
+  the hemisphere that reaches the sky (``primvars:ibl:occlusion``);
+* the **bent normal**, the mean of the visible directions, estimated as the hemisphere's
+  mean ``(2/3) N`` less the occluded rays' (so exactly N where nothing blocks; ``ao``:
+  E = V̄ · E(bent));
+* the **occluded transfer** ``T_occ,j = (π/K) Σ_{occluded k} Y_j(ω_k)`` (``transfer``): the
+  SH projection of (1 − V) × clamped cosine (Sloan, Kautz and Snyder 2002) in world
+  orientation. The full transfer vector is ``T_j = A_l Y_j(N) − T_occ,j`` (analytic where
+  nothing blocks, so a convex object's transfer has no sampling noise at all), and the sky
+  light that occluders take away is ``T_occ · L_world`` for the dome's SH radiance
+  ``L_world`` (docs/conventions.md, "Spherical harmonics", in world axes).
+
+Receivers are one per position (:func:`stages.geometry.mesh.per_position`): normals shared by
+far-apart corners (indexed or uniform ones, a ground plane's single normal) become one
+element per corner, so that occlusion can vary over the surface.
+
+Product ``visibility``: a :class:`Visibility`. Cacheable, keyed on the geometry (every
+mesh's world triangles and shading normals at each time) and the ray settings, never on
+a dome: relighting an asset with another HDR reuses it. Only the times at which some
+geometry changes are traced; others reuse the previous result.
+
+References
+----------
+Sloan, Kautz, Snyder, *Precomputed Radiance Transfer for Real-Time Rendering in Dynamic,
+Low-Frequency Lighting Environments*, SIGGRAPH 2002; Landis, *Production-Ready Global
+Illumination*, SIGGRAPH course 2002 (ambient occlusion and bent normals).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from stages.common.contract import Codec
+from stages.common.digest import sha256
+from stages.geometry import rays as rays_mod
+from stages.geometry.mesh import per_position, scene_times, time_index
+from stages.kernels import rays as rays_kernel
+
+
+@dataclass(eq=False)
+class MeshVisibility:
+    """One mesh's visibility per traced time (``times[k]``, None = the default time):
+    visible fraction (T, n) float32, bent normal (T, n, 3) float32 (world), occluded
+    transfer (T, n, (order+1)²) float32 or None (``ao``)."""
+
+    times: list
+    occlusion: np.ndarray
+    bent: np.ndarray
+    transfer_occluded: np.ndarray | None = None
+
+    def at(self, time) -> int:
+        return time_index(self.times, time)
+
+
+@dataclass(eq=False)
+class Visibility:
+    """Product ``visibility``: per mesh path, its :class:`MeshVisibility`; the settings; the
+    times traced and how many rays were cast."""
+
+    model: str
+    rays: int
+    order: int
+    meshes: dict[str, MeshVisibility] = field(default_factory=dict)
+    times: list = field(default_factory=list)
+    traced: int = 0  # rays this run cast (0 when every configuration came from the cache)
+    configurations: int = 0
+
+
+def _normals_hash(meshes, index_of) -> str:
+    h = sha256()
+    for m in meshes:
+        k = index_of(m)
+        h.update(np.ascontiguousarray(m.local_normals[k], np.float32).tobytes())
+        h.update(np.ascontiguousarray(m.l2w[k], np.float64).tobytes())
+        h.update(repr((m.normals_interpolation, m.orientation)).encode())
+        if m.normal_indices is not None:
+            h.update(np.ascontiguousarray(m.normal_indices, np.int64).tobytes())
+    return h.hexdigest()
+
+
+def trace_mesh(occl: rays_mod.Occluders, mesh, k: int, K: int, order: int | None):
+    """(visible fraction (n,), bent normal (n, 3), occluded transfer (n, nc) or None) of
+    one mesh at time index ``k`` (:mod:`stages.lighting.visibility` docstring)."""
+    P, N, G, ok = rays_mod.receivers(mesh, k)
+    n = len(P)
+    occ_frac = np.ones(n, np.float32)
+    bent = N.astype(np.float32)
+    nc = None if order is None else (order + 1) ** 2
+    t_occ = None if nc is None else np.zeros((n, nc), np.float32)
+    idx = np.nonzero(ok)[0]
+    eps = occl.epsilon(P)
+    u0, v0 = rays_mod.lattice(K)
+    per_chunk = max(1, rays_mod.RAYS_PER_CALL * occl.threads // K)
+    for a in range(0, len(idx), per_chunk):
+        sel = idx[a:a + per_chunk]
+        O, D = rays_kernel.make_rays(P[sel], N[sel], G[sel], eps[sel], sel, u0, v0, rays_mod.R2)
+        v, b, t = rays_kernel.accumulate(occl.hits(O, D), D, N[sel], K, order)
+        occ_frac[sel], bent[sel] = v, b
+        if t is not None:
+            t_occ[sel] = t
+    return occ_frac, bent, t_occ
+
+
+def _codec(meshes, nc: int | None) -> Codec:
+    def encode(per_mesh: list) -> tuple[dict, dict]:
+        arrays = {}
+        for i, (o, b, t) in enumerate(per_mesh):
+            arrays[f"{i}.occlusion"], arrays[f"{i}.bent"] = o, b
+            if t is not None:
+                arrays[f"{i}.transfer"] = t
+        return arrays, {"meshes": [m.path for m in meshes]}
+
+    def decode(arrays: dict, meta: dict) -> list:
+        if meta.get("meshes") != [m.path for m in meshes]:
+            raise ValueError("the entry is of other meshes")
+        out = []
+        for i, m in enumerate(meshes):
+            n = len(m.local_normals[0])
+            o, b = arrays[f"{i}.occlusion"], arrays[f"{i}.bent"]
+            t = arrays.get(f"{i}.transfer") if nc is not None else None
+            if o.shape != (n,) or b.shape != (n, 3) or (nc is not None and (t is None or t.shape != (n, nc))):
+                raise ValueError(f"mesh {m.path}: {n} elements expected")
+            out.append((o, b, t))
+        return out
+
+    return Codec(encode, decode)
+
+
+def trace_scene(scene, model: str, rays: int, order: int, ctx) -> Visibility:
+    """The visibility stage's product: ``rays`` rays per receiver of every lit mesh of
+    ``scene`` at every time the geometry changes, with the transfer of SH ``order`` for the
+    ``transfer`` model; cached per configuration on the geometry and the ray settings."""
+    meshes = [per_position(m) for m in scene.meshes]
+    order = order if model == "transfer" else None
+    nc = None if order is None else (order + 1) ** 2
+    times = scene_times(meshes)
+    vis = Visibility(model, rays, order if order is not None else 0, times=times)
+    results, previous = [], None
+    for t in ctx.progress(times, "visibility"):
+        def index_of(m, t=t):
+            return time_index(m.times, t)
+
+        verts, tris = rays_mod.world_triangles(meshes, index_of)
+        key = {"geometry": rays_mod.geometry_hash(verts, tris), "normals": _normals_hash(meshes, index_of),
+               "model": model, "rays": rays, "order": order}
+        if previous is not None and key == previous[0]:
+            results.append(previous[1])
+            continue
+
+        def compute(verts=verts, tris=tris, index_of=index_of):
+            occl = rays_mod.Occluders(verts, tris)
+            out = [trace_mesh(occl, m, index_of(m), rays, order) for m in meshes]
+            vis.traced += occl.rays
+            return out
+
+        per_mesh = ctx.cached(key, compute, _codec(meshes, nc))
+        vis.configurations += 1
+        results.append(per_mesh)
+        previous = (key, per_mesh)
+    for i, m in enumerate(meshes):
+        vis.meshes[m.path] = MeshVisibility(
+            times=list(times), occlusion=np.stack([r[i][0] for r in results]),
+            bent=np.stack([r[i][1] for r in results]),
+            transfer_occluded=None if nc is None else np.stack([r[i][2] for r in results]))
+    return vis
