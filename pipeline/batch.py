@@ -20,6 +20,35 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from stages.common.errors import IblError
+from stages.common.options import Option, OptionError, float_in, int_in, path
+
+#: Schemes a Dask scheduler address may have (distributed's comm backends).
+DASK_SCHEMES = ("tcp", "tls", "ucx", "ws", "wss", "inproc")
+
+
+def dask_address(text: str) -> str:
+    """``local``, or ``SCHEME://HOST[:PORT]`` (``tcp://scheduler:8786``)."""
+    if text == "local":
+        return text
+    scheme, sep, rest = text.partition("://")
+    host, _, port = rest.rpartition(":") if ":" in rest else (rest, "", "")
+    if not sep or scheme not in DASK_SCHEMES or not (host or rest) or (port and not port.isdigit()):
+        raise OptionError(
+            f"expected 'local' or SCHEME://HOST[:PORT] with SCHEME one of {', '.join(DASK_SCHEMES)}, got {text!r}")
+    return text
+
+
+#: The batch's options (flags of ``run`` only: not fields of a run's options).
+BATCH_OPTIONS = (
+    Option("out_dir", None, "batch: write each <scene stem>.ibl.usd into DIR (default: beside each scene)",
+           parse=path, metavar="DIR"),
+    Option("jobs", 1, "batch: run N assets at once in worker processes (or N LocalCluster workers)",
+           parse=int_in(1, 1024), metavar="N"),
+    Option("dask", None, "batch: run the assets on a Dask cluster (tcp://host:8786), or 'local' for a "
+           "LocalCluster; --cache-dir must be storage every worker sees", parse=dask_address, metavar="ADDRESS"),
+    Option("dask_timeout", 20.0, "batch: how long to wait for the Dask scheduler", parse=float_in(0.0, 86400.0),
+           metavar="SECONDS"),
+)
 
 
 @dataclass

@@ -3,98 +3,91 @@
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 from pathlib import Path
 
-from stages.common import defaults
 from stages.common.errors import IblError
+from stages.common.options import BAKE, RENDER, RUN, VALIDATE, Option, OptionError, problems, registry_names
+
+#: CLI-only flags (what the process does, not what a run makes).
+NO_CACHE = Option("no_cache", False, "neither read nor write the cache")
+PROGRESS = Option("progress", None, "force progress bars")
+LAYOUT = Option("layout", "automatic", "texture layout (automatic: what the file declares, else 2:1 latlong or 3:4 "
+                "cross)", choices=lambda: ("automatic", *registry_names("stages.envmap.layouts", "LAYOUTS")()),
+                commands=(BAKE,))
+
+#: Each command: its help, its operands (the CLI's own arguments) and where its options
+#: are declared (each option names the commands that take it).
+_OPERANDS = {
+    RUN: [(("scenes",), {"type": Path, "nargs": "+", "metavar": "SCENE",
+                             "help": "input .usda/.usdc/.usdz (never modified); several run as a batch"})],
+    RENDER: [(("scene",), {"type": Path, "help": "input .usda/.usdc/.usdz"}),
+             (("-o", "--output"), {"dest": "render", "type": Path, "required": True,
+                                       "help": "PNG to write (an EXR beside it)"})],
+    VALIDATE: [(("scene",), {"type": Path, "help": "input .usda/.usdc/.usdz"})],
+    BAKE: [(("hdr",), {"type": Path, "help": "lat-long radiance map (USD dome orientation)"}),
+           (("-o", "--output"), {"type": Path, "required": True, "help": "diffuse map EXR to write"})],
+}
+_HELP = {
+    RUN: "light a USD scene and write the output layer",
+    RENDER: "render the lit scene with OpenGL (EGL, headless)",
+    VALIDATE: "judge our per-vertex irradiance against Mitsuba 3 references",
+    BAKE: "bake a lat-long HDR into a diffuse (irradiance) map EXR",
+}
 
 
-def _size(text: str) -> tuple[int, int]:
-    try:
-        w, h = (int(x) for x in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT, got {text!r}") from None
-    if w < 1 or h < 1:
-        raise argparse.ArgumentTypeError(f"size must be positive, got {text!r}")
-    return w, h
+def command_options(command: str) -> tuple[Option, ...]:
+    """Every declared option ``command`` takes, in declaration order."""
+    from pipeline.batch import BATCH_OPTIONS
+    from pipeline.run import RunOptions
+
+    if command == VALIDATE:
+        from validation.options import ValidateOptions
+
+        pool = ValidateOptions.__options__
+    else:
+        pool = (*RunOptions.__options__, *BATCH_OPTIONS, NO_CACHE, PROGRESS, LAYOUT)
+    return tuple(o for o in pool if command in o.commands and o.cli_flags)
 
 
-def _map_size(text: str) -> tuple[int, int]:
-    """A diffuse-map size within :data:`defaults.MAX_RESOLUTION`."""
-    w, h = _size(text)
-    mw, mh = defaults.MAX_RESOLUTION
-    if max(w, h) > mw or w * h > mw * mh:
-        raise argparse.ArgumentTypeError(
-            f"{text}: at most {mw}x{mh} ({mw * mh:,} texels: the bake would hold {w * h * 24 / 2**20:,.0f} MiB "
-            f"of float64 irradiance plus its kernels)")
-    return w, h
-
-
-def _image_size(text: str) -> tuple[int, int]:
-    """A render size within the OpenGL limits of :mod:`stages.common.defaults`."""
-    w, h = _size(text)
-    if max(w, h) > defaults.MAX_RENDER_SIDE or w * h > defaults.MAX_RENDER_PIXELS:
-        raise argparse.ArgumentTypeError(
-            f"{text}: at most {defaults.MAX_RENDER_SIDE} pixels a side and {defaults.MAX_RENDER_PIXELS:,} in all "
-            f"({w * h * 16 / 2**30:.1f} GiB of float32 RGBA asked)")
-    return w, h
-
-
-def _int_in(lo: int, hi: int | None = None):
-    def parse(text: str) -> int:
+def _argparse_type(parse):
+    def convert(text: str):
         try:
-            v = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-        if v < lo or (hi is not None and v > hi):
-            raise argparse.ArgumentTypeError(f"{v} is outside {lo}..{hi if hi is not None else ''}")
-        return v
-    return parse
+            return parse(text)
+        except OptionError as exc:
+            raise argparse.ArgumentTypeError(str(exc)) from None
+    convert.__name__ = getattr(parse, "__name__", "value")
+    return convert
 
 
-def _float_in(lo: float | None = None, hi: float | None = None, open_lo: bool = True, open_hi: bool = True):
-    """A finite float within (lo, hi) (ends open unless said otherwise; None: unbounded)."""
-    def parse(text: str) -> float:
-        try:
-            v = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-        if not math.isfinite(v) or (lo is not None and (v <= lo if open_lo else v < lo)) \
-                or (hi is not None and (v >= hi if open_hi else v > hi)):
-            span = f"{'(' if open_lo else '['}{lo if lo is not None else '-inf'}, " \
-                   f"{hi if hi is not None else 'inf'}{')' if open_hi else ']'}"
-            raise argparse.ArgumentTypeError(f"{text} is not a finite number in {span}")
-        return v
-    return parse
-
-
-#: Schemes a Dask scheduler address may have (distributed's comm backends).
-_DASK_SCHEMES = ("tcp", "tls", "ucx", "ws", "wss", "inproc")
-
-
-def _dask_address(text: str) -> str:
-    """``local``, or ``SCHEME://HOST[:PORT]`` (``tcp://scheduler:8786``)."""
-    if text == "local":
-        return text
-    scheme, sep, rest = text.partition("://")
-    host, _, port = rest.rpartition(":") if ":" in rest else (rest, "", "")
-    if not sep or scheme not in _DASK_SCHEMES or not (host or rest) or (port and not port.isdigit()):
-        raise argparse.ArgumentTypeError(
-            f"expected 'local' or SCHEME://HOST[:PORT] with SCHEME one of {', '.join(_DASK_SCHEMES)}, got {text!r}")
-    return text
-
-
-#: Linear working spaces (kept here so --help needs no import of the colour module).
-_WORKING_SPACES = ("lin_rec709_scene", "lin_ap1_scene", "lin_ap0_scene", "lin_rec2020_scene",
-                   "lin_p3d65_scene", "lin_adobergb_scene", "lin_ciexyzd65_scene")
+def _add(p, o: Option) -> None:
+    """One declared option as an argparse argument."""
+    kw: dict = {"dest": o.name, "help": o.help_text()}
+    if isinstance(o.default, bool) or (o.default is None and o.parse is None and o.choices is None
+                                       and o.name == "progress"):
+        kw["action"] = "store_false" if o.default is True else "store_true"
+        kw["default"] = o.default
+    else:
+        default = o.default
+        if isinstance(default, tuple) and len(default) == 2 and all(isinstance(v, int) for v in default):
+            default = "{}x{}".format(*default)  # shown as given, parsed like a given value
+        kw["default"] = default
+        if o.parse is not None:
+            kw["type"] = _argparse_type(o.parse)
+        choices = o.valid_choices()
+        if choices is not None:
+            kw["choices"] = choices
+        if o.metavar:
+            kw["metavar"] = o.metavar
+        if o.const is not None:
+            kw.update(nargs="?", const=o.const)
+    p.add_argument(*o.cli_flags, **kw)
 
 
 def build_parser(command: str | None = None) -> argparse.ArgumentParser:
-    """The CLI's parser. With ``command`` (the one the arguments name), only that
-    subcommand's options are added (argparse's option objects and help formatting: ~5 ms of
-    a fresh process for the three it would not use); None adds every one."""
+    """The CLI's parser, derived from the option declarations. With ``command`` (the one
+    the arguments name), only that subcommand's options are added (argparse's option
+    objects and help formatting for the others are not built); None adds every one."""
     parser = argparse.ArgumentParser(
         prog="ibl-pipeline",
         description="Image-based lighting for USD scenes: bake diffuse maps from HDR dome lights "
@@ -103,193 +96,34 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for name, help_text, add_options in _COMMANDS:
-        p = sub.add_parser(name, help=help_text, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    for name in _OPERANDS:
+        p = sub.add_parser(name, help=_HELP[name], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
         if command is None or command == name:
-            add_options(p)
+            for flags, kw in _OPERANDS[name]:
+                p.add_argument(*flags, **kw)
+            for o in command_options(name):
+                _add(p, o)
     return parser
 
 
 def _command_of(argv: list[str]) -> str | None:
     """The subcommand ``argv`` names (its first word that is not an option), if it is one."""
     first = next((a for a in argv if not a.startswith("-")), None)
-    return first if first in {name for name, _, _ in _COMMANDS} else None
+    return first if first in _OPERANDS else None
 
 
-def _run_options(run) -> None:
-    run.add_argument("scenes", type=Path, nargs="+", metavar="SCENE",
-                     help="input .usda/.usdc/.usdz (never modified); several run as a batch")
-    run.add_argument("-o", "--output", type=Path, default=None,
-                     help="output layer (default: <scene stem>.ibl.usd beside the scene, binary usdc; "
-                          "a .usda name writes text); one scene only")
-    run.add_argument("--out-dir", type=Path, default=None, metavar="DIR",
-                     help="batch: write each <scene stem>.ibl.usd into DIR (default: beside each scene)")
-    run.add_argument("--jobs", type=_int_in(1, 1024), default=1, metavar="N",
-                     help="batch: run N assets at once in worker processes (or N LocalCluster workers)")
-    run.add_argument("--dask", type=_dask_address, default=None, metavar="ADDRESS",
-                     help="batch: run the assets on a Dask cluster (tcp://host:8786), or 'local' for a "
-                          "LocalCluster; --cache-dir must be storage every worker sees")
-    run.add_argument("--dask-timeout", type=_float_in(0.0, 86400.0), default=20.0, metavar="SECONDS",
-                     help="batch: how long to wait for the Dask scheduler")
-    run.add_argument("--env", type=Path, default=None,
-                     help="HDR lat-long file: lights a scene without a dome (authors a DomeLight_1) "
-                          "or overrides every dome's texture")
-    run.add_argument("--display-color", action="store_true",
-                     help="also override primvars:displayColor with the radiance")
-    _bake_options(run)
-    _occlusion_options(run)
-    run.add_argument("--write-transfer", action="store_true",
-                     help="with --occlusion transfer: also write the transfer vectors (primvars:ibl:transfer)")
-    run.add_argument("--write-maps", type=Path, default=None, metavar="DIR",
-                     help="also write the diffuse maps as EXR into DIR")
-    run.add_argument("--maps-only", action="store_true",
-                     help="write no USD layer (use with --write-maps)")
-    run.add_argument("--expand-instancers", action="store_true",
-                     help="expand PointInstancers into per-instance meshes in the output layer "
-                          "(otherwise they are listed as skipped)")
-    _texel_options(run, "working colour space of the bake and of the primvars written")
-    run.add_argument("--max-map-width", type=_int_in(defaults.MIN_MAP_WIDTH, defaults.MAX_MAP_WIDTH_LIMIT),
-                     default=defaults.MAX_MAP_WIDTH, metavar="PIXELS",
-                     help="lat-long maps wider than this are reduced (power-preserving) while read")
-    run.add_argument("--cache-dir", type=Path, default=None,
-                     help="diffuse-map cache (default: $IBL_PIPELINE_CACHE or ~/.cache/ibl-pipeline)")
-    run.add_argument("--no-cache", action="store_true", help="neither read nor write the cache")
-    run.add_argument("--dry-run", action="store_true", help="print the plan and exit")
-    run.add_argument("--progress", action="store_true", default=None, help="force progress bars")
-    _render_options(run, "--render")
+def _options_of(cls, args, parser, **given):
+    """``cls`` (RunOptions, ValidateOptions) from the parsed ``args``: each field from the
+    argument of the same name, then ``given``; a usage error where a declaration's check fails."""
+    import dataclasses
 
-
-def _render_command_options(render) -> None:
-    _scene_options(render, "working colour space of the bake and of the EXR written")
-    render.add_argument("-o", "--output", type=Path, required=True, help="PNG to write (an EXR beside it)")
-    _render_options(render)
-
-
-def _validate_options(val) -> None:
-    _scene_options(val, "working colour space of the bake and the references")
-    val.add_argument("-o", "--out", type=Path, default=None, help="report directory (default: SCENE.validate/)")
-    val.add_argument("--spp", type=_int_in(1, defaults.MAX_SPP), default=defaults.VALIDATE_SPP,
-                     help="Mitsuba samples per vertex (each: envmap + cosine, MIS)")
-    val.add_argument("--max-points", type=_int_in(1, 10**7), default=defaults.VALIDATE_MAX_POINTS,
-                     help="validate at most this many vertices (random subset)")
-    val.add_argument("--no-occlusion", action="store_true", help="skip the occluded reference (the model error)")
-    val.add_argument("--seed", type=int, default=0, help="seed of the vertex subset and the sample sets")
-    val.add_argument("--image", action="store_true",
-                     help="also compare an OpenGL render with a Mitsuba render of the same camera")
-    val.add_argument("--image-size", type=_image_size, default="320x180", help="image size WxH for --image")
-    val.add_argument("--image-spp", type=_int_in(1, defaults.MAX_SPP), default=256, help="Mitsuba samples per pixel for --image")
-    val.add_argument("--shading", default="vertex", choices=("vertex", "pixel"), help="OpenGL shading for --image")
-    val.add_argument("--specular", default="on", choices=("on", "off"),
-                     help="--image with --shading pixel: the materials' specular lobes, against matching Mitsuba BSDFs")
-    val.add_argument("--camera", default=None, help="camera prim path for --image (default: the first camera)")
-    val.add_argument("--sweep", action="store_true",
-                     help="time every bake method and setting and Mitsuba at 16..4096 spp: error_vs_time.png")
-    val.add_argument("--against", type=Path, default=None, metavar="REFDIR",
-                     help="compare with a stored reference; exit 3 when outside its tolerances")
-    val.add_argument("--update-refs", type=Path, default=None, metavar="REFDIR",
-                     help="store this run's reference (refs.npz, refs.json) in REFDIR")
-    val.add_argument("--rms-tolerance", type=_float_in(0.0, 1.0), default=defaults.TOLERANCE,
-                     help="--update-refs: largest relative RMS error")
-    val.add_argument("--max-tolerance", type=_float_in(0.0, 1.0, open_hi=False), default=0.05,
-                     help="--update-refs: largest max error (of max E)")
-
-
-def _bake_command_options(bake) -> None:
-    bake.add_argument("hdr", type=Path, help="lat-long radiance map (USD dome orientation)")
-    bake.add_argument("-o", "--output", type=Path, required=True, help="diffuse map EXR to write")
-    from stages.envmap.layouts import LAYOUTS
-
-    bake.add_argument("--layout", default="automatic", choices=("automatic", *LAYOUTS.names),
-                      help="texture layout (automatic: what the file declares, else 2:1 latlong or 3:4 cross)")
-    _texel_options(bake, "working colour space of the map written")
-    _bake_options(bake)
-
-
-_COMMANDS = (
-    ("run", "light a USD scene and write the output layer", _run_options),
-    ("render", "render the lit scene with OpenGL (EGL, headless)", _render_command_options),
-    ("validate", "judge our per-vertex irradiance against Mitsuba 3 references", _validate_options),
-    ("bake", "bake a lat-long HDR into a diffuse (irradiance) map EXR", _bake_command_options),
-)
-
-
-def _occlusion_options(p) -> None:
-    p.add_argument("--occlusion", default="none", choices=("none", "ao", "transfer"),
-                   help="none: the paper's unoccluded lookup; ao: visible fraction x E(bent normal); "
-                        "transfer: shadowed SH transfer plus shadow rays for the bright sources")
-    p.add_argument("--occlusion-rays", type=_int_in(1, defaults.MAX_OCCLUSION_RAYS), default=defaults.OCCLUSION_RAYS,
-                   metavar="K", help="rays per vertex for --occlusion")
-    p.add_argument("--occlusion-order", type=_int_in(0, defaults.MAX_OCCLUSION_ORDER),
-                   default=defaults.OCCLUSION_ORDER, metavar="N", help="SH order of --occlusion transfer")
-
-
-def _scene_options(p, color_space_help: str) -> None:
-    """The scene, its lighting and the bake: what render and validate read like run."""
-    p.add_argument("scene", type=Path, help="input .usda/.usdc/.usdz")
-    p.add_argument("--env", type=Path, default=None, help="HDR lat-long file to light a scene without a dome")
-    p.add_argument("--expand-instancers", action="store_true",
-                   help="expand PointInstancers into per-instance meshes (otherwise they are skipped)")
-    _bake_options(p)
-    _occlusion_options(p)
-    _texel_options(p, color_space_help)
-    p.add_argument("--cache-dir", type=Path, default=None, help="diffuse-map cache")
-
-
-def _render_options(p, flag: str | None = None) -> None:
-    if flag:
-        p.add_argument(flag, type=Path, default=None, metavar="IMAGE.png",
-                       help="also render with OpenGL into IMAGE.png (+ .exr), reusing this run's bake")
-    p.add_argument("--camera", default=None, help="camera prim path (default: the first camera)")
-    p.add_argument("--size", type=_image_size, default="640x360", help="image size WxH")
-    p.add_argument("--shading", default="vertex", choices=("vertex", "pixel"),
-                   help="vertex: the paper's per-vertex colours; pixel: diffuse-map lookup per fragment")
-    p.add_argument("--specular", default="on", choices=("on", "off"),
-                   help="pixel shading: the materials' specular lobes from the dome's prefiltered ladder (on), "
-                        "or diffuse only (off)")
-    p.add_argument("--exposure", type=_float_in(-64.0, 64.0), default=0.0, help="display exposure (EV) for the PNG")
-    p.add_argument("--tone", default="none", choices=("none", "filmic"),
-                   help="display tone curve after the exposure: none (clip at 1) or filmic (ACES fit)")
-    p.add_argument("--frames", type=_frames, default=(), metavar="A:B[:STEP]",
-                   help="render time codes A..B (inclusive) as a numbered sequence NAME.####.png")
-    p.add_argument("--turntable", type=_int_in(0, 100_000), default=0, metavar="N",
-                   help="render N frames with the camera turning once around the scene's up axis")
-
-
-def _frames(text: str) -> tuple[float, ...]:
-    """``A:B`` or ``A:B:STEP`` -> the time codes A, A+STEP, ..., B (inclusive)."""
-    try:
-        parts = [float(x) for x in text.split(":")]
-    except ValueError:
-        parts = []
-    if len(parts) not in (2, 3) or (len(parts) == 3 and parts[2] <= 0) or parts[1] < parts[0]:
-        raise argparse.ArgumentTypeError(f"expected A:B or A:B:STEP with A <= B and STEP > 0, got {text!r}")
-    a, b, step = parts[0], parts[1], parts[2] if len(parts) == 3 else 1.0
-    n = math.floor((b - a) / step + 1e-9) + 1
-    return tuple(float(a + i * step) for i in range(n))
-
-
-def _texel_options(p, color_space_help: str) -> None:
-    p.add_argument("--sanitize", nargs="?", const="zero", default=None, choices=("zero", "mean"),
-                   help="replace bad texels instead of failing: NaN/Inf by 0 (zero) or by the mean "
-                        "of their good neighbours (mean); negatives by 0")
-    p.add_argument("--color-space", default="lin_rec709_scene", choices=_WORKING_SPACES, help=color_space_help)
-
-
-def _bake_options(p) -> None:
-    p.add_argument("--resolution", type=_map_size, default="{}x{}".format(*defaults.RESOLUTION),
-                   help="diffuse-map size WxH (at most {}x{})".format(*defaults.MAX_RESOLUTION))
-    from stages.envmap.bake import BAKE_METHODS
-
-    p.add_argument("--method", default="auto", choices=BAKE_METHODS.names,
-                   help="bake method: " + "; ".join(f"{m.name}: {m.help}" for m in BAKE_METHODS.values()))
-    p.add_argument("--tolerance", type=_float_in(0.0, 1.0), default=defaults.TOLERANCE,
-                   help="auto: largest relative RMS (and max) error of E over the sphere")
-    p.add_argument("--sh-order", type=_int_in(0, defaults.MAX_SH_ORDER), default=2,
-                   help=f"sh: SH order, 0..{defaults.MAX_SH_ORDER} (2 = 9 coefficients)")
-    p.add_argument("--sh-window", default="none", choices=("none", "hann", "lanczos", "auto"),
-                   help="sh: window on the SH bands (auto: narrow until E >= 0)")
-    p.add_argument("--sh-json", type=Path, default=None, metavar="FILE",
-                   help="also write the SH coefficients (--sh-order, --sh-window) as JSON")
+    names = {f.name for f in dataclasses.fields(cls)}
+    kw = {k: v for k, v in vars(args).items() if k in names}
+    kw.update(given)
+    opts = cls(**kw)
+    for msg in problems(opts, cls.__options__):
+        parser.error(msg)
+    return opts
 
 
 def _version() -> str:
@@ -302,31 +136,14 @@ def _cmd_run(args, parser) -> int:
     from pipeline.cache import default_cache_dir
     from pipeline.run import RunOptions, run
 
-    if args.maps_only and args.write_maps is None:
-        parser.error("--maps-only needs --write-maps DIR")
-    if args.write_transfer and args.occlusion != "transfer":
-        parser.error("--write-transfer needs --occlusion transfer")
     batch = len(args.scenes) > 1 or args.jobs > 1 or args.dask is not None or args.out_dir is not None
     if batch:
-        for flag, value in (("-o", args.output), ("--render", args.render), ("--sh-json", args.sh_json),
+        for flag, value in (("-o", args.out), ("--render", args.render), ("--sh-json", args.sh_json),
                             ("--dry-run", args.dry_run or None)):
             if value is not None:
                 parser.error(f"{flag} names one output; with several scenes use --out-dir DIR")
-        if args.jobs < 1:
-            parser.error("--jobs must be at least 1")
-    opts = RunOptions(
-        scene=args.scenes[0], out=args.output, env=args.env, display_color=args.display_color,
-        resolution=args.resolution, method=args.method, tolerance=args.tolerance, sh_order=args.sh_order,
-        sh_window=args.sh_window, sh_json=args.sh_json, write_maps=args.write_maps,
-        maps_only=args.maps_only, sanitize=args.sanitize, color_space=args.color_space,
-        max_map_width=args.max_map_width,
-        cache_dir=None if args.no_cache else (args.cache_dir or default_cache_dir()),
-        dry_run=args.dry_run, expand_instancers=args.expand_instancers,
-        render=args.render, render_size=args.size, shading=args.shading, specular=args.specular,
-        exposure=args.exposure, camera=args.camera, frames=args.frames, turntable=args.turntable, tone=args.tone,
-        occlusion=args.occlusion, occlusion_rays=args.occlusion_rays, occlusion_order=args.occlusion_order,
-        write_transfer=args.write_transfer,
-    )
+    opts = _options_of(RunOptions, args, parser, scene=args.scenes[0],
+                       cache_dir=None if args.no_cache else (args.cache_dir or default_cache_dir()))
     if batch:
         return _run_batch(args, opts)
     result = run(opts, progress=args.progress)
@@ -389,18 +206,10 @@ def _cmd_render(args, parser) -> int:
     from pipeline.cache import default_cache_dir
     from pipeline.run import RunOptions, run
 
-    if args.output.suffix.lower() != ".png":
-        parser.error(f"output must be a .png file, got {args.output}")
-    opts = RunOptions(
-        scene=args.scene, env=args.env, resolution=args.resolution, method=args.method, tolerance=args.tolerance,
-        sh_order=args.sh_order, sh_window=args.sh_window, cache_dir=args.cache_dir or default_cache_dir(),
-        render=args.output, wants=frozenset({"images"}), why_absent={"layer": "ibl-pipeline render writes no layer"},
-        render_size=args.size, shading=args.shading, specular=args.specular,
-        exposure=args.exposure, camera=args.camera, frames=args.frames, turntable=args.turntable, tone=args.tone,
-        sanitize=args.sanitize, color_space=args.color_space, occlusion=args.occlusion,
-        occlusion_rays=args.occlusion_rays, occlusion_order=args.occlusion_order,
-        expand_instancers=args.expand_instancers,
-    )
+    if args.render.suffix.lower() != ".png":
+        parser.error(f"output must be a .png file, got {args.render}")
+    opts = _options_of(RunOptions, args, parser, cache_dir=args.cache_dir or default_cache_dir(),
+                       wants=frozenset({"images"}), why_absent={"layer": "ibl-pipeline render writes no layer"})
     _print_result(run(opts))
     return 0
 
@@ -409,18 +218,7 @@ def _cmd_validate(args, parser) -> int:
     from pipeline.cache import default_cache_dir
     from validation.validate import ValidateOptions, validate
 
-    opts = ValidateOptions(
-        scene=args.scene, out=args.out, env=args.env, resolution=args.resolution, method=args.method,
-        tolerance=args.tolerance, sh_order=args.sh_order, sh_window=args.sh_window, sanitize=args.sanitize,
-        color_space=args.color_space, cache_dir=args.cache_dir or default_cache_dir(), spp=args.spp,
-        max_points=args.max_points, occluded=not args.no_occlusion, seed=args.seed, image=args.image,
-        image_size=args.image_size, image_spp=args.image_spp, shading=args.shading, specular=args.specular,
-        camera=args.camera,
-        sweep=args.sweep, against=args.against, update_refs=args.update_refs,
-        rms_tolerance=args.rms_tolerance, max_tolerance=args.max_tolerance, occlusion=args.occlusion,
-        occlusion_rays=args.occlusion_rays, occlusion_order=args.occlusion_order,
-        expand_instancers=args.expand_instancers,
-    )
+    opts = _options_of(ValidateOptions, args, parser, cache_dir=args.cache_dir or default_cache_dir())
     rep, status = validate(opts)
     pct = lambda x: f"{100 * x:.3f}%"  # noqa: E731
     print(f"validated {rep['points']} of {rep['lit_elements']} lit vertices, {rep['spp']} spp, "
@@ -549,8 +347,6 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     parser = build_parser(_command_of(argv))
     args = parser.parse_args(argv)
-    if getattr(args, "frames", ()) and getattr(args, "turntable", 0):
-        parser.error("--frames and --turntable: give one of them")
     commands = {"run": _cmd_run, "bake": _cmd_bake, "render": _cmd_render, "validate": _cmd_validate}
     main_thread = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGTERM, _raise_terminated) if main_thread else None

@@ -15,72 +15,63 @@ from pathlib import Path
 from typing import Any, TextIO
 
 from pipeline.cache import Cache
-from pipeline.plan import plan
+from pipeline.plan import plan, registered
 from stages.common import defaults
 from stages.common.atomic import Transaction, check_destinations
+from stages.common.options import SCENE_COMMANDS, Option, merge, options_class, path, problems
 from stages.common.progress import progress as progress_bar
 
 DEFAULT_RESOLUTION = defaults.RESOLUTION
 
+MAPS_ONLY = Option("maps_only", False, "write no USD layer (use with --write-maps)",
+                   check=lambda o: "--maps-only needs --write-maps DIR" if o.maps_only and o.write_maps is None else None)
+CACHE_DIR = Option("cache_dir", None, "the cache of read maps, bakes, albedo and rays (the CLI's default: "
+                   "$IBL_PIPELINE_CACHE or ~/.cache/ibl-pipeline; the API's: none)", parse=path, metavar="DIR",
+                   commands=SCENE_COMMANDS)
+DRY_RUN = Option("dry_run", False, "print the plan and exit")
+#: Not flags: what the API and the other commands ask of a run.
+WANTS = Option("wants", None, "the products asked for (None: from the flags: RunOptions.requested)", flags=(),
+               commands=())
+WHY_ABSENT = Option("why_absent", None, "product -> why it was not asked for (the stage line's reason)", flags=(),
+                    commands=())
+#: The runner's own options (each stage declares the ones it reads).
+RUN_OPTIONS = (MAPS_ONLY, CACHE_DIR, DRY_RUN, WANTS, WHY_ABSENT)
 
-@dataclass
-class RunOptions:
-    """Everything ``ibl-pipeline run`` was asked to do; each stage reads its own fields."""
 
-    scene: Path
-    out: Path | None = None
-    env: Path | None = None
-    display_color: bool = False
-    resolution: tuple[int, int] = DEFAULT_RESOLUTION
-    method: str = "auto"
-    tolerance: float = defaults.TOLERANCE
-    sh_order: int = 2
-    sh_window: str = "none"
-    sh_json: Path | None = None
-    write_maps: Path | None = None
-    maps_only: bool = False
-    sanitize: str | None = None  # None (bad texels are an error), "zero" or "mean"
-    color_space: str = "lin_rec709_scene"
-    max_map_width: int = defaults.MAX_MAP_WIDTH
-    cache_dir: Path | None = None
-    dry_run: bool = False
-    expand_instancers: bool = False
-    render: Path | None = None  # PNG path; an EXR of the radiance is written beside it
-    render_size: tuple[int, int] = (640, 360)
-    shading: str = "vertex"
-    specular: str = "on"  # pixel renders: specular lobes from the prefiltered ladder (on) or diffuse only (off)
-    exposure: float = 0.0
-    camera: str | None = None
-    frames: tuple[float, ...] = ()  # render these time codes as a numbered sequence
-    turntable: int = 0  # render N frames with the camera turning once around the scene
-    tone: str = "none"  # display tone curve for the PNG: none (clip) or filmic
-    occlusion: str = "none"  # none (the paper), ao or transfer
-    occlusion_rays: int = defaults.OCCLUSION_RAYS  # rays per vertex for the visibility stage
-    occlusion_order: int = defaults.OCCLUSION_ORDER  # SH order of the transfer
-    write_transfer: bool = False  # also write the transfer vectors as a primvar
-    wants: frozenset[str] | None = None  # the products asked for (None: from the flags above)
-    why_absent: dict = field(default_factory=dict)  # product -> why it was not asked for
+def _output(self) -> Path:
+    from stages.usd.layer import output_for
 
-    @property
-    def output(self) -> Path:
-        from stages.usd.layer import output_for
+    return output_for(self.scene, self.out)
 
-        return output_for(self.scene, self.out)
 
-    def requested(self) -> set[str]:
-        """The products this run makes: ``wants``, else the layer (unless ``--maps-only``)
-        and what ``--write-maps``, ``--render`` and ``--sh-json`` ask for."""
-        if self.wants is not None:
-            return set(self.wants)
-        req = set() if self.maps_only else {"layer"}
-        for product, flag in (("map_files", self.write_maps), ("images", self.render), ("sh_files", self.sh_json)):
-            if flag is not None:
-                req.add(product)
-        return req
+def _requested(self) -> set[str]:
+    """The products this run makes: ``wants``, else the layer (unless ``--maps-only``)
+    and what ``--write-maps``, ``--render`` and ``--sh-json`` ask for."""
+    if self.wants is not None:
+        return set(self.wants)
+    req = set() if self.maps_only else {"layer"}
+    for product, flag in (("map_files", self.write_maps), ("images", self.render), ("sh_files", self.sh_json)):
+        if flag is not None:
+            req.add(product)
+    return req
 
-    def inputs(self) -> list[Path]:
-        """The files this run reads that it knows of before reading the scene."""
-        return [Path(p) for p in (self.scene, self.env) if p is not None]
+
+def _inputs(self) -> list[Path]:
+    """The files this run reads that it knows of before reading the scene."""
+    return [Path(p) for p in (self.scene, self.env) if p is not None]
+
+
+def _problems(self) -> list[str]:
+    """The usage errors of these options (each declaration's check)."""
+    return problems(self, RunOptions.__options__)
+
+
+#: Everything ``ibl-pipeline run`` can be asked to do: one field per declared option, the
+#: runner's own and every registered stage's (each stage reads the fields it declares).
+RunOptions = options_class(
+    "RunOptions", *merge(*(s.options for s in registered()), RUN_OPTIONS), frozen=False,
+    doc="Everything a run was asked to do: a field per declared option (the runner's and every stage's).",
+    namespace={"output": property(_output), "requested": _requested, "inputs": _inputs, "problems": _problems})
 
 
 @dataclass

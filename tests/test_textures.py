@@ -414,8 +414,11 @@ def test_color_space_api_on_an_ancestor_is_honoured(tmp_path, run_cli):
 
 
 def test_cli_lists_the_working_spaces_the_colour_stage_converts_to():
-    """The CLI keeps its own copy (so --help imports nothing); it must not drift."""
-    from pipeline.cli import _WORKING_SPACES
-    from stages.images.color import WORKING_SPACES
+    """--color-space's choices come from the one declaration (so --help imports nothing):
+    they are the linear spaces the colour module converts to."""
+    from pipeline.cli import build_parser
+    from stages.images.color import _SPACES
 
-    assert sorted(_WORKING_SPACES) == sorted(WORKING_SPACES)
+    sub = build_parser("run")._subparsers._group_actions[0].choices["run"]
+    action = next(a for a in sub._actions if a.dest == "color_space")
+    assert sorted(action.choices) == sorted(k for k, (_, tf) in _SPACES.items() if tf == "linear")

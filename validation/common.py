@@ -51,11 +51,8 @@ def run_options(opts, **overrides):
     wants = {"vertex_values"}
     if getattr(opts, "image", False) and opts.shading == "pixel" and opts.specular == "on":
         wants.add("specular_maps")  # the image comparison renders the lobes
-    ropts = RunOptions(
-        scene=opts.scene, env=opts.env, resolution=opts.resolution, method=opts.method, tolerance=opts.tolerance,
-        sh_order=opts.sh_order, sh_window=opts.sh_window, sanitize=opts.sanitize, color_space=opts.color_space,
-        cache_dir=opts.cache_dir, wants=frozenset(wants), occlusion=opts.occlusion, shading=opts.shading,
-        specular=opts.specular,
-        occlusion_rays=opts.occlusion_rays, occlusion_order=opts.occlusion_order,
-        expand_instancers=opts.expand_instancers)
+    run_fields = {o.name: o for o in RunOptions.__options__}
+    shared = {o.name: getattr(opts, o.name) for o in getattr(opts, "__options__", ())
+              if run_fields.get(o.name) is o}  # the same declaration: not validate's own -o (its report)
+    ropts = RunOptions(**shared, wants=frozenset(wants))
     return dataclasses.replace(ropts, **overrides)

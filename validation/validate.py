@@ -25,56 +25,13 @@ from pathlib import Path
 
 import numpy as np
 
-from stages.common import defaults
 from stages.common.atomic import Transaction, check_destinations
 from stages.common.errors import IblError
 from validation.common import compare, dome_index, run_options, save_json  # noqa: F401  (re-exported)
+from validation.options import ValidateOptions
 
 #: Exit status of ``validate --against`` when a result is outside its tolerance.
 EXIT_REGRESSION = 3
-
-
-@dataclass
-class ValidateOptions:
-    """What ``ibl-pipeline validate`` was asked to do (bake settings as for ``run``)."""
-
-    scene: Path
-    out: Path | None = None
-    env: Path | None = None
-    resolution: tuple[int, int] = defaults.RESOLUTION
-    method: str = "auto"
-    tolerance: float = defaults.TOLERANCE
-    sh_order: int = 2
-    sh_window: str = "none"
-    sanitize: str | None = None
-    color_space: str = "lin_rec709_scene"
-    cache_dir: Path | None = None
-    spp: int = defaults.VALIDATE_SPP
-    max_points: int = defaults.VALIDATE_MAX_POINTS
-    occluded: bool = True
-    seed: int = 0
-    image: bool = False
-    image_size: tuple[int, int] = (320, 180)
-    image_spp: int = 256
-    shading: str = "vertex"
-    specular: str = "on"
-    camera: str | None = None
-    sweep: bool = False
-    against: Path | None = None
-    update_refs: Path | None = None
-    rms_tolerance: float = defaults.TOLERANCE
-    max_tolerance: float = 0.05
-    occlusion: str = "none"
-    occlusion_rays: int = defaults.OCCLUSION_RAYS
-    occlusion_order: int = defaults.OCCLUSION_ORDER
-    expand_instancers: bool = False
-
-    @property
-    def out_dir(self) -> Path:
-        if self.out is not None:
-            return Path(self.out)
-        scene = Path(self.scene)
-        return scene.with_name(scene.name.split(".")[0] + ".validate")
 
 
 @dataclass

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import sys
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -43,7 +44,8 @@ class Option:
     default
         Its value when not given (the CLI shows it in ``--help``).
     help
-        One sentence for ``--help`` and docs/cli.md.
+        One sentence for ``--help`` and docs/cli.md, or a function returning it (from a
+        registry's entries).
     parse
         ``parse(text) -> value`` for the CLI (raises :class:`OptionError`); None: the text.
     choices
@@ -62,7 +64,7 @@ class Option:
 
     name: str
     default: Any = None
-    help: str = ""
+    help: str | Callable[[], str] = ""
     parse: Callable[[str], Any] | None = None
     choices: tuple | Callable[[], tuple] | None = None
     flags: tuple[str, ...] | None = None
@@ -74,6 +76,9 @@ class Option:
     @property
     def cli_flags(self) -> tuple[str, ...]:
         return ("--" + self.name.replace("_", "-"),) if self.flags is None else self.flags
+
+    def help_text(self) -> str:
+        return self.help() if callable(self.help) else self.help
 
     def valid_choices(self) -> tuple | None:
         return self.choices() if callable(self.choices) else self.choices
@@ -89,7 +94,7 @@ def options_class(name: str, *options: Option, doc: str = "", namespace: dict | 
     cls = dataclasses.make_dataclass(name, required + optional, frozen=frozen, namespace=namespace or {})
     cls.__options__ = tuple(options)
     cls.__doc__ = doc or f"The options {name} reads: " + ", ".join(o.name for o in options) + "."
-    cls.__module__ = "stages.common.options"
+    cls.__module__ = sys._getframe(1).f_globals.get("__name__", __name__)  # as namedtuple does
     return cls
 
 
@@ -229,9 +234,15 @@ RESOLUTION = Option(
     parse=map_size, commands=(*SCENE_COMMANDS, BAKE))
 
 
-METHOD = Option("method", "auto", "bake method (docs/bake-methods.md): auto: the cheapest within --tolerance; "
-                "fft, window, brute: exact; sh: --sh-order harmonics; hybrid: exact sources plus SH",
-                choices=registry_names("stages.envmap.bake", "BAKE_METHODS"), commands=(*SCENE_COMMANDS, BAKE))
+def _method_help() -> str:
+    import importlib
+
+    methods = importlib.import_module("stages.envmap.bake").BAKE_METHODS
+    return "bake method: " + "; ".join(f"{m.name}: {m.help}" for m in methods.values())
+
+
+METHOD = Option("method", "auto", _method_help, choices=registry_names("stages.envmap.bake", "BAKE_METHODS"),
+                commands=(*SCENE_COMMANDS, BAKE))
 TOLERANCE = Option("tolerance", defaults.TOLERANCE, "auto: largest relative RMS (and max) error of E over the sphere",
                    parse=float_in(0.0, 1.0), commands=(*SCENE_COMMANDS, BAKE))
 SH_ORDER = Option("sh_order", 2, f"sh: SH order, 0..{defaults.MAX_SH_ORDER} (2 = 9 coefficients)",
