@@ -23,8 +23,8 @@ def _decline(inputs: dict, opts) -> str | None:
 def _run(inputs: dict, opts, ctx) -> dict:
     from stages.lighting.shadows import cast_shadows
 
-    return {"shadows": cast_shadows(inputs["scene"], inputs["radiance"], inputs["visibility"].order, opts.resolution,
-                                    ctx)}
+    vis = inputs["visibility"]
+    return {"shadows": cast_shadows(vis, inputs["radiance"], vis.order, opts.resolution, ctx)}
 
 
 def _describe(made: dict, opts) -> str:
@@ -33,7 +33,7 @@ def _describe(made: dict, opts) -> str:
 
 
 STAGE = Stage(
-    name="shadows", needs=("scene", "radiance", "visibility"), makes=("shadows",), options=Options, run=_run,
+    name="shadows", needs=("radiance", "visibility"), makes=("shadows",), options=Options, run=_run,
     describe=_describe, decline=_decline, absent="only --occlusion transfer gives the sun its own shadow rays",
     summary="the dome's bright sources -> their shadow rays",
 )

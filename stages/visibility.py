@@ -9,7 +9,6 @@ Cached on the geometry and the ray settings, never on a dome.
 
 from __future__ import annotations
 
-from stages.common import defaults
 from stages.common.contract import Stage
 from stages.common.options import SCENE_COMMANDS, Option, int_in, options_class
 
@@ -21,10 +20,12 @@ OCCLUSION = Option(
     "transfer: shadowed SH transfer plus shadow rays for the bright sources", choices=MODELS, commands=SCENE_COMMANDS,
     check=lambda o: "--write-transfer needs --occlusion transfer"
     if getattr(o, "write_transfer", False) and o.occlusion != "transfer" else None)
-OCCLUSION_RAYS = Option("occlusion_rays", defaults.OCCLUSION_RAYS, "rays per vertex for --occlusion",
-                        parse=int_in(1, defaults.MAX_OCCLUSION_RAYS), metavar="K", commands=SCENE_COMMANDS)
-OCCLUSION_ORDER = Option("occlusion_order", defaults.OCCLUSION_ORDER, "SH order of --occlusion transfer",
-                         parse=int_in(0, defaults.MAX_OCCLUSION_ORDER), metavar="N", commands=SCENE_COMMANDS)
+# The defaults were chosen from the error against Mitsuba's occluded reference, against
+# rays and order (docs/occlusion.md); the limits bound a run's memory (rays x receivers).
+OCCLUSION_RAYS = Option("occlusion_rays", 128, "rays per vertex for --occlusion",
+                        parse=int_in(1, 16384), metavar="K", commands=SCENE_COMMANDS)
+OCCLUSION_ORDER = Option("occlusion_order", 8, "SH order of --occlusion transfer",
+                         parse=int_in(0, 12), metavar="N", commands=SCENE_COMMANDS)
 
 Options = options_class("VisibilityOptions", OCCLUSION, OCCLUSION_RAYS, OCCLUSION_ORDER)
 

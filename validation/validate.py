@@ -189,11 +189,8 @@ def _validate(opts: ValidateOptions, stream, out_dir: Path, tx) -> tuple[dict, i
     mit = mitsuba_env.load()
     if mit.warning:
         print(f"warning: {mit.warning}", file=stream)
-    meshes = result["scene"].meshes
-    if opts.occlusion != "none":  # the occlusion stages light one element per position
-        from stages.geometry.mesh import per_position
-
-        meshes = [per_position(m) for m in meshes]
+    vis = result.get("visibility")  # the occlusion stages light one element per position
+    meshes = result["scene"].meshes if vis is None else vis.receivers
     pts = lit_points(meshes, result["vertex_values"], opts.max_points, opts.seed)
     steps = 3 if opts.occluded else 2
     with tqdm(total=steps, desc="references", file=stream, leave=False, disable=None) as bar:

@@ -38,10 +38,3 @@ MAX_RENDER_SIDE = 16384
 MAX_RENDER_PIXELS = 8192 * 8192
 #: Largest ``validate --spp`` and ``--image-spp``.
 MAX_SPP = 1 << 20
-
-#: ``--occlusion``'s rays per vertex and the SH order of its transfer (README, "Occlusion":
-#: chosen from the error against Mitsuba's occluded reference, against rays and order).
-OCCLUSION_RAYS = 128
-OCCLUSION_ORDER = 8
-MAX_OCCLUSION_RAYS = 16384
-MAX_OCCLUSION_ORDER = 12

@@ -24,7 +24,7 @@ import schemas
 from stages.common.defaults import DEFAULT_WORKING_SPACE
 from stages.common.errors import IblError
 from stages.envmap import sh
-from stages.geometry.mesh import face_varying_map, per_position, time_index, world_normals
+from stages.geometry.mesh import face_varying_map, time_index, world_normals
 from stages.looks.graph import constant_material
 
 
@@ -263,7 +263,7 @@ def shade_scene(where: str, scene, materials: dict, domes, maps, vis, shadows, w
         return Occlusion(vis.model, vis.meshes[m.path], shadows, m.path, write_transfer and vis.model == "transfer",
                          vis.order)
 
-    meshes = scene.meshes if vis is None else [per_position(m) for m in scene.meshes]
+    meshes = scene.meshes if vis is None else vis.receivers
     shadings = [shade_mesh(m, domes, maps.by_dome, working, occlusion=occlusion_of(m),
                            material=materials[m.path])
                 for m in ctx.progress(meshes, "shade")]

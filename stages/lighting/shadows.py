@@ -27,7 +27,7 @@ import numpy as np
 from stages.envmap import latlong, sh, sources
 from stages.envmap.diffuse_map import DiffuseMap
 from stages.geometry import rays as rays_mod
-from stages.geometry.mesh import per_position, scene_times, time_index
+from stages.geometry.mesh import scene_times, time_index
 
 #: The remainder is projected onto SH from a map at most this wide (it is smooth, and
 #: the order is low): power-preserving block means.
@@ -77,11 +77,11 @@ def split_dome(dome, order: int, size: tuple[int, int]) -> DomeSources:
     return DomeSources(dirs_c, maps, rest_lm, float(np.max(held / np.maximum(total, 1e-300))))
 
 
-def cast_shadows(scene, domes, order: int, size: tuple[int, int], ctx) -> Shadows:
+def cast_shadows(vis, domes, order: int, size: tuple[int, int], ctx) -> Shadows:
     """The shadows stage's product: each dome split (:func:`split_dome`, the rest in SH of
     ``order``, the clusters' exact maps of ``size``) and every receiver's shadow ray per
     cluster it faces, at every time the geometry changes."""
-    meshes = [per_position(m) for m in scene.meshes]
+    meshes = vis.receivers
     split_by_hash: dict = {}
     dome_sources = []
     for dome in domes:

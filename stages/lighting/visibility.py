@@ -73,6 +73,10 @@ class Visibility:
     times: list = field(default_factory=list)
     traced: int = 0  # rays this run cast (0 when every configuration came from the cache)
     configurations: int = 0
+    #: The lit meshes with one irradiance element per position
+    #: (:func:`stages.geometry.mesh.per_position`), in the scene's order: the receivers every
+    #: occluded consumer (shadows, shade, validation) shades, made once here.
+    receivers: list = field(default_factory=list)
 
 
 def _normals_hash(meshes, index_of) -> str:
@@ -143,7 +147,7 @@ def trace_scene(scene, model: str, rays: int, order: int, ctx) -> Visibility:
     order = order if model == "transfer" else None
     nc = None if order is None else (order + 1) ** 2
     times = scene_times(meshes)
-    vis = Visibility(model, rays, order if order is not None else 0, times=times)
+    vis = Visibility(model, rays, order if order is not None else 0, times=times, receivers=meshes)
     results, previous = [], None
     for t in ctx.progress(times, "visibility"):
         def index_of(m, t=t):

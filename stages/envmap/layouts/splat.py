@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from stages.envmap.layouts import direction_to_pixel, layout_module, pixel_solid_angles, pixel_to_direction
+from stages.envmap.layouts.registry import direction_to_pixel, layout_module, pixel_to_direction
 
 
 def sample_nearest(img: np.ndarray, layout: str, d: np.ndarray) -> np.ndarray:
@@ -122,3 +122,13 @@ def resample(img: np.ndarray, src: str, dst: str, size: tuple[int, int], supersa
         a, _ = _splat(excess, src, dst, W, H, s, bj[k0:k0 + pixels_per_chunk], bi[k0:k0 + pixels_per_chunk])
         out[omega > 0] += a[omega > 0] / omega[omega > 0, None]
     return out.reshape(H, W, nc)
+
+
+def pixel_solid_angles(layout: str, width: int, height: int, supersample: int = 4):
+    """Solid angle (sr) of every pixel, (H, W): the layout's exact formula where it has one
+    (lat-long cap differences, the cube-face rectangle formula), else a ``supersample``²
+    quadrature of dω."""
+    mod = layout_module(layout)
+    if hasattr(mod, "solid_angles"):
+        return mod.solid_angles(width, height)
+    return supersampled_solid_angles(layout, width, height, supersample)
