@@ -29,6 +29,8 @@ noisy), plus the absolute seconds for the record:
 from __future__ import annotations
 
 import argparse
+import contextlib
+import io
 import json
 import statistics
 import sys
@@ -169,6 +171,105 @@ def bench_reference(results):
           f"{secs / ours:.0f}x our fft bake + lookup at the same vertices ({ours:.3f} s)")
 
 
+def _module(name: str, results: dict, *functions: str) -> None:
+    import importlib
+
+    mod = importlib.import_module(f"bench.{name}")
+    for f in functions:
+        getattr(mod, f)(results)
+
+
+def _scale(results: dict, out: Path) -> None:
+    from bench import scale
+
+    scale.bench_bake_growth(results)
+    scale.bench_shade(results)
+    scale.bench_usd(results)
+    scale.bench_chess(results)
+    print(f"wrote {scale.plot(out / 'scale.png', results)}")
+
+
+@contextlib.contextmanager
+def _tee():
+    """Everything printed inside, to stdout as usual and into the yielded list of lines."""
+    lines: list[str] = []
+
+    class Tee(io.TextIOBase):
+        def write(self, s):
+            sys.__stdout__.write(s)
+            lines.extend(x for x in s.splitlines() if x.strip())
+            return len(s)
+
+        def flush(self):
+            sys.__stdout__.flush()
+
+    with contextlib.redirect_stdout(Tee()):
+        yield lines
+
+
+def machine() -> str:
+    """This machine in one line: CPU model, cores, memory, OS, Python."""
+    import os
+    import platform
+
+    cpu = platform.processor() or platform.machine()
+    try:
+        cpu = next(ln.split(":", 1)[1].strip() for ln in Path("/proc/cpuinfo").read_text().splitlines()
+                   if ln.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    try:
+        mem = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30
+    except (ValueError, OSError):
+        mem = float("nan")
+    return f"{cpu}, {os.cpu_count()} cores, {mem:.0f} GiB, {platform.platform()}, Python {platform.python_version()}"
+
+
+def commit() -> str:
+    import subprocess
+
+    try:
+        rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True,
+                             check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT,
+                               capture_output=True, text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return rev + (" (with uncommitted changes)" if dirty else "")
+
+
+PAGE_HEAD = """# Benchmarks: the measured figures
+
+Written by `python -m bench.run` (needs `../shared/data`): each section is replaced by the
+run that last ran it, with its date, machine and commit; every figure is printed beside the
+baseline it was timed against in the same run (these machines are noisy: compare ratios,
+and only numbers from one run). What each section measures: `bench/run.py`'s docstring;
+what makes it fast: [performance.md](performance.md).
+"""
+
+
+def write_page(page: Path, printed: dict[str, list[str]]) -> Path:
+    """Replace ``printed``'s sections of the Markdown ``page`` (kept in SECTIONS order)."""
+    import datetime
+
+    old = page.read_text() if page.is_file() else ""
+    sections = {}
+    for chunk in old.split("\n## ")[1:]:
+        name = chunk.split("\n", 1)[0].strip()
+        if name in SECTIONS:
+            sections[name] = "## " + chunk.rstrip() + "\n"
+    stamp = f"{datetime.datetime.now().astimezone():%Y-%m-%d %H:%M %Z}, commit {commit()}, {machine()}"
+    for name, lines in printed.items():
+        body = "\n".join(f"    {ln}" for ln in lines if not ln.startswith("wrote "))
+        sections[name] = f"## {name}\n\n{stamp}\n\n{body}\n"
+    text = PAGE_HEAD + "".join("\n" + sections[n] for n in SECTIONS if n in sections)
+    page.parent.mkdir(parents=True, exist_ok=True)
+    tmp = page.with_name(page.name + ".tmp")
+    tmp.write_text(text)
+    tmp.replace(page)
+    return page
+
+
 SECTIONS = ("bake", "e2e", "huge", "render", "reference", "scale", "occlusion", "materials", "specular", "fast")
 
 
@@ -177,9 +278,14 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results",
                     help="directory for results.json and the plots")
     ap.add_argument("--json", type=Path, default=None, help="also write the results to this JSON file")
+    ap.add_argument("--page", type=Path, default=ROOT / "docs" / "bench.md",
+                    help="the Markdown page of results whose sections this run replaces (the date, machine and commit "
+                         "of each); '-' for none")
     ap.add_argument("--only", default=",".join(SECTIONS),
                     help=f"comma-separated sections to run, of: {', '.join(SECTIONS)}")
     args = ap.parse_args(argv)
+    if str(args.page) == "-":
+        args.page = None
     if not SHARED.is_dir():
         print("bench needs ../shared/data", file=sys.stderr)
         return 1
@@ -189,46 +295,27 @@ def main(argv=None) -> int:
         ap.error(f"unknown sections {sorted(unknown)}")
     args.out.mkdir(parents=True, exist_ok=True)
     results = {}
-    if "bake" in only:
-        bench_bake(results)
-    if "e2e" in only:
-        bench_end_to_end(results)
-    if "huge" in only:
-        bench_huge_map(results)
-    if "render" in only:
-        bench_render(results)
-    if "reference" in only:
-        bench_reference(results)
-    if "occlusion" in only:
-        from bench import occlusion
-
-        occlusion.bench_chess(results)
-        occlusion.bench_growth(results)
-    if "materials" in only:
-        from bench import materials
-
-        materials.bench_chess(results)
-    if "specular" in only:
-        from bench import specular
-
-        specular.bench_ladder(results)
-        specular.bench_frames(results)
-    if "fast" in only:
-        from bench import fast
-
-        fast.bench_fresh_bake(results)
-        fast.bench_upsampled(results)
-        fast.bench_auto(results)
-        fast.bench_shade(results)
-        fast.bench_processes(results)
-    if "scale" in only:
-        from bench import scale
-
-        scale.bench_bake_growth(results)
-        scale.bench_shade(results)
-        scale.bench_usd(results)
-        scale.bench_chess(results)
-        print(f"wrote {scale.plot(args.out / 'scale.png', results)}")
+    runners = {
+        "bake": lambda: bench_bake(results),
+        "e2e": lambda: bench_end_to_end(results),
+        "huge": lambda: bench_huge_map(results),
+        "render": lambda: bench_render(results),
+        "reference": lambda: bench_reference(results),
+        "occlusion": lambda: _module("occlusion", results, "bench_chess", "bench_growth"),
+        "materials": lambda: _module("materials", results, "bench_chess"),
+        "specular": lambda: _module("specular", results, "bench_ladder", "bench_frames"),
+        "fast": lambda: _module("fast", results, "bench_fresh_bake", "bench_upsampled", "bench_auto", "bench_shade",
+                                "bench_processes"),
+        "scale": lambda: _scale(results, args.out),
+    }
+    printed = {}
+    for name in SECTIONS:
+        if name in only:
+            with _tee() as lines:
+                runners[name]()
+            printed[name] = lines
+    if args.page is not None:
+        print(f"wrote {write_page(args.page, printed)}")
     text = json.dumps(results, indent=2, default=lambda o: list(o) if isinstance(o, tuple) else float(o))
     (args.out / "results.json").write_text(text)
     print(f"wrote {args.out / 'results.json'}")

@@ -13,7 +13,7 @@ Each array carries its own CRC-32 (over its name, dtype, shape and bytes: the in
 check zip and PNG use; an entry's check against its own bytes needs no collision
 resistance, unlike the keys, which are content hashes). One ``read`` of the header and
 one ``readinto`` per array, with no archive layer: the former ``.npz`` entries paid
-zipfile's import (7 ms) and a second CRC on every read.
+zipfile's import and a second CRC on every read.
 
 Every read is verified: the header must parse and match its CRC and hold the same key;
 each array must match its CRC and have only finite floating-point values, and the
@@ -67,8 +67,8 @@ def cache_key(stage: str, version: int, key: dict) -> tuple[str, str]:
 
 
 def array_crc(name: str, a) -> str:
-    """CRC-32 (8 hex digits) of one array's name, dtype, shape and bytes (2.3 GB/s here: a
-    13.5 MB entry verifies in 6 ms)."""
+    """CRC-32 (8 hex digits) of one array's name, dtype, shape and bytes (zlib's, at memory
+    speed)."""
     import numpy as np
 
     a = _c_order(a)

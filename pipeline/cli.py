@@ -126,6 +126,27 @@ def _options_of(cls, args, parser, **given):
     return opts
 
 
+def options_markdown() -> str:
+    """The flags of every command as Markdown tables (docs/cli.md holds this text; a test
+    checks that it still does)."""
+    out = []
+    for name in _OPERANDS:
+        out += [f"### `ibl-pipeline {name}`", "", _HELP[name] + ".", "", "| flag | default | what |", "|---|---|---|"]
+        for flags, kw in _OPERANDS[name]:
+            out.append(f"| `{' / '.join(flags) if flags[0].startswith('-') else flags[0].upper()}` | "
+                       f"{'required' if kw.get('required') or not flags[0].startswith('-') else ''} | {kw['help']} |")
+        for o in command_options(name):
+            choices = o.valid_choices()
+            default = o.default
+            if isinstance(default, tuple) and len(default) == 2 and all(isinstance(v, int) for v in default):
+                default = "{}x{}".format(*default)
+            what = o.help_text().replace("|", "\\|") + (f" ({', '.join(map(str, choices))})" if choices else "")
+            out.append(f"| `{' / '.join(o.cli_flags)}` | {'' if default in (None, False, ()) else f'`{default}`'} | "
+                       f"{what} |")
+        out.append("")
+    return "\n".join(out)
+
+
 def _version() -> str:
     from stages.common import __version__
 
@@ -379,7 +400,7 @@ def entry() -> None:
 
 def quick_exit(code: int) -> None:
     """End the process with ``code`` without the interpreter's teardown, which frees
-    numpy's and USD's objects one by one (35-45 ms of a 0.6 s run here): stdout and
+    numpy's and USD's objects one by one (a noticeable part of a short run): stdout and
     stderr are flushed and every ``atexit`` handler runs (the USDZ temporary directory,
     logging), then ``os._exit``. Where another thread is still alive, the normal exit
     (which joins it) is taken instead."""

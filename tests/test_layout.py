@@ -94,3 +94,20 @@ def test_no_import_cycle_anywhere_including_a_package_and_its_modules():
             if graph.find_shortest_chain(importer=imported, imported=importer):
                 cycles.append((importer, imported))
     assert not cycles, cycles[:5]
+
+
+def test_docs_cli_holds_the_generated_flag_tables():
+    from pipeline.cli import options_markdown
+
+    text = (ROOT / "docs" / "cli.md").read_text()
+    assert options_markdown() in text, "docs/cli.md is stale: paste pipeline.cli.options_markdown() between its markers"
+
+
+def test_readme_is_a_front_page_whose_first_lines_are_the_two_commands():
+    lines = (ROOT / "README.md").read_text().splitlines()
+    assert len(lines) <= 300
+    commands = lines[lines.index("```bash") + 1:lines.index("```bash") + 3]
+    assert commands[0].endswith("ibl-pipeline run samples/sky_sun.usda -o /tmp/sky_sun.ibl.usda")
+    assert commands[1].endswith(".venv/bin/python -m pytest -q")
+    for link in (ln.split("](", 1)[1].split(")", 1)[0] for ln in lines if "](docs/" in ln):
+        assert (ROOT / link).exists(), link

@@ -26,7 +26,7 @@ def compare(ours: np.ndarray, ref: np.ndarray, stderr: np.ndarray | None = None)
 
 def dome_index(dome, meshes) -> int:
     """Index into ``dome``'s per-time values at the meshes' first output time
-    (:func:`stages.gl.render.first_time`): the time our values at index 0 were shaded at."""
+    (:func:`stages.geometry.mesh.first_time`): the time our values at index 0 were shaded at."""
     from stages.geometry.mesh import first_time, time_index
 
     return time_index(dome.times, first_time(meshes))

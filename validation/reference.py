@@ -18,8 +18,8 @@ of ``spp/R`` 4-D points (scipy), each shifted by its own uniform offset per poin
 mean and its standard error their standard deviation over √R (the usual RQMC error
 estimate: a per-sample deviation would overstate the error of a low-discrepancy set many
 times over). On the vectorized variants the lanes build their samples in the kernel and
-each replicate is summed there (:func:`_replicate_means`): 1,000 points x 4,096 samples
-take 0.9-1.0 s warm, where host-side samples and per-lane values took 1.8 s.
+each replicate is summed there (:func:`_replicate_means`): only points x replicates x 3
+numbers come back (``bench --only reference`` times it).
 ``sampler="independent"`` draws plain uniform numbers, with the per-sample standard error.
 
 The envmap sees the texels through Mitsuba's convention (columns at (i+½)/W, rows at
@@ -219,7 +219,7 @@ def _replicate_means(mit, scene, emitter, points, normals, spp: int, seed: int, 
     the lanes gather their point, normal and sample (the Sobol' point plus its replicate's
     shift, mod 1: the values :func:`_samples` gives) from arrays of n and spp/R entries,
     and each replicate is summed there (float64) — so only n·R·3 numbers come back, not
-    n·spp·3 (the host-side samples, lanes and sums took 0.8 s of 1.8 at 1,000 x 4,096)."""
+    n·spp·3 (host-side samples, lanes and sums were half the time)."""
     mi, dr = mit.mi, mit.dr
     n = len(points)
     per_rep = spp // replicates

@@ -31,7 +31,7 @@ STALE_AFTER = 24 * 3600.0
 
 
 def _host() -> str:
-    # os.uname().nodename is socket.gethostname() on POSIX, without importing socket (7 ms)
+    # os.uname().nodename is socket.gethostname() on POSIX, without importing socket
     name = os.uname().nodename if hasattr(os, "uname") else os.environ.get("COMPUTERNAME", "")
     return "".join(c if c.isalnum() or c == "-" else "-" for c in name) or "host"
 

@@ -1,8 +1,8 @@
 """Content hashes of input files, for cache keys (docs/stages.md, "The cache").
 
 ``blake2b`` and ``sha256`` are hashlib's own constructors, taken from the interpreter's
-built-in modules that hashlib falls back to: importing hashlib initialises OpenSSL (4-6 ms
-of every process here) for digests these modules compute just as fast.
+built-in modules that hashlib falls back to: importing hashlib initialises OpenSSL (a few ms
+of every process) for digests these modules compute just as fast.
 """
 
 from __future__ import annotations

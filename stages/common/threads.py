@@ -1,6 +1,6 @@
 """Running numpy work on every core: the cores this process may use, and one call per
 part in threads (numpy's ufuncs, ``take`` and BLAS release the GIL, so work split into
-parts that each stay in cache scales with the cores without numba's 0.35 s import)."""
+parts that each stay in cache scales with the cores without numba's import)."""
 
 from __future__ import annotations
 

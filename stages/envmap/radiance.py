@@ -120,15 +120,6 @@ class DomeRadiance:
     notes: tuple[str, ...] = field(default=())
 
 
-def srgb_to_linear(c: np.ndarray) -> np.ndarray:
-    """IEC 61966-2-1 sRGB decoding of values in [0, 1].
-
-    >>> float(srgb_to_linear(np.array(1.0)))
-    1.0
-    """
-    return color.decode_transfer(c, "srgb_rec709_scene")
-
-
 def read_texels(path: str | Path) -> np.ndarray:
     """Linear Rec.709 texels of an image file with the default decoding, (H, W, 3) float64.
 
@@ -368,7 +359,7 @@ def dome_radiance(dome, radiance_map: RadianceMap, working_space: str = DEFAULT_
 
 def _reader_fingerprint() -> str:
     """The installed OpenImageIO's distribution name (with its version), found without
-    importing it (0.05 s): its decoding is part of what a cached map depends on."""
+    importing it: its decoding is part of what a cached map depends on."""
     import importlib.util
 
     spec = importlib.util.find_spec("OpenImageIO")
@@ -419,7 +410,7 @@ def read_domes(scene, sanitize: str | None, working: str, max_width: int, ctx) -
                 maps[key] = read()  # untextured (a constant), or the reader's own error
             else:
                 # Cached on the file's bytes and every option the reader reads: a warm run
-                # neither imports OpenImageIO nor decodes (quarry_01_1k: 0.08-0.12 s -> ~0.02 s).
+                # neither imports OpenImageIO nor decodes.
                 maps[key] = ctx.cached({"file": str(d.texture), "bytes": ctx.file_digest(d.texture),
                                         "layout": d.texture_format, "texture_space": d.texture_color_space,
                                         "sanitize": sanitize, "space": working,

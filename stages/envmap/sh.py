@@ -86,7 +86,7 @@ def project(L: np.ndarray, n: int) -> np.ndarray:
     omega = latlong.row_solid_angles(W, H)
     lat = latlong.row_latitudes(H)
     lon0 = latlong.column_longitudes(W)[0]
-    F = np.fft.rfft(L, axis=1)  # (H, W//2+1, 3): Σ_i L e^{-2πi k i / W} (numpy: scipy.fft costs 0.14 s to import)
+    F = np.fft.rfft(L, axis=1)  # (H, W//2+1, 3): Σ_i L e^{-2πi k i / W} (numpy's: scipy.fft's import costs more than this)
     m = np.arange(n + 1)
     # φ_i = lon0 - 2π i / W, so Σ_i L e^{i m φ_i} = e^{i m lon0} F[m] for m < W/2+1.
     Fm = np.zeros((H, n + 1, 3), dtype=np.complex128)

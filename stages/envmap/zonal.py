@@ -132,8 +132,8 @@ class Convolver:
 
 
 def _buffer(scratch: dict, name: str, shape, dtype) -> np.ndarray:
-    """A work array reused across blocks and calls (fresh memory costs page faults: about
-    2.5 ms/MB on these VMs, more than the arithmetic)."""
+    """A work array reused across blocks and calls (fresh memory costs page faults, more
+    than the arithmetic)."""
     n = int(np.prod(shape))
     key = (name, np.dtype(dtype).str)
     buf = scratch.get(key)

@@ -38,7 +38,7 @@ def face_varying_map(interpolation: str, face_counts: np.ndarray, face_indices: 
 
 def row_norms(a: np.ndarray) -> np.ndarray:
     """Euclidean length of each row of (n, 3) ``a``: ``np.linalg.norm(a, axis=1)`` without
-    its reduction over a short axis (0.3 s against 0.02 s for 4M rows). No rescaling: for
+    its reduction over a short axis (about 15x slower). No rescaling: for
     coordinates and normals, whose squares do not overflow."""
     return np.sqrt(np.einsum("ij,ij->i", a, a))
 
@@ -119,8 +119,8 @@ def smooth_normals(points: np.ndarray, counts: np.ndarray, indices: np.ndarray) 
 
     Each polygon is fanned from its first vertex; the unnormalised cross products
     (twice the triangle areas) are summed onto the vertices, right-handed winding. One
-    compiled pass (:func:`stages.kernels.native.fan_normals`; 4.2M points of quads ~0.1 s, the numpy
-    gathers and bincounts it replaced ~1 s). Counts that do not add up to the indices, or
+    compiled pass (:func:`stages.kernels.native.fan_normals`, about 10x the numpy gathers and bincounts it
+    replaced). Counts that do not add up to the indices, or
     an index outside the points, raise ValueError.
 
     >>> pts = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0.]])
@@ -160,7 +160,7 @@ def largest_face_normals(points: np.ndarray, counts: np.ndarray, indices: np.nda
     """For each point, the unit geometric normal of the largest face that uses it (zero
     for a point no face with area uses), (n_points, 3). ``only`` (a mask over the points)
     limits the work to those points (the others get zero): the sort is over their corners
-    alone (OpenChessSet's two meshes with cancelling normals: 0.044 s -> a few ms)."""
+    alone (few points are repaired, so this is cheap)."""
     area_vec = face_area_vectors(points, counts, indices)
     area = row_norms(area_vec)
     corner_face = np.repeat(np.arange(len(counts)), counts)

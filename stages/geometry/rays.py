@@ -134,6 +134,34 @@ class Occluders:
         return np.concatenate(hits).astype(np.int32, copy=False)
 
 
+def closest(occl: Occluders, origins: np.ndarray, dirs: np.ndarray):
+    """Closest hits: (triangle (n,) int32, -1 where the ray reaches the sky; barycentrics u, v
+    (n,) float32 of the hit, the point ``(1 - u - v) p0 + u p1 + v p2`` of the triangle's
+    corners as :func:`world_triangles` lists them), on every core."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    n = len(origins)
+    occl.rays += n
+    if n == 0 or not len(occl.tris):
+        return np.full(n, -1, np.int32), np.zeros(n, np.float32), np.zeros(n, np.float32)
+    origins = np.ascontiguousarray(origins, np.float32)
+    dirs = np.ascontiguousarray(dirs, np.float32)
+    step = max(1, min(RAYS_PER_CALL, -(-n // occl.threads)))
+    spans = [(a, min(n, a + step)) for a in range(0, n, step)]
+
+    def one(span):
+        a, b = span
+        r = occl._scene.run(origins[a:b], dirs[a:b], query="INTERSECT", output=1)
+        return r["primID"], r["u"], r["v"]
+
+    if len(spans) == 1:
+        parts = [one(spans[0])]
+    else:
+        with ThreadPoolExecutor(occl.threads) as pool:
+            parts = list(pool.map(one, spans))
+    return tuple(np.concatenate([p[i] for p in parts]) for i in range(3))
+
+
 def receivers(mesh, k: int = 0):
     """Per irradiance element at time index ``k``: world position P (n, 3) (moved
     :data:`stages.geometry.mesh.INSET` into its faces), unit shading normal N, geometric normal

@@ -187,7 +187,7 @@ def read_pixels(path: str | Path) -> np.ndarray:
     if data.size == 0:
         raise IblError(f"{path}: image has no pixels")
     # Row-major (H, W, 3): the strips come channel-planar, which made every later pass over
-    # rows 2-3x slower (prefix sums of quarry_01_1k 0.24 s -> 0.09 s).
+    # rows 2-3x slower.
     return np.ascontiguousarray(data)
 
 

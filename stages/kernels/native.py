@@ -8,7 +8,7 @@ window counts (:mod:`stages.envmap.bake.fft`), the window sums and their prefix 
 (:mod:`stages.envmap.bake.window`), and the visibility stage's ray setup and hit accumulation
 (:mod:`stages.kernels.rays`). The extension is built by ``pip install`` with the machine's
 C compiler and loads in well under a millisecond (numba, which compiled some of these
-before, cost 0.35 s to import in every process that used it); it releases the GIL, and the
+before, cost its import in every process that used it); it releases the GIL, and the
 callers share the work out over the cores with :mod:`stages.common.threads`. Each loop is
 tested against the numpy or float64 computation it replaces (tests/test_native.py and the
 callers' tests).

@@ -8,8 +8,8 @@ its offset origin; :func:`accumulate` turns the batch's hits into each receiver'
 fraction, bent normal and occluded transfer ``(π/K) Σ_{occluded} Y_j(ω_k)`` (the real SH
 basis of :mod:`stages.envmap.sh`, evaluated per ray by the same orthonormal
 Legendre recursion, tested against it). Numpy needed ~16 temporaries and a scatter-add
-per batch: 170 s for OpenChessSet's 91M rays, of which Embree took 20; numba, which
-compiled these loops until this round, cost 0.35 s to import in every occlusion run.
+per batch, several times Embree's own time; a numba version cost its import in every
+occlusion run.
 """
 
 from __future__ import annotations

@@ -9,9 +9,9 @@ up bilinearly with the same pole-closed rows and repeating longitude as
 one 64-byte read per normal from a table of every cell's four corners. The arithmetic is
 float32 (the primvars are float32): E agrees with the float64 path to ~5e-7 of max E.
 
-This replaced, in turn, a numba kernel (0.35 s to import in every process that used it)
-and a blocked numpy pass (4.2M normals 0.3-0.47 s, ~8x a numpy copy of its inputs and
-outputs); the compiled pass loads in under a millisecond.
+It replaced a numba kernel (whose import every process paid) and a blocked numpy pass;
+the compiled pass loads in under a millisecond and runs within a few times a numpy copy
+of its inputs and outputs (``bench --only fast``).
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ import numpy as np
 
 from stages.kernels import native
 
-_MIN_PART = 1 << 15  # normals per thread at least (a thread costs ~0.1 ms)
+_MIN_PART = 1 << 15  # normals per thread at least (a thread's start costs more than a small part)
 
 
 def atan2(y: np.ndarray, x: np.ndarray) -> np.ndarray:
@@ -69,7 +69,7 @@ def _tables(dmap):
 def _normal_matrix(l2w3: bytes, w2d: bytes) -> np.ndarray:
     """``(inverse(L2W)ᵀ · world_to_dome)ᵀ`` as float32 (3, 3), from the two float64 3x3
     matrices' bytes: memoised, since most meshes of a scene share a few transforms and
-    numpy's 3x3 inverse alone took ~20 µs of a ~95 µs shade call for a small mesh."""
+    numpy's 3x3 inverse alone was a fifth of a small mesh's shade call."""
     m = np.frombuffer(l2w3, np.float64).reshape(3, 3)
     w = np.frombuffer(w2d, np.float64).reshape(3, 3)
     At = np.ascontiguousarray((np.linalg.inv(m).T @ w).T, dtype=np.float32)

@@ -99,7 +99,7 @@ def find_arcs(stage) -> list[Arc]:
         for spec in prim.GetPrimStack():
             items = []
             # the list op as one value: its proxies (spec.referenceList.prependedItems, ...)
-            # cost 30 µs an access, 50 ms on OpenChessSet with its instancers expanded
+            # cost more per access than the whole read of one list op
             for key, has in (("references", spec.hasReferences), ("payload", spec.hasPayloads)):
                 if has:
                     items += spec.GetInfo(key).GetAddedOrExplicitItems()
@@ -134,7 +134,7 @@ def read_document(path: str):
     """The MaterialX document at ``path``, the standard libraries as its data library;
     IblError naming the file when it is missing or malformed.
 
-    The document is not put through ``Document.validate()`` (0.07 s a document, 0.5 s for
+    The document is not put through ``Document.validate()`` (a large part of reading
     OpenChessSet's seven): what the evaluator reads is checked as it is read (a missing
     texture, an unknown node or surface is named), and a malformed file fails to parse."""
     import MaterialX as mx
@@ -276,7 +276,7 @@ class _Graph:
         if file_in is None or not file_in.getValueString():
             return self.input(node, "default", channels)
         name = file_in.getActiveFilePrefix() + file_in.getValueString()  # what getResolvedValueString
-        # gives without its string resolver (0.5 ms a call); a <UDIM> or other token is not read
+        # gives without its string resolver (slow per call); a <UDIM> or other token is not read
         if "<" in name:
             self.notes.append(f"MaterialX image {node.getName()} of {self.material} names {name!r}: "
                               "tokens such as <UDIM> are not read; the input's default is used")

@@ -196,7 +196,8 @@ def _write(out, scene_path, metadata, shadings, custom, dome_edits, display_colo
                 tex.default = Sdf.AssetPath(_rel(Path(edit.texture).resolve(), out.parent.resolve()))
             for entry in dome_sh:
                 _author_dome_sh(layer, entry, color_space)
-            roots = sorted({r for s in shadings for r in s.instance_roots}, key=lambda p: p.count("/"))
+            # by depth, then path: a set's order varies with the hash seed, and the layer must not
+            roots = sorted({r for s in shadings for r in s.instance_roots}, key=lambda p: (p.count("/"), p))
             for root in roots:
                 Sdf.CreatePrimInLayer(layer, root).SetInfo("instanceable", False)
             for s in shadings:

@@ -20,8 +20,7 @@ from stages.common.errors import IblError
 def array(value, dtype) -> np.ndarray:
     """A USD array value (VtArray, a list, or None for no value) as a numpy array of
     ``dtype``: a zero-copy view through the buffer protocol, then one cast. Asking
-    ``np.asarray`` for the dtype directly goes element by element: 0.125 s instead of
-    0.015 s for 4M points."""
+    ``np.asarray`` for the dtype directly goes element by element (about 8x slower)."""
     if value is None:
         return np.zeros(0, dtype=dtype)
     return np.asarray(value).astype(dtype, copy=False)

@@ -116,7 +116,6 @@ class SceneData:
     time_range: tuple[float, float] | None
     domes: list[DomeData]
     meshes: list[MeshData]
-    cameras: list[str]
     skipped: list[tuple[str, str]]
     expanded: list[tuple[str, str]] = field(default_factory=list)
     expansion_layer: str | None = None  # USDA text the write stage copies into the output
@@ -196,7 +195,6 @@ def _read_stage(stage, path, expand_instancers: bool, sample_times, where: dict)
     xcache = usd_read.XformCaches()
     domes: list[DomeData] = []
     meshes: list[MeshData] = []
-    cameras: list[str] = []
     camera_data: list[CameraData] = []
     skipped: list[tuple[str, str]] = []
     geometry_cache: dict = {}
@@ -229,7 +227,6 @@ def _read_stage(stage, path, expand_instancers: bool, sample_times, where: dict)
                                 f"PointInstancer with {n} instances: not lit (pass --expand-instancers)"))
             it.PruneChildren()
         elif prim.IsA(UsdGeom.Camera):
-            cameras.append(str(prim.GetPath()))
             cam = UsdGeom.Camera(prim)
             code = Usd.TimeCode.Default()
             clip = cam.GetClippingRangeAttr().Get(code)
@@ -287,7 +284,7 @@ def _read_stage(stage, path, expand_instancers: bool, sample_times, where: dict)
     where["prim"] = None
     return SceneData(
         path=str(Path(path).resolve()), metadata=md, up_axis=str(up_axis), time_range=time_range,
-        domes=domes, meshes=meshes, cameras=cameras, skipped=skipped,
+        domes=domes, meshes=meshes, skipped=skipped,
         expanded=expansion.expanded if expansion else [],
         expansion_layer=expansion.layer_text if expansion and expansion.expanded else None,
         camera_data=camera_data, tessellated=tessellated, warnings=warnings,

@@ -10,7 +10,7 @@ benchmarks run on; ``python -m bench.run --only fast`` prints predicted against 
    only tried while its predicted cost stays within :data:`ESTIMATE_SHARE` of ``t_fft``,
    so a failed estimate costs at most that share on top of the exact bake, and where the
    exact bake is the cheaper path the default *is* the exact bake (1k maps at the
-   default 256x128: fft 0.05-0.08 s against 0.09 s for the projection alone).
+   default 256x128: the projection alone costs more than fft).
 2. Candidates, cheapest first: SH order 2, 4, 8, hybrid (exact sun + SH 8 remainder).
    Each one's error is estimated without the exact bake:
 
@@ -33,7 +33,7 @@ from __future__ import annotations
 import numpy as np
 
 # spherical_harmonics and hybrid are imported where an estimate is made: a fresh process that
-# bakes exactly (the default at the default size) does not import them (3 ms)
+# bakes exactly (the default at the default size) does not import them
 from stages.envmap.bake import fft
 
 #: Bump when the numbers this method returns change.

@@ -30,16 +30,16 @@ whose sum of ``e^{iδkm}`` is geometric, so ``K[k] = a/2 (e^{-iδf} S[k+1] + e^{
 S[k-1]) + b S[k]`` with ``S`` two lookups per pair (:func:`_general_spectra`). Its cost
 is per phase, the window sums' (:mod:`stages.envmap.bake.window`, exact as well) per column, so
 each phase takes the cheaper (:func:`_general_groups`; a symmetric phase of few columns
-likewise, :func:`_groups`): 1024x512 -> 2048x1024 (two phases) 2 s instead of 124 s;
-1000 columns on a 1024-wide map (125 phases of 8) take the window sums, 1.7-2.1 s.
+likewise, :func:`_groups`): 1024x512 -> 2048x1024 (two phases of 1024 columns) takes the
+closed form, 1000 columns on a 1024-wide map (125 phases of 8) the window sums.
 
-Cost, measured on 2 cores (1024x512 -> 256x128): 0.028-0.048 s in a fresh process
-(imports included), 0.015-0.03 s warm, of which the compiled product and inverse FFT
-~12 ms (2.2 ns a pair-frequency) and the rows' FFTs 5-11 ms; the rows' spectra (6 MB) are
-read where the FFT leaves them, and the last inverse FFT writes into their pages (a fresh
-page costs ~3 µs here; the DCT-built kernel spectra of two rounds ago took 0.43-0.9 s
-cold and 208 MB). float32 products were tried: no faster, and 7e6 relative error
-on the dark texels of a one-hemisphere map, so everything stays float64 (1e-13 per texel).
+Cost: O(H_in W_in log W_in) for the rows' FFTs plus O(pairs x frequencies) for the
+compiled product (each output row's band of input rows), then the inverse FFTs; the rows'
+spectra are read where the FFT leaves them and the last inverse FFT writes into their
+pages (fresh pages are costly in a fresh process). Timed by ``python -m bench.run --only
+bake,fast`` (docs/bench.md). float32 products were tried: no faster, and a 7e6 relative
+error on the dark texels of a one-hemisphere map, so everything stays float64 (equal to
+brute to 1e-13 per texel, tested at 1e-6).
 
 References
 ----------
@@ -85,7 +85,7 @@ def _is_symmetric(w_in: int, frac: float) -> bool:
 
 def _counts(frac: np.ndarray) -> dict[float, int]:
     """How many output columns each phase has (sorted; a dict, not np.unique: that imports
-    numpy.ma, 0.03-0.05 s of a fresh process)."""
+    numpy.ma, a noticeable part of a fresh process)."""
     counts: dict[float, int] = {}
     for f in frac.tolist():
         counts[f] = counts.get(f, 0) + 1
@@ -101,9 +101,9 @@ def _counts(frac: np.ndarray) -> dict[float, int]:
 #: (two phases of 1024) the complex form.
 _GENERAL_COST, _WINDOW_COST = 6.5, 3.6
 #: ... and the prefix sums the window sums read, once per bake that takes any, per input
-#: texel: (H, W + 1, 9) float64 on fresh pages, ~1 ms a MB in a fresh process (4096x2048:
-#: 604 MB, 0.59 s; a phase of 128 columns from that map had taken window sums at 1.2 s
-#: against 0.21 s of the closed form before this term was counted).
+#: texel: (H, W + 1, 9) float64 on fresh pages (a 4096x2048 map's are 604 MB: without
+#: this term, a phase of 128 columns from that map took the window sums at several times
+#: the closed form's cost).
 _PREFIX_COST = 25.0
 
 
@@ -264,7 +264,7 @@ def _pair_factors(lat_out: np.ndarray, lat_in: np.ndarray, omega: np.ndarray) ->
 def _irfft_rows(Ehat: np.ndarray, w_in: int, room: np.ndarray | None = None) -> np.ndarray:
     """``np.fft.irfft(Ehat, n=w_in, axis=0)`` for (F, rows, 6) spectra, the rows shared out
     over the cores (numpy's FFT releases the GIL). ``room``: a float64 array no longer
-    needed and large enough, to write into instead of fresh pages (~0.3 ms a MB here)."""
+    needed and large enough, to write into instead of fresh pages (which cost a page fault each)."""
     rows = Ehat.shape[1]
     shape = (w_in,) + Ehat.shape[1:]
     n = int(np.prod(shape))
@@ -294,8 +294,8 @@ def _spectra(w_in: int, index: np.ndarray, lo: np.ndarray, R64: np.ndarray, fact
     few frequencies at a time, combines the pair's three values and adds K times the 12
     values into accumulators held in registers; the frequencies are shared out over the
     cores. (It replaced gathers of the Dirichlet values from a table, their combination
-    into K and a 12-column matrix product per frequency and block of 16 rows: 0.046-0.056 s
-    warm for 1024x512 -> 256x128, most of it the gathers and combinations going through
+    into K and a 12-column matrix product per frequency and block of 16 rows, most of its time
+    the gathers and combinations going through
     memory, and the blocks' bands 23% wider than the rows'.)
     """
     from stages.kernels import native
@@ -385,7 +385,7 @@ def bake_fft(L: np.ndarray, width: int, height: int):
     h_in, w_in, _ = L.shape
     omega = latlong.row_solid_angles(w_in, h_in)
     # The rows' spectra, unweighted (the solid angles go into the kernels' row factors):
-    # (H_in, F, 3), the only map-sized array made (fresh pages cost 0.2-1.5 ms per MB here).
+    # (H_in, F, 3), the only map-sized array made (fresh pages cost a page fault each).
     R = np.empty((h_in, w_in // 2 + 1, 3), np.complex128)  # C order, whatever L's
     # numpy's FFT releases the GIL: the rows shared out over the cores
     in_threads(lambda p: np.fft.rfft(L[p[0]:p[1]], axis=1, out=R[p[0]:p[1]]), ranges(h_in, 64))
