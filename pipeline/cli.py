@@ -147,6 +147,17 @@ def options_markdown() -> str:
     return "\n".join(out)
 
 
+def update_cli_doc(page: Path | None = None) -> Path:
+    """Rewrite the generated part of docs/cli.md (between its markers) from the declarations:
+    ``python -c "from pipeline.cli import update_cli_doc; update_cli_doc()"``."""
+    page = Path(__file__).resolve().parents[1] / "docs" / "cli.md" if page is None else page
+    text = page.read_text()
+    start, end = "<!-- generated: options_markdown() -->\n", "<!-- end generated -->"
+    a, b = text.index(start) + len(start), text.index(end)
+    page.write_text(text[:a] + options_markdown() + text[b:])
+    return page
+
+
 def _version() -> str:
     from stages.common import __version__
 
@@ -247,8 +258,20 @@ def _cmd_validate(args, parser) -> int:
     m = rep["method_error"]
     if "total_error" in rep:
         t = rep["total_error"]
-        print(f"total error (--occlusion {rep['occlusion']['model']} vs Mitsuba's occluded reference): "
-              f"{pct(t['rms'])} RMS, {pct(t['max'])} max (reference noise {pct(t['reference_noise_rms'])})")
+        if "total_error_direct_only" in rep:
+            a, d = rep["all_bounce_reference"], rep["total_error_direct_only"]
+            print(f"total error (--occlusion transfer, --bounces {a['bounces']} vs Mitsuba's all-bounce "
+                  f"reference, path max_depth {a['max_depth']}): {pct(t['rms'])} RMS, {pct(t['max'])} max, bias "
+                  f"{pct(a['bias'])} (reference noise {pct(t['reference_noise_rms'])}; indirect/direct "
+                  f"{a['indirect_over_direct']:.3f})")
+            print(f"total error vs the direct-only (occluded) reference: {pct(d['rms'])} RMS, {pct(d['max'])} max")
+        else:
+            print(f"total error (--occlusion {rep['occlusion']['model']} vs Mitsuba's occluded reference): "
+                  f"{pct(t['rms'])} RMS, {pct(t['max'])} max (reference noise {pct(t['reference_noise_rms'])})")
+            if "total_error_all_bounces" in rep:
+                b = rep["total_error_all_bounces"]
+                print(f"total error vs Mitsuba's all-bounce reference (what --bounces 0 leaves out): "
+                      f"{pct(b['rms'])} RMS, {pct(b['max'])} max")
     print(f"method error (vs unoccluded reference): {pct(m['rms'])} RMS, {pct(m['max'])} max "
           f"(reference noise {pct(m['reference_noise_rms'])})")
     if "model_error" in rep:

@@ -17,6 +17,10 @@ PRIMVAR_OCCLUSION = "ibl:occlusion"
 #: elementSize (order+1)², in :data:`TRANSFER_BASIS`; E = Σ_j T_j L_j for a dome's SH
 #: radiance coefficients L_j in the same basis.
 PRIMVAR_TRANSFER = "ibl:transfer"
+#: With bounces (``--occlusion transfer``): the irradiance straight from the dome (shadowed)
+#: and the irradiance the bounces between surfaces add; ``ibl:irradiance`` is their sum.
+PRIMVAR_IRRADIANCE_DIRECT = "ibl:irradianceDirect"
+PRIMVAR_IRRADIANCE_INDIRECT = "ibl:irradianceIndirect"
 #: Overridden with the radiance when ``--display-color`` is given.
 PRIMVAR_DISPLAY_COLOR = "displayColor"
 #: colorSpace metadata authored on both primvars.
@@ -67,6 +71,8 @@ PRIMVARS = {
     PRIMVAR_OCCLUSION: PrimvarSpec("float[]", "1", "cosine-weighted visible fraction of the hemisphere"),
     PRIMVAR_TRANSFER: PrimvarSpec("float[]", "sr", "shadowed diffuse transfer vector (elementSize (order+1)²)",
                                   nonnegative=False),
+    PRIMVAR_IRRADIANCE_DIRECT: PrimvarSpec("color3f[]", "W·m⁻²", "the dome's own (shadowed) part of the irradiance"),
+    PRIMVAR_IRRADIANCE_INDIRECT: PrimvarSpec("color3f[]", "W·m⁻²", "the part the bounces between surfaces add"),
 }
 
 __all__ = [
@@ -85,5 +91,7 @@ __all__ = [
     "CUSTOM_DATA_KEY",
     "PRIMVAR_DISPLAY_COLOR",
     "PRIMVAR_IRRADIANCE",
+    "PRIMVAR_IRRADIANCE_DIRECT",
+    "PRIMVAR_IRRADIANCE_INDIRECT",
     "PRIMVAR_RADIANCE",
 ]

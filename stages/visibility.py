@@ -27,7 +27,33 @@ OCCLUSION_RAYS = Option("occlusion_rays", 128, "rays per vertex for --occlusion"
 OCCLUSION_ORDER = Option("occlusion_order", 8, "SH order of --occlusion transfer",
                          parse=int_in(0, 12), metavar="N", commands=SCENE_COMMANDS)
 
-Options = options_class("VisibilityOptions", OCCLUSION, OCCLUSION_RAYS, OCCLUSION_ORDER)
+#: The most bounces ``--bounces`` takes (and where ``auto`` stops with a warning):
+#: stages.lighting.bounce.MAX_BOUNCES, spelled here so that the CLI needs no numpy.
+MAX_BOUNCES = 64
+
+
+def _bounces(text: str):
+    """``auto`` or a whole number 0..MAX_BOUNCES."""
+    if text == "auto":
+        return text
+    return int_in(0, MAX_BOUNCES)(text)
+
+
+BOUNCES = Option(
+    "bounces", None, "with --occlusion transfer: light bounces between surfaces, N or auto (until the last adds "
+    "< 0.1% of E, at most 64); default auto there, 0 is the shadowed direct light alone", parse=_bounces,
+    metavar="N|auto", commands=SCENE_COMMANDS,
+    check=lambda o: "--bounces needs --occlusion transfer" if o.bounces is not None and o.occlusion != "transfer"
+    else None)
+
+Options = options_class("VisibilityOptions", OCCLUSION, OCCLUSION_RAYS, OCCLUSION_ORDER, BOUNCES)
+
+
+def bounces_of(opts):
+    """The bounces a run takes: ``--bounces``, else ``auto`` for ``transfer`` and 0 otherwise."""
+    if opts.bounces is not None:
+        return opts.bounces
+    return "auto" if opts.occlusion == "transfer" else 0
 
 
 def _decline(inputs: dict, opts) -> str | None:
@@ -37,12 +63,14 @@ def _decline(inputs: dict, opts) -> str | None:
 def _run(inputs: dict, opts, ctx) -> dict:
     from stages.lighting.visibility import trace_scene
 
-    return {"visibility": trace_scene(inputs["scene"], opts.occlusion, opts.occlusion_rays, opts.occlusion_order, ctx)}
+    return {"visibility": trace_scene(inputs["scene"], opts.occlusion, opts.occlusion_rays, opts.occlusion_order, ctx,
+                                      bounces_of(opts))}
 
 
 def _describe(made: dict, opts) -> str:
     v = made["visibility"]
     what = f"{opts.occlusion}, {opts.occlusion_rays} rays" + (f", SH {v.order}" if opts.occlusion == "transfer" else "")
+    what += ", closest hits for bounces" if v.bounces else ""
     traced = f", {v.traced / 1e6:.1f}M rays traced" if v.traced else ""
     return f"{len(v.meshes)} meshes, {v.configurations} configuration(s), {what}{traced}"
 

@@ -100,7 +100,7 @@ def test_docs_cli_holds_the_generated_flag_tables():
     from pipeline.cli import options_markdown
 
     text = (ROOT / "docs" / "cli.md").read_text()
-    assert options_markdown() in text, "docs/cli.md is stale: paste pipeline.cli.options_markdown() between its markers"
+    assert options_markdown() in text, "docs/cli.md is stale: run pipeline.cli.update_cli_doc()"
 
 
 def test_readme_is_a_front_page_whose_first_lines_are_the_two_commands():

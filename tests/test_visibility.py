@@ -43,6 +43,8 @@ def _scene(tmp, parts, texture=None, name="s"):
 
 
 def _E(path, tmp, prim="/World/Receiver", **kw):
+    if kw.get("occlusion") == "transfer":
+        kw.setdefault("bounces", 0)  # the closed forms here are of the direct light (bounces: test_bounce.py)
     out = tmp / f"out_{kw.get('occlusion', 'none')}.usda"
     res = run(RunOptions(scene=path, out=out, cache_dir=None, **kw), stream=io.StringIO())
     return read_primvar(out, prim)[0], res
@@ -190,7 +192,7 @@ def test_moving_geometry_is_traced_at_each_pose_and_still_geometry_once(tmp_path
     stage.SetEndTimeCode(4)
     stage.GetRootLayer().Save()
     out = tmp_path / "o.usda"
-    res = run(RunOptions(scene=path, out=out, cache_dir=None, occlusion="transfer"), stream=io.StringIO())
+    res = run(RunOptions(scene=path, out=out, cache_dir=None, occlusion="transfer", bounces=0), stream=io.StringIO())
     vis = res["visibility"]
     assert vis.times == [1.0, 2.0, 3.0, 4.0] and vis.configurations == 3  # 2 and 3: the same pose
     for t, h in ((1, 0.5), (2, 1.0), (4, 2.0)):
@@ -260,7 +262,8 @@ def test_transfer_against_mitsubas_occluded_reference(name, tmp_path, run_cli):
     if not path.startswith("samples") and not SHARED.is_dir():
         pytest.skip("../shared/data is absent")
     scene = ROOT / path if path.startswith("samples") else SHARED / path
-    args = ["validate", scene, "-o", tmp_path / "rep", "--occlusion", "transfer", "--cache-dir", tmp_path / "c"]
+    args = ["validate", scene, "-o", tmp_path / "rep", "--occlusion", "transfer", "--bounces", "0",
+            "--cache-dir", tmp_path / "c"]  # the direct model against the direct reference
     if env:
         args += ["--env", SHARED / env]
     code, out, err = run_cli(*args)

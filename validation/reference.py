@@ -250,3 +250,45 @@ def _replicate_means(mit, scene, emitter, points, normals, spp: int, seed: int, 
         dr.eval(*sums)
         out[a:b] = np.stack([np.array(x, dtype=np.float64) for x in sums], axis=1).reshape(b - a, replicates, 3)
     return out / per_rep
+
+
+def indirect(mit, scene, points: np.ndarray, normals: np.ndarray, spp: int = 1024, max_depth: int = -1,
+             seed: int = 0, eps: float | None = None, chunk_lanes: int = 1 << 21) -> Reference:
+    """The irradiance the bounces between surfaces bring to ``points`` (n, 3) with unit
+    ``normals``: Mitsuba's ``path`` integrator with ``hide_emitters`` (a ray that escapes to
+    the dome counts zero, so only light reflected by the scene's shapes arrives) from each
+    point along ``spp`` cosine-weighted directions, E_ind = π · mean(L). ``max_depth`` =
+    bounces + 1 (2: one bounce), -1 for all of them. The shapes' BSDFs are the scene's
+    (diffuse, ``twosided`` where the mesh is doubleSided). Vectorised variants only
+    (``None`` on scalar ones: one lane a call would take hours)."""
+    import time
+
+    if not mit.vectorized:
+        return None
+    mi, dr = mit.mi, mit.dr
+    points = np.asarray(points, np.float64).reshape(-1, 3)
+    normals = np.asarray(normals, np.float64).reshape(-1, 3)
+    n = len(points)
+    if eps is None:
+        bbox = scene.bbox()
+        diag = float(dr.norm(bbox.max - bbox.min)) if bbox.valid() else 0.0
+        eps = max(1e-5 * diag if np.isfinite(diag) else 0.0, 1e-6)
+    integrator = mi.load_dict({"type": "path", "max_depth": int(max_depth), "hide_emitters": True})
+    t0 = time.perf_counter()
+    E, se = np.zeros((n, 3)), np.zeros((n, 3))
+    per = max(1, chunk_lanes // spp)
+    for a in range(0, n, per):
+        b = min(n, a + per)
+        lanes = (b - a) * spp
+        sampler = mi.load_dict({"type": "independent"})
+        sampler.seed(seed * 1_000_003 + a, lanes)
+        idx = dr.arange(mi.UInt32, lanes) // spp
+        P = dr.gather(mi.Point3f, mi.Point3f(*(mi.Float(np.ascontiguousarray(points[a:b, c])) for c in range(3))), idx)
+        N = dr.gather(mi.Vector3f, mi.Vector3f(*(mi.Float(np.ascontiguousarray(normals[a:b, c])) for c in range(3))),
+                      idx)
+        d = mi.Frame3f(N).to_world(mi.warp.square_to_cosine_hemisphere(sampler.next_2d()))
+        spec, _, _ = integrator.sample(scene, sampler, mi.Ray3f(P + N * eps, d))
+        L = np.stack([np.array(spec[c], np.float64) for c in range(3)], axis=1).reshape(b - a, spp, 3)
+        E[a:b] = np.pi * L.mean(axis=1)
+        se[a:b] = np.pi * L.std(axis=1, ddof=1) / np.sqrt(spp) if spp > 1 else np.inf
+    return Reference(E, se, spp, True, time.perf_counter() - t0, mit.variant)

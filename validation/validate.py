@@ -141,6 +141,36 @@ def references(mit, result, pts: LitPoints, spp: int, occluded: bool, seed: int 
     return References(out["unoccluded"], out.get("occluded"), out["mitsuba_convention"], timings, aligned)
 
 
+def _all_bounces(mit, result, pts: LitPoints, refs: References, opts, rep: dict) -> None:
+    """The all-bounce reference (the occluded MIS direct light plus Mitsuba ``path``'s
+    indirect light at the same points, max_depth = bounces + 1, unlimited for ``auto``) and
+    our total error against it, the direct-only comparison kept as
+    ``total_error_direct_only``; for ``--bounces 0`` the direct reference stays the judge and
+    the all-bounce one (unlimited) shows what the direct model leaves out."""
+    from validation import reference
+
+    bounces = "auto" if opts.bounces is None else opts.bounces  # transfer's default
+    depth = -1 if bounces in ("auto", 0) else int(bounces) + 1
+    t0 = time.perf_counter()
+    parts = [reference.indirect(mit, sc, pts.points, pts.normals, opts.spp, depth, opts.seed)
+             for sc in refs.aligned_scenes]
+    if any(p is None for p in parts):
+        rep["warnings"].append("the all-bounce reference needs a vectorised Mitsuba variant: left out")
+        return
+    ind = _Sum(parts)
+    E = refs.occluded.E + ind.E
+    se = np.sqrt(refs.occluded.stderr ** 2 + ind.stderr ** 2)
+    if bounces == 0:  # the direct model: judged by the direct reference; what it leaves out, beside it
+        rep["total_error_all_bounces"] = compare(pts.E, E, se)
+    else:
+        rep["total_error_direct_only"] = rep["total_error"]
+        rep["total_error"] = compare(pts.E, E, se)
+    rep["all_bounce_reference"] = {"bounces": str(bounces), "max_depth": depth, "spp": opts.spp,
+                                   "indirect_over_direct": float(ind.E.sum() / max(refs.occluded.E.sum(), 1e-300)),
+                                   "bias": float((pts.E.sum() - E.sum()) / max(E.sum(), 1e-300))}
+    rep["seconds"]["reference_indirect"] = time.perf_counter() - t0
+
+
 def _run_pipeline(opts: ValidateOptions, stream):
     """The pipeline's stages up to the per-vertex values; (their RunResult, seconds)."""
     from pipeline.run import run
@@ -208,7 +238,10 @@ def _validate(opts: ValidateOptions, stream, out_dir: Path, tx) -> tuple[dict, i
     if refs.occluded is not None:
         key = "total_error" if opts.occlusion != "none" else "model_error"
         rep[key] = compare(pts.E, refs.occluded.E, refs.occluded.stderr)
-    rep["occlusion"] = {"model": opts.occlusion, "rays": opts.occlusion_rays, "order": opts.occlusion_order}
+        if opts.occlusion == "transfer":
+            _all_bounces(mit, result, pts, refs, opts, rep)
+    rep["occlusion"] = {"model": opts.occlusion, "rays": opts.occlusion_rays, "order": opts.occlusion_order,
+                        "bounces": None if opts.occlusion != "transfer" else str(opts.bounces or "auto")}
     rep["per_mesh"] = report.per_mesh(meshes, pts, refs)
     files = [report.scatter_plot(out_dir / "validate.png", pts, refs, tx)]
     if opts.image:

@@ -19,7 +19,7 @@
 #include <stdlib.h>
 #include <string.h>
 
-#define ABI 3
+#define ABI 4
 #define PI 3.14159265358979323846
 
 #if defined(__GNUC__) && defined(__x86_64__) && !defined(__clang__)
@@ -1006,8 +1006,182 @@ fail:
     return NULL;
 }
 
+/* ---------------------------------------------------------------- bounces */
+
+typedef struct { int32_t col; float w; } Entry;
+
+static int
+entry_cmp(const void *a, const void *b)
+{
+    const int32_t x = ((const Entry *)a)->col, y = ((const Entry *)b)->col;
+    return (x > y) - (x < y);
+}
+
+PyDoc_STRVAR(gather_rows_doc,
+"gather_rows(prim, u, v, D, K, tri_corners, tri_normal, n_corners, cols, weights, nnz, back, i0, i1)\n\n"
+"stages.lighting.bounce.gather_rows for receivers i0..i1 of a batch of m receivers' K rays each\n"
+"(receiver-major): every ray that hit a triangle's front (D . tri_normal < 0) adds its\n"
+"barycentrics (1 - u - v, u, v) / K to the triangle's three corners; receiver i's distinct\n"
+"corners, ascending, go to cols[i, :nnz[i]] (int32) with their summed weights (float32), each\n"
+"row of width 3 K; back[i] counts its rays that hit a back face. prim (m K,) int32 (-1: sky),\n"
+"u, v (m K,) float32, D (m K, 3) float32, tri_corners (F, 3) int64 < n_corners, tri_normal\n"
+"(F, 3) float32. ValueError for a triangle or corner index out of range.");
+
+static int
+gather_loop(const int32_t *prim, const float *U, const float *V, const float *D, Py_ssize_t K,
+            const int64_t *tc, const float *tn, Py_ssize_t F, int64_t n_corners, int32_t *cols, float *wts,
+            int32_t *nnz, int32_t *back, Py_ssize_t i0, Py_ssize_t i1)
+{
+    const Py_ssize_t width = 3 * K;
+    Entry *buf = malloc(sizeof(Entry) * (size_t)(width > 0 ? width : 1));
+    if (!buf)
+        return -2;
+    const float inv = 1.0f / (float)K;
+    int bad = 0;
+    for (Py_ssize_t i = i0; i < i1 && !bad; i++) {
+        Py_ssize_t n = 0;
+        int32_t nb = 0;
+        for (Py_ssize_t k = i * K; k < (i + 1) * K; k++) {
+            const int32_t p = prim[k];
+            if (p < 0)
+                continue;
+            if ((Py_ssize_t)p >= F) { bad = 1; break; }
+            const float *d = D + 3 * k, *nn = tn + 3 * (Py_ssize_t)p;
+            if (d[0] * nn[0] + d[1] * nn[1] + d[2] * nn[2] > 0.0f) { nb++; continue; }
+            const float b1 = U[k], b2 = V[k], b0 = 1.0f - b1 - b2;
+            const int64_t *c = tc + 3 * (Py_ssize_t)p;
+            for (int j = 0; j < 3; j++)
+                if (c[j] < 0 || c[j] >= n_corners) bad = 1;
+            if (bad) break;
+            buf[n].col = (int32_t)c[0]; buf[n++].w = b0 * inv;
+            buf[n].col = (int32_t)c[1]; buf[n++].w = b1 * inv;
+            buf[n].col = (int32_t)c[2]; buf[n++].w = b2 * inv;
+        }
+        if (bad) break;
+        qsort(buf, (size_t)n, sizeof(Entry), entry_cmp);
+        int32_t *oc = cols + i * width;
+        float *ow = wts + i * width;
+        Py_ssize_t m = 0;
+        for (Py_ssize_t j = 0; j < n; j++) {
+            if (m && oc[m - 1] == buf[j].col)
+                ow[m - 1] += buf[j].w;
+            else { oc[m] = buf[j].col; ow[m] = buf[j].w; m++; }
+        }
+        nnz[i] = (int32_t)m;
+        back[i] = nb;
+    }
+    free(buf);
+    return bad;
+}
+
+static PyObject *
+gather_rows(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    Py_buffer v[10] = {{0}};
+    if (nargs != 14) {
+        PyErr_SetString(PyExc_TypeError, "gather_rows takes 14 arguments");
+        return NULL;
+    }
+    const Py_ssize_t K = PyLong_AsSsize_t(args[4]), i0 = PyLong_AsSsize_t(args[12]), i1 = PyLong_AsSsize_t(args[13]);
+    const long long n_corners = PyLong_AsLongLong(args[7]);
+    if (PyErr_Occurred())
+        return NULL;
+    if (arg(args[0], &v[0], 0, 4, "i", "prim") || arg(args[1], &v[1], 0, 4, "f", "u") ||
+        arg(args[2], &v[2], 0, 4, "f", "v") || arg(args[3], &v[3], 0, 4, "f", "D") ||
+        arg(args[5], &v[4], 0, 8, "lq", "tri_corners") || arg(args[6], &v[5], 0, 4, "f", "tri_normal") ||
+        arg(args[8], &v[6], 1, 4, "i", "cols") || arg(args[9], &v[7], 1, 4, "f", "weights") ||
+        arg(args[10], &v[8], 1, 4, "i", "nnz") || arg(args[11], &v[9], 1, 4, "i", "back"))
+        goto fail;
+    {
+        const Py_ssize_t rays = count(&v[0]), F = count(&v[4]) / 3, m = K > 0 ? rays / K : 0;
+        if (K < 1 || rays != m * K || count(&v[1]) != rays || count(&v[2]) != rays || count(&v[3]) != 3 * rays ||
+            count(&v[4]) != 3 * F || count(&v[5]) != 3 * F || count(&v[6]) != m * 3 * K ||
+            count(&v[7]) != m * 3 * K || count(&v[8]) != m || count(&v[9]) != m || i0 < 0 || i1 > m || i0 > i1 ||
+            n_corners < 0 || n_corners > INT32_MAX) {
+            PyErr_SetString(PyExc_ValueError, "gather_rows: inconsistent sizes");
+            goto fail;
+        }
+        int bad;
+        Py_BEGIN_ALLOW_THREADS
+        bad = gather_loop(v[0].buf, v[1].buf, v[2].buf, v[3].buf, K, v[4].buf, v[5].buf, F, (int64_t)n_corners,
+                          v[6].buf, v[7].buf, v[8].buf, v[9].buf, i0, i1);
+        Py_END_ALLOW_THREADS
+        if (bad == -2) { PyErr_NoMemory(); goto fail; }
+        if (bad) {
+            PyErr_SetString(PyExc_ValueError, "gather_rows: a triangle or corner index out of range");
+            goto fail;
+        }
+    }
+    release(v, 10);
+    Py_RETURN_NONE;
+fail:
+    release(v, 10);
+    return NULL;
+}
+
+PyDoc_STRVAR(csr_apply_doc,
+"csr_apply(indptr, indices, data, X, out, r0, r1)\n\n"
+"out[r] = sum_j data[j] X[indices[j]] for rows r0..r1 of a CSR matrix (indptr (R + 1,) int64,\n"
+"indices int32, data float32) and X (C, 3) float64 into out (R, 3) float64. ValueError for an\n"
+"index outside X or a decreasing indptr.");
+
+static PyObject *
+csr_apply(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    Py_buffer v[5] = {{0}};
+    if (nargs != 7) {
+        PyErr_SetString(PyExc_TypeError, "csr_apply takes 7 arguments");
+        return NULL;
+    }
+    const Py_ssize_t r0 = PyLong_AsSsize_t(args[5]), r1 = PyLong_AsSsize_t(args[6]);
+    if (PyErr_Occurred())
+        return NULL;
+    if (arg(args[0], &v[0], 0, 8, "lq", "indptr") || arg(args[1], &v[1], 0, 4, "i", "indices") ||
+        arg(args[2], &v[2], 0, 4, "f", "data") || arg(args[3], &v[3], 0, 8, "d", "X") ||
+        arg(args[4], &v[4], 1, 8, "d", "out"))
+        goto fail;
+    {
+        const Py_ssize_t R = count(&v[0]) - 1, nnz = count(&v[1]), C = count(&v[3]) / 3;
+        const int64_t *ip = v[0].buf;
+        const int32_t *ix = v[1].buf;
+        const float *dv = v[2].buf;
+        const double *X = v[3].buf;
+        double *out = v[4].buf;
+        if (R < 0 || count(&v[2]) != nnz || count(&v[3]) != 3 * C || count(&v[4]) != 3 * R || r0 < 0 || r1 > R ||
+            r0 > r1 || ip[0] < 0 || ip[R] > nnz) {
+            PyErr_SetString(PyExc_ValueError, "csr_apply: inconsistent sizes");
+            goto fail;
+        }
+        int bad = 0;
+        Py_BEGIN_ALLOW_THREADS
+        for (Py_ssize_t r = r0; r < r1 && !bad; r++) {
+            double a = 0, b = 0, c = 0;
+            if (ip[r + 1] < ip[r]) { bad = 1; break; }
+            for (int64_t j = ip[r]; j < ip[r + 1]; j++) {
+                const int32_t col = ix[j];
+                if (col < 0 || (Py_ssize_t)col >= C) { bad = 1; break; }
+                const double w = (double)dv[j], *x = X + 3 * (Py_ssize_t)col;
+                a += w * x[0]; b += w * x[1]; c += w * x[2];
+            }
+            out[3 * r] = a; out[3 * r + 1] = b; out[3 * r + 2] = c;
+        }
+        Py_END_ALLOW_THREADS
+        if (bad) {
+            PyErr_SetString(PyExc_ValueError, "csr_apply: a column index outside X, or a decreasing indptr");
+            goto fail;
+        }
+    }
+    release(v, 5);
+    Py_RETURN_NONE;
+fail:
+    release(v, 5);
+    return NULL;
+}
+
 static PyMethodDef methods[] = {
     {"fan_normals", (PyCFunction)(void (*)(void))fan_normals, METH_FASTCALL, fan_normals_doc},
+    {"gather_rows", (PyCFunction)(void (*)(void))gather_rows, METH_FASTCALL, gather_rows_doc},
+    {"csr_apply", (PyCFunction)(void (*)(void))csr_apply, METH_FASTCALL, csr_apply_doc},
     {"atan2", (PyCFunction)(void (*)(void))atan2_f32, METH_FASTCALL, atan2_doc},
     {"shade_rows", (PyCFunction)(void (*)(void))shade_rows, METH_FASTCALL, shade_rows_doc},
     {"make_rays", (PyCFunction)(void (*)(void))make_rays, METH_FASTCALL, make_rays_doc},

@@ -5,8 +5,9 @@ lines of arithmetic per element, so that memory traffic, not arithmetic, set the
 the fan normals of a mesh (:func:`stages.geometry.mesh.smooth_normals`), the shade stage's
 bilinear lookup (:mod:`stages.kernels.shade`), the fft bake's kernel x spectrum sums and
 window counts (:mod:`stages.envmap.bake.fft`), the window sums and their prefix sums
-(:mod:`stages.envmap.bake.window`), and the visibility stage's ray setup and hit accumulation
-(:mod:`stages.kernels.rays`). The extension is built by ``pip install`` with the machine's
+(:mod:`stages.envmap.bake.window`), the visibility stage's ray setup and hit accumulation
+(:mod:`stages.kernels.rays`), and the bounces' gather of hit records and sparse products
+(:mod:`stages.lighting.bounce`). The extension is built by ``pip install`` with the machine's
 C compiler and loads in well under a millisecond (numba, which compiled some of these
 before, cost its import in every process that used it); it releases the GIL, and the
 callers share the work out over the cores with :mod:`stages.common.threads`. Each loop is
@@ -19,7 +20,7 @@ from __future__ import annotations
 from stages.common.errors import IblError
 
 #: The ABI this module's callers expect of the extension (``ABI`` in stages/kernels/_native.c).
-ABI = 3
+ABI = 4
 
 try:
     from stages.kernels import _native
@@ -38,3 +39,5 @@ window_rows = _native.window_rows
 prefix_sums = _native.prefix_sums
 make_rays = _native.make_rays
 accumulate = _native.accumulate
+gather_rows = _native.gather_rows
+csr_apply = _native.csr_apply

@@ -41,9 +41,10 @@ import numpy as np
 from stages.geometry.mesh import element_map, fan_triangles, world_normals
 
 #: ``--bounces auto`` stops when the last bounce added less than this share of the total E
-#: (summed over every receiver and channel), or at :data:`MAX_BOUNCES`.
+#: (summed over every receiver and channel), or at :data:`MAX_BOUNCES`; the bounces it did
+#: not take are then added as the geometric tail of the last two (:func:`interreflect`).
 AUTO_SHARE = 1e-3
-MAX_BOUNCES = 64
+MAX_BOUNCES = 64  # (stages/visibility.py's --bounces limit, tested equal)
 #: A receiver whose rays hit back faces more often than this is buried inside geometry.
 BURIED_SHARE = 0.5
 #: Bump when W changes for the same rays: part of the visibility cache key.
@@ -84,44 +85,113 @@ def topology(meshes) -> Topology:
     return Topology(cat(tris, (0, 3)), cat(corner_el, (0,)), np.array(e_off), np.array(c_off))
 
 
-def triangle_normals(verts: np.ndarray, tris: np.ndarray, topo: Topology, normals: np.ndarray) -> np.ndarray:
+def triangle_normals(verts: np.ndarray, tris: np.ndarray, tri_corners: np.ndarray, normals: np.ndarray,
+                     topo: Topology) -> np.ndarray:
     """Each triangle's unit normal (F, 3) float32, turned to the side its corners' shading
     normals ``normals`` (R, 3) point to: a ray with ``D · n > 0`` hits its back."""
     p = verts.astype(np.float64)
     n = np.cross(p[tris[:, 1]] - p[tris[:, 0]], p[tris[:, 2]] - p[tris[:, 0]])
-    side = normals[topo.corner_element[topo.tri_corners]].sum(axis=1)
+    side = normals[topo.corner_element[tri_corners]].sum(axis=1)
     n *= np.where((n * side).sum(axis=1) < 0, -1.0, 1.0)[:, None]
     n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
     return n.astype(np.float32)
 
 
+@dataclass(eq=False)
+class Sparse:
+    """A CSR matrix (rows × cols): ``indptr`` (rows + 1,) int64, ``indices`` int32 and
+    ``data`` float32 (each row's columns ascending)."""
+
+    indptr: np.ndarray
+    indices: np.ndarray
+    data: np.ndarray
+    shape: tuple[int, int]
+
+    def apply(self, X: np.ndarray) -> np.ndarray:
+        """``self @ X`` for X (cols, 3): (rows, 3) float64, over the cores (compiled)."""
+        from stages.common.threads import in_threads, ranges
+        from stages.kernels import native
+
+        X = np.ascontiguousarray(X, np.float64)
+        out = np.empty((self.shape[0], 3))
+        in_threads(lambda r: native.csr_apply(self.indptr, self.indices, self.data, X, out, *r),
+                   ranges(self.shape[0], 4096))
+        return out
+
+    def row_sums(self) -> np.ndarray:
+        """Each row's sum (rows,) float64."""
+        rows = np.repeat(np.arange(self.shape[0]), np.diff(self.indptr))
+        return np.bincount(rows, self.data.astype(np.float64), minlength=self.shape[0])
+
+
 def gather_rows(prim: np.ndarray, u: np.ndarray, v: np.ndarray, D: np.ndarray, K: int, topo: Topology,
                 tri_normal: np.ndarray, rows: int):
-    """One batch of ``rows`` receivers' K rays each (receiver-major) -> (their rows of W as a
-    CSR matrix (rows, C) float32, back-face hits per receiver (rows,))."""
-    import scipy.sparse as sp
+    """One batch of ``rows`` receivers' K rays each (receiver-major) -> (each receiver's
+    entries of W: counts (rows,), columns and weights in row order; back-face hits per
+    receiver (rows,)), compiled (:func:`stages.kernels.native.gather_rows`)."""
+    from stages.common.threads import in_threads, ranges
+    from stages.kernels import native
 
-    hit = np.nonzero(prim >= 0)[0]
-    p = prim[hit]
-    back = (np.einsum("ij,ij->i", D[hit], tri_normal[p]) > 0)
-    back_count = np.bincount(hit[back] // K, minlength=rows)
-    front = hit[~back]
-    p = prim[front]
-    r = front // K
-    uu, vv = u[front].astype(np.float32), v[front].astype(np.float32)
-    w = np.stack([1.0 - uu - vv, uu, vv], axis=1) / np.float32(K)
-    W = sp.csr_matrix((w.ravel(), (np.repeat(r, 3), topo.tri_corners[p].ravel())), shape=(rows, topo.corners),
-                      dtype=np.float32)
-    W.sum_duplicates()
-    return W, back_count
+    cols = np.empty((rows, 3 * K), np.int32)
+    wts = np.empty((rows, 3 * K), np.float32)
+    nnz = np.zeros(rows, np.int32)
+    back = np.zeros(rows, np.int32)
+    args = (np.ascontiguousarray(prim, np.int32), np.ascontiguousarray(u, np.float32),
+            np.ascontiguousarray(v, np.float32), np.ascontiguousarray(D, np.float32), int(K),
+            np.ascontiguousarray(topo.tri_corners, np.int64), np.ascontiguousarray(tri_normal, np.float32),
+            topo.corners, cols, wts, nnz, back)
+    in_threads(lambda r: native.gather_rows(*args, *r), ranges(rows, 256))
+    keep = np.arange(3 * K)[None, :] < nnz[:, None]
+    return (nnz, cols[keep], wts[keep]), back
+
+
+def stack_rows(rows: list, n: int, corners: int) -> Sparse:
+    """One mesh's (n, C) rows of W from its batches ``[(receiver indices ascending, entries)]``."""
+    counts = np.zeros(n, np.int64)
+    for sel, (nnz, _, _) in rows:
+        counts[sel] = nnz
+    indptr = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+    indices = np.concatenate([c for _, (_, c, _) in rows]) if rows else np.zeros(0, np.int32)
+    data = np.concatenate([w for _, (_, _, w) in rows]) if rows else np.zeros(0, np.float32)
+    return Sparse(indptr, indices, data, (n, corners))
+
+
+def join_gathers(per_mesh_W: list, per_mesh_back: list) -> Gather:
+    """The scene's :class:`Gather` from each mesh's rows and back-face shares."""
+    starts = np.cumsum([0] + [len(w.data) for w in per_mesh_W])
+    indptr = np.concatenate([np.zeros(1, np.int64)] + [w.indptr[1:] + s for w, s in zip(per_mesh_W, starts)])
+    rows = sum(w.shape[0] for w in per_mesh_W)
+    corners = per_mesh_W[0].shape[1] if per_mesh_W else 0
+    W = Sparse(indptr.astype(np.int64),
+               np.concatenate([w.indices for w in per_mesh_W]) if per_mesh_W else np.zeros(0, np.int32),
+               np.concatenate([w.data for w in per_mesh_W]) if per_mesh_W else np.zeros(0, np.float32),
+               (rows, corners))
+    back = np.concatenate(per_mesh_back).astype(np.float32) if per_mesh_back else np.zeros(0, np.float32)
+    return Gather(W, back)
+
+
+def encode_gather(g) -> dict:
+    return {"W.indptr": g.W.indptr, "W.indices": g.W.indices, "W.data": g.W.data, "W.back": g.back}
+
+
+def decode_gather(arrays: dict, topo: Topology):
+    """A cached :class:`Gather`, checked against ``topo`` (ValueError: a bad entry)."""
+    indptr, indices, data, back = (arrays[f"W.{k}"] for k in ("indptr", "indices", "data", "back"))
+    R, C = topo.receivers, topo.corners
+    if indptr.dtype != np.int64 or indices.dtype != np.int32 or data.dtype != np.float32 \
+            or indptr.shape != (R + 1,) or back.shape != (R,) or indices.shape != data.shape \
+            or indptr[0] != 0 or indptr[-1] != len(data) or (np.diff(indptr) < 0).any() \
+            or (len(indices) and (indices.min() < 0 or indices.max() >= C)):
+        raise ValueError("the entry's bounce operator does not fit the receivers")
+    return Gather(Sparse(indptr, indices, data, (R, C)), back)
 
 
 @dataclass(eq=False)
 class Gather:
-    """One traced configuration's bounce operator: W (receivers × corners) float32 CSR and
-    each receiver's share of rays that hit back faces."""
+    """One traced configuration's bounce operator: W (receivers × corners, a :class:`Sparse`)
+    and each receiver's share of rays that hit back faces."""
 
-    W: object  # scipy.sparse.csr_matrix
+    W: Sparse
     back: np.ndarray  # (R,) float32
 
     @property
@@ -149,47 +219,85 @@ def corner_albedo(mesh, material, working: str) -> np.ndarray:
 @dataclass(eq=False)
 class Bounced:
     """The indirect E per mesh (T, n, 3) float32, per traced time; the bounces taken, the
-    last bounce's share of the total, the buried receivers filled."""
+    last bounce's share of the total, and per traced time the plan ``(bounces, tail)`` that
+    made it (:func:`apply_plan` repeats it on other light, such as transfer vectors)."""
 
     indirect: list
     bounces: int
     residual: float
-    buried: int
+    plans: list
     capped: bool = False
+
+
+def _bounce_sum(W: Sparse, E0: np.ndarray, rho: np.ndarray, ce: np.ndarray, cap: int, auto: bool):
+    """(Σ of up to ``cap`` bounces of E0 (R, 3), bounces taken, tail factor, last share)."""
+    Eb, total = E0, np.zeros_like(E0)
+    base = float(E0.sum())
+    b, before, residual, tail = 0, base, 0.0, 0.0
+    while b < cap:
+        Eb = W.apply(rho * Eb[ce])
+        total += Eb
+        b += 1
+        added = float(Eb.sum())
+        residual = added / max(base + float(total.sum()), 1e-300)
+        if auto and residual < AUTO_SHARE:
+            # The bounces decay geometrically once their shape settles (the ratio is W's
+            # leading eigenvalue times ρ): the bounces left sum to E_b r/(1 - r).
+            r = added / before if before > 0 else 0.0
+            if 0.0 < r < 1.0:
+                tail = r / (1.0 - r)
+                total += Eb * tail
+            break
+        before = added
+    return total, b, tail, residual
 
 
 def interreflect(topo: Topology, gathers: list, direct: list, rho: np.ndarray, bounces) -> Bounced:
     """Sum the bounces of ``direct`` (per mesh (T, n, 3) E of the first bounce's source, per
     traced time ``gathers[t]``) with corner albedo ``rho`` (C, 3): ``bounces`` of them, or
     for ``"auto"`` until the last adds less than :data:`AUTO_SHARE` of the total (at most
-    :data:`MAX_BOUNCES`)."""
-    T = len(gathers)
-    R = topo.receivers
+    :data:`MAX_BOUNCES`), the bounces not taken added as their geometric tail."""
+    T, R = len(gathers), topo.receivers
     out = [np.zeros((T, d.shape[1], 3), np.float32) for d in direct]
     auto = bounces == "auto"
     cap = MAX_BOUNCES if auto else int(bounces)
-    taken, residual, capped = 0, 0.0, False
-    ce = topo.corner_element
+    taken, residual, capped, plans = 0, 0.0, False, []
     for t, g in enumerate(gathers):
         E0 = np.concatenate([d[t] for d in direct], axis=0).astype(np.float64) if direct else np.zeros((R, 3))
-        Eb, total_ind = E0, np.zeros_like(E0)
-        base = float(E0.sum())
-        b = 0
-        while b < cap:
-            Eb = np.asarray(g.W @ (rho * Eb[ce]), np.float64)
-            total_ind += Eb
-            b += 1
-            added = float(Eb.sum())
-            residual = added / max(base + float(total_ind.sum()), 1e-300)
-            if auto and residual < AUTO_SHARE:
-                break
-        else:
-            capped = auto and cap > 0
+        total, b, tail, res = _bounce_sum(g.W, E0, rho, topo.corner_element, cap, auto)
+        capped |= auto and b == cap and tail == 0.0
+        residual = max(residual, res)
         taken = max(taken, b)
+        plans.append((b, tail))
         for i, _ in enumerate(direct):
-            a, z = topo.element_offsets[i], topo.element_offsets[i + 1]
-            out[i][t] = total_ind[a:z]
-    return Bounced(out, taken, residual, 0, capped)
+            out[i][t] = total[topo.element_offsets[i]:topo.element_offsets[i + 1]]
+    return Bounced(out, taken, residual, plans, capped)
+
+
+def apply_plan(topo: Topology, gathers: list, plans: list, direct: list, rho: np.ndarray) -> list:
+    """The bounces of ``plans`` (from :func:`interreflect`) applied to other light: ``direct``
+    per mesh (T, n, k) (k columns, each lit through the same ρ channel ``rho`` (C,)) -> the
+    indirect part per mesh (T, n, k) float32. Linear: the same operator as E's bounces, so
+    transfer vectors bounced so relight to the bounced E."""
+    out = [np.zeros(d.shape, np.float32) for d in direct]
+    rho3 = np.repeat(rho[:, None], 3, axis=1)
+    for t, (g, (b, tail)) in enumerate(zip(gathers, plans)):
+        X = np.concatenate([d[t] for d in direct], axis=0).astype(np.float64)
+        k = X.shape[1]
+        for j in range(0, k, 3):
+            cols = X[:, j:j + 3]
+            pad = np.zeros((len(X), 3))
+            pad[:, :cols.shape[1]] = cols
+            total = np.zeros_like(pad)
+            Eb = pad
+            for _ in range(b):
+                Eb = g.W.apply(rho3 * Eb[topo.corner_element])
+                total += Eb
+            total += Eb * tail
+            for i in range(len(direct)):
+                a, z = topo.element_offsets[i], topo.element_offsets[i + 1]
+                out[i][t][:, j:j + 3] = total[a:z, :cols.shape[1]]
+    return out
 
 
 def fill_buried(mesh, E: np.ndarray, buried: np.ndarray) -> int:

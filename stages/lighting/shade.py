@@ -54,6 +54,8 @@ class MeshShading:
     notes: list[str] = field(default_factory=list)
     occlusion_ratio: np.ndarray | None = None  # (T, n, 3) occluded / unoccluded E, for per-pixel renders
     clamped: int = 0  # values where the transfer took more light away than there was (E clamped to 0)
+    #: With bounces: {"bounces": taken, "residual": the last bounce's share of E, "buried": receivers filled}.
+    bounce_info: dict | None = None
 
     @property
     def irradiance(self) -> np.ndarray:
@@ -108,7 +110,7 @@ def _lookup(dmap, dirs: np.ndarray, w2d: np.ndarray) -> np.ndarray:
     return E.astype(np.float64)
 
 
-def _shade_occluded(mesh, domes, maps, occ: Occlusion):
+def shade_occluded(mesh, domes, maps, occ: Occlusion):
     """E, diffuse-weighted E, the unoccluded E, zero normals, clamped values and the extra
     primvars of one mesh under the ``ao`` or ``transfer`` model, at every traced time."""
     vis = occ.visibility
@@ -155,7 +157,8 @@ def _shade_occluded(mesh, domes, maps, occ: Occlusion):
 
 
 def shade_mesh(mesh, domes, maps, working_space: str = DEFAULT_WORKING_SPACE,
-               reference: bool = False, occlusion: Occlusion | None = None, material=None) -> MeshShading:
+               reference: bool = False, occlusion: Occlusion | None = None, material=None,
+               occluded=None, indirect: np.ndarray | None = None) -> MeshShading:
     """Shade one ``scene.MeshData`` under ``domes`` (radiance.DomeRadiance) with ``maps``.
 
     ``maps[k]`` is the :class:`~stages.envmap.diffuse_map.DiffuseMap` of ``domes[k]``'s texture. E is in
@@ -166,6 +169,9 @@ def shade_mesh(mesh, domes, maps, working_space: str = DEFAULT_WORKING_SPACE,
     ``occlusion`` shades with the ``ao`` or ``transfer`` model instead of the paper's
     unoccluded lookup (docs/conventions.md, "Occlusion"). ``material`` (a
     ``material_graph.MeshMaterial``; None: ρ = 0.18) gives the diffuse albedo.
+    ``occluded`` is :func:`shade_occluded`'s result where the caller has it already;
+    ``indirect`` (T, n, 3) the E the bounces add (:mod:`stages.lighting.bounce`): E is then
+    their sum, and both parts are written too.
     """
     from stages.images import color
     from stages.kernels import shade as shade_kernel
@@ -183,7 +189,12 @@ def shade_mesh(mesh, domes, maps, working_space: str = DEFAULT_WORKING_SPACE,
     degenerate = 0
     extra, ratio, clamped = {}, None, 0
     if occlusion is not None:
-        E, Ed, Eu, degenerate, clamped, extra = _shade_occluded(mesh, domes, maps, occlusion)
+        E, Ed, Eu, degenerate, clamped, extra = occluded if occluded is not None else \
+            shade_occluded(mesh, domes, maps, occlusion)
+        if indirect is not None:
+            extra = {**extra, schemas.PRIMVAR_IRRADIANCE_DIRECT: E.astype(np.float32),
+                     schemas.PRIMVAR_IRRADIANCE_INDIRECT: indirect}
+            E, Ed = E + indirect, Ed + indirect
         ratio = np.divide(E, Eu, out=np.ones_like(E), where=Eu > 1e-30).astype(np.float32)
         lo_done = False
     elif not reference and domes:
@@ -264,9 +275,11 @@ def shade_scene(where: str, scene, materials: dict, domes, maps, vis, shadows, w
                          vis.order)
 
     meshes = scene.meshes if vis is None else vis.receivers
-    shadings = [shade_mesh(m, domes, maps.by_dome, working, occlusion=occlusion_of(m),
-                           material=materials[m.path])
-                for m in ctx.progress(meshes, "shade")]
+    if vis is not None and vis.bounces and vis.gathers:
+        shadings = _shade_bounced(meshes, materials, domes, maps, vis, occlusion_of, working, ctx)
+    else:
+        shadings = [shade_mesh(m, domes, maps.by_dome, working, occlusion=occlusion_of(m), material=materials[m.path])
+                    for m in ctx.progress(meshes, "shade")]
     clamped = sum(s.clamped for s in shadings)
     if clamped:
         ctx.note(f"transfer estimated more lost light than there was at {clamped} of "
@@ -280,3 +293,59 @@ def shade_scene(where: str, scene, materials: dict, domes, maps, vis, shadows, w
         ctx.warn(f"{sum(n for _, n in left)} normal(s) of zero length in world space got E = 0 "
                  f"({len(left)} mesh(es), the first {left[0][0]})")
     return shadings
+
+
+def _shade_bounced(meshes, materials: dict, domes, maps, vis, occlusion_of, working: str, ctx) -> list[MeshShading]:
+    """Every mesh shaded with the bounces of ``vis`` added to its direct (shadowed) E."""
+    from stages.lighting import bounce
+
+    occs = [occlusion_of(m) for m in meshes]
+    direct = [shade_occluded(m, domes, maps.by_dome, o) for m, o in zip(ctx.progress(meshes, "shade"), occs)]
+    rho = np.concatenate([bounce.corner_albedo(m, materials[m.path], working) for m in meshes]) \
+        if meshes else np.zeros((0, 3), np.float32)
+    res = bounce.interreflect(vis.topology, vis.gathers, [d[0] for d in direct], rho, vis.bounces)
+    off = vis.topology.element_offsets
+    buried = 0
+    for i, m in enumerate(meshes):
+        for ti, g in enumerate(vis.gathers):
+            b = g.buried[off[i]:off[i + 1]]
+            if b.any():
+                E, Ed, Eu = direct[i][0], direct[i][1], direct[i][2]
+                buried = max(buried, bounce.fill_buried(m, E[ti], b))
+                for a in (Ed[ti], Eu[ti], res.indirect[i][ti]):
+                    bounce.fill_buried(m, a, b)
+    info = {"bounces": res.bounces, "residual": res.residual, "buried": buried}
+    if any(schemas.PRIMVAR_TRANSFER in d[5] for d in direct):
+        _bounce_transfer(vis, direct, rho, res.plans)
+    say = f"{res.bounces} bounce(s) of light between surfaces (the last added {res.residual:.2%} of E)"
+    if res.capped:
+        ctx.warn(f"bounces: stopped at {res.bounces} with the last bounce still adding {res.residual:.2%} of E "
+                 "(a nearly closed scene of bright albedo); E is short by about that share over the bounces left")
+    else:
+        ctx.note(say)
+    if buried:
+        ctx.note(f"{buried} receiver(s) buried inside geometry (most of their rays hit back faces): E filled from "
+                 "the receivers they share a face with")
+    out = [shade_mesh(m, domes, maps.by_dome, working, occlusion=o, material=materials[m.path], occluded=d,
+                      indirect=ind)
+           for m, o, d, ind in zip(meshes, occs, direct, res.indirect)]
+    for s in out:
+        s.bounce_info = info
+    return out
+
+
+def _bounce_transfer(vis, direct: list, rho: np.ndarray, plans: list) -> None:
+    """Each mesh's transfer vectors (in ``direct``'s extra primvars) with the bounces of
+    ``plans`` added: per colour channel (elementSize 3 (order+1)², R, G then B) where some
+    albedo is coloured, else one vector; E = Σ_j T_j L_j then includes the bounces under any
+    dome (docs/occlusion.md, "Bounces")."""
+    from stages.lighting import bounce
+
+    T_d = [d[5][schemas.PRIMVAR_TRANSFER] for d in direct]
+    channels = 1 if np.all(rho == rho[:, :1]) else 3
+    parts = []
+    for c in range(channels):
+        ind = bounce.apply_plan(vis.topology, vis.gathers, plans, T_d, rho[:, c])
+        parts.append([td + x for td, x in zip(T_d, ind)])
+    for i, d in enumerate(direct):
+        d[5][schemas.PRIMVAR_TRANSFER] = np.concatenate([p[i] for p in parts], axis=2).astype(np.float32)

@@ -44,6 +44,7 @@ from stages.common.digest import sha256
 from stages.geometry import rays as rays_mod
 from stages.geometry.mesh import per_position, scene_times, time_index
 from stages.kernels import rays as rays_kernel
+from stages.lighting import bounce
 
 
 @dataclass(eq=False)
@@ -77,6 +78,12 @@ class Visibility:
     #: (:func:`stages.geometry.mesh.per_position`), in the scene's order: the receivers every
     #: occluded consumer (shadows, shade, validation) shades, made once here.
     receivers: list = field(default_factory=list)
+    #: ``--bounces``: 0 (none), N or "auto"; with bounces the rays were closest-hit queries
+    #: and ``gathers[k]`` is the bounce operator (:class:`stages.lighting.bounce.Gather`) of
+    #: traced time ``times[k]``, over the corners of ``topology``.
+    bounces: int | str = 0
+    gathers: list = field(default_factory=list)
+    topology: object = None
 
 
 def _normals_hash(meshes, index_of) -> str:
@@ -91,9 +98,11 @@ def _normals_hash(meshes, index_of) -> str:
     return h.hexdigest()
 
 
-def trace_mesh(occl: rays_mod.Occluders, mesh, k: int, K: int, order: int | None):
+def trace_mesh(occl: rays_mod.Occluders, mesh, k: int, K: int, order: int | None, gather=None):
     """(visible fraction (n,), bent normal (n, 3), occluded transfer (n, nc) or None) of
-    one mesh at time index ``k`` (:mod:`stages.lighting.visibility` docstring)."""
+    one mesh at time index ``k`` (:mod:`stages.lighting.visibility` docstring); with
+    ``gather`` = (topology, triangle normals), closest-hit queries, and also the mesh's
+    rows of the bounce operator W (n, C) and its back-face hits per receiver (n,)."""
     P, N, G, ok = rays_mod.receivers(mesh, k)
     n = len(P)
     occ_frac = np.ones(n, np.float32)
@@ -104,23 +113,36 @@ def trace_mesh(occl: rays_mod.Occluders, mesh, k: int, K: int, order: int | None
     eps = occl.epsilon(P)
     u0, v0 = rays_mod.lattice(K)
     per_chunk = max(1, rays_mod.RAYS_PER_CALL * occl.threads // K)
+    rows, back = [], np.zeros(n, np.float32)
     for a in range(0, len(idx), per_chunk):
         sel = idx[a:a + per_chunk]
         O, D = rays_kernel.make_rays(P[sel], N[sel], G[sel], eps[sel], sel, u0, v0, rays_mod.R2)
-        v, b, t = rays_kernel.accumulate(occl.hits(O, D), D, N[sel], K, order)
+        if gather is None:
+            hit = occl.hits(O, D)
+        else:
+            hit, hu, hv = rays_mod.closest(occl, O, D)
+            W, back_count = bounce.gather_rows(hit, hu, hv, D, K, gather[0], gather[1], len(sel))
+            rows.append((sel, W))
+            back[sel] = back_count / K
+        v, b, t = rays_kernel.accumulate(hit, D, N[sel], K, order)
         occ_frac[sel], bent[sel] = v, b
         if t is not None:
             t_occ[sel] = t
-    return occ_frac, bent, t_occ
+    if gather is None:
+        return occ_frac, bent, t_occ
+    return occ_frac, bent, t_occ, bounce.stack_rows(rows, n, gather[0].corners), back
 
 
-def _codec(meshes, nc: int | None) -> Codec:
-    def encode(per_mesh: list) -> tuple[dict, dict]:
+def _codec(meshes, nc: int | None, topo=None) -> Codec:
+    def encode(value) -> tuple[dict, dict]:
+        per_mesh, gather = value if topo is not None else (value, None)
         arrays = {}
         for i, (o, b, t) in enumerate(per_mesh):
             arrays[f"{i}.occlusion"], arrays[f"{i}.bent"] = o, b
             if t is not None:
                 arrays[f"{i}.transfer"] = t
+        if gather is not None:
+            arrays.update(bounce.encode_gather(gather))
         return arrays, {"meshes": [m.path for m in meshes]}
 
     def decode(arrays: dict, meta: dict) -> list:
@@ -134,20 +156,26 @@ def _codec(meshes, nc: int | None) -> Codec:
             if o.shape != (n,) or b.shape != (n, 3) or (nc is not None and (t is None or t.shape != (n, nc))):
                 raise ValueError(f"mesh {m.path}: {n} elements expected")
             out.append((o, b, t))
-        return out
+        if topo is None:
+            return out
+        return out, bounce.decode_gather(arrays, topo)
 
     return Codec(encode, decode)
 
 
-def trace_scene(scene, model: str, rays: int, order: int, ctx) -> Visibility:
+def trace_scene(scene, model: str, rays: int, order: int, ctx, bounces: int | str = 0) -> Visibility:
     """The visibility stage's product: ``rays`` rays per receiver of every lit mesh of
     ``scene`` at every time the geometry changes, with the transfer of SH ``order`` for the
-    ``transfer`` model; cached per configuration on the geometry and the ray settings."""
+    ``transfer`` model and, with ``bounces``, each configuration's bounce operator
+    (:mod:`stages.lighting.bounce`); cached per configuration on the geometry and the ray
+    settings."""
     meshes = [per_position(m) for m in scene.meshes]
     order = order if model == "transfer" else None
     nc = None if order is None else (order + 1) ** 2
     times = scene_times(meshes)
-    vis = Visibility(model, rays, order if order is not None else 0, times=times, receivers=meshes)
+    topo = bounce.topology(meshes) if bounces else None
+    vis = Visibility(model, rays, order if order is not None else 0, times=times, receivers=meshes,
+                     bounces=bounces, topology=topo)
     results, previous = [], None
     for t in ctx.progress(times, "visibility"):
         def index_of(m, t=t):
@@ -156,20 +184,33 @@ def trace_scene(scene, model: str, rays: int, order: int, ctx) -> Visibility:
         verts, tris = rays_mod.world_triangles(meshes, index_of)
         key = {"geometry": rays_mod.geometry_hash(verts, tris), "normals": _normals_hash(meshes, index_of),
                "model": model, "rays": rays, "order": order}
+        if topo is not None:
+            key["gather"] = bounce.GATHER_VERSION
         if previous is not None and key == previous[0]:
             results.append(previous[1])
+            if topo is not None:
+                vis.gathers.append(previous[2][1])
             continue
 
         def compute(verts=verts, tris=tris, index_of=index_of):
             occl = rays_mod.Occluders(verts, tris)
-            out = [trace_mesh(occl, m, index_of(m), rays, order) for m in meshes]
+            if topo is None:
+                out = [trace_mesh(occl, m, index_of(m), rays, order) for m in meshes]
+                vis.traced += occl.rays
+                return out
+            normals = bounce.world_element_normals(meshes, index_of)
+            gather = (topo, bounce.triangle_normals(verts, tris, topo.tri_corners, normals, topo))
+            traced = [trace_mesh(occl, m, index_of(m), rays, order, gather) for m in meshes]
             vis.traced += occl.rays
-            return out
+            return [r[:3] for r in traced], bounce.join_gathers([r[3] for r in traced], [r[4] for r in traced])
 
-        per_mesh = ctx.cached(key, compute, _codec(meshes, nc))
+        value = ctx.cached(key, compute, _codec(meshes, nc, topo))
+        per_mesh = value if topo is None else value[0]
         vis.configurations += 1
         results.append(per_mesh)
-        previous = (key, per_mesh)
+        if topo is not None:
+            vis.gathers.append(value[1])
+        previous = (key, per_mesh, value)
     for i, m in enumerate(meshes):
         vis.meshes[m.path] = MeshVisibility(
             times=list(times), occlusion=np.stack([r[i][0] for r in results]),

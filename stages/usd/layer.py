@@ -249,6 +249,10 @@ def write_run_layer(out: Path, scene_path: str, scene, domes, maps, shadings, vi
         extra["occlusion"] = {"model": vis.model, "rays": vis.rays}
         if vis.model == "transfer":
             extra["occlusion"].update(shOrder=vis.order, transferBasis=schemas.TRANSFER_BASIS)
+        info = shadings[0].bounce_info if shadings else None
+        if info is not None:
+            extra["occlusion"].update(bounces=int(info["bounces"]), bounceResidual=float(info["residual"]),
+                                      bounceRequest=str(vis.bounces), buriedReceivers=int(info["buried"]))
     prov = Provenance(method=maps.label, map_size=maps.size, hdr_hashes=tuple(d.map.content_hash for d in domes),
                       domes=tuple(d.path for d in domes), version=__version__, color_space=working, extra=extra)
     writable = [s for s, m in zip(shadings, scene.meshes) if m.gprim is None]

@@ -1,0 +1,118 @@
+"""Bounce sources on large triangles: a finer sampling of E where the receivers are sparse.
+
+A bounce reads E at the hit triangle's corners. On a coarse mesh (a Cornell box's walls are
+one quad each) E varies across a face far more than the blend of its corners — the corners
+sit where walls meet, in each other's shadow — so the bounced light from corners alone is
+biased low. Every triangle whose longest world edge exceeds ``target`` is therefore given
+its own grid of *source points* at the barycentrics (i/k, j/k), i + j <= k, with k the
+edge over ``target`` (at most :data:`MAX_LEVEL`): a hidden mesh per lit mesh (vertex
+normals and albedo interpolated from the triangle's corners) whose points are traced,
+shadowed and shaded like receivers and take part in the bounces, but are never written.
+A ray that hits such a triangle reads E from the grid's sub-triangle it lands in
+(:func:`stages.kernels.native.gather_rows`); other triangles read their corners as before.
+
+The grid of level k has (k+1)(k+2)/2 points, ``p(i, j)`` at index ``j(k+1) - j(j-1)/2 + i``,
+and k² sub-triangles listed row by row: in row j, for i = 0 .. k-1-j, the lower one
+``p(i,j), p(i+1,j), p(i,j+1)`` and then, while i + j <= k-2, the upper one
+``p(i+1,j+1), p(i,j+1), p(i+1,j)`` — sub-triangle ``2jk - j² + 2i (+1 for the upper)``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import numpy as np
+
+from stages.geometry.mesh import element_map, fan_triangles, world_points
+
+#: The finest grid a triangle gets (45 points, 64 sub-triangles).
+MAX_LEVEL = 8
+#: A triangle is refined when its longest edge exceeds this share of the scene's diagonal.
+TARGET_SHARE = 1.0 / 32
+
+
+@dataclass(eq=False)
+class Sources:
+    """One lit mesh's hidden source mesh and how it maps back: per source point its parent
+    mesh's face-vertex corners (n, 3) and barycentrics (n, 3); per triangle of the parent
+    (fan order) its grid level (1: not refined) and the first corner of its sub-triangles
+    within the source mesh (-1: not refined)."""
+
+    mesh: object
+    parent_corners: np.ndarray
+    bary: np.ndarray
+    level: np.ndarray
+    sub_corner: np.ndarray
+
+
+def _grid(k: int) -> tuple[np.ndarray, np.ndarray]:
+    """(barycentrics (n, 3) of the level-k grid's points, its sub-triangles (k², 3) as
+    point indices), in the module docstring's order."""
+    idx = lambda i, j: j * (k + 1) - j * (j - 1) // 2 + i  # noqa: E731
+    pts = [(1 - (i + j) / k, i / k, j / k) for j in range(k + 1) for i in range(k + 1 - j)]
+    tris = []
+    for j in range(k):
+        for i in range(k - j):
+            tris.append((idx(i, j), idx(i + 1, j), idx(i, j + 1)))
+            if i + j <= k - 2:
+                tris.append((idx(i + 1, j + 1), idx(i, j + 1), idx(i + 1, j)))
+    return np.array(pts), np.array(tris, np.int64)
+
+
+def sources_for(mesh, target: float) -> Sources | None:
+    """The :class:`Sources` of ``mesh`` (a receiver mesh) for triangles longer than
+    ``target`` (world units, at its first time); None when none is."""
+    nfv = len(mesh.face_indices)
+    i0, i1, i2, _ = fan_triangles(mesh.face_counts, mesh.face_indices)
+    c0, c1, c2, _ = fan_triangles(mesh.face_counts, np.arange(nfv))
+    P = world_points(mesh, 0)
+    edge = np.max([np.linalg.norm(P[a] - P[b], axis=1) for a, b in ((i0, i1), (i1, i2), (i2, i0))], axis=0) \
+        if len(i0) else np.zeros(0)
+    level = np.clip(np.ceil(edge / max(target, 1e-300)), 1, MAX_LEVEL).astype(np.int32)
+    level[~np.isfinite(edge)] = 1
+    refined = np.nonzero(level > 1)[0]
+    if not len(refined):
+        return None
+    grids = {int(k): _grid(int(k)) for k in np.unique(level[refined])}
+    emap = element_map(mesh)
+    bary, parents, faces, sub_corner = [], [], [], np.full(len(level), -1, np.int64)
+    n_pts = n_corners = 0
+    for t in refined:
+        b, tri = grids[int(level[t])]
+        bary.append(b)
+        parents.append(np.tile([c0[t], c1[t], c2[t]], (len(b), 1)))
+        faces.append(tri + n_pts)
+        sub_corner[t] = n_corners
+        n_pts += len(b)
+        n_corners += 3 * len(tri)
+    bary, parents, faces = np.concatenate(bary), np.concatenate(parents), np.concatenate(faces).ravel()
+    point_of = np.asarray(mesh.face_indices)[parents]  # (n, 3) parent points
+    local_points, local_normals = [], []
+    for k in range(len(mesh.times)):
+        lp = np.asarray(mesh.local_points[k] if k < len(mesh.local_points) else mesh.local_points[0], np.float64)
+        local_points.append(np.einsum("nc,ncd->nd", bary, lp[point_of]))
+        ln = np.asarray(mesh.local_normals[k], np.float64)[emap[parents]]
+        n = np.einsum("nc,ncd->nd", bary, ln)
+        local_normals.append(n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300))
+    src = dataclasses.replace(
+        mesh, path=mesh.path + "#bounceSources", geometry_key=f"{mesh.geometry_key}#sources",
+        face_counts=np.full(len(faces) // 3, 3, np.int64), face_indices=faces, n_points=len(bary),
+        normals_interpolation="vertex", normal_indices=None, local_normals=local_normals,
+        local_points=local_points, instance_roots=[], gprim=None, repaired_normals=0, zero_normals=0)
+    return Sources(src, parents, bary, level, sub_corner)
+
+
+def scene_target(meshes) -> float:
+    """:data:`TARGET_SHARE` of the lit meshes' bounding-box diagonal at their first time."""
+    P = [world_points(m, 0) for m in meshes if m.n_points]
+    if not P:
+        return np.inf
+    P = np.concatenate(P)
+    return float(np.linalg.norm(P.max(axis=0) - P.min(axis=0))) * TARGET_SHARE
+
+
+def source_albedo(src: Sources, parent_rho: np.ndarray) -> np.ndarray:
+    """ρ (corners, 3) of the source mesh's corners from its parent's corner albedo (nfv, 3)."""
+    point_rho = np.einsum("nc,ncd->nd", src.bary, parent_rho[src.parent_corners])
+    return point_rho[src.mesh.face_indices].astype(np.float32)

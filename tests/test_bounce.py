@@ -1,0 +1,222 @@
+"""Interreflection (stages/lighting/bounce.py, docs/occlusion.md "Bounces"), against closed
+forms: the spherical cavity (an integrating sphere with an opening), the white furnace,
+a closed box; ``--bounces 0`` is the shadowed direct light alone."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from conftest import read_primvar
+from samples.make_samples import define_dome, define_mesh, new_stage
+
+
+def cavity(alpha_deg: float, n_lon: int = 96, n_lat: int = 48):
+    """(points, counts, indices, normals) of a unit sphere less the polar cap of half-angle
+    ``alpha_deg`` about +Y, normals inward."""
+    a = np.radians(alpha_deg)
+    theta = np.linspace(a, np.pi, n_lat + 1)[:-1]
+    lon = np.linspace(0, 2 * np.pi, n_lon, endpoint=False)
+    rings = [np.stack([np.sin(t) * np.sin(lon), np.full_like(lon, np.cos(t)), np.sin(t) * np.cos(lon)], 1)
+             for t in theta]
+    P = np.concatenate(rings + [np.array([[0.0, -1.0, 0.0]])])
+    counts, idx = [], []
+    for r in range(n_lat - 1):
+        a0, b0 = r * n_lon, (r + 1) * n_lon
+        for i in range(n_lon):
+            j = (i + 1) % n_lon
+            counts.append(4)
+            idx += [a0 + i, a0 + j, b0 + j, b0 + i]
+    pole, a0 = len(P) - 1, (n_lat - 1) * n_lon
+    for i in range(n_lon):
+        counts.append(3)
+        idx += [a0 + i, a0 + (i + 1) % n_lon, pole]
+    return P, np.array(counts), np.array(idx), -P
+
+
+def cavity_scene(tmp: Path, rho, alpha: float = 60.0, **kw) -> Path:
+    path = tmp / "cavity.usda"
+    stage = new_stage(path)
+    define_mesh(stage, "/World/Cavity", cavity(alpha, **kw), albedo=tuple(rho))
+    define_dome(stage, "/World/Dome", None)  # a constant dome of radiance 1
+    stage.GetRootLayer().Save()
+    return path
+
+
+def inner(layer: Path, alpha: float, name="ibl:irradiance") -> np.ndarray:
+    """The primvar at the cavity's vertices at least 15° below its rim."""
+    from pxr import Usd, UsdGeom
+
+    stage = Usd.Stage.Open(str(layer))  # held: a prim of an expired stage is invalid
+    P = np.array(UsdGeom.Mesh(stage.GetPrimAtPath("/World/Cavity")).GetPointsAttr().Get())
+    E, _ = read_primvar(layer, "/World/Cavity", name)
+    return E[np.degrees(np.arccos(np.clip(P[:, 1], -1, 1))) > alpha + 15]
+
+
+def exact(rho, alpha: float, bounces: float) -> np.ndarray:
+    """E = πLf Σ_{k<=bounces} (ρ(1 − f))^k, f = (1 − cos α)/2 (L = 1)."""
+    f = (1 - np.cos(np.radians(alpha))) / 2
+    r = np.asarray(rho) * (1 - f)
+    return np.pi * f * (1 / (1 - r) if bounces == np.inf else sum(r**k for k in range(int(bounces) + 1)))
+
+
+@pytest.mark.parametrize("bounces", ["1", "2", "auto"])
+def test_spherical_cavity_matches_its_closed_form_bounce_by_bounce(tmp_path, run_cli, bounces):
+    rho, alpha = (0.6, 0.4, 0.2), 60.0
+    scene = cavity_scene(tmp_path, rho, alpha)
+    out = tmp_path / "out.usda"
+    code, _, err = run_cli("run", scene, "-o", out, "--occlusion", "transfer", "--occlusion-rays", "256",
+                           "--bounces", bounces, "--no-cache")
+    assert code == 0, err
+    E = inner(out, alpha)
+    want = exact(rho, alpha, np.inf if bounces == "auto" else int(bounces))
+    assert np.allclose(E.mean(axis=0), want, rtol=3e-3), (E.mean(axis=0), want)  # per channel: RGB throughout
+    assert np.sqrt(np.mean((E / want - 1) ** 2)) < 0.03  # per vertex: the rays' noise
+    direct = inner(out, alpha, "ibl:irradianceDirect")
+    indirect = inner(out, alpha, "ibl:irradianceIndirect")
+    assert np.allclose(direct + indirect, E, rtol=1e-5, atol=1e-6)
+    assert np.allclose(direct.mean(axis=0), exact(rho, alpha, 0), rtol=3e-3)
+
+
+def test_white_furnace_gives_pi_l_everywhere(tmp_path, run_cli):
+    """Every surface of albedo 1 in an open scene under a constant dome: E = πL at every point
+    (light is neither made nor lost), which only all bounces together give."""
+    scene = cavity_scene(tmp_path, (1.0, 1.0, 1.0), 60.0)
+    out = tmp_path / "out.usda"
+    code, outp, err = run_cli("run", scene, "-o", out, "--occlusion", "transfer", "--occlusion-rays", "256", "--no-cache")
+    assert code == 0, err
+    assert "bounce(s) of light" in outp
+    E = inner(out, 60.0)
+    assert np.allclose(E, np.pi, rtol=5e-3), (E.min(), E.max())
+
+
+def test_bounces_zero_is_the_shadowed_direct_light_value_for_value(tmp_path, run_cli):
+    scene = cavity_scene(tmp_path, (0.5, 0.5, 0.5), 60.0, n_lon=32, n_lat=16)
+    runs = {}
+    for b in ("0", "auto"):
+        out = tmp_path / f"out{b}.usda"
+        code, _, err = run_cli("run", scene, "-o", out, "--occlusion", "transfer", "--occlusion-rays", "64",
+                               "--bounces", b, "--no-cache")
+        assert code == 0, err
+        runs[b] = out
+    E0, _ = read_primvar(runs["0"], "/World/Cavity")
+    direct, _ = read_primvar(runs["auto"], "/World/Cavity", "ibl:irradianceDirect")
+    assert np.array_equal(E0, direct)  # closest-hit rays find the same occluders as occlusion rays
+    from pxr import Usd, UsdGeom
+
+    s0, s1 = Usd.Stage.Open(str(runs["0"])), Usd.Stage.Open(str(runs["auto"]))
+    pv = UsdGeom.PrimvarsAPI(s0.GetPrimAtPath("/World/Cavity"))
+    assert not pv.GetPrimvar("ibl:irradianceIndirect")
+    info = pv.GetPrimvar("ibl:irradiance").GetAttr().GetCustomData()["ibl"]["occlusion"]
+    assert "bounces" not in info
+    info = UsdGeom.PrimvarsAPI(s1.GetPrimAtPath("/World/Cavity")).GetPrimvar("ibl:irradiance").GetAttr() \
+        .GetCustomData()["ibl"]["occlusion"]
+    assert info["bounceRequest"] == "auto" and 1 <= info["bounces"] <= 64 and info["bounceResidual"] < 1e-3
+
+
+def test_in_a_closed_box_each_row_of_w_sums_to_one_and_constant_light_converges_to_e0_over_1_minus_rho():
+    """Inside a closed box every ray hits a front face: a receiver's row of W (the
+    barycentrics over K rays) sums to 1, so with albedo ρ it sums to ρ, and a constant E₀
+    injected converges to E₀ / (1 − ρ)."""
+    from stages.geometry import rays
+    from stages.geometry.mesh import time_index
+    from stages.lighting import bounce
+    from stages.lighting.visibility import trace_mesh
+    from stages.usd.scene import MeshData
+
+    # a cube of 6 faces split 4x4, normals inward, one mesh
+    pts, counts, idx, nrm = [], [], [], []
+    for axis in range(3):
+        for s in (-1.0, 1.0):
+            u, v = [a for a in range(3) if a != axis]
+            g = np.linspace(-1, 1, 5)
+            base = len(pts)
+            for gu in g:
+                for gv in g:
+                    p = np.zeros(3)
+                    p[axis], p[u], p[v] = s, gu, gv
+                    pts.append(p)
+                    n = np.zeros(3)
+                    n[axis] = -s
+                    nrm.append(n)
+            for i in range(4):
+                for j in range(4):
+                    a = base + i * 5 + j
+                    counts.append(4)
+                    idx += [a, a + 1, a + 6, a + 5]
+    P, N = np.array(pts), np.array(nrm)
+    mesh = MeshData(path="/Box", geometry_key="box", face_counts=np.array(counts), face_indices=np.array(idx),
+                    n_points=len(P), normals_interpolation="vertex", normal_indices=None, normals_source="test",
+                    times=[None], local_normals=[N], l2w=[np.eye(4)], local_points=[P])
+    topo = bounce.topology([mesh])
+    verts, tris = rays.world_triangles([mesh], lambda m: time_index(m.times, None))
+    occl = rays.Occluders(verts, tris)
+    normals = bounce.world_element_normals([mesh], lambda m: 0)
+    tn = bounce.triangle_normals(verts, tris, topo.tri_corners, normals, topo)
+    *_, W, back = trace_mesh(occl, mesh, 0, 64, None, (topo, tn))
+    assert np.allclose(W.row_sums(), 1.0, atol=1e-5) and back.max() == 0
+    g = bounce.Gather(W, back)
+    rho = np.full((topo.corners, 3), 0.5, np.float32)
+    E0 = np.full((1, topo.receivers, 3), 2.0)
+    res = bounce.interreflect(topo, [g], [E0], rho, 60)
+    assert np.allclose(E0[0] + res.indirect[0][0], 2.0 / (1 - 0.5), rtol=1e-4)
+    res = bounce.interreflect(topo, [g], [E0], rho, "auto")
+    assert np.allclose(E0[0] + res.indirect[0][0], 4.0, rtol=2e-3) and res.bounces < 20
+
+
+def test_a_nearly_closed_white_scene_stops_at_the_cap_with_a_warning(tmp_path, run_cli):
+    scene = cavity_scene(tmp_path, (1.0, 1.0, 1.0), 4.0, n_lon=32, n_lat=16)
+    code, out, err = run_cli("run", scene, "-o", tmp_path / "o.usda", "--occlusion", "transfer", "--occlusion-rays",
+                             "32", "--no-cache")
+    assert code == 0, err
+    assert "warning: bounces: stopped at 64" in out
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["--bounces", "2"], "--bounces needs --occlusion transfer"),
+    (["--occlusion", "ao", "--bounces", "auto"], "--bounces needs --occlusion transfer"),
+    (["--occlusion", "transfer", "--bounces", "-1"], "--bounces"),
+    (["--occlusion", "transfer", "--bounces", "1.5"], "--bounces"),
+    (["--occlusion", "transfer", "--bounces", "65"], "--bounces"),
+])
+def test_bad_bounces_are_usage_errors(tmp_path, capsys, args, needle):
+    from pipeline.cli import main
+
+    scene = cavity_scene(tmp_path, (0.5, 0.5, 0.5), 60.0, n_lon=8, n_lat=4)
+    with pytest.raises(SystemExit) as exc:  # argparse's usage error
+        main(["run", str(scene), "-o", str(tmp_path / "o.usda"), *args])
+    err = capsys.readouterr().err
+    assert exc.value.code == 2 and needle in err.strip().splitlines()[-1], err  # usage, then one error line
+    assert not (tmp_path / "o.usda").exists()
+
+
+def test_relighting_reuses_the_traced_bounce_operator(tmp_path, run_cli):
+    """W depends on geometry and rays only: another dome, or another albedo, costs the
+    bounces, not the tracing."""
+    from scenes import sphere_scene
+
+    scene = cavity_scene(tmp_path, (0.5, 0.5, 0.5), 60.0, n_lon=32, n_lat=16)
+    cache = tmp_path / "cache"
+    common = ["--occlusion", "transfer", "--occlusion-rays", "64", "--cache-dir", cache]
+    code, _, err = run_cli("run", scene, "-o", tmp_path / "a.usda", *common)
+    assert code == 0 and "visibility ] ran" in err, err
+    sphere_scene(tmp_path, np.full((16, 32, 3), 2.0), name="env")
+    code, _, err = run_cli("run", scene, "-o", tmp_path / "b.usda", "--env", tmp_path / "env.exr", *common)
+    assert code == 0, err
+    line = next(ln for ln in err.splitlines() if ln.startswith("[visibility"))
+    assert "cached" in line, line
+    code, _, err = run_cli("run", scene, "-o", tmp_path / "c.usda", "--env", tmp_path / "env.exr", *common[:-2],
+                           "--no-cache")
+    assert code == 0, err
+    assert np.array_equal(inner(tmp_path / "b.usda", 60.0), inner(tmp_path / "c.usda", 60.0))  # the cached W
+    ratio = inner(tmp_path / "b.usda", 60.0).mean() / inner(tmp_path / "a.usda", 60.0).mean()
+    assert abs(ratio - 2.0) < 0.01  # twice the light (a constant texture against an untextured dome)
+
+
+def test_the_cli_bounce_limit_is_the_library_s():
+    from stages import visibility
+    from stages.lighting import bounce
+
+    assert visibility.MAX_BOUNCES == bounce.MAX_BOUNCES
