@@ -4,6 +4,9 @@
   order, in a fresh process: seconds (floor <= 60 s), peak RSS (floor <= 4 GB), rays/s,
   and the same scene relit by another HDR with the cache warm: the second run's tracing
   (visibility + shadows seconds) against the first's (floor <= 10%).
+* The same OpenChessSet run (bounces: auto, the default of transfer) against the same run
+  with ``--bounces 0`` and no cache: the seconds ratio (target <= 1.3), peak RSS (target
+  <= 3 GB), and the bounce iterations' time against the tracing (target <= 10%).
 * Growth with the receiver count: a sphere on a floor tessellated from 10k to 640k
   vertices, visibility seconds and rays/s, with the fitted exponent.
 """
@@ -56,7 +59,13 @@ def bench_chess(results):
         second_s = time.perf_counter() - t0
         if second.returncode:
             raise RuntimeError(second.stderr)
-    s1, s2 = _stage_seconds(first.stderr), _stage_seconds(second.stderr)
+        t0 = time.perf_counter()  # the baseline: the same run without bounces, no cache
+        direct, direct_kb = run_measuring_peak(args[:-1] + [tmp / "cache0", "--bounces", "0", "--env",
+                                                            SHARED / "hdr/quarry_01_1k.hdr", "-o", tmp / "c.usd"], ROOT)
+        direct_s = time.perf_counter() - t0
+        if direct.returncode:
+            raise RuntimeError(direct.stderr)
+    s1, s2, s0 = _stage_seconds(first.stderr), _stage_seconds(second.stderr), _stage_seconds(direct.stderr)
     trace1 = s1.get("visibility", 0) + s1.get("shadows", 0)
     trace2 = s2.get("visibility", 0) + s2.get("shadows", 0)
     rays = _traced(first.stderr) * 1e6
@@ -64,6 +73,14 @@ def bench_chess(results):
            "rays_per_second": rays / max(trace1, 1e-9), "relit_seconds": second_s, "relit_stages": s2,
            "relit_tracing_ratio": trace2 / max(trace1, 1e-9)}
     results["occlusion_chess_transfer"] = row
+    bounce_s = s1.get("shade", 0) - s0.get("shade", 0)
+    row.update(direct_seconds=direct_s, direct_peak_rss_gb=direct_kb / 2**20, bounce_seconds=bounce_s,
+               ratio_to_direct=first_s / direct_s, bounces_share_of_tracing=bounce_s / max(trace1, 1e-9))
+    note = next((ln for ln in first.stdout.splitlines() if "bounce(s) of light" in ln), "")
+    print(f"occlusion: OpenChessSet bounces (auto) against the same run with --bounces 0 (no cache): {first_s:.1f} s "
+          f"/ {direct_s:.1f} s = {first_s / direct_s:.2f}x [target <= 1.3x], peak RSS {row['peak_rss_gb']:.2f} / "
+          f"{row['direct_peak_rss_gb']:.2f} GB [target <= 3 GB]; the bounces (shade's extra time) {bounce_s:.2f} s = "
+          f"{100 * row['bounces_share_of_tracing']:.1f}% of the tracing [target <= 10%]; {note.strip()}")
     print(f"occlusion: OpenChessSet + quarry, instancers expanded, transfer (128 rays, SH 8), fresh process: "
           f"{first_s:.1f} s [floor <= 60 s], peak RSS {row['peak_rss_gb']:.2f} GB [floor <= 4 GB]; "
           f"{rays / 1e6:.0f}M rays at {row['rays_per_second'] / 1e6:.1f}M rays/s (visibility {s1.get('visibility', 0):.1f} s, "

@@ -1,7 +1,8 @@
 """Image references: our OpenGL render next to a Mitsuba render of the same camera.
 
 Mitsuba renders with the ``direct`` integrator (one bounce of the dome onto diffuse
-surfaces, with shadows: the full model the paper simplifies), the same camera, a box
+surfaces, with shadows: the full model the paper simplifies; ``path`` where the run added
+bounces between surfaces), the same camera, a box
 filter and float32 film, and the dome as the texel-aligned envmap. It is rendered twice
 with different seeds, so its own noise is measured, not assumed. Errors are taken over
 the pixels where Mitsuba sees geometry (its depth AOV), relative to the reference.
@@ -14,11 +15,23 @@ from pathlib import Path
 import numpy as np
 
 
+def _integrator(result) -> dict:
+    """``direct`` (one bounce of the dome: the direct models), or ``path`` when the run's
+    values include bounces between surfaces (max_depth = bounces + 2, the camera ray
+    counted; unlimited for ``auto``)."""
+    info = next((s.bounce_info for s in result["vertex_values"] if s.bounce_info is not None), None)
+    if info is None:
+        return {"type": "direct"}
+    vis = result.get("visibility")
+    depth = -1 if vis is None or vis.bounces == "auto" else int(vis.bounces) + 2
+    return {"type": "path", "max_depth": depth}
+
+
 def _mitsuba_scene(mit, result, sensor: dict, specular=None):
     """The Mitsuba scene of an image reference: the texel-aligned dome at the validated
     time, every mesh (with its material's specular lobe when ``specular``, the split-sum
     table or ``("principled", table)``: see convert.scene_shapes), ``sensor`` and the
-    ``direct`` integrator."""
+    integrator matching the run (:func:`_integrator`)."""
     from validation import convert, reference
     from validation.common import dome_index
 
@@ -26,7 +39,7 @@ def _mitsuba_scene(mit, result, sensor: dict, specular=None):
     j = dome_index(d, result["scene"].meshes)
     objects = convert.scene_shapes(mit, result["scene"].meshes, result["vertex_values"], result["materials"],
                                   result.options.color_space, specular=specular)
-    objects.update(sensor=sensor, integrator={"type": "direct"})
+    objects.update(sensor=sensor, integrator=_integrator(result))
     return reference.envmap_scene(mit, convert.dome_texels(d, j, aligned=True),
                                   convert.world_to_dome_to_world(d.world_to_dome[j]), objects)
 

@@ -141,6 +141,19 @@ def references(mit, result, pts: LitPoints, spp: int, occluded: bool, seed: int 
     return References(out["unoccluded"], out.get("occluded"), out["mitsuba_convention"], timings, aligned)
 
 
+def _unburied(pts: LitPoints, vis) -> int:
+    """Leave out of ``pts`` (in place) the receivers the bounces found buried inside geometry
+    (their E is filled from their neighbours; a reference there sees the inside of a solid);
+    how many were left out."""
+    if vis is None or not vis.gathers:
+        return 0
+    idx = vis.topology.element_offsets[pts.mesh] + pts.element
+    keep = ~vis.gathers[0].buried[idx]
+    for name in ("points", "normals", "E", "mesh", "element"):
+        setattr(pts, name, getattr(pts, name)[keep])
+    return int((~keep).sum())
+
+
 def _all_bounces(mit, result, pts: LitPoints, refs: References, opts, rep: dict) -> None:
     """The all-bounce reference (the occluded MIS direct light plus Mitsuba ``path``'s
     indirect light at the same points, max_depth = bounces + 1, unlimited for ``auto``) and
@@ -222,6 +235,7 @@ def _validate(opts: ValidateOptions, stream, out_dir: Path, tx) -> tuple[dict, i
     vis = result.get("visibility")  # the occlusion stages light one element per position
     meshes = result["scene"].meshes if vis is None else vis.receivers
     pts = lit_points(meshes, result["vertex_values"], opts.max_points, opts.seed)
+    buried = _unburied(pts, vis)
     steps = 3 if opts.occluded else 2
     with tqdm(total=steps, desc="references", file=stream, leave=False, disable=None) as bar:
         refs = references(mit, result, pts, opts.spp, opts.occluded, opts.seed, bar)
@@ -233,7 +247,7 @@ def _validate(opts: ValidateOptions, stream, out_dir: Path, tx) -> tuple[dict, i
         "method_error": compare(pts.E, refs.unoccluded.E, refs.unoccluded.stderr),
         "convention_gap": compare(refs.unoccluded.E, refs.mitsuba_convention.E, refs.mitsuba_convention.stderr),
         "seconds": {"pipeline": pipeline_seconds, **{f"reference_{k}": v for k, v in refs.seconds.items()}},
-        "warnings": list(result.warnings), "notes": list(result.notes),
+        "warnings": list(result.warnings), "notes": list(result.notes), "buried_excluded": buried,
     }
     if refs.occluded is not None:
         key = "total_error" if opts.occlusion != "none" else "model_error"

@@ -1018,19 +1018,24 @@ entry_cmp(const void *a, const void *b)
 }
 
 PyDoc_STRVAR(gather_rows_doc,
-"gather_rows(prim, u, v, D, K, tri_corners, tri_normal, n_corners, cols, weights, nnz, back, i0, i1)\n\n"
+"gather_rows(prim, u, v, D, K, tri_corners, tri_normal, tri_level, tri_sub, n_corners, cols, weights, nnz, back,\n"
+"            i0, i1)\n\n"
 "stages.lighting.bounce.gather_rows for receivers i0..i1 of a batch of m receivers' K rays each\n"
 "(receiver-major): every ray that hit a triangle's front (D . tri_normal < 0) adds its\n"
 "barycentrics (1 - u - v, u, v) / K to the triangle's three corners; receiver i's distinct\n"
 "corners, ascending, go to cols[i, :nnz[i]] (int32) with their summed weights (float32), each\n"
 "row of width 3 K; back[i] counts its rays that hit a back face. prim (m K,) int32 (-1: sky),\n"
 "u, v (m K,) float32, D (m K, 3) float32, tri_corners (F, 3) int64 < n_corners, tri_normal\n"
-"(F, 3) float32. ValueError for a triangle or corner index out of range.");
+"(F, 3) float32. A triangle of tri_level k > 1 (int32 (F,)) is read from its grid of bounce sources\n"
+"instead (stages.lighting.refine): the sub-triangle the hit lands in, whose three corners start at\n"
+"tri_sub[t] + 3 s (int64 (F,)), with the hit's barycentrics within it. A corner whose corner_ok (uint8\n"
+"(n_corners,)) is 0 (buried inside geometry) gets no weight: the hit reads its other corners, or nothing.\n"
+"ValueError for a triangle or corner index out of range.");
 
 static int
 gather_loop(const int32_t *prim, const float *U, const float *V, const float *D, Py_ssize_t K,
-            const int64_t *tc, const float *tn, Py_ssize_t F, int64_t n_corners, int32_t *cols, float *wts,
-            int32_t *nnz, int32_t *back, Py_ssize_t i0, Py_ssize_t i1)
+            const int64_t *tc, const float *tn, const int32_t *lv, const int64_t *ts, const uint8_t *ok, Py_ssize_t F,
+            int64_t n_corners, int32_t *cols, float *wts, int32_t *nnz, int32_t *back, Py_ssize_t i0, Py_ssize_t i1)
 {
     const Py_ssize_t width = 3 * K;
     Entry *buf = malloc(sizeof(Entry) * (size_t)(width > 0 ? width : 1));
@@ -1048,14 +1053,39 @@ gather_loop(const int32_t *prim, const float *U, const float *V, const float *D,
             if ((Py_ssize_t)p >= F) { bad = 1; break; }
             const float *d = D + 3 * k, *nn = tn + 3 * (Py_ssize_t)p;
             if (d[0] * nn[0] + d[1] * nn[1] + d[2] * nn[2] > 0.0f) { nb++; continue; }
-            const float b1 = U[k], b2 = V[k], b0 = 1.0f - b1 - b2;
-            const int64_t *c = tc + 3 * (Py_ssize_t)p;
+            float w0 = 1.0f - U[k] - V[k], w1 = U[k], w2 = V[k];
+            int64_t c[3] = {tc[3 * (Py_ssize_t)p], tc[3 * (Py_ssize_t)p + 1], tc[3 * (Py_ssize_t)p + 2]};
+            const int32_t L = lv[p];
+            if (L > 1) { /* the sub-triangle of the grid the hit lands in, and its barycentrics there */
+                const float a = U[k] * (float)L, b = V[k] * (float)L;
+                int i = (int)floorf(a), j = (int)floorf(b);
+                if (j < 0) j = 0;
+                if (j > L - 1) j = L - 1;
+                if (i < 0) i = 0;
+                if (i > L - 1 - j) i = L - 1 - j;
+                const float fa = a - (float)i, fb = b - (float)j;
+                const int up = fa + fb > 1.0f && i + j <= L - 2;
+                const int64_t s = 2 * (int64_t)j * L - (int64_t)j * j + 2 * (int64_t)i + up;
+                if (up) { w0 = fa + fb - 1.0f; w1 = 1.0f - fa; w2 = 1.0f - fb; }
+                else { w0 = 1.0f - fa - fb; w1 = fa; w2 = fb; }
+                w0 = w0 < 0 ? 0 : w0; w1 = w1 < 0 ? 0 : w1; w2 = w2 < 0 ? 0 : w2;
+                const float sum = w0 + w1 + w2;
+                if (sum > 0) { w0 /= sum; w1 /= sum; w2 /= sum; }
+                if (ts[p] < 0) { bad = 1; break; }
+                c[0] = ts[p] + 3 * s; c[1] = c[0] + 1; c[2] = c[0] + 2;
+            }
             for (int j = 0; j < 3; j++)
                 if (c[j] < 0 || c[j] >= n_corners) bad = 1;
             if (bad) break;
-            buf[n].col = (int32_t)c[0]; buf[n++].w = b0 * inv;
-            buf[n].col = (int32_t)c[1]; buf[n++].w = b1 * inv;
-            buf[n].col = (int32_t)c[2]; buf[n++].w = b2 * inv;
+            /* corners buried inside geometry hold no light: the hit reads the others */
+            w0 = ok[c[0]] ? w0 : 0.0f; w1 = ok[c[1]] ? w1 : 0.0f; w2 = ok[c[2]] ? w2 : 0.0f;
+            const float wsum = w0 + w1 + w2;
+            if (!(wsum > 0.0f))
+                continue;
+            w0 /= wsum; w1 /= wsum; w2 /= wsum;
+            buf[n].col = (int32_t)c[0]; buf[n++].w = w0 * inv;
+            buf[n].col = (int32_t)c[1]; buf[n++].w = w1 * inv;
+            buf[n].col = (int32_t)c[2]; buf[n++].w = w2 * inv;
         }
         if (bad) break;
         qsort(buf, (size_t)n, sizeof(Entry), entry_cmp);
@@ -1077,34 +1107,38 @@ gather_loop(const int32_t *prim, const float *U, const float *V, const float *D,
 static PyObject *
 gather_rows(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 {
-    Py_buffer v[10] = {{0}};
-    if (nargs != 14) {
-        PyErr_SetString(PyExc_TypeError, "gather_rows takes 14 arguments");
+    Py_buffer v[13] = {{0}};
+    if (nargs != 17) {
+        PyErr_SetString(PyExc_TypeError, "gather_rows takes 17 arguments");
         return NULL;
     }
-    const Py_ssize_t K = PyLong_AsSsize_t(args[4]), i0 = PyLong_AsSsize_t(args[12]), i1 = PyLong_AsSsize_t(args[13]);
-    const long long n_corners = PyLong_AsLongLong(args[7]);
+    const Py_ssize_t K = PyLong_AsSsize_t(args[4]), i0 = PyLong_AsSsize_t(args[15]), i1 = PyLong_AsSsize_t(args[16]);
+    const long long n_corners = PyLong_AsLongLong(args[10]);
     if (PyErr_Occurred())
         return NULL;
     if (arg(args[0], &v[0], 0, 4, "i", "prim") || arg(args[1], &v[1], 0, 4, "f", "u") ||
         arg(args[2], &v[2], 0, 4, "f", "v") || arg(args[3], &v[3], 0, 4, "f", "D") ||
         arg(args[5], &v[4], 0, 8, "lq", "tri_corners") || arg(args[6], &v[5], 0, 4, "f", "tri_normal") ||
-        arg(args[8], &v[6], 1, 4, "i", "cols") || arg(args[9], &v[7], 1, 4, "f", "weights") ||
-        arg(args[10], &v[8], 1, 4, "i", "nnz") || arg(args[11], &v[9], 1, 4, "i", "back"))
+        arg(args[11], &v[6], 1, 4, "i", "cols") || arg(args[12], &v[7], 1, 4, "f", "weights") ||
+        arg(args[13], &v[8], 1, 4, "i", "nnz") || arg(args[14], &v[9], 1, 4, "i", "back") ||
+        arg(args[7], &v[10], 0, 4, "i", "tri_level") || arg(args[8], &v[11], 0, 8, "lq", "tri_sub") ||
+        arg(args[9], &v[12], 0, 1, "B?", "corner_ok"))
         goto fail;
     {
         const Py_ssize_t rays = count(&v[0]), F = count(&v[4]) / 3, m = K > 0 ? rays / K : 0;
         if (K < 1 || rays != m * K || count(&v[1]) != rays || count(&v[2]) != rays || count(&v[3]) != 3 * rays ||
             count(&v[4]) != 3 * F || count(&v[5]) != 3 * F || count(&v[6]) != m * 3 * K ||
-            count(&v[7]) != m * 3 * K || count(&v[8]) != m || count(&v[9]) != m || i0 < 0 || i1 > m || i0 > i1 ||
+            count(&v[7]) != m * 3 * K || count(&v[8]) != m || count(&v[9]) != m || count(&v[10]) != F ||
+            count(&v[11]) != F || count(&v[12]) != n_corners || i0 < 0 || i1 > m || i0 > i1 ||
             n_corners < 0 || n_corners > INT32_MAX) {
             PyErr_SetString(PyExc_ValueError, "gather_rows: inconsistent sizes");
             goto fail;
         }
         int bad;
         Py_BEGIN_ALLOW_THREADS
-        bad = gather_loop(v[0].buf, v[1].buf, v[2].buf, v[3].buf, K, v[4].buf, v[5].buf, F, (int64_t)n_corners,
-                          v[6].buf, v[7].buf, v[8].buf, v[9].buf, i0, i1);
+        bad = gather_loop(v[0].buf, v[1].buf, v[2].buf, v[3].buf, K, v[4].buf, v[5].buf, v[10].buf, v[11].buf,
+                          v[12].buf, F,
+                          (int64_t)n_corners, v[6].buf, v[7].buf, v[8].buf, v[9].buf, i0, i1);
         Py_END_ALLOW_THREADS
         if (bad == -2) { PyErr_NoMemory(); goto fail; }
         if (bad) {
@@ -1112,10 +1146,10 @@ gather_rows(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
             goto fail;
         }
     }
-    release(v, 10);
+    release(v, 13);
     Py_RETURN_NONE;
 fail:
-    release(v, 10);
+    release(v, 13);
     return NULL;
 }
 

@@ -48,7 +48,7 @@ MAX_BOUNCES = 64  # (stages/visibility.py's --bounces limit, tested equal)
 #: A receiver whose rays hit back faces more often than this is buried inside geometry.
 BURIED_SHARE = 0.5
 #: Bump when W changes for the same rays: part of the visibility cache key.
-GATHER_VERSION = 1
+GATHER_VERSION = 3
 
 
 @dataclass(eq=False)
@@ -61,6 +61,10 @@ class Topology:
     corner_element: np.ndarray  # (C,) int64 global receiver element of each corner
     element_offsets: np.ndarray  # (M + 1,) start of each mesh's receivers
     corner_offsets: np.ndarray  # (M + 1,) start of each mesh's corners
+    #: Per triangle of the occluders (the lit meshes' fan triangles, stages.lighting.refine):
+    #: its grid level (1: its corners are read) and its sub-triangles' first global corner.
+    tri_level: np.ndarray | None = None
+    tri_sub: np.ndarray | None = None
 
     @property
     def receivers(self) -> int:
@@ -71,10 +75,16 @@ class Topology:
         return int(self.corner_offsets[-1])
 
 
-def topology(meshes) -> Topology:
-    """:class:`Topology` of ``meshes`` (receiver meshes, one element per position)."""
+def topology(meshes, sources=None) -> Topology:
+    """:class:`Topology` of ``meshes`` (receiver meshes, one element per position) followed by
+    the source meshes of ``sources`` (per mesh, a :class:`stages.lighting.refine.Sources` or
+    None); the triangles are the meshes' own (the occluders), read from the sources where
+    a triangle has them."""
+    sources = sources or [None] * len(meshes)
+    extra = [s.mesh for s in sources if s is not None]
+    everyone = list(meshes) + extra
     tris, corner_el, e_off, c_off = [], [], [0], [0]
-    for m in meshes:
+    for m in everyone:
         nfv = len(m.face_indices)
         i0, i1, i2, _ = fan_triangles(m.face_counts, np.arange(nfv))
         tris.append(np.stack([i0, i1, i2], axis=1).astype(np.int64) + c_off[-1])
@@ -82,7 +92,21 @@ def topology(meshes) -> Topology:
         e_off.append(e_off[-1] + len(m.local_normals[0]))
         c_off.append(c_off[-1] + nfv)
     cat = lambda a, shape: np.concatenate(a) if a else np.zeros(shape, np.int64)  # noqa: E731
-    return Topology(cat(tris, (0, 3)), cat(corner_el, (0,)), np.array(e_off), np.array(c_off))
+    n_tri = sum(len(t) for t in tris[:len(meshes)])
+    level, sub, k = [], [], len(meshes)
+    for i, s in enumerate(sources):
+        n = len(tris[i])
+        if s is None:
+            level.append(np.ones(n, np.int32))
+            sub.append(np.full(n, -1, np.int64))
+        else:
+            level.append(s.level.astype(np.int32))
+            sub.append(np.where(s.sub_corner >= 0, s.sub_corner + c_off[k], -1))
+            k += 1
+    return Topology(cat(tris[:len(meshes)], (0, 3)) if n_tri else np.zeros((0, 3), np.int64),
+                    cat(corner_el, (0,)), np.array(e_off), np.array(c_off),
+                    np.concatenate(level) if level else np.zeros(0, np.int32),
+                    np.concatenate(sub) if sub else np.zeros(0, np.int64))
 
 
 def triangle_normals(verts: np.ndarray, tris: np.ndarray, tri_corners: np.ndarray, normals: np.ndarray,
@@ -125,7 +149,7 @@ class Sparse:
 
 
 def gather_rows(prim: np.ndarray, u: np.ndarray, v: np.ndarray, D: np.ndarray, K: int, topo: Topology,
-                tri_normal: np.ndarray, rows: int):
+                tri_normal: np.ndarray, rows: int, corner_ok: np.ndarray | None = None):
     """One batch of ``rows`` receivers' K rays each (receiver-major) -> (each receiver's
     entries of W: counts (rows,), columns and weights in row order; back-face hits per
     receiver (rows,)), compiled (:func:`stages.kernels.native.gather_rows`)."""
@@ -139,10 +163,35 @@ def gather_rows(prim: np.ndarray, u: np.ndarray, v: np.ndarray, D: np.ndarray, K
     args = (np.ascontiguousarray(prim, np.int32), np.ascontiguousarray(u, np.float32),
             np.ascontiguousarray(v, np.float32), np.ascontiguousarray(D, np.float32), int(K),
             np.ascontiguousarray(topo.tri_corners, np.int64), np.ascontiguousarray(tri_normal, np.float32),
+            np.ascontiguousarray(topo.tri_level, np.int32), np.ascontiguousarray(topo.tri_sub, np.int64),
+            np.ones(topo.corners, np.uint8) if corner_ok is None else np.ascontiguousarray(corner_ok, np.uint8),
             topo.corners, cols, wts, nnz, back)
     in_threads(lambda r: native.gather_rows(*args, *r), ranges(rows, 256))
     keep = np.arange(3 * K)[None, :] < nnz[:, None]
     return (nnz, cols[keep], wts[keep]), back
+
+
+#: Rays per point of the pass that finds the buried points before the bounce operator is made.
+BURIED_RAYS = 16
+
+
+def back_shares(occl, mesh, k: int, tri_normal: np.ndarray, K: int = BURIED_RAYS) -> np.ndarray:
+    """Each receiver's share of ``K`` rays that hit a back face (n,) float32: the buried test."""
+    from stages.geometry import rays as rays_mod
+    from stages.kernels import rays as rays_kernel
+
+    P, N, G, ok = rays_mod.receivers(mesh, k)
+    out = np.zeros(len(P), np.float32)
+    idx = np.nonzero(ok)[0]
+    if not len(idx):
+        return out
+    u0, v0 = rays_mod.lattice(K)
+    O, D = rays_kernel.make_rays(P[idx], N[idx], G[idx], occl.epsilon(P)[idx], idx, u0, v0, rays_mod.R2)
+    hit, _, _ = rays_mod.closest(occl, O, D)
+    h = np.nonzero(hit >= 0)[0]
+    back = h[np.einsum("ij,ij->i", D[h], tri_normal[hit[h]]) > 0]
+    out[idx] = np.bincount(back // K, minlength=len(idx)) / K
+    return out
 
 
 def stack_rows(rows: list, n: int, corners: int) -> Sparse:

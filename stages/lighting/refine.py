@@ -26,10 +26,10 @@ import numpy as np
 
 from stages.geometry.mesh import element_map, fan_triangles, world_points
 
-#: The finest grid a triangle gets (45 points, 64 sub-triangles).
-MAX_LEVEL = 8
+#: The finest grid a triangle gets (153 points, 256 sub-triangles).
+MAX_LEVEL = 16
 #: A triangle is refined when its longest edge exceeds this share of the scene's diagonal.
-TARGET_SHARE = 1.0 / 32
+TARGET_SHARE = 1.0 / 64
 
 
 @dataclass(eq=False)

@@ -297,16 +297,22 @@ def shade_scene(where: str, scene, materials: dict, domes, maps, vis, shadows, w
 
 def _shade_bounced(meshes, materials: dict, domes, maps, vis, occlusion_of, working: str, ctx) -> list[MeshShading]:
     """Every mesh shaded with the bounces of ``vis`` added to its direct (shadowed) E."""
-    from stages.lighting import bounce
+    from stages.lighting import bounce, refine
 
-    occs = [occlusion_of(m) for m in meshes]
-    direct = [shade_occluded(m, domes, maps.by_dome, o) for m, o in zip(ctx.progress(meshes, "shade"), occs)]
-    rho = np.concatenate([bounce.corner_albedo(m, materials[m.path], working) for m in meshes]) \
-        if meshes else np.zeros((0, 3), np.float32)
+    srcs = [s for s in vis.sources if s is not None]
+    everyone = list(meshes) + [s.mesh for s in srcs]
+    occs = [occlusion_of(m) for m in everyone]
+    direct = [shade_occluded(m, domes, maps.by_dome, o) for m, o in zip(ctx.progress(everyone, "shade"), occs)]
+    parent_rho = {m.path: bounce.corner_albedo(m, materials[m.path], working) for m in meshes}
+    rho_parts = [parent_rho[m.path] for m in meshes]
+    for m, s in zip(meshes, vis.sources):
+        if s is not None:
+            rho_parts.append(refine.source_albedo(s, parent_rho[m.path]))
+    rho = np.concatenate(rho_parts) if rho_parts else np.zeros((0, 3), np.float32)
     res = bounce.interreflect(vis.topology, vis.gathers, [d[0] for d in direct], rho, vis.bounces)
     off = vis.topology.element_offsets
     buried = 0
-    for i, m in enumerate(meshes):
+    for i, m in enumerate(meshes):  # the receivers only: the sources are never written
         for ti, g in enumerate(vis.gathers):
             b = g.buried[off[i]:off[i + 1]]
             if b.any():
@@ -326,6 +332,9 @@ def _shade_bounced(meshes, materials: dict, domes, maps, vis, occlusion_of, work
     if buried:
         ctx.note(f"{buried} receiver(s) buried inside geometry (most of their rays hit back faces): E filled from "
                  "the receivers they share a face with")
+    if srcs:
+        ctx.note(f"{sum(s.mesh.n_points for s in srcs)} bounce source point(s) on {sum((s.level > 1).sum() for s in srcs)} "
+                 "large triangle(s): E sampled finer there for the bounces")
     out = [shade_mesh(m, domes, maps.by_dome, working, occlusion=o, material=materials[m.path], occluded=d,
                       indirect=ind)
            for m, o, d, ind in zip(meshes, occs, direct, res.indirect)]

@@ -81,7 +81,7 @@ def cast_shadows(vis, domes, order: int, size: tuple[int, int], ctx) -> Shadows:
     """The shadows stage's product: each dome split (:func:`split_dome`, the rest in SH of
     ``order``, the clusters' exact maps of ``size``) and every receiver's shadow ray per
     cluster it faces, at every time the geometry changes."""
-    meshes = vis.receivers
+    meshes = vis.lit
     split_by_hash: dict = {}
     dome_sources = []
     for dome in domes:

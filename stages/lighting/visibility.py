@@ -84,6 +84,13 @@ class Visibility:
     bounces: int | str = 0
     gathers: list = field(default_factory=list)
     topology: object = None
+    #: Per receiver mesh, its hidden bounce sources (stages.lighting.refine.Sources) or None.
+    sources: list = field(default_factory=list)
+
+    @property
+    def lit(self) -> list:
+        """The receivers and then every source mesh: what is traced, shadowed and shaded."""
+        return list(self.receivers) + [s.mesh for s in self.sources if s is not None]
 
 
 def _normals_hash(meshes, index_of) -> str:
@@ -101,7 +108,7 @@ def _normals_hash(meshes, index_of) -> str:
 def trace_mesh(occl: rays_mod.Occluders, mesh, k: int, K: int, order: int | None, gather=None):
     """(visible fraction (n,), bent normal (n, 3), occluded transfer (n, nc) or None) of
     one mesh at time index ``k`` (:mod:`stages.lighting.visibility` docstring); with
-    ``gather`` = (topology, triangle normals), closest-hit queries, and also the mesh's
+    ``gather`` = (topology, triangle normals, corners not buried), closest-hit queries, and also the mesh's
     rows of the bounce operator W (n, C) and its back-face hits per receiver (n,)."""
     P, N, G, ok = rays_mod.receivers(mesh, k)
     n = len(P)
@@ -121,7 +128,7 @@ def trace_mesh(occl: rays_mod.Occluders, mesh, k: int, K: int, order: int | None
             hit = occl.hits(O, D)
         else:
             hit, hu, hv = rays_mod.closest(occl, O, D)
-            W, back_count = bounce.gather_rows(hit, hu, hv, D, K, gather[0], gather[1], len(sel))
+            W, back_count = bounce.gather_rows(hit, hu, hv, D, K, gather[0], gather[1], len(sel), gather[2])
             rows.append((sel, W))
             back[sel] = back_count / K
         v, b, t = rays_kernel.accumulate(hit, D, N[sel], K, order)
@@ -173,16 +180,23 @@ def trace_scene(scene, model: str, rays: int, order: int, ctx, bounces: int | st
     order = order if model == "transfer" else None
     nc = None if order is None else (order + 1) ** 2
     times = scene_times(meshes)
-    topo = bounce.topology(meshes) if bounces else None
+    sources = []
+    if bounces:
+        from stages.lighting import refine
+
+        target = refine.scene_target(meshes)
+        sources = [refine.sources_for(m, target) for m in meshes]
+    topo = bounce.topology(meshes, sources) if bounces else None
     vis = Visibility(model, rays, order if order is not None else 0, times=times, receivers=meshes,
-                     bounces=bounces, topology=topo)
+                     bounces=bounces, topology=topo, sources=sources)
+    traced_meshes = vis.lit if bounces else meshes
     results, previous = [], None
     for t in ctx.progress(times, "visibility"):
         def index_of(m, t=t):
             return time_index(m.times, t)
 
         verts, tris = rays_mod.world_triangles(meshes, index_of)
-        key = {"geometry": rays_mod.geometry_hash(verts, tris), "normals": _normals_hash(meshes, index_of),
+        key = {"geometry": rays_mod.geometry_hash(verts, tris), "normals": _normals_hash(traced_meshes, index_of),
                "model": model, "rays": rays, "order": order}
         if topo is not None:
             key["gather"] = bounce.GATHER_VERSION
@@ -198,20 +212,24 @@ def trace_scene(scene, model: str, rays: int, order: int, ctx, bounces: int | st
                 out = [trace_mesh(occl, m, index_of(m), rays, order) for m in meshes]
                 vis.traced += occl.rays
                 return out
-            normals = bounce.world_element_normals(meshes, index_of)
-            gather = (topo, bounce.triangle_normals(verts, tris, topo.tri_corners, normals, topo))
-            traced = [trace_mesh(occl, m, index_of(m), rays, order, gather) for m in meshes]
+            normals = bounce.world_element_normals(traced_meshes, index_of)
+            tn = bounce.triangle_normals(verts, tris, topo.tri_corners, normals, topo)
+            # which points lie inside geometry, first: their corners hold no light for the bounces
+            buried = np.concatenate([bounce.back_shares(occl, m, index_of(m), tn) for m in traced_meshes]) \
+                > bounce.BURIED_SHARE
+            gather = (topo, tn, (~buried[topo.corner_element]).astype(np.uint8))
+            traced = [trace_mesh(occl, m, index_of(m), rays, order, gather) for m in traced_meshes]
             vis.traced += occl.rays
             return [r[:3] for r in traced], bounce.join_gathers([r[3] for r in traced], [r[4] for r in traced])
 
-        value = ctx.cached(key, compute, _codec(meshes, nc, topo))
+        value = ctx.cached(key, compute, _codec(traced_meshes, nc, topo))
         per_mesh = value if topo is None else value[0]
         vis.configurations += 1
         results.append(per_mesh)
         if topo is not None:
             vis.gathers.append(value[1])
         previous = (key, per_mesh, value)
-    for i, m in enumerate(meshes):
+    for i, m in enumerate(traced_meshes):
         vis.meshes[m.path] = MeshVisibility(
             times=list(times), occlusion=np.stack([r[i][0] for r in results]),
             bent=np.stack([r[i][1] for r in results]),
