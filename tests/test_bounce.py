@@ -158,7 +158,7 @@ def test_in_a_closed_box_each_row_of_w_sums_to_one_and_constant_light_converges_
     *_, W, back = trace_mesh(occl, mesh, 0, 64, None, (topo, tn, None))
     assert np.allclose(W.row_sums(), 1.0, atol=1e-5) and back.max() == 0
     g = bounce.Gather(W, back)
-    rho = np.full((topo.corners, 3), 0.5, np.float32)
+    rho = np.full((topo.receivers, 3), 0.5, np.float32)
     E0 = np.full((1, topo.receivers, 3), 2.0)
     res = bounce.interreflect(topo, [g], [E0], rho, 60)
     assert np.allclose(E0[0] + res.indirect[0][0], 2.0 / (1 - 0.5), rtol=1e-4)

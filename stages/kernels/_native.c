@@ -1030,12 +1030,14 @@ PyDoc_STRVAR(gather_rows_doc,
 "instead (stages.lighting.refine): the sub-triangle the hit lands in, whose three corners start at\n"
 "tri_sub[t] + 3 s (int64 (F,)), with the hit's barycentrics within it. A corner whose corner_ok (uint8\n"
 "(n_corners,)) is 0 (buried inside geometry) gets no weight: the hit reads its other corners, or nothing.\n"
+"The columns written are the corners' receiver elements, corner_element (int64 (n_corners,)).\n"
 "ValueError for a triangle or corner index out of range.");
 
 static int
 gather_loop(const int32_t *prim, const float *U, const float *V, const float *D, Py_ssize_t K,
-            const int64_t *tc, const float *tn, const int32_t *lv, const int64_t *ts, const uint8_t *ok, Py_ssize_t F,
-            int64_t n_corners, int32_t *cols, float *wts, int32_t *nnz, int32_t *back, Py_ssize_t i0, Py_ssize_t i1)
+            const int64_t *tc, const float *tn, const int32_t *lv, const int64_t *ts, const uint8_t *ok,
+            const int64_t *ce, int64_t n_elements, Py_ssize_t F, int64_t n_corners, int32_t *cols, float *wts,
+            int32_t *nnz, int32_t *back, Py_ssize_t i0, Py_ssize_t i1)
 {
     const Py_ssize_t width = 3 * K;
     Entry *buf = malloc(sizeof(Entry) * (size_t)(width > 0 ? width : 1));
@@ -1083,9 +1085,12 @@ gather_loop(const int32_t *prim, const float *U, const float *V, const float *D,
             if (!(wsum > 0.0f))
                 continue;
             w0 /= wsum; w1 /= wsum; w2 /= wsum;
-            buf[n].col = (int32_t)c[0]; buf[n++].w = w0 * inv;
-            buf[n].col = (int32_t)c[1]; buf[n++].w = w1 * inv;
-            buf[n].col = (int32_t)c[2]; buf[n++].w = w2 * inv;
+            /* columns are the corners' receiver elements: neighbouring triangles share them */
+            const int64_t e0 = ce[c[0]], e1 = ce[c[1]], e2 = ce[c[2]];
+            if (e0 < 0 || e0 >= n_elements || e1 < 0 || e1 >= n_elements || e2 < 0 || e2 >= n_elements) { bad = 1; break; }
+            buf[n].col = (int32_t)e0; buf[n++].w = w0 * inv;
+            buf[n].col = (int32_t)e1; buf[n++].w = w1 * inv;
+            buf[n].col = (int32_t)e2; buf[n++].w = w2 * inv;
         }
         if (bad) break;
         qsort(buf, (size_t)n, sizeof(Entry), entry_cmp);
@@ -1107,38 +1112,40 @@ gather_loop(const int32_t *prim, const float *U, const float *V, const float *D,
 static PyObject *
 gather_rows(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 {
-    Py_buffer v[13] = {{0}};
-    if (nargs != 17) {
-        PyErr_SetString(PyExc_TypeError, "gather_rows takes 17 arguments");
+    Py_buffer v[14] = {{0}};
+    if (nargs != 18) {
+        PyErr_SetString(PyExc_TypeError, "gather_rows takes 18 arguments");
         return NULL;
     }
-    const Py_ssize_t K = PyLong_AsSsize_t(args[4]), i0 = PyLong_AsSsize_t(args[15]), i1 = PyLong_AsSsize_t(args[16]);
-    const long long n_corners = PyLong_AsLongLong(args[10]);
+    const Py_ssize_t K = PyLong_AsSsize_t(args[4]), i0 = PyLong_AsSsize_t(args[16]), i1 = PyLong_AsSsize_t(args[17]);
+    const long long n_corners = PyLong_AsLongLong(args[11]);
     if (PyErr_Occurred())
         return NULL;
     if (arg(args[0], &v[0], 0, 4, "i", "prim") || arg(args[1], &v[1], 0, 4, "f", "u") ||
         arg(args[2], &v[2], 0, 4, "f", "v") || arg(args[3], &v[3], 0, 4, "f", "D") ||
         arg(args[5], &v[4], 0, 8, "lq", "tri_corners") || arg(args[6], &v[5], 0, 4, "f", "tri_normal") ||
-        arg(args[11], &v[6], 1, 4, "i", "cols") || arg(args[12], &v[7], 1, 4, "f", "weights") ||
-        arg(args[13], &v[8], 1, 4, "i", "nnz") || arg(args[14], &v[9], 1, 4, "i", "back") ||
+        arg(args[12], &v[6], 1, 4, "i", "cols") || arg(args[13], &v[7], 1, 4, "f", "weights") ||
+        arg(args[14], &v[8], 1, 4, "i", "nnz") || arg(args[15], &v[9], 1, 4, "i", "back") ||
         arg(args[7], &v[10], 0, 4, "i", "tri_level") || arg(args[8], &v[11], 0, 8, "lq", "tri_sub") ||
-        arg(args[9], &v[12], 0, 1, "B?", "corner_ok"))
+        arg(args[9], &v[12], 0, 1, "B?", "corner_ok") || arg(args[10], &v[13], 0, 8, "lq", "corner_element"))
         goto fail;
     {
         const Py_ssize_t rays = count(&v[0]), F = count(&v[4]) / 3, m = K > 0 ? rays / K : 0;
         if (K < 1 || rays != m * K || count(&v[1]) != rays || count(&v[2]) != rays || count(&v[3]) != 3 * rays ||
             count(&v[4]) != 3 * F || count(&v[5]) != 3 * F || count(&v[6]) != m * 3 * K ||
             count(&v[7]) != m * 3 * K || count(&v[8]) != m || count(&v[9]) != m || count(&v[10]) != F ||
-            count(&v[11]) != F || count(&v[12]) != n_corners || i0 < 0 || i1 > m || i0 > i1 ||
+            count(&v[11]) != F || count(&v[12]) != n_corners || count(&v[13]) != n_corners || i0 < 0 || i1 > m ||
+            i0 > i1 ||
             n_corners < 0 || n_corners > INT32_MAX) {
             PyErr_SetString(PyExc_ValueError, "gather_rows: inconsistent sizes");
             goto fail;
         }
         int bad;
+        const int64_t n_elements = INT32_MAX; /* columns index X in csr_apply, checked there */
         Py_BEGIN_ALLOW_THREADS
         bad = gather_loop(v[0].buf, v[1].buf, v[2].buf, v[3].buf, K, v[4].buf, v[5].buf, v[10].buf, v[11].buf,
-                          v[12].buf, F,
-                          (int64_t)n_corners, v[6].buf, v[7].buf, v[8].buf, v[9].buf, i0, i1);
+                          v[12].buf, v[13].buf, n_elements, F, (int64_t)n_corners, v[6].buf, v[7].buf, v[8].buf,
+                          v[9].buf, i0, i1);
         Py_END_ALLOW_THREADS
         if (bad == -2) { PyErr_NoMemory(); goto fail; }
         if (bad) {
@@ -1146,10 +1153,10 @@ gather_rows(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
             goto fail;
         }
     }
-    release(v, 13);
+    release(v, 14);
     Py_RETURN_NONE;
 fail:
-    release(v, 13);
+    release(v, 14);
     return NULL;
 }
 

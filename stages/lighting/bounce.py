@@ -7,12 +7,14 @@ barycentrics. A diffuse surface of albedo ρ lit by E sends ρ/π · E back alon
 so the irradiance a bounce adds at receiver r is the estimator
 
     E_{b+1}(r) = (π/K) Σ_{rays k of r that hit a front face} ρ(h_k)/π · E_b(h_k)
-               = (1/K) Σ_k Σ_{corners c of the hit triangle} β_c(h_k) · ρ_c E_b(c)
+               = (1/K) Σ_k Σ_{corners c of the hit triangle} β_c(h_k) · ρ_e(c) E_b(e(c))
 
 with ρ E (the radiosity, up to π) interpolated over the hit triangle's corners by the
-barycentrics β. Geometry alone fixes the sparse matrix W[r, c] = (1/K) Σ_k β_c(h_k)
-(receivers × face-vertex corners), so it is traced and cached once and relighting or a
-material change costs only the products: each bounce is ``E_{b+1} = W (ρ ⊙ E_b[corner])``
+barycentrics β, each corner read at its receiver element e(c). Geometry alone fixes the
+sparse matrix W[r, e] = (1/K) Σ_k Σ_{c: e(c) = e} β_c(h_k) (receivers × receivers: the
+triangles around a vertex share its column), so it is traced and cached once and
+relighting or a material change costs only the products: each bounce is
+``E_{b+1} = W (ρ ⊙ E_b)``
 applied to the **previous bounce only** (the D3DX PRT engine's ``ComputeBounce``
 semantics; adding the running sum each pass would count light twice), summed into the
 indirect part. Iterated, never solved (Sloan, Kautz, Snyder 2002, §6).
@@ -20,9 +22,9 @@ indirect part. Iterated, never solved (Sloan, Kautz, Snyder 2002, §6).
 Conventions: a ray that hits a back face (the side the mesh's shading normals point
 away from) brings nothing — the light on that side is not computed, as for a one-sided
 surface in Mitsuba; a receiver most of whose rays hit back faces is *buried* inside
-geometry: its E is filled from the receivers it shares a face with. ρ is each corner's
-diffuse albedo (textured albedo at the corner, ``(1 − metallic)`` already folded in, as
-the radiance primvar uses), in the working space, channel by channel.
+geometry: its E is filled from the receivers it shares a face with. ρ is each element's
+diffuse albedo (the mean of its corners': textured albedo at the corner, ``(1 − metallic)``
+already folded in, as the radiance primvar uses), in the working space, channel by channel.
 
 References
 ----------
@@ -48,7 +50,7 @@ MAX_BOUNCES = 64  # (stages/visibility.py's --bounces limit, tested equal)
 #: A receiver whose rays hit back faces more often than this is buried inside geometry.
 BURIED_SHARE = 0.5
 #: Bump when W changes for the same rays: part of the visibility cache key.
-GATHER_VERSION = 3
+GATHER_VERSION = 4
 
 
 @dataclass(eq=False)
@@ -165,7 +167,7 @@ def gather_rows(prim: np.ndarray, u: np.ndarray, v: np.ndarray, D: np.ndarray, K
             np.ascontiguousarray(topo.tri_corners, np.int64), np.ascontiguousarray(tri_normal, np.float32),
             np.ascontiguousarray(topo.tri_level, np.int32), np.ascontiguousarray(topo.tri_sub, np.int64),
             np.ones(topo.corners, np.uint8) if corner_ok is None else np.ascontiguousarray(corner_ok, np.uint8),
-            topo.corners, cols, wts, nnz, back)
+            np.ascontiguousarray(topo.corner_element, np.int64), topo.corners, cols, wts, nnz, back)
     in_threads(lambda r: native.gather_rows(*args, *r), ranges(rows, 256))
     keep = np.arange(3 * K)[None, :] < nnz[:, None]
     return (nnz, cols[keep], wts[keep]), back
@@ -195,7 +197,8 @@ def back_shares(occl, mesh, k: int, tri_normal: np.ndarray, K: int = BURIED_RAYS
 
 
 def stack_rows(rows: list, n: int, corners: int) -> Sparse:
-    """One mesh's (n, C) rows of W from its batches ``[(receiver indices ascending, entries)]``."""
+    """One mesh's (n, ``corners``) rows of W (its columns: the receivers of the scene) from its
+    batches ``[(receiver indices ascending, entries)]``."""
     counts = np.zeros(n, np.int64)
     for sel, (nnz, _, _) in rows:
         counts[sel] = nnz
@@ -226,7 +229,7 @@ def encode_gather(g) -> dict:
 def decode_gather(arrays: dict, topo: Topology):
     """A cached :class:`Gather`, checked against ``topo`` (ValueError: a bad entry)."""
     indptr, indices, data, back = (arrays[f"W.{k}"] for k in ("indptr", "indices", "data", "back"))
-    R, C = topo.receivers, topo.corners
+    R, C = topo.receivers, topo.receivers
     if indptr.dtype != np.int64 or indices.dtype != np.int32 or data.dtype != np.float32 \
             or indptr.shape != (R + 1,) or back.shape != (R,) or indices.shape != data.shape \
             or indptr[0] != 0 or indptr[-1] != len(data) or (np.diff(indptr) < 0).any() \
@@ -246,6 +249,14 @@ class Gather:
     @property
     def buried(self) -> np.ndarray:
         return self.back > BURIED_SHARE
+
+
+def element_albedo(topo: Topology, corner_rho: np.ndarray) -> np.ndarray:
+    """ρ (R, 3) of each receiver element: the mean of its corners' (C, 3) albedo (a textured
+    albedo differs between the corners of one vertex only across a UV seam)."""
+    n = np.bincount(topo.corner_element, minlength=topo.receivers).astype(np.float64)
+    s = np.stack([np.bincount(topo.corner_element, corner_rho[:, c], minlength=topo.receivers) for c in range(3)], 1)
+    return (s / np.maximum(n, 1)[:, None]).astype(np.float32)
 
 
 def corner_albedo(mesh, material, working: str) -> np.ndarray:
@@ -278,13 +289,13 @@ class Bounced:
     capped: bool = False
 
 
-def _bounce_sum(W: Sparse, E0: np.ndarray, rho: np.ndarray, ce: np.ndarray, cap: int, auto: bool):
+def _bounce_sum(W: Sparse, E0: np.ndarray, rho: np.ndarray, cap: int, auto: bool):
     """(Σ of up to ``cap`` bounces of E0 (R, 3), bounces taken, tail factor, last share)."""
     Eb, total = E0, np.zeros_like(E0)
     base = float(E0.sum())
     b, before, residual, tail = 0, base, 0.0, 0.0
     while b < cap:
-        Eb = W.apply(rho * Eb[ce])
+        Eb = W.apply(rho * Eb)
         total += Eb
         b += 1
         added = float(Eb.sum())
@@ -313,7 +324,7 @@ def interreflect(topo: Topology, gathers: list, direct: list, rho: np.ndarray, b
     taken, residual, capped, plans = 0, 0.0, False, []
     for t, g in enumerate(gathers):
         E0 = np.concatenate([d[t] for d in direct], axis=0).astype(np.float64) if direct else np.zeros((R, 3))
-        total, b, tail, res = _bounce_sum(g.W, E0, rho, topo.corner_element, cap, auto)
+        total, b, tail, res = _bounce_sum(g.W, E0, rho, cap, auto)
         capped |= auto and b == cap and tail == 0.0
         residual = max(residual, res)
         taken = max(taken, b)
@@ -329,7 +340,7 @@ def apply_plan(topo: Topology, gathers: list, plans: list, direct: list, rho: np
     indirect part per mesh (T, n, k) float32. Linear: the same operator as E's bounces, so
     transfer vectors bounced so relight to the bounced E."""
     out = [np.zeros(d.shape, np.float32) for d in direct]
-    rho3 = np.repeat(rho[:, None], 3, axis=1)
+    rho3 = np.repeat(rho[:, None], 3, axis=1)  # (R, 3): one channel's albedo per receiver
     for t, (g, (b, tail)) in enumerate(zip(gathers, plans)):
         X = np.concatenate([d[t] for d in direct], axis=0).astype(np.float64)
         k = X.shape[1]
@@ -340,7 +351,7 @@ def apply_plan(topo: Topology, gathers: list, plans: list, direct: list, rho: np
             total = np.zeros_like(pad)
             Eb = pad
             for _ in range(b):
-                Eb = g.W.apply(rho3 * Eb[topo.corner_element])
+                Eb = g.W.apply(rho3 * Eb)
                 total += Eb
             total += Eb * tail
             for i in range(len(direct)):

@@ -308,7 +308,7 @@ def _shade_bounced(meshes, materials: dict, domes, maps, vis, occlusion_of, work
     for m, s in zip(meshes, vis.sources):
         if s is not None:
             rho_parts.append(refine.source_albedo(s, parent_rho[m.path]))
-    rho = np.concatenate(rho_parts) if rho_parts else np.zeros((0, 3), np.float32)
+    rho = bounce.element_albedo(vis.topology, np.concatenate(rho_parts) if rho_parts else np.zeros((0, 3), np.float32))
     res = bounce.interreflect(vis.topology, vis.gathers, [d[0] for d in direct], rho, vis.bounces)
     off = vis.topology.element_offsets
     buried = 0
