@@ -320,7 +320,9 @@ class Cache:
         path = self.path(digest).with_suffix(".lock")
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
-            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+            # O_NOFOLLOW: a .lock symlink planted in a shared cache must not make us create or
+            # truncate a file elsewhere (ELOOP: computed unlocked, as where no lock can be made)
+            fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC, 0o644)
         except OSError:
             yield
             return

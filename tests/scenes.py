@@ -18,7 +18,7 @@ def sphere_scene(tmp: Path, L: np.ndarray | None, *, up_axis="Y", schema="DomeLi
 
     tex = None
     if L is not None:
-        write_exr(tmp / f"{name}.exr", L)
+        write_exr(tmp / f"{name}.exr", L, finite_only=False)  # bad texels on purpose in some tests
         tex = f"./{name}.exr"
     path = tmp / f"{name}.usda"
     stage = new_stage(path, up_axis)

@@ -377,12 +377,33 @@ def _maps_on_full_disk(tmp):
             "--resolution", "512x256", "--no-cache"]
 
 
+def _fifo_scene(tmp):
+    os.mkfifo(tmp / "scene.usda")
+    return ["run", tmp / "scene.usda", "-o", tmp / "o.usda", "--no-cache"]
+
+
+def _fifo_sublayer(tmp):
+    scene = _sphere(tmp)
+    os.mkfifo(tmp / "pipe.usda")
+    main = tmp / "main.usda"
+    main.write_text('#usda 1.0\n(\n    subLayers = [@./pipe.usda@, @./' + Path(scene).name + '@]\n)\n')
+    return ["run", main, "-o", tmp / "o.usda", "--no-cache"]
+
+
+def _refs_twice(tmp):
+    return ["validate", _sphere(tmp), "--update-refs", tmp / "refs", "--against", tmp / "refs"]
+
+
 def _chess(tmp):
     return ["run", SHARED / "usd/OpenChessSet/chess_set.usda", "--env", SHARED / "hdr/quarry_01_1k.hdr",
             "-o", tmp / "chess.ibl.usda", "--no-cache"]
 
 
 CASES = [
+    # round 3 (issue 28): a FIFO scene or layer is refused before USD opens it; a conflict of flags is usage
+    Case("fifo-scene", _fifo_scene, 1, "is a FIFO", fresh_process=True),
+    Case("fifo-sublayer", _fifo_sublayer, 1, "is a FIFO", fresh_process=True),
+    Case("update-refs-is-against", _refs_twice, 2, "name the same directory"),
     # options checked at parse time: exit 2 before any file is read
     Case("resolution-huge", _run("--resolution", "100000x50000"), 2, "at most 4096x2048"),
     Case("resolution-zero", _run("--resolution", "0x5"), 2, "positive"),

@@ -368,3 +368,19 @@ def test_file_digests_are_remembered_by_identity_and_times(tmp_path, monkeypatch
     cache.file_digest(g)
     assert len(reads) == 5
     assert Cache(None).file_digest(f) == real(f) and len(reads) == 6
+
+
+def test_the_lock_does_not_follow_a_planted_symlink(tmp_path):
+    """A .lock symlink planted in a shared cache must not make a run create (or truncate)
+    the file it points to: the key is computed unlocked instead (issue 28, class 9)."""
+    from pipeline.cache import Cache
+
+    cache = Cache(tmp_path / "cache")
+    digest = "ab" * 32
+    lock = cache.path(digest).with_suffix(".lock")
+    lock.parent.mkdir(parents=True, exist_ok=True)
+    target = tmp_path / "elsewhere.txt"
+    lock.symlink_to(target)
+    with cache.lock(digest):
+        pass
+    assert not target.exists() and lock.is_symlink()

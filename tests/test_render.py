@@ -291,3 +291,17 @@ def test_framed_camera_is_upright_on_y_and_z_up_stages(tmp_path, run_cli, sample
                    "--cache-dir", tmp_path / "cache")[0] == 0
     img = read_exr(tmp_path / "r.exr").mean(axis=-1)
     assert img[:3].mean() > 2 * img[-3:].mean()
+
+
+def test_no_image_output_holds_a_non_finite_pixel(tmp_path):
+    """write_exr refuses NaN and infinity with one line naming the file, and writes nothing
+    (issue 28, class 2: no command writes a non-finite value into any output)."""
+    from stages.common.errors import IblError
+    from stages.images.io import write_exr
+
+    img = np.ones((4, 4, 3))
+    img[1, 2, 0] = np.nan
+    img[3, 3, 2] = np.inf
+    with pytest.raises(IblError, match="2 pixel"):
+        write_exr(tmp_path / "x.exr", img)
+    assert not list(tmp_path.iterdir())

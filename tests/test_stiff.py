@@ -134,7 +134,7 @@ def test_bad_texels_never_reach_a_bake(tmp_path, bad):
 
     L = np.ones((16, 32, 3))
     L[4, 6, 2] = bad
-    write_exr(tmp_path / "bad.exr", L)
+    write_exr(tmp_path / "bad.exr", L, finite_only=False)  # the bad input under test
     with pytest.raises(IblError, match="1 bad texel.*column 6, row 4"):
         load_radiance_map(str(tmp_path / "bad.exr"))
     for mode in ("zero", "mean"):

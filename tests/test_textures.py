@@ -338,7 +338,7 @@ def test_sanitize_mean_uses_the_neighbours(tmp_path):
     L[5, 7] = np.nan
     L[9, 3, 1] = np.inf
     L[2, 2, 0] = -5
-    write_exr(tmp_path / "bad.exr", L)
+    write_exr(tmp_path / "bad.exr", L, finite_only=False)  # the bad input under test
     mean = load_radiance_map(str(tmp_path / "bad.exr"), "latlong", sanitize="mean")
     zero = load_radiance_map(str(tmp_path / "bad.exr"), "latlong", sanitize="zero")
     assert mean.sanitized == zero.sanitized == 3

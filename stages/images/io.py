@@ -263,9 +263,10 @@ def _read_strips(path: Path, rows: int):
             copy.unlink()
 
 
-def write_exr(path: str | Path, rgb: np.ndarray, tx=None) -> Path:
+def write_exr(path: str | Path, rgb: np.ndarray, tx=None, finite_only: bool = True) -> Path:
     """Write (H, W, 3) linear RGB as a float32, ZIP-compressed scanline EXR, atomically (in
-    the run's transaction ``tx`` when given)."""
+    the run's transaction ``tx`` when given). A NaN or infinite pixel is an IblError naming
+    the file (``finite_only=False``: for tests that make bad inputs on purpose)."""
     import OpenEXR
 
     path = Path(path)
@@ -273,6 +274,10 @@ def write_exr(path: str | Path, rgb: np.ndarray, tx=None) -> Path:
         raise IblError(f"{path}: directory does not exist")
     header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
     rgb = np.ascontiguousarray(rgb, dtype=np.float32)
+    bad = int((~np.isfinite(rgb)).any(axis=-1).sum()) if rgb.size and finite_only else 0
+    if bad:  # never write NaN or infinity: every consumer downstream would be misled
+        raise IblError(f"{path}: {bad} pixel(s) are not finite (NaN or infinite): a material or dome input outside "
+                       "its range reached them; nothing was written")
     with output_path(path, tx) as tmp:
         OpenEXR.File(header, {"RGB": rgb}).write(str(tmp))
     return path

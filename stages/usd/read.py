@@ -7,6 +7,7 @@ they rely on are in docs/conventions.md ("USD").
 from __future__ import annotations
 
 import contextlib
+import os
 import re
 from functools import lru_cache
 from pathlib import Path
@@ -35,6 +36,7 @@ def open_stage(path: str | Path):
         raise IblError(f"{path}: scene file not found")
     if path.is_dir():
         raise IblError(f"{path}: the scene is a directory, not a USD file")
+    check_layer_files(path)
     try:
         stage = Usd.Stage.Open(str(path), Usd.Stage.LoadAll)
     except Tf.ErrorException as exc:
@@ -42,6 +44,51 @@ def open_stage(path: str | Path):
     if stage is None:
         raise IblError(f"{path}: cannot open USD stage")
     return stage
+
+
+#: Layer files USD opens by reading them whole: each must be a regular file first (USD
+#: opens a FIFO or a character device blocking, and would wait for ever).
+LAYER_SUFFIXES = (".usd", ".usda", ".usdc", ".usdz")
+
+
+def _regular(path: Path, what: str) -> None:
+    import stat
+
+    try:
+        mode = os.stat(path).st_mode
+    except OSError:
+        return  # missing: USD says so, as a composition error
+    if not stat.S_ISREG(mode):
+        kind = "a FIFO" if stat.S_ISFIFO(mode) else "a device" if stat.S_ISCHR(mode) or stat.S_ISBLK(mode) \
+            else "a socket" if stat.S_ISSOCK(mode) else "not a regular file"
+        raise IblError(f"{path}: {what} is {kind}, not a USD file (it would be read for ever)")
+
+
+def check_layer_files(root: Path) -> None:
+    """Refuse a scene whose root layer, or any layer file it composes (sublayers, references,
+    payloads, recursively), is not a regular file; the layers are opened only once checked."""
+    from pxr import Sdf
+
+    _regular(Path(root), "the scene")
+    seen, todo = set(), [str(Path(root).resolve())]
+    while todo:
+        p = todo.pop()
+        if p in seen:
+            continue
+        seen.add(p)
+        try:
+            layer = Sdf.Layer.FindOrOpen(p)
+        except Exception:
+            layer = None
+        if layer is None:
+            continue
+        for dep in layer.GetCompositionAssetDependencies():
+            dep_path = layer.ComputeAbsolutePath(dep) if dep else ""
+            if not dep_path or "[" in dep_path or "://" in dep_path:
+                continue  # a package member or another resolver's asset
+            if Path(dep_path).suffix.lower() in LAYER_SUFFIXES:
+                _regular(Path(dep_path), f"a layer of {Path(p).name}")
+                todo.append(dep_path)
 
 
 def tf_message(exc: Exception) -> str:
