@@ -19,10 +19,14 @@ import numpy as np
 HIGH_SPP = 16384
 SWEEP_POINTS = 256
 MITSUBA_SPP = (16, 64, 256, 1024, 4096)
-#: With ``--occlusion``: (model, rays, SH order) of every occlusion setting swept, judged
+#: With ``--occlusion``: (model, rays, SH order) of every occlusion setting swept (the direct
+#: light: ``--bounces 0``), judged
 #: against the occluded reference at the same vertices.
 OCCLUSION_SETTINGS = ([("ao", k, 0) for k in (32, 128, 512)]
                       + [("transfer", k, n) for n in (2, 4, 8) for k in (32, 128, 512)])
+#: With ``--occlusion transfer``: (bounces, rays) of every bounce setting swept, judged
+#: against the all-bounce reference (the occluded direct light plus Mitsuba's path).
+BOUNCE_SETTINGS = [(b, 128) for b in (0, 1, 2, 4)] + [("auto", k) for k in (64, 128, 256)]
 
 
 def bake_settings() -> list[tuple[str, str, tuple[int, int], dict]]:
@@ -68,7 +72,8 @@ def _occlusion_rows(result, pts, n, judge, opts, bar) -> list[dict]:
     rows = []
     for model, rays, order in OCCLUSION_SETTINGS:
         res = run(run_options(opts, occlusion=model, occlusion_rays=rays, cache_dir=None,
-                              occlusion_order=order or opts.occlusion_order), stream=io.StringIO())
+                              occlusion_order=order or opts.occlusion_order,
+                              bounces=0 if model == "transfer" else None), stream=io.StringIO())
         secs = sum(s.seconds for s in res.stages if s.name in ("visibility", "shadows", "shade"))
         values = res["vertex_values"]
         E = np.array([values[m].irradiance[0][x] for m, x in zip(pts.mesh[:n], pts.element[:n])], dtype=np.float64)
@@ -76,6 +81,28 @@ def _occlusion_rows(result, pts, n, judge, opts, bar) -> list[dict]:
         label = f"{model} {rays} rays" + (f" SH {order}" if model == "transfer" else "")
         rows.append({"family": model, "label": label, "seconds": secs, "rms": err["rms"], "max": err["max"],
                      "judge": "occluded"})
+        bar.update(1)
+    return rows
+
+
+def _bounce_rows(pts, n, judge, opts, bar) -> list[dict]:
+    """One row per :data:`BOUNCE_SETTINGS`: the pipeline rerun with ``--occlusion transfer``
+    and that many bounces and rays (no cache), against the all-bounce ``judge``."""
+    import io
+
+    from pipeline.run import run
+    from validation.common import compare, run_options
+
+    rows = []
+    for bounces, rays in BOUNCE_SETTINGS:
+        res = run(run_options(opts, occlusion="transfer", occlusion_rays=rays, cache_dir=None, bounces=bounces),
+                  stream=io.StringIO())
+        secs = sum(s.seconds for s in res.stages if s.name in ("visibility", "shadows", "shade"))
+        values = res["vertex_values"]
+        E = np.array([values[m].irradiance[0][x] for m, x in zip(pts.mesh[:n], pts.element[:n])], dtype=np.float64)
+        err = compare(E, judge)
+        rows.append({"family": "bounces", "label": f"transfer {rays} rays, {bounces} bounces", "seconds": secs,
+                     "rms": err["rms"], "max": err["max"], "judge": "all bounces"})
         bar.update(1)
     return rows
 
@@ -103,9 +130,10 @@ def sweep(mit, result, pts, scenes, opts, out_dir: Path, stream, tx=None) -> tup
     P, N = pts.points[:n], pts.normals[:n]
     settings = bake_settings()
     occlusion = OCCLUSION_SETTINGS if opts.occlusion != "none" else []
+    bounce_rows = BOUNCE_SETTINGS if opts.occlusion == "transfer" else []
     rows = []
-    with tqdm(total=1 + len(settings) + len(MITSUBA_SPP) + len(occlusion), desc="sweep", file=stream, leave=False,
-              disable=None) as bar:
+    with tqdm(total=1 + len(settings) + len(MITSUBA_SPP) + len(occlusion) + len(bounce_rows), desc="sweep",
+              file=stream, leave=False, disable=None) as bar:
         high = [reference.irradiance(mit, sc, P, N, HIGH_SPP, seed=opts.seed + 1000) for sc in scenes]
         judge = sum(r.E for r in high)
         bar.update(1)
@@ -113,6 +141,10 @@ def sweep(mit, result, pts, scenes, opts, out_dir: Path, stream, tx=None) -> tup
             occluded_judge = sum(reference.irradiance(mit, sc, P, N, HIGH_SPP, occluded=True, seed=opts.seed + 2000).E
                                  for sc in scenes)
             rows += _occlusion_rows(result, pts, n, occluded_judge, opts, bar)
+        if bounce_rows:
+            indirect = [reference.indirect(mit, sc, P, N, HIGH_SPP // 4, -1, opts.seed + 3000) for sc in scenes]
+            if all(r is not None for r in indirect):
+                rows += _bounce_rows(pts, n, occluded_judge + sum(r.E for r in indirect), opts, bar)
         for family, label, size, params in settings:
             params = dict(params)
             method = params.pop("method")
@@ -142,7 +174,7 @@ def sweep(mit, result, pts, scenes, opts, out_dir: Path, stream, tx=None) -> tup
 
 _COLOURS = {"ao": "tab:olive", "transfer": "tab:cyan", "brute": "tab:gray", "fft": "tab:blue", "sh": "tab:orange",
             "sh hann": "tab:brown",
-            "hybrid": "tab:green", "auto": "tab:purple", "mitsuba": "tab:red"}
+            "hybrid": "tab:green", "auto": "tab:purple", "mitsuba": "tab:red", "bounces": "tab:pink"}
 
 
 def plot(path: Path, rows: list[dict], judge_noise: float, n: int, tx=None) -> Path:

@@ -29,7 +29,7 @@ from stages.geometry.mesh import element_map, fan_triangles, world_points
 #: The finest grid a triangle gets (153 points, 256 sub-triangles).
 MAX_LEVEL = 16
 #: A triangle is refined when its longest edge exceeds this share of the scene's diagonal.
-TARGET_SHARE = 1.0 / 64
+TARGET_SHARE = 1.0 / 16
 
 
 @dataclass(eq=False)
