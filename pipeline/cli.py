@@ -6,7 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from stages.common.errors import IblError
+from stages.common.errors import IblError, printable
 from stages.common.options import BAKE, RENDER, RUN, VALIDATE, Option, OptionError, problems, registry_names
 
 #: CLI-only flags (what the process does, not what a run makes).
@@ -158,6 +158,17 @@ def update_cli_doc(page: Path | None = None) -> Path:
     return page
 
 
+def _check_names(args, parser) -> None:
+    """A usage error for a path that is not valid UTF-8 (POSIX allows it; USD cannot name it)."""
+    for value in vars(args).values():
+        for p in value if isinstance(value, list) else [value]:
+            if isinstance(p, Path):
+                try:
+                    str(p).encode("utf-8")
+                except UnicodeEncodeError:
+                    parser.error(f"{printable(p)}: the name is not valid UTF-8, which USD cannot take; rename it")
+
+
 def _version() -> str:
     from stages.common import __version__
 
@@ -188,20 +199,15 @@ def _cmd_run(args, parser) -> int:
 def _print_result(result) -> None:
     """A run's results on stdout: what was written, notes, what was expanded, tessellated
     and skipped (with the reason), warnings."""
-    if result.output:
-        print(f"wrote {result.output}: {result.lit} meshes lit")
-    for f in result.files:
-        print(f"wrote {f}")
-    for note in result.notes:
-        print(f"note: {note}")
-    for path, what in result.scene_list("expanded"):
-        print(f"instancer {path}: {what}")
-    for path, what in result.scene_list("tessellated"):
-        print(f"gprim {path}: {what}")
-    for path, reason in result.scene_list("skipped"):
-        print(f"skipped {path}: {reason}")
-    for w in result.warnings:
-        print(f"warning: {w}")
+    lines = [f"wrote {result.output}: {result.lit} meshes lit"] if result.output else []
+    lines += [f"wrote {f}" for f in result.files]
+    lines += [f"note: {note}" for note in result.notes]
+    lines += [f"instancer {path}: {what}" for path, what in result.scene_list("expanded")]
+    lines += [f"gprim {path}: {what}" for path, what in result.scene_list("tessellated")]
+    lines += [f"skipped {path}: {reason}" for path, reason in result.scene_list("skipped")]
+    lines += [f"warning: {w}" for w in result.warnings]
+    for line in lines:  # one line each, whatever the names hold
+        print(printable(line))
 
 
 def _run_batch(args, template) -> int:
@@ -341,7 +347,7 @@ def _raise_terminated(signum, frame):
 
 
 def _fail(text: str) -> int:
-    print(f"ibl-pipeline: error: {text}", file=sys.stderr)
+    print(f"ibl-pipeline: error: {printable(text)}", file=sys.stderr)
     return EXIT_ERROR
 
 
@@ -391,6 +397,7 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     parser = build_parser(_command_of(argv))
     args = parser.parse_args(argv)
+    _check_names(args, parser)
     commands = {"run": _cmd_run, "bake": _cmd_bake, "render": _cmd_render, "validate": _cmd_validate}
     main_thread = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGTERM, _raise_terminated) if main_thread else None

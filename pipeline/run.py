@@ -18,6 +18,7 @@ from pipeline.cache import Cache
 from pipeline.plan import plan, registered
 from stages.common import defaults
 from stages.common.atomic import Transaction, check_destinations
+from stages.common.errors import printable
 from stages.common.options import SCENE_COMMANDS, Option, merge, options_class, path, problems
 from stages.common.progress import progress as progress_bar
 
@@ -169,7 +170,7 @@ class _Context:
 def _log(stream: TextIO, rep: StageReport) -> StageReport:
     secs = f"{rep.seconds:6.2f} s" if rep.status in ("ran", "cached") else " " * 8
     detail = f"  [{rep.detail}]" if rep.detail else ""
-    print(f"[{rep.name:<11}] {rep.status:<9} {secs}  {rep.reason}{detail}", file=stream, flush=True)
+    print(printable(f"[{rep.name:<11}] {rep.status:<9} {secs}  {rep.reason}{detail}"), file=stream, flush=True)
     return rep
 
 

@@ -390,6 +390,10 @@ def _fifo_sublayer(tmp):
     return ["run", main, "-o", tmp / "o.usda", "--no-cache"]
 
 
+def _non_utf8_output(tmp):
+    return ["run", _sphere(tmp), "-o", tmp / os.fsdecode(b"out\xff.usda"), "--no-cache"]
+
+
 def _refs_twice(tmp):
     return ["validate", _sphere(tmp), "--update-refs", tmp / "refs", "--against", tmp / "refs"]
 
@@ -404,6 +408,7 @@ CASES = [
     Case("fifo-scene", _fifo_scene, 1, "is a FIFO", fresh_process=True),
     Case("fifo-sublayer", _fifo_sublayer, 1, "is a FIFO", fresh_process=True),
     Case("update-refs-is-against", _refs_twice, 2, "name the same directory"),
+    Case("output-name-not-utf8", _non_utf8_output, 2, "not valid UTF-8"),
     # options checked at parse time: exit 2 before any file is read
     Case("resolution-huge", _run("--resolution", "100000x50000"), 2, "at most 4096x2048"),
     Case("resolution-zero", _run("--resolution", "0x5"), 2, "positive"),
@@ -777,3 +782,14 @@ def test_missing_scene_and_usage_errors(tmp_path, run_cli):
 def test_corrupt_usd(tmp_path, run_cli):
     (tmp_path / "bad.usda").write_text("#usda 1.0\ndef Mesh \"A\" {\n  int[] faceVertexCounts = [3,\n")
     assert_clean_failure(tmp_path, run_cli, ["run", tmp_path / "bad.usda"], "bad.usda")
+
+
+def test_a_newline_in_a_name_cannot_split_a_status_line(tmp_path, run_cli):
+    """Names are printed escaped (issue 28, class 10: log-line injection)."""
+    scene = sphere_scene(tmp_path, np.ones((8, 16, 3)))
+    out = tmp_path / "a\nwarning: forged.usda"
+    code, stdout, err = run_cli("run", scene, "-o", out, "--no-cache")
+    assert code == 0, err
+    assert out.exists()
+    assert not any(line.startswith("warning: forged") for line in stdout.splitlines() + err.splitlines())
+    assert any(line.startswith("wrote ") and "a\\nwarning: forged.usda" in line for line in stdout.splitlines())
