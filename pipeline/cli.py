@@ -373,7 +373,9 @@ def one_line(exc: BaseException) -> str:
 
 def _sweep_stale_temporaries(args) -> None:
     """Our temporaries left in the directories this command writes to by a killed process."""
-    from stages.common.atomic import sweep_stale
+    import tempfile
+
+    from stages.common.atomic import sweep_stale, sweep_stale_trees
 
     paths = [getattr(args, name, None) for name in ("output", "out", "render", "sh_json")]
     dirs = [Path(p).parent for p in paths if p is not None]
@@ -385,6 +387,7 @@ def _sweep_stale_temporaries(args) -> None:
         if scene is not None:
             dirs.append(Path(scene).parent)
     sweep_stale(dirs)
+    sweep_stale_trees(tempfile.gettempdir(), "usdz")  # USDZ extractions of killed runs
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -72,3 +72,27 @@ def test_sweep_removes_only_our_stale_temporaries(tmp_path):
     os.utime(other, (old, old))
     assert sorted(sweep_stale([tmp_path])) == sorted([ours_old, ours_dead])
     assert ours_new.exists() and ours_alive.exists() and other.exists()
+
+
+def test_usdz_extractions_of_killed_runs_are_swept(tmp_path):
+    """A killed run's ``ibl-usdz-HOST.PID-*`` directory (its atexit handler never ran) is
+    removed at the next start; a live process's and other users' names are kept (issue 28,
+    class 11)."""
+    import os
+    import subprocess
+    import sys
+
+    from stages.common.atomic import private_tree_prefix, sweep_stale_trees
+
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    host_pid = private_tree_prefix("usdz")[len("ibl-usdz-"):].rsplit(".", 1)[0]
+    gone = tmp_path / f"ibl-usdz-{host_pid}.{int(dead.stdout)}-abc"
+    live = tmp_path / f"{private_tree_prefix('usdz')}def"
+    other = tmp_path / "ibl-usdz-elsewhere.1-ghi"
+    for d in (gone, live, other):
+        (d / "sub").mkdir(parents=True)
+        (d / "sub" / "tex.png").write_bytes(b"x")
+    removed = sweep_stale_trees(tmp_path, "usdz")
+    assert removed == [gone] and not gone.exists() and live.exists() and other.exists()
+    os.utime(other, (0, 0))  # a day old: removed whoever made it
+    assert sweep_stale_trees(tmp_path, "usdz") == [other]

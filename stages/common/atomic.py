@@ -193,6 +193,49 @@ def sweep_stale(directories, older_than: float = STALE_AFTER, now: float | None 
     return removed
 
 
+def private_tree_prefix(kind: str) -> str:
+    """The prefix of a temporary directory of this process: ``ibl-KIND-HOST.PID-`` (what
+    :func:`sweep_stale_trees` recognises once the process has ended)."""
+    return f"ibl-{kind}-{_host()}.{os.getpid()}-"
+
+
+def sweep_stale_trees(directory, kind: str, older_than: float = STALE_AFTER, now: float | None = None) -> list[Path]:
+    """Remove the ``ibl-KIND-*`` directories in ``directory`` (the system temp directory) that
+    a process of this host left when it was killed (its atexit handler never ran), or that are
+    older than ``older_than`` seconds; only the running user's. Returns what was removed."""
+    import shutil
+
+    now = time.time() if now is None else now
+    host, prefix, removed = _host(), f"ibl-{kind}-", []
+    try:
+        entries = list(os.scandir(directory))
+    except OSError:
+        return removed
+    for e in entries:
+        if not e.name.startswith(prefix) or not e.is_dir(follow_symlinks=False):
+            continue
+        with contextlib.suppress(OSError, ValueError, IndexError):
+            st = e.stat(follow_symlinks=False)
+            if st.st_uid != os.getuid():
+                continue
+            their_host, pid = e.name[len(prefix):].rsplit("-", 1)[0].rsplit(".", 1)  # mkdtemp's suffix has no "-"
+            gone = their_host == host and not _alive(int(pid))
+            if gone or now - st.st_mtime > older_than:
+                shutil.rmtree(e.path, ignore_errors=True)
+                removed.append(Path(e.path))
+    return removed
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
 def check_destinations(outputs, inputs) -> None:
     """Refuse, before anything is written, an output that would overwrite an input (after
     resolving symlinks and aliases), that two outputs share, or that cannot be written."""

@@ -222,7 +222,9 @@ def temp_dir() -> Path:
     import shutil
     import tempfile
 
-    d = Path(tempfile.mkdtemp(prefix="ibl-usdz-"))
+    from stages.common.atomic import private_tree_prefix
+
+    d = Path(tempfile.mkdtemp(prefix=private_tree_prefix("usdz")))  # swept at the next start if we are killed
     atexit.register(shutil.rmtree, d, True)
     return d
 
