@@ -123,6 +123,29 @@ def _render_over_texture(tmp):
     return ["render", scene, "-o", png, "--cache-dir", tmp.parent / "cache"]
 
 
+def _render_over_roughness(tmp):
+    """A roughness texture (not the albedo) is an input: no output may replace it (issue 28,
+    class 1)."""
+    from pxr import Sdf, Usd, UsdShade
+
+    from conftest import write_image
+
+    png = write_image(tmp / "albedo.png", np.full((4, 4, 3), 128, np.uint8), "uint8")
+    rough = write_image(tmp / "rough.png", np.full((4, 4, 3), 90, np.uint8), "uint8")
+    scene = textured_quad_scene(tmp, png)
+    stage = Usd.Stage.Open(str(scene))
+    tex = UsdShade.Shader.Define(stage, "/World/Looks/M/Rough")
+    tex.CreateIdAttr("UsdUVTexture")
+    tex.CreateInput("file", Sdf.ValueTypeNames.Asset).Set(f"./{rough.name}")
+    tex.CreateInput("st", Sdf.ValueTypeNames.Float2).ConnectToSource(
+        UsdShade.Shader.Get(stage, "/World/Looks/M/St").ConnectableAPI(), "result")
+    r = tex.CreateOutput("r", Sdf.ValueTypeNames.Float)
+    UsdShade.Shader.Get(stage, "/World/Looks/M/Surface").CreateInput(
+        "roughness", Sdf.ValueTypeNames.Float).ConnectToSource(r)
+    stage.GetRootLayer().Save()
+    return ["render", scene, "-o", rough, "--cache-dir", tmp.parent / "cache"]
+
+
 def _over_sublayer(tmp):
     from pxr import Sdf
 
@@ -478,6 +501,7 @@ CASES = [
     Case("bake-over-a-link-to-its-input", _bake_over_link, 1, "overwrite the input"),
     Case("run-over-a-link-to-the-scene", _symlink_output, 1, "overwrite the input"),
     Case("render-over-an-albedo-texture", _render_over_texture, 1, "overwrite the input"),
+    Case("render-over-a-roughness-texture", _render_over_roughness, 1, "overwrite the input"),
     Case("sh-json-over-the-scene", lambda t: ["run", _sphere(t), "--sh-json", t / "scene.usda", "--no-cache"], 1,
          "overwrite the input"),
     Case("run-over-a-sublayer", _over_sublayer, 1, "overwrite the input"),

@@ -285,6 +285,15 @@ def _albedo_codec(paths: list[str]) -> Codec:
     return Codec(encode, decode)
 
 
+def surface_images(surface: Surface) -> set:
+    """Every image (path, ...) a surface's inputs sample: its parameters, its albedo, its
+    normal map and its cut-out's opacity."""
+    values = [*surface.params.values(), surface.diffuse_albedo, surface.normal_map]
+    if surface.cutout is not None:
+        values.append(surface.cutout[0])
+    return {w for v in values if isinstance(v, Field) for w in v.images}
+
+
 def bind_materials(scene, working: str, ctx) -> dict:
     """The materials stage's product: ``{mesh path: MeshMaterial}`` for every mesh of
     ``scene``, colours in ``working``; the sampled albedo of textured meshes cached on every
@@ -303,6 +312,9 @@ def bind_materials(scene, working: str, ctx) -> dict:
                     and isinstance(bound[m.path][0].diffuse_albedo, Field)]
         wanted = sorted({w for m in textured for w in bound[m.path][0].diffuse_albedo.images})
         ctx.reads(*{w[0] for w in wanted})
+        # Every image any surface input samples (roughness, F0, opacity, normal map: read
+        # by pixel renders) is an input too, so that no output may replace one.
+        ctx.reads(*{w[0] for s, _ in bound.values() if s is not None for w in surface_images(s)})
 
         def sample_all() -> dict:
             images.prefetch(wanted)  # every texture the albedo needs, decoded in the background meanwhile
