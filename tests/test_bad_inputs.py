@@ -312,6 +312,17 @@ _IMAGE_GRAPH = ('<nodegraph name="NG"><image name="img" type="color3"><input nam
                 'value="tex/gone.png" /></image><output name="out" type="color3" nodename="img" /></nodegraph>')
 
 
+def _chain_graph(n: int, cycle: bool = False) -> str:
+    """A node graph of ``n`` multiply nodes in a chain (``cycle``: the last feeds the first)."""
+    nodes = []
+    for i in range(n):
+        src = (f'nodename="m{i - 1}"' if i else (f'nodename="m{n - 1}"' if cycle else 'value="0.5, 0.5, 0.5"'))
+        nodes.append(f'<multiply name="m{i}" type="color3"><input name="in1" type="color3" {src} />'
+                     f'<input name="in2" type="float" value="1.0" /></multiply>')
+    graph = f'<nodegraph name="NG">{"".join(nodes)}<output name="out" type="color3" nodename="m{n - 1}" /></nodegraph>'
+    return f'<?xml version="1.0"?>\n<materialx version="1.39">{graph}{_MTLX_SURFACE}</materialx>'
+
+
 def _text_scene(content: bytes, name="bad.usda"):
     def build(tmp):
         (tmp / name).write_bytes(content)
@@ -537,6 +548,11 @@ CASES = [
     Case("mtlx-not-xml", _mtlx("\x00\x01 binary junk"), 1, "look.mtlx: cannot read MaterialX document"),
     Case("mtlx-texture-missing", _mtlx(f'<?xml version="1.0"?>\n<materialx version="1.39">{_IMAGE_GRAPH}'
                                        f'{_MTLX_SURFACE}</materialx>'), 1, "tex/gone.png: texture of MaterialX image"),
+    # MaterialX graphs (issue 28, class 7): a cycle is named; a deep chain is evaluated
+    Case("mtlx-two-node-cycle", _mtlx(_chain_graph(2, cycle=True)), 1, "has a cycle: "),
+    Case("mtlx-self-loop", _mtlx(_chain_graph(1, cycle=True)), 1, "has a cycle: "),
+    Case("mtlx-chain-300", _mtlx(_chain_graph(300)), 0, "wrote"),
+    Case("mtlx-chain-5000", _mtlx(_chain_graph(5000)), 0, "wrote"),
     Case("garbage-usda", _text_scene(b"#usda 1.0\n def Mesh \"A\" { int[] x = [1,, }\n"), 1, "bad.usda"),
     Case("binary-garbage", _text_scene(bytes(range(256)) * 4), 1, "bad.usda"),
     Case("empty-scene-file", _text_scene(b""), 1, "bad.usda"),

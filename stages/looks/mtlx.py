@@ -200,6 +200,9 @@ class _Graph:
         self.directory = Path(document).parent
         self.notes: list[str] = []
         self.memo: dict = {}  # one value per (node, output, channels): a node read twice is one object
+        self.document = document
+        self._active: list = []  # the nodes being evaluated, outermost first: a cycle is named by them
+        self._open: dict = {}  # their names (how many times each is open), for an O(1) cycle test
 
     def input(self, node, name: str, channels: int):
         """Input ``name`` of ``node``: its value, its connection, or the nodedef's default."""
@@ -242,17 +245,32 @@ class _Graph:
 
     def node(self, node, channels: int, output: str = ""):
         key = (node.getNamePath(), output, channels)
+        if key not in self.memo and key[0] in self._open:
+            start = next(i for i, k in enumerate(self._active) if k[0] == key[0])
+            loop = " -> ".join(k[0] for k in self._active[start:]) + f" -> {key[0]}"
+            raise IblError(f"{self.document}: MaterialX graph of {self.material} has a cycle: {loop}")
         if key not in self.memo:
-            cat = node.getCategory()
-            if cat in ("separate2", "separate3", "separate4"):
-                self.memo[key] = self._separate(node, channels, output)
-            elif hasattr(self, "_" + cat):
-                self.memo[key] = getattr(self, "_" + cat)(node, channels)
-            else:
-                self.notes.append(f"MaterialX node {node.getName()} ({cat}) of {self.material} is not read; "
-                                  "the input's default is used")
-                self.memo[key] = None
+            self._active.append(key)
+            self._open[key[0]] = self._open.get(key[0], 0) + 1
+            try:
+                self._evaluate(node, channels, output, key)
+            finally:
+                self._active.pop()
+                self._open[key[0]] -= 1
+                if not self._open[key[0]]:
+                    del self._open[key[0]]
         return self.memo[key]
+
+    def _evaluate(self, node, channels: int, output: str, key) -> None:
+        cat = node.getCategory()
+        if cat in ("separate2", "separate3", "separate4"):
+            self.memo[key] = self._separate(node, channels, output)
+        elif hasattr(self, "_" + cat):
+            self.memo[key] = getattr(self, "_" + cat)(node, channels)
+        else:
+            self.notes.append(f"MaterialX node {node.getName()} ({cat}) of {self.material} is not read; "
+                              "the input's default is used")
+            self.memo[key] = None
 
     def _texcoords(self, node):
         """The st primvar an image reads: its texcoord input's texcoord/geompropvalue node."""
@@ -431,8 +449,51 @@ def _weighted(weight: Value, colour: Value) -> Value:
                                                                             colour, channels=3)
 
 
+#: The deepest chain of nodes a graph may have: each node is a few Python frames, evaluated
+#: on a thread with a stack large enough for this many (a graph deeper than any look a
+#: studio writes is refused, naming the document, rather than crashing the interpreter).
+MAX_GRAPH_DEPTH = 20_000
+
+
 def surface(material_node, document: str, images: Images, working: str) -> Surface:
-    """The :class:`Surface` of a MaterialX ``surfacematerial`` (module docstring)."""
+    """The :class:`Surface` of a MaterialX ``surfacematerial`` (module docstring), evaluated
+    where a chain of :data:`MAX_GRAPH_DEPTH` nodes fits (:func:`_deep`)."""
+    return _deep(lambda: _surface(material_node, document, images, working), document)
+
+
+def _deep(fn, document: str):
+    """``fn()`` on a thread whose stack and recursion limit take a graph of
+    :data:`MAX_GRAPH_DEPTH` nodes; its exception re-raised here (RecursionError: an IblError
+    naming ``document``)."""
+    import sys
+    import threading
+
+    out: dict = {}
+
+    def run():
+        try:
+            out["value"] = fn()
+        except BaseException as exc:
+            out["error"] = exc
+
+    old_limit, old_stack = sys.getrecursionlimit(), threading.stack_size()
+    sys.setrecursionlimit(max(old_limit, 8 * MAX_GRAPH_DEPTH))
+    threading.stack_size(512 << 20)  # virtual: only the frames used are touched
+    try:
+        t = threading.Thread(target=run, name="mtlx-graph")
+        t.start()
+        t.join()
+    finally:
+        threading.stack_size(old_stack)
+        sys.setrecursionlimit(old_limit)
+    if isinstance(out.get("error"), RecursionError):
+        raise IblError(f"{document}: a MaterialX node graph deeper than {MAX_GRAPH_DEPTH:,} nodes") from None
+    if "error" in out:
+        raise out["error"]
+    return out["value"]
+
+
+def _surface(material_node, document: str, images: Images, working: str) -> Surface:
     import MaterialX as mx
 
     name = f"{Path(document).name}:{material_node.getName()}"
