@@ -84,21 +84,38 @@ def _c_order(a):
     return a if a.flags.c_contiguous else a.copy(order="C")
 
 
-def encode_entry(text: str, meta: dict, arrays: dict) -> bytes:
-    """The bytes of an entry (module docstring) holding ``arrays`` under key ``text``."""
+def _entry_parts(text: str, meta: dict, arrays: dict):
+    """The pieces of an entry (module docstring), in file order: the prefix and header, then
+    each array's bytes as a view (no copy) and its padding."""
     import numpy as np
 
-    specs, blobs, offset = {}, [], 0
+    specs, views, offset = {}, [], 0
     for name in sorted(arrays):
         a = _c_order(arrays[name])
         specs[name] = {"dtype": a.dtype.str, "shape": list(a.shape), "offset": offset, "crc32": array_crc(name, a)}
-        raw = a.reshape(-1).view(np.uint8).tobytes()
-        blobs.append(raw + bytes(-len(raw) % _ALIGN))
-        offset += len(blobs[-1])
+        raw = memoryview(a.reshape(-1).view(np.uint8))
+        views.append((raw, bytes(-len(raw) % _ALIGN)))
+        offset += len(raw) + len(views[-1][1])
     header = json.dumps({"key": text, "meta": meta, "arrays": specs}, separators=(",", ":")).encode()
     header += b" " * (-(_PREFIX + len(header)) % _ALIGN)
-    return b"".join([MAGIC, len(header).to_bytes(8, "little"), zlib.crc32(header).to_bytes(4, "little"),
-                     header, *blobs])
+    yield MAGIC + len(header).to_bytes(8, "little") + zlib.crc32(header).to_bytes(4, "little") + header
+    for raw, pad in views:
+        yield raw
+        if pad:
+            yield pad
+
+
+def encode_entry(text: str, meta: dict, arrays: dict) -> bytes:
+    """The bytes of an entry (module docstring) holding ``arrays`` under key ``text``."""
+    return b"".join(bytes(part) for part in _entry_parts(text, meta, arrays))
+
+
+def write_entry(path: Path, text: str, meta: dict, arrays: dict) -> None:
+    """:func:`encode_entry`'s bytes written to ``path`` piece by piece: the arrays go from
+    memory to the file without a copy (a scene's bounce operator is a large part of it)."""
+    with open(path, "wb") as f:
+        for part in _entry_parts(text, meta, arrays):
+            f.write(part)
 
 
 def _read_header(f) -> tuple[bytes, dict]:
@@ -270,9 +287,8 @@ class Cache:
             return
         path = self.path(digest)
         path.parent.mkdir(parents=True, exist_ok=True)
-        data = encode_entry(text, meta, arrays)
         with atomic_path(path) as tmp:
-            tmp.write_bytes(data)
+            write_entry(tmp, text, meta, arrays)
         with contextlib.suppress(OSError):  # the same key's entry in the format before (.npz): superseded
             path.with_suffix(".npz").unlink()
 

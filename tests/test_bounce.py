@@ -157,7 +157,7 @@ def test_in_a_closed_box_each_row_of_w_sums_to_one_and_constant_light_converges_
     tn = bounce.triangle_normals(verts, tris, topo.tri_corners, normals, topo)
     *_, W, back = trace_mesh(occl, mesh, 0, 64, None, (topo, tn, None))
     assert np.allclose(W.row_sums(), 1.0, atol=1e-5) and back.max() == 0
-    g = bounce.Gather(W, back)
+    g = bounce.Gather(bounce.RowBlocks([W], W.shape), back)
     rho = np.full((topo.receivers, 3), 0.5, np.float32)
     E0 = np.full((1, topo.receivers, 3), 2.0)
     res = bounce.interreflect(topo, [g], [E0], rho, 60)

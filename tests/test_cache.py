@@ -384,3 +384,15 @@ def test_the_lock_does_not_follow_a_planted_symlink(tmp_path):
     with cache.lock(digest):
         pass
     assert not target.exists() and lock.is_symlink()
+
+
+def test_an_entry_is_written_piece_by_piece_with_the_same_bytes(tmp_path):
+    """write_entry streams the arrays from memory (no joined copy of a large entry) and
+    writes exactly encode_entry's bytes."""
+    from pipeline.cache import write_entry
+
+    arrays = {"W.data": np.arange(1000, dtype=np.float32), "n": np.arange(7), "E": np.ones((3, 5, 3))}
+    write_entry(tmp_path / "e.ibc", "key", {"m": 1}, arrays)
+    assert (tmp_path / "e.ibc").read_bytes() == encode_entry("key", {"m": 1}, arrays)
+    text, meta, got = read_entry(tmp_path / "e.ibc")
+    assert text == "key" and np.array_equal(got["W.data"], arrays["W.data"])

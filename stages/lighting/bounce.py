@@ -208,42 +208,72 @@ def stack_rows(rows: list, n: int, corners: int) -> Sparse:
     return Sparse(indptr, indices, data, (n, corners))
 
 
+@dataclass(eq=False)
+class RowBlocks:
+    """A (rows × cols) operator kept as its row blocks (one :class:`Sparse` per traced mesh,
+    stacked in order): never joined, so a scene's W is held once, not twice while it is
+    copied."""
+
+    blocks: list
+    shape: tuple[int, int]
+
+    def apply(self, X: np.ndarray) -> np.ndarray:
+        """``self @ X`` for X (cols, 3): (rows, 3) float64."""
+        out = np.empty((self.shape[0], 3))
+        a = 0
+        for blk in self.blocks:
+            out[a:a + blk.shape[0]] = blk.apply(X)
+            a += blk.shape[0]
+        return out
+
+    def row_sums(self) -> np.ndarray:
+        return np.concatenate([blk.row_sums() for blk in self.blocks]) if self.blocks else np.zeros(0)
+
+    @property
+    def nnz(self) -> int:
+        return sum(len(blk.data) for blk in self.blocks)
+
+
 def join_gathers(per_mesh_W: list, per_mesh_back: list) -> Gather:
     """The scene's :class:`Gather` from each mesh's rows and back-face shares."""
-    starts = np.cumsum([0] + [len(w.data) for w in per_mesh_W])
-    indptr = np.concatenate([np.zeros(1, np.int64)] + [w.indptr[1:] + s for w, s in zip(per_mesh_W, starts)])
     rows = sum(w.shape[0] for w in per_mesh_W)
-    corners = per_mesh_W[0].shape[1] if per_mesh_W else 0
-    W = Sparse(indptr.astype(np.int64),
-               np.concatenate([w.indices for w in per_mesh_W]) if per_mesh_W else np.zeros(0, np.int32),
-               np.concatenate([w.data for w in per_mesh_W]) if per_mesh_W else np.zeros(0, np.float32),
-               (rows, corners))
     back = np.concatenate(per_mesh_back).astype(np.float32) if per_mesh_back else np.zeros(0, np.float32)
-    return Gather(W, back)
+    return Gather(RowBlocks(list(per_mesh_W), (rows, rows)), back)
 
 
 def encode_gather(g) -> dict:
-    return {"W.indptr": g.W.indptr, "W.indices": g.W.indices, "W.data": g.W.data, "W.back": g.back}
+    out = {"W.back": g.back}
+    for i, blk in enumerate(g.W.blocks):
+        out.update({f"W.{i}.indptr": blk.indptr, f"W.{i}.indices": blk.indices, f"W.{i}.data": blk.data})
+    return out
 
 
 def decode_gather(arrays: dict, topo: Topology):
-    """A cached :class:`Gather`, checked against ``topo`` (ValueError: a bad entry)."""
-    indptr, indices, data, back = (arrays[f"W.{k}"] for k in ("indptr", "indices", "data", "back"))
-    R, C = topo.receivers, topo.receivers
-    if indptr.dtype != np.int64 or indices.dtype != np.int32 or data.dtype != np.float32 \
-            or indptr.shape != (R + 1,) or back.shape != (R,) or indices.shape != data.shape \
-            or indptr[0] != 0 or indptr[-1] != len(data) or (np.diff(indptr) < 0).any() \
-            or (len(indices) and (indices.min() < 0 or indices.max() >= C)):
+    """A cached :class:`Gather`, checked against ``topo`` (ValueError: a bad entry): one block
+    per traced mesh, as :func:`topology` numbers them."""
+    R = topo.receivers
+    back = arrays["W.back"]
+    if back.shape != (R,):
         raise ValueError("the entry's bounce operator does not fit the receivers")
-    return Gather(Sparse(indptr, indices, data, (R, C)), back)
+    blocks = []
+    for i in range(len(topo.element_offsets) - 1):
+        n = int(topo.element_offsets[i + 1] - topo.element_offsets[i])
+        indptr, indices, data = (arrays[f"W.{i}.{k}"] for k in ("indptr", "indices", "data"))
+        if indptr.dtype != np.int64 or indices.dtype != np.int32 or data.dtype != np.float32 \
+                or indptr.shape != (n + 1,) or indices.shape != data.shape or indptr[0] != 0 \
+                or indptr[-1] != len(data) or (np.diff(indptr) < 0).any() \
+                or (len(indices) and (indices.min() < 0 or indices.max() >= R)):
+            raise ValueError("the entry's bounce operator does not fit the receivers")
+        blocks.append(Sparse(indptr, indices, data, (n, R)))
+    return Gather(RowBlocks(blocks, (R, R)), back)
 
 
 @dataclass(eq=False)
 class Gather:
-    """One traced configuration's bounce operator: W (receivers × corners, a :class:`Sparse`)
+    """One traced configuration's bounce operator: W (receivers × receivers, as row blocks)
     and each receiver's share of rays that hit back faces."""
 
-    W: Sparse
+    W: RowBlocks
     back: np.ndarray  # (R,) float32
 
     @property
@@ -289,7 +319,7 @@ class Bounced:
     capped: bool = False
 
 
-def _bounce_sum(W: Sparse, E0: np.ndarray, rho: np.ndarray, cap: int, auto: bool):
+def _bounce_sum(W, E0: np.ndarray, rho: np.ndarray, cap: int, auto: bool):
     """(Σ of up to ``cap`` bounces of E0 (R, 3), bounces taken, tail factor, last share)."""
     Eb, total = E0, np.zeros_like(E0)
     base = float(E0.sum())
