@@ -1010,20 +1010,14 @@ fail:
 
 typedef struct { int32_t col; float w; } Entry;
 
-static int
-entry_cmp(const void *a, const void *b)
-{
-    const int32_t x = ((const Entry *)a)->col, y = ((const Entry *)b)->col;
-    return (x > y) - (x < y);
-}
-
 PyDoc_STRVAR(gather_rows_doc,
-"gather_rows(prim, u, v, D, K, tri_corners, tri_normal, tri_level, tri_sub, n_corners, cols, weights, nnz, back,\n"
-"            i0, i1)\n\n"
+"gather_rows(prim, u, v, D, K, tri_corners, tri_normal, tri_level, tri_sub, corner_ok, corner_element,\n"
+"            n_corners, cols, weights, nnz, back, n_elements, i0, i1)\n\n"
 "stages.lighting.bounce.gather_rows for receivers i0..i1 of a batch of m receivers' K rays each\n"
 "(receiver-major): every ray that hit a triangle's front (D . tri_normal < 0) adds its\n"
 "barycentrics (1 - u - v, u, v) / K to the triangle's three corners; receiver i's distinct\n"
-"corners, ascending, go to cols[i, :nnz[i]] (int32) with their summed weights (float32), each\n"
+"columns (the corners' elements < n_elements), in first-hit order, go to cols[i, :nnz[i]] (int32)\n"
+"with their summed weights (float32), each\n"
 "row of width 3 K; back[i] counts its rays that hit a back face. prim (m K,) int32 (-1: sky),\n"
 "u, v (m K,) float32, D (m K, 3) float32, tri_corners (F, 3) int64 < n_corners, tri_normal\n"
 "(F, 3) float32. A triangle of tri_level k > 1 (int32 (F,)) is read from its grid of bounce sources\n"
@@ -1041,8 +1035,14 @@ gather_loop(const int32_t *prim, const float *U, const float *V, const float *D,
 {
     const Py_ssize_t width = 3 * K;
     Entry *buf = malloc(sizeof(Entry) * (size_t)(width > 0 ? width : 1));
-    if (!buf)
+    int32_t *slot = malloc(sizeof(int32_t) * (size_t)(n_elements > 0 ? n_elements : 1)); /* column -> its entry */
+    if (!buf || !slot) {
+        free(buf);
+        free(slot);
         return -2;
+    }
+    for (int64_t j = 0; j < n_elements; j++)
+        slot[j] = -1;
     const float inv = 1.0f / (float)K;
     int bad = 0;
     for (Py_ssize_t i = i0; i < i1 && !bad; i++) {
@@ -1093,19 +1093,24 @@ gather_loop(const int32_t *prim, const float *U, const float *V, const float *D,
             buf[n].col = (int32_t)e2; buf[n++].w = w2 * inv;
         }
         if (bad) break;
-        qsort(buf, (size_t)n, sizeof(Entry), entry_cmp);
+        /* duplicates summed through a column -> slot table (linear, no sort; columns in
+           first-hit order: CSR products do not need them ascending) */
         int32_t *oc = cols + i * width;
         float *ow = wts + i * width;
         Py_ssize_t m = 0;
         for (Py_ssize_t j = 0; j < n; j++) {
-            if (m && oc[m - 1] == buf[j].col)
-                ow[m - 1] += buf[j].w;
-            else { oc[m] = buf[j].col; ow[m] = buf[j].w; m++; }
+            const int32_t c = buf[j].col;
+            if (slot[c] >= 0)
+                ow[slot[c]] += buf[j].w;
+            else { slot[c] = (int32_t)m; oc[m] = c; ow[m] = buf[j].w; m++; }
         }
+        for (Py_ssize_t j = 0; j < m; j++)
+            slot[oc[j]] = -1;
         nnz[i] = (int32_t)m;
         back[i] = nb;
     }
     free(buf);
+    free(slot);
     return bad;
 }
 
@@ -1113,12 +1118,12 @@ static PyObject *
 gather_rows(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 {
     Py_buffer v[14] = {{0}};
-    if (nargs != 18) {
-        PyErr_SetString(PyExc_TypeError, "gather_rows takes 18 arguments");
+    if (nargs != 19) {
+        PyErr_SetString(PyExc_TypeError, "gather_rows takes 19 arguments");
         return NULL;
     }
-    const Py_ssize_t K = PyLong_AsSsize_t(args[4]), i0 = PyLong_AsSsize_t(args[16]), i1 = PyLong_AsSsize_t(args[17]);
-    const long long n_corners = PyLong_AsLongLong(args[11]);
+    const Py_ssize_t K = PyLong_AsSsize_t(args[4]), i0 = PyLong_AsSsize_t(args[17]), i1 = PyLong_AsSsize_t(args[18]);
+    const long long n_corners = PyLong_AsLongLong(args[11]), n_el = PyLong_AsLongLong(args[16]);
     if (PyErr_Occurred())
         return NULL;
     if (arg(args[0], &v[0], 0, 4, "i", "prim") || arg(args[1], &v[1], 0, 4, "f", "u") ||
@@ -1136,12 +1141,12 @@ gather_rows(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
             count(&v[7]) != m * 3 * K || count(&v[8]) != m || count(&v[9]) != m || count(&v[10]) != F ||
             count(&v[11]) != F || count(&v[12]) != n_corners || count(&v[13]) != n_corners || i0 < 0 || i1 > m ||
             i0 > i1 ||
-            n_corners < 0 || n_corners > INT32_MAX) {
+            n_corners < 0 || n_corners > INT32_MAX || n_el < 0 || n_el > INT32_MAX) {
             PyErr_SetString(PyExc_ValueError, "gather_rows: inconsistent sizes");
             goto fail;
         }
         int bad;
-        const int64_t n_elements = INT32_MAX; /* columns index X in csr_apply, checked there */
+        const int64_t n_elements = n_el;
         Py_BEGIN_ALLOW_THREADS
         bad = gather_loop(v[0].buf, v[1].buf, v[2].buf, v[3].buf, K, v[4].buf, v[5].buf, v[10].buf, v[11].buf,
                           v[12].buf, v[13].buf, n_elements, F, (int64_t)n_corners, v[6].buf, v[7].buf, v[8].buf,

@@ -126,7 +126,7 @@ def triangle_normals(verts: np.ndarray, tris: np.ndarray, tri_corners: np.ndarra
 @dataclass(eq=False)
 class Sparse:
     """A CSR matrix (rows × cols): ``indptr`` (rows + 1,) int64, ``indices`` int32 and
-    ``data`` float32 (each row's columns ascending)."""
+    ``data`` float32 (each row's columns distinct, in no particular order)."""
 
     indptr: np.ndarray
     indices: np.ndarray
@@ -167,7 +167,7 @@ def gather_rows(prim: np.ndarray, u: np.ndarray, v: np.ndarray, D: np.ndarray, K
             np.ascontiguousarray(topo.tri_corners, np.int64), np.ascontiguousarray(tri_normal, np.float32),
             np.ascontiguousarray(topo.tri_level, np.int32), np.ascontiguousarray(topo.tri_sub, np.int64),
             np.ones(topo.corners, np.uint8) if corner_ok is None else np.ascontiguousarray(corner_ok, np.uint8),
-            np.ascontiguousarray(topo.corner_element, np.int64), topo.corners, cols, wts, nnz, back)
+            np.ascontiguousarray(topo.corner_element, np.int64), topo.corners, cols, wts, nnz, back, topo.receivers)
     in_threads(lambda r: native.gather_rows(*args, *r), ranges(rows, 256))
     keep = np.arange(3 * K)[None, :] < nnz[:, None]
     return (nnz, cols[keep], wts[keep]), back
