@@ -7,6 +7,8 @@
 * The same OpenChessSet run (bounces: auto, the default of transfer) against the same run
   with ``--bounces 0`` and no cache: the seconds ratio (target <= 1.3), peak RSS (target
   <= 3 GB), and the bounce iterations' time against the tracing (target <= 10%).
+* Throughput: the visibility stage's rays/s with its hit records against raw embreex
+  closest-hit queries on the same rays, on one and two threads (target >= 85%).
 * Growth with the receiver count: a sphere on a floor tessellated from 10k to 640k
   vertices, visibility seconds and rays/s, with the fitted exponent.
 """
@@ -122,3 +124,49 @@ def bench_growth(results):
         print(f"occlusion growth: {r['receivers']:>7} receivers: visibility {r['visibility_s']:.2f} s, "
               f"{r['rays_per_second'] / 1e6:.1f}M rays/s")
     print(f"occlusion growth: seconds ~ receivers^{exponent:.2f}")
+
+
+def bench_throughput(results):
+    """The visibility stage's rays/s with its hit records (closest hits, the bounce gather,
+    the transfer's accumulation) against raw embreex closest-hit queries on the same rays
+    (OpenChessSet's first six meshes as receivers, the whole set as occluders), on one and
+    two threads (target: the stage >= 85% of raw on two)."""
+    from stages.geometry import rays
+    from stages.geometry.mesh import per_position
+    from stages.kernels import rays as rays_kernel
+    from stages.lighting import bounce
+    from stages.lighting.visibility import trace_mesh
+    from stages.usd.scene import read_scene
+
+    scene = read_scene(SHARED / "usd/OpenChessSet/chess_set.usda", expand_instancers=True)
+    meshes = [per_position(m) for m in scene.meshes]
+    verts, tris = rays.world_triangles(meshes, lambda m: 0)
+    topo = bounce.topology(meshes)
+    tn = bounce.triangle_normals(verts, tris, topo.tri_corners, bounce.world_element_normals(meshes, lambda m: 0), topo)
+    K, row = 128, {}
+    receivers = meshes[:6]
+    O, D = [], []
+    for m in receivers:
+        P, N, G, ok = rays.receivers(m, 0)
+        idx = np.nonzero(ok)[0]
+        u0, v0 = rays.lattice(K)
+        o, d = rays_kernel.make_rays(P[idx], N[idx], G[idx], 1e-5 * np.ones(len(idx)), idx, u0, v0, rays.R2)
+        O.append(o)
+        D.append(d)
+    O, D = np.concatenate(O), np.concatenate(D)
+    for threads in (1, 2):
+        occl = rays.Occluders(verts, tris)
+        occl.threads = threads
+        t0 = time.perf_counter()
+        rays.closest(occl, O, D)
+        raw = len(O) / (time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        for m in receivers:
+            trace_mesh(occl, m, 0, K, 8, (topo, tn, None))
+        stage = len(O) / (time.perf_counter() - t0)
+        row[threads] = {"raw_rays_per_second": raw, "stage_rays_per_second": stage, "share": stage / raw}
+    results["visibility_throughput"] = {"rays": len(O), **{f"threads_{k}": v for k, v in row.items()}}
+    print(f"visibility throughput, OpenChessSet ({len(O) / 1e6:.0f}M rays, closest hits + bounce gather + SH 8): "
+          + "; ".join(f"{k} thread(s): stage {v['stage_rays_per_second'] / 1e6:.2f}M/s = {100 * v['share']:.0f}% of raw "
+                      f"embreex {v['raw_rays_per_second'] / 1e6:.2f}M/s" for k, v in row.items())
+          + " [target >= 85% on 2 threads]")

@@ -301,7 +301,7 @@ def main(argv=None) -> int:
         "huge": lambda: bench_huge_map(results),
         "render": lambda: bench_render(results),
         "reference": lambda: bench_reference(results),
-        "occlusion": lambda: _module("occlusion", results, "bench_chess", "bench_growth"),
+        "occlusion": lambda: _module("occlusion", results, "bench_chess", "bench_growth", "bench_throughput"),
         "materials": lambda: _module("materials", results, "bench_chess"),
         "specular": lambda: _module("specular", results, "bench_ladder", "bench_frames"),
         "fast": lambda: _module("fast", results, "bench_fresh_bake", "bench_upsampled", "bench_auto", "bench_shade",
