@@ -15,6 +15,8 @@ import xml.etree.ElementTree as ET
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from conftest import SHARED, read_primvar, write_image
 from scenes import mtlx_quad_scene
@@ -562,3 +564,45 @@ def test_textured_albedo_is_cached_on_the_content_of_every_input(tmp_path, run_c
     (tmp_path / "look.mtlx").write_text(doc + "<!-- edited -->")
     code, _, err = run_cli("run", scene, "-o", tmp_path / "edited.usda")
     assert code == 0 and stage_lines(err)["materials"].startswith("ran")
+
+
+_TYPES = ("string", "matrix33", "float", "color3", "color4", "vector2", "vector3", "filename", "integer", "boolean")
+_VALUES = ("", "nan", "nan, nan", "inf, 1, 1", "0.5", "0.5, 0.25, 0.125", "1, 2", "abc", "1e400, 0, 0", "-3",
+           "1,0,0, 0,1,0, 0,0,1", "true")
+
+
+@given(base_type=st.sampled_from(_TYPES), base=st.sampled_from(_VALUES), tiling_type=st.sampled_from(_TYPES),
+       tiling=st.sampled_from(_VALUES), index=st.sampled_from(("0", "1", "-1", "99", "abc", "0.5", "nan")))
+@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+def test_any_materialx_value_type_is_read_or_refused_in_one_line(tmp_path_factory, base_type, base, tiling_type,
+                                                                  tiling, index):
+    """Issue 28, class 8: a MaterialX input of any type and value (a string or a matrix for
+    a colour, NaN tiling, a texcoord index that is text or out of range) is read or refused
+    with one line naming the document; never an internal error."""
+    import io
+    from contextlib import redirect_stderr, redirect_stdout
+
+    from conftest import write_image
+    from pipeline.cli import main
+    from scenes import mtlx_quad_scene
+
+    tmp = tmp_path_factory.mktemp("mtlx")
+    write_image(tmp / "tex.png", np.full((2, 2, 3), 128, np.uint8), "uint8")
+    graph = (f'<nodegraph name="NG"><texcoord name="tc" type="vector2"><input name="index" type="integer" '
+             f'value="{index}" /></texcoord><tiledimage name="img" type="color3"><input name="file" type="filename" '
+             f'value="tex.png" /><input name="texcoord" type="vector2" nodename="tc" /><input name="uvtiling" '
+             f'type="{tiling_type}" value="{tiling}" /></tiledimage><output name="out" type="color3" nodename="img" />'
+             f'</nodegraph>')
+    doc = (f'<?xml version="1.0"?>\n<materialx version="1.39">{graph}<standard_surface name="S" type="surfaceshader">'
+           f'<input name="base_color" type="{base_type}" value="{base}" /><input name="specular_color" type="color3" '
+           f'nodegraph="NG" output="out" /></standard_surface><surfacematerial name="M" type="material"><input '
+           f'name="surfaceshader" type="surfaceshader" nodename="S" /></surfacematerial></materialx>')
+    scene = mtlx_quad_scene(tmp, doc)
+    out, err = io.StringIO(), io.StringIO()
+    with redirect_stdout(out), redirect_stderr(err):
+        code = main(["run", str(scene), "-o", str(tmp / "o.usda"), "--no-cache", "--render", str(tmp / "r.png"),
+                     "--shading", "pixel", "--size", "16x16"])
+    lines = [ln for ln in err.getvalue().splitlines() if ln.startswith("ibl-pipeline: error:")]
+    assert code in (0, 1), err.getvalue()
+    if code == 1:
+        assert len(lines) == 1 and "internal error" not in lines[0] and "look.mtlx" in lines[0], lines

@@ -192,6 +192,10 @@ _CHANNELS = {"float": 1, "color3": 3, "vector3": 3, "color4": 4, "vector4": 4, "
              "boolean": 1}
 
 
+#: MaterialX types whose values are numbers (a colour, a vector, a float, ...).
+_NUMERIC_TYPES = ("float", "integer", "boolean", "color3", "color4", "vector2", "vector3", "vector4")
+
+
 class _Graph:
     """Evaluates the inputs of one material's surface shader into Const / Field values."""
 
@@ -230,11 +234,31 @@ class _Graph:
                 return self.value(iface, channels)
         return self.constant(inp, channels)
 
-    def constant(self, inp, channels: int):
+    def numbers(self, inp, length: int | None = None, integer: bool = False, lo=None, hi=None) -> np.ndarray:
+        """The finite number(s) of input ``inp`` ((k,) float64), or an IblError naming the
+        document, the node and the input: a foreseeable bad value (a string or a matrix
+        where a colour is read, NaN, a wrong count, an index out of range) is one line."""
+        where = f"{self.document}: MaterialX input {inp.getName()} of {inp.getParent().getName()} in {self.material}"
+        if inp.getType() not in _NUMERIC_TYPES:
+            raise IblError(f"{where} has type {inp.getType()}; a number or colour is expected here")
         v = inp.getValue()
-        if v is None:
+        try:
+            arr = np.atleast_1d(np.asarray(v.asTuple() if hasattr(v, "asTuple") else v, dtype=np.float64))
+        except (TypeError, ValueError):
+            raise IblError(f"{where}: {inp.getValueString()!r} is not a number") from None
+        if arr.ndim != 1 or not np.isfinite(arr).all() or (length is not None and len(arr) != length) \
+                or (integer and not np.array_equal(arr, np.round(arr))) \
+                or (lo is not None and (arr < lo).any()) or (hi is not None and (arr > hi).any()):
+            want = f"{length} finite number(s)" if length else "finite numbers"
+            want += " that are whole" if integer else ""
+            want += f" within {lo}..{hi}" if lo is not None or hi is not None else ""
+            raise IblError(f"{where}: {inp.getValueString()!r} is not {want}")
+        return arr
+
+    def constant(self, inp, channels: int):
+        if inp.getValue() is None:
             return None
-        arr = np.atleast_1d(np.asarray(v.asTuple() if hasattr(v, "asTuple") else v, dtype=np.float64))
+        arr = self.numbers(inp)
         if inp.getType() in ("color3", "color4"):
             space = COLOR_SPACES.get(inp.getActiveColorSpace(), None)
             if space is None:
@@ -280,7 +304,7 @@ class _Graph:
             return "st"
         if up.getCategory() == "texcoord":
             index = up.getInput("index")
-            i = int(index.getValue()) if index is not None else 0
+            i = int(self.numbers(index, 1, integer=True, lo=0, hi=7)[0]) if index is not None else 0
             return "st" if i == 0 else f"st{i}"
         if up.getCategory() == "geompropvalue":
             prop = up.getInput("geomprop")
@@ -314,8 +338,8 @@ class _Graph:
         tiling, offset = (1.0, 1.0), (0.0, 0.0)
         if tiled:
             t, o = node.getInput("uvtiling"), node.getInput("uvoffset")
-            tiling = tuple(t.getValue().asTuple()) if t is not None else (1.0, 1.0)
-            offset = tuple(o.getValue().asTuple()) if o is not None else (0.0, 0.0)
+            tiling = tuple(self.numbers(t, 2)) if t is not None else (1.0, 1.0)
+            offset = tuple(self.numbers(o, 2)) if o is not None else (0.0, 0.0)
         out_channels = _CHANNELS.get(ntype, 3)
         f = image_field(self.images, str(path), space, min(out_channels, 3), wrap_s, wrap_t,
                         st_name=self._texcoords(node), tiling=tiling, offset=offset,
@@ -371,7 +395,7 @@ class _Graph:
         src = node.getInput("in")
         v = self.input(node, "in", _CHANNELS.get(src.getType(), 3) if src is not None else 3)
         idx = node.getInput("index")
-        i = int(idx.getValue()) if idx is not None else 0
+        i = int(self.numbers(idx, 1, integer=True, lo=0, hi=3)[0]) if idx is not None else 0
         return None if v is None else combine(lambda x: broadcast(x[..., i:i + 1], channels), v, channels=channels)
 
     def _separate(self, node, channels, output: str):
