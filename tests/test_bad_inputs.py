@@ -428,6 +428,28 @@ def _non_utf8_output(tmp):
     return ["run", _sphere(tmp), "-o", tmp / os.fsdecode(b"out\xff.usda"), "--no-cache"]
 
 
+def _png_bomb(tmp, as_dome: bool):
+    """A PNG of a few KB that declares 40000x20000 pixels (a decompression bomb): refused
+    from its header, as a dome texture and as a look's texture (issue 28, class 3)."""
+    import struct
+    import zlib
+
+    def chunk(kind, data):
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
+    w, h = 40000, 20000
+    raw = zlib.compress(b"\0" * (3 * w + 1) * 8)  # a few rows only: the rest is missing
+    pad = chunk(b"zzZz", bytes(3 << 20))  # an ancillary chunk: 3 MB of file, as the issue's bomb had
+    png = (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0)) + pad
+           + chunk(b"IDAT", raw) + chunk(b"IEND", b""))
+    (tmp / "bomb.png").write_bytes(png)
+    if as_dome:
+        return ["run", _sphere(tmp, dome_attrs={"inputs:texture:file": "./bomb.png"}), "--no-cache"]
+    from scenes import textured_quad_scene
+
+    return ["run", textured_quad_scene(tmp, tmp / "bomb.png"), "--no-cache"]
+
+
 def _refs_twice(tmp):
     return ["validate", _sphere(tmp), "--update-refs", tmp / "refs", "--against", tmp / "refs"]
 
@@ -443,6 +465,8 @@ CASES = [
     Case("fifo-sublayer", _fifo_sublayer, 1, "is a FIFO", fresh_process=True),
     Case("update-refs-is-against", _refs_twice, 2, "name the same directory"),
     Case("output-name-not-utf8", _non_utf8_output, 2, "not valid UTF-8"),
+    Case("png-bomb-dome", lambda t: _png_bomb(t, True), 1, "declares 40000x20000"),
+    Case("png-bomb-look", lambda t: _png_bomb(t, False), 1, "declares 40000x20000"),
     # options checked at parse time: exit 2 before any file is read
     Case("resolution-huge", _run("--resolution", "100000x50000"), 2, "at most 4096x2048"),
     Case("resolution-zero", _run("--resolution", "0x5"), 2, "positive"),

@@ -88,6 +88,20 @@ def _rgbe_copy(path: Path) -> tuple[Path | None, bool]:
     return Path(tmp), True
 
 
+#: The most pixels an image file may declare (16384²: a 16384x8192 dome is read, reduced in
+#: strips, well inside it). The declared size is checked when the file is opened, before a
+#: pixel is decoded: a small PNG that declares 40000x20000 (a decompression bomb) is refused
+#: instead of taking gigabytes.
+MAX_IMAGE_PIXELS = 1 << 28
+
+
+def check_declared_size(path, width: int, height: int) -> None:
+    """Refuse an image whose declared size exceeds :data:`MAX_IMAGE_PIXELS`."""
+    if width * height > MAX_IMAGE_PIXELS:
+        raise IblError(f"{path}: the image declares {width}x{height} pixels ({width * height:,}), more than the "
+                       f"{MAX_IMAGE_PIXELS:,} an image may have here (a decompression bomb, or a texture to reduce)")
+
+
 def _open_oiio(path: Path):
     import OpenImageIO as oiio
 
@@ -97,6 +111,12 @@ def _open_oiio(path: Path):
     inp = oiio.ImageInput.open(str(path), config)
     if inp is None:
         raise IblError(f"{path}: cannot read image: {oiio.geterror().strip() or 'unknown format'}")
+    spec = inp.spec()
+    try:
+        check_declared_size(path, int(spec.width), int(spec.height))
+    except IblError:
+        inp.close()
+        raise
     return inp
 
 
@@ -127,6 +147,7 @@ def probe(path: str | Path) -> ImageInfo:
         if "dataWindow" not in header:
             raise IblError(f"{path}: cannot read EXR: no dataWindow in the header (truncated or corrupt)")
         (x0, y0), (x1, y1) = header["dataWindow"]
+        check_declared_size(path, int(x1 - x0 + 1), int(y1 - y0 + 1))
         envmap = header.get("envmap")
         layout = {0: "latlong", 1: "cube"}.get(int(envmap)) if envmap is not None else None
         chroma = tuple(float(c) for c in header["chromaticities"]) if "chromaticities" in header else None
@@ -151,6 +172,7 @@ def probe(path: str | Path) -> ImageInfo:
 def _exr_pixels(path: Path) -> np.ndarray:
     import OpenEXR
 
+    probe(path)  # the declared size, before any pixel is decoded
     try:
         with captured_stderr() as said:  # OpenEXR prints its read errors: they become our one line
             with OpenEXR.File(str(path), separate_channels=True) as f:
