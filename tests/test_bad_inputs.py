@@ -450,6 +450,28 @@ def _png_bomb(tmp, as_dome: bool):
     return ["run", textured_quad_scene(tmp, tmp / "bomb.png"), "--no-cache"]
 
 
+def _preview_input(name: str, value: float):
+    """A sphere whose UsdPreviewSurface has ``name`` = ``value`` (issue 28, class 2)."""
+    def build(tmp):
+        from pxr import Sdf, Usd, UsdShade
+
+        scene = _sphere(tmp)
+        stage = Usd.Stage.Open(str(scene))
+        UsdShade.Shader.Get(stage, "/World/Sphere_mat/surface").CreateInput(name, Sdf.ValueTypeNames.Float).Set(value)
+        stage.GetRootLayer().Save()
+        return ["render", scene, "-o", tmp / "r.png", "--shading", "pixel", "--size", "16x16",
+                "--cache-dir", tmp.parent / "cache"]
+    return build
+
+
+def _mtlx_ior(value: str):
+    doc = ('<?xml version="1.0"?>\n<materialx version="1.39"><standard_surface name="S" type="surfaceshader">'
+           f'<input name="specular_IOR" type="float" value="{value}" /></standard_surface><surfacematerial '
+           'name="M" type="material"><input name="surfaceshader" type="surfaceshader" nodename="S" />'
+           '</surfacematerial></materialx>')
+    return _mtlx(doc)
+
+
 def _refs_twice(tmp):
     return ["validate", _sphere(tmp), "--update-refs", tmp / "refs", "--against", tmp / "refs"]
 
@@ -465,6 +487,9 @@ CASES = [
     Case("fifo-sublayer", _fifo_sublayer, 1, "is a FIFO", fresh_process=True),
     Case("update-refs-is-against", _refs_twice, 2, "name the same directory"),
     Case("output-name-not-utf8", _non_utf8_output, 2, "not valid UTF-8"),
+    Case("preview-metallic-nan", _preview_input("metallic", float("nan")), 1, "input metallic = nan is not finite"),
+    Case("preview-roughness-above-1", _preview_input("roughness", 2.0), 1, "input roughness = 2 is not within [0.0, 1.0]"),
+    Case("mtlx-ior-negative", _mtlx_ior("-1"), 1, "input ior = -1 is not a positive number"),
     Case("png-bomb-dome", lambda t: _png_bomb(t, True), 1, "declares 40000x20000"),
     Case("png-bomb-look", lambda t: _png_bomb(t, False), 1, "declares 40000x20000"),
     # options checked at parse time: exit 2 before any file is read

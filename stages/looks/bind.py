@@ -30,7 +30,18 @@ from stages.common.contract import Codec
 from stages.common.digest import blake2b
 from stages.common.errors import IblError
 from stages.geometry.mesh import element_count
-from stages.looks.graph import Const, Field, Images, MeshMaterial, SpecularParams, Surface, broadcast, combine, scalar
+from stages.looks.graph import (
+    Const,
+    Field,
+    Images,
+    MeshMaterial,
+    SpecularParams,
+    Surface,
+    broadcast,
+    check_surface,
+    combine,
+    scalar,
+)
 from stages.looks.preview_surface import DEFAULT_ALBEDO, AlbedoTexture, preview_surface
 from stages.usd import read as usd_read
 
@@ -308,6 +319,9 @@ def bind_materials(scene, working: str, ctx) -> dict:
 
     with images.decoding() as said:
         bound, docs = _bound_surfaces(scene, images, working, ctx)
+        for surface, _ in bound.values():
+            if surface is not None:
+                check_surface(surface)
         textured = [m for m in scene.meshes if bound[m.path][0] is not None
                     and isinstance(bound[m.path][0].diffuse_albedo, Field)]
         wanted = sorted({w for m in textured for w in bound[m.path][0].diffuse_albedo.images})

@@ -309,6 +309,33 @@ SURFACE_DEFAULTS = {
 }
 
 
+#: The range each surface input's constant must lie in (lo, hi; None: unbounded; ior: above
+#: 0, its formula divides by 1 + ior and a non-positive index has no meaning). A look outside
+#: its model's range is refused with one line naming the material and input (docs/cli.md).
+SURFACE_RANGES = {
+    "base_color": (0.0, None), "metallic": (0.0, 1.0), "roughness": (0.0, 1.0), "specular": (0.0, None),
+    "specular_color": (0.0, None), "use_specular_workflow": (0.0, 1.0), "ior": (1e-6, None), "clearcoat": (0.0, 1.0),
+    "clearcoat_roughness": (0.0, 1.0), "clearcoat_color": (0.0, None), "opacity": (0.0, 1.0), "transmission": (0.0, 1.0),
+}
+
+
+def check_surface(surface) -> None:
+    """Refuse a surface whose constant inputs are not finite or outside :data:`SURFACE_RANGES`
+    (an IblError naming the material and the input): no NaN or infinity can reach a render."""
+    from stages.common.errors import IblError
+
+    for name, v in surface.params.items():
+        if not isinstance(v, Const) or name not in SURFACE_RANGES:
+            continue
+        lo, hi = SURFACE_RANGES[name]
+        x = np.asarray(v.value, np.float64)
+        if not np.isfinite(x).all() or (lo is not None and (x < lo).any()) or (hi is not None and (x > hi).any()):
+            span = f"within [{lo if lo is not None else '-inf'}, {hi if hi is not None else 'inf'}]" \
+                if name != "ior" else "a positive number"
+            raise IblError(f"material {surface.material}: input {name} = {', '.join(f'{c:g}' for c in x)} is not "
+                           f"{'finite' if not np.isfinite(x).all() else span}")
+
+
 @dataclass(eq=False)
 class Surface:
     """A bound material reduced to what lighting needs: the ``model`` it came from
