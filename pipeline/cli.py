@@ -11,7 +11,7 @@ from stages.common.options import BAKE, RENDER, RUN, VALIDATE, Option, OptionErr
 
 #: CLI-only flags (what the process does, not what a run makes).
 NO_CACHE = Option("no_cache", False, "neither read nor write the cache")
-PROGRESS = Option("progress", None, "force progress bars")
+PROGRESS = Option("progress", None, "force progress bars (default: when stderr is a terminal)", const=True)
 LAYOUT = Option("layout", "automatic", "texture layout (automatic: what the file declares, else 2:1 latlong or 3:4 "
                 "cross)", choices=lambda: ("automatic", *registry_names("stages.envmap.layouts", "LAYOUTS")()),
                 commands=(BAKE,))
@@ -62,11 +62,12 @@ def _argparse_type(parse):
 
 def _add(p, o: Option) -> None:
     """One declared option as an argparse argument."""
-    kw: dict = {"dest": o.name, "help": o.help_text()}
-    if isinstance(o.default, bool) or (o.default is None and o.parse is None and o.choices is None
-                                       and o.name == "progress"):
-        kw["action"] = "store_false" if o.default is True else "store_true"
+    kw: dict = {"dest": o.name, "help": o.help_text().replace("%", "%%")}  # argparse formats help with %
+    if isinstance(o.default, bool):
+        kw["action"] = "store_false" if o.default else "store_true"
         kw["default"] = o.default
+    elif o.const is not None and o.parse is None and o.choices is None:  # a switch with a third state
+        kw.update(action="store_const", const=o.const, default=o.default)
     else:
         default = o.default
         if isinstance(default, tuple) and len(default) == 2 and all(isinstance(v, int) for v in default):

@@ -73,6 +73,16 @@ def test_each_flag_parses_to_its_declared_default(command):
         assert getattr(args, o.name) == o.default, o.name
 
 
+@pytest.mark.parametrize("command", ["run", "render", "validate", "bake"])
+def test_each_command_s_help_formats(command, capsys):
+    """--help formats every declared help text (argparse treats a bare % as a format)."""
+    from pipeline.cli import main
+
+    with pytest.raises(SystemExit) as exc:
+        main([command, "--help"])
+    assert exc.value.code == 0 and "--" in capsys.readouterr().out
+
+
 def test_the_occlusion_options_are_read_in_one_stage_file():
     """--occlusion, --occlusion-rays, --occlusion-order: declared and read in
     stages/visibility.py; the other stages follow the visibility product (and name the
