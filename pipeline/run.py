@@ -19,7 +19,7 @@ from pipeline.plan import plan, registered
 from stages.common import defaults
 from stages.common.atomic import Transaction, check_destinations
 from stages.common.errors import printable
-from stages.common.options import SCENE_COMMANDS, Option, merge, options_class, path, problems
+from stages.common.options import SCENE_COMMANDS, Option, merge, options_class, path
 from stages.common.progress import progress as progress_bar
 
 DEFAULT_RESOLUTION = defaults.RESOLUTION
@@ -62,17 +62,12 @@ def _inputs(self) -> list[Path]:
     return [Path(p) for p in (self.scene, self.env) if p is not None]
 
 
-def _problems(self) -> list[str]:
-    """The usage errors of these options (each declaration's check)."""
-    return problems(self, RunOptions.__options__)
-
-
 #: Everything ``ibl-pipeline run`` can be asked to do: one field per declared option, the
 #: runner's own and every registered stage's (each stage reads the fields it declares).
 RunOptions = options_class(
     "RunOptions", *merge(*(s.options for s in registered()), RUN_OPTIONS), frozen=False,
     doc="Everything a run was asked to do: a field per declared option (the runner's and every stage's).",
-    namespace={"output": property(_output), "requested": _requested, "inputs": _inputs, "problems": _problems})
+    namespace={"output": property(_output), "requested": _requested, "inputs": _inputs})
 
 
 @dataclass

@@ -124,17 +124,10 @@ def write_report(out_dir: Path, rep: dict, tx=None) -> list[Path]:
 
 def write_refs(refdir: Path, pts, refs, rep: dict, opts, tx=None) -> list[Path]:
     """Store the reference at the validated points (npz + json), atomically."""
-    from stages.common.atomic import output_path
+    from stages.common.atomic import make_directory, output_path
     from validation.common import save_json
 
-    refdir = Path(refdir)
-    try:
-        if tx is not None:
-            tx.mkdir(refdir)
-        else:
-            refdir.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise IblError(f"{refdir}: cannot create the reference directory: {exc.strerror}") from None
+    refdir = make_directory(refdir, tx, "reference directory")
     with output_path(refdir / "refs.npz", tx) as tmp:
         with open(tmp, "wb") as f:
             np.savez_compressed(f, points=pts.points, normals=pts.normals, E_ref=refs.unoccluded.E,

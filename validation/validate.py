@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from stages.common.atomic import Transaction, check_destinations
+from stages.common.atomic import Transaction, check_destinations, make_directory
 from stages.common.errors import IblError
 from validation.common import compare, dome_index, run_options, save_json  # noqa: F401  (re-exported)
 from validation.options import ValidateOptions
@@ -213,10 +213,7 @@ def validate(opts: ValidateOptions, stream=None) -> tuple[dict, int]:
     if out_dir.exists() and not out_dir.is_dir():
         raise IblError(f"{out_dir}: the report directory is a file")
     with Transaction() as tx:
-        try:
-            tx.mkdir(out_dir)
-        except OSError as exc:
-            raise IblError(f"{out_dir}: cannot create the report directory: {exc.strerror}") from None
+        make_directory(out_dir, tx, "report directory")
         check_destinations([out_dir / f for f in report_files], inputs)
         return _validate(opts, stream, out_dir, tx)
 

@@ -236,6 +236,20 @@ def _alive(pid: int) -> bool:
     return True
 
 
+def make_directory(directory, tx, what: str) -> Path:
+    """Create the output ``directory`` (and missing parents) in the transaction ``tx`` (None:
+    directly), or an IblError: ``DIR: cannot create the WHAT: reason``."""
+    directory = Path(directory)
+    try:
+        if tx is not None:
+            tx.mkdir(directory)
+        else:
+            directory.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise IblError(f"{directory}: cannot create the {what}: {exc.strerror}") from None
+    return directory
+
+
 def check_destinations(outputs, inputs) -> None:
     """Refuse, before anything is written, an output that would overwrite an input (after
     resolving symlinks and aliases), that two outputs share, or that cannot be written."""

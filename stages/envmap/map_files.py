@@ -18,7 +18,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from stages.common.errors import IblError
+from stages.common.atomic import make_directory
 from stages.images.io import write_exr
 
 
@@ -32,14 +32,7 @@ def export_maps(directory: str | Path, maps: dict, tx=None, specular=None) -> li
     """Write every ``{(source, hash): DiffuseMap}`` into ``directory`` (created if needed),
     and with ``specular`` (the specular stage's product) each dome's ladder, its index and
     the split-sum table."""
-    directory = Path(directory)
-    try:
-        if tx is not None:
-            tx.mkdir(directory)
-        else:
-            directory.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise IblError(f"{directory}: cannot create map directory: {exc.strerror}") from None
+    directory = make_directory(directory, tx, "map directory")
     out = []
     for (source, content_hash), dmap in maps.items():
         out.append(write_exr(directory / map_filename(source, content_hash, dmap.size), dmap.E, tx))

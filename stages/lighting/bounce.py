@@ -86,15 +86,14 @@ def topology(meshes, sources=None) -> Topology:
     extra = [s.mesh for s in sources if s is not None]
     everyone = list(meshes) + extra
     tris, corner_el, e_off, c_off = [], [], [0], [0]
-    for m in everyone:
+    for i, m in enumerate(everyone):
         nfv = len(m.face_indices)
-        i0, i1, i2, _ = fan_triangles(m.face_counts, np.arange(nfv))
-        tris.append(np.stack([i0, i1, i2], axis=1).astype(np.int64) + c_off[-1])
+        if i < len(meshes):  # the occluders' triangles (a source mesh's are its parent's, subdivided)
+            i0, i1, i2, _ = fan_triangles(m.face_counts, np.arange(nfv))
+            tris.append(np.stack([i0, i1, i2], axis=1).astype(np.int64) + c_off[-1])
         corner_el.append(element_map(m).astype(np.int64) + e_off[-1])
         e_off.append(e_off[-1] + len(m.local_normals[0]))
         c_off.append(c_off[-1] + nfv)
-    cat = lambda a, shape: np.concatenate(a) if a else np.zeros(shape, np.int64)  # noqa: E731
-    n_tri = sum(len(t) for t in tris[:len(meshes)])
     level, sub, k = [], [], len(meshes)
     for i, s in enumerate(sources):
         n = len(tris[i])
@@ -105,8 +104,9 @@ def topology(meshes, sources=None) -> Topology:
             level.append(s.level.astype(np.int32))
             sub.append(np.where(s.sub_corner >= 0, s.sub_corner + c_off[k], -1))
             k += 1
-    return Topology(cat(tris[:len(meshes)], (0, 3)) if n_tri else np.zeros((0, 3), np.int64),
-                    cat(corner_el, (0,)), np.array(e_off), np.array(c_off),
+    return Topology(np.concatenate(tris) if tris else np.zeros((0, 3), np.int64),
+                    np.concatenate(corner_el) if corner_el else np.zeros(0, np.int64), np.array(e_off),
+                    np.array(c_off),
                     np.concatenate(level) if level else np.zeros(0, np.int32),
                     np.concatenate(sub) if sub else np.zeros(0, np.int64))
 
@@ -228,10 +228,6 @@ class RowBlocks:
 
     def row_sums(self) -> np.ndarray:
         return np.concatenate([blk.row_sums() for blk in self.blocks]) if self.blocks else np.zeros(0)
-
-    @property
-    def nnz(self) -> int:
-        return sum(len(blk.data) for blk in self.blocks)
 
 
 def join_gathers(per_mesh_W: list, per_mesh_back: list) -> Gather:

@@ -36,11 +36,12 @@ def open_stage(path: str | Path):
         raise IblError(f"{path}: scene file not found")
     if path.is_dir():
         raise IblError(f"{path}: the scene is a directory, not a USD file")
-    check_layer_files(path)
+    checked = check_layer_files(path)  # held while the stage opens: USD finds them open, not parses them again
     try:
         stage = Usd.Stage.Open(str(path), Usd.Stage.LoadAll)
     except Tf.ErrorException as exc:
         raise IblError(f"{path}: cannot open USD stage: {tf_message(exc)}") from None
+    del checked  # the stage holds its layers now
     if stage is None:
         raise IblError(f"{path}: cannot open USD stage")
     return stage
@@ -64,13 +65,14 @@ def _regular(path: Path, what: str) -> None:
         raise IblError(f"{path}: {what} is {kind}, not a USD file (it would be read for ever)")
 
 
-def check_layer_files(root: Path) -> None:
+def check_layer_files(root: Path) -> list:
     """Refuse a scene whose root layer, or any layer file it composes (sublayers, references,
-    payloads, recursively), is not a regular file; the layers are opened only once checked."""
+    payloads, recursively), is not a regular file; the layers are opened only once checked.
+    Returns the layers opened, for the caller to hold while it opens the stage."""
     from pxr import Sdf
 
     _regular(Path(root), "the scene")
-    seen, todo = set(), [str(Path(root).resolve())]
+    seen, todo, layers = set(), [str(Path(root).resolve())], []
     while todo:
         p = todo.pop()
         if p in seen:
@@ -82,6 +84,7 @@ def check_layer_files(root: Path) -> None:
             layer = None
         if layer is None:
             continue
+        layers.append(layer)
         for dep in layer.GetCompositionAssetDependencies():
             dep_path = layer.ComputeAbsolutePath(dep) if dep else ""
             if not dep_path or "[" in dep_path or "://" in dep_path:
@@ -89,6 +92,7 @@ def check_layer_files(root: Path) -> None:
             if Path(dep_path).suffix.lower() in LAYER_SUFFIXES:
                 _regular(Path(dep_path), f"a layer of {Path(p).name}")
                 todo.append(dep_path)
+    return layers
 
 
 def tf_message(exc: Exception) -> str:
