@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 
 from stages.common.errors import IblError, printable
-from stages.common.options import BAKE, RENDER, RUN, VALIDATE, Option, OptionError, problems, registry_names
+from stages.common.options import BAKE, PROBES, RENDER, RUN, VALIDATE, Option, OptionError, problems, registry_names
 
 #: CLI-only flags (what the process does, not what a run makes).
 NO_CACHE = Option("no_cache", False, "neither read nor write the cache")
@@ -27,12 +27,16 @@ _OPERANDS = {
     VALIDATE: [(("scene",), {"type": Path, "help": "input .usda/.usdc/.usdz"})],
     BAKE: [(("hdr",), {"type": Path, "help": "lat-long radiance map (USD dome orientation)"}),
            (("-o", "--output"), {"type": Path, "required": True, "help": "diffuse map EXR to write"})],
+    PROBES: [(("scene",), {"type": Path, "help": "input .usda/.usdc/.usdz (never modified)"}),
+             (("-o", "--out"), {"dest": "probe_dir", "type": Path, "required": True,
+                                "help": "directory to write probe_NNNN.exr and probes.usda into"})],
 }
 _HELP = {
     RUN: "light a USD scene and write the output layer",
     RENDER: "render the lit scene with OpenGL (EGL, headless)",
     VALIDATE: "judge our per-vertex irradiance against Mitsuba 3 references",
     BAKE: "bake a lat-long HDR into a diffuse (irradiance) map EXR",
+    PROBES: "capture light probes: path-trace lat-long panoramas of the scene at positions with Mitsuba 3",
 }
 
 
@@ -45,6 +49,10 @@ def command_options(command: str) -> tuple[Option, ...]:
         from validation.options import ValidateOptions
 
         pool = ValidateOptions.__options__
+    elif command == PROBES:
+        from validation.options import CaptureOptions
+
+        pool = CaptureOptions.__options__
     else:
         pool = (*RunOptions.__options__, *BATCH_OPTIONS, NO_CACHE, PROGRESS, LAYOUT)
     return tuple(o for o in pool if command in o.commands and o.cli_flags)
@@ -63,7 +71,11 @@ def _argparse_type(parse):
 def _add(p, o: Option) -> None:
     """One declared option as an argparse argument."""
     kw: dict = {"dest": o.name, "help": o.help_text().replace("%", "%%")}  # argparse formats help with %
-    if isinstance(o.default, bool):
+    if o.repeat:
+        kw.update(action="append", default=None, type=_argparse_type(o.parse) if o.parse else str)
+        if o.metavar:
+            kw["metavar"] = o.metavar
+    elif isinstance(o.default, bool):
         kw["action"] = "store_false" if o.default else "store_true"
         kw["default"] = o.default
     elif o.const is not None and o.parse is None and o.choices is None:  # a switch with a third state
@@ -120,6 +132,9 @@ def _options_of(cls, args, parser, **given):
 
     names = {f.name for f in dataclasses.fields(cls)}
     kw = {k: v for k, v in vars(args).items() if k in names}
+    for o in cls.__options__:  # a repeatable flag: the tuple of the values given
+        if o.repeat and o.name in kw:
+            kw[o.name] = tuple(kw[o.name] or ())
     kw.update(given)
     opts = cls(**kw)
     for msg in problems(opts, cls.__options__):
@@ -334,6 +349,18 @@ def _cmd_bake(args, parser) -> int:
     return 0
 
 
+def _cmd_probes(args, parser) -> int:
+    from pipeline.cache import default_cache_dir
+    from validation.capture import capture
+    from validation.options import CaptureOptions
+
+    opts = _options_of(CaptureOptions, args, parser, cache_dir=args.cache_dir or default_cache_dir())
+    rep = capture(opts)
+    for line in rep["lines"]:
+        print(line)
+    return 0
+
+
 #: Exit statuses (OpenUSD tools' convention, plus the shell's for signals).
 EXIT_ERROR, EXIT_USAGE, EXIT_INTERRUPTED, EXIT_TERMINATED = 1, 2, 130, 143
 
@@ -380,7 +407,7 @@ def _sweep_stale_temporaries(args) -> None:
 
     paths = [getattr(args, name, None) for name in ("output", "out", "render", "sh_json")]
     dirs = [Path(p).parent for p in paths if p is not None]
-    for name in ("out_dir", "write_maps", "out"):
+    for name in ("out_dir", "write_maps", "out", "probe_dir"):
         d = getattr(args, name, None)
         if d is not None:
             dirs.append(Path(d))
@@ -402,7 +429,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser(_command_of(argv))
     args = parser.parse_args(argv)
     _check_names(args, parser)
-    commands = {"run": _cmd_run, "bake": _cmd_bake, "render": _cmd_render, "validate": _cmd_validate}
+    commands = {"run": _cmd_run, "bake": _cmd_bake, "render": _cmd_render, "validate": _cmd_validate,
+                "probes": _cmd_probes}
     main_thread = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGTERM, _raise_terminated) if main_thread else None
     try:

@@ -26,6 +26,7 @@ STAGE_MODULES = (
     "stages.export_maps",
     "stages.visibility",
     "stages.shadows",
+    "stages.probes",
     "stages.shade",
     "stages.write",
     "stages.render",

@@ -19,7 +19,7 @@ from pipeline.plan import plan, registered
 from stages.common import defaults
 from stages.common.atomic import Transaction, check_destinations
 from stages.common.errors import printable
-from stages.common.options import SCENE_COMMANDS, Option, merge, options_class, path
+from stages.common.options import PROBES, SCENE_COMMANDS, Option, merge, options_class, path
 from stages.common.progress import progress as progress_bar
 
 DEFAULT_RESOLUTION = defaults.RESOLUTION
@@ -28,7 +28,7 @@ MAPS_ONLY = Option("maps_only", False, "write no USD layer (use with --write-map
                    check=lambda o: "--maps-only needs --write-maps DIR" if o.maps_only and o.write_maps is None else None)
 CACHE_DIR = Option("cache_dir", None, "the cache of read maps, bakes, albedo and rays (the CLI's default: "
                    "$IBL_PIPELINE_CACHE or ~/.cache/ibl-pipeline; the API's: none)", parse=path, metavar="DIR",
-                   commands=SCENE_COMMANDS)
+                   commands=(*SCENE_COMMANDS, PROBES))
 DRY_RUN = Option("dry_run", False, "print the plan and exit")
 #: Not flags: what the API and the other commands ask of a run.
 WANTS = Option("wants", None, "the products asked for (None: from the flags: RunOptions.requested)", flags=(),
@@ -152,7 +152,8 @@ class _Context:
         return self.cache.file_digest(path)
 
     def note(self, text: str) -> None:
-        self.result.notes.append(text)
+        if text not in self.result.notes:
+            self.result.notes.append(text)
 
     def warn(self, text: str) -> None:
         if text not in self.result.warnings:

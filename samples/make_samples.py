@@ -9,6 +9,10 @@ Writes, into OUTDIR (default: this folder):
 * ``zup_dome1.usda`` — the same sphere on a Z-up stage lit by a ``DomeLight_1``;
 * ``gprims.usda`` — implicit Sphere, Cube, Cylinder, Cone, Capsule and Plane (tessellated by the scene stage).
 * ``spinning.usda`` — the torus, tilted 60°, spinning once about +Y over frames 1-48 (the paper's Fig. 6).
+* ``courtyard.usda`` — a sunlit courtyard beside a roofed arcade, and an actor (a sphere) walking
+  from the sun into the arcade's shade over frames 1-24; ``courtyard_probes/`` holds light probes
+  captured on a 6x2x3 grid by ``ibl-pipeline probes`` (128x64 EXRs), and ``courtyard_lit.usda``
+  is the scene with them sublayered (docs/probes.md). ``--no-probes`` skips the capture.
 
 The builders are importable so tests make their own scenes the same way.
 """
@@ -157,7 +161,105 @@ def new_stage(path: Path, up_axis: str = "Y"):
     return stage
 
 
-def make_samples(outdir: Path = ROOT) -> list[Path]:
+def grid_plane(lo, hi, n: int = 24, y: float = 0.0):
+    """(points, counts, indices, normals) of an ``n`` x ``n`` quad grid at height ``y`` over
+    x, z in ``lo``..``hi`` (2-D corners), facing +Y."""
+    xs, zs = np.linspace(lo[0], hi[0], n + 1), np.linspace(lo[1], hi[1], n + 1)
+    X, Z = np.meshgrid(xs, zs, indexing="ij")
+    pts = np.stack([X.ravel(), np.full(X.size, y), Z.ravel()], axis=1)
+    idx = lambda i, j: i * (n + 1) + j  # noqa: E731
+    quads = [[idx(i, j), idx(i, j + 1), idx(i + 1, j + 1), idx(i + 1, j)] for i in range(n) for j in range(n)]
+    return pts, np.full(len(quads), 4), np.array(quads).reshape(-1), np.tile([0.0, 1.0, 0.0], (len(pts), 1))
+
+
+def box(lo, hi, n: int = 4):
+    """(points, counts, indices, normals) of an axis-aligned box, each face an ``n`` x ``n``
+    quad grid with its own corners and outward normals (sharp edges)."""
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    pts, quads, nrm = [], [], []
+    t = np.linspace(0.0, 1.0, n + 1)
+    for axis in range(3):
+        for side in (0, 1):
+            a, b = [k for k in range(3) if k != axis]
+            if side == 0:
+                a, b = b, a  # wind counter-clockwise seen from outside
+            U, V = np.meshgrid(t, t, indexing="ij")
+            P = np.empty((U.size, 3))
+            P[:, axis] = hi[axis] if side else lo[axis]
+            P[:, a] = lo[a] + U.ravel() * (hi[a] - lo[a])
+            P[:, b] = lo[b] + V.ravel() * (hi[b] - lo[b])
+            N = np.zeros(3)
+            N[axis] = 1.0 if side else -1.0
+            base = sum(len(p) for p in pts)
+            g = base + np.arange((n + 1) ** 2).reshape(n + 1, n + 1)
+            quads += [[g[i, j], g[i + 1, j], g[i + 1, j + 1], g[i, j + 1]] for i in range(n) for j in range(n)]
+            pts.append(P)
+            nrm.append(np.tile(N, (len(P), 1)))
+    pts, nrm = np.concatenate(pts), np.concatenate(nrm)
+    q = np.array(quads)
+    # keep the winding counter-clockwise about the outward normal
+    e1, e2 = pts[q[:, 1]] - pts[q[:, 0]], pts[q[:, 2]] - pts[q[:, 0]]
+    flip = (np.cross(e1, e2) * nrm[q[:, 0]]).sum(axis=1) < 0
+    q[flip] = q[flip][:, ::-1]
+    return pts, np.full(len(q), 4), q.reshape(-1), nrm
+
+
+#: The courtyard's actor: a sphere walking from the sun into the arcade's shade.
+COURTYARD_FRAMES = (1, 24)
+COURTYARD_WALK = ((4.0, 0.6, 0.0), (-3.5, 0.6, 0.0))
+#: Where ``make_samples`` captures the courtyard's probes (``ibl-pipeline probes --grid``).
+COURTYARD_GRID = "-5,0.5,-2:5,2.5,2:6,2,3"
+
+
+def courtyard(path: Path) -> Path:
+    """The courtyard sample (module docstring): ground, an arcade (back wall, roof on a
+    front beam, open to the courtyard on +X), a side wall, the sky with its sun, the actor."""
+    from pxr import Gf, UsdGeom
+
+    stage = new_stage(path)
+    stage.SetStartTimeCode(COURTYARD_FRAMES[0])
+    stage.SetEndTimeCode(COURTYARD_FRAMES[1])
+    stage.SetTimeCodesPerSecond(24)
+    UsdGeom.Xform.Define(stage, "/World")
+    stage.SetDefaultPrim(stage.GetPrimAtPath("/World"))
+    UsdGeom.Scope.Define(stage, "/World/Set")
+    define_mesh(stage, "/World/Set/Ground", grid_plane((-7, -5), (7, 5), 28), albedo=(0.45, 0.42, 0.38))
+    define_mesh(stage, "/World/Set/BackWall", box((-7, 0, -5), (-6.5, 3.4, 5), 6), albedo=(0.7, 0.6, 0.5))
+    define_mesh(stage, "/World/Set/Roof", box((-7, 3.0, -5), (-1.0, 3.4, 5), 6), albedo=(0.55, 0.5, 0.45))
+    define_mesh(stage, "/World/Set/Beam", box((-1.4, 2.4, -5), (-1.0, 3.0, 5), 4), albedo=(0.55, 0.5, 0.45))
+    define_mesh(stage, "/World/Set/SideWall", box((-7, 0, -5.5), (7, 2.5, -5), 6), albedo=(0.6, 0.62, 0.65))
+    actor = UsdGeom.Xform.Define(stage, "/World/Actor")
+    op = actor.AddTranslateOp()
+    (a, b), (f0, f1) = COURTYARD_WALK, COURTYARD_FRAMES
+    for f in range(f0, f1 + 1):
+        s = (f - f0) / (f1 - f0)
+        op.Set(Gf.Vec3d(*(np.asarray(a) * (1 - s) + np.asarray(b) * s)), f)
+    define_mesh(stage, "/World/Actor/Body", uv_sphere(32, 16, 0.5), albedo=(0.8, 0.8, 0.8))
+    define_dome(stage, "/World/Sky", "./sky_sun.exr")
+    stage.GetRootLayer().Save()
+    return path
+
+
+def capture_courtyard_probes(scene: Path, outdir: Path) -> Path:
+    """Capture the courtyard's probes with ``ibl-pipeline probes`` (the actor excluded) and
+    write ``courtyard_lit.usda``: the scene with the probes sublayered."""
+    from pxr import Sdf
+
+    from pipeline.cli import main
+
+    code = main(["probes", str(scene), "--grid", COURTYARD_GRID, "--exclude", "/World/Actor",
+                 "--resolution", "128x64", "--spp", "64", "-o", str(outdir / "courtyard_probes")])
+    if code:
+        raise SystemExit(f"capturing the courtyard's probes failed ({code})")
+    lit = Sdf.Layer.CreateNew(str(outdir / "courtyard_lit.usda"))
+    lit.subLayerPaths.append("./courtyard_probes/probes.usda")
+    lit.subLayerPaths.append("./courtyard.usda")
+    lit.defaultPrim = "World"
+    lit.Save()
+    return outdir / "courtyard_lit.usda"
+
+
+def make_samples(outdir: Path = ROOT, probes: bool = True) -> list[Path]:
     """Write every sample into ``outdir`` and return their paths."""
     from pxr import UsdGeom
 
@@ -220,6 +322,9 @@ def make_samples(outdir: Path = ROOT) -> list[Path]:
     written.append(outdir / "gprims.usda")
 
     written.append(material_spheres(outdir / "spheres.usda"))
+    written.append(courtyard(outdir / "courtyard.usda"))
+    if probes:
+        written.append(capture_courtyard_probes(outdir / "courtyard.usda", outdir))
     return written
 
 
@@ -258,5 +363,6 @@ def material_spheres(path: Path) -> Path:
 
 
 if __name__ == "__main__":
-    for p in make_samples(Path(sys.argv[1]) if len(sys.argv) > 1 else ROOT):
+    args = [a for a in sys.argv[1:] if a != "--no-probes"]
+    for p in make_samples(Path(args[0]) if args else ROOT, probes="--no-probes" not in sys.argv):
         print(p)

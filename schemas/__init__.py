@@ -5,7 +5,37 @@ Stages import these names; none spells a primvar or attribute inline.
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
+from pathlib import Path
+
+#: The codeless USD schema the project ships (``IblLightProbe``, docs/probes.md):
+#: ``schemas/usd/plugInfo.json`` and ``generatedSchema.usda``, made from ``schema.usda``
+#: by usdGenSchema.
+USD_PLUGIN_DIR = Path(__file__).resolve().parent / "usd"
+#: The typed prim of a light probe, and its texture and factor inputs (a DomeLight's names).
+PROBE_TYPE = "IblLightProbe"
+
+
+def _add_plugin_path() -> None:
+    """Put :data:`USD_PLUGIN_DIR` on ``PXR_PLUGINPATH_NAME``: USD reads it when its plugin
+    registry starts, so a process that imports this package before ``pxr`` knows the
+    schema without importing ``pxr`` here (``--help`` stays instant)."""
+    key = "PXR_PLUGINPATH_NAME"
+    parts = [p for p in os.environ.get(key, "").split(os.pathsep) if p]
+    if str(USD_PLUGIN_DIR) not in parts:
+        os.environ[key] = os.pathsep.join([*parts, str(USD_PLUGIN_DIR)])
+
+
+def register_usd() -> None:
+    """Register the schema with USD now, for a process that loaded ``pxr`` before this
+    package (idempotent; it must run before USD's schema registry is first used)."""
+    from pxr import Plug
+
+    Plug.Registry().RegisterPlugins(str(USD_PLUGIN_DIR))
+
+
+_add_plugin_path()
 
 #: Irradiance E(N) = ∫ L(ω) max(0, N·ω) dω (W·m⁻²), color3f[].
 PRIMVAR_IRRADIANCE = "ibl:irradiance"
@@ -76,6 +106,9 @@ PRIMVARS = {
 }
 
 __all__ = [
+    "PROBE_TYPE",
+    "USD_PLUGIN_DIR",
+    "register_usd",
     "PRIMVARS",
     "PRIMVAR_OCCLUSION",
     "PRIMVAR_TRANSFER",

@@ -9,16 +9,8 @@ reader's options.
 
 from __future__ import annotations
 
-from stages.common import defaults
 from stages.common.contract import Stage
-from stages.common.options import BAKE, COLOR_SPACE, SCENE_COMMANDS, Option, int_in, options_class
-
-SANITIZE = Option("sanitize", None, "replace bad texels instead of failing: NaN/Inf by 0 (zero) or by the mean "
-                  "of their good neighbours (mean); negatives by 0", choices=("zero", "mean"), const="zero",
-                  commands=(*SCENE_COMMANDS, BAKE))
-MAX_MAP_WIDTH = Option("max_map_width", defaults.MAX_MAP_WIDTH, "lat-long maps wider than this are reduced "
-                       "(power-preserving) while read", parse=int_in(defaults.MIN_MAP_WIDTH, defaults.MAX_MAP_WIDTH_LIMIT),
-                       metavar="PIXELS")
+from stages.common.options import COLOR_SPACE, MAX_MAP_WIDTH, SANITIZE, options_class
 
 Options = options_class("RadianceOptions", SANITIZE, COLOR_SPACE, MAX_MAP_WIDTH)
 

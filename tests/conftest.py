@@ -8,6 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import schemas  # noqa: F401  (puts the IblLightProbe schema on USD's plugin path before pxr loads)
+
 ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))

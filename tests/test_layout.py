@@ -48,32 +48,33 @@ def test_every_option_is_declared_once_and_every_field_comes_from_a_declaration(
     import dataclasses
 
     from pipeline.run import RunOptions
-    from validation.options import ValidateOptions
+    from validation.options import CaptureOptions, ValidateOptions
 
     where = _option_declarations()
     twice = {n: w for n, w in where.items() if len(w) > 1 and n != "out"}
     assert not twice, twice
     assert where["out"] == ["stages/write.py", "validation/options.py"]  # the layer; validate's report directory
-    for cls in (RunOptions, ValidateOptions, *(s.options for s in registered())):
+    for cls in (RunOptions, ValidateOptions, CaptureOptions, *(s.options for s in registered())):
         declared = {o.name for o in cls.__options__}
         assert {f.name for f in dataclasses.fields(cls)} == declared
         assert declared <= set(where)
 
 
-@pytest.mark.parametrize("command", ["run", "render", "validate", "bake"])
+@pytest.mark.parametrize("command", ["run", "render", "validate", "bake", "probes"])
 def test_each_flag_parses_to_its_declared_default(command):
     """The parser is the declarations: every option of a command, parsed from no flags,
     is its declaration's default (sizes given as WxH text parse to the same tuple)."""
     from pipeline.cli import build_parser, command_options
 
     operands = {"run": ["s.usda"], "render": ["s.usda", "-o", "x.png"], "validate": ["s.usda"],
-                "bake": ["h.hdr", "-o", "x.exr"]}[command]
+                "bake": ["h.hdr", "-o", "x.exr"], "probes": ["s.usda", "-o", "d"]}[command]
     args = build_parser(command).parse_args([command, *operands])
     for o in command_options(command):
-        assert getattr(args, o.name) == o.default, o.name
+        # a repeatable flag parses to None when absent (the options' tuple is then ())
+        assert getattr(args, o.name) == (None if o.repeat else o.default), o.name
 
 
-@pytest.mark.parametrize("command", ["run", "render", "validate", "bake"])
+@pytest.mark.parametrize("command", ["run", "render", "validate", "bake", "probes"])
 def test_each_command_s_help_formats(command, capsys):
     """--help formats every declared help text (argparse treats a bare % as a format)."""
     from pipeline.cli import main

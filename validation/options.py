@@ -6,10 +6,24 @@ declarations (stages.common.options).
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 from stages.common import defaults
-from stages.common.options import VALIDATE, Option, float_in, image_size, int_in, options_class, path
+from stages.common.options import (
+    PROBES,
+    SCENE,
+    VALIDATE,
+    Option,
+    float_in,
+    grid,
+    image_size,
+    int_in,
+    options_class,
+    path,
+    point,
+    size,
+)
 
 
 def _out_dir(self) -> Path:
@@ -29,7 +43,7 @@ VALIDATE_OPTIONS = (
     Option("max_points", defaults.VALIDATE_MAX_POINTS, "validate at most this many vertices (random subset)",
            parse=int_in(1, 10**7), commands=V),
     Option("occluded", True, "skip the occluded reference (the model error)", flags=("--no-occlusion",), commands=V),
-    Option("seed", 0, "seed of the vertex subset and the sample sets", parse=int, commands=V),
+    Option("seed", 0, "seed of the vertex subset and the sample sets", parse=int, commands=(VALIDATE, PROBES)),
     Option("image", False, "also compare an OpenGL render with a Mitsuba render of the same camera", commands=V),
     Option("image_size", (320, 180), "image size WxH for --image", parse=image_size, commands=V),
     Option("image_spp", 256, "Mitsuba samples per pixel for --image", parse=int_in(1, defaults.MAX_SPP), commands=V),
@@ -61,3 +75,46 @@ def _validate_options_class():
 #: What ``ibl-pipeline validate`` was asked to do: the declarations ``run`` shares with it
 #: (scene, lighting, bake, occlusion, shading) and :data:`VALIDATE_OPTIONS`.
 ValidateOptions = _validate_options_class()
+
+
+def _panorama_size(text: str) -> tuple[int, int]:
+    w, h = size(text)
+    if w != 2 * h or not 8 <= w <= 8192:
+        from stages.common.options import OptionError
+
+        raise OptionError(f"{text}: a lat-long panorama is 2:1, 8x4 .. 8192x4096")
+    return w, h
+
+
+C = (PROBES,)
+#: ``probes``' own options (docs/probes.md, "Capture").
+CAPTURE_OPTIONS = (
+    Option("grid", None, "probes on a grid: corners X0,Y0,Z0 and X1,Y1,Z1 (world units), NX x NY x NZ probes",
+           parse=grid, metavar="X0,Y0,Z0:X1,Y1,Z1:NX,NY,NZ", commands=C,
+           check=lambda o: "give --grid or --at (where to capture)" if o.grid is None and not o.at else
+           ("give --grid or --at, not both" if o.grid is not None and o.at else None)),
+    Option("at", (), "a probe at X,Y,Z (world units); repeat for more", parse=point, metavar="X,Y,Z", commands=C,
+           repeat=True),
+    Option("panorama_size", (128, 64), "panorama size WxH (2:1 lat-long)", parse=_panorama_size,
+           flags=("--resolution",), metavar="WxH", commands=C),
+    Option("capture_spp", 64, "Mitsuba path samples per panorama texel", parse=int_in(1, defaults.MAX_SPP),
+           flags=("--spp",), commands=C),
+    Option("exclude", (), "leave the meshes at or under PATH out of the capture (the actors); repeat for more",
+           metavar="PATH", commands=C, repeat=True),
+    Option("time", None, "the time code to capture the scene at (default: its default time)",
+           parse=float_in(), metavar="T", commands=C),
+)
+
+
+def _capture_options_class():
+    from pipeline.run import RunOptions
+
+    shared = [o for o in RunOptions.__options__ if PROBES in o.commands and o is not SCENE]
+    seed = next(o for o in VALIDATE_OPTIONS if o.name == "seed")
+    return options_class("CaptureOptions", SCENE, Option("probe_dir", dataclasses.MISSING, "the directory to write", flags=(), commands=()),
+                         *shared, *CAPTURE_OPTIONS, seed, frozen=True,
+                         doc="What ``ibl-pipeline probes`` was asked to do.")
+
+
+#: What ``ibl-pipeline probes`` was asked to do.
+CaptureOptions = _capture_options_class()

@@ -24,7 +24,7 @@ from typing import Any
 from stages.common import defaults
 
 #: The commands an option can belong to.
-RUN, RENDER, VALIDATE, BAKE = "run", "render", "validate", "bake"
+RUN, RENDER, VALIDATE, BAKE, PROBES = "run", "render", "validate", "bake", "probes"
 #: Options of every command that reads a scene.
 SCENE_COMMANDS = (RUN, RENDER, VALIDATE)
 
@@ -60,6 +60,8 @@ class Option:
         (``--write-transfer needs --occlusion transfer``).
     metavar, const
         argparse's: the placeholder in ``--help``; the value of a flag given without one.
+    repeat
+        The flag may be given several times; the value is the tuple of the parsed ones.
     """
 
     name: str
@@ -72,6 +74,7 @@ class Option:
     check: Callable[[Any], str | None] | None = None
     metavar: str | None = None
     const: Any = None
+    repeat: bool = False
 
     @property
     def cli_flags(self) -> tuple[str, ...]:
@@ -212,6 +215,46 @@ def path(text: str) -> Path:
     return Path(text)
 
 
+def point(text: str) -> tuple[float, float, float]:
+    """``X,Y,Z`` -> three finite floats.
+
+    >>> point("1,2.5,-3")
+    (1.0, 2.5, -3.0)
+    """
+    try:
+        v = tuple(float(x) for x in text.split(","))
+    except ValueError:
+        v = ()
+    if len(v) != 3 or not all(map(math.isfinite, v)):
+        raise OptionError(f"expected X,Y,Z (three finite numbers), got {text!r}")
+    return v
+
+
+def grid(text: str) -> tuple[tuple[float, float, float], tuple[float, float, float], tuple[int, int, int]]:
+    """``X0,Y0,Z0:X1,Y1,Z1:NX,NY,NZ`` -> (corner, opposite corner, probes along each axis):
+    finite corners, 1..64 probes an axis, and an axis with more than one probe has extent.
+
+    >>> grid("0,0,0:2,1,0:3,2,1")
+    ((0.0, 0.0, 0.0), (2.0, 1.0, 0.0), (3, 2, 1))
+    """
+    parts = text.split(":")
+    if len(parts) != 3:
+        raise OptionError(f"expected X0,Y0,Z0:X1,Y1,Z1:NX,NY,NZ, got {text!r}")
+    lo, hi = point(parts[0]), point(parts[1])
+    try:
+        n = tuple(int(x) for x in parts[2].split(","))
+    except ValueError:
+        n = ()
+    if len(n) != 3:
+        raise OptionError(f"expected three probe counts NX,NY,NZ after the second ':', got {parts[2]!r}")
+    if min(n) < 1 or max(n) > 64:
+        raise OptionError(f"probe counts {parts[2]} must each be 1..64 (a grid of zero cells has no probes)")
+    for axis, a, b, k in zip("XYZ", lo, hi, n):
+        if k > 1 and a == b:
+            raise OptionError(f"{k} probes along {axis} between {a:g} and {b:g}: the grid has no extent there")
+    return lo, hi, n
+
+
 # --- options several stages read ---------------------------------------------------------
 
 def registry_names(module: str, registry: str) -> Callable[[], tuple[str, ...]]:
@@ -228,7 +271,7 @@ SCENE = Option("scene", dataclasses.MISSING, "input .usda/.usdc/.usdz (never mod
                commands=SCENE_COMMANDS)
 COLOR_SPACE = Option(
     "color_space", defaults.DEFAULT_WORKING_SPACE, "linear working colour space of the bake, the references and "
-    "every colour written (primvars, EXR)", choices=defaults.WORKING_SPACES, commands=(*SCENE_COMMANDS, BAKE))
+    "every colour written (primvars, EXR)", choices=defaults.WORKING_SPACES, commands=(*SCENE_COMMANDS, BAKE, PROBES))
 RESOLUTION = Option(
     "resolution", defaults.RESOLUTION, "diffuse-map size WxH (at most {}x{})".format(*defaults.MAX_RESOLUTION),
     parse=map_size, commands=(*SCENE_COMMANDS, BAKE))
@@ -259,3 +302,9 @@ SHADING = Option("shading", "vertex", "vertex: the paper's per-vertex colours; p
                  choices=("vertex", "pixel"), commands=SCENE_COMMANDS)
 SPECULAR = Option("specular", "on", "pixel shading: the materials' specular lobes from the dome's prefiltered "
                   "ladder (on), or diffuse only (off)", choices=("on", "off"), commands=SCENE_COMMANDS)
+SANITIZE = Option("sanitize", None, "replace bad texels instead of failing: NaN/Inf by 0 (zero) or by the mean "
+                  "of their good neighbours (mean); negatives by 0", choices=("zero", "mean"), const="zero",
+                  commands=(*SCENE_COMMANDS, BAKE, PROBES))
+MAX_MAP_WIDTH = Option("max_map_width", defaults.MAX_MAP_WIDTH, "lat-long maps wider than this are reduced "
+                       "(power-preserving) while read", parse=int_in(defaults.MIN_MAP_WIDTH, defaults.MAX_MAP_WIDTH_LIMIT),
+                       metavar="PIXELS")

@@ -325,7 +325,8 @@ def blackbody_rgb(kelvin: float) -> np.ndarray:
     return np.array(UsdLux.BlackbodyTemperatureAsRgb(float(kelvin)), dtype=np.float64)
 
 
-def dome_radiance(dome, radiance_map: RadianceMap, working_space: str = DEFAULT_WORKING_SPACE) -> DomeRadiance:
+def dome_radiance(dome, radiance_map: RadianceMap, working_space: str = DEFAULT_WORKING_SPACE,
+                  what: str = "dome") -> DomeRadiance:
     """Combine a dome's per-time inputs (a ``scene.DomeData``) with its texture map.
 
     ``inputs:color`` (in the colour space authored on it, else linear Rec.709) and the
@@ -342,13 +343,13 @@ def dome_radiance(dome, radiance_map: RadianceMap, working_space: str = DEFAULT_
             s = s * (m_bb @ blackbody_rgb(dome.color_temperature[k]))
         scale[k] = s
     if not np.isfinite(scale).all():
-        raise IblError(f"dome {dome.path}: inputs:intensity, exposure and color give a non-finite radiance scale")
+        raise IblError(f"{what} {dome.path}: inputs:intensity, exposure and color give a non-finite radiance scale")
     # E <= scale · Σ L Ω (the cosine is at most 1): refuse a scale that would overflow the
     # float32 primvars and images rather than write inf.
     peak = np.asarray(radiance_map.bound)
     worst = int(np.argmax((scale * peak).max(axis=1)))
     if (scale[worst] * peak).max() > FLOAT32_HEADROOM:
-        raise IblError(f"dome {dome.path}: inputs:intensity = {dome.intensity[worst]:g} and inputs:exposure = "
+        raise IblError(f"{what} {dome.path}: inputs:intensity = {dome.intensity[worst]:g} and inputs:exposure = "
                        f"{dome.exposure[worst]:g} scale its texels past what float32 primvars hold "
                        f"(irradiance up to {(scale[worst] * peak).max():.3g} W/m²)")
     w2d = np.stack([world_to_dome(m, dome.pole_axis) for m in dome.l2w])
@@ -396,16 +397,23 @@ def _decode_map(arrays, meta: dict) -> RadianceMap:
 _MAP_CODEC = Codec(_encode_map, _decode_map)
 
 
-def read_domes(scene, sanitize: str | None, working: str, max_width: int, ctx) -> list[DomeRadiance]:
-    """The radiance stage's product: each dome of ``scene`` with its map (read once per
-    texture, cached on the file's bytes and every reader option) and its frames and factors."""
+def read_domes(scene, sanitize: str | None, working: str, max_width: int, ctx, lights=None) -> list[DomeRadiance]:
+    """The radiance stage's product: each dome of ``scene`` (or each of ``lights``, a list of
+    ``scene.DomeData``: the light probes) with its map (read once per texture, cached on the
+    file's bytes and every reader option) and its frames and factors. A probe's texture that
+    cannot be read is one error naming the probe."""
     maps, domes = {}, []
-    for d in scene.domes:
+    for d in scene.domes if lights is None else lights:
         key = (d.texture, d.texture_format, d.texture_color_space)
         if key not in maps:
             def read(d=d):
-                return load_radiance_map(d.texture, d.texture_format, sanitize, working,
-                                         d.texture_color_space, max_width)
+                try:
+                    return load_radiance_map(d.texture, d.texture_format, sanitize, working,
+                                             d.texture_color_space, max_width)
+                except IblError as exc:
+                    if lights is None:
+                        raise
+                    raise IblError(f"light probe {d.path}: {exc}") from None
             if d.texture is None or not Path(d.texture).is_file():
                 maps[key] = read()  # untextured (a constant), or the reader's own error
             else:
@@ -418,5 +426,5 @@ def read_domes(scene, sanitize: str | None, working: str, max_width: int, ctx) -
                                        read, _MAP_CODEC, what=Path(d.texture).name)
             for w in maps[key].warnings:
                 ctx.warn(w)
-        domes.append(dome_radiance(d, maps[key], working))
+        domes.append(dome_radiance(d, maps[key], working, "dome" if lights is None else "light probe"))
     return domes

@@ -48,10 +48,12 @@ def mesh_corners(mesh, shading, material, k: int, diffuse_scale: float, working_
     """Per face-vertex corner at the mesh's time index k (and the shading's values at
     ``time``): world positions, world normals, Lo, ρ·diffuse/π, texture coordinates st
     (``st_source`` = (st, interpolation) of the textures a per-pixel render samples;
-    zeros without) and the occlusion ratio (occluded / unoccluded E; ones without occlusion)."""
+    zeros without) and the occlusion ratio (occluded / unoccluded E; ones without occlusion).
+    Without a ``shading`` (geometry and albedo alone: a capture's) Lo is zero."""
     from stages.images import color
 
-    ks = time_index(shading.times, time) if time is not None else min(k, len(shading.times) - 1)
+    ks = 0 if shading is None else \
+        time_index(shading.times, time) if time is not None else min(k, len(shading.times) - 1)
     l2w = np.asarray(mesh.l2w[k], dtype=np.float64)
     pos = world_points(mesh, k)[mesh.face_indices]
     nmap = face_varying_map(mesh.normals_interpolation, mesh.face_counts, mesh.face_indices)
@@ -59,10 +61,13 @@ def mesh_corners(mesh, shading, material, k: int, diffuse_scale: float, working_
         nmap = mesh.normal_indices[nmap]
     N, _ = world_normals(mesh.local_normals[k], l2w)
     normals = N[nmap]
-    rmap = face_varying_map(shading.radiance_interpolation, mesh.face_counts, mesh.face_indices)
-    if shading.radiance_indices is not None:
-        rmap = shading.radiance_indices[rmap]
-    Lo = shading.radiance[ks][rmap]
+    if shading is None:
+        Lo = np.zeros((len(pos), 3))
+    else:
+        rmap = face_varying_map(shading.radiance_interpolation, mesh.face_counts, mesh.face_indices)
+        if shading.radiance_indices is not None:
+            rmap = shading.radiance_indices[rmap]
+        Lo = shading.radiance[ks][rmap]
     rho = color.to_working(np.asarray(material.albedo, dtype=np.float64), material.albedo_color_space, working_space)
     if rho.ndim == 1 or material.albedo_interpolation == "constant":
         rho_c = np.broadcast_to(rho.reshape(-1)[:3], (len(pos), 3))
@@ -72,7 +77,7 @@ def mesh_corners(mesh, shading, material, k: int, diffuse_scale: float, working_
         st = st_source[0][face_varying_map(st_source[1], mesh.face_counts, mesh.face_indices)]
     else:
         st = np.zeros((len(pos), 2))
-    if shading.occlusion_ratio is not None:  # its elements are the irradiance primvar's
+    if shading is not None and shading.occlusion_ratio is not None:  # its elements are the irradiance primvar's
         emap = face_varying_map(shading.interpolation, mesh.face_counts, mesh.face_indices)
         ratio = shading.occlusion_ratio[ks][emap if shading.indices is None else shading.indices[emap]]
     else:

@@ -96,6 +96,7 @@ class Occlusion:
     path: str = ""
     write_transfer: bool = False
     order: int = 0
+    probes: tuple | None = None  # (probe_lighting, the mesh's Weights per time): ao under the probes
 
 
 def _lookup(dmap, dirs: np.ndarray, w2d: np.ndarray) -> np.ndarray:
@@ -108,6 +109,30 @@ def _lookup(dmap, dirs: np.ndarray, w2d: np.ndarray) -> np.ndarray:
     E, Ed, bad = np.empty((n, 3), np.float32), np.empty((n, 3), np.float32), np.empty(n, bool)
     shade_kernel.shade_dome(dirs, np.eye(4), w2d, dmap, 1.0, 1.0, True, E, Ed, bad)
     return E.astype(np.float64)
+
+
+def probe_blend(lighting, w, dirs: np.ndarray, t) -> tuple[np.ndarray, np.ndarray]:
+    """Light probes at world directions ``dirs`` (n, 3): ``Σ_i w_i scale_i E_i(N_i)`` and the
+    same with each probe's diffuse factor, (n, 3) float64 each (docs/probes.md). ``lighting``
+    is the ``probe_lighting`` product, ``w`` the elements' ``Weights`` at time ``t``; each
+    probe's map is looked up only at the elements it lights."""
+    n, K = w.probe.shape
+    E, Ed = np.zeros((n, 3)), np.zeros((n, 3))
+    flat_p, flat_w = w.probe.reshape(-1), w.weight.reshape(-1)
+    keep = np.flatnonzero(flat_w > 0)
+    order = keep[np.argsort(flat_p[keep], kind="stable")]
+    ids = flat_p[order]
+    bounds = np.searchsorted(ids, np.arange(len(lighting.probes) + 1))
+    for i, (probe, dmap) in enumerate(zip(lighting.probes, lighting.maps.by_dome)):
+        sel = order[bounds[i]:bounds[i + 1]]
+        if not len(sel):
+            continue
+        rows, wi = sel // K, flat_w[sel].astype(np.float64)[:, None]
+        j = probe.times.index(t) if t in probe.times else 0
+        e = _lookup(dmap, dirs[rows], probe.world_to_dome[j]) * (wi * probe.scale[j])
+        E[rows] += e
+        Ed[rows] += e * probe.diffuse[j]
+    return E, Ed
 
 
 def shade_occluded(mesh, domes, maps, occ: Occlusion):
@@ -123,6 +148,14 @@ def shade_occluded(mesh, domes, maps, occ: Occlusion):
         k = time_index(mesh.times, t)
         N, bad = world_normals(mesh.local_normals[k], mesh.l2w[k])
         degenerate = max(degenerate, int(bad.sum()))
+        if occ.probes is not None:  # ao under probes: V̄ · Σ_i w_i E_i(bent)
+            w = occ.probes[1][time_index(mesh.times, t)]
+            u, _ = probe_blend(occ.probes[0], w, N, t)
+            e, ed = probe_blend(occ.probes[0], w, vis.bent[ti], t)
+            for a in (u, e, ed):
+                a[bad] = 0.0
+            E[ti], Ed[ti], Eu[ti] = e * vis.occlusion[ti][:, None], ed * vis.occlusion[ti][:, None], u
+            continue
         for q, (dome, dmap) in enumerate(zip(domes, maps)):
             j = dome.times.index(t) if t in dome.times else 0
             w2d = dome.world_to_dome[j]
@@ -158,7 +191,7 @@ def shade_occluded(mesh, domes, maps, occ: Occlusion):
 
 def shade_mesh(mesh, domes, maps, working_space: str = DEFAULT_WORKING_SPACE,
                reference: bool = False, occlusion: Occlusion | None = None, material=None,
-               occluded=None, indirect: np.ndarray | None = None) -> MeshShading:
+               occluded=None, indirect: np.ndarray | None = None, probes: tuple | None = None) -> MeshShading:
     """Shade one ``scene.MeshData`` under ``domes`` (radiance.DomeRadiance) with ``maps``.
 
     ``maps[k]`` is the :class:`~stages.envmap.diffuse_map.DiffuseMap` of ``domes[k]``'s texture. E is in
@@ -171,7 +204,9 @@ def shade_mesh(mesh, domes, maps, working_space: str = DEFAULT_WORKING_SPACE,
     ``material_graph.MeshMaterial``; None: ρ = 0.18) gives the diffuse albedo.
     ``occluded`` is :func:`shade_occluded`'s result where the caller has it already;
     ``indirect`` (T, n, 3) the E the bounces add (:mod:`stages.lighting.bounce`): E is then
-    their sum, and both parts are written too.
+    their sum, and both parts are written too. ``probes`` (the ``probe_lighting`` product
+    and this mesh's weights per time) lights it by the probes around each element instead
+    of the domes (:func:`probe_blend`).
     """
     from stages.images import color
     from stages.kernels import shade as shade_kernel
@@ -196,6 +231,16 @@ def shade_mesh(mesh, domes, maps, working_space: str = DEFAULT_WORKING_SPACE,
                      schemas.PRIMVAR_IRRADIANCE_INDIRECT: indirect}
             E, Ed = E + indirect, Ed + indirect
         ratio = np.divide(E, Eu, out=np.ones_like(E), where=Eu > 1e-30).astype(np.float32)
+        lo_done = False
+    elif probes is not None:
+        E = np.empty((T, n_values, 3), dtype=np.float32)
+        Ed = np.empty_like(E)
+        for k, t in enumerate(mesh.times):
+            N, bad = world_normals(mesh.local_normals[k], mesh.l2w[k])
+            degenerate = max(degenerate, int(bad.sum()))
+            e, ed = probe_blend(probes[0], probes[1][k], N, t)
+            e[bad] = ed[bad] = 0.0
+            E[k], Ed[k] = e, ed
         lo_done = False
     elif not reference and domes:
         # One fused float32 pass per dome (stages.kernels.shade); for a constant albedo the
@@ -261,24 +306,44 @@ def shade_mesh(mesh, domes, maps, working_space: str = DEFAULT_WORKING_SPACE,
 
 
 def shade_scene(where: str, scene, materials: dict, domes, maps, vis, shadows, working: str,
-                write_transfer: bool, ctx) -> list[MeshShading]:
+                write_transfer: bool, ctx, probes=None) -> list[MeshShading]:
     """The shade stage's product: every mesh's primvars (:func:`shade_mesh`), with the
-    occlusion model of ``vis`` (None: the paper's unoccluded lookup)."""
+    occlusion model of ``vis`` (None: the paper's unoccluded lookup), lit by the light
+    probes of ``probes`` (the ``probe_lighting`` product; None: by the domes)."""
+    from stages.geometry.mesh import per_position
+
     if not scene.meshes:
         raise IblError(f"{where}: no meshes to light" +
                        (f" ({len(scene.skipped)} prims skipped)" if scene.skipped else ""))
+    if probes is not None and vis is not None and vis.model == "transfer":
+        raise IblError(f"{where}: --occlusion transfer under light probes is not supported yet "
+                       "(pass --occlusion ao, or --probes off to light by the domes)")
+
+    def lit_by(m):
+        return None if probes is None else (probes, probes.meshes[m.path])
 
     def occlusion_of(m):
         if vis is None:
             return None
         return Occlusion(vis.model, vis.meshes[m.path], shadows, m.path, write_transfer and vis.model == "transfer",
-                         vis.order)
+                         vis.order, lit_by(m))
 
-    meshes = scene.meshes if vis is None else vis.receivers
+    if vis is not None:
+        meshes = vis.receivers
+    else:  # under probes E varies over a surface: one element per position
+        meshes = scene.meshes if probes is None else [per_position(m) for m in scene.meshes]
+    if probes is not None:
+        ctx.note(f"lit by {len(probes.probes)} light probe(s) ({probes.layout_kind}, {probes.scheme}) instead of "
+                 f"the dome(s)" + (f"; {probes.blocked} element(s) had probes behind the static set "
+                                   f"({len(probes.static)} mesh(es)) taken out" if probes.blocked else ""))
+        if probes.unseen:
+            ctx.warn(f"{probes.unseen} element(s) see no light probe past the static set: their tetrahedral "
+                     "weights are kept (they may leak)")
     if vis is not None and vis.bounces and vis.gathers:
         shadings = _shade_bounced(meshes, materials, domes, maps, vis, occlusion_of, working, ctx)
     else:
-        shadings = [shade_mesh(m, domes, maps.by_dome, working, occlusion=occlusion_of(m), material=materials[m.path])
+        shadings = [shade_mesh(m, domes, maps.by_dome, working, occlusion=occlusion_of(m), material=materials[m.path],
+                               probes=lit_by(m) if vis is None else None)
                     for m in ctx.progress(meshes, "shade")]
     clamped = sum(s.clamped for s in shadings)
     if clamped:

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+import schemas
 from stages.common.capture import captured_stderr
 from stages.common.errors import IblError
 
@@ -31,6 +32,7 @@ def open_stage(path: str | Path):
     """Open a USD stage with every payload loaded; IblError on a missing or bad file."""
     from pxr import Tf, Usd
 
+    schemas.register_usd()  # IblLightProbe, where pxr was loaded before the schemas package
     path = Path(path)
     if not path.exists():
         raise IblError(f"{path}: scene file not found")

@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+import schemas
 from stages.common.errors import IblError
 from stages.geometry.mesh import element_count, repair_normals, smooth_normals
 from stages.usd import read as usd_read
@@ -127,6 +128,9 @@ class SceneData:
     usd_stage: object = field(default=None, repr=False)  # the composed stage, for the materials stage
     mtlx_arcs: int = 0  # USD's warnings about .mtlx arcs it cannot compose (the materials stage reads them)
     warnings: list[str] = field(default_factory=list)  # what reading noticed (meshes left out, ...)
+    #: ``IblLightProbe`` prims (docs/probes.md): a dome's inputs each, ``schema`` "IblLightProbe",
+    #: pole axis Y (identity = a DomeLight's default orientation); positions are ``l2w[k][3, :3]``.
+    probes: list[DomeData] = field(default_factory=list)
 
 
 class SkipPrim(Exception):
@@ -210,7 +214,7 @@ def _read_stage(stage, path, expand_instancers: bool, sample_times, where: dict)
             stage.GetSessionLayer().ImportFromString(expansion.layer_text)
     done = {p for p, _ in expansion.expanded} | {p for p, _ in expansion.skipped} if expansion else set()
 
-    dome_prims, mesh_prims = [], []
+    dome_prims, mesh_prims, probe_prims = [], [], []
     it = iter(Usd.PrimRange.Stage(stage, Usd.TraverseInstanceProxies(Usd.PrimDefaultPredicate)))
     for prim in it:
         where["prim"] = prim.GetPath()
@@ -220,6 +224,11 @@ def _read_stage(stage, path, expand_instancers: bool, sample_times, where: dict)
                 skipped.append((str(prim.GetPath()), "dome light is invisible (off)"))
             else:
                 dome_prims.append(prim)
+        elif type_name == schemas.PROBE_TYPE:
+            if UsdGeom.Imageable(prim).ComputeVisibility() == UsdGeom.Tokens.invisible:
+                skipped.append((str(prim.GetPath()), "light probe is invisible (off)"))
+            else:
+                probe_prims.append(prim)
         elif prim.IsA(UsdGeom.PointInstancer):
             if str(prim.GetPath()) not in done:
                 n = len(UsdGeom.PointInstancer(prim).GetProtoIndicesAttr().Get() or [])
@@ -246,7 +255,7 @@ def _read_stage(stage, path, expand_instancers: bool, sample_times, where: dict)
                 mesh_prims.append(prim)
 
     dome_times = set()
-    for prim in dome_prims:
+    for prim in dome_prims + probe_prims:
         dome_times |= _dome_times(prim, time_range)
     frames = set(sample_times)
     if dome_times and frames:
@@ -281,6 +290,10 @@ def _read_stage(stage, path, expand_instancers: bool, sample_times, where: dict)
     for prim in dome_prims:
         where["prim"] = prim.GetPath()
         domes.append(_read_dome(prim, up_axis, dome_eval_times, xcache))
+    probes = []
+    for prim in probe_prims:
+        where["prim"] = prim.GetPath()
+        probes.append(_read_dome(prim, up_axis, dome_eval_times, xcache))
     where["prim"] = None
     return SceneData(
         path=str(Path(path).resolve()), metadata=md, up_axis=str(up_axis), time_range=time_range,
@@ -289,14 +302,25 @@ def _read_stage(stage, path, expand_instancers: bool, sample_times, where: dict)
         expansion_layer=expansion.layer_text if expansion and expansion.expanded else None,
         camera_data=camera_data, tessellated=tessellated, warnings=warnings,
         inputs=sorted({lyr.realPath for lyr in stage.GetUsedLayers() if lyr.realPath}
-                      | {d.texture for d in domes if d.texture}),
-        usd_stage=stage,
+                      | {d.texture for d in domes + probes if d.texture}),
+        usd_stage=stage, probes=probes,
     )
+
+
+#: A probe's inputs where its prim does not author them and USD knows no fallback (the
+#: schema unregistered): the schema's own fallbacks (schemas/usd/schema.usda).
+PROBE_FALLBACKS = {"intensity": 1.0, "exposure": 0.0, "color": (1.0, 1.0, 1.0), "enable_color_temperature": False,
+                   "color_temperature": 6500.0, "diffuse": 1.0, "specular": 1.0}
 
 
 def _dome_inputs(prim) -> dict:
     from pxr import UsdLux
 
+    if prim.GetTypeName() == schemas.PROBE_TYPE:  # the dome's names, without LightAPI's diffuse and specular
+        names = {"intensity": "inputs:intensity", "exposure": "inputs:exposure", "color": "inputs:color",
+                 "enable_color_temperature": "inputs:enableColorTemperature",
+                 "color_temperature": "inputs:colorTemperature"}
+        return {k: prim.GetAttribute(a) for k, a in names.items()}
     light = UsdLux.LightAPI(prim)
     return {
         "intensity": light.GetIntensityAttr(),
@@ -317,6 +341,7 @@ def _read_dome(prim, up_axis, times, xcache) -> DomeData:
     from pxr import Sdf
 
     schema = str(prim.GetTypeName()) or "DomeLight"
+    what = "light probe" if schema == schemas.PROBE_TYPE else "dome"
     tex_attr = prim.GetAttribute("inputs:texture:file")
     fmt_attr = prim.GetAttribute("inputs:texture:format")
     pole_attr = prim.GetAttribute("poleAxis")
@@ -335,11 +360,13 @@ def _read_dome(prim, up_axis, times, xcache) -> DomeData:
 
                 texture = str(localize(texture, usd_read.temp_dir()))
             if not texture or not Path(texture).is_file():
-                raise IblError(f"dome {prim.GetPath()}: texture {asset.path!r} not found")
+                raise IblError(f"{what} {prim.GetPath()}: texture {asset.path!r} not found")
     inputs = _dome_inputs(prim)
     codes = usd_read.codes(times)
-    values = {k: [a.Get(c) for c in codes] for k, a in inputs.items()}
-    warnings = check_dome_inputs(str(prim.GetPath()), values, times)
+    values = {k: [a.Get(c) if a else None for c in codes] for k, a in inputs.items()}
+    for k in PROBE_FALLBACKS:
+        values[k] = [PROBE_FALLBACKS[k] if v is None else v for v in values.get(k, [None] * len(codes))]
+    warnings = check_dome_inputs(str(prim.GetPath()), values, times, what)
     return DomeData(
         path=str(prim.GetPath()),
         schema=schema,
@@ -367,7 +394,7 @@ _ATTR = {"intensity": "inputs:intensity", "exposure": "inputs:exposure", "color"
          "color_temperature": "inputs:colorTemperature", "diffuse": "inputs:diffuse", "specular": "inputs:specular"}
 
 
-def check_dome_inputs(path: str, values: dict, times: list) -> list[str]:
+def check_dome_inputs(path: str, values: dict, times: list, what: str = "dome") -> list[str]:
     """Refuse dome inputs no renderer can mean, before any library sees them: NaN or
     infinite values anywhere, a negative intensity, colour or diffuse, a colour
     temperature <= 0 where it is enabled (UsdLux would crash on NaN and silently map
@@ -384,16 +411,16 @@ def check_dome_inputs(path: str, values: dict, times: list) -> list[str]:
                 continue
             a = np.asarray(v if v is not None else np.nan, dtype=np.float64)
             if not np.isfinite(a).all():
-                raise IblError(f"dome {path}: {_ATTR[name]} = {v}{at(k)} is not finite")
+                raise IblError(f"{what} {path}: {_ATTR[name]} = {v}{at(k)} is not finite")
             if name in ("intensity", "color", "diffuse", "specular") and (a < 0).any():
-                raise IblError(f"dome {path}: {_ATTR[name]} = {v}{at(k)} is negative; a dome cannot emit "
+                raise IblError(f"{what} {path}: {_ATTR[name]} = {v}{at(k)} is negative; a dome cannot emit "
                                "negative light")
             if name == "color_temperature":
                 if a <= 0:
-                    raise IblError(f"dome {path}: {_ATTR[name]} = {v}{at(k)} K is not a temperature")
+                    raise IblError(f"{what} {path}: {_ATTR[name]} = {v}{at(k)} K is not a temperature")
                 lo, hi = BLACKBODY_RANGE
                 if not lo <= a <= hi:
-                    w = (f"dome {path}: {_ATTR[name]} = {float(a):g} K is outside UsdLux's {lo:g}-{hi:g} K; "
+                    w = (f"{what} {path}: {_ATTR[name]} = {float(a):g} K is outside UsdLux's {lo:g}-{hi:g} K; "
                          f"clamped as renderers do")
                     if w not in warnings:
                         warnings.append(w)

@@ -1,0 +1,317 @@
+"""Light probes (docs/probes.md): weights by position, their degenerate sets, leaks, the
+schema, the stage, and the capture against analytic expectations."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from stages.lighting.probes import weights as pw
+
+RNG = np.random.default_rng(7)
+A = RNG.normal(size=(3, 3))
+B = RNG.normal(size=3)
+
+
+def _field(p):
+    """A radiance field linear in position: what tetrahedral weights must reproduce exactly."""
+    return np.asarray(p) @ A + B
+
+
+def _blend(W, values):
+    return (W.weight[..., None].astype(np.float64) * values[W.probe]).sum(axis=1)
+
+
+GRID = np.stack(np.meshgrid([0, 1, 2.5], [0, 1], [0, 0.5, 1, 2], indexing="ij"), -1).reshape(-1, 3)
+
+
+@pytest.mark.parametrize("scheme", ["tetrahedral", "trilinear", "tetrahedral-visibility"])
+def test_linear_field_is_reproduced_on_a_grid(scheme):
+    lay = pw.layout(GRID)
+    assert lay.grid is not None and lay.kind == "grid 3x2x4"
+    x = RNG.uniform(GRID.min(0), GRID.max(0), size=(4000, 3))
+    W = pw.weights(lay, x, scheme)
+    assert np.allclose(W.weight.sum(axis=1), 1, atol=1e-6)
+    assert (W.weight >= 0).all()
+    np.testing.assert_allclose(_blend(W, _field(GRID)), _field(x), atol=2e-6 * np.abs(_field(x)).max())
+
+
+def test_linear_field_is_reproduced_in_a_delaunay_set():
+    P = RNG.uniform(size=(30, 3))
+    lay = pw.layout(P)
+    assert lay.grid is None and lay.dim == 3
+    x = RNG.uniform(size=(3000, 3))
+    inside = lay.delaunay.find_simplex((x - lay.origin) @ lay.axes.T) >= 0
+    W = pw.weights(lay, x[inside], "tetrahedral")
+    np.testing.assert_allclose(_blend(W, _field(P)), _field(x[inside]), atol=2e-6 * np.abs(_field(x)).max())
+
+
+def test_outside_the_hull_is_the_nearest_hull_point_and_continuous():
+    P = RNG.uniform(size=(25, 3))
+    lay = pw.layout(P)
+    far = np.array([[3.0, 0.5, 0.5], [0.5, -2.0, 0.5]])
+    W = pw.weights(lay, far, "tetrahedral")
+    x_hull = (W.weight[..., None] * P[W.probe]).sum(axis=1)  # the point the weights describe
+    # it is on the hull, and no hull vertex is nearer to the query than it
+    assert (np.linalg.norm(far - x_hull, axis=1) <= np.linalg.norm(far[:, None] - P[None], axis=2).min(axis=1) + 1e-9).all()
+    # continuity along a path that leaves the hull: no jump bigger than the step allows
+    path = np.linspace([0.5, 0.5, 0.5], [2.0, 0.5, 0.5], 400)
+    E = _blend(pw.weights(lay, path, "tetrahedral"), _field(P))
+    step = np.abs(np.diff(E, axis=0)).max()
+    assert step < 50 * np.abs(_field(path[1]) - _field(path[0])).max()
+
+
+def test_one_probe_and_duplicates_behave_as_one_probe():
+    lay = pw.layout(np.ones((4, 3)))
+    assert lay.dim == 0
+    W = pw.weights(lay, RNG.normal(size=(50, 3)), "tetrahedral-visibility")
+    np.testing.assert_allclose(W.weight.sum(axis=1), 1, rtol=1e-6)
+    np.testing.assert_allclose(_blend(W, np.arange(4.0)[:, None] * np.ones(3)), 1.5)  # the mean of the four
+    # a duplicate inside a grid shares its node's weight
+    P = np.concatenate([GRID, GRID[:1]])
+    W = pw.weights(pw.layout(P), GRID[:1] + 1e-12, "tetrahedral")
+    on_first = W.weight[np.isin(W.probe, [0, len(GRID)])].sum()
+    assert on_first == pytest.approx(1.0, abs=1e-6)
+
+
+@pytest.mark.parametrize("points, dim", [
+    (np.c_[np.linspace(0, 3, 4), np.zeros(4), np.zeros(4)], 1),  # collinear (an axis grid)
+    (np.c_[np.linspace(0, 3, 4), np.linspace(0, 1.5, 4), np.linspace(1, 4, 4)], 1),  # collinear, oblique
+    (np.c_[RNG.uniform(size=(12, 2)) @ [[1, 0, 1], [0, 1, 1]]], 2),  # coplanar, oblique plane
+    (np.array([[0, 0, 0], [1, 0, 0.0]]), 1),  # two probes
+    (np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0.0]]), 2),  # three
+])
+def test_degenerate_sets_reproduce_a_linear_field_within_their_span(points, dim):
+    lay = pw.layout(points)
+    assert lay.dim == dim
+    # points inside the span's hull: convex combinations of the probes
+    c = RNG.dirichlet(np.ones(len(points)), size=500)
+    x = c @ points
+    W = pw.weights(lay, x, "tetrahedral")
+    np.testing.assert_allclose(_blend(W, _field(points)), _field(x), atol=1e-5 * np.abs(_field(x)).max())
+
+
+def test_nearest_and_inverse_distance():
+    lay = pw.layout(GRID)
+    x = GRID[5] + 1e-3
+    assert pw.weights(lay, x[None], "nearest").probe[0, 0] == 5
+    W = pw.weights(lay, GRID[7][None], "inverse-distance")
+    assert W.weight[0][W.probe[0] == 7].sum() > 0.999
+
+
+def test_trilinear_needs_a_grid():
+    from stages.common.errors import IblError
+
+    with pytest.raises(IblError, match="grid"):
+        pw.weights(pw.layout(RNG.uniform(size=(10, 3))), np.zeros((1, 3)), "trilinear")
+
+
+def test_non_finite_positions_are_one_error():
+    from stages.common.errors import IblError
+
+    with pytest.raises(IblError, match="not finite"):
+        pw.layout(np.array([[0, 0, 0], [np.nan, 1, 0]]))
+
+
+def test_a_blocked_probe_keeps_under_a_thousandth_of_its_weight():
+    """Two probes either side of a wall at x = 0: a point at x = -0.5 sees only the left
+    one; the right (bright) one's share is below 0.1% (the floors of docs/probes.md)."""
+    lay = pw.layout(np.array([[-1.0, 0, 0], [1.0, 0, 0]]))
+    x = np.array([[-0.5, 0, 0], [-0.99, 0, 0]])
+
+    def blocked(rows, targets):
+        return (x[rows, 0] < 0) & (targets[:, 0] > 0)
+
+    W = pw.weights(lay, x, "tetrahedral-visibility", blocked)
+    bright = np.array([0.0, 1000.0])
+    E = _blend(W, bright[:, None] * np.ones(3))[:, 0]
+    assert (E <= 1e-3 * 1000 + 1e-9).all()
+    assert W.blocked == 2
+
+
+def test_every_probe_blocked_falls_back_to_the_nearest_visible():
+    P = np.stack(np.meshgrid([0, 1], [0, 1], [0, 1], indexing="ij"), -1).reshape(-1, 3).astype(float)
+    P = np.concatenate([P, [[5.0, 5.0, 5.0]]])
+    lay = pw.layout(P)
+
+    def blocked(rows, targets):
+        return ~np.all(targets == 5.0, axis=1)  # only the far probe is visible
+
+    W = pw.weights(lay, np.array([[0.5, 0.5, 0.5]]), "tetrahedral-visibility", blocked)
+    assert W.weight[0][W.probe[0] == 8].sum() == pytest.approx(1.0, abs=1e-6)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(1, 12), st.integers(0, 2**31 - 1), st.sampled_from(["tetrahedral", "nearest", "inverse-distance"]))
+def test_weights_are_a_partition_of_unity_for_any_set(n, seed, scheme):
+    rng = np.random.default_rng(seed)
+    P = rng.normal(size=(n, 3))
+    if n > 3 and seed % 3 == 0:
+        P[:, 2] = 0.0  # coplanar
+    if n > 2 and seed % 5 == 0:
+        P[1] = P[0]  # duplicates
+    W = pw.weights(pw.layout(P), rng.normal(scale=3, size=(64, 3)), scheme)
+    assert np.isfinite(W.weight).all() and (W.weight >= 0).all()
+    np.testing.assert_allclose(W.weight.sum(axis=1), 1, atol=1e-5)
+
+
+# ---- the schema, the stage and the shade -------------------------------------------------
+
+def _probe(stage, path, texture, at, intensity=None):
+    from pxr import Gf, Sdf, UsdGeom
+
+    import schemas
+
+    prim = stage.DefinePrim(path, schemas.PROBE_TYPE)
+    prim.GetAttribute("inputs:texture:file").Set(Sdf.AssetPath(texture))
+    UsdGeom.Xformable(prim).AddTranslateOp().Set(Gf.Vec3d(*at))
+    if intensity is not None:
+        prim.GetAttribute("inputs:intensity").Set(intensity)
+    return prim
+
+
+def test_schema_is_registered_and_xformable():
+    from pxr import Usd, UsdGeom
+
+    stage = Usd.Stage.CreateInMemory()
+    prim = stage.DefinePrim("/P", "IblLightProbe")
+    assert prim.IsA(UsdGeom.Xformable)
+    assert prim.GetAttribute("inputs:intensity").Get() == 1.0
+    assert prim.GetAttribute("inputs:texture:format").Get() == "automatic"
+    allowed = prim.GetAttribute("inputs:texture:format").GetMetadata("allowedTokens")
+    assert set(allowed) == {"automatic", "latlong", "mirroredBall", "angular", "cubeMapVerticalCross"}
+
+
+def test_one_probe_lights_exactly_as_the_dome(tmp_path, run_cli):
+    """One probe with the dome's own texture: E equals the dome's everywhere (float32)."""
+    from pxr import Usd
+
+    from samples.make_samples import sky_with_sun
+    from stages.images.io import write_exr
+    from tests.conftest import read_primvar
+    from tests.scenes import sphere_scene
+
+    L = sky_with_sun(256, 128, 300.0)
+    scene = sphere_scene(tmp_path, L)
+    probed = tmp_path / "probed.usda"
+    stage = Usd.Stage.CreateNew(str(probed))
+    stage.GetRootLayer().subLayerPaths.append("./scene.usda")
+    write_exr(tmp_path / "probe.exr", L)
+    _probe(stage, "/Probes/P", "./probe.exr", (3.0, 1.0, -2.0))
+    stage.GetRootLayer().Save()
+    code, out, err = run_cli("run", probed, "-o", tmp_path / "a.usda")
+    assert code == 0, err
+    assert "lit by 1 light probe(s)" in out + err
+    code, _, err = run_cli("run", scene, "-o", tmp_path / "b.usda")
+    assert code == 0, err
+    a, _ = read_primvar(tmp_path / "a.usda", "/World/Sphere")
+    b, _ = read_primvar(tmp_path / "b.usda", "/World/Sphere")
+    np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6 * b.max())
+    code, out, err = run_cli("run", probed, "--probes", "off", "-o", tmp_path / "c.usda")
+    assert code == 0 and "lit by" not in out + err
+    np.testing.assert_array_equal(read_primvar(tmp_path / "c.usda", "/World/Sphere")[0], b)
+
+
+def _room_scene(tmp_path, closed: bool):
+    """A closed box room (static) around a moving actor, a dim probe inside it and eight
+    bright probes outside (constant panoramas L = 1 and L = 100); ``closed=False`` leaves
+    the room out (the probes alone)."""
+    from pxr import Gf, UsdGeom
+
+    from samples.make_samples import box, define_dome, define_mesh, new_stage, uv_sphere
+    from stages.images.io import write_exr
+
+    write_exr(tmp_path / "dim.exr", np.ones((32, 64, 3)))
+    write_exr(tmp_path / "bright.exr", np.full((32, 64, 3), 100.0))
+    path = tmp_path / "room.usda"
+    stage = new_stage(path)
+    stage.SetStartTimeCode(1)
+    stage.SetEndTimeCode(2)
+    if closed:  # walls 0.1 thick, inward faces included (a box inside a box)
+        define_mesh(stage, "/World/Room/Outer", box((-2.1, -2.1, -2.1), (2.1, 2.1, 2.1), 2), albedo=(0.5, 0.5, 0.5))
+        inner = box((-2, -2, -2), (2, 2, 2), 2)
+        define_mesh(stage, "/World/Room/Inner", (inner[0], inner[1], inner[2].reshape(-1, 4)[:, ::-1].reshape(-1),
+                                                 -inner[3]), albedo=(0.5, 0.5, 0.5))
+    actor = UsdGeom.Xform.Define(stage, "/World/Actor")
+    op = actor.AddTranslateOp()
+    op.Set(Gf.Vec3d(0.8, 0.0, 0.0), 1)
+    op.Set(Gf.Vec3d(1.2, 0.0, 0.0), 2)
+    define_mesh(stage, "/World/Actor/Body", uv_sphere(16, 8, 0.3), albedo=(1.0, 1.0, 1.0))
+    define_dome(stage, "/World/Sky", "./dim.exr")
+    _probe(stage, "/Probes/Inside", "./dim.exr", (0.0, 0.0, 0.0))
+    for i, c in enumerate(np.stack(np.meshgrid([-3, 3], [-3, 3], [-3, 3], indexing="ij"), -1).reshape(-1, 3)):
+        _probe(stage, f"/Probes/Out{i}", "./bright.exr", tuple(float(x) for x in c))
+    stage.GetRootLayer().Save()
+    return path
+
+
+def test_no_leak_through_a_closed_wall(tmp_path, run_cli):
+    """The actor inside a closed room gets <= 1% of the bright probes' light outside (tetrahedral
+    weights alone give it most of it), and the same probes without the room do light it."""
+    from tests.conftest import read_primvar
+
+    scene = _room_scene(tmp_path, closed=True)
+    for scheme, out in (("tetrahedral-visibility", "vis.usda"), ("tetrahedral", "tet.usda")):
+        code, _, err = run_cli("run", scene, "--probe-scheme", scheme, "-o", tmp_path / out)
+        assert code == 0, err
+    E_vis = read_primvar(tmp_path / "vis.usda", "/World/Actor/Body", time=1)[0]
+    E_tet = read_primvar(tmp_path / "tet.usda", "/World/Actor/Body", time=1)[0]
+    dim, bright = np.pi * 1.0, np.pi * 100.0
+    assert E_tet.mean() > 0.2 * bright  # the leak the visibility test removes
+    assert ((E_vis - dim) <= 0.01 * bright).all()
+    assert E_vis.min() >= 0.99 * dim
+    open_scene = _room_scene(tmp_path / "open" if (tmp_path / "open").mkdir() is None else tmp_path, closed=False)
+    code, _, err = run_cli("run", open_scene, "-o", tmp_path / "open.usda")
+    assert code == 0, err
+    assert read_primvar(tmp_path / "open.usda", "/World/Actor/Body", time=1)[0].mean() > 0.2 * bright
+
+
+@pytest.mark.parametrize("break_it, says", [
+    (lambda p: p.unlink(), "light probe /Probes/P: texture './probe.exr' not found"),
+    (lambda p: p.write_bytes(b"not an image at all"), "light probe /Probes/P: "),
+    ("nan", "light probe /Probes/P: "),
+])
+def test_bad_probe_texture_is_one_line_naming_the_probe(tmp_path, run_cli, break_it, says):
+    from pxr import Usd
+
+    from stages.images.io import write_exr
+    from tests.scenes import sphere_scene
+
+    sphere_scene(tmp_path, np.ones((32, 64, 3)))
+    probed = tmp_path / "probed.usda"
+    stage = Usd.Stage.CreateNew(str(probed))
+    stage.GetRootLayer().subLayerPaths.append("./scene.usda")
+    tex = np.ones((32, 64, 3))
+    if break_it == "nan":
+        tex[3, 4] = np.nan
+    write_exr(tmp_path / "probe.exr", tex, finite_only=False)
+    _probe(stage, "/Probes/P", "./probe.exr", (0.0, 2.0, 0.0))
+    stage.GetRootLayer().Save()
+    if callable(break_it):
+        break_it(tmp_path / "probe.exr")
+    out = tmp_path / "out.usda"
+    code, _, err = run_cli("run", probed, "-o", out)
+    assert code == 1
+    lines = [line for line in err.splitlines() if line.startswith("ibl-pipeline: error:")]
+    assert len(lines) == 1 and says in lines[0], err
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("args, says", [
+    (["--grid", "0,0,0:1,1,1:0,2,2"], "a grid of zero cells"),
+    (["--grid", "0,0,0:1,1"], "expected"),
+    (["--grid", "0,0,0:0,1,1:3,2,2"], "no extent"),
+    (["--at", "1,nan,2"], "finite"),
+    ([], "give --grid or --at"),
+    (["--grid", "0,0,0:1,1,1:2,2,2", "--at", "0,0,0"], "not both"),
+])
+def test_capture_usage_errors(tmp_path, run_cli, args, says):
+    from tests.scenes import sphere_scene
+
+    scene = sphere_scene(tmp_path, np.ones((32, 64, 3)))
+    with pytest.raises(SystemExit) as exc:
+        run_cli("probes", scene, *args, "-o", tmp_path / "probes")
+    assert exc.value.code == 2
+    assert not (tmp_path / "probes").exists()
