@@ -23,7 +23,9 @@ noisy), plus the absolute seconds for the record:
   frame with specular lobes against the diffuse-only frame;
 * fast (bench/fast.py): the exact bake in fresh processes against the HDR read, the
   default auto against fft on every shared HDR, shade on a 4M-vertex grid against a
-  numpy copy, and McUsd / OpenChessSet whole processes against an import-only process.
+  numpy copy, and McUsd / OpenChessSet whole processes against an import-only process;
+* probes (bench/probes.py): shade under 27 light probes against the single-dome shade at 1M
+  vertices, the weights, and the capture of 27 probes at 256x128.
 """
 
 from __future__ import annotations
@@ -270,7 +272,8 @@ def write_page(page: Path, printed: dict[str, list[str]]) -> Path:
     return page
 
 
-SECTIONS = ("bake", "e2e", "huge", "render", "reference", "scale", "occlusion", "materials", "specular", "fast")
+SECTIONS = ("bake", "e2e", "huge", "render", "reference", "scale", "occlusion", "materials", "specular", "fast",
+            "probes")
 
 
 def main(argv=None) -> int:
@@ -307,6 +310,7 @@ def main(argv=None) -> int:
         "fast": lambda: _module("fast", results, "bench_fresh_bake", "bench_upsampled", "bench_auto", "bench_shade",
                                 "bench_processes"),
         "scale": lambda: _scale(results, args.out),
+        "probes": lambda: _module("probes", results, "bench_shade", "bench_capture"),
     }
     printed = {}
     for name in SECTIONS:

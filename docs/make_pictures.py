@@ -1,4 +1,4 @@
-"""Render the pictures under docs/ (``python docs/make_pictures.py [--only occlusion|materials|specular]``;
+"""Render the pictures under docs/ (``python docs/make_pictures.py [--only occlusion|materials|specular|probes]``;
 needs ../shared/data).
 
 Each picture is an ``ibl-pipeline render`` of a bundled sample or a shared scene; the
@@ -127,9 +127,30 @@ def specular_pictures() -> None:
                                                      ["--shading", "pixel", "--specular", "on"]])
 
 
+def probe_pictures() -> None:
+    """The courtyard's walk (frames 1, 12, 23): lit by the single dome (top row), by its
+    light probes (bottom row): the paper's Fig. 6 for many light situations; and
+    ``validate --sweep``'s error against probe count and scheme."""
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        for name, scene in (("dome", "courtyard.usda"), ("probes", "courtyard_lit.usda")):
+            render(ROOT / "samples" / scene, "-o", tmp / f"{name}.png", "--frames", "1:23:11", "--size", "320x180")
+        contact_sheet(sorted(tmp.glob("dome.*.png")) + sorted(tmp.glob("probes.*.png")), DOCS / "courtyard_probes.png",
+                      columns=3)
+        import shutil
+
+        from pipeline.cli import main as cli
+
+        if cli(["validate", str(ROOT / "samples/courtyard_lit.usda"), "-o", str(tmp / "val"), "--spp", "1024",
+                "--sweep"]) != 0:
+            raise SystemExit("validate failed")
+        shutil.copy(tmp / "val" / "probes_sweep.png", DOCS / "courtyard_probes_sweep.png")
+
+
 def main() -> None:
     only = sys.argv[sys.argv.index("--only") + 1] if "--only" in sys.argv else None
-    pictures = {"occlusion": occlusion_pictures, "materials": material_pictures, "specular": specular_pictures}
+    pictures = {"occlusion": occlusion_pictures, "materials": material_pictures, "specular": specular_pictures,
+                "probes": probe_pictures}
     if only in pictures:
         pictures[only]()
         for p in DOCS.glob("*.exr"):
@@ -164,6 +185,7 @@ def main() -> None:
     occlusion_pictures()
     material_pictures()
     specular_pictures()
+    probe_pictures()
     for p in DOCS.glob("*.exr"):  # the renders' linear EXRs: not shown here
         p.unlink()
     for p in sorted(DOCS.glob("*.png")):

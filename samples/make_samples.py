@@ -11,7 +11,7 @@ Writes, into OUTDIR (default: this folder):
 * ``spinning.usda`` — the torus, tilted 60°, spinning once about +Y over frames 1-48 (the paper's Fig. 6).
 * ``courtyard.usda`` — a sunlit courtyard beside a roofed arcade, and an actor (a sphere) walking
   from the sun into the arcade's shade over frames 1-24; ``courtyard_probes/`` holds light probes
-  captured on a 6x2x3 grid by ``ibl-pipeline probes`` (128x64 EXRs), and ``courtyard_lit.usda``
+  captured on a 7x2x4 grid by ``ibl-pipeline probes`` (128x64 EXRs), and ``courtyard_lit.usda``
   is the scene with them sublayered (docs/probes.md). ``--no-probes`` skips the capture.
 
 The builders are importable so tests make their own scenes the same way.
@@ -28,6 +28,7 @@ ROOT = Path(__file__).resolve().parent
 if str(ROOT.parent) not in sys.path:
     sys.path.insert(0, str(ROOT.parent))
 
+import schemas  # noqa: E402, F401  (the IblLightProbe schema, on USD's plugin path before pxr loads)
 from stages.envmap import latlong  # noqa: E402
 from stages.images.io import write_exr  # noqa: E402
 
@@ -208,7 +209,7 @@ def box(lo, hi, n: int = 4):
 COURTYARD_FRAMES = (1, 24)
 COURTYARD_WALK = ((4.0, 0.6, 0.0), (-3.5, 0.6, 0.0))
 #: Where ``make_samples`` captures the courtyard's probes (``ibl-pipeline probes --grid``).
-COURTYARD_GRID = "-5,0.5,-2:5,2.5,2:6,2,3"
+COURTYARD_GRID = "-6,0.5,-4.5:6,2.5,4.5:7,2,4"
 
 
 def courtyard(path: Path) -> Path:
@@ -235,6 +236,11 @@ def courtyard(path: Path) -> Path:
         s = (f - f0) / (f1 - f0)
         op.Set(Gf.Vec3d(*(np.asarray(a) * (1 - s) + np.asarray(b) * s)), f)
     define_mesh(stage, "/World/Actor/Body", uv_sphere(32, 16, 0.5), albedo=(0.8, 0.8, 0.8))
+    cam = UsdGeom.Camera.Define(stage, "/World/Camera")  # from the courtyard into the arcade
+    cam.AddTransformOp().Set(Gf.Matrix4d().SetLookAt(Gf.Vec3d(8.0, 3.0, 10.5), Gf.Vec3d(-1.0, 1.2, -1.0),
+                                                     Gf.Vec3d(0, 1, 0)).GetInverse())
+    cam.CreateFocalLengthAttr(16.0)
+    cam.CreateVerticalApertureAttr(20.955 * 9 / 16)  # the 16:9 of the default render size
     define_dome(stage, "/World/Sky", "./sky_sun.exr")
     stage.GetRootLayer().Save()
     return path
@@ -247,7 +253,7 @@ def capture_courtyard_probes(scene: Path, outdir: Path) -> Path:
 
     from pipeline.cli import main
 
-    code = main(["probes", str(scene), "--grid", COURTYARD_GRID, "--exclude", "/World/Actor",
+    code = main(["probes", str(scene), f"--grid={COURTYARD_GRID}", "--exclude", "/World/Actor",
                  "--resolution", "128x64", "--spp", "64", "-o", str(outdir / "courtyard_probes")])
     if code:
         raise SystemExit(f"capturing the courtyard's probes failed ({code})")

@@ -91,10 +91,12 @@ def test_write_maps_and_maps_only(tmp_path, run_cli):
 
 
 def test_samples_generator_reproduces_committed_samples(tmp_path):
+    """Every generated sample equals the committed one (the courtyard's probe capture, a
+    minute of path tracing, is left out here: tests/test_probes.py checks the capture)."""
     from samples.make_samples import make_samples
     from stages.envmap.radiance import read_texels
 
-    for p in make_samples(tmp_path):
+    for p in make_samples(tmp_path, probes=False):
         committed = ROOT / "samples" / p.name
         if p.suffix == ".exr":
             assert np.array_equal(read_texels(p), read_texels(committed))

@@ -165,10 +165,10 @@ def _probe(stage, path, texture, at, intensity=None):
     import schemas
 
     prim = stage.DefinePrim(path, schemas.PROBE_TYPE)
-    prim.GetAttribute("inputs:texture:file").Set(Sdf.AssetPath(texture))
+    prim.CreateAttribute("inputs:texture:file", Sdf.ValueTypeNames.Asset).Set(Sdf.AssetPath(texture))
     UsdGeom.Xformable(prim).AddTranslateOp().Set(Gf.Vec3d(*at))
     if intensity is not None:
-        prim.GetAttribute("inputs:intensity").Set(intensity)
+        prim.CreateAttribute("inputs:intensity", Sdf.ValueTypeNames.Float).Set(intensity)
     return prim
 
 
@@ -315,3 +315,118 @@ def test_capture_usage_errors(tmp_path, run_cli, args, says):
         run_cli("probes", scene, *args, "-o", tmp_path / "probes")
     assert exc.value.code == 2
     assert not (tmp_path / "probes").exists()
+
+
+# ---- capture (Mitsuba) ------------------------------------------------------------------
+
+def _mitsuba_skip() -> str | None:
+    import importlib.util
+
+    from validation import mitsuba_env
+
+    if importlib.util.find_spec("mitsuba") is None:
+        return "mitsuba is not installed (pip install -e '.[test]')"
+    if mitsuba_env.find_libllvm() is None:
+        return "no libLLVM >= 16 for Mitsuba's llvm_ad_rgb (apt-get install libllvm19)"
+    return None
+
+
+needs_mitsuba = pytest.mark.skipif(_mitsuba_skip() is not None, reason=_mitsuba_skip() or "")
+
+
+def _floor_scene(tmp_path, rho=0.5, with_box=False):
+    """A 200 x 200 floor of albedo ``rho`` at y = 0 under a constant dome L = 1 (and, with
+    ``with_box``, a closed box around (0, 5, 0))."""
+    from samples.make_samples import box, define_dome, define_mesh, grid_plane, new_stage
+    from stages.images.io import write_exr
+
+    write_exr(tmp_path / "white.exr", np.ones((32, 64, 3)))
+    path = tmp_path / "floor.usda"
+    stage = new_stage(path)
+    define_mesh(stage, "/World/Floor", grid_plane((-100, -100), (100, 100), 4), albedo=(rho, rho, rho))
+    if with_box:
+        define_mesh(stage, "/World/Box", box((-1, 4, -1), (1, 6, 1), 1), albedo=(0.5, 0.5, 0.5))
+    define_dome(stage, "/World/Sky", "./white.exr")
+    stage.GetRootLayer().Save()
+    return path
+
+
+@needs_mitsuba
+def test_capture_sees_the_sky_above_and_the_floor_below(tmp_path, run_cli):
+    """A probe 1 above a rho = 0.5 floor under L = 1 (DESIGN's verified case): 1 above the
+    horizon, the floor's radiance rho L = 0.5 below; the layer places the probe; the
+    lit scene's floor then gets E = pi from the probe's upper half."""
+    from pxr import Usd
+
+    from tests.conftest import read_exr
+
+    scene = _floor_scene(tmp_path)
+    out = tmp_path / "probes"
+    code, stdout, err = run_cli("probes", scene, "--at", "0,1,0", "--resolution", "32x16", "--spp", "16", "-o", out)
+    assert code == 0, err
+    assert "captured 1 probe(s)" in stdout and "noise:" in stdout
+    L = read_exr(out / "probe_0000.exr")
+    assert L.shape == (16, 32, 3)
+    np.testing.assert_allclose(L[:8].mean(axis=(0, 1)), 1.0, rtol=2e-3)  # exact: the control variate
+    np.testing.assert_allclose(L[9:].mean(axis=(0, 1)), 0.5, rtol=0.03)
+    stage = Usd.Stage.Open(str(out / "probes.usda"))
+    prim = stage.GetPrimAtPath("/IblProbes/probe_0000")
+    assert prim.GetTypeName() == "IblLightProbe"
+    assert tuple(prim.GetAttribute("xformOp:translate").Get()) == (0.0, 1.0, 0.0)
+    assert prim.GetCustomDataByKey("ibl")["spp"] == 16
+
+
+@needs_mitsuba
+def test_capture_drops_a_probe_inside_geometry_and_refuses_when_all_are(tmp_path, run_cli):
+    scene = _floor_scene(tmp_path, with_box=True)
+    out = tmp_path / "probes"
+    code, stdout, err = run_cli("probes", scene, "--at", "0,5,0", "--at", "3,1,0", "--resolution", "16x8",
+                                "--spp", "4", "-o", out)
+    assert code == 0, err
+    assert "inside geometry" in stdout and "captured 1 probe(s)" in stdout
+    assert sorted(p.name for p in out.iterdir()) == ["probe_0000.exr", "probes.usda"]
+    out2 = tmp_path / "none"
+    code, _, err = run_cli("probes", scene, "--at", "0,5,0", "--resolution", "16x8", "--spp", "4", "-o", out2)
+    assert code == 1 and "inside geometry" in err
+    assert not out2.exists()  # nothing written, not even the directory
+
+
+@needs_mitsuba
+def test_capture_exclude_names_a_lit_mesh(tmp_path, run_cli):
+    scene = _floor_scene(tmp_path)
+    code, _, err = run_cli("probes", scene, "--at", "0,1,0", "--exclude", "/World/Nothing", "-o", tmp_path / "p")
+    assert code == 1 and "--exclude /World/Nothing" in err
+    assert not (tmp_path / "p").exists()
+
+
+@pytest.mark.parametrize("rotated", [False, True])
+def test_probe_kernel_equals_the_float64_lookup(rotated):
+    """The compiled probe pass (shared orientation, and one rotation per probe) against
+    Σ w scale E_p(N @ w2d_p) by DiffuseMap.lookup in float64."""
+    from scipy.spatial.transform import Rotation
+
+    from stages.envmap.bake import bake
+    from stages.kernels.shade import shade_probes
+
+    rng = np.random.default_rng(3)
+    maps = [bake(rng.uniform(0.1, 2.0, size=(16, 32, 3)), (32, 16), "brute") for _ in range(5)]
+    w2d = [Rotation.random(random_state=i).as_matrix() if rotated else np.eye(3) for i in range(5)]
+    scale = rng.uniform(0.5, 2, size=(5, 3))
+    n, K = 5000, 4
+    N = rng.normal(size=(n, 3))
+    N[7] = 0.0  # a zero-length normal: E = 0, flagged
+    probe = rng.integers(-1, 5, size=(n, K)).astype(np.int32)
+    weight = rng.uniform(size=(n, K)).astype(np.float32)
+    E, Ed, bad = np.empty((n, 3), np.float32), np.empty((n, 3), np.float32), np.empty(n, bool)
+    shade_probes(N, np.eye(4), w2d, maps, scale, 2 * scale, probe, weight, E, Ed, bad)
+    ref = np.zeros((n, 3))
+    safe = N.copy()
+    safe[7] = (0.0, 1.0, 0.0)  # looked up, then zeroed: the float64 lookup has no direction for 0
+    for k in range(K):
+        for p in range(5):
+            sel = probe[:, k] == p
+            ref[sel] += weight[sel, k, None] * scale[p] * maps[p].lookup(safe[sel] @ w2d[p])
+    ref[7] = 0.0
+    assert bad[7] and bad.sum() == 1
+    np.testing.assert_allclose(E, ref, atol=2e-5 * np.abs(ref).max())
+    np.testing.assert_allclose(Ed, 2 * ref, atol=4e-5 * np.abs(ref).max())

@@ -205,8 +205,9 @@ def probes_layer(entries: list[dict], up_axis: str, source: str) -> str:
     stage.DefinePrim("/IblProbes", "Scope")
     for e in entries:
         prim = stage.DefinePrim(f"/IblProbes/{e['name']}", schemas.PROBE_TYPE)
-        prim.GetAttribute("inputs:texture:file").Set(Sdf.AssetPath(f"./{e['file']}"))
-        prim.GetAttribute("inputs:texture:format").Set("latlong")
+        # created with their types: authoring works even where USD loaded before the schema
+        prim.CreateAttribute("inputs:texture:file", Sdf.ValueTypeNames.Asset).Set(Sdf.AssetPath(f"./{e['file']}"))
+        prim.CreateAttribute("inputs:texture:format", Sdf.ValueTypeNames.Token).Set("latlong")
         UsdGeom.Xformable(prim).AddTranslateOp().Set(tuple(float(x) for x in e["position"]))
         prim.SetCustomDataByKey(schemas.CUSTOM_DATA_KEY, {
             "spp": int(e["spp"]), "noise_power": float(e["noise_power"]), "noise_texel_median": float(e["noise_texel"]),

@@ -44,6 +44,7 @@ class LitPoints:
     mesh: np.ndarray  # (n,) index into the scene's meshes
     element: np.ndarray  # (n,) index of the primvar element within its mesh
     total: int  # lit elements before subsampling
+    E_probes: np.ndarray | None = None  # under light probes: our (probe-lit) E; E is then the dome's
 
 
 def lit_points(meshes, shadings, max_points: int, seed: int = 0) -> LitPoints:
@@ -208,7 +209,7 @@ def validate(opts: ValidateOptions, stream=None) -> tuple[dict, int]:
     out_dir = opts.out_dir
     report_files = ["report.json", "report.md", "validate.png"]
     report_files += ["image_ours.exr", "image_mitsuba.exr", "image_compare.png"] if opts.image else []
-    report_files += ["error_vs_time.png"] if opts.sweep else []
+    report_files += ["error_vs_time.png", "probes_sweep.png"] if opts.sweep else []
     inputs = [p for p in (opts.scene, opts.env) if p is not None]
     if out_dir.exists() and not out_dir.is_dir():
         raise IblError(f"{out_dir}: the report directory is a file")
@@ -230,9 +231,22 @@ def _validate(opts: ValidateOptions, stream, out_dir: Path, tx) -> tuple[dict, i
     if mit.warning:
         print(f"warning: {mit.warning}", file=stream)
     vis = result.get("visibility")  # the occlusion stages light one element per position
-    meshes = result["scene"].meshes if vis is None else vis.receivers
+    probes = result.get("probe_lighting")
+    if vis is not None:
+        meshes = vis.receivers
+    elif probes is not None:  # probes light one element per position too
+        from stages.geometry.mesh import per_position
+
+        meshes = [per_position(m) for m in result["scene"].meshes]
+    else:
+        meshes = result["scene"].meshes
     pts = lit_points(meshes, result["vertex_values"], opts.max_points, opts.seed)
     buried = _unburied(pts, vis)
+    if probes is not None:  # the bake's own checks judge the dome's E; the probes' E is judged apart
+        from validation.probes import dome_irradiance
+
+        pts.E_probes = pts.E
+        pts.E = dome_irradiance(result, pts.normals)
     steps = 3 if opts.occluded else 2
     with tqdm(total=steps, desc="references", file=stream, leave=False, disable=None) as bar:
         refs = references(mit, result, pts, opts.spp, opts.occluded, opts.seed, bar)
@@ -255,6 +269,10 @@ def _validate(opts: ValidateOptions, stream, out_dir: Path, tx) -> tuple[dict, i
                         "bounces": None if opts.occlusion != "transfer" else str(opts.bounces or "auto")}
     rep["per_mesh"] = report.per_mesh(meshes, pts, refs)
     files = [report.scatter_plot(out_dir / "validate.png", pts, refs, tx)]
+    if probes is not None:
+        from validation.probes import validate_probes
+
+        files += validate_probes(mit, result, meshes, pts, opts, rep, out_dir, tx)
     if opts.image:
         from validation import image
 

@@ -19,7 +19,7 @@
 #include <stdlib.h>
 #include <string.h>
 
-#define ABI 4
+#define ABI 5
 #define PI 3.14159265358979323846
 
 #if defined(__GNUC__) && defined(__x86_64__) && !defined(__clang__)
@@ -345,6 +345,216 @@ shade_rows(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
     Py_RETURN_NONE;
 fail:
     release(v, 11);
+    return NULL;
+}
+
+/* Light probes: per normal, K (probe, weight) slots; each slot's direction in its probe's frame
+ * (A + 9 p), its cell in that probe's table (cells + p * ncell * 16), E += w e scale[p] and
+ * Ed += w e sw[p]. Slots with p < 0 or w == 0 add nothing (the caller handles p < 0). */
+#define PROBE_LOOP(NAME, T)                                                               \
+    CLONES static void NAME(const T *L, const float *A, const float *cells, Py_ssize_t ncell,  \
+        const float *base, const float *inv, const float *scale, const float *sw, const int *probe, \
+        const float *weight, int K, int P, float *E, float *Ed, char *bad, Py_ssize_t H, Py_ssize_t W, \
+        float xs, float xo, float ys, float yo, Py_ssize_t start, Py_ssize_t stop)        \
+    {                                                                                     \
+        float wt[4][SB], okv[SB], wgt[SB];                                                \
+        Py_ssize_t cell[SB];                                                               \
+        int pv[SB];                                                                       \
+        for (Py_ssize_t b0 = start; b0 < stop; b0 += SB) {                                \
+            const int m = (int)(stop - b0 < SB ? stop - b0 : SB);                         \
+            const T *Lb = L + 3 * b0;                                                     \
+            for (int j = 0; j < m; j++) {                                                 \
+                const Py_ssize_t i = b0 + j;                                              \
+                float lx = (float)Lb[3 * j], ly = (float)Lb[3 * j + 1], lz = (float)Lb[3 * j + 2]; \
+                float l2 = lx * lx + ly * ly + lz * lz;                                   \
+                bad[i] = !(l2 > 0.0f && l2 <= 3.4e38f);                                   \
+                for (int c = 0; c < 3; c++) { E[3 * i + c] = 0.0f; Ed[3 * i + c] = 0.0f; } \
+            }                                                                             \
+            for (int k = 0; k < K; k++) {                                                 \
+                for (int j = 0; j < m; j++) {                                             \
+                    const Py_ssize_t i = b0 + j;                                          \
+                    int p = probe[i * K + k];                                             \
+                    float w = weight[i * K + k];                                          \
+                    int use = p >= 0 && p < P && w != 0.0f && !bad[i];                    \
+                    p = use ? p : 0;                                                      \
+                    const float *a = A + 9 * p;                                           \
+                    float lx = (float)Lb[3 * j], ly = (float)Lb[3 * j + 1], lz = (float)Lb[3 * j + 2]; \
+                    float dx = a[0] * lx + a[1] * ly + a[2] * lz;                         \
+                    float dy = a[3] * lx + a[4] * ly + a[5] * lz;                         \
+                    float dz = a[6] * lx + a[7] * ly + a[8] * lz;                         \
+                    float h2 = dx * dx + dz * dz, len2 = h2 + dy * dy;                    \
+                    float ok = (use && len2 > 0.0f && len2 <= 3.4e38f) ? 1.0f : 0.0f;     \
+                    dx = ok > 0.0f ? dx : 0.0f; dy = ok > 0.0f ? dy : 0.0f;                \
+                    dz = ok > 0.0f ? dz : 1.0f; h2 = ok > 0.0f ? h2 : 1.0f;                \
+                    float x = atan2_poly(dx, dz) * xs + xo;                               \
+                    float y = atan2_poly(dy, sqrtf(h2)) * ys + yo;                        \
+                    float x0 = floorf(x), fx = x - x0, y0 = floorf(y) + 1.0f;             \
+                    x0 += 1.0f;                                                           \
+                    x0 = x0 < 0.0f ? 0.0f : (x0 > (float)W ? (float)W : x0);              \
+                    y0 = y0 < 0.0f ? 0.0f : (y0 > (float)H ? (float)H : y0);              \
+                    int r0 = (int)y0;                                                     \
+                    cell[j] = (Py_ssize_t)p * ncell + (Py_ssize_t)r0 * (W + 1) + (Py_ssize_t)x0; \
+                    wt[0][j] = y; wt[1][j] = fx; okv[j] = ok; wgt[j] = w * ok; pv[j] = r0;  \
+                }                                                                         \
+                for (int j = 0; j < m; j++) {                                             \
+                    int r0 = pv[j];                                                       \
+                    float fy = (wt[0][j] - base[r0]) * inv[r0];                           \
+                    fy = fy < 0.0f ? 0.0f : (fy > 1.0f ? 1.0f : fy);                      \
+                    float fx = wt[1][j] * okv[j], gx = (1.0f - wt[1][j]) * okv[j], gy = 1.0f - fy; \
+                    wt[0][j] = gx * gy; wt[1][j] = fx * gy; wt[2][j] = gx * fy; wt[3][j] = fx * fy; \
+                }                                                                         \
+                for (int j = 0; j < m; j++) {                                             \
+                    if (wgt[j] == 0.0f) continue;                                         \
+                    const Py_ssize_t i = b0 + j;                                          \
+                    const int p = probe[i * K + k];                                       \
+                    const float *q = cells + 16 * cell[j];                                \
+                    for (int c = 0; c < 3; c++) {                                         \
+                        float e = (q[c] * wt[0][j] + q[4 + c] * wt[1][j] + q[8 + c] * wt[2][j] + q[12 + c] * wt[3][j]) * wgt[j]; \
+                        E[3 * i + c] += e * scale[3 * p + c];                             \
+                        Ed[3 * i + c] += e * sw[3 * p + c];                               \
+                    }                                                                     \
+                }                                                                         \
+            }                                                                             \
+        }                                                                                 \
+    }
+
+PROBE_LOOP(probe_f32, float)
+PROBE_LOOP(probe_f64, double)
+
+/* The same when every probe has one orientation (captured probes: identity): the direction,
+ * its cell and bilinear weights once per normal, then one 64-byte read per slot. */
+#define PROBE_SHARED_LOOP(NAME, T)                                                        \
+    CLONES static void NAME(const T *L, const float *A, const float *cells, Py_ssize_t ncell,  \
+        const float *base, const float *inv, const float *scale, const float *sw, const int *probe, \
+        const float *weight, int K, int P, float *E, float *Ed, char *bad, Py_ssize_t H, Py_ssize_t W, \
+        float xs, float xo, float ys, float yo, Py_ssize_t start, Py_ssize_t stop)        \
+    {                                                                                     \
+        float wt[4][SB], okv[SB];                                                          \
+        int cell[SB];                                                                     \
+        for (Py_ssize_t b0 = start; b0 < stop; b0 += SB) {                                \
+            const int m = (int)(stop - b0 < SB ? stop - b0 : SB);                         \
+            const T *Lb = L + 3 * b0;                                                     \
+            for (int j = 0; j < m; j++) {                                                 \
+                float lx = (float)Lb[3 * j], ly = (float)Lb[3 * j + 1], lz = (float)Lb[3 * j + 2]; \
+                float dx = A[0] * lx + A[1] * ly + A[2] * lz;                             \
+                float dy = A[3] * lx + A[4] * ly + A[5] * lz;                             \
+                float dz = A[6] * lx + A[7] * ly + A[8] * lz;                             \
+                float h2 = dx * dx + dz * dz, len2 = h2 + dy * dy;                        \
+                float ok = (len2 > 0.0f && len2 <= 3.4e38f) ? 1.0f : 0.0f;                \
+                dx = ok > 0.0f ? dx : 0.0f; dy = ok > 0.0f ? dy : 0.0f;                    \
+                dz = ok > 0.0f ? dz : 1.0f; h2 = ok > 0.0f ? h2 : 1.0f;                    \
+                float x = atan2_poly(dx, dz) * xs + xo;                                   \
+                float y = atan2_poly(dy, sqrtf(h2)) * ys + yo;                            \
+                float x0 = floorf(x), fx = x - x0, y0 = floorf(y) + 1.0f;                 \
+                x0 += 1.0f;                                                               \
+                x0 = x0 < 0.0f ? 0.0f : (x0 > (float)W ? (float)W : x0);                  \
+                y0 = y0 < 0.0f ? 0.0f : (y0 > (float)H ? (float)H : y0);                  \
+                int r0 = (int)y0;                                                         \
+                cell[j] = r0 * (int)(W + 1) + (int)x0;                                    \
+                wt[0][j] = y; wt[1][j] = fx; okv[j] = ok;                                 \
+            }                                                                             \
+            for (int j = 0; j < m; j++) {                                                 \
+                int r0 = cell[j] / (int)(W + 1);                                          \
+                float fy = (wt[0][j] - base[r0]) * inv[r0];                               \
+                fy = fy < 0.0f ? 0.0f : (fy > 1.0f ? 1.0f : fy);                          \
+                float fx = wt[1][j] * okv[j], gx = (1.0f - wt[1][j]) * okv[j], gy = 1.0f - fy; \
+                wt[0][j] = gx * gy; wt[1][j] = fx * gy; wt[2][j] = gx * fy; wt[3][j] = fx * fy; \
+            }                                                                             \
+            for (int j = 0; j < m; j++) {                                                 \
+                const Py_ssize_t i = b0 + j;                                              \
+                float e3[3] = {0.0f, 0.0f, 0.0f}, d3[3] = {0.0f, 0.0f, 0.0f};             \
+                bad[i] = okv[j] == 0.0f;                                                  \
+                for (int k = 0; k < K; k++) {                                             \
+                    const int p = probe[i * K + k];                                       \
+                    const float w = weight[i * K + k];                                    \
+                    if (p < 0 || p >= P || w == 0.0f) continue;                           \
+                    const float *q = cells + 16 * ((Py_ssize_t)p * ncell + cell[j]);      \
+                    for (int c = 0; c < 3; c++) {                                         \
+                        float e = (q[c] * wt[0][j] + q[4 + c] * wt[1][j] + q[8 + c] * wt[2][j] + q[12 + c] * wt[3][j]) * w; \
+                        e3[c] += e * scale[3 * p + c];                                    \
+                        d3[c] += e * sw[3 * p + c];                                       \
+                    }                                                                     \
+                }                                                                         \
+                for (int c = 0; c < 3; c++) { E[3 * i + c] = e3[c]; Ed[3 * i + c] = d3[c]; } \
+            }                                                                             \
+        }                                                                                 \
+    }
+
+PROBE_SHARED_LOOP(probe_shared_f32, float)
+PROBE_SHARED_LOOP(probe_shared_f64, double)
+
+PyDoc_STRVAR(shade_probe_rows_doc,
+"shade_probe_rows(local, A, cells, base, inv, scale, sw, probe, weight, E, Ed, bad, start, stop)\n\n"
+"stages.kernels.shade.shade_probes' loop for normals start..stop: local (n, 3) float32 or\n"
+"float64; A (P, 3, 3) float32 (probe-frame direction = A[p] @ normal); cells (P, (H + 1) (W + 1),\n"
+"16) float32 (every probe's table, one size), base and inv (H + 1,) float32; scale, sw (P, 3)\n"
+"float32; probe (n, K) int32 and weight (n, K) float32; E, Ed (n, 3) float32 and bad (n,)\n"
+"bool written. Slots with probe < 0 or weight 0 add nothing.");
+
+static PyObject *
+shade_probe_rows(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    Py_buffer v[12] = {{0}};
+    if (nargs != 14) {
+        PyErr_SetString(PyExc_TypeError, "shade_probe_rows takes 14 arguments");
+        return NULL;
+    }
+    Py_ssize_t start = PyLong_AsSsize_t(args[12]), stop = PyLong_AsSsize_t(args[13]);
+    if (PyErr_Occurred())
+        return NULL;
+    if (PyObject_GetBuffer(args[0], &v[0], PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0)
+        goto fail;
+    if (!v[0].format || (v[0].itemsize != 4 && v[0].itemsize != 8) ||
+        !strchr("fd", v[0].format[strlen(v[0].format) - 1])) {
+        PyErr_SetString(PyExc_TypeError, "shade_probe_rows: normals must be float32 or float64");
+        goto fail;
+    }
+    if (arg(args[1], &v[1], 0, 4, "f", "A") || arg(args[2], &v[2], 0, 4, "f", "cells") ||
+        arg(args[3], &v[3], 0, 4, "f", "base") || arg(args[4], &v[4], 0, 4, "f", "inv") ||
+        arg(args[5], &v[5], 0, 4, "f", "scale") || arg(args[6], &v[6], 0, 4, "f", "sw") ||
+        arg(args[7], &v[7], 0, 4, "i", "probe") || arg(args[8], &v[8], 0, 4, "f", "weight") ||
+        arg(args[9], &v[9], 1, 4, "f", "E") || arg(args[10], &v[10], 1, 4, "f", "Ed") ||
+        arg(args[11], &v[11], 1, 1, "?", "bad"))
+        goto fail;
+    {
+        Py_ssize_t n = count(&v[0]) / 3, H = count(&v[3]) - 1, P = count(&v[1]) / 9;
+        Py_ssize_t K = n > 0 ? count(&v[7]) / n : 0;
+        Py_ssize_t ncell = P > 0 ? count(&v[2]) / 16 / P : 0;
+        Py_ssize_t W = H >= 1 ? ncell / (H + 1) - 1 : -1;
+        if (count(&v[0]) % 3 || count(&v[1]) % 9 || P < 1 || H < 1 || W < 1 || ncell != (H + 1) * (W + 1) ||
+            count(&v[2]) != 16 * P * ncell || count(&v[4]) != H + 1 || count(&v[5]) != 3 * P ||
+            count(&v[6]) != 3 * P || (n > 0 && count(&v[7]) != K * n) || count(&v[8]) != count(&v[7]) ||
+            count(&v[9]) != 3 * n || count(&v[10]) != 3 * n || count(&v[11]) != n || start < 0 || stop > n ||
+            start > stop || K > 1 << 20) {
+            PyErr_SetString(PyExc_ValueError, "shade_probe_rows: inconsistent sizes");
+            goto fail;
+        }
+        const float xs = (float)(-(double)W / (2.0 * PI)), xo = (float)(0.5 * (double)W - 0.5);
+        const float ys = (float)(-(double)H / PI), yo = (float)(0.5 * (double)H - 0.5);
+        const float *A = v[1].buf;
+        int shared = 1;
+        for (Py_ssize_t p = 1; p < P && shared; p++)
+            for (int c = 0; c < 9; c++)
+                shared &= A[9 * p + c] == A[c];
+        Py_BEGIN_ALLOW_THREADS
+        if (shared && v[0].itemsize == 4)
+            probe_shared_f32(v[0].buf, v[1].buf, v[2].buf, ncell, v[3].buf, v[4].buf, v[5].buf, v[6].buf, v[7].buf,
+                      v[8].buf, (int)K, (int)P, v[9].buf, v[10].buf, v[11].buf, H, W, xs, xo, ys, yo, start, stop);
+        else if (shared)
+            probe_shared_f64(v[0].buf, v[1].buf, v[2].buf, ncell, v[3].buf, v[4].buf, v[5].buf, v[6].buf, v[7].buf,
+                      v[8].buf, (int)K, (int)P, v[9].buf, v[10].buf, v[11].buf, H, W, xs, xo, ys, yo, start, stop);
+        else if (v[0].itemsize == 4)
+            probe_f32(v[0].buf, v[1].buf, v[2].buf, ncell, v[3].buf, v[4].buf, v[5].buf, v[6].buf, v[7].buf,
+                      v[8].buf, (int)K, (int)P, v[9].buf, v[10].buf, v[11].buf, H, W, xs, xo, ys, yo, start, stop);
+        else
+            probe_f64(v[0].buf, v[1].buf, v[2].buf, ncell, v[3].buf, v[4].buf, v[5].buf, v[6].buf, v[7].buf,
+                      v[8].buf, (int)K, (int)P, v[9].buf, v[10].buf, v[11].buf, H, W, xs, xo, ys, yo, start, stop);
+        Py_END_ALLOW_THREADS
+    }
+    release(v, 12);
+    Py_RETURN_NONE;
+fail:
+    release(v, 12);
     return NULL;
 }
 
@@ -1230,6 +1440,7 @@ static PyMethodDef methods[] = {
     {"csr_apply", (PyCFunction)(void (*)(void))csr_apply, METH_FASTCALL, csr_apply_doc},
     {"atan2", (PyCFunction)(void (*)(void))atan2_f32, METH_FASTCALL, atan2_doc},
     {"shade_rows", (PyCFunction)(void (*)(void))shade_rows, METH_FASTCALL, shade_rows_doc},
+    {"shade_probe_rows", (PyCFunction)(void (*)(void))shade_probe_rows, METH_FASTCALL, shade_probe_rows_doc},
     {"make_rays", (PyCFunction)(void (*)(void))make_rays, METH_FASTCALL, make_rays_doc},
     {"accumulate", (PyCFunction)(void (*)(void))accumulate, METH_FASTCALL, accumulate_doc},
     {"prefix_sums", (PyCFunction)(void (*)(void))prefix_sums, METH_FASTCALL, prefix_sums_doc},

@@ -20,7 +20,7 @@ from __future__ import annotations
 from stages.common.errors import IblError
 
 #: The ABI this module's callers expect of the extension (``ABI`` in stages/kernels/_native.c).
-ABI = 4
+ABI = 5
 
 try:
     from stages.kernels import _native
@@ -32,6 +32,7 @@ if getattr(_native, "ABI", None) != ABI:  # pragma: no cover - an old build left
 
 fan_normals = _native.fan_normals
 shade_rows = _native.shade_rows
+shade_probe_rows = _native.shade_probe_rows
 atan2 = _native.atan2
 dirichlet_spectra = _native.dirichlet_spectra
 window_index = _native.window_index

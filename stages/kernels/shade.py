@@ -102,3 +102,44 @@ def shade_dome(local: np.ndarray, l2w: np.ndarray, w2d: np.ndarray, dmap, scale,
     n = local.shape[0]
     in_threads(lambda p: native.shade_rows(local, At, cells, base, inv, scale, sw, first, E, Ed, bad, *p),
                ranges(n, _MIN_PART))
+
+
+_STACKS: dict = {}  # ids of a probe set's maps -> (weak references to them, their stacked cells)
+
+
+def _stacked(maps) -> np.ndarray:
+    """Every map's cell table (:func:`_tables`) in one (P, (H + 1)(W + 1), 16) float32 array,
+    memoised while the maps live (one set per run)."""
+    import weakref
+
+    key = tuple(id(m) for m in maps)
+    hit = _STACKS.get(key)
+    if hit is not None and all(r() is m for r, m in zip(hit[0], maps)):
+        return hit[1]
+    cells = np.ascontiguousarray(np.stack([_tables(m)[0] for m in maps]))
+    _STACKS.clear()  # one probe set at a time is what a run holds
+    _STACKS[key] = ([weakref.ref(m) for m in maps], cells)
+    return cells
+
+
+def shade_probes(local: np.ndarray, l2w: np.ndarray, w2d: np.ndarray, maps, scale: np.ndarray, sw: np.ndarray,
+                 probe: np.ndarray, weight: np.ndarray, E: np.ndarray, Ed: np.ndarray, bad: np.ndarray) -> None:
+    """Light probes per normal: ``E = Σ_k weight[k] · scale[p_k] · E_{p_k}(N)`` and the same with
+    ``sw`` into ``Ed``, (n, 3) float32 written, for local normals (n, 3) under ``l2w``; ``w2d``
+    (P, 3, 3) each probe's world -> probe rotation, ``maps`` their diffuse maps (one size),
+    ``scale`` and ``sw`` (P, 3), ``probe`` (n, K) int32 indices (< 0: nothing) and ``weight``
+    (n, K) float32. One compiled pass over the normals, shared out over the cores."""
+    from stages.common.threads import in_threads, ranges
+
+    l2w3 = np.asarray(l2w, dtype=np.float64)[:3, :3].tobytes()
+    A = np.ascontiguousarray(np.stack([_normal_matrix(l2w3, np.asarray(m, np.float64).tobytes()) for m in w2d]))
+    cells = _stacked(maps)
+    _, base, inv = _tables(maps[0])
+    local = np.asarray(local)
+    local = np.ascontiguousarray(local if local.dtype in (np.float32, np.float64) else local.astype(np.float64))
+    probe = np.ascontiguousarray(probe, np.int32)
+    weight = np.ascontiguousarray(weight, np.float32)
+    s = np.ascontiguousarray(scale, np.float32).reshape(-1, 3)
+    d = np.ascontiguousarray(sw, np.float32).reshape(-1, 3)
+    in_threads(lambda p: native.shade_probe_rows(local, A, cells, base, inv, s, d, probe, weight, E, Ed, bad, *p),
+               ranges(local.shape[0], _MIN_PART))

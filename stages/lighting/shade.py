@@ -111,28 +111,43 @@ def _lookup(dmap, dirs: np.ndarray, w2d: np.ndarray) -> np.ndarray:
     return E.astype(np.float64)
 
 
-def probe_blend(lighting, w, dirs: np.ndarray, t) -> tuple[np.ndarray, np.ndarray]:
-    """Light probes at world directions ``dirs`` (n, 3): ``Σ_i w_i scale_i E_i(N_i)`` and the
-    same with each probe's diffuse factor, (n, 3) float64 each (docs/probes.md). ``lighting``
-    is the ``probe_lighting`` product, ``w`` the elements' ``Weights`` at time ``t``; each
-    probe's map is looked up only at the elements it lights."""
-    n, K = w.probe.shape
-    E, Ed = np.zeros((n, 3)), np.zeros((n, 3))
-    flat_p, flat_w = w.probe.reshape(-1), w.weight.reshape(-1)
-    keep = np.flatnonzero(flat_w > 0)
-    order = keep[np.argsort(flat_p[keep], kind="stable")]
-    ids = flat_p[order]
-    bounds = np.searchsorted(ids, np.arange(len(lighting.probes) + 1))
-    for i, (probe, dmap) in enumerate(zip(lighting.probes, lighting.maps.by_dome)):
-        sel = order[bounds[i]:bounds[i + 1]]
-        if not len(sel):
-            continue
-        rows, wi = sel // K, flat_w[sel].astype(np.float64)[:, None]
-        j = probe.times.index(t) if t in probe.times else 0
-        e = _lookup(dmap, dirs[rows], probe.world_to_dome[j]) * (wi * probe.scale[j])
-        E[rows] += e
-        Ed[rows] += e * probe.diffuse[j]
-    return E, Ed
+def probe_blend(lighting, w, normals: np.ndarray, t, domes=(), maps=(), l2w=None, f=None, out=None):
+    """Light probes at ``normals`` (n, 3; local under ``l2w``, world when None):
+    ``Σ_i w_i scale_i E_i(N_i)`` and the same with each probe's diffuse factor, (n, 3) float32
+    each, and the zero-length normals (docs/probes.md). ``lighting`` is the
+    ``probe_lighting`` product, ``w`` the elements' ``Weights`` at time ``t``: one compiled
+    pass (:func:`stages.kernels.shade.shade_probes`). Elements that see no probe (slot -1)
+    are lit by ``domes`` with their diffuse ``maps``. ``f`` (3,) multiplies the second
+    output (ρ/π for a constant albedo: it is then Lo); ``out`` = (E, Ed, bad) to write into."""
+    from stages.kernels import shade as shade_kernel
+
+    l2w = np.eye(4) if l2w is None else l2w
+    probes = lighting.probes
+    n = len(normals)
+    if out is None:
+        out = np.empty((n, 3), np.float32), np.empty((n, 3), np.float32), np.empty(n, bool)
+    E, Ed, bad = out
+    f = np.ones(3) if f is None else np.asarray(f, np.float64).reshape(-1)[:3]
+    js = [p.times.index(t) if t in p.times else 0 for p in probes]
+    shade_kernel.shade_probes(normals, l2w, [p.world_to_dome[j] for p, j in zip(probes, js)], lighting.maps.by_dome,
+                              np.stack([p.scale[j] for p, j in zip(probes, js)]),
+                              np.stack([p.scale[j] * p.diffuse[j] * f for p, j in zip(probes, js)]),
+                              w.probe, w.weight, E, Ed, bad)
+    by_domes = w.dome_rows
+    if len(by_domes) and domes:
+        sub = np.asarray(normals)[by_domes]
+        first = True
+        e, ed = np.empty((len(by_domes), 3), np.float32), np.empty((len(by_domes), 3), np.float32)
+        b = np.empty(len(by_domes), bool)
+        for dome, dmap in zip(domes, maps):
+            j = dome.times.index(t) if t in dome.times else 0
+            shade_kernel.shade_dome(sub, l2w, dome.world_to_dome[j], dmap, dome.scale[j], dome.diffuse[j] * f, first, e,
+                                    ed, b)
+            first = False
+        share = np.where(w.probe[by_domes] < 0, w.weight[by_domes], 0.0).sum(axis=1)[:, None]
+        E[by_domes] += e * share
+        Ed[by_domes] += ed * share
+    return E, Ed, bad
 
 
 def shade_occluded(mesh, domes, maps, occ: Occlusion):
@@ -150,8 +165,8 @@ def shade_occluded(mesh, domes, maps, occ: Occlusion):
         degenerate = max(degenerate, int(bad.sum()))
         if occ.probes is not None:  # ao under probes: V̄ · Σ_i w_i E_i(bent)
             w = occ.probes[1][time_index(mesh.times, t)]
-            u, _ = probe_blend(occ.probes[0], w, N, t)
-            e, ed = probe_blend(occ.probes[0], w, vis.bent[ti], t)
+            u, _, _ = probe_blend(occ.probes[0], w, N, t, domes, maps)
+            e, ed, _ = probe_blend(occ.probes[0], w, vis.bent[ti], t, domes, maps)
             for a in (u, e, ed):
                 a[bad] = 0.0
             E[ti], Ed[ti], Eu[ti] = e * vis.occlusion[ti][:, None], ed * vis.occlusion[ti][:, None], u
@@ -232,16 +247,16 @@ def shade_mesh(mesh, domes, maps, working_space: str = DEFAULT_WORKING_SPACE,
             E, Ed = E + indirect, Ed + indirect
         ratio = np.divide(E, Eu, out=np.ones_like(E), where=Eu > 1e-30).astype(np.float32)
         lo_done = False
-    elif probes is not None:
+    elif probes is not None:  # as the dome's pass: for a constant albedo the second output is Lo
+        f = rho.reshape(-1)[:3] / np.pi if constant_albedo else np.ones(3)
         E = np.empty((T, n_values, 3), dtype=np.float32)
         Ed = np.empty_like(E)
+        bad = np.empty(n_values, bool)
         for k, t in enumerate(mesh.times):
-            N, bad = world_normals(mesh.local_normals[k], mesh.l2w[k])
+            probe_blend(probes[0], probes[1][k], mesh.local_normals[k], t, domes, maps, mesh.l2w[k], f,
+                        (E[k], Ed[k], bad))
             degenerate = max(degenerate, int(bad.sum()))
-            e, ed = probe_blend(probes[0], probes[1][k], N, t)
-            e[bad] = ed[bad] = 0.0
-            E[k], Ed[k] = e, ed
-        lo_done = False
+        lo_done = constant_albedo
     elif not reference and domes:
         # One fused float32 pass per dome (stages.kernels.shade); for a constant albedo the
         # second output is Lo itself, otherwise the diffuse-weighted E.
@@ -337,8 +352,8 @@ def shade_scene(where: str, scene, materials: dict, domes, maps, vis, shadows, w
                  f"the dome(s)" + (f"; {probes.blocked} element(s) had probes behind the static set "
                                    f"({len(probes.static)} mesh(es)) taken out" if probes.blocked else ""))
         if probes.unseen:
-            ctx.warn(f"{probes.unseen} element(s) see no light probe past the static set: their tetrahedral "
-                     "weights are kept (they may leak)")
+            ctx.note(f"{probes.unseen} element(s) see no light probe past the static set (a roof's top above every "
+                     "probe, say): lit by the dome(s) there")
     if vis is not None and vis.bounces and vis.gathers:
         shadings = _shade_bounced(meshes, materials, domes, maps, vis, occlusion_of, working, ctx)
     else:

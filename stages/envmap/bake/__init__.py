@@ -263,6 +263,7 @@ def bake_domes(radiance, size: tuple[int, int], method: str, tolerance: float, s
     codec = Codec(_encode, _decoder(tuple(size)))
     sources: dict = {}
     counts = {"baked": 0, "cached": 0}
+    said: dict[str, list[str]] = {}
     for d in radiance:
         h = d.map.content_hash
         if h in sources:
@@ -280,7 +281,9 @@ def bake_domes(radiance, size: tuple[int, int], method: str, tolerance: float, s
         sources[h] = (d.map.source, dmap)
         name = Path(d.map.source).name or "untextured dome"
         for line in entry.notes(dmap.info):
-            ctx.note(f"{name}: {line}")
+            said.setdefault(line, []).append(name)
+    for line, names in said.items():  # one line for many maps that say the same (a probe grid's)
+        ctx.note(f"{names[0]}: {line}" if len(names) == 1 else f"{len(names)} maps ({names[0]} .. {names[-1]}): {line}")
     by_dome = [sources[d.map.content_hash][1] for d in radiance]
     return DomeMaps(by_dome, mkey, tuple(size), counts["baked"], counts["cached"], sources)
 

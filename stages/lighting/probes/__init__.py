@@ -18,7 +18,9 @@ at x is lit by ``E(x, N) = Σ_i w_i(x) E_i(N)`` with the weights of one of :data
   (Majercik et al. 2019): a probe whose segment to x is blocked by the static set loses its
   weight, ``w' = (w + δ)(v + ε(1 − v))`` renormalised (v = 1 when visible; the floors δ and ε
   keep the sum positive and a blocked probe's share below ε/δ). Where every probe of x's
-  tetrahedron is blocked the nearest visible probes (inverse distance) light it instead.
+  tetrahedron is blocked the nearest visible probes (inverse distance) light it instead,
+  and where no probe at all is visible (a roof's top above every probe) the scene's domes
+  light it, as without probes.
 - ``trilinear`` (grids only; irradiance volumes, Greger et al. 1998), ``inverse-distance``
   (Shepard's 1/d² over the 8 nearest) and ``nearest``: the baselines ``validate --sweep``
   compares.

@@ -9,8 +9,10 @@ each time the element or the probes move, and cached on the positions, the probe
 the scheme and the static set's triangles.
 
 The **static set** (what blocks a probe) is every lit mesh whose points and transform do not
-change over the run's times, or the meshes under ``--probe-set PATH``; a mesh never blocks
-its own probes.
+change over the run's times, or the meshes under ``--probe-set PATH``. A moving mesh (an
+actor) is not in it, so it never blocks its own probes; a static mesh does block its own
+(a roof slab's top must not see the probes under it: measured on the courtyard, letting it
+through made the roof's error 65% against the dome's 9%).
 """
 
 from __future__ import annotations
@@ -88,17 +90,10 @@ def light_scene(scene, probe_radiance, probe_maps, scheme: str, probe_set: str |
     probes = scene.probes
     meshes = [per_position(m) for m in scene.meshes]
     static = static_set(meshes, probe_set) if scheme == "tetrahedral-visibility" else []
-    occl, ranges = None, {}
+    occl = None
     if static:
         verts, tris = rays_mod.world_triangles(static, lambda m: 0)
         occl = rays_mod.Occluders(verts, tris)
-        base = 0
-        from stages.geometry.mesh import fan_triangles
-
-        for m in static:
-            n = len(fan_triangles(m.face_counts, m.face_indices)[0])
-            ranges[m.path] = (base, base + n)
-            base += n
         set_hash = rays_mod.geometry_hash(verts, tris)
     else:
         set_hash = "none"
@@ -116,15 +111,12 @@ def light_scene(scene, probe_radiance, probe_maps, scheme: str, probe_set: str |
             P, _, G, _ = rays_mod.receivers(m, k)
             h = sha256(np.ascontiguousarray(P, np.float64).tobytes())
             h.update(np.ascontiguousarray(G, np.float64).tobytes())
-            key = {"elements": h.hexdigest(), "probes": sha256(lk).hexdigest(), "scheme": scheme,
-                   "set": set_hash, "own": list(ranges.get(m.path, (0, 0)))}
+            key = {"elements": h.hexdigest(), "probes": sha256(lk).hexdigest(), "scheme": scheme, "set": set_hash}
 
-            own = ranges.get(m.path)
-
-            def compute(P=P, G=G, lay=lay, own=own):
+            def compute(P=P, G=G, lay=lay):
                 blocked = None
                 if occl is not None:
-                    blocked = wmod.segment_blocker(occl, occl.origins(P, G), own)
+                    blocked = wmod.segment_blocker(occl, occl.origins(P, G))
                 return [wmod.weights(lay, P, scheme, blocked)]
 
             w = ctx.cached(key, compute, _CODEC, what=f"{m.path} weights")[0]

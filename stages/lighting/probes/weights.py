@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -113,7 +114,12 @@ class Weights:
     probe: np.ndarray
     weight: np.ndarray
     blocked: int = 0  # elements where visibility took weight away
-    unseen: int = 0  # elements that see no probe at all (their tetrahedral weights kept)
+    unseen: int = 0  # elements that see no probe at all: lit by the domes (probe index DOMES)
+
+    @cached_property
+    def dome_rows(self) -> np.ndarray:
+        """The elements with a :data:`DOMES` slot (lit by the domes there)."""
+        return np.flatnonzero((self.probe < 0).any(axis=1)) if self.unseen else np.zeros(0, np.int64)
 
 
 def node_weights(lay: ProbeLayout, x: np.ndarray, scheme: str) -> tuple[np.ndarray, np.ndarray]:
@@ -270,8 +276,25 @@ def _closest_barycentrics(corners: np.ndarray, p: np.ndarray) -> np.ndarray:
     return w
 
 
+#: The slot value of "the scene's domes" (an element that sees no probe at all).
+DOMES = -1
+
+
 def to_probes(lay: ProbeLayout, nodes: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Node weights -> probe weights: a node's weight shared equally by the probes at it."""
+    """Node weights -> probe weights: a node's weight shared equally by the probes at it
+    (:data:`DOMES` stays itself)."""
+    domes = nodes == DOMES
+    nodes = np.where(domes, 0, nodes)
+    p, ww = _to_probes(lay, nodes, w)
+    if domes.any():
+        mult = p.shape[1] // nodes.shape[1]
+        d = np.repeat(domes, mult, axis=1)
+        p[d] = DOMES
+        ww[d] = np.repeat(np.where(domes, w, 0.0), mult, axis=1)[d] / mult
+    return p, ww
+
+
+def _to_probes(lay: ProbeLayout, nodes: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     count = np.bincount(lay.node_of, minlength=len(lay.nodes))
     mult = int(count.max())
     if mult == 1:
@@ -321,6 +344,11 @@ def _visible(lay: ProbeLayout, x: np.ndarray, nodes: np.ndarray, w: np.ndarray, 
         vn = ~blocked(r, lay.nodes[kn.reshape(-1)]).reshape(kn.shape)
         seen = vn.any(axis=1)
         unseen = int((~seen).sum())
+        lost = none[~seen]  # nothing visible: lit by the domes (slot -1), as without probes
+        nodes[lost] = 0
+        w[lost] = 0.0
+        nodes[lost, 0] = DOMES
+        w[lost, 0] = 1.0
         if seen.any():
             wn = np.where(vn, 1.0 / np.maximum(dn, 1e-12) ** 2, 0.0)[seen]
             wn /= wn.sum(axis=1, keepdims=True)
@@ -336,49 +364,18 @@ def _visible(lay: ProbeLayout, x: np.ndarray, nodes: np.ndarray, w: np.ndarray, 
     return nodes, w, int(some.sum()), unseen
 
 
-#: Hits on the receiving mesh's own triangles a segment steps over before it gives up.
-MAX_SELF_STEPS = 16
-
-
-def segment_blocker(occl, origins: np.ndarray, own: tuple[int, int] | None = None):
+def segment_blocker(occl, origins: np.ndarray):
     """``blocked(rows, targets)`` for :func:`weights`: whether the segment from
     ``origins[rows]`` (world, float64) to each target hits a triangle of ``occl`` (a
-    ``stages.geometry.rays.Occluders``) other than its triangles ``own = (first, end)``
-    (the receiving mesh's, stepped over: a mesh never blocks its own probes)."""
-    from stages.geometry.rays import closest
+    ``stages.geometry.rays.Occluders``: the static set)."""
 
     def blocked(rows: np.ndarray, targets: np.ndarray) -> np.ndarray:
         o = origins[rows]
         d = targets - o
         length = np.linalg.norm(d, axis=1)
-        ok = length > 0
-        dirs = np.zeros_like(d)
-        dirs[ok] = d[ok] / length[ok, None]
+        act = np.flatnonzero(length > 0)
         out = np.zeros(len(rows), bool)
-        if own is None or own[0] == own[1]:
-            act = np.flatnonzero(ok)
-            out[act] = occl.occluded(o[act], dirs[act], length[act] * (1 - 1e-6))
-            return out
-        act = np.flatnonzero(ok)
-        start = o.copy()
-        for _ in range(MAX_SELF_STEPS):
-            if not len(act):
-                break
-            prim, u, v = closest(occl, start[act], dirs[act])
-            hit = prim >= 0
-            t = np.full(len(act), np.inf)
-            if hit.any():
-                tri = occl.tris[prim[hit]]
-                p = ((1 - u[hit] - v[hit])[:, None] * occl.verts[tri[:, 0]] + u[hit, None] * occl.verts[tri[:, 1]]
-                     + v[hit, None] * occl.verts[tri[:, 2]])
-                t[hit] = np.linalg.norm(p - start[act][hit], axis=1)
-            remaining = np.linalg.norm(targets[act] - start[act], axis=1)
-            before = t < remaining * (1 - 1e-6)
-            mine = before & (prim >= own[0]) & (prim < own[1])
-            out[act[before & ~mine]] = True
-            step = act[mine]
-            start[step] += dirs[step] * (t[mine] + occl.epsilon(start[step]))[:, None]
-            act = step
+        out[act] = occl.occluded(o[act], d[act] / length[act, None], length[act] * (1 - 1e-6))
         return out
 
     return blocked
