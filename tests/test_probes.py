@@ -430,3 +430,29 @@ def test_probe_kernel_equals_the_float64_lookup(rotated):
     assert bad[7] and bad.sum() == 1
     np.testing.assert_allclose(E, ref, atol=2e-5 * np.abs(ref).max())
     np.testing.assert_allclose(Ed, 2 * ref, atol=4e-5 * np.abs(ref).max())
+
+
+@needs_mitsuba
+def test_validate_on_the_courtyard_judges_the_probes_against_path_tracing(tmp_path, run_cli):
+    """The bundled courtyard (its committed probes): tetrahedral + visibility beats the single
+    dome and the nearest probe against Mitsuba's path tracing of the whole scene; the sweep
+    and the popping measure are reported."""
+    import json
+
+    from tests.conftest import ROOT
+
+    out = tmp_path / "val"
+    code, _, err = run_cli("validate", ROOT / "samples/courtyard_lit.usda", "-o", out, "--spp", "128",
+                           "--max-points", "300", "--sweep", "--cache-dir", tmp_path / "cache")
+    assert code == 0, err
+    rep = json.loads((out / "report.json").read_text())["probes"]
+    assert rep["probes"] == 56 and rep["scheme"] == "tetrahedral-visibility"
+    ours, dome = rep["total_error"]["rms"], rep["single_dome_error"]["rms"]
+    assert ours < 0.6 * dome, (ours, dome)
+    assert ours < rep["schemes"]["nearest"]["total_error"]
+    assert rep["interpolation_error"]["rms"] <= ours + 0.02
+    assert {r["scheme"] for r in rep["sweep"]} == {"tetrahedral-visibility", "tetrahedral", "trilinear",
+                                                    "inverse-distance", "nearest"}
+    pop = rep["popping"]["/World/Actor/Body"]
+    assert len(pop["frames"]) == 12 and pop["largest_jump"] <= 1.5 * pop["largest_jump_reference"]
+    assert (out / "probes_sweep.png").stat().st_size > 10_000

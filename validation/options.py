@@ -111,8 +111,8 @@ def _capture_options_class():
 
     shared = [o for o in RunOptions.__options__ if PROBES in o.commands and o is not SCENE]
     seed = next(o for o in VALIDATE_OPTIONS if o.name == "seed")
-    return options_class("CaptureOptions", SCENE, Option("probe_dir", dataclasses.MISSING, "the directory to write", flags=(), commands=()),
-                         *shared, *CAPTURE_OPTIONS, seed, frozen=True,
+    probe_dir = Option("probe_dir", dataclasses.MISSING, "the directory to write", flags=(), commands=())
+    return options_class("CaptureOptions", SCENE, probe_dir, *shared, *CAPTURE_OPTIONS, seed, frozen=True,
                          doc="What ``ibl-pipeline probes`` was asked to do.")
 
 

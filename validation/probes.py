@@ -237,7 +237,7 @@ def popping(mit, result, meshes, opts, max_frames: int = 12, points: int = 64) -
 
     shadings = {s.path: s for s in result["vertex_values"]}
     out = {}
-    for i, m in enumerate(meshes):
+    for m in meshes:
         if len(m.times) < 2:
             continue
         ks = np.unique(np.linspace(0, len(m.times) - 1, min(max_frames, len(m.times))).round().astype(int))
