@@ -456,3 +456,31 @@ def test_validate_on_the_courtyard_judges_the_probes_against_path_tracing(tmp_pa
     pop = rep["popping"]["/World/Actor/Body"]
     assert len(pop["frames"]) == 12 and pop["largest_jump"] <= 1.5 * pop["largest_jump_reference"]
     assert (out / "probes_sweep.png").stat().st_size > 10_000
+
+
+@pytest.mark.parametrize("args, says", [
+    (["--occlusion", "transfer"], "--occlusion transfer under light probes is not supported yet"),
+    (["--probe-set", "/World/Nothing"], "--probe-set /World/Nothing: no lit mesh at or under that path"),
+])
+def test_probe_run_refusals_are_one_line(tmp_path, run_cli, args, says):
+    scene = _room_scene(tmp_path, closed=True)
+    out = tmp_path / "out.usda"
+    code, _, err = run_cli("run", scene, *args, "-o", out)
+    assert code == 1
+    lines = [line for line in err.splitlines() if line.startswith("ibl-pipeline: error:")]
+    assert len(lines) == 1 and says in lines[0], err
+    assert not out.exists()
+
+
+def test_ao_under_probes_darkens_by_the_visible_fraction(tmp_path, run_cli):
+    """--occlusion ao under probes: V̄ · Σ w E(bent) <= the unoccluded probe E, element by element."""
+    from tests.conftest import read_primvar
+
+    scene = _room_scene(tmp_path, closed=True)
+    for model in ("none", "ao"):
+        code, _, err = run_cli("run", scene, "--occlusion", model, "-o", tmp_path / f"{model}.usda")
+        assert code == 0, err
+    E_none = read_primvar(tmp_path / "none.usda", "/World/Room/Inner", time=1)[0]
+    E_ao = read_primvar(tmp_path / "ao.usda", "/World/Room/Inner", time=1)[0]
+    assert E_ao.shape == E_none.shape
+    assert (E_ao <= E_none * (1 + 1e-4) + 1e-6).all() and E_ao.mean() < E_none.mean()
