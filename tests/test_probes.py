@@ -484,3 +484,24 @@ def test_ao_under_probes_darkens_by_the_visible_fraction(tmp_path, run_cli):
     E_ao = read_primvar(tmp_path / "ao.usda", "/World/Room/Inner", time=1)[0]
     assert E_ao.shape == E_none.shape
     assert (E_ao <= E_none * (1 + 1e-4) + 1e-6).all() and E_ao.mean() < E_none.mean()
+
+
+def test_a_probe_at_a_nan_position_is_one_line_naming_it(tmp_path, run_cli):
+    from pxr import Gf, Usd, UsdGeom
+
+    from tests.scenes import sphere_scene
+
+    sphere_scene(tmp_path, np.ones((32, 64, 3)))
+    probed = tmp_path / "probed.usda"
+    stage = Usd.Stage.CreateNew(str(probed))
+    stage.GetRootLayer().subLayerPaths.append("./scene.usda")
+    from stages.images.io import write_exr
+
+    write_exr(tmp_path / "probe.exr", np.ones((32, 64, 3)))
+    _probe(stage, "/Probes/A", "./probe.exr", (0.0, 2.0, 0.0))
+    prim = _probe(stage, "/Probes/B", "./probe.exr", (1.0, 2.0, 0.0))
+    UsdGeom.Xformable(prim).GetOrderedXformOps()[0].Set(Gf.Vec3d(float("nan"), 2.0, 0.0))
+    stage.GetRootLayer().Save()
+    code, _, err = run_cli("run", probed, "-o", tmp_path / "out.usda")
+    assert code == 1 and "light probe /Probes/B: its transform is not finite" in err, err
+    assert not (tmp_path / "out.usda").exists()

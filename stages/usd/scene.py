@@ -367,6 +367,12 @@ def _read_dome(prim, up_axis, times, xcache) -> DomeData:
     for k in PROBE_FALLBACKS:
         values[k] = [PROBE_FALLBACKS[k] if v is None else v for v in values.get(k, [None] * len(codes))]
     warnings = check_dome_inputs(str(prim.GetPath()), values, times, what)
+    l2w = [xcache.l2w(prim, c) for c in codes]
+    for k, m in enumerate(l2w):
+        if not np.isfinite(np.asarray(m, dtype=np.float64)).all():
+            at = "" if times[k] is None else f" at time {times[k]:g}"
+            raise IblError(f"{what} {prim.GetPath()}: its transform{at} is not finite (NaN or infinite); "
+                           f"it orients{' and places' if what != 'dome' else ''} the panorama")
     return DomeData(
         path=str(prim.GetPath()),
         schema=schema,
@@ -374,7 +380,7 @@ def _read_dome(prim, up_axis, times, xcache) -> DomeData:
         texture_format=str(fmt_attr.Get()) if fmt_attr and fmt_attr.HasValue() else "automatic",
         pole_axis=pole_axis,
         times=list(times),
-        l2w=[xcache.l2w(prim, c) for c in codes],
+        l2w=l2w,
         intensity=[float(v) for v in values["intensity"]],
         exposure=[float(v) for v in values["exposure"]],
         color=[np.array(v, dtype=np.float64) for v in values["color"]],

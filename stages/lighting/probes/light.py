@@ -67,6 +67,8 @@ def static_set(meshes, probe_set: str | None) -> list:
 
 
 def _probe_positions(probes, t) -> np.ndarray:
+    """World positions (P, 3) of the probes at time ``t`` (finite: the scene reader refuses a
+    non-finite probe transform)."""
     return np.stack([np.asarray(p.l2w[p.times.index(t) if t in p.times else 0], dtype=np.float64)[3, :3]
                      for p in probes])
 
