@@ -76,13 +76,9 @@ def buried(mit, scene, P: np.ndarray, N: np.ndarray, rays: int = 16) -> np.ndarr
 
 def dome_irradiance(result, N: np.ndarray, t=None) -> np.ndarray:
     """The single dome's unoccluded E (what ``--probes off`` gives) at world normals N."""
-    from stages.lighting.shade import _lookup
+    from stages.lighting import shade
 
-    E = np.zeros((len(N), 3))
-    for d, dmap in zip(result["radiance"], result["diffuse_maps"].by_dome):
-        j = d.times.index(t) if t in d.times else 0
-        E += _lookup(dmap, N, d.world_to_dome[j]) * d.scale[j]
-    return E
+    return shade.dome_irradiance(result["radiance"], result["diffuse_maps"].by_dome, N, t)
 
 
 def scheme_irradiance(result, meshes, pts, scheme: str, keep=None) -> np.ndarray:

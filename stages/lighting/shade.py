@@ -111,6 +111,16 @@ def _lookup(dmap, dirs: np.ndarray, w2d: np.ndarray) -> np.ndarray:
     return E.astype(np.float64)
 
 
+def dome_irradiance(domes, maps, N: np.ndarray, t) -> np.ndarray:
+    """The domes' unoccluded ``Σ_d scale_d E_d(N)`` at world normals N (n, 3) float64: what
+    the probes replace, and the denominator of a pixel render's ratio under probes."""
+    E = np.zeros((len(N), 3))
+    for dome, dmap in zip(domes, maps):
+        j = dome.times.index(t) if t in dome.times else 0
+        E += _lookup(dmap, N, dome.world_to_dome[j]) * dome.scale[j]
+    return E
+
+
 def probe_blend(lighting, w, normals: np.ndarray, t, domes=(), maps=(), l2w=None, f=None, out=None):
     """Light probes at ``normals`` (n, 3; local under ``l2w``, world when None):
     ``Σ_i w_i scale_i E_i(N_i)`` and the same with each probe's diffuse factor, (n, 3) float32
@@ -163,10 +173,10 @@ def shade_occluded(mesh, domes, maps, occ: Occlusion):
         k = time_index(mesh.times, t)
         N, bad = world_normals(mesh.local_normals[k], mesh.l2w[k])
         degenerate = max(degenerate, int(bad.sum()))
-        if occ.probes is not None:  # ao under probes: V̄ · Σ_i w_i E_i(bent)
+        if occ.probes is not None:  # ao under probes: V̄ · Σ_i w_i E_i(bent); Eu: the domes' (pixel renders' ratio)
             w = occ.probes[1][time_index(mesh.times, t)]
-            u, _, _ = probe_blend(occ.probes[0], w, N, t, domes, maps)
             e, ed, _ = probe_blend(occ.probes[0], w, vis.bent[ti], t, domes, maps)
+            u = dome_irradiance(domes, maps, N, t)
             for a in (u, e, ed):
                 a[bad] = 0.0
             E[ti], Ed[ti], Eu[ti] = e * vis.occlusion[ti][:, None], ed * vis.occlusion[ti][:, None], u
@@ -252,10 +262,15 @@ def shade_mesh(mesh, domes, maps, working_space: str = DEFAULT_WORKING_SPACE,
         E = np.empty((T, n_values, 3), dtype=np.float32)
         Ed = np.empty_like(E)
         bad = np.empty(n_values, bool)
+        ratio = np.ones_like(E)
         for k, t in enumerate(mesh.times):
             probe_blend(probes[0], probes[1][k], mesh.local_normals[k], t, domes, maps, mesh.l2w[k], f,
                         (E[k], Ed[k], bad))
             degenerate = max(degenerate, int(bad.sum()))
+            if domes:  # a pixel render looks the domes up per fragment: this ratio makes it the probes' light
+                N, _ = world_normals(mesh.local_normals[k], mesh.l2w[k])
+                Eu = dome_irradiance(domes, maps, N, t)
+                np.divide(E[k], Eu, out=ratio[k], where=Eu > 1e-30)
         lo_done = constant_albedo
     elif not reference and domes:
         # One fused float32 pass per dome (stages.kernels.shade); for a constant albedo the
