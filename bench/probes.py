@@ -104,7 +104,7 @@ def bench_capture(results: dict) -> dict:
         t_one = capture("0,1,0:0,1,0:1,1,1", "one")
         t_27 = capture("-5,0.5,-2:5,2.5,2:3,3,3", "many")
     row = {"probes": 27, "size": [256, 128], "seconds": t_27, "one_probe_s": t_one, "per_probe_s": (t_27 - t_one) / 26}
-    print(f"capture 27 probes at 256x128, 16 spp (the default), courtyard: {t_27:.1f} s [target <= 60 s] (one probe: {t_one:.1f} s, "
-          f"each further probe {(t_27 - t_one) / 26:.2f} s)")
+    print(f"capture 27 probes at 256x128, 16 spp (the default), courtyard: {t_27:.1f} s [target <= 60 s] "
+          f"(one probe: {t_one:.1f} s, each further probe {(t_27 - t_one) / 26:.2f} s)")
     results["probes_capture"] = row
     return row

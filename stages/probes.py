@@ -21,20 +21,19 @@ from stages.common.options import (
     SH_ORDER,
     SH_WINDOW,
     TOLERANCE,
+    USE_PROBES,
     Option,
     options_class,
     registry_names,
 )
 from stages.lighting.probes import DEFAULT_SCHEME
 
-PROBES = Option("probes", "on", "light each element by the scene's IblLightProbe prims around it (on), or by its "
-                "domes alone, as other renderers do (off)", choices=("on", "off"), commands=SCENE_COMMANDS)
 PROBE_SCHEME = Option("probe_scheme", DEFAULT_SCHEME, "how probes are blended by position (docs/probes.md)",
                       choices=registry_names("stages.lighting.probes", "SCHEMES"), commands=SCENE_COMMANDS)
 PROBE_SET = Option("probe_set", None, "the prim whose meshes block probes (leaks): default every mesh that does "
                    "not move", metavar="PATH", commands=SCENE_COMMANDS)
 
-Options = options_class("ProbesOptions", PROBES, PROBE_SCHEME, PROBE_SET, SANITIZE, COLOR_SPACE, MAX_MAP_WIDTH,
+Options = options_class("ProbesOptions", USE_PROBES, PROBE_SCHEME, PROBE_SET, SANITIZE, COLOR_SPACE, MAX_MAP_WIDTH,
                         RESOLUTION, METHOD, TOLERANCE, SH_ORDER, SH_WINDOW)
 
 

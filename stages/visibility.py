@@ -4,13 +4,15 @@ Product ``visibility``: a :class:`stages.lighting.visibility.Visibility` (docs/o
 per receiver, the visible fraction, the bent normal and, for ``--occlusion transfer``, the
 occluded SH transfer. It carries the model and ray settings to the stages that use it
 (shadows, shade, write), so the ``--occlusion*`` options are declared and read here alone.
+Under light probes (docs/probes.md) the rays hit the moving meshes alone and no bounces
+are taken: the probes already hold the static set's shadows and reflected light.
 Cached on the geometry and the ray settings, never on a dome.
 """
 
 from __future__ import annotations
 
 from stages.common.contract import Stage
-from stages.common.options import SCENE_COMMANDS, Option, int_in, options_class
+from stages.common.options import SCENE_COMMANDS, USE_PROBES, Option, int_in, options_class
 
 #: Occlusion models: ``none`` is the paper's unoccluded lookup, unchanged.
 MODELS = ("none", "ao", "transfer")
@@ -46,7 +48,7 @@ BOUNCES = Option(
     check=lambda o: "--bounces needs --occlusion transfer" if o.bounces is not None and o.occlusion != "transfer"
     else None)
 
-Options = options_class("VisibilityOptions", OCCLUSION, OCCLUSION_RAYS, OCCLUSION_ORDER, BOUNCES)
+Options = options_class("VisibilityOptions", OCCLUSION, OCCLUSION_RAYS, OCCLUSION_ORDER, BOUNCES, USE_PROBES)
 
 
 def bounces_of(opts):
@@ -63,8 +65,16 @@ def _decline(inputs: dict, opts) -> str | None:
 def _run(inputs: dict, opts, ctx) -> dict:
     from stages.lighting.visibility import trace_scene
 
-    return {"visibility": trace_scene(inputs["scene"], opts.occlusion, opts.occlusion_rays, opts.occlusion_order, ctx,
-                                      bounces_of(opts))}
+    scene = inputs["scene"]
+    under_probes = opts.probes == "on" and bool(scene.probes)
+    bounces = bounces_of(opts)
+    if under_probes and bounces and opts.occlusion == "transfer":
+        if opts.bounces is not None:
+            ctx.warn(f"--bounces {opts.bounces}: under light probes no bounces are taken (the probes hold the "
+                     "light the set reflects)")
+        bounces = 0
+    return {"visibility": trace_scene(scene, opts.occlusion, opts.occlusion_rays, opts.occlusion_order, ctx, bounces,
+                                      moving_only=under_probes)}
 
 
 def _describe(made: dict, opts) -> str:

@@ -459,7 +459,6 @@ def test_validate_on_the_courtyard_judges_the_probes_against_path_tracing(tmp_pa
 
 
 @pytest.mark.parametrize("args, says", [
-    (["--occlusion", "transfer"], "--occlusion transfer under light probes is not supported yet"),
     (["--probe-set", "/World/Nothing"], "--probe-set /World/Nothing: no lit mesh at or under that path"),
 ])
 def test_probe_run_refusals_are_one_line(tmp_path, run_cli, args, says):
@@ -505,3 +504,65 @@ def test_a_probe_at_a_nan_position_is_one_line_naming_it(tmp_path, run_cli):
     code, _, err = run_cli("run", probed, "-o", tmp_path / "out.usda")
     assert code == 1 and "light probe /Probes/B: its transform is not finite" in err, err
     assert not (tmp_path / "out.usda").exists()
+
+
+def test_transfer_under_one_probe_equals_the_dome_s_for_a_moving_mesh(tmp_path, run_cli):
+    """A moving torus (its own occluder: no static set) under one probe with the dome's
+    texture: --occlusion transfer under the probe equals the dome's transfer without bounces
+    (the probe's sun cluster and rest are the dome's)."""
+    from pxr import Usd, UsdGeom
+
+    from samples.make_samples import define_dome, define_mesh, new_stage, sky_with_sun, torus
+    from stages.images.io import write_exr
+    from tests.conftest import read_primvar
+
+    write_exr(tmp_path / "sky.exr", sky_with_sun(256, 128, 300.0))
+    scene = tmp_path / "torus.usda"
+    stage = new_stage(scene)
+    xf = UsdGeom.Xform.Define(stage, "/World/Spin")
+    op = xf.AddRotateYOp()
+    op.Set(0.0, 1)
+    op.Set(30.0, 2)
+    mesh = define_mesh(stage, "/World/Spin/Torus", torus(48, 16), albedo=(0.6, 0.6, 0.6))
+    mesh.AddRotateXOp().Set(60.0)
+    define_dome(stage, "/World/Sky", "./sky.exr")
+    stage.GetRootLayer().Save()
+    probed = tmp_path / "probed.usda"
+    p_stage = Usd.Stage.CreateNew(str(probed))
+    p_stage.GetRootLayer().subLayerPaths.append("./torus.usda")
+    _probe(p_stage, "/Probes/P", "./sky.exr", (0.0, 0.0, 0.0))
+    p_stage.GetRootLayer().Save()
+    code, _, err = run_cli("run", probed, "--occlusion", "transfer", "-o", tmp_path / "a.usda")
+    assert code == 0, err
+    code, _, err = run_cli("run", scene, "--occlusion", "transfer", "--bounces", "0", "-o", tmp_path / "b.usda")
+    assert code == 0, err
+    for t in (1, 2):
+        a = read_primvar(tmp_path / "a.usda", "/World/Spin/Torus", time=t)[0]
+        b = read_primvar(tmp_path / "b.usda", "/World/Spin/Torus", time=t)[0]
+        np.testing.assert_allclose(a, b, atol=0.01 * b.max())
+    E_none = read_primvar(tmp_path / "b.usda", "/World/Spin/Torus", time=1)[0]
+    assert np.abs(a - E_none).max() > 0.0  # (a real difference from frame to frame, not one frame twice)
+
+
+def test_an_actor_shadows_the_set_under_probes_with_transfer(tmp_path, run_cli):
+    """The courtyard: under probes with --occlusion transfer the ground under the sunlit actor
+    (frame 1) is darker than without transfer; far from it they agree."""
+    from tests.conftest import ROOT, read_primvar
+
+    lit = ROOT / "samples/courtyard_lit.usda"
+    for model in ("none", "transfer"):
+        code, _, err = run_cli("run", lit, "--occlusion", model, "-o", tmp_path / f"{model}.usda")
+        assert code == 0, err
+    from pxr import Usd, UsdGeom
+
+    stage = Usd.Stage.Open(str(lit))
+    pts = np.array(UsdGeom.Mesh(stage.GetPrimAtPath("/World/Set/Ground")).GetPointsAttr().Get())
+    none = read_primvar(tmp_path / "none.usda", "/World/Set/Ground", time=1)[0]
+    tr = read_primvar(tmp_path / "transfer.usda", "/World/Set/Ground", time=1)[0]
+    y = np.array([0.2126, 0.7152, 0.0722])
+    # the vertex nearest the actor's shadow: the actor at (4, 0.6, 0), the sun along (0.55, 0.6, 0.58)
+    shadow = np.array([4.0, 0.0, 0.0]) - 0.6 / 0.6 * np.array([0.55, 0.0, 0.58])
+    near = int(np.argmin(np.linalg.norm(pts - shadow, axis=1)))
+    far = int(np.argmin(np.linalg.norm(pts - np.array([5.0, 0.0, 4.0]), axis=1)))
+    assert tr[near] @ y < 0.7 * (none[near] @ y)
+    assert abs(tr[far] @ y - none[far] @ y) < 0.02 * (none[far] @ y)

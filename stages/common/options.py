@@ -308,3 +308,5 @@ SANITIZE = Option("sanitize", None, "replace bad texels instead of failing: NaN/
 MAX_MAP_WIDTH = Option("max_map_width", defaults.MAX_MAP_WIDTH, "lat-long maps wider than this are reduced "
                        "(power-preserving) while read", parse=int_in(defaults.MIN_MAP_WIDTH, defaults.MAX_MAP_WIDTH_LIMIT),
                        metavar="PIXELS")
+USE_PROBES = Option("probes", "on", "light each element by the scene's IblLightProbe prims around it (on), or by its "
+                    "domes alone, as other renderers do (off)", choices=("on", "off"), commands=SCENE_COMMANDS)

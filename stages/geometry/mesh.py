@@ -236,6 +236,16 @@ def time_index(times: list, time) -> int:
     return times.index(time) if time in times else 0
 
 
+def is_static(mesh) -> bool:
+    """Whether a ``scene.MeshData``'s world geometry is the same at every one of its times
+    (its points and transform never change)."""
+    if len(mesh.l2w) <= 1 and len(mesh.local_points) <= 1:
+        return True
+    l0, p0 = np.asarray(mesh.l2w[0]), np.asarray(mesh.local_points[0])
+    return all(np.array_equal(np.asarray(a), l0) for a in mesh.l2w) and \
+        all(np.array_equal(np.asarray(p), p0) for p in mesh.local_points)
+
+
 def world_points(mesh, k: int = 0) -> np.ndarray:
     """World positions (n_points, 3) of a ``scene.MeshData`` at its time index ``k``."""
     l2w = np.asarray(mesh.l2w[k], dtype=np.float64)

@@ -173,6 +173,16 @@ def shade_occluded(mesh, domes, maps, occ: Occlusion):
         k = time_index(mesh.times, t)
         N, bad = world_normals(mesh.local_normals[k], mesh.l2w[k])
         degenerate = max(degenerate, int(bad.sum()))
+        if transfer is not None:
+            lobe = sh.lobe_vector(occ.order)
+            transfer[ti] = (sh.basis(N, occ.order) * lobe[:, None]).T - vis.transfer_occluded[ti]
+        if occ.probes is not None and occ.model == "transfer":
+            E[ti], Ed[ti], c = _probes_transferred(mesh, t, ti, N, occ, domes, maps)
+            E[ti][bad] = Ed[ti][bad] = 0.0
+            clamped += c
+            Eu[ti] = dome_irradiance(domes, maps, N, t)
+            Eu[ti][bad] = 0.0
+            continue
         if occ.probes is not None:  # ao under probes: V̄ · Σ_i w_i E_i(bent); Eu: the domes' (pixel renders' ratio)
             w = occ.probes[1][time_index(mesh.times, t)]
             e, ed, _ = probe_blend(occ.probes[0], w, vis.bent[ti], t, domes, maps)
@@ -205,13 +215,54 @@ def shade_occluded(mesh, domes, maps, occ: Occlusion):
             E[ti] += e
             Ed[ti] += e * dome.diffuse[j]
             Eu[ti] += u
-        if transfer is not None:
-            lobe = sh.lobe_vector(occ.order)
-            transfer[ti] = (sh.basis(N, occ.order) * lobe[:, None]).T - vis.transfer_occluded[ti]
     extra = {schemas.PRIMVAR_OCCLUSION: vis.occlusion[:, :, None]}
     if transfer is not None:
         extra[schemas.PRIMVAR_TRANSFER] = transfer
     return E, Ed, Eu, degenerate, clamped, extra
+
+
+def _probes_transferred(mesh, t, ti: int, N: np.ndarray, occ: Occlusion, domes, maps):
+    """``transfer`` under light probes at traced time index ``ti``: ``Σ_i w_i (E_i(N) − lost_i)``
+    with each probe's own lost light (its rest's SH through the occluded transfer, and its
+    bright clusters' maps where their shadow ray is blocked; the occluders are the moving
+    meshes: docs/probes.md); elements that see no probe get the domes' unoccluded E.
+    (E, the diffuse-weighted E, clamped values), (n, 3) float64."""
+    lighting, per_time = occ.probes
+    w = per_time[time_index(mesh.times, t)]
+    vis = occ.visibility
+    n, K = w.probe.shape
+    E, Ed = np.zeros((n, 3)), np.zeros((n, 3))
+    flat_p, flat_w = w.probe.reshape(-1), w.weight.reshape(-1)
+    keep = np.flatnonzero((flat_w > 0) & (flat_p >= 0))
+    order = keep[np.argsort(flat_p[keep], kind="stable")]
+    bounds = np.searchsorted(flat_p[order], np.arange(len(lighting.probes) + 1))
+    clamped = 0
+    for q, (probe, pmap) in enumerate(zip(lighting.probes, lighting.maps.by_dome)):
+        sel = order[bounds[q]:bounds[q + 1]]
+        if not len(sel):
+            continue
+        rows, wq = sel // K, flat_w[sel].astype(np.float64)[:, None]
+        j = probe.times.index(t) if t in probe.times else 0
+        w2d, Nr = probe.world_to_dome[j], N[rows]
+        full = _lookup(pmap, Nr, w2d)
+        src = occ.shadows.domes[q]
+        lost = vis.transfer_occluded[ti][rows] @ src.rest_world_lm[j]
+        V = occ.shadows.meshes[occ.path][q][ti][rows]
+        for c, cmap in enumerate(src.maps):
+            lost += (~V[:, c])[:, None] * _lookup(cmap, Nr, w2d)
+        e = full - lost
+        clamped += int((e < -0.01 * np.abs(full)).any(axis=1).sum())
+        e = np.maximum(e, 0.0) * probe.scale[j]
+        E[rows] += wq * e
+        Ed[rows] += wq * e * probe.diffuse[j]
+    if len(w.dome_rows) and domes:
+        share = np.where(w.probe[w.dome_rows] < 0, w.weight[w.dome_rows], 0.0).sum(axis=1)[:, None]
+        for dome, dmap in zip(domes, maps):
+            jd = dome.times.index(t) if t in dome.times else 0
+            e = _lookup(dmap, N[w.dome_rows], dome.world_to_dome[jd]) * dome.scale[jd] * share
+            E[w.dome_rows] += e
+            Ed[w.dome_rows] += e * dome.diffuse[jd]
+    return E, Ed, clamped
 
 
 def shade_mesh(mesh, domes, maps, working_space: str = DEFAULT_WORKING_SPACE,
@@ -345,9 +396,6 @@ def shade_scene(where: str, scene, materials: dict, domes, maps, vis, shadows, w
     if not scene.meshes:
         raise IblError(f"{where}: no meshes to light" +
                        (f" ({len(scene.skipped)} prims skipped)" if scene.skipped else ""))
-    if probes is not None and vis is not None and vis.model == "transfer":
-        raise IblError(f"{where}: --occlusion transfer under light probes is not supported yet "
-                       "(pass --occlusion ao, or --probes off to light by the domes)")
 
     def lit_by(m):
         return None if probes is None else (probes, probes.meshes[m.path])

@@ -29,6 +29,10 @@ from stages.envmap.diffuse_map import DiffuseMap
 from stages.geometry import rays as rays_mod
 from stages.geometry.mesh import scene_times, time_index
 
+#: Cluster directions of several lights (light probes) within this cosine (~0.8°, under a
+#: 128-wide panorama's texel) share one shadow ray: a distant sun seen by many probes, its
+#: centroid moved by each probe's texels.
+SHARED_DIRECTION = 0.9999
 #: The remainder is projected onto SH from a map at most this wide (it is smooth, and
 #: the order is low): power-preserving block means.
 REMAINDER_WIDTH = 256
@@ -54,14 +58,22 @@ class Shadows:
     times: list
     meshes: dict[str, list] = field(default_factory=dict)
     traced: int = 0
+    directions: int = 0  # distinct shadow-ray directions traced at the last time
 
 
-def split_dome(dome, order: int, size: tuple[int, int]) -> DomeSources:
-    """Cluster one dome's bright sources and project the rest (module docstring)."""
+def split_dome(dome, order: int, size: tuple[int, int], min_share: float = 0.0) -> DomeSources:
+    """Cluster one dome's bright sources and project the rest (module docstring); clusters
+    holding under ``min_share`` of the map's power go back to the rest (a shaded light
+    probe's "brightest" texels are a lit wall, no sun)."""
     L = dome.map.L
     tau, excess, clipped = sources.split(L)
     j, i, d, P = sources.source_texels(excess)
     clusters, rest = sources.cluster(d, P)
+    if min_share > 0 and clusters:
+        total = float((L * latlong.row_solid_angles(L.shape[1], L.shape[0])[:, None, None]).sum())
+        big = sum(1 for c in clusters if float(c.powers.sum()) >= min_share * total)
+        if big < len(clusters):  # the clusters come brightest first: keep the first ``big``
+            clusters, rest = sources.cluster(d, P, max_clusters=big) if big else ([], np.ones(len(d), bool))
     rest_map = clipped.copy()
     rest_map[j[rest], i[rest]] += excess[j[rest], i[rest]]
     W, H = size
@@ -77,24 +89,30 @@ def split_dome(dome, order: int, size: tuple[int, int]) -> DomeSources:
     return DomeSources(dirs_c, maps, rest_lm, float(np.max(held / np.maximum(total, 1e-300))))
 
 
-def cast_shadows(vis, domes, order: int, size: tuple[int, int], ctx) -> Shadows:
+def cast_shadows(vis, domes, order: int, size: tuple[int, int], ctx, min_share: float = 0.0) -> Shadows:
     """The shadows stage's product: each dome split (:func:`split_dome`, the rest in SH of
     ``order``, the clusters' exact maps of ``size``) and every receiver's shadow ray per
-    cluster it faces, at every time the geometry changes."""
+    cluster it faces, at every time the geometry changes, against the visibility product's
+    occluders. ``domes`` may be light probes (their ``DomeRadiance``): then each probe is
+    split, and the shadow ray of a direction several probes' clusters share (a distant sun
+    each of them sees) is traced once; ``min_share``: :func:`split_dome`'s."""
     meshes = vis.lit
+    blocking = set(vis.occluders) if vis.occluders else {m.path for m in meshes}
+    blockers = [m for m in meshes if m.path in blocking]
     split_by_hash: dict = {}
     dome_sources = []
     for dome in domes:
         key = (dome.map.content_hash, dome.path)
         if key not in split_by_hash:
-            split_by_hash[key] = split_dome(dome, order, size)
+            split_by_hash[key] = split_dome(dome, order, size, min_share)
         dome_sources.append(split_by_hash[key])
     times = scene_times(meshes)
     out = Shadows(dome_sources, times)
     per_time = []
     for t in ctx.progress(times, "shadows"):
-        verts, tris = rays_mod.world_triangles(meshes, lambda m, t=t: time_index(m.times, t))
+        verts, tris = rays_mod.world_triangles(blockers, lambda m, t=t: time_index(m.times, t))
         occl = rays_mod.Occluders(verts, tris)
+        traced: dict = {}  # direction (rounded) -> its shadow rays' answer, shared by the lights
         # Every mesh's receivers in one batch: one Embree call per cluster, not per mesh.
         rec = [rays_mod.receivers(m, time_index(m.times, t)) for m in meshes]
         P, N, G, ok = (np.concatenate([r[i] for r in rec]) for i in range(4))
@@ -107,15 +125,29 @@ def cast_shadows(vis, domes, order: int, size: tuple[int, int], ctx) -> Shadows:
             world /= np.maximum(np.linalg.norm(world, axis=1, keepdims=True), 1e-30)
             V = np.ones((len(P), len(world)), bool)
             for c, dw in enumerate(world):
-                sel = np.nonzero(ok & (N @ dw > 0))[0]
-                V[sel, c] = ~occl.occluded(O[sel], np.broadcast_to(dw, (len(sel), 3)))
+                key = next((k for k in traced if float(np.dot(k, dw)) > SHARED_DIRECTION), None)
+                if key is None:
+                    col = np.ones(len(P), bool)
+                    sel = np.nonzero(ok & (N @ dw > 0))[0]
+                    col[sel] = ~occl.occluded(O[sel], np.broadcast_to(dw, (len(sel), 3)))
+                    key = tuple(dw)
+                    traced[key] = col
+                V[:, c] = traced[key]
             per_dome.append(V)
         per_time.append([[V[bounds[i]:bounds[i + 1]] for V in per_dome] for i in range(len(meshes))])
+        out.directions = len(traced)
         out.traced += occl.rays
     for i, m in enumerate(meshes):
         out.meshes[m.path] = [np.stack([per_time[t][i][q] for t in range(len(times))]) for q in range(len(domes))]
-    for src, dome in zip(dome_sources, domes):
+    if len(domes) == 1:
+        src, dome = dome_sources[0], domes[0]
         name = dome.map.source.rsplit("/", 1)[-1] or "untextured dome"
         ctx.note(f"{name}: {len(src.maps)} bright source cluster(s) with {src.power_share:.1%} of the power cast "
                  "their own shadow rays")
+    elif domes:
+        counts = [len(d.maps) for d in dome_sources]
+        shares = [d.power_share for d in dome_sources]
+        ctx.note(f"{len(domes)} lights: {min(counts)}-{max(counts)} bright source cluster(s) each, with "
+                 f"{min(shares):.0%}-{max(shares):.0%} of their power, cast their own shadow rays "
+                 f"({out.directions} distinct direction(s) traced)")
     return out

@@ -42,7 +42,7 @@ import numpy as np
 from stages.common.contract import Codec
 from stages.common.digest import sha256
 from stages.geometry import rays as rays_mod
-from stages.geometry.mesh import per_position, scene_times, time_index
+from stages.geometry.mesh import is_static, per_position, scene_times, time_index
 from stages.kernels import rays as rays_kernel
 from stages.lighting import bounce
 
@@ -86,6 +86,9 @@ class Visibility:
     topology: object = None
     #: Per receiver mesh, its hidden bounce sources (stages.lighting.refine.Sources) or None.
     sources: list = field(default_factory=list)
+    #: The paths of the meshes the rays hit: every lit mesh, or under light probes only the
+    #: moving ones (the probes already hold the static set's shadows and bounces).
+    occluders: list = field(default_factory=list)
 
     @property
     def lit(self) -> list:
@@ -170,13 +173,16 @@ def _codec(meshes, nc: int | None, topo=None) -> Codec:
     return Codec(encode, decode)
 
 
-def trace_scene(scene, model: str, rays: int, order: int, ctx, bounces: int | str = 0) -> Visibility:
+def trace_scene(scene, model: str, rays: int, order: int, ctx, bounces: int | str = 0,
+                moving_only: bool = False) -> Visibility:
     """The visibility stage's product: ``rays`` rays per receiver of every lit mesh of
     ``scene`` at every time the geometry changes, with the transfer of SH ``order`` for the
     ``transfer`` model and, with ``bounces``, each configuration's bounce operator
     (:mod:`stages.lighting.bounce`); cached per configuration on the geometry and the ray
-    settings."""
+    settings. ``moving_only`` (under light probes) traces against the moving meshes alone:
+    an actor shadows itself and the set, the probes hold the rest."""
     meshes = [per_position(m) for m in scene.meshes]
+    blockers = [m for m in meshes if not is_static(m)] if moving_only else meshes
     order = order if model == "transfer" else None
     nc = None if order is None else (order + 1) ** 2
     times = scene_times(meshes)
@@ -188,14 +194,14 @@ def trace_scene(scene, model: str, rays: int, order: int, ctx, bounces: int | st
         sources = [refine.sources_for(m, target) for m in meshes]
     topo = bounce.topology(meshes, sources) if bounces else None
     vis = Visibility(model, rays, order if order is not None else 0, times=times, receivers=meshes,
-                     bounces=bounces, topology=topo, sources=sources)
+                     bounces=bounces, topology=topo, sources=sources, occluders=[m.path for m in blockers])
     traced_meshes = vis.lit if bounces else meshes
     results, previous = [], None
     for t in ctx.progress(times, "visibility"):
         def index_of(m, t=t):
             return time_index(m.times, t)
 
-        verts, tris = rays_mod.world_triangles(meshes, index_of)
+        verts, tris = rays_mod.world_triangles(blockers, index_of)
         key = {"geometry": rays_mod.geometry_hash(verts, tris), "normals": _normals_hash(traced_meshes, index_of),
                "model": model, "rays": rays, "order": order}
         if topo is not None:

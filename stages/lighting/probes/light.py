@@ -25,7 +25,7 @@ from stages.common.contract import Codec
 from stages.common.digest import sha256
 from stages.common.errors import IblError
 from stages.geometry import rays as rays_mod
-from stages.geometry.mesh import per_position
+from stages.geometry.mesh import is_static, per_position
 from stages.lighting.probes import weights as wmod
 
 
@@ -46,15 +46,6 @@ class ProbeLighting:
     unseen: int = 0
 
 
-def _is_static(m) -> bool:
-    """A mesh whose world geometry is the same at every one of its times."""
-    if len(m.l2w) <= 1 and len(m.local_points) <= 1:
-        return True
-    l0, p0 = np.asarray(m.l2w[0]), np.asarray(m.local_points[0])
-    return all(np.array_equal(np.asarray(a), l0) for a in m.l2w) and \
-        all(np.array_equal(np.asarray(p), p0) for p in m.local_points)
-
-
 def static_set(meshes, probe_set: str | None) -> list:
     """The meshes that block probes: under ``probe_set`` (a prim path) when given, else the static ones."""
     if probe_set:
@@ -63,7 +54,7 @@ def static_set(meshes, probe_set: str | None) -> list:
         if not chosen:
             raise IblError(f"--probe-set {probe_set}: no lit mesh at or under that path")
         return chosen
-    return [m for m in meshes if _is_static(m)]
+    return [m for m in meshes if is_static(m)]
 
 
 def _probe_positions(probes, t) -> np.ndarray:
