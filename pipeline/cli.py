@@ -299,6 +299,12 @@ def _cmd_validate(args, parser) -> int:
     if "model_error" in rep:
         print(f"model error (vs occluded reference): {pct(rep['model_error']['rms'])} RMS, "
               f"{pct(rep['model_error']['max'])} max")
+    if "probes" in rep:
+        pr = rep["probes"]
+        print(f"light probes ({pr['probes']}, {pr['layout']}, {pr['scheme']}): {pct(pr['total_error']['rms'])} RMS vs "
+              f"Mitsuba path tracing of the whole scene (the single dome {pct(pr['single_dome_error']['rms'])}; "
+              f"nearest probe {pct(pr['schemes']['nearest']['total_error'])}); interpolation error "
+              f"{pct(pr['interpolation_error']['rms'])} (vs the static set alone)")
     g = rep["convention_gap"]
     print(f"convention gap (aligned vs Mitsuba's own texel convention): {pct(g['rms'])} RMS, {pct(g['max'])} max")
     if "image" in rep:

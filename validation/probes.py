@@ -10,7 +10,8 @@ is what a perfect interpolation of the probes would give: our error against it i
 know (the actor's own shadow and bounce light, and its shadow on the set).
 
 Beside the run's scheme every scheme of :data:`stages.lighting.probes.SCHEMES` is judged
-on the same points, and the single dome (what ``--probes off`` gives). With ``--sweep`` the
+on the same points (their E without occlusion; the run's own E with its ``--occlusion``),
+and the single dome (what ``--probes off`` gives). With ``--sweep`` the
 probe grid is also thinned (every 2nd, 3rd probe along each axis) for error against probe
 spacing x scheme (``probes_sweep.png``), and the **popping** along each moving mesh's path
 is measured: the largest frame-to-frame jump of its mean E, ours against the reference's.
@@ -152,7 +153,7 @@ def validate_probes(mit, result, meshes, pts, opts, rep: dict, out_dir, tx) -> l
         "interpolation_error": compare(pts.E_probes, E_static, se_static),
         "what_probes_cannot_know": compare(E_static, E_all, se_all),
         "single_dome_error": compare(E_dome, E_all, se_all),
-        "schemes": {},
+        "schemes": {},  # each scheme's E without occlusion (the run's scheme: the run's E)
         "seconds": {"references": ref_seconds},
     }
     if moving.any():

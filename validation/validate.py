@@ -260,7 +260,7 @@ def _validate(opts: ValidateOptions, stream, out_dir: Path, tx) -> tuple[dict, i
         "seconds": {"pipeline": pipeline_seconds, **{f"reference_{k}": v for k, v in refs.seconds.items()}},
         "warnings": list(result.warnings), "notes": list(result.notes), "buried_excluded": buried,
     }
-    if refs.occluded is not None:
+    if refs.occluded is not None and probes is None:  # under probes the probes section judges our E
         key = "total_error" if opts.occlusion != "none" else "model_error"
         rep[key] = compare(pts.E, refs.occluded.E, refs.occluded.stderr)
         if opts.occlusion == "transfer":
