@@ -405,6 +405,32 @@ def one_line(exc: BaseException) -> str:
     return f"internal error ({type(exc).__name__}: {exc}); please report it with the command that caused it"
 
 
+#: The least address space (``ulimit -v``, RLIMIT_AS) each command starts with, in GiB: below
+#: these the libraries die of SIGSEGV while they load or reserve memory (usd-core's parser,
+#: Embree's threads, llvmpipe, Mitsuba's LLVM JIT), with no message. Measured on
+#: samples/sky_sun.usda (run 1.3, run --occlusion transfer 2.0, render 1.7, validate 3.0
+#: GiB), with a margin; a bigger scene needs more, and then gets the out-of-memory line.
+MIN_ADDRESS_SPACE_GIB = {RUN: 2.0, RENDER: 3.0, VALIDATE: 4.0, BAKE: 1.5, PROBES: 4.0}
+#: ``run`` with occlusion rays or a render: as much as ``render``.
+MIN_ADDRESS_SPACE_GIB_HEAVY_RUN = 3.0
+
+
+def check_address_space(args) -> None:
+    """An IblError when the process's address-space limit is below what the command needs
+    (:data:`MIN_ADDRESS_SPACE_GIB`), instead of a silent SIGSEGV inside a library."""
+    import resource
+
+    soft, _ = resource.getrlimit(resource.RLIMIT_AS)
+    if soft == resource.RLIM_INFINITY:
+        return
+    need = MIN_ADDRESS_SPACE_GIB[args.command]
+    if args.command == RUN and (getattr(args, "occlusion", "none") != "none" or getattr(args, "render", None)):
+        need = MIN_ADDRESS_SPACE_GIB_HEAVY_RUN
+    if soft < need * 2**30:
+        raise IblError(f"the address-space limit (ulimit -v) is {soft / 2**30:.2f} GiB; ibl-pipeline {args.command} needs "
+                       f"at least {need:g} GiB of address space (its libraries reserve it as they load): raise the limit")
+
+
 def _sweep_stale_temporaries(args) -> None:
     """Our temporaries left in the directories this command writes to by a killed process."""
     import tempfile
@@ -440,6 +466,7 @@ def main(argv: list[str] | None = None) -> int:
     main_thread = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGTERM, _raise_terminated) if main_thread else None
     try:
+        check_address_space(args)
         _sweep_stale_temporaries(args)
         return commands[args.command](args, parser)
     except IblError as exc:

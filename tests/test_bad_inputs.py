@@ -882,3 +882,27 @@ def test_a_newline_in_a_name_cannot_split_a_status_line(tmp_path, run_cli):
     assert out.exists()
     assert not any(line.startswith("warning: forged") for line in stdout.splitlines() + err.splitlines())
     assert any(line.startswith("wrote ") and "a\\nwarning: forged.usda" in line for line in stdout.splitlines())
+
+
+@pytest.mark.parametrize("command, limit_gib", [(["run"], 1.5), (["run", "--occlusion", "ao"], 2.5),
+                                                (["validate"], 2.5)])
+def test_an_address_space_limit_below_the_need_is_one_line(tmp_path, command, limit_gib):
+    """Issue 28, class 5: under ``ulimit -v`` below what the libraries reserve as they load,
+    every command died of SIGSEGV inside usd-core with no message; now one line, exit 1,
+    nothing written."""
+    import resource
+    import subprocess
+
+    from tests.conftest import ROOT
+
+    def limit():
+        resource.setrlimit(resource.RLIMIT_AS, (int(limit_gib * 2**30), resource.RLIM_INFINITY))
+
+    out = tmp_path / ("out.usda" if command[0] == "run" else "report")
+    args = [*command[:1], str(ROOT / "samples/sky_sun.usda"), *command[1:], "-o", str(out)]
+    p = subprocess.run([sys.executable, "-c", "from pipeline.cli import entry; entry()", *args], cwd=ROOT,
+                       capture_output=True, text=True, preexec_fn=limit, timeout=120)
+    assert p.returncode == 1, (p.returncode, p.stderr[-500:])
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1 and "address-space limit (ulimit -v)" in lines[0] and "GiB" in lines[0]
+    assert not out.exists()
