@@ -6,6 +6,11 @@ cache's per-key lock makes the first asset that needs an HDR bake it while the o
 wait and then read it (one HDR, one bake, whatever the number of workers). A failing
 asset is reported and the others go on; the batch exits non-zero if any failed.
 
+On SIGINT or SIGTERM the batch stops at once: queued assets are cancelled, the workers are
+stopped (each aborts its transaction on the way out, so an asset is written whole or not
+at all), temporaries of stopped workers are removed, and :class:`BatchInterrupted` carries
+the assets that were written before it, which stay.
+
 On a farm, point ``--cache-dir`` at storage every worker sees (with POSIX locks, e.g. NFS
 v4 or a parallel file system) and ``--dask`` at the studio's scheduler
 (``tcp://scheduler:8786``); ``--dask local`` starts a LocalCluster of ``--jobs`` worker
@@ -14,12 +19,13 @@ processes on this machine.
 
 from __future__ import annotations
 
+import contextlib
 import io
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from stages.common.errors import IblError
+from stages.common.errors import IblError, Terminated
 from stages.common.options import Option, OptionError, float_in, int_in, path
 
 #: Schemes a Dask scheduler address may have (distributed's comm backends).
@@ -67,6 +73,58 @@ class JobResult:
     worker: str = ""
 
 
+class BatchInterrupted(BaseException):
+    """A batch stopped by SIGINT or SIGTERM (``cause``: the KeyboardInterrupt or the CLI's
+    Terminated); ``done``: the results of the assets that finished before it; ``written``:
+    the outputs that changed on disk during the batch (set by :func:`written_since`: a task
+    a cluster was already running may finish after the signal, and its output is whole)."""
+
+    def __init__(self, cause: BaseException, done: list):
+        super().__init__(str(cause))
+        self.cause, self.done = cause, done
+        self.written: list[str] = []
+
+
+def output_stamps(opts_list) -> dict:
+    """Each asset's output path -> (size, mtime_ns) now (None: absent)."""
+    import os
+
+    out = {}
+    for o in opts_list:
+        p = str(o.output)
+        try:
+            st = os.stat(p)
+            out[p] = (st.st_size, st.st_mtime_ns)
+        except OSError:
+            out[p] = None
+    return out
+
+
+def written_since(before: dict, opts_list) -> list[str]:
+    """The outputs whose file appeared or changed since ``before`` (:func:`output_stamps`)."""
+    now = output_stamps(opts_list)
+    return [p for p, stamp in now.items() if stamp is not None and stamp != before.get(p)]
+
+
+_IN_WORKER = False  # set in worker processes of --jobs (never in the CLI's own process)
+
+
+def _worker_init() -> None:
+    """A ``--jobs`` worker: SIGTERM (the batch stopping it) unwinds the running asset as
+    Ctrl-C does, so its transaction is aborted before the worker exits (run_one); SIGINT
+    from the terminal is left to the batch, which stops the workers itself."""
+    import signal
+
+    global _IN_WORKER
+    _IN_WORKER = True
+
+    def stop(signum, frame):
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, stop)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 def run_one(opts) -> JobResult:
     """Run one asset (``pipeline.run.RunOptions``); errors become a failed result, never a raise."""
     import os
@@ -85,6 +143,10 @@ def run_one(opts) -> JobResult:
     except Exception as exc:  # a bug or a library failure on one asset must not stop the batch
         return JobResult(str(opts.scene), False, time.perf_counter() - t0,
                          error=f"{type(exc).__name__}: {exc}", worker=worker)
+    except KeyboardInterrupt:
+        if _IN_WORKER:  # stopped by the batch: the asset's transaction is aborted; leave now
+            os._exit(143)
+        raise
 
 
 def _progress(total: int, stream):
@@ -100,42 +162,81 @@ def run_local(opts_list, jobs: int, stream) -> list[JobResult]:
 
     if jobs <= 1:
         out = []
-        with _progress(len(opts_list), stream) as bar:
-            for o in opts_list:
-                out.append(run_one(o))
-                bar.update(1)
+        try:
+            with _progress(len(opts_list), stream) as bar:
+                for o in opts_list:
+                    out.append(run_one(o))
+                    bar.update(1)
+        except (KeyboardInterrupt, Terminated) as exc:  # the running asset aborted its own transaction
+            raise BatchInterrupted(exc, out) from None
         return out
     results: dict[int, JobResult] = {}
-    with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
+    pool = ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"),
+                               initializer=_worker_init)
+    try:
         futures = {pool.submit(run_one, o): i for i, o in enumerate(opts_list)}
         with _progress(len(opts_list), stream) as bar:
             for fut in as_completed(futures):
                 results[futures[fut]] = fut.result()
                 bar.update(1)
+    except BaseException as exc:  # Ctrl-C, SIGTERM (Terminated), or anything else on the way out
+        _stop_pool(pool, opts_list)
+        if isinstance(exc, KeyboardInterrupt | Terminated):
+            raise BatchInterrupted(exc, [results[i] for i in sorted(results)]) from None
+        raise
+    pool.shutdown(wait=True)
     return [results[i] for i in range(len(opts_list))]
+
+
+def _stop_pool(pool, opts_list) -> None:
+    """Cancel the queued assets, stop every worker (SIGTERM: each aborts its asset's
+    transaction; SIGKILL after 10 s), then remove the temporaries of stopped workers beside
+    the outputs."""
+    from stages.common.atomic import sweep_stale
+
+    procs = list((getattr(pool, "_processes", None) or {}).values())
+    pool.shutdown(wait=False, cancel_futures=True)
+    for p in procs:
+        if p.is_alive():
+            p.terminate()
+    deadline = time.monotonic() + 10.0
+    for p in procs:
+        p.join(max(0.0, deadline - time.monotonic()))
+        if p.is_alive():
+            p.kill()
+            p.join()
+    sweep_stale({Path(o.output).parent for o in opts_list})  # the stopped workers' (their processes are gone)
 
 
 def run_dask(opts_list, address: str, jobs: int, stream, timeout: float = 20.0) -> list[JobResult]:
     """Run the assets on a Dask cluster: ``address`` of a scheduler, or ``local`` for a
     LocalCluster of ``jobs`` single-threaded worker processes on loopback."""
+    import logging
+
     try:
+        import dask
         from distributed import Client, LocalCluster, as_completed
     except ImportError:
         raise IblError("--dask needs dask.distributed (pip install 'dask[distributed]')") from None
+    # distributed's own log lines (INFO, and the comm errors of a cluster stopped by a
+    # signal) are not ours to print: errors only, here and in the workers it starts
+    logging.getLogger("distributed").setLevel(logging.ERROR)
+    dask.config.set({"logging.distributed": "error"})
     cluster = None
     try:
         if address == "local":
             cluster = LocalCluster(n_workers=max(jobs, 1), threads_per_worker=1, processes=True,
-                                   host="127.0.0.1", dashboard_address=None)
+                                   host="127.0.0.1", dashboard_address=None, silence_logs=logging.ERROR)
             client = Client(cluster)
         else:
             client = Client(address, timeout=f"{timeout}s")
     except OSError as exc:
         raise IblError(f"--dask {address}: cannot reach the scheduler: {exc}") from None
+    results: dict[int, JobResult] = {}
+    futures = []
     try:
         futures = client.map(run_one, opts_list, pure=False)
         index = {f.key: i for i, f in enumerate(futures)}
-        results: dict[int, JobResult] = {}
         with _progress(len(opts_list), stream) as bar:
             for fut in as_completed(futures):
                 i = index[fut.key]
@@ -145,10 +246,19 @@ def run_dask(opts_list, address: str, jobs: int, stream, timeout: float = 20.0) 
                     results[i] = JobResult(str(opts_list[i].scene), False, 0.0, error=f"on the cluster: {exc}")
                 bar.update(1)
         return [results[i] for i in range(len(opts_list))]
+    except (KeyboardInterrupt, Terminated) as exc:
+        with contextlib.suppress(Exception):
+            client.cancel(futures, force=True)
+        raise BatchInterrupted(exc, [results[i] for i in sorted(results)]) from None
     finally:
-        client.close()
+        with contextlib.suppress(Exception):
+            client.close()
         if cluster is not None:
-            cluster.close()
+            with contextlib.suppress(Exception):
+                cluster.close()
+            from stages.common.atomic import sweep_stale
+
+            sweep_stale({Path(o.output).parent for o in opts_list})  # stopped local workers' temporaries
 
 
 def summary_table(results: list[JobResult]) -> str:

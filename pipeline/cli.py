@@ -6,7 +6,8 @@ import argparse
 import sys
 from pathlib import Path
 
-from stages.common.errors import IblError, printable
+from pipeline.batch import BatchInterrupted
+from stages.common.errors import IblError, Terminated, printable
 from stages.common.options import BAKE, PROBES, RENDER, RUN, VALIDATE, Option, OptionError, problems, registry_names
 
 #: CLI-only flags (what the process does, not what a run makes).
@@ -245,10 +246,15 @@ def _run_batch(args, template) -> int:
     names = [o.output for o in opts_list]
     if len(set(names)) != len(names):
         raise IblError("two scenes would write the same output; give them different names or directories")
-    if args.dask is not None:
-        results = batch.run_dask(opts_list, args.dask, args.jobs, sys.stderr, args.dask_timeout)
-    else:
-        results = batch.run_local(opts_list, args.jobs, sys.stderr)
+    before = batch.output_stamps(opts_list)
+    try:
+        if args.dask is not None:
+            results = batch.run_dask(opts_list, args.dask, args.jobs, sys.stderr, args.dask_timeout)
+        else:
+            results = batch.run_local(opts_list, args.jobs, sys.stderr)
+    except batch.BatchInterrupted as exc:
+        exc.written = batch.written_since(before, opts_list)
+        raise
     print(batch.summary_table(results))
     for r in results:
         for w in r.warnings:
@@ -371,13 +377,19 @@ def _cmd_probes(args, parser) -> int:
 EXIT_ERROR, EXIT_USAGE, EXIT_INTERRUPTED, EXIT_TERMINATED = 1, 2, 130, 143
 
 
-class Terminated(BaseException):
-    """SIGTERM (what ``timeout`` and schedulers send), raised in the main thread like Ctrl-C's
-    KeyboardInterrupt so every transaction on the way out is aborted."""
-
-
 def _raise_terminated(signum, frame):
     raise Terminated()
+
+
+def _batch_interrupted(exc) -> int:
+    """A batch stopped by a signal: which assets were written (they stay, complete), which
+    were not; exit 130 (Ctrl-C) or 143 (SIGTERM)."""
+    written = exc.written
+    what = "terminated (SIGTERM)" if isinstance(exc.cause, Terminated) else "interrupted"
+    names = ", ".join(printable(w) for w in written)
+    print(f"ibl-pipeline: {what}: {len(written)} asset(s) had been written and stay (complete)"
+          f"{': ' + names if names else ''}; the others were stopped and left nothing", file=sys.stderr)
+    return EXIT_TERMINATED if isinstance(exc.cause, Terminated) else EXIT_INTERRUPTED
 
 
 def _fail(text: str) -> int:
@@ -477,6 +489,8 @@ def main(argv: list[str] | None = None) -> int:
     except Terminated:
         print("ibl-pipeline: terminated (SIGTERM); no output was written", file=sys.stderr)
         return EXIT_TERMINATED
+    except BatchInterrupted as exc:
+        return _batch_interrupted(exc)
     except Exception as exc:  # a library's failure: one line, never a traceback
         import os
 

@@ -71,3 +71,42 @@ def test_single_output_flags_are_refused_for_a_batch(tmp_path, run_cli, flag):
     with pytest.raises(SystemExit) as exc:
         run_cli("run", *scenes, *flag)
     assert exc.value.code == 2
+
+
+@pytest.mark.parametrize("mode", [["--jobs", "2"], ["--jobs", "1"], ["--dask", "local", "--jobs", "2"]])
+def test_sigterm_stops_a_batch_at_once_and_says_what_was_written(tmp_path, mode):
+    """Issue 28, class 6: SIGTERM to a batch cancels the queue and stops the workers (within
+    seconds, not after every queued asset), keeps the finished outputs whole, leaves no
+    partial output or temporary, and names the outputs that were written (exit 143)."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    scenes = _assets(tmp_path, n=8, broken=False)
+    out = tmp_path / "out"
+    args = ["run", *map(str, scenes), "--out-dir", str(out), "--occlusion", "transfer", "--occlusion-rays", "2048",
+            "--no-cache", *mode]
+    p = subprocess.Popen([sys.executable, "-c", "from pipeline.cli import entry; entry()", *args], cwd=ROOT,
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    t0 = time.monotonic()
+    while not (out.is_dir() and any(q.suffix == ".usd" for q in out.iterdir())) and time.monotonic() - t0 < 120:
+        time.sleep(0.05)
+    assert p.poll() is None, p.communicate()
+    p.send_signal(signal.SIGTERM)
+    t_sig = time.monotonic()
+    _, err = p.communicate(timeout=60)
+    stopped_in = time.monotonic() - t_sig
+    assert p.returncode == 143, err
+    line = [x for x in err.splitlines() if x.startswith("ibl-pipeline:")]
+    assert len(line) == 1 and "terminated (SIGTERM)" in line[0] and "had been written and stay" in line[0], err
+    written = sorted(q for q in out.iterdir())
+    assert written and all(q.suffix == ".usd" and not q.name.startswith(".") for q in written), written
+    assert len(written) < len(scenes)  # the queue was cancelled, not run to the end
+    for q in written:
+        assert q.name in line[0]
+        from pxr import Usd
+
+        assert Usd.Stage.Open(str(q)) is not None  # complete
+    assert stopped_in < 20, stopped_in
+    assert "distributed." not in err  # no raw log lines of a cluster being stopped

@@ -19,3 +19,9 @@ def printable(text) -> str:
     """
     s = str(text).translate(_CONTROL)
     return s.encode("utf-8", "surrogateescape").decode("utf-8", "backslashreplace")
+
+
+class Terminated(BaseException):
+    """SIGTERM (what ``timeout`` and schedulers send), raised in the main thread like Ctrl-C's
+    KeyboardInterrupt so every transaction on the way out is aborted (the CLI installs the
+    handler)."""
