@@ -218,15 +218,16 @@ def run_dask(opts_list, address: str, jobs: int, stream, timeout: float = 20.0) 
         from distributed import Client, LocalCluster, as_completed
     except ImportError:
         raise IblError("--dask needs dask.distributed (pip install 'dask[distributed]')") from None
-    # distributed's own log lines (INFO, and the comm errors of a cluster stopped by a
-    # signal) are not ours to print: errors only, here and in the workers it starts
-    logging.getLogger("distributed").setLevel(logging.ERROR)
-    dask.config.set({"logging.distributed": "error"})
+    # distributed's own log lines (INFO, and the errors of a cluster stopped by a signal:
+    # "Couldn't gather keys") are not ours to print: silenced here and in its workers; what
+    # fails reaches the user as the asset's FAILED row or the batch's one line
+    logging.getLogger("distributed").setLevel(logging.CRITICAL)
+    dask.config.set({"logging.distributed": "critical"})
     cluster = None
     try:
         if address == "local":
             cluster = LocalCluster(n_workers=max(jobs, 1), threads_per_worker=1, processes=True,
-                                   host="127.0.0.1", dashboard_address=None, silence_logs=logging.ERROR)
+                                   host="127.0.0.1", dashboard_address=None, silence_logs=logging.CRITICAL)
             client = Client(cluster)
         else:
             client = Client(address, timeout=f"{timeout}s")

@@ -128,7 +128,14 @@ def define_mesh(stage, path: str, geometry, albedo=None, normals: bool = True, t
     mesh.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
     if normals:
         pv = UsdGeom.PrimvarsAPI(mesh).CreatePrimvar("normals", Sdf.ValueTypeNames.Normal3fArray, UsdGeom.Tokens.vertex)
-        pv.Set(Vt.Vec3fArray.FromNumpy(np.asarray(n, dtype=np.float32)))
+        n32 = np.ascontiguousarray(n, dtype=np.float32)
+        uniq, first, inv = np.unique(n32.view(np.dtype((np.void, 12))).reshape(-1), return_index=True,
+                                     return_inverse=True)
+        if len(uniq) < len(n32):  # repeated normals (a seam, flat faces): indexed, as clients ask
+            pv.Set(Vt.Vec3fArray.FromNumpy(n32[first]))
+            pv.SetIndices(Vt.IntArray.FromNumpy(inv.reshape(-1).astype(np.int32)))
+        else:
+            pv.Set(Vt.Vec3fArray.FromNumpy(n32))
     if translate is not None:
         mesh.AddTranslateOp().Set(Gf.Vec3d(*translate))
     if albedo is not None:
@@ -151,6 +158,34 @@ def define_dome(stage, path: str, texture: str | None, schema: str = "DomeLight"
         dome.CreateTextureFileAttr(Sdf.AssetPath(texture))
         dome.CreateTextureFormatAttr("latlong")
     return dome
+
+
+def save_sample(stage) -> None:
+    """Save a sample as clients expect it (NVIDIA's Asset Validator clean): every boundable
+    prim with its extent, its prims in ``NAME.geom.usdc`` beside it (binary crate: arrays
+    over 64 elements and many time samples do not belong in text), and ``NAME.usda`` a short
+    text layer of the stage metadata that sublayers it."""
+    from pxr import Sdf, Usd, UsdGeom
+
+    for prim in stage.Traverse():
+        if prim.IsA(UsdGeom.Boundable) and not prim.GetAttribute("extent").HasAuthoredValue():
+            extent = UsdGeom.Boundable.ComputeExtentFromPlugins(UsdGeom.Boundable(prim), Usd.TimeCode.Default())
+            if extent is not None:
+                UsdGeom.Boundable(prim).CreateExtentAttr(extent)
+    root = stage.GetRootLayer()
+    path = Path(root.realPath)
+    geo_path = path.with_name(path.stem + ".geom.usdc")
+    geo = Sdf.Layer.CreateNew(str(geo_path))
+    geo.TransferContent(root)
+    geo.Save()
+    info = {k: root.pseudoRoot.GetInfo(k) for k in ("upAxis", "metersPerUnit", "defaultPrim", "startTimeCode",
+                                                    "endTimeCode", "timeCodesPerSecond", "framesPerSecond")
+            if root.pseudoRoot.HasInfo(k)}
+    root.Clear()
+    for k, v in info.items():
+        root.pseudoRoot.SetInfo(k, v)
+    root.subLayerPaths.append("./" + geo_path.name)
+    root.Save()
 
 
 def new_stage(path: Path, up_axis: str = "Y"):
@@ -242,7 +277,7 @@ def courtyard(path: Path) -> Path:
     cam.CreateFocalLengthAttr(16.0)
     cam.CreateVerticalApertureAttr(20.955 * 9 / 16)  # the 16:9 of the default render size
     define_dome(stage, "/World/Sky", "./sky_sun.exr")
-    stage.GetRootLayer().Save()
+    save_sample(stage)
     return path
 
 
@@ -260,7 +295,10 @@ def capture_courtyard_probes(scene: Path, outdir: Path) -> Path:
     lit = Sdf.Layer.CreateNew(str(outdir / "courtyard_lit.usda"))
     lit.subLayerPaths.append("./courtyard_probes/probes.usda")
     lit.subLayerPaths.append("./courtyard.usda")
-    lit.defaultPrim = "World"
+    scene_layer = Sdf.Layer.FindOrOpen(str(scene))
+    for key in ("defaultPrim", "upAxis", "metersPerUnit", "startTimeCode", "endTimeCode", "timeCodesPerSecond"):
+        if scene_layer.pseudoRoot.HasInfo(key):
+            lit.pseudoRoot.SetInfo(key, scene_layer.pseudoRoot.GetInfo(key))
     lit.Save()
     return outdir / "courtyard_lit.usda"
 
@@ -279,7 +317,7 @@ def make_samples(outdir: Path = ROOT, probes: bool = True) -> list[Path]:
     define_mesh(stage, "/World/Sphere", uv_sphere(), albedo=(0.8, 0.8, 0.8), translate=(-1.6, 0, 0))
     define_mesh(stage, "/World/Torus", torus(), albedo=(0.7, 0.3, 0.2), translate=(1.6, 0, 0))
     define_dome(stage, "/World/Sky", "./sky_sun.exr")
-    stage.GetRootLayer().Save()
+    save_sample(stage)
     written.append(outdir / "sky_sun.usda")
 
     stage = new_stage(outdir / "zup_dome1.usda", up_axis="Z")
@@ -289,7 +327,7 @@ def make_samples(outdir: Path = ROOT, probes: bool = True) -> list[Path]:
     zup = np.array([[1.0, 0, 0], [0, 0, 1.0], [0, -1.0, 0]])  # Y-up sphere rotated to Z-up
     define_mesh(stage, "/World/Sphere", (sphere[0] @ zup, sphere[1], sphere[2], sphere[3] @ zup), albedo=(0.8, 0.8, 0.8))
     define_dome(stage, "/World/Sky", "./sky_sun.exr", schema="DomeLight_1")
-    stage.GetRootLayer().Save()
+    save_sample(stage)
     written.append(outdir / "zup_dome1.usda")
 
     stage = new_stage(outdir / "spinning.usda")
@@ -305,7 +343,7 @@ def make_samples(outdir: Path = ROOT, probes: bool = True) -> list[Path]:
     mesh = define_mesh(stage, "/World/Spin/Torus", torus(), albedo=(0.7, 0.3, 0.2))
     mesh.AddRotateXOp().Set(60.0)  # tilted, so the turn about +Y shows in the pictures
     define_dome(stage, "/World/Sky", "./sky_sun.exr")
-    stage.GetRootLayer().Save()
+    save_sample(stage)
     written.append(outdir / "spinning.usda")
 
     stage = new_stage(outdir / "gprims.usda")
@@ -324,14 +362,14 @@ def make_samples(outdir: Path = ROOT, probes: bool = True) -> list[Path]:
             prim.GetPrim().GetAttribute(k).Set(v)
         prim.CreateDisplayColorAttr([rgb])
     define_dome(stage, "/World/Sky", "./sky_sun.exr")
-    stage.GetRootLayer().Save()
+    save_sample(stage)
     written.append(outdir / "gprims.usda")
 
     written.append(material_spheres(outdir / "spheres.usda"))
     written.append(courtyard(outdir / "courtyard.usda"))
     if probes:
         written.append(capture_courtyard_probes(outdir / "courtyard.usda", outdir))
-    return written
+    return written + sorted(outdir.glob("*.geom.usdc"))
 
 
 #: The roughness of each column of spheres.usda (Storm's sphereRough / sphereMetallic rows).
@@ -346,6 +384,7 @@ def material_spheres(path: Path) -> Path:
     stage = new_stage(path)
     UsdGeom.Xform.Define(stage, "/World")
     stage.SetDefaultPrim(stage.GetPrimAtPath("/World"))
+    UsdGeom.Scope.Define(stage, "/World/Looks")
     sphere = uv_sphere(96, 48, radius=0.45)
     for row, (name, metallic, colour) in enumerate((("Plastic", 0.0, (0.3, 0.3, 0.35)), ("Gold", 1.0, (1.0, 0.78, 0.34)))):
         for i, rough in enumerate(SPHERE_ROUGHNESS):
@@ -364,7 +403,7 @@ def material_spheres(path: Path) -> Path:
     cam.CreateHorizontalApertureAttr(36.0)
     cam.CreateVerticalApertureAttr(12.0)
     define_dome(stage, "/World/Sky", "./sky_sun.exr")
-    stage.GetRootLayer().Save()
+    save_sample(stage)
     return path
 
 

@@ -906,3 +906,21 @@ def test_an_address_space_limit_below_the_need_is_one_line(tmp_path, command, li
     lines = p.stderr.strip().splitlines()
     assert len(lines) == 1 and "address-space limit (ulimit -v)" in lines[0] and "GiB" in lines[0]
     assert not out.exists()
+
+
+def test_a_corrupt_png_look_texture_is_one_clean_line(tmp_path, run_cli):
+    """Issue 28, class 11: libpng's own second line ("PNG library error") came through as an
+    escaped newline inside our line; a library's multi-line message is now joined."""
+    import numpy as np
+    from PIL import Image
+
+    from scenes import textured_quad_scene
+
+    Image.fromarray((np.random.default_rng(0).random((32, 32, 3)) * 255).astype("uint8")).save(tmp_path / "t.png")
+    b = (tmp_path / "t.png").read_bytes()
+    (tmp_path / "bad.png").write_bytes(b[:len(b) // 2] + b"\0" * 50 + b[len(b) // 2 + 50:])
+    scene = textured_quad_scene(tmp_path, tmp_path / "bad.png")
+    code, _, err = run_cli("run", scene, "-o", tmp_path / "out.usda")
+    lines = [x for x in err.splitlines() if x.startswith("ibl-pipeline: error:")]
+    assert code == 1 and len(lines) == 1 and "bad.png" in lines[0], err
+    assert "\\n" not in lines[0] and "PNG" in lines[0]

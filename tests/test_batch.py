@@ -11,7 +11,7 @@ from conftest import ROOT
 
 
 def _assets(tmp_path, n=3, broken=True):
-    for name in ("sky_sun.usda", "sky_sun.exr"):
+    for name in ("sky_sun.usda", "sky_sun.geom.usdc", "sky_sun.exr"):
         shutil.copy(ROOT / "samples" / name, tmp_path / name)
     scenes = []
     for i in range(n):
@@ -90,7 +90,8 @@ def test_sigterm_stops_a_batch_at_once_and_says_what_was_written(tmp_path, mode)
     p = subprocess.Popen([sys.executable, "-c", "from pipeline.cli import entry; entry()", *args], cwd=ROOT,
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     t0 = time.monotonic()
-    while not (out.is_dir() and any(q.suffix == ".usd" for q in out.iterdir())) and time.monotonic() - t0 < 120:
+    while not (out.is_dir() and any(q.suffix == ".usd" and not q.name.startswith(".") for q in out.iterdir())) \
+            and time.monotonic() - t0 < 120:  # a first output committed (not a temporary)
         time.sleep(0.05)
     assert p.poll() is None, p.communicate()
     p.send_signal(signal.SIGTERM)

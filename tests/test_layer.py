@@ -79,9 +79,12 @@ def test_spinning_sample_carries_time_samples(tmp_path, run_cli):
     out = tmp_path / "spin.usda"
     assert run_cli("run", scene, "-o", out)[0] == 0
     stage = Usd.Stage.Open(str(out))
+    from pxr import UsdGeom
+
     attr = stage.GetPrimAtPath("/World/Spin/Torus").GetAttribute("primvars:ibl:irradiance")
     assert attr.GetTimeSamples() == [float(t) for t in range(1, 49)]
-    e1, e25 = (np.array(attr.Get(t)) for t in (1, 25))
+    pv = UsdGeom.Primvar(attr)  # indexed where values repeat: read flattened, as clients do
+    e1, e25 = (np.array(pv.ComputeFlattened(t)) for t in (1, 25))
     assert not np.allclose(e1, e25)  # half a turn later the lighting differs
     assert stage.GetRootLayer().startTimeCode == 1 and stage.GetRootLayer().endTimeCode == 48
 

@@ -93,6 +93,8 @@ def test_write_maps_and_maps_only(tmp_path, run_cli):
 def test_samples_generator_reproduces_committed_samples(tmp_path):
     """Every generated sample equals the committed one (the courtyard's probe capture, a
     minute of path tracing, is left out here: tests/test_probes.py checks the capture)."""
+    from pxr import Sdf
+
     from samples.make_samples import make_samples
     from stages.envmap.radiance import read_texels
 
@@ -100,6 +102,9 @@ def test_samples_generator_reproduces_committed_samples(tmp_path):
         committed = ROOT / "samples" / p.name
         if p.suffix == ".exr":
             assert np.array_equal(read_texels(p), read_texels(committed))
+        elif p.suffix == ".usdc":  # binary: the same content, as text
+            assert Sdf.Layer.OpenAsAnonymous(str(p)).ExportToString() == \
+                Sdf.Layer.OpenAsAnonymous(str(committed)).ExportToString(), p.name
         else:
             assert p.read_text() == committed.read_text(), p.name
 

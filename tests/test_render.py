@@ -244,7 +244,7 @@ def test_frames_render_time_samples_as_a_numbered_sequence(tmp_path, run_cli):
     """The spinning sample (the paper's Fig. 6): a frame per time code, named by frame."""
     import shutil
 
-    for name in ("spinning.usda", "sky_sun.exr"):
+    for name in ("spinning.usda", "spinning.geom.usdc", "sky_sun.exr"):
         shutil.copy(ROOT / "samples" / name, tmp_path / name)
     scene = tmp_path / "spinning.usda"
     _camera(scene, z=6.0)

@@ -194,17 +194,30 @@ def noise(L: np.ndarray, se: np.ndarray) -> tuple[float, float]:
     return total, float(np.median(rel)) if rel.size else 0.0
 
 
-def probes_layer(entries: list[dict], up_axis: str, source: str) -> str:
-    """USDA text of the ``IblLightProbe`` prims under ``/IblProbes``."""
+def probes_layer(entries: list[dict], up_axis: str, source: str, default_prim: str | None = None,
+                 meters_per_unit: float | None = None) -> str:
+    """USDA text of the ``IblLightProbe`` prims under ``IblProbes``, itself under the scene's
+    default prim when it has one (``over``: the layer adds to the scene's root, as clients
+    expect of a sublayer; world positions, so the default prim must carry no transform of
+    its own — checked by the caller)."""
     from pxr import Sdf, Usd, UsdGeom
 
     schemas.register_usd()
     stage = Usd.Stage.CreateInMemory()
     stage.GetRootLayer().documentation = f"Light probes captured by ibl-pipeline probes from {source}"
     UsdGeom.SetStageUpAxis(stage, up_axis)
-    stage.DefinePrim("/IblProbes", "Scope")
+    if meters_per_unit is not None:
+        UsdGeom.SetStageMetersPerUnit(stage, meters_per_unit)
+    base = "/IblProbes"
+    if default_prim:
+        stage.OverridePrim(f"/{default_prim}")
+        stage.SetDefaultPrim(stage.GetPrimAtPath(f"/{default_prim}"))
+        base = f"/{default_prim}/IblProbes"
+    stage.DefinePrim(base, "Scope")
+    if default_prim:  # DefinePrim made the scene's root a (typeless) def: it is only an over here
+        stage.GetRootLayer().GetPrimAtPath(f"/{default_prim}").specifier = Sdf.SpecifierOver
     for e in entries:
-        prim = stage.DefinePrim(f"/IblProbes/{e['name']}", schemas.PROBE_TYPE)
+        prim = stage.DefinePrim(f"{base}/{e['name']}", schemas.PROBE_TYPE)
         # created with their types: authoring works even where USD loaded before the schema
         prim.CreateAttribute("inputs:texture:file", Sdf.ValueTypeNames.Asset).Set(Sdf.AssetPath(f"./{e['file']}"))
         prim.CreateAttribute("inputs:texture:format", Sdf.ValueTypeNames.Token).Set("latlong")
@@ -213,6 +226,23 @@ def probes_layer(entries: list[dict], up_axis: str, source: str) -> str:
             "spp": int(e["spp"]), "noise_power": float(e["noise_power"]), "noise_texel_median": float(e["noise_texel"]),
             "back_face_share": float(e["back"])})
     return stage.GetRootLayer().ExportToString()
+
+
+def _root_of(result) -> tuple[str | None, float | None]:
+    """(the scene's default prim, if it has one with no transform of its own: the probes go
+    under it; its metersPerUnit)."""
+    stage = result["scene"].usd_stage
+    md = result["scene"].metadata
+    mpu = md.get("metersPerUnit")
+    prim = stage.GetDefaultPrim() if stage is not None else None
+    if prim is None or not prim.IsValid():
+        return None, mpu
+    from pxr import UsdGeom
+
+    xf = UsdGeom.Xformable(prim)
+    if xf and xf.GetOrderedXformOps():
+        return None, mpu  # world positions would move with it: the probes stay at the root
+    return prim.GetName(), mpu
 
 
 def capture(opts, stream=None) -> dict:
@@ -273,7 +303,7 @@ def _capture(opts, pos, result, out: Path, tx, stream) -> dict:
                        "nothing written")
     files = [write_exr(out / e["file"], L, tx) for e, L in zip(entries, panoramas)]
     with tx.path(out / "probes.usda") as tmp:
-        tmp.write_text(probes_layer(entries, result["scene"].up_axis, Path(opts.scene).name))
+        tmp.write_text(probes_layer(entries, result["scene"].up_axis, Path(opts.scene).name, *_root_of(result)))
     files.append(out / "probes.usda")
     W, H = opts.panorama_size
     worst = max(entries, key=lambda e: e["noise_power"])

@@ -273,13 +273,17 @@ INSET = 1e-3
 
 def per_position(mesh):
     """``mesh`` (a ``scene.MeshData``) with one normal element per position, for lighting
-    that varies over a surface (occlusion): vertex normals stay as they are; indexed,
-    uniform, constant or faceVarying-indexed normals (one value shared by far-apart corners,
-    such as a ground plane's single normal) become one faceVarying element per corner."""
+    that varies over a surface (occlusion, probes): vertex normals stay as they are (indexed
+    ones expanded to one per point); uniform, constant or faceVarying-indexed normals (one
+    value shared by far-apart corners, such as a ground plane's single normal) become one
+    faceVarying element per corner."""
     import dataclasses
 
     if mesh.normals_interpolation in ("vertex", "varying") and mesh.normal_indices is None:
         return mesh
+    if mesh.normals_interpolation in ("vertex", "varying"):  # indexed per point: one element per point
+        idx = np.asarray(mesh.normal_indices)
+        return dataclasses.replace(mesh, normal_indices=None, local_normals=[np.asarray(n)[idx] for n in mesh.local_normals])
     if mesh.normals_interpolation == "faceVarying" and mesh.normal_indices is None:
         return mesh
     emap = element_map(mesh)

@@ -62,6 +62,11 @@ def localize(resolved: str, cache_dir: Path) -> Path:
     return target
 
 
+def _one_line(message: str) -> str:
+    """A library's (possibly multi-line) error message as one line: its lines joined by '; '."""
+    return "; ".join(x.strip() for x in str(message).splitlines() if x.strip())
+
+
 def _check_file(path: Path) -> None:
     if not path.is_file():
         raise IblError(f"{path}: texture file not found")
@@ -110,7 +115,7 @@ def _open_oiio(path: Path):
     config.attribute("pnm:pfmflip", 0)  # PFM rows in file order (bottom up); read_strips flips them
     inp = oiio.ImageInput.open(str(path), config)
     if inp is None:
-        raise IblError(f"{path}: cannot read image: {oiio.geterror().strip() or 'unknown format'}")
+        raise IblError(f"{path}: cannot read image: {_one_line(oiio.geterror()) or 'unknown format'}")
     spec = inp.spec()
     try:
         check_declared_size(path, int(spec.width), int(spec.height))
@@ -227,7 +232,7 @@ def read_alpha(path: str | Path) -> np.ndarray | None:
             return None
         data = inp.read_image(0, 0, a, a + 1, "float")
         if data is None:
-            raise IblError(f"{path}: cannot decode alpha: {inp.geterror().strip() or 'truncated or corrupt'}")
+            raise IblError(f"{path}: cannot decode alpha: {_one_line(inp.geterror()) or 'truncated or corrupt'}")
         return np.asarray(data, dtype=np.float64).reshape(spec.height, spec.width)
     finally:
         inp.close()
@@ -274,7 +279,7 @@ def _read_strips(path: Path, rows: int):
                 data = inp.read_scanlines(chosen, 0, y0 + j, y0 + j1, 0, lo, hi, "float")
                 err = inp.geterror()
                 if data is None or err:
-                    raise IblError(f"{path}: cannot decode image at row {j}: {err.strip() or 'truncated or corrupt'}")
+                    raise IblError(f"{path}: cannot decode image at row {j}: {_one_line(err) or 'truncated or corrupt'}")
                 with np.errstate(invalid="ignore", over="ignore"):  # bad texels: check_texels' business
                     data = np.asarray(data, dtype=np.float64).reshape(j1 - j, spec.width, hi - lo)
                 yield j, data[..., [c - lo for c in chans]]
@@ -313,7 +318,7 @@ def write_png(path: str | Path, img8: np.ndarray, tx=None) -> Path:
     with output_path(path, tx) as tmp:
         out = oiio.ImageOutput.create(str(path))
         if out is None or not out.open(str(tmp), oiio.ImageSpec(img8.shape[1], img8.shape[0], 3, "uint8")):
-            raise IblError(f"{path}: cannot write PNG: {oiio.geterror()}")
+            raise IblError(f"{path}: cannot write PNG: {_one_line(oiio.geterror())}")
         out.write_image(np.ascontiguousarray(img8))
         out.close()
     return path
@@ -340,7 +345,7 @@ def read_texture(path: str | Path, want_alpha: bool = False) -> tuple[np.ndarray
         kind = "uint8" if bits == 8 else "uint16" if bits == 16 else "float"
         data = inp.read_image(0, 0, 0, spec.nchannels, kind)
         if data is None or inp.geterror():
-            raise IblError(f"{path}: cannot decode image: {inp.geterror().strip() or 'truncated or corrupt'}")
+            raise IblError(f"{path}: cannot decode image: {_one_line(inp.geterror()) or 'truncated or corrupt'}")
         data = np.asarray(data).reshape(spec.height, spec.width, spec.nchannels)
         a = spec.alpha_channel
         alpha = None

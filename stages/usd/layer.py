@@ -70,14 +70,49 @@ def _author_primvar(layer, prim_spec, name, primvar, times, custom, color_space=
         attr.SetInfo("elementSize", int(primvar.values.shape[2]))
     attr.customData = custom
     values = primvar.values
+    vt = getattr(Vt, _VT_TYPES[spec.type])
+    if primvar.values.shape[2] == 1 or spec.type != "float[]":
+        indexed = [_indexed(v, primvar.indices) for v in values]
+        if any(ix is not None for _, ix in indexed):  # repeated values: indexed (smaller, and what clients ask for)
+            ia = Sdf.AttributeSpec(prim_spec, "primvars:" + name + ":indices", Sdf.ValueTypeNames.IntArray)
+            if len(times) == 1 and times[0] is None:
+                attr.default = vt.FromNumpy(np.ascontiguousarray(indexed[0][0], dtype=np.float32).reshape(-1, *(
+                    () if spec.type == "float[]" else (3,))))
+                ia.default = Vt.IntArray.FromNumpy(indexed[0][1])
+                return
+            first = True
+            for t, (v, ix) in zip(times, indexed):
+                if t is not None:
+                    ix = np.arange(len(v), dtype=np.int32) if ix is None else ix
+                    value = vt.FromNumpy(np.ascontiguousarray(v.reshape(-1) if spec.type == "float[]" else v,
+                                                              dtype=np.float32))
+                    layer.SetTimeSample(attr.path, float(t), value)
+                    layer.SetTimeSample(ia.path, float(t), Vt.IntArray.FromNumpy(ix))
+                    if first:  # the earliest sample as the default too: readers at the default time
+                        attr.default, ia.default, first = value, Vt.IntArray.FromNumpy(ix), False  # (validators) see it
+            return
     if spec.type == "float[]":
         values = values.reshape(values.shape[0], -1)
-    _set_values(layer, attr, times, values, getattr(Vt, _VT_TYPES[spec.type]))
+    _set_values(layer, attr, times, values, vt)
     if primvar.indices is not None or name == schemas.PRIMVAR_DISPLAY_COLOR:
         # displayColor may be indexed in the input: block its indices when ours are not.
         ia = Sdf.AttributeSpec(prim_spec, "primvars:" + name + ":indices", Sdf.ValueTypeNames.IntArray)
         ia.default = (Vt.IntArray.FromNumpy(np.asarray(primvar.indices, dtype=np.int32))
                       if primvar.indices is not None else Sdf.ValueBlock())
+
+
+def _indexed(values: np.ndarray, indices: np.ndarray | None):
+    """(distinct values (u, k) float32, indices (n,) int32) of one time's values (m, k) under
+    their own ``indices`` (None: none), when some value repeats; (values, indices) as they are
+    otherwise (indices None where none were given and nothing repeats)."""
+    v = np.ascontiguousarray(values, dtype=np.float32)
+    rows = v.view(np.dtype((np.void, v.dtype.itemsize * v.shape[1]))).reshape(-1)
+    uniq, first, inv = np.unique(rows, return_index=True, return_inverse=True)
+    if len(uniq) == len(rows):
+        return v, (None if indices is None else np.asarray(indices, dtype=np.int32))
+    inv = inv.reshape(-1).astype(np.int32)
+    idx = inv if indices is None else inv[np.asarray(indices)]
+    return v[first], np.ascontiguousarray(idx, dtype=np.int32)
 
 
 def write_layer(out: str | Path, scene_path: str, metadata: dict, shadings, provenance: Provenance,
