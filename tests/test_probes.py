@@ -334,9 +334,9 @@ def _mitsuba_skip() -> str | None:
 needs_mitsuba = pytest.mark.skipif(_mitsuba_skip() is not None, reason=_mitsuba_skip() or "")
 
 
-def _floor_scene(tmp_path, rho=0.5, with_box=False):
+def _floor_scene(tmp_path, rho=0.5, with_box=False, half=1.0):
     """A 200 x 200 floor of albedo ``rho`` at y = 0 under a constant dome L = 1 (and, with
-    ``with_box``, a closed box around (0, 5, 0))."""
+    ``with_box``, a closed box of half-size ``half`` around (0, 5, 0))."""
     from samples.make_samples import box, define_dome, define_mesh, grid_plane, new_stage
     from stages.images.io import write_exr
 
@@ -345,7 +345,7 @@ def _floor_scene(tmp_path, rho=0.5, with_box=False):
     stage = new_stage(path)
     define_mesh(stage, "/World/Floor", grid_plane((-100, -100), (100, 100), 4), albedo=(rho, rho, rho))
     if with_box:
-        define_mesh(stage, "/World/Box", box((-1, 4, -1), (1, 6, 1), 1), albedo=(0.5, 0.5, 0.5))
+        define_mesh(stage, "/World/Box", box((-half, 5 - half, -half), (half, 5 + half, half), 1), albedo=(0.5, 0.5, 0.5))
     define_dome(stage, "/World/Sky", "./white.exr")
     stage.GetRootLayer().Save()
     return path
@@ -377,15 +377,25 @@ def test_capture_sees_the_sky_above_and_the_floor_below(tmp_path, run_cli):
 
 
 @needs_mitsuba
-def test_capture_drops_a_probe_inside_geometry_and_refuses_when_all_are(tmp_path, run_cli):
+def test_capture_moves_a_probe_out_of_geometry_or_drops_it(tmp_path, run_cli):
+    """A probe inside a box (half-size 1) is moved out (within half the spacing of 5: to
+    1.25 from the centre, outside); inside a box of half-size 4 nothing near is outside:
+    dropped, and with no other probe nothing is written."""
+    from pxr import Usd
+
     scene = _floor_scene(tmp_path, with_box=True)
     out = tmp_path / "probes"
     code, stdout, err = run_cli("probes", scene, "--at", "0,5,0", "--at", "3,1,0", "--resolution", "16x8",
                                 "--spp", "4", "-o", out)
     assert code == 0, err
-    assert "inside geometry" in stdout and "captured 1 probe(s)" in stdout
-    assert sorted(p.name for p in out.iterdir()) == ["probe_0000.exr", "probes.usda"]
-    out2 = tmp_path / "none"
+    assert "inside geometry" in stdout and "moved out to (1.25, 5.0, 0.0)" in stdout and "captured 2 probe(s)" in stdout
+    probes_stage = Usd.Stage.Open(str(out / "probes.usda"))
+    p0 = probes_stage.GetPrimAtPath("/IblProbes/probe_0000")
+    assert tuple(p0.GetAttribute("xformOp:translate").Get()) == (1.25, 5.0, 0.0)
+    big = tmp_path / "big"
+    big.mkdir()
+    scene = _floor_scene(big, with_box=True, half=4.0)
+    out2 = big / "none"
     code, _, err = run_cli("probes", scene, "--at", "0,5,0", "--resolution", "16x8", "--spp", "4", "-o", out2)
     assert code == 1 and "inside geometry" in err
     assert not out2.exists()  # nothing written, not even the directory

@@ -21,9 +21,11 @@ coefficient β = Cov(f, c)/Var(c) of its own samples, clipped to [0, 1] (a contr
 β = 1 and the texel exact where the whole cell sees the sky; β ≈ 0 where geometry hides
 it, the plain mean). The estimated β biases the mean by O(1/spp) of its noise.
 
-A probe inside geometry (more than half of its first hits are back faces) is dropped with a
-warning; each panorama's noise is reported (conservatively: the spread of the samples over √spp,
-which overstates a stratified mean's error): the relative standard error of its power
+A probe inside geometry (more than half of its first hits are back faces) is moved to the
+nearest of a few positions around it that is clearly outside (1/8 to 1/2 of the probe
+spacing along the axes and diagonals), or dropped, with a warning either way. Each
+panorama's noise is reported (conservatively: the spread of the samples over √spp, which
+overstates a stratified mean's error): the relative standard error of its power
 ``Σ Ω L`` and the median texel's. Files are written as one transaction: ``DIR/probe_NNNN.exr``
 and ``DIR/probes.usda``, the ``IblLightProbe`` prims to sublayer onto the scene.
 """
@@ -179,6 +181,54 @@ def render_probe(mit, scene, p: np.ndarray, size: tuple[int, int], spp: int, see
     return mean, se, back
 
 
+def back_share(mit, scene, p: np.ndarray, rays: int = 1024) -> float:
+    """The share of ``rays`` directions (a Fibonacci sphere) from ``p`` whose first hit is a
+    back face: over :data:`INSIDE_SHARE`, ``p`` is inside geometry."""
+    mi, dr = mit.mi, mit.dr
+    i = np.arange(rays) + 0.5
+    z = 1 - 2 * i / rays
+    phi = np.pi * (1 + 5 ** 0.5) * i
+    r = np.sqrt(1 - z * z)
+    D = np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
+    d = mi.Vector3f(*(mi.Float(np.ascontiguousarray(D[:, c], np.float32)) for c in range(3)))
+    o = mi.Point3f(*(mi.Float(np.full(rays, p[c], np.float32)) for c in range(3)))
+    si = scene.ray_intersect(mi.Ray3f(o, d))
+    hit = np.array(si.is_valid(), bool)
+    return float((hit & (np.array(dr.dot(si.n, d), np.float64) > 0)).mean())
+
+
+#: Where an inside probe is looked for outside: these fractions of the probe spacing, along
+#: the six axis directions and then the eight diagonals.
+MOVE_STEPS = (0.125, 0.25, 0.5)
+
+
+def moved_out(mit, scene, p: np.ndarray, spacing: float) -> np.ndarray | None:
+    """The nearest of a few positions around ``p`` (:data:`MOVE_STEPS` of ``spacing``) that
+    is clearly outside geometry (back-face share under 5%), or None."""
+    dirs = np.concatenate([np.eye(3), -np.eye(3),
+                           np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)]) / np.sqrt(3)])
+    for step in MOVE_STEPS:
+        for d in dirs:
+            q = p + step * spacing * d
+            if back_share(mit, scene, q, 256) < 0.05:
+                return q
+    return None
+
+
+def spacing_of(pos: np.ndarray, scene) -> float:
+    """The probes' spacing: the smallest distance between two of them, or (one probe) a
+    hundredth of the scene's bounding-box diagonal."""
+    if len(pos) > 1:
+        from scipy.spatial import cKDTree
+
+        d, _ = cKDTree(pos).query(pos, k=2)
+        good = d[:, 1][d[:, 1] > 0]
+        if len(good):
+            return float(good.min())
+    bbox = scene.bbox()
+    return max(float(np.linalg.norm(np.array(bbox.max) - np.array(bbox.min))) / 100.0, 1e-3)
+
+
 def noise(L: np.ndarray, se: np.ndarray) -> tuple[float, float]:
     """(relative standard error of the panorama's power Σ Ω L, the median texel's relative
     standard error), by luminance."""
@@ -287,14 +337,21 @@ def _capture(opts, pos, result, out: Path, tx, stream) -> dict:
     means = cell_means(mit, scene, opts.panorama_size)
     entries, lines, dropped = [], [], []
     panoramas = []
+    spacing = spacing_of(pos, scene)
+    moved = []
     for i in progress(range(len(pos)), "probes", stream):
-        L, se, back = render_probe(mit, scene, pos[i], opts.panorama_size, opts.capture_spp, opts.seed * 7919 + i, means)
-        if back > INSIDE_SHARE:
-            dropped.append(i)
-            continue
+        p = pos[i]
+        if back_share(mit, scene, p) > INSIDE_SHARE:  # inside geometry: moved out, or dropped
+            q = moved_out(mit, scene, p, spacing)
+            if q is None:
+                dropped.append(i)
+                continue
+            moved.append((p, q))
+            p = q
+        L, se, back = render_probe(mit, scene, p, opts.panorama_size, opts.capture_spp, opts.seed * 7919 + i, means)
         total, texel = noise(L, se)
         name = f"probe_{len(entries):04d}"
-        entries.append({"name": name, "file": name + ".exr", "position": pos[i], "spp": opts.capture_spp,
+        entries.append({"name": name, "file": name + ".exr", "position": p, "spp": opts.capture_spp,
                         "noise_power": total, "noise_texel": texel, "back": back})
         panoramas.append(L)
     seconds = time.perf_counter() - t0
@@ -313,9 +370,13 @@ def _capture(opts, pos, result, out: Path, tx, stream) -> dict:
     lines.append(f"noise: the panoramas' power within {100 * worst['noise_power']:.2f}% (one standard error, worst "
                  f"probe {worst['name']}); the median texel within "
                  f"{100 * float(np.median([e['noise_texel'] for e in entries])):.1f}%")
+    for p, q in moved:
+        lines.append(f"warning: the probe at {tuple(round(float(x), 6) for x in p)} is inside geometry (most of its "
+                     f"first hits are back faces): moved out to {tuple(round(float(x), 6) for x in q)}")
     for i in dropped:
         lines.append(f"warning: the probe at {tuple(round(float(x), 6) for x in pos[i])} is inside geometry "
-                     "(most of its first hits are back faces): dropped")
+                     f"(most of its first hits are back faces) and no position within {MOVE_STEPS[-1]:g} of the "
+                     "probe spacing is outside: dropped")
     lines.append(f"wrote {out}/probe_0000.exr .. {entries[-1]['file']} and {out / 'probes.usda'} "
                  "(sublayer it onto the scene)")
     return {"lines": lines, "files": [str(f) for f in files], "seconds": seconds, "entries": entries}
