@@ -295,6 +295,7 @@ class Renderer:
                 prog["tex_to_working"].write(np.ascontiguousarray(m2w.T, dtype="f4").tobytes())
             if self.shading == "pixel":
                 self._set_specular(prog, mat)
+                prog["specular_ratio"].value = 1.0 if getattr(s, "probe_lit", False) else 0.0
             if m.double_sided:
                 ctx.disable(mgl.CULL_FACE)
             else:

@@ -59,6 +59,7 @@ uniform float rough_const;
 uniform float coat;
 uniform float coat_rough;
 uniform float specular_factor;   // the dome's inputs:specular
+uniform float specular_ratio;    // 1 under light probes: the reflection scaled by the vertices' probe / dome ratio
 uniform vec3 eye;
 uniform sampler2D brdf_table;    // (A, B): x = roughness, y = n.v
 uniform sampler2D level0;        // the ladder: level 0 is the dome itself
@@ -153,12 +154,13 @@ void main() {
     float e_ms = 1.0 - (ab.x + ab.y);
     vec3 f_avg = f0 + (1.0 - f0) / 21.0;
     vec3 f_ms = fss_ess * f_avg / (1.0 - e_ms * f_avg);
-    vec3 P = prefiltered(world_to_dome * R, r * r) * scale * specular_factor;
+    vec3 P = prefiltered(world_to_dome * R, r * r) * scale * specular_factor * mix(vec3(1.0), v_ratio, specular_ratio);
     vec3 Lo = fss_ess * P + f_ms * e_ms * E / PI * specular_factor + rho_d * E * (1.0 - fss_ess - f_ms * e_ms);
     if (coat > 0.0) {
         vec2 cab = texture(brdf_table, vec2(coat_rough, nv)).rg;
         float fc = 0.04 * cab.x + cab.y;
-        vec3 Pc = prefiltered(world_to_dome * R, coat_rough * coat_rough) * scale * specular_factor;
+        vec3 Pc = prefiltered(world_to_dome * R, coat_rough * coat_rough) * scale * specular_factor *
+                  mix(vec3(1.0), v_ratio, specular_ratio);
         Lo = Lo * (1.0 - coat * fc) + coat * fc * Pc;
     }
     frag = vec4(Lo, 1.0);

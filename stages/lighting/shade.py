@@ -56,6 +56,9 @@ class MeshShading:
     clamped: int = 0  # values where the transfer took more light away than there was (E clamped to 0)
     #: With bounces: {"bounces": taken, "residual": the last bounce's share of E, "buried": receivers filled}.
     bounce_info: dict | None = None
+    #: Lit by light probes: ``occlusion_ratio`` is probe E over the domes' E, and a pixel
+    #: render scales the dome's reflection by it too (docs/probes.md).
+    probe_lit: bool = False
 
     @property
     def irradiance(self) -> np.ndarray:
@@ -383,6 +386,7 @@ def shade_mesh(mesh, domes, maps, working_space: str = DEFAULT_WORKING_SPACE,
         path=mesh.path, times=times, primvars=primvars, instance_roots=list(mesh.instance_roots),
         degenerate_normals=degenerate, albedo_source=material.albedo_source, normals_source=mesh.normals_source,
         occlusion_ratio=ratio, clamped=clamped,
+        probe_lit=probes is not None or (occlusion is not None and occlusion.probes is not None),
     )
 
 
