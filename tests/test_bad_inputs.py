@@ -268,16 +268,6 @@ def _bad_points(value):
     return build
 
 
-def _invisible_dome(tmp):
-    from pxr import Usd, UsdGeom
-
-    scene = _sphere(tmp)
-    stage = Usd.Stage.Open(str(scene))
-    UsdGeom.Imageable(stage.GetPrimAtPath("/World/Dome")).MakeInvisible()
-    stage.GetRootLayer().Save()
-    return ["run", scene, "--no-cache"]
-
-
 def _corrupt_albedo(tmp):
     (tmp / "albedo.png").write_bytes(b"\x89PNG\r\n\x1a\n" + b"garbage" * 10)
     return ["run", textured_quad_scene(tmp, tmp / "albedo.png"), "--no-cache"]
@@ -588,7 +578,6 @@ CASES = [
     Case("cyclic-reference", _cycle, 1, "cyclic composition"),
     Case("nan-points", _bad_points(np.nan), 0, "NaN or infinite"),
     Case("inf-points", _bad_points(np.inf), 0, "NaN or infinite"),
-    Case("invisible-dome", _invisible_dome, 1, "/World/Dome is invisible"),
     Case("corrupt-albedo-texture", _corrupt_albedo, 1, "albedo.png"),
     Case("missing-albedo-texture", _missing_albedo, 1, "gone.png"),
     Case("mtlx-missing", _mtlx(None), 1, "look.mtlx: MaterialX document not found"),

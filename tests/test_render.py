@@ -305,3 +305,23 @@ def test_no_image_output_holds_a_non_finite_pixel(tmp_path):
     with pytest.raises(IblError, match="2 pixel"):
         write_exr(tmp_path / "x.exr", img)
     assert not list(tmp_path.iterdir())
+
+
+def test_an_invisible_dome_lights_the_scene_over_a_black_background(tmp_path, run_cli):
+    """Issue 27: as Storm renders it, an invisible dome still lights (it was refused as 'off'):
+    the white furnace's sphere is ρ, the background black; run lights it and says so."""
+    from pxr import Usd, UsdGeom
+
+    scene = sphere_scene(tmp_path, np.ones((64, 128, 3)), albedo=(0.5, 0.25, 0.125), n_lon=96, n_lat=48)
+    _camera(scene)
+    stage = Usd.Stage.Open(str(scene))
+    UsdGeom.Imageable(stage.GetPrimAtPath("/World/Dome")).MakeInvisible()
+    stage.Save()
+    code, out, err = run_cli("render", scene, "-o", tmp_path / "r.png", "--size", "96x96", "--shading", "pixel",
+                             "--specular", "off")
+    assert code == 0, err
+    img = read_exr(tmp_path / "r.exr")
+    assert np.allclose(img[40:56, 40:56], [0.5, 0.25, 0.125], rtol=2e-3)
+    assert np.allclose(img[2, 2], 0.0)
+    code, out, err = run_cli("run", scene, "-o", tmp_path / "lit.usda")
+    assert code == 0 and "is invisible: it lights the scene" in out + err

@@ -118,6 +118,7 @@ class DomeRadiance:
     diffuse: np.ndarray  # (T,)
     specular: np.ndarray | None = None  # (T,): inputs:specular, the specular lobes' factor (ones if None)
     notes: tuple[str, ...] = field(default=())
+    visible: bool = True  # an invisible dome lights, but a render draws no background for it
 
 
 def read_texels(path: str | Path) -> np.ndarray:
@@ -355,7 +356,7 @@ def dome_radiance(dome, radiance_map: RadianceMap, working_space: str = DEFAULT_
     w2d = np.stack([world_to_dome(m, dome.pole_axis) for m in dome.l2w])
     return DomeRadiance(path=dome.path, map=radiance_map, times=list(dome.times),
                         world_to_dome=w2d, scale=scale, diffuse=np.asarray(dome.diffuse, dtype=np.float64),
-                        specular=np.asarray(dome.specular, dtype=np.float64))
+                        specular=np.asarray(dome.specular, dtype=np.float64), visible=getattr(dome, "visible", True))
 
 
 def _reader_fingerprint() -> str:

@@ -257,7 +257,8 @@ class Renderer:
         self.bg_tex.use(0)
         self.bg["radiance"].value = 0
         ctx.disable(mgl.DEPTH_TEST)
-        self.bg_vao.render(mgl.TRIANGLES)
+        if dome.visible:  # an invisible dome lights the scene but leaves the background black (as Storm)
+            self.bg_vao.render(mgl.TRIANGLES)
         # Meshes.
         ctx.enable(mgl.DEPTH_TEST)
         prog = self.prog

@@ -59,6 +59,7 @@ class DomeData:
     texture_color_space: str | None = None  # colorSpace authored on inputs:texture:file
     color_space: str | None = None  # colorSpace authored on inputs:color
     warnings: list[str] = field(default_factory=list)  # what check_dome_inputs noticed
+    visible: bool = True  # an invisible dome lights but is not drawn as a render's background
 
 
 @dataclass(eq=False)
@@ -220,10 +221,9 @@ def _read_stage(stage, path, expand_instancers: bool, sample_times, where: dict)
         where["prim"] = prim.GetPath()
         type_name = prim.GetTypeName()
         if prim.IsInFamily("DomeLight", 0, Usd.SchemaRegistry.VersionPolicy.GreaterThanOrEqual):
-            if UsdGeom.Imageable(prim).ComputeVisibility() == UsdGeom.Tokens.invisible:
-                skipped.append((str(prim.GetPath()), "dome light is invisible (off)"))
-            else:
-                dome_prims.append(prim)
+            # An invisible dome still lights, as Storm renders it (OpenUSD #1131): it is only
+            # not drawn as the background (docs/conventions.md, "Invisible domes").
+            dome_prims.append(prim)
         elif type_name == schemas.PROBE_TYPE:
             if UsdGeom.Imageable(prim).ComputeVisibility() == UsdGeom.Tokens.invisible:
                 skipped.append((str(prim.GetPath()), "light probe is invisible (off)"))
@@ -367,6 +367,9 @@ def _read_dome(prim, up_axis, times, xcache) -> DomeData:
     for k in PROBE_FALLBACKS:
         values[k] = [PROBE_FALLBACKS[k] if v is None else v for v in values.get(k, [None] * len(codes))]
     warnings = check_dome_inputs(str(prim.GetPath()), values, times, what)
+    from pxr import UsdGeom
+
+    visible = UsdGeom.Imageable(prim).ComputeVisibility() != UsdGeom.Tokens.invisible
     l2w = [xcache.l2w(prim, c) for c in codes]
     for k, m in enumerate(l2w):
         if not np.isfinite(np.asarray(m, dtype=np.float64)).all():
@@ -390,7 +393,7 @@ def _read_dome(prim, up_axis, times, xcache) -> DomeData:
         specular=[float(v) for v in values["specular"]],
         texture_color_space=usd_read.authored_color_space(tex_attr),
         color_space=usd_read.authored_color_space(inputs["color"]),
-        warnings=warnings,
+        warnings=warnings, visible=visible,
     )
 
 
@@ -656,6 +659,10 @@ def load_scene(path, env, expand_instancers: bool, frames, ctx) -> SceneData:
         ctx.warn(summary)
     for w in scene.warnings + [w for d in scene.domes for w in d.warnings]:
         ctx.warn(w)
+    for d in scene.domes:
+        if not d.visible:
+            ctx.note(f"dome {d.path} is invisible: it lights the scene (as Storm renders it) but a render draws no "
+                     "background for it")
     for m in scene.meshes:
         if m.repaired_normals or m.zero_normals:
             parts = [f"{m.repaired_normals} replaced by their face's geometric normal"] if m.repaired_normals else []
@@ -665,10 +672,5 @@ def load_scene(path, env, expand_instancers: bool, frames, ctx) -> SceneData:
                      + ", ".join(parts))
     scene = apply_env(scene, env)
     if not scene.domes:
-        off = [p for p, why in scene.skipped if why.startswith("dome light is invisible")]
-        if off:
-            raise IblError(f"{path}: the scene's dome light{'s' if len(off) > 1 else ''} "
-                           f"{', '.join(off)} {'are' if len(off) > 1 else 'is'} invisible (off), so nothing lights "
-                           "it; make one visible or pass --env HDR")
         raise IblError(f"{path}: scene has no DomeLight or DomeLight_1; pass --env HDR to light it")
     return scene
