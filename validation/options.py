@@ -98,7 +98,7 @@ CAPTURE_OPTIONS = (
     Option("panorama_size", (128, 64), "panorama size WxH (2:1 lat-long)", parse=_panorama_size,
            flags=("--resolution",), metavar="WxH", commands=C),
     Option("capture_spp", 16, "Mitsuba path samples per panorama texel", parse=int_in(1, defaults.MAX_SPP),
-           flags=("--spp",), commands=C),
+           flags=("--spp",), metavar="N", commands=C),
     Option("exclude", (), "leave the meshes at or under PATH out of the capture (the actors); repeat for more",
            metavar="PATH", commands=C, repeat=True),
     Option("time", None, "the time code to capture the scene at (default: its default time)",
