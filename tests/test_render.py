@@ -325,3 +325,18 @@ def test_an_invisible_dome_lights_the_scene_over_a_black_background(tmp_path, ru
     assert np.allclose(img[2, 2], 0.0)
     code, out, err = run_cli("run", scene, "-o", tmp_path / "lit.usda")
     assert code == 0 and "is invisible: it lights the scene" in out + err
+
+
+def test_specular_occlusion_leaves_an_unoccluded_surface_alone(tmp_path, run_cli):
+    """Specular occlusion (Lagarde & de Rousiers 2014) from the vertices' visible fraction: a
+    convex sphere (visible fraction 1 everywhere) renders the same with --occlusion ao as
+    without, its reflection included (so = 1 at ao = 1 for every roughness and angle)."""
+    scene = sphere_scene(tmp_path, np.ones((64, 128, 3)), albedo=(0.2, 0.2, 0.2), n_lon=96, n_lat=48)
+    _camera(scene)
+    imgs = {}
+    for model in ("none", "ao"):
+        code, _, err = run_cli("render", scene, "-o", tmp_path / f"{model}.png", "--size", "64x64", "--shading",
+                               "pixel", "--occlusion", model)
+        assert code == 0, err
+        imgs[model] = read_exr(tmp_path / f"{model}.exr")
+    np.testing.assert_allclose(imgs["ao"], imgs["none"], rtol=2e-3, atol=1e-4)

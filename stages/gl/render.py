@@ -33,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
+import schemas
 from stages.common.defaults import DEFAULT_WORKING_SPACE
 from stages.common.errors import IblError
 from stages.geometry.mesh import face_varying_map, first_time, time_index, triangulate, world_normals, world_points
@@ -83,6 +84,17 @@ def mesh_corners(mesh, shading, material, k: int, diffuse_scale: float, working_
     else:
         ratio = np.ones((len(pos), 3))
     return pos, normals, Lo, rho_c * diffuse_scale / np.pi, st, ratio
+
+
+def corner_visibility(mesh, shading, k: int, time=None) -> np.ndarray:
+    """Per face-vertex corner, the visible fraction of the hemisphere (the occlusion
+    primvar, with ``--occlusion``; ones without): the pixel shader's specular occlusion."""
+    pv = None if shading is None else shading.primvars.get(schemas.PRIMVAR_OCCLUSION)
+    if pv is None:
+        return np.ones((len(mesh.face_indices), 1))
+    ks = time_index(shading.times, time) if time is not None else min(k, len(shading.times) - 1)
+    emap = face_varying_map(pv.interpolation, mesh.face_counts, mesh.face_indices)
+    return np.asarray(pv.values[ks], dtype=np.float64)[emap if pv.indices is None else pv.indices[emap]].reshape(-1, 1)
 
 
 _WRAP_CODES = {"repeat": 0, "mirror": 1, "clamp": 2, "black": 3}
@@ -221,11 +233,12 @@ class Renderer:
             pos, nrm, Lo, rho, st, ratio = mesh_corners(mesh, shading, material, k, diffuse, self.working_space, time,
                                                         self._st_source(material))
             col = Lo if self.shading == "vertex" else rho
-            data = np.concatenate([pos, nrm, col, st, ratio], axis=1).astype("f4")
+            ao = corner_visibility(mesh, shading, k, time)
+            data = np.concatenate([pos, nrm, col, st, ratio, ao], axis=1).astype("f4")
             tri = triangulate(mesh.face_counts).astype("i4")
             vbo, ibo = self.ctx.buffer(data.tobytes()), self.ctx.buffer(tri.tobytes())
-            vao = self.ctx.vertex_array(self.prog, [(vbo, "3f 3f 3f 2f 3f", "in_pos", "in_normal", "in_color", "in_st",
-                                                     "in_ratio")], ibo)
+            vao = self.ctx.vertex_array(self.prog, [(vbo, "3f 3f 3f 2f 3f 1f", "in_pos", "in_normal", "in_color",
+                                                     "in_st", "in_ratio", "in_ao")], ibo)
             if len(mesh.times) > 1 or len(shading.times) > 1:  # animated: rebuilt per frame, released at the next one
                 self._transient += [vao, vbo, ibo]
                 return vao

@@ -15,10 +15,12 @@ in vec3 in_normal;
 in vec3 in_color;
 in vec2 in_st;
 in vec3 in_ratio;
+in float in_ao;
 out vec3 v_normal;
 out vec3 v_color;
 out vec2 v_st;
 out vec3 v_ratio;
+out float v_ao;
 out vec3 v_pos;
 void main() {
     gl_Position = view_proj * vec4(in_pos, 1.0);
@@ -27,6 +29,7 @@ void main() {
     v_color = in_color;
     v_st = in_st;
     v_ratio = in_ratio;
+    v_ao = in_ao;
 }
 """
 
@@ -75,6 +78,7 @@ in vec3 v_normal;
 in vec3 v_color;
 in vec2 v_st;
 in vec3 v_ratio;
+in float v_ao;
 in vec3 v_pos;
 out vec4 frag;
 const float PI = 3.14159265358979;
@@ -154,13 +158,18 @@ void main() {
     float e_ms = 1.0 - (ab.x + ab.y);
     vec3 f_avg = f0 + (1.0 - f0) / 21.0;
     vec3 f_ms = fss_ess * f_avg / (1.0 - e_ms * f_avg);
-    vec3 P = prefiltered(world_to_dome * R, r * r) * scale * specular_factor * mix(vec3(1.0), v_ratio, specular_ratio);
+    // Specular occlusion from the vertices' visible fraction (Lagarde & de Rousiers 2014,
+    // "Moving Frostbite to PBR", eq. 62, alpha = r^2): 1 where nothing occludes, the visible
+    // fraction for a rough lobe, less for a sharp lobe seen at a grazing angle.
+    float so = clamp(pow(nv + v_ao, exp2(-16.0 * r * r - 1.0)) - 1.0 + v_ao, 0.0, 1.0);
+    vec3 P = prefiltered(world_to_dome * R, r * r) * scale * specular_factor * mix(vec3(1.0), v_ratio, specular_ratio) * so;
     vec3 Lo = fss_ess * P + f_ms * e_ms * E / PI * specular_factor + rho_d * E * (1.0 - fss_ess - f_ms * e_ms);
     if (coat > 0.0) {
         vec2 cab = texture(brdf_table, vec2(coat_rough, nv)).rg;
         float fc = 0.04 * cab.x + cab.y;
+        float so_c = clamp(pow(nv + v_ao, exp2(-16.0 * coat_rough * coat_rough - 1.0)) - 1.0 + v_ao, 0.0, 1.0);
         vec3 Pc = prefiltered(world_to_dome * R, coat_rough * coat_rough) * scale * specular_factor *
-                  mix(vec3(1.0), v_ratio, specular_ratio);
+                  mix(vec3(1.0), v_ratio, specular_ratio) * so_c;
         Lo = Lo * (1.0 - coat * fc) + coat * fc * Pc;
     }
     frag = vec4(Lo, 1.0);
