@@ -5,6 +5,8 @@ weights, and the capture.
   quarry_01_1k), E = Σ w_i E_i(N) with tetrahedral weights, against the single-dome shade of
   the same mesh in the same run (target <= 2x); the weights (cached by the probes stage)
   timed apart, with and without the visibility test against a wall;
+* run: the courtyard lit by its 56 probes against the same scene by its dome, fresh
+  processes, cold and warm;
 * capture: ``ibl-pipeline probes`` of 27 probes at 256x128 on the courtyard sample
   (target <= 60 s), against one probe in the same run.
 """
@@ -107,4 +109,37 @@ def bench_capture(results: dict) -> dict:
     print(f"capture 27 probes at 256x128, 16 spp (the default), courtyard: {t_27:.1f} s [target <= 60 s] "
           f"(one probe: {t_one:.1f} s, each further probe {(t_27 - t_one) / 26:.2f} s)")
     results["probes_capture"] = row
+    return row
+
+
+def bench_run(results: dict, repeat: int = 3) -> dict:
+    """``ibl-pipeline run`` of the courtyard lit by its 56 probes against the same scene lit by
+    its dome, fresh processes, cold (an empty cache: every probe read and baked, every weight
+    traced) and warm."""
+    import subprocess
+    import sys
+    import tempfile
+    from pathlib import Path
+
+    def once(scene: str, cache: Path) -> float:
+        cache.parent.mkdir(parents=True, exist_ok=True)
+        t0 = time.perf_counter()
+        subprocess.run([sys.executable, "-c", "from pipeline.cli import entry; entry()", "run", str(ROOT / scene),
+                        "-o", str(cache.parent / "out.usd"), "--cache-dir", str(cache)], cwd=ROOT, check=True,
+                       capture_output=True)
+        return time.perf_counter() - t0
+
+    row = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for name, scene in (("dome", "samples/courtyard.usda"), ("probes", "samples/courtyard_lit.usda")):
+            cold = []
+            for k in range(repeat):
+                cold.append(once(scene, Path(tmp) / f"{name}{k}" / "cache"))
+            warm = [once(scene, Path(tmp) / f"{name}0" / "cache") for _ in range(repeat)]
+            row[name] = {"cold_s": sorted(cold)[repeat // 2], "warm_s": sorted(warm)[repeat // 2]}
+    print(f"run courtyard, fresh processes: by its 56 probes {row['probes']['cold_s']:.2f} s cold, "
+          f"{row['probes']['warm_s']:.2f} s warm = {row['probes']['cold_s'] / row['dome']['cold_s']:.1f}x / "
+          f"{row['probes']['warm_s'] / row['dome']['warm_s']:.1f}x the dome's ({row['dome']['cold_s']:.2f} / "
+          f"{row['dome']['warm_s']:.2f} s)")
+    results["probes_run"] = row
     return row

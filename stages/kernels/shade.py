@@ -116,7 +116,14 @@ def _stacked(maps) -> np.ndarray:
     hit = _STACKS.get(key)
     if hit is not None and all(r() is m for r, m in zip(hit[0], maps)):
         return hit[1]
-    cells = np.ascontiguousarray(np.stack([_tables(m)[0] for m in maps]))
+    rows = np.stack([m.closed_rows() for m in maps]).astype(np.float32)  # (P, H + 2, W, 3): _tables' cells, all at once
+    P, H2, W = rows.shape[:3]
+    left = np.concatenate([rows[:, :, -1:], rows], axis=2)
+    right = np.concatenate([rows, rows[:, :, :1]], axis=2)
+    quad = np.zeros((P, H2 - 1, W + 1, 4, 4), dtype=np.float32)
+    quad[..., 0, :3], quad[..., 1, :3] = left[:, :-1], right[:, :-1]
+    quad[..., 2, :3], quad[..., 3, :3] = left[:, 1:], right[:, 1:]
+    cells = quad.reshape(P, -1, 16)
     _STACKS.clear()  # one probe set at a time is what a run holds
     _STACKS[key] = ([weakref.ref(m) for m in maps], cells)
     return cells
