@@ -43,6 +43,10 @@ PRIMVAR_IRRADIANCE = "ibl:irradiance"
 PRIMVAR_RADIANCE = "ibl:radiance"
 #: With ``--occlusion``: the cosine-weighted visible fraction of the hemisphere, float[].
 PRIMVAR_OCCLUSION = "ibl:occlusion"
+#: With ``--occlusion``: the unit mean visible direction per vertex, in the mesh's own (object)
+#: space as its normals are, normal3f[]; with ``ibl:occlusion`` the cone of visible
+#: directions a consumer's specular occlusion can use (docs/specular.md).
+PRIMVAR_BENT_NORMAL = "ibl:bentNormal"
 #: With ``--write-transfer``: the shadowed diffuse transfer vector per vertex, float[] of
 #: elementSize (order+1)², in :data:`TRANSFER_BASIS`; E = Σ_j T_j L_j for a dome's SH
 #: radiance coefficients L_j in the same basis.
@@ -99,6 +103,7 @@ PRIMVARS = {
     PRIMVAR_RADIANCE: PrimvarSpec("color3f[]", "W·sr⁻¹·m⁻²", "vertex colour Lo = diffuse · (ρ/π) · E"),
     PRIMVAR_DISPLAY_COLOR: PrimvarSpec("color3f[]", "W·sr⁻¹·m⁻²", "the radiance, with --display-color"),
     PRIMVAR_OCCLUSION: PrimvarSpec("float[]", "1", "cosine-weighted visible fraction of the hemisphere"),
+    PRIMVAR_BENT_NORMAL: PrimvarSpec("normal3f[]", "1", "unit mean visible direction (object space)", nonnegative=False),
     PRIMVAR_TRANSFER: PrimvarSpec("float[]", "sr", "shadowed diffuse transfer vector (elementSize (order+1)²)",
                                   nonnegative=False),
     PRIMVAR_IRRADIANCE_DIRECT: PrimvarSpec("color3f[]", "W·m⁻²", "the dome's own (shadowed) part of the irradiance"),
@@ -106,6 +111,7 @@ PRIMVARS = {
 }
 
 __all__ = [
+    "PRIMVAR_BENT_NORMAL",
     "PROBE_TYPE",
     "USD_PLUGIN_DIR",
     "register_usd",

@@ -273,3 +273,25 @@ def test_transfer_against_mitsubas_occluded_reference(name, tmp_path, run_cli):
     rep = json.loads((tmp_path / "rep" / "report.json").read_text())
     total = rep["total_error"]
     assert total["rms"] < limit, total
+
+
+def test_bent_normals_are_written_unit_and_in_object_space(tmp_path, run_cli):
+    """With --occlusion the layer carries primvars:ibl:bentNormal (issue 27): unit vectors in
+    the mesh's own space, so on a convex sphere turned 90 degrees about X they follow its
+    local normals (a world-space bent normal would be 90 degrees off)."""
+    from pxr import Usd, UsdGeom
+
+    from scenes import sphere_scene
+
+    scene = sphere_scene(tmp_path, np.ones((32, 64, 3)), mesh_rotate=(90.0, 0.0, 0.0))
+    out = tmp_path / "out.usda"
+    code, _, err = run_cli("run", scene, "--occlusion", "ao", "-o", out)
+    assert code == 0, err
+    stage = Usd.Stage.Open(str(out))  # held: the prim lives only as long as its stage
+    api = UsdGeom.PrimvarsAPI(stage.GetPrimAtPath("/World/Sphere"))
+    pv = api.GetPrimvar("ibl:bentNormal")
+    assert pv and str(pv.GetTypeName()) == "normal3f[]"
+    b = np.array(pv.ComputeFlattened(), dtype=np.float64)
+    n = np.array(api.GetPrimvar("normals").ComputeFlattened(), dtype=np.float64)
+    assert np.allclose(np.linalg.norm(b, axis=1), 1.0, atol=1e-5)
+    assert (np.einsum("ij,ij->i", b, n / np.linalg.norm(n, axis=1, keepdims=True)) > 0.97).all()

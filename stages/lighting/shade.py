@@ -218,10 +218,24 @@ def shade_occluded(mesh, domes, maps, occ: Occlusion):
             E[ti] += e
             Ed[ti] += e * dome.diffuse[j]
             Eu[ti] += u
-    extra = {schemas.PRIMVAR_OCCLUSION: vis.occlusion[:, :, None]}
+    extra = {schemas.PRIMVAR_OCCLUSION: vis.occlusion[:, :, None],
+             schemas.PRIMVAR_BENT_NORMAL: _object_space_bent(mesh, vis)}
     if transfer is not None:
         extra[schemas.PRIMVAR_TRANSFER] = transfer
     return E, Ed, Eu, degenerate, clamped, extra
+
+
+def _object_space_bent(mesh, vis) -> np.ndarray:
+    """The visibility's bent normals (world, length up to 2/3) as unit vectors in the mesh's
+    own space (normals go to world by the inverse transpose, so back by the transpose), per
+    traced time (T, n, 3) float32; zero where no direction is visible."""
+    out = np.zeros(vis.bent.shape, np.float32)
+    for ti, t in enumerate(vis.times):
+        M = np.asarray(mesh.l2w[time_index(mesh.times, t)], dtype=np.float64)[:3, :3]
+        b = np.asarray(vis.bent[ti], dtype=np.float64) @ M.T
+        n = np.linalg.norm(b, axis=1, keepdims=True)
+        out[ti] = np.divide(b, n, out=np.zeros_like(b), where=n > 1e-12)
+    return out
 
 
 def _probes_transferred(mesh, t, ti: int, N: np.ndarray, occ: Occlusion, domes, maps):

@@ -53,7 +53,7 @@ def _set_values(layer, attr, times, values: np.ndarray, vt_type) -> None:
             layer.SetTimeSample(attr.path, float(t), vt_type.FromNumpy(np.ascontiguousarray(v, dtype=np.float32)))
 
 
-_VT_TYPES = {"color3f[]": "Vec3fArray", "float3[]": "Vec3fArray", "float[]": "FloatArray"}
+_VT_TYPES = {"color3f[]": "Vec3fArray", "float3[]": "Vec3fArray", "normal3f[]": "Vec3fArray", "float[]": "FloatArray"}
 
 
 def _author_primvar(layer, prim_spec, name, primvar, times, custom, color_space=schemas.COLOR_SPACE) -> None:
