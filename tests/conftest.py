@@ -77,3 +77,21 @@ def write_image(path, pixels, fmt="float", attrs=None):
     assert out.write_image(np.ascontiguousarray(pixels))
     out.close()
     return path
+
+
+def mitsuba_skip_reason() -> str | None:
+    """Why the tests that need Mitsuba's vectorised variant cannot run here (None: they can)."""
+    import importlib.util
+
+    if importlib.util.find_spec("mitsuba") is None:
+        return "mitsuba is not installed (pip install -e '.[test]')"
+    from validation import mitsuba_env
+
+    if mitsuba_env.find_libllvm() is None:
+        return "no libLLVM >= 16 for Mitsuba's llvm_ad_rgb (apt-get install libllvm19); scalar_rgb is too slow here"
+    return None
+
+
+_MITSUBA_SKIP = mitsuba_skip_reason()
+#: Marks a test that needs Mitsuba's llvm_ad_rgb variant.
+needs_mitsuba = pytest.mark.skipif(_MITSUBA_SKIP is not None, reason=_MITSUBA_SKIP or "")

@@ -8,6 +8,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from conftest import needs_mitsuba
 from stages.lighting.probes import weights as pw
 
 RNG = np.random.default_rng(7)
@@ -319,19 +320,7 @@ def test_capture_usage_errors(tmp_path, run_cli, args, says):
 
 # ---- capture (Mitsuba) ------------------------------------------------------------------
 
-def _mitsuba_skip() -> str | None:
-    import importlib.util
 
-    from validation import mitsuba_env
-
-    if importlib.util.find_spec("mitsuba") is None:
-        return "mitsuba is not installed (pip install -e '.[test]')"
-    if mitsuba_env.find_libllvm() is None:
-        return "no libLLVM >= 16 for Mitsuba's llvm_ad_rgb (apt-get install libllvm19)"
-    return None
-
-
-needs_mitsuba = pytest.mark.skipif(_mitsuba_skip() is not None, reason=_mitsuba_skip() or "")
 
 
 def _floor_scene(tmp_path, rho=0.5, with_box=False, half=1.0):

@@ -8,23 +8,9 @@ import json
 import numpy as np
 import pytest
 
-from conftest import HDRS, ROOT
+from conftest import HDRS, ROOT, needs_mitsuba
 from scenes import sphere_scene
 from validation import mitsuba_env
-
-
-def _mitsuba_skip() -> str | None:
-    import importlib.util
-
-    if importlib.util.find_spec("mitsuba") is None:
-        return "mitsuba is not installed (pip install -e '.[test]')"
-    if mitsuba_env.find_libllvm() is None:
-        return "no libLLVM >= 16 for Mitsuba's llvm_ad_rgb (apt-get install libllvm19); scalar_rgb is too slow here"
-    return None
-
-
-_SKIP = _mitsuba_skip()
-needs_mitsuba = pytest.mark.skipif(_SKIP is not None, reason=_SKIP or "")
 
 
 def test_find_libllvm_takes_the_newest_supported(tmp_path):
