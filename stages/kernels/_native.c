@@ -227,6 +227,27 @@ fail:
 
 #define SB 256 /* normals per block: phase 1 (vectorised arithmetic) then phase 2 (reads) */
 
+/* A normal (lx, ly, lz) through the 3x3 matrix M (row-major) into a lat-long map's texel
+ * coordinates (shade_kernel): the column X0 and row node R0 of its bilinear cell, the row
+ * coordinate Y and the column fraction FX, and OK (0 for a zero-length or non-finite
+ * direction, or where VALID is 0). Branch-free, so that the loops using it vectorise. */
+#define DIR_CELL(M, lx, ly, lz, VALID, H, W, xs, xo, ys, yo, X0, R0, Y, FX, OK) do {       \
+        float dx_ = (M)[0] * (lx) + (M)[1] * (ly) + (M)[2] * (lz);                          \
+        float dy_ = (M)[3] * (lx) + (M)[4] * (ly) + (M)[5] * (lz);                          \
+        float dz_ = (M)[6] * (lx) + (M)[7] * (ly) + (M)[8] * (lz);                          \
+        float h2_ = dx_ * dx_ + dz_ * dz_, len2_ = h2_ + dy_ * dy_;                         \
+        float ok_ = ((VALID) && len2_ > 0.0f && len2_ <= 3.4e38f) ? 1.0f : 0.0f;            \
+        dx_ = ok_ > 0.0f ? dx_ : 0.0f; dy_ = ok_ > 0.0f ? dy_ : 0.0f;                       \
+        dz_ = ok_ > 0.0f ? dz_ : 1.0f; h2_ = ok_ > 0.0f ? h2_ : 1.0f;                       \
+        float x_ = atan2_poly(dx_, dz_) * (xs) + (xo);                                      \
+        float y_ = atan2_poly(dy_, sqrtf(h2_)) * (ys) + (yo);                               \
+        float x0_ = floorf(x_), fx_ = x_ - x0_, y0_ = floorf(y_) + 1.0f;                    \
+        x0_ += 1.0f;                                                                        \
+        x0_ = x0_ < 0.0f ? 0.0f : (x0_ > (float)(W) ? (float)(W) : x0_);                    \
+        y0_ = y0_ < 0.0f ? 0.0f : (y0_ > (float)(H) ? (float)(H) : y0_);                    \
+        (X0) = (int)x0_; (R0) = (int)y0_; (Y) = y_; (FX) = fx_; (OK) = ok_;                 \
+    } while (0)
+
 /* Per normal: the dome-frame direction, its texel coordinates, the bilinear cell and its
  * four weights (0 for a zero-length or non-finite normal); then E from the cell. */
 #define SHADE_LOOP(NAME, T)                                                               \
@@ -241,21 +262,10 @@ fail:
             const T *Lb = L + 3 * b0;                                                     \
             for (int j = 0; j < m; j++) {                                                 \
                 float lx = (float)Lb[3 * j], ly = (float)Lb[3 * j + 1], lz = (float)Lb[3 * j + 2]; \
-                float dx = A[0] * lx + A[1] * ly + A[2] * lz;                             \
-                float dy = A[3] * lx + A[4] * ly + A[5] * lz;                             \
-                float dz = A[6] * lx + A[7] * ly + A[8] * lz;                             \
-                float h2 = dx * dx + dz * dz, len2 = h2 + dy * dy;                        \
-                float ok = (len2 > 0.0f && len2 <= 3.4e38f) ? 1.0f : 0.0f;                \
-                dx = ok > 0.0f ? dx : 0.0f; dy = ok > 0.0f ? dy : 0.0f;                    \
-                dz = ok > 0.0f ? dz : 1.0f; h2 = ok > 0.0f ? h2 : 1.0f;                    \
-                float x = atan2_poly(dx, dz) * xs + xo;                                   \
-                float y = atan2_poly(dy, sqrtf(h2)) * ys + yo;                            \
-                float x0 = floorf(x), fx = x - x0, y0 = floorf(y) + 1.0f;                 \
-                x0 += 1.0f;                                                               \
-                x0 = x0 < 0.0f ? 0.0f : (x0 > (float)W ? (float)W : x0);                  \
-                y0 = y0 < 0.0f ? 0.0f : (y0 > (float)H ? (float)H : y0);                  \
-                int r0 = (int)y0;                                                         \
-                cell[j] = r0 * (int)(W + 1) + (int)x0;                                    \
+                int x0, r0;                                                               \
+                float y, fx, ok;                                                          \
+                DIR_CELL(A, lx, ly, lz, 1, H, W, xs, xo, ys, yo, x0, r0, y, fx, ok);      \
+                cell[j] = r0 * (int)(W + 1) + x0;                                         \
                 wt[0][j] = y; wt[1][j] = fx; okv[j] = ok;                                 \
             }                                                                             \
             for (int j = 0; j < m; j++) { /* the row segment: one small-table read each */ \
@@ -379,20 +389,9 @@ fail:
                     p = use ? p : 0;                                                      \
                     const float *a = A + 9 * p;                                           \
                     float lx = (float)Lb[3 * j], ly = (float)Lb[3 * j + 1], lz = (float)Lb[3 * j + 2]; \
-                    float dx = a[0] * lx + a[1] * ly + a[2] * lz;                         \
-                    float dy = a[3] * lx + a[4] * ly + a[5] * lz;                         \
-                    float dz = a[6] * lx + a[7] * ly + a[8] * lz;                         \
-                    float h2 = dx * dx + dz * dz, len2 = h2 + dy * dy;                    \
-                    float ok = (use && len2 > 0.0f && len2 <= 3.4e38f) ? 1.0f : 0.0f;     \
-                    dx = ok > 0.0f ? dx : 0.0f; dy = ok > 0.0f ? dy : 0.0f;                \
-                    dz = ok > 0.0f ? dz : 1.0f; h2 = ok > 0.0f ? h2 : 1.0f;                \
-                    float x = atan2_poly(dx, dz) * xs + xo;                               \
-                    float y = atan2_poly(dy, sqrtf(h2)) * ys + yo;                        \
-                    float x0 = floorf(x), fx = x - x0, y0 = floorf(y) + 1.0f;             \
-                    x0 += 1.0f;                                                           \
-                    x0 = x0 < 0.0f ? 0.0f : (x0 > (float)W ? (float)W : x0);              \
-                    y0 = y0 < 0.0f ? 0.0f : (y0 > (float)H ? (float)H : y0);              \
-                    int r0 = (int)y0;                                                     \
+                    int x0, r0;                                                           \
+                    float y, fx, ok;                                                      \
+                    DIR_CELL(a, lx, ly, lz, use, H, W, xs, xo, ys, yo, x0, r0, y, fx, ok); \
                     cell[j] = (Py_ssize_t)p * ncell + (Py_ssize_t)r0 * (W + 1) + (Py_ssize_t)x0; \
                     wt[0][j] = y; wt[1][j] = fx; okv[j] = ok; wgt[j] = w * ok; pv[j] = r0;  \
                 }                                                                         \
@@ -436,21 +435,10 @@ PROBE_LOOP(probe_f64, double)
             const T *Lb = L + 3 * b0;                                                     \
             for (int j = 0; j < m; j++) {                                                 \
                 float lx = (float)Lb[3 * j], ly = (float)Lb[3 * j + 1], lz = (float)Lb[3 * j + 2]; \
-                float dx = A[0] * lx + A[1] * ly + A[2] * lz;                             \
-                float dy = A[3] * lx + A[4] * ly + A[5] * lz;                             \
-                float dz = A[6] * lx + A[7] * ly + A[8] * lz;                             \
-                float h2 = dx * dx + dz * dz, len2 = h2 + dy * dy;                        \
-                float ok = (len2 > 0.0f && len2 <= 3.4e38f) ? 1.0f : 0.0f;                \
-                dx = ok > 0.0f ? dx : 0.0f; dy = ok > 0.0f ? dy : 0.0f;                    \
-                dz = ok > 0.0f ? dz : 1.0f; h2 = ok > 0.0f ? h2 : 1.0f;                    \
-                float x = atan2_poly(dx, dz) * xs + xo;                                   \
-                float y = atan2_poly(dy, sqrtf(h2)) * ys + yo;                            \
-                float x0 = floorf(x), fx = x - x0, y0 = floorf(y) + 1.0f;                 \
-                x0 += 1.0f;                                                               \
-                x0 = x0 < 0.0f ? 0.0f : (x0 > (float)W ? (float)W : x0);                  \
-                y0 = y0 < 0.0f ? 0.0f : (y0 > (float)H ? (float)H : y0);                  \
-                int r0 = (int)y0;                                                         \
-                cell[j] = r0 * (int)(W + 1) + (int)x0;                                    \
+                int x0, r0;                                                               \
+                float y, fx, ok;                                                          \
+                DIR_CELL(A, lx, ly, lz, 1, H, W, xs, xo, ys, yo, x0, r0, y, fx, ok);      \
+                cell[j] = r0 * (int)(W + 1) + x0;                                         \
                 wt[0][j] = y; wt[1][j] = fx; okv[j] = ok;                                 \
             }                                                                             \
             for (int j = 0; j < m; j++) {                                                 \
