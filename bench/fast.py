@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.common import ROOT, SHARED, timed
+from bench.common import ROOT, SHARED, UnitDome, timed
 
 _FRESH_BAKE = """
 import json, sys, time
@@ -144,12 +144,6 @@ def bench_shade(results: dict, side: int = 2048) -> dict:
     from stages.lighting.shade import shade_mesh
     from stages.usd.scene import MeshData
 
-    class _Dome:
-        times = [None]
-        world_to_dome = np.eye(3)[None]
-        scale = np.ones((1, 3))
-        diffuse = np.ones(1)
-
     dmap = bake(read_texels(SHARED / "hdr/quarry_01_1k.hdr"), (256, 128), "fft")
     u, v = np.meshgrid(np.linspace(0, 1, side), np.linspace(0, 1, side))
     pts = np.stack([u.ravel(), 0.05 * np.sin(8 * u.ravel()) * np.cos(8 * v.ravel()), v.ravel()], axis=1)
@@ -163,7 +157,7 @@ def bench_shade(results: dict, side: int = 2048) -> dict:
         m = MeshData(path="/grid", geometry_key="/grid", face_counts=counts, face_indices=indices, n_points=n,
                      normals_interpolation="vertex", normal_indices=None, normals_source="computed",
                      times=[None], local_normals=[N], l2w=[np.eye(4)])
-        return shade_mesh(m, [_Dome], [dmap])
+        return shade_mesh(m, [UnitDome], [dmap])
 
     def copy_floor():
         c = pts.copy()

@@ -17,7 +17,7 @@ import time
 
 import numpy as np
 
-from bench.common import ROOT, SHARED, timed
+from bench.common import ROOT, SHARED, UnitDome, timed
 
 
 def _grid_mesh(side: int):
@@ -35,16 +35,6 @@ def _grid_mesh(side: int):
                     times=[None], local_normals=[N], l2w=[np.eye(4)], local_points=[pts])
 
 
-class _Dome:
-    times = [None]
-    world_to_dome = np.eye(3)[None]
-    scale = np.ones((1, 3))
-    diffuse = np.ones(1)
-
-    def __init__(self, s: float = 1.0):
-        self.scale = np.full((1, 3), s)
-
-
 def bench_shade(results: dict, side: int = 1000) -> dict:
     from stages.envmap.bake import DomeMaps, bake
     from stages.envmap.radiance import read_texels
@@ -57,7 +47,7 @@ def bench_shade(results: dict, side: int = 1000) -> dict:
     base = bake(L, (256, 128), "fft")
     maps = [type(base)(E=base.E * (0.5 + k / 27), north=base.north, south=base.south, method=base.method)
             for k in range(27)]  # 27 distinct map objects (each its own lookup tables)
-    probes = [_Dome() for _ in range(27)]
+    probes = [UnitDome] * 27
     pos = np.stack(np.meshgrid(*[np.linspace(-1.2, 1.2, 3)] * 3, indexing="ij"), -1).reshape(-1, 3)
     mesh = _grid_mesh(side)
     lay = pw.layout(pos)
@@ -69,7 +59,7 @@ def bench_shade(results: dict, side: int = 1000) -> dict:
     t_wv, _ = timed(lambda: pw.weights(lay, P, "tetrahedral-visibility",
                                        pw.segment_blocker(occl, P + np.array([0, 1e-4, 0]))), 1)
     pl = ProbeLighting(probes, DomeMaps(maps, "fft", (256, 128)), "tetrahedral", meshes={"/grid": [W]})
-    single = lambda: shade_mesh(mesh, [_Dome()], [base])  # noqa: E731
+    single = lambda: shade_mesh(mesh, [UnitDome], [base])  # noqa: E731
     under = lambda: shade_mesh(mesh, [], [], probes=(pl, [W]))  # noqa: E731
     single()
     under()

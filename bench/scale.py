@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.common import ROOT, SHARED, timed
+from bench.common import ROOT, SHARED, UnitDome, timed
 
 INPUTS = [(256, 128), (512, 256), (1024, 512), (2048, 1024), (4096, 2048)]
 OUTPUTS = [(32, 16), (64, 32), (128, 64), (256, 128), (512, 256)]
@@ -145,12 +145,6 @@ def bench_shade(results: dict) -> list:
     from stages.envmap.radiance import read_texels
     from stages.lighting.shade import shade_mesh
 
-    class _Dome:
-        times = [None]
-        world_to_dome = np.eye(3)[None]
-        scale = np.ones((1, 3))
-        diffuse = np.ones(1)
-
     rng = np.random.default_rng(0)
     dmap = bake(read_texels(SHARED / "hdr/quarry_01_1k.hdr"), (256, 128), "fft")
     rows = []
@@ -158,11 +152,11 @@ def bench_shade(results: dict) -> list:
         m = _mesh(n, rng)
         row = {"normals": n, "copy_s": _timed(lambda: m.local_normals[0].copy(), 3)}
         for path, reference in (("numpy", True), ("compiled", False)):
-            first = _timed(lambda: shade_mesh(m, [_Dome], [dmap], reference=reference))
-            secs = _timed(lambda: shade_mesh(m, [_Dome], [dmap], reference=reference), 3)
+            first = _timed(lambda: shade_mesh(m, [UnitDome], [dmap], reference=reference))
+            secs = _timed(lambda: shade_mesh(m, [UnitDome], [dmap], reference=reference), 3)
             row[path] = {"seconds": secs, "first_call_s": first, "per_second": n / secs,
                          "ratio_to_copy": secs / row["copy_s"],
-                         "peak_mb": _peak_mb(lambda: shade_mesh(m, [_Dome], [dmap], reference=reference))}
+                         "peak_mb": _peak_mb(lambda: shade_mesh(m, [UnitDome], [dmap], reference=reference))}
         rows.append(row)
         c, p = row["compiled"], row["numpy"]
         print(f"shade {n:>8} normals: compiled kernel {c['per_second'] / 1e6:5.1f} M/s ({c['ratio_to_copy']:5.1f}x a "
