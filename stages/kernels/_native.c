@@ -248,6 +248,28 @@ fail:
         (X0) = (int)x0_; (R0) = (int)y0_; (Y) = y_; (FX) = fx_; (OK) = ok_;                 \
     } while (0)
 
+/* A block of m normals Lb (T[3m]) through the 3x3 matrix A: each one's cell index into a
+ * (H + 1) x (W + 1) table and its four bilinear weights wt[0..3] (zero for a zero-length or
+ * non-finite normal, okv 0), in two vectorisable passes (the row segment of the second is
+ * one small-table read each: base and inv, shade_kernel._tables). */
+#define BLOCK_CELLS(Lb, m, A, base, inv, H, W, xs, xo, ys, yo, cell, wt, okv) do {          \
+        for (int j = 0; j < (m); j++) {                                                     \
+            float lx = (float)(Lb)[3 * j], ly = (float)(Lb)[3 * j + 1], lz = (float)(Lb)[3 * j + 2]; \
+            int x0, r0;                                                                     \
+            float y, fx, ok;                                                                \
+            DIR_CELL(A, lx, ly, lz, 1, H, W, xs, xo, ys, yo, x0, r0, y, fx, ok);            \
+            (cell)[j] = r0 * (int)((W) + 1) + x0;                                           \
+            (wt)[0][j] = y; (wt)[1][j] = fx; (okv)[j] = ok;                                 \
+        }                                                                                   \
+        for (int j = 0; j < (m); j++) {                                                     \
+            int r0 = (cell)[j] / (int)((W) + 1);                                            \
+            float fy = ((wt)[0][j] - (base)[r0]) * (inv)[r0];                               \
+            fy = fy < 0.0f ? 0.0f : (fy > 1.0f ? 1.0f : fy);                                \
+            float fx = (wt)[1][j] * (okv)[j], gx = (1.0f - (wt)[1][j]) * (okv)[j], gy = 1.0f - fy; \
+            (wt)[0][j] = gx * gy; (wt)[1][j] = fx * gy; (wt)[2][j] = gx * fy; (wt)[3][j] = fx * fy; \
+        }                                                                                   \
+    } while (0)
+
 /* Per normal: the dome-frame direction, its texel coordinates, the bilinear cell and its
  * four weights (0 for a zero-length or non-finite normal); then E from the cell. */
 #define SHADE_LOOP(NAME, T)                                                               \
@@ -260,21 +282,7 @@ fail:
         for (Py_ssize_t b0 = start; b0 < stop; b0 += SB) {                                \
             const int m = (int)(stop - b0 < SB ? stop - b0 : SB);                         \
             const T *Lb = L + 3 * b0;                                                     \
-            for (int j = 0; j < m; j++) {                                                 \
-                float lx = (float)Lb[3 * j], ly = (float)Lb[3 * j + 1], lz = (float)Lb[3 * j + 2]; \
-                int x0, r0;                                                               \
-                float y, fx, ok;                                                          \
-                DIR_CELL(A, lx, ly, lz, 1, H, W, xs, xo, ys, yo, x0, r0, y, fx, ok);      \
-                cell[j] = r0 * (int)(W + 1) + x0;                                         \
-                wt[0][j] = y; wt[1][j] = fx; okv[j] = ok;                                 \
-            }                                                                             \
-            for (int j = 0; j < m; j++) { /* the row segment: one small-table read each */ \
-                int r0 = cell[j] / (int)(W + 1);                                          \
-                float fy = (wt[0][j] - base[r0]) * inv[r0];                               \
-                fy = fy < 0.0f ? 0.0f : (fy > 1.0f ? 1.0f : fy);                          \
-                float fx = wt[1][j] * okv[j], gx = (1.0f - wt[1][j]) * okv[j], gy = 1.0f - fy; \
-                wt[0][j] = gx * gy; wt[1][j] = fx * gy; wt[2][j] = gx * fy; wt[3][j] = fx * fy; \
-            }                                                                             \
+            BLOCK_CELLS(Lb, m, A, base, inv, H, W, xs, xo, ys, yo, cell, wt, okv);          \
             for (int j = 0; j < m; j++) {                                                 \
                 const float *q = cells + 16 * (Py_ssize_t)cell[j];                        \
                 const Py_ssize_t i = b0 + j;                                              \
@@ -296,6 +304,20 @@ fail:
 SHADE_LOOP(shade_f32, float)
 SHADE_LOOP(shade_f64, double)
 
+/* The normals operand of the shade loops: a C-contiguous float32 or float64 buffer (its
+ * element size picks the loop); -1 with the error set otherwise. */
+static int
+normals_arg(PyObject *o, Py_buffer *v, const char *fn)
+{
+    if (PyObject_GetBuffer(o, v, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0)
+        return -1;
+    if (!v->format || (v->itemsize != 4 && v->itemsize != 8) || !strchr("fd", v->format[strlen(v->format) - 1])) {
+        PyErr_Format(PyExc_TypeError, "%s: normals must be float32 or float64", fn);
+        return -1;
+    }
+    return 0;
+}
+
 PyDoc_STRVAR(shade_rows_doc,
 "shade_rows(local, At, cells, base, inv, scale, sw, first, E, Ed, bad, start, stop)\n\n"
 "stages.kernels.shade.shade_dome's loop for normals start..stop: local (n, 3) float32 or\n"
@@ -315,13 +337,8 @@ shade_rows(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
     Py_ssize_t start = PyLong_AsSsize_t(args[11]), stop = PyLong_AsSsize_t(args[12]);
     if (first < 0 || PyErr_Occurred())
         return NULL;
-    if (PyObject_GetBuffer(args[0], &v[0], PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0)
+    if (normals_arg(args[0], &v[0], "shade_rows"))
         goto fail;
-    if (!v[0].format || (v[0].itemsize != 4 && v[0].itemsize != 8) ||
-        !strchr("fd", v[0].format[strlen(v[0].format) - 1])) {
-        PyErr_SetString(PyExc_TypeError, "shade_rows: normals must be float32 or float64");
-        goto fail;
-    }
     if (arg(args[1], &v[1], 0, 4, "f", "At") || arg(args[2], &v[2], 0, 4, "f", "cells") ||
         arg(args[3], &v[3], 0, 4, "f", "base") || arg(args[4], &v[4], 0, 4, "f", "inv") ||
         arg(args[5], &v[5], 0, 4, "f", "scale") || arg(args[6], &v[6], 0, 4, "f", "sw") ||
@@ -433,21 +450,7 @@ PROBE_LOOP(probe_f64, double)
         for (Py_ssize_t b0 = start; b0 < stop; b0 += SB) {                                \
             const int m = (int)(stop - b0 < SB ? stop - b0 : SB);                         \
             const T *Lb = L + 3 * b0;                                                     \
-            for (int j = 0; j < m; j++) {                                                 \
-                float lx = (float)Lb[3 * j], ly = (float)Lb[3 * j + 1], lz = (float)Lb[3 * j + 2]; \
-                int x0, r0;                                                               \
-                float y, fx, ok;                                                          \
-                DIR_CELL(A, lx, ly, lz, 1, H, W, xs, xo, ys, yo, x0, r0, y, fx, ok);      \
-                cell[j] = r0 * (int)(W + 1) + x0;                                         \
-                wt[0][j] = y; wt[1][j] = fx; okv[j] = ok;                                 \
-            }                                                                             \
-            for (int j = 0; j < m; j++) {                                                 \
-                int r0 = cell[j] / (int)(W + 1);                                          \
-                float fy = (wt[0][j] - base[r0]) * inv[r0];                               \
-                fy = fy < 0.0f ? 0.0f : (fy > 1.0f ? 1.0f : fy);                          \
-                float fx = wt[1][j] * okv[j], gx = (1.0f - wt[1][j]) * okv[j], gy = 1.0f - fy; \
-                wt[0][j] = gx * gy; wt[1][j] = fx * gy; wt[2][j] = gx * fy; wt[3][j] = fx * fy; \
-            }                                                                             \
+            BLOCK_CELLS(Lb, m, A, base, inv, H, W, xs, xo, ys, yo, cell, wt, okv);          \
             for (int j = 0; j < m; j++) {                                                 \
                 const Py_ssize_t i = b0 + j;                                              \
                 float e3[3] = {0.0f, 0.0f, 0.0f}, d3[3] = {0.0f, 0.0f, 0.0f};             \
@@ -490,13 +493,8 @@ shade_probe_rows(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
     Py_ssize_t start = PyLong_AsSsize_t(args[12]), stop = PyLong_AsSsize_t(args[13]);
     if (PyErr_Occurred())
         return NULL;
-    if (PyObject_GetBuffer(args[0], &v[0], PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0)
+    if (normals_arg(args[0], &v[0], "shade_probe_rows"))
         goto fail;
-    if (!v[0].format || (v[0].itemsize != 4 && v[0].itemsize != 8) ||
-        !strchr("fd", v[0].format[strlen(v[0].format) - 1])) {
-        PyErr_SetString(PyExc_TypeError, "shade_probe_rows: normals must be float32 or float64");
-        goto fail;
-    }
     if (arg(args[1], &v[1], 0, 4, "f", "A") || arg(args[2], &v[2], 0, 4, "f", "cells") ||
         arg(args[3], &v[3], 0, 4, "f", "base") || arg(args[4], &v[4], 0, 4, "f", "inv") ||
         arg(args[5], &v[5], 0, 4, "f", "scale") || arg(args[6], &v[6], 0, 4, "f", "sw") ||
