@@ -114,7 +114,9 @@ def cell_means(mit, scene, size: tuple[int, int], strata: int = CV_STRATA) -> np
 
 
 def _excluded(path: str, exclude) -> bool:
-    return any(path == e.rstrip("/") or path.startswith(e.rstrip("/") + "/") for e in exclude)
+    from stages.usd.read import at_or_under
+
+    return any(at_or_under(path, e) for e in exclude)
 
 
 def capture_scene(mit, result, exclude, k_time=None):
@@ -136,16 +138,16 @@ def capture_scene(mit, result, exclude, k_time=None):
         if len(P):
             shapes[f"mesh_{i:04d}"] = convert.mitsuba_mesh(mit, m.path, P, N, R, m.double_sided)
     d = domes[0]
-    j = d.times.index(k_time) if k_time in d.times else 0
+    j = time_index(d.times, k_time)
     return reference.envmap_scene(mit, convert.dome_texels(d, j, True), convert.world_to_dome_to_world(d.world_to_dome[j]),
                                   shapes), len(meshes)
 
 
 def render_probe(mit, scene, p: np.ndarray, size: tuple[int, int], spp: int, seed: int, means=None):
     """One probe's panorama at ``p``: (L (H, W, 3) float64 mean radiance per texel, its
-    standard error (H, W, 3), the share of back-face first hits). With ``means``
-    (:func:`cell_means`) the control variate of the module docstring is used."""
-    mi, dr = mit.mi, mit.dr
+    standard error (H, W, 3)). With ``means`` (:func:`cell_means`) the control variate of
+    the module docstring is used."""
+    mi = mit.mi
     W, H = size
     rng = np.random.default_rng(seed)
     D = cell_directions(W, H, spp, rng)
@@ -160,13 +162,6 @@ def render_probe(mit, scene, p: np.ndarray, size: tuple[int, int], spp: int, see
         o = mi.Point3f(*(mi.Float(np.full(b - a, p[c], np.float32)) for c in range(3)))
         spec, _, _ = integrator.sample(scene, sampler, mi.Ray3f(o, d))
         vals[a:b] = np.stack([np.array(spec[c], np.float64) for c in range(3)], axis=1)
-    first = D[::spp]
-    d = mi.Vector3f(*(mi.Float(np.ascontiguousarray(first[:, c], np.float32)) for c in range(3)))
-    o = mi.Point3f(*(mi.Float(np.full(len(first), p[c], np.float32)) for c in range(3)))
-    si = scene.ray_intersect(mi.Ray3f(o, d))
-    hit = np.array(si.is_valid(), bool)
-    facing = np.array(dr.dot(si.n, d), np.float64)
-    back = float((hit & (facing > 0)).mean())
     L = vals.reshape(H, W, spp, 3)
     mean = L.mean(axis=2)
     if means is not None:  # the control variate, its coefficient per texel and channel
@@ -178,13 +173,15 @@ def render_probe(mit, scene, p: np.ndarray, size: tuple[int, int], spp: int, see
         L = L - beta[:, :, None] * c
         mean = np.maximum(L.mean(axis=2) + beta * means, 0.0)
     se = L.std(axis=2, ddof=1) / np.sqrt(spp) if spp > 1 else np.full_like(mean, np.inf)
-    return mean, se, back
+    return mean, se
 
 
 def back_share(mit, scene, p: np.ndarray, rays: int = 1024) -> float:
     """The share of ``rays`` directions (a Fibonacci sphere) from ``p`` whose first hit is a
     back face: over :data:`INSIDE_SHARE`, ``p`` is inside geometry."""
-    mi, dr = mit.mi, mit.dr
+    from validation.reference import back_face_hits
+
+    mi = mit.mi
     i = np.arange(rays) + 0.5
     z = 1 - 2 * i / rays
     phi = np.pi * (1 + 5 ** 0.5) * i
@@ -192,9 +189,7 @@ def back_share(mit, scene, p: np.ndarray, rays: int = 1024) -> float:
     D = np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
     d = mi.Vector3f(*(mi.Float(np.ascontiguousarray(D[:, c], np.float32)) for c in range(3)))
     o = mi.Point3f(*(mi.Float(np.full(rays, p[c], np.float32)) for c in range(3)))
-    si = scene.ray_intersect(mi.Ray3f(o, d))
-    hit = np.array(si.is_valid(), bool)
-    return float((hit & (np.array(dr.dot(si.n, d), np.float64) > 0)).mean())
+    return float(back_face_hits(mit, scene, mi.Ray3f(o, d)).mean())
 
 
 #: Where an inside probe is looked for outside: these fractions of the probe spacing, along
@@ -341,14 +336,15 @@ def _capture(opts, pos, result, out: Path, tx, stream) -> dict:
     moved = []
     for i in progress(range(len(pos)), "probes", stream):
         p = pos[i]
-        if back_share(mit, scene, p) > INSIDE_SHARE:  # inside geometry: moved out, or dropped
+        back = back_share(mit, scene, p)
+        if back > INSIDE_SHARE:  # inside geometry: moved out, or dropped
             q = moved_out(mit, scene, p, spacing)
             if q is None:
                 dropped.append(i)
                 continue
             moved.append((p, q))
-            p = q
-        L, se, back = render_probe(mit, scene, p, opts.panorama_size, opts.capture_spp, opts.seed * 7919 + i, means)
+            p, back = q, back_share(mit, scene, q)
+        L, se = render_probe(mit, scene, p, opts.panorama_size, opts.capture_spp, opts.seed * 7919 + i, means)
         total, texel = noise(L, se)
         name = f"probe_{len(entries):04d}"
         entries.append({"name": name, "file": name + ".exr", "position": p, "spp": opts.capture_spp,

@@ -119,7 +119,7 @@ def dome_irradiance(domes, maps, N: np.ndarray, t) -> np.ndarray:
     the probes replace, and the denominator of a pixel render's ratio under probes."""
     E = np.zeros((len(N), 3))
     for dome, dmap in zip(domes, maps):
-        j = dome.times.index(t) if t in dome.times else 0
+        j = time_index(dome.times, t)
         E += _lookup(dmap, N, dome.world_to_dome[j]) * dome.scale[j]
     return E
 
@@ -141,7 +141,7 @@ def probe_blend(lighting, w, normals: np.ndarray, t, domes=(), maps=(), l2w=None
         out = np.empty((n, 3), np.float32), np.empty((n, 3), np.float32), np.empty(n, bool)
     E, Ed, bad = out
     f = np.ones(3) if f is None else np.asarray(f, np.float64).reshape(-1)[:3]
-    js = [p.times.index(t) if t in p.times else 0 for p in probes]
+    js = [time_index(p.times, t) for p in probes]
     shade_kernel.shade_probes(normals, l2w, [p.world_to_dome[j] for p, j in zip(probes, js)], lighting.maps.by_dome,
                               np.stack([p.scale[j] for p, j in zip(probes, js)]),
                               np.stack([p.scale[j] * p.diffuse[j] * f for p, j in zip(probes, js)]),
@@ -153,7 +153,7 @@ def probe_blend(lighting, w, normals: np.ndarray, t, domes=(), maps=(), l2w=None
         e, ed = np.empty((len(by_domes), 3), np.float32), np.empty((len(by_domes), 3), np.float32)
         b = np.empty(len(by_domes), bool)
         for dome, dmap in zip(domes, maps):
-            j = dome.times.index(t) if t in dome.times else 0
+            j = time_index(dome.times, t)
             shade_kernel.shade_dome(sub, l2w, dome.world_to_dome[j], dmap, dome.scale[j], dome.diffuse[j] * f, first, e,
                                     ed, b)
             first = False
@@ -195,7 +195,7 @@ def shade_occluded(mesh, domes, maps, occ: Occlusion):
             E[ti], Ed[ti], Eu[ti] = e * vis.occlusion[ti][:, None], ed * vis.occlusion[ti][:, None], u
             continue
         for q, (dome, dmap) in enumerate(zip(domes, maps)):
-            j = dome.times.index(t) if t in dome.times else 0
+            j = time_index(dome.times, t)
             w2d = dome.world_to_dome[j]
             full = _lookup(dmap, N, w2d)
             if occ.model == "ao":
@@ -259,7 +259,7 @@ def _probes_transferred(mesh, t, ti: int, N: np.ndarray, occ: Occlusion, domes, 
         if not len(sel):
             continue
         rows, wq = sel // K, flat_w[sel].astype(np.float64)[:, None]
-        j = probe.times.index(t) if t in probe.times else 0
+        j = time_index(probe.times, t)
         w2d, Nr = probe.world_to_dome[j], N[rows]
         full = _lookup(pmap, Nr, w2d)
         src = occ.shadows.domes[q]
@@ -275,7 +275,7 @@ def _probes_transferred(mesh, t, ti: int, N: np.ndarray, occ: Occlusion, domes, 
     if len(w.dome_rows) and domes:
         share = np.where(w.probe[w.dome_rows] < 0, w.weight[w.dome_rows], 0.0).sum(axis=1)[:, None]
         for dome, dmap in zip(domes, maps):
-            jd = dome.times.index(t) if t in dome.times else 0
+            jd = time_index(dome.times, t)
             e = _lookup(dmap, N[w.dome_rows], dome.world_to_dome[jd]) * dome.scale[jd] * share
             E[w.dome_rows] += e
             Ed[w.dome_rows] += e * dome.diffuse[jd]

@@ -120,7 +120,7 @@ def cast_shadows(vis, domes, order: int, size: tuple[int, int], ctx, min_share: 
         bounds = np.cumsum([0] + [len(r[0]) for r in rec])
         per_dome = []
         for dome, src in zip(domes, dome_sources):
-            j = dome.times.index(t) if t in dome.times else 0
+            j = time_index(dome.times, t)
             world = src.directions @ np.linalg.inv(dome.world_to_dome[j])
             world /= np.maximum(np.linalg.norm(world, axis=1, keepdims=True), 1e-30)
             V = np.ones((len(P), len(world)), bool)

@@ -28,6 +28,13 @@ def array(value, dtype) -> np.ndarray:
     return np.asarray(value).astype(dtype, copy=False)
 
 
+def at_or_under(path: str, root: str) -> bool:
+    """Whether prim path ``path`` is ``root`` or below it (``/A/B`` is under ``/A``, not
+    under ``/A/Be``; every path is under ``/``)."""
+    root = root.rstrip("/")
+    return path == root or path.startswith(root + "/")
+
+
 def open_stage(path: str | Path):
     """Open a USD stage with every payload loaded; IblError on a missing or bad file."""
     from pxr import Tf, Usd

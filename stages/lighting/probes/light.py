@@ -25,8 +25,9 @@ from stages.common.contract import Codec
 from stages.common.digest import sha256
 from stages.common.errors import IblError
 from stages.geometry import rays as rays_mod
-from stages.geometry.mesh import is_static, per_position
+from stages.geometry.mesh import is_static, per_position, time_index
 from stages.lighting.probes import weights as wmod
+from stages.usd.read import at_or_under
 
 
 @dataclass(eq=False)
@@ -49,8 +50,7 @@ class ProbeLighting:
 def static_set(meshes, probe_set: str | None) -> list:
     """The meshes that block probes: under ``probe_set`` (a prim path) when given, else the static ones."""
     if probe_set:
-        root = probe_set.rstrip("/") or "/"
-        chosen = [m for m in meshes if m.path == root or m.path.startswith(root.rstrip("/") + "/")]
+        chosen = [m for m in meshes if at_or_under(m.path, probe_set)]
         if not chosen:
             raise IblError(f"--probe-set {probe_set}: no lit mesh at or under that path")
         return chosen
@@ -60,7 +60,7 @@ def static_set(meshes, probe_set: str | None) -> list:
 def _probe_positions(probes, t) -> np.ndarray:
     """World positions (P, 3) of the probes at time ``t`` (finite: the scene reader refuses a
     non-finite probe transform)."""
-    return np.stack([np.asarray(p.l2w[p.times.index(t) if t in p.times else 0], dtype=np.float64)[3, :3]
+    return np.stack([np.asarray(p.l2w[time_index(p.times, t)], dtype=np.float64)[3, :3]
                      for p in probes])
 
 
