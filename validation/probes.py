@@ -24,6 +24,7 @@ import time
 import numpy as np
 
 from validation.common import compare
+from validation.reference import back_face_hits
 
 
 def _scene(mit, result, meshes, shadings, t_index: int = 0):
@@ -70,8 +71,7 @@ def buried(mit, scene, P: np.ndarray, N: np.ndarray, rays: int = 16) -> np.ndarr
     d = mi.Frame3f(Nm).to_world(mi.warp.square_to_cosine_hemisphere(sampler.next_2d()))
     bbox = scene.bbox()
     eps = max(1e-5 * float(dr.norm(bbox.max - bbox.min)), 1e-6)
-    si = scene.ray_intersect(mi.Ray3f(Pm + Nm * eps, d))
-    back = np.array(si.is_valid(), bool) & (np.array(dr.dot(si.n, d), np.float64) > 0)
+    back = back_face_hits(mit, scene, mi.Ray3f(Pm + Nm * eps, d))
     return back.reshape(n, rays).mean(axis=1) > 0.5
 
 

@@ -112,6 +112,15 @@ def envmap_scene(mit, L: np.ndarray, to_world: np.ndarray | None = None, shapes:
     return mi.load_dict(scene, optimize=False)
 
 
+def back_face_hits(mit, scene, ray) -> np.ndarray:
+    """Per lane of ``ray`` (an ``mi.Ray3f``): whether its first hit in ``scene`` is a back face
+    (the geometric normal along the ray). Most rays from a point doing so: the point is inside
+    a solid (a probe in a wall, a floor's vertex under a box)."""
+    dr = mit.dr
+    si = scene.ray_intersect(ray)
+    return np.array(si.is_valid(), bool) & (np.array(dr.dot(si.n, ray.d), np.float64) > 0)
+
+
 def _zeros(mit, cls):
     """A zero-initialised Mitsuba record (scalar variants cannot ``dr.zeros`` some of them)."""
     return mit.dr.zeros(cls) if mit.vectorized else cls()
