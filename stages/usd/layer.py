@@ -44,13 +44,20 @@ def _rel(target: Path, start: Path) -> str:
     return rel if rel.startswith(".") else "./" + rel
 
 
-def _set_values(layer, attr, times, values: np.ndarray, vt_type) -> None:
+def _set_values(layer, attr, times, values, vt_type, dtype=np.float32, earliest_as_default: bool = False) -> None:
+    """``values[k]`` at ``times[k]``: the default for the one default time, else time samples
+    (and, with ``earliest_as_default``, the earliest as the default too, for readers at the
+    default time)."""
     if len(times) == 1 and times[0] is None:
-        attr.default = vt_type.FromNumpy(np.ascontiguousarray(values[0], dtype=np.float32))
+        attr.default = vt_type.FromNumpy(np.ascontiguousarray(values[0], dtype=dtype))
         return
+    first = earliest_as_default
     for t, v in zip(times, values):
         if t is not None:
-            layer.SetTimeSample(attr.path, float(t), vt_type.FromNumpy(np.ascontiguousarray(v, dtype=np.float32)))
+            value = vt_type.FromNumpy(np.ascontiguousarray(v, dtype=dtype))
+            layer.SetTimeSample(attr.path, float(t), value)
+            if first:
+                attr.default, first = value, False
 
 
 _VT_TYPES = {"color3f[]": "Vec3fArray", "float3[]": "Vec3fArray", "normal3f[]": "Vec3fArray", "float[]": "FloatArray"}
@@ -75,21 +82,11 @@ def _author_primvar(layer, prim_spec, name, primvar, times, custom, color_space=
         indexed = [_indexed(v, primvar.indices) for v in values]
         if any(ix is not None for _, ix in indexed):  # repeated values: indexed (smaller, and what clients ask for)
             ia = Sdf.AttributeSpec(prim_spec, "primvars:" + name + ":indices", Sdf.ValueTypeNames.IntArray)
-            if len(times) == 1 and times[0] is None:
-                attr.default = vt.FromNumpy(np.ascontiguousarray(indexed[0][0], dtype=np.float32).reshape(-1, *(
-                    () if spec.type == "float[]" else (3,))))
-                ia.default = Vt.IntArray.FromNumpy(indexed[0][1])
-                return
-            first = True
-            for t, (v, ix) in zip(times, indexed):
-                if t is not None:
-                    ix = np.arange(len(v), dtype=np.int32) if ix is None else ix
-                    value = vt.FromNumpy(np.ascontiguousarray(v.reshape(-1) if spec.type == "float[]" else v,
-                                                              dtype=np.float32))
-                    layer.SetTimeSample(attr.path, float(t), value)
-                    layer.SetTimeSample(ia.path, float(t), Vt.IntArray.FromNumpy(ix))
-                    if first:  # the earliest sample as the default too: readers at the default time
-                        attr.default, ia.default, first = value, Vt.IntArray.FromNumpy(ix), False  # (validators) see it
+            # the earliest sample also as the default: readers at the default time (validators) see it
+            _set_values(layer, attr, times, [v.reshape(-1) if spec.type == "float[]" else v for v, _ in indexed], vt,
+                        earliest_as_default=True)
+            _set_values(layer, ia, times, [np.arange(len(v)) if ix is None else ix for v, ix in indexed], Vt.IntArray,
+                        np.int32, earliest_as_default=True)
             return
     if spec.type == "float[]":
         values = values.reshape(values.shape[0], -1)
