@@ -419,9 +419,9 @@ def one_line(exc: BaseException) -> str:
 
 #: The least address space (``ulimit -v``, RLIMIT_AS) each command starts with, in GiB: below
 #: these the libraries die of SIGSEGV while they load or reserve memory (usd-core's parser,
-#: Embree's threads, llvmpipe, Mitsuba's LLVM JIT), with no message. Measured on
-#: samples/sky_sun.usda (run 1.3, run --occlusion transfer 2.0, render 1.7, validate 3.0
-#: GiB), with a margin; a bigger scene needs more, and then gets the out-of-memory line.
+#: Embree's threads, llvmpipe, Mitsuba's LLVM JIT), with no message. Set from each
+#: command's threshold on samples/sky_sun.usda with a margin (the figures are in the commit
+#: that set them); a bigger scene needs more, and then gets the out-of-memory line.
 MIN_ADDRESS_SPACE_GIB = {RUN: 2.0, RENDER: 3.0, VALIDATE: 4.0, BAKE: 1.5, PROBES: 4.0}
 #: ``run`` with occlusion rays or a render: as much as ``render``.
 MIN_ADDRESS_SPACE_GIB_HEAVY_RUN = 3.0

@@ -11,8 +11,7 @@ the scheme and the static set's triangles.
 The **static set** (what blocks a probe) is every lit mesh whose points and transform do not
 change over the run's times, or the meshes under ``--probe-set PATH``. A moving mesh (an
 actor) is not in it, so it never blocks its own probes; a static mesh does block its own
-(a roof slab's top must not see the probes under it: measured on the courtyard, letting it
-through made the roof's error 65% against the dome's 9%).
+(a roof slab's top must not see the probes under it).
 """
 
 from __future__ import annotations
