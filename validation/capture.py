@@ -363,9 +363,12 @@ def _capture(opts, pos, result, out: Path, tx, stream) -> dict:
     lines.append(f"captured {len(entries)} probe(s) at {W}x{H}, {opts.capture_spp} spp, Mitsuba {mit.variant} path "
                  f"(all bounces), {n_meshes} mesh(es){f', {len(opts.exclude)} excluded path(s)' if opts.exclude else ''}"
                  f" in {seconds:.1f} s")
-    lines.append(f"noise: the panoramas' power within {100 * worst['noise_power']:.2f}% (one standard error, worst "
-                 f"probe {worst['name']}); the median texel within "
-                 f"{100 * float(np.median([e['noise_texel'] for e in entries])):.1f}%")
+    if opts.capture_spp > 1:
+        lines.append(f"noise: the panoramas' power within {100 * worst['noise_power']:.2f}% (one standard error, worst "
+                     f"probe {worst['name']}); the median texel within "
+                     f"{100 * float(np.median([e['noise_texel'] for e in entries])):.1f}%")
+    else:
+        lines.append("noise: not estimated (one sample a texel has no spread; --spp 2 or more gives it)")
     for p, q in moved:
         lines.append(f"warning: the probe at {tuple(round(float(x), 6) for x in p)} is inside geometry (most of its "
                      f"first hits are back faces): moved out to {tuple(round(float(x), 6) for x in q)}")
