@@ -130,7 +130,8 @@ def bench_throughput(results):
     """The visibility stage's rays/s with its hit records (closest hits, the bounce gather,
     the transfer's accumulation) against raw embreex closest-hit queries on the same rays
     (OpenChessSet's first six meshes as receivers, the whole set as occluders), on one and
-    two threads (target: the stage >= 85% of raw on two)."""
+    two threads (target: the stage >= 85% of raw on two); and the compiled caller's raw
+    closest hits (``embree_trace``) beside embreex's."""
     from stages.geometry import rays
     from stages.geometry.mesh import per_position
     from stages.kernels import rays as rays_kernel
@@ -155,18 +156,24 @@ def bench_throughput(results):
         D.append(d)
     O, D = np.concatenate(O), np.concatenate(D)
     for threads in (1, 2):
+        raw_occl = rays.Occluders(verts, tris, native=False)
         occl = rays.Occluders(verts, tris)
-        occl.threads = threads
+        occl.threads = raw_occl.threads = threads
+        t0 = time.perf_counter()
+        rays.closest(raw_occl, O, D)
+        raw = len(O) / (time.perf_counter() - t0)
         t0 = time.perf_counter()
         rays.closest(occl, O, D)
-        raw = len(O) / (time.perf_counter() - t0)
+        native = len(O) / (time.perf_counter() - t0)
         t0 = time.perf_counter()
         for m in receivers:
             trace_mesh(occl, m, 0, K, 8, (topo, tn, None))
         stage = len(O) / (time.perf_counter() - t0)
-        row[threads] = {"raw_rays_per_second": raw, "stage_rays_per_second": stage, "share": stage / raw}
+        row[threads] = {"raw_rays_per_second": raw, "native_rays_per_second": native, "stage_rays_per_second": stage,
+                        "share": stage / raw, "engine": "native" if occl.native else "embreex"}
     results["visibility_throughput"] = {"rays": len(O), **{f"threads_{k}": v for k, v in row.items()}}
     print(f"visibility throughput, OpenChessSet ({len(O) / 1e6:.0f}M rays, closest hits + bounce gather + SH 8): "
           + "; ".join(f"{k} thread(s): stage {v['stage_rays_per_second'] / 1e6:.2f}M/s = {100 * v['share']:.0f}% of raw "
-                      f"embreex {v['raw_rays_per_second'] / 1e6:.2f}M/s" for k, v in row.items())
+                      f"embreex {v['raw_rays_per_second'] / 1e6:.2f}M/s (the compiled caller's raw "
+                      f"{v['native_rays_per_second'] / 1e6:.2f}M/s)" for k, v in row.items())
           + " [target >= 85% on 2 threads]")

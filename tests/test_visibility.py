@@ -295,3 +295,42 @@ def test_bent_normals_are_written_unit_and_in_object_space(tmp_path, run_cli):
     n = np.array(api.GetPrimvar("normals").ComputeFlattened(), dtype=np.float64)
     assert np.allclose(np.linalg.norm(b, axis=1), 1.0, atol=1e-5)
     assert (np.einsum("ij,ij->i", b, n / np.linalg.norm(n, axis=1, keepdims=True)) > 0.97).all()
+
+
+@pytest.mark.parametrize("scene_path", ["samples/courtyard.usda", "chess"])
+def test_the_compiled_embree_caller_answers_as_embreex(scene_path):
+    """The rays traced by the extension through Embree's own library equal embreex's on a real
+    scene: every occlusion answer (unbounded and with a tfar) and every closest hit (a scene
+    built without embreex's robust flag missed 92 of 50,528 grazing hits on the courtyard)."""
+    from conftest import ROOT
+    from stages.geometry import rays
+    from stages.geometry.mesh import per_position
+    from stages.kernels import rays as rays_kernel
+    from stages.usd.scene import read_scene
+
+    if scene_path == "chess":
+        path = SHARED / "usd/OpenChessSet/chess_set.usda"
+        if not path.exists():
+            pytest.skip("the shared OpenChessSet is absent")
+    else:
+        path = ROOT / scene_path
+    scene = read_scene(path, expand_instancers=True)
+    meshes = [per_position(m) for m in scene.meshes]
+    verts, tris = rays.world_triangles(meshes, lambda m: 0)
+    ours, theirs = rays.Occluders(verts, tris), rays.Occluders(verts, tris, native=False)
+    assert ours.native and not theirs.native
+    O, D = [], []
+    for m in meshes[:4]:
+        P, N, G, ok = rays.receivers(m, 0)
+        idx = np.nonzero(ok)[0][:20000]
+        u0, v0 = rays.lattice(32)
+        o, d = rays_kernel.make_rays(P[idx], N[idx], G[idx], ours.epsilon(P)[idx], idx, u0, v0, rays.R2)
+        O.append(o)
+        D.append(d)
+    O, D = np.concatenate(O), np.concatenate(D)
+    a, b = ours.hits(O, D), theirs.hits(O, D)
+    assert 0.05 < (a != -1).mean() < 0.95 and np.array_equal(a, b)
+    tfar = np.full(len(O), 0.02 * ours.diagonal, np.float32)
+    assert np.array_equal(ours.hits(O, D, tfar), theirs.hits(O, D, tfar))
+    for mine, embreex in zip(rays.closest(ours, O, D), rays.closest(theirs, O, D)):
+        assert np.array_equal(mine, embreex)  # triangle, u, v: the same BVH, the same hits

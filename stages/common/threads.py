@@ -63,3 +63,33 @@ def split_among_cores(items: list, cap: int = 8) -> list[list]:
     """``items`` dealt round-robin into one list per core (fewer when there are fewer items)."""
     n = min(len(items), cores(cap))
     return [items[t::n] for t in range(n)]
+
+
+class Scratch:
+    """Work arrays reused by one thread from call to call: :meth:`get` returns an
+    uninitialised array of the shape asked, a view of a buffer kept by name that grows when
+    too small. A fresh batch-sized array costs its page faults on first touch (the kernel
+    zeroes each page), several times the arithmetic of a light kernel. Not thread-safe:
+    one per thread (``threading.local``)."""
+
+    def __init__(self):
+        self._buffers: dict = {}
+
+    def get(self, name: str, shape: tuple, dtype):
+        import numpy as np
+
+        dtype = np.dtype(dtype)
+        size = int(np.prod(shape, dtype=np.int64))
+        buf = self._buffers.get(name)
+        if buf is None or buf.dtype != dtype or buf.size < size:
+            buf = self._buffers[name] = np.empty(max(size, 1), dtype)
+        return buf[:size].reshape(shape)
+
+
+def work_array(scratch: Scratch | None, name: str, shape: tuple, dtype):
+    """``scratch.get(name, shape, dtype)``, or a new uninitialised array without a scratch."""
+    if scratch is None:
+        import numpy as np
+
+        return np.empty(shape, dtype)
+    return scratch.get(name, shape, dtype)

@@ -1,10 +1,11 @@
-"""Rays against the scene's geometry: Intel Embree (``embreex``) on every core.
+"""Rays against the scene's geometry: Intel Embree on every core.
 
 What the occlusion stages share: the occluders (every lit mesh's world triangles at one
 time, back faces blocking too, as Embree does by default), the receivers (one per
 irradiance element: its position, shading normal and geometric normal), cosine-weighted
 low-discrepancy ray sets around each receiver's shading normal, and batched occlusion
-queries split over threads (embreex releases the GIL).
+queries split over threads (the compiled caller of Embree's own library, or embreex, release
+the GIL).
 
 A receiver sits :data:`stages.geometry.mesh.INSET` of the way into its own faces (off any other
 surface that meets its edge or corner), and each ray starts ``eps`` along the element's
@@ -79,19 +80,68 @@ def geometry_hash(verts: np.ndarray, tris: np.ndarray) -> str:
     return h.hexdigest()
 
 
+def embree_library() -> str | None:
+    """The path of Embree 4's shared library that embreex ships beside itself (its wheel's
+    ``embreex.libs/`` on Linux, ``.dylibs/`` on macOS), or None; embreex is not imported."""
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.find_spec("embreex")
+    if spec is None or not spec.submodule_search_locations:
+        return None
+    pkg = Path(next(iter(spec.submodule_search_locations)))
+    for pattern in ("../embreex.libs/libembree4*.so*", ".dylibs/libembree4*.dylib", "libembree4*.so*"):
+        found = sorted(pkg.glob(pattern))
+        if found:
+            return str(found[0].resolve())
+    return None
+
+
+_NATIVE_EMBREE: list = []  # [bool] once tried: whether the compiled caller could open Embree
+
+
+def native_embree() -> bool:
+    """Whether :mod:`stages.kernels.native` has Embree's library open (tried once per process;
+    False where the library is not found or does not open, and then embreex answers)."""
+    if not _NATIVE_EMBREE:
+        from stages.kernels import native
+
+        path = embree_library()
+        try:
+            if path is None:
+                raise OSError("no libembree4 beside embreex")
+            native.embree_open(path)
+            _NATIVE_EMBREE.append(True)
+        except OSError:
+            _NATIVE_EMBREE.append(False)
+    return _NATIVE_EMBREE[0]
+
+
 class Occluders:
-    """An Embree scene of triangles; :meth:`occluded` answers batches of rays on every core."""
+    """An Embree scene of triangles; :meth:`hits` and :func:`closest` answer batches of rays on
+    every core. The rays are traced by the compiled extension calling Embree's own library
+    (``rtcIntersect1`` / ``rtcOccluded1``, into the caller's arrays), or through embreex where
+    that library cannot be opened or ``native=False`` (both build the same BVH: the robust
+    flag, the default build quality, so their hits agree, tested)."""
 
-    def __init__(self, verts: np.ndarray, tris: np.ndarray):
-        from embreex import rtcore_scene
-        from embreex.mesh_construction import TriangleMesh
-
+    def __init__(self, verts: np.ndarray, tris: np.ndarray, native: bool | None = None):
         self.verts, self.tris = verts, tris
         lo, hi = (verts.min(axis=0), verts.max(axis=0)) if len(verts) else (np.zeros(3), np.zeros(3))
         self.diagonal = float(np.linalg.norm(hi - lo))
-        self._scene = rtcore_scene.EmbreeScene()
+        self.native = native_embree() if native is None else (native and native_embree())
+        self._scene = None
         if len(tris):
-            self._mesh = TriangleMesh(self._scene, np.ascontiguousarray(verts), np.ascontiguousarray(tris))
+            if self.native:
+                from stages.kernels import native as kernels
+
+                self._scene = kernels.embree_scene(np.ascontiguousarray(verts, np.float32),
+                                                   np.ascontiguousarray(tris, np.int32))
+            else:
+                from embreex import rtcore_scene
+                from embreex.mesh_construction import TriangleMesh
+
+                self._scene = rtcore_scene.EmbreeScene()
+                self._mesh = TriangleMesh(self._scene, np.ascontiguousarray(verts), np.ascontiguousarray(tris))
         self.rays = 0
         self.threads = max(1, os.cpu_count() or 1)
 
@@ -109,57 +159,109 @@ class Occluders:
 
     def hits(self, origins: np.ndarray, dirs: np.ndarray, tfar: np.ndarray | None = None) -> np.ndarray:
         """Embree's answer per ray: (n,) int32, -1 where the ray reaches the sky."""
-        from concurrent.futures import ThreadPoolExecutor
+        self.rays += len(origins)
+        tf = None if tfar is None else np.ascontiguousarray(tfar, np.float32)
+        parts = self._spread(len(origins), lambda a, b: self.hits_once(
+            origins[a:b], dirs[a:b], None if tf is None else tf[a:b]))
+        return np.concatenate(parts).astype(np.int32, copy=False) if parts else np.full(0, -1, np.int32)
 
+    def hits_once(self, origins: np.ndarray, dirs: np.ndarray, tfar: np.ndarray | None = None,
+                  out: np.ndarray | None = None) -> np.ndarray:
+        """:meth:`hits` in one Embree call on this thread (not counted in :attr:`rays`), into
+        ``out`` (n,) int32 if given."""
         n = len(origins)
-        self.rays += n
+        hit = np.empty(n, np.int32) if out is None else out
         if n == 0 or not len(self.tris):
-            return np.full(n, -1, np.int32)
+            hit[:] = -1
+            return hit
         origins = np.ascontiguousarray(origins, np.float32)
         dirs = np.ascontiguousarray(dirs, np.float32)
-        tf = None if tfar is None else np.ascontiguousarray(tfar, np.float32)
+        if self.native:
+            from stages.kernels import native
+
+            native.embree_trace(self._scene, origins, dirs, None if tfar is None else np.ascontiguousarray(tfar, np.float32),
+                                hit, None, None, 0, n)
+            return hit
+        kw = {} if tfar is None else {"dists": np.array(tfar, np.float32)}
+        hit[:] = self._scene.run(origins, dirs, query="OCCLUDED", **kw)
+        return hit
+
+    def closest_once(self, origins: np.ndarray, dirs: np.ndarray, scratch=None):
+        """:func:`closest` in one Embree call on this thread (not counted in :attr:`rays`), into
+        the arrays of a :class:`stages.common.threads.Scratch` if given (valid until its next use)."""
+        from stages.common.threads import work_array
+
+        n = len(origins)
+        prim = work_array(scratch, "prim", (n,), np.int32)
+        u, v = work_array(scratch, "u", (n,), np.float32), work_array(scratch, "v", (n,), np.float32)
+        if n == 0 or not len(self.tris):
+            prim[:], u[:], v[:] = -1, 0, 0
+            return prim, u, v
+        origins = np.ascontiguousarray(origins, np.float32)
+        dirs = np.ascontiguousarray(dirs, np.float32)
+        if self.native:
+            from stages.kernels import native
+
+            native.embree_trace(self._scene, origins, dirs, None, prim, u, v, 0, n)
+            return prim, u, v
+        r = self._scene.run(origins, dirs, query="INTERSECT", output=1)
+        prim[:], u[:], v[:] = r["primID"], r["u"], r["v"]
+        return prim, u, v
+
+    def _spread(self, n: int, one) -> list:
+        """``one(a, b)`` for spans of ``[0, n)`` of at most :data:`RAYS_PER_CALL`, on
+        :attr:`threads` threads (Embree releases the GIL), results in order."""
         step = max(1, min(RAYS_PER_CALL, -(-n // self.threads)))
         spans = [(a, min(n, a + step)) for a in range(0, n, step)]
+        if len(spans) <= 1:
+            return [one(*s) for s in spans]
+        from concurrent.futures import ThreadPoolExecutor
 
-        def one(span):
-            a, b = span
-            kw = {} if tf is None else {"dists": tf[a:b].copy()}
-            return self._scene.run(origins[a:b], dirs[a:b], query="OCCLUDED", **kw)
-
-        if len(spans) == 1:
-            hits = [one(spans[0])]
-        else:
-            with ThreadPoolExecutor(self.threads) as pool:
-                hits = list(pool.map(one, spans))
-        return np.concatenate(hits).astype(np.int32, copy=False)
+        with ThreadPoolExecutor(self.threads) as pool:
+            return list(pool.map(lambda s: one(*s), spans))
 
 
 def closest(occl: Occluders, origins: np.ndarray, dirs: np.ndarray):
     """Closest hits: (triangle (n,) int32, -1 where the ray reaches the sky; barycentrics u, v
     (n,) float32 of the hit, the point ``(1 - u - v) p0 + u p1 + v p2`` of the triangle's
     corners as :func:`world_triangles` lists them), on every core."""
-    from concurrent.futures import ThreadPoolExecutor
-
     n = len(origins)
     occl.rays += n
-    if n == 0 or not len(occl.tris):
-        return np.full(n, -1, np.int32), np.zeros(n, np.float32), np.zeros(n, np.float32)
-    origins = np.ascontiguousarray(origins, np.float32)
-    dirs = np.ascontiguousarray(dirs, np.float32)
-    step = max(1, min(RAYS_PER_CALL, -(-n // occl.threads)))
-    spans = [(a, min(n, a + step)) for a in range(0, n, step)]
-
-    def one(span):
-        a, b = span
-        r = occl._scene.run(origins[a:b], dirs[a:b], query="INTERSECT", output=1)
-        return r["primID"], r["u"], r["v"]
-
-    if len(spans) == 1:
-        parts = [one(spans[0])]
-    else:
-        with ThreadPoolExecutor(occl.threads) as pool:
-            parts = list(pool.map(one, spans))
+    parts = occl._spread(n, lambda a, b: occl.closest_once(origins[a:b], dirs[a:b]))
+    if not parts:
+        return np.full(0, -1, np.int32), np.zeros(0, np.float32), np.zeros(0, np.float32)
     return tuple(np.concatenate([p[i] for p in parts]) for i in range(3))
+
+
+def in_parts(occl: Occluders, idx: np.ndarray, K: int, one) -> list[np.ndarray]:
+    """``one(sel, scratch)`` for parts ``sel`` of the receiver indices ``idx`` (each one
+    Embree call's worth of rays at ``K`` per receiver, at least one part per thread), shared
+    out over :attr:`Occluders.threads` threads, each with its own
+    :class:`stages.common.threads.Scratch`: rays made, traced and summed part by part, with no
+    barrier between the steps and no batch-sized arrays joined on one thread. Returns the parts."""
+    import threading
+
+    from stages.common.threads import Scratch
+
+    per_part = max(1, min(RAYS_PER_CALL // max(K, 1), -(-len(idx) // occl.threads)))
+    parts = [idx[a:a + per_part] for a in range(0, len(idx), per_part)]
+    occl.rays += len(idx) * K
+    local = threading.local()
+
+    def run(sel):
+        if not hasattr(local, "scratch"):
+            local.scratch = Scratch()
+        one(sel, local.scratch)
+
+    if len(parts) <= 1:
+        for sel in parts:
+            run(sel)
+    else:
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(min(occl.threads, len(parts))) as pool:
+            list(pool.map(run, parts))
+    return parts
 
 
 def receivers(mesh, k: int = 0):

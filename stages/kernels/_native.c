@@ -19,7 +19,7 @@
 #include <stdlib.h>
 #include <string.h>
 
-#define ABI 5
+#define ABI 7
 #define PI 3.14159265358979323846
 
 #if defined(__GNUC__) && defined(__x86_64__) && !defined(__clang__)
@@ -1037,6 +1037,14 @@ make_rays(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
         const double *P = v[0].buf, *N = v[1].buf, *G = v[2].buf, *eps = v[3].buf, *index = v[4].buf;
         const double *u0 = v[5].buf, *v0 = v[6].buf;
         float *oo = v[7].buf, *od = v[8].buf;
+        /* cos, sin of 2 pi v0[k] once: a receiver's shift adds an angle (no trig per ray) */
+        double *cs = malloc(sizeof(double) * 2 * (size_t)(K > 0 ? K : 1));
+        if (!cs) {
+            PyErr_NoMemory();
+            goto fail;
+        }
+        for (Py_ssize_t k = 0; k < K; k++)
+            cs[2 * k] = cos(2.0 * PI * v0[k]), cs[2 * k + 1] = sin(2.0 * PI * v0[k]);
         Py_BEGIN_ALLOW_THREADS
         for (Py_ssize_t i = i0; i < i1; i++) {
             const double nx = N[3 * i], ny = N[3 * i + 1], nz = N[3 * i + 2];
@@ -1044,11 +1052,14 @@ make_rays(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
             const double tx = 1.0 + sign * nx * nx * a, ty = sign * b, tz = -sign * nx;
             const double bx = b, by = sign + ny * ny * a, bz = -ny;
             const double su = fmod(index[i] * r2a, 1.0), sv = fmod(index[i] * r2b, 1.0);
+            const double cv = cos(2.0 * PI * sv), sn = sin(2.0 * PI * sv);
             const double ox = P[3 * i] + eps[i] * G[3 * i], oy = P[3 * i + 1] + eps[i] * G[3 * i + 1];
             const double oz = P[3 * i + 2] + eps[i] * G[3 * i + 2];
             for (Py_ssize_t k = 0; k < K; k++) {
-                const double u = fmod(u0[k] + su, 1.0), w = fmod(v0[k] + sv, 1.0);
-                const double r = sqrt(u), phi = 2.0 * PI * w, x = r * cos(phi), y = r * sin(phi);
+                double u = u0[k] + su;
+                u -= floor(u);
+                const double r = sqrt(u), c = cs[2 * k] * cv - cs[2 * k + 1] * sn;
+                const double x = r * c, y = r * (cs[2 * k + 1] * cv + cs[2 * k] * sn);
                 const double z = sqrt(1.0 - u > 0.0 ? 1.0 - u : 0.0);
                 const Py_ssize_t j = 3 * (i * K + k);
                 od[j] = (float)(x * tx + y * bx + z * nx);
@@ -1058,6 +1069,7 @@ make_rays(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
             }
         }
         Py_END_ALLOW_THREADS
+        free(cs);
     }
     release(v, 9);
     Py_RETURN_NONE;
@@ -1083,37 +1095,57 @@ sh_coefficients(int n, double *C)
     }
 }
 
-/* The real SH basis of stages.envmap.sh to order n at the unit direction (x, y, z)
- * into Y ((n + 1)^2): P̄_lm(cos θ), cos θ = y, by the orthonormal Legendre recursion
- * (coefficients C from sh_coefficients), then Y_l0 = P̄_l0, Y_l,±m = √2 P̄_lm {cos, sin}(m φ),
- * φ = atan2(x, z), the multiples of φ by the angle-addition recurrence. P: (n + 1)^2 scratch. */
-static void
-sh_basis(double x, double y, double z, int n, const double *C, double *P, double *Y)
+/* SH lanes: occluded directions are summed into the transfer LANES at a time, each (l, m)
+ * step of the Legendre recursion one vector operation over the lanes (GCC's vector
+ * extension: float32 lanes, the sums per lane kept until the receiver is done, then added in
+ * float64). */
+#define LANES 8
+typedef float lanes_t __attribute__((vector_size(4 * LANES), aligned(4 * LANES)));
+
+/* Adds lane j's real SH basis of stages.envmap.sh to order n at the unit direction (x, y, z)[j]
+ * to acc[c][j]: P̄_lm(cos θ), cos θ = y, by the orthonormal Legendre recursion (coefficients C
+ * from sh_coefficients) started at P̄_00 = p00[j] (1 / sqrt(4 pi) for a direction; 0 pads a
+ * lane, which then adds nothing: the recursion is linear in P̄_00), then Y_l0 = P̄_l0,
+ * Y_l,±m = √2 P̄_lm {cos, sin}(m φ), φ = atan2(x, z), the multiples of φ by the angle-addition
+ * recurrence. */
+CLONES static void
+sh_lanes(const float *x, const float *y, const float *z, const float *p00, int n, const double *C, lanes_t *acc)
 {
     const int w = n + 1;
     const double *diag = C, *sub = C + w, *A = C + 2 * w, *B = A + w * w;
-    const double ct = y < -1.0 ? -1.0 : (y > 1.0 ? 1.0 : y);
-    const double st = sqrt(1.0 - ct * ct > 0.0 ? 1.0 - ct * ct : 0.0);
-    P[0] = 1.0 / sqrt(4.0 * PI);
-    for (int m = 1; m <= n; m++)
-        P[m * w + m] = diag[m] * st * P[(m - 1) * w + m - 1];
-    for (int m = 0; m < n; m++)
-        P[(m + 1) * w + m] = sub[m] * ct * P[m * w + m];
-    for (int m = 0; m <= n; m++)
-        for (int l = m + 2; l <= n; l++)
-            P[l * w + m] = A[l * w + m] * (ct * P[(l - 1) * w + m] - B[l * w + m] * P[(l - 2) * w + m]);
-    for (int l = 0; l <= n; l++)
-        Y[l * l + l] = P[l * w];
-    const double rho = sqrt(x * x + z * z);
-    const double c1 = rho > 0 ? z / rho : 1.0, s1 = rho > 0 ? x / rho : 0.0; /* atan2(0, 0) = 0 */
-    double cm = 1.0, sm = 0.0;
-    for (int m = 1; m <= n; m++) {
-        const double c = cm * c1 - sm * s1, sn = sm * c1 + cm * s1; /* cos, sin of m φ */
-        cm = c, sm = sn;
-        const double rc = sqrt(2.0) * cm, rs = sqrt(2.0) * sm;
+    lanes_t ct, st, c1, s1, pmm;
+    for (int j = 0; j < LANES; j++) {
+        const float c = y[j] < -1.0f ? -1.0f : (y[j] > 1.0f ? 1.0f : y[j]);
+        ct[j] = c, st[j] = sqrtf(x[j] * x[j] + z[j] * z[j]), pmm[j] = p00[j];
+    }
+    /* sin θ = |(x, z)| for a unit direction; atan2(0, 0) = 0 */
+    for (int j = 0; j < LANES; j++) {
+        const float inv = st[j] > 0.0f ? 1.0f / st[j] : 0.0f;
+        c1[j] = st[j] > 0.0f ? z[j] * inv : 1.0f, s1[j] = x[j] * inv;
+    }
+    const lanes_t zero = {0};
+    lanes_t cm = zero + 1.0f, sm = zero;
+    for (int m = 0; m <= n; m++) {
+        lanes_t rc = cm, rs = sm;
+        if (m) {
+            const lanes_t c = cm * c1 - sm * s1, sn = sm * c1 + cm * s1;
+            cm = c, sm = sn;
+            pmm *= (float)diag[m] * st;
+            rc = 1.41421356237309515f * c, rs = 1.41421356237309515f * sn;
+        }
+        /* l = m, then m + 1, then the recursion in l */
+        lanes_t p1 = pmm, p2 = pmm;
         for (int l = m; l <= n; l++) {
-            Y[l * l + l + m] = P[l * w + m] * rc;
-            Y[l * l + l - m] = P[l * w + m] * rs;
+            if (l == m + 1)
+                p1 = (float)sub[m] * ct * pmm;
+            else if (l > m + 1) {
+                const lanes_t p = (float)A[l * w + m] * (ct * p1 - (float)B[l * w + m] * p2);
+                p2 = p1, p1 = p;
+            }
+            if (m == 0)
+                acc[l * l + l] += p1;
+            else
+                acc[l * l + l + m] += p1 * rc, acc[l * l + l - m] += p1 * rs;
         }
     }
 }
@@ -1160,28 +1192,50 @@ accumulate(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
             PyErr_NoMemory();
             goto fail;
         }
-        double *Y = scratch + w2, *acc = Y + w2, *C = acc + w2;
+        double *C = scratch;
+        lanes_t *lacc = NULL;
+        float *lx = NULL;
+        void *lacc_mem = NULL;
         sh_coefficients((int)order, C);
+        if (nc) {
+            lacc_mem = malloc(sizeof(lanes_t) * ((size_t)nc + 1));
+            lx = malloc(sizeof(float) * 4 * LANES);
+            if (!lacc_mem || !lx) {
+                free(lacc_mem), free(lx), free(scratch);
+                PyErr_NoMemory();
+                goto fail;
+            }
+        }
+        if (lacc_mem) /* the lanes' sums aligned to their vector size */
+            lacc = (lanes_t *)(((uintptr_t)lacc_mem + sizeof(lanes_t) - 1) & ~(uintptr_t)(sizeof(lanes_t) - 1));
+        const float y00 = (float)(1.0 / sqrt(4.0 * PI));
         Py_BEGIN_ALLOW_THREADS
         for (Py_ssize_t i = i0; i < i1; i++) {
             Py_ssize_t free_rays = 0;
             double bx = (2.0 / 3.0) * K * N[3 * i], by = (2.0 / 3.0) * K * N[3 * i + 1];
             double bz = (2.0 / 3.0) * K * N[3 * i + 2];
-            for (Py_ssize_t c = 0; c < nc; c++)
-                acc[c] = 0.0;
-            for (Py_ssize_t k = 0; k < K; k++) {
+            int lanes = 0;
+            if (nc)
+                memset(lacc, 0, sizeof(lanes_t) * (size_t)nc);
+            for (Py_ssize_t k = 0; k < K; k++) { /* branch-free but for a full set of lanes */
                 const Py_ssize_t j = i * K + k;
-                if (hit[j] == -1) {
-                    free_rays++;
-                    continue;
-                }
-                const double dx = D[3 * j], dy = D[3 * j + 1], dz = D[3 * j + 2];
-                bx -= dx, by -= dy, bz -= dz;
+                const int occ = hit[j] != -1;
+                const float dx = D[3 * j], dy = D[3 * j + 1], dz = D[3 * j + 2], f = (float)occ;
+                free_rays += !occ;
+                bx -= f * dx, by -= f * dy, bz -= f * dz;
                 if (nc) {
-                    sh_basis(dx, dy, dz, (int)order, C, scratch, Y);
-                    for (Py_ssize_t c = 0; c < nc; c++)
-                        acc[c] += Y[c];
+                    lx[lanes] = dx, lx[LANES + lanes] = dy, lx[2 * LANES + lanes] = dz, lx[3 * LANES + lanes] = y00;
+                    lanes += occ;
+                    if (lanes == LANES) {
+                        sh_lanes(lx, lx + LANES, lx + 2 * LANES, lx + 3 * LANES, (int)order, C, lacc);
+                        lanes = 0;
+                    }
                 }
+            }
+            if (lanes) { /* the last lanes padded with p00 = 0: they add nothing */
+                for (int q = lanes; q < LANES; q++)
+                    lx[q] = 0.0f, lx[LANES + q] = 1.0f, lx[2 * LANES + q] = 0.0f, lx[3 * LANES + q] = 0.0f;
+                sh_lanes(lx, lx + LANES, lx + 2 * LANES, lx + 3 * LANES, (int)order, C, lacc);
             }
             vis[i] = (float)((double)free_rays / (double)K);
             const double len = sqrt(bx * bx + by * by + bz * bz);
@@ -1189,10 +1243,15 @@ accumulate(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
                 bent[3 * i] = (float)(bx / len), bent[3 * i + 1] = (float)(by / len), bent[3 * i + 2] = (float)(bz / len);
             else
                 bent[3 * i] = (float)N[3 * i], bent[3 * i + 1] = (float)N[3 * i + 1], bent[3 * i + 2] = (float)N[3 * i + 2];
-            for (Py_ssize_t c = 0; c < nc; c++)
-                T[i * nc + c] = (float)(acc[c] * (PI / (double)K));
+            for (Py_ssize_t c = 0; c < nc; c++) {
+                double sum = 0.0;
+                for (int q = 0; q < LANES; q++)
+                    sum += lacc[c][q];
+                T[i * nc + c] = (float)(sum * (PI / (double)K));
+            }
         }
         Py_END_ALLOW_THREADS
+        free(lacc_mem), free(lx);
         free(scratch);
     }
     release(v, 6);
@@ -1420,6 +1479,297 @@ fail:
     return NULL;
 }
 
+PyDoc_STRVAR(back_hits_doc,
+"back_hits(prim, D, tri_normal, K, out, i0, i1)\n\n"
+"For receivers i0..i1 of a batch of m receivers' K rays each (receiver-major): how many of\n"
+"receiver i's rays hit a triangle's back (D . tri_normal > 0) into out[i] (int32 (m,)). prim\n"
+"(m K,) int32 (-1: sky), D (m K, 3) float32, tri_normal (F, 3) float32. ValueError for a\n"
+"triangle index out of range.");
+
+static PyObject *
+back_hits(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    Py_buffer v[4] = {{0}};
+    if (nargs != 7) {
+        PyErr_SetString(PyExc_TypeError, "back_hits takes 7 arguments");
+        return NULL;
+    }
+    const Py_ssize_t K = PyLong_AsSsize_t(args[3]), i0 = PyLong_AsSsize_t(args[5]), i1 = PyLong_AsSsize_t(args[6]);
+    if (PyErr_Occurred())
+        return NULL;
+    if (arg(args[0], &v[0], 0, 4, "i", "prim") || arg(args[1], &v[1], 0, 4, "f", "D") ||
+        arg(args[2], &v[2], 0, 4, "f", "tri_normal") || arg(args[4], &v[3], 1, 4, "i", "out"))
+        goto fail;
+    {
+        const Py_ssize_t m = count(&v[3]), F = count(&v[2]) / 3;
+        if (K < 1 || count(&v[0]) != m * K || count(&v[1]) != 3 * m * K || count(&v[2]) != 3 * F || i0 < 0 ||
+            i1 > m || i0 > i1) {
+            PyErr_SetString(PyExc_ValueError, "back_hits: inconsistent sizes");
+            goto fail;
+        }
+        const int32_t *prim = v[0].buf;
+        const float *D = v[1].buf, *tn = v[2].buf;
+        int32_t *out = v[3].buf;
+        int bad = 0;
+        Py_BEGIN_ALLOW_THREADS
+        for (Py_ssize_t i = i0; i < i1 && !bad; i++) {
+            int32_t nb = 0;
+            for (Py_ssize_t k = i * K; k < (i + 1) * K; k++) {
+                const int32_t p = prim[k];
+                if (p < 0)
+                    continue;
+                if ((Py_ssize_t)p >= F) { bad = 1; break; }
+                const float *d = D + 3 * k, *n = tn + 3 * (Py_ssize_t)p;
+                nb += d[0] * n[0] + d[1] * n[1] + d[2] * n[2] > 0.0f;
+            }
+            out[i] = nb;
+        }
+        Py_END_ALLOW_THREADS
+        if (bad) {
+            PyErr_SetString(PyExc_ValueError, "back_hits: a triangle index is out of range");
+            goto fail;
+        }
+    }
+    release(v, 4);
+    Py_RETURN_NONE;
+fail:
+    release(v, 4);
+    return NULL;
+}
+
+/* ---------------------------------------------------------------- Embree */
+
+/* Embree 4's own library, the one embreex ships (stages.geometry.rays finds it), called
+ * directly: rays made, traced and answered here without embreex's per-call output arrays.
+ * Opened with dlopen, so the extension builds without Embree's headers: the few entry points
+ * and the ray layout are declared below as Embree 4's rtcore.h defines them. */
+#include <dlfcn.h>
+
+#define RTC_INVALID_ID 0xFFFFFFFFu
+#define RTC_GEOMETRY_TYPE_TRIANGLE 0
+#define RTC_BUFFER_TYPE_INDEX 0
+#define RTC_BUFFER_TYPE_VERTEX 1
+#define RTC_FORMAT_UINT3 0x5003
+#define RTC_FORMAT_FLOAT3 0x9003
+#define RTC_SCENE_FLAG_ROBUST (1 << 2)
+
+typedef struct __attribute__((aligned(16))) {
+    float org_x, org_y, org_z, tnear, dir_x, dir_y, dir_z, time, tfar;
+    unsigned int mask, id, flags;
+} ERay;
+typedef struct __attribute__((aligned(16))) {
+    float Ng_x, Ng_y, Ng_z, u, v;
+    unsigned int primID, geomID, instID[1];
+    unsigned int spare[12]; /* room for a build with more instance levels or instPrimID */
+} EHit;
+typedef struct __attribute__((aligned(16))) { ERay ray; EHit hit; } ERayHit;
+
+static struct {
+    void *lib;
+    void *(*newDevice)(const char *);
+    int (*getDeviceError)(void *);
+    void *(*newScene)(void *);
+    void (*setSceneFlags)(void *, int);
+    void (*releaseScene)(void *);
+    void *(*newGeometry)(void *, int);
+    void *(*setNewGeometryBuffer)(void *, int, unsigned int, int, size_t, size_t);
+    void (*commitGeometry)(void *);
+    unsigned int (*attachGeometry)(void *, void *);
+    void (*releaseGeometry)(void *);
+    void (*commitScene)(void *);
+    void (*intersect1)(void *, ERayHit *, void *);
+    void (*occluded1)(void *, ERay *, void *);
+    void *device;
+} E;
+
+PyDoc_STRVAR(embree_open_doc,
+"embree_open(path)\n\n"
+"Opens Embree 4's shared library at path (once per process; later calls return at once) and\n"
+"its device. OSError naming what is missing.");
+
+static PyObject *
+embree_open(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    if (nargs != 1 || !PyUnicode_Check(args[0])) {
+        PyErr_SetString(PyExc_TypeError, "embree_open takes a path");
+        return NULL;
+    }
+    if (E.device)
+        Py_RETURN_NONE;
+    const char *path = PyUnicode_AsUTF8(args[0]);
+    if (!path)
+        return NULL;
+    void *lib = dlopen(path, RTLD_NOW | RTLD_LOCAL);
+    if (!lib) {
+        PyErr_Format(PyExc_OSError, "cannot open Embree: %s", dlerror());
+        return NULL;
+    }
+#define SYM(field, name)                                                              \
+    if (!(*(void **)&E.field = dlsym(lib, name))) {                                   \
+        PyErr_Format(PyExc_OSError, "Embree at %s lacks %s", path, name);             \
+        dlclose(lib);                                                                 \
+        return NULL;                                                                  \
+    }
+    SYM(newDevice, "rtcNewDevice") SYM(getDeviceError, "rtcGetDeviceError") SYM(newScene, "rtcNewScene")
+    SYM(setSceneFlags, "rtcSetSceneFlags")
+    SYM(releaseScene, "rtcReleaseScene") SYM(newGeometry, "rtcNewGeometry")
+    SYM(setNewGeometryBuffer, "rtcSetNewGeometryBuffer") SYM(commitGeometry, "rtcCommitGeometry")
+    SYM(attachGeometry, "rtcAttachGeometry") SYM(releaseGeometry, "rtcReleaseGeometry")
+    SYM(commitScene, "rtcCommitScene") SYM(intersect1, "rtcIntersect1") SYM(occluded1, "rtcOccluded1")
+#undef SYM
+    void *device = E.newDevice(NULL);
+    if (!device) {
+        PyErr_SetString(PyExc_OSError, "Embree could not make a device");
+        dlclose(lib);
+        return NULL;
+    }
+    E.lib = lib, E.device = device;
+    Py_RETURN_NONE;
+}
+
+static void
+scene_free(PyObject *capsule)
+{
+    void *scene = PyCapsule_GetPointer(capsule, "ibl.embree.scene");
+    if (scene)
+        E.releaseScene(scene);
+}
+
+PyDoc_STRVAR(embree_scene_doc,
+"embree_scene(verts, tris)\n\n"
+"An Embree scene (a capsule, released with it) of one triangle mesh: verts (V, 3) float32,\n"
+"tris (F, 3) int32 indices < V (F > 0), copied into Embree's buffers; built at once (the robust\n"
+"flag, watertight at edges, and the default build quality: as embreex builds it). ValueError for\n"
+"an index out of range.");
+
+static PyObject *
+embree_scene(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    Py_buffer v[2] = {{0}};
+    void *scene = NULL, *geom = NULL;
+    if (nargs != 2) {
+        PyErr_SetString(PyExc_TypeError, "embree_scene takes 2 arguments");
+        return NULL;
+    }
+    if (!E.device) {
+        PyErr_SetString(PyExc_RuntimeError, "embree_open first");
+        return NULL;
+    }
+    if (arg(args[0], &v[0], 0, 4, "f", "verts") || arg(args[1], &v[1], 0, 4, "i", "tris"))
+        goto fail;
+    {
+        const Py_ssize_t nv = count(&v[0]) / 3, nf = count(&v[1]) / 3;
+        const int32_t *t = v[1].buf;
+        if (count(&v[0]) != 3 * nv || count(&v[1]) != 3 * nf || nf < 1) {
+            PyErr_SetString(PyExc_ValueError, "embree_scene: inconsistent sizes");
+            goto fail;
+        }
+        for (Py_ssize_t i = 0; i < 3 * nf; i++)
+            if (t[i] < 0 || t[i] >= nv) {
+                PyErr_SetString(PyExc_ValueError, "embree_scene: a triangle index is out of range");
+                goto fail;
+            }
+        int bad = 0;
+        Py_BEGIN_ALLOW_THREADS
+        scene = E.newScene(E.device);
+        if (scene)
+            E.setSceneFlags(scene, RTC_SCENE_FLAG_ROBUST);
+        geom = scene ? E.newGeometry(E.device, RTC_GEOMETRY_TYPE_TRIANGLE) : NULL;
+        float *vb = geom ? E.setNewGeometryBuffer(geom, RTC_BUFFER_TYPE_VERTEX, 0, RTC_FORMAT_FLOAT3, 12, (size_t)nv) : NULL;
+        uint32_t *ib = vb ? E.setNewGeometryBuffer(geom, RTC_BUFFER_TYPE_INDEX, 0, RTC_FORMAT_UINT3, 12, (size_t)nf) : NULL;
+        if (ib) {
+            memcpy(vb, v[0].buf, (size_t)nv * 12);
+            memcpy(ib, v[1].buf, (size_t)nf * 12);
+            E.commitGeometry(geom);
+            E.attachGeometry(scene, geom);
+            E.releaseGeometry(geom);
+            geom = NULL;
+            E.commitScene(scene);
+        }
+        bad = !ib || E.getDeviceError(E.device) != 0;
+        Py_END_ALLOW_THREADS
+        if (bad) {
+            PyErr_SetString(PyExc_MemoryError, "Embree could not build the scene");
+            goto fail;
+        }
+    }
+    release(v, 2);
+    PyObject *capsule = PyCapsule_New(scene, "ibl.embree.scene", scene_free);
+    if (!capsule)
+        E.releaseScene(scene);
+    return capsule;
+fail:
+    if (geom)
+        E.releaseGeometry(geom);
+    if (scene)
+        E.releaseScene(scene);
+    release(v, 2);
+    return NULL;
+}
+
+PyDoc_STRVAR(embree_trace_doc,
+"embree_trace(scene, O, D, tfar, prim, u, v, i0, i1)\n\n"
+"Rays i0..i1 (origins O, unit directions D (n, 3) float32, from t = 0 to tfar (n,) float32 or\n"
+"None: unbounded) against an embree_scene. With u and v (n,) float32, closest hits: prim (n,)\n"
+"int32 the triangle hit, -1 where the ray is free, (u, v) the hit's barycentrics; with u, v\n"
+"None, occlusion queries: prim 0 where blocked, -1 where free. The GIL is released.");
+
+static PyObject *
+embree_trace(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    Py_buffer v[6] = {{0}};
+    if (nargs != 9) {
+        PyErr_SetString(PyExc_TypeError, "embree_trace takes 9 arguments");
+        return NULL;
+    }
+    void *scene = PyCapsule_GetPointer(args[0], "ibl.embree.scene");
+    const Py_ssize_t i0 = PyLong_AsSsize_t(args[7]), i1 = PyLong_AsSsize_t(args[8]);
+    if (!scene || PyErr_Occurred())
+        return NULL;
+    const int closest = args[5] != Py_None;
+    if (arg(args[1], &v[0], 0, 4, "f", "O") || arg(args[2], &v[1], 0, 4, "f", "D") ||
+        (args[3] != Py_None && arg(args[3], &v[2], 0, 4, "f", "tfar")) ||
+        arg(args[4], &v[3], 1, 4, "i", "prim") ||
+        (closest && (arg(args[5], &v[4], 1, 4, "f", "u") || arg(args[6], &v[5], 1, 4, "f", "v"))))
+        goto fail;
+    {
+        const Py_ssize_t n = count(&v[3]);
+        if (count(&v[0]) != 3 * n || count(&v[1]) != 3 * n || (v[2].obj && count(&v[2]) != n) ||
+            (closest && (count(&v[4]) != n || count(&v[5]) != n)) || i0 < 0 || i1 > n || i0 > i1) {
+            PyErr_SetString(PyExc_ValueError, "embree_trace: inconsistent sizes");
+            goto fail;
+        }
+        const float *O = v[0].buf, *D = v[1].buf, *tf = v[2].obj ? v[2].buf : NULL;
+        int32_t *prim = v[3].buf;
+        float *U = closest ? v[4].buf : NULL, *V = closest ? v[5].buf : NULL;
+        Py_BEGIN_ALLOW_THREADS
+        ERayHit rh;
+        memset(&rh, 0, sizeof rh);
+        for (Py_ssize_t i = i0; i < i1; i++) {
+            rh.ray.org_x = O[3 * i], rh.ray.org_y = O[3 * i + 1], rh.ray.org_z = O[3 * i + 2];
+            rh.ray.dir_x = D[3 * i], rh.ray.dir_y = D[3 * i + 1], rh.ray.dir_z = D[3 * i + 2];
+            rh.ray.tnear = 0.0f, rh.ray.time = 0.0f, rh.ray.tfar = tf ? tf[i] : 1e37f;
+            rh.ray.mask = 0xFFFFFFFFu, rh.ray.id = 0, rh.ray.flags = 0;
+            if (closest) {
+                rh.hit.geomID = rh.hit.primID = rh.hit.instID[0] = RTC_INVALID_ID;
+                E.intersect1(scene, &rh, NULL);
+                const int h = rh.hit.geomID != RTC_INVALID_ID;
+                prim[i] = h ? (int32_t)rh.hit.primID : -1;
+                U[i] = h ? rh.hit.u : 0.0f, V[i] = h ? rh.hit.v : 0.0f;
+            } else {
+                E.occluded1(scene, &rh.ray, NULL);
+                prim[i] = rh.ray.tfar < 0.0f ? 0 : -1; /* Embree sets tfar = -inf on a hit */
+            }
+        }
+        Py_END_ALLOW_THREADS
+    }
+    release(v, 6);
+    Py_RETURN_NONE;
+fail:
+    release(v, 6);
+    return NULL;
+}
+
 static PyMethodDef methods[] = {
     {"fan_normals", (PyCFunction)(void (*)(void))fan_normals, METH_FASTCALL, fan_normals_doc},
     {"gather_rows", (PyCFunction)(void (*)(void))gather_rows, METH_FASTCALL, gather_rows_doc},
@@ -1432,6 +1782,10 @@ static PyMethodDef methods[] = {
     {"prefix_sums", (PyCFunction)(void (*)(void))prefix_sums, METH_FASTCALL, prefix_sums_doc},
     {"window_rows", (PyCFunction)(void (*)(void))window_rows, METH_FASTCALL, window_rows_doc},
     {"window_index", (PyCFunction)(void (*)(void))window_index, METH_FASTCALL, window_index_doc},
+    {"back_hits", (PyCFunction)(void (*)(void))back_hits, METH_FASTCALL, back_hits_doc},
+    {"embree_open", (PyCFunction)(void (*)(void))embree_open, METH_FASTCALL, embree_open_doc},
+    {"embree_scene", (PyCFunction)(void (*)(void))embree_scene, METH_FASTCALL, embree_scene_doc},
+    {"embree_trace", (PyCFunction)(void (*)(void))embree_trace, METH_FASTCALL, embree_trace_doc},
     {"dirichlet_spectra", (PyCFunction)(void (*)(void))dirichlet_spectra, METH_FASTCALL, dirichlet_spectra_doc},
     {NULL, NULL, 0, NULL},
 };

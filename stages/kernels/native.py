@@ -6,8 +6,10 @@ the fan normals of a mesh (:func:`stages.geometry.mesh.smooth_normals`), the sha
 bilinear lookup (:mod:`stages.kernels.shade`), the fft bake's kernel x spectrum sums and
 window counts (:mod:`stages.envmap.bake.fft`), the window sums and their prefix sums
 (:mod:`stages.envmap.bake.window`), the visibility stage's ray setup and hit accumulation
-(:mod:`stages.kernels.rays`), and the bounces' gather of hit records and sparse products
-(:mod:`stages.lighting.bounce`). The extension is built by ``pip install`` with the machine's
+(:mod:`stages.kernels.rays`), the bounces' gather of hit records and sparse products
+(:mod:`stages.lighting.bounce`), and the rays themselves: Embree's own library (the one
+embreex ships) opened with ``dlopen`` and called per ray into the caller's arrays
+(:class:`stages.geometry.rays.Occluders`). The extension is built by ``pip install`` with the machine's
 C compiler and loads in well under a millisecond (numba, which compiled some of these
 before, cost its import in every process that used it); it releases the GIL, and the
 callers share the work out over the cores with :mod:`stages.common.threads`. Each loop is
@@ -20,7 +22,7 @@ from __future__ import annotations
 from stages.common.errors import IblError
 
 #: The ABI this module's callers expect of the extension (``ABI`` in stages/kernels/_native.c).
-ABI = 5
+ABI = 7
 
 try:
     from stages.kernels import _native
@@ -42,3 +44,7 @@ make_rays = _native.make_rays
 accumulate = _native.accumulate
 gather_rows = _native.gather_rows
 csr_apply = _native.csr_apply
+back_hits = _native.back_hits
+embree_open = _native.embree_open
+embree_scene = _native.embree_scene
+embree_trace = _native.embree_trace

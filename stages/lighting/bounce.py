@@ -151,15 +151,18 @@ class Sparse:
 
 
 def gather_rows(prim: np.ndarray, u: np.ndarray, v: np.ndarray, D: np.ndarray, K: int, topo: Topology,
-                tri_normal: np.ndarray, rows: int, corner_ok: np.ndarray | None = None):
+                tri_normal: np.ndarray, rows: int, corner_ok: np.ndarray | None = None, threads: bool = True,
+                scratch=None):
     """One batch of ``rows`` receivers' K rays each (receiver-major) -> (each receiver's
     entries of W: counts (rows,), columns and weights in row order; back-face hits per
-    receiver (rows,)), compiled (:func:`stages.kernels.native.gather_rows`)."""
-    from stages.common.threads import in_threads, ranges
+    receiver (rows,)), compiled (:func:`stages.kernels.native.gather_rows`); on every core, or
+    this thread alone (``threads=False``), its row-wide work arrays from ``scratch``
+    (:class:`stages.common.threads.Scratch`) if given."""
+    from stages.common.threads import in_threads, ranges, work_array
     from stages.kernels import native
 
-    cols = np.empty((rows, 3 * K), np.int32)
-    wts = np.empty((rows, 3 * K), np.float32)
+    cols = work_array(scratch, "cols", (rows, 3 * K), np.int32)
+    wts = work_array(scratch, "weights", (rows, 3 * K), np.float32)
     nnz = np.zeros(rows, np.int32)
     back = np.zeros(rows, np.int32)
     args = (np.ascontiguousarray(prim, np.int32), np.ascontiguousarray(u, np.float32),
@@ -168,7 +171,7 @@ def gather_rows(prim: np.ndarray, u: np.ndarray, v: np.ndarray, D: np.ndarray, K
             np.ascontiguousarray(topo.tri_level, np.int32), np.ascontiguousarray(topo.tri_sub, np.int64),
             np.ones(topo.corners, np.uint8) if corner_ok is None else np.ascontiguousarray(corner_ok, np.uint8),
             np.ascontiguousarray(topo.corner_element, np.int64), topo.corners, cols, wts, nnz, back, topo.receivers)
-    in_threads(lambda r: native.gather_rows(*args, *r), ranges(rows, 256))
+    in_threads(lambda r: native.gather_rows(*args, *r), ranges(rows, 256) if threads else [(0, rows)])
     keep = np.arange(3 * K)[None, :] < nnz[:, None]
     return (nnz, cols[keep], wts[keep]), back
 
@@ -177,22 +180,28 @@ def gather_rows(prim: np.ndarray, u: np.ndarray, v: np.ndarray, D: np.ndarray, K
 BURIED_RAYS = 16
 
 
-def back_shares(occl, mesh, k: int, tri_normal: np.ndarray, K: int = BURIED_RAYS) -> np.ndarray:
-    """Each receiver's share of ``K`` rays that hit a back face (n,) float32: the buried test."""
+def back_shares(occl, receivers, tri_normal: np.ndarray, K: int = BURIED_RAYS) -> np.ndarray:
+    """Each receiver's share of ``K`` rays that hit a back face (n,) float32: the buried test,
+    for one mesh's :func:`stages.geometry.rays.receivers` (P, N, G, receives)."""
     from stages.geometry import rays as rays_mod
+    from stages.kernels import native
     from stages.kernels import rays as rays_kernel
 
-    P, N, G, ok = rays_mod.receivers(mesh, k)
+    P, N, G, ok = receivers
     out = np.zeros(len(P), np.float32)
-    idx = np.nonzero(ok)[0]
-    if not len(idx):
-        return out
+    eps = occl.epsilon(P)
     u0, v0 = rays_mod.lattice(K)
-    O, D = rays_kernel.make_rays(P[idx], N[idx], G[idx], occl.epsilon(P)[idx], idx, u0, v0, rays_mod.R2)
-    hit, _, _ = rays_mod.closest(occl, O, D)
-    h = np.nonzero(hit >= 0)[0]
-    back = h[np.einsum("ij,ij->i", D[h], tri_normal[hit[h]]) > 0]
-    out[idx] = np.bincount(back // K, minlength=len(idx)) / K
+    tn = np.ascontiguousarray(tri_normal, np.float32)
+
+    def one(sel, scratch):
+        O, D = rays_kernel.make_rays(P[sel], N[sel], G[sel], eps[sel], sel, u0, v0, rays_mod.R2, threads=False,
+                                     scratch=scratch)
+        hit, _, _ = occl.closest_once(O, D, scratch=scratch)
+        count = scratch.get("back", (len(sel),), np.int32)
+        native.back_hits(hit, D, tn, K, count, 0, len(sel))
+        out[sel] = count / K
+
+    rays_mod.in_parts(occl, np.nonzero(ok)[0], K, one)
     return out
 
 

@@ -108,39 +108,43 @@ def _normals_hash(meshes, index_of) -> str:
     return h.hexdigest()
 
 
-def trace_mesh(occl: rays_mod.Occluders, mesh, k: int, K: int, order: int | None, gather=None):
+def trace_mesh(occl: rays_mod.Occluders, mesh, k: int, K: int, order: int | None, gather=None, receivers=None):
     """(visible fraction (n,), bent normal (n, 3), occluded transfer (n, nc) or None) of
     one mesh at time index ``k`` (:mod:`stages.lighting.visibility` docstring); with
     ``gather`` = (topology, triangle normals, corners not buried), closest-hit queries, and also the mesh's
-    rows of the bounce operator W (n, C) and its back-face hits per receiver (n,)."""
-    P, N, G, ok = rays_mod.receivers(mesh, k)
+    rows of the bounce operator W (n, C) and its back-face hits per receiver (n,).
+    ``receivers``: the mesh's :func:`stages.geometry.rays.receivers` at ``k`` if already made."""
+    P, N, G, ok = rays_mod.receivers(mesh, k) if receivers is None else receivers
     n = len(P)
     occ_frac = np.ones(n, np.float32)
     bent = N.astype(np.float32)
     nc = None if order is None else (order + 1) ** 2
     t_occ = None if nc is None else np.zeros((n, nc), np.float32)
-    idx = np.nonzero(ok)[0]
     eps = occl.epsilon(P)
     u0, v0 = rays_mod.lattice(K)
-    per_chunk = max(1, rays_mod.RAYS_PER_CALL * occl.threads // K)
-    rows, back = [], np.zeros(n, np.float32)
-    for a in range(0, len(idx), per_chunk):
-        sel = idx[a:a + per_chunk]
-        O, D = rays_kernel.make_rays(P[sel], N[sel], G[sel], eps[sel], sel, u0, v0, rays_mod.R2)
+    back = np.zeros(n, np.float32)
+    rows = {}
+
+    def one(sel, scratch):
+        O, D = rays_kernel.make_rays(P[sel], N[sel], G[sel], eps[sel], sel, u0, v0, rays_mod.R2, threads=False,
+                                     scratch=scratch)
         if gather is None:
-            hit = occl.hits(O, D)
+            hit = occl.hits_once(O, D, out=scratch.get("hit", (len(O),), np.int32))
         else:
-            hit, hu, hv = rays_mod.closest(occl, O, D)
-            W, back_count = bounce.gather_rows(hit, hu, hv, D, K, gather[0], gather[1], len(sel), gather[2])
-            rows.append((sel, W))
+            hit, hu, hv = occl.closest_once(O, D, scratch=scratch)
+            rows[sel[0]], back_count = bounce.gather_rows(hit, hu, hv, D, K, gather[0], gather[1], len(sel),
+                                                          gather[2], threads=False, scratch=scratch)
             back[sel] = back_count / K
-        v, b, t = rays_kernel.accumulate(hit, D, N[sel], K, order)
+        v, b, t = rays_kernel.accumulate(hit, D, N[sel], K, order, threads=False)
         occ_frac[sel], bent[sel] = v, b
         if t is not None:
             t_occ[sel] = t
+
+    parts = rays_mod.in_parts(occl, np.nonzero(ok)[0], K, one)
     if gather is None:
         return occ_frac, bent, t_occ
-    return occ_frac, bent, t_occ, bounce.stack_rows(rows, n, gather[0].corners), back
+    W = bounce.stack_rows([(sel, rows[sel[0]]) for sel in parts], n, gather[0].corners)
+    return occ_frac, bent, t_occ, W, back
 
 
 def _codec(meshes, nc: int | None, topo=None) -> Codec:
@@ -221,10 +225,10 @@ def trace_scene(scene, model: str, rays: int, order: int, ctx, bounces: int | st
             normals = bounce.world_element_normals(traced_meshes, index_of)
             tn = bounce.triangle_normals(verts, tris, topo.tri_corners, normals, topo)
             # which points lie inside geometry, first: their corners hold no light for the bounces
-            buried = np.concatenate([bounce.back_shares(occl, m, index_of(m), tn) for m in traced_meshes]) \
-                > bounce.BURIED_SHARE
+            rec = [rays_mod.receivers(m, index_of(m)) for m in traced_meshes]
+            buried = np.concatenate([bounce.back_shares(occl, r, tn) for r in rec]) > bounce.BURIED_SHARE
             gather = (topo, tn, (~buried[topo.corner_element]).astype(np.uint8))
-            traced = [trace_mesh(occl, m, index_of(m), rays, order, gather) for m in traced_meshes]
+            traced = [trace_mesh(occl, m, index_of(m), rays, order, gather, r) for m, r in zip(traced_meshes, rec)]
             vis.traced += occl.rays
             return [r[:3] for r in traced], bounce.join_gathers([r[3] for r in traced], [r[4] for r in traced])
 
