@@ -220,3 +220,28 @@ def test_the_cli_bounce_limit_is_the_library_s():
     from stages.lighting import bounce
 
     assert visibility.MAX_BOUNCES == bounce.MAX_BOUNCES
+
+
+def test_a_scene_of_many_large_triangles_gets_at_most_the_source_budget(monkeypatch):
+    """Source grids widen their spacing until the scene holds at most MAX_SOURCES points (a
+    field of long strips would otherwise get a full grid on every one), and a lone large
+    quad still gets its grid at the scene's spacing."""
+    from stages.lighting import refine
+    from stages.usd.scene import MeshData
+
+    def strips(n):
+        x = np.repeat(0.02 * np.arange(n, dtype=float), 2)
+        P = np.concatenate([np.stack([x, np.tile([0.0, 10.0], n), np.zeros(2 * n)], 1),
+                            np.stack([x + 0.01, np.tile([0.0, 10.0], n), np.zeros(2 * n)], 1)])
+        idx = np.concatenate([[2 * i, 2 * n + 2 * i, 2 * n + 2 * i + 1, 2 * i + 1] for i in range(n)])
+        return MeshData(path="/Strips", geometry_key=f"strips{n}", face_counts=np.full(n, 4), face_indices=idx,
+                        n_points=len(P), normals_interpolation="vertex", normal_indices=None, normals_source="test",
+                        times=[None], local_normals=[np.tile([0, 0, 1.0], (len(P), 1))], l2w=[np.eye(4)],
+                        local_points=[P])
+
+    monkeypatch.setattr(refine, "MAX_SOURCES", 20_000)
+    many = refine.scene_sources([strips(200)])[0]
+    assert many is not None and 0.5 * refine.MAX_SOURCES < len(many.bary) <= refine.MAX_SOURCES
+    one = refine.scene_sources([strips(1)])[0]
+    spacing = np.hypot(10.0, 0.01) / refine.scene_target([strips(1)])  # the diagonal over the target: 48
+    assert one.level.max() == min(refine.MAX_LEVEL, round(spacing))

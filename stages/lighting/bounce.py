@@ -50,7 +50,7 @@ MAX_BOUNCES = 64  # (stages/visibility.py's --bounces limit, tested equal)
 #: A receiver whose rays hit back faces more often than this is buried inside geometry.
 BURIED_SHARE = 0.5
 #: Bump when W changes for the same rays: part of the visibility cache key.
-GATHER_VERSION = 4
+GATHER_VERSION = 5
 
 
 @dataclass(eq=False)

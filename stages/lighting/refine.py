@@ -26,10 +26,16 @@ import numpy as np
 
 from stages.geometry.mesh import element_map, fan_triangles, world_points
 
-#: The finest grid a triangle gets (153 points, 256 sub-triangles).
-MAX_LEVEL = 16
+#: The finest grid a triangle gets (2145 points, 4096 sub-triangles).
+MAX_LEVEL = 64
 #: A triangle is refined when its longest edge exceeds this share of the scene's diagonal.
-TARGET_SHARE = 1.0 / 16
+#: Finer grids resolve the light a sunlit floor throws on a box standing on it (the
+#: CornellBox's bias against the path tracer falls with the spacing; commit messages have
+#: the figures).
+TARGET_SHARE = 1.0 / 48
+#: The source points a scene may get at most, beside its receivers: past it the spacing
+#: grows (:func:`scene_sources`) so that a scene of many large triangles is not flooded.
+MAX_SOURCES = 200_000
 
 
 @dataclass(eq=False)
@@ -60,17 +66,42 @@ def _grid(k: int) -> tuple[np.ndarray, np.ndarray]:
     return np.array(pts), np.array(tris, np.int64)
 
 
-def sources_for(mesh, target: float) -> Sources | None:
-    """The :class:`Sources` of ``mesh`` (a receiver mesh) for triangles longer than
-    ``target`` (world units, at its first time); None when none is."""
-    nfv = len(mesh.face_indices)
+def _longest_edges(mesh) -> np.ndarray:
+    """Each fan triangle's longest world edge at the mesh's first time (F,)."""
     i0, i1, i2, _ = fan_triangles(mesh.face_counts, mesh.face_indices)
-    c0, c1, c2, _ = fan_triangles(mesh.face_counts, np.arange(nfv))
     P = world_points(mesh, 0)
-    edge = np.max([np.linalg.norm(P[a] - P[b], axis=1) for a, b in ((i0, i1), (i1, i2), (i2, i0))], axis=0) \
+    return np.max([np.linalg.norm(P[a] - P[b], axis=1) for a, b in ((i0, i1), (i1, i2), (i2, i0))], axis=0) \
         if len(i0) else np.zeros(0)
-    level = np.clip(np.ceil(edge / max(target, 1e-300)), 1, MAX_LEVEL).astype(np.int32)
+
+
+def _levels(edge: np.ndarray, target: float) -> np.ndarray:
+    # (an edge of exactly k targets, up to rounding, gets level k, not k + 1)
+    level = np.clip(np.ceil(edge / max(target, 1e-300) * (1 - 1e-9)), 1, MAX_LEVEL).astype(np.int32)
     level[~np.isfinite(edge)] = 1
+    return level
+
+
+def scene_sources(meshes) -> list:
+    """Every receiver mesh's :class:`Sources` (or None) at :data:`TARGET_SHARE` of the scene's
+    diagonal, the spacing widened until the scene has at most :data:`MAX_SOURCES` points."""
+    target = scene_target(meshes)
+    edges = [_longest_edges(m) for m in meshes]
+    for _ in range(32):
+        points = sum(int(((k + 1) * (k + 2) // 2)[k > 1].sum()) for k in (_levels(e, target).astype(np.int64)
+                                                                        for e in edges))
+        if points <= MAX_SOURCES:
+            break
+        target *= max(1.05, np.sqrt(points / MAX_SOURCES))
+    return [sources_for(m, target, e) for m, e in zip(meshes, edges)]
+
+
+def sources_for(mesh, target: float, edge: np.ndarray | None = None) -> Sources | None:
+    """The :class:`Sources` of ``mesh`` (a receiver mesh) for triangles longer than
+    ``target`` (world units, at its first time; ``edge``: their longest edges if known); None
+    when none is."""
+    nfv = len(mesh.face_indices)
+    c0, c1, c2, _ = fan_triangles(mesh.face_counts, np.arange(nfv))
+    level = _levels(_longest_edges(mesh) if edge is None else edge, target)
     refined = np.nonzero(level > 1)[0]
     if not len(refined):
         return None

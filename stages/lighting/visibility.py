@@ -194,8 +194,7 @@ def trace_scene(scene, model: str, rays: int, order: int, ctx, bounces: int | st
     if bounces:
         from stages.lighting import refine
 
-        target = refine.scene_target(meshes)
-        sources = [refine.sources_for(m, target) for m in meshes]
+        sources = refine.scene_sources(meshes)
     topo = bounce.topology(meshes, sources) if bounces else None
     vis = Visibility(model, rays, order if order is not None else 0, times=times, receivers=meshes,
                      bounces=bounces, topology=topo, sources=sources, occluders=[m.path for m in blockers])
