@@ -63,8 +63,10 @@ def bench_shade(results: dict, side: int = 1000) -> dict:
     under = lambda: shade_mesh(mesh, [], [], probes=(pl, [W]))  # noqa: E731
     single()
     under()
-    t_single, _ = timed(single, 3)
-    t_probes, _ = timed(under, 3)
+    # interleaved, so that the machine's drift falls on both alike; medians of 9 each
+    rounds = [(timed(single, 1)[0], timed(under, 1)[0]) for _ in range(9)]
+    t_single = float(np.median([a for a, _ in rounds]))
+    t_probes = float(np.median([b for _, b in rounds]))
     row = {"points": mesh.n_points, "probes": 27, "single_dome_s": t_single, "probes_s": t_probes,
            "ratio": t_probes / t_single, "weights_s": t_w, "weights_visibility_s": t_wv}
     print(f"shade {mesh.n_points / 1e6:.1f}M vertices under 27 probes (tetrahedral): {t_probes:.3f} s = "

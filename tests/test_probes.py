@@ -398,9 +398,11 @@ def test_capture_exclude_names_a_lit_mesh(tmp_path, run_cli):
     assert not (tmp_path / "p").exists()
 
 
-@pytest.mark.parametrize("rotated", [False, True])
-def test_probe_kernel_equals_the_float64_lookup(rotated):
-    """The compiled probe pass (shared orientation, and one rotation per probe) against
+@pytest.mark.parametrize("rotated, K, dtype", [(False, 4, np.float64), (True, 4, np.float64), (False, 3, np.float64),
+                                               (False, 4, np.float32), (True, 6, np.float32)])
+def test_probe_kernel_equals_the_float64_lookup(rotated, K, dtype):
+    """The compiled probe pass (shared orientation, and one rotation per probe; four slots, the
+    tetrahedra's unrolled loop, or another count; float64 or float32 normals) against
     Σ w scale E_p(N @ w2d_p) by DiffuseMap.lookup in float64."""
     from scipy.spatial.transform import Rotation
 
@@ -411,15 +413,15 @@ def test_probe_kernel_equals_the_float64_lookup(rotated):
     maps = [bake(rng.uniform(0.1, 2.0, size=(16, 32, 3)), (32, 16), "brute") for _ in range(5)]
     w2d = [Rotation.random(random_state=i).as_matrix() if rotated else np.eye(3) for i in range(5)]
     scale = rng.uniform(0.5, 2, size=(5, 3))
-    n, K = 5000, 4
-    N = rng.normal(size=(n, 3))
+    n = 5000
+    N = rng.normal(size=(n, 3)).astype(dtype)
     N[7] = 0.0  # a zero-length normal: E = 0, flagged
     probe = rng.integers(-1, 5, size=(n, K)).astype(np.int32)
     weight = rng.uniform(size=(n, K)).astype(np.float32)
     E, Ed, bad = np.empty((n, 3), np.float32), np.empty((n, 3), np.float32), np.empty(n, bool)
     shade_probes(N, np.eye(4), w2d, maps, scale, 2 * scale, probe, weight, E, Ed, bad)
     ref = np.zeros((n, 3))
-    safe = N.copy()
+    safe = N.astype(np.float64)
     safe[7] = (0.0, 1.0, 0.0)  # looked up, then zeroed: the float64 lookup has no direction for 0
     for k in range(K):
         for p in range(5):

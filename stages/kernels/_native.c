@@ -438,13 +438,17 @@ PROBE_LOOP(probe_f32, float)
 PROBE_LOOP(probe_f64, double)
 
 /* The same when every probe has one orientation (captured probes: identity): the direction,
- * its cell and bilinear weights once per normal, then one 64-byte read per slot. */
-#define PROBE_SHARED_LOOP(NAME, T)                                                        \
+ * its cell and bilinear weights once per normal, then one 64-byte read per slot, blended as
+ * four-lane vectors (the cell's four corners are four (r, g, b, 0) lanes each; GCC's vector
+ * extension). s4 and d4: scale and sw padded to (P, 4). */
+typedef float f4_t __attribute__((vector_size(16)));
+#define PROBE_SHARED_LOOP(NAME, T, KFIX)                                                  \
     CLONES static void NAME(const T *L, const float *A, const float *cells, Py_ssize_t ncell,  \
-        const float *base, const float *inv, const float *scale, const float *sw, const int *probe, \
-        const float *weight, int K, int P, float *E, float *Ed, char *bad, Py_ssize_t H, Py_ssize_t W, \
+        const float *base, const float *inv, const f4_t *s4, const f4_t *d4, const int *probe, \
+        const float *weight, int K_, int P, float *E, float *Ed, char *bad, Py_ssize_t H, Py_ssize_t W, \
         float xs, float xo, float ys, float yo, Py_ssize_t start, Py_ssize_t stop)        \
     {                                                                                     \
+        const int K = KFIX ? KFIX : K_; /* a constant 4 (tetrahedra) unrolls the slots */ \
         float wt[4][SB], okv[SB];                                                          \
         int cell[SB];                                                                     \
         for (Py_ssize_t b0 = start; b0 < stop; b0 += SB) {                                \
@@ -453,26 +457,32 @@ PROBE_LOOP(probe_f64, double)
             BLOCK_CELLS(Lb, m, A, base, inv, H, W, xs, xo, ys, yo, cell, wt, okv);          \
             for (int j = 0; j < m; j++) {                                                 \
                 const Py_ssize_t i = b0 + j;                                              \
-                float e3[3] = {0.0f, 0.0f, 0.0f}, d3[3] = {0.0f, 0.0f, 0.0f};             \
+                f4_t e4 = {0}, dd4 = {0};                                                 \
                 bad[i] = okv[j] == 0.0f;                                                  \
+                const f4_t w0 = {wt[0][j], wt[0][j], wt[0][j], wt[0][j]};                 \
+                const f4_t w1 = {wt[1][j], wt[1][j], wt[1][j], wt[1][j]};                 \
+                const f4_t w2 = {wt[2][j], wt[2][j], wt[2][j], wt[2][j]};                 \
+                const f4_t w3 = {wt[3][j], wt[3][j], wt[3][j], wt[3][j]};                 \
                 for (int k = 0; k < K; k++) {                                             \
-                    const int p = probe[i * K + k];                                       \
-                    const float w = weight[i * K + k];                                    \
-                    if (p < 0 || p >= P || w == 0.0f) continue;                           \
+                    const int p0 = probe[i * K + k], use = p0 >= 0 && p0 < P; /* branch-free */ \
+                    const int p = use ? p0 : 0;                                           \
+                    const float w = use ? weight[i * K + k] : 0.0f;                       \
                     const float *q = cells + 16 * ((Py_ssize_t)p * ncell + cell[j]);      \
-                    for (int c = 0; c < 3; c++) {                                         \
-                        float e = (q[c] * wt[0][j] + q[4 + c] * wt[1][j] + q[8 + c] * wt[2][j] + q[12 + c] * wt[3][j]) * w; \
-                        e3[c] += e * scale[3 * p + c];                                    \
-                        d3[c] += e * sw[3 * p + c];                                       \
-                    }                                                                     \
+                    f4_t q0, q1, q2, q3;                                                  \
+                    memcpy(&q0, q, 16), memcpy(&q1, q + 4, 16), memcpy(&q2, q + 8, 16), memcpy(&q3, q + 12, 16); \
+                    const f4_t e = (q0 * w0 + q1 * w1 + q2 * w2 + q3 * w3) * w;         \
+                    e4 += e * s4[p];                                                      \
+                    dd4 += e * d4[p];                                                     \
                 }                                                                         \
-                for (int c = 0; c < 3; c++) { E[3 * i + c] = e3[c]; Ed[3 * i + c] = d3[c]; } \
+                for (int c = 0; c < 3; c++) { E[3 * i + c] = e4[c]; Ed[3 * i + c] = dd4[c]; } \
             }                                                                             \
         }                                                                                 \
     }
 
-PROBE_SHARED_LOOP(probe_shared_f32, float)
-PROBE_SHARED_LOOP(probe_shared_f64, double)
+PROBE_SHARED_LOOP(probe_shared_f32, float, 0)
+PROBE_SHARED_LOOP(probe_shared_f64, double, 0)
+PROBE_SHARED_LOOP(probe_shared4_f32, float, 4)
+PROBE_SHARED_LOOP(probe_shared4_f64, double, 4)
 
 PyDoc_STRVAR(shade_probe_rows_doc,
 "shade_probe_rows(local, A, cells, base, inv, scale, sw, probe, weight, E, Ed, bad, start, stop)\n\n"
@@ -522,12 +532,31 @@ shade_probe_rows(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
         for (Py_ssize_t p = 1; p < P && shared; p++)
             for (int c = 0; c < 9; c++)
                 shared &= A[9 * p + c] == A[c];
+        f4_t *pad = shared ? malloc(sizeof(f4_t) * 2 * (size_t)P) : NULL;
+        if (shared && !pad) {
+            PyErr_NoMemory();
+            goto fail;
+        }
+        if (pad) { /* scale and sw as (P, 4) lanes */
+            const float *sc = v[5].buf, *swp = v[6].buf;
+            for (Py_ssize_t p = 0; p < P; p++) {
+                const f4_t a = {sc[3 * p], sc[3 * p + 1], sc[3 * p + 2], 0.0f};
+                const f4_t b = {swp[3 * p], swp[3 * p + 1], swp[3 * p + 2], 0.0f};
+                pad[p] = a, pad[P + p] = b;
+            }
+        }
         Py_BEGIN_ALLOW_THREADS
-        if (shared && v[0].itemsize == 4)
-            probe_shared_f32(v[0].buf, v[1].buf, v[2].buf, ncell, v[3].buf, v[4].buf, v[5].buf, v[6].buf, v[7].buf,
+        if (shared && K == 4 && v[0].itemsize == 4)
+            probe_shared4_f32(v[0].buf, v[1].buf, v[2].buf, ncell, v[3].buf, v[4].buf, pad, pad + P, v[7].buf,
+                      v[8].buf, (int)K, (int)P, v[9].buf, v[10].buf, v[11].buf, H, W, xs, xo, ys, yo, start, stop);
+        else if (shared && K == 4)
+            probe_shared4_f64(v[0].buf, v[1].buf, v[2].buf, ncell, v[3].buf, v[4].buf, pad, pad + P, v[7].buf,
+                      v[8].buf, (int)K, (int)P, v[9].buf, v[10].buf, v[11].buf, H, W, xs, xo, ys, yo, start, stop);
+        else if (shared && v[0].itemsize == 4)
+            probe_shared_f32(v[0].buf, v[1].buf, v[2].buf, ncell, v[3].buf, v[4].buf, pad, pad + P, v[7].buf,
                       v[8].buf, (int)K, (int)P, v[9].buf, v[10].buf, v[11].buf, H, W, xs, xo, ys, yo, start, stop);
         else if (shared)
-            probe_shared_f64(v[0].buf, v[1].buf, v[2].buf, ncell, v[3].buf, v[4].buf, v[5].buf, v[6].buf, v[7].buf,
+            probe_shared_f64(v[0].buf, v[1].buf, v[2].buf, ncell, v[3].buf, v[4].buf, pad, pad + P, v[7].buf,
                       v[8].buf, (int)K, (int)P, v[9].buf, v[10].buf, v[11].buf, H, W, xs, xo, ys, yo, start, stop);
         else if (v[0].itemsize == 4)
             probe_f32(v[0].buf, v[1].buf, v[2].buf, ncell, v[3].buf, v[4].buf, v[5].buf, v[6].buf, v[7].buf,
@@ -536,6 +565,7 @@ shade_probe_rows(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
             probe_f64(v[0].buf, v[1].buf, v[2].buf, ncell, v[3].buf, v[4].buf, v[5].buf, v[6].buf, v[7].buf,
                       v[8].buf, (int)K, (int)P, v[9].buf, v[10].buf, v[11].buf, H, W, xs, xo, ys, yo, start, stop);
         Py_END_ALLOW_THREADS
+        free(pad);
     }
     release(v, 12);
     Py_RETURN_NONE;
