@@ -340,3 +340,52 @@ def test_specular_occlusion_leaves_an_unoccluded_surface_alone(tmp_path, run_cli
         assert code == 0, err
         imgs[model] = read_exr(tmp_path / f"{model}.exr")
     np.testing.assert_allclose(imgs["ao"], imgs["none"], rtol=2e-3, atol=1e-4)
+
+
+def test_pixel_render_casts_a_suns_shadow_where_geometry_puts_it(tmp_path):
+    """A sphere over a ground of one quad under a sky with a 0.5° sun, seen from straight
+    above, ``--occlusion transfer``: per vertex the quad's four corners are all sunlit, so its
+    shadow is nowhere; per pixel the shadow map puts it where the ray from the sphere's centre
+    along the sun meets the ground (its darkest pixels within 2 px of that point, sunlight
+    gone there, the sunlit ground beside it as the vertex render's)."""
+    import io
+
+    from pipeline.run import RunOptions, run
+    from samples.make_samples import SUN_DIRECTION, define_dome, define_mesh, new_stage, sky_with_sun, uv_sphere
+
+    sky = tmp_path / "sky.exr"
+    write_image(sky, sky_with_sun(512, 256).astype(np.float32))
+    path = tmp_path / "s.usda"
+    stage = new_stage(path, "Z")
+    ground = (np.array([[-3, -3, 0], [3, -3, 0], [3, 3, 0], [-3, 3, 0]], float), np.array([4]), np.array([0, 1, 2, 3]),
+              np.tile([0, 0, 1.0], (4, 1)))
+    define_mesh(stage, "/World/Ground", ground, albedo=(0.5, 0.5, 0.5))
+    centre = np.array([0.0, 0.0, 0.8])
+    pts, counts, idx, nrm = uv_sphere(48, 24, 0.3)
+    define_mesh(stage, "/World/Ball", (pts + centre, counts, idx, nrm), albedo=(0.5, 0.5, 0.5))
+    define_dome(stage, "/World/Dome", str(sky))
+    stage.GetRootLayer().Save()
+    _camera(path, z=8.0)
+    images = {}
+    for shading in ("vertex", "pixel"):
+        png = tmp_path / f"{shading}.png"
+        res = run(RunOptions(scene=path, out=tmp_path / f"{shading}.usda", cache_dir=None, occlusion="transfer",
+                             bounces=0, shading=shading, render=png, render_size=(256, 256)), stream=io.StringIO())
+        images[shading] = read_exr(png.with_suffix(".exr"))
+    w2d = res.products["radiance"][0].world_to_dome[0]
+    sun = SUN_DIRECTION @ np.asarray(w2d).T  # the dome frame -> world
+    assert sun[2] > 0.2
+    hit = centre - sun * centre[2] / sun[2]  # on the ground
+    half = 8.0 * 12 / 50  # the camera sees ±half at z = 0
+    col, row = (hit[0] / half + 1) / 2 * 256 - 0.5, (1 - (hit[1] / half + 1) / 2) * 256 - 0.5
+    pix = images["pixel"].mean(axis=2)
+    # the ground only: away from the ball's own disc as seen from above
+    yy, xx = np.mgrid[0:256, 0:256]
+    wx, wy = ((xx + 0.5) / 256 * 2 - 1) * half, (1 - (yy + 0.5) / 256 * 2) * half
+    ground_px = np.hypot(wx - centre[0], wy - centre[1]) > 0.35
+    dark = (pix < 0.5 * np.median(pix[ground_px])) & ground_px
+    assert dark.sum() > 50
+    assert np.hypot(xx[dark].mean() - col, yy[dark].mean() - row) < 2.0
+    assert images["vertex"].mean(axis=2)[dark].min() > 2 * pix[dark].max()  # per vertex: no shadow there
+    far = ground_px & (np.hypot(wx - hit[0], wy - hit[1]) > 1.0) & (np.hypot(wx, wy) < 2.0)
+    np.testing.assert_allclose(np.median(pix[far]), np.median(images["vertex"].mean(axis=2)[far]), rtol=0.05)

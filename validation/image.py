@@ -90,7 +90,7 @@ def compare_render(mit, result, opts, out_dir: Path, tx=None) -> tuple[dict, lis
     ours = render_stage.render(result["scene"].meshes, result["vertex_values"], result["radiance"],
                                result["diffuse_maps"].by_dome, camera, (W, H), result["materials"],
                                opts.shading, result.options.color_space, time=t,
-                               specular_maps=spec_maps).astype(np.float64)
+                               specular_maps=spec_maps, shadows=result.products.get("shadows")).astype(np.float64)
     sensor = convert.sensor(mit, camera, (W, H))
     mi = mit.mi
     scene = _mitsuba_scene(mit, result, sensor, specular=spec_maps.table if spec_maps is not None else None)

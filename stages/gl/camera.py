@@ -102,3 +102,26 @@ def scene_camera(scene, camera_path: str | None, aspect: float, times=(None,)):
         return (lambda t: camera_from_usd(data, aspect, t)), None
     framed = frame_bounds(*scene_bounds(scene.meshes, times), aspect, scene.up_axis)
     return (lambda t: framed), f"the scene has no camera; {framed.source}"
+
+
+def light_view_proj(direction: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """The orthographic view-projection (4x4, column vectors) of a distant light from the unit
+    world ``direction`` towards it, framing the bounding sphere of the box [lo, hi]: its
+    clip-space z runs from the sphere's far side (1) to its near side (-1), so a shadow map
+    rendered through it holds everything that can cast a shadow into the box."""
+    d = np.asarray(direction, np.float64) / max(float(np.linalg.norm(direction)), 1e-300)
+    centre = (np.asarray(lo, np.float64) + np.asarray(hi, np.float64)) / 2
+    radius = max(float(np.linalg.norm(np.asarray(hi, np.float64) - lo)) / 2, 1e-6)
+    f = -d  # the light looks along -d
+    helper = np.array([0.0, 1.0, 0.0]) if abs(f[1]) < 0.9 else np.array([1.0, 0.0, 0.0])
+    s = np.cross(f, helper)
+    s /= np.linalg.norm(s)
+    u = np.cross(s, f)
+    eye = centre + d * 2 * radius
+    view = np.eye(4)
+    view[0, :3], view[1, :3], view[2, :3] = s, u, -f
+    view[:3, 3] = -view[:3, :3] @ eye
+    near, far = radius, 3 * radius
+    proj = np.diag([1 / radius, 1 / radius, -2 / (far - near), 1.0])
+    proj[2, 3] = -(far + near) / (far - near)
+    return proj @ view

@@ -38,11 +38,18 @@ from stages.common.defaults import DEFAULT_WORKING_SPACE
 from stages.common.errors import IblError
 from stages.geometry.mesh import face_varying_map, first_time, time_index, triangulate, world_normals, world_points
 from stages.gl import shaders
-from stages.gl.camera import Camera, orbit, scene_bounds, scene_camera
+from stages.gl.camera import Camera, light_view_proj, orbit, scene_bounds, scene_camera
 from stages.images.display import to_display
 from stages.images.io import write_exr, write_png
 
 SHADING_MODES = ("vertex", "pixel")
+#: Sun shadows per pixel: each bright cluster's shadow map is a square tile of at most this
+#: many texels a side, side by side in one depth texture at most SHADOW_ATLAS_WIDTH wide.
+SHADOW_TILE = 2048
+SHADOW_ATLAS_WIDTH = 8192
+#: Clusters a pixel render shadows per fragment at most (the shader's arrays; the shadows
+#: stage makes at most 8).
+MAX_SUNS = 8
 
 def mesh_corners(mesh, shading, material, k: int, diffuse_scale: float, working_space: str, time=None,
                  st_source: tuple | None = None):
@@ -97,6 +104,17 @@ def corner_visibility(mesh, shading, k: int, time=None) -> np.ndarray:
     return np.asarray(pv.values[ks], dtype=np.float64)[emap if pv.indices is None else pv.indices[emap]].reshape(-1, 1)
 
 
+def corner_sun(mesh, shading, k: int, time=None):
+    """Per face-vertex corner, the vertices' sky ratio and indirect E of
+    ``shading.sun_split`` ((n_fv, 3) each: the per-pixel sun shadows' inputs), or None."""
+    if shading is None or shading.sun_split is None:
+        return None
+    ks = time_index(shading.times, time) if time is not None else min(k, len(shading.times) - 1)
+    emap = face_varying_map(shading.interpolation, mesh.face_counts, mesh.face_indices)
+    idx = emap if shading.indices is None else shading.indices[emap]
+    return shading.sun_split[0][ks][idx], shading.sun_split[1][ks][idx]
+
+
 _WRAP_CODES = {"repeat": 0, "mirror": 1, "clamp": 2, "black": 3}
 
 
@@ -108,7 +126,7 @@ class Renderer:
     """
 
     def __init__(self, size: tuple[int, int], domes, maps, shading: str = "vertex",
-                 working_space: str = DEFAULT_WORKING_SPACE, specular_maps=None):
+                 working_space: str = DEFAULT_WORKING_SPACE, specular_maps=None, shadows=None):
         import moderngl
 
         if shading not in SHADING_MODES:
@@ -154,9 +172,19 @@ class Renderer:
         self.specular_maps = specular_maps if shading == "pixel" else None
         if self.specular_maps is not None:
             self._upload_specular(self.specular_maps)
+        self.suns = None
+        if shading == "pixel" and shadows is not None and shadows.domes and shadows.domes[0].maps:
+            self._upload_suns(shadows.domes[0], tex_limit)
+        else:  # the shadow samplers' units hold textures of their types all the same (a draw is invalid otherwise)
+            self.sun_tex = ctx.texture_array((1, 1, 1), 3, np.zeros(3, np.float32).tobytes(), dtype="f4")
+            self.shadow_tex = ctx.depth_texture((1, 1))
+            self.shadow_tex.compare_func = "<="
+        self.prog["shadow_atlas"].value = 13
+        self.prog["sun_maps"].value = 14
         self._albedo_textures: dict = {}
         self._buffers: dict = {}
         self._transient: list = []  # the previous frame's buffers of animated meshes
+        self._frame_depth: dict = {}  # this frame's depth-pass bindings of animated meshes
 
     def _float_texture(self, img: np.ndarray, components: int, linear: bool = True, repeat_x: bool = True):
         img = np.ascontiguousarray(img, dtype=np.float32)
@@ -176,6 +204,53 @@ class Renderer:
         self.table_tex = self._float_texture(table, 2, repeat_x=False)
         self.table_tex.repeat_x = False
         self.prog["alphas"].value = tuple(float(a) for a in ladder.alphas)
+
+    def _upload_suns(self, src, tex_limit: int) -> None:
+        """The first dome's bright clusters (the shadows stage's split): their exact diffuse
+        maps as one texture array, and a depth texture holding one shadow-map tile each."""
+        ctx, mgl = self.ctx, self._mgl
+        maps = src.maps[:MAX_SUNS]
+        stack = np.ascontiguousarray(np.stack([np.asarray(m.E, np.float32) for m in maps]))  # (C, H, W, 3)
+        C, h, w = stack.shape[:3]
+        self.sun_tex = ctx.texture_array((w, h, C), 3, stack.tobytes(), dtype="f4")
+        self.sun_tex.filter = (mgl.LINEAR, mgl.LINEAR)
+        self.sun_tex.repeat_x, self.sun_tex.repeat_y = True, False
+        tile = max(64, min(SHADOW_TILE, min(SHADOW_ATLAS_WIDTH, tex_limit) // C))
+        self.shadow_tex = ctx.depth_texture((C * tile, tile))
+        self.shadow_tex.compare_func = "<="
+        self.shadow_tex.filter = (mgl.LINEAR, mgl.LINEAR)
+        self.shadow_tex.repeat_x, self.shadow_tex.repeat_y = False, False
+        self.shadow_fbo = ctx.framebuffer(depth_attachment=self.shadow_tex)
+        self.depth_prog = ctx.program(vertex_shader=shaders.DEPTH_VS, fragment_shader=shaders.DEPTH_FS)
+        self.suns = (np.asarray(src.directions, np.float64)[:C], tile)
+
+    def _shadow_maps(self, meshes, shadings, w2d: np.ndarray, time) -> None:
+        """Each cluster's shadow map for this frame (the lit geometry's bounding sphere seen
+        from the cluster's direction, orthographic) and the mesh pass's uniforms for them."""
+        mgl, ctx, prog = self._mgl, self.ctx, self.prog
+        dirs, tile = self.suns
+        world = dirs @ w2d.T  # dome -> world (d_dome = w · w2d, a rotation)
+        world /= np.maximum(np.linalg.norm(world, axis=1, keepdims=True), 1e-300)
+        lo, hi = scene_bounds(meshes, (time,))
+        vps = [light_view_proj(d, lo, hi) for d in world]
+        self.shadow_fbo.use()
+        self.shadow_fbo.clear(depth=1.0)
+        ctx.enable(mgl.DEPTH_TEST)
+        ctx.disable(mgl.CULL_FACE)
+        ctx.polygon_offset = 2.0, 4.0  # slope-scaled depth bias against acne
+        for c, vp in enumerate(vps):
+            ctx.viewport = (c * tile, 0, tile, tile)
+            self.depth_prog["light_vp"].write(vp.T.astype("f4").tobytes())
+            for i, (m, s) in enumerate(zip(meshes, shadings)):
+                self._mesh_vao(i, m, s, None, time_index(m.times, time), None, time, depth=True).render(mgl.TRIANGLES)
+        ctx.polygon_offset = 0.0, 0.0
+        C = len(vps)
+        pad = np.zeros((MAX_SUNS, 4, 4), np.float32)
+        pad[:C] = np.stack([vp.T for vp in vps])
+        prog["light_vp"].write(pad.tobytes())
+        prog["sun_count"].value = C
+        radius = max(float(np.linalg.norm(hi - lo)) / 2, 1e-6)
+        prog["shadow_texel"].value = 2.0 * radius / tile
 
     def __enter__(self):
         return self
@@ -226,24 +301,35 @@ class Renderer:
             return spec.st, spec.st_interpolation
         return None
 
-    def _mesh_vao(self, i, mesh, shading, material, k, diffuse, time=None):
-        """Vertex and index buffers of mesh ``i`` at time index ``k`` (kept for static meshes)."""
+    def _mesh_vao(self, i, mesh, shading, material, k, diffuse, time=None, depth: bool = False):
+        """Vertex and index buffers of mesh ``i`` at time index ``k`` (kept for static meshes),
+        bound to the mesh pass, or with ``depth`` to the shadow maps' depth pass (the buffers
+        the mesh pass made this frame: it draws after)."""
         key = (i, k)
+        if depth:
+            return self._buffers[key][1] if key in self._buffers else self._frame_depth[key]
         if key not in self._buffers:
             pos, nrm, Lo, rho, st, ratio = mesh_corners(mesh, shading, material, k, diffuse, self.working_space, time,
                                                         self._st_source(material))
             col = Lo if self.shading == "vertex" else rho
             ao = corner_visibility(mesh, shading, k, time)
-            data = np.concatenate([pos, nrm, col, st, ratio, ao], axis=1).astype("f4")
+            sun = corner_sun(mesh, shading, k, time) if self.suns is not None else None
+            ind = np.zeros((len(pos), 3)) if sun is None else sun[1]
+            if sun is not None:
+                ratio = sun[0]  # the sky's share alone: the clusters are shadowed per fragment
+            data = np.concatenate([pos, nrm, col, st, ratio, ao, ind], axis=1).astype("f4")
             tri = triangulate(mesh.face_counts).astype("i4")
             vbo, ibo = self.ctx.buffer(data.tobytes()), self.ctx.buffer(tri.tobytes())
-            vao = self.ctx.vertex_array(self.prog, [(vbo, "3f 3f 3f 2f 3f 1f", "in_pos", "in_normal", "in_color",
-                                                     "in_st", "in_ratio", "in_ao")], ibo)
+            vao = self.ctx.vertex_array(self.prog, [(vbo, "3f 3f 3f 2f 3f 1f 3f", "in_pos", "in_normal", "in_color",
+                                                     "in_st", "in_ratio", "in_ao", "in_ind")], ibo)
+            dvao = None if self.suns is None else \
+                self.ctx.vertex_array(self.depth_prog, [(vbo, "3f 60x", "in_pos")], ibo)
             if len(mesh.times) > 1 or len(shading.times) > 1:  # animated: rebuilt per frame, released at the next one
-                self._transient += [vao, vbo, ibo]
+                self._transient += [o for o in (vao, dvao, vbo, ibo) if o is not None]
+                self._frame_depth[key] = dvao
                 return vao
-            self._buffers[key] = vao
-        return self._buffers[key]
+            self._buffers[key] = (vao, dvao)
+        return self._buffers[key][0]
 
     def frame(self, meshes, shadings, camera: Camera, materials: dict, time=None) -> np.ndarray:
         """(H, W, 3) float32 linear radiance of one frame at output time ``time``; ``materials``
@@ -254,15 +340,19 @@ class Renderer:
         mgl, ctx = self._mgl, self.ctx
         for obj in self._transient:
             obj.release()
-        self._transient = []
+        self._transient, self._frame_depth = [], {}
         W, H = self.size
+        dome = self.domes[0]
+        j = time_index(dome.times, time)
+        w2d = np.asarray(dome.world_to_dome[j], dtype=np.float64)  # row-vector: d = w @ w2d
+        vaos = [self._mesh_vao(i, m, s, materials[m.path], time_index(m.times, time), float(dome.diffuse[j]), time)
+                for i, (m, s) in enumerate(zip(meshes, shadings))]
+        if self.suns is not None:
+            self._shadow_maps(meshes, shadings, w2d, time)
         self.fbo.use()
         ctx.viewport = (0, 0, W, H)
         self.fbo.clear(0, 0, 0, 1, depth=1.0)
         vp = camera.proj @ camera.view
-        dome = self.domes[0]
-        j = time_index(dome.times, time)
-        w2d = np.asarray(dome.world_to_dome[j], dtype=np.float64)  # row-vector: d = w @ w2d
         # Background: the dome's radiance through the camera, same world -> dome transform.
         self.bg["inv_view_proj"].write(np.linalg.inv(vp).T.astype("f4").tobytes())
         self.bg["world_to_dome"].write(w2d.astype("f4").tobytes())  # column-major of w2dᵀ = w2d row-wise
@@ -275,6 +365,8 @@ class Renderer:
         # Meshes.
         ctx.enable(mgl.DEPTH_TEST)
         prog = self.prog
+        self.shadow_tex.use(13)
+        self.sun_tex.use(14)
         prog["view_proj"].write(vp.T.astype("f4").tobytes())
         diffuse = float(dome.diffuse[j])
         if self.shading == "pixel":
@@ -310,6 +402,7 @@ class Renderer:
             if self.shading == "pixel":
                 self._set_specular(prog, mat)
                 prog["specular_ratio"].value = 1.0 if getattr(s, "probe_lit", False) else 0.0
+                prog["sun_mode"].value = int(self.suns is not None and s is not None and s.sun_split is not None)
             if m.double_sided:
                 ctx.disable(mgl.CULL_FACE)
             else:
@@ -317,24 +410,27 @@ class Renderer:
                 det = np.linalg.det(np.asarray(m.l2w[k])[:3, :3])
                 ccw = (m.orientation == "rightHanded") == (det > 0)  # docs/conventions.md, "USD"
                 ctx.front_face = "ccw" if ccw else "cw"
-            self._mesh_vao(i, m, s, mat, k, diffuse, time).render(mgl.TRIANGLES)
+            vaos[i].render(mgl.TRIANGLES)
         raw = self.fbo.read(components=3, dtype="f4")
         return np.frombuffer(raw, dtype=np.float32).reshape(H, W, 3)[::-1].copy()
 
 
 def render(meshes, shadings, domes, maps, camera: Camera, size: tuple[int, int], materials: dict,
            shading: str = "vertex", working_space: str = DEFAULT_WORKING_SPACE, time=None,
-           specular_maps=None) -> np.ndarray:
+           specular_maps=None, shadows=None) -> np.ndarray:
     """Render one (H, W, 3) float32 frame of linear radiance at output time ``time``;
     ``specular_maps`` (the specular stage's product) adds the surfaces' specular lobes in
-    pixel mode."""
-    with Renderer(size, domes, maps, shading, working_space, specular_maps) as r:
+    pixel mode, ``shadows`` (the shadows stage's) shadows the dome's bright clusters per
+    fragment there."""
+    if not any(getattr(s, "sun_split", None) is not None for s in shadings):
+        shadows = None
+    with Renderer(size, domes, maps, shading, working_space, specular_maps, shadows) as r:
         return r.frame(meshes, shadings, camera, materials, time)
 
 
 def render_frames(scene, materials: dict, domes, maps, shadings, specular_maps, size: tuple[int, int],
                   shading: str, working: str, camera_path: str | None, frames, turntable: int, exposure: float,
-                  tone: str, frame_files, ctx) -> list[Path]:
+                  tone: str, frame_files, ctx, shadows=None) -> list[Path]:
     """The render stage's product: cameras, OpenGL frames, EXR + PNG per frame in the run's
     transaction (``frame_files(times)`` names each frame's PNG).
 
@@ -350,7 +446,9 @@ def render_frames(scene, materials: dict, domes, maps, shadings, specular_maps, 
         lo, hi = scene_bounds(scene.meshes, times)
     pngs = frame_files(times)
     written = []
-    with Renderer((W, H), domes, maps.by_dome, shading, working, specular_maps) as renderer:
+    if not any(getattr(s, "sun_split", None) is not None for s in shadings):
+        shadows = None  # no mesh's sun is left to the fragments (no transfer, light probes, no cluster)
+    with Renderer((W, H), domes, maps.by_dome, shading, working, specular_maps, shadows) as renderer:
         for i, t in enumerate(ctx.progress(times, "render")):
             camera = camera_at(t)
             if turntable:

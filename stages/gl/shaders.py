@@ -16,12 +16,14 @@ in vec3 in_color;
 in vec2 in_st;
 in vec3 in_ratio;
 in float in_ao;
+in vec3 in_ind;
 out vec3 v_normal;
 out vec3 v_color;
 out vec2 v_st;
 out vec3 v_ratio;
 out float v_ao;
 out vec3 v_pos;
+out vec3 v_ind;
 void main() {
     gl_Position = view_proj * vec4(in_pos, 1.0);
     v_pos = in_pos;
@@ -30,7 +32,21 @@ void main() {
     v_st = in_st;
     v_ratio = in_ratio;
     v_ao = in_ao;
+    v_ind = in_ind;
 }
+"""
+
+# The shadow maps' depth pass: the lit geometry through a cluster's orthographic light.
+DEPTH_VS = """
+#version 330
+uniform mat4 light_vp;
+in vec3 in_pos;
+void main() { gl_Position = light_vp * vec4(in_pos, 1.0); }
+"""
+
+DEPTH_FS = """
+#version 330
+void main() {}
 """
 
 # Pixel mode: E from the diffuse map at the renormalised normal (bilinear, longitude
@@ -41,6 +57,10 @@ void main() {
 # With a specular lobe: the split sum of stages.envmap.ladder (the ladder blended between
 # its two levels around alpha, the (A, B) table, Fdez-Aguera's multiple scattering, a
 # clearcoat lobe on top), line for line as specular_maps.split_sum on the CPU.
+# Sun shadows per pixel (sun_mode 1): E = ratio (E_map - sum_c E_c) + sum_c V_c E_c + indirect,
+# the vertices' sky ratio and indirect E interpolated, each cluster's exact diffuse map E_c
+# looked up per fragment and V_c from its shadow map (3x3 hardware-filtered compares, the
+# position offset along the normal by 1.5 shadow texels).
 MESH_FS = """
 #version 330
 uniform int pixel_mode;
@@ -74,6 +94,13 @@ uniform sampler2D level5;
 uniform sampler2D level6;
 uniform sampler2D level7;
 uniform float alphas[8];
+uniform int sun_mode;            // 1: the clusters shadowed per fragment (v_ratio: the sky's ratio)
+uniform int sun_count;
+uniform sampler2DArray sun_maps; // the clusters' exact diffuse maps
+uniform sampler2DShadow shadow_atlas;  // one tile per cluster, side by side
+uniform mat4 light_vp[8];
+uniform float shadow_texel;      // world size of a shadow-map texel
+in vec3 v_ind;
 in vec3 v_normal;
 in vec3 v_color;
 in vec2 v_st;
@@ -134,11 +161,39 @@ vec3 prefiltered(vec3 d, float alpha) {   // specular_maps.level_weights, then t
     return mix(level(lo, uv), level(hi, uv), f);
 }
 
+float sun_visibility(int c, vec3 p, vec3 n) {
+    vec3 q = p + n * (1.5 * shadow_texel);
+    vec4 lp = light_vp[c] * vec4(q, 1.0);
+    vec3 t = lp.xyz / lp.w * 0.5 + 0.5;
+    if (t.x < 0.0 || t.x > 1.0 || t.y < 0.0 || t.y > 1.0 || t.z > 1.0) return 1.0;
+    vec2 size = vec2(textureSize(shadow_atlas, 0));
+    float du = 1.0 / size.x, dv = 1.0 / size.y;
+    float lo = float(c) / float(sun_count) + 1.5 * du, hi = float(c + 1) / float(sun_count) - 1.5 * du;
+    float u = (float(c) + t.x) / float(sun_count);
+    float acc = 0.0;
+    for (int dx = -1; dx <= 1; ++dx)
+        for (int dy = -1; dy <= 1; ++dy)
+            acc += texture(shadow_atlas, vec3(clamp(u + float(dx) * du, lo, hi), t.y + float(dy) * dv, t.z));
+    return acc / 9.0;
+}
+
 void main() {
     if (pixel_mode == 0) { frag = vec4(v_color, 1.0); return; }
     vec3 n = normalize(v_normal);
     if (!gl_FrontFacing) n = -n;
-    vec3 E = texture(diffuse_map, latlong_uv(world_to_dome * n)).rgb * scale * v_ratio;  // occlusion: the vertices' ratio
+    vec2 uvd = latlong_uv(world_to_dome * n);
+    vec3 E;
+    if (sun_mode == 1) {
+        vec3 full = vec3(0.0), lit = vec3(0.0);
+        for (int c = 0; c < sun_count; ++c) {
+            vec3 ec = texture(sun_maps, vec3(uvd, float(c))).rgb;
+            full += ec;
+            if (ec.r + ec.g + ec.b > 0.0) lit += ec * sun_visibility(c, v_pos, n);
+        }
+        E = (v_ratio * max(texture(diffuse_map, uvd).rgb - full, vec3(0.0)) + lit) * scale + v_ind;
+    } else {
+        E = texture(diffuse_map, uvd).rgb * scale * v_ratio;  // occlusion: the vertices' ratio
+    }
     vec3 rho_d = v_color;  // rho diffuse / pi per corner
     if (textured == 1) {
         vec4 t = texel_at(albedo_tex, wrap, v_st) * tex_scale + tex_bias;  // rgb: the albedo as stored; a: opacity

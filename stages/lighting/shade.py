@@ -59,6 +59,9 @@ class MeshShading:
     #: Lit by light probes: ``occlusion_ratio`` is probe E over the domes' E, and a pixel
     #: render scales the dome's reflection by it too (docs/probes.md).
     probe_lit: bool = False
+    #: With sun shadows per pixel (``transfer`` under one dome with bright clusters): per
+    #: traced time the vertices' :func:`sky_ratio` and their indirect E (T, n, 3) float32.
+    sun_split: tuple | None = None
 
     @property
     def irradiance(self) -> np.ndarray:
@@ -164,12 +167,18 @@ def probe_blend(lighting, w, normals: np.ndarray, t, domes=(), maps=(), l2w=None
 
 
 def shade_occluded(mesh, domes, maps, occ: Occlusion):
-    """E, diffuse-weighted E, the unoccluded E, zero normals, clamped values and the extra
-    primvars of one mesh under the ``ao`` or ``transfer`` model, at every traced time."""
+    """E, diffuse-weighted E, the unoccluded E, zero normals, clamped values, the extra
+    primvars of one mesh under the ``ao`` or ``transfer`` model, at every traced time, and
+    for ``transfer`` under one dome with bright clusters the sunlight (T, n, 3) pair
+    (``Σ_c E_c(N)``, ``Σ_c V_c E_c(N)``, the dome's scale in) that a pixel render shadows per
+    fragment instead (:func:`sky_ratio`), else None."""
     vis = occ.visibility
     times = vis.times
     T, n = len(times), mesh.local_normals[0].shape[0]
     E, Ed, Eu = (np.zeros((T, n, 3)) for _ in range(3))
+    sun = None
+    if occ.model == "transfer" and occ.probes is None and len(domes) == 1 and occ.shadows.domes[0].maps:
+        sun = (np.zeros((T, n, 3), np.float32), np.zeros((T, n, 3), np.float32))
     degenerate = clamped = 0
     transfer = np.zeros((T, n, (occ.order + 1) ** 2), np.float32) if occ.write_transfer else None
     for ti, t in enumerate(times):
@@ -205,7 +214,13 @@ def shade_occluded(mesh, domes, maps, occ: Occlusion):
                 lost = vis.transfer_occluded[ti] @ src.rest_world_lm[j]
                 V = occ.shadows.meshes[occ.path][q][ti]
                 for c, cmap in enumerate(src.maps):
-                    lost += (~V[:, c])[:, None] * _lookup(cmap, N, w2d)
+                    ec = _lookup(cmap, N, w2d)
+                    lost += (~V[:, c])[:, None] * ec
+                    if sun is not None:
+                        ec = ec * dome.scale[j]
+                        ec[bad] = 0.0
+                        sun[0][ti] += ec
+                        sun[1][ti] += V[:, c][:, None] * ec
                 e = full - lost
                 # Below zero by a sliver: the order-n SH of the sky overestimating what was
                 # lost where nearly everything is; beyond 1% of the unoccluded E: counted.
@@ -222,7 +237,20 @@ def shade_occluded(mesh, domes, maps, occ: Occlusion):
              schemas.PRIMVAR_BENT_NORMAL: _object_space_bent(mesh, vis)}
     if transfer is not None:
         extra[schemas.PRIMVAR_TRANSFER] = transfer
-    return E, Ed, Eu, degenerate, clamped, extra
+    return E, Ed, Eu, degenerate, clamped, extra, sun
+
+
+def sky_ratio(E_direct: np.ndarray, Eu: np.ndarray, sun) -> np.ndarray:
+    """A pixel render's per-vertex factor on the sky without its bright clusters:
+    ``(E_direct − Σ V_c E_c) / (E_unoccluded − Σ E_c)`` (T, n, 3) float32 (docs/rendering.md,
+    "Sun shadows per pixel"): the occluded share of the rest of the dome, which the render
+    multiplies by the per-fragment map less the clusters' maps, adding each cluster's map
+    where its shadow map finds the fragment lit. 1 where that rest is under 1e-6 of the
+    unoccluded E (it then adds nothing)."""
+    full, lit = sun
+    num, den = E_direct - lit, Eu - full
+    ok = den > 1e-6 * np.maximum(Eu, 1e-300)
+    return np.clip(np.divide(num, den, out=np.ones_like(num, dtype=np.float64), where=ok), 0.0, None).astype(np.float32)
 
 
 def _object_space_bent(mesh, vis) -> np.ndarray:
@@ -315,10 +343,13 @@ def shade_mesh(mesh, domes, maps, working_space: str = DEFAULT_WORKING_SPACE,
         rho = color.to_working(albedo, material.albedo_color_space, working_space)
     constant_albedo = material.albedo_interpolation == "constant" or rho.ndim == 1
     degenerate = 0
-    extra, ratio, clamped = {}, None, 0
+    extra, ratio, clamped, sun_split = {}, None, 0, None
     if occlusion is not None:
-        E, Ed, Eu, degenerate, clamped, extra = occluded if occluded is not None else \
+        E, Ed, Eu, degenerate, clamped, extra, sun = occluded if occluded is not None else \
             shade_occluded(mesh, domes, maps, occlusion)
+        if sun is not None:
+            sun_split = (sky_ratio(E, Eu, sun), np.zeros(E.shape, np.float32) if indirect is None
+                         else np.asarray(indirect, np.float32))
         if indirect is not None:
             extra = {**extra, schemas.PRIMVAR_IRRADIANCE_DIRECT: E.astype(np.float32),
                      schemas.PRIMVAR_IRRADIANCE_INDIRECT: indirect}
@@ -399,7 +430,7 @@ def shade_mesh(mesh, domes, maps, working_space: str = DEFAULT_WORKING_SPACE,
     return MeshShading(
         path=mesh.path, times=times, primvars=primvars, instance_roots=list(mesh.instance_roots),
         degenerate_normals=degenerate, albedo_source=material.albedo_source, normals_source=mesh.normals_source,
-        occlusion_ratio=ratio, clamped=clamped,
+        occlusion_ratio=ratio, clamped=clamped, sun_split=sun_split,
         probe_lit=probes is not None or (occlusion is not None and occlusion.probes is not None),
     )
 
@@ -477,9 +508,9 @@ def _shade_bounced(meshes, materials: dict, domes, maps, vis, occlusion_of, work
         for ti, g in enumerate(vis.gathers):
             b = g.buried[off[i]:off[i + 1]]
             if b.any():
-                E, Ed, Eu = direct[i][0], direct[i][1], direct[i][2]
+                E, Ed, Eu, sun = direct[i][0], direct[i][1], direct[i][2], direct[i][6]
                 buried = max(buried, bounce.fill_buried(m, E[ti], b))
-                for a in (Ed[ti], Eu[ti], res.indirect[i][ti]):
+                for a in (Ed[ti], Eu[ti], res.indirect[i][ti]) + (() if sun is None else (sun[0][ti], sun[1][ti])):
                     bounce.fill_buried(m, a, b)
     info = {"bounces": res.bounces, "residual": res.residual, "buried": buried}
     if any(schemas.PRIMVAR_TRANSFER in d[5] for d in direct):
