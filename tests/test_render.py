@@ -389,3 +389,26 @@ def test_pixel_render_casts_a_suns_shadow_where_geometry_puts_it(tmp_path):
     assert images["vertex"].mean(axis=2)[dark].min() > 2 * pix[dark].max()  # per vertex: no shadow there
     far = ground_px & (np.hypot(wx - hit[0], wy - hit[1]) > 1.0) & (np.hypot(wx, wy) < 2.0)
     np.testing.assert_allclose(np.median(pix[far]), np.median(images["vertex"].mean(axis=2)[far]), rtol=0.05)
+
+
+def test_supersampling_is_the_box_filter_of_the_finer_render(tmp_path):
+    """``supersample`` k (validate --image's, as Mitsuba's box-filtered pixels) returns the
+    k x k block means of the same view rendered k times larger, and a silhouette pixel is
+    then a blend of sphere and sky."""
+    import io
+
+    from pipeline.run import RunOptions, run
+    from samples.make_samples import sky_with_sun
+    from stages.gl.render import render, scene_camera
+
+    scene = sphere_scene(tmp_path, sky_with_sun(128, 64, 50.0), n_lon=64, n_lat=32)
+    res = run(RunOptions(scene=scene, out=tmp_path / "o.usda", cache_dir=None), stream=io.StringIO())
+    sc = res.products["scene"]
+    cam = scene_camera(sc, None, 1.0, (None,))[0](None)
+    args = (sc.meshes, res.products["vertex_values"], res.products["radiance"], res.products["diffuse_maps"].by_dome,
+            cam)
+    fine = render(*args, (96, 96), res.products["materials"], "pixel")
+    coarse = render(*args, (32, 32), res.products["materials"], "pixel", supersample=3)
+    np.testing.assert_allclose(coarse, fine.reshape(32, 3, 32, 3, 3).mean(axis=(1, 3)), rtol=1e-5, atol=1e-6)
+    one = render(*args, (32, 32), res.products["materials"], "pixel")
+    assert np.abs(coarse - one).max() > 0.05 * one.max()  # the edges differ: blended, not point-sampled

@@ -15,6 +15,12 @@ from pathlib import Path
 import numpy as np
 
 
+#: Our image is rendered with this many samples a side per pixel and box-filtered, as
+#: Mitsuba's film (box filter) integrates each pixel: one sample at the pixel's centre put
+#: every silhouette pixel of a small piece at 50-100% error.
+SUPERSAMPLE = 4
+
+
 def _integrator(result) -> dict:
     """``direct`` (one bounce of the dome: the direct models), or ``path`` when the run's
     values include bounces between surfaces (max_depth = bounces + 2, the camera ray
@@ -45,8 +51,8 @@ def _mitsuba_scene(mit, result, sensor: dict, specular=None):
 
 
 def heat_map_figure(path: Path, ours: np.ndarray, ref: np.ndarray, rel: np.ndarray, exposure: float = 0.0,
-                    tx=None) -> Path:
-    """Ours | Mitsuba | relative error (0 to 10%), as one PNG."""
+                    tx=None, integrator: str = "direct") -> Path:
+    """Ours | Mitsuba (its ``integrator`` named) | relative error (0 to 10%), as one PNG."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -56,7 +62,7 @@ def heat_map_figure(path: Path, ours: np.ndarray, ref: np.ndarray, rel: np.ndarr
     from stages.images.display import to_display
 
     fig, axes = plt.subplots(1, 3, figsize=(12, 3.2), dpi=100)
-    for ax, img, title in ((axes[0], ours, "ours (OpenGL)"), (axes[1], ref, "Mitsuba direct")):
+    for ax, img, title in ((axes[0], ours, "ours (OpenGL)"), (axes[1], ref, f"Mitsuba {integrator}")):
         ax.imshow(to_display(img, exposure))
         ax.set_title(title)
         ax.axis("off")
@@ -90,7 +96,8 @@ def compare_render(mit, result, opts, out_dir: Path, tx=None) -> tuple[dict, lis
     ours = render_stage.render(result["scene"].meshes, result["vertex_values"], result["radiance"],
                                result["diffuse_maps"].by_dome, camera, (W, H), result["materials"],
                                opts.shading, result.options.color_space, time=t,
-                               specular_maps=spec_maps, shadows=result.products.get("shadows")).astype(np.float64)
+                               specular_maps=spec_maps, shadows=result.products.get("shadows"),
+                               supersample=SUPERSAMPLE).astype(np.float64)
     sensor = convert.sensor(mit, camera, (W, H))
     mi = mit.mi
     scene = _mitsuba_scene(mit, result, sensor, specular=spec_maps.table if spec_maps is not None else None)
@@ -125,5 +132,6 @@ def compare_render(mit, result, opts, out_dir: Path, tx=None) -> tuple[dict, lis
             if geo.any() else 0.0
     files = [write_exr(out_dir / "image_ours.exr", ours.astype(np.float32), tx),
              write_exr(out_dir / "image_mitsuba.exr", ref.astype(np.float32), tx),
-             heat_map_figure(out_dir / "image_compare.png", ours, ref, rel, tx=tx)]
+             heat_map_figure(out_dir / "image_compare.png", ours, ref, rel, tx=tx,
+                             integrator=_integrator(result)["type"])]
     return summary, files

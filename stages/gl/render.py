@@ -126,7 +126,7 @@ class Renderer:
     """
 
     def __init__(self, size: tuple[int, int], domes, maps, shading: str = "vertex",
-                 working_space: str = DEFAULT_WORKING_SPACE, specular_maps=None, shadows=None):
+                 working_space: str = DEFAULT_WORKING_SPACE, specular_maps=None, shadows=None, supersample: int = 1):
         import moderngl
 
         if shading not in SHADING_MODES:
@@ -135,13 +135,14 @@ class Renderer:
             raise IblError(f"--shading pixel renders one dome; the scene has {len(domes)}")
         self.size, self.domes, self.maps = size, domes, maps
         self.shading, self.working_space = shading, working_space
+        self.supersample = max(1, int(supersample))  # k: k x k samples a pixel, box-filtered
         self._mgl = moderngl
         try:
             self.ctx = moderngl.create_standalone_context(backend="egl")
         except Exception as exc:  # no EGL / Mesa on this machine
             raise IblError(f"cannot create a headless OpenGL (EGL) context: {exc}") from None
         ctx = self.ctx
-        W, H = size
+        W, H = size[0] * self.supersample, size[1] * self.supersample
         limit = min(int(ctx.info.get("GL_MAX_RENDERBUFFER_SIZE", 16384)), *ctx.info.get("GL_MAX_VIEWPORT_DIMS", (16384,)))
         if max(W, H) > limit:
             ctx.release()
@@ -341,7 +342,8 @@ class Renderer:
         for obj in self._transient:
             obj.release()
         self._transient, self._frame_depth = [], {}
-        W, H = self.size
+        ss = self.supersample
+        W, H = self.size[0] * ss, self.size[1] * ss
         dome = self.domes[0]
         j = time_index(dome.times, time)
         w2d = np.asarray(dome.world_to_dome[j], dtype=np.float64)  # row-vector: d = w @ w2d
@@ -412,19 +414,23 @@ class Renderer:
                 ctx.front_face = "ccw" if ccw else "cw"
             vaos[i].render(mgl.TRIANGLES)
         raw = self.fbo.read(components=3, dtype="f4")
-        return np.frombuffer(raw, dtype=np.float32).reshape(H, W, 3)[::-1].copy()
+        img = np.frombuffer(raw, dtype=np.float32).reshape(H, W, 3)[::-1]
+        if ss > 1:  # the box filter of a path tracer's pixel: the mean of its ss x ss samples
+            img = img.reshape(H // ss, ss, W // ss, ss, 3).mean(axis=(1, 3), dtype=np.float64).astype(np.float32)
+        return img.copy()
 
 
 def render(meshes, shadings, domes, maps, camera: Camera, size: tuple[int, int], materials: dict,
            shading: str = "vertex", working_space: str = DEFAULT_WORKING_SPACE, time=None,
-           specular_maps=None, shadows=None) -> np.ndarray:
+           specular_maps=None, shadows=None, supersample: int = 1) -> np.ndarray:
     """Render one (H, W, 3) float32 frame of linear radiance at output time ``time``;
     ``specular_maps`` (the specular stage's product) adds the surfaces' specular lobes in
     pixel mode, ``shadows`` (the shadows stage's) shadows the dome's bright clusters per
-    fragment there."""
+    fragment there; ``supersample`` k renders k x k samples a pixel and averages them (a box
+    filter, as a path tracer's pixel)."""
     if not any(getattr(s, "sun_split", None) is not None for s in shadings):
         shadows = None
-    with Renderer(size, domes, maps, shading, working_space, specular_maps, shadows) as r:
+    with Renderer(size, domes, maps, shading, working_space, specular_maps, shadows, supersample) as r:
         return r.frame(meshes, shadings, camera, materials, time)
 
 
