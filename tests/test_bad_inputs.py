@@ -454,9 +454,9 @@ def _preview_input(name: str, value: float):
     return build
 
 
-def _mtlx_ior(value: str):
+def _mtlx_ior(value: str, name: str = "specular_IOR", kind: str = "float"):
     doc = ('<?xml version="1.0"?>\n<materialx version="1.39"><standard_surface name="S" type="surfaceshader">'
-           f'<input name="specular_IOR" type="float" value="{value}" /></standard_surface><surfacematerial '
+           f'<input name="{name}" type="{kind}" value="{value}" /></standard_surface><surfacematerial '
            'name="M" type="material"><input name="surfaceshader" type="surfaceshader" nodename="S" />'
            '</surfacematerial></materialx>')
     return _mtlx(doc)
@@ -480,6 +480,10 @@ CASES = [
     Case("preview-metallic-nan", _preview_input("metallic", float("nan")), 1, "input metallic = nan is not finite"),
     Case("preview-roughness-above-1", _preview_input("roughness", 2.0), 1, "input roughness = 2 is not within [0.0, 1.0]"),
     Case("mtlx-ior-negative", _mtlx_ior("-1"), 1, "input ior = -1 is not a positive number"),
+    Case("mtlx-transmission-above-1", _mtlx_ior("1.5", "transmission"), 1,
+         "input transmission = 1.5 is not within [0.0, 1.0]"),
+    Case("mtlx-transmission-color-above-1", _mtlx_ior("1, 2, 1", "transmission_color", "color3"), 1,
+         "input transmission_color = 1, 2, 1 is not within [0.0, 1.0]"),
     Case("png-bomb-dome", lambda t: _png_bomb(t, True), 1, "declares 40000x20000"),
     Case("png-bomb-look", lambda t: _png_bomb(t, False), 1, "declares 40000x20000"),
     # options checked at parse time: exit 2 before any file is read

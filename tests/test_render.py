@@ -412,3 +412,45 @@ def test_supersampling_is_the_box_filter_of_the_finer_render(tmp_path):
     np.testing.assert_allclose(coarse, fine.reshape(32, 3, 32, 3, 3).mean(axis=(1, 3)), rtol=1e-5, atol=1e-6)
     one = render(*args, (32, 32), res.products["materials"], "pixel")
     assert np.abs(coarse - one).max() > 0.05 * one.max()  # the edges differ: blended, not point-sampled
+
+
+def test_a_thin_glass_wall_shows_the_dome_behind_it_tinted(tmp_path):
+    """Transmission 1, thin-walled, IOR 1 (no reflection: F0 = 0) and smooth: every pixel of
+    the sphere is the dome straight behind it times the tint (the background render of the
+    same camera without the sphere, where the sphere's silhouette is); a solid ball lens of
+    IOR 1.5 inverts what is behind it (a dome bright on +X shows it on the ball's left)."""
+    import dataclasses
+    import io
+
+    from pipeline.run import RunOptions, run
+    from stages.gl.render import render, scene_camera
+
+    L = np.ones((64, 128, 3)) * 0.2
+    L[:, :32] = 2.0  # the dome's u < 1/4: the +X side (docs/conventions.md)
+    scene = sphere_scene(tmp_path, L, n_lon=128, n_lat=64)
+    _camera(scene)
+    res = run(RunOptions(scene=scene, out=tmp_path / "o.usda", cache_dir=None, shading="pixel",
+                         render=tmp_path / "r.png", render_size=(64, 64)), stream=io.StringIO())
+    p = res.products
+    sc, mats = p["scene"], dict(p["materials"])
+    cam = scene_camera(sc, "/World/Cam", 1.0, (None,))[0](None)
+    path = sc.meshes[0].path
+    spec = mats[path].specular
+    tint = (0.9, 0.5, 0.25)
+
+    def glass(**kw):
+        lobe = dataclasses.replace(spec, f0=np.zeros(3), roughness=0.0, texture=None, transmission=1.0,
+                                   transmission_color=tint, **kw)
+        mats[path] = dataclasses.replace(mats[path], specular_fn=lambda: lobe, _specular=None)
+        return render(sc.meshes, p["vertex_values"], p["radiance"], p["diffuse_maps"].by_dome, cam, (64, 64), mats,
+                      "pixel", specular_maps=p["specular_maps"])
+
+    thin = glass(thin_walled=True, ior=1.0)
+    bg = render([], [], p["radiance"], p["diffuse_maps"].by_dome, cam, (64, 64), mats, "pixel")
+    inside = (slice(22, 42), slice(22, 42))  # well inside the sphere's silhouette
+    np.testing.assert_allclose(thin[inside], bg[inside] * np.array(tint), rtol=0.03)
+    solid = glass(thin_walled=False, ior=1.5)
+    row = solid[32, 20:44].mean(axis=1)
+    behind = bg[32, 20:44].mean(axis=1)
+    assert np.argmax(behind) != np.argmax(row) and (row[:8].mean() > row[-8:].mean()) != \
+        (behind[:8].mean() > behind[-8:].mean())  # the ball inverts left and right

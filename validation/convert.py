@@ -106,8 +106,34 @@ def scene_shapes(mit, meshes, shadings, materials: dict, working_space: str, k_o
 
             f0, rough = spec_check._specular_constants(mat.specular)
             bsdf = mitsuba_bsdf.bsdf_dict(f0, rough, np.asarray(table))
+            glass = transmission_bsdf(mat.specular, rough)
+            if glass is not None:
+                t = float(np.clip(mat.specular.transmission, 0.0, 1.0))
+                bsdf = glass if t >= 1.0 else {"type": "blendbsdf", "weight": t, "bsdf_0": bsdf, "bsdf_1": glass}
         if len(P):
-            out[f"mesh_{i:04d}"] = mitsuba_mesh(mit, m.path, P, N, R, m.double_sided, bsdf)
+            two_sided = m.double_sided and (bsdf is None or bsdf.get("type") not in ("dielectric", "roughdielectric",
+                                                                                      "thindielectric", "blendbsdf"))
+            out[f"mesh_{i:04d}"] = mitsuba_mesh(mit, m.path, P, N, R, two_sided, bsdf)
+    return out
+
+
+def transmission_bsdf(spec, roughness: float) -> dict | None:
+    """The transmitted lobe of a look with ``transmission`` > 0 as Mitsuba's dielectric: a
+    ``thindielectric`` for a thin wall, else a ``dielectric`` (``roughdielectric``, GGX α =
+    roughness², from roughness 0.05), ``int_ior`` the look's IOR. Mitsuba multiplies each
+    refraction by ``specular_transmittance``: a solid is crossed twice, so it gets the square
+    root of the tint (ours tints once, docs/specular.md, "Transmission"). None without."""
+    if spec is None or spec.transmission <= 0.0:
+        return None
+    tint = np.clip(np.asarray(spec.transmission_color, np.float64), 0.0, 1.0)
+    ior = float(max(spec.ior, 1.0 + 1e-4))
+    if spec.thin_walled:
+        return {"type": "thindielectric", "int_ior": ior, "ext_ior": 1.0,
+                "specular_transmittance": {"type": "rgb", "value": tint.tolist()}}
+    out = {"type": "dielectric", "int_ior": ior, "ext_ior": 1.0,
+           "specular_transmittance": {"type": "rgb", "value": np.sqrt(tint).tolist()}}
+    if roughness >= 0.05:
+        out.update(type="roughdielectric", distribution="ggx", alpha=float(roughness) ** 2)
     return out
 
 

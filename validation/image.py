@@ -14,7 +14,6 @@ from pathlib import Path
 
 import numpy as np
 
-
 #: Our image is rendered with this many samples a side per pixel and box-filtered, as
 #: Mitsuba's film (box filter) integrates each pixel: one sample at the pixel's centre put
 #: every silhouette pixel of a small piece at 50-100% error.

@@ -275,6 +275,7 @@ class Renderer:
         spec = material.specular if self.specular_maps is not None else None
         if spec is None or material.surface is None or not material.surface.has_specular:
             prog["specular"].value = 0
+            prog["transmission"].value = 0.0
             return
         if spec.texture is not None:
             key = id(spec.texture)
@@ -289,6 +290,10 @@ class Renderer:
             prog["rough_const"].value = float(spec.roughness)
         prog["coat"].value = float(np.clip(spec.clearcoat, 0.0, 1.0))
         prog["coat_rough"].value = float(np.clip(spec.clearcoat_roughness, 0.0, 1.0))
+        prog["transmission"].value = float(np.clip(spec.transmission, 0.0, 1.0))
+        prog["trans_color"].value = tuple(float(np.clip(x, 0.0, 1.0)) for x in spec.transmission_color)
+        prog["thin_walled"].value = int(bool(spec.thin_walled))
+        prog["ior_t"].value = float(max(spec.ior, 1e-3))
 
     def _st_source(self, material):
         """The texture coordinates a per-pixel frame samples this material's textures at."""

@@ -61,6 +61,9 @@ void main() {}
 # the vertices' sky ratio and indirect E interpolated, each cluster's exact diffuse map E_c
 # looked up per fragment and V_c from its shadow map (3x3 hardware-filtered compares, the
 # position offset along the normal by 1.5 shadow texels).
+# Transmission (docs/specular.md, "Transmission"): mixed in by its weight, a dielectric whose
+# reflection is the split sum's and whose transmission is the prefiltered dome along the
+# refracted ray (thin wall: straight through; solid: in and out of a tangent sphere).
 MESH_FS = """
 #version 330
 uniform int pixel_mode;
@@ -81,6 +84,10 @@ uniform vec3 f0_const;
 uniform float rough_const;
 uniform float coat;
 uniform float coat_rough;
+uniform float transmission;      // standard_surface / open_pbr: the transmitted share of the base
+uniform vec3 trans_color;
+uniform int thin_walled;
+uniform float ior_t;
 uniform float specular_factor;   // the dome's inputs:specular
 uniform float specular_ratio;    // 1 under light probes: the reflection scaled by the vertices' probe / dome ratio
 uniform vec3 eye;
@@ -226,6 +233,22 @@ void main() {
         vec3 Pc = prefiltered(world_to_dome * R, coat_rough * coat_rough) * scale * specular_factor *
                   mix(vec3(1.0), v_ratio, specular_ratio) * so_c;
         Lo = Lo * (1.0 - coat * fc) + coat * fc * Pc;
+    }
+    if (transmission > 0.0) {
+        // A dielectric: the split sum's reflection, and the rest (1 - F0 A - B) transmitted,
+        // tinted, looked up along the refracted ray in the same ladder: straight through a thin
+        // wall; for a solid, refracted in and out of a sphere tangent at the fragment (the
+        // chord's exit normal n - 2 (n.d) d; a ball lens, as the pawns' glass tops are).
+        vec3 dt = -V;
+        if (thin_walled == 0) {
+            vec3 d1 = refract(-V, n, 1.0 / ior_t);
+            vec3 n2 = n - 2.0 * dot(n, d1) * d1;
+            vec3 d2 = refract(d1, -n2, ior_t);
+            dt = dot(d2, d2) > 0.0 ? d2 : reflect(d1, -n2);  // total internal reflection: bounced inside
+        }
+        vec3 Pt = prefiltered(world_to_dome * dt, r * r) * scale * specular_factor * mix(vec3(1.0), v_ratio, specular_ratio);
+        vec3 glass = fss_ess * P + (vec3(1.0) - fss_ess) * trans_color * Pt;
+        Lo = mix(Lo, glass, transmission);
     }
     frag = vec4(Lo, 1.0);
 }

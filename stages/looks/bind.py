@@ -189,9 +189,16 @@ def _specular(prim, mesh, surface: Surface, note) -> SpecularParams:
     baked together onto one texel grid when either is textured (as the albedo's graph is)."""
     f0, rough = surface.f0(), scalar(surface.param("roughness"))
     coat, coat_r = (_constant(surface, surface.param(n), n, note) for n in ("clearcoat", "clearcoat_roughness"))
+    tint = surface.param("transmission_color")
+    trans = {"transmission": _constant(surface, surface.param("transmission"), "transmission", note),
+             "transmission_color": tuple(float(x) for x in np.broadcast_to(
+                 tint.value if isinstance(tint, Const) else np.mean(tint.bake(256).reshape(-1, tint.channels), 0),
+                 (3,))),
+             "thin_walled": _constant(surface, surface.param("thin_walled"), "thin_walled", note) >= 0.5,
+             "ior": _constant(surface, surface.param("ior"), "ior", note)}
     if isinstance(f0, Const) and isinstance(rough, Const):
         return SpecularParams(np.clip(f0.value[:3], 0.0, 1.0), float(np.clip(rough.value[0], 0.0, 1.0)),
-                              clearcoat=coat, clearcoat_roughness=coat_r)
+                              clearcoat=coat, clearcoat_roughness=coat_r, **trans)
     def pack(f, r):  # a constant is one row (1, C): broadcast to the field's rows
         n = max(len(f), len(r))
         return np.concatenate([np.broadcast_to(broadcast(f, 3), (n, 3)), np.broadcast_to(r[..., :1], (n, 1))], axis=-1)
@@ -200,7 +207,7 @@ def _specular(prim, mesh, surface: Surface, note) -> SpecularParams:
     if "specular" not in surface.baked:
         surface.baked["specular"] = np.ascontiguousarray(np.clip(both.bake(BAKE_SIDE), 0.0, 1.0), np.float32)
     st, interp = _st(prim, mesh, both.st_name, both.st_fallback)
-    return SpecularParams(None, None, surface.baked["specular"], st.astype(np.float64), interp, coat, coat_r)
+    return SpecularParams(None, None, surface.baked["specular"], st.astype(np.float64), interp, coat, coat_r, **trans)
 
 
 def _constant(surface: Surface, v, name: str, note) -> float:

@@ -306,6 +306,7 @@ SURFACE_DEFAULTS = {
     "base_color": (0.18, 0.18, 0.18), "metallic": (0.0,), "roughness": (0.5,), "specular": (1.0,),
     "specular_color": (1.0, 1.0, 1.0), "use_specular_workflow": (0.0,), "ior": (1.5,), "clearcoat": (0.0,),
     "clearcoat_roughness": (0.01,), "clearcoat_color": (1.0, 1.0, 1.0), "opacity": (1.0,), "transmission": (0.0,),
+    "transmission_color": (1.0, 1.0, 1.0), "thin_walled": (0.0,),
 }
 
 
@@ -316,6 +317,7 @@ SURFACE_RANGES = {
     "base_color": (0.0, None), "metallic": (0.0, 1.0), "roughness": (0.0, 1.0), "specular": (0.0, None),
     "specular_color": (0.0, None), "use_specular_workflow": (0.0, 1.0), "ior": (1e-6, None), "clearcoat": (0.0, 1.0),
     "clearcoat_roughness": (0.0, 1.0), "clearcoat_color": (0.0, None), "opacity": (0.0, 1.0), "transmission": (0.0, 1.0),
+    "transmission_color": (0.0, 1.0), "thin_walled": (0.0, 1.0),
 }
 
 
@@ -386,7 +388,8 @@ class SpecularParams:
     """What the pixel renderer's specular lobe reads for one mesh: F0 (3,) and perceptual
     roughness as constants, or ``texture`` (H, W, 4) float32 holding both per texel (F0 rgb,
     roughness a; st (0, 0) at the lower left, repeating) with the texture coordinates per
-    element of ``st_interpolation``; the clearcoat weight and roughness (constants)."""
+    element of ``st_interpolation``; the clearcoat weight and roughness and the transmission
+    (constants)."""
 
     f0: np.ndarray | None
     roughness: float | None
@@ -395,6 +398,13 @@ class SpecularParams:
     st_interpolation: str = "constant"
     clearcoat: float = 0.0
     clearcoat_roughness: float = 0.01
+    #: Transmission (standard_surface / open_pbr): its weight, tint (3,), whether the surface
+    #: is a thin wall rather than the skin of a solid, and the index of refraction
+    #: (docs/specular.md, "Transmission"); constants.
+    transmission: float = 0.0
+    transmission_color: tuple = (1.0, 1.0, 1.0)
+    thin_walled: bool = False
+    ior: float = 1.5
 
 
 @dataclass(eq=False)

@@ -448,7 +448,8 @@ MODEL_INPUTS = {
         "subsurface_color": ("subsurface_color", 3, 1.0), "roughness": ("specular_roughness", 1, 0.2),
         "specular": ("specular", 1, 1.0), "specular_color": ("specular_color", 3, 1.0),
         "ior": ("specular_IOR", 1, 1.5), "clearcoat": ("coat", 1, 0.0), "clearcoat_roughness": ("coat_roughness", 1, 0.1),
-        "clearcoat_color": ("coat_color", 3, 1.0), "opacity": ("opacity", 3, 1.0), "normal": ("normal", 3, None)},
+        "clearcoat_color": ("coat_color", 3, 1.0), "opacity": ("opacity", 3, 1.0), "normal": ("normal", 3, None),
+        "transmission_color": ("transmission_color", 3, 1.0), "thin_walled": ("thin_walled", 1, 0.0)},
     "open_pbr_surface": {
         "base": ("base_weight", 1, 1.0), "base_color": ("base_color", 3, 0.8), "metallic": ("base_metalness", 1, 0.0),
         "transmission": ("transmission_weight", 1, 0.0), "subsurface": ("subsurface_weight", 1, 0.0),
@@ -456,7 +457,8 @@ MODEL_INPUTS = {
         "specular": ("specular_weight", 1, 1.0), "specular_color": ("specular_color", 3, 1.0),
         "ior": ("specular_ior", 1, 1.5), "clearcoat": ("coat_weight", 1, 0.0),
         "clearcoat_roughness": ("coat_roughness", 1, 0.0), "clearcoat_color": ("coat_color", 3, 1.0),
-        "opacity": ("geometry_opacity", 1, 1.0), "normal": ("geometry_normal", 3, None)},
+        "opacity": ("geometry_opacity", 1, 1.0), "normal": ("geometry_normal", 3, None),
+        "transmission_color": ("transmission_color", 3, 1.0), "thin_walled": ("geometry_thin_walled", 1, 0.0)},
     "UsdPreviewSurface": {
         "base_color": ("diffuseColor", 3, 0.18), "metallic": ("metallic", 1, 0.0), "roughness": ("roughness", 1, 0.5),
         "specular_color": ("specularColor", 3, 0.0), "use_specular_workflow": ("useSpecularWorkflow", 1, 0.0),
