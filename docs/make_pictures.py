@@ -1,4 +1,4 @@
-"""Render the pictures under docs/ (``python docs/make_pictures.py [--only occlusion|materials|specular|probes]``;
+"""Render the pictures under docs/ (``python docs/make_pictures.py [--only occlusion|materials|specular|probes|look]``;
 needs ../shared/data).
 
 Each picture is an ``ibl-pipeline render`` of a bundled sample or a shared scene; the
@@ -127,6 +127,18 @@ def specular_pictures() -> None:
                                                      ["--shading", "pixel", "--specular", "on"]])
 
 
+def look_pictures() -> None:
+    """OpenChessSet's pixel look under quarry_01_1k: the previous default (no occlusion: no
+    shadows, nothing occluding the reflections) beside ``--occlusion transfer`` (sun shadows
+    per pixel from shadow maps, specular occlusion, bounces), its glass pawn tops refracting;
+    CornellBox under quarry with bounces, the sun's patches now per pixel."""
+    chess_side_by_side(DOCS / "chess_look.png", [["--shading", "pixel", "--occlusion", "none"],
+                                                 ["--shading", "pixel", "--occlusion", "transfer"]])
+    render(SHARED / "usd/CornellBox/usdpreviewsurface/cornell-box.usda", "--env", SHARED / "hdr/quarry_01_1k.hdr",
+           "-o", DOCS / "cornellbox_sun_pixel.png", "--size", "360x360", "--shading", "pixel", "--occlusion",
+           "transfer")
+
+
 def probe_pictures() -> None:
     """The courtyard's walk (frames 1, 12, 23): lit by the single dome (top row), by its
     light probes (bottom row): the paper's Fig. 6 for many light situations; and
@@ -150,7 +162,7 @@ def probe_pictures() -> None:
 def main() -> None:
     only = sys.argv[sys.argv.index("--only") + 1] if "--only" in sys.argv else None
     pictures = {"occlusion": occlusion_pictures, "materials": material_pictures, "specular": specular_pictures,
-                "probes": probe_pictures}
+                "probes": probe_pictures, "look": look_pictures}
     if only in pictures:
         pictures[only]()
         for p in DOCS.glob("*.exr"):
@@ -186,6 +198,7 @@ def main() -> None:
     material_pictures()
     specular_pictures()
     probe_pictures()
+    look_pictures()
     for p in DOCS.glob("*.exr"):  # the renders' linear EXRs: not shown here
         p.unlink()
     for p in sorted(DOCS.glob("*.png")):
