@@ -237,21 +237,42 @@ class Renderer:
         self.shadow_fbo.use()
         self.shadow_fbo.clear(depth=1.0)
         ctx.enable(mgl.DEPTH_TEST)
-        ctx.disable(mgl.CULL_FACE)
-        ctx.polygon_offset = 2.0, 4.0  # slope-scaled depth bias against acne
+        ctx.polygon_offset = 1.5, 2.0  # slope-scaled depth bias against acne
+        # The faces turned away from the light cast the shadows of one-sided meshes (a lit
+        # face is then never its own occluder, and a wall meeting a ceiling stays in its
+        # shadow up to the seam); a doubleSided one casts with both (a leaf card).
+        ctx.cull_face = "front"
         for c, vp in enumerate(vps):
             ctx.viewport = (c * tile, 0, tile, tile)
             self.depth_prog["light_vp"].write(vp.T.astype("f4").tobytes())
             for i, (m, s) in enumerate(zip(meshes, shadings)):
-                self._mesh_vao(i, m, s, None, time_index(m.times, time), None, time, depth=True).render(mgl.TRIANGLES)
+                k = time_index(m.times, time)
+                self._cull(m, k)
+                self._mesh_vao(i, m, s, None, k, None, time, depth=True).render(mgl.TRIANGLES)
+        ctx.cull_face = "back"
         ctx.polygon_offset = 0.0, 0.0
         C = len(vps)
         pad = np.zeros((MAX_SUNS, 4, 4), np.float32)
         pad[:C] = np.stack([vp.T for vp in vps])
         prog["light_vp"].write(pad.tobytes())
+        d3 = np.zeros((MAX_SUNS, 3), np.float32)
+        d3[:C] = world
+        prog["sun_dir"].write(d3.tobytes())
         prog["sun_count"].value = C
         radius = max(float(np.linalg.norm(hi - lo)) / 2, 1e-6)
         prog["shadow_texel"].value = 2.0 * radius / tile
+
+    def _cull(self, mesh, k: int) -> None:
+        """Face culling for ``mesh`` at time index ``k``: none for a doubleSided mesh, else its
+        front faces by its orientation and the handedness of its transform."""
+        mgl, ctx = self._mgl, self.ctx
+        if mesh.double_sided:
+            ctx.disable(mgl.CULL_FACE)
+            return
+        ctx.enable(mgl.CULL_FACE)
+        det = np.linalg.det(np.asarray(mesh.l2w[k])[:3, :3])
+        ccw = (mesh.orientation == "rightHanded") == (det > 0)  # docs/conventions.md, "USD"
+        ctx.front_face = "ccw" if ccw else "cw"
 
     def __enter__(self):
         return self
@@ -410,13 +431,7 @@ class Renderer:
                 self._set_specular(prog, mat)
                 prog["specular_ratio"].value = 1.0 if getattr(s, "probe_lit", False) else 0.0
                 prog["sun_mode"].value = int(self.suns is not None and s is not None and s.sun_split is not None)
-            if m.double_sided:
-                ctx.disable(mgl.CULL_FACE)
-            else:
-                ctx.enable(mgl.CULL_FACE)
-                det = np.linalg.det(np.asarray(m.l2w[k])[:3, :3])
-                ccw = (m.orientation == "rightHanded") == (det > 0)  # docs/conventions.md, "USD"
-                ctx.front_face = "ccw" if ccw else "cw"
+            self._cull(m, k)
             vaos[i].render(mgl.TRIANGLES)
         raw = self.fbo.read(components=3, dtype="f4")
         img = np.frombuffer(raw, dtype=np.float32).reshape(H, W, 3)[::-1]

@@ -60,7 +60,7 @@ void main() {}
 # Sun shadows per pixel (sun_mode 1): E = ratio (E_map - sum_c E_c) + sum_c V_c E_c + indirect,
 # the vertices' sky ratio and indirect E interpolated, each cluster's exact diffuse map E_c
 # looked up per fragment and V_c from its shadow map (3x3 hardware-filtered compares, the
-# position offset along the normal by 1.5 shadow texels).
+# position offset along the normal by 0.5 to 2 shadow texels, the more the more the light grazes).
 # Transmission (docs/specular.md, "Transmission"): mixed in by its weight, a dielectric whose
 # reflection is the split sum's and whose transmission is the prefiltered dome along the
 # refracted ray (thin wall: straight through; solid: in and out of a tangent sphere).
@@ -107,6 +107,7 @@ uniform sampler2DArray sun_maps; // the clusters' exact diffuse maps
 uniform sampler2DShadow shadow_atlas;  // one tile per cluster, side by side
 uniform mat4 light_vp[8];
 uniform float shadow_texel;      // world size of a shadow-map texel
+uniform vec3 sun_dir[8];         // world, towards each cluster
 in vec3 v_ind;
 in vec3 v_normal;
 in vec3 v_color;
@@ -169,7 +170,8 @@ vec3 prefiltered(vec3 d, float alpha) {   // specular_maps.level_weights, then t
 }
 
 float sun_visibility(int c, vec3 p, vec3 n) {
-    vec3 q = p + n * (1.5 * shadow_texel);
+    float c_l = clamp(dot(n, sun_dir[c]), 0.0, 1.0);
+    vec3 q = p + n * (shadow_texel * (0.5 + 1.5 * sqrt(1.0 - c_l * c_l)));  // more where the light grazes
     vec4 lp = light_vp[c] * vec4(q, 1.0);
     vec3 t = lp.xyz / lp.w * 0.5 + 0.5;
     if (t.x < 0.0 || t.x > 1.0 || t.y < 0.0 || t.y > 1.0 || t.z > 1.0) return 1.0;
