@@ -462,6 +462,15 @@ def _mtlx_ior(value: str, name: str = "specular_IOR", kind: str = "float"):
     return _mtlx(doc)
 
 
+_NORMAL_MAP_MISSING = ('<?xml version="1.0"?>\n<materialx version="1.39"><nodegraph name="NG"><image name="img" '
+                       'type="vector3"><input name="file" type="filename" value="missing_normal.png" /></image>'
+                       '<normalmap name="nm" type="vector3"><input name="in" type="vector3" nodename="img" />'
+                       '</normalmap><output name="n_out" type="vector3" nodename="nm" /></nodegraph>'
+                       '<standard_surface name="S" type="surfaceshader"><input name="normal" type="vector3" '
+                       'nodegraph="NG" output="n_out" /></standard_surface><surfacematerial name="M" type="material">'
+                       '<input name="surfaceshader" type="surfaceshader" nodename="S" /></surfacematerial></materialx>')
+
+
 def _refs_twice(tmp):
     return ["validate", _sphere(tmp), "--update-refs", tmp / "refs", "--against", tmp / "refs"]
 
@@ -480,6 +489,7 @@ CASES = [
     Case("preview-metallic-nan", _preview_input("metallic", float("nan")), 1, "input metallic = nan is not finite"),
     Case("preview-roughness-above-1", _preview_input("roughness", 2.0), 1, "input roughness = 2 is not within [0.0, 1.0]"),
     Case("mtlx-ior-negative", _mtlx_ior("-1"), 1, "input ior = -1 is not a positive number"),
+    Case("mtlx-normal-map-missing", _mtlx(_NORMAL_MAP_MISSING), 1, "missing_normal.png: texture of MaterialX image img"),
     Case("mtlx-transmission-above-1", _mtlx_ior("1.5", "transmission"), 1,
          "input transmission = 1.5 is not within [0.0, 1.0]"),
     Case("mtlx-transmission-color-above-1", _mtlx_ior("1, 2, 1", "transmission_color", "color3"), 1,

@@ -454,3 +454,53 @@ def test_a_thin_glass_wall_shows_the_dome_behind_it_tinted(tmp_path):
     behind = bg[32, 20:44].mean(axis=1)
     assert np.argmax(behind) != np.argmax(row) and (row[:8].mean() > row[-8:].mean()) != \
         (behind[:8].mean() > behind[-8:].mean())  # the ball inverts left and right
+
+
+def test_a_normal_map_turns_the_shading_normal_along_the_texture_frame(tmp_path, run_cli):
+    """A quad facing +Z whose s runs along +X, with a UsdPreviewSurface normal map of one
+    signed value m = (sin 30°, 0, cos 30°) (a float texture, raw, no scale or bias), under a
+    dome brighter towards +X: per pixel it renders as the same quad without the map whose
+    authored normals are turned 30° towards +X (T m.x + B m.y + N m.z with T = +X, B = +Y)."""
+    from pxr import Sdf, Usd, UsdGeom, UsdShade, Vt
+
+    from stages.envmap import latlong
+
+    white = tmp_path / "white.png"
+    write_image(white, np.full((4, 4, 3), 255, np.uint8), "uint8")
+    d = latlong.texel_directions(128, 64)
+    write_image(tmp_path / "grad.exr", (1.0 + 0.9 * d[..., :1] * np.array([1.0, 0.8, 0.6])).astype(np.float32))
+    m = np.array([np.sin(np.radians(30)), 0.0, np.cos(np.radians(30))])
+    write_image(tmp_path / "nmap.exr", np.tile(m.astype(np.float32), (4, 4, 1)))
+    scenes = {}
+    for name in ("mapped", "turned"):
+        d_ = tmp_path / name
+        d_.mkdir()
+        write_image(d_ / "white.png", np.full((4, 4, 3), 255, np.uint8), "uint8")
+        path = textured_quad_scene(d_, d_ / "white.png")
+        stage = Usd.Stage.Open(str(path))
+        stage.GetPrimAtPath("/World/Dome").GetAttribute("inputs:texture:file").Set(str(tmp_path / "grad.exr"))
+        if name == "mapped":
+            tex = UsdShade.Shader.Define(stage, "/World/Looks/M/Normal")
+            tex.CreateIdAttr("UsdUVTexture")
+            tex.CreateInput("file", Sdf.ValueTypeNames.Asset).Set(str(tmp_path / "nmap.exr"))
+            tex.CreateInput("sourceColorSpace", Sdf.ValueTypeNames.Token).Set("raw")
+            reader = UsdShade.Shader.Get(stage, "/World/Looks/M/St")
+            tex.CreateInput("st", Sdf.ValueTypeNames.Float2).ConnectToSource(reader.ConnectableAPI(), "result")
+            surf = UsdShade.Shader.Get(stage, "/World/Looks/M/Surface")
+            surf.CreateInput("normal", Sdf.ValueTypeNames.Normal3f).ConnectToSource(
+                tex.CreateOutput("rgb", Sdf.ValueTypeNames.Float3))
+        else:
+            UsdGeom.Mesh.Get(stage, "/World/Quad").CreateNormalsAttr(Vt.Vec3fArray([tuple(m[[0, 1, 2]])] * 4))
+        stage.GetRootLayer().Save()
+        _camera(path, z=3.0, x=0.5, y=0.5)
+        scenes[name] = path
+    imgs = {}
+    for name, path in scenes.items():
+        code, _, err = run_cli("render", path, "-o", tmp_path / f"{name}.png", "--size", "32x32", "--shading", "pixel",
+                               "--specular", "off")
+        assert code == 0, err
+        imgs[name] = read_exr(tmp_path / f"{name}.exr")
+    inside = (slice(10, 22), slice(10, 22))
+    flat = imgs["turned"][inside]
+    assert flat.reshape(-1, 3).std(axis=0).max() < 0.01 * flat.mean()  # one normal: one value
+    np.testing.assert_allclose(imgs["mapped"][inside], flat, rtol=0.01)

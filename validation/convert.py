@@ -40,32 +40,36 @@ def dome_texels(dome, j: int = 0, aligned: bool = True) -> np.ndarray:
     return aligned_map(L) if aligned else L
 
 
-def mesh_triangles(mesh, shading, material, k: int, working_space: str):
+def mesh_triangles(mesh, shading, material, k: int, working_space: str, st_source=None):
     """World positions, unit normals and ρ per corner (3 per triangle), triangles wound
-    counter-clockwise about their shading normal: (n_tri·3, 3) arrays each."""
+    counter-clockwise about their shading normal: (n_tri·3, 3) arrays each; with
+    ``st_source`` (st, interpolation) also the texture coordinates per corner (n_tri·3, 2)."""
     from stages.geometry.mesh import triangulate
     from stages.gl.render import mesh_corners
 
-    pos, nrm, _, rho, _, _ = mesh_corners(mesh, shading, material, k, np.pi, working_space)  # scale π: ρ
+    pos, nrm, _, rho, st, _ = mesh_corners(mesh, shading, material, k, np.pi, working_space,
+                                           st_source=st_source)  # scale π: ρ
     tri = triangulate(mesh.face_counts)
-    P, N, R = pos[tri], nrm[tri], rho[tri]
+    P, N, R, S = pos[tri], nrm[tri], rho[tri], st[tri]
     geo = np.cross(P[:, 1] - P[:, 0], P[:, 2] - P[:, 0])
     flip = np.einsum("ij,ij->i", geo, N.sum(axis=1)) < 0
-    P[flip], N[flip], R[flip] = P[flip][:, ::-1], N[flip][:, ::-1], R[flip][:, ::-1]
-    return P.reshape(-1, 3), N.reshape(-1, 3), R.reshape(-1, 3)
+    P[flip], N[flip], R[flip], S[flip] = P[flip][:, ::-1], N[flip][:, ::-1], R[flip][:, ::-1], S[flip][:, ::-1]
+    out = P.reshape(-1, 3), N.reshape(-1, 3), R.reshape(-1, 3)
+    return out if st_source is None else (*out, S.reshape(-1, 2))
 
 
 def mitsuba_mesh(mit, name: str, P: np.ndarray, N: np.ndarray, rho: np.ndarray, two_sided: bool,
-                 bsdf: dict | None = None):
+                 bsdf: dict | None = None, uv: np.ndarray | None = None):
     """An unwelded ``mi.Mesh`` (one vertex per corner) with a diffuse BSDF of per-vertex ρ,
-    or ``bsdf`` (a dict whose colour input is the per-vertex ``vertex_color`` attribute)."""
+    or ``bsdf`` (a dict whose colour input is the per-vertex ``vertex_color`` attribute);
+    ``uv`` (n, 2): Mitsuba texture coordinates per corner (v down the image)."""
     mi = mit.mi
     if bsdf is None:
         bsdf = {"type": "diffuse", "reflectance": {"type": "mesh_attribute", "name": "vertex_color"}}
     props = mi.Properties()
     props["bsdf"] = mi.load_dict({"type": "twosided", "bsdf": bsdf} if two_sided else bsdf)
     n = len(P)
-    mesh = mi.Mesh(name, n, n // 3, props=props, has_vertex_normals=True)
+    mesh = mi.Mesh(name, n, n // 3, props=props, has_vertex_normals=True, has_vertex_texcoords=uv is not None)
     params = mi.traverse(mesh)
     # The buffers' own types: mi.Float is an array under llvm/cuda variants but a plain
     # float under scalar ones, whose mesh buffers are drjit.scalar.ArrayXf/ArrayXu.
@@ -73,17 +77,22 @@ def mitsuba_mesh(mit, name: str, P: np.ndarray, N: np.ndarray, rho: np.ndarray, 
     params["vertex_positions"] = Floats(np.ascontiguousarray(P, dtype=np.float32).ravel())
     params["faces"] = UInts(np.arange(n, dtype=np.uint32))
     params["vertex_normals"] = Floats(np.ascontiguousarray(N, dtype=np.float32).ravel())
+    if uv is not None:
+        params["vertex_texcoords"] = Floats(np.ascontiguousarray(uv, dtype=np.float32).ravel())
     params.update()
     mesh.add_attribute("vertex_color", 3, Floats(np.ascontiguousarray(rho, dtype=np.float32).ravel()))
     return mesh
 
 
 def scene_shapes(mit, meshes, shadings, materials: dict, working_space: str, k_of=lambda m: 0,
-                 specular=None) -> dict:
+                 specular=None, normal_maps: bool = False) -> dict:
     """Mitsuba meshes for every lit mesh, keyed ``mesh_0000`` ... (for load_dict); ρ from
     ``materials`` (mesh path -> MeshMaterial). ``specular`` (the split-sum table, or
     ``("principled", table)``) gives each mesh with a lobe our model as a Mitsuba BSDF
-    (validation.mitsuba_bsdf), or Mitsuba's own ``principled`` (validation.specular)."""
+    (validation.mitsuba_bsdf), or Mitsuba's own ``principled`` (validation.specular);
+    ``normal_maps`` wraps the BSDF of a mesh whose look has a normal map in Mitsuba's
+    ``normalmap`` (the map's signed normals encoded (n + 1)/2, raw; the mesh's st as Mitsuba
+    UVs, t flipped: Mitsuba's image rows run down), as a per-pixel render shades it."""
     from validation import specular as spec_check
 
     out = {}
@@ -95,7 +104,13 @@ def scene_shapes(mit, meshes, shadings, materials: dict, working_space: str, k_o
         mitsuba_bsdf.register(mit)
     for i, (m, s) in enumerate(zip(meshes, shadings)):
         mat = materials[m.path]
-        P, N, R = mesh_triangles(m, s, mat, k_of(m), working_space)
+        nmap = mat.normal_map if normal_maps else None
+        if nmap is None:
+            P, N, R = mesh_triangles(m, s, mat, k_of(m), working_space)
+            uv = None
+        else:
+            P, N, R, S = mesh_triangles(m, s, mat, k_of(m), working_space, (nmap.st, nmap.st_interpolation))
+            uv = np.stack([S[:, 0], 1.0 - S[:, 1]], axis=1)
         bsdf = spec_check.principled(mat) if table is not None else None
         if bsdf is not None and principled:
             R = spec_check.base_colours(mat, R, bsdf)
@@ -110,10 +125,17 @@ def scene_shapes(mit, meshes, shadings, materials: dict, working_space: str, k_o
             if glass is not None:
                 t = float(np.clip(mat.specular.transmission, 0.0, 1.0))
                 bsdf = glass if t >= 1.0 else {"type": "blendbsdf", "weight": t, "bsdf_0": bsdf, "bsdf_1": glass}
+        two_sided = m.double_sided and (bsdf is None or bsdf.get("type") not in ("dielectric", "roughdielectric",
+                                                                                  "thindielectric", "blendbsdf"))
+        if nmap is not None:
+            base = bsdf if bsdf is not None else {"type": "diffuse",
+                                                  "reflectance": {"type": "mesh_attribute", "name": "vertex_color"}}
+            encoded = np.ascontiguousarray(np.clip((nmap.image + 1.0) / 2.0, 0.0, 1.0), np.float32)
+            bsdf = {"type": "normalmap", "bsdf": base,
+                    "normalmap": {"type": "bitmap", "bitmap": mit.mi.Bitmap(encoded), "raw": True,
+                                  "filter_type": "bilinear", "wrap_mode": "repeat"}}
         if len(P):
-            two_sided = m.double_sided and (bsdf is None or bsdf.get("type") not in ("dielectric", "roughdielectric",
-                                                                                      "thindielectric", "blendbsdf"))
-            out[f"mesh_{i:04d}"] = mitsuba_mesh(mit, m.path, P, N, R, two_sided, bsdf)
+            out[f"mesh_{i:04d}"] = mitsuba_mesh(mit, m.path, P, N, R, two_sided, bsdf, uv)
     return out
 
 

@@ -104,6 +104,33 @@ def corner_visibility(mesh, shading, k: int, time=None) -> np.ndarray:
     return np.asarray(pv.values[ks], dtype=np.float64)[emap if pv.indices is None else pv.indices[emap]].reshape(-1, 1)
 
 
+def corner_tangents(mesh, pos: np.ndarray, normals: np.ndarray, st: np.ndarray) -> np.ndarray:
+    """Per face-vertex corner the tangent frame a normal map is laid along: (n_fv, 4), the
+    unit tangent (the direction of increasing s, ``dP/ds`` of the triangles around the
+    corner's point, made orthogonal to the corner's normal) and the handedness ±1 of
+    (T, N × T, N) against ``dP/dt`` (Lengyel's per-triangle tangents, summed per point;
+    zeros where the texture coordinates are degenerate)."""
+    tri = triangulate(mesh.face_counts)
+    p0, p1, p2 = pos[tri[:, 0]], pos[tri[:, 1]], pos[tri[:, 2]]
+    s0, s1, s2 = st[tri[:, 0]], st[tri[:, 1]], st[tri[:, 2]]
+    e1, e2, d1, d2 = p1 - p0, p2 - p0, s1 - s0, s2 - s0
+    det = d1[:, 0] * d2[:, 1] - d2[:, 0] * d1[:, 1]
+    r = np.divide(1.0, det, out=np.zeros_like(det), where=np.abs(det) > 1e-20)[:, None]
+    T = (e1 * d2[:, 1:2] - e2 * d1[:, 1:2]) * r
+    B = (e2 * d1[:, 0:1] - e1 * d2[:, 0:1]) * r
+    point = np.asarray(mesh.face_indices)
+    Tp, Bp = np.zeros((mesh.n_points, 3)), np.zeros((mesh.n_points, 3))
+    for c in range(3):
+        np.add.at(Tp, point[tri[:, c]], T)
+        np.add.at(Bp, point[tri[:, c]], B)
+    t, b = Tp[point], Bp[point]
+    t = t - normals * (t * normals).sum(axis=1, keepdims=True)
+    n = np.linalg.norm(t, axis=1, keepdims=True)
+    t = np.divide(t, n, out=np.zeros_like(t), where=n > 1e-12)
+    sign = np.where((np.cross(normals, t) * b).sum(axis=1) < 0, -1.0, 1.0)
+    return np.concatenate([t, sign[:, None]], axis=1)
+
+
 def corner_sun(mesh, shading, k: int, time=None):
     """Per face-vertex corner, the vertices' sky ratio and indirect E of
     ``shading.sun_split`` ((n_fv, 3) each: the per-pixel sun shadows' inputs), or None."""
@@ -326,7 +353,16 @@ class Renderer:
         spec = material.specular if self.specular_maps is not None else None
         if spec is not None and spec.texture is not None:
             return spec.st, spec.st_interpolation
+        nmap = self._normal_map(material)
+        if nmap is not None:
+            return nmap.st, nmap.st_interpolation
         return None
+
+    def _normal_map(self, material):
+        """The material's normal map a pixel render perturbs the shading normal by, or None."""
+        if self.shading != "pixel" or material is None:
+            return None
+        return material.normal_map
 
     def _mesh_vao(self, i, mesh, shading, material, k, diffuse, time=None, depth: bool = False):
         """Vertex and index buffers of mesh ``i`` at time index ``k`` (kept for static meshes),
@@ -344,13 +380,15 @@ class Renderer:
             ind = np.zeros((len(pos), 3)) if sun is None else sun[1]
             if sun is not None:
                 ratio = sun[0]  # the sky's share alone: the clusters are shadowed per fragment
-            data = np.concatenate([pos, nrm, col, st, ratio, ao, ind], axis=1).astype("f4")
+            nmap = self._normal_map(material)
+            tan = np.zeros((len(pos), 4)) if nmap is None else corner_tangents(mesh, pos, nrm, st)
+            data = np.concatenate([pos, nrm, col, st, ratio, ao, ind, tan], axis=1).astype("f4")
             tri = triangulate(mesh.face_counts).astype("i4")
             vbo, ibo = self.ctx.buffer(data.tobytes()), self.ctx.buffer(tri.tobytes())
-            vao = self.ctx.vertex_array(self.prog, [(vbo, "3f 3f 3f 2f 3f 1f 3f", "in_pos", "in_normal", "in_color",
-                                                     "in_st", "in_ratio", "in_ao", "in_ind")], ibo)
+            vao = self.ctx.vertex_array(self.prog, [(vbo, "3f 3f 3f 2f 3f 1f 3f 4f", "in_pos", "in_normal", "in_color",
+                                                     "in_st", "in_ratio", "in_ao", "in_ind", "in_tangent")], ibo)
             dvao = None if self.suns is None else \
-                self.ctx.vertex_array(self.depth_prog, [(vbo, "3f 60x", "in_pos")], ibo)
+                self.ctx.vertex_array(self.depth_prog, [(vbo, "3f 76x", "in_pos")], ibo)
             if len(mesh.times) > 1 or len(shading.times) > 1:  # animated: rebuilt per frame, released at the next one
                 self._transient += [o for o in (vao, dvao, vbo, ibo) if o is not None]
                 self._frame_depth[key] = dvao
@@ -428,6 +466,14 @@ class Renderer:
                 m2w = color.primaries_matrix(tex.color_space, self.working_space)
                 prog["tex_to_working"].write(np.ascontiguousarray(m2w.T, dtype="f4").tobytes())
             if self.shading == "pixel":
+                nmap = self._normal_map(mat)
+                prog["normal_mapped"].value = int(nmap is not None)
+                if nmap is not None:
+                    key = id(nmap.image)
+                    if key not in self._albedo_textures:
+                        self._albedo_textures[key] = self._float_texture(nmap.image, 3, linear=False)
+                    self._albedo_textures[key].use(15)
+                    prog["normal_tex"].value = 15
                 self._set_specular(prog, mat)
                 prog["specular_ratio"].value = 1.0 if getattr(s, "probe_lit", False) else 0.0
                 prog["sun_mode"].value = int(self.suns is not None and s is not None and s.sun_split is not None)

@@ -17,6 +17,7 @@ in vec2 in_st;
 in vec3 in_ratio;
 in float in_ao;
 in vec3 in_ind;
+in vec4 in_tangent;
 out vec3 v_normal;
 out vec3 v_color;
 out vec2 v_st;
@@ -24,6 +25,7 @@ out vec3 v_ratio;
 out float v_ao;
 out vec3 v_pos;
 out vec3 v_ind;
+out vec4 v_tangent;
 void main() {
     gl_Position = view_proj * vec4(in_pos, 1.0);
     v_pos = in_pos;
@@ -33,6 +35,7 @@ void main() {
     v_ratio = in_ratio;
     v_ao = in_ao;
     v_ind = in_ind;
+    v_tangent = in_tangent;
 }
 """
 
@@ -61,6 +64,9 @@ void main() {}
 # the vertices' sky ratio and indirect E interpolated, each cluster's exact diffuse map E_c
 # looked up per fragment and V_c from its shadow map (3x3 hardware-filtered compares, the
 # position offset along the normal by 0.5 to 2 shadow texels, the more the more the light grazes).
+# Normal maps (docs/specular.md, "Normal maps"): the interpolated normal turned by the
+# texture's signed tangent-space normal in the frame (T, sign N x T, N) of the corners'
+# tangents, for the diffuse and the specular lookups alike.
 # Transmission (docs/specular.md, "Transmission"): mixed in by its weight, a dielectric whose
 # reflection is the split sum's and whose transmission is the prefiltered dome along the
 # refracted ray (thin wall: straight through; solid: in and out of a tangent sphere).
@@ -107,6 +113,9 @@ uniform sampler2DArray sun_maps; // the clusters' exact diffuse maps
 uniform sampler2DShadow shadow_atlas;  // one tile per cluster, side by side
 uniform mat4 light_vp[8];
 uniform float shadow_texel;      // world size of a shadow-map texel
+uniform int normal_mapped;       // 1: the shading normal perturbed by normal_tex along v_tangent
+uniform sampler2D normal_tex;    // signed tangent-space normals (x along s, y along t)
+in vec4 v_tangent;
 uniform vec3 sun_dir[8];         // world, towards each cluster
 in vec3 v_ind;
 in vec3 v_normal;
@@ -190,6 +199,13 @@ void main() {
     if (pixel_mode == 0) { frag = vec4(v_color, 1.0); return; }
     vec3 n = normalize(v_normal);
     if (!gl_FrontFacing) n = -n;
+    if (normal_mapped == 1 && dot(v_tangent.xyz, v_tangent.xyz) > 1e-12) {
+        vec3 t = normalize(v_tangent.xyz - n * dot(n, v_tangent.xyz));
+        vec3 b = cross(n, t) * (v_tangent.w < 0.0 ? -1.0 : 1.0);
+        vec3 m = texel_at(normal_tex, ivec2(0, 0), v_st).xyz;
+        vec3 pn = t * m.x + b * m.y + n * m.z;
+        if (dot(pn, pn) > 1e-12) n = normalize(pn);
+    }
     vec2 uvd = latlong_uv(world_to_dome * n);
     vec3 E;
     if (sun_mode == 1) {

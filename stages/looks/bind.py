@@ -22,6 +22,7 @@ Product ``materials``: ``{mesh path: MeshMaterial}``.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -228,7 +229,31 @@ def material_of(prim, mesh, surface: Surface | None, reason: str | None, working
         return _display_color(prim, mesh, reason)
     out = _material_of(prim, mesh, surface, working, images, memo, note, sampled)
     out.specular_fn = lambda: _specular(prim, mesh, surface, note)
+    if surface.normal_map is not None:
+        out.normal_fn = lambda: _normal_texture(prim, mesh, surface)
     return out
+
+
+@dataclass(eq=False)
+class NormalTexture:
+    """A surface's normal map baked onto a texel grid: ``image`` (H, W, 3) float32 signed
+    tangent-space normals (x along the texture's s, y along t, z the surface normal; row 0 at
+    st t = 1, repeating), with the mesh's texture coordinates per element of
+    ``st_interpolation`` (docs/specular.md, "Normal maps")."""
+
+    image: np.ndarray
+    st: np.ndarray
+    st_interpolation: str
+
+
+def _normal_texture(prim, mesh, surface: Surface) -> NormalTexture | None:
+    field = surface.normal_map
+    st, interp = _st(prim, mesh, field.st_name, field.st_fallback)
+    if interp == "constant":
+        return None  # no texture coordinates to lay a tangent frame along
+    if "normal" not in surface.baked:
+        surface.baked["normal"] = np.ascontiguousarray(field.bake(BAKE_SIDE)[..., :3], np.float32)
+    return NormalTexture(surface.baked["normal"], st.astype(np.float64), interp)
 
 
 def _material_of(prim, mesh, surface: Surface, working: str, images: Images, memo: dict | None,

@@ -422,8 +422,19 @@ class MeshMaterial:
     texture_fn: Callable | None = None
     surface: Surface | None = None
     specular_fn: Callable | None = None
+    normal_fn: Callable | None = None
     _texture: object = field(default=None, repr=False)
     _specular: object = field(default=None, repr=False)
+    _normal: object = field(default=None, repr=False)
+
+    @property
+    def normal_map(self):
+        """The surface's normal map for per-pixel renders (a ``bind.NormalTexture``: signed
+        tangent-space normals on a texel grid, with the mesh's texture coordinates), or None;
+        made when first asked for."""
+        if self._normal is None and self.normal_fn is not None:
+            self._normal = self.normal_fn() or False
+        return self._normal or None
 
     @property
     def albedo_texture(self):

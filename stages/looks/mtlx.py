@@ -389,7 +389,14 @@ class _Graph:
         return self.input(node, "in", channels)
 
     def _normalmap(self, node, channels):
-        return self.input(node, "in", 3)
+        """The tangent-space normal, decoded as MaterialX's ``normalmap`` defines it:
+        ``(2 in − 1)`` with x and y times ``scale`` (docs/specular.md, "Normal maps")."""
+        v = self.input(node, "in", 3)
+        sc = node.getInput("scale")
+        s = float(self.numbers(sc, 1)[0]) if sc is not None else 1.0
+        if v is None:
+            return None
+        return combine(lambda x: (2.0 * broadcast(x, 3) - 1.0) * np.array([s, s, 1.0]), v, channels=3)
 
     def _extract(self, node, channels):
         src = node.getInput("in")

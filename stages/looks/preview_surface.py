@@ -163,7 +163,8 @@ def preview_surface(shader, images: Images, working: str, where: str) -> Surface
         cutout = (params["opacity"], threshold)  # an alpha cut-out of the albedo texture (foliage cards)
     for name, default in PREVIEW_DEFAULTS.items():
         params.setdefault(name, Const(np.asarray(default, float)))
-    surface = Surface("UsdPreviewSurface", str(shader.GetPath()), params, Const(np.zeros(3)), None, cutout, notes)
+    surface = Surface("UsdPreviewSurface", str(shader.GetPath()), params, Const(np.zeros(3)), _normal_input(
+        shader, images, working, where), cutout, notes)
     base, metallic = surface.param("base_color"), surface.param("metallic")
     workflow = surface.param("use_specular_workflow")
     if isinstance(workflow, Const) and workflow.value[0] >= 0.5:
@@ -173,6 +174,23 @@ def preview_surface(shader, images: Images, working: str, where: str) -> Surface
     else:
         surface.diffuse_albedo = combine(lambda b, m: b * (1.0 - m[..., :1]), base, metallic, channels=3)
     return surface
+
+
+def _normal_input(shader, images: Images, working: str, where: str) -> Field | None:
+    """The ``normal`` input when a UsdUVTexture's rgb drives it: the tangent-space normal
+    after the texture's scale and bias (the spec's (2, 2, 2, 1) / (−1, −1, −1, 0) for an
+    8-bit map), read raw; None for a constant (the geometric normal)."""
+    from pxr import UsdShade
+
+    inp = shader.GetInput("normal")
+    attrs = inp.GetValueProducingAttributes() if inp else []
+    if not attrs or not UsdShade.Output.IsOutput(attrs[0]):
+        return None
+    tex = UsdShade.Shader(attrs[0].GetPrim())
+    if not tex or tex.GetShaderId() != "UsdUVTexture" or attrs[0].GetName().split(":")[-1] != "rgb":
+        return None
+    v = _texture_value(tex, "rgb", 3, images, working, where)
+    return v if isinstance(v, Field) else None
 
 
 def _base_texture_path(shader):
