@@ -145,6 +145,43 @@ def bench_render(results):
                   f"first frame with upload {first * 1e3:.0f} ms")
 
 
+def bench_pixel_look(results):
+    """OpenChessSet (pawns expanded) under quarry_01_1k, ``--occlusion transfer``, pixel
+    shading with its lobes at 1280x720: a frame with every per-pixel feature (the clusters'
+    shadow maps, normal maps, transmission) against the same frame without them (the pixel
+    frame before they were added: no shadows argument, no normal map, no transmission), in
+    one context each, steady frames (target <= 2x)."""
+    import dataclasses
+    import io
+
+    from pipeline.run import RunOptions, run
+    from stages.gl.camera import frame_bounds, scene_bounds
+    from stages.gl.render import Renderer
+
+    res = run(RunOptions(scene=SHARED / "usd/OpenChessSet/chess_set.usda", env=SHARED / "hdr/quarry_01_1k.hdr",
+                         expand_instancers=True, occlusion="transfer", shading="pixel", cache_dir=None,
+                         wants=frozenset({"vertex_values", "specular_maps", "shadows"})), stream=io.StringIO())
+    scene, shadings, ws = res["scene"], res["vertex_values"], res.options.color_space
+    camera = frame_bounds(*scene_bounds(scene.meshes), 1280 / 720, scene.up_axis)
+    plain = {}
+    for path, mat in res["materials"].items():
+        spec = mat.specular
+        lobe = None if spec is None else dataclasses.replace(spec, transmission=0.0)
+        plain[path] = dataclasses.replace(mat, normal_fn=None, _normal=None, specular_fn=(lambda s=lobe: s),
+                                          _specular=None)
+    times = {}
+    for name, mats, shadows in (("plain", plain, None), ("all", res["materials"], res.products.get("shadows"))):
+        with Renderer((1280, 720), res["radiance"], res["diffuse_maps"].by_dome, "pixel", ws, res["specular_maps"],
+                      shadows) as r:
+            r.frame(scene.meshes, shadings, camera, mats)
+            times[name], _ = timed(lambda: r.frame(scene.meshes, shadings, camera, mats), repeat=3)
+    results["render_pixel_look_1280x720"] = {"all_seconds": times["all"], "plain_seconds": times["plain"],
+                                            "ratio": times["all"] / times["plain"]}
+    print(f"render OpenChessSet 1280x720 pixel with shadow maps, normal maps and transmission: {times['all'] * 1e3:.0f} "
+          f"ms per frame = {times['all'] / times['plain']:.2f}x the same frame without them "
+          f"({times['plain'] * 1e3:.0f} ms) [target <= 2x]")
+
+
 def bench_reference(results):
     """Mitsuba reference cost: 1,000 vertices x 4,096 MIS samples on quarry_01_1k (target:
     <= 1 s warm with LLVM), its noise, and the ratio to our exact bake + lookup at the same
@@ -303,7 +340,7 @@ def main(argv=None) -> int:
         "bake": lambda: bench_bake(results),
         "e2e": lambda: bench_end_to_end(results),
         "huge": lambda: bench_huge_map(results),
-        "render": lambda: bench_render(results),
+        "render": lambda: (bench_render(results), bench_pixel_look(results)),
         "reference": lambda: bench_reference(results),
         "occlusion": lambda: _module("occlusion", results, "bench_chess", "bench_growth", "bench_throughput"),
         "materials": lambda: _module("materials", results, "bench_chess"),

@@ -201,7 +201,7 @@ class Renderer:
         if self.specular_maps is not None:
             self._upload_specular(self.specular_maps)
         self.suns = None
-        if shading == "pixel" and shadows is not None and shadows.domes and shadows.domes[0].maps:
+        if shading == "pixel" and shadows is not None and shadows.domes and getattr(shadows.domes[0], "pixel", None):
             self._upload_suns(shadows.domes[0], tex_limit)
         else:  # the shadow samplers' units hold textures of their types all the same (a draw is invalid otherwise)
             self.sun_tex = ctx.texture_array((1, 1, 1), 3, np.zeros(3, np.float32).tobytes(), dtype="f4")
@@ -237,7 +237,8 @@ class Renderer:
         """The first dome's bright clusters (the shadows stage's split): their exact diffuse
         maps as one texture array, and a depth texture holding one shadow-map tile each."""
         ctx, mgl = self.ctx, self._mgl
-        maps = src.maps[:MAX_SUNS]
+        chosen = list(src.pixel)[:MAX_SUNS]  # the others stay in the vertices' sky ratio
+        maps = [src.maps[c] for c in chosen]
         stack = np.ascontiguousarray(np.stack([np.asarray(m.E, np.float32) for m in maps]))  # (C, H, W, 3)
         C, h, w = stack.shape[:3]
         self.sun_tex = ctx.texture_array((w, h, C), 3, stack.tobytes(), dtype="f4")
@@ -250,7 +251,7 @@ class Renderer:
         self.shadow_tex.repeat_x, self.shadow_tex.repeat_y = False, False
         self.shadow_fbo = ctx.framebuffer(depth_attachment=self.shadow_tex)
         self.depth_prog = ctx.program(vertex_shader=shaders.DEPTH_VS, fragment_shader=shaders.DEPTH_FS)
-        self.suns = (np.asarray(src.directions, np.float64)[:C], tile)
+        self.suns = (np.asarray(src.directions, np.float64)[chosen], tile)
 
     def _shadow_maps(self, meshes, shadings, w2d: np.ndarray, time) -> None:
         """Each cluster's shadow map for this frame (the lit geometry's bounding sphere seen

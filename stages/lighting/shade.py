@@ -170,15 +170,17 @@ def shade_occluded(mesh, domes, maps, occ: Occlusion):
     """E, diffuse-weighted E, the unoccluded E, zero normals, clamped values, the extra
     primvars of one mesh under the ``ao`` or ``transfer`` model, at every traced time, and
     for ``transfer`` under one dome with bright clusters the sunlight (T, n, 3) pair
-    (``Σ_c E_c(N)``, ``Σ_c V_c E_c(N)``, the dome's scale in) that a pixel render shadows per
-    fragment instead (:func:`sky_ratio`), else None."""
+    (``Σ_c E_c(N)``, ``Σ_c V_c E_c(N)`` over the dome split's ``pixel`` clusters
+    (:func:`stages.lighting.shadows.pixel_clusters`), the dome's scale in) that a pixel render
+    shadows per fragment instead (:func:`sky_ratio`), else None."""
     vis = occ.visibility
     times = vis.times
     T, n = len(times), mesh.local_normals[0].shape[0]
     E, Ed, Eu = (np.zeros((T, n, 3)) for _ in range(3))
-    sun = None
+    sun, per_pixel = None, ()
     if occ.model == "transfer" and occ.probes is None and len(domes) == 1 and occ.shadows.domes[0].maps:
-        sun = (np.zeros((T, n, 3), np.float32), np.zeros((T, n, 3), np.float32))
+        per_pixel = set(occ.shadows.domes[0].pixel)
+        sun = (np.zeros((T, n, 3), np.float32), np.zeros((T, n, 3), np.float32)) if per_pixel else None
     degenerate = clamped = 0
     transfer = np.zeros((T, n, (occ.order + 1) ** 2), np.float32) if occ.write_transfer else None
     for ti, t in enumerate(times):
@@ -216,7 +218,7 @@ def shade_occluded(mesh, domes, maps, occ: Occlusion):
                 for c, cmap in enumerate(src.maps):
                     ec = _lookup(cmap, N, w2d)
                     lost += (~V[:, c])[:, None] * ec
-                    if sun is not None:
+                    if sun is not None and c in per_pixel:
                         ec = ec * dome.scale[j]
                         ec[bad] = 0.0
                         sun[0][ti] += ec

@@ -38,15 +38,33 @@ SHARED_DIRECTION = 0.9999
 REMAINDER_WIDTH = 256
 
 
+#: A pixel render shadows per fragment (from a shadow map each) the clusters holding at
+#: least this share of the clusters' power; the rest keep their per-vertex shadow rays.
+PIXEL_SHARE = 0.05
+
+
+def pixel_clusters(maps: list) -> list[int]:
+    """The indices of the clusters (their exact diffuse ``maps``) a pixel render shadows per
+    fragment: those holding at least :data:`PIXEL_SHARE` of the clusters' power (a sun, not
+    the bright clouds beside it)."""
+    # ∫ E_c(N) dN = π × the cluster's power for a cluster's exact diffuse map
+    power = np.array([float((m.E.mean(axis=2) * latlong.row_solid_angles(m.E.shape[1], m.E.shape[0])[:, None]).sum())
+                      for m in maps]) if maps else np.zeros(0)
+    total = power.sum()
+    return [int(c) for c in np.nonzero(power >= PIXEL_SHARE * total)[0]] if total > 0 else []
+
+
 @dataclass(eq=False)
 class DomeSources:
     """One dome's split: cluster directions (C, 3) in the dome frame, their exact diffuse
-    maps, and the rest's SH coefficients in world axes per dome time (T, nc, 3)."""
+    maps, and the rest's SH coefficients in world axes per dome time (T, nc, 3); ``pixel``
+    the clusters a pixel render shadows per fragment (:func:`pixel_clusters`)."""
 
     directions: np.ndarray
     maps: list
     rest_world_lm: np.ndarray
     power_share: float  # of the dome's power held by the clusters
+    pixel: list = field(default_factory=list)
 
 
 @dataclass(eq=False)
@@ -86,7 +104,7 @@ def split_dome(dome, order: int, size: tuple[int, int], min_share: float = 0.0) 
     total = (L * latlong.row_solid_angles(L.shape[1], L.shape[0])[:, None, None]).sum(axis=(0, 1))
     held = sum((c.power for c in clusters), np.zeros(3))
     dirs_c = np.array([c.direction for c in clusters]).reshape(-1, 3)
-    return DomeSources(dirs_c, maps, rest_lm, float(np.max(held / np.maximum(total, 1e-300))))
+    return DomeSources(dirs_c, maps, rest_lm, float(np.max(held / np.maximum(total, 1e-300))), pixel_clusters(maps))
 
 
 def cast_shadows(vis, domes, order: int, size: tuple[int, int], ctx, min_share: float = 0.0) -> Shadows:
