@@ -4,8 +4,9 @@ Product ``visibility``: a :class:`stages.lighting.visibility.Visibility` (docs/o
 per receiver, the visible fraction, the bent normal and, for ``--occlusion transfer``, the
 occluded SH transfer. It carries the model and ray settings to the stages that use it
 (shadows, shade, write), so the ``--occlusion*`` options are declared and read here alone.
-Under light probes (docs/probes.md) the rays hit the moving meshes alone and no bounces
-are taken: the probes already hold the static set's shadows and reflected light.
+Under light probes (docs/probes.md) the rays hit the moving meshes alone: the probes already
+hold the static set's shadows and reflected light; the bounces are then the light the
+actors reflect, onto themselves and onto the set.
 Cached on the geometry and the ray settings, never on a dome.
 """
 
@@ -68,11 +69,6 @@ def _run(inputs: dict, opts, ctx) -> dict:
     scene = inputs["scene"]
     under_probes = opts.probes == "on" and bool(scene.probes)
     bounces = bounces_of(opts)
-    if under_probes and bounces and opts.occlusion == "transfer":
-        if opts.bounces is not None:
-            ctx.warn(f"--bounces {opts.bounces}: under light probes no bounces are taken (the probes hold the "
-                     "light the set reflects)")
-        bounces = 0
     return {"visibility": trace_scene(scene, opts.occlusion, opts.occlusion_rays, opts.occlusion_order, ctx, bounces,
                                       moving_only=under_probes)}
 

@@ -509,8 +509,10 @@ def test_a_probe_at_a_nan_position_is_one_line_naming_it(tmp_path, run_cli):
 
 def test_transfer_under_one_probe_equals_the_dome_s_for_a_moving_mesh(tmp_path, run_cli):
     """A moving torus (its own occluder: no static set) under one probe with the dome's
-    texture: --occlusion transfer under the probe equals the dome's transfer without bounces
-    (the probe's sun cluster and rest are the dome's)."""
+    texture: --occlusion transfer under the probe equals the dome's transfer, without bounces
+    (the probe's sun cluster and rest are the dome's) and with them (the torus lights its own
+    inside: under probes the actors' bounces are taken; their big triangles read corners, not
+    source grids, hence 3%)."""
     from pxr import Usd, UsdGeom
 
     from samples.make_samples import define_dome, define_mesh, new_stage, sky_with_sun, torus
@@ -533,16 +535,20 @@ def test_transfer_under_one_probe_equals_the_dome_s_for_a_moving_mesh(tmp_path, 
     p_stage.GetRootLayer().subLayerPaths.append("./torus.usda")
     _probe(p_stage, "/Probes/P", "./sky.exr", (0.0, 0.0, 0.0))
     p_stage.GetRootLayer().Save()
-    code, _, err = run_cli("run", probed, "--occlusion", "transfer", "-o", tmp_path / "a.usda")
-    assert code == 0, err
-    code, _, err = run_cli("run", scene, "--occlusion", "transfer", "--bounces", "0", "-o", tmp_path / "b.usda")
-    assert code == 0, err
+    for src, bounces, out in ((probed, "0", "a"), (scene, "0", "b"), (probed, "auto", "c"), (scene, "auto", "d")):
+        code, _, err = run_cli("run", src, "--occlusion", "transfer", "--bounces", bounces, "-o", tmp_path / f"{out}.usda")
+        assert code == 0, err
     for t in (1, 2):
         a = read_primvar(tmp_path / "a.usda", "/World/Spin/Torus", time=t)[0]
         b = read_primvar(tmp_path / "b.usda", "/World/Spin/Torus", time=t)[0]
         np.testing.assert_allclose(a, b, atol=0.01 * b.max())
     E_none = read_primvar(tmp_path / "b.usda", "/World/Spin/Torus", time=1)[0]
     assert np.abs(a - E_none).max() > 0.0  # (a real difference from frame to frame, not one frame twice)
+    c = read_primvar(tmp_path / "c.usda", "/World/Spin/Torus", time=1)[0]
+    d = read_primvar(tmp_path / "d.usda", "/World/Spin/Torus", time=1)[0]
+    direct = read_primvar(tmp_path / "a.usda", "/World/Spin/Torus", time=1)[0]
+    assert (c - direct).max() > 0.02 * direct.max()  # the inside of the ring lit by the ring
+    np.testing.assert_allclose(c, d, atol=0.03 * d.max())
 
 
 def test_an_actor_shadows_the_set_under_probes_with_transfer(tmp_path, run_cli):

@@ -77,12 +77,15 @@ class Topology:
         return int(self.corner_offsets[-1])
 
 
-def topology(meshes, sources=None) -> Topology:
+def topology(meshes, sources=None, occluding=None) -> Topology:
     """:class:`Topology` of ``meshes`` (receiver meshes, one element per position) followed by
     the source meshes of ``sources`` (per mesh, a :class:`stages.lighting.refine.Sources` or
     None); the triangles are the meshes' own (the occluders), read from the sources where
-    a triangle has them."""
+    a triangle has them. ``occluding`` (one bool per mesh; all by default): the meshes whose
+    triangles the rays hit (under light probes the moving ones), in
+    :func:`stages.geometry.rays.world_triangles` order of those alone."""
     sources = sources or [None] * len(meshes)
+    occluding = [True] * len(meshes) if occluding is None else list(occluding)
     extra = [s.mesh for s in sources if s is not None]
     everyone = list(meshes) + extra
     tris, corner_el, e_off, c_off = [], [], [0], [0]
@@ -104,6 +107,8 @@ def topology(meshes, sources=None) -> Topology:
             level.append(s.level.astype(np.int32))
             sub.append(np.where(s.sub_corner >= 0, s.sub_corner + c_off[k], -1))
             k += 1
+    keep = [i for i in range(len(meshes)) if occluding[i]]
+    tris, level, sub = [tris[i] for i in keep], [level[i] for i in keep], [sub[i] for i in keep]
     return Topology(np.concatenate(tris) if tris else np.zeros((0, 3), np.int64),
                     np.concatenate(corner_el) if corner_el else np.zeros(0, np.int64), np.array(e_off),
                     np.array(c_off),

@@ -184,18 +184,20 @@ def trace_scene(scene, model: str, rays: int, order: int, ctx, bounces: int | st
     ``transfer`` model and, with ``bounces``, each configuration's bounce operator
     (:mod:`stages.lighting.bounce`); cached per configuration on the geometry and the ray
     settings. ``moving_only`` (under light probes) traces against the moving meshes alone:
-    an actor shadows itself and the set, the probes hold the rest."""
+    an actor shadows itself and the set, and with bounces lights itself and the set by
+    the light it reflects; the probes hold the rest."""
     meshes = [per_position(m) for m in scene.meshes]
     blockers = [m for m in meshes if not is_static(m)] if moving_only else meshes
     order = order if model == "transfer" else None
     nc = None if order is None else (order + 1) ** 2
     times = scene_times(meshes)
     sources = []
-    if bounces:
+    occluding = [any(m is b for b in blockers) for m in meshes]
+    if bounces and not moving_only:  # (under probes the actors' corners are read: their points carry no weights)
         from stages.lighting import refine
 
         sources = refine.scene_sources(meshes)
-    topo = bounce.topology(meshes, sources) if bounces else None
+    topo = bounce.topology(meshes, sources, occluding) if bounces else None
     vis = Visibility(model, rays, order if order is not None else 0, times=times, receivers=meshes,
                      bounces=bounces, topology=topo, sources=sources, occluders=[m.path for m in blockers])
     traced_meshes = vis.lit if bounces else meshes
