@@ -504,3 +504,40 @@ def test_a_normal_map_turns_the_shading_normal_along_the_texture_frame(tmp_path,
     flat = imgs["turned"][inside]
     assert flat.reshape(-1, 3).std(axis=0).max() < 0.01 * flat.mean()  # one normal: one value
     np.testing.assert_allclose(imgs["mapped"][inside], flat, rtol=0.01)
+
+
+@pytest.mark.parametrize("shading", ["vertex", "pixel"])
+def test_partial_opacity_blends_the_surface_over_what_lies_behind(tmp_path, run_cli, shading):
+    """UsdPreviewSurface opacity 0.25 (no threshold): every pixel of the sphere is a quarter
+    of the opaque sphere's and three quarters of the dome behind it."""
+    from pxr import Sdf, Usd, UsdShade
+
+    from samples.make_samples import sky_with_sun
+
+    imgs = {}
+    for name, alpha in (("opaque", None), ("glassy", 0.25)):
+        d = tmp_path / name
+        d.mkdir()
+        scene = sphere_scene(d, sky_with_sun(128, 64, 50.0), n_lon=96, n_lat=48)
+        if alpha is not None:
+            stage = Usd.Stage.Open(str(scene))
+            UsdShade.Shader.Get(stage, "/World/Sphere_mat/surface").CreateInput(
+                "opacity", Sdf.ValueTypeNames.Float).Set(alpha)
+            stage.GetRootLayer().Save()
+        _camera(scene)
+        code, _, err = run_cli("render", scene, "-o", d / "r.png", "--size", "64x64", "--shading", shading,
+                               "--specular", "off")
+        assert code == 0, err
+        imgs[name] = read_exr(d / "r.exr")
+    import io
+
+    from pipeline.run import RunOptions, run
+    from stages.gl.render import render, scene_camera
+
+    res = run(RunOptions(scene=tmp_path / "opaque" / "scene.usda", out=tmp_path / "o.usda", cache_dir=None),
+              stream=io.StringIO())
+    cam = scene_camera(res.products["scene"], "/World/Cam", 1.0, (None,))[0](None)
+    bg = render([], [], res.products["radiance"], res.products["diffuse_maps"].by_dome, cam, (64, 64), {}, shading)
+    inside = (slice(24, 40), slice(24, 40))
+    np.testing.assert_allclose(imgs["glassy"][inside], 0.25 * imgs["opaque"][inside] + 0.75 * bg[inside], rtol=0.01,
+                               atol=1e-4)

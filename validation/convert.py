@@ -85,14 +85,16 @@ def mitsuba_mesh(mit, name: str, P: np.ndarray, N: np.ndarray, rho: np.ndarray, 
 
 
 def scene_shapes(mit, meshes, shadings, materials: dict, working_space: str, k_of=lambda m: 0,
-                 specular=None, normal_maps: bool = False) -> dict:
+                 specular=None, per_pixel: bool = False) -> dict:
     """Mitsuba meshes for every lit mesh, keyed ``mesh_0000`` ... (for load_dict); ρ from
     ``materials`` (mesh path -> MeshMaterial). ``specular`` (the split-sum table, or
     ``("principled", table)``) gives each mesh with a lobe our model as a Mitsuba BSDF
     (validation.mitsuba_bsdf), or Mitsuba's own ``principled`` (validation.specular);
-    ``normal_maps`` wraps the BSDF of a mesh whose look has a normal map in Mitsuba's
-    ``normalmap`` (the map's signed normals encoded (n + 1)/2, raw; the mesh's st as Mitsuba
-    UVs, t flipped: Mitsuba's image rows run down), as a per-pixel render shades it."""
+    ``per_pixel`` adds what a per-pixel render shades: a look's normal map as Mitsuba's
+    ``normalmap`` around its BSDF (the map's signed normals encoded (n + 1)/2, raw; the
+    mesh's st as Mitsuba UVs, t flipped: Mitsuba's image rows run down). A partial opacity
+    is not converted: Mitsuba's ``direct`` integrator does not continue a camera ray through
+    a ``mask``."""
     from validation import specular as spec_check
 
     out = {}
@@ -104,7 +106,7 @@ def scene_shapes(mit, meshes, shadings, materials: dict, working_space: str, k_o
         mitsuba_bsdf.register(mit)
     for i, (m, s) in enumerate(zip(meshes, shadings)):
         mat = materials[m.path]
-        nmap = mat.normal_map if normal_maps else None
+        nmap = mat.normal_map if per_pixel else None
         if nmap is None:
             P, N, R = mesh_triangles(m, s, mat, k_of(m), working_space)
             uv = None

@@ -44,7 +44,7 @@ def _mitsuba_scene(mit, result, sensor: dict, specular=None):
     j = dome_index(d, result["scene"].meshes)
     objects = convert.scene_shapes(mit, result["scene"].meshes, result["vertex_values"], result["materials"],
                                   result.options.color_space, specular=specular,
-                                  normal_maps=result.options.shading == "pixel")
+                                  per_pixel=result.options.shading == "pixel")
     objects.update(sensor=sensor, integrator=_integrator(result))
     return reference.envmap_scene(mit, convert.dome_texels(d, j, aligned=True),
                                   convert.world_to_dome_to_world(d.world_to_dome[j]), objects)

@@ -131,6 +131,19 @@ def corner_tangents(mesh, pos: np.ndarray, normals: np.ndarray, st: np.ndarray) 
     return np.concatenate([t, sign[:, None]], axis=1)
 
 
+def opacity(material) -> float:
+    """The constant opacity a render blends ``material`` with (UsdPreviewSurface ``opacity``,
+    MaterialX ``opacity`` / ``geometry_opacity``: 1 for a cut-out, which discards instead, and
+    for a textured opacity, which is not blended)."""
+    from stages.looks.graph import Const
+
+    s = None if material is None else material.surface
+    if s is None or s.cutout is not None:
+        return 1.0
+    v = s.param("opacity")
+    return float(np.clip(np.mean(v.value), 0.0, 1.0)) if isinstance(v, Const) else 1.0
+
+
 def corner_sun(mesh, shading, k: int, time=None):
     """Per face-vertex corner, the vertices' sky ratio and indirect E of
     ``shading.sun_split`` ((n_fv, 3) each: the per-pixel sun shadows' inputs), or None."""
@@ -451,9 +464,28 @@ class Renderer:
                 prog["eye"].value = tuple(float(x) for x in np.linalg.inv(camera.view)[:3, 3])
                 spec_factor = dome.specular[j] if dome.specular is not None else 1.0
                 prog["specular_factor"].value = float(spec_factor)
-        for i, (m, s) in enumerate(zip(meshes, shadings)):
+        # Opaque meshes first; then the partly transparent ones blended over them, the farthest
+        # (by its bounding box's centre) first, without writing depth: one order for one view.
+        eye = np.linalg.inv(camera.view)[:3, 3]
+        alphas = [opacity(materials[m.path]) for m in meshes]
+        order = [i for i in range(len(meshes)) if alphas[i] >= 1.0]
+        see_through = [i for i in range(len(meshes)) if alphas[i] < 1.0]
+        if see_through:
+            def distance(i):
+                k = time_index(meshes[i].times, time)
+                p = world_points(meshes[i], k)
+                return -float(np.linalg.norm((p.min(axis=0) + p.max(axis=0)) / 2 - eye)) if len(p) else 0.0
+
+            order += sorted(see_through, key=lambda i: (distance(i), i))
+        for i in order:
+            m, s = meshes[i], shadings[i]
             k = time_index(m.times, time)
             mat = materials[m.path]
+            prog["alpha"].value = alphas[i]
+            if alphas[i] < 1.0:
+                ctx.enable(mgl.BLEND)
+                ctx.blend_func = mgl.SRC_ALPHA, mgl.ONE_MINUS_SRC_ALPHA
+                self.fbo.depth_mask = False
             textured = self.shading == "pixel" and mat.albedo_texture is not None
             prog["textured"].value = int(textured)
             if textured:
@@ -480,6 +512,8 @@ class Renderer:
                 prog["sun_mode"].value = int(self.suns is not None and s is not None and s.sun_split is not None)
             self._cull(m, k)
             vaos[i].render(mgl.TRIANGLES)
+        ctx.disable(mgl.BLEND)
+        self.fbo.depth_mask = True
         raw = self.fbo.read(components=3, dtype="f4")
         img = np.frombuffer(raw, dtype=np.float32).reshape(H, W, 3)[::-1]
         if ss > 1:  # the box filter of a path tracer's pixel: the mean of its ss x ss samples

@@ -113,6 +113,7 @@ uniform sampler2DArray sun_maps; // the clusters' exact diffuse maps
 uniform sampler2DShadow shadow_atlas;  // one tile per cluster, side by side
 uniform mat4 light_vp[8];
 uniform float shadow_texel;      // world size of a shadow-map texel
+uniform float alpha;             // the surface's opacity: blended over what lies behind (1: opaque)
 uniform int normal_mapped;       // 1: the shading normal perturbed by normal_tex along v_tangent
 uniform sampler2D normal_tex;    // signed tangent-space normals (x along s, y along t)
 in vec4 v_tangent;
@@ -196,7 +197,7 @@ float sun_visibility(int c, vec3 p, vec3 n) {
 }
 
 void main() {
-    if (pixel_mode == 0) { frag = vec4(v_color, 1.0); return; }
+    if (pixel_mode == 0) { frag = vec4(v_color, alpha); return; }
     vec3 n = normalize(v_normal);
     if (!gl_FrontFacing) n = -n;
     if (normal_mapped == 1 && dot(v_tangent.xyz, v_tangent.xyz) > 1e-12) {
@@ -225,7 +226,7 @@ void main() {
         if (t.a < opacity_threshold) discard;  // UsdPreviewSurface opacityThreshold cut-out
         rho_d = tex_to_working * t.rgb * diffuse_over_pi;
     }
-    if (specular == 0) { frag = vec4(rho_d * E, 1.0); return; }
+    if (specular == 0) { frag = vec4(rho_d * E, alpha); return; }
     vec4 sp = specular == 2 ? texel_at(spec_tex, ivec2(0, 0), v_st) : vec4(f0_const, rough_const);
     vec3 f0 = sp.rgb;
     float r = clamp(sp.a, 0.0, 1.0);
@@ -268,7 +269,7 @@ void main() {
         vec3 glass = fss_ess * P + (vec3(1.0) - fss_ess) * trans_color * Pt;
         Lo = mix(Lo, glass, transmission);
     }
-    frag = vec4(Lo, 1.0);
+    frag = vec4(Lo, alpha);
 }
 """
 
