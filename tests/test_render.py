@@ -541,3 +541,38 @@ def test_partial_opacity_blends_the_surface_over_what_lies_behind(tmp_path, run_
     inside = (slice(24, 40), slice(24, 40))
     np.testing.assert_allclose(imgs["glassy"][inside], 0.25 * imgs["opaque"][inside] + 0.75 * bg[inside], rtol=0.01,
                                atol=1e-4)
+
+
+@pytest.mark.parametrize("policy, expect", [(None, 24.0), ("expandAperture", 24.0), ("cropAperture", 36 / (16 / 9)),
+                                            ("adjustApertureWidth", 24.0), ("adjustApertureHeight", 36 / (16 / 9)),
+                                            ("adjustPixelAspectRatio", 24.0)])
+def test_a_camera_frames_a_wider_image_by_the_render_settings_conform_policy(tmp_path, policy, expect):
+    """A 36x24 mm aperture (3:2) framed for a 16:9 image: the vertical field of view is
+    2 atan(v / 2f) with v the aperture height the stage's render settings' policy leaves
+    (UsdRender aspectRatioConformPolicy; expandAperture by default); adjustPixelAspectRatio
+    keeps the whole aperture width on the image too."""
+    from pxr import Gf, Usd, UsdGeom, UsdRender
+
+    from stages.gl.camera import camera_from_usd
+    from stages.usd.scene import read_scene
+
+    scene = sphere_scene(tmp_path, np.ones((8, 16, 3)))
+    st = Usd.Stage.Open(str(scene))
+    cam = UsdGeom.Camera.Define(st, "/World/Cam")
+    cam.AddTranslateOp().Set(Gf.Vec3d(0, 0, 4))
+    cam.CreateFocalLengthAttr(50.0)
+    cam.CreateHorizontalApertureAttr(36.0)
+    cam.CreateVerticalApertureAttr(24.0)
+    if policy is not None:
+        settings = UsdRender.Settings.Define(st, "/Render/Settings")
+        settings.CreateAspectRatioConformPolicyAttr(policy)
+        st.SetMetadata("renderSettingsPrimPath", "/Render/Settings")
+    st.Save()
+    data = read_scene(scene).camera_data[0]
+    c = camera_from_usd(data, 16 / 9)
+    fov = 2 * np.arctan(1 / c.proj[1, 1])
+    assert np.isclose(fov, 2 * np.arctan(expect / 100.0), rtol=1e-6)
+    if policy == "adjustPixelAspectRatio":
+        assert np.isclose(c.proj[0, 0], 100.0 / 36.0)
+    else:
+        assert np.isclose(c.proj[0, 0], c.proj[1, 1] / (16 / 9))

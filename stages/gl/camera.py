@@ -34,16 +34,34 @@ def perspective(fov_y: float, aspect: float, near: float, far: float) -> np.ndar
 def camera_from_usd(cam, aspect: float, time=None) -> Camera:
     """A ``scene.CameraData`` at ``time`` -> :class:`Camera` (USD cameras look down local -Z).
 
-    The field of view is fit to the image height: ``2 atan(verticalAperture / 2f)``
-    with the vertical aperture conformed to the image aspect (USD's default fit).
+    An image of another aspect than the aperture's is framed by ``cam.conform``, the render
+    settings' ``aspectRatioConformPolicy`` (UsdRender): ``expandAperture`` (the fallback, as
+    HdCamera's CameraUtilFit) grows the aperture so that all of it is seen, ``cropAperture``
+    shrinks it so that the image is filled, ``adjustApertureWidth`` keeps its height,
+    ``adjustApertureHeight`` its width; ``adjustPixelAspectRatio`` keeps both (the image
+    stretched). The vertical field of view is ``2 atan(vertical aperture / 2f)``.
     """
     l2w = np.asarray(cam.l2w_for(time), dtype=np.float64).T  # USD row-vector -> column-vector
     view = np.linalg.inv(l2w)
-    v_ap = cam.horizontal_aperture / aspect if cam.horizontal_aperture / cam.vertical_aperture > aspect \
-        else cam.vertical_aperture
+    h, v = cam.horizontal_aperture, cam.vertical_aperture
+    wider = h / v > aspect  # the aperture is wider than the image
+    policy = getattr(cam, "conform", "expandAperture")
+    if policy == "cropAperture":
+        v_ap = v if wider else h / aspect
+    elif policy == "adjustApertureWidth":
+        v_ap = v
+    elif policy == "adjustApertureHeight":
+        v_ap = h / aspect
+    elif policy == "adjustPixelAspectRatio":
+        v_ap = v
+    else:  # expandAperture
+        v_ap = h / aspect if wider else v
     fov = 2.0 * np.arctan(v_ap / (2.0 * cam.focal_length))
     near, far = cam.clipping
-    return Camera(view, perspective(fov, aspect, near, far), cam.path)
+    proj = perspective(fov, aspect, near, far)
+    if policy == "adjustPixelAspectRatio":  # the whole aperture on the image, each axis its own
+        proj[0, 0] = 2.0 * cam.focal_length / h
+    return Camera(view, proj, cam.path)
 
 
 def _up(up_axis: str) -> np.ndarray:

@@ -91,6 +91,19 @@ class MeshData:
     zero_normals: int = 0  # zero-length normals whose faces have no area either (E = 0; no surface)
 
 
+def _conform_policy(stage) -> str:
+    """The stage's render settings' ``aspectRatioConformPolicy`` (the settings its
+    ``renderSettingsPrimPath`` metadata names), else the schema's fallback ``expandAperture``."""
+    from pxr import UsdRender
+
+    settings = UsdRender.Settings.GetStageRenderSettings(stage)
+    if settings:
+        value = settings.GetAspectRatioConformPolicyAttr().Get()
+        if value:
+            return str(value)
+    return "expandAperture"
+
+
 @dataclass(eq=False)
 class CameraData:
     """A USD camera at the default time: local-to-world (row vectors) and its lens (scene units)."""
@@ -102,6 +115,9 @@ class CameraData:
     vertical_aperture: float
     clipping: tuple[float, float]
     l2w_at: dict = field(default_factory=dict)  # local-to-world at each requested sample time
+    #: How an image of another aspect than the aperture's frames it: the stage's render
+    #: settings' ``aspectRatioConformPolicy`` (UsdRender; fallback ``expandAperture``).
+    conform: str = "expandAperture"
 
     def l2w_for(self, time) -> np.ndarray:
         """Local-to-world at ``time`` (None: the default time)."""
@@ -295,6 +311,9 @@ def _read_stage(stage, path, expand_instancers: bool, sample_times, where: dict)
         where["prim"] = prim.GetPath()
         probes.append(_read_dome(prim, up_axis, dome_eval_times, xcache))
     where["prim"] = None
+    policy = _conform_policy(stage)
+    for c in camera_data:
+        c.conform = policy
     return SceneData(
         path=str(Path(path).resolve()), metadata=md, up_axis=str(up_axis), time_range=time_range,
         domes=domes, meshes=meshes, skipped=skipped,
