@@ -212,13 +212,18 @@ class Occluders:
         """``one(a, b)`` for spans of ``[0, n)`` of at most :data:`RAYS_PER_CALL`, on
         :attr:`threads` threads (Embree releases the GIL), results in order."""
         step = max(1, min(RAYS_PER_CALL, -(-n // self.threads)))
-        spans = [(a, min(n, a + step)) for a in range(0, n, step)]
-        if len(spans) <= 1:
-            return [one(*s) for s in spans]
-        from concurrent.futures import ThreadPoolExecutor
+        return _pooled(lambda s: one(*s), [(a, min(n, a + step)) for a in range(0, n, step)], self.threads)
 
-        with ThreadPoolExecutor(self.threads) as pool:
-            return list(pool.map(lambda s: one(*s), spans))
+
+def _pooled(fn, items: list, threads: int) -> list:
+    """``[fn(item) for item in items]`` on a pool of at most ``threads`` threads (in this one
+    for a single item), results in order."""
+    if len(items) <= 1:
+        return [fn(x) for x in items]
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(min(threads, len(items))) as pool:
+        return list(pool.map(fn, items))
 
 
 def closest(occl: Occluders, origins: np.ndarray, dirs: np.ndarray):
@@ -233,12 +238,13 @@ def closest(occl: Occluders, origins: np.ndarray, dirs: np.ndarray):
     return tuple(np.concatenate([p[i] for p in parts]) for i in range(3))
 
 
-def in_parts(occl: Occluders, idx: np.ndarray, K: int, one) -> list[np.ndarray]:
+def in_parts(occl: Occluders, idx: np.ndarray, K: int, one) -> list[tuple]:
     """``one(sel, scratch)`` for parts ``sel`` of the receiver indices ``idx`` (each one
     Embree call's worth of rays at ``K`` per receiver, at least one part per thread), shared
     out over :attr:`Occluders.threads` threads, each with its own
     :class:`stages.common.threads.Scratch`: rays made, traced and summed part by part, with no
-    barrier between the steps and no batch-sized arrays joined on one thread. Returns the parts."""
+    barrier between the steps and no batch-sized arrays joined on one thread. Returns
+    ``(sel, one's result)`` per part, in order."""
     import threading
 
     from stages.common.threads import Scratch
@@ -251,17 +257,9 @@ def in_parts(occl: Occluders, idx: np.ndarray, K: int, one) -> list[np.ndarray]:
     def run(sel):
         if not hasattr(local, "scratch"):
             local.scratch = Scratch()
-        one(sel, local.scratch)
+        return sel, one(sel, local.scratch)
 
-    if len(parts) <= 1:
-        for sel in parts:
-            run(sel)
-    else:
-        from concurrent.futures import ThreadPoolExecutor
-
-        with ThreadPoolExecutor(min(occl.threads, len(parts))) as pool:
-            list(pool.map(run, parts))
-    return parts
+    return _pooled(run, parts, occl.threads)
 
 
 def receivers(mesh, k: int = 0):

@@ -123,28 +123,28 @@ def trace_mesh(occl: rays_mod.Occluders, mesh, k: int, K: int, order: int | None
     eps = occl.epsilon(P)
     u0, v0 = rays_mod.lattice(K)
     back = np.zeros(n, np.float32)
-    rows = {}
 
     def one(sel, scratch):
         O, D = rays_kernel.make_rays(P[sel], N[sel], G[sel], eps[sel], sel, u0, v0, rays_mod.R2, threads=False,
                                      scratch=scratch)
+        row = None
         if gather is None:
             hit = occl.hits_once(O, D, out=scratch.get("hit", (len(O),), np.int32))
         else:
             hit, hu, hv = occl.closest_once(O, D, scratch=scratch)
-            rows[sel[0]], back_count = bounce.gather_rows(hit, hu, hv, D, K, gather[0], gather[1], len(sel),
-                                                          gather[2], threads=False, scratch=scratch)
+            row, back_count = bounce.gather_rows(hit, hu, hv, D, K, gather[0], gather[1], len(sel), gather[2],
+                                                 threads=False, scratch=scratch)
             back[sel] = back_count / K
         v, b, t = rays_kernel.accumulate(hit, D, N[sel], K, order, threads=False)
         occ_frac[sel], bent[sel] = v, b
         if t is not None:
             t_occ[sel] = t
+        return row
 
-    parts = rays_mod.in_parts(occl, np.nonzero(ok)[0], K, one)
+    rows = rays_mod.in_parts(occl, np.nonzero(ok)[0], K, one)
     if gather is None:
         return occ_frac, bent, t_occ
-    W = bounce.stack_rows([(sel, rows[sel[0]]) for sel in parts], n, gather[0].corners)
-    return occ_frac, bent, t_occ, W, back
+    return occ_frac, bent, t_occ, bounce.stack_rows(rows, n, gather[0].corners), back
 
 
 def _codec(meshes, nc: int | None, topo=None) -> Codec:
@@ -192,12 +192,11 @@ def trace_scene(scene, model: str, rays: int, order: int, ctx, bounces: int | st
     nc = None if order is None else (order + 1) ** 2
     times = scene_times(meshes)
     sources = []
-    occluding = [any(m is b for b in blockers) for m in meshes]
     if bounces and not moving_only:  # (under probes the actors' corners are read: their points carry no weights)
         from stages.lighting import refine
 
         sources = refine.scene_sources(meshes)
-    topo = bounce.topology(meshes, sources, occluding) if bounces else None
+    topo = bounce.topology(meshes, sources, [any(m is b for b in blockers) for m in meshes]) if bounces else None
     vis = Visibility(model, rays, order if order is not None else 0, times=times, receivers=meshes,
                      bounces=bounces, topology=topo, sources=sources, occluders=[m.path for m in blockers])
     traced_meshes = vis.lit if bounces else meshes
