@@ -45,15 +45,13 @@ def camera_from_usd(cam, aspect: float, time=None) -> Camera:
     view = np.linalg.inv(l2w)
     h, v = cam.horizontal_aperture, cam.vertical_aperture
     wider = h / v > aspect  # the aperture is wider than the image
-    policy = getattr(cam, "conform", "expandAperture")
+    policy = cam.conform
     if policy == "cropAperture":
         v_ap = v if wider else h / aspect
-    elif policy == "adjustApertureWidth":
+    elif policy in ("adjustApertureWidth", "adjustPixelAspectRatio"):
         v_ap = v
     elif policy == "adjustApertureHeight":
         v_ap = h / aspect
-    elif policy == "adjustPixelAspectRatio":
-        v_ap = v
     else:  # expandAperture
         v_ap = h / aspect if wider else v
     fov = 2.0 * np.arctan(v_ap / (2.0 * cam.focal_length))
@@ -62,6 +60,19 @@ def camera_from_usd(cam, aspect: float, time=None) -> Camera:
     if policy == "adjustPixelAspectRatio":  # the whole aperture on the image, each axis its own
         proj[0, 0] = 2.0 * cam.focal_length / h
     return Camera(view, proj, cam.path)
+
+
+def look_at(eye: np.ndarray, forward: np.ndarray, up: np.ndarray) -> np.ndarray:
+    """World-to-view (4x4, column vectors) of a camera at ``eye`` looking along the unit
+    ``forward`` with ``up`` (not parallel to it) towards the top of the image: view -Z is
+    ``forward``, as OpenGL's."""
+    s = np.cross(forward, up)
+    s /= np.linalg.norm(s)
+    u = np.cross(s, forward)
+    view = np.eye(4)
+    view[0, :3], view[1, :3], view[2, :3] = s, u, -forward
+    view[:3, 3] = -view[:3, :3] @ eye
+    return view
 
 
 def _up(up_axis: str) -> np.ndarray:
@@ -80,13 +91,7 @@ def frame_bounds(lo: np.ndarray, hi: np.ndarray, aspect: float, up_axis: str = "
     back = np.array([0, -1.0, 0]) if up_axis == "Z" else np.array([0, 0, 1.0])
     el = np.radians(elevation_deg)
     eye = centre + (np.cos(el) * back + np.sin(el) * up) * dist
-    f = (centre - eye) / np.linalg.norm(centre - eye)
-    s = np.cross(f, up)
-    s /= np.linalg.norm(s)
-    u = np.cross(s, f)
-    view = np.eye(4)
-    view[0, :3], view[1, :3], view[2, :3] = s, u, -f
-    view[:3, 3] = -view[:3, :3] @ eye
+    view = look_at(eye, (centre - eye) / np.linalg.norm(centre - eye), up)
     return Camera(view, perspective(fov, aspect, dist / 100, dist * 10), "framed on the lit geometry's bounding box")
 
 
@@ -130,15 +135,8 @@ def light_view_proj(direction: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np
     d = np.asarray(direction, np.float64) / max(float(np.linalg.norm(direction)), 1e-300)
     centre = (np.asarray(lo, np.float64) + np.asarray(hi, np.float64)) / 2
     radius = max(float(np.linalg.norm(np.asarray(hi, np.float64) - lo)) / 2, 1e-6)
-    f = -d  # the light looks along -d
-    helper = np.array([0.0, 1.0, 0.0]) if abs(f[1]) < 0.9 else np.array([1.0, 0.0, 0.0])
-    s = np.cross(f, helper)
-    s /= np.linalg.norm(s)
-    u = np.cross(s, f)
-    eye = centre + d * 2 * radius
-    view = np.eye(4)
-    view[0, :3], view[1, :3], view[2, :3] = s, u, -f
-    view[:3, 3] = -view[:3, :3] @ eye
+    helper = np.array([0.0, 1.0, 0.0]) if abs(d[1]) < 0.9 else np.array([1.0, 0.0, 0.0])
+    view = look_at(centre + d * 2 * radius, -d, helper)  # the light looks along -d
     near, far = radius, 3 * radius
     proj = np.diag([1 / radius, 1 / radius, -2 / (far - near), 1.0])
     proj[2, 3] = -(far + near) / (far - near)

@@ -51,6 +51,19 @@ SHADOW_ATLAS_WIDTH = 8192
 #: stage makes at most 8).
 MAX_SUNS = 8
 
+def _corner_map(mesh, interpolation: str, indices) -> np.ndarray:
+    """Per face-vertex corner of ``mesh``, its element of a primvar of ``interpolation``
+    (through the primvar's ``indices`` where it is indexed)."""
+    emap = face_varying_map(interpolation, mesh.face_counts, mesh.face_indices)
+    return emap if indices is None else indices[emap]
+
+
+def _shading_index(shading, k: int, time) -> int:
+    """The index into ``shading``'s values of output time ``time`` (None: of the mesh's time
+    index ``k``, at most its last)."""
+    return time_index(shading.times, time) if time is not None else min(k, len(shading.times) - 1)
+
+
 def mesh_corners(mesh, shading, material, k: int, diffuse_scale: float, working_space: str, time=None,
                  st_source: tuple | None = None):
     """Per face-vertex corner at the mesh's time index k (and the shading's values at
@@ -60,34 +73,26 @@ def mesh_corners(mesh, shading, material, k: int, diffuse_scale: float, working_
     Without a ``shading`` (geometry and albedo alone: a capture's) Lo is zero."""
     from stages.images import color
 
-    ks = 0 if shading is None else \
-        time_index(shading.times, time) if time is not None else min(k, len(shading.times) - 1)
+    ks = 0 if shading is None else _shading_index(shading, k, time)
     l2w = np.asarray(mesh.l2w[k], dtype=np.float64)
     pos = world_points(mesh, k)[mesh.face_indices]
-    nmap = face_varying_map(mesh.normals_interpolation, mesh.face_counts, mesh.face_indices)
-    if mesh.normal_indices is not None:
-        nmap = mesh.normal_indices[nmap]
     N, _ = world_normals(mesh.local_normals[k], l2w)
-    normals = N[nmap]
+    normals = N[_corner_map(mesh, mesh.normals_interpolation, mesh.normal_indices)]
     if shading is None:
         Lo = np.zeros((len(pos), 3))
     else:
-        rmap = face_varying_map(shading.radiance_interpolation, mesh.face_counts, mesh.face_indices)
-        if shading.radiance_indices is not None:
-            rmap = shading.radiance_indices[rmap]
-        Lo = shading.radiance[ks][rmap]
+        Lo = shading.radiance[ks][_corner_map(mesh, shading.radiance_interpolation, shading.radiance_indices)]
     rho = color.to_working(np.asarray(material.albedo, dtype=np.float64), material.albedo_color_space, working_space)
     if rho.ndim == 1 or material.albedo_interpolation == "constant":
         rho_c = np.broadcast_to(rho.reshape(-1)[:3], (len(pos), 3))
     else:
-        rho_c = rho[face_varying_map(material.albedo_interpolation, mesh.face_counts, mesh.face_indices)]
+        rho_c = rho[_corner_map(mesh, material.albedo_interpolation, None)]
     if st_source is not None:
-        st = st_source[0][face_varying_map(st_source[1], mesh.face_counts, mesh.face_indices)]
+        st = st_source[0][_corner_map(mesh, st_source[1], None)]
     else:
         st = np.zeros((len(pos), 2))
     if shading is not None and shading.occlusion_ratio is not None:  # its elements are the irradiance primvar's
-        emap = face_varying_map(shading.interpolation, mesh.face_counts, mesh.face_indices)
-        ratio = shading.occlusion_ratio[ks][emap if shading.indices is None else shading.indices[emap]]
+        ratio = shading.occlusion_ratio[ks][_corner_map(mesh, shading.interpolation, shading.indices)]
     else:
         ratio = np.ones((len(pos), 3))
     return pos, normals, Lo, rho_c * diffuse_scale / np.pi, st, ratio
@@ -99,9 +104,8 @@ def corner_visibility(mesh, shading, k: int, time=None) -> np.ndarray:
     pv = None if shading is None else shading.primvars.get(schemas.PRIMVAR_OCCLUSION)
     if pv is None:
         return np.ones((len(mesh.face_indices), 1))
-    ks = time_index(shading.times, time) if time is not None else min(k, len(shading.times) - 1)
-    emap = face_varying_map(pv.interpolation, mesh.face_counts, mesh.face_indices)
-    return np.asarray(pv.values[ks], dtype=np.float64)[emap if pv.indices is None else pv.indices[emap]].reshape(-1, 1)
+    values = np.asarray(pv.values[_shading_index(shading, k, time)], dtype=np.float64)
+    return values[_corner_map(mesh, pv.interpolation, pv.indices)].reshape(-1, 1)
 
 
 def corner_tangents(mesh, pos: np.ndarray, normals: np.ndarray, st: np.ndarray) -> np.ndarray:
@@ -149,9 +153,7 @@ def corner_sun(mesh, shading, k: int, time=None):
     ``shading.sun_split`` ((n_fv, 3) each: the per-pixel sun shadows' inputs), or None."""
     if shading is None or shading.sun_split is None:
         return None
-    ks = time_index(shading.times, time) if time is not None else min(k, len(shading.times) - 1)
-    emap = face_varying_map(shading.interpolation, mesh.face_counts, mesh.face_indices)
-    idx = emap if shading.indices is None else shading.indices[emap]
+    ks, idx = _shading_index(shading, k, time), _corner_map(mesh, shading.interpolation, shading.indices)
     return shading.sun_split[0][ks][idx], shading.sun_split[1][ks][idx]
 
 
@@ -214,7 +216,7 @@ class Renderer:
         if self.specular_maps is not None:
             self._upload_specular(self.specular_maps)
         self.suns = None
-        if shading == "pixel" and shadows is not None and shadows.domes and getattr(shadows.domes[0], "pixel", None):
+        if shading == "pixel" and shadows is not None and shadows.domes and shadows.domes[0].pixel:
             self._upload_suns(shadows.domes[0], tex_limit)
         else:  # the shadow samplers' units hold textures of their types all the same (a draw is invalid otherwise)
             self.sun_tex = ctx.texture_array((1, 1, 1), 3, np.zeros(3, np.float32).tobytes(), dtype="f4")
@@ -425,7 +427,8 @@ class Renderer:
         dome = self.domes[0]
         j = time_index(dome.times, time)
         w2d = np.asarray(dome.world_to_dome[j], dtype=np.float64)  # row-vector: d = w @ w2d
-        vaos = [self._mesh_vao(i, m, s, materials[m.path], time_index(m.times, time), float(dome.diffuse[j]), time)
+        diffuse = float(dome.diffuse[j])
+        vaos = [self._mesh_vao(i, m, s, materials[m.path], time_index(m.times, time), diffuse, time)
                 for i, (m, s) in enumerate(zip(meshes, shadings))]
         if self.suns is not None:
             self._shadow_maps(meshes, shadings, w2d, time)
@@ -448,7 +451,6 @@ class Renderer:
         self.shadow_tex.use(13)
         self.sun_tex.use(14)
         prog["view_proj"].write(vp.T.astype("f4").tobytes())
-        diffuse = float(dome.diffuse[j])
         if self.shading == "pixel":
             self.diffuse_tex.use(1)
             prog["diffuse_map"].value = 1
@@ -521,6 +523,12 @@ class Renderer:
         return img.copy()
 
 
+def _with_pixel_suns(shadows, shadings):
+    """``shadows`` where some mesh leaves its suns to the fragments (``sun_split``: transfer
+    under one dome with bright clusters, not light probes), else None (no shadow maps)."""
+    return shadows if any(getattr(s, "sun_split", None) is not None for s in shadings) else None
+
+
 def render(meshes, shadings, domes, maps, camera: Camera, size: tuple[int, int], materials: dict,
            shading: str = "vertex", working_space: str = DEFAULT_WORKING_SPACE, time=None,
            specular_maps=None, shadows=None, supersample: int = 1) -> np.ndarray:
@@ -529,9 +537,8 @@ def render(meshes, shadings, domes, maps, camera: Camera, size: tuple[int, int],
     pixel mode, ``shadows`` (the shadows stage's) shadows the dome's bright clusters per
     fragment there; ``supersample`` k renders k x k samples a pixel and averages them (a box
     filter, as a path tracer's pixel)."""
-    if not any(getattr(s, "sun_split", None) is not None for s in shadings):
-        shadows = None
-    with Renderer(size, domes, maps, shading, working_space, specular_maps, shadows, supersample) as r:
+    with Renderer(size, domes, maps, shading, working_space, specular_maps, _with_pixel_suns(shadows, shadings),
+                  supersample) as r:
         return r.frame(meshes, shadings, camera, materials, time)
 
 
@@ -553,9 +560,8 @@ def render_frames(scene, materials: dict, domes, maps, shadings, specular_maps, 
         lo, hi = scene_bounds(scene.meshes, times)
     pngs = frame_files(times)
     written = []
-    if not any(getattr(s, "sun_split", None) is not None for s in shadings):
-        shadows = None  # no mesh's sun is left to the fragments (no transfer, light probes, no cluster)
-    with Renderer((W, H), domes, maps.by_dome, shading, working, specular_maps, shadows) as renderer:
+    with Renderer((W, H), domes, maps.by_dome, shading, working, specular_maps, _with_pixel_suns(shadows, shadings)) \
+            as renderer:
         for i, t in enumerate(ctx.progress(times, "render")):
             camera = camera_at(t)
             if turntable:
