@@ -1217,25 +1217,16 @@ accumulate(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
         const double *N = v[2].buf;
         float *vis = v[3].buf, *bent = v[4].buf, *T = v[5].buf;
         const size_t w2 = (size_t)(order + 1) * (order + 1);
-        double *scratch = malloc((w2 * 5 + 2 * (size_t)(order + 1) + 1) * sizeof(double));
-        if (!scratch) {
+        double *C = malloc((2 * w2 + 2 * (size_t)(order + 1)) * sizeof(double)); /* sh_coefficients */
+        lanes_t *lacc = NULL;
+        float lx[4 * LANES]; /* the lanes' x, y, z and P00 */
+        void *lacc_mem = nc ? malloc(sizeof(lanes_t) * ((size_t)nc + 1)) : NULL;
+        if (!C || (nc && !lacc_mem)) {
+            free(C), free(lacc_mem);
             PyErr_NoMemory();
             goto fail;
         }
-        double *C = scratch;
-        lanes_t *lacc = NULL;
-        float *lx = NULL;
-        void *lacc_mem = NULL;
         sh_coefficients((int)order, C);
-        if (nc) {
-            lacc_mem = malloc(sizeof(lanes_t) * ((size_t)nc + 1));
-            lx = malloc(sizeof(float) * 4 * LANES);
-            if (!lacc_mem || !lx) {
-                free(lacc_mem), free(lx), free(scratch);
-                PyErr_NoMemory();
-                goto fail;
-            }
-        }
         if (lacc_mem) /* the lanes' sums aligned to their vector size */
             lacc = (lanes_t *)(((uintptr_t)lacc_mem + sizeof(lanes_t) - 1) & ~(uintptr_t)(sizeof(lanes_t) - 1));
         const float y00 = (float)(1.0 / sqrt(4.0 * PI));
@@ -1281,8 +1272,7 @@ accumulate(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
             }
         }
         Py_END_ALLOW_THREADS
-        free(lacc_mem), free(lx);
-        free(scratch);
+        free(lacc_mem), free(C);
     }
     release(v, 6);
     Py_RETURN_NONE;
