@@ -5,6 +5,8 @@ weights, and the capture.
   quarry_01_1k), E = Σ w_i E_i(N) with tetrahedral weights, against the single-dome shade of
   the same mesh in the same run (target <= 2x); the weights (cached by the probes stage)
   timed apart, with and without the visibility test against a wall;
+* pixel frame: a 1280x720 pixel frame of the courtyard walk blending its 56 probes per
+  fragment, against the same frame lit by its dome;
 * run: the courtyard lit by its 56 probes against the same scene by its dome, fresh
   processes, cold and warm;
 * capture: ``ibl-pipeline probes`` of 27 probes at 256x128 on the courtyard sample
@@ -134,4 +136,45 @@ def bench_run(results: dict, repeat: int = 3) -> dict:
           f"{row['probes']['warm_s'] / row['dome']['warm_s']:.1f}x the dome's ({row['dome']['cold_s']:.2f} / "
           f"{row['dome']['warm_s']:.2f} s)")
     results["probes_run"] = row
+    return row
+
+
+def bench_pixel_frame(results: dict, size=(1280, 720)) -> dict:
+    """A 1280x720 pixel frame (lobes on) of the courtyard at its middle frame: lit by its 56
+    probes (each fragment blends the probes its face uses) against the same scene lit by
+    its dome, steady frames in one context each, interleaved rounds."""
+    import io
+
+    from pipeline.run import RunOptions, run
+    from stages.gl.render import Renderer, scene_camera
+
+    rows = {}
+    for name, scene in (("dome", "samples/courtyard.usda"), ("probes", "samples/courtyard_lit.usda")):
+        res = run(RunOptions(scene=ROOT / scene, shading="pixel", cache_dir=None,
+                             wants=frozenset({"vertex_values", "specular_maps"})), stream=io.StringIO())
+        rows[name] = res
+    t = 12.0
+    ctxs = {}
+    for name, res in rows.items():
+        cam, _ = scene_camera(res["scene"], None, size[0] / size[1], (t,))
+        r = Renderer(size, res["radiance"], res["diffuse_maps"].by_dome, "pixel", res.options.color_space,
+                     res["specular_maps"], probes=res.products.get("probe_lighting"))
+        ctxs[name] = (r, cam(t), res)
+    # The actor moves: its buffers are made every frame in both, as a render of the walk does.
+    frame = {n: (lambda r=r, c=c, res=res: r.frame(res["scene"].meshes, res["vertex_values"], c, res["materials"], t))
+             for n, (r, c, res) in ctxs.items()}
+    for f in frame.values():
+        f()
+    times = {n: [] for n in frame}
+    for _ in range(5):
+        for n, f in frame.items():
+            times[n].append(timed(f, repeat=1)[0])
+    for r, _, _ in ctxs.values():
+        r.ctx.release()
+    med = {n: sorted(v)[len(v) // 2] for n, v in times.items()}
+    row = {"dome_s": med["dome"], "probes_s": med["probes"], "ratio": med["probes"] / med["dome"],
+           "size": list(size)}
+    print(f"pixel frame {size[0]}x{size[1]} of the courtyard walk: by its 56 probes {med['probes'] * 1e3:.0f} ms = "
+          f"{row['ratio']:.2f}x the dome's ({med['dome'] * 1e3:.0f} ms)")
+    results["probes_pixel_frame"] = row
     return row

@@ -25,7 +25,8 @@ noisy), plus the absolute seconds for the record:
   default auto against fft on every shared HDR, shade on a 4M-vertex grid against a
   numpy copy, and McUsd / OpenChessSet whole processes against an import-only process;
 * probes (bench/probes.py): shade under 27 light probes against the single-dome shade at 1M
-  vertices, the weights, the courtyard run by its probes against its dome (cold and warm
+  vertices, the weights, a pixel frame of the courtyard by its probes against its dome, the
+  courtyard run by its probes against its dome (cold and warm
   fresh processes), and the capture of 27 probes at 256x128.
 """
 
@@ -348,7 +349,7 @@ def main(argv=None) -> int:
         "fast": lambda: _module("fast", results, "bench_fresh_bake", "bench_upsampled", "bench_auto", "bench_shade",
                                 "bench_processes"),
         "scale": lambda: _scale(results, args.out),
-        "probes": lambda: _module("probes", results, "bench_shade", "bench_run", "bench_capture"),
+        "probes": lambda: _module("probes", results, "bench_shade", "bench_pixel_frame", "bench_run", "bench_capture"),
     }
     printed = {}
     for name in SECTIONS:

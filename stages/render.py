@@ -3,7 +3,8 @@
 Product ``images``: the paths written. ``vertex`` shading draws the paper's per-vertex
 colours; ``pixel`` looks the diffuse map up per fragment and adds the materials' specular
 lobes from the prefiltered ladder, and with ``--occlusion transfer`` shadows the dome's bright
-clusters per fragment from shadow maps (:mod:`stages.gl.render`, docs/rendering.md).
+clusters per fragment from shadow maps, and under light probes blends the probes' maps per
+fragment (:mod:`stages.gl.render`, docs/rendering.md, docs/probes.md).
 """
 
 from __future__ import annotations
@@ -67,7 +68,8 @@ def _run(inputs: dict, opts, ctx) -> dict:
     return {"images": render_frames(
         inputs["scene"], inputs["materials"], inputs["radiance"], inputs["diffuse_maps"], inputs["vertex_values"],
         inputs.get("specular_maps"), opts.render_size, opts.shading, opts.color_space, opts.camera, opts.frames,
-        opts.turntable, opts.exposure, opts.tone, lambda times: frame_files(opts, times), ctx, inputs.get("shadows"))}
+        opts.turntable, opts.exposure, opts.tone, lambda times: frame_files(opts, times), ctx, inputs.get("shadows"),
+        inputs.get("probe_lighting"))}
 
 
 def _describe(made: dict, opts) -> str:
@@ -80,7 +82,8 @@ def _describe(made: dict, opts) -> str:
 STAGE = Stage(
     name="render", needs=("scene", "materials", "radiance", "diffuse_maps", "vertex_values"), makes=("images",),
     may_need={"specular_maps": lambda run: run.shading == "pixel" and run.specular == "on",
-              "shadows": lambda run: run.shading == "pixel" and run.occlusion == "transfer"},
+              "shadows": lambda run: run.shading == "pixel" and run.occlusion == "transfer",
+              "probe_lighting": lambda run: run.shading == "pixel" and run.probes != "off"},
     options=Options, run=_run, describe=_describe, destinations=_destinations,
     absent="--render IMAGE not given", summary="scene + values -> OpenGL render (EXR + PNG)",
 )

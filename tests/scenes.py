@@ -130,3 +130,20 @@ def Xform "World"
 }}
 ''')
     return path
+
+
+def define_probe(stage, path, texture, at, intensity=None, rotate_y=None):
+    """An ``IblLightProbe`` at world position ``at`` with panorama ``texture`` (its world
+    rotation about Y by ``rotate_y`` degrees orients it as a DomeLight's would)."""
+    from pxr import Gf, Sdf, UsdGeom
+
+    import schemas
+
+    prim = stage.DefinePrim(path, schemas.PROBE_TYPE)
+    prim.CreateAttribute("inputs:texture:file", Sdf.ValueTypeNames.Asset).Set(Sdf.AssetPath(texture))
+    UsdGeom.Xformable(prim).AddTranslateOp().Set(Gf.Vec3d(*at))
+    if rotate_y is not None:
+        UsdGeom.Xformable(prim).AddRotateYOp().Set(float(rotate_y))
+    if intensity is not None:
+        prim.CreateAttribute("inputs:intensity", Sdf.ValueTypeNames.Float).Set(intensity)
+    return prim

@@ -9,6 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from conftest import needs_mitsuba
+from scenes import define_probe as _probe
 from stages.lighting.probes import weights as pw
 
 RNG = np.random.default_rng(7)
@@ -159,19 +160,6 @@ def test_weights_are_a_partition_of_unity_for_any_set(n, seed, scheme):
 
 
 # ---- the schema, the stage and the shade -------------------------------------------------
-
-def _probe(stage, path, texture, at, intensity=None):
-    from pxr import Gf, Sdf, UsdGeom
-
-    import schemas
-
-    prim = stage.DefinePrim(path, schemas.PROBE_TYPE)
-    prim.CreateAttribute("inputs:texture:file", Sdf.ValueTypeNames.Asset).Set(Sdf.AssetPath(texture))
-    UsdGeom.Xformable(prim).AddTranslateOp().Set(Gf.Vec3d(*at))
-    if intensity is not None:
-        prim.CreateAttribute("inputs:intensity", Sdf.ValueTypeNames.Float).Set(intensity)
-    return prim
-
 
 def test_schema_is_registered_and_xformable():
     from pxr import Usd, UsdGeom

@@ -576,3 +576,83 @@ def test_a_camera_frames_a_wider_image_by_the_render_settings_conform_policy(tmp
         assert np.isclose(c.proj[0, 0], 100.0 / 36.0)
     else:
         assert np.isclose(c.proj[0, 0], c.proj[1, 1] / (16 / 9))
+
+
+def _probe_lit(tmp_path, name, dome_L, probes, n_lon=12, n_lat=6):
+    """A coarse sphere (``n_lon`` x ``n_lat``) under an invisible dome of ``dome_L`` and the
+    light probes ``probes`` = [(panorama, position, rotation about Y)], with a camera."""
+    from pxr import Usd, UsdGeom
+
+    from scenes import define_probe
+    from stages.images.io import write_exr
+
+    d = tmp_path / name
+    d.mkdir()
+    scene = sphere_scene(d, dome_L, n_lon=n_lon, n_lat=n_lat, albedo=(0.6, 0.6, 0.6))
+    _camera(scene)
+    stage = Usd.Stage.Open(str(scene))
+    UsdGeom.Imageable(stage.GetPrimAtPath("/World/Dome")).MakeInvisible()
+    for i, (L, at, rot) in enumerate(probes):
+        write_exr(d / f"probe{i}.exr", L)
+        define_probe(stage, f"/Probes/P{i}", f"./probe{i}.exr", at, rotate_y=rot)
+    stage.Save()
+    return scene
+
+
+def _two_panoramas():
+    """Two directional panoramas unlike each other: a warm one bright towards +x and a
+    sky with a sun."""
+    from samples.make_samples import sky_with_sun
+    from stages.envmap.latlong import texel_directions
+
+    d = texel_directions(128, 64)
+    warm = 0.2 + 3.0 * np.maximum(d[..., :1], 0.0) ** 2 * np.array([1.0, 0.6, 0.3])
+    return warm, np.asarray(sky_with_sun(128, 64, 300.0))
+
+
+def test_pixel_render_under_a_probe_looks_up_the_probe_s_own_map_per_fragment(tmp_path, run_cli):
+    """Issue 26: a coarse sphere under one probe (turned 90° about Y) whose panorama is not the
+    dome's renders per fragment exactly as under a dome with the probe's panorama and turn: the
+    probe's own map at each fragment's normal, not the dome's map times the vertices' probe /
+    dome ratio (on 12 x 6 faces the vertex colours differ from it by several per cent)."""
+    warm, sky = _two_panoramas()
+    a = _probe_lit(tmp_path, "a", sky, [(warm, (0.3, 0.2, -0.4), 90.0)])
+    b = sphere_scene(tmp_path, warm, n_lon=12, n_lat=6, albedo=(0.6, 0.6, 0.6), dome_rotate=(0, 90, 0), name="b")
+    _camera(b)
+    from pxr import Usd, UsdGeom
+
+    st = Usd.Stage.Open(str(b))
+    UsdGeom.Imageable(st.GetPrimAtPath("/World/Dome")).MakeInvisible()
+    st.Save()
+    imgs = {}
+    for key, scene, shading in (("a", a, "pixel"), ("b", b, "pixel"), ("av", a, "vertex")):
+        code, out, err = run_cli("render", scene, "-o", tmp_path / f"r_{key}.png", "--size", "96x96", "--shading",
+                                 shading, "--specular", "off")
+        assert code == 0, err
+        imgs[key] = read_exr(tmp_path / f"r_{key}.exr")
+    assert "lit by 1 light probe" in out + err
+    top = imgs["b"].max()
+    np.testing.assert_allclose(imgs["a"], imgs["b"], rtol=2e-3, atol=2e-4 * top)
+    assert np.abs(imgs["av"] - imgs["b"]).max() > 0.03 * top  # the faces are coarse enough to tell
+
+
+def test_pixel_render_blends_two_probes_per_fragment_by_their_weights(tmp_path, run_cli):
+    """Two probes 40 apart, the sphere between them (weights 0.475 to 0.525 across it): the
+    render with panoramas (A, B) plus the one with (B, A) is the render with (A, A) plus the one
+    with (B, B) to float precision (the weights of a fragment sum to 1 however they vary), and
+    (A, B) is within the weights' spread of the mean of (A, A) and (B, B)."""
+    warm, sky = _two_panoramas()
+    at = ((-20.0, 0.0, 0.0), (20.0, 0.0, 0.0))
+    imgs = {}
+    for key, pair in (("ab", (warm, sky)), ("ba", (sky, warm)), ("aa", (warm, warm)), ("bb", (sky, sky))):
+        scene = _probe_lit(tmp_path, key, sky, [(pair[0], at[0], None), (pair[1], at[1], None)], n_lon=24, n_lat=12)
+        code, _, err = run_cli("render", scene, "-o", tmp_path / f"{key}.png", "--size", "96x96", "--shading", "pixel",
+                               "--specular", "off", "--probe-scheme", "tetrahedral")
+        assert code == 0, err
+        imgs[key] = read_exr(tmp_path / f"{key}.exr").astype(np.float64)
+    top = imgs["bb"].max()
+    np.testing.assert_allclose(imgs["ab"] + imgs["ba"], imgs["aa"] + imgs["bb"], atol=1e-4 * top)
+    spread = np.abs(imgs["aa"] - imgs["bb"])
+    assert spread.max() > 0.1 * top
+    assert np.all(np.abs(imgs["ab"] - 0.5 * (imgs["aa"] + imgs["bb"])) <= 0.026 * spread + 1e-4 * top)
+    assert np.abs(imgs["ab"] - imgs["ba"]).max() > 1e-3 * top  # the weights do vary across the sphere

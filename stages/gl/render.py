@@ -50,6 +50,9 @@ SHADOW_ATLAS_WIDTH = 8192
 #: Clusters a pixel render shadows per fragment at most (the shader's arrays; the shadows
 #: stage makes at most 8).
 MAX_SUNS = 8
+#: Light probes a pixel render blends per fragment at most for one face: the union of the
+#: probes its corners use (two vec4 attributes).
+PROBE_SLOTS = 8
 
 def _corner_map(mesh, interpolation: str, indices) -> np.ndarray:
     """Per face-vertex corner of ``mesh``, its element of a primvar of ``interpolation``
@@ -157,6 +160,42 @@ def corner_sun(mesh, shading, k: int, time=None):
     return shading.sun_split[0][ks][idx], shading.sun_split[1][ks][idx]
 
 
+def corner_probes(mesh, shading, weights, domes_id: int):
+    """Per face-vertex corner, the light probes its face blends per fragment and the corner's
+    weight of each: ((n_fv, PROBE_SLOTS) float32 probe indices, the same for every corner of a
+    face, with ``domes_id`` for the domes' share; (n_fv, PROBE_SLOTS) float32 weights), and how
+    many faces use more than :data:`PROBE_SLOTS` probes (those with the least summed weight over
+    the face dropped, each corner's weights renormalised). ``weights`` is the probes'
+    ``Weights`` of ``shading``'s elements at the frame's time (docs/probes.md, "Pixel renders")."""
+    S, F = PROBE_SLOTS, len(mesh.face_counts)
+    idx = _corner_map(mesh, shading.interpolation, shading.indices)
+    pid, pw = np.asarray(weights.probe)[idx], np.asarray(weights.weight, np.float64)[idx]
+    n_fv, K = pid.shape
+    pid = np.where(pid < 0, domes_id, pid).astype(np.int64)
+    face = np.repeat(np.arange(F), np.asarray(mesh.face_counts))
+    corner = np.repeat(np.arange(n_fv), K)
+    p, w = pid.reshape(-1), pw.reshape(-1)
+    keep = w > 0
+    corner, p, w = corner[keep], p[keep], w[keep]
+    f = face[corner]
+    uniq, inv = np.unique(f * (domes_id + 1) + p, return_inverse=True)
+    total = np.bincount(inv, weights=w, minlength=len(uniq))
+    uf, up = uniq // (domes_id + 1), uniq % (domes_id + 1)
+    order = np.lexsort((-total, uf))  # per face, the largest summed weight first
+    start = np.searchsorted(uf[order], uf[order], side="left")
+    rank = np.empty(len(uniq), np.int64)
+    rank[order] = np.arange(len(uniq)) - start
+    ok = rank < S
+    ids = np.zeros((F, S), np.float32)
+    ids[uf[ok], rank[ok]] = up[ok]
+    sel = ok[inv]
+    cw = np.bincount(corner[sel] * S + rank[inv[sel]], weights=w[sel], minlength=n_fv * S).reshape(n_fv, S)
+    have, want = cw.sum(axis=1, keepdims=True), pw.sum(axis=1, keepdims=True)
+    cw *= np.divide(want, have, out=np.zeros_like(have), where=have > 0)
+    over = int((np.bincount(uf, minlength=F) > S).sum())
+    return ids[face], cw.astype(np.float32), over
+
+
 _WRAP_CODES = {"repeat": 0, "mirror": 1, "clamp": 2, "black": 3}
 
 
@@ -168,7 +207,8 @@ class Renderer:
     """
 
     def __init__(self, size: tuple[int, int], domes, maps, shading: str = "vertex",
-                 working_space: str = DEFAULT_WORKING_SPACE, specular_maps=None, shadows=None, supersample: int = 1):
+                 working_space: str = DEFAULT_WORKING_SPACE, specular_maps=None, shadows=None, supersample: int = 1,
+                 probes=None):
         import moderngl
 
         if shading not in SHADING_MODES:
@@ -224,6 +264,15 @@ class Renderer:
             self.shadow_tex.compare_func = "<="
         self.prog["shadow_atlas"].value = 13
         self.prog["sun_maps"].value = 14
+        self.probes = probes if shading == "pixel" else None
+        if self.probes is not None:
+            self._upload_probes(self.probes, maps[0])
+        else:
+            self.probe_tex = ctx.texture_array((1, 1, 1), 3, np.zeros(3, np.float32).tobytes(), dtype="f4")
+            self.probe_table = self._float_texture(np.zeros((1, 4, 3)), 3, linear=False)
+        self.prog["probe_maps"].value = 16
+        self.prog["probe_table"].value = 17
+        self.probe_faces_over = 0  # faces whose corners used more than PROBE_SLOTS probes (the least dropped)
         self._albedo_textures: dict = {}
         self._buffers: dict = {}
         self._transient: list = []  # the previous frame's buffers of animated meshes
@@ -267,6 +316,42 @@ class Renderer:
         self.shadow_fbo = ctx.framebuffer(depth_attachment=self.shadow_tex)
         self.depth_prog = ctx.program(vertex_shader=shaders.DEPTH_VS, fragment_shader=shaders.DEPTH_FS)
         self.suns = (np.asarray(src.directions, np.float64)[chosen], tile)
+
+    def _upload_probes(self, lighting, dome_map) -> None:
+        """The light probes' exact diffuse maps and the dome's, last (the elements' domes
+        share), as one texture array; every layer on the first probe's grid (a map of another
+        size is looked up at that grid's texel directions: a diffuse map is smooth)."""
+        from stages.envmap.latlong import texel_directions
+
+        maps = list(lighting.maps.by_dome) + [dome_map]
+        limit = int(self.ctx.info.get("GL_MAX_ARRAY_TEXTURE_LAYERS", 256))
+        if len(maps) > limit:
+            raise IblError(f"--shading pixel blends at most {limit - 1} light probes in this OpenGL; the scene has "
+                           f"{len(maps) - 1} (render with --shading vertex)")
+        h, w = np.asarray(maps[0].E).shape[:2]
+        dirs = None
+        layers = []
+        for m in maps:
+            E = np.asarray(m.E, np.float32)
+            if E.shape[:2] != (h, w):
+                dirs = texel_directions(w, h).reshape(-1, 3) if dirs is None else dirs
+                E = np.asarray(m.lookup(dirs), np.float32).reshape(h, w, 3)
+            layers.append(E)
+        stack = np.ascontiguousarray(np.stack(layers))
+        self.probe_tex = self.ctx.texture_array((w, h, len(maps)), 3, stack.tobytes(), dtype="f4")
+        self.probe_tex.filter = (self._mgl.LINEAR, self._mgl.LINEAR)
+        self.probe_tex.repeat_x, self.probe_tex.repeat_y = True, False
+        self.probe_table = self._float_texture(np.zeros((len(maps), 4, 3)), 3, linear=False)
+
+    def _probe_rows(self, time, dome_w2d: np.ndarray, dome_scale) -> None:
+        """This frame's probe table: per probe (the dome last) a row of its world -> probe
+        rotation's rows and its scale, at output time ``time``."""
+        rows = []
+        for p in self.probes.probes:
+            j = time_index(p.times, time)
+            rows.append(np.vstack([np.asarray(p.world_to_dome[j], np.float64)[:3, :3], np.asarray(p.scale[j])]))
+        rows.append(np.vstack([dome_w2d[:3, :3], np.asarray(dome_scale)]))
+        self.probe_table.write(np.ascontiguousarray(np.stack(rows), dtype=np.float32).tobytes())
 
     def _shadow_maps(self, meshes, shadings, w2d: np.ndarray, time) -> None:
         """Each cluster's shadow map for this frame (the lit geometry's bounding sphere seen
@@ -398,13 +483,18 @@ class Renderer:
                 ratio = sun[0]  # the sky's share alone: the clusters are shadowed per fragment
             nmap = self._normal_map(material)
             tan = np.zeros((len(pos), 4)) if nmap is None else corner_tangents(mesh, pos, nrm, st)
-            data = np.concatenate([pos, nrm, col, st, ratio, ao, ind, tan], axis=1).astype("f4")
+            pid = pw = np.zeros((len(pos), PROBE_SLOTS))
+            if self.probes is not None and shading is not None and shading.probe_lit:
+                pid, pw, over = corner_probes(mesh, shading, self.probes.meshes[mesh.path][k], len(self.probes.probes))
+                self.probe_faces_over += over
+            data = np.concatenate([pos, nrm, col, st, ratio, ao, ind, tan, pid, pw], axis=1).astype("f4")
             tri = triangulate(mesh.face_counts).astype("i4")
             vbo, ibo = self.ctx.buffer(data.tobytes()), self.ctx.buffer(tri.tobytes())
-            vao = self.ctx.vertex_array(self.prog, [(vbo, "3f 3f 3f 2f 3f 1f 3f 4f", "in_pos", "in_normal", "in_color",
-                                                     "in_st", "in_ratio", "in_ao", "in_ind", "in_tangent")], ibo)
+            vao = self.ctx.vertex_array(self.prog, [(vbo, "3f 3f 3f 2f 3f 1f 3f 4f 4f 4f 4f 4f", "in_pos", "in_normal",
+                                                     "in_color", "in_st", "in_ratio", "in_ao", "in_ind", "in_tangent",
+                                                     "in_pid0", "in_pid1", "in_pw0", "in_pw1")], ibo)
             dvao = None if self.suns is None else \
-                self.ctx.vertex_array(self.depth_prog, [(vbo, "3f 76x", "in_pos")], ibo)
+                self.ctx.vertex_array(self.depth_prog, [(vbo, f"3f {4 * (data.shape[1] - 3)}x", "in_pos")], ibo)
             if len(mesh.times) > 1 or len(shading.times) > 1:  # animated: rebuilt per frame, released at the next one
                 self._transient += [o for o in (vao, dvao, vbo, ibo) if o is not None]
                 self._frame_depth[key] = dvao
@@ -419,6 +509,8 @@ class Renderer:
         from stages.images import color
 
         mgl, ctx = self._mgl, self.ctx
+        if self.shading == "pixel" and self.probes is None and any(s is not None and s.probe_lit for s in shadings):
+            raise IblError("a pixel render of meshes lit by light probes needs the probes' lighting (probe_lighting)")
         for obj in self._transient:
             obj.release()
         self._transient, self._frame_depth = [], {}
@@ -466,6 +558,10 @@ class Renderer:
                 prog["eye"].value = tuple(float(x) for x in np.linalg.inv(camera.view)[:3, 3])
                 spec_factor = dome.specular[j] if dome.specular is not None else 1.0
                 prog["specular_factor"].value = float(spec_factor)
+            if self.probes is not None:
+                self._probe_rows(time, w2d, dome.scale[j])
+                self.probe_tex.use(16)
+                self.probe_table.use(17)
         # Opaque meshes first; then the partly transparent ones blended over them, the farthest
         # (by its bounding box's centre) first, without writing depth: one order for one view.
         eye = np.linalg.inv(camera.view)[:3, 3]
@@ -510,7 +606,7 @@ class Renderer:
                     self._albedo_textures[key].use(15)
                     prog["normal_tex"].value = 15
                 self._set_specular(prog, mat)
-                prog["specular_ratio"].value = 1.0 if getattr(s, "probe_lit", False) else 0.0
+                prog["probe_mode"].value = int(self.probes is not None and s is not None and s.probe_lit)
                 prog["sun_mode"].value = int(self.suns is not None and s is not None and s.sun_split is not None)
             self._cull(m, k)
             vaos[i].render(mgl.TRIANGLES)
@@ -531,20 +627,21 @@ def _with_pixel_suns(shadows, shadings):
 
 def render(meshes, shadings, domes, maps, camera: Camera, size: tuple[int, int], materials: dict,
            shading: str = "vertex", working_space: str = DEFAULT_WORKING_SPACE, time=None,
-           specular_maps=None, shadows=None, supersample: int = 1) -> np.ndarray:
+           specular_maps=None, shadows=None, supersample: int = 1, probes=None) -> np.ndarray:
     """Render one (H, W, 3) float32 frame of linear radiance at output time ``time``;
     ``specular_maps`` (the specular stage's product) adds the surfaces' specular lobes in
     pixel mode, ``shadows`` (the shadows stage's) shadows the dome's bright clusters per
-    fragment there; ``supersample`` k renders k x k samples a pixel and averages them (a box
-    filter, as a path tracer's pixel)."""
+    fragment there, ``probes`` (the probes stage's ``probe_lighting``) blends the light
+    probes' maps per fragment for the meshes they light; ``supersample`` k renders k x k
+    samples a pixel and averages them (a box filter, as a path tracer's pixel)."""
     with Renderer(size, domes, maps, shading, working_space, specular_maps, _with_pixel_suns(shadows, shadings),
-                  supersample) as r:
+                  supersample, probes) as r:
         return r.frame(meshes, shadings, camera, materials, time)
 
 
 def render_frames(scene, materials: dict, domes, maps, shadings, specular_maps, size: tuple[int, int],
                   shading: str, working: str, camera_path: str | None, frames, turntable: int, exposure: float,
-                  tone: str, frame_files, ctx, shadows=None) -> list[Path]:
+                  tone: str, frame_files, ctx, shadows=None, probes=None) -> list[Path]:
     """The render stage's product: cameras, OpenGL frames, EXR + PNG per frame in the run's
     transaction (``frame_files(times)`` names each frame's PNG).
 
@@ -560,8 +657,8 @@ def render_frames(scene, materials: dict, domes, maps, shadings, specular_maps, 
         lo, hi = scene_bounds(scene.meshes, times)
     pngs = frame_files(times)
     written = []
-    with Renderer((W, H), domes, maps.by_dome, shading, working, specular_maps, _with_pixel_suns(shadows, shadings)) \
-            as renderer:
+    with Renderer((W, H), domes, maps.by_dome, shading, working, specular_maps, _with_pixel_suns(shadows, shadings),
+                  probes=probes) as renderer:
         for i, t in enumerate(ctx.progress(times, "render")):
             camera = camera_at(t)
             if turntable:
@@ -570,4 +667,7 @@ def render_frames(scene, materials: dict, domes, maps, shadings, specular_maps, 
             write_exr(pngs[i].with_suffix(".exr"), img, ctx.tx)
             write_png(pngs[i], to_display(img, exposure, tone), ctx.tx)
             written += [pngs[i], pngs[i].with_suffix(".exr")]
+        if renderer.probe_faces_over:
+            ctx.note(f"render: {renderer.probe_faces_over} face(s) blend more than {PROBE_SLOTS} light probes at their "
+                     "corners: the probes of least weight there were dropped per fragment")
     return written

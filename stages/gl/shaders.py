@@ -18,6 +18,14 @@ in vec3 in_ratio;
 in float in_ao;
 in vec3 in_ind;
 in vec4 in_tangent;
+in vec4 in_pid0;
+in vec4 in_pid1;
+in vec4 in_pw0;
+in vec4 in_pw1;
+flat out vec4 v_pid0;
+flat out vec4 v_pid1;
+out vec4 v_pw0;
+out vec4 v_pw1;
 out vec3 v_normal;
 out vec3 v_color;
 out vec2 v_st;
@@ -36,6 +44,10 @@ void main() {
     v_ao = in_ao;
     v_ind = in_ind;
     v_tangent = in_tangent;
+    v_pid0 = in_pid0;
+    v_pid1 = in_pid1;
+    v_pw0 = in_pw0;
+    v_pw1 = in_pw1;
 }
 """
 
@@ -67,6 +79,10 @@ void main() {}
 # Normal maps (docs/specular.md, "Normal maps"): the interpolated normal turned by the
 # texture's signed tangent-space normal in the frame (T, sign N x T, N) of the corners'
 # tangents, for the diffuse and the specular lookups alike.
+# Light probes (probe_mode 1, docs/probes.md, "Pixel renders"): E = ratio sum_s w_s scale_s
+# E_s(R_s n), each probe's own diffuse map at the fragment's normal turned into its frame,
+# over the probes the face's corners use (flat ids) with the corners' weights interpolated;
+# the reflection is the dome's ladder times the probes' E over the dome's at that normal.
 # Transmission (docs/specular.md, "Transmission"): mixed in by its weight, a dielectric whose
 # reflection is the split sum's and whose transmission is the prefiltered dome along the
 # refracted ray (thin wall: straight through; solid: in and out of a tangent sphere).
@@ -95,7 +111,13 @@ uniform vec3 trans_color;
 uniform int thin_walled;
 uniform float ior_t;
 uniform float specular_factor;   // the dome's inputs:specular
-uniform float specular_ratio;    // 1 under light probes: the reflection scaled by the vertices' probe / dome ratio
+uniform int probe_mode;          // 1: lit by light probes, blended per fragment
+uniform sampler2DArray probe_maps;  // the probes' diffuse maps, the dome's last
+uniform sampler2D probe_table;   // per probe (row): its world -> probe rotation's rows, then its scale
+flat in vec4 v_pid0;
+flat in vec4 v_pid1;
+in vec4 v_pw0;
+in vec4 v_pw1;
 uniform vec3 eye;
 uniform sampler2D brdf_table;    // (A, B): x = roughness, y = n.v
 uniform sampler2D level0;        // the ladder: level 0 is the dome itself
@@ -179,6 +201,20 @@ vec3 prefiltered(vec3 d, float alpha) {   // specular_maps.level_weights, then t
     return mix(level(lo, uv), level(hi, uv), f);
 }
 
+vec3 probe_term(float id, float w, vec3 n) {
+    if (w <= 0.0) return vec3(0.0);
+    int r = int(id + 0.5);
+    mat3 m = mat3(texelFetch(probe_table, ivec2(0, r), 0).rgb, texelFetch(probe_table, ivec2(1, r), 0).rgb,
+                  texelFetch(probe_table, ivec2(2, r), 0).rgb);
+    return w * texelFetch(probe_table, ivec2(3, r), 0).rgb * texture(probe_maps, vec3(latlong_uv(m * n), id)).rgb;
+}
+
+vec3 probe_irradiance(vec3 n) {
+    return probe_term(v_pid0.x, v_pw0.x, n) + probe_term(v_pid0.y, v_pw0.y, n) + probe_term(v_pid0.z, v_pw0.z, n) +
+           probe_term(v_pid0.w, v_pw0.w, n) + probe_term(v_pid1.x, v_pw1.x, n) + probe_term(v_pid1.y, v_pw1.y, n) +
+           probe_term(v_pid1.z, v_pw1.z, n) + probe_term(v_pid1.w, v_pw1.w, n);
+}
+
 float sun_visibility(int c, vec3 p, vec3 n) {
     float c_l = clamp(dot(n, sun_dir[c]), 0.0, 1.0);
     vec3 q = p + n * (shadow_texel * (0.5 + 1.5 * sqrt(1.0 - c_l * c_l)));  // more where the light grazes
@@ -209,7 +245,13 @@ void main() {
     }
     vec2 uvd = latlong_uv(world_to_dome * n);
     vec3 E;
-    if (sun_mode == 1) {
+    vec3 pr = vec3(1.0);  // the reflection's factor: the probes' E over the dome's at this normal
+    if (probe_mode == 1) {
+        vec3 ep = probe_irradiance(n);
+        vec3 ed = texture(diffuse_map, uvd).rgb * scale;
+        pr = vec3(ed.r > 1e-30 ? ep.r / ed.r : 1.0, ed.g > 1e-30 ? ep.g / ed.g : 1.0, ed.b > 1e-30 ? ep.b / ed.b : 1.0);
+        E = ep * v_ratio;  // occlusion: the vertices' occluded over unoccluded blend
+    } else if (sun_mode == 1) {
         vec3 full = vec3(0.0), lit = vec3(0.0);
         for (int c = 0; c < sun_count; ++c) {
             vec3 ec = texture(sun_maps, vec3(uvd, float(c))).rgb;
@@ -243,14 +285,14 @@ void main() {
     // "Moving Frostbite to PBR", eq. 62, alpha = r^2): 1 where nothing occludes, the visible
     // fraction for a rough lobe, less for a sharp lobe seen at a grazing angle.
     float so = clamp(pow(nv + v_ao, exp2(-16.0 * r * r - 1.0)) - 1.0 + v_ao, 0.0, 1.0);
-    vec3 P = prefiltered(world_to_dome * R, r * r) * scale * specular_factor * mix(vec3(1.0), v_ratio, specular_ratio) * so;
+    vec3 P = prefiltered(world_to_dome * R, r * r) * scale * specular_factor * pr * so;
     vec3 Lo = fss_ess * P + f_ms * e_ms * E / PI * specular_factor + rho_d * E * (1.0 - fss_ess - f_ms * e_ms);
     if (coat > 0.0) {
         vec2 cab = texture(brdf_table, vec2(coat_rough, nv)).rg;
         float fc = 0.04 * cab.x + cab.y;
         float so_c = clamp(pow(nv + v_ao, exp2(-16.0 * coat_rough * coat_rough - 1.0)) - 1.0 + v_ao, 0.0, 1.0);
         vec3 Pc = prefiltered(world_to_dome * R, coat_rough * coat_rough) * scale * specular_factor *
-                  mix(vec3(1.0), v_ratio, specular_ratio) * so_c;
+                  pr * so_c;
         Lo = Lo * (1.0 - coat * fc) + coat * fc * Pc;
     }
     if (transmission > 0.0) {
@@ -265,7 +307,7 @@ void main() {
             vec3 d2 = refract(d1, -n2, ior_t);
             dt = dot(d2, d2) > 0.0 ? d2 : reflect(d1, -n2);  // total internal reflection: bounced inside
         }
-        vec3 Pt = prefiltered(world_to_dome * dt, r * r) * scale * specular_factor * mix(vec3(1.0), v_ratio, specular_ratio);
+        vec3 Pt = prefiltered(world_to_dome * dt, r * r) * scale * specular_factor * pr;
         vec3 glass = fss_ess * P + (vec3(1.0) - fss_ess) * trans_color * Pt;
         Lo = mix(Lo, glass, transmission);
     }

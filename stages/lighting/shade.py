@@ -56,8 +56,9 @@ class MeshShading:
     clamped: int = 0  # values where the transfer took more light away than there was (E clamped to 0)
     #: With bounces: {"bounces": taken, "residual": the last bounce's share of E, "buried": receivers filled}.
     bounce_info: dict | None = None
-    #: Lit by light probes: ``occlusion_ratio`` is probe E over the domes' E, and a pixel
-    #: render scales the dome's reflection by it too (docs/probes.md).
+    #: Lit by light probes: ``occlusion_ratio`` is E over the probes' unoccluded E at the
+    #: element (ones without occlusion), and a pixel render blends the probes' own maps per
+    #: fragment by the elements' weights (docs/probes.md, "Pixel renders").
     probe_lit: bool = False
     #: With sun shadows per pixel (``transfer`` under one dome with bright clusters): per
     #: traced time the vertices' :func:`sky_ratio` and their indirect E (T, n, 3) float32.
@@ -119,7 +120,7 @@ def _lookup(dmap, dirs: np.ndarray, w2d: np.ndarray) -> np.ndarray:
 
 def dome_irradiance(domes, maps, N: np.ndarray, t) -> np.ndarray:
     """The domes' unoccluded ``Σ_d scale_d E_d(N)`` at world normals N (n, 3) float64: what
-    the probes replace, and the denominator of a pixel render's ratio under probes."""
+    the probes replace (validation's single-dome comparison)."""
     E = np.zeros((len(N), 3))
     for dome, dmap in zip(domes, maps):
         j = time_index(dome.times, t)
@@ -194,13 +195,13 @@ def shade_occluded(mesh, domes, maps, occ: Occlusion):
             E[ti], Ed[ti], c = _probes_transferred(mesh, t, ti, N, occ, domes, maps)
             E[ti][bad] = Ed[ti][bad] = 0.0
             clamped += c
-            Eu[ti] = dome_irradiance(domes, maps, N, t)
+            Eu[ti] = probe_blend(occ.probes[0], occ.probes[1][k], N, t, domes, maps)[0]
             Eu[ti][bad] = 0.0
             continue
-        if occ.probes is not None:  # ao under probes: V̄ · Σ_i w_i E_i(bent); Eu: the domes' (pixel renders' ratio)
-            w = occ.probes[1][time_index(mesh.times, t)]
+        if occ.probes is not None:  # ao under probes: V̄ · Σ_i w_i E_i(bent); Eu: the unoccluded blend at N
+            w = occ.probes[1][k]
             e, ed, _ = probe_blend(occ.probes[0], w, vis.bent[ti], t, domes, maps)
-            u = dome_irradiance(domes, maps, N, t)
+            u = probe_blend(occ.probes[0], w, N, t, domes, maps)[0].astype(np.float64)
             for a in (u, e, ed):
                 a[bad] = 0.0
             E[ti], Ed[ti], Eu[ti] = e * vis.occlusion[ti][:, None], ed * vis.occlusion[ti][:, None], u
@@ -364,14 +365,10 @@ def shade_mesh(mesh, domes, maps, working_space: str = DEFAULT_WORKING_SPACE,
         Ed = np.empty_like(E)
         bad = np.empty(n_values, bool)
         ratio = np.ones_like(E)
-        for k, t in enumerate(mesh.times):
+        for k, t in enumerate(mesh.times):  # ratio: ones (a pixel render blends the probes' maps itself)
             probe_blend(probes[0], probes[1][k], mesh.local_normals[k], t, domes, maps, mesh.l2w[k], f,
                         (E[k], Ed[k], bad))
             degenerate = max(degenerate, int(bad.sum()))
-            if domes:  # a pixel render looks the domes up per fragment: this ratio makes it the probes' light
-                N, _ = world_normals(mesh.local_normals[k], mesh.l2w[k])
-                Eu = dome_irradiance(domes, maps, N, t)
-                np.divide(E[k], Eu, out=ratio[k], where=Eu > 1e-30)
         lo_done = constant_albedo
     elif not reference and domes:
         # One fused float32 pass per dome (stages.kernels.shade); for a constant albedo the
