@@ -139,16 +139,28 @@ def look_pictures() -> None:
            "transfer")
 
 
-def probe_pictures() -> None:
+def probe_walk() -> None:
     """The courtyard's walk (frames 1, 12, 23): lit by the single dome (top row), by its
-    light probes (bottom row): the paper's Fig. 6 for many light situations; and
-    ``validate --sweep``'s error against probe count and scheme."""
+    light probes (middle row), and by them per pixel with transfer (bottom row: the probes'
+    maps blended per fragment, the actor's shadow): the paper's Fig. 6 for many light
+    situations."""
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        for name, scene in (("dome", "courtyard.usda"), ("probes", "courtyard_lit.usda")):
-            render(ROOT / "samples" / scene, "-o", tmp / f"{name}.png", "--frames", "1:23:11", "--size", "320x180")
-        contact_sheet(sorted(tmp.glob("dome.*.png")) + sorted(tmp.glob("probes.*.png")), DOCS / "courtyard_probes.png",
-                      columns=3)
+        rows = (("a_dome", "courtyard.usda", ()), ("b_probes", "courtyard_lit.usda", ()),
+                ("c_pixel", "courtyard_lit.usda", ("--shading", "pixel", "--occlusion", "transfer")))
+        for name, scene, extra in rows:
+            render(ROOT / "samples" / scene, "-o", tmp / f"{name}.png", "--frames", "1:23:11", "--size", "320x180",
+                   *extra)
+        contact_sheet([p for name, _, _ in rows for p in sorted(tmp.glob(f"{name}.*.png"))],
+                      DOCS / "courtyard_probes.png", columns=3)
+
+
+def probe_pictures() -> None:
+    """The walk (:func:`probe_walk`) and ``validate --sweep``'s error against probe count
+    and scheme."""
+    probe_walk()
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
         import shutil
 
         from pipeline.cli import main as cli
