@@ -146,6 +146,11 @@ def bench_throughput(results):
     tn = bounce.triangle_normals(verts, tris, topo.tri_corners, bounce.world_element_normals(meshes, lambda m: 0), topo)
     K, row = 128, {}
     receivers = meshes[:6]
+    # the corners none buried, as most of this set's are: the contact scan runs over every ray, masking none
+    everyone = [rays.receivers(m, 0) for m in meshes]
+    gather = (topo, tn, np.ones(topo.corners, np.uint8),
+              bounce.Contacts(bounce.tri_spacing(verts, tris, topo), np.concatenate([r[0] for r in everyone]),
+                              np.concatenate([r[1] for r in everyone])))
     O, D = [], []
     for m in receivers:
         P, N, G, ok = rays.receivers(m, 0)
@@ -167,7 +172,7 @@ def bench_throughput(results):
         native = len(O) / (time.perf_counter() - t0)
         t0 = time.perf_counter()
         for m in receivers:
-            trace_mesh(occl, m, 0, K, 8, (topo, tn, None))
+            trace_mesh(occl, m, 0, K, 8, gather)
         stage = len(O) / (time.perf_counter() - t0)
         row[threads] = {"raw_rays_per_second": raw, "native_rays_per_second": native, "stage_rays_per_second": stage,
                         "share": stage / raw, "engine": "native" if occl.native else "embreex"}

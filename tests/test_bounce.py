@@ -245,3 +245,62 @@ def test_a_scene_of_many_large_triangles_gets_at_most_the_source_budget(monkeypa
     one = refine.scene_sources([strips(1)])[0]
     spacing = np.hypot(10.0, 0.01) / refine.scene_target([strips(1)])  # the diagonal over the target: 48
     assert one.level.max() == min(refine.MAX_LEVEL, round(spacing))
+
+
+def test_a_ray_beside_a_contact_reads_only_the_corners_its_origin_sees():
+    """docs/occlusion.md, "Contacts": a wall standing on a floor, the floor's corners under the
+    wall buried: a ray from the wall's foot that lands on the floor within a grid spacing, in a
+    triangle with a buried corner, keeps the corner in front of the wall and loses the one
+    behind it (the segment to it crosses the wall); a hit in a triangle with no buried corner
+    reads every corner."""
+    from stages.geometry import rays
+    from stages.lighting import bounce
+
+    # floor: triangle 0 (corners 0, 1, 2) under the wall's foot at x = 0; the wall: x = 0, z in [0, 1]
+    verts = np.array([[-0.5, -1, 0], [0.5, -1, 0], [0.0, 1, 0],      # floor triangle straddling the wall
+                      [2.0, -1, 0], [3.0, -1, 0], [2.5, 1, 0],       # a floor triangle far from it
+                      [0, -5, -0.01], [0, 5, -0.01], [0, 5, 1], [0, -5, 1]], np.float32)
+    tris = np.array([[0, 1, 2], [3, 4, 5], [6, 7, 8], [6, 8, 9]], np.int32)
+    occl = rays.Occluders(verts, tris)
+    topo = bounce.Topology(tri_corners=np.array([[0, 1, 2], [3, 4, 5], [6, 7, 8], [6, 8, 9]], np.int64),
+                           corner_element=np.arange(10, dtype=np.int64), element_offsets=np.array([0, 10]),
+                           corner_offsets=np.array([0, 10]), tri_level=np.ones(4, np.int32),
+                           tri_sub=np.full(4, -1, np.int64))
+    ok = np.ones(10, np.uint8)
+    ok[2] = 0  # the floor's corner under the wall's top edge line: buried
+    pos = verts.astype(np.float64)
+    nrm = np.tile([0.0, 0.0, 1.0], (10, 1))
+    contacts = bounce.Contacts(bounce.tri_spacing(verts, tris, topo), pos, nrm)
+    O = np.array([[0.01, -0.3, 0.01], [0.01, -0.3, 0.01], [0.01, -0.3, 0.5]], np.float32)
+    target = np.array([[0.2, -0.3, 0.0], [2.5, 0.0, 0.0], [0.2, -0.3, 0.0]])
+    D = (target - O) / np.linalg.norm(target - O, axis=1, keepdims=True)
+    prim, u, v, t = occl.closest_once(O, D.astype(np.float32), distances=True)
+    assert list(prim) == [0, 1, 0]
+    mask = bounce.contact_mask(occl, O, prim, u, v, t, topo, ok, contacts)
+    # ray 0: near, in a triangle with a buried corner: corner 0 (x = -0.5, behind the wall) is lost
+    assert mask is not None and mask[0] == 0b110
+    assert mask[1] == 7  # far from any buried corner
+    assert t[2] < contacts.spacing[0] and mask[2] == 0b110  # from higher up the wall: still within a spacing
+
+
+def test_cornell_box_bounces_against_mitsubas_all_bounce_reference(tmp_path, run_cli):
+    """Issue 25: CornellBox under quarry with --occlusion transfer and auto bounces against
+    Mitsuba's path tracer (direct by the MIS estimator, indirect by ``path``), 1,024 spp: the
+    total error under 3% RMS (reference noise 1.5%) and the bias under 0.5% (3.7% RMS before
+    the rays beside the boxes' bases read only the corners they see)."""
+    import json
+
+    from conftest import SHARED
+
+    path = SHARED / "usd/CornellBox/usdpreviewsurface/cornell-box.usda"
+    if not path.exists():
+        pytest.skip("../shared/data is absent")
+    code, out, err = run_cli("validate", path, "--env", SHARED / "hdr/quarry_01_1k.hdr", "--occlusion", "transfer",
+                             "--spp", "1024", "-o", tmp_path / "rep", "--cache-dir", tmp_path / "c")
+    if code == 1 and "libLLVM" in err:
+        pytest.skip("Mitsuba's LLVM backend is unavailable")
+    assert code == 0, err
+    rep = json.loads((tmp_path / "rep" / "report.json").read_text())
+    assert rep["all_bounce_reference"]["max_depth"] == -1
+    assert rep["total_error"]["rms"] < 0.03, rep["total_error"]
+    assert abs(rep["all_bounce_reference"]["bias"]) < 0.005

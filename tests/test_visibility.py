@@ -334,3 +334,11 @@ def test_the_compiled_embree_caller_answers_as_embreex(scene_path):
     assert np.array_equal(ours.hits(O, D, tfar), theirs.hits(O, D, tfar))
     for mine, embreex in zip(rays.closest(ours, O, D), rays.closest(theirs, O, D)):
         assert np.array_equal(mine, embreex)  # triangle, u, v: the same BVH, the same hits
+    n = 50000
+    p1, _, _, t1 = ours.closest_once(O[:n], D[:n], distances=True)
+    p2, u2, v2, t2 = theirs.closest_once(O[:n], D[:n], distances=True)
+    assert np.array_equal(t1, t2) and np.array_equal(np.isinf(t1), p1 < 0)  # the hit distances too
+    h = p2 >= 0
+    X = ((1 - u2 - v2)[h, None] * verts[tris[p2[h], 0]] + u2[h, None] * verts[tris[p2[h], 1]]
+         + v2[h, None] * verts[tris[p2[h], 2]])
+    assert np.allclose(O[:n][h] + t2[h, None] * D[:n][h], X, atol=1e-4 * ours.diagonal)

@@ -186,27 +186,34 @@ class Occluders:
         hit[:] = self._scene.run(origins, dirs, query="OCCLUDED", **kw)
         return hit
 
-    def closest_once(self, origins: np.ndarray, dirs: np.ndarray, scratch=None):
+    def closest_once(self, origins: np.ndarray, dirs: np.ndarray, scratch=None, distances: bool = False):
         """:func:`closest` in one Embree call on this thread (not counted in :attr:`rays`), into
-        the arrays of a :class:`stages.common.threads.Scratch` if given (valid until its next use)."""
+        the arrays of a :class:`stages.common.threads.Scratch` if given (valid until its next use);
+        with ``distances`` also each hit's distance t (n,) float32 (inf where free)."""
         from stages.common.threads import work_array
 
         n = len(origins)
         prim = work_array(scratch, "prim", (n,), np.int32)
         u, v = work_array(scratch, "u", (n,), np.float32), work_array(scratch, "v", (n,), np.float32)
+        t = work_array(scratch, "t", (n,), np.float32) if distances else None
+        if t is not None:
+            t.fill(np.inf)
+        out = (prim, u, v) if t is None else (prim, u, v, t)
         if n == 0 or not len(self.tris):
             prim[:], u[:], v[:] = -1, 0, 0
-            return prim, u, v
+            return out
         origins = np.ascontiguousarray(origins, np.float32)
         dirs = np.ascontiguousarray(dirs, np.float32)
         if self.native:
             from stages.kernels import native
 
-            native.embree_trace(self._scene, origins, dirs, None, prim, u, v, 0, n)
-            return prim, u, v
+            native.embree_trace(self._scene, origins, dirs, t, prim, u, v, 0, n)
+            return out
         r = self._scene.run(origins, dirs, query="INTERSECT", output=1)
         prim[:], u[:], v[:] = r["primID"], r["u"], r["v"]
-        return prim, u, v
+        if t is not None:
+            t[:] = np.where(prim >= 0, r["tfar"], np.inf)
+        return out
 
     def _spread(self, n: int, one) -> list:
         """``one(a, b)`` for spans of ``[0, n)`` of at most :data:`RAYS_PER_CALL`, on

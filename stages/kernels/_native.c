@@ -19,7 +19,7 @@
 #include <stdlib.h>
 #include <string.h>
 
-#define ABI 7
+#define ABI 8
 #define PI 3.14159265358979323846
 
 #if defined(__GNUC__) && defined(__x86_64__) && !defined(__clang__)
@@ -1287,7 +1287,7 @@ typedef struct { int32_t col; float w; } Entry;
 
 PyDoc_STRVAR(gather_rows_doc,
 "gather_rows(prim, u, v, D, K, tri_corners, tri_normal, tri_level, tri_sub, corner_ok, corner_element,\n"
-"            n_corners, cols, weights, nnz, back, n_elements, i0, i1)\n\n"
+"            n_corners, cols, weights, nnz, back, n_elements, ray_mask, i0, i1)\n\n"
 "stages.lighting.bounce.gather_rows for receivers i0..i1 of a batch of m receivers' K rays each\n"
 "(receiver-major): every ray that hit a triangle's front (D . tri_normal < 0) adds its\n"
 "barycentrics (1 - u - v, u, v) / K to the triangle's three corners; receiver i's distinct\n"
@@ -1298,15 +1298,49 @@ PyDoc_STRVAR(gather_rows_doc,
 "(F, 3) float32. A triangle of tri_level k > 1 (int32 (F,)) is read from its grid of bounce sources\n"
 "instead (stages.lighting.refine): the sub-triangle the hit lands in, whose three corners start at\n"
 "tri_sub[t] + 3 s (int64 (F,)), with the hit's barycentrics within it. A corner whose corner_ok (uint8\n"
-"(n_corners,)) is 0 (buried inside geometry) gets no weight: the hit reads its other corners, or nothing.\n"
+"(n_corners,)) is 0 (buried inside geometry) gets no weight: the hit reads its other corners, or nothing;\n"
+"so does corner j of ray k's hit where bit j of ray_mask[k] (uint8 (m K,), or None: all set) is 0.\n"
 "The columns written are the corners' receiver elements, corner_element (int64 (n_corners,)).\n"
 "ValueError for a triangle or corner index out of range.");
+
+/* The corners a hit on triangle p at barycentrics (U, V) reads and their weights: the
+   triangle's own corners, or for a triangle of grid level lv[p] > 1 (stages.lighting.refine)
+   the sub-triangle of its grid of bounce sources the hit lands in, whose corners start at
+   ts[p] + 3 s, with the hit's barycentrics within it. 1: a refined triangle without a grid. */
+static inline int
+hit_corners(int32_t p, float U, float V, const int64_t *tc, const int32_t *lv, const int64_t *ts, int64_t c[3],
+            float w[3])
+{
+    float w0 = 1.0f - U - V, w1 = U, w2 = V;
+    c[0] = tc[3 * (Py_ssize_t)p], c[1] = tc[3 * (Py_ssize_t)p + 1], c[2] = tc[3 * (Py_ssize_t)p + 2];
+    const int32_t L = lv[p];
+    if (L > 1) {
+        const float a = U * (float)L, b = V * (float)L;
+        int i = (int)floorf(a), j = (int)floorf(b);
+        if (j < 0) j = 0;
+        if (j > L - 1) j = L - 1;
+        if (i < 0) i = 0;
+        if (i > L - 1 - j) i = L - 1 - j;
+        const float fa = a - (float)i, fb = b - (float)j;
+        const int up = fa + fb > 1.0f && i + j <= L - 2;
+        const int64_t s = 2 * (int64_t)j * L - (int64_t)j * j + 2 * (int64_t)i + up;
+        if (up) { w0 = fa + fb - 1.0f; w1 = 1.0f - fa; w2 = 1.0f - fb; }
+        else { w0 = 1.0f - fa - fb; w1 = fa; w2 = fb; }
+        w0 = w0 < 0 ? 0 : w0; w1 = w1 < 0 ? 0 : w1; w2 = w2 < 0 ? 0 : w2;
+        const float sum = w0 + w1 + w2;
+        if (sum > 0) { w0 /= sum; w1 /= sum; w2 /= sum; }
+        if (ts[p] < 0) return 1;
+        c[0] = ts[p] + 3 * s; c[1] = c[0] + 1; c[2] = c[0] + 2;
+    }
+    w[0] = w0, w[1] = w1, w[2] = w2;
+    return 0;
+}
 
 static int
 gather_loop(const int32_t *prim, const float *U, const float *V, const float *D, Py_ssize_t K,
             const int64_t *tc, const float *tn, const int32_t *lv, const int64_t *ts, const uint8_t *ok,
             const int64_t *ce, int64_t n_elements, Py_ssize_t F, int64_t n_corners, int32_t *cols, float *wts,
-            int32_t *nnz, int32_t *back, Py_ssize_t i0, Py_ssize_t i1)
+            int32_t *nnz, int32_t *back, const uint8_t *mask, Py_ssize_t i0, Py_ssize_t i1)
 {
     const Py_ssize_t width = 3 * K;
     Entry *buf = malloc(sizeof(Entry) * (size_t)(width > 0 ? width : 1));
@@ -1330,32 +1364,19 @@ gather_loop(const int32_t *prim, const float *U, const float *V, const float *D,
             if ((Py_ssize_t)p >= F) { bad = 1; break; }
             const float *d = D + 3 * k, *nn = tn + 3 * (Py_ssize_t)p;
             if (d[0] * nn[0] + d[1] * nn[1] + d[2] * nn[2] > 0.0f) { nb++; continue; }
-            float w0 = 1.0f - U[k] - V[k], w1 = U[k], w2 = V[k];
-            int64_t c[3] = {tc[3 * (Py_ssize_t)p], tc[3 * (Py_ssize_t)p + 1], tc[3 * (Py_ssize_t)p + 2]};
-            const int32_t L = lv[p];
-            if (L > 1) { /* the sub-triangle of the grid the hit lands in, and its barycentrics there */
-                const float a = U[k] * (float)L, b = V[k] * (float)L;
-                int i = (int)floorf(a), j = (int)floorf(b);
-                if (j < 0) j = 0;
-                if (j > L - 1) j = L - 1;
-                if (i < 0) i = 0;
-                if (i > L - 1 - j) i = L - 1 - j;
-                const float fa = a - (float)i, fb = b - (float)j;
-                const int up = fa + fb > 1.0f && i + j <= L - 2;
-                const int64_t s = 2 * (int64_t)j * L - (int64_t)j * j + 2 * (int64_t)i + up;
-                if (up) { w0 = fa + fb - 1.0f; w1 = 1.0f - fa; w2 = 1.0f - fb; }
-                else { w0 = 1.0f - fa - fb; w1 = fa; w2 = fb; }
-                w0 = w0 < 0 ? 0 : w0; w1 = w1 < 0 ? 0 : w1; w2 = w2 < 0 ? 0 : w2;
-                const float sum = w0 + w1 + w2;
-                if (sum > 0) { w0 /= sum; w1 /= sum; w2 /= sum; }
-                if (ts[p] < 0) { bad = 1; break; }
-                c[0] = ts[p] + 3 * s; c[1] = c[0] + 1; c[2] = c[0] + 2;
-            }
+            float w[3];
+            int64_t c[3];
+            if (hit_corners(p, U[k], V[k], tc, lv, ts, c, w)) { bad = 1; break; }
+            float w0 = w[0], w1 = w[1], w2 = w[2];
             for (int j = 0; j < 3; j++)
                 if (c[j] < 0 || c[j] >= n_corners) bad = 1;
             if (bad) break;
             /* corners buried inside geometry hold no light: the hit reads the others */
             w0 = ok[c[0]] ? w0 : 0.0f; w1 = ok[c[1]] ? w1 : 0.0f; w2 = ok[c[2]] ? w2 : 0.0f;
+            if (mask) { /* near a contact: the corners the ray's origin cannot see read nothing */
+                const uint8_t b = mask[k];
+                w0 = b & 1 ? w0 : 0.0f; w1 = b & 2 ? w1 : 0.0f; w2 = b & 4 ? w2 : 0.0f;
+            }
             const float wsum = w0 + w1 + w2;
             if (!(wsum > 0.0f))
                 continue;
@@ -1389,15 +1410,81 @@ gather_loop(const int32_t *prim, const float *U, const float *V, const float *D,
     return bad;
 }
 
+PyDoc_STRVAR(contact_rays_doc,
+"contact_rays(prim, u, v, t, tri_corners, tri_level, tri_sub, corner_ok, tri_spacing, rays, corners) -> n\n\n"
+"The rays of a batch that hit near a contact: closer (t, float32 (m,)) than the spacing of the hit\n"
+"triangle's grid of bounce sources (tri_spacing, float32 (F,)), in a (sub-)triangle with a corner\n"
+"buried inside geometry (corner_ok 0), as gather_rows reads it. Their indices go to rays (int64\n"
+"(m,)) and the three corners they read to corners (int64 (m, 3)); returns how many.");
+
+static PyObject *
+contact_rays(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    Py_buffer v[11] = {{0}};
+    if (nargs != 11) {
+        PyErr_SetString(PyExc_TypeError, "contact_rays takes 11 arguments");
+        return NULL;
+    }
+    if (arg(args[0], &v[0], 0, 4, "i", "prim") || arg(args[1], &v[1], 0, 4, "f", "u") ||
+        arg(args[2], &v[2], 0, 4, "f", "v") || arg(args[3], &v[3], 0, 4, "f", "t") ||
+        arg(args[4], &v[4], 0, 8, "lq", "tri_corners") || arg(args[5], &v[5], 0, 4, "i", "tri_level") ||
+        arg(args[6], &v[6], 0, 8, "lq", "tri_sub") || arg(args[7], &v[7], 0, 1, "B?", "corner_ok") ||
+        arg(args[8], &v[8], 0, 4, "f", "tri_spacing") || arg(args[9], &v[9], 1, 8, "lq", "rays") ||
+        arg(args[10], &v[10], 1, 8, "lq", "corners"))
+        goto fail;
+    Py_ssize_t found = 0;
+    {
+        const Py_ssize_t m = count(&v[0]), F = count(&v[5]), C = count(&v[7]);
+        if (count(&v[1]) != m || count(&v[2]) != m || count(&v[3]) != m || count(&v[4]) != 3 * F ||
+            count(&v[6]) != F || count(&v[8]) != F || count(&v[9]) != m || count(&v[10]) != 3 * m) {
+            PyErr_SetString(PyExc_ValueError, "contact_rays: inconsistent sizes");
+            goto fail;
+        }
+        const int32_t *prim = v[0].buf;
+        const float *U = v[1].buf, *V = v[2].buf, *T = v[3].buf, *sp = v[8].buf;
+        const int64_t *tc = v[4].buf, *ts = v[6].buf;
+        const int32_t *lv = v[5].buf;
+        const uint8_t *ok = v[7].buf;
+        int64_t *out_r = v[9].buf, *out_c = v[10].buf;
+        int bad = 0;
+        Py_BEGIN_ALLOW_THREADS
+        for (Py_ssize_t k = 0; k < m; k++) {
+            const int32_t p = prim[k];
+            if (p < 0 || !(T[k] < sp[p < F ? p : 0]))
+                continue;
+            if ((Py_ssize_t)p >= F) { bad = 1; break; }
+            int64_t c[3];
+            float w[3];
+            if (hit_corners(p, U[k], V[k], tc, lv, ts, c, w)) { bad = 1; break; }
+            if (c[0] < 0 || c[0] >= C || c[1] < 0 || c[1] >= C || c[2] < 0 || c[2] >= C) { bad = 1; break; }
+            if (ok[c[0]] && ok[c[1]] && ok[c[2]])
+                continue;
+            out_r[found] = k;
+            out_c[3 * found] = c[0], out_c[3 * found + 1] = c[1], out_c[3 * found + 2] = c[2];
+            found++;
+        }
+        Py_END_ALLOW_THREADS
+        if (bad) {
+            PyErr_SetString(PyExc_ValueError, "contact_rays: a triangle or corner index out of range");
+            goto fail;
+        }
+    }
+    release(v, 11);
+    return PyLong_FromSsize_t(found);
+fail:
+    release(v, 11);
+    return NULL;
+}
+
 static PyObject *
 gather_rows(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 {
-    Py_buffer v[14] = {{0}};
-    if (nargs != 19) {
-        PyErr_SetString(PyExc_TypeError, "gather_rows takes 19 arguments");
+    Py_buffer v[15] = {{0}};
+    if (nargs != 20) {
+        PyErr_SetString(PyExc_TypeError, "gather_rows takes 20 arguments");
         return NULL;
     }
-    const Py_ssize_t K = PyLong_AsSsize_t(args[4]), i0 = PyLong_AsSsize_t(args[17]), i1 = PyLong_AsSsize_t(args[18]);
+    const Py_ssize_t K = PyLong_AsSsize_t(args[4]), i0 = PyLong_AsSsize_t(args[18]), i1 = PyLong_AsSsize_t(args[19]);
     const long long n_corners = PyLong_AsLongLong(args[11]), n_el = PyLong_AsLongLong(args[16]);
     if (PyErr_Occurred())
         return NULL;
@@ -1407,14 +1494,16 @@ gather_rows(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
         arg(args[12], &v[6], 1, 4, "i", "cols") || arg(args[13], &v[7], 1, 4, "f", "weights") ||
         arg(args[14], &v[8], 1, 4, "i", "nnz") || arg(args[15], &v[9], 1, 4, "i", "back") ||
         arg(args[7], &v[10], 0, 4, "i", "tri_level") || arg(args[8], &v[11], 0, 8, "lq", "tri_sub") ||
-        arg(args[9], &v[12], 0, 1, "B?", "corner_ok") || arg(args[10], &v[13], 0, 8, "lq", "corner_element"))
+        arg(args[9], &v[12], 0, 1, "B?", "corner_ok") || arg(args[10], &v[13], 0, 8, "lq", "corner_element") ||
+        (args[17] != Py_None && arg(args[17], &v[14], 0, 1, "B?", "ray_mask")))
         goto fail;
     {
         const Py_ssize_t rays = count(&v[0]), F = count(&v[4]) / 3, m = K > 0 ? rays / K : 0;
         if (K < 1 || rays != m * K || count(&v[1]) != rays || count(&v[2]) != rays || count(&v[3]) != 3 * rays ||
             count(&v[4]) != 3 * F || count(&v[5]) != 3 * F || count(&v[6]) != m * 3 * K ||
             count(&v[7]) != m * 3 * K || count(&v[8]) != m || count(&v[9]) != m || count(&v[10]) != F ||
-            count(&v[11]) != F || count(&v[12]) != n_corners || count(&v[13]) != n_corners || i0 < 0 || i1 > m ||
+            count(&v[11]) != F || count(&v[12]) != n_corners || count(&v[13]) != n_corners || (v[14].obj && count(&v[14]) != rays) ||
+            i0 < 0 || i1 > m ||
             i0 > i1 ||
             n_corners < 0 || n_corners > INT32_MAX || n_el < 0 || n_el > INT32_MAX) {
             PyErr_SetString(PyExc_ValueError, "gather_rows: inconsistent sizes");
@@ -1425,7 +1514,7 @@ gather_rows(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
         Py_BEGIN_ALLOW_THREADS
         bad = gather_loop(v[0].buf, v[1].buf, v[2].buf, v[3].buf, K, v[4].buf, v[5].buf, v[10].buf, v[11].buf,
                           v[12].buf, v[13].buf, n_elements, F, (int64_t)n_corners, v[6].buf, v[7].buf, v[8].buf,
-                          v[9].buf, i0, i1);
+                          v[9].buf, v[14].obj ? v[14].buf : NULL, i0, i1);
         Py_END_ALLOW_THREADS
         if (bad == -2) { PyErr_NoMemory(); goto fail; }
         if (bad) {
@@ -1433,10 +1522,10 @@ gather_rows(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
             goto fail;
         }
     }
-    release(v, 14);
+    release(v, 15);
     Py_RETURN_NONE;
 fail:
-    release(v, 14);
+    release(v, 15);
     return NULL;
 }
 
@@ -1731,7 +1820,8 @@ PyDoc_STRVAR(embree_trace_doc,
 "embree_trace(scene, O, D, tfar, prim, u, v, i0, i1)\n\n"
 "Rays i0..i1 (origins O, unit directions D (n, 3) float32, from t = 0 to tfar (n,) float32 or\n"
 "None: unbounded) against an embree_scene. With u and v (n,) float32, closest hits: prim (n,)\n"
-"int32 the triangle hit, -1 where the ray is free, (u, v) the hit's barycentrics; with u, v\n"
+"int32 the triangle hit, -1 where the ray is free, (u, v) the hit's barycentrics, and a tfar given\n"
+"its limit in and the hit's distance out (unchanged where free); with u, v\n"
 "None, occlusion queries: prim 0 where blocked, -1 where free. The GIL is released.");
 
 static PyObject *
@@ -1748,7 +1838,7 @@ embree_trace(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
         return NULL;
     const int closest = args[5] != Py_None;
     if (arg(args[1], &v[0], 0, 4, "f", "O") || arg(args[2], &v[1], 0, 4, "f", "D") ||
-        (args[3] != Py_None && arg(args[3], &v[2], 0, 4, "f", "tfar")) ||
+        (args[3] != Py_None && arg(args[3], &v[2], closest, 4, "f", "tfar")) ||
         arg(args[4], &v[3], 1, 4, "i", "prim") ||
         (closest && (arg(args[5], &v[4], 1, 4, "f", "u") || arg(args[6], &v[5], 1, 4, "f", "v"))))
         goto fail;
@@ -1759,7 +1849,8 @@ embree_trace(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
             PyErr_SetString(PyExc_ValueError, "embree_trace: inconsistent sizes");
             goto fail;
         }
-        const float *O = v[0].buf, *D = v[1].buf, *tf = v[2].obj ? v[2].buf : NULL;
+        const float *O = v[0].buf, *D = v[1].buf;
+        float *tf = v[2].obj ? v[2].buf : NULL;
         int32_t *prim = v[3].buf;
         float *U = closest ? v[4].buf : NULL, *V = closest ? v[5].buf : NULL;
         Py_BEGIN_ALLOW_THREADS
@@ -1776,6 +1867,8 @@ embree_trace(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
                 const int h = rh.hit.geomID != RTC_INVALID_ID;
                 prim[i] = h ? (int32_t)rh.hit.primID : -1;
                 U[i] = h ? rh.hit.u : 0.0f, V[i] = h ? rh.hit.v : 0.0f;
+                if (tf && h)
+                    tf[i] = rh.ray.tfar;
             } else {
                 E.occluded1(scene, &rh.ray, NULL);
                 prim[i] = rh.ray.tfar < 0.0f ? 0 : -1; /* Embree sets tfar = -inf on a hit */
@@ -1793,6 +1886,7 @@ fail:
 static PyMethodDef methods[] = {
     {"fan_normals", (PyCFunction)(void (*)(void))fan_normals, METH_FASTCALL, fan_normals_doc},
     {"gather_rows", (PyCFunction)(void (*)(void))gather_rows, METH_FASTCALL, gather_rows_doc},
+    {"contact_rays", (PyCFunction)(void (*)(void))contact_rays, METH_FASTCALL, contact_rays_doc},
     {"csr_apply", (PyCFunction)(void (*)(void))csr_apply, METH_FASTCALL, csr_apply_doc},
     {"atan2", (PyCFunction)(void (*)(void))atan2_f32, METH_FASTCALL, atan2_doc},
     {"shade_rows", (PyCFunction)(void (*)(void))shade_rows, METH_FASTCALL, shade_rows_doc},

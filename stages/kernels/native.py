@@ -22,7 +22,7 @@ from __future__ import annotations
 from stages.common.errors import IblError
 
 #: The ABI this module's callers expect of the extension (``ABI`` in stages/kernels/_native.c).
-ABI = 7
+ABI = 8
 
 try:
     from stages.kernels import _native
@@ -43,6 +43,7 @@ prefix_sums = _native.prefix_sums
 make_rays = _native.make_rays
 accumulate = _native.accumulate
 gather_rows = _native.gather_rows
+contact_rays = _native.contact_rays
 csr_apply = _native.csr_apply
 back_hits = _native.back_hits
 embree_open = _native.embree_open

@@ -50,7 +50,7 @@ MAX_BOUNCES = 64  # (stages/visibility.py's --bounces limit, tested equal)
 #: A receiver whose rays hit back faces more often than this is buried inside geometry.
 BURIED_SHARE = 0.5
 #: Bump when W changes for the same rays: part of the visibility cache key.
-GATHER_VERSION = 5
+GATHER_VERSION = 6
 
 
 @dataclass(eq=False)
@@ -157,12 +157,13 @@ class Sparse:
 
 def gather_rows(prim: np.ndarray, u: np.ndarray, v: np.ndarray, D: np.ndarray, K: int, topo: Topology,
                 tri_normal: np.ndarray, rows: int, corner_ok: np.ndarray | None = None, threads: bool = True,
-                scratch=None):
+                scratch=None, ray_mask: np.ndarray | None = None):
     """One batch of ``rows`` receivers' K rays each (receiver-major) -> (each receiver's
     entries of W: counts (rows,), columns and weights in row order; back-face hits per
     receiver (rows,)), compiled (:func:`stages.kernels.native.gather_rows`); on every core, or
     this thread alone (``threads=False``), its row-wide work arrays from ``scratch``
-    (:class:`stages.common.threads.Scratch`) if given."""
+    (:class:`stages.common.threads.Scratch`) if given. ``ray_mask`` (rows K,) uint8: per ray
+    the corners of its hit it may read (bit j: corner j; :func:`contact_mask`), None: all."""
     from stages.common.threads import in_threads, ranges, work_array
     from stages.kernels import native
 
@@ -175,10 +176,66 @@ def gather_rows(prim: np.ndarray, u: np.ndarray, v: np.ndarray, D: np.ndarray, K
             np.ascontiguousarray(topo.tri_corners, np.int64), np.ascontiguousarray(tri_normal, np.float32),
             np.ascontiguousarray(topo.tri_level, np.int32), np.ascontiguousarray(topo.tri_sub, np.int64),
             np.ones(topo.corners, np.uint8) if corner_ok is None else np.ascontiguousarray(corner_ok, np.uint8),
-            np.ascontiguousarray(topo.corner_element, np.int64), topo.corners, cols, wts, nnz, back, topo.receivers)
+            np.ascontiguousarray(topo.corner_element, np.int64), topo.corners, cols, wts, nnz, back, topo.receivers,
+            ray_mask)
     in_threads(lambda r: native.gather_rows(*args, *r), ranges(rows, 256) if threads else [(0, rows)])
     keep = np.arange(3 * K)[None, :] < nnz[:, None]
     return (nnz, cols[keep], wts[keep]), back
+
+
+def tri_spacing(verts: np.ndarray, tris: np.ndarray, topo: Topology) -> np.ndarray:
+    """Each occluder triangle's spacing of what a hit on it reads (F,) float32: its longest
+    world edge over its grid level (the edge itself where it is not refined)."""
+    p = verts.astype(np.float64)[tris]
+    edge = np.max(np.linalg.norm(p - np.roll(p, 1, axis=1), axis=2), axis=1)
+    return (edge / np.maximum(topo.tri_level, 1)).astype(np.float32)
+
+
+@dataclass(eq=False)
+class Contacts:
+    """What :func:`contact_mask` needs of one traced configuration: per occluder triangle its
+    :func:`tri_spacing`, and every receiver element's world position and unit normal (the
+    positions rays leave from, :func:`stages.geometry.rays.receivers`)."""
+
+    spacing: np.ndarray  # (F,) float32
+    position: np.ndarray  # (R, 3) float64
+    normal: np.ndarray  # (R, 3) float64
+
+
+def contact_mask(occl, O: np.ndarray, prim, u, v, t, topo: Topology, corner_ok: np.ndarray, contacts: Contacts,
+                 scratch=None) -> np.ndarray | None:
+    """Per ray of a batch, the corners of its hit that the ray's origin can see (uint8, bit j:
+    corner j; docs/occlusion.md, "Contacts"), or None where no ray needs it: a ray that hits
+    closer than the spacing of what it reads, in a (sub-)triangle with a corner buried inside
+    geometry, lands beside a contact (a box standing on a floor, a piece on a board), where the
+    corners around it lie on different sides of the occluder and their E differs by the
+    occluder's shadow; a corner behind the occluder, seen from the ray's origin (the segment to
+    the corner's element, lifted off its surface, is blocked), is not read. The other rays
+    read every corner that is not buried."""
+    from stages.common.threads import work_array
+    from stages.kernels import native
+
+    m = len(prim)
+    rays = work_array(scratch, "contact_rays", (m,), np.int64)
+    corners = work_array(scratch, "contact_corners", (m, 3), np.int64)
+    n = native.contact_rays(prim, u, v, t, np.ascontiguousarray(topo.tri_corners, np.int64),
+                            np.ascontiguousarray(topo.tri_level, np.int32), np.ascontiguousarray(topo.tri_sub, np.int64),
+                            corner_ok, contacts.spacing, rays, corners)
+    if n == 0:
+        return None
+    k, c = rays[:n], corners[:n]
+    e = topo.corner_element[c]  # (n, 3)
+    target = contacts.position[e] + (occl.epsilon(contacts.position[e].reshape(-1, 3)).reshape(n, 3)[..., None]
+                                     * contacts.normal[e])
+    origin = np.repeat(np.asarray(O, np.float64)[k][:, None], 3, axis=1)
+    d = (target - origin).reshape(-1, 3)
+    length = np.linalg.norm(d, axis=1)
+    d /= np.maximum(length, 1e-30)[:, None]
+    seen = (occl.hits_once(origin.reshape(-1, 3), d, (length * 0.999).astype(np.float32)) == -1) | (length < 1e-12)
+    bits = (seen.reshape(n, 3) * np.array([1, 2, 4])).sum(axis=1).astype(np.uint8)
+    mask = np.full(m, 7, np.uint8)
+    mask[k] = bits
+    return mask
 
 
 #: Rays per point of the pass that finds the buried points before the bounce operator is made.

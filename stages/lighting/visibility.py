@@ -111,7 +111,8 @@ def _normals_hash(meshes, index_of) -> str:
 def trace_mesh(occl: rays_mod.Occluders, mesh, k: int, K: int, order: int | None, gather=None, receivers=None):
     """(visible fraction (n,), bent normal (n, 3), occluded transfer (n, nc) or None) of
     one mesh at time index ``k`` (:mod:`stages.lighting.visibility` docstring); with
-    ``gather`` = (topology, triangle normals, corners not buried), closest-hit queries, and also the mesh's
+    ``gather`` = (topology, triangle normals, corners not buried or None, and optionally the
+    ``bounce.Contacts`` that mask the corners beside contacts), closest-hit queries, and also the mesh's
     rows of the bounce operator W (n, C) and its back-face hits per receiver (n,).
     ``receivers``: the mesh's :func:`stages.geometry.rays.receivers` at ``k`` if already made."""
     P, N, G, ok = rays_mod.receivers(mesh, k) if receivers is None else receivers
@@ -131,9 +132,12 @@ def trace_mesh(occl: rays_mod.Occluders, mesh, k: int, K: int, order: int | None
         if gather is None:
             hit = occl.hits_once(O, D, out=scratch.get("hit", (len(O),), np.int32))
         else:
-            hit, hu, hv = occl.closest_once(O, D, scratch=scratch)
+            contacts = gather[3] if len(gather) > 3 and gather[2] is not None else None
+            hit, hu, hv, ht = occl.closest_once(O, D, scratch=scratch, distances=True)
+            mask = None if contacts is None else \
+                bounce.contact_mask(occl, O, hit, hu, hv, ht, gather[0], gather[2], contacts, scratch)
             row, back_count = bounce.gather_rows(hit, hu, hv, D, K, gather[0], gather[1], len(sel), gather[2],
-                                                 threads=False, scratch=scratch)
+                                                 threads=False, scratch=scratch, ray_mask=mask)
             back[sel] = back_count / K
         v, b, t = rays_kernel.accumulate(hit, D, N[sel], K, order, threads=False)
         occ_frac[sel], bent[sel] = v, b
@@ -227,7 +231,10 @@ def trace_scene(scene, model: str, rays: int, order: int, ctx, bounces: int | st
             # which points lie inside geometry, first: their corners hold no light for the bounces
             rec = [rays_mod.receivers(m, index_of(m)) for m in traced_meshes]
             buried = np.concatenate([bounce.back_shares(occl, r, tn) for r in rec]) > bounce.BURIED_SHARE
-            gather = (topo, tn, (~buried[topo.corner_element]).astype(np.uint8))
+            ok = (~buried[topo.corner_element]).astype(np.uint8)
+            contacts = bounce.Contacts(bounce.tri_spacing(verts, tris, topo),
+                                       np.concatenate([r[0] for r in rec]), np.concatenate([r[1] for r in rec]))
+            gather = (topo, tn, ok, contacts)
             traced = [trace_mesh(occl, m, index_of(m), rays, order, gather, r) for m, r in zip(traced_meshes, rec)]
             vis.traced += occl.rays
             return [r[:3] for r in traced], bounce.join_gathers([r[3] for r in traced], [r[4] for r in traced])
