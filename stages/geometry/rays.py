@@ -166,10 +166,25 @@ class Occluders:
         return np.concatenate(parts).astype(np.int32, copy=False) if parts else np.full(0, -1, np.int32)
 
     def hits_once(self, origins: np.ndarray, dirs: np.ndarray, tfar: np.ndarray | None = None,
-                  out: np.ndarray | None = None) -> np.ndarray:
+                  out: np.ndarray | None = None, skip: tuple[int, int] | None = None) -> np.ndarray:
         """:meth:`hits` in one Embree call on this thread (not counted in :attr:`rays`), into
-        ``out`` (n,) int32 if given."""
+        ``out`` (n,) int32 if given; ``skip`` = (K, s) leaves the rays whose index modulo K is
+        below s untraced (their entries of ``out`` as they were: traced before)."""
         n = len(origins)
+        if skip is not None and skip[1] > 0:
+            K, s = skip
+            hit = np.empty(n, np.int32) if out is None else out
+            if self.native and n and len(self.tris):
+                from stages.kernels import native
+
+                native.embree_trace(self._scene, np.ascontiguousarray(origins, np.float32),
+                                    np.ascontiguousarray(dirs, np.float32),
+                                    None if tfar is None else np.ascontiguousarray(tfar, np.float32), hit, None, None,
+                                    0, n, K, s)
+                return hit
+            rest = (np.arange(n) % K) >= s
+            hit[rest] = self.hits_once(origins[rest], dirs[rest], None if tfar is None else np.asarray(tfar)[rest])
+            return hit
         hit = np.empty(n, np.int32) if out is None else out
         if n == 0 or not len(self.tris):
             hit[:] = -1
@@ -245,20 +260,21 @@ def closest(occl: Occluders, origins: np.ndarray, dirs: np.ndarray):
     return tuple(np.concatenate([p[i] for p in parts]) for i in range(3))
 
 
-def in_parts(occl: Occluders, idx: np.ndarray, K: int, one) -> list[tuple]:
+def in_parts(occl: Occluders, idx: np.ndarray, K: int, one, counted: int | None = None) -> list[tuple]:
     """``one(sel, scratch)`` for parts ``sel`` of the receiver indices ``idx`` (each one
     Embree call's worth of rays at ``K`` per receiver, at least one part per thread), shared
     out over :attr:`Occluders.threads` threads, each with its own
     :class:`stages.common.threads.Scratch`: rays made, traced and summed part by part, with no
     barrier between the steps and no batch-sized arrays joined on one thread. Returns
-    ``(sel, one's result)`` per part, in order."""
+    ``(sel, one's result)`` per part, in order. ``counted``: the rays per receiver to count in
+    :attr:`Occluders.rays` (``K`` by default; fewer where some were traced before)."""
     import threading
 
     from stages.common.threads import Scratch
 
     per_part = max(1, min(RAYS_PER_CALL // max(K, 1), -(-len(idx) // occl.threads)))
     parts = [idx[a:a + per_part] for a in range(0, len(idx), per_part)]
-    occl.rays += len(idx) * K
+    occl.rays += len(idx) * (K if counted is None else counted)
     local = threading.local()
 
     def run(sel):

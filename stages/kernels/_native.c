@@ -1817,25 +1817,32 @@ fail:
 }
 
 PyDoc_STRVAR(embree_trace_doc,
-"embree_trace(scene, O, D, tfar, prim, u, v, i0, i1)\n\n"
+"embree_trace(scene, O, D, tfar, prim, u, v, i0, i1, K=1, skip=0)\n\n"
 "Rays i0..i1 (origins O, unit directions D (n, 3) float32, from t = 0 to tfar (n,) float32 or\n"
 "None: unbounded) against an embree_scene. With u and v (n,) float32, closest hits: prim (n,)\n"
 "int32 the triangle hit, -1 where the ray is free, (u, v) the hit's barycentrics, and a tfar given\n"
 "its limit in and the hit's distance out (unchanged where free); with u, v\n"
-"None, occlusion queries: prim 0 where blocked, -1 where free. The GIL is released.");
+"None, occlusion queries: prim 0 where blocked, -1 where free. Rays whose index modulo K is below\n"
+"skip are left alone (their results untouched): a receiver's first rays traced before. The GIL\n"
+"is released.");
 
 static PyObject *
 embree_trace(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 {
     Py_buffer v[6] = {{0}};
-    if (nargs != 9) {
-        PyErr_SetString(PyExc_TypeError, "embree_trace takes 9 arguments");
+    if (nargs != 9 && nargs != 11) {
+        PyErr_SetString(PyExc_TypeError, "embree_trace takes 9 or 11 arguments");
         return NULL;
     }
     void *scene = PyCapsule_GetPointer(args[0], "ibl.embree.scene");
     const Py_ssize_t i0 = PyLong_AsSsize_t(args[7]), i1 = PyLong_AsSsize_t(args[8]);
+    const Py_ssize_t Ks = nargs == 11 ? PyLong_AsSsize_t(args[9]) : 1, skip = nargs == 11 ? PyLong_AsSsize_t(args[10]) : 0;
     if (!scene || PyErr_Occurred())
         return NULL;
+    if (Ks < 1 || skip < 0) {
+        PyErr_SetString(PyExc_ValueError, "embree_trace: K must be >= 1 and skip >= 0");
+        return NULL;
+    }
     const int closest = args[5] != Py_None;
     if (arg(args[1], &v[0], 0, 4, "f", "O") || arg(args[2], &v[1], 0, 4, "f", "D") ||
         (args[3] != Py_None && arg(args[3], &v[2], closest, 4, "f", "tfar")) ||
@@ -1857,6 +1864,8 @@ embree_trace(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
         ERayHit rh;
         memset(&rh, 0, sizeof rh);
         for (Py_ssize_t i = i0; i < i1; i++) {
+            if (skip && i % Ks < skip)
+                continue;
             rh.ray.org_x = O[3 * i], rh.ray.org_y = O[3 * i + 1], rh.ray.org_z = O[3 * i + 2];
             rh.ray.dir_x = D[3 * i], rh.ray.dir_y = D[3 * i + 1], rh.ray.dir_z = D[3 * i + 2];
             rh.ray.tnear = 0.0f, rh.ray.time = 0.0f, rh.ray.tfar = tf ? tf[i] : 1e37f;

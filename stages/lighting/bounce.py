@@ -238,32 +238,74 @@ def contact_mask(occl, O: np.ndarray, prim, u, v, t, topo: Topology, corner_ok: 
     return mask
 
 
-#: Rays per point of the pass that finds the buried points before the bounce operator is made.
-BURIED_RAYS = 16
+#: The closest-hit rays a scene's bounce gather traces at most (receivers × gather rays; a
+#: closest hit costs about 1.5 occlusion queries in Embree): past it the gather reads every
+#: s-th of each receiver's K rays (s a power of two, at least MIN_GATHER_RAYS left) and the
+#: other rays stay occlusion queries for the transfer (docs/occlusion.md, "Bounces"; the
+#: bench's OpenChessSet line has the time it buys).
+GATHER_BUDGET = 16_000_000
+MIN_GATHER_RAYS = 16
 
 
-def back_shares(occl, receivers, tri_normal: np.ndarray, K: int = BURIED_RAYS) -> np.ndarray:
-    """Each receiver's share of ``K`` rays that hit a back face (n,) float32: the buried test,
-    for one mesh's :func:`stages.geometry.rays.receivers` (P, N, G, receives)."""
+def gather_stride(receivers: int, K: int) -> int:
+    """The stride s of the rays the bounce gather reads for ``receivers`` points of ``K``
+    rays each (:data:`GATHER_BUDGET`): 1 (every ray) for a scene within the budget."""
+    s = 1
+    while receivers * -(-K // s) > GATHER_BUDGET and -(-K // (2 * s)) >= MIN_GATHER_RAYS:
+        s *= 2
+    return s
+
+
+def ray_order(K: int, stride: int) -> tuple[np.ndarray, np.ndarray, int]:
+    """The K-point lattice of :func:`stages.geometry.rays.lattice` with every ``stride``-th
+    point first: (u0, v0, G), the gather's G rays the first G (a rank-1 lattice of their
+    own, as even over the hemisphere as the whole)."""
+    from stages.geometry.rays import lattice
+
+    u0, v0 = lattice(K)
+    first = np.arange(0, K, stride)
+    order = np.concatenate([first, np.setdiff1d(np.arange(K), first)])
+    return u0[order], v0[order], len(first)
+
+
+@dataclass(eq=False)
+class FirstHits:
+    """One mesh's gather rays, traced as closest hits before the rest: per receiver its G
+    rays' triangle (n, G) int32 (-1: sky), barycentrics u, v and distance t (n, G) float32,
+    and its share of them that hit a back face (n,) float32 (the buried test)."""
+
+    prim: np.ndarray
+    u: np.ndarray
+    v: np.ndarray
+    t: np.ndarray
+    back: np.ndarray
+
+
+def first_hits(occl, receivers, tri_normal: np.ndarray, u0: np.ndarray, v0: np.ndarray) -> FirstHits:
+    """The closest hits of the gather rays (lattice ``u0``, ``v0``) of one mesh's
+    :func:`stages.geometry.rays.receivers` (P, N, G, receives), over the cores."""
     from stages.geometry import rays as rays_mod
     from stages.kernels import native
     from stages.kernels import rays as rays_kernel
 
-    P, N, G, ok = receivers
-    out = np.zeros(len(P), np.float32)
+    P, N, Gn, ok = receivers
+    n, G = len(P), len(u0)
+    out = FirstHits(np.full((n, G), -1, np.int32), np.zeros((n, G), np.float32), np.zeros((n, G), np.float32),
+                    np.full((n, G), np.inf, np.float32), np.zeros(n, np.float32))
     eps = occl.epsilon(P)
-    u0, v0 = rays_mod.lattice(K)
     tn = np.ascontiguousarray(tri_normal, np.float32)
 
     def one(sel, scratch):
-        O, D = rays_kernel.make_rays(P[sel], N[sel], G[sel], eps[sel], sel, u0, v0, rays_mod.R2, threads=False,
+        O, D = rays_kernel.make_rays(P[sel], N[sel], Gn[sel], eps[sel], sel, u0, v0, rays_mod.R2, threads=False,
                                      scratch=scratch)
-        hit, _, _ = occl.closest_once(O, D, scratch=scratch)
+        hit, hu, hv, ht = occl.closest_once(O, D, scratch=scratch, distances=True)
+        out.prim[sel], out.u[sel] = hit.reshape(-1, G), hu.reshape(-1, G)
+        out.v[sel], out.t[sel] = hv.reshape(-1, G), ht.reshape(-1, G)
         count = scratch.get("back", (len(sel),), np.int32)
-        native.back_hits(hit, D, tn, K, count, 0, len(sel))
-        out[sel] = count / K
+        native.back_hits(hit, D, tn, G, count, 0, len(sel))
+        out.back[sel] = count / G
 
-    rays_mod.in_parts(occl, np.nonzero(ok)[0], K, one)
+    rays_mod.in_parts(occl, np.nonzero(ok)[0], G, one)
     return out
 
 

@@ -108,13 +108,17 @@ def _normals_hash(meshes, index_of) -> str:
     return h.hexdigest()
 
 
-def trace_mesh(occl: rays_mod.Occluders, mesh, k: int, K: int, order: int | None, gather=None, receivers=None):
+def trace_mesh(occl: rays_mod.Occluders, mesh, k: int, K: int, order: int | None, gather=None, receivers=None,
+               first=None):
     """(visible fraction (n,), bent normal (n, 3), occluded transfer (n, nc) or None) of
     one mesh at time index ``k`` (:mod:`stages.lighting.visibility` docstring); with
     ``gather`` = (topology, triangle normals, corners not buried or None, and optionally the
-    ``bounce.Contacts`` that mask the corners beside contacts), closest-hit queries, and also the mesh's
-    rows of the bounce operator W (n, C) and its back-face hits per receiver (n,).
-    ``receivers``: the mesh's :func:`stages.geometry.rays.receivers` at ``k`` if already made."""
+    ``bounce.Contacts`` that mask the corners beside contacts and the ray order
+    ``bounce.ray_order`` (u0, v0, G)), also the mesh's rows of the bounce operator W (n, C)
+    from the order's first G rays, closest hits (``first``: their ``bounce.FirstHits``,
+    traced here if None; the other rays stay occlusion queries), and its back-face hits per
+    receiver (n,). ``receivers``: the mesh's :func:`stages.geometry.rays.receivers` at ``k``
+    if already made."""
     P, N, G, ok = rays_mod.receivers(mesh, k) if receivers is None else receivers
     n = len(P)
     occ_frac = np.ones(n, np.float32)
@@ -122,30 +126,47 @@ def trace_mesh(occl: rays_mod.Occluders, mesh, k: int, K: int, order: int | None
     nc = None if order is None else (order + 1) ** 2
     t_occ = None if nc is None else np.zeros((n, nc), np.float32)
     eps = occl.epsilon(P)
-    u0, v0 = rays_mod.lattice(K)
     back = np.zeros(n, np.float32)
+    gk = 0
+    if gather is None:
+        u0, v0 = rays_mod.lattice(K)
+    else:
+        topo, tn, corner_ok, contacts, lat = (tuple(gather) + (None, None))[:5]
+        if corner_ok is None:
+            contacts = None
+        u0, v0, gk = lat if lat is not None else (*rays_mod.lattice(K), K)
+        if first is None:
+            first = bounce.first_hits(occl, (P, N, G, ok), tn, u0[:gk], v0[:gk])
 
     def one(sel, scratch):
         O, D = rays_kernel.make_rays(P[sel], N[sel], G[sel], eps[sel], sel, u0, v0, rays_mod.R2, threads=False,
                                      scratch=scratch)
         row = None
+        m = len(sel)
+        hit = scratch.get("hit", (m * K,), np.int32)
         if gather is None:
-            hit = occl.hits_once(O, D, out=scratch.get("hit", (len(O),), np.int32))
-        else:
-            contacts = gather[3] if len(gather) > 3 and gather[2] is not None else None
-            hit, hu, hv, ht = occl.closest_once(O, D, scratch=scratch, distances=True)
+            occl.hits_once(O, D, out=hit)
+        else:  # the first gk rays' closest hits were traced before; the rest are occlusion queries
+            hit.reshape(m, K)[:, :gk] = first.prim[sel]
+            if gk < K:
+                occl.hits_once(O, D, out=hit, skip=(K, gk))
+                O3, D3 = O.reshape(m, K, 3), D.reshape(m, K, 3)
+                Og, Dg = np.ascontiguousarray(O3[:, :gk]).reshape(-1, 3), np.ascontiguousarray(D3[:, :gk]).reshape(-1, 3)
+            else:
+                Og, Dg = O, D
+            prim, hu, hv, ht = (np.ascontiguousarray(a[sel]).reshape(-1) for a in (first.prim, first.u, first.v, first.t))
             mask = None if contacts is None else \
-                bounce.contact_mask(occl, O, hit, hu, hv, ht, gather[0], gather[2], contacts, scratch)
-            row, back_count = bounce.gather_rows(hit, hu, hv, D, K, gather[0], gather[1], len(sel), gather[2],
-                                                 threads=False, scratch=scratch, ray_mask=mask)
-            back[sel] = back_count / K
+                bounce.contact_mask(occl, Og, prim, hu, hv, ht, topo, corner_ok, contacts, scratch)
+            row, back_count = bounce.gather_rows(prim, hu, hv, Dg, gk, topo, tn, m, corner_ok, threads=False,
+                                                 scratch=scratch, ray_mask=mask)
+            back[sel] = back_count / gk
         v, b, t = rays_kernel.accumulate(hit, D, N[sel], K, order, threads=False)
         occ_frac[sel], bent[sel] = v, b
         if t is not None:
             t_occ[sel] = t
         return row
 
-    rows = rays_mod.in_parts(occl, np.nonzero(ok)[0], K, one)
+    rows = rays_mod.in_parts(occl, np.nonzero(ok)[0], K, one, counted=K - gk)
     if gather is None:
         return occ_frac, bent, t_occ
     return occ_frac, bent, t_occ, bounce.stack_rows(rows, n, gather[0].corners), back
@@ -230,12 +251,19 @@ def trace_scene(scene, model: str, rays: int, order: int, ctx, bounces: int | st
             tn = bounce.triangle_normals(verts, tris, topo.tri_corners, normals, topo)
             # which points lie inside geometry, first: their corners hold no light for the bounces
             rec = [rays_mod.receivers(m, index_of(m)) for m in traced_meshes]
-            buried = np.concatenate([bounce.back_shares(occl, r, tn) for r in rec]) > bounce.BURIED_SHARE
+            # the gather's rays (every ray, or every s-th past the budget) as closest hits first:
+            # their back-face share finds the buried points, whose corners hold no light
+            lattice = bounce.ray_order(rays, bounce.gather_stride(sum(len(r[0]) for r in rec), rays))
+            first = [bounce.first_hits(occl, r, tn, lattice[0][:lattice[2]], lattice[1][:lattice[2]]) for r in rec]
+            buried = np.concatenate([f.back for f in first]) > bounce.BURIED_SHARE
             ok = (~buried[topo.corner_element]).astype(np.uint8)
             contacts = bounce.Contacts(bounce.tri_spacing(verts, tris, topo),
                                        np.concatenate([r[0] for r in rec]), np.concatenate([r[1] for r in rec]))
-            gather = (topo, tn, ok, contacts)
-            traced = [trace_mesh(occl, m, index_of(m), rays, order, gather, r) for m, r in zip(traced_meshes, rec)]
+            gather = (topo, tn, ok, contacts, lattice)
+            traced = []
+            for i, (m, r) in enumerate(zip(traced_meshes, rec)):
+                traced.append(trace_mesh(occl, m, index_of(m), rays, order, gather, r, first[i]))
+                first[i] = None  # (its hits are in the mesh's rows now)
             vis.traced += occl.rays
             return [r[:3] for r in traced], bounce.join_gathers([r[3] for r in traced], [r[4] for r in traced])
 
