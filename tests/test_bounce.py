@@ -304,3 +304,43 @@ def test_cornell_box_bounces_against_mitsubas_all_bounce_reference(tmp_path, run
     assert rep["all_bounce_reference"]["max_depth"] == -1
     assert rep["total_error"]["rms"] < 0.03, rep["total_error"]
     assert abs(rep["all_bounce_reference"]["bias"]) < 0.005
+
+
+def test_the_gather_stride_keeps_every_ray_within_the_budget_and_a_rank_1_lattice_past_it():
+    """Within GATHER_BUDGET the gather reads every ray; past it every s-th, s a power of two,
+    never fewer than MIN_GATHER_RAYS; the reordered lattice is the same points, the gather's
+    first."""
+    from stages.geometry.rays import lattice
+    from stages.lighting import bounce
+
+    assert bounce.gather_stride(bounce.GATHER_BUDGET // 128, 128) == 1
+    s = bounce.gather_stride(4 * bounce.GATHER_BUDGET // 128, 128)
+    assert s == 4
+    assert bounce.gather_stride(10**12, 128) == 128 // bounce.MIN_GATHER_RAYS
+    u0, v0, G = bounce.ray_order(128, 4)
+    U, V = lattice(128)
+    assert G == 32 and np.array_equal(u0[:G], U[::4]) and np.array_equal(v0[:G], V[::4])
+    assert np.array_equal(np.sort(u0), np.sort(U)) and np.array_equal(np.sort(v0), np.sort(V))
+
+
+def test_past_the_budget_the_cavity_still_matches_its_closed_form(tmp_path, run_cli, monkeypatch):
+    """The spherical cavity with the gather forced to 16 of 256 rays (a scene past the
+    budget) and its indirect E averaged over each vertex's ring: the closed form per channel
+    to 1%, per vertex within 2.5%, and the direct light as before (only the gather changes:
+    the occlusion rays are all 256)."""
+    from stages.lighting import bounce
+
+    rho, alpha = (0.6, 0.4, 0.2), 60.0
+    scene = cavity_scene(tmp_path, rho, alpha)
+    monkeypatch.setattr(bounce, "GATHER_BUDGET", 1)
+    out = tmp_path / "out.usda"
+    code, _, err = run_cli("run", scene, "-o", out, "--occlusion", "transfer", "--occlusion-rays", "256",
+                           "--no-cache")
+    assert code == 0, err
+    E = inner(out, alpha)
+    want = exact(rho, alpha, np.inf)
+    assert np.allclose(E.mean(axis=0), want, rtol=1e-2), (E.mean(axis=0), want)
+    # per vertex 1.9% (every ray: 1.4%; the 16 rays without the ring's average: 3.2%)
+    assert np.sqrt(np.mean((E / want - 1) ** 2)) < 0.025
+    direct = inner(out, alpha, "ibl:irradianceDirect")
+    assert np.allclose(direct.mean(axis=0), exact(rho, alpha, 0), rtol=3e-3)

@@ -268,6 +268,36 @@ def ray_order(K: int, stride: int) -> tuple[np.ndarray, np.ndarray, int]:
     return u0[order], v0[order], len(first)
 
 
+#: Past the budget the indirect E is averaged over each receiver and its edge neighbours whose
+#: normals lie within this cosine of its own (about 25°: not across a crease).
+RING_COS = 0.9
+
+
+def ring_mean(mesh, E: np.ndarray, k: int = 0) -> np.ndarray:
+    """``E`` (n, c) of ``mesh``'s receivers (one element per position) averaged over each
+    receiver and the receivers it shares a face edge with whose world normals at time index
+    ``k`` are within :data:`RING_COS` of its own, equal weights (n, c) float64: the indirect E
+    of a gather from a few rays a receiver, its noise spread over the ring (docs/occlusion.md,
+    "Bounces")."""
+    import scipy.sparse as sparse
+
+    n = len(E)
+    emap = element_map(mesh)
+    counts = np.asarray(mesh.face_counts, np.int64)
+    starts = np.cumsum(counts) - counts
+    face = np.repeat(np.arange(len(counts)), counts)
+    local = np.arange(len(emap)) - starts[face]
+    a, b = emap, emap[starts[face] + (local + 1) % counts[face]]
+    N, _ = world_normals(mesh.local_normals[k], mesh.l2w[k])
+    keep = (a != b) & ((N[a] * N[b]).sum(axis=1) > RING_COS)
+    r = np.concatenate([a[keep], b[keep], np.arange(n)])
+    c = np.concatenate([b[keep], a[keep], np.arange(n)])
+    A = sparse.csr_matrix((np.ones(len(r)), (r, c)), shape=(n, n))
+    A.sum_duplicates()
+    A.data[:] = 1.0  # an edge two faces share counts once
+    return (A @ np.asarray(E, np.float64)) / np.asarray(A.sum(axis=1))
+
+
 @dataclass(eq=False)
 class FirstHits:
     """One mesh's gather rays, traced as closest hits before the rest: per receiver its G

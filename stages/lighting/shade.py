@@ -501,6 +501,7 @@ def _shade_bounced(meshes, materials: dict, domes, maps, vis, occlusion_of, work
             rho_parts.append(refine.source_albedo(s, parent_rho[m.path]))
     rho = bounce.element_albedo(vis.topology, np.concatenate(rho_parts) if rho_parts else np.zeros((0, 3), np.float32))
     res = bounce.interreflect(vis.topology, vis.gathers, [d[0] for d in direct], rho, vis.bounces)
+    res.indirect[:len(meshes)] = _ring_filtered(vis, meshes, res.indirect)
     off = vis.topology.element_offsets
     buried = 0
     for i, m in enumerate(meshes):  # the receivers only: the sources are never written
@@ -534,6 +535,22 @@ def _shade_bounced(meshes, materials: dict, domes, maps, vis, occlusion_of, work
     return out
 
 
+def _ring_filtered(vis, meshes, per_mesh: list) -> list:
+    """The bounces' (T, n, k) results of ``meshes`` (the receivers, in order; ``per_mesh`` may
+    go on with the sources), each averaged over the receivers' rings
+    (:func:`stages.lighting.bounce.ring_mean`) where the gather read every s-th ray, s > 1;
+    as they are otherwise."""
+    from stages.lighting import bounce
+
+    out = list(per_mesh[:len(meshes)])
+    if getattr(vis, "gather_stride", 1) <= 1:
+        return out
+    for i, m in enumerate(meshes):
+        out[i] = np.stack([bounce.ring_mean(m, x, time_index(m.times, t)) for x, t in zip(out[i], vis.times)]
+                          ).astype(out[i].dtype)
+    return out
+
+
 def _bounce_transfer(vis, direct: list, rho: np.ndarray, plans: list) -> None:
     """Each mesh's transfer vectors (in ``direct``'s extra primvars) with the bounces of
     ``plans`` added: per colour channel (elementSize 3 (order+1)², R, G then B) where some
@@ -546,6 +563,7 @@ def _bounce_transfer(vis, direct: list, rho: np.ndarray, plans: list) -> None:
     parts = []
     for c in range(channels):
         ind = bounce.apply_plan(vis.topology, vis.gathers, plans, T_d, rho[:, c])
+        ind[:len(vis.receivers)] = _ring_filtered(vis, vis.receivers, ind)
         parts.append([td + x for td, x in zip(T_d, ind)])
     for i, d in enumerate(direct):
         d[5][schemas.PRIMVAR_TRANSFER] = np.concatenate([p[i] for p in parts], axis=2).astype(np.float32)

@@ -89,6 +89,9 @@ class Visibility:
     #: The paths of the meshes the rays hit: every lit mesh, or under light probes only the
     #: moving ones (the probes already hold the static set's shadows and bounces).
     occluders: list = field(default_factory=list)
+    #: With bounces: the gather reads every ``gather_stride``-th ray (``bounce.gather_stride``:
+    #: 1 within the closest-hit budget), its indirect E then filtered over each receiver's ring.
+    gather_stride: int = 1
 
     @property
     def lit(self) -> list:
@@ -225,6 +228,8 @@ def trace_scene(scene, model: str, rays: int, order: int, ctx, bounces: int | st
     vis = Visibility(model, rays, order if order is not None else 0, times=times, receivers=meshes,
                      bounces=bounces, topology=topo, sources=sources, occluders=[m.path for m in blockers])
     traced_meshes = vis.lit if bounces else meshes
+    if topo is not None:
+        vis.gather_stride = bounce.gather_stride(topo.receivers, rays)
     results, previous = [], None
     for t in ctx.progress(times, "visibility"):
         def index_of(m, t=t):
@@ -253,7 +258,7 @@ def trace_scene(scene, model: str, rays: int, order: int, ctx, bounces: int | st
             rec = [rays_mod.receivers(m, index_of(m)) for m in traced_meshes]
             # the gather's rays (every ray, or every s-th past the budget) as closest hits first:
             # their back-face share finds the buried points, whose corners hold no light
-            lattice = bounce.ray_order(rays, bounce.gather_stride(sum(len(r[0]) for r in rec), rays))
+            lattice = bounce.ray_order(rays, vis.gather_stride)
             first = [bounce.first_hits(occl, r, tn, lattice[0][:lattice[2]], lattice[1][:lattice[2]]) for r in rec]
             buried = np.concatenate([f.back for f in first]) > bounce.BURIED_SHARE
             ok = (~buried[topo.corner_element]).astype(np.uint8)
