@@ -1,17 +1,18 @@
 """Interreflection: light bouncing between diffuse surfaces, per receiver (docs/occlusion.md,
 "Bounces").
 
-The visibility rays are closest-hit queries when bounces are asked for: each receiver's
-K cosine-weighted rays (pdf cos θ / π) record the triangle they hit and the hit's
-barycentrics. A diffuse surface of albedo ρ lit by E sends ρ/π · E back along every ray,
-so the irradiance a bounce adds at receiver r is the estimator
+When bounces are asked for, G of each receiver's K cosine-weighted rays (pdf cos θ / π)
+are closest-hit queries that record the triangle they hit and the hit's barycentrics: all
+K within :data:`GATHER_BUDGET`, every s-th past it (:func:`gather_stride`). A diffuse
+surface of albedo ρ lit by E sends ρ/π · E back along every ray, so the irradiance a
+bounce adds at receiver r is the estimator
 
-    E_{b+1}(r) = (π/K) Σ_{rays k of r that hit a front face} ρ(h_k)/π · E_b(h_k)
-               = (1/K) Σ_k Σ_{corners c of the hit triangle} β_c(h_k) · ρ_e(c) E_b(e(c))
+    E_{b+1}(r) = (π/G) Σ_{gather rays k of r that hit a front face} ρ(h_k)/π · E_b(h_k)
+               = (1/G) Σ_k Σ_{corners c of the hit triangle} β_c(h_k) · ρ_e(c) E_b(e(c))
 
 with ρ E (the radiosity, up to π) interpolated over the hit triangle's corners by the
 barycentrics β, each corner read at its receiver element e(c). Geometry alone fixes the
-sparse matrix W[r, e] = (1/K) Σ_k Σ_{c: e(c) = e} β_c(h_k) (receivers × receivers: the
+sparse matrix W[r, e] = (1/G) Σ_k Σ_{c: e(c) = e} β_c(h_k) (receivers × receivers: the
 triangles around a vertex share its column), so it is traced and cached once and
 relighting or a material change costs only the products: each bounce is
 ``E_{b+1} = W (ρ ⊙ E_b)``
@@ -21,7 +22,7 @@ indirect part. Iterated, never solved (Sloan, Kautz, Snyder 2002, §6).
 
 Conventions: a ray that hits a back face (the side the mesh's shading normals point
 away from) brings nothing — the light on that side is not computed, as for a one-sided
-surface in Mitsuba; a receiver most of whose rays hit back faces is *buried* inside
+surface in Mitsuba; a receiver most of whose gather rays hit back faces is *buried* inside
 geometry: its E is filled from the receivers it shares a face with. ρ is each element's
 diffuse albedo (the mean of its corners': textured albedo at the corner, ``(1 − metallic)``
 already folded in, as the radiance primvar uses), in the working space, channel by channel.
