@@ -149,8 +149,9 @@ def bench_render(results):
 def bench_pixel_look(results):
     """OpenChessSet (pawns expanded) under quarry_01_1k, ``--occlusion transfer``, pixel
     shading with its lobes at 1280x720: a frame with every per-pixel feature (the clusters'
-    shadow maps, normal maps, transmission) against the same frame without them (the pixel
-    frame before they were added: no shadows argument, no normal map, no transmission), in
+    shadow maps, normal maps, transmission, screen-space reflections) against the same frame
+    without them (the pixel frame before they were added: no shadows argument, no normal map,
+    no transmission, no reflections of the scene), in
     one context each, steady frames (target <= 2x)."""
     import dataclasses
     import io
@@ -173,12 +174,13 @@ def bench_pixel_look(results):
     times = {}
     for name, mats, shadows in (("plain", plain, None), ("all", res["materials"], res.products.get("shadows"))):
         with Renderer((1280, 720), res["radiance"], res["diffuse_maps"].by_dome, "pixel", ws, res["specular_maps"],
-                      shadows) as r:
+                      shadows, ssr=name == "all") as r:
             r.frame(scene.meshes, shadings, camera, mats)
             times[name], _ = timed(lambda: r.frame(scene.meshes, shadings, camera, mats), repeat=3)
     results["render_pixel_look_1280x720"] = {"all_seconds": times["all"], "plain_seconds": times["plain"],
                                             "ratio": times["all"] / times["plain"]}
-    print(f"render OpenChessSet 1280x720 pixel with shadow maps, normal maps and transmission: {times['all'] * 1e3:.0f} "
+    print(f"render OpenChessSet 1280x720 pixel with shadow maps, normal maps, transmission and screen-space "
+          f"reflections: {times['all'] * 1e3:.0f} "
           f"ms per frame = {times['all'] / times['plain']:.2f}x the same frame without them "
           f"({times['plain'] * 1e3:.0f} ms) [target <= 2x]")
 

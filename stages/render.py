@@ -16,6 +16,7 @@ from stages.common.options import (
     COLOR_SPACE,
     FRAMES,
     RENDER,
+    SCENE_COMMANDS,
     SHADING,
     SPECULAR,
     Option,
@@ -40,8 +41,12 @@ TONE = Option("tone", "none", "display tone curve after the exposure: none (clip
 TURNTABLE = Option("turntable", 0, "render N frames with the camera turning once around the scene's up axis",
                    parse=int_in(0, 100_000), metavar="N", commands=("run", RENDER))
 
-Options = options_class("RenderOptions", IMAGE, SIZE, SHADING, SPECULAR, EXPOSURE, CAMERA, FRAMES, TURNTABLE, TONE,
-                        COLOR_SPACE)
+REFLECTIONS = Option("reflections", "scene", "pixel shading with lobes: where a reflected ray meets the scene's "
+                     "own surfaces on screen, their radiance (scene: screen-space reflections), or the dome's "
+                     "alone (dome)", choices=("scene", "dome"), commands=SCENE_COMMANDS)
+
+Options = options_class("RenderOptions", IMAGE, SIZE, SHADING, SPECULAR, REFLECTIONS, EXPOSURE, CAMERA, FRAMES,
+                        TURNTABLE, TONE, COLOR_SPACE)
 
 
 def frame_files(opts, times: list) -> list[Path]:
@@ -69,7 +74,7 @@ def _run(inputs: dict, opts, ctx) -> dict:
         inputs["scene"], inputs["materials"], inputs["radiance"], inputs["diffuse_maps"], inputs["vertex_values"],
         inputs.get("specular_maps"), opts.render_size, opts.shading, opts.color_space, opts.camera, opts.frames,
         opts.turntable, opts.exposure, opts.tone, lambda times: frame_files(opts, times), ctx, inputs.get("shadows"),
-        inputs.get("probe_lighting"))}
+        inputs.get("probe_lighting"), opts.reflections == "scene")}
 
 
 def _describe(made: dict, opts) -> str:

@@ -656,3 +656,92 @@ def test_pixel_render_blends_two_probes_per_fragment_by_their_weights(tmp_path, 
     assert spread.max() > 0.1 * top
     assert np.all(np.abs(imgs["ab"] - 0.5 * (imgs["aa"] + imgs["bb"])) <= 0.026 * spread + 1e-4 * top)
     assert np.abs(imgs["ab"] - imgs["ba"]).max() > 1e-3 * top  # the weights do vary across the sphere
+
+
+_BALL = (np.array([0.0, 0.45, 0.0]), 0.4)
+_EYE = np.array([0.0, 0.6, 4.0])
+
+
+def _mirror_scene(tmp_path):
+    """A perfect mirror floor (UsdPreviewSurface metallic 1, roughness 0, white) in y = 0,
+    a diffuse ball (displayColor 0.25) of radius 0.4 just above it, a constant dome of
+    radiance 1, and a camera at (0, 0.6, 4) looking down -Z."""
+    from pxr import Gf, Sdf, UsdShade
+
+    from samples.make_samples import define_dome, define_mesh, new_stage, uv_sphere
+
+    path = tmp_path / "mirror.usda"
+    stage = new_stage(path)
+    P = np.array([[-6.0, 0, -6], [-6, 0, 6], [6, 0, 6], [6, 0, -6]])
+    floor = define_mesh(stage, "/World/Mirror", (P, np.array([4]), np.array([0, 1, 2, 3]), np.tile([0.0, 1, 0], (4, 1))))
+    mat = UsdShade.Material.Define(stage, "/World/Looks/Mirror")
+    sh = UsdShade.Shader.Define(stage, "/World/Looks/Mirror/Surface")
+    sh.CreateIdAttr("UsdPreviewSurface")
+    sh.CreateInput("diffuseColor", Sdf.ValueTypeNames.Color3f).Set(Gf.Vec3f(1, 1, 1))
+    sh.CreateInput("metallic", Sdf.ValueTypeNames.Float).Set(1.0)
+    sh.CreateInput("roughness", Sdf.ValueTypeNames.Float).Set(0.0)
+    mat.CreateSurfaceOutput().ConnectToSource(sh.ConnectableAPI(), "surface")
+    UsdShade.MaterialBindingAPI.Apply(floor.GetPrim()).Bind(mat)
+    define_mesh(stage, "/World/Ball", uv_sphere(128, 64, radius=_BALL[1]), albedo=(0.25, 0.25, 0.25),
+                translate=tuple(_BALL[0]))
+    define_dome(stage, "/World/Dome", None)
+    stage.GetRootLayer().Save()
+    _camera(path, z=_EYE[2], y=_EYE[1])
+    return path
+
+
+def _mirror_classes(W: int, H: int):
+    """Per pixel of the mirror scene's camera (pixel centres, the geometry's answer): whether
+    the camera ray meets the ball; whether the camera ray meets the mirror and its reflection
+    meets the ball where the camera sees the ball too, not at a grazing angle (a screen-space
+    reflection can find only what is on screen); and whether the reflection misses it."""
+    c, r = _BALL
+    t = 12 / 50  # _camera's half field of view, both ways
+    j, i = np.meshgrid(np.arange(W), np.arange(H))
+    d = np.stack([((j + 0.5) / W * 2 - 1) * t, (1 - (i + 0.5) / H * 2) * t, -np.ones((H, W))], -1)
+    d /= np.linalg.norm(d, axis=-1, keepdims=True)
+
+    def first(o, d):  # distance to the ball along unit d from o (inf: a miss)
+        oc = o - c
+        b = (d * oc).sum(-1)
+        disc = b * b - ((oc * oc).sum(-1) - r * r)
+        tt = -b - np.sqrt(np.maximum(disc, 0))
+        return np.where((disc > 0) & (tt > 0), tt, np.inf)
+
+    direct = np.isfinite(first(_EYE, d))
+    down = d[..., 1] < 0
+    at = _EYE + d * np.where(down, -_EYE[1] / np.where(down, d[..., 1], -1), 0)[..., None]
+    rd = d * np.array([1, -1, 1])
+    th = first(at, rd)
+    p = at + rd * np.where(np.isfinite(th), th, 0)[..., None]
+    to_eye = _EYE - p
+    seen = (to_eye * (p - c)).sum(-1) > 0.3 * r * np.linalg.norm(to_eye, axis=-1)  # not at a grazing angle
+    reflected = down & np.isfinite(th) & seen & ~direct
+    dome = ~direct & ~(down & np.isfinite(th))  # the reflection misses the ball
+    return direct, reflected, dome
+
+
+def test_screen_space_reflections_show_the_sphere_in_a_mirror_where_geometry_says(tmp_path, run_cli):
+    """docs/rendering.md, "Reflections of the scene": a perfect mirror behind a diffuse ball
+    under a constant dome (L = 1; the ball's radiance about 0.3: albedo 0.25 and the default
+    lobe): where the reflected ray meets the ball (the geometry's answer per pixel) the mirror
+    shows the ball's radiance, elsewhere the dome's 1; with --reflections dome it shows 1
+    everywhere."""
+    from scipy.ndimage import binary_erosion
+
+    scene = _mirror_scene(tmp_path)
+    imgs = {}
+    for mode in ("scene", "dome"):
+        code, _, err = run_cli("render", scene, "-o", tmp_path / f"{mode}.png", "--size", "128x128", "--shading",
+                               "pixel", "--reflections", mode)
+        assert code == 0, err
+        imgs[mode] = read_exr(tmp_path / f"{mode}.exr").mean(axis=-1)
+    direct, reflected, dome = _mirror_classes(128, 128)
+    inner = binary_erosion(reflected, iterations=2)
+    mirror = binary_erosion(dome, iterations=3)
+    ball = np.median(imgs["scene"][binary_erosion(direct, iterations=2)])  # its radiance (its default lobe in)
+    assert inner.sum() > 30 and 0.25 <= ball < 0.35
+    np.testing.assert_allclose(np.median(imgs["scene"][inner]), ball, rtol=0.06)
+    assert np.mean(np.abs(imgs["scene"][inner] - ball) < 0.1 * ball) > 0.9
+    np.testing.assert_allclose(imgs["scene"][mirror], 1.0, rtol=0.03)
+    np.testing.assert_allclose(imgs["dome"][inner | mirror], 1.0, rtol=0.03)

@@ -97,7 +97,8 @@ def compare_render(mit, result, opts, out_dir: Path, tx=None) -> tuple[dict, lis
                                result["diffuse_maps"].by_dome, camera, (W, H), result["materials"],
                                opts.shading, result.options.color_space, time=t,
                                specular_maps=spec_maps, shadows=result.products.get("shadows"),
-                               supersample=SUPERSAMPLE, probes=result.products.get("probe_lighting")).astype(np.float64)
+                               supersample=SUPERSAMPLE, probes=result.products.get("probe_lighting"),
+                               reflections=opts.reflections == "scene").astype(np.float64)
     sensor = convert.sensor(mit, camera, (W, H))
     mi = mit.mi
     scene = _mitsuba_scene(mit, result, sensor, specular=spec_maps.table if spec_maps is not None else None)

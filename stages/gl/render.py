@@ -208,7 +208,7 @@ class Renderer:
 
     def __init__(self, size: tuple[int, int], domes, maps, shading: str = "vertex",
                  working_space: str = DEFAULT_WORKING_SPACE, specular_maps=None, shadows=None, supersample: int = 1,
-                 probes=None):
+                 probes=None, ssr: bool = True):
         import moderngl
 
         if shading not in SHADING_MODES:
@@ -235,8 +235,27 @@ class Renderer:
             ctx.release()
             raise IblError(f"a dome map {big[0]} texels wide exceeds this OpenGL's texture limit of {tex_limit}; "
                            "lower --max-map-width")
-        self.fbo = ctx.framebuffer(color_attachments=[ctx.renderbuffer((W, H), 4, dtype="f4")],
-                                   depth_attachment=ctx.depth_renderbuffer((W, H)))
+        # Pixel shading with lobes: the first pass into textures (radiance, and what the
+        # screen-space reflections need: shaders.SSR_FS), the reflections into self.out_fbo.
+        self.ssr = shading == "pixel" and specular_maps is not None and ssr
+        if self.ssr:
+            self.color_tex = ctx.texture((W, H), 4, dtype="f4")
+            self.color_tex.filter = (moderngl.LINEAR_MIPMAP_LINEAR, moderngl.LINEAR)
+            self.color_tex.repeat_x = self.color_tex.repeat_y = False
+            self.ssr_tex = [ctx.texture((W, H), 4, dtype="f4") for _ in range(3)]
+            for t in self.ssr_tex:
+                t.filter = (moderngl.NEAREST, moderngl.NEAREST)
+            self.depth_tex = ctx.depth_texture((W, H))
+            self.depth_tex.compare_func = ""  # read as depth values, not compared
+            self.depth_tex.filter = (moderngl.NEAREST, moderngl.NEAREST)
+            self.depth_tex.repeat_x = self.depth_tex.repeat_y = False
+            self.fbo = ctx.framebuffer(color_attachments=[self.color_tex, *self.ssr_tex],
+                                       depth_attachment=self.depth_tex)
+            self.out_fbo = ctx.framebuffer(color_attachments=[ctx.renderbuffer((W, H), 4, dtype="f4")])
+            self.ssr_prog = ctx.program(vertex_shader=shaders.BG_VS, fragment_shader=shaders.SSR_FS)
+        else:
+            self.fbo = ctx.framebuffer(color_attachments=[ctx.renderbuffer((W, H), 4, dtype="f4")],
+                                       depth_attachment=ctx.depth_renderbuffer((W, H)))
         dome = domes[0]
         L = np.ascontiguousarray(dome.map.L, dtype=np.float32)
         self.bg_tex = ctx.texture((L.shape[1], L.shape[0]), 3, L.tobytes(), dtype="f4")
@@ -245,6 +264,8 @@ class Renderer:
         self.bg = ctx.program(vertex_shader=shaders.BG_VS, fragment_shader=shaders.BG_FS)
         quad = ctx.buffer(np.array([-1, -1, 3, -1, -1, 3], dtype="f4").tobytes())
         self.bg_vao = ctx.vertex_array(self.bg, [(quad, "2f", "in_xy")])
+        if self.ssr:
+            self.ssr_vao = ctx.vertex_array(self.ssr_prog, [(quad, "2f", "in_xy")])
         self.prog = ctx.program(vertex_shader=shaders.MESH_VS, fragment_shader=shaders.MESH_FS)
         self.prog["pixel_mode"].value = 1 if shading == "pixel" else 0
         if shading == "pixel":
@@ -389,6 +410,28 @@ class Renderer:
         prog["sun_count"].value = C
         radius = max(float(np.linalg.norm(hi - lo)) / 2, 1e-6)
         prog["shadow_texel"].value = 2.0 * radius / tile
+
+    def _reflections(self, camera: Camera, meshes, time) -> None:
+        """The screen-space reflections pass (shaders.SSR_FS) over the first pass's textures,
+        into ``out_fbo``."""
+        mgl, ctx, prog = self._mgl, self.ctx, self.ssr_prog
+        self.color_tex.build_mipmaps()
+        self.out_fbo.use()
+        ctx.disable(mgl.DEPTH_TEST)
+        ctx.disable(mgl.CULL_FACE)
+        for unit, (name, tex) in enumerate(zip(("color_tex", "depth_tex", "w_tex", "r_tex", "p_tex"),
+                                               (self.color_tex, self.depth_tex, *self.ssr_tex)), start=18):
+            tex.use(unit)
+            prog[name].value = unit
+        vp = camera.proj @ camera.view
+        prog["view_proj"].write(vp.T.astype("f4").tobytes())
+        prog["inv_view_proj"].write(np.linalg.inv(vp).T.astype("f4").tobytes())
+        prog["eye"].value = tuple(float(x) for x in np.linalg.inv(camera.view)[:3, 3])
+        lo, hi = scene_bounds(meshes, (time,)) if meshes else (np.zeros(3), np.ones(3))
+        reach = max(float(np.linalg.norm(np.asarray(hi) - np.asarray(lo))), 1e-6)
+        prog["reach"].value = reach
+        prog["thickness"].value = 0.003 * reach
+        self.ssr_vao.render(mgl.TRIANGLES)
 
     def _cull(self, mesh, k: int) -> None:
         """Face culling for ``mesh`` at time index ``k``: none for a doubleSided mesh, else its
@@ -584,6 +627,8 @@ class Renderer:
                 ctx.enable(mgl.BLEND)
                 ctx.blend_func = mgl.SRC_ALPHA, mgl.ONE_MINUS_SRC_ALPHA
                 self.fbo.depth_mask = False
+                if self.ssr:  # the reflections stay those of what lies behind
+                    self.fbo.color_mask = [(True,) * 4] + [(False,) * 4] * 3
             textured = self.shading == "pixel" and mat.albedo_texture is not None
             prog["textured"].value = int(textured)
             if textured:
@@ -612,7 +657,12 @@ class Renderer:
             vaos[i].render(mgl.TRIANGLES)
         ctx.disable(mgl.BLEND)
         self.fbo.depth_mask = True
-        raw = self.fbo.read(components=3, dtype="f4")
+        read_from = self.fbo
+        if self.ssr:
+            self.fbo.color_mask = [(True,) * 4] * 4
+            self._reflections(camera, meshes, time)
+            read_from = self.out_fbo
+        raw = read_from.read(components=3, dtype="f4")
         img = np.frombuffer(raw, dtype=np.float32).reshape(H, W, 3)[::-1]
         if ss > 1:  # the box filter of a path tracer's pixel: the mean of its ss x ss samples
             img = img.reshape(H // ss, ss, W // ss, ss, 3).mean(axis=(1, 3), dtype=np.float64).astype(np.float32)
@@ -627,21 +677,22 @@ def _with_pixel_suns(shadows, shadings):
 
 def render(meshes, shadings, domes, maps, camera: Camera, size: tuple[int, int], materials: dict,
            shading: str = "vertex", working_space: str = DEFAULT_WORKING_SPACE, time=None,
-           specular_maps=None, shadows=None, supersample: int = 1, probes=None) -> np.ndarray:
+           specular_maps=None, shadows=None, supersample: int = 1, probes=None, reflections: bool = True) -> np.ndarray:
     """Render one (H, W, 3) float32 frame of linear radiance at output time ``time``;
     ``specular_maps`` (the specular stage's product) adds the surfaces' specular lobes in
     pixel mode, ``shadows`` (the shadows stage's) shadows the dome's bright clusters per
     fragment there, ``probes`` (the probes stage's ``probe_lighting``) blends the light
     probes' maps per fragment for the meshes they light; ``supersample`` k renders k x k
-    samples a pixel and averages them (a box filter, as a path tracer's pixel)."""
+    samples a pixel and averages them (a box filter, as a path tracer's pixel);
+    ``reflections`` adds the screen-space reflections of the scene (shaders.SSR_FS)."""
     with Renderer(size, domes, maps, shading, working_space, specular_maps, _with_pixel_suns(shadows, shadings),
-                  supersample, probes) as r:
+                  supersample, probes, reflections) as r:
         return r.frame(meshes, shadings, camera, materials, time)
 
 
 def render_frames(scene, materials: dict, domes, maps, shadings, specular_maps, size: tuple[int, int],
                   shading: str, working: str, camera_path: str | None, frames, turntable: int, exposure: float,
-                  tone: str, frame_files, ctx, shadows=None, probes=None) -> list[Path]:
+                  tone: str, frame_files, ctx, shadows=None, probes=None, reflections: bool = True) -> list[Path]:
     """The render stage's product: cameras, OpenGL frames, EXR + PNG per frame in the run's
     transaction (``frame_files(times)`` names each frame's PNG).
 
@@ -658,7 +709,7 @@ def render_frames(scene, materials: dict, domes, maps, shadings, specular_maps, 
     pngs = frame_files(times)
     written = []
     with Renderer((W, H), domes, maps.by_dome, shading, working, specular_maps, _with_pixel_suns(shadows, shadings),
-                  probes=probes) as renderer:
+                  probes=probes, ssr=reflections) as renderer:
         for i, t in enumerate(ctx.progress(times, "render")):
             camera = camera_at(t)
             if turntable:

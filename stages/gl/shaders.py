@@ -147,7 +147,13 @@ in vec2 v_st;
 in vec3 v_ratio;
 in float v_ao;
 in vec3 v_pos;
-out vec4 frag;
+layout(location = 0) out vec4 frag;
+// For the screen-space reflections pass (SSR_FS): what multiplies the reflected radiance
+// (rgb) and the perceptual roughness (a); the reflected direction (world); the dome's
+// reflected radiance as the split sum took it (rgb), which a reflection of the scene replaces.
+layout(location = 1) out vec4 frag_w;
+layout(location = 2) out vec4 frag_r;
+layout(location = 3) out vec4 frag_p;
 const float PI = 3.14159265358979;
 
 int wrap_index(int i, int n, int mode, inout float inside) {
@@ -233,6 +239,9 @@ float sun_visibility(int c, vec3 p, vec3 n) {
 }
 
 void main() {
+    frag_w = vec4(0.0);
+    frag_r = vec4(0.0);
+    frag_p = vec4(0.0);
     if (pixel_mode == 0) { frag = vec4(v_color, alpha); return; }
     vec3 n = normalize(v_normal);
     if (!gl_FrontFacing) n = -n;
@@ -287,6 +296,11 @@ void main() {
     float so = clamp(pow(nv + v_ao, exp2(-16.0 * r * r - 1.0)) - 1.0 + v_ao, 0.0, 1.0);
     vec3 P = prefiltered(world_to_dome * R, r * r) * scale * specular_factor * pr * so;
     vec3 Lo = fss_ess * P + f_ms * e_ms * E / PI * specular_factor + rho_d * E * (1.0 - fss_ess - f_ms * e_ms);
+    if (transmission <= 0.0 && coat <= 0.0) {  // the reflection a scene's surfaces may replace
+        frag_w = vec4(fss_ess * specular_factor * so, r);
+        frag_r = vec4(R, 1.0);
+        frag_p = vec4(P / max(specular_factor * so, 1e-20) * (so > 0.0 ? 1.0 : 0.0), 1.0);
+    }
     if (coat > 0.0) {
         vec2 cab = texture(brdf_table, vec2(coat_rough, nv)).rg;
         float fc = 0.04 * cab.x + cab.y;
@@ -329,9 +343,15 @@ uniform sampler2D radiance;
 uniform mat3 world_to_dome;
 uniform vec3 scale;
 in vec2 v_xy;
-out vec4 frag;
+layout(location = 0) out vec4 frag;
+layout(location = 1) out vec4 frag_w;
+layout(location = 2) out vec4 frag_r;
+layout(location = 3) out vec4 frag_p;
 const float PI = 3.14159265358979;
 void main() {
+    frag_w = vec4(0.0);
+    frag_r = vec4(0.0);
+    frag_p = vec4(0.0);
     vec4 a = inv_view_proj * vec4(v_xy, -1.0, 1.0);
     vec4 b = inv_view_proj * vec4(v_xy, 1.0, 1.0);
     vec3 w = normalize(b.xyz / b.w - a.xyz / a.w);
@@ -339,5 +359,85 @@ void main() {
     float u = fract(0.5 - atan(d.x, d.z) / (2.0 * PI));
     float v = acos(clamp(d.y, -1.0, 1.0)) / PI;
     frag = vec4(texture(radiance, vec2(u, v)).rgb * scale, 1.0);
+}
+"""
+
+# Screen-space reflections (docs/rendering.md, "Reflections of the scene"): per pixel with a
+# reflection weight of at least 0.02, the reflected ray marched through the depth buffer (32
+# world steps growing geometrically to the scene's size, then halved 6 times about the first
+# crossing); a hit
+# closer behind the depth than the thickness replaces the dome's reflected radiance by the
+# first pass's radiance there, blurred by the roughness (the colour's mip level) and faded
+# out for rough lobes and at the screen's edges (McGuire & Mara 2014; Stachowiak 2015).
+SSR_FS = """
+#version 330
+uniform sampler2D color_tex;
+uniform sampler2D depth_tex;
+uniform sampler2D w_tex;
+uniform sampler2D r_tex;
+uniform sampler2D p_tex;
+uniform mat4 view_proj;
+uniform mat4 inv_view_proj;
+uniform vec3 eye;
+uniform float reach;       // the scene's diagonal: the farthest a reflected ray is followed
+uniform float thickness;   // how far behind the depth a hit may lie (world)
+in vec2 v_xy;
+out vec4 frag;
+
+vec3 world_at(vec2 uv, float depth) {
+    vec4 w = inv_view_proj * vec4(uv * 2.0 - 1.0, depth * 2.0 - 1.0, 1.0);
+    return w.xyz / w.w;
+}
+
+void main() {
+    ivec2 px = ivec2(gl_FragCoord.xy);
+    vec4 c = texelFetch(color_tex, px, 0);
+    vec4 w = texelFetch(w_tex, px, 0);
+    frag = c;
+    if (max(w.r, max(w.g, w.b)) < 0.02 || w.a > 0.8) return;  // a faint or rough reflection: the dome's
+    vec2 size = vec2(textureSize(color_tex, 0));
+    vec2 uv = (vec2(px) + 0.5) / size;
+    float d0 = texelFetch(depth_tex, px, 0).r;
+    if (d0 >= 1.0) return;
+    vec3 P = world_at(uv, d0);
+    vec3 R = texelFetch(r_tex, px, 0).xyz;
+    if (dot(R, R) < 1e-12) return;
+    R = normalize(R);
+    float t = 0.002 * reach, t_prev = 0.0;
+    bool hit = false;
+    vec2 huv = vec2(0.0);
+    for (int i = 0; i < 32 && t < reach; ++i) {
+        vec3 Q = P + R * t;
+        vec4 q = view_proj * vec4(Q, 1.0);
+        if (q.w <= 0.0) break;
+        vec3 s = q.xyz / q.w * 0.5 + 0.5;
+        if (s.x < 0.0 || s.x > 1.0 || s.y < 0.0 || s.y > 1.0 || s.z > 1.0) break;
+        float ds = texture(depth_tex, s.xy).r;
+        if (ds < 1.0 && s.z > ds) {  // behind the depth: a hit if within the thickness
+            float behind = distance(Q, eye) - distance(world_at(s.xy, ds), eye);
+            if (behind < thickness + (t - t_prev)) {  // crossed the surface: halve about it
+                float a = t_prev, b = t;
+                for (int j = 0; j < 6; ++j) {
+                    float m = 0.5 * (a + b);
+                    vec4 qm = view_proj * vec4(P + R * m, 1.0);
+                    vec3 sm = qm.xyz / qm.w * 0.5 + 0.5;
+                    if (sm.z > texture(depth_tex, sm.xy).r) b = m; else a = m;
+                }
+                vec4 qb = view_proj * vec4(P + R * b, 1.0);
+                huv = qb.xy / qb.w * 0.5 + 0.5;
+                hit = texture(depth_tex, huv).r < 1.0;
+            }
+            break;
+        }
+        t_prev = t;
+        t *= 1.25;
+    }
+    if (!hit) return;
+    vec2 edge = min(huv, 1.0 - huv);
+    float fade = clamp(min(edge.x, edge.y) * 20.0, 0.0, 1.0) * (1.0 - smoothstep(0.5, 0.8, w.a));
+    float footprint = distance(P, P + R * t) * w.a * w.a * size.y / max(distance(P, eye), 1e-6);
+    vec3 L = textureLod(color_tex, huv, log2(max(footprint, 1.0))).rgb;
+    vec3 Pd = texelFetch(p_tex, px, 0).rgb;
+    frag = vec4(c.rgb + w.rgb * (L - Pd) * fade, c.a);
 }
 """
