@@ -207,6 +207,13 @@ vec3 prefiltered(vec3 d, float alpha) {   // specular_maps.level_weights, then t
     return mix(level(lo, uv), level(hi, uv), f);
 }
 
+vec2 octahedral(vec3 n) {  // a unit vector's octahedral map to [-1, 1]^2 (Cigolle et al. 2014)
+    n /= abs(n.x) + abs(n.y) + abs(n.z);
+    vec2 e = n.xy;
+    if (n.z < 0.0) e = (1.0 - abs(n.yx)) * vec2(n.x >= 0.0 ? 1.0 : -1.0, n.y >= 0.0 ? 1.0 : -1.0);
+    return e;
+}
+
 vec3 probe_term(float id, float w, vec3 n) {
     if (w <= 0.0) return vec3(0.0);
     int r = int(id + 0.5);
@@ -277,7 +284,13 @@ void main() {
         if (t.a < opacity_threshold) discard;  // UsdPreviewSurface opacityThreshold cut-out
         rho_d = tex_to_working * t.rgb * diffuse_over_pi;
     }
-    if (specular == 0) { frag = vec4(rho_d * E, alpha); return; }
+    if (specular == 0) {
+        vec2 on = octahedral(n);
+        frag_r.w = on.x;
+        frag_p.a = on.y;
+        frag = vec4(rho_d * E, alpha);
+        return;
+    }
     vec4 sp = specular == 2 ? texel_at(spec_tex, ivec2(0, 0), v_st) : vec4(f0_const, rough_const);
     vec3 f0 = sp.rgb;
     float r = clamp(sp.a, 0.0, 1.0);
@@ -296,10 +309,13 @@ void main() {
     float so = clamp(pow(nv + v_ao, exp2(-16.0 * r * r - 1.0)) - 1.0 + v_ao, 0.0, 1.0);
     vec3 P = prefiltered(world_to_dome * R, r * r) * scale * specular_factor * pr * so;
     vec3 Lo = fss_ess * P + f_ms * e_ms * E / PI * specular_factor + rho_d * E * (1.0 - fss_ess - f_ms * e_ms);
+    vec2 on = octahedral(n);  // the shading normal, for the reflections' front-face test
+    frag_r.w = on.x;
+    frag_p.a = on.y;
     if (transmission <= 0.0 && coat <= 0.0) {  // the reflection a scene's surfaces may replace
         frag_w = vec4(fss_ess * specular_factor * so, r);
-        frag_r = vec4(R, 1.0);
-        frag_p = vec4(P / max(specular_factor * so, 1e-20) * (so > 0.0 ? 1.0 : 0.0), 1.0);
+        frag_r.xyz = R;
+        frag_p.rgb = P / max(specular_factor * so, 1e-20);
     }
     if (coat > 0.0) {
         vec2 cab = texture(brdf_table, vec2(coat_rough, nv)).rg;
@@ -367,7 +383,8 @@ void main() {
 # world steps growing geometrically to the scene's size, then halved 6 times about the first
 # crossing); a hit
 # closer behind the depth than the thickness replaces the dome's reflected radiance by the
-# first pass's radiance there, blurred by the roughness (the colour's mip level) and faded
+# first pass's radiance there (if the ray meets that surface's front: its normal, octahedral,
+# in the spare channels), blurred by the roughness (the colour's mip level) and faded
 # out for rough lobes and at the screen's edges (McGuire & Mara 2014; Stachowiak 2015).
 SSR_FS = """
 #version 330
@@ -383,6 +400,12 @@ uniform float reach;       // the scene's diagonal: the farthest a reflected ray
 uniform float thickness;   // how far behind the depth a hit may lie (world)
 in vec2 v_xy;
 out vec4 frag;
+
+vec3 from_octahedral(vec2 e) {
+    vec3 n = vec3(e, 1.0 - abs(e.x) - abs(e.y));
+    if (n.z < 0.0) n.xy = (1.0 - abs(n.yx)) * vec2(n.x >= 0.0 ? 1.0 : -1.0, n.y >= 0.0 ? 1.0 : -1.0);
+    return normalize(n);
+}
 
 vec3 world_at(vec2 uv, float depth) {
     vec4 w = inv_view_proj * vec4(uv * 2.0 - 1.0, depth * 2.0 - 1.0, 1.0);
@@ -413,20 +436,23 @@ void main() {
         vec3 s = q.xyz / q.w * 0.5 + 0.5;
         if (s.x < 0.0 || s.x > 1.0 || s.y < 0.0 || s.y > 1.0 || s.z > 1.0) break;
         float ds = texture(depth_tex, s.xy).r;
-        if (ds < 1.0 && s.z > ds) {  // behind the depth: a hit if within the thickness
-            float behind = distance(Q, eye) - distance(world_at(s.xy, ds), eye);
-            if (behind < thickness + (t - t_prev)) {  // crossed the surface: halve about it
-                float a = t_prev, b = t;
-                for (int j = 0; j < 6; ++j) {
-                    float m = 0.5 * (a + b);
-                    vec4 qm = view_proj * vec4(P + R * m, 1.0);
-                    vec3 sm = qm.xyz / qm.w * 0.5 + 0.5;
-                    if (sm.z > texture(depth_tex, sm.xy).r) b = m; else a = m;
-                }
-                vec4 qb = view_proj * vec4(P + R * b, 1.0);
-                huv = qb.xy / qb.w * 0.5 + 0.5;
-                hit = texture(depth_tex, huv).r < 1.0;
+        if (ds < 1.0 && s.z > ds) {  // crossed behind the depth: halve about the crossing
+            float a = t_prev, b = t;
+            for (int j = 0; j < 6; ++j) {
+                float m = 0.5 * (a + b);
+                vec4 qm = view_proj * vec4(P + R * m, 1.0);
+                vec3 sm = qm.xyz / qm.w * 0.5 + 0.5;
+                if (sm.z > texture(depth_tex, sm.xy).r) b = m; else a = m;
             }
+            vec3 Qb = P + R * b;
+            vec4 qb = view_proj * vec4(Qb, 1.0);
+            huv = qb.xy / qb.w * 0.5 + 0.5;
+            float db = texture(depth_tex, huv).r;
+            // a surface only if the ray ends within the thickness behind it (not passing behind an object)
+            ivec2 hp = ivec2(huv * size);
+            vec3 nh = from_octahedral(vec2(texelFetch(r_tex, hp, 0).w, texelFetch(p_tex, hp, 0).a));
+            hit = db < 1.0 && distance(Qb, eye) - distance(world_at(huv, db), eye) < thickness &&
+                  dot(nh, R) < 0.0;  // and the ray meets its front
             break;
         }
         t_prev = t;
