@@ -171,21 +171,12 @@ class Occluders:
         ``out`` (n,) int32 if given; ``skip`` = (K, s) leaves the rays whose index modulo K is
         below s untraced (their entries of ``out`` as they were: traced before)."""
         n = len(origins)
-        if skip is not None and skip[1] > 0:
-            K, s = skip
-            hit = np.empty(n, np.int32) if out is None else out
-            if self.native and n and len(self.tris):
-                from stages.kernels import native
-
-                native.embree_trace(self._scene, np.ascontiguousarray(origins, np.float32),
-                                    np.ascontiguousarray(dirs, np.float32),
-                                    None if tfar is None else np.ascontiguousarray(tfar, np.float32), hit, None, None,
-                                    0, n, K, s)
-                return hit
+        hit = np.empty(n, np.int32) if out is None else out
+        K, s = skip if skip is not None else (1, 0)
+        if s and not (self.native and n and len(self.tris)):  # the rest alone, through the one-call path
             rest = (np.arange(n) % K) >= s
             hit[rest] = self.hits_once(origins[rest], dirs[rest], None if tfar is None else np.asarray(tfar)[rest])
             return hit
-        hit = np.empty(n, np.int32) if out is None else out
         if n == 0 or not len(self.tris):
             hit[:] = -1
             return hit
@@ -195,7 +186,7 @@ class Occluders:
             from stages.kernels import native
 
             native.embree_trace(self._scene, origins, dirs, None if tfar is None else np.ascontiguousarray(tfar, np.float32),
-                                hit, None, None, 0, n)
+                                hit, None, None, 0, n, K, s)
             return hit
         kw = {} if tfar is None else {"dists": np.array(tfar, np.float32)}
         hit[:] = self._scene.run(origins, dirs, query="OCCLUDED", **kw)

@@ -252,7 +252,6 @@ class Renderer:
             self.fbo = ctx.framebuffer(color_attachments=[self.color_tex, *self.ssr_tex],
                                        depth_attachment=self.depth_tex)
             self.out_fbo = ctx.framebuffer(color_attachments=[ctx.renderbuffer((W, H), 4, dtype="f4")])
-            self.ssr_prog = ctx.program(vertex_shader=shaders.BG_VS, fragment_shader=shaders.SSR_FS)
         else:
             self.fbo = ctx.framebuffer(color_attachments=[ctx.renderbuffer((W, H), 4, dtype="f4")],
                                        depth_attachment=ctx.depth_renderbuffer((W, H)))
@@ -264,7 +263,8 @@ class Renderer:
         self.bg = ctx.program(vertex_shader=shaders.BG_VS, fragment_shader=shaders.BG_FS)
         quad = ctx.buffer(np.array([-1, -1, 3, -1, -1, 3], dtype="f4").tobytes())
         self.bg_vao = ctx.vertex_array(self.bg, [(quad, "2f", "in_xy")])
-        if self.ssr:
+        if self.ssr:  # the reflections pass: the background's full-screen triangle
+            self.ssr_prog = ctx.program(vertex_shader=shaders.BG_VS, fragment_shader=shaders.SSR_FS)
             self.ssr_vao = ctx.vertex_array(self.ssr_prog, [(quad, "2f", "in_xy")])
         self.prog = ctx.program(vertex_shader=shaders.MESH_VS, fragment_shader=shaders.MESH_FS)
         self.prog["pixel_mode"].value = 1 if shading == "pixel" else 0
@@ -374,14 +374,14 @@ class Renderer:
         rows.append(np.vstack([dome_w2d[:3, :3], np.asarray(dome_scale)]))
         self.probe_table.write(np.ascontiguousarray(np.stack(rows), dtype=np.float32).tobytes())
 
-    def _shadow_maps(self, meshes, shadings, w2d: np.ndarray, time) -> None:
+    def _shadow_maps(self, meshes, shadings, w2d: np.ndarray, time, bounds) -> None:
         """Each cluster's shadow map for this frame (the lit geometry's bounding sphere seen
         from the cluster's direction, orthographic) and the mesh pass's uniforms for them."""
         mgl, ctx, prog = self._mgl, self.ctx, self.prog
         dirs, tile = self.suns
         world = dirs @ w2d.T  # dome -> world (d_dome = w · w2d, a rotation)
         world /= np.maximum(np.linalg.norm(world, axis=1, keepdims=True), 1e-300)
-        lo, hi = scene_bounds(meshes, (time,))
+        lo, hi = bounds
         vps = [light_view_proj(d, lo, hi) for d in world]
         self.shadow_fbo.use()
         self.shadow_fbo.clear(depth=1.0)
@@ -411,9 +411,9 @@ class Renderer:
         radius = max(float(np.linalg.norm(hi - lo)) / 2, 1e-6)
         prog["shadow_texel"].value = 2.0 * radius / tile
 
-    def _reflections(self, camera: Camera, meshes, time) -> None:
+    def _reflections(self, camera: Camera, eye: np.ndarray, bounds) -> None:
         """The screen-space reflections pass (shaders.SSR_FS) over the first pass's textures,
-        into ``out_fbo``."""
+        into ``out_fbo``; ``bounds`` (lo, hi) of the lit geometry this frame."""
         mgl, ctx, prog = self._mgl, self.ctx, self.ssr_prog
         self.color_tex.build_mipmaps()
         self.out_fbo.use()
@@ -426,8 +426,8 @@ class Renderer:
         vp = camera.proj @ camera.view
         prog["view_proj"].write(vp.T.astype("f4").tobytes())
         prog["inv_view_proj"].write(np.linalg.inv(vp).T.astype("f4").tobytes())
-        prog["eye"].value = tuple(float(x) for x in np.linalg.inv(camera.view)[:3, 3])
-        lo, hi = scene_bounds(meshes, (time,)) if meshes else (np.zeros(3), np.ones(3))
+        prog["eye"].value = tuple(float(x) for x in eye)
+        lo, hi = bounds
         reach = max(float(np.linalg.norm(np.asarray(hi) - np.asarray(lo))), 1e-6)
         prog["reach"].value = reach
         prog["thickness"].value = 0.003 * reach
@@ -565,8 +565,12 @@ class Renderer:
         diffuse = float(dome.diffuse[j])
         vaos = [self._mesh_vao(i, m, s, materials[m.path], time_index(m.times, time), diffuse, time)
                 for i, (m, s) in enumerate(zip(meshes, shadings))]
+        eye = np.linalg.inv(camera.view)[:3, 3]
+        # the lit geometry's bounds this frame: the shadow maps' and the reflections' reach
+        bounds = scene_bounds(meshes, (time,)) if meshes and (self.suns is not None or self.ssr) else \
+            (np.zeros(3), np.ones(3))
         if self.suns is not None:
-            self._shadow_maps(meshes, shadings, w2d, time)
+            self._shadow_maps(meshes, shadings, w2d, time, bounds)
         self.fbo.use()
         ctx.viewport = (0, 0, W, H)
         self.fbo.clear(0, 0, 0, 1, depth=1.0)
@@ -598,7 +602,7 @@ class Renderer:
                     prog[f"level{unit - 4}"].value = unit
                 self.table_tex.use(12)
                 prog["brdf_table"].value = 12
-                prog["eye"].value = tuple(float(x) for x in np.linalg.inv(camera.view)[:3, 3])
+                prog["eye"].value = tuple(float(x) for x in eye)
                 spec_factor = dome.specular[j] if dome.specular is not None else 1.0
                 prog["specular_factor"].value = float(spec_factor)
             if self.probes is not None:
@@ -607,7 +611,6 @@ class Renderer:
                 self.probe_table.use(17)
         # Opaque meshes first; then the partly transparent ones blended over them, the farthest
         # (by its bounding box's centre) first, without writing depth: one order for one view.
-        eye = np.linalg.inv(camera.view)[:3, 3]
         alphas = [opacity(materials[m.path]) for m in meshes]
         order = [i for i in range(len(meshes)) if alphas[i] >= 1.0]
         see_through = [i for i in range(len(meshes)) if alphas[i] < 1.0]
@@ -660,7 +663,7 @@ class Renderer:
         read_from = self.fbo
         if self.ssr:
             self.fbo.color_mask = [(True,) * 4] * 4
-            self._reflections(camera, meshes, time)
+            self._reflections(camera, eye, bounds)
             read_from = self.out_fbo
         raw = read_from.read(components=3, dtype="f4")
         img = np.frombuffer(raw, dtype=np.float32).reshape(H, W, 3)[::-1]

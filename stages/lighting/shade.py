@@ -543,7 +543,7 @@ def _ring_filtered(vis, meshes, per_mesh: list) -> list:
     from stages.lighting import bounce
 
     out = list(per_mesh[:len(meshes)])
-    if getattr(vis, "gather_stride", 1) <= 1:
+    if vis.gather_stride <= 1:
         return out
     for i, m in enumerate(meshes):
         out[i] = np.stack([bounce.ring_mean(m, x, time_index(m.times, t)) for x, t in zip(out[i], vis.times)]
