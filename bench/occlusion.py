@@ -143,13 +143,13 @@ def bench_throughput(results):
     meshes = [per_position(m) for m in scene.meshes]
     verts, tris = rays.world_triangles(meshes, lambda m: 0)
     topo = bounce.topology(meshes)
-    tn = bounce.triangle_normals(verts, tris, topo.tri_corners, bounce.world_element_normals(meshes, lambda m: 0), topo)
+    tn, spacing = bounce.triangle_frames(verts, tris, topo, bounce.world_element_normals(meshes, lambda m: 0))
     K, row = 128, {}
     receivers = meshes[:6]
     # the corners none buried, as most of this set's are: the contact scan runs over every ray, masking none
     everyone = [rays.receivers(m, 0) for m in meshes]
     gather = (topo, tn, np.ones(topo.corners, np.uint8),
-              bounce.Contacts(bounce.tri_spacing(verts, tris, topo), np.concatenate([r[0] for r in everyone]),
+              bounce.Contacts(spacing, np.concatenate([r[0] for r in everyone]),
                               np.concatenate([r[1] for r in everyone])))
     O, D = [], []
     for m in receivers:

@@ -154,7 +154,7 @@ def test_in_a_closed_box_each_row_of_w_sums_to_one_and_constant_light_converges_
     verts, tris = rays.world_triangles([mesh], lambda m: time_index(m.times, None))
     occl = rays.Occluders(verts, tris)
     normals = bounce.world_element_normals([mesh], lambda m: 0)
-    tn = bounce.triangle_normals(verts, tris, topo.tri_corners, normals, topo)
+    tn = bounce.triangle_frames(verts, tris, topo, normals)[0]
     *_, W, back = trace_mesh(occl, mesh, 0, 64, None, (topo, tn, None))
     assert np.allclose(W.row_sums(), 1.0, atol=1e-5) and back.max() == 0
     g = bounce.Gather(bounce.RowBlocks([W], W.shape), back)
@@ -270,7 +270,7 @@ def test_a_ray_beside_a_contact_reads_only_the_corners_its_origin_sees():
     ok[2] = 0  # the floor's corner under the wall's top edge line: buried
     pos = verts.astype(np.float64)
     nrm = np.tile([0.0, 0.0, 1.0], (10, 1))
-    contacts = bounce.Contacts(bounce.tri_spacing(verts, tris, topo), pos, nrm)
+    contacts = bounce.Contacts(bounce.triangle_frames(verts, tris, topo, nrm)[1], pos, nrm)
     O = np.array([[0.01, -0.3, 0.01], [0.01, -0.3, 0.01], [0.01, -0.3, 0.5]], np.float32)
     target = np.array([[0.2, -0.3, 0.0], [2.5, 0.0, 0.0], [0.2, -0.3, 0.0]])
     D = (target - O) / np.linalg.norm(target - O, axis=1, keepdims=True)
@@ -344,3 +344,39 @@ def test_past_the_budget_the_cavity_still_matches_its_closed_form(tmp_path, run_
     assert np.sqrt(np.mean((E / want - 1) ** 2)) < 0.025
     direct = inner(out, alpha, "ibl:irradianceDirect")
     assert np.allclose(direct.mean(axis=0), exact(rho, alpha, 0), rtol=3e-3)
+
+
+def test_ring_and_fill_operators_on_a_creased_grid():
+    """docs/occlusion.md, "Bounces": on a 4x4-vertex quad grid folded 90° along its middle
+    column, a receiver's ring is itself and its edge neighbours on its side of the crease
+    (equal weights); a buried receiver is filled with the mean over its faces of each face's
+    unburied receivers' mean, and a receiver whose faces are all buried keeps its value."""
+    from stages.lighting import bounce
+    from stages.usd.scene import MeshData
+
+    n = 4
+    ij = np.array([(i, j) for j in range(n) for i in range(n)], float)
+    fold = ij[:, 0] >= 2  # x = 2..3 turned up: points (2, y, x - 2) with the normal along -x
+    P = np.stack([np.where(fold, 2.0, ij[:, 0]), ij[:, 1], np.where(fold, ij[:, 0] - 2, 0.0)], 1)
+    N = np.where(fold[:, None], [-1.0, 0, 0], [0, 0, 1.0])
+    N[ij[:, 0] == 2] = [-0.7071, 0, 0.7071]  # the crease column: between both
+    faces = [[j * n + i, j * n + i + 1, (j + 1) * n + i + 1, (j + 1) * n + i] for j in range(n - 1) for i in range(n - 1)]
+    mesh = MeshData(path="/Grid", geometry_key="grid", face_counts=np.full(len(faces), 4),
+                    face_indices=np.concatenate(faces), n_points=len(P), normals_interpolation="vertex",
+                    normal_indices=None, normals_source="test", times=[None], local_normals=[N], l2w=[np.eye(4)],
+                    local_points=[P])
+    E = np.arange(3 * len(P), dtype=float).reshape(-1, 3) ** 1.5
+    ring = bounce.ring_operator(mesh).apply(E)
+    v = 1 * n + 1  # interior of the flat half: itself and its four edge neighbours (the crease column's normal is 45° off)
+    assert np.allclose(ring[v], E[[v, v - 1, v - n, v + n]].mean(axis=0))  # v + 1 sits on the crease
+    assert np.allclose(bounce.ring_operator(mesh).apply(np.ones((len(P), 5))), 1.0)
+    buried = np.zeros(len(P), bool)
+    buried[[0, 1, 4, 5]] = True  # the flat half's corner face entirely buried
+    filled = E.copy()
+    fill = bounce.fill_operator(mesh, buried)
+    fill.apply(filled)
+    assert np.array_equal(filled[0], E[0])  # its only face is all buried: kept
+    # receiver 5's faces: (0,1,5,4) all buried, (1,2,6,5) good {2, 6}, (4,5,9,8) good {8, 9}, (5,6,10,9) good {6, 9, 10}
+    want = (E[[2, 6]].mean(0) + E[[8, 9]].mean(0) + E[[6, 9, 10]].mean(0)) / 3
+    assert np.allclose(filled[5], want) and set(fill.rows) == {1, 4, 5}
+    assert bounce.fill_operator(mesh, np.zeros(len(P), bool)) is None

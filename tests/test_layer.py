@@ -5,6 +5,7 @@ from __future__ import annotations
 import hashlib
 
 import numpy as np
+import pytest
 
 import schemas
 from conftest import ROOT, read_primvar
@@ -123,3 +124,23 @@ def test_native_instances_are_deinstanced(tmp_path, run_cli, shared):
     lit = [p for p in stage.Traverse() if p.GetAttribute("primvars:ibl:irradiance").IsValid()]
     assert len(lit) == 3 and not any(p.IsInstanceProxy() for p in lit)
     assert all(len(p.GetAttribute("primvars:ibl:irradiance").GetTimeSamples()) > 1 for p in lit)
+
+
+@pytest.mark.parametrize("k", [1, 3])
+def test_indexed_primvar_values_group_bit_for_bit(k):
+    """layer._indexed (the write stage's indexing of repeated primvar values) groups rows
+    exactly as a byte-string np.unique does: every value read back through its index, one
+    row per distinct bit pattern (-0.0 and 0.0 apart), the given indices composed."""
+    from stages.usd import layer
+
+    rng = np.random.default_rng(3)
+    distinct = rng.random((500, k)).astype(np.float32)
+    distinct[:2] = 0.0
+    distinct[1, 0] = -0.0  # equal as floats, not as bits
+    values = distinct[rng.integers(0, 500, 4000)]
+    idx = rng.integers(0, 4000, 9000)
+    u, ix = layer._indexed(values, idx)
+    rows = values.view(np.dtype((np.void, 4 * k))).reshape(-1)
+    assert len(u) == len(np.unique(rows)) and np.array_equal(u[ix].view(np.uint32), values[idx].view(np.uint32))
+    same, none = layer._indexed(distinct, None)
+    assert none is None and np.array_equal(same, distinct)

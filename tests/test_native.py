@@ -225,3 +225,30 @@ def test_ray_loops_check_their_inputs():
         native.accumulate(hit, D, P, K, 3, vis, bent, T, 0, m)  # 9 coefficients are order 2
     with pytest.raises(TypeError, match="hit"):
         native.accumulate(hit.astype(np.int64), D, P, K, 2, vis, bent, T, 0, m)
+
+
+def test_tri_frames_equal_the_numpy_normals_and_spacings(rng):
+    """The occluder triangles' turned unit normals and grid spacings (stages.lighting.bounce,
+    triangle_frames) against float64 numpy: the cross product flipped to the side of its
+    corners' summed shading normals, the longest edge over the level; bad indices raise."""
+    V, F, R = 50, 80, 60
+    verts = rng.normal(size=(V, 3)).astype(np.float32)
+    tris = np.stack([rng.choice(V, 3, replace=False) for _ in range(F)]).astype(np.int32)
+    tri_corners = rng.integers(0, 3 * F, (F, 3)).astype(np.int64)
+    corner_element = rng.integers(0, R, 3 * F).astype(np.int64)
+    normals = rng.normal(size=(R, 3))
+    level = rng.integers(1, 5, F).astype(np.int32)
+    tn, sp = np.empty((F, 3), np.float32), np.empty(F, np.float32)
+    native.tri_frames(verts, tris, tri_corners, corner_element, normals, level, tn, sp, 0, F)
+    p = verts.astype(np.float64)[tris]
+    n = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+    side = normals[corner_element[tri_corners]].sum(axis=1)
+    n *= np.where((n * side).sum(axis=1) < 0, -1.0, 1.0)[:, None]
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    edge = np.linalg.norm(p - np.roll(p, 1, axis=1), axis=2).max(axis=1)
+    assert np.allclose(tn, n, atol=1e-6) and np.allclose(sp, edge / level, rtol=1e-6)
+    tri_corners[3, 1] = 3 * F  # a corner past the end
+    with pytest.raises(ValueError, match="out of range"):
+        native.tri_frames(verts, tris, tri_corners, corner_element, normals, level, tn, sp, 0, F)
+    with pytest.raises(ValueError, match="inconsistent sizes"):
+        native.tri_frames(verts, tris, tri_corners, corner_element, normals, level, tn, sp, 0, F + 1)

@@ -19,7 +19,7 @@
 #include <stdlib.h>
 #include <string.h>
 
-#define ABI 8
+#define ABI 9
 #define PI 3.14159265358979323846
 
 #if defined(__GNUC__) && defined(__x86_64__) && !defined(__clang__)
@@ -1646,6 +1646,86 @@ fail:
     return NULL;
 }
 
+PyDoc_STRVAR(tri_frames_doc,
+"tri_frames(verts, tris, tri_corners, corner_element, normals, tri_level, out_normal, out_spacing, i0, i1)\n\n"
+"For occluder triangles i0..i1: the unit normal (out_normal, float32 (F, 3)) of triangle f of\n"
+"verts (float32 (V, 3)) and tris (int32 (F, 3)), turned to the side the shading normals\n"
+"(normals, float64 (R, 3)) of its corners' elements (corner_element[tri_corners[f]]) point\n"
+"to, and its longest edge over its grid level (tri_level, int32 (F,), at least 1) into\n"
+"out_spacing (float32 (F,)); computed in double. ValueError for an index out of range.");
+
+static PyObject *
+tri_frames(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    Py_buffer v[8] = {{0}};
+    if (nargs != 10) {
+        PyErr_SetString(PyExc_TypeError, "tri_frames takes 10 arguments");
+        return NULL;
+    }
+    const Py_ssize_t i0 = PyLong_AsSsize_t(args[8]), i1 = PyLong_AsSsize_t(args[9]);
+    if (PyErr_Occurred())
+        return NULL;
+    if (arg(args[0], &v[0], 0, 4, "f", "verts") || arg(args[1], &v[1], 0, 4, "i", "tris") ||
+        arg(args[2], &v[2], 0, 8, "lq", "tri_corners") || arg(args[3], &v[3], 0, 8, "lq", "corner_element") ||
+        arg(args[4], &v[4], 0, 8, "d", "normals") || arg(args[5], &v[5], 0, 4, "i", "tri_level") ||
+        arg(args[6], &v[6], 1, 4, "f", "out_normal") || arg(args[7], &v[7], 1, 4, "f", "out_spacing"))
+        goto fail;
+    {
+        const Py_ssize_t V = count(&v[0]) / 3, F = count(&v[5]), C = count(&v[3]), R = count(&v[4]) / 3;
+        if (count(&v[0]) != 3 * V || count(&v[1]) != 3 * F || count(&v[2]) != 3 * F || count(&v[4]) != 3 * R ||
+            count(&v[6]) != 3 * F || count(&v[7]) != F || i0 < 0 || i1 > F || i0 > i1) {
+            PyErr_SetString(PyExc_ValueError, "tri_frames: inconsistent sizes");
+            goto fail;
+        }
+        const float *P = v[0].buf;
+        const int32_t *T = v[1].buf, *lv = v[5].buf;
+        const int64_t *tc = v[2].buf, *ce = v[3].buf;
+        const double *N = v[4].buf;
+        float *on = v[6].buf, *os = v[7].buf;
+        int bad = 0;
+        Py_BEGIN_ALLOW_THREADS
+        for (Py_ssize_t f = i0; f < i1; f++) {
+            double p[3][3], side[3] = {0, 0, 0};
+            for (int j = 0; j < 3; j++) {
+                const int32_t t = T[3 * f + j];
+                const int64_t c = tc[3 * f + j];
+                if (t < 0 || t >= V || c < 0 || c >= C || ce[c] < 0 || ce[c] >= R) { bad = 1; break; }
+                for (int a = 0; a < 3; a++) {
+                    p[j][a] = P[3 * (Py_ssize_t)t + a];
+                    side[a] += N[3 * ce[c] + a];
+                }
+            }
+            if (bad)
+                break;
+            const double a0 = p[1][0] - p[0][0], a1 = p[1][1] - p[0][1], a2 = p[1][2] - p[0][2];
+            const double b0 = p[2][0] - p[0][0], b1 = p[2][1] - p[0][1], b2 = p[2][2] - p[0][2];
+            double x = a1 * b2 - a2 * b1, y = a2 * b0 - a0 * b2, z = a0 * b1 - a1 * b0;
+            const double s = (x * side[0] + y * side[1] + z * side[2] < 0) ? -1.0 : 1.0;
+            double len = sqrt(x * x + y * y + z * z);
+            len = s / (len > 1e-300 ? len : 1e-300);
+            on[3 * f] = (float)(x * len), on[3 * f + 1] = (float)(y * len), on[3 * f + 2] = (float)(z * len);
+            double e = 0;
+            for (int j = 0; j < 3; j++) {
+                const double *q = p[j], *r = p[(j + 1) % 3];
+                const double d = (q[0] - r[0]) * (q[0] - r[0]) + (q[1] - r[1]) * (q[1] - r[1]) +
+                                 (q[2] - r[2]) * (q[2] - r[2]);
+                e = d > e ? d : e;
+            }
+            os[f] = (float)(sqrt(e) / (lv[f] > 1 ? lv[f] : 1));
+        }
+        Py_END_ALLOW_THREADS
+        if (bad) {
+            PyErr_SetString(PyExc_ValueError, "tri_frames: a vertex, corner or element index is out of range");
+            goto fail;
+        }
+    }
+    release(v, 8);
+    Py_RETURN_NONE;
+fail:
+    release(v, 8);
+    return NULL;
+}
+
 /* ---------------------------------------------------------------- Embree */
 
 /* Embree 4's own library, the one embreex ships (stages.geometry.rays finds it), called
@@ -1906,6 +1986,7 @@ static PyMethodDef methods[] = {
     {"window_rows", (PyCFunction)(void (*)(void))window_rows, METH_FASTCALL, window_rows_doc},
     {"window_index", (PyCFunction)(void (*)(void))window_index, METH_FASTCALL, window_index_doc},
     {"back_hits", (PyCFunction)(void (*)(void))back_hits, METH_FASTCALL, back_hits_doc},
+    {"tri_frames", (PyCFunction)(void (*)(void))tri_frames, METH_FASTCALL, tri_frames_doc},
     {"embree_open", (PyCFunction)(void (*)(void))embree_open, METH_FASTCALL, embree_open_doc},
     {"embree_scene", (PyCFunction)(void (*)(void))embree_scene, METH_FASTCALL, embree_scene_doc},
     {"embree_trace", (PyCFunction)(void (*)(void))embree_trace, METH_FASTCALL, embree_trace_doc},

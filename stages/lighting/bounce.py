@@ -41,6 +41,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from stages.common.keys import unique_keys
 from stages.geometry.mesh import element_map, fan_triangles, world_normals
 
 #: ``--bounces auto`` stops when the last bounce added less than this share of the total E
@@ -117,16 +118,23 @@ def topology(meshes, sources=None, occluding=None) -> Topology:
                     np.concatenate(sub) if sub else np.zeros(0, np.int64))
 
 
-def triangle_normals(verts: np.ndarray, tris: np.ndarray, tri_corners: np.ndarray, normals: np.ndarray,
-                     topo: Topology) -> np.ndarray:
-    """Each triangle's unit normal (F, 3) float32, turned to the side its corners' shading
-    normals ``normals`` (R, 3) point to: a ray with ``D · n > 0`` hits its back."""
-    p = verts.astype(np.float64)
-    n = np.cross(p[tris[:, 1]] - p[tris[:, 0]], p[tris[:, 2]] - p[tris[:, 0]])
-    side = normals[topo.corner_element[tri_corners]].sum(axis=1)
-    n *= np.where((n * side).sum(axis=1) < 0, -1.0, 1.0)[:, None]
-    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
-    return n.astype(np.float32)
+def triangle_frames(verts: np.ndarray, tris: np.ndarray, topo: Topology,
+                    normals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each occluder triangle's unit normal (F, 3) float32, turned to the side its corners'
+    shading normals ``normals`` (R, 3) point to (a ray with ``D · n > 0`` hits its back),
+    and the spacing of what a hit on it reads (F,) float32: its longest world edge over its
+    grid level (the edge itself where it is not refined); compiled, over the cores
+    (:func:`stages.kernels.native.tri_frames`)."""
+    from stages.common.threads import in_threads, ranges
+    from stages.kernels import native
+
+    F = len(tris)
+    tn, spacing = np.empty((F, 3), np.float32), np.empty(F, np.float32)
+    args = (np.ascontiguousarray(verts, np.float32), np.ascontiguousarray(tris, np.int32),
+            np.ascontiguousarray(topo.tri_corners, np.int64), np.ascontiguousarray(topo.corner_element, np.int64),
+            np.ascontiguousarray(normals, np.float64), np.ascontiguousarray(topo.tri_level, np.int32), tn, spacing)
+    in_threads(lambda r: native.tri_frames(*args, *r), ranges(F, 1 << 16))
+    return tn, spacing
 
 
 @dataclass(eq=False)
@@ -140,15 +148,35 @@ class Sparse:
     shape: tuple[int, int]
 
     def apply(self, X: np.ndarray) -> np.ndarray:
-        """``self @ X`` for X (cols, 3): (rows, 3) float64, over the cores (compiled)."""
+        """``self @ X`` for X (cols, k): (rows, k) float64, over the cores (compiled, three
+        columns a pass)."""
         from stages.common.threads import in_threads, ranges
         from stages.kernels import native
 
-        X = np.ascontiguousarray(X, np.float64)
-        out = np.empty((self.shape[0], 3))
-        in_threads(lambda r: native.csr_apply(self.indptr, self.indices, self.data, X, out, *r),
-                   ranges(self.shape[0], 4096))
+        X = np.asarray(X, np.float64)
+        k = X.shape[1]
+        out = np.empty((self.shape[0], k))
+        for j in range(0, k, 3):
+            if k == 3:
+                x = np.ascontiguousarray(X)
+            else:  # (three columns of X, padded with zeros)
+                x = np.zeros((len(X), 3))
+                x[:, :min(3, k - j)] = X[:, j:j + 3]
+            o = np.empty((self.shape[0], 3))
+            in_threads(lambda r, x=x, o=o: native.csr_apply(self.indptr, self.indices, self.data, x, o, *r),
+                       ranges(self.shape[0], 4096))
+            out[:, j:j + 3] = o[:, :min(3, k - j)]
         return out
+
+    @classmethod
+    def from_entries(cls, rows: np.ndarray, cols: np.ndarray, weights: np.ndarray, shape: tuple[int, int]):
+        """The matrix of entries (``rows``, ``cols``, ``weights``), repeated entries summed."""
+        key = np.asarray(rows, np.int64) * shape[1] + np.asarray(cols, np.int64)
+        uniq, _, inv = unique_keys(key)
+        data = np.bincount(inv, np.asarray(weights, np.float64), minlength=len(uniq))
+        r = uniq // shape[1]
+        indptr = np.concatenate([[0], np.cumsum(np.bincount(r, minlength=shape[0]))]).astype(np.int64)
+        return cls(indptr, (uniq % shape[1]).astype(np.int32), data.astype(np.float32), shape)
 
     def row_sums(self) -> np.ndarray:
         """Each row's sum (rows,) float64."""
@@ -184,18 +212,10 @@ def gather_rows(prim: np.ndarray, u: np.ndarray, v: np.ndarray, D: np.ndarray, K
     return (nnz, cols[keep], wts[keep]), back
 
 
-def tri_spacing(verts: np.ndarray, tris: np.ndarray, topo: Topology) -> np.ndarray:
-    """Each occluder triangle's spacing of what a hit on it reads (F,) float32: its longest
-    world edge over its grid level (the edge itself where it is not refined)."""
-    p = verts.astype(np.float64)[tris]
-    edge = np.max(np.linalg.norm(p - np.roll(p, 1, axis=1), axis=2), axis=1)
-    return (edge / np.maximum(topo.tri_level, 1)).astype(np.float32)
-
-
 @dataclass(eq=False)
 class Contacts:
     """What :func:`contact_mask` needs of one traced configuration: per occluder triangle its
-    :func:`tri_spacing`, and every receiver element's world position and unit normal (the
+    :func:`triangle_frames` spacing, and every receiver element's world position and unit normal (the
     positions rays leave from, :func:`stages.geometry.rays.receivers`)."""
 
     spacing: np.ndarray  # (F,) float32
@@ -274,15 +294,31 @@ def ray_order(K: int, stride: int) -> tuple[np.ndarray, np.ndarray, int]:
 RING_COS = 0.9
 
 
-def ring_mean(mesh, E: np.ndarray, k: int = 0) -> np.ndarray:
-    """``E`` (n, c) of ``mesh``'s receivers (one element per position) averaged over each
-    receiver and the receivers it shares a face edge with whose world normals at time index
-    ``k`` are within :data:`RING_COS` of its own, equal weights (n, c) float64: the indirect E
-    of a gather from a few rays a receiver, its noise spread over the ring (docs/occlusion.md,
-    "Bounces")."""
-    import scipy.sparse as sparse
+@dataclass(eq=False)
+class Ring:
+    """Each receiver's ring (:func:`ring_operator`): the ring's edges ``lo``, ``hi`` (e,)
+    int64 (each once) and each receiver's ring size, itself included (n,)."""
 
-    n = len(E)
+    lo: np.ndarray
+    hi: np.ndarray
+    size: np.ndarray
+
+    def apply(self, E: np.ndarray) -> np.ndarray:
+        """``E`` (n, c) averaged over each receiver's ring, equal weights: (n, c) float64."""
+        E = np.asarray(E, np.float64)
+        n = len(self.size)
+        out = E.copy()
+        for c in range(E.shape[1]):
+            out[:, c] += np.bincount(self.lo, E[self.hi, c], n) + np.bincount(self.hi, E[self.lo, c], n)
+        return out / self.size[:, None]
+
+
+def ring_operator(mesh, k: int = 0) -> Ring:
+    """The average over each of ``mesh``'s receivers (one element per position) and the
+    receivers it shares a face edge with whose world normals at time index ``k`` are within
+    :data:`RING_COS` of its own, equal weights: applied to the indirect E of a gather from a
+    few rays a receiver, it spreads the noise over the ring (docs/occlusion.md, "Bounces")."""
+    n = len(mesh.local_normals[k])
     emap = element_map(mesh)
     counts = np.asarray(mesh.face_counts, np.int64)
     starts = np.cumsum(counts) - counts
@@ -291,12 +327,10 @@ def ring_mean(mesh, E: np.ndarray, k: int = 0) -> np.ndarray:
     a, b = emap, emap[starts[face] + (local + 1) % counts[face]]
     N, _ = world_normals(mesh.local_normals[k], mesh.l2w[k])
     keep = (a != b) & ((N[a] * N[b]).sum(axis=1) > RING_COS)
-    r = np.concatenate([a[keep], b[keep], np.arange(n)])
-    c = np.concatenate([b[keep], a[keep], np.arange(n)])
-    A = sparse.csr_matrix((np.ones(len(r)), (r, c)), shape=(n, n))
-    A.sum_duplicates()
-    A.data[:] = 1.0  # an edge two faces share counts once
-    return (A @ np.asarray(E, np.float64)) / np.asarray(A.sum(axis=1))
+    lo, hi = np.minimum(a[keep], b[keep]), np.maximum(a[keep], b[keep])
+    edge = unique_keys(lo * n + hi)[0]  # an edge two faces share counts once
+    lo, hi = edge // n, edge % n
+    return Ring(lo, hi, 1.0 + np.bincount(lo, minlength=n) + np.bincount(hi, minlength=n))
 
 
 @dataclass(eq=False)
@@ -530,26 +564,46 @@ def apply_plan(topo: Topology, gathers: list, plans: list, direct: list, rho: np
     return out
 
 
-def fill_buried(mesh, E: np.ndarray, buried: np.ndarray) -> int:
-    """Replace, in place, the E (n, 3) of ``buried`` (n,) receivers of ``mesh`` with the mean
-    of the unburied receivers they share a face with; how many were filled."""
+@dataclass(eq=False)
+class Fill:
+    """How ``mesh``'s buried receivers are filled (:func:`fill_operator`): the receivers
+    ``rows`` (f,) and their (f, n) averages of the unburied receivers they share a face with."""
+
+    rows: np.ndarray
+    W: Sparse
+
+    def apply(self, E: np.ndarray) -> None:
+        """Fill, in place, the rows of ``E`` (n, k)."""
+        E[self.rows] = self.W.apply(E).astype(E.dtype)
+
+
+def fill_operator(mesh, buried: np.ndarray) -> Fill | None:
+    """The :class:`Fill` of ``buried`` (n,) receivers of ``mesh``: each buried receiver that
+    shares a face with unburied ones gets the mean, over its faces, of each face's unburied
+    receivers' mean; None where none is buried or none can be filled."""
     if not buried.any():
-        return 0
+        return None
     emap = element_map(mesh)
-    face = np.repeat(np.arange(len(mesh.face_counts)), mesh.face_counts)
+    counts = np.asarray(mesh.face_counts, np.int64)
+    starts = np.cumsum(counts) - counts
+    face = np.repeat(np.arange(len(counts)), counts)
     good = ~buried[emap]
-    nf = len(mesh.face_counts)
-    cnt = np.bincount(face[good], minlength=nf).astype(np.float64)
-    sums = np.stack([np.bincount(face[good], E[emap[good], c], minlength=nf) for c in range(3)], axis=1)
-    face_mean = sums / np.maximum(cnt, 1)[:, None]
-    has = cnt > 0
-    sel = buried[emap] & has[face]
-    n_el = len(E)
-    ecnt = np.bincount(emap[sel], minlength=n_el).astype(np.float64)
-    esum = np.stack([np.bincount(emap[sel], face_mean[face[sel], c], minlength=n_el) for c in range(3)], axis=1)
-    fill = buried & (ecnt > 0)
-    E[fill] = (esum[fill] / ecnt[fill][:, None]).astype(E.dtype)
-    return int(fill.sum())
+    cnt = np.bincount(face[good], minlength=len(counts))
+    sel = np.nonzero(buried[emap] & (cnt > 0)[face])[0]  # a buried receiver's corners on faces with good ones
+    if not len(sel):
+        return None
+    n = len(buried)
+    ecnt = np.bincount(emap[sel], minlength=n)
+    f = face[sel]
+    rep = np.repeat(np.arange(len(sel)), counts[f])
+    j = starts[f][rep] + (np.arange(len(rep)) - np.repeat(np.cumsum(counts[f]) - counts[f], counts[f]))
+    use = good[j]
+    rep, j = rep[use], j[use]
+    e = emap[sel][rep]
+    w = 1.0 / (ecnt[e] * cnt[face[j]])
+    rows = unique_keys(emap[sel])[0]
+    local = np.searchsorted(rows, e)
+    return Fill(rows, Sparse.from_entries(local, emap[j], w, (len(rows), n)))
 
 
 def world_element_normals(meshes, index_of) -> np.ndarray:

@@ -501,20 +501,22 @@ def _shade_bounced(meshes, materials: dict, domes, maps, vis, occlusion_of, work
             rho_parts.append(refine.source_albedo(s, parent_rho[m.path]))
     rho = bounce.element_albedo(vis.topology, np.concatenate(rho_parts) if rho_parts else np.zeros((0, 3), np.float32))
     res = bounce.interreflect(vis.topology, vis.gathers, [d[0] for d in direct], rho, vis.bounces)
-    res.indirect[:len(meshes)] = _ring_filtered(vis, meshes, res.indirect)
+    rings = _rings(vis, meshes)
+    if rings is not None:
+        res.indirect[:len(meshes)] = _ring_filtered(rings, res.indirect)
     off = vis.topology.element_offsets
     buried = 0
     for i, m in enumerate(meshes):  # the receivers only: the sources are never written
         for ti, g in enumerate(vis.gathers):
-            b = g.buried[off[i]:off[i + 1]]
-            if b.any():
+            fill = bounce.fill_operator(m, g.buried[off[i]:off[i + 1]])
+            if fill is not None:
                 E, Ed, Eu, sun = direct[i][0], direct[i][1], direct[i][2], direct[i][6]
-                buried = max(buried, bounce.fill_buried(m, E[ti], b))
-                for a in (Ed[ti], Eu[ti], res.indirect[i][ti]) + (() if sun is None else (sun[0][ti], sun[1][ti])):
-                    bounce.fill_buried(m, a, b)
+                buried = max(buried, len(fill.rows))
+                for a in (E[ti], Ed[ti], Eu[ti], res.indirect[i][ti]) + (() if sun is None else (sun[0][ti], sun[1][ti])):
+                    fill.apply(a)
     info = {"bounces": res.bounces, "residual": res.residual, "buried": buried}
     if any(schemas.PRIMVAR_TRANSFER in d[5] for d in direct):
-        _bounce_transfer(vis, direct, rho, res.plans)
+        _bounce_transfer(vis, direct, rho, res.plans, rings)
     say = f"{res.bounces} bounce(s) of light between surfaces (the last added {res.residual:.2%} of E)"
     if res.capped:
         ctx.warn(f"bounces: stopped at {res.bounces} with the last bounce still adding {res.residual:.2%} of E "
@@ -535,23 +537,27 @@ def _shade_bounced(meshes, materials: dict, domes, maps, vis, occlusion_of, work
     return out
 
 
-def _ring_filtered(vis, meshes, per_mesh: list) -> list:
-    """The bounces' (T, n, k) results of ``meshes`` (the receivers, in order; ``per_mesh`` may
-    go on with the sources), each averaged over the receivers' rings
-    (:func:`stages.lighting.bounce.ring_mean`) where the gather read every s-th ray, s > 1;
-    as they are otherwise."""
+def _rings(vis, meshes) -> list | None:
+    """Per receiver mesh of ``vis`` (``meshes``, in order) and time, its ring average
+    (:func:`stages.lighting.bounce.ring_operator`) where the gather read every s-th ray,
+    s > 1; None where it read every ray."""
     from stages.lighting import bounce
 
-    out = list(per_mesh[:len(meshes)])
     if vis.gather_stride <= 1:
-        return out
-    for i, m in enumerate(meshes):
-        out[i] = np.stack([bounce.ring_mean(m, x, time_index(m.times, t)) for x, t in zip(out[i], vis.times)]
-                          ).astype(out[i].dtype)
+        return None
+    return [[bounce.ring_operator(m, time_index(m.times, t)) for t in vis.times] for m in meshes]
+
+
+def _ring_filtered(rings: list, per_mesh: list) -> list:
+    """The bounces' (T, n, k) results of the receiver meshes (``per_mesh`` may go on with the
+    sources), each averaged over its receivers' :func:`_rings`."""
+    out = list(per_mesh[:len(rings)])
+    for i, ops in enumerate(rings):
+        out[i] = np.stack([op.apply(x) for op, x in zip(ops, out[i])]).astype(out[i].dtype)
     return out
 
 
-def _bounce_transfer(vis, direct: list, rho: np.ndarray, plans: list) -> None:
+def _bounce_transfer(vis, direct: list, rho: np.ndarray, plans: list, rings: list | None) -> None:
     """Each mesh's transfer vectors (in ``direct``'s extra primvars) with the bounces of
     ``plans`` added: per colour channel (elementSize 3 (order+1)², R, G then B) where some
     albedo is coloured, else one vector; E = Σ_j T_j L_j then includes the bounces under any
@@ -563,7 +569,8 @@ def _bounce_transfer(vis, direct: list, rho: np.ndarray, plans: list) -> None:
     parts = []
     for c in range(channels):
         ind = bounce.apply_plan(vis.topology, vis.gathers, plans, T_d, rho[:, c])
-        ind[:len(vis.receivers)] = _ring_filtered(vis, vis.receivers, ind)
+        if rings is not None:
+            ind[:len(rings)] = _ring_filtered(rings, ind)
         parts.append([td + x for td, x in zip(T_d, ind)])
     for i, d in enumerate(direct):
         d[5][schemas.PRIMVAR_TRANSFER] = np.concatenate([p[i] for p in parts], axis=2).astype(np.float32)

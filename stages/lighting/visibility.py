@@ -253,7 +253,7 @@ def trace_scene(scene, model: str, rays: int, order: int, ctx, bounces: int | st
                 vis.traced += occl.rays
                 return out
             normals = bounce.world_element_normals(traced_meshes, index_of)
-            tn = bounce.triangle_normals(verts, tris, topo.tri_corners, normals, topo)
+            tn, spacing = bounce.triangle_frames(verts, tris, topo, normals)
             # which points lie inside geometry, first: their corners hold no light for the bounces
             rec = [rays_mod.receivers(m, index_of(m)) for m in traced_meshes]
             # the gather's rays (every ray, or every s-th past the budget) as closest hits first:
@@ -262,7 +262,7 @@ def trace_scene(scene, model: str, rays: int, order: int, ctx, bounces: int | st
             first = [bounce.first_hits(occl, r, tn, lattice[0][:lattice[2]], lattice[1][:lattice[2]]) for r in rec]
             buried = np.concatenate([f.back for f in first]) > bounce.BURIED_SHARE
             ok = (~buried[topo.corner_element]).astype(np.uint8)
-            contacts = bounce.Contacts(bounce.tri_spacing(verts, tris, topo),
+            contacts = bounce.Contacts(spacing,
                                        np.concatenate([r[0] for r in rec]), np.concatenate([r[1] for r in rec]))
             gather = (topo, tn, ok, contacts, lattice)
             traced = []

@@ -102,10 +102,20 @@ def _indexed(values: np.ndarray, indices: np.ndarray | None):
     """(distinct values (u, k) float32, indices (n,) int32) of one time's values (m, k) under
     their own ``indices`` (None: none), when some value repeats; (values, indices) as they are
     otherwise (indices None where none were given and nothing repeats)."""
+    from stages.common.keys import unique_keys
+
     v = np.ascontiguousarray(values, dtype=np.float32)
-    rows = v.view(np.dtype((np.void, v.dtype.itemsize * v.shape[1]))).reshape(-1)
-    uniq, first, inv = np.unique(rows, return_index=True, return_inverse=True)
-    if len(uniq) == len(rows):
+    # the rows' bits hashed to one integer each and grouped by an integer sort (many times
+    # np.unique's byte-string sort's speed), the grouping checked bit for bit: that sort where two differ
+    bits = v.view(np.uint32)
+    key = bits[:, 0].astype(np.uint64) << np.uint64(32)
+    for c in range(1, bits.shape[1]):
+        key ^= bits[:, c].astype(np.uint64) * np.uint64(0x9E3779B97F4A7C15 >> (c - 1))
+    uniq, first, inv = unique_keys(key)
+    if not np.array_equal(bits[first][inv], bits):
+        rows = v.view(np.dtype((np.void, v.dtype.itemsize * v.shape[1]))).reshape(-1)
+        uniq, first, inv = np.unique(rows, return_index=True, return_inverse=True)
+    if len(uniq) == len(v):
         return v, (None if indices is None else np.asarray(indices, dtype=np.int32))
     inv = inv.reshape(-1).astype(np.int32)
     idx = inv if indices is None else inv[np.asarray(indices)]
