@@ -252,3 +252,61 @@ def test_tri_frames_equal_the_numpy_normals_and_spacings(rng):
         native.tri_frames(verts, tris, tri_corners, corner_element, normals, level, tn, sp, 0, F)
     with pytest.raises(ValueError, match="inconsistent sizes"):
         native.tri_frames(verts, tris, tri_corners, corner_element, normals, level, tn, sp, 0, F + 1)
+
+
+def _element_reference(mesh, inset):
+    """Element positions, corner counts and unit geometric normals the numpy way (bincounts
+    over the corners, np.maximum.at for the faces' reach): what element_frames replaced."""
+    from stages.geometry.mesh import _unit_rows, element_map, face_area_vectors, row_norms, world_points
+
+    emap, n_el, pts = element_map(mesh), len(mesh.local_normals[0]), world_points(mesh, 0)
+    corners = pts[mesh.face_indices]
+    count = np.bincount(emap, minlength=n_el)
+    pos = np.stack([np.bincount(emap, corners[:, c], minlength=n_el) for c in range(3)], axis=1)
+    pos /= np.maximum(count, 1)[:, None]
+    corner_face = np.repeat(np.arange(len(mesh.face_counts)), mesh.face_counts)
+    centroid = np.stack([np.bincount(corner_face, corners[:, c], minlength=len(mesh.face_counts))
+                         for c in range(3)], axis=1) / mesh.face_counts[:, None]
+    mean_c = np.stack([np.bincount(emap, centroid[corner_face, c], minlength=n_el) for c in range(3)], axis=1)
+    mean_c /= np.maximum(count, 1)[:, None]
+    reach = np.zeros(n_el)
+    np.maximum.at(reach, emap, row_norms(corners - centroid[corner_face]))
+    at_centroid = row_norms(mean_c - pos) <= 1e-6 * np.maximum(reach, 1e-300)
+    first = np.full(n_el, -1)
+    starts = np.concatenate([[0], np.cumsum(mesh.face_counts)[:-1]])
+    first[emap[starts][::-1]] = starts[::-1]
+    target = mean_c.copy()
+    sel = at_centroid & (first >= 0)
+    target[sel] = corners[first[sel]]
+    pos += inset * (target - pos)
+    area = face_area_vectors(pts, mesh.face_counts, mesh.face_indices)
+    g = np.stack([np.bincount(emap, area[corner_face, c], minlength=n_el) for c in range(3)], axis=1)
+    return pos, count, _unit_rows(g)
+
+
+@pytest.mark.parametrize("interpolation", ["vertex", "faceVarying", "uniform"])
+def test_element_frames_equal_the_numpy_bincounts(rng, interpolation):
+    """stages.geometry.mesh.element_frames (the receivers' positions, inset into their faces,
+    and geometric normals) against the numpy computation it replaced, on a mixed polygon mesh
+    (triangles, quads, a pentagon, an unused point) of each interpolation, turned and moved."""
+    from stages.geometry.mesh import element_frames, element_map
+    from stages.usd.scene import MeshData
+
+    counts = np.array([3, 4, 5, 4, 3])
+    idx = np.array([0, 1, 2, 1, 3, 4, 2, 2, 4, 5, 6, 7, 3, 8, 9, 4, 9, 10, 5])
+    P = rng.normal(size=(12, 3))
+    n_el = {"vertex": 12, "faceVarying": len(idx), "uniform": len(counts)}[interpolation]
+    l2w = np.eye(4)
+    l2w[:3, :3] = np.linalg.qr(rng.normal(size=(3, 3)))[0] * 2.0
+    l2w[3, :3] = [1.0, -2.0, 0.5]
+    mesh = MeshData(path="/M", geometry_key="m", face_counts=counts, face_indices=idx, n_points=12,
+                    normals_interpolation=interpolation, normal_indices=None, normals_source="test", times=[None],
+                    local_normals=[rng.normal(size=(n_el, 3))], l2w=[l2w], local_points=[P])
+    assert element_map(mesh).max() <= n_el - 1
+    for inset in (0.0, 1e-3, 0.5):
+        pos, count, G = element_frames(mesh, 0, inset)
+        rp, rc, rg = _element_reference(mesh, inset)
+        assert np.array_equal(count, rc) and np.allclose(pos, rp, atol=1e-12) and np.allclose(G, rg, atol=1e-12)
+    bad = MeshData(**{**mesh.__dict__, "face_indices": np.where(idx == 10, 12, idx)})
+    with pytest.raises(ValueError, match="out of range"):
+        element_frames(bad, 0, 0.0)

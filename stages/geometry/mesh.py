@@ -291,37 +291,31 @@ def per_position(mesh):
                                local_normals=[np.asarray(n)[emap] for n in mesh.local_normals])
 
 
+def element_frames(mesh, k: int = 0, inset: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per normal element at time index ``k``: its world position (n, 3), how many corners use
+    it (n,) (0: unused) and its unit geometric normal (n, 3) (:func:`element_positions`,
+    :func:`element_geometric_normals`), in one compiled pass over the corners
+    (:func:`stages.kernels.native.element_frames`)."""
+    from stages.kernels import native
+
+    n_el = len(mesh.local_normals[k])
+    pos, count, area = np.empty((n_el, 3)), np.empty(n_el, np.int64), np.empty((n_el, 3))
+    native.element_frames(np.ascontiguousarray(world_points(mesh, k)), np.ascontiguousarray(mesh.face_counts, np.int64),
+                          np.ascontiguousarray(mesh.face_indices, np.int64),
+                          np.ascontiguousarray(element_map(mesh), np.int64), float(inset), pos, count, area)
+    det = np.linalg.det(np.asarray(mesh.l2w[k], dtype=np.float64)[:3, :3])
+    if (mesh.orientation == "leftHanded") != (det < 0):
+        area = -area
+    return pos, count, _unit_rows(area)
+
+
 def element_positions(mesh, k: int = 0, inset: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """World position of each normal element at time index ``k``: the mean of the corners
     that use it (the point for vertex interpolation, the corner for faceVarying, the
     centroid for uniform), moved ``inset`` of the way towards the mean centroid of the
-    faces that use it; and how many corners use it (0: unused)."""
-    emap = element_map(mesh)
-    n_el = len(mesh.local_normals[k])
-    pts = world_points(mesh, k)
-    corners = pts[mesh.face_indices]
-    count = np.bincount(emap, minlength=n_el)
-    pos = np.stack([np.bincount(emap, corners[:, c], minlength=n_el) for c in range(3)], axis=1)
-    pos /= np.maximum(count, 1)[:, None]
-    if inset:
-        corner_face = np.repeat(np.arange(len(mesh.face_counts)), mesh.face_counts)
-        centroid = np.stack([np.bincount(corner_face, corners[:, c], minlength=len(mesh.face_counts))
-                             for c in range(3)], axis=1) / mesh.face_counts[:, None]
-        mean_c = np.stack([np.bincount(emap, centroid[corner_face, c], minlength=n_el) for c in range(3)], axis=1)
-        mean_c /= np.maximum(count, 1)[:, None]
-        target = mean_c
-        size = np.linalg.norm(corners - centroid[corner_face], axis=1)
-        reach = np.zeros(n_el)
-        np.maximum.at(reach, emap, size)
-        at_centroid = np.linalg.norm(mean_c - pos, axis=1) <= 1e-6 * np.maximum(reach, 1e-300)
-        if at_centroid.any():
-            first = np.full(n_el, -1)
-            starts = np.concatenate([[0], np.cumsum(mesh.face_counts)[:-1]])
-            first[emap[starts][::-1]] = starts[::-1]  # the first corner of the first face using it
-            sel = at_centroid & (first >= 0)
-            target = target.copy()
-            target[sel] = corners[first[sel]]
-        pos += inset * (target - pos)
+    faces that use it (towards the first corner of the first face whose first corner it is,
+    where it is that centroid already); and how many corners use it (0: unused)."""
+    pos, count, _ = element_frames(mesh, k, inset)
     return pos, count
 
 
@@ -329,13 +323,4 @@ def element_geometric_normals(mesh, k: int = 0) -> np.ndarray:
     """Unit world-space geometric normal of each normal element at time index ``k``: the
     area-weighted sum of the normals of the faces that use it, wound as the mesh is (zero
     where those faces have no area)."""
-    pts = world_points(mesh, k)
-    area = face_area_vectors(pts, mesh.face_counts, mesh.face_indices)
-    det = np.linalg.det(np.asarray(mesh.l2w[k], dtype=np.float64)[:3, :3])
-    if (mesh.orientation == "leftHanded") != (det < 0):
-        area = -area
-    emap = element_map(mesh)
-    n_el = len(mesh.local_normals[k])
-    corner_face = np.repeat(np.arange(len(mesh.face_counts)), mesh.face_counts)
-    g = np.stack([np.bincount(emap, area[corner_face, c], minlength=n_el) for c in range(3)], axis=1)
-    return _unit_rows(g)
+    return element_frames(mesh, k)[2]

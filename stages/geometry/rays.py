@@ -37,8 +37,7 @@ from stages.common.digest import sha256
 from stages.common.errors import IblError
 from stages.geometry.mesh import (
     INSET,
-    element_geometric_normals,
-    element_positions,
+    element_frames,
     fan_triangles,
     world_normals,
     world_points,
@@ -280,10 +279,9 @@ def receivers(mesh, k: int = 0):
     """Per irradiance element at time index ``k``: world position P (n, 3) (moved
     :data:`stages.geometry.mesh.INSET` into its faces), unit shading normal N, geometric normal
     G oriented to N's side, and whether it receives (used by a face, with a normal)."""
-    P, count = element_positions(mesh, k, INSET)
+    P, count, G = element_frames(mesh, k, INSET)
     N, bad = world_normals(mesh.local_normals[k], mesh.l2w[k])
-    G = element_geometric_normals(mesh, k)
-    flat = np.linalg.norm(G, axis=1) == 0
+    flat = ~(G != 0).any(axis=1)
     G[flat] = N[flat]
     G *= np.where((G * N).sum(axis=1) < 0, -1.0, 1.0)[:, None]
     return P, N, G, (count > 0) & ~bad

@@ -19,7 +19,7 @@
 #include <stdlib.h>
 #include <string.h>
 
-#define ABI 9
+#define ABI 10
 #define PI 3.14159265358979323846
 
 #if defined(__GNUC__) && defined(__x86_64__) && !defined(__clang__)
@@ -1726,6 +1726,123 @@ fail:
     return NULL;
 }
 
+PyDoc_STRVAR(element_frames_doc,
+"element_frames(points, face_counts, face_indices, emap, inset, pos, count, area)\n\n"
+"Per normal element of a polygon mesh (stages.geometry.mesh.element_positions and\n"
+"element_geometric_normals): the mean of the corners using it (points float64 (V, 3) at\n"
+"face_indices int64 (C,), element emap int64 (C,)) moved inset of the way to the mean\n"
+"centroid of its faces (to its first face's first corner where it is that centroid already),\n"
+"into pos (float64 (n, 3)); how many corners use it into count (int64 (n,)); the sum over its\n"
+"corners of their face's fan cross products (p1 - p0) x (p2 - p0) into area (float64 (n, 3)).\n"
+"ValueError for bad sizes or an index out of range.");
+
+static PyObject *
+element_frames(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    Py_buffer v[7] = {{0}};
+    if (nargs != 8) {
+        PyErr_SetString(PyExc_TypeError, "element_frames takes 8 arguments");
+        return NULL;
+    }
+    const double inset = PyFloat_AsDouble(args[4]);
+    if (PyErr_Occurred())
+        return NULL;
+    if (arg(args[0], &v[0], 0, 8, "d", "points") || arg(args[1], &v[1], 0, 8, "lq", "face_counts") ||
+        arg(args[2], &v[2], 0, 8, "lq", "face_indices") || arg(args[3], &v[3], 0, 8, "lq", "emap") ||
+        arg(args[5], &v[4], 1, 8, "d", "pos") || arg(args[6], &v[5], 1, 8, "lq", "count") ||
+        arg(args[7], &v[6], 1, 8, "d", "area"))
+        goto fail;
+    {
+        const Py_ssize_t V = count(&v[0]) / 3, F = count(&v[1]), C = count(&v[2]), n = count(&v[5]);
+        if (count(&v[0]) != 3 * V || count(&v[3]) != C || count(&v[4]) != 3 * n || count(&v[6]) != 3 * n) {
+            PyErr_SetString(PyExc_ValueError, "element_frames: inconsistent sizes");
+            goto fail;
+        }
+        const double *P = v[0].buf;
+        const int64_t *fc = v[1].buf, *fi = v[2].buf, *em = v[3].buf;
+        double *pos = v[4].buf, *area = v[6].buf;
+        int64_t *cnt = v[5].buf;
+        double *meanc = calloc(3 * (size_t)n + 1, sizeof(double)), *reach = calloc((size_t)n + 1, sizeof(double));
+        int64_t *first = malloc(((size_t)n + 1) * sizeof(int64_t));
+        if (!meanc || !reach || !first) {
+            free(meanc), free(reach), free(first);
+            PyErr_NoMemory();
+            goto fail;
+        }
+        int bad = 0;
+        Py_BEGIN_ALLOW_THREADS
+        memset(pos, 0, 3 * (size_t)n * sizeof(double));
+        memset(area, 0, 3 * (size_t)n * sizeof(double));
+        memset(cnt, 0, (size_t)n * sizeof(int64_t));
+        for (Py_ssize_t e = 0; e < n; e++)
+            first[e] = -1;
+        Py_ssize_t s = 0;
+        for (Py_ssize_t f = 0; f < F && !bad; f++) {
+            const Py_ssize_t c = (Py_ssize_t)fc[f];
+            if (c < 0 || s + c > C) { bad = 1; break; }
+            double cen[3] = {0, 0, 0}, a[3] = {0, 0, 0};
+            for (Py_ssize_t j = s; j < s + c; j++) {
+                if (fi[j] < 0 || fi[j] >= V || em[j] < 0 || em[j] >= n) { bad = 1; break; }
+                const double *p = P + 3 * fi[j];
+                cen[0] += p[0], cen[1] += p[1], cen[2] += p[2];
+            }
+            if (bad || c == 0) { s += c; continue; }
+            cen[0] /= (double)c, cen[1] /= (double)c, cen[2] /= (double)c;
+            const double *p0 = P + 3 * fi[s];
+            for (Py_ssize_t j = s + 1; j + 1 < s + c; j++) {
+                const double *p1 = P + 3 * fi[j], *p2 = P + 3 * fi[j + 1];
+                const double a0 = p1[0] - p0[0], a1 = p1[1] - p0[1], a2 = p1[2] - p0[2];
+                const double b0 = p2[0] - p0[0], b1 = p2[1] - p0[1], b2 = p2[2] - p0[2];
+                a[0] += a1 * b2 - a2 * b1, a[1] += a2 * b0 - a0 * b2, a[2] += a0 * b1 - a1 * b0;
+            }
+            for (Py_ssize_t j = s; j < s + c; j++) {
+                const int64_t e = em[j];
+                const double *p = P + 3 * fi[j];
+                cnt[e]++;
+                double d2 = 0;
+                for (int k = 0; k < 3; k++) {
+                    pos[3 * e + k] += p[k], meanc[3 * e + k] += cen[k], area[3 * e + k] += a[k];
+                    d2 += (p[k] - cen[k]) * (p[k] - cen[k]);
+                }
+                const double d = sqrt(d2);
+                reach[e] = d > reach[e] ? d : reach[e];
+            }
+            if (first[em[s]] < 0)
+                first[em[s]] = s;
+            s += c;
+        }
+        if (!bad && s != C)
+            bad = 1;
+        for (Py_ssize_t e = 0; e < n && !bad; e++) {
+            const double w = 1.0 / (double)(cnt[e] > 1 ? cnt[e] : 1);
+            double *q = pos + 3 * e, *m = meanc + 3 * e;
+            double d2 = 0;
+            for (int k = 0; k < 3; k++) {
+                q[k] *= w, m[k] *= w;
+                d2 += (m[k] - q[k]) * (m[k] - q[k]);
+            }
+            if (inset == 0.0)
+                continue;
+            const double *t = m;
+            if (sqrt(d2) <= 1e-6 * (reach[e] > 1e-300 ? reach[e] : 1e-300) && first[e] >= 0)
+                t = P + 3 * fi[first[e]];
+            for (int k = 0; k < 3; k++)
+                q[k] += inset * (t[k] - q[k]);
+        }
+        Py_END_ALLOW_THREADS
+        free(meanc), free(reach), free(first);
+        if (bad) {
+            PyErr_SetString(PyExc_ValueError, "element_frames: a face count, point or element index is out of range");
+            goto fail;
+        }
+    }
+    release(v, 7);
+    Py_RETURN_NONE;
+fail:
+    release(v, 7);
+    return NULL;
+}
+
 /* ---------------------------------------------------------------- Embree */
 
 /* Embree 4's own library, the one embreex ships (stages.geometry.rays finds it), called
@@ -1987,6 +2104,7 @@ static PyMethodDef methods[] = {
     {"window_index", (PyCFunction)(void (*)(void))window_index, METH_FASTCALL, window_index_doc},
     {"back_hits", (PyCFunction)(void (*)(void))back_hits, METH_FASTCALL, back_hits_doc},
     {"tri_frames", (PyCFunction)(void (*)(void))tri_frames, METH_FASTCALL, tri_frames_doc},
+    {"element_frames", (PyCFunction)(void (*)(void))element_frames, METH_FASTCALL, element_frames_doc},
     {"embree_open", (PyCFunction)(void (*)(void))embree_open, METH_FASTCALL, embree_open_doc},
     {"embree_scene", (PyCFunction)(void (*)(void))embree_scene, METH_FASTCALL, embree_scene_doc},
     {"embree_trace", (PyCFunction)(void (*)(void))embree_trace, METH_FASTCALL, embree_trace_doc},

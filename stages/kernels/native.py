@@ -22,7 +22,7 @@ from __future__ import annotations
 from stages.common.errors import IblError
 
 #: The ABI this module's callers expect of the extension (``ABI`` in stages/kernels/_native.c).
-ABI = 9
+ABI = 10
 
 try:
     from stages.kernels import _native
@@ -47,6 +47,7 @@ contact_rays = _native.contact_rays
 csr_apply = _native.csr_apply
 back_hits = _native.back_hits
 tri_frames = _native.tri_frames
+element_frames = _native.element_frames
 embree_open = _native.embree_open
 embree_scene = _native.embree_scene
 embree_trace = _native.embree_trace

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from stages.geometry.mesh import element_map, fan_triangles, world_points
+from stages.geometry.mesh import element_map, fan_triangles, row_norms, world_points
 
 #: The finest grid a triangle gets (2145 points, 4096 sub-triangles).
 MAX_LEVEL = 64
@@ -66,12 +66,15 @@ def _grid(k: int) -> tuple[np.ndarray, np.ndarray]:
     return np.array(pts), np.array(tris, np.int64)
 
 
-def _longest_edges(mesh) -> np.ndarray:
-    """Each fan triangle's longest world edge at the mesh's first time (F,)."""
+def _longest_edges(mesh, P: np.ndarray | None = None) -> np.ndarray:
+    """Each fan triangle's longest world edge at the mesh's first time (F,) (``P``: its world
+    points then, if known)."""
     i0, i1, i2, _ = fan_triangles(mesh.face_counts, mesh.face_indices)
-    P = world_points(mesh, 0)
-    return np.max([np.linalg.norm(P[a] - P[b], axis=1) for a, b in ((i0, i1), (i1, i2), (i2, i0))], axis=0) \
-        if len(i0) else np.zeros(0)
+    P = world_points(mesh, 0) if P is None else P
+    if not len(i0):
+        return np.zeros(0)
+    a, b, c = P[i0], P[i1], P[i2]
+    return np.maximum(np.maximum(row_norms(a - b), row_norms(b - c)), row_norms(c - a))
 
 
 def _levels(edge: np.ndarray, target: float) -> np.ndarray:
@@ -84,8 +87,9 @@ def _levels(edge: np.ndarray, target: float) -> np.ndarray:
 def scene_sources(meshes) -> list:
     """Every receiver mesh's :class:`Sources` (or None) at :data:`TARGET_SHARE` of the scene's
     diagonal, the spacing widened until the scene has at most :data:`MAX_SOURCES` points."""
-    target = scene_target(meshes)
-    edges = [_longest_edges(m) for m in meshes]
+    world = [world_points(m, 0) for m in meshes]
+    target = scene_target(meshes, world)
+    edges = [_longest_edges(m, P) for m, P in zip(meshes, world)]
     for _ in range(32):
         points = sum(int(((k + 1) * (k + 2) // 2)[k > 1].sum()) for k in (_levels(e, target).astype(np.int64)
                                                                         for e in edges))
@@ -105,19 +109,24 @@ def sources_for(mesh, target: float, edge: np.ndarray | None = None) -> Sources 
     refined = np.nonzero(level > 1)[0]
     if not len(refined):
         return None
-    grids = {int(k): _grid(int(k)) for k in np.unique(level[refined])}
     emap = element_map(mesh)
-    bary, parents, faces, sub_corner = [], [], [], np.full(len(level), -1, np.int64)
-    n_pts = n_corners = 0
-    for t in refined:
-        b, tri = grids[int(level[t])]
-        bary.append(b)
-        parents.append(np.tile([c0[t], c1[t], c2[t]], (len(b), 1)))
-        faces.append(tri + n_pts)
-        sub_corner[t] = n_corners
-        n_pts += len(b)
-        n_corners += 3 * len(tri)
-    bary, parents, faces = np.concatenate(bary), np.concatenate(parents), np.concatenate(faces).ravel()
+    # each refined triangle's grid in triangle order: its points, then its sub-triangles' corners
+    lv = level[refined].astype(np.int64)
+    n_b, n_c = (lv + 1) * (lv + 2) // 2, 3 * lv * lv
+    p0, k0 = np.cumsum(n_b) - n_b, np.cumsum(n_c) - n_c
+    sub_corner = np.full(len(level), -1, np.int64)
+    sub_corner[refined] = k0
+    bary = np.empty((int(n_b.sum()), 3))
+    parents = np.empty((len(bary), 3), np.int64)
+    faces = np.empty(int(n_c.sum()), np.int64)
+    corners = np.stack([c0[refined], c1[refined], c2[refined]], axis=1)
+    for k in np.unique(lv):  # one grid size at a time, its triangles at once
+        b, tri = _grid(int(k))
+        at = np.nonzero(lv == k)[0]
+        rows = (p0[at][:, None] + np.arange(len(b))).ravel()
+        bary[rows] = np.tile(b, (len(at), 1))
+        parents[rows] = np.repeat(corners[at], len(b), axis=0)
+        faces[(k0[at][:, None] + np.arange(tri.size)).ravel()] = (tri.ravel()[None] + p0[at][:, None]).ravel()
     point_of = np.asarray(mesh.face_indices)[parents]  # (n, 3) parent points
     local_points, local_normals = [], []
     for k in range(len(mesh.times)):
@@ -134,9 +143,11 @@ def sources_for(mesh, target: float, edge: np.ndarray | None = None) -> Sources 
     return Sources(src, parents, bary, level, sub_corner)
 
 
-def scene_target(meshes) -> float:
-    """:data:`TARGET_SHARE` of the lit meshes' bounding-box diagonal at their first time."""
-    P = [world_points(m, 0) for m in meshes if m.n_points]
+def scene_target(meshes, points: list | None = None) -> float:
+    """:data:`TARGET_SHARE` of the lit meshes' bounding-box diagonal at their first time
+    (``points``: their world points then, if known)."""
+    points = [world_points(m, 0) for m in meshes] if points is None else points
+    P = [p for m, p in zip(meshes, points) if m.n_points]
     if not P:
         return np.inf
     P = np.concatenate(P)

@@ -279,9 +279,12 @@ def trace_scene(scene, model: str, rays: int, order: int, ctx, bounces: int | st
         if topo is not None:
             vis.gathers.append(value[1])
         previous = (key, per_mesh, value)
+    def per_time(arrays):  # (T, ...): one configuration's arrays as a view, not a copy
+        return arrays[0][None] if len(arrays) == 1 else np.stack(arrays)
+
     for i, m in enumerate(traced_meshes):
         vis.meshes[m.path] = MeshVisibility(
-            times=list(times), occlusion=np.stack([r[i][0] for r in results]),
-            bent=np.stack([r[i][1] for r in results]),
-            transfer_occluded=None if nc is None else np.stack([r[i][2] for r in results]))
+            times=list(times), occlusion=per_time([r[i][0] for r in results]),
+            bent=per_time([r[i][1] for r in results]),
+            transfer_occluded=None if nc is None else per_time([r[i][2] for r in results]))
     return vis
