@@ -155,7 +155,7 @@ def test_in_a_closed_box_each_row_of_w_sums_to_one_and_constant_light_converges_
     occl = rays.Occluders(verts, tris)
     normals = bounce.world_element_normals([mesh], lambda m: 0)
     tn = bounce.triangle_frames(verts, tris, topo, normals)[0]
-    *_, W, back = trace_mesh(occl, mesh, 0, 64, None, (topo, tn, None))
+    *_, W, back, _ = trace_mesh(occl, mesh, 0, 64, None, (topo, tn, None))
     assert np.allclose(W.row_sums(), 1.0, atol=1e-5) and back.max() == 0
     g = bounce.Gather(bounce.RowBlocks([W], W.shape), back)
     rho = np.full((topo.receivers, 3), 0.5, np.float32)
@@ -270,24 +270,31 @@ def test_a_ray_beside_a_contact_reads_only_the_corners_its_origin_sees():
     ok[2] = 0  # the floor's corner under the wall's top edge line: buried
     pos = verts.astype(np.float64)
     nrm = np.tile([0.0, 0.0, 1.0], (10, 1))
-    contacts = bounce.Contacts(bounce.triangle_frames(verts, tris, topo, nrm)[1], pos, nrm)
+    tn, spacing = bounce.triangle_frames(verts, tris, topo, nrm)
+    contacts = bounce.Contacts(spacing, pos, nrm)
     O = np.array([[0.01, -0.3, 0.01], [0.01, -0.3, 0.01], [0.01, -0.3, 0.5]], np.float32)
     target = np.array([[0.2, -0.3, 0.0], [2.5, 0.0, 0.0], [0.2, -0.3, 0.0]])
     D = (target - O) / np.linalg.norm(target - O, axis=1, keepdims=True)
     prim, u, v, t = occl.closest_once(O, D.astype(np.float32), distances=True)
     assert list(prim) == [0, 1, 0]
-    mask = bounce.contact_mask(occl, O, prim, u, v, t, topo, ok, contacts)
+    mask, near = bounce.contact_mask(occl, O, D, prim, u, v, t, topo, tn, ok, contacts)
     # ray 0: near, in a triangle with a buried corner: corner 0 (x = -0.5, behind the wall) is lost
     assert mask is not None and mask[0] == 0b110
     assert mask[1] == 7  # far from any buried corner
     assert t[2] < contacts.spacing[0] and mask[2] == 0b110  # from higher up the wall: still within a spacing
+    # the two contact rays' records, as the gather reads them: where they land, the floor's normal
+    # towards them, the corners they read with corner 0 weightless
+    assert list(near.receiver) == [0, 2] and np.allclose(near.position, target[[0, 2]], atol=1e-5)
+    assert np.allclose(near.normal, [0, 0, 1]) and list(near.corners[0]) == [0, 1, 2]
+    assert np.allclose(near.weights.sum(axis=1), 1) and np.all(near.weights[:, 0] == 0)
 
 
 def test_cornell_box_bounces_against_mitsubas_all_bounce_reference(tmp_path, run_cli):
     """Issue 25: CornellBox under quarry with --occlusion transfer and auto bounces against
     Mitsuba's path tracer (direct by the MIS estimator, indirect by ``path``), 1,024 spp: the
-    total error under 3% RMS (reference noise 1.5%) and the bias under 0.5% (3.7% RMS before
-    the rays beside the boxes' bases read only the corners they see)."""
+    total error under 2.2% RMS (reference noise 1.5%; 2.09% measured, 2.27% before the rays
+    beside the boxes' bases took the sun's shadow at their own hits, 3.7% before they read only
+    the corners they see) and the bias under 0.5%."""
     import json
 
     from conftest import SHARED
@@ -302,7 +309,7 @@ def test_cornell_box_bounces_against_mitsubas_all_bounce_reference(tmp_path, run
     assert code == 0, err
     rep = json.loads((tmp_path / "rep" / "report.json").read_text())
     assert rep["all_bounce_reference"]["max_depth"] == -1
-    assert rep["total_error"]["rms"] < 0.03, rep["total_error"]
+    assert rep["total_error"]["rms"] < 0.022, rep["total_error"]
     assert abs(rep["all_bounce_reference"]["bias"]) < 0.005
 
 
@@ -380,3 +387,30 @@ def test_ring_and_fill_operators_on_a_creased_grid():
     want = (E[[2, 6]].mean(0) + E[[8, 9]].mean(0) + E[[6, 9, 10]].mean(0)) / 3
     assert np.allclose(filled[5], want) and set(fill.rows) == {1, 4, 5}
     assert bounce.fill_operator(mesh, np.zeros(len(P), bool)) is None
+
+
+def test_contact_hits_in_a_mixed_cell_take_their_own_sun_shadow():
+    """docs/occlusion.md, "Contacts": a wall (x = 0, 1 high) on a floor, the sun low from -x: of
+    two contact records in cells whose corners disagree about the sun, the hit behind the wall
+    traces itself into shadow and the one in front into the sun; a record whose corners agree
+    traces nothing."""
+    from stages.geometry import rays
+    from stages.lighting import bounce, shadows
+
+    verts = np.array([[-0.5, -1, 0], [0.5, -1, 0], [0.0, 1, 0], [0, -5, -0.01], [0, 5, -0.01], [0, 5, 1],
+                      [0, -5, 1]], np.float32)
+    tris = np.array([[0, 1, 2], [3, 4, 5], [3, 5, 6]], np.int32)
+    occl = rays.Occluders(verts, tris)
+    topo = bounce.Topology(tri_corners=np.array([[0, 1, 2], [3, 4, 5], [3, 5, 6]], np.int64),
+                           corner_element=np.arange(7, dtype=np.int64), element_offsets=np.array([0, 7]),
+                           corner_offsets=np.array([0, 7]), tri_level=np.ones(3, np.int32),
+                           tri_sub=np.full(3, -1, np.int64))
+    V = np.array([[True], [False], [False], [True], [True], [True], [True]])  # floor corners 0 lit, 1 and 2 not
+    hits = bounce.ContactHits(receiver=np.array([0, 0, 0], np.int32),
+                              position=np.array([[0.2, -0.3, 0], [-0.2, -0.3, 0], [0.2, -0.3, 0]], np.float32),
+                              normal=np.tile(np.float32([0, 0, 1]), (3, 1)),
+                              corners=np.array([[0, 1, 2], [0, 1, 2], [3, 4, 5]], np.int64),
+                              weights=np.full((3, 3), 1 / 3, np.float32), rays=16)
+    sun = np.array([[-1.0, 0.0, 0.5]]) / np.linalg.norm([-1.0, 0.0, 0.5])
+    mixed, lit = shadows._contact_shadows(occl, hits, topo, V, sun)
+    assert list(mixed) == [0, 1] and list(lit[:, 0]) == [False, True]

@@ -19,7 +19,7 @@
 #include <stdlib.h>
 #include <string.h>
 
-#define ABI 10
+#define ABI 11
 #define PI 3.14159265358979323846
 
 #if defined(__GNUC__) && defined(__x86_64__) && !defined(__clang__)
@@ -1411,18 +1411,20 @@ gather_loop(const int32_t *prim, const float *U, const float *V, const float *D,
 }
 
 PyDoc_STRVAR(contact_rays_doc,
-"contact_rays(prim, u, v, t, tri_corners, tri_level, tri_sub, corner_ok, tri_spacing, rays, corners) -> n\n\n"
+"contact_rays(prim, u, v, t, tri_corners, tri_level, tri_sub, corner_ok, tri_spacing, rays, corners,\n"
+"             weights) -> n\n\n"
 "The rays of a batch that hit near a contact: closer (t, float32 (m,)) than the spacing of the hit\n"
 "triangle's grid of bounce sources (tri_spacing, float32 (F,)), in a (sub-)triangle with a corner\n"
 "buried inside geometry (corner_ok 0), as gather_rows reads it. Their indices go to rays (int64\n"
-"(m,)) and the three corners they read to corners (int64 (m, 3)); returns how many.");
+"(m,)), the three corners they read to corners (int64 (m, 3)) and those corners' barycentric\n"
+"weights to weights (float32 (m, 3)); returns how many.");
 
 static PyObject *
 contact_rays(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 {
-    Py_buffer v[11] = {{0}};
-    if (nargs != 11) {
-        PyErr_SetString(PyExc_TypeError, "contact_rays takes 11 arguments");
+    Py_buffer v[12] = {{0}};
+    if (nargs != 12) {
+        PyErr_SetString(PyExc_TypeError, "contact_rays takes 12 arguments");
         return NULL;
     }
     if (arg(args[0], &v[0], 0, 4, "i", "prim") || arg(args[1], &v[1], 0, 4, "f", "u") ||
@@ -1430,13 +1432,14 @@ contact_rays(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
         arg(args[4], &v[4], 0, 8, "lq", "tri_corners") || arg(args[5], &v[5], 0, 4, "i", "tri_level") ||
         arg(args[6], &v[6], 0, 8, "lq", "tri_sub") || arg(args[7], &v[7], 0, 1, "B?", "corner_ok") ||
         arg(args[8], &v[8], 0, 4, "f", "tri_spacing") || arg(args[9], &v[9], 1, 8, "lq", "rays") ||
-        arg(args[10], &v[10], 1, 8, "lq", "corners"))
+        arg(args[10], &v[10], 1, 8, "lq", "corners") || arg(args[11], &v[11], 1, 4, "f", "weights"))
         goto fail;
     Py_ssize_t found = 0;
     {
         const Py_ssize_t m = count(&v[0]), F = count(&v[5]), C = count(&v[7]);
         if (count(&v[1]) != m || count(&v[2]) != m || count(&v[3]) != m || count(&v[4]) != 3 * F ||
-            count(&v[6]) != F || count(&v[8]) != F || count(&v[9]) != m || count(&v[10]) != 3 * m) {
+            count(&v[6]) != F || count(&v[8]) != F || count(&v[9]) != m || count(&v[10]) != 3 * m ||
+            count(&v[11]) != 3 * m) {
             PyErr_SetString(PyExc_ValueError, "contact_rays: inconsistent sizes");
             goto fail;
         }
@@ -1446,6 +1449,7 @@ contact_rays(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
         const int32_t *lv = v[5].buf;
         const uint8_t *ok = v[7].buf;
         int64_t *out_r = v[9].buf, *out_c = v[10].buf;
+        float *out_w = v[11].buf;
         int bad = 0;
         Py_BEGIN_ALLOW_THREADS
         for (Py_ssize_t k = 0; k < m; k++) {
@@ -1461,6 +1465,7 @@ contact_rays(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
                 continue;
             out_r[found] = k;
             out_c[3 * found] = c[0], out_c[3 * found + 1] = c[1], out_c[3 * found + 2] = c[2];
+            out_w[3 * found] = w[0], out_w[3 * found + 1] = w[1], out_w[3 * found + 2] = w[2];
             found++;
         }
         Py_END_ALLOW_THREADS
@@ -1469,10 +1474,10 @@ contact_rays(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
             goto fail;
         }
     }
-    release(v, 11);
+    release(v, 12);
     return PyLong_FromSsize_t(found);
 fail:
-    release(v, 11);
+    release(v, 12);
     return NULL;
 }
 

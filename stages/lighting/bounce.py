@@ -52,7 +52,7 @@ MAX_BOUNCES = 64  # (stages/visibility.py's --bounces limit, tested equal)
 #: A receiver whose rays hit back faces more often than this is buried inside geometry.
 BURIED_SHARE = 0.5
 #: Bump when W changes for the same rays: part of the visibility cache key.
-GATHER_VERSION = 6
+GATHER_VERSION = 7
 
 
 @dataclass(eq=False)
@@ -223,8 +223,39 @@ class Contacts:
     normal: np.ndarray  # (R, 3) float64
 
 
-def contact_mask(occl, O: np.ndarray, prim, u, v, t, topo: Topology, corner_ok: np.ndarray, contacts: Contacts,
-                 scratch=None) -> np.ndarray | None:
+@dataclass(eq=False)
+class ContactHits:
+    """The gather rays of one traced configuration that land beside a contact (those
+    :func:`contact_mask` masks), as the gather read them: per ray its receiver (W's row) (n,)
+    int32, the hit's world position (n, 3) float32 and its triangle's unit normal on the side
+    the ray came from (n, 3) float32, the corners it read (n, 3) int64 and their weights (n, 3)
+    float32 (summing to 1, the masked and buried corners 0); and the gather's rays per
+    receiver. The shade stage puts the sun's own shadow at these points in place of the
+    corners' blend (:func:`contact_sun`)."""
+
+    receiver: np.ndarray
+    position: np.ndarray
+    normal: np.ndarray
+    corners: np.ndarray
+    weights: np.ndarray
+    rays: int
+
+    @classmethod
+    def empty(cls, rays: int):
+        return cls(np.zeros(0, np.int32), np.zeros((0, 3), np.float32), np.zeros((0, 3), np.float32),
+                   np.zeros((0, 3), np.int64), np.zeros((0, 3), np.float32), rays)
+
+    @classmethod
+    def join(cls, parts: list, rays: int):
+        """The records of ``parts`` (receiver indices already global) in order."""
+        if not parts:
+            return cls.empty(rays)
+        return cls(*(np.concatenate([getattr(q, f) for q in parts]) for f in
+                     ("receiver", "position", "normal", "corners", "weights")), rays)
+
+
+def contact_mask(occl, O: np.ndarray, D: np.ndarray, prim, u, v, t, topo: Topology, tri_normal: np.ndarray,
+                 corner_ok: np.ndarray, contacts: Contacts, scratch=None):
     """Per ray of a batch, the corners of its hit that the ray's origin can see (uint8, bit j:
     corner j; docs/occlusion.md, "Contacts"), or None where no ray needs it: a ray that hits
     closer than the spacing of what it reads, in a (sub-)triangle with a corner buried inside
@@ -232,19 +263,22 @@ def contact_mask(occl, O: np.ndarray, prim, u, v, t, topo: Topology, corner_ok: 
     corners around it lie on different sides of the occluder and their E differs by the
     occluder's shadow; a corner behind the occluder, seen from the ray's origin (the segment to
     the corner's element, lifted off its surface, is blocked), is not read. The other rays
-    read every corner that is not buried."""
+    read every corner that is not buried. Also those rays' records, the ones that read some
+    corner of a front face (:class:`ContactHits` with ``receiver`` the ray's index in the batch),
+    or None."""
     from stages.common.threads import work_array
     from stages.kernels import native
 
     m = len(prim)
     rays = work_array(scratch, "contact_rays", (m,), np.int64)
     corners = work_array(scratch, "contact_corners", (m, 3), np.int64)
+    bary = work_array(scratch, "contact_weights", (m, 3), np.float32)
     n = native.contact_rays(prim, u, v, t, np.ascontiguousarray(topo.tri_corners, np.int64),
                             np.ascontiguousarray(topo.tri_level, np.int32), np.ascontiguousarray(topo.tri_sub, np.int64),
-                            corner_ok, contacts.spacing, rays, corners)
+                            corner_ok, contacts.spacing, rays, corners, bary)
     if n == 0:
-        return None
-    k, c = rays[:n], corners[:n]
+        return None, None
+    k, c = rays[:n].copy(), corners[:n].copy()
     e = topo.corner_element[c]  # (n, 3)
     target = contacts.position[e] + (occl.epsilon(contacts.position[e].reshape(-1, 3)).reshape(n, 3)[..., None]
                                      * contacts.normal[e])
@@ -256,7 +290,15 @@ def contact_mask(occl, O: np.ndarray, prim, u, v, t, topo: Topology, corner_ok: 
     bits = (seen.reshape(n, 3) * np.array([1, 2, 4])).sum(axis=1).astype(np.uint8)
     mask = np.full(m, 7, np.uint8)
     mask[k] = bits
-    return mask
+    # as gather_rows reads them: front faces only, buried and unseen corners weightless
+    w = bary[:n] * (seen.reshape(n, 3) & (corner_ok[c] > 0))
+    Dk = np.asarray(D, np.float32)[k]
+    nrm = np.asarray(tri_normal, np.float32)[np.asarray(prim)[k]]
+    keep = ((Dk * nrm).sum(axis=1) <= 0) & (w.sum(axis=1) > 0)
+    w, k, c, Dk, nrm = w[keep], k[keep], c[keep], Dk[keep], nrm[keep]
+    pos = np.asarray(O, np.float32)[k] + np.asarray(t, np.float32)[k][:, None] * Dk
+    near = ContactHits(k.astype(np.int32), pos, nrm, c, (w / w.sum(axis=1, keepdims=True)).astype(np.float32), 0)
+    return mask, near
 
 
 #: The closest-hit rays a scene's bounce gather traces at most (receivers × gather rays; a
@@ -408,17 +450,25 @@ class RowBlocks:
         return np.concatenate([blk.row_sums() for blk in self.blocks]) if self.blocks else np.zeros(0)
 
 
-def join_gathers(per_mesh_W: list, per_mesh_back: list) -> Gather:
-    """The scene's :class:`Gather` from each mesh's rows and back-face shares."""
+def join_gathers(per_mesh_W: list, per_mesh_back: list, contacts: ContactHits | None = None) -> Gather:
+    """The scene's :class:`Gather` from each mesh's rows and back-face shares (and its
+    :class:`ContactHits`, receivers in the scene's numbering)."""
     rows = sum(w.shape[0] for w in per_mesh_W)
     back = np.concatenate(per_mesh_back).astype(np.float32) if per_mesh_back else np.zeros(0, np.float32)
-    return Gather(RowBlocks(list(per_mesh_W), (rows, rows)), back)
+    return Gather(RowBlocks(list(per_mesh_W), (rows, rows)), back, contacts)
+
+
+_CONTACT_FIELDS = {"receiver": (np.int32, ()), "position": (np.float32, (3,)), "normal": (np.float32, (3,)),
+                   "corners": (np.int64, (3,)), "weights": (np.float32, (3,))}
 
 
 def encode_gather(g) -> dict:
     out = {"W.back": g.back}
     for i, blk in enumerate(g.W.blocks):
         out.update({f"W.{i}.indptr": blk.indptr, f"W.{i}.indices": blk.indices, f"W.{i}.data": blk.data})
+    if g.contacts is not None:
+        out.update({f"contacts.{f}": getattr(g.contacts, f) for f in _CONTACT_FIELDS})
+        out["contacts.rays"] = np.array([g.contacts.rays], np.int64)
     return out
 
 
@@ -439,7 +489,17 @@ def decode_gather(arrays: dict, topo: Topology):
                 or (len(indices) and (indices.min() < 0 or indices.max() >= R)):
             raise ValueError("the entry's bounce operator does not fit the receivers")
         blocks.append(Sparse(indptr, indices, data, (n, R)))
-    return Gather(RowBlocks(blocks, (R, R)), back)
+    contacts = None
+    if "contacts.rays" in arrays:
+        got = {f: arrays[f"contacts.{f}"] for f in _CONTACT_FIELDS}
+        n = len(got["receiver"])
+        if any(a.dtype != dt or a.shape != (n,) + sh for a, (dt, sh) in
+               ((got[f], _CONTACT_FIELDS[f]) for f in _CONTACT_FIELDS)) \
+                or (n and (got["receiver"].min() < 0 or got["receiver"].max() >= R or got["corners"].min() < 0
+                           or got["corners"].max() >= topo.corners)):
+            raise ValueError("the entry's contact records do not fit the receivers")
+        contacts = ContactHits(**got, rays=int(arrays["contacts.rays"][0]))
+    return Gather(RowBlocks(blocks, (R, R)), back, contacts)
 
 
 @dataclass(eq=False)
@@ -449,6 +509,7 @@ class Gather:
 
     W: RowBlocks
     back: np.ndarray  # (R,) float32
+    contacts: ContactHits | None = None
 
     @property
     def buried(self) -> np.ndarray:
@@ -493,13 +554,16 @@ class Bounced:
     capped: bool = False
 
 
-def _bounce_sum(W, E0: np.ndarray, rho: np.ndarray, cap: int, auto: bool):
-    """(Σ of up to ``cap`` bounces of E0 (R, 3), bounces taken, tail factor, last share)."""
+def _bounce_sum(W, E0: np.ndarray, rho: np.ndarray, cap: int, auto: bool, first: np.ndarray | None = None):
+    """(Σ of up to ``cap`` bounces of E0 (R, 3), bounces taken, tail factor, last share);
+    ``first`` (R, 3) added to the first bounce (:func:`interreflect`)."""
     Eb, total = E0, np.zeros_like(E0)
     base = float(E0.sum())
     b, before, residual, tail = 0, base, 0.0, 0.0
     while b < cap:
         Eb = W.apply(rho * Eb)
+        if b == 0 and first is not None:
+            Eb = np.maximum(Eb + first, 0.0)
         total += Eb
         b += 1
         added = float(Eb.sum())
@@ -516,11 +580,14 @@ def _bounce_sum(W, E0: np.ndarray, rho: np.ndarray, cap: int, auto: bool):
     return total, b, tail, residual
 
 
-def interreflect(topo: Topology, gathers: list, direct: list, rho: np.ndarray, bounces) -> Bounced:
+def interreflect(topo: Topology, gathers: list, direct: list, rho: np.ndarray, bounces,
+                 first: list | None = None) -> Bounced:
     """Sum the bounces of ``direct`` (per mesh (T, n, 3) E of the first bounce's source, per
     traced time ``gathers[t]``) with corner albedo ``rho`` (C, 3): ``bounces`` of them, or
     for ``"auto"`` until the last adds less than :data:`AUTO_SHARE` of the total (at most
-    :data:`MAX_BOUNCES`), the bounces not taken added as their geometric tail."""
+    :data:`MAX_BOUNCES`), the bounces not taken added as their geometric tail. ``first``:
+    per traced time a correction (R, 3) or None added to the first bounce (the sun's own
+    shadow at the contact hits, ``stages.lighting.shade``), carried by the later bounces."""
     T, R = len(gathers), topo.receivers
     out = [np.zeros((T, d.shape[1], 3), np.float32) for d in direct]
     auto = bounces == "auto"
@@ -528,7 +595,7 @@ def interreflect(topo: Topology, gathers: list, direct: list, rho: np.ndarray, b
     taken, residual, capped, plans = 0, 0.0, False, []
     for t, g in enumerate(gathers):
         E0 = np.concatenate([d[t] for d in direct], axis=0).astype(np.float64) if direct else np.zeros((R, 3))
-        total, b, tail, res = _bounce_sum(g.W, E0, rho, cap, auto)
+        total, b, tail, res = _bounce_sum(g.W, E0, rho, cap, auto, None if first is None else first[t])
         capped |= auto and b == cap and tail == 0.0
         residual = max(residual, res)
         taken = max(taken, b)

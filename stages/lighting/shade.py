@@ -23,6 +23,7 @@ import numpy as np
 import schemas
 from stages.common.defaults import DEFAULT_WORKING_SPACE
 from stages.common.errors import IblError
+from stages.common.keys import unique_keys
 from stages.envmap import sh
 from stages.geometry.mesh import face_varying_map, time_index, world_normals
 from stages.looks.graph import constant_material
@@ -500,7 +501,8 @@ def _shade_bounced(meshes, materials: dict, domes, maps, vis, occlusion_of, work
         if s is not None:
             rho_parts.append(refine.source_albedo(s, parent_rho[m.path]))
     rho = bounce.element_albedo(vis.topology, np.concatenate(rho_parts) if rho_parts else np.zeros((0, 3), np.float32))
-    res = bounce.interreflect(vis.topology, vis.gathers, [d[0] for d in direct], rho, vis.bounces)
+    first = _contact_sun(vis, occs[0].shadows if occs and occs[0].probes is None else None, domes, rho)
+    res = bounce.interreflect(vis.topology, vis.gathers, [d[0] for d in direct], rho, vis.bounces, first)
     rings = _rings(vis, meshes)
     if rings is not None:
         res.indirect[:len(meshes)] = _ring_filtered(rings, res.indirect)
@@ -535,6 +537,47 @@ def _shade_bounced(meshes, materials: dict, domes, maps, vis, occlusion_of, work
     for s in out:
         s.bounce_info = info
     return out
+
+
+def _contact_sun(vis, shadows, domes, rho: np.ndarray) -> list | None:
+    """Per traced time, the first bounce's correction (R, 3) where gather rays land beside a
+    contact in a cell whose corners disagree about a bright cluster's shadow
+    (docs/occlusion.md, "Contacts"): such a ray's blend of its corners' cluster light,
+    ``Σ_j ŵ_j ρ_j Σ_c V_c(j) E_c(N_j)``, is replaced by the light at its own hit,
+    ``ρ_h Σ_c V_c(h) E_c(n_h)`` (ρ_h, n_h: the corners' blend; V_c(h): the hit's own shadow
+    rays, :attr:`stages.lighting.shadows.Shadows.contacts`), over the gather's rays per
+    receiver. None where there is nothing to correct (no clusters, no such rays, probes)."""
+    from stages.lighting import bounce
+
+    if shadows is None or not shadows.contacts or len(domes) != 1 or not shadows.domes[0].maps:
+        return None
+    dome, src, topo = domes[0], shadows.domes[0], vis.topology
+    out = []
+    for ti, t in enumerate(vis.times):
+        hits, got = vis.gathers[ti].contacts, shadows.contacts.get(ti)
+        if hits is None or got is None or not len(got[0]):
+            out.append(None)
+            continue
+        idx, lit_h = got
+        j = time_index(dome.times, t)
+        w2d, scale = dome.world_to_dome[j], np.asarray(dome.scale[j], np.float64)
+        e = topo.corner_element[hits.corners[idx]]  # (m, 3)
+        w = hits.weights[idx].astype(np.float64)[..., None]  # (m, 3, 1)
+        V = np.concatenate([shadows.meshes[m.path][0][ti] for m in vis.lit])  # (R, C)
+        N = bounce.world_element_normals(vis.lit, lambda m, t=t: time_index(m.times, t))
+        u, _, inv = unique_keys(e.reshape(-1))
+        n_h = (w * N[e]).sum(axis=1)
+        n_h /= np.maximum(np.linalg.norm(n_h, axis=1, keepdims=True), 1e-300)
+        sun_u, sun_h = np.zeros((len(u), 3)), np.zeros((len(idx), 3))
+        for c, cmap in enumerate(src.maps):
+            sun_u += V[u, c][:, None] * _lookup(cmap, N[u], w2d)
+            sun_h += lit_h[:, c][:, None] * _lookup(cmap, n_h, w2d)
+        rho_j = rho[e].astype(np.float64)  # (m, 3, 3)
+        d = (w * rho_j).sum(axis=1) * sun_h - (w * rho_j * sun_u[inv].reshape(-1, 3, 3)).sum(axis=1)
+        d *= scale / hits.rays
+        r = hits.receiver[idx]
+        out.append(np.stack([np.bincount(r, d[:, k], minlength=topo.receivers) for k in range(3)], axis=1))
+    return out if any(x is not None for x in out) else None
 
 
 def _rings(vis, meshes) -> list | None:

@@ -77,6 +77,10 @@ class Shadows:
     meshes: dict[str, list] = field(default_factory=dict)
     traced: int = 0
     directions: int = 0  # distinct shadow-ray directions traced at the last time
+    #: per traced time, for one dome with bounces: the bounce gather's contact records
+    #: (``bounce.ContactHits``) whose corners disagree about some cluster's shadow, (their
+    #: indices (m,), each one's own shadow ray per cluster (m, C) bool: lit)
+    contacts: dict = field(default_factory=dict)
 
 
 def split_dome(dome, order: int, size: tuple[int, int], min_share: float = 0.0) -> DomeSources:
@@ -105,6 +109,28 @@ def split_dome(dome, order: int, size: tuple[int, int], min_share: float = 0.0) 
     held = sum((c.power for c in clusters), np.zeros(3))
     dirs_c = np.array([c.direction for c in clusters]).reshape(-1, 3)
     return DomeSources(dirs_c, maps, rest_lm, float(np.max(held / np.maximum(total, 1e-300))), pixel_clusters(maps))
+
+
+def _contact_shadows(occl, hits, topo, V: np.ndarray, world: np.ndarray):
+    """For the gather's contact records ``hits`` (``bounce.ContactHits``) whose cell's corners,
+    read or not (the one under the box is on the shadow's side too), disagree about some
+    cluster's shadow (``V`` (R, C) bool per receiver element: lit), each one's own shadow ray
+    per cluster direction ``world`` (C, 3) it faces: (their indices (m,), lit (m, C) bool)
+    (docs/occlusion.md, "The sun beside contacts"). The sun's shadow edge from a box's
+    vertical edge runs through the box's foot, so the cells beside the foot mix lit and
+    shadowed corners at any grid spacing."""
+    if not len(hits.receiver) or not len(world):
+        return np.zeros(0, np.int64), np.zeros((0, len(world)), bool)
+    Ve = V[topo.corner_element[hits.corners]]  # (n, 3, C): the cell's corners, read or not
+    mixed = np.nonzero((Ve.any(axis=1) != Ve.all(axis=1)).any(axis=1))[0]
+    P = hits.position[mixed].astype(np.float64)
+    n = hits.normal[mixed].astype(np.float64)
+    O = P + occl.epsilon(P)[:, None] * n
+    lit = np.zeros((len(mixed), len(world)), bool)
+    for c, dw in enumerate(world):
+        sel = np.nonzero(n @ dw > 0)[0]
+        lit[sel, c] = ~occl.occluded(O[sel], np.broadcast_to(dw, (len(sel), 3)))
+    return mixed, lit
 
 
 def cast_shadows(vis, domes, order: int, size: tuple[int, int], ctx, min_share: float = 0.0) -> Shadows:
@@ -136,11 +162,12 @@ def cast_shadows(vis, domes, order: int, size: tuple[int, int], ctx, min_share: 
         P, N, G, ok = (np.concatenate([r[i] for r in rec]) for i in range(4))
         O = occl.origins(P, G)
         bounds = np.cumsum([0] + [len(r[0]) for r in rec])
-        per_dome = []
+        per_dome, world_dirs = [], []
         for dome, src in zip(domes, dome_sources):
             j = time_index(dome.times, t)
             world = src.directions @ np.linalg.inv(dome.world_to_dome[j])
             world /= np.maximum(np.linalg.norm(world, axis=1, keepdims=True), 1e-30)
+            world_dirs.append(world)
             V = np.ones((len(P), len(world)), bool)
             for c, dw in enumerate(world):
                 key = next((k for k in traced if float(np.dot(k, dw)) > SHARED_DIRECTION), None)
@@ -152,6 +179,10 @@ def cast_shadows(vis, domes, order: int, size: tuple[int, int], ctx, min_share: 
                     traced[key] = col
                 V[:, c] = traced[key]
             per_dome.append(V)
+        ti = vis.times.index(t) if vis.gathers and t in vis.times else None
+        if len(domes) == 1 and ti is not None and vis.gathers[ti].contacts is not None:
+            out.contacts[len(per_time)] = _contact_shadows(occl, vis.gathers[ti].contacts, vis.topology, per_dome[0],
+                                                           world_dirs[0])
         per_time.append([[V[bounds[i]:bounds[i + 1]] for V in per_dome] for i in range(len(meshes))])
         out.directions = len(traced)
         out.traced += occl.rays
@@ -162,6 +193,10 @@ def cast_shadows(vis, domes, order: int, size: tuple[int, int], ctx, min_share: 
         name = dome.map.source.rsplit("/", 1)[-1] or "untextured dome"
         ctx.note(f"{name}: {len(src.maps)} bright source cluster(s) with {src.power_share:.1%} of the power cast "
                  "their own shadow rays")
+        own = sum(len(c[0]) for c in out.contacts.values())
+        if own:
+            ctx.note(f"{own} bounce ray(s) landing beside a contact where a cluster's shadow edge crosses what they "
+                     "read took the shadow at their own hit")
     elif domes:
         counts = [len(d.maps) for d in dome_sources]
         shares = [d.power_share for d in dome_sources]

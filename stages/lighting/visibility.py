@@ -120,8 +120,9 @@ def trace_mesh(occl: rays_mod.Occluders, mesh, k: int, K: int, order: int | None
     ``bounce.ray_order`` (u0, v0, G)), also the mesh's rows of the bounce operator W (n, C)
     from the order's first G rays, closest hits (``first``: their ``bounce.FirstHits``,
     traced here if None; the other rays stay occlusion queries), and its back-face hits per
-    receiver (n,). ``receivers``: the mesh's :func:`stages.geometry.rays.receivers` at ``k``
-    if already made."""
+    receiver (n,), and its gather rays beside contacts (``bounce.ContactHits``, its own receiver
+    indices). ``receivers``: the mesh's :func:`stages.geometry.rays.receivers` at ``k`` if
+    already made."""
     P, N, G, ok = rays_mod.receivers(mesh, k) if receivers is None else receivers
     n = len(P)
     occ_frac = np.ones(n, np.float32)
@@ -158,10 +159,13 @@ def trace_mesh(occl: rays_mod.Occluders, mesh, k: int, K: int, order: int | None
             else:
                 Og, Dg = O, D
             prim, hu, hv, ht = (np.ascontiguousarray(a[sel]).reshape(-1) for a in (first.prim, first.u, first.v, first.t))
-            mask = None if contacts is None else \
-                bounce.contact_mask(occl, Og, prim, hu, hv, ht, topo, corner_ok, contacts, scratch)
+            mask, near = (None, None) if contacts is None else \
+                bounce.contact_mask(occl, Og, Dg, prim, hu, hv, ht, topo, tn, corner_ok, contacts, scratch)
+            if near is not None:
+                near.receiver = sel[near.receiver // gk].astype(np.int32)  # the mesh's own receiver index
             row, back_count = bounce.gather_rows(prim, hu, hv, Dg, gk, topo, tn, m, corner_ok, threads=False,
                                                  scratch=scratch, ray_mask=mask)
+            row = (row, near)
             back[sel] = back_count / gk
         v, b, t = rays_kernel.accumulate(hit, D, N[sel], K, order, threads=False)
         occ_frac[sel], bent[sel] = v, b
@@ -172,7 +176,8 @@ def trace_mesh(occl: rays_mod.Occluders, mesh, k: int, K: int, order: int | None
     rows = rays_mod.in_parts(occl, np.nonzero(ok)[0], K, one, counted=K - gk)
     if gather is None:
         return occ_frac, bent, t_occ
-    return occ_frac, bent, t_occ, bounce.stack_rows(rows, n, gather[0].corners), back
+    near = bounce.ContactHits.join([r[1] for _, r in rows if r[1] is not None], gk)
+    return occ_frac, bent, t_occ, bounce.stack_rows([(sel, r[0]) for sel, r in rows], n, gather[0].corners), back, near
 
 
 def _codec(meshes, nc: int | None, topo=None) -> Codec:
@@ -270,7 +275,11 @@ def trace_scene(scene, model: str, rays: int, order: int, ctx, bounces: int | st
                 traced.append(trace_mesh(occl, m, index_of(m), rays, order, gather, r, first[i]))
                 first[i] = None  # (its hits are in the mesh's rows now)
             vis.traced += occl.rays
-            return [r[:3] for r in traced], bounce.join_gathers([r[3] for r in traced], [r[4] for r in traced])
+            off = topo.element_offsets
+            for i, r in enumerate(traced):  # the contact records' receivers in the scene's numbering
+                r[5].receiver = (r[5].receiver + off[i]).astype(np.int32)
+            return [r[:3] for r in traced], bounce.join_gathers([r[3] for r in traced], [r[4] for r in traced],
+                                                               bounce.ContactHits.join([r[5] for r in traced], lattice[2]))
 
         value = ctx.cached(key, compute, _codec(traced_meshes, nc, topo))
         per_mesh = value if topo is None else value[0]
