@@ -324,3 +324,20 @@ def element_geometric_normals(mesh, k: int = 0) -> np.ndarray:
     area-weighted sum of the normals of the faces that use it, wound as the mesh is (zero
     where those faces have no area)."""
     return element_frames(mesh, k)[2]
+
+
+def element_edges(mesh) -> tuple[np.ndarray, np.ndarray]:
+    """The distinct pairs of normal elements that share a face edge of ``mesh``: (lo, hi)
+    (e,) int64 each, lo < hi."""
+    from stages.common.keys import unique_keys
+
+    n = len(mesh.local_normals[0])
+    emap = element_map(mesh)
+    counts = np.asarray(mesh.face_counts, np.int64)
+    starts = np.cumsum(counts) - counts
+    face = np.repeat(np.arange(len(counts)), counts)
+    local = np.arange(len(emap)) - starts[face]
+    a, b = emap, emap[starts[face] + (local + 1) % counts[face]]
+    keep = a != b
+    edge = unique_keys(np.minimum(a[keep], b[keep]).astype(np.int64) * n + np.maximum(a[keep], b[keep]))[0]
+    return edge // n, edge % n

@@ -42,7 +42,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from stages.common.keys import unique_keys
-from stages.geometry.mesh import element_map, fan_triangles, world_normals
+from stages.geometry.mesh import element_edges, element_map, fan_triangles, world_normals
 
 #: ``--bounces auto`` stops when the last bounce added less than this share of the total E
 #: (summed over every receiver and channel), or at :data:`MAX_BOUNCES`; the bounces it did
@@ -361,17 +361,10 @@ def ring_operator(mesh, k: int = 0) -> Ring:
     :data:`RING_COS` of its own, equal weights: applied to the indirect E of a gather from a
     few rays a receiver, it spreads the noise over the ring (docs/occlusion.md, "Bounces")."""
     n = len(mesh.local_normals[k])
-    emap = element_map(mesh)
-    counts = np.asarray(mesh.face_counts, np.int64)
-    starts = np.cumsum(counts) - counts
-    face = np.repeat(np.arange(len(counts)), counts)
-    local = np.arange(len(emap)) - starts[face]
-    a, b = emap, emap[starts[face] + (local + 1) % counts[face]]
+    lo, hi = element_edges(mesh)  # an edge two faces share counts once
     N, _ = world_normals(mesh.local_normals[k], mesh.l2w[k])
-    keep = (a != b) & ((N[a] * N[b]).sum(axis=1) > RING_COS)
-    lo, hi = np.minimum(a[keep], b[keep]), np.maximum(a[keep], b[keep])
-    edge = unique_keys(lo * n + hi)[0]  # an edge two faces share counts once
-    lo, hi = edge // n, edge % n
+    keep = (N[lo] * N[hi]).sum(axis=1) > RING_COS
+    lo, hi = lo[keep], hi[keep]
     return Ring(lo, hi, 1.0 + np.bincount(lo, minlength=n) + np.bincount(hi, minlength=n))
 
 
