@@ -307,8 +307,13 @@ void main() {
     // "Moving Frostbite to PBR", eq. 62, alpha = r^2): 1 where nothing occludes, the visible
     // fraction for a rough lobe, less for a sharp lobe seen at a grazing angle.
     float so = clamp(pow(nv + v_ao, exp2(-16.0 * r * r - 1.0)) - 1.0 + v_ao, 0.0, 1.0);
+    // The occluded share of the lobe sees the occluders, not black: their mean radiance, the
+    // bounces' indirect E over pi (1 - V) (V the visible fraction; docs/specular.md,
+    // "Specular occlusion"); zero without bounces.
+    vec3 occ_L = v_ind / (PI * max(1.0 - v_ao, 0.05)) * specular_factor;
     vec3 P = prefiltered(world_to_dome * R, r * r) * scale * specular_factor * pr * so;
-    vec3 Lo = fss_ess * P + f_ms * e_ms * E / PI * specular_factor + rho_d * E * (1.0 - fss_ess - f_ms * e_ms);
+    vec3 Lo = fss_ess * (P + (1.0 - so) * occ_L) + f_ms * e_ms * E / PI * specular_factor +
+              rho_d * E * (1.0 - fss_ess - f_ms * e_ms);
     vec2 on = octahedral(n);  // the shading normal, for the reflections' front-face test
     frag_r.w = on.x;
     frag_p.a = on.y;
@@ -322,7 +327,7 @@ void main() {
         float fc = 0.04 * cab.x + cab.y;
         float so_c = clamp(pow(nv + v_ao, exp2(-16.0 * coat_rough * coat_rough - 1.0)) - 1.0 + v_ao, 0.0, 1.0);
         vec3 Pc = prefiltered(world_to_dome * R, coat_rough * coat_rough) * scale * specular_factor *
-                  pr * so_c;
+                  pr * so_c + (1.0 - so_c) * occ_L;
         Lo = Lo * (1.0 - coat * fc) + coat * fc * Pc;
     }
     if (transmission > 0.0) {
