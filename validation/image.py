@@ -114,6 +114,7 @@ def compare_render(mit, result, opts, out_dir: Path, tx=None) -> tuple[dict, lis
     scale = np.sqrt(np.mean(ref[geo] ** 2)) if geo.any() else 1.0
     summary = {
         "shading": opts.shading, "spp": opts.image_spp, "size": [W, H], "pixels": int(geo.sum()),
+        "integrator": _integrator(result)["type"],
         "camera": camera.source,
         "rms": float(np.sqrt(np.mean((ours[geo] - ref[geo]) ** 2)) / scale) if geo.any() else 0.0,
         "median_relative": float(np.nanmedian(rel)) if geo.any() else 0.0,
