@@ -5,7 +5,8 @@
   and the same scene relit by another HDR with the cache warm: the second run's tracing
   (visibility + shadows seconds) against the first's (floor <= 10%).
 * The same OpenChessSet run (bounces: auto, the default of transfer) against the same run
-  with ``--bounces 0`` and no cache: the seconds ratio (target <= 1.3), peak RSS (target
+  with ``--bounces 0`` and no cache, each twice: the ratio of the best seconds of each
+  (target <= 1.3), peak RSS (target
   <= 3 GB), and the bounce iterations' time against the tracing (target <= 10%).
 * Throughput: the visibility stage's rays/s with its hit records against raw embreex
   closest-hit queries on the same rays, on one and two threads (target >= 85%).
@@ -67,6 +68,16 @@ def bench_chess(results):
         direct_s = time.perf_counter() - t0
         if direct.returncode:
             raise RuntimeError(direct.stderr)
+        # each of the pair once more, cold (this VM's speed drifts by a third within minutes):
+        # the ratio is of the best of two
+        again = {}
+        for name, extra in (("bounces", []), ("direct", ["--bounces", "0"])):
+            t0 = time.perf_counter()
+            proc, _ = run_measuring_peak(args[:-1] + [tmp / f"cache_{name}"] + extra + [
+                "--env", SHARED / "hdr/quarry_01_1k.hdr", "-o", tmp / f"{name}.usd"], ROOT)
+            again[name] = time.perf_counter() - t0
+            if proc.returncode:
+                raise RuntimeError(proc.stderr)
     s1, s2, s0 = _stage_seconds(first.stderr), _stage_seconds(second.stderr), _stage_seconds(direct.stderr)
     trace1 = s1.get("visibility", 0) + s1.get("shadows", 0)
     trace2 = s2.get("visibility", 0) + s2.get("shadows", 0)
@@ -76,11 +87,14 @@ def bench_chess(results):
            "relit_tracing_ratio": trace2 / max(trace1, 1e-9)}
     results["occlusion_chess_transfer"] = row
     bounce_s = s1.get("shade", 0) - s0.get("shade", 0)
+    best_b, best_d = min(first_s, again["bounces"]), min(direct_s, again["direct"])
     row.update(direct_seconds=direct_s, direct_peak_rss_gb=direct_kb / 2**20, bounce_seconds=bounce_s,
-               ratio_to_direct=first_s / direct_s, bounces_share_of_tracing=bounce_s / max(trace1, 1e-9))
+               ratio_to_direct=best_b / best_d, bounces_share_of_tracing=bounce_s / max(trace1, 1e-9),
+               pairs=[[first_s, direct_s], [again["bounces"], again["direct"]]])
     note = next((ln for ln in first.stdout.splitlines() if "bounce(s) of light" in ln), "")
-    print(f"occlusion: OpenChessSet bounces (auto) against the same run with --bounces 0 (no cache): {first_s:.1f} s "
-          f"/ {direct_s:.1f} s = {first_s / direct_s:.2f}x [target <= 1.3x], peak RSS {row['peak_rss_gb']:.2f} / "
+    print(f"occlusion: OpenChessSet bounces (auto) against the same run with --bounces 0 (no cache), best of two each: "
+          f"{best_b:.1f} s / {best_d:.1f} s = {best_b / best_d:.2f}x [target <= 1.3x] (the pairs: {first_s:.1f} / "
+          f"{direct_s:.1f} s, {again['bounces']:.1f} / {again['direct']:.1f} s), peak RSS {row['peak_rss_gb']:.2f} / "
           f"{row['direct_peak_rss_gb']:.2f} GB [target <= 3 GB]; the bounces (shade's extra time) {bounce_s:.2f} s = "
           f"{100 * row['bounces_share_of_tracing']:.1f}% of the tracing [target <= 10%]; {note.strip()}")
     print(f"occlusion: OpenChessSet + quarry, instancers expanded, transfer (128 rays, SH 8), fresh process: "
