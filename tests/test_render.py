@@ -745,3 +745,73 @@ def test_screen_space_reflections_show_the_sphere_in_a_mirror_where_geometry_say
     assert np.mean(np.abs(imgs["scene"][inner] - ball) < 0.1 * ball) > 0.9
     np.testing.assert_allclose(imgs["scene"][mirror], 1.0, rtol=0.03)
     np.testing.assert_allclose(imgs["dome"][inner | mirror], 1.0, rtol=0.03)
+
+
+def test_the_suns_share_of_a_glossy_reflection_is_shadowed_where_the_sun_is(tmp_path):
+    """docs/specular.md, "The sun's reflection": a rough metal plane tilted to mirror the sun
+    into a camera straight above, a ball between the plane and the sun. Where the ball's
+    shadow falls (the image centre, whose mirror direction is the sun's), the reflection loses
+    the sun's own share of the prefiltered ladder (the sun's texels above the split's threshold,
+    prefiltered alike) against the same render without the ball; away from the shadow it
+    keeps it (the ball's visible fraction alone would have dimmed neither)."""
+    import io
+
+    from pxr import Gf, Sdf, UsdShade
+
+    from pipeline.run import RunOptions, run
+    from samples.make_samples import SUN_DIRECTION, define_dome, define_mesh, new_stage, sky_with_sun, uv_sphere
+    from stages.envmap.ladder import build_ladder
+
+    sky = tmp_path / "sky.exr"
+    write_image(sky, sky_with_sun(512, 256).astype(np.float32))
+
+    def scene(name, sun, ball):
+        path = tmp_path / f"{name}.usda"
+        stage = new_stage(path, "Z")
+        n = sun + np.array([0.0, 0, 1])
+        n /= np.linalg.norm(n)
+        a = np.cross(n, [1.0, 0, 0])
+        a /= np.linalg.norm(a)
+        b = np.cross(n, a)
+        P = np.array([4 * (sa * a + sb * b) for sa, sb in ((-1, -1), (1, -1), (1, 1), (-1, 1))])
+        if np.dot(np.cross(P[1] - P[0], P[2] - P[0]), n) < 0:
+            P = P[::-1]
+        plane = define_mesh(stage, "/World/Plane", (P, np.array([4]), np.array([0, 1, 2, 3]), np.tile(n, (4, 1))))
+        mat = UsdShade.Material.Define(stage, "/World/Looks/Metal")
+        sh = UsdShade.Shader.Define(stage, "/World/Looks/Metal/Surface")
+        sh.CreateIdAttr("UsdPreviewSurface")
+        sh.CreateInput("diffuseColor", Sdf.ValueTypeNames.Color3f).Set(Gf.Vec3f(1, 1, 1))
+        sh.CreateInput("metallic", Sdf.ValueTypeNames.Float).Set(1.0)
+        sh.CreateInput("roughness", Sdf.ValueTypeNames.Float).Set(0.3)
+        mat.CreateSurfaceOutput().ConnectToSource(sh.ConnectableAPI(), "surface")
+        UsdShade.MaterialBindingAPI.Apply(plane.GetPrim()).Bind(mat)
+        if ball:
+            pts, counts, idx, nrm = uv_sphere(48, 24, 0.3)
+            define_mesh(stage, "/World/Ball", (pts + 1.2 * sun, counts, idx, nrm), albedo=(0.5, 0.5, 0.5))
+        define_dome(stage, "/World/Dome", str(sky))
+        stage.GetRootLayer().Save()
+        _camera(path, z=8.0)
+        png = tmp_path / f"{name}.png"
+        res = run(RunOptions(scene=path, out=tmp_path / f"{name}.out.usda", cache_dir=None, occlusion="transfer",
+                             bounces=0, shading="pixel", render=png, render_size=(128, 128), reflections="dome"),
+                  stream=io.StringIO())
+        return res, read_exr(png.with_suffix(".exr")).mean(axis=2)
+
+    probe, _ = scene("probe", np.array([0.0, 0, 1]), False)  # the dome's orientation, for the sun in world axes
+    w2d = np.asarray(probe.products["radiance"][0].world_to_dome[0])
+    sun = SUN_DIRECTION @ w2d.T
+    res, with_ball = scene("ball", sun, True)
+    _, without = scene("bare", sun, False)
+    src = res.products["shadows"].domes[0]
+    assert src.sun_texels is not None
+    lad = res.products["specular_maps"].by_dome[0]
+    sun_map = np.zeros(np.asarray(lad.levels[0]).shape, np.float32)
+    sun_map[src.sun_texels[0], src.sun_texels[1]] = src.sun_texels[2]
+    sun_lad = build_ladder(sun_map)
+    d = SUN_DIRECTION[None]  # the mirror direction at the image centre, in the dome frame
+    share = float(sun_lad.lookup(d, 0.09).mean() / lad.lookup(d, 0.09).mean())
+    assert share > 0.5  # the sun dominates the glint
+    centre = with_ball[62:66, 62:66].mean() / without[62:66, 62:66].mean()
+    np.testing.assert_allclose(centre, 1 - share, atol=0.08)
+    away = with_ball[100:108, 100:108].mean() / without[100:108, 100:108].mean()  # far from the shadow and the ball
+    np.testing.assert_allclose(away, 1.0, atol=0.03)

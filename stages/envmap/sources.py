@@ -136,6 +136,7 @@ class Cluster:
     direction: np.ndarray
     directions: np.ndarray
     powers: np.ndarray
+    index: np.ndarray | None = None  # the texels it holds, as positions in the list clustered
 
     @property
     def power(self) -> np.ndarray:
@@ -186,6 +187,6 @@ def cluster(d: np.ndarray, P: np.ndarray, radius: float = CLUSTER_RADIUS, max_cl
     for c in keep:
         sel = label == c
         mean = (d[sel] * weight[sel][:, None]).sum(axis=0)
-        clusters.append(Cluster(mean / np.linalg.norm(mean), d[sel], P[sel]))
+        clusters.append(Cluster(mean / np.linalg.norm(mean), d[sel], P[sel], np.nonzero(sel)[0]))
     rest = ~np.isin(label, keep)
     return clusters, rest

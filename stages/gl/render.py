@@ -285,6 +285,7 @@ class Renderer:
             self.shadow_tex.compare_func = "<="
         self.prog["shadow_atlas"].value = 13
         self.prog["sun_maps"].value = 14
+        self._upload_sun_ladder(shadows.domes[0] if self.suns is not None else None)
         self.probes = probes if shading == "pixel" else None
         if self.probes is not None:
             self._upload_probes(self.probes, maps[0])
@@ -337,6 +338,27 @@ class Renderer:
         self.shadow_fbo = ctx.framebuffer(depth_attachment=self.shadow_tex)
         self.depth_prog = ctx.program(vertex_shader=shaders.DEPTH_VS, fragment_shader=shaders.DEPTH_FS)
         self.suns = (np.asarray(src.directions, np.float64)[chosen], tile)
+
+    def _upload_sun_ladder(self, src) -> None:
+        """The first shadowed cluster's own GGX ladder (its texels' radiance above the split's
+        threshold, prefiltered as the dome is: :func:`stages.envmap.ladder.build_ladder`), on
+        texture units 18-25, where there is a ladder to take it from; 1x1 black levels
+        otherwise (the samplers need textures all the same)."""
+        from stages.envmap.ladder import build_ladder
+
+        self.sun_spec = False
+        levels = [np.zeros((1, 2, 3), np.float32)] * 8
+        texels = None if src is None else src.sun_texels
+        if self.specular_maps is not None and texels is not None and self.suns is not None:
+            L = self.specular_maps.by_dome[0].levels[0]
+            sun = np.zeros(np.asarray(L).shape, np.float32)
+            sun[texels[0], texels[1]] = texels[2]
+            levels = list(build_ladder(sun).levels)
+            self.sun_spec = True
+        self.sun_ladder_tex = [self._float_texture(np.asarray(lv, np.float32), 3) for lv in levels]
+        for k in range(8):
+            self.prog[f"sun_level{k}"].value = 18 + k
+        self.prog["sun_spec"].value = int(self.sun_spec)
 
     def _upload_probes(self, lighting, dome_map) -> None:
         """The light probes' exact diffuse maps and the dome's, last (the elements' domes
@@ -602,6 +624,8 @@ class Renderer:
                     prog[f"level{unit - 4}"].value = unit
                 self.table_tex.use(12)
                 prog["brdf_table"].value = 12
+                for unit, tex in enumerate(self.sun_ladder_tex, start=18):
+                    tex.use(unit)
                 prog["eye"].value = tuple(float(x) for x in eye)
                 spec_factor = dome.specular[j] if dome.specular is not None else 1.0
                 prog["specular_factor"].value = float(spec_factor)

@@ -129,6 +129,15 @@ uniform sampler2D level5;
 uniform sampler2D level6;
 uniform sampler2D level7;
 uniform float alphas[8];
+uniform int sun_spec;            // 1: the first cluster's share of the ladder shadowed per fragment
+uniform sampler2D sun_level0;    // that share's own ladder (docs/specular.md, "The sun's reflection")
+uniform sampler2D sun_level1;
+uniform sampler2D sun_level2;
+uniform sampler2D sun_level3;
+uniform sampler2D sun_level4;
+uniform sampler2D sun_level5;
+uniform sampler2D sun_level6;
+uniform sampler2D sun_level7;
 uniform int sun_mode;            // 1: the clusters shadowed per fragment (v_ratio: the sky's ratio)
 uniform int sun_count;
 uniform sampler2DArray sun_maps; // the clusters' exact diffuse maps
@@ -196,15 +205,36 @@ vec3 level(int k, vec2 uv) {
     return texture(level7, uv).rgb;
 }
 
-vec3 prefiltered(vec3 d, float alpha) {   // specular_maps.level_weights, then the two levels blended
-    vec2 uv = latlong_uv(d);
+vec3 sun_level(int k, vec2 uv) {
+    if (k == 0) return texture(sun_level0, uv).rgb;
+    if (k == 1) return texture(sun_level1, uv).rgb;
+    if (k == 2) return texture(sun_level2, uv).rgb;
+    if (k == 3) return texture(sun_level3, uv).rgb;
+    if (k == 4) return texture(sun_level4, uv).rgb;
+    if (k == 5) return texture(sun_level5, uv).rgb;
+    if (k == 6) return texture(sun_level6, uv).rgb;
+    return texture(sun_level7, uv).rgb;
+}
+
+vec3 ladder_weights(float alpha) {  // specular_maps.level_weights: (lo, hi, the upper one's weight)
     alpha = clamp(alpha, 0.0, alphas[7]);
     int hi = 1;
     while (hi < 7 && alphas[hi] <= alpha) ++hi;
     int lo = hi - 1;
     float f = lo == 0 ? alpha / alphas[1] : log(max(alpha, 1e-12) / alphas[lo]) / log(alphas[hi] / alphas[lo]);
-    f = clamp(f, 0.0, 1.0);
-    return mix(level(lo, uv), level(hi, uv), f);
+    return vec3(float(lo), float(hi), clamp(f, 0.0, 1.0));
+}
+
+vec3 prefiltered(vec3 d, float alpha) {   // the two levels around alpha blended
+    vec2 uv = latlong_uv(d);
+    vec3 w = ladder_weights(alpha);
+    return mix(level(int(w.x), uv), level(int(w.y), uv), w.z);
+}
+
+vec3 sun_prefiltered(vec3 d, float alpha) {   // the same of the first cluster's own ladder
+    vec2 uv = latlong_uv(d);
+    vec3 w = ladder_weights(alpha);
+    return mix(sun_level(int(w.x), uv), sun_level(int(w.y), uv), w.z);
 }
 
 vec2 octahedral(vec3 n) {  // a unit vector's octahedral map to [-1, 1]^2 (Cigolle et al. 2014)
@@ -311,7 +341,12 @@ void main() {
     // bounces' indirect E over pi (1 - V) (V the visible fraction; docs/specular.md,
     // "Specular occlusion"); zero without bounces.
     vec3 occ_L = v_ind / (PI * max(1.0 - v_ao, 0.05)) * specular_factor;
-    vec3 P = prefiltered(world_to_dome * R, r * r) * scale * specular_factor * pr * so;
+    // The first cluster's (the sun's) share of the reflection: shadowed by its shadow map, not
+    // by the visible fraction (a sun glint on a piece's rim is seen past the board; a glint on
+    // the board in a piece's shadow is not).
+    float sv = sun_spec == 1 ? sun_visibility(0, v_pos, n) : 0.0;
+    vec3 Ps = sun_spec == 1 ? sun_prefiltered(world_to_dome * R, r * r) : vec3(0.0);
+    vec3 P = ((prefiltered(world_to_dome * R, r * r) - Ps) * so + Ps * sv) * scale * specular_factor * pr;
     vec3 Lo = fss_ess * (P + (1.0 - so) * occ_L) + f_ms * e_ms * E / PI * specular_factor +
               rho_d * E * (1.0 - fss_ess - f_ms * e_ms);
     vec2 on = octahedral(n);  // the shading normal, for the reflections' front-face test
@@ -326,8 +361,9 @@ void main() {
         vec2 cab = texture(brdf_table, vec2(coat_rough, nv)).rg;
         float fc = 0.04 * cab.x + cab.y;
         float so_c = clamp(pow(nv + v_ao, exp2(-16.0 * coat_rough * coat_rough - 1.0)) - 1.0 + v_ao, 0.0, 1.0);
-        vec3 Pc = prefiltered(world_to_dome * R, coat_rough * coat_rough) * scale * specular_factor *
-                  pr * so_c + (1.0 - so_c) * occ_L;
+        vec3 Psc = sun_spec == 1 ? sun_prefiltered(world_to_dome * R, coat_rough * coat_rough) : vec3(0.0);
+        vec3 Pc = ((prefiltered(world_to_dome * R, coat_rough * coat_rough) - Psc) * so_c + Psc * sv) * scale *
+                  specular_factor * pr + (1.0 - so_c) * occ_L;
         Lo = Lo * (1.0 - coat * fc) + coat * fc * Pc;
     }
     if (transmission > 0.0) {

@@ -65,6 +65,9 @@ class DomeSources:
     rest_world_lm: np.ndarray
     power_share: float  # of the dome's power held by the clusters
     pixel: list = field(default_factory=list)
+    #: the first ``pixel`` cluster's texels: (rows, columns, their radiance above the split's
+    #: threshold (m, 3)) of the dome's map, for its share of a pixel render's reflection
+    sun_texels: tuple | None = None
 
 
 @dataclass(eq=False)
@@ -108,7 +111,12 @@ def split_dome(dome, order: int, size: tuple[int, int], min_share: float = 0.0) 
     total = (L * latlong.row_solid_angles(L.shape[1], L.shape[0])[:, None, None]).sum(axis=(0, 1))
     held = sum((c.power for c in clusters), np.zeros(3))
     dirs_c = np.array([c.direction for c in clusters]).reshape(-1, 3)
-    return DomeSources(dirs_c, maps, rest_lm, float(np.max(held / np.maximum(total, 1e-300))), pixel_clusters(maps))
+    pixel = pixel_clusters(maps)
+    sun_texels = None
+    if pixel and clusters[pixel[0]].index is not None:
+        k = clusters[pixel[0]].index
+        sun_texels = (j[k], i[k], excess[j[k], i[k]].astype(np.float32))
+    return DomeSources(dirs_c, maps, rest_lm, float(np.max(held / np.maximum(total, 1e-300))), pixel, sun_texels)
 
 
 def _contact_shadows(occl, hits, topo, V: np.ndarray, world: np.ndarray):
