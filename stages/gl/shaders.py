@@ -353,9 +353,11 @@ void main() {
     frag_r.w = on.x;
     frag_p.a = on.y;
     if (transmission <= 0.0 && coat <= 0.0) {  // the reflection a scene's surfaces may replace
-        frag_w = vec4(fss_ess * specular_factor * so, r);
+        // whole: where the reflected ray meets a surface on screen, that surface is what it
+        // sees, already occluded (the visible fraction's dimming is for the dome alone)
+        frag_w = vec4(fss_ess * specular_factor, r);
         frag_r.xyz = R;
-        frag_p.rgb = P / max(specular_factor * so, 1e-20);
+        frag_p.rgb = (P + (1.0 - so) * occ_L) / max(specular_factor, 1e-20);
     }
     if (coat > 0.0) {
         vec2 cab = texture(brdf_table, vec2(coat_rough, nv)).rg;
