@@ -242,7 +242,7 @@ class Renderer:
             self.color_tex = ctx.texture((W, H), 4, dtype="f4")
             self.color_tex.filter = (moderngl.LINEAR_MIPMAP_LINEAR, moderngl.LINEAR)
             self.color_tex.repeat_x = self.color_tex.repeat_y = False
-            self.ssr_tex = [ctx.texture((W, H), 4, dtype="f4") for _ in range(3)]
+            self.ssr_tex = [ctx.texture((W, H), 4, dtype="f4") for _ in range(4)]
             for t in self.ssr_tex:
                 t.filter = (moderngl.NEAREST, moderngl.NEAREST)
             self.depth_tex = ctx.depth_texture((W, H))
@@ -441,7 +441,7 @@ class Renderer:
         self.out_fbo.use()
         ctx.disable(mgl.DEPTH_TEST)
         ctx.disable(mgl.CULL_FACE)
-        for unit, (name, tex) in enumerate(zip(("color_tex", "depth_tex", "w_tex", "r_tex", "p_tex"),
+        for unit, (name, tex) in enumerate(zip(("color_tex", "depth_tex", "w_tex", "r_tex", "p_tex", "f_tex"),
                                                (self.color_tex, self.depth_tex, *self.ssr_tex)), start=18):
             tex.use(unit)
             prog[name].value = unit

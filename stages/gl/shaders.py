@@ -163,6 +163,7 @@ layout(location = 0) out vec4 frag;
 layout(location = 1) out vec4 frag_w;
 layout(location = 2) out vec4 frag_r;
 layout(location = 3) out vec4 frag_p;
+layout(location = 4) out vec4 frag_f;  // the reflection if nothing occludes it (the dome's, undimmed)
 const float PI = 3.14159265358979;
 
 int wrap_index(int i, int n, int mode, inout float inside) {
@@ -279,6 +280,7 @@ void main() {
     frag_w = vec4(0.0);
     frag_r = vec4(0.0);
     frag_p = vec4(0.0);
+    frag_f = vec4(0.0);
     if (pixel_mode == 0) { frag = vec4(v_color, alpha); return; }
     vec3 n = normalize(v_normal);
     if (!gl_FrontFacing) n = -n;
@@ -346,7 +348,8 @@ void main() {
     // the board in a piece's shadow is not).
     float sv = sun_spec == 1 ? sun_visibility(0, v_pos, n) : 0.0;
     vec3 Ps = sun_spec == 1 ? sun_prefiltered(world_to_dome * R, r * r) : vec3(0.0);
-    vec3 P = ((prefiltered(world_to_dome * R, r * r) - Ps) * so + Ps * sv) * scale * specular_factor * pr;
+    vec3 Pr = prefiltered(world_to_dome * R, r * r) - Ps;
+    vec3 P = (Pr * so + Ps * sv) * scale * specular_factor * pr;
     vec3 Lo = fss_ess * (P + (1.0 - so) * occ_L) + f_ms * e_ms * E / PI * specular_factor +
               rho_d * E * (1.0 - fss_ess - f_ms * e_ms);
     vec2 on = octahedral(n);  // the shading normal, for the reflections' front-face test
@@ -358,6 +361,7 @@ void main() {
         frag_w = vec4(fss_ess * specular_factor, r);
         frag_r.xyz = R;
         frag_p.rgb = (P + (1.0 - so) * occ_L) / max(specular_factor, 1e-20);
+        frag_f.rgb = (Pr + Ps * sv) * scale * pr;
     }
     if (coat > 0.0) {
         vec2 cab = texture(brdf_table, vec2(coat_rough, nv)).rg;
@@ -406,11 +410,13 @@ layout(location = 0) out vec4 frag;
 layout(location = 1) out vec4 frag_w;
 layout(location = 2) out vec4 frag_r;
 layout(location = 3) out vec4 frag_p;
+layout(location = 4) out vec4 frag_f;  // the reflection if nothing occludes it (the dome's, undimmed)
 const float PI = 3.14159265358979;
 void main() {
     frag_w = vec4(0.0);
     frag_r = vec4(0.0);
     frag_p = vec4(0.0);
+    frag_f = vec4(0.0);
     vec4 a = inv_view_proj * vec4(v_xy, -1.0, 1.0);
     vec4 b = inv_view_proj * vec4(v_xy, 1.0, 1.0);
     vec3 w = normalize(b.xyz / b.w - a.xyz / a.w);
@@ -436,6 +442,7 @@ uniform sampler2D depth_tex;
 uniform sampler2D w_tex;
 uniform sampler2D r_tex;
 uniform sampler2D p_tex;
+uniform sampler2D f_tex;
 uniform mat4 view_proj;
 uniform mat4 inv_view_proj;
 uniform vec3 eye;
@@ -470,16 +477,18 @@ void main() {
     if (dot(R, R) < 1e-12) return;
     R = normalize(R);
     float t = 0.002 * reach, t_prev = 0.0;
-    bool hit = false;
+    bool hit = false, crossed = false, off = false, sky = false;
     vec2 huv = vec2(0.0);
     for (int i = 0; i < 32 && t < reach; ++i) {
         vec3 Q = P + R * t;
         vec4 q = view_proj * vec4(Q, 1.0);
-        if (q.w <= 0.0) break;
+        if (q.w <= 0.0) { off = true; break; }
         vec3 s = q.xyz / q.w * 0.5 + 0.5;
-        if (s.x < 0.0 || s.x > 1.0 || s.y < 0.0 || s.y > 1.0 || s.z > 1.0) break;
+        if (s.x < 0.0 || s.x > 1.0 || s.y < 0.0 || s.y > 1.0 || s.z > 1.0) { off = true; break; }
         float ds = texture(depth_tex, s.xy).r;
+        sky = ds >= 1.0;
         if (ds < 1.0 && s.z > ds) {  // crossed behind the depth: halve about the crossing
+            crossed = true;
             float a = t_prev, b = t;
             for (int j = 0; j < 6; ++j) {
                 float m = 0.5 * (a + b);
@@ -501,7 +510,16 @@ void main() {
         t_prev = t;
         t *= 1.25;
     }
-    if (!hit) return;
+    if (!hit) {
+        // never behind anything on screen, to the scene's reach or out of the frame through
+        // the background: the ray is free, and the dome's reflection is not dimmed
+        if (!crossed && (!off || sky)) {
+            vec3 Pf = texelFetch(f_tex, px, 0).rgb;
+            vec3 Pd = texelFetch(p_tex, px, 0).rgb;
+            frag = vec4(c.rgb + w.rgb * (Pf - Pd) * (1.0 - smoothstep(0.5, 0.8, w.a)), c.a);
+        }
+        return;
+    }
     vec2 edge = min(huv, 1.0 - huv);
     float fade = clamp(min(edge.x, edge.y) * 20.0, 0.0, 1.0) * (1.0 - smoothstep(0.5, 0.8, w.a));
     float footprint = distance(P, P + R * t) * w.a * w.a * size.y / max(distance(P, eye), 1e-6);
