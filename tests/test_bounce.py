@@ -414,3 +414,42 @@ def test_contact_hits_in_a_mixed_cell_take_their_own_sun_shadow():
     sun = np.array([[-1.0, 0.0, 0.5]]) / np.linalg.norm([-1.0, 0.0, 0.5])
     mixed, lit = shadows._contact_shadows(occl, hits, topo, V, sun)
     assert list(mixed) == [0, 1] and list(lit[:, 0]) == [False, True]
+
+
+def test_a_shadow_edge_across_the_sun_takes_the_share_of_it_that_it_blocks():
+    """docs/occlusion.md, "Penumbrae": a sun of 4 x 4 equal texels whose middle row boundary a
+    wall's top edge meets, seen from receiver 0: its 16 rays over the sun's texels find the
+    upper half (cosine-weighted) lit, where its one ray was all or nothing; a neighbour wholly
+    under the edge traces too and keeps 0; one wholly above, agreeing with receiver 0's one ray,
+    traces nothing; the samples lie in the sun's texels, one per equal-power texel."""
+    from stages.envmap import latlong
+    from stages.geometry import rays
+    from stages.lighting import shadows
+
+    W, H, j0, i0 = 1024, 512, 200, 700
+    jj, ii = np.meshgrid(np.arange(j0 - 2, j0 + 2), np.arange(i0, i0 + 4), indexing="ij")
+    j, i = jj.reshape(-1), ii.reshape(-1)
+    S = shadows.penumbra_directions(j, i, np.ones((16, 3)), W, H)
+    u, v = latlong.direction_to_uv(S)
+    assert sorted(zip((v * H).astype(int), (u * W).astype(int))) == sorted(zip(j, i))  # one per texel
+    e0 = np.pi * (0.5 - j0 / H)  # the elevation of the sun's middle row boundary
+    az = latlong.uv_to_direction(np.array([(i0 + 2) / W]), np.array([j0 / H]))[0]
+    h = np.array([az[0], 0.0, az[2]]) / np.linalg.norm([az[0], az[2]])  # towards the sun, horizontal
+    side = np.cross(h, [0.0, 1.0, 0.0])
+    D, top = 10.0, 10.0 * np.tan(e0)
+    c = D * h
+    verts = np.array([c - 50 * side + [0, -50, 0], c + 50 * side + [0, -50, 0], c + 50 * side + [0, top, 0],
+                      c - 50 * side + [0, top, 0]], np.float32)
+    occl = rays.Occluders(verts, np.array([[0, 1, 2], [0, 2, 3]], np.int32))
+    O = np.array([[0.0, 0.0, 0.0], [0.0, -5.0, 0.0], [0.0, 5.0, 0.0]])
+    N = np.tile([0.0, 1.0, 0.0], (3, 1))
+    centre = S.mean(axis=0) / np.linalg.norm(S.mean(axis=0))
+    V = ~occl.occluded(O, np.tile(centre, (3, 1)))[:, None]
+    assert list(V[1:, 0]) == [False, True]
+    edges = [(np.array([0, 0]), np.array([1, 2]))]
+    F, refined = shadows.penumbra(occl, O, N, np.ones(3, bool), V, edges, np.array([0, 3]), [S], centre[None])
+    lat = np.pi * (0.5 - (v * H).astype(int) / H - 0.5 / H)
+    want = np.sin(lat)[lat > e0].sum() / np.sin(lat).sum()  # the upper rows' cosine share
+    assert refined == 2 and F.dtype == np.float32
+    assert abs(F[0, 0] - want) < 0.02 and abs(want - 0.5) < 0.01
+    assert F[1, 0] == 0.0 and F[2, 0] == 1.0

@@ -219,7 +219,7 @@ def shade_occluded(mesh, domes, maps, occ: Occlusion):
                 V = occ.shadows.meshes[occ.path][q][ti]
                 for c, cmap in enumerate(src.maps):
                     ec = _lookup(cmap, N, w2d)
-                    lost += (~V[:, c])[:, None] * ec
+                    lost += (1 - V[:, c])[:, None] * ec
                     if sun is not None and c in per_pixel:
                         ec = ec * dome.scale[j]
                         ec[bad] = 0.0
@@ -298,7 +298,7 @@ def _probes_transferred(mesh, t, ti: int, N: np.ndarray, occ: Occlusion, domes, 
         lost = vis.transfer_occluded[ti][rows] @ src.rest_world_lm[j]
         V = occ.shadows.meshes[occ.path][q][ti][rows]
         for c, cmap in enumerate(src.maps):
-            lost += (~V[:, c])[:, None] * _lookup(cmap, Nr, w2d)
+            lost += (1 - V[:, c])[:, None] * _lookup(cmap, Nr, w2d)
         e = full - lost
         clamped += int((e < -0.01 * np.abs(full)).any(axis=1).sum())
         e = np.maximum(e, 0.0) * probe.scale[j]

@@ -4,7 +4,9 @@ A low-order SH transfer blurs a sun's shadow to nothing, so for ``--occlusion tr
 each dome's bright texels (:func:`stages.envmap.sources.split`, the part ``hybrid`` integrates
 exactly) are clustered into a few directions (:func:`stages.envmap.sources.cluster`: within 4°,
 at most 8, holding 99% of their power), and every receiver casts one shadow ray per
-cluster it faces, at every time the geometry or the dome turns. Each cluster keeps its
+cluster it faces, at every time the geometry or the dome turns (under one dome, receivers by
+a sun's shadow edge trace :data:`PENUMBRA_RAYS` over its texels: :func:`penumbra`; docs/occlusion.md,
+"Penumbrae"). Each cluster keeps its
 exact diffuse map ``E_c(N) = Σ_{t ∈ c} P_t max(0, N·d_t)``; the rest of the dome (its
 clipped remainder and the unclustered sources) is projected onto SH in world axes at each
 dome time, for the visibility stage's occluded transfer. The shade stage then lights
@@ -27,7 +29,7 @@ import numpy as np
 from stages.envmap import latlong, sh, sources
 from stages.envmap.diffuse_map import DiffuseMap
 from stages.geometry import rays as rays_mod
-from stages.geometry.mesh import scene_times, time_index
+from stages.geometry.mesh import element_edges, scene_times, time_index
 
 #: Cluster directions of several lights (light probes) within this cosine (~0.8°, under a
 #: 128-wide panorama's texel) share one shadow ray: a distant sun seen by many probes, its
@@ -36,6 +38,70 @@ SHARED_DIRECTION = 0.9999
 #: The remainder is projected onto SH from a map at most this wide (it is smooth, and
 #: the order is low): power-preserving block means.
 REMAINDER_WIDTH = 256
+
+
+#: A receiver whose one shadow ray toward a sun (a cluster a pixel render shadows per
+#: fragment, :func:`pixel_clusters`) disagrees with a neighbour's (the two share a face edge)
+#: lies by the sun's shadow edge: it traces this many rays over the cluster's texels instead
+#: (:func:`penumbra_directions`), and keeps the visible share.
+PENUMBRA_RAYS = 16
+#: Receivers within this share of the scene's diagonal (rounded) are at one place for
+#: :func:`penumbra` (the corners of several meshes at one point, each moved into its own faces).
+PLACE = 1e-4
+
+
+def penumbra_directions(j: np.ndarray, i: np.ndarray, P: np.ndarray, W: int, H: int,
+                        n: int = PENUMBRA_RAYS) -> np.ndarray:
+    """``n`` directions (dome frame) over a cluster's texels (rows ``j``, columns ``i`` of a
+    ``W`` x ``H`` map, powers ``P`` (k, 3)): stratified by power (sample s takes the texel
+    where the cumulative power crosses (s + 0.5)/n), each uniform in solid angle over its
+    texel's cell (a fixed jitter), so each carries 1/n of the cluster's power. A shadow edge
+    crossing a sun a few texels wide shadows the share of it the rays find blocked, not all or
+    nothing as its one mean direction does (docs/occlusion.md, "Penumbrae")."""
+    w = P.sum(axis=1)
+    cdf = np.cumsum(w) / max(float(w.sum()), 1e-300)
+    t = np.minimum(np.searchsorted(cdf, (np.arange(n) + 0.5) / n), len(w) - 1)
+    a, b = np.random.default_rng(12345).random((2, n))
+    c0, c1 = np.cos(np.pi * j[t] / H), np.cos(np.pi * (j[t] + 1) / H)
+    theta = np.arccos(np.clip(c0 + b * (c1 - c0), -1.0, 1.0))
+    return latlong.uv_to_direction((i[t] + a) / W, theta / np.pi)
+
+
+def penumbra(occl, O: np.ndarray, N: np.ndarray, ok: np.ndarray, V: np.ndarray, edges: list, bounds: np.ndarray,
+             samples: list, world: np.ndarray, place: np.ndarray | None = None) -> tuple[np.ndarray, int]:
+    """Each cluster's visibility ``V`` (R, C) bool (one ray per receiver) as the visible share
+    (R, C) float32 where it changes across a face edge: both receivers of such an edge (``edges``:
+    per mesh its element pairs, ``bounds`` the meshes' first rows; both facing the cluster's
+    direction in ``world`` (C, 3): a receiver turned away holds no shadow), and every receiver at the
+    same place as one of them (``place`` (R,): an id per position; the corner of a mesh whose
+    own neighbours agree, where another mesh's edge sees the shadow), trace the cluster's
+    ``samples`` (C entries of (n, 3) world directions, or None) from their origins ``O`` and
+    keep the cosine-weighted share that reaches the sky. Also: the receivers refined."""
+    F = V.astype(np.float32)
+    refined = 0
+    for c, S in enumerate(samples):
+        if S is None or not len(S):
+            continue
+        col, facing = V[:, c], ok & (N @ world[c] > 0)
+        rows = [np.concatenate([lo[d], hi[d]]) + b0 for (lo, hi), b0 in zip(edges, bounds[:-1])
+                for d in [(col[lo + b0] != col[hi + b0]) & facing[lo + b0] & facing[hi + b0]] if d.any()]
+        if not rows:
+            continue
+        r = np.unique(np.concatenate(rows))
+        if place is not None:
+            r = np.nonzero(np.isin(place, place[r]))[0]
+        r = r[ok[r]]
+        if not len(r):
+            continue
+        cos = np.maximum(N[r] @ S.T, 0.0)  # (m, n)
+        m, n = cos.shape
+        sel = np.nonzero(cos.reshape(-1) > 0)[0]
+        vis = np.zeros(m * n, bool)
+        vis[sel] = ~occl.occluded(np.repeat(O[r], n, axis=0)[sel], np.tile(S, (m, 1))[sel])
+        w = cos.sum(axis=1)
+        F[r, c] = np.where(w > 0, (cos * vis.reshape(m, n)).sum(axis=1) / np.maximum(w, 1e-30), col[r])
+        refined += m
+    return F, refined
 
 
 #: A pixel render shadows per fragment (from a shadow map each) the clusters holding at
@@ -68,12 +134,16 @@ class DomeSources:
     #: the first ``pixel`` cluster's texels: (rows, columns, their radiance above the split's
     #: threshold (m, 3)) of the dome's map, for its share of a pixel render's reflection
     sun_texels: tuple | None = None
+    #: per cluster, :func:`penumbra_directions` over its texels (n, 3), dome frame
+    penumbra: list = field(default_factory=list)
 
 
 @dataclass(eq=False)
 class Shadows:
     """Product ``shadows``: per dome, its :class:`DomeSources`; per mesh path, the cluster
-    visibility per traced time, per dome: ``meshes[path][q]`` (T, n, C_q) bool."""
+    visibility per traced time, per dome: ``meshes[path][q]`` (T, n, C_q), the share of each
+    cluster that reaches the receiver: bool under several lights (one ray per cluster), float32
+    under one dome, where :func:`penumbra` refines the receivers by a shadow edge."""
 
     domes: list[DomeSources]
     times: list
@@ -84,6 +154,7 @@ class Shadows:
     #: (``bounce.ContactHits``) whose corners disagree about some cluster's shadow, (their
     #: indices (m,), each one's own shadow ray per cluster (m, C) bool: lit)
     contacts: dict = field(default_factory=dict)
+    penumbra: int = 0  # receiver-cluster pairs by a shadow edge that traced PENUMBRA_RAYS rays
 
 
 def split_dome(dome, order: int, size: tuple[int, int], min_share: float = 0.0) -> DomeSources:
@@ -116,7 +187,10 @@ def split_dome(dome, order: int, size: tuple[int, int], min_share: float = 0.0) 
     if pixel and clusters[pixel[0]].index is not None:
         k = clusters[pixel[0]].index
         sun_texels = (j[k], i[k], excess[j[k], i[k]].astype(np.float32))
-    return DomeSources(dirs_c, maps, rest_lm, float(np.max(held / np.maximum(total, 1e-300))), pixel, sun_texels)
+    Hm, Wm = L.shape[:2]
+    pen = [penumbra_directions(j[c.index], i[c.index], P[c.index], Wm, Hm) for c in clusters]
+    return DomeSources(dirs_c, maps, rest_lm, float(np.max(held / np.maximum(total, 1e-300))), pixel, sun_texels,
+                       pen)
 
 
 def _contact_shadows(occl, hits, topo, V: np.ndarray, world: np.ndarray):
@@ -161,6 +235,7 @@ def cast_shadows(vis, domes, order: int, size: tuple[int, int], ctx, min_share: 
     times = scene_times(meshes)
     out = Shadows(dome_sources, times)
     per_time = []
+    edges = [element_edges(m) for m in meshes] if len(domes) == 1 else []
     for t in ctx.progress(times, "shadows"):
         verts, tris = rays_mod.world_triangles(blockers, lambda m, t=t: time_index(m.times, t))
         occl = rays_mod.Occluders(verts, tris)
@@ -191,6 +266,15 @@ def cast_shadows(vis, domes, order: int, size: tuple[int, int], ctx, min_share: 
         if len(domes) == 1 and ti is not None and vis.gathers[ti].contacts is not None:
             out.contacts[len(per_time)] = _contact_shadows(occl, vis.gathers[ti].contacts, vis.topology, per_dome[0],
                                                            world_dirs[0])
+        if len(domes) == 1 and dome_sources[0].penumbra:
+            j = time_index(domes[0].times, t)
+            samples = [S @ np.linalg.inv(domes[0].world_to_dome[j]) for S in dome_sources[0].penumbra]
+            samples = [S / np.maximum(np.linalg.norm(S, axis=1, keepdims=True), 1e-30) for S in samples]
+            samples = [S if c in dome_sources[0].pixel else None for c, S in enumerate(samples)]
+            q = np.round(P / max(occl.diagonal * PLACE, 1e-30)).astype(np.int64)  # (a hash: a collision only refines more)
+            place = (q[:, 0] * 73856093) ^ (q[:, 1] * 19349663) ^ (q[:, 2] * 83492791)
+            per_dome[0], refined = penumbra(occl, O, N, ok, per_dome[0], edges, bounds, samples, world_dirs[0], place)
+            out.penumbra += refined
         per_time.append([[V[bounds[i]:bounds[i + 1]] for V in per_dome] for i in range(len(meshes))])
         out.directions = len(traced)
         out.traced += occl.rays
@@ -201,6 +285,9 @@ def cast_shadows(vis, domes, order: int, size: tuple[int, int], ctx, min_share: 
         name = dome.map.source.rsplit("/", 1)[-1] or "untextured dome"
         ctx.note(f"{name}: {len(src.maps)} bright source cluster(s) with {src.power_share:.1%} of the power cast "
                  "their own shadow rays")
+        if out.penumbra:
+            ctx.note(f"{out.penumbra} receiver(s) by a bright source's shadow edge traced {PENUMBRA_RAYS} rays over "
+                     "its texels: they keep the share of it that reaches them")
         own = sum(len(c[0]) for c in out.contacts.values())
         if own:
             ctx.note(f"{own} bounce ray(s) landing beside a contact where a cluster's shadow edge crosses what they "
