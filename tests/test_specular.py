@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from test_render import _SKIP, _camera
 
-from conftest import HDRS, SHARED, read_exr
+from conftest import HDRS, SHARED, needs_mitsuba, read_exr
 from scenes import sphere_scene
 from stages.envmap import ladder as sm
 from stages.envmap import latlong, zonal
@@ -414,3 +414,40 @@ def test_pixel_render_against_mitsuba_with_the_same_brdf(tmp_path, run_cli, meta
     assert spec["points"] > 10 and spec["roughness"] == [roughness]
     assert spec["split_sum_rms"] < 0.05 and spec["prefilter_rms"] < 0.02, spec
     assert spec["principled_rms"] > im["rms"]
+
+
+@needs_mitsuba
+def test_the_mitsuba_reference_reads_a_textured_lobe_texel_by_texel():
+    """validation.mitsuba_bsdf with a look's F0/roughness texture (image order, st (0, 0) at its
+    lower left): on a unit quad with st = (x, y), the BSDF at the centre of each texel of a
+    2 x 2 texture equals the constant BSDF of that texel's F0 and roughness, for the top row
+    (t > 1/2) and the bottom one alike: the same texel the renderer's texel_at reads there."""
+    from validation import convert, mitsuba_bsdf, mitsuba_env
+
+    mit = mitsuba_env.load()
+    mi, dr = mit.mi, mit.dr
+    mitsuba_bsdf.register(mit)
+    table = sm.brdf_table(32)
+    tex = np.zeros((2, 2, 4), np.float32)
+    tex[0, :] = (0.9, 0.8, 0.7, 0.3)   # row 0: the top of the image, t in (1/2, 1)
+    tex[1, :] = (0.04, 0.04, 0.04, 0.8)
+    P = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 0, 0], [1, 1, 0], [0, 1, 0]], float)
+    N = np.tile([0.0, 0.0, 1.0], (6, 1))
+    rho = np.full((6, 3), 0.2)
+    uv = np.stack([P[:, 0], 1.0 - P[:, 1]], axis=1)
+
+    def value(bsdf, x, y):
+        mesh = convert.mitsuba_mesh(mit, "quad", P, N, rho, False, bsdf, uv)
+        scene = mi.load_dict({"type": "scene", "quad": mesh}, optimize=False)
+        si = scene.ray_intersect(mi.Ray3f(mi.Point3f(x, y, 1.0), mi.Vector3f(0.0, 0.0, -1.0)))
+        wo = mi.Vector3f(0.3, 0.2, float(np.sqrt(1 - 0.13)))
+        si.wi = mi.Vector3f(-0.25, 0.1, float(np.sqrt(1 - 0.0725)))
+        return np.array(si.bsdf().eval(mi.BSDFContext(), si, wo), float).reshape(-1)
+
+    textured = mitsuba_bsdf.bsdf_dict(mit, tex[..., :3].mean(axis=(0, 1)), 0.5, table, tex)
+    for (x, y), row in (((0.25, 0.75), 0), ((0.75, 0.25), 1)):
+        const = mitsuba_bsdf.bsdf_dict(mit, tex[row, 0, :3], float(tex[row, 0, 3]), table)
+        want, got = value(const, x, y), value(textured, x, y)
+        assert np.allclose(got, want, rtol=1e-4), (x, y, got, want)
+    other = value(mitsuba_bsdf.bsdf_dict(mit, tex[1, 0, :3], float(tex[1, 0, 3]), table), 0.25, 0.75)
+    assert not np.allclose(value(textured, 0.25, 0.75), other, rtol=0.05)  # the rows differ

@@ -107,11 +107,15 @@ def scene_shapes(mit, meshes, shadings, materials: dict, working_space: str, k_o
     for i, (m, s) in enumerate(zip(meshes, shadings)):
         mat = materials[m.path]
         nmap = mat.normal_map if per_pixel else None
-        if nmap is None:
+        spec = mat.specular if table is not None and not principled else None
+        textured = spec is not None and spec.texture is not None and spec.st is not None
+        st = (nmap.st, nmap.st_interpolation) if nmap is not None else \
+            (spec.st, spec.st_interpolation) if textured else None
+        if st is None:
             P, N, R = mesh_triangles(m, s, mat, k_of(m), working_space)
             uv = None
         else:
-            P, N, R, S = mesh_triangles(m, s, mat, k_of(m), working_space, (nmap.st, nmap.st_interpolation))
+            P, N, R, S = mesh_triangles(m, s, mat, k_of(m), working_space, st)
             uv = np.stack([S[:, 0], 1.0 - S[:, 1]], axis=1)
         bsdf = spec_check.principled(mat) if table is not None else None
         if bsdf is not None and principled:
@@ -122,7 +126,7 @@ def scene_shapes(mit, meshes, shadings, materials: dict, working_space: str, k_o
             from validation import mitsuba_bsdf
 
             f0, rough = spec_check._specular_constants(mat.specular)
-            bsdf = mitsuba_bsdf.bsdf_dict(f0, rough, np.asarray(table))
+            bsdf = mitsuba_bsdf.bsdf_dict(mit, f0, rough, np.asarray(table), spec.texture if textured else None)
             glass = transmission_bsdf(mat.specular, rough)
             if glass is not None:
                 t = float(np.clip(mat.specular.transmission, 0.0, 1.0))

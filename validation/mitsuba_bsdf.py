@@ -35,41 +35,71 @@ def register(mit) -> None:
         def __init__(self, props):
             mi.BSDF.__init__(self, props)
             self.base = props["base_color"]  # ρ per vertex (a mesh_attribute texture)
-            f0, self.alpha, table = _MATERIALS[int(props["material_id"])]  # table: (A, B) at n·v cell centres
+            f0, self.alpha, table = _MATERIALS[int(props["material_id"])]
+            # table: (A, B) at n·v cell centres (n, 2) for a constant roughness, or the whole
+            # split-sum table (n, n, 2: n·v by roughness) where the roughness is textured
+            self.textured = "f0_texture" in props
+            if self.textured:
+                self.f0_tex, self.rough_tex = props["f0_texture"], props["roughness_texture"]
             self.f0 = mi.Color3f(*[float(x) for x in f0])
             self.n = len(table)
-            self.A, self.B = mi.Float(table[:, 0]), mi.Float(table[:, 1])
+            self.A = mi.Float(np.ascontiguousarray(table[..., 0]).reshape(-1))
+            self.B = mi.Float(np.ascontiguousarray(table[..., 1]).reshape(-1))
             self.distr = mi.MicrofacetDistribution(mi.MicrofacetType.GGX, self.alpha, True)
             self.m_components = [mi.BSDFFlags.GlossyReflection | mi.BSDFFlags.FrontSide,
                                  mi.BSDFFlags.DiffuseReflection | mi.BSDFFlags.FrontSide]
             self.m_flags = self.m_components[0] | self.m_components[1]
 
-        def _ab(self, cos_v):
-            x = dr.clip(cos_v * self.n - 0.5, 0.0, self.n - 1.0)
-            i0 = mi.UInt32(dr.minimum(dr.floor(x), self.n - 2))
-            f = x - mi.Float(i0)
-            A = dr.lerp(dr.gather(mi.Float, self.A, i0), dr.gather(mi.Float, self.A, i0 + 1), f)
-            B = dr.lerp(dr.gather(mi.Float, self.B, i0), dr.gather(mi.Float, self.B, i0 + 1), f)
-            return A, B
+        def _lobe(self, si):
+            """(F0, the GGX distribution, the perceptual roughness or None) at ``si``: the
+            material's constants, or its texture's texels (bilinear, as the renderer's)."""
+            if not self.textured:
+                return self.f0, self.distr, None
+            f0 = self.f0_tex.eval(si)
+            r = dr.clip(self.rough_tex.eval_1(si), 0.0, 1.0)
+            return f0, mi.MicrofacetDistribution(mi.MicrofacetType.GGX, dr.maximum(r * r, 1e-4), True), r
 
-        def _lambert_weight(self, si, cos_v):
-            A, B = self._ab(cos_v)
-            fss_ess = self.f0 * A + B
+        def _ab(self, cos_v, r=None):
+            n = self.n
+            x = dr.clip(cos_v * n - 0.5, 0.0, n - 1.0)
+            i0 = mi.UInt32(dr.minimum(dr.floor(x), n - 2))
+            f = x - mi.Float(i0)
+            if r is None:
+                A = dr.lerp(dr.gather(mi.Float, self.A, i0), dr.gather(mi.Float, self.A, i0 + 1), f)
+                B = dr.lerp(dr.gather(mi.Float, self.B, i0), dr.gather(mi.Float, self.B, i0 + 1), f)
+                return A, B
+            y = dr.clip(r * n - 0.5, 0.0, n - 1.0)  # ladder.table_lookup in Dr.Jit
+            j0 = mi.UInt32(dr.minimum(dr.floor(y), n - 2))
+            g = y - mi.Float(j0)
+
+            def at(T, i, j):
+                return dr.gather(mi.Float, T, i * n + j)
+
+            out = []
+            for T in (self.A, self.B):
+                out.append(dr.lerp(dr.lerp(at(T, i0, j0), at(T, i0 + 1, j0), f),
+                                   dr.lerp(at(T, i0, j0 + 1), at(T, i0 + 1, j0 + 1), f), g))
+            return out[0], out[1]
+
+        def _lambert_weight(self, si, cos_v, f0, r):
+            A, B = self._ab(cos_v, r)
+            fss_ess = f0 * A + B
             e_ms = 1.0 - (A + B)
-            f_avg = self.f0 + (1.0 - self.f0) / 21.0
+            f_avg = f0 + (1.0 - f0) / 21.0
             f_ms = fss_ess * f_avg / (1.0 - e_ms * f_avg)
             rho = self.base.eval(si)
             return (f_ms * e_ms + rho * (1.0 - fss_ess - f_ms * e_ms)) * dr.inv_pi
 
         def _eval(self, si, wo):
             wi = si.wi
+            f0, distr, r = self._lobe(si)
             cos_v, cos_l = mi.Frame3f.cos_theta(wi), mi.Frame3f.cos_theta(wo)
             h = dr.normalize(wi + wo)
-            D = self.distr.eval(h)
-            G = self.distr.G(wi, wo, h)
-            F = self.f0 + (1.0 - self.f0) * dr.power(1.0 - dr.clip(dr.dot(wi, h), 0.0, 1.0), 5.0)
+            D = distr.eval(h)
+            G = distr.G(wi, wo, h)
+            F = f0 + (1.0 - f0) * dr.power(1.0 - dr.clip(dr.dot(wi, h), 0.0, 1.0), 5.0)
             spec = F * (D * G / (4.0 * dr.maximum(cos_v, 1e-6)))  # times cos_l / cos_l
-            lam = self._lambert_weight(si, cos_v) * cos_l
+            lam = self._lambert_weight(si, cos_v, f0, r) * cos_l
             ok = (cos_v > 0) & (cos_l > 0)
             return dr.select(ok, spec + lam, 0.0), ok
 
@@ -77,12 +107,12 @@ def register(mit) -> None:
             wi = si.wi
             cos_l = mi.Frame3f.cos_theta(wo)
             h = dr.normalize(wi + wo)
-            p_spec = self.distr.pdf(wi, h) / (4.0 * dr.maximum(dr.dot(wo, h), 1e-6))
+            p_spec = self._lobe(si)[1].pdf(wi, h) / (4.0 * dr.maximum(dr.dot(wo, h), 1e-6))
             p = 0.5 * p_spec + 0.5 * dr.maximum(cos_l, 0.0) * dr.inv_pi
             return dr.select((mi.Frame3f.cos_theta(wi) > 0) & (cos_l > 0), p, 0.0)
 
         def sample(self, ctx, si, sample1, sample2, active):
-            m, _ = self.distr.sample(si.wi, sample2)
+            m, _ = self._lobe(si)[1].sample(si.wi, sample2)
             wo_spec = mi.reflect(si.wi, m)
             wo_diff = mi.warp.square_to_cosine_hemisphere(sample2)
             spec = sample1 < 0.5
@@ -115,15 +145,26 @@ def register(mit) -> None:
     _REGISTERED.add(mit.variant)
 
 
-def bsdf_dict(f0, roughness: float, table: np.ndarray) -> dict:
+def bsdf_dict(mit, f0, roughness: float, table: np.ndarray, texture: np.ndarray | None = None) -> dict:
     """The ``ibl_surface`` dict of one material (its ρ from the mesh's ``vertex_color``): F0,
-    α = roughness² and its row of the split-sum table (n·v by the material's roughness)."""
+    α = roughness² and its row of the split-sum table (n·v by the material's roughness); or,
+    with ``texture`` (the look's (H, W, 4) F0 rgb + roughness texels, st (0, 0) at the lower
+    left of the image, rows in image order), both per texel through Mitsuba ``bitmap`` textures
+    (bilinear, repeating; the mesh's st as its UVs, t flipped) and the whole table."""
     from stages.envmap.ladder import table_lookup
 
     n = table.shape[0]
+    key = len(_MATERIALS)
+    out = {"type": "ibl_surface", "base_color": {"type": "mesh_attribute", "name": "vertex_color"},
+           "material_id": key}
+    if texture is not None:
+        _MATERIALS[key] = (np.asarray(f0, float), float(max(roughness * roughness, 1e-4)), np.asarray(table, float))
+        img = np.asarray(texture, np.float32)  # image order (row 0 at the top): as Mitsuba reads it with t flipped
+        for name, part in (("f0_texture", img[..., :3]), ("roughness_texture", img[..., 3:4])):
+            out[name] = {"type": "bitmap", "bitmap": mit.mi.Bitmap(np.ascontiguousarray(part)), "raw": True,
+                         "filter_type": "bilinear", "wrap_mode": "repeat"}
+        return out
     nv = (np.arange(n) + 0.5) / n
     A, B = table_lookup(table, nv, np.full(n, roughness))
-    key = len(_MATERIALS)
     _MATERIALS[key] = (np.asarray(f0, float), float(max(roughness * roughness, 1e-4)), np.stack([A, B], axis=1))
-    return {"type": "ibl_surface", "base_color": {"type": "mesh_attribute", "name": "vertex_color"},
-            "material_id": key}
+    return out
