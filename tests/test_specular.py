@@ -425,7 +425,7 @@ def test_the_mitsuba_reference_reads_a_textured_lobe_texel_by_texel():
     from validation import convert, mitsuba_bsdf, mitsuba_env
 
     mit = mitsuba_env.load()
-    mi, dr = mit.mi, mit.dr
+    mi = mit.mi
     mitsuba_bsdf.register(mit)
     table = sm.brdf_table(32)
     tex = np.zeros((2, 2, 4), np.float32)
@@ -451,3 +451,28 @@ def test_the_mitsuba_reference_reads_a_textured_lobe_texel_by_texel():
         assert np.allclose(got, want, rtol=1e-4), (x, y, got, want)
     other = value(mitsuba_bsdf.bsdf_dict(mit, tex[1, 0, :3], float(tex[1, 0, 3]), table), 0.25, 0.75)
     assert not np.allclose(value(textured, 0.25, 0.75), other, rtol=0.05)  # the rows differ
+
+
+@needs_mitsuba
+def test_the_mitsuba_reference_reads_a_textured_albedo_as_the_renderer_does():
+    """validation.convert.albedo_bitmap: a 2 x 2 albedo texture with a scale and bias, in
+    ACEScg, read by Mitsuba at each texel's centre on a quad with st = (x, y) gives that
+    texel's texel · scale + bias in the working space (Rec.709), top row (t > 1/2) and bottom
+    alike."""
+    from stages.images import color
+    from stages.looks.preview_surface import AlbedoTexture
+    from validation import convert, mitsuba_env
+
+    mit = mitsuba_env.load()
+    mi = mit.mi
+    img = np.array([[[0.8, 0.1, 0.1], [0.1, 0.8, 0.1]], [[0.1, 0.1, 0.8], [0.5, 0.5, 0.5]]], np.float32)
+    tex = AlbedoTexture(img, "lin_ap1_scene", np.zeros((4, 2)), "vertex", "repeat", "repeat",
+                        (0.5, 0.5, 0.5, 1.0), (0.1, 0.0, 0.0, 0.0))
+    bitmap = mi.load_dict(convert.albedo_bitmap(mit, tex, "lin_rec709_scene"))
+    M = color.primaries_matrix("lin_ap1_scene", "lin_rec709_scene")
+    for (s, t), (row, col) in (((0.25, 0.75), (0, 0)), ((0.75, 0.75), (0, 1)), ((0.25, 0.25), (1, 0))):
+        si = mit.dr.zeros(mi.SurfaceInteraction3f, 1)
+        si.uv = mi.Point2f(s, 1.0 - t)  # scene_shapes' UVs: t flipped
+        got = np.array(bitmap.eval(si), float).reshape(-1)
+        want = M @ (img[row, col] * 0.5 + np.array([0.1, 0.0, 0.0]))
+        assert np.allclose(got, want, atol=1e-5), (s, t, got, want)

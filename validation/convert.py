@@ -109,8 +109,12 @@ def scene_shapes(mit, meshes, shadings, materials: dict, working_space: str, k_o
         nmap = mat.normal_map if per_pixel else None
         spec = mat.specular if table is not None and not principled else None
         textured = spec is not None and spec.texture is not None and spec.st is not None
-        st = (nmap.st, nmap.st_interpolation) if nmap is not None else \
-            (spec.st, spec.st_interpolation) if textured else None
+        albedo = mat.albedo_texture if per_pixel and not principled else None
+        base = None if albedo is None else albedo_bitmap(mit, albedo, working_space)
+        # one st for every texture of the look, as the renderer's (Renderer._st_source)
+        st = (albedo.st, albedo.st_interpolation) if albedo is not None else \
+            (spec.st, spec.st_interpolation) if textured else \
+            (nmap.st, nmap.st_interpolation) if nmap is not None else None
         if st is None:
             P, N, R = mesh_triangles(m, s, mat, k_of(m), working_space)
             uv = None
@@ -127,12 +131,16 @@ def scene_shapes(mit, meshes, shadings, materials: dict, working_space: str, k_o
 
             f0, rough = spec_check._specular_constants(mat.specular)
             bsdf = mitsuba_bsdf.bsdf_dict(mit, f0, rough, np.asarray(table), spec.texture if textured else None)
+            if base is not None:
+                bsdf["base_color"] = base
             glass = transmission_bsdf(mat.specular, rough)
             if glass is not None:
                 t = float(np.clip(mat.specular.transmission, 0.0, 1.0))
                 bsdf = glass if t >= 1.0 else {"type": "blendbsdf", "weight": t, "bsdf_0": bsdf, "bsdf_1": glass}
         two_sided = m.double_sided and (bsdf is None or bsdf.get("type") not in ("dielectric", "roughdielectric",
                                                                                   "thindielectric", "blendbsdf"))
+        if bsdf is None and base is not None:
+            bsdf = {"type": "diffuse", "reflectance": base}
         if nmap is not None:
             base = bsdf if bsdf is not None else {"type": "diffuse",
                                                   "reflectance": {"type": "mesh_attribute", "name": "vertex_color"}}
@@ -143,6 +151,24 @@ def scene_shapes(mit, meshes, shadings, materials: dict, working_space: str, k_o
         if len(P):
             out[f"mesh_{i:04d}"] = mitsuba_mesh(mit, m.path, P, N, R, two_sided, bsdf, uv)
     return out
+
+
+#: Our texture wraps (UsdUVTexture's wrapS/wrapT) as Mitsuba's ``wrap_mode`` (one for both
+#: axes; "black" has no Mitsuba counterpart and clamps).
+_MITSUBA_WRAP = {"repeat": "repeat", "mirror": "mirror", "clamp": "clamp", "black": "clamp"}
+
+
+def albedo_bitmap(mit, tex, working_space: str) -> dict:
+    """A look's albedo texture (``preview_surface.AlbedoTexture``) as the Mitsuba ``bitmap``
+    texture of the ρ a pixel render reads per fragment: texel · scale + bias, in the working
+    space, bilinear (as the renderer's ``texel_at``), raw, image rows as stored (the mesh's st
+    as UVs with t flipped, as :func:`scene_shapes` gives them)."""
+    from stages.images import color
+
+    img = tex.image[..., :3].astype(np.float64) * np.asarray(tex.scale, float)[:3] + np.asarray(tex.bias, float)[:3]
+    img = img @ color.primaries_matrix(tex.color_space, working_space).T
+    return {"type": "bitmap", "bitmap": mit.mi.Bitmap(np.ascontiguousarray(img, np.float32)), "raw": True,
+            "filter_type": "bilinear", "wrap_mode": _MITSUBA_WRAP.get(tex.wrap_s, "repeat")}
 
 
 def transmission_bsdf(spec, roughness: float) -> dict | None:
