@@ -662,7 +662,7 @@ _BALL = (np.array([0.0, 0.45, 0.0]), 0.4)
 _EYE = np.array([0.0, 0.6, 4.0])
 
 
-def _mirror_scene(tmp_path):
+def _mirror_scene(tmp_path, grid: int = 0):
     """A perfect mirror floor (UsdPreviewSurface metallic 1, roughness 0, white) in y = 0,
     a diffuse ball (displayColor 0.25) of radius 0.4 just above it, a constant dome of
     radiance 1, and a camera at (0, 0.6, 4) looking down -Z."""
@@ -672,8 +672,14 @@ def _mirror_scene(tmp_path):
 
     path = tmp_path / "mirror.usda"
     stage = new_stage(path)
-    P = np.array([[-6.0, 0, -6], [-6, 0, 6], [6, 0, 6], [6, 0, -6]])
-    floor = define_mesh(stage, "/World/Mirror", (P, np.array([4]), np.array([0, 1, 2, 3]), np.tile([0.0, 1, 0], (4, 1))))
+    if grid:  # a tessellated floor, so that its vertices' visible fraction varies about the ball
+        from samples.make_samples import grid_plane
+
+        floor = define_mesh(stage, "/World/Mirror", grid_plane((-6.0, -6.0), (6.0, 6.0), grid))
+    else:
+        P = np.array([[-6.0, 0, -6], [-6, 0, 6], [6, 0, 6], [6, 0, -6]])
+        floor = define_mesh(stage, "/World/Mirror", (P, np.array([4]), np.array([0, 1, 2, 3]),
+                                                     np.tile([0.0, 1, 0], (4, 1))))
     mat = UsdShade.Material.Define(stage, "/World/Looks/Mirror")
     sh = UsdShade.Shader.Define(stage, "/World/Looks/Mirror/Surface")
     sh.CreateIdAttr("UsdPreviewSurface")
@@ -745,6 +751,61 @@ def test_screen_space_reflections_show_the_sphere_in_a_mirror_where_geometry_say
     assert np.mean(np.abs(imgs["scene"][inner] - ball) < 0.1 * ball) > 0.9
     np.testing.assert_allclose(imgs["scene"][mirror], 1.0, rtol=0.03)
     np.testing.assert_allclose(imgs["dome"][inner | mirror], 1.0, rtol=0.03)
+
+
+def _passes_behind_the_ball(W: int, H: int, reach: float = 20.0):
+    """Per pixel of the mirror scene's camera whose ray meets the mirror and whose reflection
+    misses the ball: whether the reflected ray, on its way, passes behind the ball on screen
+    (the camera sees the ball in front of some point of it), by sampling it densely."""
+    c, r = _BALL
+    t = 12 / 50
+    j, i = np.meshgrid(np.arange(W), np.arange(H))
+    d = np.stack([((j + 0.5) / W * 2 - 1) * t, (1 - (i + 0.5) / H * 2) * t, -np.ones((H, W))], -1)
+    d /= np.linalg.norm(d, axis=-1, keepdims=True)
+    down = d[..., 1] < 0
+    at = _EYE + d * np.where(down, -_EYE[1] / np.where(down, d[..., 1], -1), 0)[..., None]
+    rd = d * np.array([1, -1, 1])
+    behind = np.zeros((H, W), bool)
+    for s in np.geomspace(1e-3, reach, 400):
+        Q = at + rd * s
+        v = Q - _EYE
+        dist = np.linalg.norm(v, axis=-1)
+        u = v / dist[..., None]
+        on = (np.abs(u[..., 0] / -u[..., 2]) < t) & (np.abs(u[..., 1] / -u[..., 2]) < t) & (u[..., 2] < 0)
+        oc = _EYE - c
+        b = (u * oc).sum(-1)
+        disc = b * b - ((oc * oc).sum(-1) - r * r)
+        tb = -b - np.sqrt(np.maximum(disc, 0))
+        behind |= on & (disc > 0) & (tb > 0) & (tb < dist - 0.05)
+    return behind
+
+
+def test_a_reflected_ray_passing_behind_an_object_takes_the_mean_of_free_and_occluded(tmp_path, run_cli):
+    """docs/rendering.md, "Reflections of the scene": the mirror floor (tessellated) under the
+    ball with --occlusion ao, so its vertices see less of the sky about the ball. A mirror
+    pixel whose reflected ray misses the ball and never passes behind anything on screen shows
+    the dome's 1 undimmed; one whose ray passes behind the ball on screen without meeting it
+    (the geometry's answer) shows the mean of the free 1 and the visible fraction's dimmed
+    reflection (the same render with --reflections dome)."""
+    from scipy.ndimage import binary_erosion
+
+    scene = _mirror_scene(tmp_path, grid=48)
+    imgs = {}
+    for mode in ("scene", "dome"):
+        code, _, err = run_cli("render", scene, "-o", tmp_path / f"{mode}.png", "--size", "128x128", "--shading",
+                               "pixel", "--occlusion", "ao", "--reflections", mode)
+        assert code == 0, err
+        imgs[mode] = read_exr(tmp_path / f"{mode}.exr").mean(axis=-1)
+    direct, reflected, dome = _mirror_classes(128, 128)
+    behind = _passes_behind_the_ball(128, 128)
+    dimmed = imgs["dome"]
+    near = dimmed < 0.97  # where the visible fraction dims the dome's reflection: the test can tell
+    passing = binary_erosion(dome & behind, iterations=2) & near
+    free = binary_erosion(dome & ~behind, iterations=3) & near
+    assert passing.sum() > 20 and free.sum() > 20 and np.median(dimmed[passing]) < 0.8
+    np.testing.assert_allclose(imgs["scene"][passing], 0.5 * (1.0 + dimmed[passing]), rtol=0.04)
+    # (a few free rays leave the frame at its sides, over the floor: there the guess stays)
+    assert abs(np.median(imgs["scene"][free]) - 1.0) < 0.02 and np.mean(np.abs(imgs["scene"][free] - 1) < 0.03) > 0.8
 
 
 def test_the_suns_share_of_a_glossy_reflection_is_shadowed_where_the_sun_is(tmp_path):

@@ -477,7 +477,7 @@ void main() {
     if (dot(R, R) < 1e-12) return;
     R = normalize(R);
     float t = 0.002 * reach, t_prev = 0.0;
-    bool hit = false, crossed = false, off = false, sky = false;
+    bool hit = false, crossed = false, off = false, sky = false, was_behind = false;
     vec2 huv = vec2(0.0);
     for (int i = 0; i < 32 && t < reach; ++i) {
         vec3 Q = P + R * t;
@@ -487,8 +487,8 @@ void main() {
         if (s.x < 0.0 || s.x > 1.0 || s.y < 0.0 || s.y > 1.0 || s.z > 1.0) { off = true; break; }
         float ds = texture(depth_tex, s.xy).r;
         sky = ds >= 1.0;
-        if (ds < 1.0 && s.z > ds) {  // crossed behind the depth: halve about the crossing
-            crossed = true;
+        bool behind = ds < 1.0 && s.z > ds;
+        if (behind && !was_behind) {  // crossed behind the depth: halve about the crossing
             float a = t_prev, b = t;
             for (int j = 0; j < 6; ++j) {
                 float m = 0.5 * (a + b);
@@ -505,18 +505,24 @@ void main() {
             vec3 nh = from_octahedral(vec2(texelFetch(r_tex, hp, 0).w, texelFetch(p_tex, hp, 0).a));
             hit = db < 1.0 && distance(Qb, eye) - distance(world_at(huv, db), eye) < thickness &&
                   dot(nh, R) < 0.0;  // and the ray meets its front
-            break;
+            if (hit) break;
+            crossed = true;  // it passes behind an object on screen, and goes on
         }
+        was_behind = behind;
         t_prev = t;
         t *= 1.25;
     }
     if (!hit) {
-        // never behind anything on screen, to the scene's reach or out of the frame through
-        // the background: the ray is free, and the dome's reflection is not dimmed
-        if (!crossed && (!off || sky)) {
+        // never meeting a surface on screen, to the scene's reach or out of the frame through
+        // the background: the ray is free, and the dome's reflection is not dimmed. Where it
+        // passed behind an object on screen, whether the object reaches back far enough to
+        // block it is not known: the mean of the two guesses (free, and the visible
+        // fraction's). Out of the frame through geometry, the visible fraction's guess stays.
+        if (!off || sky) {
             vec3 Pf = texelFetch(f_tex, px, 0).rgb;
             vec3 Pd = texelFetch(p_tex, px, 0).rgb;
-            frag = vec4(c.rgb + w.rgb * (Pf - Pd) * (1.0 - smoothstep(0.5, 0.8, w.a)), c.a);
+            frag = vec4(c.rgb + w.rgb * (Pf - Pd) * (1.0 - smoothstep(0.5, 0.8, w.a)) *
+                        (crossed ? 0.5 : 1.0), c.a);
         }
         return;
     }
