@@ -67,6 +67,18 @@ def penumbra_directions(j: np.ndarray, i: np.ndarray, P: np.ndarray, W: int, H: 
     return latlong.uv_to_direction((i[t] + a) / W, theta / np.pi)
 
 
+class _LazyEdges:
+    """``element_edges`` of each mesh, made when :func:`penumbra` first asks for it."""
+
+    def __init__(self, meshes):
+        self.meshes, self.made = meshes, {}
+
+    def __getitem__(self, i: int):
+        if i not in self.made:
+            self.made[i] = element_edges(self.meshes[i])
+        return self.made[i]
+
+
 def penumbra(occl, O: np.ndarray, N: np.ndarray, ok: np.ndarray, V: np.ndarray, edges: list, bounds: np.ndarray,
              samples: list, world: np.ndarray, place: np.ndarray | None = None) -> tuple[np.ndarray, int]:
     """Each cluster's visibility ``V`` (R, C) bool (one ray per receiver) as the visible share
@@ -76,15 +88,23 @@ def penumbra(occl, O: np.ndarray, N: np.ndarray, ok: np.ndarray, V: np.ndarray, 
     same place as one of them (``place`` (R,): an id per position; the corner of a mesh whose
     own neighbours agree, where another mesh's edge sees the shadow), trace the cluster's
     ``samples`` (C entries of (n, 3) world directions, or None) from their origins ``O`` and
-    keep the cosine-weighted share that reaches the sky. Also: the receivers refined."""
+    keep the cosine-weighted share that reaches the sky (``edges[i]``: mesh i's pairs, asked
+    for only where its receivers disagree at all). Also: the receivers refined."""
     F = V.astype(np.float32)
     refined = 0
     for c, S in enumerate(samples):
         if S is None or not len(S):
             continue
         col, facing = V[:, c], ok & (N @ world[c] > 0)
-        rows = [np.concatenate([lo[d], hi[d]]) + b0 for (lo, hi), b0 in zip(edges, bounds[:-1])
-                for d in [(col[lo + b0] != col[hi + b0]) & facing[lo + b0] & facing[hi + b0]] if d.any()]
+        rows = []
+        for i, (b0, b1) in enumerate(zip(bounds[:-1], bounds[1:])):
+            seen = col[b0:b1][facing[b0:b1]]
+            if not len(seen) or seen.all() or not seen.any():  # one answer over the mesh: no edge
+                continue
+            lo, hi = edges[i]
+            d = (col[lo + b0] != col[hi + b0]) & facing[lo + b0] & facing[hi + b0]
+            if d.any():
+                rows.append(np.concatenate([lo[d], hi[d]]) + b0)
         if not rows:
             continue
         r = np.unique(np.concatenate(rows))
@@ -235,7 +255,7 @@ def cast_shadows(vis, domes, order: int, size: tuple[int, int], ctx, min_share: 
     times = scene_times(meshes)
     out = Shadows(dome_sources, times)
     per_time = []
-    edges = [element_edges(m) for m in meshes] if len(domes) == 1 else []
+    edges = _LazyEdges(meshes) if len(domes) == 1 else []
     for t in ctx.progress(times, "shadows"):
         verts, tris = rays_mod.world_triangles(blockers, lambda m, t=t: time_index(m.times, t))
         occl = rays_mod.Occluders(verts, tris)
