@@ -477,7 +477,7 @@ void main() {
     if (dot(R, R) < 1e-12) return;
     R = normalize(R);
     float t = 0.002 * reach, t_prev = 0.0;
-    bool hit = false, crossed = false, off = false, sky = false, was_behind = false;
+    bool hit = false, crossed = false, off = false, sky = false;
     vec2 huv = vec2(0.0);
     for (int i = 0; i < 32 && t < reach; ++i) {
         vec3 Q = P + R * t;
@@ -487,8 +487,7 @@ void main() {
         if (s.x < 0.0 || s.x > 1.0 || s.y < 0.0 || s.y > 1.0 || s.z > 1.0) { off = true; break; }
         float ds = texture(depth_tex, s.xy).r;
         sky = ds >= 1.0;
-        bool behind = ds < 1.0 && s.z > ds;
-        if (behind && !was_behind) {  // crossed behind the depth: halve about the crossing
+        if (ds < 1.0 && s.z > ds) {  // crossed behind the depth: halve about the crossing
             float a = t_prev, b = t;
             for (int j = 0; j < 6; ++j) {
                 float m = 0.5 * (a + b);
@@ -505,10 +504,9 @@ void main() {
             vec3 nh = from_octahedral(vec2(texelFetch(r_tex, hp, 0).w, texelFetch(p_tex, hp, 0).a));
             hit = db < 1.0 && distance(Qb, eye) - distance(world_at(huv, db), eye) < thickness &&
                   dot(nh, R) < 0.0;  // and the ray meets its front
-            if (hit) break;
-            crossed = true;  // it passes behind an object on screen, and goes on
+            crossed = !hit;  // or it passes behind an object on screen
+            break;
         }
-        was_behind = behind;
         t_prev = t;
         t *= 1.25;
     }
