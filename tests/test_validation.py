@@ -393,3 +393,13 @@ def test_validate_a_turning_dome_at_the_time_it_was_shaded(tmp_path, run_cli):
     assert code == 0, err
     rep = json.loads((tmp_path / "val" / "report.json").read_text())
     assert rep["method_error"]["rms"] < 5e-3, rep["method_error"]
+
+
+def test_image_supersampling_keeps_the_frame_within_its_side():
+    """validation.image.supersample: 12 x 12 samples a pixel for a small image, fewer where the
+    supersampled frame would pass 4,096 pixels a side, never none."""
+    from validation.image import SUPERSAMPLE, SUPERSAMPLED_SIDE, supersample
+
+    assert supersample((320, 180)) == SUPERSAMPLE == 12
+    assert supersample((1280, 720)) == 3 and 1280 * 3 <= SUPERSAMPLED_SIDE
+    assert supersample((8000, 10)) == 1

@@ -14,10 +14,19 @@ from pathlib import Path
 
 import numpy as np
 
-#: Our image is rendered with this many samples a side per pixel and box-filtered, as
+#: Our image is rendered with up to this many samples a side per pixel and box-filtered, as
 #: Mitsuba's film (box filter) integrates each pixel: one sample at the pixel's centre put
-#: every silhouette pixel of a small piece at 50-100% error.
-SUPERSAMPLE = 4
+#: every silhouette pixel of a small piece at 50-100% error, and 4 x 4 still left edges and
+#: glints a few percent off (:func:`supersample`).
+SUPERSAMPLE = 12
+#: ... as long as the supersampled frame stays within this many pixels a side.
+SUPERSAMPLED_SIDE = 4096
+
+
+def supersample(size: tuple[int, int]) -> int:
+    """Samples a side per pixel for an image of ``size`` (W, H): :data:`SUPERSAMPLE`, fewer
+    where the frame would pass :data:`SUPERSAMPLED_SIDE` pixels a side (at least 1)."""
+    return max(1, min(SUPERSAMPLE, SUPERSAMPLED_SIDE // max(size)))
 
 
 def _integrator(result) -> dict:
@@ -97,7 +106,7 @@ def compare_render(mit, result, opts, out_dir: Path, tx=None) -> tuple[dict, lis
                                result["diffuse_maps"].by_dome, camera, (W, H), result["materials"],
                                opts.shading, result.options.color_space, time=t,
                                specular_maps=spec_maps, shadows=result.products.get("shadows"),
-                               supersample=SUPERSAMPLE, probes=result.products.get("probe_lighting"),
+                               supersample=supersample((W, H)), probes=result.products.get("probe_lighting"),
                                reflections=opts.reflections == "scene").astype(np.float64)
     sensor = convert.sensor(mit, camera, (W, H))
     mi = mit.mi
