@@ -96,9 +96,12 @@ def Camera "Camera"
     return layer
 
 
-def chess_side_by_side(out: Path, variants: list[list[str]]) -> None:
+def chess_side_by_side(out: Path, variants: list[list[str]], beside: Path | None = None) -> None:
     """OpenChessSet under quarry_01_1k from the side of the board, pawns expanded, one
-    640x360 pixel render per list of extra render options, side by side in ``out``."""
+    640x360 pixel render per list of extra render options, side by side in ``out`` (and the
+    image ``beside``, 16:9, resized to 640x360, after them)."""
+    import OpenImageIO as oiio
+
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         layer = chess_camera_layer(tmp)
@@ -107,7 +110,11 @@ def chess_side_by_side(out: Path, variants: list[list[str]]) -> None:
             frames.append(tmp / f"{k}.png")
             render(layer, "--env", SHARED / "hdr/quarry_01_1k.hdr", "--expand-instancers", "-o", frames[-1],
                    "--size", "640x360", *extra)
-        contact_sheet(frames, out, columns=len(variants))
+        if beside is not None:
+            small = oiio.ImageBufAlgo.resize(oiio.ImageBuf(str(beside)), roi=oiio.ROI(0, 640, 0, 360, 0, 1, 0, 3))
+            frames.append(tmp / "beside.png")
+            small.write(str(frames[-1]))
+        contact_sheet(frames, out, columns=len(frames))
 
 
 def material_pictures() -> None:
@@ -130,10 +137,12 @@ def specular_pictures() -> None:
 def look_pictures() -> None:
     """OpenChessSet's pixel look under quarry_01_1k: the previous default (no occlusion: no
     shadows, nothing occluding the reflections) beside ``--occlusion transfer`` (sun shadows
-    per pixel from shadow maps, specular occlusion, bounces), its glass pawn tops refracting;
+    per pixel from shadow maps, specular occlusion, bounces), its glass pawn tops refracting,
+    and the asset's own Karma render (its refs/: another camera and lighting) for the look;
     CornellBox under quarry with bounces, the sun's patches now per pixel."""
     chess_side_by_side(DOCS / "chess_look.png", [["--shading", "pixel", "--occlusion", "none"],
-                                                 ["--shading", "pixel", "--occlusion", "transfer"]])
+                                                 ["--shading", "pixel", "--occlusion", "transfer"]],
+                       beside=SHARED / "usd/OpenChessSet/refs/OpenChessSet_Karma_01.png")
     render(SHARED / "usd/CornellBox/usdpreviewsurface/cornell-box.usda", "--env", SHARED / "hdr/quarry_01_1k.hdr",
            "-o", DOCS / "cornellbox_sun_pixel.png", "--size", "360x360", "--shading", "pixel", "--occlusion",
            "transfer")

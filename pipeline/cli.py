@@ -314,7 +314,9 @@ def _cmd_validate(args, parser) -> int:
     g = rep["convention_gap"]
     print(f"convention gap (aligned vs Mitsuba's own texel convention): {pct(g['rms'])} RMS, {pct(g['max'])} max")
     if "image" in rep:
-        print(f"image: {pct(rep['image']['rms'])} RMS over {rep['image']['pixels']} geometry pixels")
+        im = rep["image"]
+        print(f"image: {pct(im['rms'])} RMS over {im['pixels']} geometry pixels (robust {pct(im['rms_robust'])}), "
+              f"median {pct(im['median_relative'])}, 95th percentile {pct(im['p95_relative'])}")
     if "regression" in rep:
         for c in rep["regression"]["checks"]:
             print(f"regression: {c}")

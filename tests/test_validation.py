@@ -403,3 +403,15 @@ def test_image_supersampling_keeps_the_frame_within_its_side():
     assert supersample((320, 180)) == SUPERSAMPLE == 12
     assert supersample((1280, 720)) == 3 and 1280 * 3 <= SUPERSAMPLED_SIDE
     assert supersample((8000, 10)) == 1
+
+
+def test_the_robust_image_rms_leaves_out_the_farthest_pixels():
+    """validation.image.robust_rms: 1,000 pixels off by 0.1 in every channel and 5 fireflies
+    off by 100: the plain RMS is the fireflies', the robust one (the farthest 1% left out) 0.1."""
+    from validation.image import robust_rms
+
+    ref = np.zeros((1005, 3))
+    ours = np.full((1005, 3), 0.1)
+    ours[:5] = 100.0
+    assert np.sqrt(np.mean((ours - ref) ** 2)) > 5.0
+    assert abs(robust_rms(ours, ref) - 0.1) < 1e-12

@@ -23,6 +23,19 @@ SUPERSAMPLE = 12
 SUPERSAMPLED_SIDE = 4096
 
 
+#: The robust RMS leaves out this share of the geometry pixels, those farthest from the
+#: reference (a sun glint a few pixels wide, a reference firefly).
+ROBUST_TRIM = 0.01
+
+
+def robust_rms(ours: np.ndarray, ref: np.ndarray) -> float:
+    """The RMS of ``ours − ref`` (n, 3) over the pixels, the :data:`ROBUST_TRIM` share of them
+    with the largest difference (by the norm of their three channels) left out."""
+    d2 = ((np.asarray(ours, np.float64) - np.asarray(ref, np.float64)) ** 2).sum(axis=1)
+    keep = np.sort(d2)[: max(1, int(np.ceil(len(d2) * (1.0 - ROBUST_TRIM))))]
+    return float(np.sqrt(keep.mean() / 3.0))
+
+
 def supersample(size: tuple[int, int]) -> int:
     """Samples a side per pixel for an image of ``size`` (W, H): :data:`SUPERSAMPLE`, fewer
     where the frame would pass :data:`SUPERSAMPLED_SIDE` pixels a side (at least 1)."""
@@ -126,6 +139,7 @@ def compare_render(mit, result, opts, out_dir: Path, tx=None) -> tuple[dict, lis
         "integrator": _integrator(result)["type"],
         "camera": camera.source,
         "rms": float(np.sqrt(np.mean((ours[geo] - ref[geo]) ** 2)) / scale) if geo.any() else 0.0,
+        "rms_robust": robust_rms(ours[geo], ref[geo]) / scale if geo.any() else 0.0,
         "median_relative": float(np.nanmedian(rel)) if geo.any() else 0.0,
         "p95_relative": float(np.nanpercentile(rel, 95)) if geo.any() else 0.0,
         # The mean of two renders has half the variance of one: its RMS noise is |a − b| / 2.
