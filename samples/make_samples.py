@@ -118,7 +118,7 @@ def torus(n_major: int = 64, n_minor: int = 24, R: float = 1.0, r: float = 0.35)
 
 def define_mesh(stage, path: str, geometry, albedo=None, normals: bool = True, translate=None):
     """Author a Mesh (subdivisionScheme none) with optional UsdPreviewSurface albedo."""
-    from pxr import Gf, Sdf, UsdGeom, UsdShade, Vt
+    from pxr import Gf, Sdf, UsdGeom, Vt
 
     points, counts, indices, n = geometry
     mesh = UsdGeom.Mesh.Define(stage, path)
@@ -139,13 +139,26 @@ def define_mesh(stage, path: str, geometry, albedo=None, normals: bool = True, t
     if translate is not None:
         mesh.AddTranslateOp().Set(Gf.Vec3d(*translate))
     if albedo is not None:
-        mat = UsdShade.Material.Define(stage, path + "_mat")
-        sh = UsdShade.Shader.Define(stage, path + "_mat/surface")
-        sh.CreateIdAttr("UsdPreviewSurface")
-        sh.CreateInput("diffuseColor", Sdf.ValueTypeNames.Color3f).Set(Gf.Vec3f(*albedo))
-        mat.CreateSurfaceOutput().ConnectToSource(sh.ConnectableAPI(), "surface")
-        UsdShade.MaterialBindingAPI.Apply(mesh.GetPrim()).Bind(mat)
+        bind_preview_surface(stage, mesh, path + "_mat", albedo, shader="surface")
     return mesh
+
+
+def bind_preview_surface(stage, prim, material: str, colour, metallic: float | None = None,
+                         roughness: float | None = None, shader: str = "Surface"):
+    """Bind to ``prim`` a Material at path ``material`` whose UsdPreviewSurface (``shader``
+    below it) has the constant diffuseColor ``colour`` and, where given, metallic and roughness."""
+    from pxr import Gf, Sdf, UsdShade
+
+    mat = UsdShade.Material.Define(stage, material)
+    sh = UsdShade.Shader.Define(stage, f"{material}/{shader}")
+    sh.CreateIdAttr("UsdPreviewSurface")
+    sh.CreateInput("diffuseColor", Sdf.ValueTypeNames.Color3f).Set(Gf.Vec3f(*colour))
+    for name, value in (("metallic", metallic), ("roughness", roughness)):
+        if value is not None:
+            sh.CreateInput(name, Sdf.ValueTypeNames.Float).Set(float(value))
+    mat.CreateSurfaceOutput().ConnectToSource(sh.ConnectableAPI(), "surface")
+    UsdShade.MaterialBindingAPI.Apply(prim.GetPrim()).Bind(mat)
+    return mat
 
 
 def define_dome(stage, path: str, texture: str | None, schema: str = "DomeLight"):
@@ -379,7 +392,7 @@ SPHERE_ROUGHNESS = (0.0, 0.1, 0.25, 0.4, 0.6, 0.8, 1.0)
 def material_spheres(path: Path) -> Path:
     """Two rows of UsdPreviewSurface spheres under the bundled sky: a grey dielectric and a
     gold metal, roughness 0 to 1 left to right, with a camera in front."""
-    from pxr import Gf, Sdf, UsdGeom, UsdShade
+    from pxr import Gf, UsdGeom
 
     stage = new_stage(path)
     UsdGeom.Xform.Define(stage, "/World")
@@ -389,14 +402,7 @@ def material_spheres(path: Path) -> Path:
     for row, (name, metallic, colour) in enumerate((("Plastic", 0.0, (0.3, 0.3, 0.35)), ("Gold", 1.0, (1.0, 0.78, 0.34)))):
         for i, rough in enumerate(SPHERE_ROUGHNESS):
             mesh = define_mesh(stage, f"/World/{name}_{i}", sphere, translate=(i - 3.0, 0.55 - 1.1 * row, 0.0))
-            mat = UsdShade.Material.Define(stage, f"/World/Looks/{name}_{i}")
-            sh = UsdShade.Shader.Define(stage, f"/World/Looks/{name}_{i}/Surface")
-            sh.CreateIdAttr("UsdPreviewSurface")
-            sh.CreateInput("diffuseColor", Sdf.ValueTypeNames.Color3f).Set(Gf.Vec3f(*colour))
-            sh.CreateInput("metallic", Sdf.ValueTypeNames.Float).Set(metallic)
-            sh.CreateInput("roughness", Sdf.ValueTypeNames.Float).Set(rough)
-            mat.CreateSurfaceOutput().ConnectToSource(sh.ConnectableAPI(), "surface")
-            UsdShade.MaterialBindingAPI.Apply(mesh.GetPrim()).Bind(mat)
+            bind_preview_surface(stage, mesh, f"/World/Looks/{name}_{i}", colour, metallic, rough)
     cam = UsdGeom.Camera.Define(stage, "/World/Camera")
     cam.AddTranslateOp().Set(Gf.Vec3d(0.0, 0.0, 11.5))
     cam.CreateFocalLengthAttr(50.0)

@@ -666,9 +666,7 @@ def _mirror_scene(tmp_path, grid: int = 0):
     """A perfect mirror floor (UsdPreviewSurface metallic 1, roughness 0, white) in y = 0,
     a diffuse ball (displayColor 0.25) of radius 0.4 just above it, a constant dome of
     radiance 1, and a camera at (0, 0.6, 4) looking down -Z."""
-    from pxr import Gf, Sdf, UsdShade
-
-    from samples.make_samples import define_dome, define_mesh, new_stage, uv_sphere
+    from samples.make_samples import bind_preview_surface, define_dome, define_mesh, new_stage, uv_sphere
 
     path = tmp_path / "mirror.usda"
     stage = new_stage(path)
@@ -680,14 +678,7 @@ def _mirror_scene(tmp_path, grid: int = 0):
         P = np.array([[-6.0, 0, -6], [-6, 0, 6], [6, 0, 6], [6, 0, -6]])
         floor = define_mesh(stage, "/World/Mirror", (P, np.array([4]), np.array([0, 1, 2, 3]),
                                                      np.tile([0.0, 1, 0], (4, 1))))
-    mat = UsdShade.Material.Define(stage, "/World/Looks/Mirror")
-    sh = UsdShade.Shader.Define(stage, "/World/Looks/Mirror/Surface")
-    sh.CreateIdAttr("UsdPreviewSurface")
-    sh.CreateInput("diffuseColor", Sdf.ValueTypeNames.Color3f).Set(Gf.Vec3f(1, 1, 1))
-    sh.CreateInput("metallic", Sdf.ValueTypeNames.Float).Set(1.0)
-    sh.CreateInput("roughness", Sdf.ValueTypeNames.Float).Set(0.0)
-    mat.CreateSurfaceOutput().ConnectToSource(sh.ConnectableAPI(), "surface")
-    UsdShade.MaterialBindingAPI.Apply(floor.GetPrim()).Bind(mat)
+    bind_preview_surface(stage, floor, "/World/Looks/Mirror", (1, 1, 1), metallic=1.0, roughness=0.0)
     define_mesh(stage, "/World/Ball", uv_sphere(128, 64, radius=_BALL[1]), albedo=(0.25, 0.25, 0.25),
                 translate=tuple(_BALL[0]))
     define_dome(stage, "/World/Dome", None)
@@ -817,10 +808,16 @@ def test_the_suns_share_of_a_glossy_reflection_is_shadowed_where_the_sun_is(tmp_
     keeps it (the ball's visible fraction alone would have dimmed neither)."""
     import io
 
-    from pxr import Gf, Sdf, UsdShade
-
     from pipeline.run import RunOptions, run
-    from samples.make_samples import SUN_DIRECTION, define_dome, define_mesh, new_stage, sky_with_sun, uv_sphere
+    from samples.make_samples import (
+        SUN_DIRECTION,
+        bind_preview_surface,
+        define_dome,
+        define_mesh,
+        new_stage,
+        sky_with_sun,
+        uv_sphere,
+    )
     from stages.envmap.ladder import build_ladder
 
     sky = tmp_path / "sky.exr"
@@ -838,14 +835,7 @@ def test_the_suns_share_of_a_glossy_reflection_is_shadowed_where_the_sun_is(tmp_
         if np.dot(np.cross(P[1] - P[0], P[2] - P[0]), n) < 0:
             P = P[::-1]
         plane = define_mesh(stage, "/World/Plane", (P, np.array([4]), np.array([0, 1, 2, 3]), np.tile(n, (4, 1))))
-        mat = UsdShade.Material.Define(stage, "/World/Looks/Metal")
-        sh = UsdShade.Shader.Define(stage, "/World/Looks/Metal/Surface")
-        sh.CreateIdAttr("UsdPreviewSurface")
-        sh.CreateInput("diffuseColor", Sdf.ValueTypeNames.Color3f).Set(Gf.Vec3f(1, 1, 1))
-        sh.CreateInput("metallic", Sdf.ValueTypeNames.Float).Set(1.0)
-        sh.CreateInput("roughness", Sdf.ValueTypeNames.Float).Set(0.3)
-        mat.CreateSurfaceOutput().ConnectToSource(sh.ConnectableAPI(), "surface")
-        UsdShade.MaterialBindingAPI.Apply(plane.GetPrim()).Bind(mat)
+        bind_preview_surface(stage, plane, "/World/Looks/Metal", (1, 1, 1), metallic=1.0, roughness=0.3)
         if ball:
             pts, counts, idx, nrm = uv_sphere(48, 24, 0.3)
             define_mesh(stage, "/World/Ball", (pts + 1.2 * sun, counts, idx, nrm), albedo=(0.5, 0.5, 0.5))
