@@ -95,6 +95,7 @@ def scene_shapes(mit, meshes, shadings, materials: dict, working_space: str, k_o
     mesh's st as Mitsuba UVs, t flipped: Mitsuba's image rows run down). A partial opacity
     is not converted: Mitsuba's ``direct`` integrator does not continue a camera ray through
     a ``mask``."""
+    from stages.gl.render import texture_st
     from validation import specular as spec_check
 
     out = {}
@@ -111,10 +112,7 @@ def scene_shapes(mit, meshes, shadings, materials: dict, working_space: str, k_o
         textured = spec is not None and spec.texture is not None and spec.st is not None
         albedo = mat.albedo_texture if per_pixel and not principled else None
         base = None if albedo is None else albedo_bitmap(mit, albedo, working_space)
-        # one st for every texture of the look, as the renderer's (Renderer._st_source)
-        st = (albedo.st, albedo.st_interpolation) if albedo is not None else \
-            (spec.st, spec.st_interpolation) if textured else \
-            (nmap.st, nmap.st_interpolation) if nmap is not None else None
+        st = texture_st(mat, albedo is not None, textured, per_pixel)  # one st for all, as the renderer's
         if st is None:
             P, N, R = mesh_triangles(m, s, mat, k_of(m), working_space)
             uv = None

@@ -111,6 +111,22 @@ def corner_visibility(mesh, shading, k: int, time=None) -> np.ndarray:
     return values[_corner_map(mesh, pv.interpolation, pv.indices)].reshape(-1, 1)
 
 
+def texture_st(material, albedo: bool, specular: bool, normal: bool) -> tuple | None:
+    """(st, interpolation) that every texture of ``material`` is sampled at per fragment: its
+    albedo texture's, else its specular texture's, else its normal map's, each counted only
+    where asked for (``albedo``, ``specular``, ``normal``); None without any."""
+    tex = material.albedo_texture if albedo else None
+    if tex is not None:
+        return tex.st, tex.st_interpolation
+    spec = material.specular if specular else None
+    if spec is not None and spec.texture is not None:
+        return spec.st, spec.st_interpolation
+    nmap = material.normal_map if normal else None
+    if nmap is not None:
+        return nmap.st, nmap.st_interpolation
+    return None
+
+
 def corner_tangents(mesh, pos: np.ndarray, normals: np.ndarray, st: np.ndarray) -> np.ndarray:
     """Per face-vertex corner the tangent frame a normal map is laid along: (n_fv, 4), the
     unit tangent (the direction of increasing s, ``dP/ds`` of the triangles around the
@@ -511,18 +527,8 @@ class Renderer:
 
     def _st_source(self, material):
         """The texture coordinates a per-pixel frame samples this material's textures at."""
-        if self.shading != "pixel":
-            return None
-        tex = material.albedo_texture
-        if tex is not None:
-            return tex.st, tex.st_interpolation
-        spec = material.specular if self.specular_maps is not None else None
-        if spec is not None and spec.texture is not None:
-            return spec.st, spec.st_interpolation
-        nmap = self._normal_map(material)
-        if nmap is not None:
-            return nmap.st, nmap.st_interpolation
-        return None
+        pixel = self.shading == "pixel"
+        return texture_st(material, pixel, pixel and self.specular_maps is not None, pixel)
 
     def _normal_map(self, material):
         """The material's normal map a pixel render perturbs the shading normal by, or None."""
