@@ -22,7 +22,7 @@ from __future__ import annotations
 import numpy as np
 
 _REGISTERED: set = set()
-_MATERIALS: dict = {}  # id -> (F0 (3,), alpha, (A, B) table row): what a BSDF instance reads
+_MATERIALS: dict = {}  # id -> (F0 (3,), perceptual roughness, the split-sum table): what a BSDF instance reads
 
 
 def register(mit) -> None:
@@ -35,13 +35,12 @@ def register(mit) -> None:
         def __init__(self, props):
             mi.BSDF.__init__(self, props)
             self.base = props["base_color"]  # ρ per vertex (a mesh_attribute texture)
-            f0, self.alpha, table = _MATERIALS[int(props["material_id"])]
-            # table: (A, B) at n·v cell centres (n, 2) for a constant roughness, or the whole
-            # split-sum table (n, n, 2: n·v by roughness) where the roughness is textured
+            f0, rough, table = _MATERIALS[int(props["material_id"])]  # table: the split sum's (n, n, 2)
             self.textured = "f0_texture" in props
             if self.textured:
                 self.f0_tex, self.rough_tex = props["f0_texture"], props["roughness_texture"]
-            self.f0 = mi.Color3f(*[float(x) for x in f0])
+            self.f0, self.rough = mi.Color3f(*[float(x) for x in f0]), mi.Float(rough)
+            self.alpha = float(max(rough * rough, 1e-4))
             self.n = len(table)
             self.A = mi.Float(np.ascontiguousarray(table[..., 0]).reshape(-1))
             self.B = mi.Float(np.ascontiguousarray(table[..., 1]).reshape(-1))
@@ -51,24 +50,22 @@ def register(mit) -> None:
             self.m_flags = self.m_components[0] | self.m_components[1]
 
         def _lobe(self, si):
-            """(F0, the GGX distribution, the perceptual roughness or None) at ``si``: the
-            material's constants, or its texture's texels (bilinear, as the renderer's)."""
+            """(F0, the GGX distribution, the perceptual roughness) at ``si``: the material's
+            constants, or its texture's texels (bilinear, as the renderer's)."""
             if not self.textured:
-                return self.f0, self.distr, None
+                return self.f0, self.distr, self.rough
             f0 = self.f0_tex.eval(si)
             r = dr.clip(self.rough_tex.eval_1(si), 0.0, 1.0)
             return f0, mi.MicrofacetDistribution(mi.MicrofacetType.GGX, dr.maximum(r * r, 1e-4), True), r
 
-        def _ab(self, cos_v, r=None):
+        def _ab(self, cos_v, r):
+            """(A, B) of the split-sum table, bilinear at (n·v, roughness) and clamped to its cell
+            centres: ladder.table_lookup in Dr.Jit."""
             n = self.n
             x = dr.clip(cos_v * n - 0.5, 0.0, n - 1.0)
             i0 = mi.UInt32(dr.minimum(dr.floor(x), n - 2))
             f = x - mi.Float(i0)
-            if r is None:
-                A = dr.lerp(dr.gather(mi.Float, self.A, i0), dr.gather(mi.Float, self.A, i0 + 1), f)
-                B = dr.lerp(dr.gather(mi.Float, self.B, i0), dr.gather(mi.Float, self.B, i0 + 1), f)
-                return A, B
-            y = dr.clip(r * n - 0.5, 0.0, n - 1.0)  # ladder.table_lookup in Dr.Jit
+            y = dr.clip(r * n - 0.5, 0.0, n - 1.0)
             j0 = mi.UInt32(dr.minimum(dr.floor(y), n - 2))
             g = y - mi.Float(j0)
 
@@ -147,24 +144,17 @@ def register(mit) -> None:
 
 def bsdf_dict(mit, f0, roughness: float, table: np.ndarray, texture: np.ndarray | None = None) -> dict:
     """The ``ibl_surface`` dict of one material (its ρ from the mesh's ``vertex_color``): F0,
-    α = roughness² and its row of the split-sum table (n·v by the material's roughness); or,
+    α = roughness² and the split-sum table (n·v by roughness) it reads at its roughness; or,
     with ``texture`` (the look's (H, W, 4) F0 rgb + roughness texels, st (0, 0) at the lower
     left of the image, rows in image order), both per texel through Mitsuba ``bitmap`` textures
-    (bilinear, repeating; the mesh's st as its UVs, t flipped) and the whole table."""
-    from stages.envmap.ladder import table_lookup
-
-    n = table.shape[0]
+    (bilinear, repeating; the mesh's st as its UVs, t flipped)."""
     key = len(_MATERIALS)
+    _MATERIALS[key] = (np.asarray(f0, float), float(roughness), np.asarray(table, float))
     out = {"type": "ibl_surface", "base_color": {"type": "mesh_attribute", "name": "vertex_color"},
            "material_id": key}
     if texture is not None:
-        _MATERIALS[key] = (np.asarray(f0, float), float(max(roughness * roughness, 1e-4)), np.asarray(table, float))
         img = np.asarray(texture, np.float32)  # image order (row 0 at the top): as Mitsuba reads it with t flipped
         for name, part in (("f0_texture", img[..., :3]), ("roughness_texture", img[..., 3:4])):
             out[name] = {"type": "bitmap", "bitmap": mit.mi.Bitmap(np.ascontiguousarray(part)), "raw": True,
                          "filter_type": "bilinear", "wrap_mode": "repeat"}
-        return out
-    nv = (np.arange(n) + 0.5) / n
-    A, B = table_lookup(table, nv, np.full(n, roughness))
-    _MATERIALS[key] = (np.asarray(f0, float), float(max(roughness * roughness, 1e-4)), np.stack([A, B], axis=1))
     return out
