@@ -154,7 +154,8 @@ class DomeSources:
     #: the first ``pixel`` cluster's texels: (rows, columns, their radiance above the split's
     #: threshold (m, 3)) of the dome's map, for its share of a pixel render's reflection
     sun_texels: tuple | None = None
-    #: per cluster, :func:`penumbra_directions` over its texels (n, 3), dome frame
+    #: per cluster, :func:`penumbra_directions` over its texels (n, 3), dome frame, for the
+    #: ``pixel`` clusters (the suns); None for the others
     penumbra: list = field(default_factory=list)
 
 
@@ -208,7 +209,8 @@ def split_dome(dome, order: int, size: tuple[int, int], min_share: float = 0.0) 
         k = clusters[pixel[0]].index
         sun_texels = (j[k], i[k], excess[j[k], i[k]].astype(np.float32))
     Hm, Wm = L.shape[:2]
-    pen = [penumbra_directions(j[c.index], i[c.index], P[c.index], Wm, Hm) for c in clusters]
+    pen = [penumbra_directions(j[c.index], i[c.index], P[c.index], Wm, Hm) if k in pixel else None
+           for k, c in enumerate(clusters)]
     return DomeSources(dirs_c, maps, rest_lm, float(np.max(held / np.maximum(total, 1e-300))), pixel, sun_texels,
                        pen)
 
@@ -286,11 +288,12 @@ def cast_shadows(vis, domes, order: int, size: tuple[int, int], ctx, min_share: 
         if len(domes) == 1 and ti is not None and vis.gathers[ti].contacts is not None:
             out.contacts[len(per_time)] = _contact_shadows(occl, vis.gathers[ti].contacts, vis.topology, per_dome[0],
                                                            world_dirs[0])
-        if len(domes) == 1 and dome_sources[0].penumbra:
+        if len(domes) == 1 and dome_sources[0].pixel:  # a sun: its penumbra
             j = time_index(domes[0].times, t)
-            samples = [S @ np.linalg.inv(domes[0].world_to_dome[j]) for S in dome_sources[0].penumbra]
-            samples = [S / np.maximum(np.linalg.norm(S, axis=1, keepdims=True), 1e-30) for S in samples]
-            samples = [S if c in dome_sources[0].pixel else None for c, S in enumerate(samples)]
+            to_world = np.linalg.inv(domes[0].world_to_dome[j])
+            samples = [None if S is None else S @ to_world for S in dome_sources[0].penumbra]
+            samples = [None if S is None else S / np.maximum(np.linalg.norm(S, axis=1, keepdims=True), 1e-30)
+                       for S in samples]
             q = np.round(P / max(occl.diagonal * PLACE, 1e-30)).astype(np.int64)  # (a hash: a collision only refines more)
             place = (q[:, 0] * 73856093) ^ (q[:, 1] * 19349663) ^ (q[:, 2] * 83492791)
             per_dome[0], refined = penumbra(occl, O, N, ok, per_dome[0], edges, bounds, samples, world_dirs[0], place)
