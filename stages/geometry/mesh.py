@@ -7,6 +7,8 @@ leftHanded, polygons fanned from their first vertex.
 
 from __future__ import annotations
 
+import weakref
+
 import numpy as np
 
 
@@ -326,9 +328,24 @@ def element_geometric_normals(mesh, k: int = 0) -> np.ndarray:
     return element_frames(mesh, k)[2]
 
 
+#: element_edges per mesh object, made once: the shadows stage's penumbrae and the shade
+#: stage's rings ask for the same meshes' (a mesh's topology does not change once read).
+_EDGES: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
 def element_edges(mesh) -> tuple[np.ndarray, np.ndarray]:
     """The distinct pairs of normal elements that share a face edge of ``mesh``: (lo, hi)
-    (e,) int64 each, lo < hi."""
+    (e,) int64 each, lo < hi (made once per mesh object)."""
+    got = _EDGES.get(mesh)
+    if got is None:
+        got = _element_edges(mesh)
+        for a in got:
+            a.setflags(write=False)  # shared by every caller
+        _EDGES[mesh] = got
+    return got
+
+
+def _element_edges(mesh) -> tuple[np.ndarray, np.ndarray]:
     from stages.common.keys import unique_keys
 
     n = len(mesh.local_normals[0])

@@ -68,15 +68,13 @@ def penumbra_directions(j: np.ndarray, i: np.ndarray, P: np.ndarray, W: int, H: 
 
 
 class _LazyEdges:
-    """``element_edges`` of each mesh, made when :func:`penumbra` first asks for it."""
+    """``element_edges`` of each mesh, made only when :func:`penumbra` asks for it."""
 
     def __init__(self, meshes):
-        self.meshes, self.made = meshes, {}
+        self.meshes = meshes
 
     def __getitem__(self, i: int):
-        if i not in self.made:
-            self.made[i] = element_edges(self.meshes[i])
-        return self.made[i]
+        return element_edges(self.meshes[i])
 
 
 def penumbra(occl, O: np.ndarray, N: np.ndarray, ok: np.ndarray, V: np.ndarray, edges: list, bounds: np.ndarray,
