@@ -310,3 +310,57 @@ def test_element_frames_equal_the_numpy_bincounts(rng, interpolation):
     bad = MeshData(**{**mesh.__dict__, "face_indices": np.where(idx == 10, 12, idx)})
     with pytest.raises(ValueError, match="out of range"):
         element_frames(bad, 0, 0.0)
+
+
+def test_contact_segments_and_finish_equal_the_numpy_computation(rng):
+    """stages.lighting.bounce.contact_mask's compiled halves against the numpy they replaced:
+    the segments from each contact ray's origin to its corners' elements, lifted off their
+    surface by the occluders' epsilon (float64, then float32), and from their traced answers the
+    mask bits and the kept rays' records (front faces with some weight left, weights summing
+    to 1); out-of-range indices raise."""
+    m, n, C, R, F, diag = 40, 25, 30, 20, 12, 7.5
+    O = rng.normal(size=(m, 3)).astype(np.float32)
+    D = rng.normal(size=(m, 3)).astype(np.float32)
+    D /= np.linalg.norm(D, axis=1, keepdims=True)
+    t = rng.uniform(0.1, 2, m).astype(np.float32)
+    prim = rng.integers(0, F, m).astype(np.int32)
+    tri_normal = rng.normal(size=(F, 3)).astype(np.float32)
+    k = np.sort(rng.choice(m, n, replace=False)).astype(np.int64)
+    c = rng.integers(0, C, (n, 3)).astype(np.int64)
+    bary = rng.uniform(0, 1, (n, 3)).astype(np.float32)
+    element = rng.integers(0, R, C).astype(np.int64)
+    pos, nrm = rng.normal(size=(R, 3)) * 3, rng.normal(size=(R, 3))
+    ok = (rng.uniform(size=C) > 0.3).astype(np.uint8)
+    sO, sD = np.empty((3 * n, 3), np.float32), np.empty((3 * n, 3), np.float32)
+    st, zero = np.empty(3 * n, np.float32), np.empty(3 * n, np.uint8)
+    native.contact_segments(k, c, O, element, pos, nrm, diag, sO, sD, st, zero)
+    e = element[c]
+    eps = 1e-5 * diag + 2e-6 * np.abs(pos[e].reshape(-1, 3)).max(axis=1).reshape(n, 3)
+    d = (pos[e] + eps[..., None] * nrm[e] - np.repeat(O.astype(np.float64)[k][:, None], 3, axis=1)).reshape(-1, 3)
+    length = np.linalg.norm(d, axis=1)
+    assert np.array_equal(sO, np.repeat(O[k], 3, axis=0))
+    assert np.allclose(sD, d / length[:, None], atol=1e-7) and np.allclose(st, length * 0.999, rtol=1e-7)
+    assert not zero.any()
+    hit = np.where(rng.uniform(size=3 * n) < 0.4, 0, -1).astype(np.int32)
+    mask = np.zeros(m, np.uint8)
+    out = (np.empty(n, np.int32), np.empty((n, 3), np.float32), np.empty((n, 3), np.float32),
+           np.empty((n, 3), np.int64), np.empty((n, 3), np.float32))
+    kept = native.contact_finish(hit, zero, k, c, bary, ok, O, D, t, prim, tri_normal, mask, *out)
+    seen = (hit == -1).reshape(n, 3)
+    want = np.full(m, 7, np.uint8)
+    want[k] = (seen * [1, 2, 4]).sum(axis=1)
+    assert np.array_equal(mask, want)
+    w = bary * (seen & (ok[c] > 0))
+    keep = ((D[k] * tri_normal[prim[k]]).sum(axis=1) <= 0) & (w.sum(axis=1) > 0)
+    assert 0 < kept == keep.sum() < n
+    assert np.array_equal(out[0][:kept], k[keep])
+    assert np.allclose(out[1][:kept], O[k][keep] + t[k][keep, None] * D[k][keep], atol=1e-6)
+    assert np.array_equal(out[2][:kept], tri_normal[prim[k]][keep]) and np.array_equal(out[3][:kept], c[keep])
+    assert np.allclose(out[4][:kept], w[keep] / w[keep].sum(axis=1, keepdims=True), atol=1e-7)
+    c[4, 2] = C  # a corner past the end
+    with pytest.raises(ValueError, match="out of range"):
+        native.contact_segments(k, c, O, element, pos, nrm, diag, sO, sD, st, zero)
+    with pytest.raises(ValueError, match="out of range"):
+        native.contact_finish(hit, zero, k, c, bary, ok, O, D, t, prim, tri_normal, mask, *out)
+    with pytest.raises(ValueError, match="inconsistent sizes"):
+        native.contact_segments(k, c[:-1], O, element, pos, nrm, diag, sO, sD, st, zero)

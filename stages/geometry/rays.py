@@ -258,19 +258,30 @@ def in_parts(occl: Occluders, idx: np.ndarray, K: int, one, counted: int | None 
     barrier between the steps and no batch-sized arrays joined on one thread. Returns
     ``(sel, one's result)`` per part, in order. ``counted``: the rays per receiver to count in
     :attr:`Occluders.rays` (``K`` by default; fewer where some were traced before)."""
+    return [(sel, r) for _, sel, r in in_parts_over(occl, [idx], K, lambda g, sel, scratch: one(sel, scratch),
+                                                        counted)]
+
+
+def in_parts_over(occl: Occluders, groups: list, K: int, one, counted: int | None = None) -> list[tuple]:
+    """:func:`in_parts` over several meshes' receiver indices ``groups`` at once, on one pool
+    (no barrier between the meshes, so small ones do not leave a core idle): ``one(g, sel,
+    scratch)`` for the parts ``sel`` of ``groups[g]``; returns ``(g, sel, result)`` per part,
+    in order."""
     import threading
 
     from stages.common.threads import Scratch
 
-    per_part = max(1, min(RAYS_PER_CALL // max(K, 1), -(-len(idx) // occl.threads)))
-    parts = [idx[a:a + per_part] for a in range(0, len(idx), per_part)]
-    occl.rays += len(idx) * (K if counted is None else counted)
+    total = sum(len(idx) for idx in groups)
+    per_part = max(1, min(RAYS_PER_CALL // max(K, 1), -(-total // occl.threads)))
+    parts = [(g, idx[a:a + per_part]) for g, idx in enumerate(groups) for a in range(0, len(idx), per_part)]
+    occl.rays += total * (K if counted is None else counted)
     local = threading.local()
 
-    def run(sel):
+    def run(part):
         if not hasattr(local, "scratch"):
             local.scratch = Scratch()
-        return sel, one(sel, local.scratch)
+        g, sel = part
+        return g, sel, one(g, sel, local.scratch)
 
     return _pooled(run, parts, occl.threads)
 

@@ -19,7 +19,7 @@
 #include <stdlib.h>
 #include <string.h>
 
-#define ABI 11
+#define ABI 12
 #define PI 3.14159265358979323846
 
 #if defined(__GNUC__) && defined(__x86_64__) && !defined(__clang__)
@@ -1481,6 +1481,172 @@ fail:
     return NULL;
 }
 
+PyDoc_STRVAR(contact_segments_doc,
+"contact_segments(rays, corners, O, corner_element, position, normal, diagonal, seg_O, seg_D, seg_t, zero)\n\n"
+"The segments from each contact ray's origin (O[rays], float32 (m, 3)) to the elements of the three\n"
+"corners it reads (corners, int64 (n, 3); their elements corner_element, int64), lifted off their\n"
+"surface by the occluders' epsilon (1e-5 diagonal + 2e-6 |p|inf) along the element's normal\n"
+"(position, normal float64 (R, 3)): unit directions to seg_D and origins to seg_O (float32 (3n, 3)),\n"
+"0.999 of their lengths to seg_t (float32 (3n,)), and zero (uint8 (3n,)) 1 where a length is below\n"
+"1e-12 (the corner is the origin's own element, seen). Computed in double as numpy would.");
+
+static PyObject *
+contact_segments(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    Py_buffer v[10] = {{0}};
+    if (nargs != 11) {
+        PyErr_SetString(PyExc_TypeError, "contact_segments takes 11 arguments");
+        return NULL;
+    }
+    const double diag = PyFloat_AsDouble(args[6]);
+    if (PyErr_Occurred())
+        return NULL;
+    if (arg(args[0], &v[0], 0, 8, "lq", "rays") || arg(args[1], &v[1], 0, 8, "lq", "corners") ||
+        arg(args[2], &v[2], 0, 4, "f", "O") || arg(args[3], &v[3], 0, 8, "lq", "corner_element") ||
+        arg(args[4], &v[4], 0, 8, "d", "position") || arg(args[5], &v[5], 0, 8, "d", "normal") ||
+        arg(args[7], &v[6], 1, 4, "f", "seg_O") || arg(args[8], &v[7], 1, 4, "f", "seg_D") ||
+        arg(args[9], &v[8], 1, 4, "f", "seg_t") || arg(args[10], &v[9], 1, 1, "B?", "zero"))
+        goto fail;
+    {
+        const Py_ssize_t n = count(&v[0]), m = count(&v[2]) / 3, C = count(&v[3]), R = count(&v[4]) / 3;
+        if (count(&v[1]) != 3 * n || count(&v[2]) != 3 * m || count(&v[5]) != 3 * R || count(&v[6]) != 9 * n ||
+            count(&v[7]) != 9 * n || count(&v[8]) != 3 * n || count(&v[9]) != 3 * n) {
+            PyErr_SetString(PyExc_ValueError, "contact_segments: inconsistent sizes");
+            goto fail;
+        }
+        const int64_t *rk = v[0].buf, *rc = v[1].buf, *ce = v[3].buf;
+        const float *O = v[2].buf;
+        const double *pos = v[4].buf, *nrm = v[5].buf;
+        float *sO = v[6].buf, *sD = v[7].buf, *st = v[8].buf;
+        uint8_t *zero = v[9].buf;
+        int bad = 0;
+        Py_BEGIN_ALLOW_THREADS
+        for (Py_ssize_t i = 0; i < n && !bad; i++) {
+            const int64_t k = rk[i];
+            if (k < 0 || k >= m) { bad = 1; break; }
+            const double o[3] = {O[3 * k], O[3 * k + 1], O[3 * k + 2]};
+            for (int j = 0; j < 3; j++) {
+                const int64_t c = rc[3 * i + j];
+                if (c < 0 || c >= C || ce[c] < 0 || ce[c] >= R) { bad = 1; break; }
+                const double *p = pos + 3 * ce[c], *q = nrm + 3 * ce[c];
+                const double inf = fmax(fmax(fabs(p[0]), fabs(p[1])), fabs(p[2]));
+                const double eps = 1e-5 * diag + 2e-6 * inf;
+                double d[3];
+                for (int a = 0; a < 3; a++)
+                    d[a] = (p[a] + eps * q[a]) - o[a];
+                const double len = sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]);
+                const double inv = len > 1e-30 ? len : 1e-30;
+                const Py_ssize_t s = 3 * i + j;
+                for (int a = 0; a < 3; a++)
+                    sO[3 * s + a] = (float)o[a], sD[3 * s + a] = (float)(d[a] / inv);
+                st[s] = (float)(len * 0.999);
+                zero[s] = len < 1e-12;
+            }
+        }
+        Py_END_ALLOW_THREADS
+        if (bad) {
+            PyErr_SetString(PyExc_ValueError, "contact_segments: a ray, corner or element index out of range");
+            goto fail;
+        }
+    }
+    release(v, 10);
+    Py_RETURN_NONE;
+fail:
+    release(v, 10);
+    return NULL;
+}
+
+PyDoc_STRVAR(contact_finish_doc,
+"contact_finish(hit, zero, rays, corners, weights, corner_ok, O, D, t, prim, tri_normal, mask,\n"
+"               out_ray, out_pos, out_normal, out_corners, out_weights) -> kept\n\n"
+"From the traced contact_segments (hit int32 (3n,): -1 where free; zero uint8 (3n,)): mask (uint8\n"
+"(m,)) 7 (every corner) for the batch's rays, the seen corners' bits (bit j: corner j) for the n\n"
+"contact rays; and the contact rays that read a front face (D . tri_normal[prim] <= 0) with some\n"
+"weight left (the barycentric weights of the seen, unburied corners), compacted: the ray's index\n"
+"(int32), its hit point O + t D and its triangle's normal (float32 (n, 3)), its corners (int64) and\n"
+"their weights normalised to sum 1 (float32). float32 arithmetic as numpy's; returns how many.");
+
+static PyObject *
+contact_finish(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    Py_buffer v[17] = {{0}};
+    if (nargs != 17) {
+        PyErr_SetString(PyExc_TypeError, "contact_finish takes 17 arguments");
+        return NULL;
+    }
+    if (arg(args[0], &v[0], 0, 4, "i", "hit") || arg(args[1], &v[1], 0, 1, "B?", "zero") ||
+        arg(args[2], &v[2], 0, 8, "lq", "rays") || arg(args[3], &v[3], 0, 8, "lq", "corners") ||
+        arg(args[4], &v[4], 0, 4, "f", "weights") || arg(args[5], &v[5], 0, 1, "B?", "corner_ok") ||
+        arg(args[6], &v[6], 0, 4, "f", "O") || arg(args[7], &v[7], 0, 4, "f", "D") ||
+        arg(args[8], &v[8], 0, 4, "f", "t") || arg(args[9], &v[9], 0, 4, "i", "prim") ||
+        arg(args[10], &v[10], 0, 4, "f", "tri_normal") || arg(args[11], &v[11], 1, 1, "B", "mask") ||
+        arg(args[12], &v[12], 1, 4, "i", "out_ray") || arg(args[13], &v[13], 1, 4, "f", "out_pos") ||
+        arg(args[14], &v[14], 1, 4, "f", "out_normal") || arg(args[15], &v[15], 1, 8, "lq", "out_corners") ||
+        arg(args[16], &v[16], 1, 4, "f", "out_weights"))
+        goto fail;
+    Py_ssize_t kept = 0;
+    {
+        const Py_ssize_t n = count(&v[2]), m = count(&v[8]), C = count(&v[5]), F = count(&v[10]) / 3;
+        if (count(&v[0]) != 3 * n || count(&v[1]) != 3 * n || count(&v[3]) != 3 * n || count(&v[4]) != 3 * n ||
+            count(&v[6]) != 3 * m || count(&v[7]) != 3 * m || count(&v[9]) != m || count(&v[11]) != m ||
+            count(&v[12]) < n || count(&v[13]) < 3 * n || count(&v[14]) < 3 * n || count(&v[15]) < 3 * n ||
+            count(&v[16]) < 3 * n) {
+            PyErr_SetString(PyExc_ValueError, "contact_finish: inconsistent sizes");
+            goto fail;
+        }
+        const int32_t *hit = v[0].buf, *prim = v[9].buf;
+        const uint8_t *zero = v[1].buf, *ok = v[5].buf;
+        const int64_t *rk = v[2].buf, *rc = v[3].buf;
+        const float *bw = v[4].buf, *O = v[6].buf, *D = v[7].buf, *T = v[8].buf, *tn = v[10].buf;
+        uint8_t *mask = v[11].buf;
+        int32_t *o_k = v[12].buf;
+        float *o_p = v[13].buf, *o_n = v[14].buf, *o_w = v[16].buf;
+        int64_t *o_c = v[15].buf;
+        int bad = 0;
+        Py_BEGIN_ALLOW_THREADS
+        memset(mask, 7, (size_t)m);
+        for (Py_ssize_t i = 0; i < n; i++) {
+            const int64_t k = rk[i];
+            if (k < 0 || k >= m || prim[k] < 0 || prim[k] >= F) { bad = 1; break; }
+            uint8_t bits = 0;
+            float w[3];
+            for (int j = 0; j < 3; j++) {
+                const int64_t c = rc[3 * i + j];
+                if (c < 0 || c >= C) { bad = 1; break; }
+                const int seen = hit[3 * i + j] == -1 || zero[3 * i + j];
+                bits |= (uint8_t)(seen << j);
+                w[j] = (seen && ok[c]) ? bw[3 * i + j] : 0.0f;
+            }
+            if (bad)
+                break;
+            mask[k] = bits;
+            const float *d = D + 3 * k, *q = tn + 3 * (Py_ssize_t)prim[k];
+            const float dot = d[0] * q[0] + d[1] * q[1] + d[2] * q[2];
+            const float sum = w[0] + w[1] + w[2];
+            if (!(dot <= 0.0f) || !(sum > 0.0f))
+                continue;
+            o_k[kept] = (int32_t)k;
+            for (int a = 0; a < 3; a++) {
+                o_p[3 * kept + a] = O[3 * k + a] + T[k] * d[a];
+                o_n[3 * kept + a] = q[a];
+                o_c[3 * kept + a] = rc[3 * i + a];
+                o_w[3 * kept + a] = w[a] / sum;
+            }
+            kept++;
+        }
+        Py_END_ALLOW_THREADS
+        if (bad) {
+            PyErr_SetString(PyExc_ValueError, "contact_finish: a ray, triangle or corner index out of range");
+            goto fail;
+        }
+    }
+    release(v, 17);
+    return PyLong_FromSsize_t(kept);
+fail:
+    release(v, 17);
+    return NULL;
+}
+
 static PyObject *
 gather_rows(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 {
@@ -2098,6 +2264,8 @@ static PyMethodDef methods[] = {
     {"fan_normals", (PyCFunction)(void (*)(void))fan_normals, METH_FASTCALL, fan_normals_doc},
     {"gather_rows", (PyCFunction)(void (*)(void))gather_rows, METH_FASTCALL, gather_rows_doc},
     {"contact_rays", (PyCFunction)(void (*)(void))contact_rays, METH_FASTCALL, contact_rays_doc},
+    {"contact_segments", (PyCFunction)(void (*)(void))contact_segments, METH_FASTCALL, contact_segments_doc},
+    {"contact_finish", (PyCFunction)(void (*)(void))contact_finish, METH_FASTCALL, contact_finish_doc},
     {"csr_apply", (PyCFunction)(void (*)(void))csr_apply, METH_FASTCALL, csr_apply_doc},
     {"atan2", (PyCFunction)(void (*)(void))atan2_f32, METH_FASTCALL, atan2_doc},
     {"shade_rows", (PyCFunction)(void (*)(void))shade_rows, METH_FASTCALL, shade_rows_doc},

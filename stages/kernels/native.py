@@ -22,7 +22,7 @@ from __future__ import annotations
 from stages.common.errors import IblError
 
 #: The ABI this module's callers expect of the extension (``ABI`` in stages/kernels/_native.c).
-ABI = 11
+ABI = 12
 
 try:
     from stages.kernels import _native
@@ -44,6 +44,8 @@ make_rays = _native.make_rays
 accumulate = _native.accumulate
 gather_rows = _native.gather_rows
 contact_rays = _native.contact_rays
+contact_segments = _native.contact_segments
+contact_finish = _native.contact_finish
 csr_apply = _native.csr_apply
 back_hits = _native.back_hits
 tri_frames = _native.tri_frames

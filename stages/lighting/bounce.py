@@ -278,26 +278,24 @@ def contact_mask(occl, O: np.ndarray, D: np.ndarray, prim, u, v, t, topo: Topolo
                             corner_ok, contacts.spacing, rays, corners, bary)
     if n == 0:
         return None, None
-    k, c = rays[:n].copy(), corners[:n].copy()
-    e = topo.corner_element[c]  # (n, 3)
-    target = contacts.position[e] + (occl.epsilon(contacts.position[e].reshape(-1, 3)).reshape(n, 3)[..., None]
-                                     * contacts.normal[e])
-    origin = np.repeat(np.asarray(O, np.float64)[k][:, None], 3, axis=1)
-    d = (target - origin).reshape(-1, 3)
-    length = np.linalg.norm(d, axis=1)
-    d /= np.maximum(length, 1e-30)[:, None]
-    seen = (occl.hits_once(origin.reshape(-1, 3), d, (length * 0.999).astype(np.float32)) == -1) | (length < 1e-12)
-    bits = (seen.reshape(n, 3) * np.array([1, 2, 4])).sum(axis=1).astype(np.uint8)
-    mask = np.full(m, 7, np.uint8)
-    mask[k] = bits
-    # as gather_rows reads them: front faces only, buried and unseen corners weightless
-    w = bary[:n] * (seen.reshape(n, 3) & (corner_ok[c] > 0))
-    Dk = np.asarray(D, np.float32)[k]
-    nrm = np.asarray(tri_normal, np.float32)[np.asarray(prim)[k]]
-    keep = ((Dk * nrm).sum(axis=1) <= 0) & (w.sum(axis=1) > 0)
-    w, k, c, Dk, nrm = w[keep], k[keep], c[keep], Dk[keep], nrm[keep]
-    pos = np.asarray(O, np.float32)[k] + np.asarray(t, np.float32)[k][:, None] * Dk
-    near = ContactHits(k.astype(np.int32), pos, nrm, c, (w / w.sum(axis=1, keepdims=True)).astype(np.float32), 0)
+    k, c, b = rays[:n], corners[:n], bary[:n]
+    O, D = np.ascontiguousarray(O, np.float32), np.ascontiguousarray(D, np.float32)
+    # the segments from each ray's origin to its corners' elements, lifted off their surface
+    seg_o, seg_d = (work_array(scratch, f"segment_{x}", (3 * n, 3), np.float32) for x in "od")
+    seg_t, zero = (work_array(scratch, f"segment_{x}", (3 * n,), dt) for x, dt in (("t", np.float32), ("zero", np.uint8)))
+    native.contact_segments(k, c, O, np.ascontiguousarray(topo.corner_element, np.int64),
+                            np.ascontiguousarray(contacts.position, np.float64),
+                            np.ascontiguousarray(contacts.normal, np.float64), occl.diagonal, seg_o, seg_d, seg_t, zero)
+    hit = occl.hits_once(seg_o, seg_d, seg_t, out=work_array(scratch, "segment_hit", (3 * n,), np.int32))
+    # the seen corners' bits, and the rays as gather_rows reads them: front faces only, buried
+    # and unseen corners weightless
+    mask = np.empty(m, np.uint8)
+    out_k, out_c = np.empty(n, np.int32), np.empty((n, 3), np.int64)
+    out_p, out_n, out_w = (np.empty((n, 3), np.float32) for _ in range(3))
+    kept = native.contact_finish(hit, zero, k, c, b, np.ascontiguousarray(corner_ok, np.uint8), O, D,
+                                 np.ascontiguousarray(t, np.float32), np.ascontiguousarray(prim, np.int32),
+                                 np.ascontiguousarray(tri_normal, np.float32), mask, out_k, out_p, out_n, out_c, out_w)
+    near = ContactHits(out_k[:kept], out_p[:kept], out_n[:kept], out_c[:kept], out_w[:kept], 0)
     return mask, near
 
 
@@ -381,22 +379,28 @@ class FirstHits:
     back: np.ndarray
 
 
-def first_hits(occl, receivers, tri_normal: np.ndarray, u0: np.ndarray, v0: np.ndarray) -> FirstHits:
-    """The closest hits of the gather rays (lattice ``u0``, ``v0``) of one mesh's
-    :func:`stages.geometry.rays.receivers` (P, N, G, receives), over the cores."""
+def first_hits(occl, receivers: list, tri_normal: np.ndarray, u0: np.ndarray, v0: np.ndarray) -> list[FirstHits]:
+    """The closest hits of the gather rays (lattice ``u0``, ``v0``) of each mesh's
+    :func:`stages.geometry.rays.receivers` (P, N, G, receives) in ``receivers``, over the cores
+    (every mesh's parts on one pool)."""
     from stages.geometry import rays as rays_mod
     from stages.kernels import native
     from stages.kernels import rays as rays_kernel
 
-    P, N, Gn, ok = receivers
-    n, G = len(P), len(u0)
-    out = FirstHits(np.full((n, G), -1, np.int32), np.zeros((n, G), np.float32), np.zeros((n, G), np.float32),
-                    np.full((n, G), np.inf, np.float32), np.zeros(n, np.float32))
-    eps = occl.epsilon(P)
+    G = len(u0)
+    outs, eps = [], []
+    for P, _, _, _ in receivers:
+        n = len(P)
+        outs.append(FirstHits(np.full((n, G), -1, np.int32), np.zeros((n, G), np.float32),
+                              np.zeros((n, G), np.float32), np.full((n, G), np.inf, np.float32),
+                              np.zeros(n, np.float32)))
+        eps.append(occl.epsilon(P))
     tn = np.ascontiguousarray(tri_normal, np.float32)
 
-    def one(sel, scratch):
-        O, D = rays_kernel.make_rays(P[sel], N[sel], Gn[sel], eps[sel], sel, u0, v0, rays_mod.R2, threads=False,
+    def one(g, sel, scratch):
+        P, N, Gn, _ = receivers[g]
+        out = outs[g]
+        O, D = rays_kernel.make_rays(P[sel], N[sel], Gn[sel], eps[g][sel], sel, u0, v0, rays_mod.R2, threads=False,
                                      scratch=scratch)
         hit, hu, hv, ht = occl.closest_once(O, D, scratch=scratch, distances=True)
         out.prim[sel], out.u[sel] = hit.reshape(-1, G), hu.reshape(-1, G)
@@ -405,8 +409,8 @@ def first_hits(occl, receivers, tri_normal: np.ndarray, u0: np.ndarray, v0: np.n
         native.back_hits(hit, D, tn, G, count, 0, len(sel))
         out.back[sel] = count / G
 
-    rays_mod.in_parts(occl, np.nonzero(ok)[0], G, one)
-    return out
+    rays_mod.in_parts_over(occl, [np.nonzero(r[3])[0] for r in receivers], G, one)
+    return outs
 
 
 def stack_rows(rows: list, n: int, corners: int) -> Sparse:

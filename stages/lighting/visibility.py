@@ -140,7 +140,7 @@ def trace_mesh(occl: rays_mod.Occluders, mesh, k: int, K: int, order: int | None
             contacts = None
         u0, v0, gk = lat if lat is not None else (*rays_mod.lattice(K), K)
         if first is None:
-            first = bounce.first_hits(occl, (P, N, G, ok), tn, u0[:gk], v0[:gk])
+            first = bounce.first_hits(occl, [(P, N, G, ok)], tn, u0[:gk], v0[:gk])[0]
 
     def one(sel, scratch):
         O, D = rays_kernel.make_rays(P[sel], N[sel], G[sel], eps[sel], sel, u0, v0, rays_mod.R2, threads=False,
@@ -264,7 +264,7 @@ def trace_scene(scene, model: str, rays: int, order: int, ctx, bounces: int | st
             # the gather's rays (every ray, or every s-th past the budget) as closest hits first:
             # their back-face share finds the buried points, whose corners hold no light
             lattice = bounce.ray_order(rays, vis.gather_stride)
-            first = [bounce.first_hits(occl, r, tn, lattice[0][:lattice[2]], lattice[1][:lattice[2]]) for r in rec]
+            first = bounce.first_hits(occl, rec, tn, lattice[0][:lattice[2]], lattice[1][:lattice[2]])
             buried = np.concatenate([f.back for f in first]) > bounce.BURIED_SHARE
             ok = (~buried[topo.corner_element]).astype(np.uint8)
             contacts = bounce.Contacts(spacing,
