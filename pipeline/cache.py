@@ -18,7 +18,9 @@ zipfile's import and a second CRC on every read.
 Every read is verified: the header must parse and match its CRC and hold the same key;
 each array must match its CRC and have only finite floating-point values, and the
 stage's decoder must accept the shapes. An array is read when the decoder (or later, the
-product) first asks for it, so a map a run never needs is never read (:class:`Arrays`).
+product) first asks for it, so a map a run never needs is never read (:class:`Arrays`);
+a codec whose decoder reads them all (``Codec.read_all``: the visibility stage's hundreds)
+has them read and verified on every core first.
 A bad entry is a miss with a warning naming the file, and the rebuilt result replaces it
 atomically (temporary file, then ``os.replace``), so a reader sees a whole entry or none
 and two runs writing the same key at once both succeed with identical content.
@@ -218,6 +220,20 @@ class Arrays(Mapping):
         None; an array it refuses is a bad entry like one that fails its CRC."""
         return self._loaded.pop(name) if name in self._loaded and check is None else self._load(name, check)
 
+    def read_all(self) -> None:
+        """Read (and verify) every array not read yet, on every core, largest first (reads and
+        CRCs release the GIL): for a decoder that reads them all. :class:`BadEntry` as
+        ``self[name]`` would raise it."""
+        names = sorted((n for n in self._specs if n not in self._loaded), key=lambda n: -self._layout(n)[3])
+        threads = min(os.cpu_count() or 1, len(names))
+        if threads < 2:
+            return
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(threads) as pool:
+            for name, a in zip(names, pool.map(self._load, names)):
+                self._loaded[name] = a
+
     def _load(self, name: str, check=None):
         if name not in self._specs:
             raise KeyError(name)
@@ -239,8 +255,10 @@ class Arrays(Mapping):
         a = np.empty(shape, dtype)
         try:
             with open(self.path, "rb") as f:
-                header = _read_header(f)[0]
-                if header != self._header:
+                # the same header bytes as the verified one (no second parse): the same entry
+                head = f.read(_PREFIX + len(self._header))
+                if head[_PREFIX:] != self._header or head[:len(MAGIC)] != MAGIC or \
+                        int.from_bytes(head[len(MAGIC):len(MAGIC) + 8], "little") != len(self._header):
                     raise BadEntry("it changed while it was read")
                 f.seek(offset, os.SEEK_CUR)
                 got = f.readinto(memoryview(a.reshape(-1).view(np.uint8))) if nbytes else 0
@@ -264,10 +282,11 @@ class Cache:
     def path(self, digest: str) -> Path:
         return self.root / digest[:2] / f"{digest}.ibc"
 
-    def get(self, digest: str, text: str, decode) -> object | None:
+    def get(self, digest: str, text: str, decode, read_all: bool = False) -> object | None:
         """(the decoded entry, its :class:`Arrays`), or None when there is none. Raises
         :class:`BadEntry` for an entry that fails verification (the arrays the decoder reads
-        are verified now; the rest when first used)."""
+        are verified now; the rest when first used). ``read_all``: every array is read first,
+        on every core (:meth:`Arrays.read_all`)."""
         if self.root is None:
             return None
         path = self.path(digest)
@@ -276,6 +295,8 @@ class Cache:
         stored, meta, arrays = read_entry(path)
         if stored != text:
             raise BadEntry("its key differs from the file name's")
+        if read_all:
+            arrays.read_all()
         try:
             return decode(arrays, meta), arrays
         except (ValueError, KeyError, TypeError) as exc:
@@ -372,7 +393,7 @@ class Cache:
 
         def read():
             try:
-                got = self.get(digest, text, codec.decode)
+                got = self.get(digest, text, codec.decode, codec.read_all)
             except BadEntry as exc:
                 warn(f"cache entry {self.path(digest)} is bad ({exc}); rebuilt")
                 return None

@@ -396,3 +396,36 @@ def test_an_entry_is_written_piece_by_piece_with_the_same_bytes(tmp_path):
     assert (tmp_path / "e.ibc").read_bytes() == encode_entry("key", {"m": 1}, arrays)
     text, meta, got = read_entry(tmp_path / "e.ibc")
     assert text == "key" and np.array_equal(got["W.data"], arrays["W.data"])
+
+
+def test_read_all_reads_every_array_on_the_cores_and_verifies_each(tmp_path):
+    """Arrays.read_all (a codec's ``read_all``: the visibility entry, hundreds of arrays) gives
+    the same arrays as reading them one by one; a flipped byte in any of them is its CRC's
+    BadEntry, and an entry replaced under the reader (another header) is refused."""
+    from pipeline.cache import BadEntry
+
+    rng = np.random.default_rng(3)
+    arrays = {f"{i}.a": rng.random((50 + i, 3)).astype(np.float32) for i in range(12)}
+    arrays["big"] = rng.random((4000, 9))
+    path = tmp_path / "e.ibc"
+    path.write_bytes(encode_entry("k", {}, arrays))
+    lazy = read_entry(path)[2]
+    lazy.read_all()
+    assert set(lazy._loaded) == set(arrays) and all(np.array_equal(lazy[k], a) for k, a in arrays.items())
+    b = bytearray(path.read_bytes())
+    b[-100] ^= 4  # a byte of the last array
+    path.write_bytes(bytes(b))
+    with pytest.raises(BadEntry, match="CRC"):
+        read_entry(path)[2].read_all()
+    lazy = read_entry(path)[2]
+    path.write_bytes(encode_entry("k", {"other": 1}, arrays))  # replaced after its header was read
+    with pytest.raises(BadEntry, match="changed while it was read"):
+        lazy.read_all()
+    # through Cache.fetch: a bad entry of a read_all codec is a warned miss, rebuilt
+    cache, warned = Cache(tmp_path / "c"), []
+    codec = Codec(lambda v: ({"x": v}, {}), lambda a, m: np.array(a["x"]), read_all=True)
+    cache.fetch("s", 1, {"k": 1}, lambda: np.arange(5.0), codec, warned.append)
+    entry = next((tmp_path / "c").rglob("*.ibc"))
+    _flip(entry, entry.stat().st_size - 30)
+    value, hit = cache.fetch("s", 1, {"k": 1}, lambda: np.arange(5.0), codec, warned.append)
+    assert not hit and np.array_equal(value, np.arange(5.0)) and "CRC" in warned[-1] and "rebuilt" in warned[-1]

@@ -36,6 +36,8 @@ class Codec:
 
     encode: Callable[[Any], tuple[dict, dict]]
     decode: Callable[[dict, dict], Any]
+    #: The decoder reads every array: the cache reads them all first, on every core.
+    read_all: bool = False
 
 
 class Context(Protocol):

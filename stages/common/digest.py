@@ -1,8 +1,11 @@
-"""Content hashes of input files, for cache keys (docs/stages.md, "The cache").
+"""Content hashes of input files and arrays, for cache keys (docs/stages.md, "The cache").
 
-``blake2b`` and ``sha256`` are hashlib's own constructors, taken from the interpreter's
-built-in modules that hashlib falls back to: importing hashlib initialises OpenSSL (a few ms
-of every process) for digests these modules compute just as fast.
+``blake2b`` is hashlib's own constructor, taken from the interpreter's built-in module that
+hashlib falls back to: importing hashlib initialises OpenSSL (a few ms) for a digest that
+module computes as fast. ``sha256`` is OpenSSL's (hashlib's), imported on first use: it
+uses the CPU's SHA instructions where there are some, and the keys hash tens of megabytes
+of geometry (the built-in module is several times slower at that; the import costs a
+few ms once, in a process that hashes, never in ``--help``).
 """
 
 from __future__ import annotations
@@ -11,13 +14,18 @@ try:
     from _blake2 import blake2b
 except ImportError:  # an interpreter built without it
     from hashlib import blake2b
-try:
-    from _sha2 import sha256  # Python >= 3.12
-except ImportError:
-    try:
-        from _sha256 import sha256
-    except ImportError:
-        from hashlib import sha256
+
+_SHA256 = []  # [hashlib.sha256] once imported
+
+
+def sha256(data=b""):
+    """A new sha256 hash object (hashlib's, OpenSSL's), fed ``data``."""
+    if not _SHA256:
+        import hashlib
+
+        _SHA256.append(hashlib.sha256)
+    return _SHA256[0](data)
+
 
 __all__ = ["blake2b", "file_digest", "sha256"]
 

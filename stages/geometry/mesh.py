@@ -45,6 +45,20 @@ def row_norms(a: np.ndarray) -> np.ndarray:
     return np.sqrt(np.einsum("ij,ij->i", a, a))
 
 
+def column_bounds(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each column's minimum and maximum of (n, k) ``a`` (n > 0): ``a.min(axis=0)``,
+    ``a.max(axis=0)``, a column at a time (numpy's reduction over a short row is about 10x
+    slower on (n, 3) points)."""
+    return (np.array([a[:, j].min() for j in range(a.shape[1])], a.dtype),
+            np.array([a[:, j].max() for j in range(a.shape[1])], a.dtype))
+
+
+def row_abs_max(a: np.ndarray) -> np.ndarray:
+    """``np.abs(a).max(axis=1)`` of (n, 3) ``a`` as the columns' elementwise maxima (the same
+    values, without the reduction over a short axis)."""
+    return np.maximum(np.maximum(np.abs(a[:, 0]), np.abs(a[:, 1])), np.abs(a[:, 2]))
+
+
 def world_normals(local: np.ndarray, l2w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Unit world normals (n, 3) and a mask of the zero-length (or non-finite) ones, which
     are set to +Y (any direction: callers give them no light)."""
@@ -346,8 +360,6 @@ def element_edges(mesh) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _element_edges(mesh) -> tuple[np.ndarray, np.ndarray]:
-    from stages.common.keys import unique_keys
-
     n = len(mesh.local_normals[0])
     emap = element_map(mesh)
     counts = np.asarray(mesh.face_counts, np.int64)
@@ -356,5 +368,7 @@ def _element_edges(mesh) -> tuple[np.ndarray, np.ndarray]:
     local = np.arange(len(emap)) - starts[face]
     a, b = emap, emap[starts[face] + (local + 1) % counts[face]]
     keep = a != b
-    edge = unique_keys(np.minimum(a[keep], b[keep]).astype(np.int64) * n + np.maximum(a[keep], b[keep]))[0]
+    edge = np.sort(np.minimum(a[keep], b[keep]).astype(np.int64) * n + np.maximum(a[keep], b[keep]))
+    if len(edge):  # distinct, ascending (a sort: several times faster than unique_keys' argsort)
+        edge = edge[np.concatenate([[True], edge[1:] != edge[:-1]])]
     return edge // n, edge % n

@@ -30,6 +30,7 @@ Unreasonable Effectiveness of Quasirandom Sequences* (2018, the R2 sequence).
 from __future__ import annotations
 
 import os
+import weakref
 
 import numpy as np
 
@@ -37,8 +38,10 @@ from stages.common.digest import sha256
 from stages.common.errors import IblError
 from stages.geometry.mesh import (
     INSET,
+    column_bounds,
     element_frames,
     fan_triangles,
+    row_abs_max,
     world_normals,
     world_points,
 )
@@ -125,7 +128,7 @@ class Occluders:
 
     def __init__(self, verts: np.ndarray, tris: np.ndarray, native: bool | None = None):
         self.verts, self.tris = verts, tris
-        lo, hi = (verts.min(axis=0), verts.max(axis=0)) if len(verts) else (np.zeros(3), np.zeros(3))
+        lo, hi = column_bounds(verts) if len(verts) else (np.zeros(3), np.zeros(3))
         self.diagonal = float(np.linalg.norm(hi - lo))
         self.native = native_embree() if native is None else (native and native_embree())
         self._scene = None
@@ -146,7 +149,7 @@ class Occluders:
 
     def epsilon(self, P: np.ndarray) -> np.ndarray:
         """The origin offset at points ``P`` (n, 3) (module docstring)."""
-        return 1e-5 * self.diagonal + 2e-6 * np.abs(P).max(axis=1)
+        return 1e-5 * self.diagonal + 2e-6 * row_abs_max(P)
 
     def origins(self, P: np.ndarray, G: np.ndarray) -> np.ndarray:
         """Ray origins for receivers ``P`` with geometric normals ``G`` (each (n, 3)): ``P + eps G``."""
@@ -286,16 +289,30 @@ def in_parts_over(occl: Occluders, groups: list, K: int, one, counted: int | Non
     return _pooled(run, parts, occl.threads)
 
 
+#: receivers per mesh object and time index, made once: the visibility stage (its rays), the
+#: shadows stage (its sun rays) and the probes ask for the same meshes' (a mesh read does not
+#: change).
+_RECEIVERS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
 def receivers(mesh, k: int = 0):
     """Per irradiance element at time index ``k``: world position P (n, 3) (moved
     :data:`stages.geometry.mesh.INSET` into its faces), unit shading normal N, geometric normal
-    G oriented to N's side, and whether it receives (used by a face, with a normal)."""
-    P, count, G = element_frames(mesh, k, INSET)
-    N, bad = world_normals(mesh.local_normals[k], mesh.l2w[k])
-    flat = ~(G != 0).any(axis=1)
-    G[flat] = N[flat]
-    G *= np.where((G * N).sum(axis=1) < 0, -1.0, 1.0)[:, None]
-    return P, N, G, (count > 0) & ~bad
+    G oriented to N's side, and whether it receives (used by a face, with a normal). Made once
+    per mesh object and time, read-only arrays."""
+    per_time = _RECEIVERS.setdefault(mesh, {})
+    got = per_time.get(k)
+    if got is None:
+        P, count, G = element_frames(mesh, k, INSET)
+        N, bad = world_normals(mesh.local_normals[k], mesh.l2w[k])
+        flat = ~(G != 0).any(axis=1)
+        G[flat] = N[flat]
+        G *= np.where((G * N).sum(axis=1) < 0, -1.0, 1.0)[:, None]
+        got = (P, N, G, (count > 0) & ~bad)
+        for a in got:
+            a.setflags(write=False)  # shared by every caller
+        per_time[k] = got
+    return got
 
 
 def lattice(K: int) -> tuple[np.ndarray, np.ndarray]:

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from stages.geometry.mesh import element_map, fan_triangles, row_norms, world_points
+from stages.geometry.mesh import column_bounds, element_map, fan_triangles, row_norms, world_points
 
 #: The finest grid a triangle gets (2145 points, 4096 sub-triangles).
 MAX_LEVEL = 64
@@ -73,7 +73,7 @@ def _longest_edges(mesh, P: np.ndarray | None = None) -> np.ndarray:
     P = world_points(mesh, 0) if P is None else P
     if not len(i0):
         return np.zeros(0)
-    a, b, c = P[i0], P[i1], P[i2]
+    a, b, c = (np.take(P, i, axis=0) for i in (i0, i1, i2))  # (take: faster than fancy indexing)
     return np.maximum(np.maximum(row_norms(a - b), row_norms(b - c)), row_norms(c - a))
 
 
@@ -150,8 +150,9 @@ def scene_target(meshes, points: list | None = None) -> float:
     P = [p for m, p in zip(meshes, points) if m.n_points]
     if not P:
         return np.inf
-    P = np.concatenate(P)
-    return float(np.linalg.norm(P.max(axis=0) - P.min(axis=0))) * TARGET_SHARE
+    bounds = [column_bounds(p) for p in P]
+    lo, hi = np.min([b[0] for b in bounds], axis=0), np.max([b[1] for b in bounds], axis=0)
+    return float(np.linalg.norm(hi - lo)) * TARGET_SHARE
 
 
 def source_albedo(src: Sources, parent_rho: np.ndarray) -> np.ndarray:

@@ -257,7 +257,8 @@ def cast_shadows(vis, domes, order: int, size: tuple[int, int], ctx, min_share: 
     per_time = []
     edges = _LazyEdges(meshes) if len(domes) == 1 else []
     for t in ctx.progress(times, "shadows"):
-        verts, tris = rays_mod.world_triangles(blockers, lambda m, t=t: time_index(m.times, t))
+        got = vis.triangles.get(t) if vis.occluders else None  # (the visibility stage's: the same occluders)
+        verts, tris = got if got is not None else rays_mod.world_triangles(blockers, lambda m, t=t: time_index(m.times, t))
         occl = rays_mod.Occluders(verts, tris)
         traced: dict = {}  # direction (rounded) -> its shadow rays' answer, shared by the lights
         # Every mesh's receivers in one batch: one Embree call per cluster, not per mesh.

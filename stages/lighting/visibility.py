@@ -92,6 +92,10 @@ class Visibility:
     #: With bounces: the gather reads every ``gather_stride``-th ray (``bounce.gather_stride``:
     #: 1 within the closest-hit budget), its indirect E then filtered over each receiver's ring.
     gather_stride: int = 1
+    #: Per traced time, the occluders' world triangles (:func:`stages.geometry.rays.world_triangles`
+    #: of :attr:`occluders`: vertices, triangles), made for the cache key: the shadows stage
+    #: traces against the same.
+    triangles: dict = field(default_factory=dict)
 
     @property
     def lit(self) -> list:
@@ -207,7 +211,7 @@ def _codec(meshes, nc: int | None, topo=None) -> Codec:
             return out
         return out, bounce.decode_gather(arrays, topo)
 
-    return Codec(encode, decode)
+    return Codec(encode, decode, read_all=True)
 
 
 def trace_scene(scene, model: str, rays: int, order: int, ctx, bounces: int | str = 0,
@@ -241,6 +245,7 @@ def trace_scene(scene, model: str, rays: int, order: int, ctx, bounces: int | st
             return time_index(m.times, t)
 
         verts, tris = rays_mod.world_triangles(blockers, index_of)
+        vis.triangles[t] = (verts, tris)
         key = {"geometry": rays_mod.geometry_hash(verts, tris), "normals": _normals_hash(traced_meshes, index_of),
                "model": model, "rays": rays, "order": order}
         if topo is not None:
