@@ -265,17 +265,19 @@ def in_parts(occl: Occluders, idx: np.ndarray, K: int, one, counted: int | None 
                                                         counted)]
 
 
-def in_parts_over(occl: Occluders, groups: list, K: int, one, counted: int | None = None) -> list[tuple]:
+def in_parts_over(occl: Occluders, groups: list, K: int, one, counted: int | None = None,
+                  per_part: int | None = None) -> list[tuple]:
     """:func:`in_parts` over several meshes' receiver indices ``groups`` at once, on one pool
     (no barrier between the meshes, so small ones do not leave a core idle): ``one(g, sel,
-    scratch)`` for the parts ``sel`` of ``groups[g]``; returns ``(g, sel, result)`` per part,
-    in order."""
+    scratch)`` for the parts ``sel`` of ``groups[g]`` (of ``per_part`` receivers, the default
+    as :func:`in_parts` sizes them); returns ``(g, sel, result)`` per part, in order."""
     import threading
 
     from stages.common.threads import Scratch
 
     total = sum(len(idx) for idx in groups)
-    per_part = max(1, min(RAYS_PER_CALL // max(K, 1), -(-total // occl.threads)))
+    if per_part is None:
+        per_part = max(1, min(RAYS_PER_CALL // max(K, 1), -(-total // occl.threads)))
     parts = [(g, idx[a:a + per_part]) for g, idx in enumerate(groups) for a in range(0, len(idx), per_part)]
     occl.rays += total * (K if counted is None else counted)
     local = threading.local()

@@ -127,14 +127,26 @@ def trace_mesh(occl: rays_mod.Occluders, mesh, k: int, K: int, order: int | None
     receiver (n,), and its gather rays beside contacts (``bounce.ContactHits``, its own receiver
     indices). ``receivers``: the mesh's :func:`stages.geometry.rays.receivers` at ``k`` if
     already made."""
-    P, N, G, ok = rays_mod.receivers(mesh, k) if receivers is None else receivers
-    n = len(P)
-    occ_frac = np.ones(n, np.float32)
-    bent = N.astype(np.float32)
+    return trace_meshes(occl, [mesh], [k], K, order, gather, None if receivers is None else [receivers],
+                        None if first is None else [first])[0]
+
+
+def trace_meshes(occl: rays_mod.Occluders, meshes: list, ks: list, K: int, order: int | None, gather=None,
+                 receivers: list | None = None, firsts: list | None = None) -> list:
+    """:func:`trace_mesh` of each of ``meshes`` (at time indices ``ks``; ``receivers`` and
+    ``firsts`` per mesh if already made), every mesh's parts on one pool: no barrier between
+    the meshes, so a small mesh does not leave a core idle. A mesh's first hits are dropped
+    from ``firsts`` once its parts are done (its rows hold them)."""
+    import threading
+
+    rec = [rays_mod.receivers(m, k) for m, k in zip(meshes, ks)] if receivers is None else list(receivers)
     nc = None if order is None else (order + 1) ** 2
-    t_occ = None if nc is None else np.zeros((n, nc), np.float32)
-    eps = occl.epsilon(P)
-    back = np.zeros(n, np.float32)
+    outs = []
+    for P, N, _, _ in rec:
+        n = len(P)
+        outs.append((np.ones(n, np.float32), N.astype(np.float32), None if nc is None else np.zeros((n, nc), np.float32),
+                     np.zeros(n, np.float32)))
+    eps = [occl.epsilon(r[0]) for r in rec]
     gk = 0
     if gather is None:
         u0, v0 = rays_mod.lattice(K)
@@ -143,11 +155,17 @@ def trace_mesh(occl: rays_mod.Occluders, mesh, k: int, K: int, order: int | None
         if corner_ok is None:
             contacts = None
         u0, v0, gk = lat if lat is not None else (*rays_mod.lattice(K), K)
-        if first is None:
-            first = bounce.first_hits(occl, [(P, N, G, ok)], tn, u0[:gk], v0[:gk])[0]
+        firsts = bounce.first_hits(occl, rec, tn, u0[:gk], v0[:gk]) if firsts is None else firsts
+    groups = [np.nonzero(r[3])[0] for r in rec]
+    per_part = max(1, min(rays_mod.RAYS_PER_CALL // max(K, 1), -(-sum(len(g) for g in groups) // occl.threads)))
+    left = [-(-len(g) // per_part) for g in groups]  # each mesh's parts still to trace
+    lock = threading.Lock()
 
-    def one(sel, scratch):
-        O, D = rays_kernel.make_rays(P[sel], N[sel], G[sel], eps[sel], sel, u0, v0, rays_mod.R2, threads=False,
+    def one(g, sel, scratch):
+        P, N, G, _ = rec[g]
+        occ_frac, bent, t_occ, back = outs[g]
+        first = firsts[g] if gather is not None else None
+        O, D = rays_kernel.make_rays(P[sel], N[sel], G[sel], eps[g][sel], sel, u0, v0, rays_mod.R2, threads=False,
                                      scratch=scratch)
         row = None
         m = len(sel)
@@ -171,17 +189,26 @@ def trace_mesh(occl: rays_mod.Occluders, mesh, k: int, K: int, order: int | None
                                                  scratch=scratch, ray_mask=mask)
             row = (row, near)
             back[sel] = back_count / gk
+            with lock:
+                left[g] -= 1
+                if not left[g]:
+                    firsts[g] = None  # (the mesh's hits are in its rows now)
         v, b, t = rays_kernel.accumulate(hit, D, N[sel], K, order, threads=False)
         occ_frac[sel], bent[sel] = v, b
         if t is not None:
             t_occ[sel] = t
         return row
 
-    rows = rays_mod.in_parts(occl, np.nonzero(ok)[0], K, one, counted=K - gk)
+    parts = rays_mod.in_parts_over(occl, groups, K, one, counted=K - gk, per_part=per_part)
     if gather is None:
-        return occ_frac, bent, t_occ
-    near = bounce.ContactHits.join([r[1] for _, r in rows if r[1] is not None], gk)
-    return occ_frac, bent, t_occ, bounce.stack_rows([(sel, r[0]) for sel, r in rows], n, gather[0].corners), back, near
+        return [o[:3] for o in outs]
+    result = []
+    for g, (occ_frac, bent, t_occ, back) in enumerate(outs):
+        rows = [(sel, r) for h, sel, r in parts if h == g]
+        near = bounce.ContactHits.join([r[1] for _, r in rows if r[1] is not None], gk)
+        result.append((occ_frac, bent, t_occ, bounce.stack_rows([(sel, r[0]) for sel, r in rows], len(rec[g][0]),
+                                                                gather[0].corners), back, near))
+    return result
 
 
 def _codec(meshes, nc: int | None, topo=None) -> Codec:
@@ -259,7 +286,7 @@ def trace_scene(scene, model: str, rays: int, order: int, ctx, bounces: int | st
         def compute(verts=verts, tris=tris, index_of=index_of):
             occl = rays_mod.Occluders(verts, tris)
             if topo is None:
-                out = [trace_mesh(occl, m, index_of(m), rays, order) for m in meshes]
+                out = trace_meshes(occl, meshes, [index_of(m) for m in meshes], rays, order)
                 vis.traced += occl.rays
                 return out
             normals = bounce.world_element_normals(traced_meshes, index_of)
@@ -275,10 +302,8 @@ def trace_scene(scene, model: str, rays: int, order: int, ctx, bounces: int | st
             contacts = bounce.Contacts(spacing,
                                        np.concatenate([r[0] for r in rec]), np.concatenate([r[1] for r in rec]))
             gather = (topo, tn, ok, contacts, lattice)
-            traced = []
-            for i, (m, r) in enumerate(zip(traced_meshes, rec)):
-                traced.append(trace_mesh(occl, m, index_of(m), rays, order, gather, r, first[i]))
-                first[i] = None  # (its hits are in the mesh's rows now)
+            traced = trace_meshes(occl, traced_meshes, [index_of(m) for m in traced_meshes], rays, order, gather, rec,
+                                  first)
             vis.traced += occl.rays
             off = topo.element_offsets
             for i, r in enumerate(traced):  # the contact records' receivers in the scene's numbering
