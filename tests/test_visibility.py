@@ -174,6 +174,34 @@ def test_relighting_with_another_hdr_reuses_the_tracing(tmp_path, shared):
     assert traced_second <= 0.1 * traced_first
 
 
+def test_the_shadows_stage_traces_against_the_visibility_stage_s_bvh_as_against_its_own(tmp_path, shared,
+                                                                                        monkeypatch):
+    """A fresh run hands the visibility stage's Embree scene to the shadows stage (one BVH
+    built, not two); a run whose visibility comes from the cache builds its own. The sun's
+    shadow rays give the same answers and the same count (the stage's own rays, not the
+    visibility stage's)."""
+    from stages.envmap.radiance import read_texels
+    from stages.geometry import rays as rays_mod
+    from stages.images.io import write_exr
+
+    write_exr(tmp_path / "quarry.exr", read_texels(shared / "hdr/quarry_01_1k.hdr"))
+    scene = _scene(tmp_path, {"Receiver": uv_sphere(32, 16), "Floor": _quad(10.0, -1.0)}, "./quarry.exr")
+    cache = tmp_path / "cache"
+    built, init = [], rays_mod.Occluders.__init__
+    monkeypatch.setattr(rays_mod.Occluders, "__init__", lambda self, *a, **k: (built.append(1), init(self, *a, **k))[1])
+    first = run(RunOptions(scene=scene, out=tmp_path / "a.usda", cache_dir=cache, occlusion="transfer"),
+                stream=io.StringIO())
+    assert len(built) == 1
+    second = run(RunOptions(scene=scene, out=tmp_path / "b.usda", cache_dir=cache, occlusion="transfer"),
+                 stream=io.StringIO())
+    assert len(built) == 2
+    assert first["visibility"].traced > 0 and second["visibility"].traced == 0
+    assert not first["visibility"].bvh and not second["visibility"].bvh  # taken by the shadows stage, or none
+    a, b = first["shadows"], second["shadows"]
+    assert a.traced == b.traced > 0 and a.meshes.keys() == b.meshes.keys()
+    assert all(np.array_equal(x, y) for k in a.meshes for x, y in zip(a.meshes[k], b.meshes[k]))
+
+
 def test_moving_geometry_is_traced_at_each_pose_and_still_geometry_once(tmp_path):
     from pxr import Gf, Usd, UsdGeom
 

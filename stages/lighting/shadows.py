@@ -259,7 +259,10 @@ def cast_shadows(vis, domes, order: int, size: tuple[int, int], ctx, min_share: 
     for t in ctx.progress(times, "shadows"):
         got = vis.triangles.get(t) if vis.occluders else None  # (the visibility stage's: the same occluders)
         verts, tris = got if got is not None else rays_mod.world_triangles(blockers, lambda m, t=t: time_index(m.times, t))
-        occl = rays_mod.Occluders(verts, tris)
+        occl = vis.bvh.pop(t, None) if got is not None else None  # the visibility stage's BVH of them
+        if occl is None:
+            occl = rays_mod.Occluders(verts, tris)
+        occl.rays = 0  # (this stage's rays)
         traced: dict = {}  # direction (rounded) -> its shadow rays' answer, shared by the lights
         # Every mesh's receivers in one batch: one Embree call per cluster, not per mesh.
         rec = [rays_mod.receivers(m, time_index(m.times, t)) for m in meshes]

@@ -96,6 +96,10 @@ class Visibility:
     #: of :attr:`occluders`: vertices, triangles), made for the cache key: the shadows stage
     #: traces against the same.
     triangles: dict = field(default_factory=dict)
+    #: The Embree scene (:class:`stages.geometry.rays.Occluders`) of a scene traced at one time,
+    #: left for the shadows stage to take (``pop``) and trace its sun rays against, rather
+    #: than build the same BVH again; empty when the visibility came from the cache.
+    bvh: dict = field(default_factory=dict)
 
     @property
     def lit(self) -> list:
@@ -159,7 +163,14 @@ def trace_meshes(occl: rays_mod.Occluders, meshes: list, ks: list, K: int, order
     groups = [np.nonzero(r[3])[0] for r in rec]
     per_part = max(1, min(rays_mod.RAYS_PER_CALL // max(K, 1), -(-sum(len(g) for g in groups) // occl.threads)))
     left = [-(-len(g) // per_part) for g in groups]  # each mesh's parts still to trace
+    chunks = [[] for _ in groups]  # each mesh's parts' rows of W, until its last part is done
+    stacked = [None] * len(groups)
     lock = threading.Lock()
+
+    def stack(g, done):  # a mesh's rows of W and contact records, once its parts are all traced
+        done.sort(key=lambda c: c[0][0])
+        near = bounce.ContactHits.join([r[1] for _, r in done if r[1] is not None], gk)
+        stacked[g] = (bounce.stack_rows([(sel, r[0]) for sel, r in done], len(rec[g][0]), gather[0].corners), near)
 
     def one(g, sel, scratch):
         P, N, G, _ = rec[g]
@@ -167,7 +178,6 @@ def trace_meshes(occl: rays_mod.Occluders, meshes: list, ks: list, K: int, order
         first = firsts[g] if gather is not None else None
         O, D = rays_kernel.make_rays(P[sel], N[sel], G[sel], eps[g][sel], sel, u0, v0, rays_mod.R2, threads=False,
                                      scratch=scratch)
-        row = None
         m = len(sel)
         hit = scratch.get("hit", (m * K,), np.int32)
         if gather is None:
@@ -187,28 +197,27 @@ def trace_meshes(occl: rays_mod.Occluders, meshes: list, ks: list, K: int, order
                 near.receiver = sel[near.receiver // gk].astype(np.int32)  # the mesh's own receiver index
             row, back_count = bounce.gather_rows(prim, hu, hv, Dg, gk, topo, tn, m, corner_ok, threads=False,
                                                  scratch=scratch, ray_mask=mask)
-            row = (row, near)
             back[sel] = back_count / gk
+            done = None
             with lock:
+                chunks[g].append((sel, (row, near)))
                 left[g] -= 1
                 if not left[g]:
-                    firsts[g] = None  # (the mesh's hits are in its rows now)
+                    done, chunks[g], firsts[g] = chunks[g], None, None  # (the mesh's hits are in its rows now)
+            if done is not None:
+                stack(g, done)
         v, b, t = rays_kernel.accumulate(hit, D, N[sel], K, order, threads=False)
         occ_frac[sel], bent[sel] = v, b
         if t is not None:
             t_occ[sel] = t
-        return row
 
-    parts = rays_mod.in_parts_over(occl, groups, K, one, counted=K - gk, per_part=per_part)
+    rays_mod.in_parts_over(occl, groups, K, one, counted=K - gk, per_part=per_part)
     if gather is None:
         return [o[:3] for o in outs]
-    result = []
-    for g, (occ_frac, bent, t_occ, back) in enumerate(outs):
-        rows = [(sel, r) for h, sel, r in parts if h == g]
-        near = bounce.ContactHits.join([r[1] for _, r in rows if r[1] is not None], gk)
-        result.append((occ_frac, bent, t_occ, bounce.stack_rows([(sel, r[0]) for sel, r in rows], len(rec[g][0]),
-                                                                gather[0].corners), back, near))
-    return result
+    for g in range(len(groups)):
+        if stacked[g] is None:  # (a mesh with no receiving element)
+            stack(g, [])
+    return [(o[0], o[1], o[2], stacked[g][0], o[3], stacked[g][1]) for g, o in enumerate(outs)]
 
 
 def _codec(meshes, nc: int | None, topo=None) -> Codec:
@@ -283,8 +292,10 @@ def trace_scene(scene, model: str, rays: int, order: int, ctx, bounces: int | st
                 vis.gathers.append(previous[2][1])
             continue
 
-        def compute(verts=verts, tris=tris, index_of=index_of):
+        def compute(verts=verts, tris=tris, index_of=index_of, t=t):
             occl = rays_mod.Occluders(verts, tris)
+            if len(times) == 1:  # (one BVH: more would be held at once)
+                vis.bvh[t] = occl
             if topo is None:
                 out = trace_meshes(occl, meshes, [index_of(m) for m in meshes], rays, order)
                 vis.traced += occl.rays
