@@ -262,10 +262,22 @@ def is_static(mesh) -> bool:
         all(np.array_equal(np.asarray(p), p0) for p in mesh.local_points)
 
 
+#: world_points per mesh object and time index, made once (read-only): the refinement, the
+#: occluders, the receivers and the renderer ask for the same meshes' points.
+_WORLD: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
 def world_points(mesh, k: int = 0) -> np.ndarray:
-    """World positions (n_points, 3) of a ``scene.MeshData`` at its time index ``k``."""
-    l2w = np.asarray(mesh.l2w[k], dtype=np.float64)
-    return np.asarray(mesh.local_points[k], dtype=np.float64) @ l2w[:3, :3] + l2w[3, :3]
+    """World positions (n_points, 3) of a ``scene.MeshData`` at its time index ``k`` (made once
+    per mesh object and time; a read-only array)."""
+    per_time = _WORLD.setdefault(mesh, {})
+    got = per_time.get(k)
+    if got is None:
+        l2w = np.asarray(mesh.l2w[k], dtype=np.float64)
+        got = np.asarray(mesh.local_points[k], dtype=np.float64) @ l2w[:3, :3] + l2w[3, :3]
+        got.setflags(write=False)  # shared by every caller
+        per_time[k] = got
+    return got
 
 
 def element_map(mesh) -> np.ndarray:

@@ -307,9 +307,9 @@ def receivers(mesh, k: int = 0):
     if got is None:
         P, count, G = element_frames(mesh, k, INSET)
         N, bad = world_normals(mesh.local_normals[k], mesh.l2w[k])
-        flat = ~(G != 0).any(axis=1)
+        flat = (G[:, 0] == 0) & (G[:, 1] == 0) & (G[:, 2] == 0)  # (columns: no reduction over a short axis)
         G[flat] = N[flat]
-        G *= np.where((G * N).sum(axis=1) < 0, -1.0, 1.0)[:, None]
+        G[G[:, 0] * N[:, 0] + G[:, 1] * N[:, 1] + G[:, 2] * N[:, 2] < 0] *= -1.0
         got = (P, N, G, (count > 0) & ~bad)
         for a in got:
             a.setflags(write=False)  # shared by every caller
