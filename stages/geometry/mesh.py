@@ -376,9 +376,10 @@ def _element_edges(mesh) -> tuple[np.ndarray, np.ndarray]:
     emap = element_map(mesh)
     counts = np.asarray(mesh.face_counts, np.int64)
     starts = np.cumsum(counts) - counts
-    face = np.repeat(np.arange(len(counts)), counts)
-    local = np.arange(len(emap)) - starts[face]
-    a, b = emap, emap[starts[face] + (local + 1) % counts[face]]
+    nxt = np.arange(1, len(emap) + 1)  # each corner's next around its face: the face's first after its last
+    used = counts > 0
+    nxt[(starts + counts - 1)[used]] = starts[used]
+    a, b = emap, emap[nxt]
     keep = a != b
     edge = np.sort(np.minimum(a[keep], b[keep]).astype(np.int64) * n + np.maximum(a[keep], b[keep]))
     if len(edge):  # distinct, ascending (a sort: several times faster than unique_keys' argsort)

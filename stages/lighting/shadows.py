@@ -106,8 +106,9 @@ def penumbra(occl, O: np.ndarray, N: np.ndarray, ok: np.ndarray, V: np.ndarray, 
         if not rows:
             continue
         r = np.unique(np.concatenate(rows))
-        if place is not None:
-            r = np.nonzero(np.isin(place, place[r]))[0]
+        if place is not None:  # (np.isin sorts every place; a search in the few refined ones is cheaper)
+            keys = np.unique(place[r])
+            r = np.nonzero(keys[np.minimum(np.searchsorted(keys, place), len(keys) - 1)] == place)[0]
         r = r[ok[r]]
         if not len(r):
             continue
