@@ -202,6 +202,21 @@ def test_the_shadows_stage_traces_against_the_visibility_stage_s_bvh_as_against_
     assert all(np.array_equal(x, y) for k in a.meshes for x, y in zip(a.meshes[k], b.meshes[k]))
 
 
+def test_a_long_trace_shows_its_rays_parts_in_a_progress_bar_when_asked(tmp_path):
+    """One pose of a scene is one step of the stage's own loop: the bar that moves is the
+    rays' parts (and, with bounces, the closest hits'), as they are traced; none unless asked
+    for (or on a terminal)."""
+    scene = _scene(tmp_path, {"Receiver": uv_sphere(32, 16), "Floor": _quad(10.0, -1.0)}, None)
+    shown = io.StringIO()
+    run(RunOptions(scene=scene, out=tmp_path / "a.usda", cache_dir=None, occlusion="transfer"), stream=shown,
+        progress=True)
+    text = shown.getvalue()
+    assert "visibility: rays" in text and "visibility: closest hits" in text
+    quiet = io.StringIO()
+    run(RunOptions(scene=scene, out=tmp_path / "b.usda", cache_dir=None, occlusion="transfer"), stream=quiet)
+    assert "visibility: rays" not in quiet.getvalue()
+
+
 def test_moving_geometry_is_traced_at_each_pose_and_still_geometry_once(tmp_path):
     from pxr import Gf, Usd, UsdGeom
 

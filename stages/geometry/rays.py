@@ -230,15 +230,30 @@ class Occluders:
         return _pooled(lambda s: one(*s), [(a, min(n, a + step)) for a in range(0, n, step)], self.threads)
 
 
-def _pooled(fn, items: list, threads: int) -> list:
+class _Sized:
+    """An iterator with a known length (what a progress bar counts)."""
+
+    def __init__(self, it, n: int):
+        self.it, self.n = it, n
+
+    def __len__(self) -> int:
+        return self.n
+
+    def __iter__(self):
+        return iter(self.it)
+
+
+def _pooled(fn, items: list, threads: int, progress=None) -> list:
     """``[fn(item) for item in items]`` on a pool of at most ``threads`` threads (in this one
-    for a single item), results in order."""
+    for a single item), results in order; ``progress(sized iterable)`` (a stage's
+    ``ctx.progress``) wraps the results as they come, for a bar."""
     if len(items) <= 1:
         return [fn(x) for x in items]
     from concurrent.futures import ThreadPoolExecutor
 
     with ThreadPoolExecutor(min(threads, len(items))) as pool:
-        return list(pool.map(fn, items))
+        results = pool.map(fn, items)
+        return list(results if progress is None else progress(_Sized(results, len(items))))
 
 
 def closest(occl: Occluders, origins: np.ndarray, dirs: np.ndarray):
@@ -266,11 +281,12 @@ def in_parts(occl: Occluders, idx: np.ndarray, K: int, one, counted: int | None 
 
 
 def in_parts_over(occl: Occluders, groups: list, K: int, one, counted: int | None = None,
-                  per_part: int | None = None) -> list[tuple]:
+                  per_part: int | None = None, progress=None) -> list[tuple]:
     """:func:`in_parts` over several meshes' receiver indices ``groups`` at once, on one pool
     (no barrier between the meshes, so small ones do not leave a core idle): ``one(g, sel,
     scratch)`` for the parts ``sel`` of ``groups[g]`` (of ``per_part`` receivers, the default
-    as :func:`in_parts` sizes them); returns ``(g, sel, result)`` per part, in order."""
+    as :func:`in_parts` sizes them); returns ``(g, sel, result)`` per part, in order.
+    ``progress``: :func:`_pooled`'s, a bar over the parts."""
     import threading
 
     from stages.common.threads import Scratch
@@ -288,7 +304,7 @@ def in_parts_over(occl: Occluders, groups: list, K: int, one, counted: int | Non
         g, sel = part
         return g, sel, one(g, sel, local.scratch)
 
-    return _pooled(run, parts, occl.threads)
+    return _pooled(run, parts, occl.threads, progress)
 
 
 #: receivers per mesh object and time index, made once: the visibility stage (its rays), the

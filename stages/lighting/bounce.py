@@ -379,10 +379,11 @@ class FirstHits:
     back: np.ndarray
 
 
-def first_hits(occl, receivers: list, tri_normal: np.ndarray, u0: np.ndarray, v0: np.ndarray) -> list[FirstHits]:
+def first_hits(occl, receivers: list, tri_normal: np.ndarray, u0: np.ndarray, v0: np.ndarray,
+               progress=None) -> list[FirstHits]:
     """The closest hits of the gather rays (lattice ``u0``, ``v0``) of each mesh's
     :func:`stages.geometry.rays.receivers` (P, N, G, receives) in ``receivers``, over the cores
-    (every mesh's parts on one pool)."""
+    (every mesh's parts on one pool; ``progress``: a bar over them)."""
     from stages.geometry import rays as rays_mod
     from stages.kernels import native
     from stages.kernels import rays as rays_kernel
@@ -409,7 +410,7 @@ def first_hits(occl, receivers: list, tri_normal: np.ndarray, u0: np.ndarray, v0
         native.back_hits(hit, D, tn, G, count, 0, len(sel))
         out.back[sel] = count / G
 
-    rays_mod.in_parts_over(occl, [np.nonzero(r[3])[0] for r in receivers], G, one)
+    rays_mod.in_parts_over(occl, [np.nonzero(r[3])[0] for r in receivers], G, one, progress=progress)
     return outs
 
 

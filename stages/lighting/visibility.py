@@ -136,11 +136,12 @@ def trace_mesh(occl: rays_mod.Occluders, mesh, k: int, K: int, order: int | None
 
 
 def trace_meshes(occl: rays_mod.Occluders, meshes: list, ks: list, K: int, order: int | None, gather=None,
-                 receivers: list | None = None, firsts: list | None = None) -> list:
+                 receivers: list | None = None, firsts: list | None = None, progress=None) -> list:
     """:func:`trace_mesh` of each of ``meshes`` (at time indices ``ks``; ``receivers`` and
     ``firsts`` per mesh if already made), every mesh's parts on one pool: no barrier between
     the meshes, so a small mesh does not leave a core idle. A mesh's first hits are dropped
-    from ``firsts`` once its parts are done (its rows hold them)."""
+    from ``firsts`` once its parts are done (its rows hold them). ``progress``: a bar over
+    the parts (:func:`stages.geometry.rays.in_parts_over`)."""
     import threading
 
     rec = [rays_mod.receivers(m, k) for m, k in zip(meshes, ks)] if receivers is None else list(receivers)
@@ -211,7 +212,7 @@ def trace_meshes(occl: rays_mod.Occluders, meshes: list, ks: list, K: int, order
         if t is not None:
             t_occ[sel] = t
 
-    rays_mod.in_parts_over(occl, groups, K, one, counted=K - gk, per_part=per_part)
+    rays_mod.in_parts_over(occl, groups, K, one, counted=K - gk, per_part=per_part, progress=progress)
     if gather is None:
         return [o[:3] for o in outs]
     for g in range(len(groups)):
@@ -293,11 +294,14 @@ def trace_scene(scene, model: str, rays: int, order: int, ctx, bounces: int | st
             continue
 
         def compute(verts=verts, tris=tris, index_of=index_of, t=t):
+            def bar(parts):  # the rays' parts as they are traced
+                return ctx.progress(parts, "visibility: rays")
+
             occl = rays_mod.Occluders(verts, tris)
             if len(times) == 1:  # (one BVH: more would be held at once)
                 vis.bvh[t] = occl
             if topo is None:
-                out = trace_meshes(occl, meshes, [index_of(m) for m in meshes], rays, order)
+                out = trace_meshes(occl, meshes, [index_of(m) for m in meshes], rays, order, progress=bar)
                 vis.traced += occl.rays
                 return out
             normals = bounce.world_element_normals(traced_meshes, index_of)
@@ -307,14 +311,15 @@ def trace_scene(scene, model: str, rays: int, order: int, ctx, bounces: int | st
             # the gather's rays (every ray, or every s-th past the budget) as closest hits first:
             # their back-face share finds the buried points, whose corners hold no light
             lattice = bounce.ray_order(rays, vis.gather_stride)
-            first = bounce.first_hits(occl, rec, tn, lattice[0][:lattice[2]], lattice[1][:lattice[2]])
+            first = bounce.first_hits(occl, rec, tn, lattice[0][:lattice[2]], lattice[1][:lattice[2]],
+                                      lambda parts: ctx.progress(parts, "visibility: closest hits"))
             buried = np.concatenate([f.back for f in first]) > bounce.BURIED_SHARE
             ok = (~buried[topo.corner_element]).astype(np.uint8)
             contacts = bounce.Contacts(spacing,
                                        np.concatenate([r[0] for r in rec]), np.concatenate([r[1] for r in rec]))
             gather = (topo, tn, ok, contacts, lattice)
             traced = trace_meshes(occl, traced_meshes, [index_of(m) for m in traced_meshes], rays, order, gather, rec,
-                                  first)
+                                  first, progress=bar)
             vis.traced += occl.rays
             off = topo.element_offsets
             for i, r in enumerate(traced):  # the contact records' receivers in the scene's numbering
