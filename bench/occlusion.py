@@ -150,7 +150,7 @@ def bench_throughput(results):
     from stages.geometry.mesh import per_position
     from stages.kernels import rays as rays_kernel
     from stages.lighting import bounce
-    from stages.lighting.visibility import trace_mesh
+    from stages.lighting.visibility import trace_meshes
     from stages.usd.scene import read_scene
 
     scene = read_scene(SHARED / "usd/OpenChessSet/chess_set.usda", expand_instancers=True)
@@ -185,8 +185,7 @@ def bench_throughput(results):
         rays.closest(occl, O, D)
         native = len(O) / (time.perf_counter() - t0)
         t0 = time.perf_counter()
-        for m in receivers:
-            trace_mesh(occl, m, 0, K, 8, gather)
+        trace_meshes(occl, receivers, [0] * len(receivers), K, 8, gather)  # as the stage traces them: one pool
         stage = len(O) / (time.perf_counter() - t0)
         row[threads] = {"raw_rays_per_second": raw, "native_rays_per_second": native, "stage_rays_per_second": stage,
                         "share": stage / raw, "engine": "native" if occl.native else "embreex"}
