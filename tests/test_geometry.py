@@ -44,3 +44,35 @@ def test_repair_gives_a_cancelled_vertex_normal_its_largest_face():
     fixed, _, k, zero = repair_normals(n, None, "vertex", points, counts, indices, False)
     assert (k, zero) == (1, 0)
     assert np.array_equal(fixed[0], [0, 0, 1.0]) and np.array_equal(fixed[1:], n[1:])
+
+
+def test_once_per_object_makes_a_result_once_per_object_and_arguments_read_only():
+    """stages.common.memo.once_per_object (world_points, receivers, element_edges): the same
+    object and arguments get the very same read-only arrays; other arguments or another
+    object compute anew; the result is forgotten with its object."""
+    import gc
+    import weakref
+
+    import numpy as np
+
+    from stages.common.memo import once_per_object
+
+    calls = []
+
+    class Thing:
+        pass
+
+    @once_per_object
+    def made(obj, k=0):
+        calls.append(k)
+        return np.arange(3) + k, np.zeros(2)
+
+    a, b = Thing(), Thing()
+    first = made(a, 1)
+    assert made(a, 1) is first and calls == [1]
+    assert not first[0].flags.writeable and not first[1].flags.writeable
+    assert made(a, 2)[0][0] == 2 and made(b, 1) is not first and calls == [1, 2, 1]
+    gone = weakref.ref(first[0])
+    del a, first
+    gc.collect()
+    assert gone() is None  # the object's results went with it

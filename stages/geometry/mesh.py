@@ -7,9 +7,9 @@ leftHanded, polygons fanned from their first vertex.
 
 from __future__ import annotations
 
-import weakref
-
 import numpy as np
+
+from stages.common.memo import once_per_object
 
 
 def element_count(interpolation: str, n_points: int, face_counts: np.ndarray) -> int:
@@ -262,22 +262,12 @@ def is_static(mesh) -> bool:
         all(np.array_equal(np.asarray(p), p0) for p in mesh.local_points)
 
 
-#: world_points per mesh object and time index, made once (read-only): the refinement, the
-#: occluders, the receivers and the renderer ask for the same meshes' points.
-_WORLD: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
-
-
+@once_per_object  # the refinement, the occluders, the receivers and the renderer ask for the same
 def world_points(mesh, k: int = 0) -> np.ndarray:
     """World positions (n_points, 3) of a ``scene.MeshData`` at its time index ``k`` (made once
     per mesh object and time; a read-only array)."""
-    per_time = _WORLD.setdefault(mesh, {})
-    got = per_time.get(k)
-    if got is None:
-        l2w = np.asarray(mesh.l2w[k], dtype=np.float64)
-        got = np.asarray(mesh.local_points[k], dtype=np.float64) @ l2w[:3, :3] + l2w[3, :3]
-        got.setflags(write=False)  # shared by every caller
-        per_time[k] = got
-    return got
+    l2w = np.asarray(mesh.l2w[k], dtype=np.float64)
+    return np.asarray(mesh.local_points[k], dtype=np.float64) @ l2w[:3, :3] + l2w[3, :3]
 
 
 def element_map(mesh) -> np.ndarray:
@@ -354,24 +344,10 @@ def element_geometric_normals(mesh, k: int = 0) -> np.ndarray:
     return element_frames(mesh, k)[2]
 
 
-#: element_edges per mesh object, made once: the shadows stage's penumbrae and the shade
-#: stage's rings ask for the same meshes' (a mesh's topology does not change once read).
-_EDGES: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
-
-
+@once_per_object  # the shadows stage's penumbrae and the shade stage's rings ask for the same
 def element_edges(mesh) -> tuple[np.ndarray, np.ndarray]:
     """The distinct pairs of normal elements that share a face edge of ``mesh``: (lo, hi)
-    (e,) int64 each, lo < hi (made once per mesh object)."""
-    got = _EDGES.get(mesh)
-    if got is None:
-        got = _element_edges(mesh)
-        for a in got:
-            a.setflags(write=False)  # shared by every caller
-        _EDGES[mesh] = got
-    return got
-
-
-def _element_edges(mesh) -> tuple[np.ndarray, np.ndarray]:
+    (e,) int64 each, lo < hi (made once per mesh object; read-only arrays)."""
     n = len(mesh.local_normals[0])
     emap = element_map(mesh)
     counts = np.asarray(mesh.face_counts, np.int64)

@@ -30,12 +30,12 @@ Unreasonable Effectiveness of Quasirandom Sequences* (2018, the R2 sequence).
 from __future__ import annotations
 
 import os
-import weakref
 
 import numpy as np
 
 from stages.common.digest import sha256
 from stages.common.errors import IblError
+from stages.common.memo import once_per_object
 from stages.geometry.mesh import (
     INSET,
     column_bounds,
@@ -307,30 +307,18 @@ def in_parts_over(occl: Occluders, groups: list, K: int, one, counted: int | Non
     return _pooled(run, parts, occl.threads, progress)
 
 
-#: receivers per mesh object and time index, made once: the visibility stage (its rays), the
-#: shadows stage (its sun rays) and the probes ask for the same meshes' (a mesh read does not
-#: change).
-_RECEIVERS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
-
-
+@once_per_object  # the visibility stage (its rays), the shadows stage (its sun rays) and the probes ask
 def receivers(mesh, k: int = 0):
     """Per irradiance element at time index ``k``: world position P (n, 3) (moved
     :data:`stages.geometry.mesh.INSET` into its faces), unit shading normal N, geometric normal
     G oriented to N's side, and whether it receives (used by a face, with a normal). Made once
     per mesh object and time, read-only arrays."""
-    per_time = _RECEIVERS.setdefault(mesh, {})
-    got = per_time.get(k)
-    if got is None:
-        P, count, G = element_frames(mesh, k, INSET)
-        N, bad = world_normals(mesh.local_normals[k], mesh.l2w[k])
-        flat = (G[:, 0] == 0) & (G[:, 1] == 0) & (G[:, 2] == 0)  # (columns: no reduction over a short axis)
-        G[flat] = N[flat]
-        G[G[:, 0] * N[:, 0] + G[:, 1] * N[:, 1] + G[:, 2] * N[:, 2] < 0] *= -1.0
-        got = (P, N, G, (count > 0) & ~bad)
-        for a in got:
-            a.setflags(write=False)  # shared by every caller
-        per_time[k] = got
-    return got
+    P, count, G = element_frames(mesh, k, INSET)
+    N, bad = world_normals(mesh.local_normals[k], mesh.l2w[k])
+    flat = (G[:, 0] == 0) & (G[:, 1] == 0) & (G[:, 2] == 0)  # (columns: no reduction over a short axis)
+    G[flat] = N[flat]
+    G[G[:, 0] * N[:, 0] + G[:, 1] * N[:, 1] + G[:, 2] * N[:, 2] < 0] *= -1.0
+    return P, N, G, (count > 0) & ~bad
 
 
 def lattice(K: int) -> tuple[np.ndarray, np.ndarray]:
