@@ -280,12 +280,18 @@ def in_parts(occl: Occluders, idx: np.ndarray, K: int, one, counted: int | None 
                                                         counted)]
 
 
+def part_size(occl: Occluders, total: int, K: int) -> int:
+    """Receivers per part of :func:`in_parts_over` for ``total`` receivers of ``K`` rays: one
+    Embree call's worth of rays, and at least one part per thread."""
+    return max(1, min(RAYS_PER_CALL // max(K, 1), -(-total // occl.threads)))
+
+
 def in_parts_over(occl: Occluders, groups: list, K: int, one, counted: int | None = None,
                   per_part: int | None = None, progress=None) -> list[tuple]:
     """:func:`in_parts` over several meshes' receiver indices ``groups`` at once, on one pool
     (no barrier between the meshes, so small ones do not leave a core idle): ``one(g, sel,
-    scratch)`` for the parts ``sel`` of ``groups[g]`` (of ``per_part`` receivers, the default
-    as :func:`in_parts` sizes them); returns ``(g, sel, result)`` per part, in order.
+    scratch)`` for the parts ``sel`` of ``groups[g]`` (of ``per_part`` receivers, by default
+    :func:`part_size`); returns ``(g, sel, result)`` per part, in order.
     ``progress``: :func:`_pooled`'s, a bar over the parts."""
     import threading
 
@@ -293,7 +299,7 @@ def in_parts_over(occl: Occluders, groups: list, K: int, one, counted: int | Non
 
     total = sum(len(idx) for idx in groups)
     if per_part is None:
-        per_part = max(1, min(RAYS_PER_CALL // max(K, 1), -(-total // occl.threads)))
+        per_part = part_size(occl, total, K)
     parts = [(g, idx[a:a + per_part]) for g, idx in enumerate(groups) for a in range(0, len(idx), per_part)]
     occl.rays += total * (K if counted is None else counted)
     local = threading.local()

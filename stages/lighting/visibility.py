@@ -162,7 +162,7 @@ def trace_meshes(occl: rays_mod.Occluders, meshes: list, ks: list, K: int, order
         u0, v0, gk = lat if lat is not None else (*rays_mod.lattice(K), K)
         firsts = bounce.first_hits(occl, rec, tn, u0[:gk], v0[:gk]) if firsts is None else firsts
     groups = [np.nonzero(r[3])[0] for r in rec]
-    per_part = max(1, min(rays_mod.RAYS_PER_CALL // max(K, 1), -(-sum(len(g) for g in groups) // occl.threads)))
+    per_part = rays_mod.part_size(occl, sum(len(g) for g in groups), K)
     left = [-(-len(g) // per_part) for g in groups]  # each mesh's parts still to trace
     chunks = [[] for _ in groups]  # each mesh's parts' rows of W, until its last part is done
     stacked = [None] * len(groups)
