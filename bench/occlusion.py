@@ -162,9 +162,7 @@ def bench_throughput(results):
     receivers = meshes[:6]
     # the corners none buried, as most of this set's are: the contact scan runs over every ray, masking none
     everyone = [rays.receivers(m, 0) for m in meshes]
-    gather = (topo, tn, np.ones(topo.corners, np.uint8),
-              bounce.Contacts(spacing, np.concatenate([r[0] for r in everyone]),
-                              np.concatenate([r[1] for r in everyone])))
+    P_all, N_all = (np.concatenate([r[i] for r in everyone]) for i in (0, 1))
     O, D = [], []
     for m in receivers:
         P, N, G, ok = rays.receivers(m, 0)
@@ -178,6 +176,7 @@ def bench_throughput(results):
         raw_occl = rays.Occluders(verts, tris, native=False)
         occl = rays.Occluders(verts, tris)
         occl.threads = raw_occl.threads = threads
+        gather = (topo, tn, np.ones(topo.corners, np.uint8), bounce.Contacts(spacing, P_all, N_all, occl.epsilon(P_all)))
         t0 = time.perf_counter()
         rays.closest(raw_occl, O, D)
         raw = len(O) / (time.perf_counter() - t0)

@@ -271,7 +271,7 @@ def test_a_ray_beside_a_contact_reads_only_the_corners_its_origin_sees():
     pos = verts.astype(np.float64)
     nrm = np.tile([0.0, 0.0, 1.0], (10, 1))
     tn, spacing = bounce.triangle_frames(verts, tris, topo, nrm)
-    contacts = bounce.Contacts(spacing, pos, nrm)
+    contacts = bounce.Contacts(spacing, pos, nrm, occl.epsilon(pos))
     O = np.array([[0.01, -0.3, 0.01], [0.01, -0.3, 0.01], [0.01, -0.3, 0.5]], np.float32)
     target = np.array([[0.2, -0.3, 0.0], [2.5, 0.0, 0.0], [0.2, -0.3, 0.0]])
     D = (target - O) / np.linalg.norm(target - O, axis=1, keepdims=True)

@@ -315,7 +315,7 @@ def test_element_frames_equal_the_numpy_bincounts(rng, interpolation):
 def test_contact_segments_and_finish_equal_the_numpy_computation(rng):
     """stages.lighting.bounce.contact_mask's compiled halves against the numpy they replaced:
     the segments from each contact ray's origin to its corners' elements, lifted off their
-    surface by the occluders' epsilon (float64, then float32), and from their traced answers the
+    surface by the occluders' epsilon at each element (float64, then float32), and from their traced answers the
     mask bits and the kept rays' records (front faces with some weight left, weights summing
     to 1); out-of-range indices raise."""
     m, n, C, R, F, diag = 40, 25, 30, 20, 12, 7.5
@@ -331,11 +331,12 @@ def test_contact_segments_and_finish_equal_the_numpy_computation(rng):
     element = rng.integers(0, R, C).astype(np.int64)
     pos, nrm = rng.normal(size=(R, 3)) * 3, rng.normal(size=(R, 3))
     ok = (rng.uniform(size=C) > 0.3).astype(np.uint8)
+    lift = 1e-5 * diag + 2e-6 * np.abs(pos).max(axis=1)  # Occluders.epsilon at each element
     sO, sD = np.empty((3 * n, 3), np.float32), np.empty((3 * n, 3), np.float32)
     st, zero = np.empty(3 * n, np.float32), np.empty(3 * n, np.uint8)
-    native.contact_segments(k, c, O, element, pos, nrm, diag, sO, sD, st, zero)
+    native.contact_segments(k, c, O, element, pos, nrm, lift, sO, sD, st, zero)
     e = element[c]
-    eps = 1e-5 * diag + 2e-6 * np.abs(pos[e].reshape(-1, 3)).max(axis=1).reshape(n, 3)
+    eps = lift[e]
     d = (pos[e] + eps[..., None] * nrm[e] - np.repeat(O.astype(np.float64)[k][:, None], 3, axis=1)).reshape(-1, 3)
     length = np.linalg.norm(d, axis=1)
     assert np.array_equal(sO, np.repeat(O[k], 3, axis=0))
@@ -359,8 +360,10 @@ def test_contact_segments_and_finish_equal_the_numpy_computation(rng):
     assert np.allclose(out[4][:kept], w[keep] / w[keep].sum(axis=1, keepdims=True), atol=1e-7)
     c[4, 2] = C  # a corner past the end
     with pytest.raises(ValueError, match="out of range"):
-        native.contact_segments(k, c, O, element, pos, nrm, diag, sO, sD, st, zero)
+        native.contact_segments(k, c, O, element, pos, nrm, lift, sO, sD, st, zero)
     with pytest.raises(ValueError, match="out of range"):
         native.contact_finish(hit, zero, k, c, bary, ok, O, D, t, prim, tri_normal, mask, *out)
     with pytest.raises(ValueError, match="inconsistent sizes"):
-        native.contact_segments(k, c[:-1], O, element, pos, nrm, diag, sO, sD, st, zero)
+        native.contact_segments(k, c[:-1], O, element, pos, nrm, lift, sO, sD, st, zero)
+    with pytest.raises(ValueError, match="inconsistent sizes"):
+        native.contact_segments(k, c, O, element, pos, nrm, lift[:-1], sO, sD, st, zero)

@@ -19,7 +19,7 @@
 #include <stdlib.h>
 #include <string.h>
 
-#define ABI 12
+#define ABI 13
 #define PI 3.14159265358979323846
 
 #if defined(__GNUC__) && defined(__x86_64__) && !defined(__clang__)
@@ -1482,10 +1482,10 @@ fail:
 }
 
 PyDoc_STRVAR(contact_segments_doc,
-"contact_segments(rays, corners, O, corner_element, position, normal, diagonal, seg_O, seg_D, seg_t, zero)\n\n"
+"contact_segments(rays, corners, O, corner_element, position, normal, lift, seg_O, seg_D, seg_t, zero)\n\n"
 "The segments from each contact ray's origin (O[rays], float32 (m, 3)) to the elements of the three\n"
 "corners it reads (corners, int64 (n, 3); their elements corner_element, int64), lifted off their\n"
-"surface by the occluders' epsilon (1e-5 diagonal + 2e-6 |p|inf) along the element's normal\n"
+"surface by lift (float64 (R,): the occluders' epsilon at each element) along the element's normal\n"
 "(position, normal float64 (R, 3)): unit directions to seg_D and origins to seg_O (float32 (3n, 3)),\n"
 "0.999 of their lengths to seg_t (float32 (3n,)), and zero (uint8 (3n,)) 1 where a length is below\n"
 "1e-12 (the corner is the origin's own element, seen). Computed in double as numpy would.");
@@ -1493,30 +1493,28 @@ PyDoc_STRVAR(contact_segments_doc,
 static PyObject *
 contact_segments(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 {
-    Py_buffer v[10] = {{0}};
+    Py_buffer v[11] = {{0}};
     if (nargs != 11) {
         PyErr_SetString(PyExc_TypeError, "contact_segments takes 11 arguments");
         return NULL;
     }
-    const double diag = PyFloat_AsDouble(args[6]);
-    if (PyErr_Occurred())
-        return NULL;
     if (arg(args[0], &v[0], 0, 8, "lq", "rays") || arg(args[1], &v[1], 0, 8, "lq", "corners") ||
         arg(args[2], &v[2], 0, 4, "f", "O") || arg(args[3], &v[3], 0, 8, "lq", "corner_element") ||
         arg(args[4], &v[4], 0, 8, "d", "position") || arg(args[5], &v[5], 0, 8, "d", "normal") ||
+        arg(args[6], &v[10], 0, 8, "d", "lift") ||
         arg(args[7], &v[6], 1, 4, "f", "seg_O") || arg(args[8], &v[7], 1, 4, "f", "seg_D") ||
         arg(args[9], &v[8], 1, 4, "f", "seg_t") || arg(args[10], &v[9], 1, 1, "B?", "zero"))
         goto fail;
     {
         const Py_ssize_t n = count(&v[0]), m = count(&v[2]) / 3, C = count(&v[3]), R = count(&v[4]) / 3;
-        if (count(&v[1]) != 3 * n || count(&v[2]) != 3 * m || count(&v[5]) != 3 * R || count(&v[6]) != 9 * n ||
-            count(&v[7]) != 9 * n || count(&v[8]) != 3 * n || count(&v[9]) != 3 * n) {
+        if (count(&v[1]) != 3 * n || count(&v[2]) != 3 * m || count(&v[5]) != 3 * R || count(&v[10]) != R ||
+            count(&v[6]) != 9 * n || count(&v[7]) != 9 * n || count(&v[8]) != 3 * n || count(&v[9]) != 3 * n) {
             PyErr_SetString(PyExc_ValueError, "contact_segments: inconsistent sizes");
             goto fail;
         }
         const int64_t *rk = v[0].buf, *rc = v[1].buf, *ce = v[3].buf;
         const float *O = v[2].buf;
-        const double *pos = v[4].buf, *nrm = v[5].buf;
+        const double *pos = v[4].buf, *nrm = v[5].buf, *lift = v[10].buf;
         float *sO = v[6].buf, *sD = v[7].buf, *st = v[8].buf;
         uint8_t *zero = v[9].buf;
         int bad = 0;
@@ -1528,9 +1526,7 @@ contact_segments(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
             for (int j = 0; j < 3; j++) {
                 const int64_t c = rc[3 * i + j];
                 if (c < 0 || c >= C || ce[c] < 0 || ce[c] >= R) { bad = 1; break; }
-                const double *p = pos + 3 * ce[c], *q = nrm + 3 * ce[c];
-                const double inf = fmax(fmax(fabs(p[0]), fabs(p[1])), fabs(p[2]));
-                const double eps = 1e-5 * diag + 2e-6 * inf;
+                const double *p = pos + 3 * ce[c], *q = nrm + 3 * ce[c], eps = lift[ce[c]];
                 double d[3];
                 for (int a = 0; a < 3; a++)
                     d[a] = (p[a] + eps * q[a]) - o[a];
@@ -1549,10 +1545,10 @@ contact_segments(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
             goto fail;
         }
     }
-    release(v, 10);
+    release(v, 11);
     Py_RETURN_NONE;
 fail:
-    release(v, 10);
+    release(v, 11);
     return NULL;
 }
 

@@ -22,7 +22,7 @@ from __future__ import annotations
 from stages.common.errors import IblError
 
 #: The ABI this module's callers expect of the extension (``ABI`` in stages/kernels/_native.c).
-ABI = 12
+ABI = 13
 
 try:
     from stages.kernels import _native

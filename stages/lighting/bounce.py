@@ -216,11 +216,13 @@ def gather_rows(prim: np.ndarray, u: np.ndarray, v: np.ndarray, D: np.ndarray, K
 class Contacts:
     """What :func:`contact_mask` needs of one traced configuration: per occluder triangle its
     :func:`triangle_frames` spacing, and every receiver element's world position and unit normal (the
-    positions rays leave from, :func:`stages.geometry.rays.receivers`)."""
+    positions rays leave from, :func:`stages.geometry.rays.receivers`) and how far a point is lifted
+    off its surface there (the occluders' :meth:`stages.geometry.rays.Occluders.epsilon`)."""
 
     spacing: np.ndarray  # (F,) float32
     position: np.ndarray  # (R, 3) float64
     normal: np.ndarray  # (R, 3) float64
+    lift: np.ndarray  # (R,) float64
 
 
 @dataclass(eq=False)
@@ -285,7 +287,8 @@ def contact_mask(occl, O: np.ndarray, D: np.ndarray, prim, u, v, t, topo: Topolo
     seg_t, zero = (work_array(scratch, f"segment_{x}", (3 * n,), dt) for x, dt in (("t", np.float32), ("zero", np.uint8)))
     native.contact_segments(k, c, O, np.ascontiguousarray(topo.corner_element, np.int64),
                             np.ascontiguousarray(contacts.position, np.float64),
-                            np.ascontiguousarray(contacts.normal, np.float64), occl.diagonal, seg_o, seg_d, seg_t, zero)
+                            np.ascontiguousarray(contacts.normal, np.float64),
+                            np.ascontiguousarray(contacts.lift, np.float64), seg_o, seg_d, seg_t, zero)
     hit = occl.hits_once(seg_o, seg_d, seg_t, out=work_array(scratch, "segment_hit", (3 * n,), np.int32))
     # the seen corners' bits, and the rays as gather_rows reads them: front faces only, buried
     # and unseen corners weightless

@@ -315,8 +315,8 @@ def trace_scene(scene, model: str, rays: int, order: int, ctx, bounces: int | st
                                       lambda parts: ctx.progress(parts, "visibility: closest hits"))
             buried = np.concatenate([f.back for f in first]) > bounce.BURIED_SHARE
             ok = (~buried[topo.corner_element]).astype(np.uint8)
-            contacts = bounce.Contacts(spacing,
-                                       np.concatenate([r[0] for r in rec]), np.concatenate([r[1] for r in rec]))
+            P_all = np.concatenate([r[0] for r in rec])
+            contacts = bounce.Contacts(spacing, P_all, np.concatenate([r[1] for r in rec]), occl.epsilon(P_all))
             gather = (topo, tn, ok, contacts, lattice)
             traced = trace_meshes(occl, traced_meshes, [index_of(m) for m in traced_meshes], rays, order, gather, rec,
                                   first, progress=bar)
