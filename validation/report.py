@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from stages.common.errors import IblError
+from validation.image import ROBUST_TRIM
 
 
 def per_mesh(meshes, pts, refs) -> list[dict]:
@@ -94,8 +95,8 @@ def markdown(rep: dict) -> str:
         lines += ["", "## Image", "",
                   f"OpenGL ({im['shading']}) against Mitsuba `{im.get('integrator', 'direct')}` at {im['spp']} spp, "
                   f"{im['size'][0]}x{im['size'][1]}: "
-                  f"relative RMS {_pct(im['rms'])} over {im['pixels']} geometry pixels (robust, the farthest 1% "
-                  f"left out: {_pct(im.get('rms_robust', im['rms']))}), median |error| "
+                  f"relative RMS {_pct(im['rms'])} over {im['pixels']} geometry pixels (robust, the farthest "
+                  f"{ROBUST_TRIM:.0%} left out: {_pct(im.get('rms_robust', im['rms']))}), median |error| "
                   f"{_pct(im['median_relative'])}, 95th percentile {_pct(im['p95_relative'])}; Mitsuba's own noise "
                   f"{_pct(im['reference_noise_rms'])}.", "", "![image comparison](image_compare.png)"]
     if "sweep" in rep:
